@@ -1,0 +1,3 @@
+//! omt-actor.
+
+pub mod cli;

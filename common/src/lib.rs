@@ -1,0 +1,9 @@
+//! omt-common: what every omt process agrees on.
+//!
+//! The sim produces [`action`]/[`objects`] types, the actor and the learner exchange them over the
+//! wire, and both run the same models on the same Object-Scene Memory. Nothing here knows about
+//! processes or the simulated world (see `docs/architecture.md`).
+
+pub mod action;
+pub mod cli;
+pub mod objects;

@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# Set up everything omt needs inside the repository: a Python virtual environment in .venv/ holding
+# PyTorch 2.15.0 (the libtorch that tch 0.27 links against) and the few Python tools omt uses.
+# Idempotent: a second run checks a stamp and takes seconds. Installs nothing outside the repository
+# except pip's and cargo's package caches.
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+venv="$root/.venv"
+stamp="$venv/.omt-setup-v1"
+torch_version="2.15.0"
+
+die() { echo "omt setup: $*" >&2; exit 1; }
+
+# --- prerequisites -------------------------------------------------------------------------------
+command -v python3 >/dev/null || die "python3 not found. Install Python >= 3.10 (Debian: apt-get install python3 python3-venv python3-pip)."
+python3 - <<'PY' || die "python3 is older than 3.10. Install Python >= 3.10 (Debian: apt-get install python3)."
+import sys
+sys.exit(0 if sys.version_info >= (3, 10) else 1)
+PY
+python3 -c "import venv, ensurepip" 2>/dev/null || die "python3 has no venv/ensurepip module. Install it (Debian: apt-get install python3-venv)."
+python3 -m pip --version >/dev/null 2>&1 || die "python3 has no pip. Install it (Debian: apt-get install python3-pip)."
+command -v c++ >/dev/null || command -v g++ >/dev/null || die "no C++ compiler (c++ or g++) found; tch's build needs one. Install it (Debian: apt-get install g++)."
+command -v cargo >/dev/null || die "cargo not found. Install the Rust toolchain (https://rustup.rs), version >= 1.85."
+
+# --- the virtual environment ---------------------------------------------------------------------
+if [[ -f "$stamp" && -e "$venv/libtorch/lib/libtorch_cpu.so" ]]; then
+  echo "omt setup: .venv is ready (torch $torch_version)"
+  exit 0
+fi
+echo "omt setup: creating $venv with torch==$torch_version (about 1 minute, 5 GB; once)"
+[[ -x "$venv/bin/python" ]] || python3 -m venv "$venv"
+"$venv/bin/python" -m pip install --quiet --upgrade pip
+# The full wheel, CUDA libraries included: Python `import torch` must work (weight conversion and
+# parity fixtures), and the same install lets the learner use a GPU where one exists.
+"$venv/bin/python" -m pip install --quiet "torch==$torch_version" numpy safetensors
+site="$("$venv/bin/python" -c 'import os, torch; print(os.path.dirname(torch.__file__))')"
+# A stable path for LIBTORCH (see .cargo/config.toml), whatever the Python version.
+ln -sfn "$site" "$venv/libtorch"
+"$venv/bin/python" -c "import torch; assert torch.__version__.startswith('$torch_version'), torch.__version__"
+touch "$stamp"
+echo "omt setup: done; libtorch at $site ($(du -sh "$venv" | cut -f1) in .venv)"

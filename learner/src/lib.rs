@@ -1,0 +1,3 @@
+//! omt-learner.
+
+pub mod cli;

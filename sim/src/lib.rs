@@ -1,0 +1,3 @@
+//! omt-sim: an indoor simulator with AI2-THOR's task semantics.
+
+pub mod cli;
