@@ -6,4 +6,6 @@
 
 pub mod action;
 pub mod cli;
+pub mod config;
 pub mod objects;
+pub mod wire;

@@ -1,0 +1,714 @@
+//! The one typed configuration of a training run, shared by the learner and its actors.
+//!
+//! Every field has a `///` doc and a default; the defaults are the paper's numbers or, where the paper
+//! is silent, the reference code's (`../shared/REFERENCE.md`). A TOML file names a [`Preset`] to start
+//! from (`paper` when absent) and overrides any field; unknown fields are errors, so a typo never passes
+//! silently. `config/default.toml` is this module's defaults written out with comments (a test keeps
+//! them equal). The resolved config is saved beside the run's outputs (`to_toml`).
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::objects::{split_of, Split};
+use crate::wire::{check_run_id, Limits, Precision};
+
+/// A named set of defaults that a config file starts from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Preset {
+    /// The paper's run: 80 training rooms, 25M frames.
+    #[default]
+    Paper,
+    /// One room per type and a small frame budget, to see learning within minutes on a small machine.
+    Quick,
+}
+
+impl Preset {
+    /// The preset's name as written in files and run folders.
+    pub fn name(self) -> &'static str {
+        match self {
+            Preset::Paper => "paper",
+            Preset::Quick => "quick",
+        }
+    }
+}
+
+/// Model names the config accepts (the `omt_common::model` variants).
+pub const MODEL_NAMES: [&str; 11] = [
+    "random",
+    "sp",
+    "baseline",
+    "baseline-lstm",
+    "omt",
+    "omt-no-object-memory",
+    "omt-no-scene-memory",
+    "omt-no-scene",
+    "omt-no-temporal-encoding",
+    "omt-no-transformer",
+    "omt-no-memory",
+];
+
+/// The whole configuration of a run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// Which preset the other values start from: "paper" or "quick".
+    pub preset: Preset,
+    /// The model to train, one of [`MODEL_NAMES`].
+    pub model: String,
+    /// Memory size T of the Object-Scene Memory (4, 16 or 32 in the paper; the code's default 32).
+    pub memory: usize,
+    /// Run naming and output folder.
+    pub run: RunConfig,
+    /// Environments: rooms, episode caps, rewards.
+    pub env: EnvConfig,
+    /// The A3C / V-trace loss.
+    pub a3c: A3cConfig,
+    /// RMSprop and its learning-rate schedule.
+    pub optim: OptimConfig,
+    /// The learner process.
+    pub learner: LearnerConfig,
+    /// The actor processes.
+    pub actor: ActorConfig,
+    /// Zenoh sessions and wire limits.
+    pub zenoh: ZenohConfig,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            preset: Preset::Paper,
+            model: "omt".into(),
+            memory: 32,
+            run: RunConfig::default(),
+            env: EnvConfig::default(),
+            a3c: A3cConfig::default(),
+            optim: OptimConfig::default(),
+            learner: LearnerConfig::default(),
+            actor: ActorConfig::default(),
+            zenoh: ZenohConfig::default(),
+        }
+    }
+}
+
+/// Run naming and output folder.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    /// Folder under which each run gets its own `{preset}__{model}__{seed}__{time}` folder.
+    pub dir: PathBuf,
+    /// Random seed of the learner's model initialisation and of the actors' environments.
+    pub seed: u64,
+    /// Run id used in the Zenoh keys (`omt/<id>/...`); empty means the run folder's name. Every process
+    /// of one run must use the same id.
+    pub id: String,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        RunConfig { dir: "runs".into(), seed: 0, id: String::new() }
+    }
+}
+
+/// Environments: rooms, episode caps, rewards.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnvConfig {
+    /// Folder of the per-room dataset files that `omt-sim` builds.
+    pub dataset_dir: PathBuf,
+    /// Training rooms, for example `["FloorPlan1", "FloorPlan201"]`; empty means all 80 training rooms
+    /// (1-20 of each type, the OMT code's split).
+    pub rooms: Vec<String>,
+    /// Step cap of a training episode (reference code: 200).
+    pub train_episode_cap: u32,
+    /// Step cap of an evaluation episode (paper and code: 300).
+    pub eval_episode_cap: u32,
+    /// Clip each reward to [-1, 1] before the loss, as the reference code does (so success counts +1,
+    /// not the paper's +5). The paper's results were trained this way.
+    pub clip_rewards: bool,
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        EnvConfig {
+            dataset_dir: "data/scenes".into(),
+            rooms: Vec::new(),
+            train_episode_cap: 200,
+            eval_episode_cap: 300,
+            clip_rewards: true,
+        }
+    }
+}
+
+/// The A3C / V-trace loss.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct A3cConfig {
+    /// Steps per rollout (reference: 5).
+    pub max_t: usize,
+    /// Discount (reference: 0.7).
+    pub gamma: f64,
+    /// Value loss coefficient: loss += value_coef * sum (V - R)^2 (reference: 0.25).
+    pub value_coef: f64,
+    /// Entropy bonus coefficient (reference: 0.01).
+    pub entropy_coef: f64,
+    /// Clip of the global gradient norm (reference: 40).
+    pub grad_clip: f64,
+    /// Total real environment steps of the run; the learning rate reaches 0 here (paper: 25M; omt counts
+    /// real steps, the reference code counted updates x max_t).
+    pub total_frames: u64,
+    /// Rollouts produced by weights more than this many versions old are dropped (and counted).
+    pub max_policy_lag: u64,
+    /// Correct for policy lag with V-trace (IMPALA); off means the reference's plain n-step A3C.
+    pub vtrace: bool,
+    /// V-trace clip of the importance weight rho (IMPALA: 1).
+    pub vtrace_rho_clip: f64,
+    /// V-trace clip of the trace coefficient c (IMPALA: 1).
+    pub vtrace_c_clip: f64,
+}
+
+impl Default for A3cConfig {
+    fn default() -> Self {
+        A3cConfig {
+            max_t: 5,
+            gamma: 0.7,
+            value_coef: 0.25,
+            entropy_coef: 0.01,
+            grad_clip: 40.0,
+            total_frames: 25_000_000,
+            max_policy_lag: 20,
+            vtrace: false,
+            vtrace_rho_clip: 1.0,
+            vtrace_c_clip: 1.0,
+        }
+    }
+}
+
+/// RMSprop and its learning-rate schedule.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OptimConfig {
+    /// Initial learning rate (reference: 7e-4).
+    pub lr: f64,
+    /// Decay the learning rate linearly to 0 at `a3c.total_frames`: lr * (1 - frames / total_frames).
+    pub lr_decay: bool,
+    /// RMSprop smoothing constant (reference: 0.99).
+    pub alpha: f64,
+    /// RMSprop epsilon, added to the root of the square average (reference: 0.1).
+    pub eps: f64,
+}
+
+impl Default for OptimConfig {
+    fn default() -> Self {
+        OptimConfig { lr: 7e-4, lr_decay: true, alpha: 0.99, eps: 0.1 }
+    }
+}
+
+/// The learner process.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerConfig {
+    /// Most rollouts in one update; the learner takes what has arrived, from 1 up to this. The loss is the
+    /// mean over rollouts of each rollout's summed loss, so one rollout alone is the reference's update.
+    pub batch_max_rollouts: usize,
+    /// Least time between two weight publications, in milliseconds (each is one Block publication of the
+    /// whole model).
+    pub publish_interval_ms: u64,
+    /// Write a checkpoint every this many updates (and on SIGINT/SIGTERM).
+    pub checkpoint_every_updates: u64,
+    /// Checkpoints kept in the run folder (older ones are deleted).
+    pub keep_checkpoints: usize,
+    /// "auto" (CUDA when present, else CPU), "cpu" or "cuda".
+    pub device: String,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        LearnerConfig {
+            batch_max_rollouts: 16,
+            publish_interval_ms: 200,
+            checkpoint_every_updates: 1000,
+            keep_checkpoints: 2,
+            device: "auto".into(),
+        }
+    }
+}
+
+/// The actor processes.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorConfig {
+    /// CPU threads of one actor's tensor operations (libtorch intra-op threads).
+    pub threads: usize,
+    /// Environments K run by one actor, stepped together through one batched model call.
+    pub envs: usize,
+    /// Precision of observations in rollouts: "f32" (exact) or "f16" (half the bytes).
+    pub observation_precision: Precision,
+    /// First wait between two queries for the latest weights at start, in milliseconds (doubles up to
+    /// `weights_retry_max_ms`).
+    pub weights_retry_init_ms: u64,
+    /// Longest wait between two such queries, in milliseconds.
+    pub weights_retry_max_ms: u64,
+    /// How long one query for the latest weights may take, in milliseconds.
+    pub weights_query_timeout_ms: u64,
+    /// Interval of the actor's stats heartbeat, in milliseconds.
+    pub stats_interval_ms: u64,
+}
+
+impl Default for ActorConfig {
+    fn default() -> Self {
+        ActorConfig {
+            threads: 1,
+            envs: 1,
+            observation_precision: Precision::F32,
+            weights_retry_init_ms: 100,
+            weights_retry_max_ms: 2000,
+            weights_query_timeout_ms: 5000,
+            stats_interval_ms: 1000,
+        }
+    }
+}
+
+/// The endpoints of one process role.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Endpoints {
+    /// Zenoh endpoints to connect to, for example `tcp/10.0.0.1:7447`.
+    pub connect: Vec<String>,
+    /// Zenoh endpoints to listen on, for example `tcp/0.0.0.0:7447`.
+    pub listen: Vec<String>,
+}
+
+/// Zenoh sessions and wire limits.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ZenohConfig {
+    /// Zenoh mode of every omt session: "peer" or "client" ("client" needs a router among `connect`).
+    pub mode: String,
+    /// Endpoints of the learner (it listens; actors connect to it).
+    pub learner: Endpoints,
+    /// Endpoints of each actor.
+    pub actor: Endpoints,
+    /// Multicast scouting: off by default, since it fails in many containers and CI.
+    pub multicast_scouting: bool,
+    /// How long `open` waits for the `connect` endpoints, in milliseconds; after it the session keeps
+    /// retrying in the background (so an actor outlives a learner restart).
+    pub connect_timeout_ms: u64,
+    /// Zenoh receive buffer per link, in bytes (Zenoh's default 64 KiB is small for multi-MB weights).
+    pub rx_buffer_size: u64,
+    /// Largest omt message accepted, in bytes (also Zenoh's defragmentation limit).
+    pub max_message_bytes: u64,
+}
+
+impl Default for ZenohConfig {
+    fn default() -> Self {
+        ZenohConfig {
+            mode: "peer".into(),
+            learner: Endpoints { connect: Vec::new(), listen: vec!["tcp/127.0.0.1:7447".into()] },
+            actor: Endpoints { connect: vec!["tcp/127.0.0.1:7447".into()], listen: Vec::new() },
+            multicast_scouting: false,
+            connect_timeout_ms: 10_000,
+            rx_buffer_size: 16 << 20,
+            max_message_bytes: 256 << 20,
+        }
+    }
+}
+
+/// Which side of the wire a Zenoh session is for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Role {
+    /// The learner: listens.
+    Learner,
+    /// An actor: connects.
+    Actor,
+}
+
+impl ZenohConfig {
+    /// The endpoints of `role`.
+    pub fn endpoints(&self, role: Role) -> &Endpoints {
+        match role {
+            Role::Learner => &self.learner,
+            Role::Actor => &self.actor,
+        }
+    }
+
+    /// The Zenoh session configuration of `role`, as JSON (valid JSON5) for `zenoh::Config::from_json5`.
+    /// Kept as JSON so that omt-common needs no Zenoh dependency.
+    pub fn session_json(&self, role: Role) -> String {
+        let ep = self.endpoints(role);
+        serde_json::json!({
+            "mode": self.mode,
+            "connect": {
+                "endpoints": ep.connect,
+                "timeout_ms": self.connect_timeout_ms,
+                "exit_on_failure": false,
+                "retry": { "period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2 },
+            },
+            "listen": { "endpoints": ep.listen },
+            "scouting": { "multicast": { "enabled": self.multicast_scouting } },
+            "transport": { "link": { "rx": {
+                "buffer_size": self.rx_buffer_size,
+                "max_message_size": self.max_message_bytes,
+            } } },
+        })
+        .to_string()
+    }
+
+    /// The wire limits these settings imply.
+    pub fn limits(&self) -> Limits {
+        Limits { max_message_bytes: self.max_message_bytes, ..Limits::default() }
+    }
+}
+
+/// A config that cannot be used; each variant names the file and the fix.
+#[derive(Debug, Error)]
+pub enum ConfigError {
+    /// The file cannot be read.
+    #[error("cannot read config file {path}: {source} (fix: check the path given to --config)")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The file is not valid TOML for [`Config`] (an unknown field, a wrong type).
+    #[error(
+        "config file {path}: {message}\n(fix: correct the field named above; config/default.toml lists every field with its meaning and default)"
+    )]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// What the TOML parser reports, with the line and the field.
+        message: String,
+    },
+    /// A field has a value outside its range.
+    #[error("config {path}: `{field}` = {value}: {fix}")]
+    Invalid {
+        /// The file (or `<defaults>`).
+        path: PathBuf,
+        /// The field, as a dotted path.
+        field: &'static str,
+        /// The value found.
+        value: String,
+        /// What to write instead.
+        fix: String,
+    },
+}
+
+impl Config {
+    /// The defaults of `preset`.
+    pub fn preset(preset: Preset) -> Config {
+        let paper = Config::default();
+        match preset {
+            Preset::Paper => paper,
+            Preset::Quick => Config {
+                preset,
+                memory: 4,
+                env: EnvConfig {
+                    rooms: ["FloorPlan1", "FloorPlan201", "FloorPlan301", "FloorPlan401"]
+                        .map(String::from)
+                        .to_vec(),
+                    ..paper.env
+                },
+                a3c: A3cConfig { total_frames: 150_000, ..paper.a3c },
+                learner: LearnerConfig { checkpoint_every_updates: 200, ..paper.learner },
+                actor: ActorConfig { envs: 4, ..paper.actor },
+                ..paper
+            },
+        }
+    }
+
+    /// Parses TOML `text` (from `path`, used in errors): the preset it names, overridden by its fields,
+    /// then [`Config::validate`].
+    pub fn from_toml(text: &str, path: &Path) -> Result<Config, ConfigError> {
+        let parse_err =
+            |e: toml::de::Error| ConfigError::Parse { path: path.to_owned(), message: e.to_string() };
+        // The first pass checks field names and types against the file itself, so the error points at the
+        // file's line; it also reads which preset the file starts from.
+        let first: Config = toml::from_str(text).map_err(parse_err)?;
+        let config = if first.preset == Preset::Paper {
+            first
+        } else {
+            let mut base =
+                toml::Table::try_from(Config::preset(first.preset)).map_err(|e| ConfigError::Parse {
+                    path: path.to_owned(),
+                    message: format!("cannot serialise preset {}: {e}", first.preset.name()),
+                })?;
+            let file: toml::Table = toml::from_str(text).map_err(parse_err)?;
+            merge(&mut base, file);
+            base.try_into().map_err(parse_err)?
+        };
+        config.validate(path)?;
+        Ok(config)
+    }
+
+    /// Reads and parses the config file at `path`.
+    pub fn load(path: &Path) -> Result<Config, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| ConfigError::Read { path: path.to_owned(), source })?;
+        Config::from_toml(&text, path)
+    }
+
+    /// The config as TOML, for the run folder; [`Config::from_toml`] reads it back to the same value.
+    pub fn to_toml(&self) -> String {
+        // Every field is a plain number, string, bool, list or table, all of which TOML holds.
+        toml::to_string(self).unwrap_or_else(|e| format!("# cannot write the config as TOML: {e}\n"))
+    }
+
+    /// The training rooms' scene numbers (all 80 training rooms when `env.rooms` is empty).
+    pub fn room_numbers(&self) -> Vec<u32> {
+        if self.env.rooms.is_empty() {
+            return (1..=430).filter(|&n| split_of(n) == Some(Split::Train)).collect();
+        }
+        self.env.rooms.iter().filter_map(|r| scene_number(r)).collect()
+    }
+
+    /// Checks every range; `path` names the file in the error.
+    pub fn validate(&self, path: &Path) -> Result<(), ConfigError> {
+        let bad = |field: &'static str, value: String, fix: &str| {
+            Err(ConfigError::Invalid { path: path.to_owned(), field, value, fix: fix.to_owned() })
+        };
+        if !MODEL_NAMES.contains(&self.model.as_str()) {
+            return bad(
+                "model",
+                format!("{:?}", self.model),
+                &format!("use one of {}", MODEL_NAMES.join(", ")),
+            );
+        }
+        if !(1..=256).contains(&self.memory) {
+            return bad(
+                "memory",
+                self.memory.to_string(),
+                "use a memory size from 1 to 256 (paper: 4, 16, 32)",
+            );
+        }
+        if !self.run.id.is_empty() {
+            if let Err(e) = check_run_id(&self.run.id) {
+                return bad("run.id", format!("{:?}", self.run.id), &e);
+            }
+        }
+        for room in &self.env.rooms {
+            match scene_number(room).map(split_of) {
+                Some(Some(Split::Train)) => {}
+                Some(Some(_)) => {
+                    return bad(
+                        "env.rooms",
+                        room.clone(),
+                        "train only on training rooms (1-20 of each type); evaluation rooms must stay unseen",
+                    )
+                }
+                _ => {
+                    return bad(
+                        "env.rooms",
+                        room.clone(),
+                        "name iTHOR rooms as FloorPlan<N>, for example FloorPlan1",
+                    )
+                }
+            }
+        }
+        if self.env.train_episode_cap == 0 || self.env.eval_episode_cap == 0 {
+            return bad(
+                "env.train_episode_cap",
+                "0".into(),
+                "use a positive step cap (reference: 200 and 300)",
+            );
+        }
+        let a = &self.a3c;
+        if !(1..=512).contains(&a.max_t) {
+            return bad("a3c.max_t", a.max_t.to_string(), "use 1 to 512 steps per rollout (reference: 5)");
+        }
+        if !(a.gamma > 0.0 && a.gamma <= 1.0) {
+            return bad("a3c.gamma", a.gamma.to_string(), "use a discount in (0, 1] (reference: 0.7)");
+        }
+        for (field, v) in [("a3c.value_coef", a.value_coef), ("a3c.entropy_coef", a.entropy_coef)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(field, v.to_string(), "use a finite coefficient >= 0");
+            }
+        }
+        for (field, v) in [
+            ("a3c.grad_clip", a.grad_clip),
+            ("a3c.vtrace_rho_clip", a.vtrace_rho_clip),
+            ("a3c.vtrace_c_clip", a.vtrace_c_clip),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(field, v.to_string(), "use a finite value > 0");
+            }
+        }
+        if a.total_frames == 0 {
+            return bad("a3c.total_frames", "0".into(), "use a positive frame budget (paper: 25000000)");
+        }
+        let o = &self.optim;
+        if !(o.lr.is_finite() && o.lr > 0.0) {
+            return bad("optim.lr", o.lr.to_string(), "use a learning rate > 0 (reference: 7e-4)");
+        }
+        if !(0.0..1.0).contains(&o.alpha) {
+            return bad(
+                "optim.alpha",
+                o.alpha.to_string(),
+                "use a smoothing constant in [0, 1) (reference: 0.99)",
+            );
+        }
+        if !(o.eps.is_finite() && o.eps > 0.0) {
+            return bad("optim.eps", o.eps.to_string(), "use an epsilon > 0 (reference: 0.1)");
+        }
+        let l = &self.learner;
+        if l.batch_max_rollouts == 0 {
+            return bad("learner.batch_max_rollouts", "0".into(), "use at least 1");
+        }
+        if l.checkpoint_every_updates == 0 {
+            return bad("learner.checkpoint_every_updates", "0".into(), "use at least 1");
+        }
+        if l.keep_checkpoints == 0 {
+            return bad("learner.keep_checkpoints", "0".into(), "keep at least 1 checkpoint");
+        }
+        if !["auto", "cpu", "cuda"].contains(&l.device.as_str()) {
+            return bad("learner.device", format!("{:?}", l.device), "use \"auto\", \"cpu\" or \"cuda\"");
+        }
+        let ac = &self.actor;
+        if !(1..=256).contains(&ac.threads) {
+            return bad("actor.threads", ac.threads.to_string(), "use 1 to 256 threads");
+        }
+        if !(1..=1024).contains(&ac.envs) {
+            return bad("actor.envs", ac.envs.to_string(), "use 1 to 1024 environments per actor");
+        }
+        if ac.weights_retry_init_ms == 0 || ac.weights_retry_max_ms < ac.weights_retry_init_ms {
+            return bad(
+                "actor.weights_retry_init_ms",
+                ac.weights_retry_init_ms.to_string(),
+                "use 0 < weights_retry_init_ms <= weights_retry_max_ms",
+            );
+        }
+        if ac.weights_query_timeout_ms == 0 || ac.stats_interval_ms == 0 {
+            return bad("actor.weights_query_timeout_ms", "0".into(), "use positive intervals");
+        }
+        let z = &self.zenoh;
+        if !["peer", "client"].contains(&z.mode.as_str()) {
+            return bad("zenoh.mode", format!("{:?}", z.mode), "use \"peer\" or \"client\"");
+        }
+        for (field, ep) in [("zenoh.learner", &z.learner), ("zenoh.actor", &z.actor)] {
+            if let Some(e) = ep.connect.iter().chain(&ep.listen).find(|e| !e.contains('/')) {
+                return bad(
+                    field,
+                    format!("{e:?}"),
+                    "write endpoints as <proto>/<address>, for example tcp/127.0.0.1:7447",
+                );
+            }
+        }
+        if z.actor.connect.is_empty() && !z.multicast_scouting {
+            return bad(
+                "zenoh.actor.connect",
+                "[]".into(),
+                "give actors the learner's endpoint (or turn zenoh.multicast_scouting on)",
+            );
+        }
+        if z.rx_buffer_size < 65_535 || z.max_message_bytes < 1 << 20 {
+            return bad(
+                "zenoh.rx_buffer_size",
+                z.rx_buffer_size.to_string(),
+                "use rx_buffer_size >= 65535 and max_message_bytes >= 1 MiB",
+            );
+        }
+        Ok(())
+    }
+}
+
+/// `FloorPlan<N>` -> N.
+fn scene_number(name: &str) -> Option<u32> {
+    name.strip_prefix("FloorPlan")?.parse().ok()
+}
+
+/// Overrides `base` with `over`, table by table (lists and values are replaced whole).
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (key, value) in over {
+        match (base.get_mut(&key), value) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, value) => {
+                base.insert(key, value);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn repo_file(rel: &str) -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(rel)
+    }
+
+    #[test]
+    fn default_file_is_exactly_the_defaults() {
+        let config = Config::load(&repo_file("config/default.toml")).unwrap();
+        assert_eq!(config, Config::default());
+    }
+
+    #[test]
+    fn quick_file_is_the_quick_preset() {
+        let config = Config::load(&repo_file("config/quick.toml")).unwrap();
+        assert_eq!(config, Config::preset(Preset::Quick));
+        assert_eq!(config.room_numbers(), vec![1, 201, 301, 401]);
+    }
+
+    #[test]
+    fn defaults_are_the_reference_values() {
+        let c = Config::default();
+        assert_eq!((c.a3c.gamma, c.a3c.max_t, c.a3c.value_coef, c.a3c.entropy_coef), (0.7, 5, 0.25, 0.01));
+        assert_eq!((c.a3c.grad_clip, c.a3c.total_frames), (40.0, 25_000_000));
+        assert_eq!((c.optim.lr, c.optim.alpha, c.optim.eps), (7e-4, 0.99, 0.1));
+        assert_eq!((c.env.train_episode_cap, c.env.eval_episode_cap), (200, 300));
+        assert_eq!(c.room_numbers().len(), 80);
+        c.validate(Path::new("<defaults>")).unwrap();
+        Config::preset(Preset::Quick).validate(Path::new("<quick>")).unwrap();
+    }
+
+    #[test]
+    fn a_file_overrides_its_preset_field_by_field() {
+        let text = "preset = \"quick\"\n[a3c]\ngamma = 0.9\n";
+        let c = Config::from_toml(text, Path::new("x.toml")).unwrap();
+        assert_eq!(c.a3c.gamma, 0.9);
+        assert_eq!(c.a3c.total_frames, Config::preset(Preset::Quick).a3c.total_frames);
+        assert_eq!(c.env.rooms.len(), 4);
+    }
+
+    #[test]
+    fn resolved_config_reads_back() {
+        for p in [Preset::Paper, Preset::Quick] {
+            let c = Config::preset(p);
+            assert_eq!(Config::from_toml(&c.to_toml(), Path::new("resolved.toml")).unwrap(), c);
+        }
+    }
+
+    #[test]
+    fn errors_name_the_file_the_field_and_the_fix() {
+        let e = Config::from_toml("[a3c]\ngama = 0.9\n", Path::new("my.toml")).unwrap_err().to_string();
+        assert!(e.contains("my.toml") && e.contains("gama") && e.contains("fix"), "{e}");
+        let e = Config::from_toml("[a3c]\ngamma = \"high\"\n", Path::new("my.toml")).unwrap_err().to_string();
+        assert!(e.contains("my.toml") && e.contains("gamma"), "{e}");
+        let e = Config::from_toml("[a3c]\ngamma = 1.5\n", Path::new("my.toml")).unwrap_err().to_string();
+        assert!(e.contains("my.toml") && e.contains("a3c.gamma") && e.contains("(0, 1]"), "{e}");
+        let e = Config::from_toml("model = \"omt2\"\n", Path::new("my.toml")).unwrap_err().to_string();
+        assert!(e.contains("model") && e.contains("baseline-lstm"), "{e}");
+        let e = Config::from_toml("[env]\nrooms = [\"FloorPlan22\"]\n", Path::new("m.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("FloorPlan22") && e.contains("unseen"), "{e}");
+        let e = Config::from_toml("preset = \"fast\"\n", Path::new("m.toml")).unwrap_err().to_string();
+        assert!(e.contains("fast") && e.contains("m.toml"), "{e}");
+        let e = Config::load(Path::new("/nonexistent/omt.toml")).unwrap_err().to_string();
+        assert!(e.contains("/nonexistent/omt.toml") && e.contains("--config"), "{e}");
+    }
+
+    #[test]
+    fn session_json_has_the_endpoints_and_no_multicast() {
+        let z = ZenohConfig::default();
+        let v: serde_json::Value = serde_json::from_str(&z.session_json(Role::Actor)).unwrap();
+        assert_eq!(v["connect"]["endpoints"][0], "tcp/127.0.0.1:7447");
+        assert_eq!(v["scouting"]["multicast"]["enabled"], false);
+        assert_eq!(v["transport"]["link"]["rx"]["buffer_size"], 16 << 20);
+        let v: serde_json::Value = serde_json::from_str(&z.session_json(Role::Learner)).unwrap();
+        assert_eq!(v["listen"]["endpoints"][0], "tcp/127.0.0.1:7447");
+    }
+}

@@ -1,0 +1,1096 @@
+//! The messages that actors and the learner exchange over Zenoh, and the rules every decoded one must
+//! pass before anything uses it.
+//!
+//! Actors and the learner never import each other: they meet only here. Every payload is framed as a
+//! [`Header`] (magic, protocol version, message kind, run id) followed by the message body, encoded with
+//! bincode 1.3 (fixed-width integers, little endian, a byte limit). A decoder first reads the header
+//! alone, so a peer running another protocol version gets [`Reason::WrongVersion`] rather than a
+//! confusing layout error, then decodes the body and runs its `validate`: sizes that agree with each
+//! other, finite values, actions below 9, bounded lengths. Anything else is a [`WireError`] whose
+//! [`Reason`] is a stable counter label; no input can make a decoder panic. `docs/protocol.md` is the
+//! prose version of this module.
+
+use std::collections::HashSet;
+
+use bincode::Options;
+use half::f16;
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::action::NUM_ACTIONS;
+use crate::objects::NUM_OBJECTS;
+
+/// Version of the message layout; bump it on any change to a message or to the header.
+pub const PROTOCOL_VERSION: u16 = 1;
+
+/// First four bytes of every omt payload, so that a stray publication on an omt key is told apart
+/// from a message of another version.
+pub const MAGIC: [u8; 4] = *b"OMTw";
+
+/// Cells of the object context grid (16 x 16, row-major as the sim writes it).
+pub const GRID_CELLS: usize = 256;
+
+/// Length of a target word vector.
+pub use crate::wordvec::WORD_DIM;
+
+/// The Zenoh key expressions of one run. `run` must pass [`check_run_id`].
+pub mod keys {
+    /// Where actor `actor` publishes its rollouts.
+    pub fn rollout(run: &str, actor: u32) -> String {
+        format!("omt/{run}/rollout/{actor}")
+    }
+
+    /// What the learner subscribes to: the rollouts of every actor.
+    pub fn rollouts(run: &str) -> String {
+        format!("omt/{run}/rollout/*")
+    }
+
+    /// Where the learner publishes each new weight version.
+    pub fn weights(run: &str) -> String {
+        format!("omt/{run}/weights")
+    }
+
+    /// The learner's queryable that answers with the latest weights (late joiners ask it).
+    pub fn weights_latest(run: &str) -> String {
+        format!("omt/{run}/weights/latest")
+    }
+
+    /// Where every process publishes its [`super::Stats`] heartbeat.
+    pub fn stats(run: &str) -> String {
+        format!("omt/{run}/stats")
+    }
+}
+
+/// Checks that `run` can be one chunk of a key expression: 1-128 characters of `A-Z a-z 0-9 _ - .`.
+pub fn check_run_id(run: &str) -> Result<(), String> {
+    let ok_char = |c: char| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.');
+    if run.is_empty() || run.len() > 128 || !run.chars().all(ok_char) {
+        return Err(format!(
+            "run id {run:?} cannot be part of a Zenoh key: use 1-128 characters from A-Z, a-z, 0-9, '_', '-', '.'"
+        ));
+    }
+    Ok(())
+}
+
+/// Why a payload was rejected; [`Reason::label`] is the counter label the learner reports.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+pub enum Reason {
+    /// Longer than the configured byte limit, or a length prefix that would exceed it.
+    TooLarge,
+    /// Ended before the message did.
+    Truncated,
+    /// Bytes that do not decode as the expected message (garbage, or bytes left over).
+    Malformed,
+    /// Does not start with [`MAGIC`]: not an omt message.
+    BadMagic,
+    /// Another [`PROTOCOL_VERSION`].
+    WrongVersion,
+    /// Another message kind than the key carries.
+    WrongKind,
+    /// Another run id than this process's.
+    WrongRun,
+    /// A NaN or infinite value.
+    NonFinite,
+    /// Lengths that disagree with each other.
+    InconsistentSizes,
+    /// A value outside its range (action >= 9, object id >= 147, SPL outside [0, 1], ...).
+    OutOfRange,
+    /// More steps, frames, tensors or elements than the limits allow.
+    TooLong,
+    /// Episode flags that contradict each other.
+    BadFlags,
+}
+
+impl Reason {
+    /// Every reason, in counter order.
+    pub const ALL: [Reason; 12] = [
+        Reason::TooLarge,
+        Reason::Truncated,
+        Reason::Malformed,
+        Reason::BadMagic,
+        Reason::WrongVersion,
+        Reason::WrongKind,
+        Reason::WrongRun,
+        Reason::NonFinite,
+        Reason::InconsistentSizes,
+        Reason::OutOfRange,
+        Reason::TooLong,
+        Reason::BadFlags,
+    ];
+
+    /// Stable snake_case label, used as a counter name and in metrics files.
+    pub fn label(self) -> &'static str {
+        match self {
+            Reason::TooLarge => "too_large",
+            Reason::Truncated => "truncated",
+            Reason::Malformed => "malformed",
+            Reason::BadMagic => "bad_magic",
+            Reason::WrongVersion => "wrong_version",
+            Reason::WrongKind => "wrong_kind",
+            Reason::WrongRun => "wrong_run",
+            Reason::NonFinite => "non_finite",
+            Reason::InconsistentSizes => "inconsistent_sizes",
+            Reason::OutOfRange => "out_of_range",
+            Reason::TooLong => "too_long",
+            Reason::BadFlags => "bad_flags",
+        }
+    }
+
+    fn fix(self) -> &'static str {
+        match self {
+            Reason::TooLarge => "raise `zenoh.max_message_bytes` on both sides, or send smaller messages",
+            Reason::Truncated | Reason::Malformed | Reason::BadMagic => {
+                "only omt processes of the same build may publish on omt/<run>/...; check what else publishes there"
+            }
+            Reason::WrongVersion => "run the same omt version on every actor and the learner",
+            Reason::WrongKind => "publish each message kind on its own key (docs/protocol.md)",
+            Reason::WrongRun => "give every process of a run the same `run.id`, and different runs different ids",
+            Reason::NonFinite | Reason::OutOfRange | Reason::InconsistentSizes | Reason::BadFlags => {
+                "the sender built an invalid message: this is a bug in the sender"
+            }
+            Reason::TooLong => "raise the wire limits in the config, or send shorter rollouts",
+        }
+    }
+}
+
+/// A rejected payload: the [`Reason`] (a counter label) and what exactly was wrong.
+#[derive(Clone, Debug, PartialEq, Error)]
+#[error("invalid omt message ({}): {detail} (fix: {})", reason.label(), reason.fix())]
+pub struct WireError {
+    /// The counter label.
+    pub reason: Reason,
+    /// The offending field and value.
+    pub detail: String,
+}
+
+fn err(reason: Reason, detail: impl Into<String>) -> WireError {
+    WireError { reason, detail: detail.into() }
+}
+
+/// Bounds that every decoded message must respect; they keep a hostile or buggy peer from making the
+/// learner allocate without limit.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Limits {
+    /// Largest payload accepted, in bytes.
+    pub max_message_bytes: u64,
+    /// Most steps in one rollout.
+    pub max_steps: usize,
+    /// Most context (memory prefix) frames before a rollout's first step.
+    pub max_context: usize,
+    /// Largest scene feature width.
+    pub max_feature_dim: usize,
+    /// Most named tensors in a weights message.
+    pub max_tensors: usize,
+    /// Most f32 values in a weights message (all tensors together).
+    pub max_weight_elements: usize,
+    /// Most f32 values of recurrent state in a rollout.
+    pub max_recurrent_elements: usize,
+    /// Longest tensor or scene name.
+    pub max_name_len: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_message_bytes: 256 << 20,
+            max_steps: 512,
+            max_context: 128,
+            max_feature_dim: 8192,
+            max_tensors: 4096,
+            max_weight_elements: 64 << 20,
+            max_recurrent_elements: 1 << 20,
+            max_name_len: 256,
+        }
+    }
+}
+
+/// The kinds of message; a key carries exactly one kind.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Kind {
+    /// [`Rollout`], on `omt/<run>/rollout/<actor>`.
+    Rollout,
+    /// [`Weights`], on `omt/<run>/weights` and as the reply of `omt/<run>/weights/latest`.
+    Weights,
+    /// [`Stats`], on `omt/<run>/stats`.
+    Stats,
+}
+
+/// What precedes every message body.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Header {
+    /// Always [`MAGIC`].
+    pub magic: [u8; 4],
+    /// The sender's [`PROTOCOL_VERSION`].
+    pub protocol: u16,
+    /// The kind of the body that follows.
+    pub kind: Kind,
+    /// The run the message belongs to.
+    pub run: String,
+}
+
+/// A message body: its kind and the rules a decoded one must pass.
+pub trait Message: Serialize + DeserializeOwned {
+    /// The kind written into the header.
+    const KIND: Kind;
+    /// Checks every size, range and flag; called on encode and on decode.
+    fn validate(&self, limits: &Limits) -> Result<(), WireError>;
+}
+
+/// Encodes and decodes the messages of one run under one set of [`Limits`].
+#[derive(Clone, Debug)]
+pub struct Codec {
+    run: String,
+    limits: Limits,
+}
+
+impl Codec {
+    /// A codec for run `run`; the id must pass [`check_run_id`].
+    pub fn new(run: &str, limits: Limits) -> Result<Codec, String> {
+        check_run_id(run)?;
+        Ok(Codec { run: run.to_owned(), limits })
+    }
+
+    /// The run id this codec writes and expects.
+    pub fn run(&self) -> &str {
+        &self.run
+    }
+
+    /// The limits this codec enforces.
+    pub fn limits(&self) -> &Limits {
+        &self.limits
+    }
+
+    fn options(&self) -> impl Options {
+        bincode::DefaultOptions::new()
+            .with_fixint_encoding()
+            .with_little_endian()
+            .with_limit(self.limits.max_message_bytes)
+    }
+
+    /// Validates `msg` and encodes it with its header. A validation error here is a sender bug.
+    pub fn encode<M: Message>(&self, msg: &M) -> Result<Vec<u8>, WireError> {
+        msg.validate(&self.limits)?;
+        let header =
+            Header { magic: MAGIC, protocol: PROTOCOL_VERSION, kind: M::KIND, run: self.run.clone() };
+        self.options().serialize(&(&header, msg)).map_err(|e| decode_error(&e))
+    }
+
+    /// Decodes and validates a message of kind `M`; never panics, whatever `bytes` hold.
+    pub fn decode<M: Message>(&self, bytes: &[u8]) -> Result<M, WireError> {
+        if bytes.len() as u64 > self.limits.max_message_bytes {
+            return Err(err(
+                Reason::TooLarge,
+                format!("{} bytes, limit {}", bytes.len(), self.limits.max_message_bytes),
+            ));
+        }
+        if bytes.len() < MAGIC.len() || bytes[..MAGIC.len()] != MAGIC {
+            return Err(err(Reason::BadMagic, "payload does not start with the omt magic bytes"));
+        }
+        let header: Header =
+            self.options().allow_trailing_bytes().deserialize(bytes).map_err(|e| decode_error(&e))?;
+        if header.protocol != PROTOCOL_VERSION {
+            return Err(err(
+                Reason::WrongVersion,
+                format!("protocol {} received, this build speaks {PROTOCOL_VERSION}", header.protocol),
+            ));
+        }
+        if header.kind != M::KIND {
+            return Err(err(
+                Reason::WrongKind,
+                format!("{:?} received where {:?} was expected", header.kind, M::KIND),
+            ));
+        }
+        if header.run != self.run {
+            return Err(err(
+                Reason::WrongRun,
+                format!("run {:?} received, this is run {:?}", header.run, self.run),
+            ));
+        }
+        let (_, msg): (Header, M) = self.options().deserialize(bytes).map_err(|e| decode_error(&e))?;
+        msg.validate(&self.limits)?;
+        Ok(msg)
+    }
+}
+
+fn decode_error(e: &bincode::Error) -> WireError {
+    match &**e {
+        bincode::ErrorKind::SizeLimit => err(Reason::TooLarge, "a length exceeds the byte limit"),
+        bincode::ErrorKind::Io(io) if io.kind() == std::io::ErrorKind::UnexpectedEof => {
+            err(Reason::Truncated, "payload ended inside the message")
+        }
+        other => err(Reason::Malformed, other.to_string()),
+    }
+}
+
+/// Precision of observations on the wire.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// 4 bytes per value, exact.
+    F32,
+    /// 2 bytes per value (IEEE half); values beyond +-65504 become infinite and are rejected.
+    F16,
+}
+
+/// A flat array of observation values in one [`Precision`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Floats {
+    /// Exact values.
+    F32(Vec<f32>),
+    /// IEEE half-precision bit patterns.
+    F16(Vec<u16>),
+}
+
+impl Floats {
+    /// Packs `values` in `precision`.
+    pub fn from_f32(values: &[f32], precision: Precision) -> Floats {
+        match precision {
+            Precision::F32 => Floats::F32(values.to_vec()),
+            Precision::F16 => Floats::F16(values.iter().map(|&v| f16::from_f32(v).to_bits()).collect()),
+        }
+    }
+
+    /// Number of values.
+    pub fn len(&self) -> usize {
+        match self {
+            Floats::F32(v) => v.len(),
+            Floats::F16(v) => v.len(),
+        }
+    }
+
+    /// Whether there are no values.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The precision the values travel in.
+    pub fn precision(&self) -> Precision {
+        match self {
+            Floats::F32(_) => Precision::F32,
+            Floats::F16(_) => Precision::F16,
+        }
+    }
+
+    /// The values as f32 (a copy; f16 values widen exactly).
+    pub fn to_f32(&self) -> Vec<f32> {
+        match self {
+            Floats::F32(v) => v.clone(),
+            Floats::F16(v) => v.iter().map(|&b| f16::from_bits(b).to_f32()).collect(),
+        }
+    }
+
+    /// Index of the first NaN or infinite value, if any.
+    pub fn first_non_finite(&self) -> Option<usize> {
+        match self {
+            Floats::F32(v) => v.iter().position(|x| !x.is_finite()),
+            Floats::F16(v) => v.iter().position(|&b| !f16::from_bits(b).is_finite()),
+        }
+    }
+}
+
+/// The target of one episode segment of a rollout.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Target {
+    /// Object id in the reference vocabulary (`objects::OBJECT_NAMES`).
+    pub object: u16,
+    /// The target's word vector, [`WORD_DIM`] values (the decoder query of OMT).
+    pub word: Vec<f32>,
+}
+
+/// Per-step data of a rollout; all vectors have one entry per step.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Steps {
+    /// Action index taken, below 9 (`action::Action` order).
+    pub actions: Vec<u8>,
+    /// Log-probability of that action under the behaviour policy (the actor's weights).
+    pub behaviour_logp: Vec<f32>,
+    /// Reward received (unclipped; the learner clips when configured to).
+    pub rewards: Vec<f32>,
+    /// The episode ended for good after this step (Done chosen): no bootstrap.
+    pub terminated: Vec<bool>,
+    /// The episode was cut after this step (step cap): bootstrap from the value of the next frame.
+    pub truncated: Vec<bool>,
+}
+
+impl Steps {
+    /// Number of steps.
+    pub fn len(&self) -> usize {
+        self.actions.len()
+    }
+
+    /// Whether there are no steps.
+    pub fn is_empty(&self) -> bool {
+        self.actions.is_empty()
+    }
+
+    /// Whether the episode ended (either way) after step `t`.
+    pub fn done(&self, t: usize) -> bool {
+        self.terminated[t] || self.truncated[t]
+    }
+}
+
+/// Recurrent state (for example an LSTM's h and c) of the behaviour model before the first frame.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RecurrentState {
+    /// Shape of `data`, row-major.
+    pub shape: Vec<u32>,
+    /// The values.
+    pub data: Vec<f32>,
+}
+
+/// One finished episode, reported by the actor that ran it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeSummary {
+    /// Scene name, for example `FloorPlan1`.
+    pub scene: String,
+    /// Target object id.
+    pub target: u16,
+    /// Sum of the (unclipped) rewards.
+    pub episode_return: f32,
+    /// Steps taken.
+    pub length: u32,
+    /// Whether Done was chosen with the target visible.
+    pub success: bool,
+    /// Success weighted by path length for this episode, in [0, 1].
+    pub spl: f32,
+}
+
+/// `max_t` steps of one environment, with the observations the learner needs to rebuild every step's
+/// memory window.
+///
+/// Frames are the observations, in time order. The first `context` frames are the memory prefix (earlier
+/// frames of step 0's episode, not acted on here). Then each step acts on one frame, and the frame after
+/// it is its successor: the next step's frame when the episode goes on; when the episode ends after step
+/// `t` the successor is the episode's final observation (its value bootstraps a truncated step), and,
+/// unless `t` is the last step, the frame after that starts the next episode and carries
+/// `episode_start`. The last frame is the successor of the last step. [`Rollout::frame_of_step`] gives
+/// the layout; [`Rollout::episode_first_frame`] bounds a memory window.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Rollout {
+    /// The actor process that produced it.
+    pub actor: u32,
+    /// The environment inside that actor.
+    pub env: u32,
+    /// Weight version that chose the actions (for the policy-lag check and V-trace).
+    pub policy_version: u64,
+    /// Width F of a scene feature.
+    pub feature_dim: u32,
+    /// Number of prefix frames before the first step's frame.
+    pub context: u32,
+    /// Scene features, frames x F, row-major.
+    pub features: Floats,
+    /// Object context grids, frames x 256, row-major.
+    pub grids: Floats,
+    /// Per frame: this frame is the first of an episode (its memory window starts here).
+    pub episode_start: Vec<bool>,
+    /// Per-step data.
+    pub steps: Steps,
+    /// Target of each episode segment: 1 + the number of episodes that end before the last step.
+    pub segments: Vec<Target>,
+    /// Behaviour model's recurrent state before frame 0, for recurrent models.
+    pub recurrent: Option<RecurrentState>,
+    /// Episodes that ended inside this rollout.
+    pub episodes: Vec<EpisodeSummary>,
+}
+
+impl Rollout {
+    /// Number of episodes that end after a step other than the last one (each adds a successor frame
+    /// and a new segment).
+    fn inner_ends(&self) -> usize {
+        let n = self.steps.len();
+        (0..n.saturating_sub(1)).filter(|&t| self.steps.done(t)).count()
+    }
+
+    /// Number of frames the layout requires: context + steps + 1 + inner episode ends.
+    pub fn expected_frames(&self) -> usize {
+        self.context as usize + self.steps.len() + 1 + self.inner_ends()
+    }
+
+    /// Number of frames carried.
+    pub fn num_frames(&self) -> usize {
+        self.episode_start.len()
+    }
+
+    /// Index of the frame each step acts on; its successor is the next index.
+    pub fn frame_of_step(&self) -> Vec<usize> {
+        let mut frame = self.context as usize;
+        let mut out = Vec::with_capacity(self.steps.len());
+        for t in 0..self.steps.len() {
+            out.push(frame);
+            frame += if self.steps.done(t) { 2 } else { 1 };
+        }
+        out
+    }
+
+    /// Segment (index into `segments`) of each step.
+    pub fn segment_of_step(&self) -> Vec<usize> {
+        let mut seg = 0;
+        let mut out = Vec::with_capacity(self.steps.len());
+        for t in 0..self.steps.len() {
+            out.push(seg);
+            if self.steps.done(t) {
+                seg += 1;
+            }
+        }
+        out
+    }
+
+    /// First frame of the episode that frame `frame` belongs to, within this rollout. The memory window
+    /// of `frame` with memory size T is `max(first, frame + 1 - T) ..= frame`.
+    pub fn episode_first_frame(&self, frame: usize) -> usize {
+        (0..=frame.min(self.num_frames().saturating_sub(1)))
+            .rev()
+            .find(|&f| self.episode_start[f])
+            .unwrap_or(0)
+    }
+
+    /// Total environment steps carried (the learner's frame count).
+    pub fn env_steps(&self) -> usize {
+        self.steps.len()
+    }
+}
+
+fn check_len(what: &str, got: usize, want: usize) -> Result<(), WireError> {
+    if got != want {
+        return Err(err(
+            Reason::InconsistentSizes,
+            format!("{what} has {got} entries, the layout needs {want}"),
+        ));
+    }
+    Ok(())
+}
+
+fn check_finite(what: &str, values: &[f32]) -> Result<(), WireError> {
+    match values.iter().position(|x| !x.is_finite()) {
+        Some(i) => Err(err(Reason::NonFinite, format!("{what}[{i}] = {}", values[i]))),
+        None => Ok(()),
+    }
+}
+
+fn check_floats(what: &str, values: &Floats) -> Result<(), WireError> {
+    match values.first_non_finite() {
+        Some(i) => Err(err(Reason::NonFinite, format!("{what}[{i}] is not finite"))),
+        None => Ok(()),
+    }
+}
+
+fn check_max(what: &str, got: usize, max: usize) -> Result<(), WireError> {
+    if got > max {
+        return Err(err(Reason::TooLong, format!("{what} = {got}, limit {max}")));
+    }
+    Ok(())
+}
+
+impl Message for Rollout {
+    const KIND: Kind = Kind::Rollout;
+
+    fn validate(&self, limits: &Limits) -> Result<(), WireError> {
+        let n = self.steps.len();
+        if n == 0 {
+            return Err(err(Reason::InconsistentSizes, "rollout has no steps"));
+        }
+        check_max("steps", n, limits.max_steps)?;
+        check_max("context", self.context as usize, limits.max_context)?;
+        check_max("feature_dim", self.feature_dim as usize, limits.max_feature_dim)?;
+        if self.feature_dim == 0 {
+            return Err(err(Reason::InconsistentSizes, "feature_dim is 0"));
+        }
+        check_len("behaviour_logp", self.steps.behaviour_logp.len(), n)?;
+        check_len("rewards", self.steps.rewards.len(), n)?;
+        check_len("terminated", self.steps.terminated.len(), n)?;
+        check_len("truncated", self.steps.truncated.len(), n)?;
+        if let Some(t) = self.steps.actions.iter().position(|&a| a as usize >= NUM_ACTIONS) {
+            return Err(err(
+                Reason::OutOfRange,
+                format!("actions[{t}] = {}, must be < {NUM_ACTIONS}", self.steps.actions[t]),
+            ));
+        }
+        check_finite("behaviour_logp", &self.steps.behaviour_logp)?;
+        check_finite("rewards", &self.steps.rewards)?;
+        if let Some(t) = self.steps.behaviour_logp.iter().position(|&l| l > 0.0) {
+            return Err(err(
+                Reason::OutOfRange,
+                format!("behaviour_logp[{t}] = {} > 0", self.steps.behaviour_logp[t]),
+            ));
+        }
+        if let Some(t) = (0..n).find(|&t| self.steps.terminated[t] && self.steps.truncated[t]) {
+            return Err(err(Reason::BadFlags, format!("step {t} is both terminated and truncated")));
+        }
+
+        let frames = self.expected_frames();
+        check_len("episode_start", self.episode_start.len(), frames)?;
+        check_len("features", self.features.len(), frames * self.feature_dim as usize)?;
+        check_len("grids", self.grids.len(), frames * GRID_CELLS)?;
+        check_floats("features", &self.features)?;
+        check_floats("grids", &self.grids)?;
+        // Episode starts are exactly the frames that follow an inner episode's successor frame, plus
+        // possibly frame 0.
+        let mut starts = vec![false; frames];
+        starts[0] = self.episode_start[0];
+        for (t, f) in self.frame_of_step().into_iter().enumerate() {
+            if self.steps.done(t) && t + 1 < n {
+                starts[f + 2] = true;
+            }
+        }
+        if let Some(f) = (0..frames).find(|&f| starts[f] != self.episode_start[f]) {
+            return Err(err(
+                Reason::BadFlags,
+                format!("episode_start[{f}] = {}, the step flags imply {}", self.episode_start[f], starts[f]),
+            ));
+        }
+
+        check_len("segments", self.segments.len(), 1 + self.inner_ends())?;
+        for (i, seg) in self.segments.iter().enumerate() {
+            if seg.object as usize >= NUM_OBJECTS {
+                return Err(err(Reason::OutOfRange, format!("segments[{i}].object = {}", seg.object)));
+            }
+            check_len(&format!("segments[{i}].word"), seg.word.len(), WORD_DIM)?;
+            check_finite(&format!("segments[{i}].word"), &seg.word)?;
+        }
+
+        if let Some(rec) = &self.recurrent {
+            let elems = rec.shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d as usize));
+            let elems = elems.ok_or_else(|| err(Reason::TooLong, "recurrent shape overflows"))?;
+            check_max("recurrent elements", elems, limits.max_recurrent_elements)?;
+            check_len("recurrent.data", rec.data.len(), elems)?;
+            check_finite("recurrent.data", &rec.data)?;
+        }
+
+        let ends = (0..n).filter(|&t| self.steps.done(t)).count();
+        check_max("episodes", self.episodes.len(), ends)?;
+        for (i, ep) in self.episodes.iter().enumerate() {
+            check_max(&format!("episodes[{i}].scene length"), ep.scene.len(), limits.max_name_len)?;
+            if ep.target as usize >= NUM_OBJECTS {
+                return Err(err(Reason::OutOfRange, format!("episodes[{i}].target = {}", ep.target)));
+            }
+            check_finite(&format!("episodes[{i}]"), &[ep.episode_return, ep.spl])?;
+            if !(0.0..=1.0).contains(&ep.spl) || (!ep.success && ep.spl != 0.0) {
+                return Err(err(
+                    Reason::OutOfRange,
+                    format!("episodes[{i}].spl = {} (success {})", ep.spl, ep.success),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// One named parameter tensor, f32, row-major.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct NamedTensor {
+    /// The variable's path in the model (`p / "encoder"` names), the same as in checkpoints.
+    pub name: String,
+    /// Dimensions.
+    pub shape: Vec<u32>,
+    /// Values.
+    pub data: Vec<f32>,
+}
+
+/// A weight version, broadcast by the learner and served to late joiners.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Weights {
+    /// Increases by one with each published version; actors switch only to a higher one.
+    pub version: u64,
+    /// Every trainable variable of the model, sorted by name.
+    pub tensors: Vec<NamedTensor>,
+}
+
+impl Message for Weights {
+    const KIND: Kind = Kind::Weights;
+
+    fn validate(&self, limits: &Limits) -> Result<(), WireError> {
+        check_max("tensors", self.tensors.len(), limits.max_tensors)?;
+        let mut names = HashSet::with_capacity(self.tensors.len());
+        let mut total = 0usize;
+        for t in &self.tensors {
+            if t.name.is_empty() {
+                return Err(err(Reason::InconsistentSizes, "a tensor has an empty name"));
+            }
+            check_max("tensor name length", t.name.len(), limits.max_name_len)?;
+            if !names.insert(t.name.as_str()) {
+                return Err(err(Reason::InconsistentSizes, format!("tensor {:?} appears twice", t.name)));
+            }
+            let elems = t.shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d as usize));
+            let elems =
+                elems.ok_or_else(|| err(Reason::TooLong, format!("shape of {:?} overflows", t.name)))?;
+            check_len(&format!("tensor {:?}", t.name), t.data.len(), elems)?;
+            total = total.saturating_add(elems);
+            check_max("weight elements", total, limits.max_weight_elements)?;
+            check_finite(&format!("tensor {:?}", t.name), &t.data)?;
+        }
+        Ok(())
+    }
+}
+
+/// Errors of moving weights between a `tch::nn::VarStore` and a [`Weights`] message.
+#[derive(Debug, Error)]
+pub enum WeightsError {
+    /// The message and the model do not have the same variables.
+    #[error(
+        "weights version {version} do not fit this model: {detail} (fix: run the actor and the learner with the same `model` config)"
+    )]
+    Mismatch {
+        /// The version received.
+        version: u64,
+        /// Which variable differs and how.
+        detail: String,
+    },
+    /// A tensor operation failed.
+    #[error("copying weights: {0}")]
+    Tch(#[from] tch::TchError),
+}
+
+impl Weights {
+    /// Snapshot of every variable of `vs` (moved to the CPU as f32), sorted by name.
+    pub fn from_var_store(version: u64, vs: &tch::nn::VarStore) -> Result<Weights, WeightsError> {
+        let mut vars: Vec<(String, tch::Tensor)> = vs.variables().into_iter().collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let mut tensors = Vec::with_capacity(vars.len());
+        for (name, t) in vars {
+            let t = t.detach().to_device(tch::Device::Cpu).to_kind(tch::Kind::Float).contiguous();
+            let shape = t.size().iter().map(|&d| d as u32).collect();
+            let data = Vec::<f32>::try_from(t.flatten(0, -1))?;
+            tensors.push(NamedTensor { name, shape, data });
+        }
+        Ok(Weights { version, tensors })
+    }
+
+    /// Copies every tensor into the variable of the same name in `vs`; the names and shapes must match
+    /// exactly, both ways.
+    pub fn load_into(&self, vs: &mut tch::nn::VarStore) -> Result<(), WeightsError> {
+        let mismatch = |detail: String| WeightsError::Mismatch { version: self.version, detail };
+        let vars = vs.variables();
+        if vars.len() != self.tensors.len() {
+            return Err(mismatch(format!(
+                "{} tensors received, the model has {}",
+                self.tensors.len(),
+                vars.len()
+            )));
+        }
+        tch::no_grad(|| {
+            for nt in &self.tensors {
+                let Some(var) = vars.get(&nt.name) else {
+                    return Err(mismatch(format!("the model has no variable {:?}", nt.name)));
+                };
+                let shape: Vec<i64> = nt.shape.iter().map(|&d| d as i64).collect();
+                if var.size() != shape {
+                    return Err(mismatch(format!(
+                        "{:?} is {:?} here, {:?} received",
+                        nt.name,
+                        var.size(),
+                        shape
+                    )));
+                }
+                let src = tch::Tensor::from_slice(&nt.data).reshape(&shape);
+                let mut var = var.shallow_clone();
+                var.f_copy_(&src)?;
+            }
+            Ok(())
+        })
+    }
+}
+
+/// Who sent a [`Stats`] heartbeat.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Sender {
+    /// An actor process, by id.
+    Actor(u32),
+    /// The learner.
+    Learner,
+}
+
+/// A heartbeat with a process's running totals, published on `omt/<run>/stats`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Stats {
+    /// Who sends it.
+    pub sender: Sender,
+    /// Weight version the sender runs (actor) or last published (learner).
+    pub policy_version: u64,
+    /// Environment steps taken (actor) or consumed (learner).
+    pub frames: u64,
+    /// Episodes finished (actor) or reported (learner).
+    pub episodes: u64,
+    /// Rollouts published (actor) or accepted (learner).
+    pub rollouts: u64,
+    /// Seconds since the sender started.
+    pub uptime_s: f64,
+}
+
+impl Message for Stats {
+    const KIND: Kind = Kind::Stats;
+
+    fn validate(&self, _limits: &Limits) -> Result<(), WireError> {
+        if !self.uptime_s.is_finite() || self.uptime_s < 0.0 {
+            return Err(err(Reason::NonFinite, format!("uptime_s = {}", self.uptime_s)));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const F: usize = 8;
+
+    fn codec() -> Codec {
+        Codec::new("test-run", Limits::default()).unwrap()
+    }
+
+    /// A rollout of 5 steps with one episode terminating after step 1 and a prefix of 2 frames.
+    fn rollout(precision: Precision) -> Rollout {
+        let steps = Steps {
+            actions: vec![0, 8, 1, 2, 3],
+            behaviour_logp: vec![-2.0, -1.5, -2.2, -0.1, -3.0],
+            rewards: vec![-0.01, 1.0, -0.01, 0.3, -0.01],
+            terminated: vec![false, true, false, false, false],
+            truncated: vec![false; 5],
+        };
+        let frames = 2 + 5 + 1 + 1;
+        let mut episode_start = vec![false; frames];
+        episode_start[0] = true;
+        // step 1 acts on frame 3, its successor is 4, the next episode starts at 5.
+        episode_start[5] = true;
+        let features: Vec<f32> = (0..frames * F).map(|i| i as f32 * 0.25).collect();
+        let grids: Vec<f32> = (0..frames * GRID_CELLS).map(|i| (i % 7) as f32 / 7.0).collect();
+        let target = |o: u16| Target { object: o, word: (0..WORD_DIM).map(|i| i as f32 / 300.0).collect() };
+        Rollout {
+            actor: 3,
+            env: 1,
+            policy_version: 42,
+            feature_dim: F as u32,
+            context: 2,
+            features: Floats::from_f32(&features, precision),
+            grids: Floats::from_f32(&grids, precision),
+            episode_start,
+            steps,
+            segments: vec![target(14), target(16)],
+            recurrent: Some(RecurrentState { shape: vec![2, 3], data: vec![0.5; 6] }),
+            episodes: vec![EpisodeSummary {
+                scene: "FloorPlan1".into(),
+                target: 14,
+                episode_return: 0.99,
+                length: 4,
+                success: true,
+                spl: 0.75,
+            }],
+        }
+    }
+
+    fn weights() -> Weights {
+        Weights {
+            version: 7,
+            tensors: vec![
+                NamedTensor {
+                    name: "a.weight".into(),
+                    shape: vec![2, 3],
+                    data: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
+                },
+                NamedTensor { name: "a.bias".into(), shape: vec![2], data: vec![-1.0, 1.0] },
+            ],
+        }
+    }
+
+    fn stats() -> Stats {
+        Stats {
+            sender: Sender::Actor(2),
+            policy_version: 3,
+            frames: 100,
+            episodes: 2,
+            rollouts: 20,
+            uptime_s: 1.5,
+        }
+    }
+
+    #[test]
+    fn every_message_round_trips() {
+        let c = codec();
+        for p in [Precision::F32, Precision::F16] {
+            let r = rollout(p);
+            assert_eq!(c.decode::<Rollout>(&c.encode(&r).unwrap()).unwrap(), r);
+        }
+        let w = weights();
+        assert_eq!(c.decode::<Weights>(&c.encode(&w).unwrap()).unwrap(), w);
+        let s = stats();
+        assert_eq!(c.decode::<Stats>(&c.encode(&s).unwrap()).unwrap(), s);
+        let s = Stats { sender: Sender::Learner, ..stats() };
+        assert_eq!(c.decode::<Stats>(&c.encode(&s).unwrap()).unwrap(), s);
+    }
+
+    #[test]
+    fn layout_helpers_follow_the_episode_end() {
+        let r = rollout(Precision::F32);
+        assert_eq!(r.frame_of_step(), vec![2, 3, 5, 6, 7]);
+        assert_eq!(r.segment_of_step(), vec![0, 0, 1, 1, 1]);
+        assert_eq!(r.num_frames(), r.expected_frames());
+        assert_eq!(r.episode_first_frame(4), 0); // the final frame of the first episode
+        assert_eq!(r.episode_first_frame(6), 5);
+        assert_eq!(r.episode_first_frame(8), 5);
+    }
+
+    #[test]
+    fn f16_observations_are_close_and_smaller() {
+        let c = codec();
+        let r32 = rollout(Precision::F32);
+        let r16 = rollout(Precision::F16);
+        let (b32, b16) = (c.encode(&r32).unwrap().len(), c.encode(&r16).unwrap().len());
+        // Every observation value (features and grids) travels in 2 bytes instead of 4.
+        let values = r32.features.len() + r32.grids.len();
+        assert_eq!(b32 - b16, 2 * values, "f16 {b16} bytes vs f32 {b32} bytes");
+        for (a, b) in r32.features.to_f32().iter().zip(r16.features.to_f32()) {
+            assert!((a - b).abs() <= a.abs() * 1e-3 + 1e-3, "{a} vs {b}");
+        }
+    }
+
+    fn reason(res: Result<impl std::fmt::Debug, WireError>) -> Reason {
+        res.expect_err("must be rejected").reason
+    }
+
+    #[test]
+    fn truncated_payloads_are_rejected_at_every_length() {
+        let c = codec();
+        let bytes = c.encode(&rollout(Precision::F16)).unwrap();
+        for len in 0..bytes.len() {
+            let r = reason(c.decode::<Rollout>(&bytes[..len]));
+            assert!(matches!(r, Reason::Truncated | Reason::BadMagic), "len {len}: {r:?}");
+        }
+        let mut longer = bytes.clone();
+        longer.push(0);
+        assert_eq!(reason(c.decode::<Rollout>(&longer)), Reason::Malformed);
+    }
+
+    #[test]
+    fn garbage_is_rejected_without_panic() {
+        let c = codec();
+        assert_eq!(reason(c.decode::<Rollout>(b"hello, world")), Reason::BadMagic);
+        // Garbage after a valid magic: a deterministic pseudo-random stream.
+        let mut x = 0x1234_5678_9abc_def0u64;
+        for trial in 0..200 {
+            let mut bytes = MAGIC.to_vec();
+            for _ in 0..(trial * 13 % 500) {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                bytes.push(x as u8);
+            }
+            assert!(c.decode::<Rollout>(&bytes).is_err());
+            assert!(c.decode::<Weights>(&bytes).is_err());
+        }
+        // A valid header followed by a huge length prefix must hit the limit, not allocate.
+        let mut bytes = c.encode(&weights()).unwrap();
+        let header_len = 4 + 2 + 4 + 8 + "test-run".len();
+        bytes.truncate(header_len + 8);
+        bytes.extend_from_slice(&u64::MAX.to_le_bytes());
+        assert!(matches!(reason(c.decode::<Weights>(&bytes)), Reason::TooLarge | Reason::Truncated));
+    }
+
+    #[test]
+    fn wrong_version_kind_and_run_are_named() {
+        let c = codec();
+        let mut bytes = c.encode(&stats()).unwrap();
+        bytes[4] = bytes[4].wrapping_add(1);
+        let e = c.decode::<Stats>(&bytes).unwrap_err();
+        assert_eq!(e.reason, Reason::WrongVersion);
+        assert!(e.to_string().contains("same omt version"), "{e}");
+        assert_eq!(reason(c.decode::<Rollout>(&c.encode(&stats()).unwrap())), Reason::WrongKind);
+        let other = Codec::new("other-run", Limits::default()).unwrap();
+        assert_eq!(reason(c.decode::<Stats>(&other.encode(&stats()).unwrap())), Reason::WrongRun);
+        let small = Codec::new("test-run", Limits { max_message_bytes: 64, ..Limits::default() }).unwrap();
+        assert_eq!(reason(small.decode::<Weights>(&c.encode(&weights()).unwrap())), Reason::TooLarge);
+    }
+
+    /// Encodes a corrupted message without the encoder's validation, as a buggy peer would.
+    fn raw(msg: &impl Message, kind: Kind) -> Vec<u8> {
+        let header = Header { magic: MAGIC, protocol: PROTOCOL_VERSION, kind, run: "test-run".into() };
+        bincode::DefaultOptions::new().with_fixint_encoding().serialize(&(&header, msg)).unwrap()
+    }
+
+    fn rollout_reason(edit: impl FnOnce(&mut Rollout)) -> Reason {
+        let mut r = rollout(Precision::F32);
+        edit(&mut r);
+        assert_eq!(reason(codec().encode(&r)), reason(codec().decode::<Rollout>(&raw(&r, Kind::Rollout))));
+        reason(codec().decode::<Rollout>(&raw(&r, Kind::Rollout)))
+    }
+
+    #[test]
+    fn invalid_rollouts_are_rejected_with_their_reason() {
+        use Reason::*;
+        assert_eq!(rollout_reason(|r| r.steps.actions[2] = 9), OutOfRange);
+        assert_eq!(rollout_reason(|r| r.steps.rewards[0] = f32::NAN), NonFinite);
+        assert_eq!(rollout_reason(|r| r.steps.behaviour_logp[4] = f32::NEG_INFINITY), NonFinite);
+        assert_eq!(rollout_reason(|r| r.features = Floats::F16(vec![0x7c00; 9 * F])), NonFinite);
+        assert_eq!(rollout_reason(|r| r.segments[1].word[0] = f32::INFINITY), NonFinite);
+        assert_eq!(rollout_reason(|r| r.steps.rewards.pop().map(drop).unwrap_or(())), InconsistentSizes);
+        assert_eq!(rollout_reason(|r| r.feature_dim = 7), InconsistentSizes);
+        assert_eq!(rollout_reason(|r| r.segments.pop().map(drop).unwrap_or(())), InconsistentSizes);
+        assert_eq!(rollout_reason(|r| r.segments[0].word.push(0.0)), InconsistentSizes);
+        assert_eq!(rollout_reason(|r| r.recurrent.as_mut().unwrap().shape = vec![4, 4]), InconsistentSizes);
+        // Moving the episode end changes the frame count the layout needs.
+        assert_eq!(rollout_reason(|r| r.steps.terminated[1] = false), InconsistentSizes);
+        assert_eq!(rollout_reason(|r| r.episode_start[6] = true), BadFlags);
+        assert_eq!(rollout_reason(|r| r.steps.truncated[1] = true), BadFlags);
+        assert_eq!(rollout_reason(|r| r.segments[0].object = 147), OutOfRange);
+        assert_eq!(rollout_reason(|r| r.episodes[0].spl = 1.5), OutOfRange);
+        assert_eq!(rollout_reason(|r| r.steps.behaviour_logp[0] = 0.5), OutOfRange);
+        assert_eq!(rollout_reason(|r| r.episodes.push(r.episodes[0].clone())), TooLong);
+        assert_eq!(
+            rollout_reason(|r| {
+                r.steps = Steps::default();
+                r.episodes.clear();
+            }),
+            InconsistentSizes
+        );
+    }
+
+    #[test]
+    fn invalid_weights_are_rejected_with_their_reason() {
+        let check = |edit: fn(&mut Weights)| {
+            let mut w = weights();
+            edit(&mut w);
+            reason(codec().decode::<Weights>(&raw(&w, Kind::Weights)))
+        };
+        assert_eq!(check(|w| w.tensors[0].data[3] = f32::NAN), Reason::NonFinite);
+        assert_eq!(check(|w| w.tensors[0].shape = vec![3, 3]), Reason::InconsistentSizes);
+        assert_eq!(check(|w| w.tensors[1].name = "a.weight".into()), Reason::InconsistentSizes);
+        assert_eq!(check(|w| w.tensors[1].shape = vec![u32::MAX, u32::MAX, u32::MAX]), Reason::TooLong);
+    }
+
+    #[test]
+    fn weights_move_between_var_stores() {
+        let make = |seed: i64| {
+            tch::manual_seed(seed);
+            let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+            let _l = tch::nn::linear(vs.root() / "l", 4, 3, Default::default());
+            vs
+        };
+        let src = make(1);
+        let mut dst = make(2);
+        let w = Weights::from_var_store(5, &src).unwrap();
+        assert_eq!(w.tensors.iter().map(|t| t.name.as_str()).collect::<Vec<_>>(), ["l.bias", "l.weight"]);
+        w.load_into(&mut dst).unwrap();
+        for (name, t) in src.variables() {
+            assert!(t.equal(&dst.variables()[&name]), "{name}");
+        }
+        let mut wrong = w.clone();
+        wrong.tensors[1].shape = vec![4, 3];
+        wrong.tensors[1].data = vec![0.0; 12];
+        assert!(matches!(wrong.load_into(&mut dst), Err(WeightsError::Mismatch { .. })));
+    }
+
+    #[test]
+    fn run_ids_must_fit_a_key_chunk() {
+        assert!(check_run_id("quick__omt__0__20261214T031300").is_ok());
+        for bad in ["", "a/b", "a*", "a b", "$x"] {
+            assert!(check_run_id(bad).is_err(), "{bad}");
+        }
+        assert_eq!(keys::rollout("r", 3), "omt/r/rollout/3");
+        assert_eq!(keys::weights_latest("r"), "omt/r/weights/latest");
+    }
+
+    #[test]
+    fn reason_labels_are_unique() {
+        let labels: HashSet<_> = Reason::ALL.iter().map(|r| r.label()).collect();
+        assert_eq!(labels.len(), Reason::ALL.len());
+    }
+}
