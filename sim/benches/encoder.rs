@@ -1,0 +1,123 @@
+//! Encoder speed: milliseconds per view for EfficientNet-Lite0 (and ResNet-50 for comparison) at
+//! several input sizes, batch sizes and thread counts, on the CPU.
+//!
+//! Dataset builds encode every view of every room once; issue 4 asks that all 120 rooms build in
+//! 30 minutes on two cores, and this table shows which input size allows it. Inputs are 400x300
+//! views (the renderer's size) resized inside the encoder unless the row says "native". Uses the
+//! converted ImageNet weights when deploy/setup.sh has run, else random weights of the same shapes
+//! (speed does not depend on the values).
+//!
+//! Run: `cargo bench -p omt-sim --bench encoder` (add `-- --quick` for one batch size per row).
+
+use std::time::{Duration, Instant};
+
+use omt_sim::encoder::{
+    EfficientNetLite0, Encoder, EncoderConfig, EncoderKind, ResNet50, RgbImage, DEFAULT_EFFICIENTNET_WEIGHTS,
+};
+use tch::{Device, Kind, Tensor};
+
+/// Writes random weights with the network's names and shapes, for machines without the real ones.
+fn random_weights(dir: &std::path::Path, kind: EncoderKind) -> std::path::PathBuf {
+    let shapes = match kind {
+        EncoderKind::EfficientNetLite0 => EfficientNetLite0::weight_shapes(),
+        EncoderKind::ResNet50 => ResNet50::weight_shapes(),
+    };
+    let tensors: Vec<(String, Tensor)> = shapes
+        .into_iter()
+        .map(|(n, s)| {
+            let t = if n.ends_with("running_var") {
+                Tensor::ones(s.as_slice(), (Kind::Float, Device::Cpu))
+            } else {
+                Tensor::randn(s.as_slice(), (Kind::Float, Device::Cpu)) * 0.05
+            };
+            (n, t)
+        })
+        .collect();
+    let path = dir.join(format!("{}.safetensors", kind.name()));
+    Tensor::write_safetensors(&tensors, &path).expect("write random weights");
+    path
+}
+
+/// A room-like 400x300 view: gradient plus blocks; pixel values do not change the timing.
+fn view(seed: usize) -> Vec<u8> {
+    let (w, h) = (400, 300);
+    let mut px = Vec::with_capacity(w * h * 3);
+    for y in 0..h {
+        for x in 0..w {
+            let block = ((x / 50 + y / 40 + seed) % 5) as u8 * 40;
+            px.extend_from_slice(&[(x * 255 / w) as u8, (y * 255 / h) as u8, block]);
+        }
+    }
+    px
+}
+
+/// Mean milliseconds per view over at least `min_time` (and 2 batches), after one warm-up batch.
+fn ms_per_view(enc: &Encoder, views: &[RgbImage<'_>], min_time: Duration) -> f64 {
+    enc.encode_batch(views).expect("encode");
+    let start = Instant::now();
+    let mut batches = 0;
+    while batches < 2 || start.elapsed() < min_time {
+        enc.encode_batch(views).expect("encode");
+        batches += 1;
+    }
+    start.elapsed().as_secs_f64() * 1e3 / (batches * views.len()) as f64
+}
+
+fn main() {
+    let quick = std::env::args().any(|a| a == "--quick");
+    let dir = tempfile::tempdir().expect("temp dir");
+    let real = std::path::Path::new(DEFAULT_EFFICIENTNET_WEIGHTS).exists();
+    let effnet = if real {
+        std::path::PathBuf::from(DEFAULT_EFFICIENTNET_WEIGHTS)
+    } else {
+        random_weights(dir.path(), EncoderKind::EfficientNetLite0)
+    };
+    println!(
+        "encoder bench, CPU; EfficientNet-Lite0 weights: {}",
+        if real { "converted ImageNet" } else { "random (run deploy/setup.sh for the real ones)" }
+    );
+    let resnet = random_weights(dir.path(), EncoderKind::ResNet50);
+    let pixels: Vec<Vec<u8>> = (0..32).map(view).collect();
+    let views: Vec<RgbImage<'_>> =
+        pixels.iter().map(|p| RgbImage::new(400, 300, p).expect("400x300 view")).collect();
+    let square: Vec<u8> = view(0)[..224 * 224 * 3].to_vec();
+    let squares: Vec<RgbImage<'_>> =
+        (0..32).map(|_| RgbImage::new(224, 224, &square).expect("224")).collect();
+
+    // (label, network, input size, views)
+    let rows: Vec<(&str, EncoderKind, Option<[usize; 2]>, &[RgbImage<'_>])> = vec![
+        ("lite0 400x300 native", EncoderKind::EfficientNetLite0, None, &views),
+        ("lite0 400x300 -> 320x240", EncoderKind::EfficientNetLite0, Some([320, 240]), &views),
+        ("lite0 400x300 -> 224x168", EncoderKind::EfficientNetLite0, Some([224, 168]), &views),
+        ("lite0 400x300 -> 160x120", EncoderKind::EfficientNetLite0, Some([160, 120]), &views),
+        ("lite0 224x224 native", EncoderKind::EfficientNetLite0, None, &squares),
+        ("resnet50 400x300 native", EncoderKind::ResNet50, None, &views),
+        ("resnet50 224x224 native", EncoderKind::ResNet50, None, &squares),
+    ];
+    let batches: &[usize] = if quick { &[8] } else { &[1, 8, 32] };
+    let min_time = Duration::from_millis(if quick { 300 } else { 1500 });
+
+    print!("{:<28} {:>7}", "network / input", "threads");
+    for b in batches {
+        print!(" {:>9}", format!("b={b} ms"));
+    }
+    println!();
+    for (label, kind, input_size, imgs) in rows {
+        let weights = if kind == EncoderKind::ResNet50 { resnet.clone() } else { effnet.clone() };
+        let config = EncoderConfig { kind, weights: Some(weights), input_size, ..EncoderConfig::default() };
+        let enc = Encoder::load(&config).expect("load encoder");
+        for threads in [1, 2] {
+            tch::set_num_threads(threads);
+            print!("{label:<28} {threads:>7}");
+            for &b in batches {
+                // ResNet-50 is only for comparison: skip its slowest cells.
+                if kind == EncoderKind::ResNet50 && b == 32 {
+                    print!(" {:>9}", "-");
+                    continue;
+                }
+                print!(" {:>9.2}", ms_per_view(&enc, &imgs[..b], min_time));
+            }
+            println!();
+        }
+    }
+}

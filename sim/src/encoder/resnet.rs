@@ -1,0 +1,87 @@
+//! ResNet-50, the paper's encoder: tch's `vision::resnet::resnet50_no_final_layer`, whose variable
+//! names are torchvision's (`conv1`, `bn1`, `layer1.0.conv1`, `layer1.0.downsample.0`, ...), loaded
+//! from a torchvision state dict saved as safetensors.
+//!
+//! omt ships no ResNet-50 weights (100 MB, and torchvision is not among its dependencies);
+//! `docs/encoder.md` shows how to export them. The reference fed Keras' ResNet-50 the full 400x300
+//! frame, so by default images are not resized. Inputs are normalised with torchvision's ImageNet
+//! mean and standard deviation, which its weights were trained with.
+
+use tch::nn::{self, ModuleT};
+use tch::{Device, Kind, Tensor};
+
+use super::{resize, EncoderError, EncoderInfo, EncoderKind, WeightsFile};
+
+pub(super) const FIX: &str =
+    "export torchvision's ResNet-50 state dict with safetensors as docs/encoder.md describes";
+
+const MODEL: &str = "ResNet-50";
+const MEAN: [f64; 3] = [0.485, 0.456, 0.406];
+const STD: [f64; 3] = [0.229, 0.224, 0.225];
+
+/// ResNet-50 up to the global average pool; 2048-d features.
+pub struct ResNet50 {
+    // The network's closures hold shallow copies of these variables; the store keeps their names.
+    _vs: nn::VarStore,
+    net: Box<dyn ModuleT>,
+    mean: Tensor,
+    std: Tensor,
+    input_size: Option<[usize; 2]>,
+    device: Device,
+    info: EncoderInfo,
+}
+
+impl std::fmt::Debug for ResNet50 {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ResNet50").field("info", &self.info).field("device", &self.device).finish()
+    }
+}
+
+impl ResNet50 {
+    /// Every tensor the network reads from a weights file, with its shape, in name order (the `fc`
+    /// classifier and `num_batches_tracked` counters of a torchvision state dict are not read).
+    pub fn weight_shapes() -> Vec<(String, Vec<i64>)> {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let _net = tch::vision::resnet::resnet50_no_final_layer(&vs.root());
+        let mut shapes: Vec<_> = vs.variables().into_iter().map(|(name, t)| (name, t.size())).collect();
+        shapes.sort();
+        shapes
+    }
+
+    pub(super) fn new(
+        mut weights: WeightsFile,
+        input_size: Option<[usize; 2]>,
+        device: Device,
+    ) -> Result<Self, EncoderError> {
+        let mut vs = nn::VarStore::new(device);
+        let net = Box::new(tch::vision::resnet::resnet50_no_final_layer(&vs.root()));
+        let mut variables: Vec<_> = vs.variables().into_iter().collect();
+        variables.sort_by(|a, b| a.0.cmp(&b.0));
+        for (name, mut var) in variables {
+            let value = weights.take(&name, &var.size(), MODEL, device)?;
+            tch::no_grad(|| var.f_copy_(&value))?;
+        }
+        vs.freeze();
+        let info = weights.info(EncoderKind::ResNet50, input_size);
+        let channel = |v: &[f64; 3]| -> Result<Tensor, EncoderError> {
+            Ok(Tensor::f_from_slice(v)?.f_to_kind(Kind::Float)?.f_to_device(device)?.f_view([1, 3, 1, 1])?)
+        };
+        Ok(Self { _vs: vs, net, mean: channel(&MEAN)?, std: channel(&STD)?, input_size, device, info })
+    }
+
+    /// See [`super::Encoder::info`].
+    pub fn info(&self) -> &EncoderInfo {
+        &self.info
+    }
+
+    /// See [`super::Encoder::device`].
+    pub fn device(&self) -> Device {
+        self.device
+    }
+
+    /// `[B, 3, H, W]` RGB values in 0..255 (f32, on this network's device) -> `[B, 2048]`.
+    pub(super) fn forward_pixels(&self, pixels: &Tensor) -> Result<Tensor, EncoderError> {
+        let xs = (resize(pixels, self.input_size)? / 255.0 - &self.mean) / &self.std;
+        Ok(self.net.forward_t(&xs, false))
+    }
+}
