@@ -31,8 +31,8 @@ pub const MAGIC: [u8; 4] = *b"OMTw";
 /// Cells of the object context grid (16 x 16, row-major as the sim writes it).
 pub const GRID_CELLS: usize = 256;
 
-/// Length of a target word vector.
-pub use crate::wordvec::WORD_DIM;
+/// Length of a target word vector (the 300-d word vectors of `REFERENCE.md`).
+pub const WORD_DIM: usize = 300;
 
 /// The Zenoh key expressions of one run. `run` must pass [`check_run_id`].
 pub mod keys {
