@@ -51,17 +51,38 @@ fn view(seed: usize) -> Vec<u8> {
     px
 }
 
-/// Mean milliseconds per view over at least `min_time` (and 2 batches), after one warm-up batch.
-fn ms_per_view(enc: &Encoder, views: &[RgbImage<'_>], min_time: Duration) -> f64 {
-    enc.encode_batch(views).expect("encode");
+/// Process CPU time (user + system, all threads) from /proc/self/stat, in ms; `None` off Linux.
+/// Linux reports it in ticks of 1/100 s on every common platform (`CLK_TCK` = 100).
+fn cpu_ms() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let rest = &stat[stat.rfind(')')? + 2..];
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
+    Some(ticks * 10.0)
+}
+
+/// Wall and CPU milliseconds per view over at least `min_time` (and 2 batches), after a warm-up.
+fn ms_per_view(enc: &Encoder, views: &[RgbImage<'_>], min_time: Duration) -> (f64, f64) {
+    let _warm_up = enc.encode_batch(views).expect("encode");
+    let cpu0 = cpu_ms();
     let start = Instant::now();
     let mut batches = 0;
     while batches < 2 || start.elapsed() < min_time {
-        enc.encode_batch(views).expect("encode");
+        let _features = enc.encode_batch(views).expect("encode");
         batches += 1;
     }
-    start.elapsed().as_secs_f64() * 1e3 / (batches * views.len()) as f64
+    let n = (batches * views.len()) as f64;
+    let wall = start.elapsed().as_secs_f64() * 1e3 / n;
+    let cpu = match (cpu0, cpu_ms()) {
+        (Some(a), Some(b)) => (b - a) / n,
+        _ => f64::NAN,
+    };
+    (wall, cpu)
 }
+
+/// A table row: label, network, input size, the views it encodes.
+type Row<'a> = (&'static str, EncoderKind, Option<[usize; 2]>, &'a [RgbImage<'a>]);
 
 fn main() {
     let quick = std::env::args().any(|a| a == "--quick");
@@ -73,9 +94,11 @@ fn main() {
         random_weights(dir.path(), EncoderKind::EfficientNetLite0)
     };
     println!(
-        "encoder bench, CPU; EfficientNet-Lite0 weights: {}",
-        if real { "converted ImageNet" } else { "random (run deploy/setup.sh for the real ones)" }
+        "encoder bench, CPU; EfficientNet-Lite0 weights: {}; load average at start: {}",
+        if real { "converted ImageNet" } else { "random (run deploy/setup.sh for the real ones)" },
+        std::fs::read_to_string("/proc/loadavg").unwrap_or_default().trim()
     );
+    println!("each cell: wall ms per view / CPU ms per view (all threads, from /proc/self/stat)");
     let resnet = random_weights(dir.path(), EncoderKind::ResNet50);
     let pixels: Vec<Vec<u8>> = (0..32).map(view).collect();
     let views: Vec<RgbImage<'_>> =
@@ -84,8 +107,7 @@ fn main() {
     let squares: Vec<RgbImage<'_>> =
         (0..32).map(|_| RgbImage::new(224, 224, &square).expect("224")).collect();
 
-    // (label, network, input size, views)
-    let rows: Vec<(&str, EncoderKind, Option<[usize; 2]>, &[RgbImage<'_>])> = vec![
+    let rows: Vec<Row<'_>> = vec![
         ("lite0 400x300 native", EncoderKind::EfficientNetLite0, None, &views),
         ("lite0 400x300 -> 320x240", EncoderKind::EfficientNetLite0, Some([320, 240]), &views),
         ("lite0 400x300 -> 224x168", EncoderKind::EfficientNetLite0, Some([224, 168]), &views),
@@ -99,7 +121,7 @@ fn main() {
 
     print!("{:<28} {:>7}", "network / input", "threads");
     for b in batches {
-        print!(" {:>9}", format!("b={b} ms"));
+        print!(" {:>15}", format!("b={b} wall/cpu"));
     }
     println!();
     for (label, kind, input_size, imgs) in rows {
@@ -112,10 +134,11 @@ fn main() {
             for &b in batches {
                 // ResNet-50 is only for comparison: skip its slowest cells.
                 if kind == EncoderKind::ResNet50 && b == 32 {
-                    print!(" {:>9}", "-");
+                    print!(" {:>15}", "-");
                     continue;
                 }
-                print!(" {:>9.2}", ms_per_view(&enc, &imgs[..b], min_time));
+                let (wall, cpu) = ms_per_view(&enc, &imgs[..b], min_time);
+                print!(" {:>15}", format!("{wall:.1}/{cpu:.1}"));
             }
             println!();
         }

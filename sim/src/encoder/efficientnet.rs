@@ -126,6 +126,13 @@ pub(super) fn same_padding(size: i64, kernel: i64, stride: i64) -> (i64, i64) {
     (total / 2, total - total / 2)
 }
 
+/// The same `[N, C, H, W]` tensor stored channels-last (NHWC strides), the layout in which oneDNN
+/// runs depthwise and 1x1 convolutions fastest on the CPU; convolutions keep it for their outputs.
+/// tch has no memory-format argument, so the layout is made by permuting a contiguous NHWC copy.
+fn channels_last(t: &Tensor) -> Result<Tensor, EncoderError> {
+    Ok(t.f_permute([0, 2, 3, 1])?.f_contiguous()?.f_permute([0, 3, 1, 2])?)
+}
+
 /// A convolution with its batch norm folded in.
 #[derive(Debug)]
 struct ConvBn {
@@ -144,7 +151,9 @@ impl ConvBn {
         let (conv, gamma, beta, mean, var) = (take(0)?, take(1)?, take(2)?, take(3)?, take(4)?);
         // y = gamma * (conv(x) - mean) / sqrt(var + eps) + beta, folded in f64 to lose nothing.
         let scale = gamma.to_kind(tch::Kind::Double) / (var.to_kind(tch::Kind::Double) + BN_EPS).sqrt();
-        let weight = (conv.to_kind(tch::Kind::Double) * scale.view([-1, 1, 1, 1])).to_kind(tch::Kind::Float);
+        let weight = channels_last(
+            &(conv.to_kind(tch::Kind::Double) * scale.view([-1, 1, 1, 1])).to_kind(tch::Kind::Float),
+        )?;
         let bias = (beta.to_kind(tch::Kind::Double) - mean.to_kind(tch::Kind::Double) * &scale)
             .to_kind(tch::Kind::Float);
         Ok(Self {
@@ -162,7 +171,7 @@ impl ConvBn {
         let (top, bottom) = same_padding(h, self.kernel, self.stride);
         let (left, right) = same_padding(w, self.kernel, self.stride);
         let stride = [self.stride, self.stride];
-        let ys = if top == bottom && left == right {
+        let mut ys = if top == bottom && left == right {
             xs.f_conv2d(&self.weight, Some(&self.bias), stride, [top, left], [1, 1], self.groups)?
         } else {
             xs.f_constant_pad_nd([left, right, top, bottom])?.f_conv2d(
@@ -174,7 +183,11 @@ impl ConvBn {
                 self.groups,
             )?
         };
-        Ok(if self.relu6 { ys.f_clamp(0.0, 6.0)? } else { ys })
+        if self.relu6 {
+            // In place: the convolution's output is a fresh tensor that nothing else holds.
+            let _ = ys.f_clamp_(0.0, 6.0)?;
+        }
+        Ok(ys)
     }
 }
 
@@ -194,8 +207,11 @@ impl Block {
         };
         ys = self.depthwise.forward(&ys)?;
         ys = self.project.forward(&ys)?;
-        // Drop-connect is a training-time regulariser; inference adds the identity as is.
-        Ok(if self.skip { ys.f_add(xs)? } else { ys })
+        if self.skip {
+            // Drop-connect is a training-time regulariser; inference adds the identity as is.
+            let _ = ys.f_add_(xs)?;
+        }
+        Ok(ys)
     }
 }
 
@@ -260,7 +276,7 @@ impl EfficientNetLite0 {
 
     /// `[B, 3, H, W]` RGB values in 0..255 (f32, on this network's device) -> `[B, 1280]`.
     pub(super) fn forward_pixels(&self, pixels: &Tensor) -> Result<Tensor, EncoderError> {
-        let xs = (resize(pixels, self.input_size)? - MEAN) / STD;
+        let xs = channels_last(&((resize(pixels, self.input_size)? - MEAN) / STD))?;
         let mut xs = self.stem.forward(&xs)?;
         for block in &self.blocks {
             xs = block.forward(&xs)?;

@@ -43,7 +43,7 @@ pub enum EncoderError {
         /// The file looked for.
         path: PathBuf,
         /// How to get the file.
-        fix: String,
+        fix: &'static str,
     },
     /// The weights file exists but cannot be read or is not a valid safetensors file.
     #[error("encoder weights file {path} cannot be read as safetensors ({reason}); {fix}")]
@@ -53,7 +53,7 @@ pub enum EncoderError {
         /// What the reader reported.
         reason: String,
         /// How to get a good file.
-        fix: String,
+        fix: &'static str,
     },
     /// A tensor the network needs is not in the weights file.
     #[error("encoder weights file {path} has no tensor `{name}`, which {model} needs; {fix}")]
@@ -65,7 +65,7 @@ pub enum EncoderError {
         /// The network being loaded.
         model: &'static str,
         /// How to get a good file.
-        fix: String,
+        fix: &'static str,
     },
     /// A tensor has the wrong shape or is not floating point.
     #[error(
@@ -76,14 +76,14 @@ pub enum EncoderError {
         path: PathBuf,
         /// The tensor's name.
         name: String,
-        /// Its shape and kind as found.
-        found: String,
+        /// Its kind and shape as found.
+        found: Box<str>,
         /// The shape the network needs.
-        expected: Vec<i64>,
+        expected: Box<[i64]>,
         /// The network being loaded.
         model: &'static str,
         /// How to get a good file.
-        fix: String,
+        fix: &'static str,
     },
     /// ResNet-50 has no default weights.
     #[error(
@@ -133,7 +133,13 @@ pub enum EncoderError {
     },
     /// libtorch failed while running the network.
     #[error("encoder forward pass failed: {0}")]
-    Torch(#[from] tch::TchError),
+    Torch(Box<tch::TchError>),
+}
+
+impl From<tch::TchError> for EncoderError {
+    fn from(e: tch::TchError) -> Self {
+        EncoderError::Torch(Box::new(e))
+    }
 }
 
 /// A borrowed RGB image: `height` rows of `width` pixels, 3 bytes each (the renderer's layout).
@@ -438,7 +444,7 @@ impl WeightsFile {
     fn read(path: &Path, fix: &'static str) -> Result<Self, EncoderError> {
         let content = std::fs::read(path).map_err(|e| {
             if e.kind() == std::io::ErrorKind::NotFound {
-                EncoderError::MissingWeights { path: path.to_path_buf(), fix: fix.to_string() }
+                EncoderError::MissingWeights { path: path.to_path_buf(), fix }
             } else {
                 corrupt(path, e.to_string(), fix)
             }
@@ -465,16 +471,16 @@ impl WeightsFile {
             path: self.path.clone(),
             name: name.to_string(),
             model,
-            fix: self.fix.to_string(),
+            fix: self.fix,
         })?;
         if tensor.size() != shape || !tensor.is_floating_point() {
             return Err(EncoderError::WrongTensor {
                 path: self.path.clone(),
                 name: name.to_string(),
-                found: format!("{:?} {:?}", tensor.kind(), tensor.size()),
-                expected: shape.to_vec(),
+                found: format!("{:?} {:?}", tensor.kind(), tensor.size()).into(),
+                expected: shape.into(),
                 model,
-                fix: self.fix.to_string(),
+                fix: self.fix,
             });
         }
         Ok(tensor.f_to_kind(Kind::Float)?.f_to_device(device)?)
@@ -494,8 +500,8 @@ impl WeightsFile {
     }
 }
 
-fn corrupt(path: &Path, reason: String, fix: &str) -> EncoderError {
-    EncoderError::CorruptWeights { path: path.to_path_buf(), reason, fix: fix.to_string() }
+fn corrupt(path: &Path, reason: String, fix: &'static str) -> EncoderError {
+    EncoderError::CorruptWeights { path: path.to_path_buf(), reason, fix }
 }
 
 /// FNV-1a, 64 bit: a dependency-free fingerprint of the weights file (identification, not security).
