@@ -1,0 +1,150 @@
+//! The learner's counters, and the one gate every received rollout passes: decode, validate, check
+//! the policy lag. Each payload ends in exactly one counter, so nothing is dropped silently:
+//! `received = accepted + sum(rejected) + dropped_stale + dropped_future`.
+
+use std::collections::BTreeMap;
+
+use omt_common::wire::{Codec, Reason, Rollout};
+use serde::{Deserialize, Serialize};
+
+/// Running totals of the learner; saved in checkpoints and written to the metrics.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Counters {
+    /// Rollout payloads received on the rollout keys.
+    pub received: u64,
+    /// Rollouts that passed every check and went into an update.
+    pub accepted: u64,
+    /// Invalid payloads, by [`Reason::label`] (every label present, zeros included).
+    pub rejected: BTreeMap<String, u64>,
+    /// Valid rollouts from weights more than `max_policy_lag` versions old.
+    pub dropped_stale: u64,
+    /// Valid rollouts claiming a weight version the learner has not published (a learner restarted
+    /// without `--resume` under the same run id).
+    pub dropped_future: u64,
+    /// Real environment steps in accepted rollouts.
+    pub frames: u64,
+    /// Episodes reported in accepted rollouts.
+    pub episodes: u64,
+    /// Updates applied.
+    pub updates: u64,
+    /// Weight versions published.
+    pub weights_published: u64,
+}
+
+impl Default for Counters {
+    fn default() -> Self {
+        Counters {
+            received: 0,
+            accepted: 0,
+            rejected: Reason::ALL.iter().map(|r| (r.label().to_owned(), 0)).collect(),
+            dropped_stale: 0,
+            dropped_future: 0,
+            frames: 0,
+            episodes: 0,
+            updates: 0,
+            weights_published: 0,
+        }
+    }
+}
+
+/// What happened to one payload.
+#[derive(Debug)]
+pub enum Verdict {
+    /// Valid and fresh: use it.
+    Accepted(Box<Rollout>),
+    /// Invalid, for this reason.
+    Rejected(Reason),
+    /// Valid but acted by weights `lag` versions old, beyond the limit.
+    Stale {
+        /// Versions between the rollout's and the current weights.
+        lag: u64,
+    },
+    /// Valid but from a version newer than the learner's.
+    Future {
+        /// The version the rollout claims.
+        version: u64,
+    },
+}
+
+impl Counters {
+    /// Total rejected payloads, all reasons together.
+    pub fn rejected_total(&self) -> u64 {
+        self.rejected.values().sum()
+    }
+
+    /// Decodes `payload` with `codec` and checks its lag against `current_version`, counting the outcome.
+    pub fn admit(&mut self, codec: &Codec, payload: &[u8], current_version: u64, max_policy_lag: u64) -> Verdict {
+        self.received += 1;
+        let rollout = match codec.decode::<Rollout>(payload) {
+            Ok(r) => r,
+            Err(e) => {
+                *self.rejected.entry(e.reason.label().to_owned()).or_insert(0) += 1;
+                tracing::debug!("rejected rollout: {e}");
+                return Verdict::Rejected(e.reason);
+            }
+        };
+        if rollout.policy_version > current_version {
+            self.dropped_future += 1;
+            return Verdict::Future { version: rollout.policy_version };
+        }
+        let lag = current_version - rollout.policy_version;
+        if lag > max_policy_lag {
+            self.dropped_stale += 1;
+            return Verdict::Stale { lag };
+        }
+        self.accepted += 1;
+        self.frames += rollout.env_steps() as u64;
+        self.episodes += rollout.episodes.len() as u64;
+        Verdict::Accepted(Box::new(rollout))
+    }
+
+    /// Whether every received payload is in exactly one outcome counter.
+    pub fn balanced(&self) -> bool {
+        self.received == self.accepted + self.rejected_total() + self.dropped_stale + self.dropped_future
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use omt_common::wire::{Floats, Limits, Precision, Steps, Target, GRID_CELLS, WORD_DIM};
+
+    fn rollout(version: u64) -> Rollout {
+        Rollout {
+            actor: 0,
+            env: 0,
+            policy_version: version,
+            feature_dim: 2,
+            context: 0,
+            features: Floats::from_f32(&[0.0; 4], Precision::F32),
+            grids: Floats::from_f32(&[0.0; 2 * GRID_CELLS], Precision::F32),
+            episode_start: vec![true, false],
+            steps: Steps {
+                actions: vec![1],
+                behaviour_logp: vec![-2.0],
+                rewards: vec![-0.01],
+                terminated: vec![false],
+                truncated: vec![false],
+            },
+            segments: vec![Target { object: 14, word: vec![0.0; WORD_DIM] }],
+            recurrent: None,
+            episodes: vec![],
+        }
+    }
+
+    #[test]
+    fn every_payload_lands_in_one_counter() {
+        let codec = Codec::new("r", Limits::default()).unwrap();
+        let mut c = Counters::default();
+        assert!(matches!(c.admit(&codec, &codec.encode(&rollout(8)).unwrap(), 10, 5), Verdict::Accepted(_)));
+        assert!(matches!(c.admit(&codec, &codec.encode(&rollout(2)).unwrap(), 10, 5), Verdict::Stale { lag: 8 }));
+        assert!(matches!(c.admit(&codec, &codec.encode(&rollout(11)).unwrap(), 10, 5), Verdict::Future { .. }));
+        assert!(matches!(c.admit(&codec, b"garbage", 10, 5), Verdict::Rejected(Reason::BadMagic)));
+        let other = Codec::new("s", Limits::default()).unwrap();
+        assert!(matches!(c.admit(&codec, &other.encode(&rollout(9)).unwrap(), 10, 5), Verdict::Rejected(Reason::WrongRun)));
+        assert_eq!((c.received, c.accepted, c.dropped_stale, c.dropped_future, c.frames), (5, 1, 1, 1, 1));
+        assert_eq!((c.rejected["bad_magic"], c.rejected["wrong_run"], c.rejected_total()), (1, 1, 2));
+        assert!(c.balanced());
+        assert_eq!(c.rejected.len(), Reason::ALL.len());
+    }
+}

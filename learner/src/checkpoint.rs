@@ -1,0 +1,328 @@
+//! Checkpoints: the model, the RMSprop square averages and the run's position, in one safetensors file
+//! written atomically, so that `--resume` continues where a run stopped.
+//!
+//! One file per checkpoint, `ckpt-<updates>.safetensors` in the run's `checkpoints/` folder: model
+//! tensors under `model/<name>`, optimizer buffers under `optim/square_avg/<name>`, and the JSON
+//! [`Meta`] (frames, updates, weight version, learning rate, counters, resolved config) in the
+//! safetensors header metadata, with an FNV-1a checksum of the tensor bytes. A write goes to a temporary
+//! file in the same folder, is fsynced, then renamed over the final name, and the folder is fsynced:
+//! a crash at any point leaves either the new checkpoint or none, never a partial one, and the previous
+//! checkpoints untouched.
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use serde::{Deserialize, Serialize};
+use tch::Tensor;
+
+use crate::accounting::Counters;
+
+/// Version of the checkpoint layout; bump it when [`Meta`] or the tensor naming changes.
+pub const FORMAT_VERSION: u32 = 1;
+
+const META_KEY: &str = "omt";
+const MODEL_PREFIX: &str = "model/";
+const OPTIM_PREFIX: &str = "optim/square_avg/";
+
+/// Where the learner stands, saved beside the tensors.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Meta {
+    /// [`FORMAT_VERSION`] of the writer.
+    pub format: u32,
+    /// Real environment steps consumed so far (the learning-rate schedule's position).
+    pub frames: u64,
+    /// Updates applied so far.
+    pub updates: u64,
+    /// Last weight version published.
+    pub weights_version: u64,
+    /// Learning rate of the next update.
+    pub lr: f64,
+    /// The learner's counters.
+    pub counters: Counters,
+    /// The resolved config of the run, as TOML.
+    pub config_toml: String,
+    /// FNV-1a 64 of the tensor bytes, in file order (filled in by [`write`]).
+    pub checksum: u64,
+}
+
+/// A checkpoint in memory: the meta and the named tensors (CPU, f32).
+pub struct Checkpoint {
+    /// Position of the run.
+    pub meta: Meta,
+    /// Model variables by name.
+    pub model: Vec<(String, Tensor)>,
+    /// RMSprop square averages by parameter name.
+    pub optimizer: Vec<(String, Tensor)>,
+}
+
+/// Errors writing or reading a checkpoint; each names the file and the fix.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    /// The file system refused.
+    #[error("checkpoint {path}: {source} (fix: check that the run folder is writable and the disk not full)")]
+    Io {
+        /// The file or folder.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The file is damaged or not an omt checkpoint.
+    #[error("checkpoint {path} is unreadable: {detail} (fix: delete it to resume from the previous checkpoint, or start a new run)")]
+    Corrupt {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        detail: String,
+    },
+    /// A tensor could not be converted.
+    #[error("checkpoint {path}: tensor {name}: {source}")]
+    Tensor {
+        /// The file.
+        path: PathBuf,
+        /// The tensor.
+        name: String,
+        /// The tch error.
+        source: tch::TchError,
+    },
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
+    move |source| CheckpointError::Io { path: path.to_owned(), source }
+}
+
+fn fnv1a(hash: u64, bytes: &[u8]) -> u64 {
+    bytes.iter().fold(hash, |h, &b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+}
+
+const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+
+/// The file name of the checkpoint after `updates` updates.
+pub fn file_name(updates: u64) -> String {
+    format!("ckpt-{updates:012}.safetensors")
+}
+
+fn updates_of(name: &str) -> Option<u64> {
+    name.strip_prefix("ckpt-")?.strip_suffix(".safetensors")?.parse().ok()
+}
+
+fn tensor_bytes(path: &Path, name: &str, t: &Tensor) -> Result<(Vec<usize>, Vec<u8>), CheckpointError> {
+    let t = t.detach().to_device(tch::Device::Cpu).to_kind(tch::Kind::Float).contiguous();
+    let shape = t.size().iter().map(|&d| d as usize).collect();
+    let values = Vec::<f32>::try_from(t.flatten(0, -1))
+        .map_err(|source| CheckpointError::Tensor { path: path.to_owned(), name: name.to_owned(), source })?;
+    Ok((shape, values.iter().flat_map(|v| v.to_le_bytes()).collect()))
+}
+
+/// Writes `ckpt` into folder `dir` (created if needed) as [`file_name`]`(meta.updates)`, atomically;
+/// returns the file's path.
+pub fn write(dir: &Path, ckpt: &Checkpoint) -> Result<PathBuf, CheckpointError> {
+    std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+    let path = dir.join(file_name(ckpt.meta.updates));
+    let mut named: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+    for (prefix, list) in [(MODEL_PREFIX, &ckpt.model), (OPTIM_PREFIX, &ckpt.optimizer)] {
+        for (name, t) in list {
+            let key = format!("{prefix}{name}");
+            let (shape, bytes) = tensor_bytes(&path, &key, t)?;
+            named.push((key, shape, bytes));
+        }
+    }
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    let mut meta = ckpt.meta.clone();
+    meta.format = FORMAT_VERSION;
+    meta.checksum = named.iter().fold(FNV_OFFSET, |h, (_, _, b)| fnv1a(h, b));
+    let corrupt = |detail: String| CheckpointError::Corrupt { path: path.clone(), detail };
+    let views = named
+        .iter()
+        .map(|(k, shape, bytes)| {
+            TensorView::new(Dtype::F32, shape.clone(), bytes).map(|v| (k.clone(), v)).map_err(|e| corrupt(format!("{e:?}")))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let meta_json = serde_json::to_string(&meta).map_err(|e| corrupt(e.to_string()))?;
+    let metadata = Some(HashMap::from([(META_KEY.to_owned(), meta_json)]));
+    let bytes = safetensors::tensor::serialize(views, &metadata).map_err(|e| corrupt(format!("{e:?}")))?;
+
+    let tmp = dir.join(format!(".{}.tmp", file_name(ckpt.meta.updates)));
+    {
+        let mut f = std::fs::File::create(&tmp).map_err(io_err(&tmp))?;
+        f.write_all(&bytes).map_err(io_err(&tmp))?;
+        f.sync_all().map_err(io_err(&tmp))?;
+    }
+    std::fs::rename(&tmp, &path).map_err(io_err(&path))?;
+    // The rename is durable only once the folder itself is synced.
+    std::fs::File::open(dir).and_then(|d| d.sync_all()).map_err(io_err(dir))?;
+    Ok(path)
+}
+
+/// Reads and verifies the checkpoint at `path`.
+pub fn read(path: &Path) -> Result<Checkpoint, CheckpointError> {
+    let bytes = std::fs::read(path).map_err(io_err(path))?;
+    let corrupt = |detail: String| CheckpointError::Corrupt { path: path.to_owned(), detail };
+    let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| corrupt(format!("bad header: {e:?}")))?;
+    let meta_json = header
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get(META_KEY))
+        .ok_or_else(|| corrupt("no omt metadata: not an omt checkpoint".into()))?;
+    let meta: Meta = serde_json::from_str(meta_json).map_err(|e| corrupt(format!("bad metadata: {e}")))?;
+    if meta.format != FORMAT_VERSION {
+        return Err(corrupt(format!("format {} written, this build reads {FORMAT_VERSION}", meta.format)));
+    }
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| corrupt(format!("bad tensors: {e:?}")))?;
+    let mut tensors = st.tensors();
+    tensors.sort_by(|a, b| a.0.cmp(&b.0));
+    let checksum = tensors.iter().fold(FNV_OFFSET, |h, (_, v)| fnv1a(h, v.data()));
+    if checksum != meta.checksum {
+        return Err(corrupt(format!("checksum {checksum:#x}, {:#x} written: the tensor bytes are damaged", meta.checksum)));
+    }
+    let mut model = Vec::new();
+    let mut optimizer = Vec::new();
+    for (name, view) in tensors {
+        if view.dtype() != Dtype::F32 {
+            return Err(corrupt(format!("tensor {name} is {:?}, expected F32", view.dtype())));
+        }
+        let values: Vec<f32> =
+            view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        let shape: Vec<i64> = view.shape().iter().map(|&d| d as i64).collect();
+        let t = Tensor::from_slice(&values).reshape(&shape);
+        if let Some(n) = name.strip_prefix(MODEL_PREFIX) {
+            model.push((n.to_owned(), t));
+        } else if let Some(n) = name.strip_prefix(OPTIM_PREFIX) {
+            optimizer.push((n.to_owned(), t));
+        } else {
+            return Err(corrupt(format!("unexpected tensor {name}")));
+        }
+    }
+    Ok(Checkpoint { meta, model, optimizer })
+}
+
+/// The newest checkpoint in `dir` (by update count), or `None` when there is none (or no folder).
+pub fn latest(dir: &Path) -> Result<Option<PathBuf>, CheckpointError> {
+    Ok(list(dir)?.pop())
+}
+
+/// Every checkpoint file in `dir`, oldest first. Temporary files of interrupted writes are ignored.
+pub fn list(dir: &Path) -> Result<Vec<PathBuf>, CheckpointError> {
+    let entries = match std::fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(io_err(dir)(e)),
+    };
+    let mut found = Vec::new();
+    for entry in entries {
+        let entry = entry.map_err(io_err(dir))?;
+        if let Some(n) = entry.file_name().to_str().and_then(updates_of) {
+            found.push((n, entry.path()));
+        }
+    }
+    found.sort();
+    Ok(found.into_iter().map(|(_, p)| p).collect())
+}
+
+/// Deletes all but the newest `keep` checkpoints in `dir`.
+pub fn prune(dir: &Path, keep: usize) -> Result<(), CheckpointError> {
+    let all = list(dir)?;
+    let excess = all.len().saturating_sub(keep);
+    for path in &all[..excess] {
+        std::fs::remove_file(path).map_err(io_err(path))?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Kind;
+
+    fn sample(updates: u64) -> Checkpoint {
+        let model = vec![
+            ("head.weight".to_string(), Tensor::arange(6, (Kind::Float, tch::Device::Cpu)).reshape([2, 3])),
+            ("head.bias".to_string(), Tensor::from_slice(&[0.5f32, -0.5])),
+        ];
+        let optimizer = model.iter().map(|(n, t)| (n.clone(), t.square() * 0.01)).collect();
+        let meta = Meta {
+            format: FORMAT_VERSION,
+            frames: 12_345 * updates,
+            updates,
+            weights_version: updates / 2,
+            lr: 6.5e-4,
+            counters: Counters::default(),
+            config_toml: "model = \"omt\"\n".into(),
+            checksum: 0,
+        };
+        Checkpoint { meta, model, optimizer }
+    }
+
+    fn same(a: &[(String, Tensor)], b: &[(String, Tensor)]) {
+        let mut a: Vec<_> = a.iter().collect();
+        let mut b: Vec<_> = b.iter().collect();
+        a.sort_by(|x, y| x.0.cmp(&y.0));
+        b.sort_by(|x, y| x.0.cmp(&y.0));
+        assert_eq!(a.len(), b.len());
+        for ((na, ta), (nb, tb)) in a.iter().zip(&b) {
+            assert_eq!(na, nb);
+            assert!(ta.equal(tb), "{na}");
+        }
+    }
+
+    #[test]
+    fn round_trip_keeps_everything() {
+        let dir = tempfile::tempdir().unwrap();
+        let ckpt = sample(10);
+        let path = write(dir.path(), &ckpt).unwrap();
+        assert_eq!(path.file_name().unwrap(), "ckpt-000000000010.safetensors");
+        let back = read(&path).unwrap();
+        assert_eq!(Meta { checksum: back.meta.checksum, ..ckpt.meta.clone() }, back.meta);
+        same(&ckpt.model, &back.model);
+        same(&ckpt.optimizer, &back.optimizer);
+        assert_eq!(latest(dir.path()).unwrap(), Some(path));
+    }
+
+    #[test]
+    fn damaged_files_are_named_with_the_fix() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = write(dir.path(), &sample(3)).unwrap();
+        let good = std::fs::read(&path).unwrap();
+        let check = |bytes: &[u8]| {
+            std::fs::write(&path, bytes).unwrap();
+            let e = read(&path).err().expect("damaged checkpoint must fail").to_string();
+            assert!(e.contains(&path.display().to_string()) && e.contains("fix"), "{e}");
+        };
+        check(&good[..good.len() / 2]);
+        check(&good[..5]);
+        check(b"");
+        let mut flipped = good.clone();
+        let last = flipped.len() - 3;
+        flipped[last] ^= 0x40;
+        check(&flipped);
+        check(b"not a checkpoint at all, just some text that is long enough");
+    }
+
+    #[test]
+    fn an_interrupted_write_leaves_the_previous_checkpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        let first = write(dir.path(), &sample(1)).unwrap();
+        // A crash during the next write leaves only its temporary file behind.
+        std::fs::write(dir.path().join(format!(".{}.tmp", file_name(2))), b"partial").unwrap();
+        assert_eq!(latest(dir.path()).unwrap(), Some(first.clone()));
+        assert_eq!(read(&first).unwrap().meta.updates, 1);
+        // The next complete write replaces the temporary file and becomes the latest.
+        let second = write(dir.path(), &sample(2)).unwrap();
+        assert_eq!(latest(dir.path()).unwrap(), Some(second));
+        assert_eq!(list(dir.path()).unwrap().len(), 2);
+    }
+
+    #[test]
+    fn prune_keeps_the_newest() {
+        let dir = tempfile::tempdir().unwrap();
+        for u in [5, 1, 20, 10] {
+            write(dir.path(), &sample(u)).unwrap();
+        }
+        prune(dir.path(), 2).unwrap();
+        let names: Vec<String> =
+            list(dir.path()).unwrap().iter().map(|p| p.file_name().unwrap().to_string_lossy().into()).collect();
+        assert_eq!(names, [file_name(10), file_name(20)]);
+        assert_eq!(latest(&dir.path().join("missing")).unwrap(), None);
+    }
+}

@@ -1,0 +1,128 @@
+//! RMSprop written on tensors, so that its state (the square averages) can be checkpointed.
+//!
+//! tch's `nn::Optimizer` keeps its state inside libtorch where it cannot be read back, and a resumed run
+//! must continue with the same square averages or its first updates are far too large. The update is
+//! PyTorch's `RMSprop` without momentum or centring, as the reference code's shared RMSprop:
+//! `s = alpha s + (1 - alpha) g^2; p -= lr g / (sqrt(s) + eps)`.
+
+use tch::Tensor;
+
+/// RMSprop over a fixed, named list of parameters.
+pub struct RmsProp {
+    params: Vec<(String, Tensor)>,
+    square_avg: Vec<Tensor>,
+    alpha: f64,
+    eps: f64,
+}
+
+/// A checkpoint's square averages do not fit the model.
+#[derive(Debug, thiserror::Error)]
+#[error("optimizer state does not fit the model: {0} (fix: resume with the same `model` config, or start a new run)")]
+pub struct StateMismatch(pub String);
+
+impl RmsProp {
+    /// An optimizer over `params` (name, trainable tensor), with zero square averages.
+    pub fn new(mut params: Vec<(String, Tensor)>, alpha: f64, eps: f64) -> RmsProp {
+        params.sort_by(|a, b| a.0.cmp(&b.0));
+        let square_avg = params.iter().map(|(_, p)| p.zeros_like().detach()).collect();
+        RmsProp { params, square_avg, alpha, eps }
+    }
+
+    /// The parameters, sorted by name.
+    pub fn params(&self) -> Vec<Tensor> {
+        self.params.iter().map(|(_, p)| p.shallow_clone()).collect()
+    }
+
+    /// Clears every parameter's gradient.
+    pub fn zero_grad(&mut self) {
+        for (_, p) in &mut self.params {
+            p.zero_grad();
+        }
+    }
+
+    /// One update with learning rate `lr`; parameters without a gradient are left alone.
+    pub fn step(&mut self, lr: f64) {
+        tch::no_grad(|| {
+            for ((_, p), s) in self.params.iter_mut().zip(&mut self.square_avg) {
+                let g = p.grad();
+                if !g.defined() {
+                    continue;
+                }
+                let _ = s.g_mul_scalar_(self.alpha);
+                let _ = s.g_add_(&(g.square() * (1.0 - self.alpha)));
+                let update = &g / (s.sqrt() + self.eps) * lr;
+                let _ = p.g_sub_(&update);
+            }
+        })
+    }
+
+    /// The state to checkpoint: `(parameter name, square average)`, sorted by name.
+    pub fn state(&self) -> Vec<(String, Tensor)> {
+        self.params.iter().zip(&self.square_avg).map(|((n, _), s)| (n.clone(), s.shallow_clone())).collect()
+    }
+
+    /// Restores square averages saved by [`RmsProp::state`]; every parameter must be present with its shape.
+    pub fn load_state(&mut self, state: &[(String, Tensor)]) -> Result<(), StateMismatch> {
+        if state.len() != self.params.len() {
+            return Err(StateMismatch(format!(
+                "{} buffers saved, {} parameters now",
+                state.len(),
+                self.params.len()
+            )));
+        }
+        for (name, saved) in state {
+            let Some(i) = self.params.iter().position(|(n, _)| n == name) else {
+                return Err(StateMismatch(format!("no parameter {name:?}")));
+            };
+            if saved.size() != self.params[i].1.size() {
+                return Err(StateMismatch(format!(
+                    "{name:?} is {:?} now, {:?} saved",
+                    self.params[i].1.size(),
+                    saved.size()
+                )));
+            }
+            let device = self.params[i].1.device();
+            self.square_avg[i] = saved.to_device(device).to_kind(tch::Kind::Float).detach();
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Kind;
+
+    #[test]
+    fn one_step_matches_the_hand_value() {
+        let p = Tensor::from_slice(&[1.0f32]).set_requires_grad(true);
+        let mut opt = RmsProp::new(vec![("p".into(), p.shallow_clone())], 0.99, 0.1);
+        // loss = 2 p -> g = 2; s = 0.01 * 4 = 0.04; p -= 0.1 * 2 / (0.2 + 0.1) = 2/3 * 0.1.
+        (&p * 2.0).sum(Kind::Float).backward();
+        opt.step(0.1);
+        assert!((p.double_value(&[0]) - (1.0 - 0.2 / 0.3)).abs() < 1e-6);
+        assert!((opt.state()[0].1.double_value(&[0]) - 0.04).abs() < 1e-7);
+        // Second step, same gradient after zero_grad: s = 0.99*0.04 + 0.04 = 0.0796.
+        opt.zero_grad();
+        (&p * 2.0).sum(Kind::Float).backward();
+        opt.step(0.1);
+        let expect = 1.0 - 0.2 / 0.3 - 0.2 / (0.0796f64.sqrt() + 0.1);
+        assert!((p.double_value(&[0]) - expect).abs() < 1e-6);
+    }
+
+    #[test]
+    fn state_round_trips_and_mismatches_are_named() {
+        let p = Tensor::ones([2, 3], (Kind::Float, tch::Device::Cpu)).set_requires_grad(true);
+        let mut opt = RmsProp::new(vec![("w".into(), p.shallow_clone())], 0.99, 0.1);
+        p.sum(Kind::Float).backward();
+        opt.step(0.01);
+        let saved: Vec<(String, Tensor)> = opt.state().into_iter().map(|(n, t)| (n, t.copy())).collect();
+        let mut fresh = RmsProp::new(vec![("w".into(), p.shallow_clone())], 0.99, 0.1);
+        fresh.load_state(&saved).unwrap();
+        assert!(fresh.state()[0].1.equal(&saved[0].1));
+        let wrong = vec![("w".to_string(), Tensor::zeros([3], (Kind::Float, tch::Device::Cpu)))];
+        assert!(fresh.load_state(&wrong).unwrap_err().to_string().contains("\"w\""));
+        let other = vec![("v".to_string(), Tensor::zeros([2, 3], (Kind::Float, tch::Device::Cpu)))];
+        assert!(fresh.load_state(&other).is_err());
+    }
+}
