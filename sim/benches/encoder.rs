@@ -81,6 +81,42 @@ fn ms_per_view(enc: &Encoder, views: &[RgbImage<'_>], min_time: Duration) -> (f6
     (wall, cpu)
 }
 
+/// Two workers with one intra-op thread each, the layout a dataset build on two cores uses (one
+/// encoder per worker: a tch network is `Send` but not `Sync`). Wall and CPU ms per view overall.
+fn two_workers(config: &EncoderConfig, views: &[RgbImage<'_>], min_time: Duration) -> (f64, f64) {
+    let barrier = std::sync::Barrier::new(3);
+    let (start, cpu0, counts) = std::thread::scope(|s| {
+        let workers: Vec<_> = (0..2)
+            .map(|_| {
+                s.spawn(|| {
+                    // The intra-op thread count is per calling thread under OpenMP.
+                    tch::set_num_threads(1);
+                    let enc = Encoder::load(config).expect("load encoder");
+                    let _warm_up = enc.encode_batch(views).expect("encode");
+                    barrier.wait();
+                    let start = Instant::now();
+                    let mut n = 0;
+                    while n < 2 * views.len() || start.elapsed() < min_time {
+                        let _features = enc.encode_batch(views).expect("encode");
+                        n += views.len();
+                    }
+                    n
+                })
+            })
+            .collect();
+        barrier.wait();
+        let (start, cpu0) = (Instant::now(), cpu_ms());
+        let counts: usize = workers.into_iter().map(|w| w.join().expect("worker")).sum();
+        (start, cpu0, counts)
+    });
+    let n = counts as f64;
+    let cpu = match (cpu0, cpu_ms()) {
+        (Some(a), Some(b)) => (b - a) / n,
+        _ => f64::NAN,
+    };
+    (start.elapsed().as_secs_f64() * 1e3 / n, cpu)
+}
+
 /// A table row: label, network, input size, the views it encodes.
 type Row<'a> = (&'static str, EncoderKind, Option<[usize; 2]>, &'a [RgbImage<'a>]);
 
@@ -98,7 +134,8 @@ fn main() {
         if real { "converted ImageNet" } else { "random (run deploy/setup.sh for the real ones)" },
         std::fs::read_to_string("/proc/loadavg").unwrap_or_default().trim()
     );
-    println!("each cell: wall ms per view / CPU ms per view (all threads, from /proc/self/stat)");
+    println!("each cell: wall ms per view / CPU ms per view (all threads, from /proc/self/stat);");
+    println!("threads: 1 or 2 intra-op threads, or 2x1 = two workers encoding at once, 1 thread each");
     let resnet = random_weights(dir.path(), EncoderKind::ResNet50);
     let pixels: Vec<Vec<u8>> = (0..32).map(view).collect();
     let views: Vec<RgbImage<'_>> =
@@ -128,16 +165,21 @@ fn main() {
         let weights = if kind == EncoderKind::ResNet50 { resnet.clone() } else { effnet.clone() };
         let config = EncoderConfig { kind, weights: Some(weights), input_size, ..EncoderConfig::default() };
         let enc = Encoder::load(&config).expect("load encoder");
-        for threads in [1, 2] {
-            tch::set_num_threads(threads);
-            print!("{label:<28} {threads:>7}");
+        for mode in ["1", "2", "2x1"] {
+            print!("{label:<28} {mode:>7}");
             for &b in batches {
                 // ResNet-50 is only for comparison: skip its slowest cells.
-                if kind == EncoderKind::ResNet50 && b == 32 {
+                if kind == EncoderKind::ResNet50 && (b == 32 || mode == "2x1") {
                     print!(" {:>15}", "-");
                     continue;
                 }
-                let (wall, cpu) = ms_per_view(&enc, &imgs[..b], min_time);
+                let (wall, cpu) = match mode {
+                    "2x1" => two_workers(&config, &imgs[..b], min_time),
+                    _ => {
+                        tch::set_num_threads(if mode == "1" { 1 } else { 2 });
+                        ms_per_view(&enc, &imgs[..b], min_time)
+                    }
+                };
                 print!(" {:>15}", format!("{wall:.1}/{cpu:.1}"));
             }
             println!();
