@@ -556,6 +556,13 @@ mod tests {
     }
 
     #[test]
+    fn an_encoder_can_move_to_a_worker_thread() {
+        // Dataset builds run one encoder per worker; tch tensors are Send but not Sync.
+        fn assert_send<T: Send>() {}
+        assert_send::<Encoder>();
+    }
+
+    #[test]
     fn encoder_kind_names_round_trip() {
         for kind in [EncoderKind::EfficientNetLite0, EncoderKind::ResNet50] {
             assert_eq!(EncoderKind::from_name(kind.name()), Some(kind));
