@@ -1,0 +1,139 @@
+//! The wire over real Zenoh sessions on loopback, in one process: the learner's weight queryable answers
+//! a late joiner, a multi-megabyte `Block` publication arrives intact, a garbage payload on a rollout key
+//! is rejected and counted while a valid rollout is accepted, and an actor outlives a learner restart.
+//! Every await sits under a timeout, so a lost message fails the test instead of hanging it.
+
+use std::future::IntoFuture;
+use std::time::Duration;
+
+use omt_actor::net::{Backoff, MessagePublisher, WeightSource};
+use omt_common::config::ZenohConfig;
+use omt_common::wire::{
+    keys, Codec, Floats, Limits, NamedTensor, Precision, Rollout, Steps, Target, Weights, GRID_CELLS, WORD_DIM,
+};
+use omt_learner::accounting::{Counters, Verdict};
+use omt_learner::broadcast::Broadcaster;
+use omt_learner::net::RolloutInbox;
+
+const RUN: &str = "wire-zenoh-test";
+
+async fn within<T>(secs: u64, what: &str, fut: impl IntoFuture<Output = T>) -> T {
+    match tokio::time::timeout(Duration::from_secs(secs), fut).await {
+        Ok(v) => v,
+        Err(_) => panic!("timed out after {secs} s: {what}"),
+    }
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+fn zenoh_config(port: u16) -> ZenohConfig {
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let mut z = ZenohConfig { connect_timeout_ms: 2000, ..ZenohConfig::default() };
+    z.learner.listen = vec![endpoint.clone()];
+    z.actor.connect = vec![endpoint];
+    z
+}
+
+fn codec() -> Codec {
+    Codec::new(RUN, Limits::default()).unwrap()
+}
+
+fn weights(version: u64, elements: usize) -> Weights {
+    let data = (0..elements).map(|i| (i % 1000) as f32 * 1e-3 + version as f32).collect();
+    Weights { version, tensors: vec![NamedTensor { name: "w".into(), shape: vec![elements as u32], data }] }
+}
+
+fn rollout() -> Rollout {
+    Rollout {
+        actor: 0,
+        env: 0,
+        policy_version: 1,
+        feature_dim: 4,
+        context: 0,
+        features: Floats::from_f32(&[0.5; 8], Precision::F16),
+        grids: Floats::from_f32(&[0.0; 2 * GRID_CELLS], Precision::F16),
+        episode_start: vec![true, false],
+        steps: Steps {
+            actions: vec![2],
+            behaviour_logp: vec![-2.2],
+            rewards: vec![-0.01],
+            terminated: vec![false],
+            truncated: vec![false],
+        },
+        segments: vec![Target { object: 14, word: vec![0.1; WORD_DIM] }],
+        recurrent: None,
+        episodes: vec![],
+    }
+}
+
+const BACKOFF: Backoff =
+    Backoff { init: Duration::from_millis(50), max: Duration::from_millis(500), query_timeout: Duration::from_secs(2) };
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn late_joiner_big_weights_and_garbage_rollouts() {
+    let z = zenoh_config(free_port());
+    let learner = within(10, "learner open", omt_learner::net::open_session(&z)).await.unwrap();
+    let broadcaster = within(10, "broadcaster", Broadcaster::declare(&learner, codec())).await.unwrap();
+    let inbox = within(10, "inbox", RolloutInbox::declare(&learner, RUN, 16)).await.unwrap();
+    // Published before any actor exists: only the queryable can hand it over.
+    within(10, "publish v1", broadcaster.publish(&weights(1, 10))).await.unwrap();
+
+    let actor = within(10, "actor open", omt_actor::net::open_session(&z)).await.unwrap();
+    let mut source = within(10, "weight source", WeightSource::declare(&actor, codec())).await.unwrap();
+    let first = within(20, "late-joiner query", source.fetch_latest(BACKOFF, Duration::from_secs(15))).await.unwrap();
+    assert_eq!(first, weights(1, 10));
+
+    // 4 Mi floats = 16 MiB in one Block publication.
+    let big = weights(2, 4 << 20);
+    let sent = within(30, "publish v2", broadcaster.publish(&big)).await.unwrap();
+    assert!(sent > 16 << 20);
+    let got = within(30, "receive v2", source.next_newer()).await.expect("subscriber closed");
+    assert!(got == big, "the 16 MiB weights arrived altered");
+    assert_eq!(source.version(), Some(2));
+
+    // A garbage payload and a valid rollout on the rollout key: one rejected, one accepted, both counted.
+    within(10, "garbage put", actor.put(keys::rollout(RUN, 0), b"definitely not a rollout".to_vec())).await.unwrap();
+    let publisher = within(10, "rollout publisher", MessagePublisher::rollouts(&actor, codec(), 0)).await.unwrap();
+    within(10, "send rollout", publisher.send_rollout(&rollout())).await.unwrap();
+    let mut counters = Counters::default();
+    let mut accepted = None;
+    for _ in 0..2 {
+        let payload = within(10, "rollout payload", inbox.recv()).await.expect("inbox closed");
+        if let Verdict::Accepted(r) = counters.admit(&codec(), &payload, 2, 20) {
+            accepted = Some(r);
+        }
+    }
+    assert_eq!(accepted.as_deref(), Some(&rollout()));
+    assert_eq!((counters.received, counters.accepted, counters.rejected["bad_magic"]), (2, 1, 1));
+    assert!(counters.balanced());
+
+    within(10, "actor close", actor.close()).await.unwrap();
+    within(10, "learner close", learner.close()).await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn actor_survives_a_learner_restart() {
+    let z = zenoh_config(free_port());
+    let learner = within(10, "learner open", omt_learner::net::open_session(&z)).await.unwrap();
+    let broadcaster = within(10, "broadcaster", Broadcaster::declare(&learner, codec())).await.unwrap();
+    within(10, "publish v1", broadcaster.publish(&weights(1, 10))).await.unwrap();
+    let actor = within(10, "actor open", omt_actor::net::open_session(&z)).await.unwrap();
+    let mut source = within(10, "weight source", WeightSource::declare(&actor, codec())).await.unwrap();
+    within(20, "first query", source.fetch_latest(BACKOFF, Duration::from_secs(15))).await.unwrap();
+
+    drop(broadcaster);
+    within(10, "learner close", learner.close()).await.unwrap();
+
+    // A new learner on the same endpoint (as after a crash and `--resume`) with a newer version: the
+    // actor's session reconnects on its own and the weight source picks the version up by query.
+    let learner = within(10, "learner reopen", omt_learner::net::open_session(&z)).await.unwrap();
+    let broadcaster = within(10, "broadcaster again", Broadcaster::declare(&learner, codec())).await.unwrap();
+    within(10, "publish v5", broadcaster.publish(&weights(5, 10))).await.unwrap();
+    let w = within(30, "query after restart", source.fetch_latest(BACKOFF, Duration::from_secs(25))).await.unwrap();
+    assert_eq!(w.version, 5);
+
+    within(10, "actor close", actor.close()).await.unwrap();
+    within(10, "learner close", learner.close()).await.unwrap();
+}
