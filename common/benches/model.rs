@@ -1,0 +1,162 @@
+//! Speed of the models against the machine's FLOP floor: acting one step of omt-32 at batch 1
+//! (cached slot embeddings) and one learner forward + backward over 16 rollouts of 5 steps
+//! (T = 32, F = 1280), at 1 and 2 threads. The floor is the analytic FLOP count divided by the
+//! libtorch matmul rate measured here; the goal is a ratio within 2x.
+//!
+//! Run: `cargo bench -p omt-common --bench model` (prints a table).
+
+use std::time::Instant;
+
+use omt_common::model::{ActOptions, Model, ModelConfig, ModelKind, Observations, RolloutBatch};
+use tch::{Device, Kind, Tensor};
+
+const D: f64 = 300.0;
+const FEATURE_DIM: i64 = 1280;
+const MEMORY: usize = 32;
+const ROLLOUTS: i64 = 16;
+const STEPS: i64 = 5;
+
+/// Forward FLOPs of embedding one step: f_v, f_o's two convolutions, f_m. The second number is
+/// the part whose input is data (f_v, conv1), which needs no input gradient in backward.
+fn embed_flops(f: f64) -> (f64, f64) {
+    let f_v = 2.0 * f * 512.0;
+    let conv1 = 2.0 * 14.0 * 14.0 * 8.0 * 9.0;
+    let conv2 = 2.0 * 10.0 * 10.0 * 16.0 * 8.0 * 25.0;
+    let f_m = 2.0 * 912.0 * D;
+    (f_v + conv1 + conv2 + f_m, f_v + conv1)
+}
+
+/// Forward FLOPs of the Transformer (1 + 1 layers, 1 decoder token) and the head for one window
+/// of `t` slots.
+fn core_flops(t: f64, ff: f64) -> f64 {
+    let encoder = 2.0 * t * D * 3.0 * D + 4.0 * t * t * D + 2.0 * t * D * D + 4.0 * t * D * ff;
+    let decoder_self = 2.0 * D * 3.0 * D + 4.0 * D + 2.0 * D * D;
+    let decoder_cross = 2.0 * D * D + 2.0 * t * D * 2.0 * D + 4.0 * t * D + 2.0 * D * D;
+    let decoder = decoder_self + decoder_cross + 4.0 * D * ff;
+    let head = 2.0 * D * D + 2.0 * D * 10.0;
+    encoder + decoder + head
+}
+
+fn matmul_gflops(n: i64) -> f64 {
+    let a = Tensor::randn([n, n], (Kind::Float, Device::Cpu));
+    let b = Tensor::randn([n, n], (Kind::Float, Device::Cpu));
+    let _ = a.matmul(&b);
+    let reps = 20;
+    let start = Instant::now();
+    for _ in 0..reps {
+        let _ = a.matmul(&b);
+    }
+    let secs = start.elapsed().as_secs_f64() / reps as f64;
+    2.0 * (n as f64).powi(3) / secs / 1e9
+}
+
+fn seconds_per_act(model: &Model) -> f64 {
+    let mut state = model.new_actor_state(1).expect("one environment is a valid actor state");
+    let obs_f = Tensor::randn([1, FEATURE_DIM], (Kind::Float, Device::Cpu));
+    let obs_g = Tensor::rand([1, 16, 16], (Kind::Float, Device::Cpu));
+    let obs_t = Tensor::randn([1, 300], (Kind::Float, Device::Cpu));
+    let mut step = |start: bool| {
+        let obs = Observations { features: &obs_f, grids: &obs_g, targets: &obs_t, episode_start: &[start] };
+        model.act(&mut state, &obs, ActOptions::default()).expect("bench inputs have the model's shapes")
+    };
+    for i in 0..(2 * MEMORY) {
+        step(i == 0);
+    }
+    let reps = 400;
+    let start = Instant::now();
+    for _ in 0..reps {
+        step(false);
+    }
+    start.elapsed().as_secs_f64() / reps as f64
+}
+
+fn seconds_per_learn(model: &Model) -> f64 {
+    let s = model.context_len() as i64 + STEPS + 1;
+    let mut starts = vec![false; (ROLLOUTS * s) as usize];
+    for r in 0..ROLLOUTS as usize {
+        starts[r * s as usize] = true;
+    }
+    let batch = RolloutBatch {
+        features: Tensor::randn([ROLLOUTS, s, FEATURE_DIM], (Kind::Float, Device::Cpu)),
+        grids: Tensor::rand([ROLLOUTS, s, 16, 16], (Kind::Float, Device::Cpu)),
+        targets: Tensor::randn([ROLLOUTS, s, 300], (Kind::Float, Device::Cpu)),
+        episode_start: starts,
+        context: model.context_len(),
+        lstm_state: None,
+    };
+    let vars = model.var_store().trainable_variables();
+    let pass = || {
+        let out = model.learn_forward(&batch, true).expect("bench batch has the model's shapes");
+        let loss = out.logits.sum(Kind::Float) + out.values.sum(Kind::Float);
+        loss.backward();
+        for v in &vars {
+            let mut g = v.grad();
+            if g.defined() {
+                let _ = g.zero_();
+            }
+        }
+    };
+    pass();
+    let reps = 5;
+    let start = Instant::now();
+    for _ in 0..reps {
+        pass();
+    }
+    start.elapsed().as_secs_f64() / reps as f64
+}
+
+fn main() {
+    let config = ModelConfig { kind: ModelKind::Omt, memory: MEMORY, ..Default::default() };
+    let model = Model::new(&config, FEATURE_DIM, Device::Cpu).expect("the default omt config is valid");
+    let ff = config.feedforward as f64;
+    let t = MEMORY as f64;
+    let (embed, embed_data) = embed_flops(FEATURE_DIM as f64);
+    let act_flops = embed + core_flops(t, ff);
+    let s = (model.context_len() as i64 + STEPS + 1) as f64;
+    let steps_embedded = ROLLOUTS as f64 * s;
+    let windows = (ROLLOUTS * (STEPS + 1)) as f64;
+    let forward = steps_embedded * embed + windows * core_flops(t, ff);
+    // Backward costs two forwards, except where the input is data (no input gradient there).
+    let learn_flops = 3.0 * forward - steps_embedded * embed_data;
+
+    println!("omt-32, F = {FEATURE_DIM}, T = {MEMORY}, d = 300, 5 heads, ff = {ff}");
+    println!(
+        "{:<44} {:>7} {:>12} {:>12} {:>12} {:>7}",
+        "measurement", "threads", "MFLOP", "GFLOP/s", "ms", "x floor"
+    );
+    for threads in [1, 2] {
+        tch::set_num_threads(threads);
+        let peak = matmul_gflops(1024);
+        println!(
+            "{:<44} {:>7} {:>12.1} {:>12.1} {:>12} {:>7}",
+            "libtorch matmul 1024^3",
+            threads,
+            2.0 * 1024f64.powi(3) / 1e6,
+            peak,
+            "",
+            ""
+        );
+        let act = seconds_per_act(&model);
+        let act_floor = act_flops / (peak * 1e9);
+        println!(
+            "{:<44} {:>7} {:>12.2} {:>12.1} {:>12.3} {:>7.2}",
+            "act: 1 env, 1 step (cached slots)",
+            threads,
+            act_flops / 1e6,
+            act_flops / act / 1e9,
+            act * 1e3,
+            act / act_floor
+        );
+        let learn = seconds_per_learn(&model);
+        let learn_floor = learn_flops / (peak * 1e9);
+        println!(
+            "{:<44} {:>7} {:>12.1} {:>12.1} {:>12.1} {:>7.2}",
+            "learn: 16 rollouts x 5 steps, fwd + bwd",
+            threads,
+            learn_flops / 1e6,
+            learn_flops / learn / 1e9,
+            learn * 1e3,
+            learn / learn_floor
+        );
+    }
+}

@@ -1,0 +1,104 @@
+//! The paper's two baselines of Table I (Druon et al. 2020, `word2vec_notarget`): "Baseline", four
+//! stacked scene features and the grid with no memory, and "Baseline-LSTM", one frame and the grid
+//! into three LSTM layers whose state is carried across steps and reset at episode end. The target
+//! enters both only through the grid.
+
+use tch::nn::{self, Module, RNN};
+use tch::Tensor;
+
+use super::parts::{BaselineGridEncoder, Head, SceneEncoder, BASELINE_GRID_OUT};
+use super::ModelConfig;
+
+/// Width of the scene encoder, the merge layer and the head.
+const HIDDEN: i64 = 512;
+
+/// Druon 2020: `Linear(stack x F -> 512) + ReLU` on the stacked features (newest first, missing
+/// steps zeroed), grid encoder -> 16, merge `Linear(528 -> 512) + ReLU`, head 512.
+#[derive(Debug)]
+pub struct Baseline {
+    history: i64,
+    scene: SceneEncoder,
+    grid: BaselineGridEncoder,
+    merge: nn::Linear,
+    head: Head,
+}
+
+impl Baseline {
+    /// Variables `scene.*`, `grid.*`, `merge.*`, `head.*`, `policy.*`, `value.*` under `p`.
+    pub fn new(p: &nn::Path, config: &ModelConfig, feature_dim: i64) -> Self {
+        let history = config.baseline_history as i64;
+        Baseline {
+            history,
+            scene: SceneEncoder::new(p / "scene", history * feature_dim, HIDDEN),
+            grid: BaselineGridEncoder::new(p / "grid"),
+            merge: nn::linear(p / "merge", HIDDEN + BASELINE_GRID_OUT, HIDDEN, Default::default()),
+            head: Head::new(p, HIDDEN, HIDDEN),
+        }
+    }
+
+    /// Steps stacked (4).
+    pub fn history(&self) -> i64 {
+        self.history
+    }
+
+    /// `stack [B, history, F]` (slot order, empty slots already zero) and the current `grids
+    /// [B, 16, 16]` -> logits `[B, 9]`, value `[B]`.
+    pub fn forward(&self, stack: &Tensor, grids: &Tensor) -> (Tensor, Tensor) {
+        let b = stack.size()[0];
+        let v = self.scene.forward(&stack.reshape([b, -1]));
+        let o = self.grid.forward(grids);
+        self.head.forward(&self.merge.forward(&Tensor::cat(&[v, o], 1)).relu())
+    }
+}
+
+/// Baseline-LSTM: scene `Linear(F -> 512) + ReLU`, grid encoder -> 16, merge `Linear(528 -> 512)
+/// + ReLU`, `lstm` (3 layers of 512, PyTorch `nn.LSTM` names), head 512.
+#[derive(Debug)]
+pub struct BaselineLstm {
+    scene: SceneEncoder,
+    grid: BaselineGridEncoder,
+    merge: nn::Linear,
+    lstm: nn::LSTM,
+    head: Head,
+    layers: i64,
+    hidden: i64,
+}
+
+impl BaselineLstm {
+    /// Variables `scene.*`, `grid.*`, `merge.*`, `lstm.weight_ih_l0` ..., `head.*`, `policy.*`,
+    /// `value.*` under `p`.
+    pub fn new(p: &nn::Path, config: &ModelConfig, feature_dim: i64) -> Self {
+        let (layers, hidden) = (config.lstm_layers as i64, config.lstm_hidden as i64);
+        let rnn = nn::RNNConfig { num_layers: layers, batch_first: true, ..Default::default() };
+        BaselineLstm {
+            scene: SceneEncoder::new(p / "scene", feature_dim, HIDDEN),
+            grid: BaselineGridEncoder::new(p / "grid"),
+            merge: nn::linear(p / "merge", HIDDEN + BASELINE_GRID_OUT, HIDDEN, Default::default()),
+            lstm: nn::lstm(p / "lstm", HIDDEN, hidden, rnn),
+            head: Head::new(p, hidden, HIDDEN),
+            layers,
+            hidden,
+        }
+    }
+
+    /// Shape of `h` and of `c` for `batch` sequences: `[layers, batch, hidden]`.
+    pub fn state_shape(&self, batch: i64) -> [i64; 3] {
+        [self.layers, batch, self.hidden]
+    }
+
+    /// The LSTM input of steps `features [N, F]`, `grids [N, 16, 16]` -> `[N, 512]`.
+    pub fn embed(&self, features: &Tensor, grids: &Tensor) -> Tensor {
+        let v = self.scene.forward(features);
+        let o = self.grid.forward(grids);
+        self.merge.forward(&Tensor::cat(&[v, o], 1)).relu()
+    }
+
+    /// One step for a batch: `x [B, 512]` from [`Self::embed`], state `(h, c)` -> logits `[B, 9]`,
+    /// value `[B]`, next state.
+    pub fn step(&self, x: &Tensor, h: &Tensor, c: &Tensor) -> (Tensor, Tensor, (Tensor, Tensor)) {
+        let state = nn::LSTMState((h.shallow_clone(), c.shallow_clone()));
+        let (out, nn::LSTMState((h, c))) = self.lstm.seq_init(&x.unsqueeze(1), &state);
+        let (logits, value) = self.head.forward(&out.squeeze_dim(1));
+        (logits, value, (h, c))
+    }
+}

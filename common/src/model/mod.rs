@@ -1,0 +1,803 @@
+//! Every network of the paper's Tables I and II behind one interface: [`ModelConfig`] picks the
+//! network, [`Model::act`] runs a batch of environments one step (actor side, no gradient, cached
+//! slot embeddings), [`Model::learn_forward`] recomputes a batch of rollouts with gradients
+//! (learner side, each step embedded once), and [`Model::export_weights`] /
+//! [`Model::load_weights`] move the weights as safetensors with PyTorch `state_dict` names.
+//!
+//! Inputs per step: a scene feature `[F]` (F from the dataset, never a constant), the object context
+//! grid `[16, 16]` (row-major `[y][x]`) and the target word vector `[300]` (L2-normalised).
+
+pub mod baseline;
+pub mod omt;
+pub mod parts;
+pub mod sp;
+pub mod transformer;
+pub mod weights;
+
+use std::collections::HashMap;
+use std::fmt;
+use std::str::FromStr;
+
+use serde::{Deserialize, Serialize};
+use tch::nn::VarStore;
+use tch::{Device, Kind, Tensor};
+
+use crate::action::NUM_ACTIONS;
+use crate::osm::{ObjectSceneMemory, OsmError, GRID_SIDE};
+use baseline::{Baseline, BaselineLstm};
+use omt::{CoreKind, Omt, OmtLayout};
+use sp::{SceneGraph, ScenePrior};
+
+/// Width of word vectors and of the Transformer (`d_model`).
+pub const WORD_DIM: i64 = 300;
+
+/// Errors of the models; each names the input at fault and the fix.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    /// An input tensor or value is wrong.
+    #[error("model input {input}: {reason}")]
+    Input {
+        /// Which input.
+        input: String,
+        /// What is wrong and how to fix it.
+        reason: String,
+    },
+    /// The config is not usable.
+    #[error("model config: {0}")]
+    Config(String),
+    /// The memory rejected a step.
+    #[error(transparent)]
+    Memory(#[from] OsmError),
+    /// Weights bytes are not safetensors.
+    #[error("weights are not a readable safetensors file ({reason}); send or load the bytes that Model::export_weights wrote")]
+    CorruptWeights {
+        /// The parser's complaint.
+        reason: String,
+    },
+    /// A variable of the model is missing from the weights.
+    #[error("weights lack tensor {name}; they were saved by another network kind or feature size: build the model with the checkpoint's config (its metadata names it)")]
+    MissingTensor {
+        /// Variable name.
+        name: String,
+    },
+    /// The weights hold a tensor the model does not have.
+    #[error("weights hold tensor {name}, which this model does not have; build the model with the checkpoint's config (its metadata names it)")]
+    UnexpectedTensor {
+        /// Tensor name.
+        name: String,
+    },
+    /// A tensor's shape differs from the variable's.
+    #[error("weights tensor {name} has shape {found:?}, the model expects {expected:?}; build the model with the checkpoint's feature_dim and memory")]
+    TensorShape {
+        /// Variable name.
+        name: String,
+        /// The model's shape.
+        expected: Vec<i64>,
+        /// The file's shape.
+        found: Vec<i64>,
+    },
+    /// A tensor is not f32.
+    #[error("weights tensor {name} is {found}, expected F32; export with Model::export_weights")]
+    TensorDtype {
+        /// Variable name.
+        name: String,
+        /// The file's dtype.
+        found: String,
+    },
+    /// Writing the weights failed.
+    #[error("exporting weights: {reason}")]
+    Export {
+        /// What failed.
+        reason: String,
+    },
+    /// A libtorch call failed.
+    #[error("libtorch: {0}")]
+    Torch(#[from] tch::TchError),
+}
+
+/// Which network (Tables I and II of the paper).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ModelKind {
+    /// Uniform over the 9 actions, no parameters.
+    Random,
+    /// Scene Prior (Yang 2018): GCN over an object-relation graph.
+    Sp,
+    /// Druon 2020: 4 stacked scene features and the grid, no memory.
+    Baseline,
+    /// One frame and the grid into 3 LSTM layers of 512.
+    BaselineLstm,
+    /// Object Memory Transformer with memory `memory`.
+    Omt,
+    /// Ablation: the grid bypasses the memory and joins at the controller.
+    OmtNoObjectMemory,
+    /// Ablation: the current scene bypasses the memory and joins at the controller.
+    OmtNoSceneMemory,
+    /// Ablation: grids only.
+    OmtNoScene,
+    /// Ablation: `exp(-t/100)` concatenated instead of the sinusoidal encoding (SMT).
+    OmtNoTemporalEncoding,
+    /// Ablation: two FC + ReLU instead of the Transformer.
+    OmtNoTransformer,
+}
+
+impl ModelKind {
+    /// Every kind, in the order of the paper's tables.
+    pub const ALL: [ModelKind; 10] = [
+        ModelKind::Random,
+        ModelKind::Sp,
+        ModelKind::Baseline,
+        ModelKind::BaselineLstm,
+        ModelKind::Omt,
+        ModelKind::OmtNoObjectMemory,
+        ModelKind::OmtNoSceneMemory,
+        ModelKind::OmtNoScene,
+        ModelKind::OmtNoTemporalEncoding,
+        ModelKind::OmtNoTransformer,
+    ];
+
+    /// The config name (`omt-no-scene-memory`, ...).
+    pub fn name(self) -> &'static str {
+        match self {
+            ModelKind::Random => "random",
+            ModelKind::Sp => "sp",
+            ModelKind::Baseline => "baseline",
+            ModelKind::BaselineLstm => "baseline-lstm",
+            ModelKind::Omt => "omt",
+            ModelKind::OmtNoObjectMemory => "omt-no-object-memory",
+            ModelKind::OmtNoSceneMemory => "omt-no-scene-memory",
+            ModelKind::OmtNoScene => "omt-no-scene",
+            ModelKind::OmtNoTemporalEncoding => "omt-no-temporal-encoding",
+            ModelKind::OmtNoTransformer => "omt-no-transformer",
+        }
+    }
+}
+
+impl fmt::Display for ModelKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for ModelKind {
+    type Err = ModelError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        ModelKind::ALL.into_iter().find(|k| k.name() == s).ok_or_else(|| {
+            let names: Vec<&str> = ModelKind::ALL.iter().map(|k| k.name()).collect();
+            ModelError::Config(format!("unknown model kind {s:?}; use one of {}", names.join(", ")))
+        })
+    }
+}
+
+/// The network and its sizes. Defaults are the paper's (OMT-32).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelConfig {
+    /// Which network.
+    pub kind: ModelKind,
+    /// Object-Scene Memory length T of omt and its ablations (paper: 4, 16 or 32).
+    pub memory: usize,
+    /// Transformer attention heads (must divide 300).
+    pub heads: usize,
+    /// Transformer feed-forward width.
+    pub feedforward: usize,
+    /// Transformer encoder layers.
+    pub encoder_layers: usize,
+    /// Transformer decoder layers.
+    pub decoder_layers: usize,
+    /// Transformer dropout.
+    pub dropout: f64,
+    /// Scene features stacked by `baseline`.
+    pub baseline_history: usize,
+    /// LSTM layers of `baseline-lstm`.
+    pub lstm_layers: usize,
+    /// LSTM width of `baseline-lstm`.
+    pub lstm_hidden: usize,
+    /// GCN hidden width of `sp`.
+    pub gcn_hidden: usize,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        ModelConfig {
+            kind: ModelKind::Omt,
+            memory: 32,
+            heads: 5,
+            feedforward: 300,
+            encoder_layers: 1,
+            decoder_layers: 1,
+            dropout: 0.1,
+            baseline_history: 4,
+            lstm_layers: 3,
+            lstm_hidden: 512,
+            gcn_hidden: 256,
+        }
+    }
+}
+
+impl ModelConfig {
+    /// The default config of `kind` (memory 32).
+    pub fn of(kind: ModelKind) -> Self {
+        ModelConfig { kind, ..Default::default() }
+    }
+
+    /// Checks the sizes; the error names the field and the fix.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let positive = [
+            ("memory", self.memory),
+            ("heads", self.heads),
+            ("feedforward", self.feedforward),
+            ("baseline_history", self.baseline_history),
+            ("lstm_layers", self.lstm_layers),
+            ("lstm_hidden", self.lstm_hidden),
+            ("gcn_hidden", self.gcn_hidden),
+        ];
+        if let Some((name, _)) = positive.iter().find(|(_, v)| *v == 0) {
+            return Err(ModelError::Config(format!("{name} is 0; it must be at least 1")));
+        }
+        if WORD_DIM as usize % self.heads != 0 {
+            return Err(ModelError::Config(format!(
+                "heads = {} does not divide d_model 300; use 5 (the paper), 3, 4, 6 or 10",
+                self.heads
+            )));
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return Err(ModelError::Config(format!(
+                "dropout = {} is outside [0, 1); the paper uses 0.1",
+                self.dropout
+            )));
+        }
+        Ok(())
+    }
+}
+
+#[derive(Debug)]
+enum Net {
+    Random,
+    Sp(ScenePrior),
+    Baseline(Baseline),
+    Lstm(BaselineLstm),
+    Omt(Omt),
+}
+
+/// A network with its variables and the version of those weights.
+#[derive(Debug)]
+pub struct Model {
+    vs: VarStore,
+    net: Net,
+    config: ModelConfig,
+    feature_dim: i64,
+    version: u64,
+}
+
+/// One step of observations for K environments.
+#[derive(Debug)]
+pub struct Observations<'a> {
+    /// Scene features `[K, F]`.
+    pub features: &'a Tensor,
+    /// Object context grids `[K, 16, 16]`.
+    pub grids: &'a Tensor,
+    /// Target word vectors `[K, 300]`.
+    pub targets: &'a Tensor,
+    /// `true` for an environment whose episode begins with this step (its memory or LSTM state is
+    /// cleared first).
+    pub episode_start: &'a [bool],
+}
+
+/// Options of [`Model::act`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ActOptions {
+    /// Keep dropout on while acting, as the reference code does (it never calls `eval()`). Off gives
+    /// the deterministic policy the learner recomputes.
+    pub dropout: bool,
+    /// Also return the decoder's attention over memory slots (omt variants with a Transformer).
+    pub attention: bool,
+}
+
+/// What [`Model::act`] returns.
+#[derive(Debug)]
+pub struct ActOutput {
+    /// Policy logits `[K, 9]`.
+    pub logits: Tensor,
+    /// State values `[K]`.
+    pub values: Tensor,
+    /// Decoder source-attention weights over slots `[K, T]` (slot 0 = newest), averaged over heads,
+    /// when asked and available.
+    pub attention: Option<Tensor>,
+}
+
+#[derive(Debug)]
+enum StateKind {
+    Stateless,
+    Memory { osm: ObjectSceneMemory, cache: Option<(u64, Tensor)> },
+    Recurrent { h: Tensor, c: Tensor },
+}
+
+/// Per-environment acting state of K environments (memory and embedding cache, stacked features,
+/// or LSTM state), made by [`Model::new_actor_state`].
+#[derive(Debug)]
+pub struct ActorState {
+    envs: usize,
+    kind: StateKind,
+}
+
+impl ActorState {
+    /// Number of environments.
+    pub fn envs(&self) -> usize {
+        self.envs
+    }
+
+    /// The Object-Scene Memory, for networks that keep one (omt variants, baseline).
+    pub fn memory(&self) -> Option<&ObjectSceneMemory> {
+        match &self.kind {
+            StateKind::Memory { osm, .. } => Some(osm),
+            _ => None,
+        }
+    }
+
+    /// Current LSTM state `(h, c)`, each `[layers, K, hidden]` (baseline-lstm): what a rollout ships
+    /// as [`RolloutBatch::lstm_state`] before its first step.
+    pub fn lstm_state(&self) -> Option<(Tensor, Tensor)> {
+        match &self.kind {
+            StateKind::Recurrent { h, c } => Some((h.copy(), c.copy())),
+            _ => None,
+        }
+    }
+
+    /// Clears environment `env` (its episode ended). Pushing a step with `episode_start` does the
+    /// same.
+    pub fn reset(&mut self, env: usize) -> Result<(), ModelError> {
+        if env >= self.envs {
+            return Err(OsmError::Env { env, envs: self.envs }.into());
+        }
+        match &mut self.kind {
+            StateKind::Stateless => {}
+            StateKind::Memory { osm, .. } => osm.reset(env)?,
+            StateKind::Recurrent { h, c } => tch::no_grad(|| {
+                let _ = h.select(1, env as i64).zero_();
+                let _ = c.select(1, env as i64).zero_();
+            }),
+        }
+        Ok(())
+    }
+
+    /// Drops the slot-embedding cache, so the next step re-embeds every slot. Needed only if the
+    /// weights were changed behind the model's back; [`Model::load_weights`] and
+    /// [`Model::weights_changed`] bump the version the cache is checked against.
+    pub fn invalidate(&mut self) {
+        if let StateKind::Memory { cache, .. } = &mut self.kind {
+            *cache = None;
+        }
+    }
+}
+
+/// A batch of R rollouts for the learner, each a sequence of S = `context` + n + 1 steps:
+/// `context` steps that only fill the memory, the n rollout steps, and the bootstrap step whose
+/// value closes the n-step return.
+///
+/// Steps before an `episode_start` in the same sequence are never seen by steps after it, so a
+/// rollout whose episode began less than `context` steps before it pads the front with any values
+/// (zeros) and flags its episode's first step.
+#[derive(Debug)]
+pub struct RolloutBatch {
+    /// Scene features `[R, S, F]`.
+    pub features: Tensor,
+    /// Grids `[R, S, 16, 16]`.
+    pub grids: Tensor,
+    /// Target word vectors `[R, S, 300]`.
+    pub targets: Tensor,
+    /// Episode-start flags, `R * S` row-major.
+    pub episode_start: Vec<bool>,
+    /// Leading context steps per sequence; must equal [`Model::context_len`].
+    pub context: usize,
+    /// baseline-lstm only: `(h, c)`, each `[layers, R, hidden]`, before the first step.
+    pub lstm_state: Option<(Tensor, Tensor)>,
+}
+
+/// What [`Model::learn_forward`] returns.
+#[derive(Debug)]
+pub struct LearnOutput {
+    /// Policy logits of the n rollout steps `[R, n, 9]`.
+    pub logits: Tensor,
+    /// Values of the n rollout steps and the bootstrap step `[R, n + 1]` (the last column is the
+    /// bootstrap value; detach it for an n-step return).
+    pub values: Tensor,
+}
+
+impl Model {
+    /// A freshly initialised network of `config` for scene features of `feature_dim` values.
+    /// `sp` needs a graph: use [`Model::with_graph`].
+    pub fn new(config: &ModelConfig, feature_dim: i64, device: Device) -> Result<Model, ModelError> {
+        if config.kind == ModelKind::Sp {
+            return Err(ModelError::Config(
+                "sp needs an object-relation graph: build one with model::sp::SceneGraph::from_relations and call Model::with_graph".into(),
+            ));
+        }
+        Model::build(config, feature_dim, device, None)
+    }
+
+    /// Like [`Model::new`], with the object-relation graph of `sp` (ignored by other kinds).
+    pub fn with_graph(
+        config: &ModelConfig,
+        feature_dim: i64,
+        device: Device,
+        graph: &SceneGraph,
+    ) -> Result<Model, ModelError> {
+        Model::build(config, feature_dim, device, Some(graph))
+    }
+
+    fn build(
+        config: &ModelConfig,
+        feature_dim: i64,
+        device: Device,
+        graph: Option<&SceneGraph>,
+    ) -> Result<Model, ModelError> {
+        config.validate()?;
+        if feature_dim <= 0 {
+            return Err(ModelError::Config(format!(
+                "feature_dim = {feature_dim}; pass the dataset's scene-feature size (1280 or 2048)"
+            )));
+        }
+        let vs = VarStore::new(device);
+        let root = vs.root();
+        let net = match (config.kind, OmtLayout::of(config.kind)) {
+            (_, Some(layout)) => Net::Omt(Omt::new(&root, config, layout, feature_dim)),
+            (ModelKind::Random, _) => Net::Random,
+            (ModelKind::Baseline, _) => Net::Baseline(Baseline::new(&root, config, feature_dim)),
+            (ModelKind::BaselineLstm, _) => Net::Lstm(BaselineLstm::new(&root, config, feature_dim)),
+            (ModelKind::Sp, _) => {
+                let graph = graph
+                    .ok_or_else(|| ModelError::Config("sp needs a graph; call Model::with_graph".into()))?;
+                Net::Sp(ScenePrior::new(&root, config, feature_dim, graph))
+            }
+            (kind, None) => return Err(ModelError::Config(format!("no network for kind {kind}"))),
+        };
+        Ok(Model { vs, net, config: config.clone(), feature_dim, version: 0 })
+    }
+
+    /// The config the model was built from.
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    /// Scene-feature size F.
+    pub fn feature_dim(&self) -> i64 {
+        self.feature_dim
+    }
+
+    /// The variables (for the optimizer: `nn::RMSprop::default().build(model.var_store(), lr)`).
+    pub fn var_store(&self) -> &VarStore {
+        &self.vs
+    }
+
+    /// Mutable variables (e.g. to freeze them).
+    pub fn var_store_mut(&mut self) -> &mut VarStore {
+        &mut self.vs
+    }
+
+    /// Version of the current weights; actor caches are valid for one version.
+    pub fn version(&self) -> u64 {
+        self.version
+    }
+
+    /// Marks the weights as changed (call after an optimizer step when the same model also acts),
+    /// so caches re-embed their slots.
+    pub fn weights_changed(&mut self) {
+        self.version += 1;
+    }
+
+    /// Steps of context a rollout needs before its first step ([`RolloutBatch::context`]): T - 1
+    /// for omt variants, 3 for baseline, 0 otherwise.
+    pub fn context_len(&self) -> usize {
+        match &self.net {
+            Net::Omt(_) => self.config.memory - 1,
+            Net::Baseline(b) => b.history() as usize - 1,
+            _ => 0,
+        }
+    }
+
+    /// Memory slots of a window (T for omt variants, 4 for baseline, 0 otherwise).
+    fn window_len(&self) -> usize {
+        self.context_len() + usize::from(matches!(self.net, Net::Omt(_) | Net::Baseline(_)))
+    }
+
+    /// Fresh acting state for `envs` environments (all memories empty).
+    pub fn new_actor_state(&self, envs: usize) -> Result<ActorState, ModelError> {
+        if envs == 0 {
+            return Err(OsmError::Empty { what: "envs" }.into());
+        }
+        let device = self.vs.device();
+        let kind = match &self.net {
+            Net::Random | Net::Sp(_) => StateKind::Stateless,
+            Net::Omt(_) | Net::Baseline(_) => StateKind::Memory {
+                osm: ObjectSceneMemory::new(envs, self.window_len(), self.feature_dim, device)?,
+                cache: None,
+            },
+            Net::Lstm(l) => {
+                let shape = l.state_shape(envs as i64);
+                StateKind::Recurrent {
+                    h: Tensor::zeros(shape, (Kind::Float, device)),
+                    c: Tensor::zeros(shape, (Kind::Float, device)),
+                }
+            }
+        };
+        Ok(ActorState { envs, kind })
+    }
+
+    fn check(&self, input: &str, t: &Tensor, expected: &[i64]) -> Result<(), ModelError> {
+        if t.size() != expected {
+            return Err(ModelError::Input {
+                input: input.into(),
+                reason: format!("has shape {:?}, expected {expected:?}", t.size()),
+            });
+        }
+        if t.kind() != Kind::Float {
+            return Err(ModelError::Input {
+                input: input.into(),
+                reason: format!("is {:?}, expected f32", t.kind()),
+            });
+        }
+        Ok(())
+    }
+
+    /// One step for K environments without gradient: stores `obs` in their memories (clearing those
+    /// whose episode starts), and returns logits `[K, 9]` and values `[K]`.
+    pub fn act(
+        &self,
+        state: &mut ActorState,
+        obs: &Observations,
+        options: ActOptions,
+    ) -> Result<ActOutput, ModelError> {
+        let k = state.envs as i64;
+        self.check("features", obs.features, &[k, self.feature_dim])?;
+        self.check("grids", obs.grids, &[k, GRID_SIDE, GRID_SIDE])?;
+        self.check("targets", obs.targets, &[k, WORD_DIM])?;
+        if obs.episode_start.len() != state.envs {
+            return Err(OsmError::Flags { envs: state.envs, found: obs.episode_start.len() }.into());
+        }
+        let train = options.dropout;
+        tch::no_grad(|| {
+            let (logits, values, attention) = match (&self.net, &mut state.kind) {
+                (Net::Random, _) => {
+                    (self.uniform(k), Tensor::zeros([k], (Kind::Float, self.vs.device())), None)
+                }
+                (Net::Sp(sp), _) => {
+                    let (l, v) = sp.forward(obs.features, obs.targets);
+                    (l, v, None)
+                }
+                (Net::Baseline(b), StateKind::Memory { osm, .. }) => {
+                    osm.push(obs.features, obs.grids, obs.episode_start)?;
+                    let keep = osm.padding_mask().logical_not().unsqueeze(-1).to_kind(Kind::Float);
+                    let (l, v) = b.forward(&(osm.features_window() * keep), obs.grids);
+                    (l, v, None)
+                }
+                (Net::Lstm(l), StateKind::Recurrent { h, c }) => {
+                    let keep = keep_mask(obs.episode_start, h.device()).view([1, k, 1]);
+                    let x = l.embed(obs.features, obs.grids);
+                    let (logits, v, (h2, c2)) = l.step(&x, &(&*h * &keep), &(&*c * &keep));
+                    *h = h2;
+                    *c = c2;
+                    (logits, v, None)
+                }
+                (Net::Omt(m), StateKind::Memory { osm, cache }) => {
+                    let row = osm.push(obs.features, obs.grids, obs.episode_start)?;
+                    let t = osm.capacity() as i64;
+                    let embeddings = match cache.take() {
+                        Some((version, e)) if version == self.version => {
+                            e.narrow(1, row as i64, 1).copy_(&m.embed(obs.features, obs.grids).unsqueeze(1));
+                            e
+                        }
+                        // Row by row, with the batch shape of the cached path, so both give
+                        // bit-identical embeddings.
+                        _ => {
+                            let rows: Vec<Tensor> = (0..t)
+                                .map(|row| {
+                                    m.embed(
+                                        &osm.features_physical().select(1, row),
+                                        &osm.grids_physical().select(1, row),
+                                    )
+                                })
+                                .collect();
+                            Tensor::stack(&rows, 1)
+                        }
+                    };
+                    let window = embeddings.index_select(1, &osm.slot_order());
+                    *cache = Some((self.version, embeddings));
+                    let pad = osm.padding_mask();
+                    m.forward_window(
+                        &window,
+                        &pad,
+                        obs.features,
+                        obs.grids,
+                        obs.targets,
+                        train,
+                        options.attention,
+                    )
+                }
+                _ => {
+                    return Err(ModelError::Config(
+                        "actor state was made by another model; use Model::new_actor_state".into(),
+                    ))
+                }
+            };
+            Ok(ActOutput { logits, values, attention })
+        })
+    }
+
+    fn uniform(&self, b: i64) -> Tensor {
+        Tensor::zeros([b, NUM_ACTIONS as i64], (Kind::Float, self.vs.device()))
+    }
+
+    /// Recomputes a batch of rollouts with gradients (`train` turns dropout on): each step is
+    /// embedded once and the memory windows are gathered from those embeddings.
+    pub fn learn_forward(&self, batch: &RolloutBatch, train: bool) -> Result<LearnOutput, ModelError> {
+        let size = batch.features.size();
+        if size.len() != 3 || size[2] != self.feature_dim {
+            return Err(ModelError::Input {
+                input: "rollout features".into(),
+                reason: format!("has shape {size:?}, expected [R, S, {}]", self.feature_dim),
+            });
+        }
+        let (r, s) = (size[0], size[1]);
+        self.check("rollout grids", &batch.grids, &[r, s, GRID_SIDE, GRID_SIDE])?;
+        self.check("rollout targets", &batch.targets, &[r, s, WORD_DIM])?;
+        if batch.context != self.context_len() {
+            return Err(ModelError::Input {
+                input: "rollout context".into(),
+                reason: format!(
+                    "is {}, this {} needs {} context steps (Model::context_len)",
+                    batch.context,
+                    self.config.kind,
+                    self.context_len()
+                ),
+            });
+        }
+        let c = batch.context as i64;
+        let outputs = s - c;
+        if outputs < 2 {
+            return Err(ModelError::Input {
+                input: "rollout steps".into(),
+                reason: format!("S = {s} leaves {outputs} steps after {c} context steps; a rollout needs at least one step and the bootstrap step"),
+            });
+        }
+        if batch.episode_start.len() != (r * s) as usize {
+            return Err(ModelError::Input {
+                input: "rollout episode_start".into(),
+                reason: format!("has {} flags, expected R * S = {}", batch.episode_start.len(), r * s),
+            });
+        }
+        let b = r * outputs;
+        let flat_f = batch.features.reshape([r * s, self.feature_dim]);
+        let flat_g = batch.grids.reshape([r * s, GRID_SIDE, GRID_SIDE]);
+        let out_f = || batch.features.narrow(1, c, outputs).reshape([b, self.feature_dim]);
+        let out_g = || batch.grids.narrow(1, c, outputs).reshape([b, GRID_SIDE, GRID_SIDE]);
+        let out_t = || batch.targets.narrow(1, c, outputs).reshape([b, WORD_DIM]);
+        let device = self.vs.device();
+        let (logits, values) = match &self.net {
+            Net::Random => {
+                let values = Tensor::zeros([b], (Kind::Float, device));
+                (self.uniform(b), values)
+            }
+            Net::Sp(sp) => sp.forward(&out_f(), &out_t()),
+            Net::Baseline(base) => {
+                let t = self.window_len();
+                let (idx, pad) =
+                    gather_windows(&batch.episode_start, r as usize, s as usize, batch.context, t, device);
+                let keep = pad.logical_not().unsqueeze(-1).to_kind(Kind::Float);
+                let stack = flat_f.index_select(0, &idx).view([b, t as i64, self.feature_dim]) * keep;
+                base.forward(&stack, &out_g())
+            }
+            Net::Omt(m) => {
+                let t = self.window_len();
+                let (idx, pad) =
+                    gather_windows(&batch.episode_start, r as usize, s as usize, batch.context, t, device);
+                let e = m.embed(&flat_f, &flat_g);
+                let window = e.index_select(0, &idx).view([b, t as i64, WORD_DIM]);
+                let (l, v, _) = m.forward_window(&window, &pad, &out_f(), &out_g(), &out_t(), train, false);
+                (l, v)
+            }
+            Net::Lstm(l) => {
+                let (h0, c0) = batch.lstm_state.as_ref().ok_or_else(|| ModelError::Input {
+                    input: "rollout lstm_state".into(),
+                    reason: "is missing; baseline-lstm rollouts ship (h, c) from ActorState::lstm_state before their first step".into(),
+                })?;
+                let shape = l.state_shape(r);
+                self.check("rollout lstm_state h", h0, &shape)?;
+                self.check("rollout lstm_state c", c0, &shape)?;
+                let x = l.embed(&flat_f, &flat_g).view([r, s, -1]);
+                let (mut h, mut cell) = (h0.to_device(device), c0.to_device(device));
+                let (mut logits, mut values) = (Vec::new(), Vec::new());
+                for j in 0..s as usize {
+                    let starts: Vec<bool> =
+                        (0..r as usize).map(|i| batch.episode_start[i * s as usize + j]).collect();
+                    if starts.iter().any(|&x| x) {
+                        let keep = keep_mask(&starts, device).view([1, r, 1]);
+                        h = h.multiply(&keep);
+                        cell = cell.multiply(&keep);
+                    }
+                    let (lg, v, (h2, c2)) = l.step(&x.select(1, j as i64), &h, &cell);
+                    (h, cell) = (h2, c2);
+                    logits.push(lg);
+                    values.push(v);
+                }
+                (Tensor::stack(&logits, 1).reshape([b, -1]), Tensor::stack(&values, 1).reshape([b]))
+            }
+        };
+        let logits = logits.view([r, outputs, NUM_ACTIONS as i64]).narrow(1, 0, outputs - 1);
+        Ok(LearnOutput { logits, values: values.view([r, outputs]) })
+    }
+
+    /// All variables as safetensors bytes (PyTorch `state_dict` names), with the config, the
+    /// feature size and the version in the metadata.
+    pub fn export_weights(&self) -> Result<Vec<u8>, ModelError> {
+        let mut meta = HashMap::new();
+        meta.insert("omt.kind".to_string(), self.config.kind.name().to_string());
+        meta.insert("omt.feature_dim".to_string(), self.feature_dim.to_string());
+        meta.insert("omt.version".to_string(), self.version.to_string());
+        let config =
+            serde_json::to_string(&self.config).map_err(|e| ModelError::Export { reason: e.to_string() })?;
+        meta.insert("omt.config".to_string(), config);
+        weights::export_safetensors(&self.vs, meta)
+    }
+
+    /// Loads weights written by [`Model::export_weights`] (or a PyTorch `state_dict` saved with
+    /// `safetensors.torch.save_file`), validating every name and shape first, and bumps the
+    /// version so actor caches re-embed.
+    pub fn load_weights(&mut self, bytes: &[u8]) -> Result<(), ModelError> {
+        weights::import_safetensors(&self.vs, bytes)?;
+        self.version += 1;
+        Ok(())
+    }
+
+    /// Whether the network has a Transformer core (and so attention weights to show).
+    pub fn has_attention(&self) -> bool {
+        matches!(&self.net, Net::Omt(m) if m.layout().core == CoreKind::Transformer)
+    }
+}
+
+/// `1.0` for environments that continue, `0.0` for those whose episode starts: `[K]`.
+fn keep_mask(starts: &[bool], device: Device) -> Tensor {
+    let keep: Vec<f32> = starts.iter().map(|&s| if s { 0.0 } else { 1.0 }).collect();
+    Tensor::from_slice(&keep).to_device(device)
+}
+
+/// Gather indices into the flattened `[R * S]` steps for the windows of the output steps
+/// (`context..S` of each sequence), `[R * (S - context) * T]`, and the padding mask `[R * (S -
+/// context), T]`. Slot `k` of output step `j` is step `j - k` when that step belongs to `j`'s
+/// episode; otherwise it is padding (its index points at `j` itself, any valid row would do).
+fn gather_windows(
+    starts: &[bool],
+    r: usize,
+    s: usize,
+    context: usize,
+    t: usize,
+    device: Device,
+) -> (Tensor, Tensor) {
+    let outputs = s - context;
+    let mut idx = Vec::with_capacity(r * outputs * t);
+    let mut pad = Vec::with_capacity(r * outputs * t);
+    for i in 0..r {
+        let mut begin = 0;
+        for j in 0..s {
+            if starts[i * s + j] {
+                begin = j;
+            }
+            if j < context {
+                continue;
+            }
+            for k in 0..t {
+                let present = k <= j - begin;
+                idx.push((i * s + if present { j - k } else { j }) as i64);
+                pad.push(!present);
+            }
+        }
+    }
+    let rows = (r * outputs) as i64;
+    (
+        Tensor::from_slice(&idx).to_device(device),
+        Tensor::from_slice(&pad).view([rows, t as i64]).to_device(device),
+    )
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,238 @@
+//! The Object Memory Transformer (paper Sec. III-B) and its five ablations of Table II, as one
+//! network whose parts are switched by an [`OmtLayout`].
+//!
+//! A step is embedded once ("content" embedding, independent of the slot it sits in), so the actor
+//! can cache it and the learner can gather windows from it; the slot-dependent part (temporal
+//! encoding) is applied to a whole window by [`Omt::forward_window`].
+
+use tch::nn::{self, Module};
+use tch::{Kind, Tensor};
+
+use super::parts::{
+    concat, exponential_time, sinusoidal_encoding, Head, OmtGridEncoder, SceneEncoder, OMT_GRID_OUT,
+};
+use super::transformer::{Transformer, TransformerDims};
+use super::{ModelConfig, ModelKind, WORD_DIM};
+
+/// Width of f_v's output.
+const SCENE_OUT: i64 = 512;
+
+/// How slots learn when they were seen.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Temporal {
+    /// Sinusoidal encoding of the slot index added to the slot embedding (OMT).
+    Sinusoidal,
+    /// `exp(-slot/100)` concatenated to f_m's input (SMT; "w/o Temporal Encoding").
+    Exponential,
+}
+
+/// What reads the memory.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CoreKind {
+    /// 1 + 1 layer `torch.nn.Transformer`, target word vector as the decoder query.
+    Transformer,
+    /// Two FC layers + ReLU over the flattened (empty slots zeroed) memory and the target word
+    /// vector ("w/o Transformer").
+    Mlp,
+}
+
+/// Which parts an OMT variant has.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct OmtLayout {
+    /// Scene features are stored in (and embedded into) the memory.
+    pub scene_in_memory: bool,
+    /// Grids are stored in the memory.
+    pub grid_in_memory: bool,
+    /// The current scene joins at the controller head instead.
+    pub scene_at_head: bool,
+    /// The current grid joins at the controller head instead.
+    pub grid_at_head: bool,
+    /// Temporal encoding.
+    pub temporal: Temporal,
+    /// Memory core.
+    pub core: CoreKind,
+}
+
+impl OmtLayout {
+    /// The layout of an OMT kind, `None` for the other networks.
+    pub fn of(kind: ModelKind) -> Option<OmtLayout> {
+        let full = OmtLayout {
+            scene_in_memory: true,
+            grid_in_memory: true,
+            scene_at_head: false,
+            grid_at_head: false,
+            temporal: Temporal::Sinusoidal,
+            core: CoreKind::Transformer,
+        };
+        Some(match kind {
+            ModelKind::Omt => full,
+            ModelKind::OmtNoObjectMemory => OmtLayout { grid_in_memory: false, grid_at_head: true, ..full },
+            ModelKind::OmtNoSceneMemory => OmtLayout { scene_in_memory: false, scene_at_head: true, ..full },
+            ModelKind::OmtNoScene => OmtLayout { scene_in_memory: false, ..full },
+            ModelKind::OmtNoTemporalEncoding => OmtLayout { temporal: Temporal::Exponential, ..full },
+            ModelKind::OmtNoTransformer => OmtLayout { core: CoreKind::Mlp, ..full },
+            _ => return None,
+        })
+    }
+}
+
+#[derive(Debug)]
+enum Core {
+    Transformer(Box<Transformer>),
+    Mlp { fc1: nn::Linear, fc2: nn::Linear },
+}
+
+/// OMT or one of its ablations.
+#[derive(Debug)]
+pub struct Omt {
+    layout: OmtLayout,
+    memory: i64,
+    f_v: Option<SceneEncoder>,
+    f_o: Option<OmtGridEncoder>,
+    f_m: nn::Linear,
+    /// f_m input columns fed by the step itself (without the time feature).
+    content_dim: i64,
+    /// Sinusoidal encoding `[T, 300]` or exponential time `[T]`, per layout.
+    time: Tensor,
+    core: Core,
+    head: Head,
+}
+
+impl Omt {
+    /// Creates the variables under `p` (names as the PyTorch reference's `state_dict`).
+    pub fn new(p: &nn::Path, config: &ModelConfig, layout: OmtLayout, feature_dim: i64) -> Self {
+        let t = config.memory as i64;
+        let needs_scene = layout.scene_in_memory || layout.scene_at_head;
+        let needs_grid = layout.grid_in_memory || layout.grid_at_head;
+        let f_v = needs_scene.then(|| SceneEncoder::new(p / "f_v", feature_dim, SCENE_OUT));
+        let f_o = needs_grid.then(|| OmtGridEncoder::new(p / "f_o"));
+        let content_dim =
+            i64::from(layout.scene_in_memory) * SCENE_OUT + i64::from(layout.grid_in_memory) * OMT_GRID_OUT;
+        let time_columns = i64::from(layout.temporal == Temporal::Exponential);
+        let f_m = nn::linear(p / "f_m", content_dim + time_columns, WORD_DIM, Default::default());
+        let device = p.device();
+        let time = match layout.temporal {
+            Temporal::Sinusoidal => {
+                Tensor::from_slice(&sinusoidal_encoding(config.memory, WORD_DIM as usize)).view([t, WORD_DIM])
+            }
+            Temporal::Exponential => {
+                Tensor::from_slice(&(0..config.memory).map(exponential_time).collect::<Vec<_>>())
+            }
+        }
+        .to_device(device);
+        let core = match layout.core {
+            CoreKind::Transformer => {
+                let dims = TransformerDims {
+                    d_model: WORD_DIM,
+                    heads: config.heads as i64,
+                    feedforward: config.feedforward as i64,
+                    encoder_layers: config.encoder_layers,
+                    decoder_layers: config.decoder_layers,
+                    dropout: config.dropout,
+                };
+                Core::Transformer(Box::new(Transformer::new(p / "transformer", &dims)))
+            }
+            CoreKind::Mlp => Core::Mlp {
+                fc1: nn::linear(p / "core" / "fc1", t * WORD_DIM + WORD_DIM, WORD_DIM, Default::default()),
+                fc2: nn::linear(p / "core" / "fc2", WORD_DIM, WORD_DIM, Default::default()),
+            },
+        };
+        let head_in = WORD_DIM
+            + i64::from(layout.grid_at_head) * OMT_GRID_OUT
+            + i64::from(layout.scene_at_head) * SCENE_OUT;
+        let head = Head::new(p, head_in, WORD_DIM);
+        Omt { layout, memory: t, f_v, f_o, f_m, content_dim, time, core, head }
+    }
+
+    /// The layout this network was built with.
+    pub fn layout(&self) -> OmtLayout {
+        self.layout
+    }
+
+    /// Memory length T.
+    pub fn memory(&self) -> i64 {
+        self.memory
+    }
+
+    /// Content embedding of steps `features [N, F]`, `grids [N, 16, 16]` -> `[N, 300]`: what the
+    /// actor caches per slot and the learner gathers windows from. Independent of the slot.
+    pub fn embed(&self, features: &Tensor, grids: &Tensor) -> Tensor {
+        let mut parts = Vec::with_capacity(2);
+        if self.layout.scene_in_memory {
+            parts.push(self.scene().forward(features));
+        }
+        if self.layout.grid_in_memory {
+            parts.push(self.grid().forward(grids));
+        }
+        let x = concat(parts);
+        match self.layout.temporal {
+            Temporal::Sinusoidal => self.f_m.forward(&x).relu(),
+            // The time column is added per slot in `slot_inputs`; the ReLU waits for it.
+            Temporal::Exponential => {
+                x.linear(&self.f_m.ws.narrow(1, 0, self.content_dim), self.f_m.bs.as_ref())
+            }
+        }
+    }
+
+    fn scene(&self) -> &SceneEncoder {
+        // A layout that reads scenes always builds f_v (see `new`).
+        self.f_v.as_ref().unwrap_or_else(|| unreachable!("layout reads scenes but has no f_v"))
+    }
+
+    fn grid(&self) -> &OmtGridEncoder {
+        // A layout that reads grids always builds f_o (see `new`).
+        self.f_o.as_ref().unwrap_or_else(|| unreachable!("layout reads grids but has no f_o"))
+    }
+
+    /// Slot inputs of the core from content embeddings in slot order `[B, T, 300]`.
+    fn slot_inputs(&self, window: &Tensor) -> Tensor {
+        match self.layout.temporal {
+            Temporal::Sinusoidal => window + self.time.unsqueeze(0),
+            Temporal::Exponential => {
+                let w_time = self.f_m.ws.narrow(1, self.content_dim, 1).view([1, 1, WORD_DIM]);
+                (window + self.time.view([1, self.memory, 1]) * w_time).relu()
+            }
+        }
+    }
+
+    /// Logits `[B, 9]`, value `[B]` and (Transformer core, if asked) the decoder's attention over
+    /// slots `[B, T]`, from content embeddings in slot order `window [B, T, 300]`, the padding mask
+    /// `pad [B, T]` (true = empty), the current step's raw `features [B, F]` and `grids [B, 16, 16]`
+    /// (read only by the parts that join at the head) and the target word vectors `[B, 300]`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_window(
+        &self,
+        window: &Tensor,
+        pad: &Tensor,
+        features: &Tensor,
+        grids: &Tensor,
+        targets: &Tensor,
+        train: bool,
+        need_weights: bool,
+    ) -> (Tensor, Tensor, Option<Tensor>) {
+        let x = self.slot_inputs(window);
+        let b = x.size()[0];
+        let (out, weights) = match &self.core {
+            Core::Transformer(tr) => {
+                let (out, w) = tr.forward(&x, pad, &targets.unsqueeze(1), train, need_weights);
+                (out.squeeze_dim(1), w.map(|w| w.squeeze_dim(1)))
+            }
+            Core::Mlp { fc1, fc2 } => {
+                let keep = pad.logical_not().unsqueeze(-1).to_kind(Kind::Float);
+                let flat = (x * keep).view([b, self.memory * WORD_DIM]);
+                let h = fc1.forward(&Tensor::cat(&[flat, targets.shallow_clone()], 1)).relu();
+                (fc2.forward(&h).relu(), None)
+            }
+        };
+        let mut parts = vec![out];
+        if self.layout.grid_at_head {
+            parts.push(self.grid().forward(grids));
+        }
+        if self.layout.scene_at_head {
+            parts.push(self.scene().forward(features));
+        }
+        let h = concat(parts);
+        let (logits, value) = self.head.forward(&h);
+        (logits, value, weights)
+    }
+}

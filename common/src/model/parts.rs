@@ -1,0 +1,167 @@
+//! The parts every network is assembled from (paper Sec. III-B and the baselines of Druon 2020):
+//! the scene encoder f_v, the two grid encoders (OMT's f_o and the baseline's), the temporal
+//! encodings, and the actor-critic head. A variant swaps a part instead of copying a network.
+
+use tch::nn::{self, Module};
+use tch::Tensor;
+
+use crate::action::NUM_ACTIONS;
+use crate::osm::GRID_SIDE;
+
+/// f_v: `Linear(F -> out) + ReLU` on a scene feature.
+#[derive(Debug)]
+pub struct SceneEncoder {
+    fc: nn::Linear,
+}
+
+impl SceneEncoder {
+    /// Variables `<p>.weight`, `<p>.bias`.
+    pub fn new(p: nn::Path, feature_dim: i64, out: i64) -> Self {
+        SceneEncoder { fc: nn::linear(p, feature_dim, out, Default::default()) }
+    }
+
+    /// `[N, F] -> [N, out]`.
+    pub fn forward(&self, features: &Tensor) -> Tensor {
+        self.fc.forward(features).relu()
+    }
+}
+
+/// OMT's f_o: `Conv(1->8, 3x3) -> Conv(8->16, 5x5) -> ReLU -> MaxPool 2`, 400 values.
+#[derive(Debug)]
+pub struct OmtGridEncoder {
+    conv1: nn::Conv2D,
+    conv2: nn::Conv2D,
+}
+
+/// Output width of [`OmtGridEncoder`]: 16 channels of 5 x 5.
+pub const OMT_GRID_OUT: i64 = 400;
+
+impl OmtGridEncoder {
+    /// Variables `<p>.conv1.*`, `<p>.conv2.*`.
+    pub fn new(p: nn::Path) -> Self {
+        OmtGridEncoder {
+            conv1: nn::conv2d(&p / "conv1", 1, 8, 3, Default::default()),
+            conv2: nn::conv2d(&p / "conv2", 8, 16, 5, Default::default()),
+        }
+    }
+
+    /// `[N, 16, 16] -> [N, 400]`.
+    pub fn forward(&self, grids: &Tensor) -> Tensor {
+        let n = grids.size()[0];
+        let x = grids.view([n, 1, GRID_SIDE, GRID_SIDE]);
+        self.conv2.forward(&self.conv1.forward(&x)).relu().max_pool2d_default(2).view([n, OMT_GRID_OUT])
+    }
+}
+
+/// The baseline's grid encoder: `Conv(1->8,3x3) ReLU MaxPool2 -> Conv(8->16,5x5) ReLU MaxPool2`,
+/// 16 values.
+#[derive(Debug)]
+pub struct BaselineGridEncoder {
+    conv1: nn::Conv2D,
+    conv2: nn::Conv2D,
+}
+
+/// Output width of [`BaselineGridEncoder`].
+pub const BASELINE_GRID_OUT: i64 = 16;
+
+impl BaselineGridEncoder {
+    /// Variables `<p>.conv1.*`, `<p>.conv2.*`.
+    pub fn new(p: nn::Path) -> Self {
+        BaselineGridEncoder {
+            conv1: nn::conv2d(&p / "conv1", 1, 8, 3, Default::default()),
+            conv2: nn::conv2d(&p / "conv2", 8, 16, 5, Default::default()),
+        }
+    }
+
+    /// `[N, 16, 16] -> [N, 16]`.
+    pub fn forward(&self, grids: &Tensor) -> Tensor {
+        let n = grids.size()[0];
+        let x = grids.view([n, 1, GRID_SIDE, GRID_SIDE]);
+        let x = self.conv1.forward(&x).relu().max_pool2d_default(2);
+        self.conv2.forward(&x).relu().max_pool2d_default(2).view([n, BASELINE_GRID_OUT])
+    }
+}
+
+/// Sinusoidal temporal encoding (Vaswani 2017) of slots `0..slots`, `[slots, d]`:
+/// `pe[s, 2i] = sin(s / 10000^(2i/d))`, `pe[s, 2i+1] = cos(s / 10000^(2i/d))`.
+pub fn sinusoidal_encoding(slots: usize, d: usize) -> Vec<f32> {
+    let mut pe = vec![0f32; slots * d];
+    for s in 0..slots {
+        for i in 0..d {
+            let pair = (i / 2 * 2) as f64;
+            let angle = s as f64 / 10000f64.powf(pair / d as f64);
+            pe[s * d + i] = if i % 2 == 0 { angle.sin() } else { angle.cos() } as f32;
+        }
+    }
+    pe
+}
+
+/// SMT's exponential time feature of slot `s` (s steps ago): `exp(-s / 100)`.
+pub fn exponential_time(s: usize) -> f32 {
+    (-(s as f64) / 100.0).exp() as f32
+}
+
+/// The parts side by side along dimension 1 (no copy for a single part).
+pub fn concat(parts: Vec<Tensor>) -> Tensor {
+    match <[Tensor; 1]>::try_from(parts) {
+        Ok([x]) => x,
+        Err(parts) => Tensor::cat(&parts, 1),
+    }
+}
+
+/// Actor-critic head: `Linear(in -> hidden) + ReLU`, then `policy Linear(hidden -> 9)` and
+/// `value Linear(hidden -> 1)`.
+#[derive(Debug)]
+pub struct Head {
+    hidden: nn::Linear,
+    policy: nn::Linear,
+    value: nn::Linear,
+}
+
+impl Head {
+    /// Variables `<p>/head.*`, `<p>/policy.*`, `<p>/value.*` (directly under `p`).
+    pub fn new(p: &nn::Path, input: i64, hidden: i64) -> Self {
+        Head {
+            hidden: nn::linear(p / "head", input, hidden, Default::default()),
+            policy: nn::linear(p / "policy", hidden, NUM_ACTIONS as i64, Default::default()),
+            value: nn::linear(p / "value", hidden, 1, Default::default()),
+        }
+    }
+
+    /// `[N, in] -> (logits [N, 9], value [N])`.
+    pub fn forward(&self, x: &Tensor) -> (Tensor, Tensor) {
+        let h = self.hidden.forward(x).relu();
+        (self.policy.forward(&h), self.value.forward(&h).squeeze_dim(-1))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sinusoidal_encoding_has_the_vaswani_values() {
+        let pe = sinusoidal_encoding(3, 300);
+        assert_eq!(pe[0], 0.0);
+        assert_eq!(pe[1], 1.0);
+        assert!((pe[300] - 1f32.sin()).abs() < 1e-7);
+        assert!((pe[301] - 1f32.cos()).abs() < 1e-7);
+        let expected = (2.0 / 10000f64.powf(2.0 / 300.0)).cos() as f32;
+        assert!((pe[2 * 300 + 3] - expected).abs() < 1e-7);
+    }
+
+    #[test]
+    fn exponential_time_decays_from_one() {
+        assert_eq!(exponential_time(0), 1.0);
+        assert!((exponential_time(100) - (-1f32).exp()).abs() < 1e-7);
+        assert!(exponential_time(31) < exponential_time(30));
+    }
+
+    #[test]
+    fn grid_encoders_give_their_widths() {
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let g = Tensor::rand([3, 16, 16], (tch::Kind::Float, tch::Device::Cpu));
+        assert_eq!(OmtGridEncoder::new(vs.root() / "a").forward(&g).size(), vec![3, 400]);
+        assert_eq!(BaselineGridEncoder::new(vs.root() / "b").forward(&g).size(), vec![3, 16]);
+    }
+}

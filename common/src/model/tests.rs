@@ -1,0 +1,442 @@
+//! Tests of the model interface: every kind acts and learns; the learner recomputes what the actor
+//! computed; caching equals re-embedding; empty slots change nothing; ablations lack their parts;
+//! weights round-trip with stable names and clear errors.
+
+use super::*;
+use crate::objects::NUM_OBJECTS;
+
+const F: i64 = 16;
+
+fn config(kind: ModelKind, memory: usize) -> ModelConfig {
+    ModelConfig { kind, memory, ..Default::default() }
+}
+
+fn graph() -> SceneGraph {
+    let vectors: Vec<f32> = (0..NUM_OBJECTS * 300).map(|i| ((i as f32) * 0.37).sin() * 0.05).collect();
+    SceneGraph::from_relations(&[(13, 27), (16, 27), (45, 77)], &vectors).unwrap()
+}
+
+fn model(kind: ModelKind, memory: usize, seed: i64) -> Model {
+    tch::manual_seed(seed);
+    Model::with_graph(&config(kind, memory), F, Device::Cpu, &graph()).unwrap()
+}
+
+/// A recorded stream of `steps` observations for `envs` environments.
+struct Stream {
+    features: Tensor,
+    grids: Tensor,
+    targets: Tensor,
+    starts: Vec<Vec<bool>>,
+}
+
+fn stream(envs: i64, steps: i64, restarts: &[(usize, usize)], seed: i64) -> Stream {
+    tch::manual_seed(seed);
+    let features = Tensor::randn([steps, envs, F], (Kind::Float, Device::Cpu));
+    let grids = Tensor::rand([steps, envs, 16, 16], (Kind::Float, Device::Cpu));
+    let targets = Tensor::randn([steps, envs, 300], (Kind::Float, Device::Cpu));
+    let targets = &targets / targets.norm_scalaropt_dim(2, [2], true);
+    let mut starts = vec![vec![false; envs as usize]; steps as usize];
+    starts[0] = vec![true; envs as usize];
+    for &(step, env) in restarts {
+        starts[step][env] = true;
+    }
+    Stream { features, grids, targets, starts }
+}
+
+fn act(m: &Model, state: &mut ActorState, s: &Stream, j: i64, options: ActOptions) -> ActOutput {
+    let obs = Observations {
+        features: &s.features.get(j),
+        grids: &s.grids.get(j),
+        targets: &s.targets.get(j),
+        episode_start: &s.starts[j as usize],
+    };
+    m.act(state, &obs, options).unwrap()
+}
+
+fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
+    (a - b).abs().max().double_value(&[])
+}
+
+/// The learner's batch for rollout steps `first..first + n` (+ bootstrap) of every environment
+/// of `s`, with the model's context before them (zero-padded before the stream's start).
+fn batch(m: &Model, s: &Stream, first: i64, n: i64, lstm_state: Option<(Tensor, Tensor)>) -> RolloutBatch {
+    let c = m.context_len() as i64;
+    let envs = s.features.size()[1];
+    let len = c + n + 1;
+    let pick = |x: &Tensor| {
+        let rows: Vec<Tensor> = (first - c..first + n + 1)
+            .map(|j| if j < 0 { x.get(0).zeros_like() } else { x.get(j) })
+            .collect();
+        Tensor::stack(&rows, 1)
+    };
+    let mut episode_start = Vec::new();
+    for env in 0..envs as usize {
+        for j in first - c..first + n + 1 {
+            episode_start.push(j >= 0 && s.starts[j as usize][env]);
+        }
+    }
+    let batch = RolloutBatch {
+        features: pick(&s.features),
+        grids: pick(&s.grids),
+        targets: pick(&s.targets),
+        episode_start,
+        context: c as usize,
+        lstm_state,
+    };
+    assert_eq!(batch.features.size(), vec![envs, len, F]);
+    batch
+}
+
+#[test]
+fn every_kind_acts_and_learns_with_the_right_shapes() {
+    for kind in ModelKind::ALL {
+        let m = model(kind, 4, 1);
+        let s = stream(3, 6, &[(3, 1)], 2);
+        let mut state = m.new_actor_state(3).unwrap();
+        for j in 0..6 {
+            let out = act(&m, &mut state, &s, j, ActOptions { dropout: true, attention: true });
+            assert_eq!(out.logits.size(), vec![3, 9], "{kind}");
+            assert_eq!(out.values.size(), vec![3], "{kind}");
+            assert_eq!(out.attention.map(|a| a.size()), m.has_attention().then(|| vec![3, 4]), "{kind}");
+        }
+        let lstm = state.lstm_state();
+        let out = m.learn_forward(&batch(&m, &s, 1, 3, lstm), true).unwrap();
+        assert_eq!(out.logits.size(), vec![3, 3, 9], "{kind}");
+        assert_eq!(out.values.size(), vec![3, 4], "{kind}");
+        if kind != ModelKind::Random {
+            (out.logits.sum(Kind::Float) + out.values.sum(Kind::Float)).backward();
+            let grads = m.var_store().trainable_variables().iter().filter(|v| v.grad().defined()).count();
+            assert_eq!(
+                grads,
+                m.var_store().trainable_variables().len(),
+                "{kind}: every parameter gets a gradient"
+            );
+        } else {
+            assert!(m.var_store().variables().is_empty());
+            assert_eq!(max_diff(&out.logits, &out.logits.zeros_like()), 0.0);
+        }
+    }
+}
+
+#[test]
+fn the_learner_recomputes_what_the_actor_computed() {
+    let kinds = [
+        ModelKind::Omt,
+        ModelKind::Baseline,
+        ModelKind::BaselineLstm,
+        ModelKind::OmtNoObjectMemory,
+        ModelKind::OmtNoSceneMemory,
+        ModelKind::OmtNoScene,
+        ModelKind::OmtNoTemporalEncoding,
+        ModelKind::OmtNoTransformer,
+        ModelKind::Sp,
+    ];
+    for kind in kinds {
+        let m = model(kind, 4, 3);
+        // Env 0 restarts inside the rollout, env 1 fills and wraps its memory.
+        let s = stream(2, 12, &[(7, 0)], 4);
+        let (first, n) = (5, 4);
+        let mut state = m.new_actor_state(2).unwrap();
+        let mut logits = Vec::new();
+        let mut values = Vec::new();
+        let mut lstm = None;
+        for j in 0..=first + n {
+            if j == first {
+                lstm = state.lstm_state();
+            }
+            let out = act(&m, &mut state, &s, j, ActOptions::default());
+            logits.push(out.logits);
+            values.push(out.values);
+        }
+        let learned = m.learn_forward(&batch(&m, &s, first, n, lstm), false).unwrap();
+        for i in 0..n {
+            let actor = &logits[(first + i) as usize];
+            let d = max_diff(&learned.logits.select(1, i), actor);
+            assert!(d < 1e-5, "{kind}: step {i} logits differ by {d:e}");
+        }
+        for i in 0..=n {
+            let d = max_diff(&learned.values.select(1, i), &values[(first + i) as usize]);
+            assert!(d < 1e-5, "{kind}: step {i} values differ by {d:e}");
+        }
+    }
+}
+
+#[test]
+fn cached_slot_embeddings_equal_re_embedding_every_slot() {
+    for kind in [ModelKind::Omt, ModelKind::OmtNoTemporalEncoding, ModelKind::OmtNoSceneMemory] {
+        let m = model(kind, 4, 5);
+        let s = stream(2, 10, &[(6, 1)], 6);
+        let mut cached = m.new_actor_state(2).unwrap();
+        let mut naive = m.new_actor_state(2).unwrap();
+        for j in 0..10 {
+            let a = act(&m, &mut cached, &s, j, ActOptions::default());
+            naive.invalidate();
+            let b = act(&m, &mut naive, &s, j, ActOptions::default());
+            assert_eq!(max_diff(&a.logits, &b.logits), 0.0, "{kind} step {j}");
+            assert_eq!(max_diff(&a.values, &b.values), 0.0, "{kind} step {j}");
+        }
+    }
+}
+
+#[test]
+fn new_weights_invalidate_the_cache() {
+    let mut m = model(ModelKind::Omt, 4, 7);
+    let other = model(ModelKind::Omt, 4, 8).export_weights().unwrap();
+    let s = stream(1, 6, &[], 9);
+    let mut state = m.new_actor_state(1).unwrap();
+    for j in 0..5 {
+        act(&m, &mut state, &s, j, ActOptions::default());
+    }
+    m.load_weights(&other).unwrap();
+    let after = act(&m, &mut state, &s, 5, ActOptions::default());
+    let mut fresh = m.new_actor_state(1).unwrap();
+    let mut expected = None;
+    for j in 0..6 {
+        expected = Some(act(&m, &mut fresh, &s, j, ActOptions::default()));
+    }
+    let expected = expected.unwrap();
+    assert_eq!(max_diff(&after.logits, &expected.logits), 0.0);
+}
+
+#[test]
+fn empty_slots_change_nothing() {
+    for kind in
+        [ModelKind::Omt, ModelKind::OmtNoTransformer, ModelKind::OmtNoTemporalEncoding, ModelKind::Baseline]
+    {
+        let m = model(kind, 8, 10);
+        // Env 0 holds a finished episode's steps in its rows when its new episode starts at step 6;
+        // env 1 sees only the new episode.
+        let s = stream(2, 9, &[(6, 0)], 11);
+        let mut used = m.new_actor_state(1).unwrap();
+        let mut fresh = m.new_actor_state(1).unwrap();
+        for j in 0..9 {
+            let one = |x: &Tensor| x.get(j).narrow(0, 0, 1);
+            let (f, g, t) = (one(&s.features), one(&s.grids), one(&s.targets));
+            let a = m
+                .act(
+                    &mut used,
+                    &Observations {
+                        features: &f,
+                        grids: &g,
+                        targets: &t,
+                        episode_start: &[s.starts[j as usize][0]],
+                    },
+                    ActOptions::default(),
+                )
+                .unwrap();
+            if j >= 6 {
+                // Garbage in the fresh memory's empty rows, too: they must stay invisible.
+                let b = m
+                    .act(
+                        &mut fresh,
+                        &Observations { features: &f, grids: &g, targets: &t, episode_start: &[j == 6] },
+                        ActOptions::default(),
+                    )
+                    .unwrap();
+                let d = max_diff(&a.logits, &b.logits).max(max_diff(&a.values, &b.values));
+                assert!(d < 1e-6, "{kind} step {j}: {d:e}");
+            } else {
+                let junk = Tensor::full([1, F], 1e3, (Kind::Float, Device::Cpu));
+                let jg = Tensor::full([1, 16, 16], -5.0, (Kind::Float, Device::Cpu));
+                m.act(
+                    &mut fresh,
+                    &Observations { features: &junk, grids: &jg, targets: &t, episode_start: &[j == 0] },
+                    ActOptions::default(),
+                )
+                .unwrap();
+            }
+        }
+    }
+}
+
+/// Logits and value of one rollout whose bootstrap step is `last` (eval mode), after `edit`
+/// changes the batch.
+fn last_output(m: &Model, s: &Stream, last: i64, edit: impl Fn(&mut RolloutBatch)) -> Tensor {
+    let mut b = batch(m, s, last - 1, 1, None);
+    edit(&mut b);
+    let out = m.learn_forward(&b, false).unwrap();
+    out.values.narrow(0, 0, 1).select(1, 1)
+}
+
+fn changes(m: &Model, s: &Stream, edit: impl Fn(&mut RolloutBatch)) -> bool {
+    let base = last_output(m, s, 6, |_| {});
+    max_diff(&base, &last_output(m, s, 6, edit)) > 1e-7
+}
+
+#[test]
+fn ablations_really_lack_their_part() {
+    let s = stream(1, 8, &[], 12);
+    let old = |b: &mut RolloutBatch, grid: bool| {
+        let c = b.context as i64;
+        let x = if grid { &mut b.grids } else { &mut b.features };
+        let _ = x.narrow(1, c - 1, 1).fill_(0.77);
+    };
+    let current = |b: &mut RolloutBatch, grid: bool| {
+        let last = b.features.size()[1] - 1;
+        let x = if grid { &mut b.grids } else { &mut b.features };
+        let _ = x.narrow(1, last, 1).fill_(0.77);
+    };
+    let omt = model(ModelKind::Omt, 4, 13);
+    assert!(
+        changes(&omt, &s, |b| old(b, true)) && changes(&omt, &s, |b| old(b, false)),
+        "omt remembers both"
+    );
+
+    let no_object = model(ModelKind::OmtNoObjectMemory, 4, 13);
+    assert!(!changes(&no_object, &s, |b| old(b, true)), "no object memory: an old grid is forgotten");
+    assert!(changes(&no_object, &s, |b| current(b, true)) && changes(&no_object, &s, |b| old(b, false)));
+
+    let no_scene_memory = model(ModelKind::OmtNoSceneMemory, 4, 13);
+    assert!(!changes(&no_scene_memory, &s, |b| old(b, false)), "no scene memory: an old scene is forgotten");
+    assert!(
+        changes(&no_scene_memory, &s, |b| current(b, false))
+            && changes(&no_scene_memory, &s, |b| old(b, true))
+    );
+
+    let no_scene = model(ModelKind::OmtNoScene, 4, 13);
+    assert!(!changes(&no_scene, &s, |b| old(b, false)) && !changes(&no_scene, &s, |b| current(b, false)));
+    assert!(no_scene.var_store().variables().keys().all(|k| !k.starts_with("f_v.")));
+
+    let names = |m: &Model| {
+        m.var_store().variables().into_iter().map(|(k, v)| (k, v.size())).collect::<HashMap<_, _>>()
+    };
+    let no_transformer = names(&model(ModelKind::OmtNoTransformer, 4, 13));
+    assert!(no_transformer.keys().all(|k| !k.starts_with("transformer.")));
+    assert_eq!(no_transformer["core.fc1.weight"], vec![300, 4 * 300 + 300]);
+    let no_temporal = names(&model(ModelKind::OmtNoTemporalEncoding, 4, 13));
+    assert_eq!(no_temporal["f_m.weight"], vec![300, 512 + 400 + 1], "the time feature is one more f_m input");
+    assert_eq!(names(&omt)["f_m.weight"], vec![300, 512 + 400]);
+    assert_eq!(names(&no_object)["head.weight"], vec![300, 300 + 400]);
+    assert_eq!(names(&no_scene_memory)["head.weight"], vec![300, 300 + 512]);
+}
+
+#[test]
+fn dropout_while_acting_is_a_switch() {
+    let m = model(ModelKind::Omt, 4, 14);
+    let s = stream(1, 3, &[], 15);
+    let run = |options: ActOptions| {
+        let mut state = m.new_actor_state(1).unwrap();
+        (0..3).map(|j| act(&m, &mut state, &s, j, options).logits).last().unwrap()
+    };
+    let off = ActOptions::default();
+    let on = ActOptions { dropout: true, attention: false };
+    assert_eq!(max_diff(&run(off), &run(off)), 0.0);
+    assert!(max_diff(&run(on), &run(on)) > 0.0);
+}
+
+#[test]
+fn random_is_uniform() {
+    let m = model(ModelKind::Random, 4, 0);
+    let s = stream(2, 1, &[], 0);
+    let mut state = m.new_actor_state(2).unwrap();
+    let p = act(&m, &mut state, &s, 0, ActOptions::default()).logits.softmax(-1, Kind::Float);
+    assert!(max_diff(&p, &Tensor::full([2, 9], 1.0 / 9.0, (Kind::Float, Device::Cpu))) < 1e-7);
+}
+
+#[test]
+fn weights_round_trip_exactly() {
+    for kind in ModelKind::ALL {
+        let a = model(kind, 4, 16);
+        let mut b = model(kind, 4, 17);
+        let bytes = a.export_weights().unwrap();
+        b.load_weights(&bytes).unwrap_or_else(|e| {
+            panic!("{kind}: {e} {}", String::from_utf8_lossy(&bytes[..bytes.len().min(400)]))
+        });
+        assert_eq!(b.version(), 1);
+        let (va, vb) = (a.var_store().variables(), b.var_store().variables());
+        assert_eq!(va.len(), vb.len());
+        for (name, t) in &va {
+            assert_eq!(max_diff(t, &vb[name]), 0.0, "{kind} {name}");
+        }
+        let meta = weights::read_metadata(&a.export_weights().unwrap()).unwrap();
+        assert_eq!(meta["omt.kind"], kind.name());
+        assert_eq!(meta["omt.feature_dim"], F.to_string());
+    }
+}
+
+/// Tensor names are a checkpoint format: `fixtures/tensor_names.txt` (in common/tests) lists them
+/// for every kind. Regenerate deliberately with `OMT_BLESS_NAMES=1 cargo test -p omt-common`.
+#[test]
+fn tensor_names_are_stable() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tensor_names.txt");
+    let mut lines = Vec::new();
+    for kind in ModelKind::ALL {
+        let m = model(kind, 4, 0);
+        let mut vars: Vec<(String, Vec<i64>)> =
+            m.var_store().variables().into_iter().map(|(k, v)| (k, v.size())).collect();
+        vars.sort();
+        for (name, shape) in vars {
+            lines.push(format!("{kind} {name} {shape:?}"));
+        }
+    }
+    let text = lines.join("\n") + "\n";
+    if std::env::var("OMT_BLESS_NAMES").is_ok() {
+        std::fs::write(&path, &text).unwrap();
+    }
+    let golden = std::fs::read_to_string(&path).unwrap();
+    assert!(
+        golden == text,
+        "tensor names changed (a checkpoint format change); if meant, rerun with OMT_BLESS_NAMES=1"
+    );
+}
+
+#[test]
+fn bad_weights_are_errors_naming_the_tensor() {
+    let mut m = model(ModelKind::Omt, 4, 18);
+    let good = m.export_weights().unwrap();
+    assert!(matches!(m.load_weights(b"not safetensors"), Err(ModelError::CorruptWeights { .. })));
+    assert!(matches!(m.load_weights(&good[..good.len() / 2]), Err(ModelError::CorruptWeights { .. })));
+    tch::manual_seed(0);
+    let wider = Model::new(&config(ModelKind::Omt, 4), F + 1, Device::Cpu).unwrap().export_weights().unwrap();
+    let err = m.load_weights(&wider).unwrap_err();
+    assert!(matches!(&err, ModelError::TensorShape { name, .. } if name == "f_v.weight"), "{err}");
+    let baseline = model(ModelKind::Baseline, 4, 0).export_weights().unwrap();
+    let err = m.load_weights(&baseline).unwrap_err();
+    assert!(matches!(err, ModelError::MissingTensor { .. } | ModelError::UnexpectedTensor { .. }), "{err}");
+    assert_eq!(m.version(), 0, "failed loads change nothing");
+    let no_scene = model(ModelKind::OmtNoScene, 4, 0);
+    let err = Model::new(&config(ModelKind::Omt, 4), F, Device::Cpu)
+        .unwrap()
+        .load_weights(&no_scene.export_weights().unwrap())
+        .unwrap_err();
+    assert!(err.to_string().contains("f_") || err.to_string().contains("head"), "{err}");
+}
+
+#[test]
+fn bad_inputs_are_errors_naming_the_input() {
+    let m = model(ModelKind::Omt, 4, 0);
+    let s = stream(2, 2, &[], 0);
+    let mut state = m.new_actor_state(3).unwrap();
+    let obs = Observations {
+        features: &s.features.get(0),
+        grids: &s.grids.get(0),
+        targets: &s.targets.get(0),
+        episode_start: &[true, true],
+    };
+    let err = m.act(&mut state, &obs, ActOptions::default()).unwrap_err();
+    assert!(err.to_string().contains("features"), "{err}");
+    let mut b = batch(&m, &s, 0, 1, None);
+    b.context = 1;
+    assert!(m.learn_forward(&b, false).unwrap_err().to_string().contains("context"));
+    let lstm = model(ModelKind::BaselineLstm, 4, 0);
+    let err = lstm.learn_forward(&batch(&lstm, &s, 0, 1, None), false).unwrap_err();
+    assert!(err.to_string().contains("lstm_state"), "{err}");
+    assert!(Model::new(&config(ModelKind::Sp, 4), F, Device::Cpu)
+        .unwrap_err()
+        .to_string()
+        .contains("with_graph"));
+    assert!(Model::new(&ModelConfig { heads: 7, ..config(ModelKind::Omt, 4) }, F, Device::Cpu).is_err());
+}
+
+#[test]
+fn config_reads_kebab_names_and_rejects_unknown_fields() {
+    let c: ModelConfig = toml::from_str("kind = \"omt-no-scene-memory\"\nmemory = 16\n").unwrap();
+    assert_eq!(c, ModelConfig { kind: ModelKind::OmtNoSceneMemory, memory: 16, ..Default::default() });
+    assert!(toml::from_str::<ModelConfig>("kind = \"omt\"\nmemroy = 16\n").is_err());
+    assert_eq!("baseline-lstm".parse::<ModelKind>().unwrap(), ModelKind::BaselineLstm);
+    assert!("omt32".parse::<ModelKind>().unwrap_err().to_string().contains("omt-no-transformer"));
+    for kind in ModelKind::ALL {
+        let back: ModelConfig = toml::from_str(&toml::to_string(&ModelConfig::of(kind)).unwrap()).unwrap();
+        assert_eq!(back.kind, kind);
+    }
+}

@@ -1,0 +1,244 @@
+//! `torch.nn.Transformer` in tch: post-norm encoder and decoder layers with ReLU feed-forward,
+//! final encoder and decoder LayerNorms, and key-padding masks, with variable names equal to
+//! PyTorch's `state_dict` keys (`encoder.layers.0.self_attn.in_proj_weight`, ...), so that a
+//! checkpoint of ours loads into `torch.nn.Transformer` and the parity test can hold us to it.
+//!
+//! Layout is batch-first (`[batch, tokens, d_model]`), as `batch_first=True` in PyTorch.
+
+use tch::nn::{self, Module};
+use tch::Tensor;
+
+/// LayerNorm epsilon of `torch.nn.Transformer`.
+const LAYER_NORM_EPS: f64 = 1e-5;
+
+/// Sizes of a Transformer.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TransformerDims {
+    /// Width of every token (`d_model`).
+    pub d_model: i64,
+    /// Attention heads; must divide `d_model`.
+    pub heads: i64,
+    /// Width of the feed-forward layer (`dim_feedforward`).
+    pub feedforward: i64,
+    /// Encoder layers.
+    pub encoder_layers: usize,
+    /// Decoder layers.
+    pub decoder_layers: usize,
+    /// Dropout of attention weights, residual branches and feed-forward (`dropout`).
+    pub dropout: f64,
+}
+
+/// `torch.nn.MultiheadAttention` with packed input projection (`in_proj_weight`, `in_proj_bias`).
+#[derive(Debug)]
+pub struct MultiheadAttention {
+    in_proj_weight: Tensor,
+    in_proj_bias: Tensor,
+    out_proj: nn::Linear,
+    d_model: i64,
+    heads: i64,
+    dropout: f64,
+}
+
+impl MultiheadAttention {
+    /// Creates the variables under `p` with PyTorch's initialisation (Xavier-uniform packed
+    /// projection, zero biases).
+    pub fn new(p: nn::Path, d_model: i64, heads: i64, dropout: f64) -> Self {
+        let bound = (6.0 / (d_model + 3 * d_model) as f64).sqrt();
+        let in_proj_weight =
+            p.var("in_proj_weight", &[3 * d_model, d_model], nn::Init::Uniform { lo: -bound, up: bound });
+        let in_proj_bias = p.zeros("in_proj_bias", &[3 * d_model]);
+        let config = nn::LinearConfig { bias: true, ..Default::default() };
+        let out_proj = nn::linear(&p / "out_proj", d_model, d_model, config);
+        tch::no_grad(|| {
+            let _ = out_proj.bs.as_ref().map(|b| b.shallow_clone().zero_());
+        });
+        MultiheadAttention { in_proj_weight, in_proj_bias, out_proj, d_model, heads, dropout }
+    }
+
+    /// Attention of `query [B, Lq, D]` over `source [B, Lk, D]`. `self_attention` says `source` is
+    /// `query` (one packed projection then). `pad [B, 1, 1, Lk]` is an additive mask (0 or -inf).
+    /// Returns the output and, if asked, the attention weights averaged over heads `[B, Lq, Lk]`.
+    pub fn forward(
+        &self,
+        query: &Tensor,
+        source: &Tensor,
+        self_attention: bool,
+        pad: Option<&Tensor>,
+        train: bool,
+        need_weights: bool,
+    ) -> (Tensor, Option<Tensor>) {
+        let d = self.d_model;
+        let (b, lq) = (query.size()[0], query.size()[1]);
+        let lk = source.size()[1];
+        let (q, k, v) = if self_attention {
+            let qkv = query.linear(&self.in_proj_weight, Some(&self.in_proj_bias));
+            let parts = qkv.chunk(3, -1);
+            (parts[0].shallow_clone(), parts[1].shallow_clone(), parts[2].shallow_clone())
+        } else {
+            let q =
+                query.linear(&self.in_proj_weight.narrow(0, 0, d), Some(&self.in_proj_bias.narrow(0, 0, d)));
+            let kv = source.linear(
+                &self.in_proj_weight.narrow(0, d, 2 * d),
+                Some(&self.in_proj_bias.narrow(0, d, 2 * d)),
+            );
+            let parts = kv.chunk(2, -1);
+            (q, parts[0].shallow_clone(), parts[1].shallow_clone())
+        };
+        let head_dim = d / self.heads;
+        let split = |x: Tensor, l: i64| x.view([b, l, self.heads, head_dim]).transpose(1, 2);
+        let q = split(q, lq) * (1.0 / (head_dim as f64).sqrt());
+        let (k, v) = (split(k, lk), split(v, lk));
+        let scores = q.matmul(&k.transpose(-2, -1));
+        let scores = match pad {
+            Some(pad) => scores + pad,
+            None => scores,
+        };
+        let weights = scores.softmax(-1, scores.kind());
+        let averaged = need_weights.then(|| weights.mean_dim(1, false, weights.kind()));
+        let out = weights.dropout(self.dropout, train).matmul(&v).transpose(1, 2).reshape([b, lq, d]);
+        (self.out_proj.forward(&out), averaged)
+    }
+}
+
+/// `torch.nn.TransformerEncoderLayer` (post-norm, ReLU).
+#[derive(Debug)]
+pub struct EncoderLayer {
+    self_attn: MultiheadAttention,
+    linear1: nn::Linear,
+    linear2: nn::Linear,
+    norm1: nn::LayerNorm,
+    norm2: nn::LayerNorm,
+    dropout: f64,
+}
+
+/// `torch.nn.TransformerDecoderLayer` (post-norm, ReLU).
+#[derive(Debug)]
+pub struct DecoderLayer {
+    self_attn: MultiheadAttention,
+    multihead_attn: MultiheadAttention,
+    linear1: nn::Linear,
+    linear2: nn::Linear,
+    norm1: nn::LayerNorm,
+    norm2: nn::LayerNorm,
+    norm3: nn::LayerNorm,
+    dropout: f64,
+}
+
+fn layer_norm(p: nn::Path, d: i64) -> nn::LayerNorm {
+    let config = nn::LayerNormConfig { eps: LAYER_NORM_EPS, ..Default::default() };
+    nn::layer_norm(p, vec![d], config)
+}
+
+fn feed_forward(x: &Tensor, linear1: &nn::Linear, linear2: &nn::Linear, dropout: f64, train: bool) -> Tensor {
+    linear2.forward(&linear1.forward(x).relu().dropout(dropout, train))
+}
+
+impl EncoderLayer {
+    fn new(p: nn::Path, dims: &TransformerDims) -> Self {
+        let (d, ff) = (dims.d_model, dims.feedforward);
+        EncoderLayer {
+            self_attn: MultiheadAttention::new(&p / "self_attn", d, dims.heads, dims.dropout),
+            linear1: nn::linear(&p / "linear1", d, ff, Default::default()),
+            linear2: nn::linear(&p / "linear2", ff, d, Default::default()),
+            norm1: layer_norm(&p / "norm1", d),
+            norm2: layer_norm(&p / "norm2", d),
+            dropout: dims.dropout,
+        }
+    }
+
+    fn forward(&self, x: &Tensor, pad: Option<&Tensor>, train: bool) -> Tensor {
+        let (a, _) = self.self_attn.forward(x, x, true, pad, train, false);
+        let x = self.norm1.forward(&(x + a.dropout(self.dropout, train)));
+        let f = feed_forward(&x, &self.linear1, &self.linear2, self.dropout, train);
+        self.norm2.forward(&(&x + f.dropout(self.dropout, train)))
+    }
+}
+
+impl DecoderLayer {
+    fn new(p: nn::Path, dims: &TransformerDims) -> Self {
+        let (d, ff) = (dims.d_model, dims.feedforward);
+        DecoderLayer {
+            self_attn: MultiheadAttention::new(&p / "self_attn", d, dims.heads, dims.dropout),
+            multihead_attn: MultiheadAttention::new(&p / "multihead_attn", d, dims.heads, dims.dropout),
+            linear1: nn::linear(&p / "linear1", d, ff, Default::default()),
+            linear2: nn::linear(&p / "linear2", ff, d, Default::default()),
+            norm1: layer_norm(&p / "norm1", d),
+            norm2: layer_norm(&p / "norm2", d),
+            norm3: layer_norm(&p / "norm3", d),
+            dropout: dims.dropout,
+        }
+    }
+
+    fn forward(
+        &self,
+        x: &Tensor,
+        memory: &Tensor,
+        memory_pad: Option<&Tensor>,
+        train: bool,
+        need_weights: bool,
+    ) -> (Tensor, Option<Tensor>) {
+        let (a, _) = self.self_attn.forward(x, x, true, None, train, false);
+        let x = self.norm1.forward(&(x + a.dropout(self.dropout, train)));
+        let (c, weights) = self.multihead_attn.forward(&x, memory, false, memory_pad, train, need_weights);
+        let x = self.norm2.forward(&(&x + c.dropout(self.dropout, train)));
+        let f = feed_forward(&x, &self.linear1, &self.linear2, self.dropout, train);
+        (self.norm3.forward(&(&x + f.dropout(self.dropout, train))), weights)
+    }
+}
+
+/// `torch.nn.Transformer` (encoder stack + norm, decoder stack + norm), batch-first.
+#[derive(Debug)]
+pub struct Transformer {
+    encoder: Vec<EncoderLayer>,
+    encoder_norm: nn::LayerNorm,
+    decoder: Vec<DecoderLayer>,
+    decoder_norm: nn::LayerNorm,
+}
+
+impl Transformer {
+    /// Creates the variables under `p` (`p / "encoder" / "layers" / "0" / ...`).
+    pub fn new(p: nn::Path, dims: &TransformerDims) -> Self {
+        let enc = &p / "encoder";
+        let dec = &p / "decoder";
+        Transformer {
+            encoder: (0..dims.encoder_layers)
+                .map(|i| EncoderLayer::new(&enc / "layers" / i.to_string(), dims))
+                .collect(),
+            encoder_norm: layer_norm(&enc / "norm", dims.d_model),
+            decoder: (0..dims.decoder_layers)
+                .map(|i| DecoderLayer::new(&dec / "layers" / i.to_string(), dims))
+                .collect(),
+            decoder_norm: layer_norm(&dec / "norm", dims.d_model),
+        }
+    }
+
+    /// `src [B, T, D]` with `src_pad [B, T]` (`true` = empty slot, used as both
+    /// `src_key_padding_mask` and `memory_key_padding_mask`), `tgt [B, L, D]`. Returns the decoder
+    /// output `[B, L, D]` and, if asked, the last decoder layer's source-attention weights averaged
+    /// over heads `[B, L, T]`.
+    pub fn forward(
+        &self,
+        src: &Tensor,
+        src_pad: &Tensor,
+        tgt: &Tensor,
+        train: bool,
+        need_weights: bool,
+    ) -> (Tensor, Option<Tensor>) {
+        let (b, t) = (src_pad.size()[0], src_pad.size()[1]);
+        let additive = Tensor::zeros([b, 1, 1, t], (src.kind(), src.device()))
+            .masked_fill(&src_pad.view([b, 1, 1, t]), f64::NEG_INFINITY);
+        let mut memory = src.shallow_clone();
+        for layer in &self.encoder {
+            memory = layer.forward(&memory, Some(&additive), train);
+        }
+        let memory = self.encoder_norm.forward(&memory);
+        let mut x = tgt.shallow_clone();
+        let mut weights = None;
+        for layer in &self.decoder {
+            let (y, w) = layer.forward(&x, &memory, Some(&additive), train, need_weights);
+            x = y;
+            weights = w;
+        }
+        (self.decoder_norm.forward(&x), weights)
+    }
+}
