@@ -9,7 +9,8 @@ use std::time::Duration;
 use omt_actor::net::{Backoff, MessagePublisher, WeightSource};
 use omt_common::config::ZenohConfig;
 use omt_common::wire::{
-    keys, Codec, Floats, Limits, NamedTensor, Precision, Rollout, Steps, Target, Weights, GRID_CELLS, WORD_DIM,
+    keys, Codec, Floats, Limits, NamedTensor, Precision, Rollout, Steps, Target, Weights, GRID_CELLS,
+    WORD_DIM,
 };
 use omt_learner::accounting::{Counters, Verdict};
 use omt_learner::broadcast::Broadcaster;
@@ -68,8 +69,11 @@ fn rollout() -> Rollout {
     }
 }
 
-const BACKOFF: Backoff =
-    Backoff { init: Duration::from_millis(50), max: Duration::from_millis(500), query_timeout: Duration::from_secs(2) };
+const BACKOFF: Backoff = Backoff {
+    init: Duration::from_millis(50),
+    max: Duration::from_millis(500),
+    query_timeout: Duration::from_secs(2),
+};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn late_joiner_big_weights_and_garbage_rollouts() {
@@ -82,7 +86,8 @@ async fn late_joiner_big_weights_and_garbage_rollouts() {
 
     let actor = within(10, "actor open", omt_actor::net::open_session(&z)).await.unwrap();
     let mut source = within(10, "weight source", WeightSource::declare(&actor, codec())).await.unwrap();
-    let first = within(20, "late-joiner query", source.fetch_latest(BACKOFF, Duration::from_secs(15))).await.unwrap();
+    let first =
+        within(20, "late-joiner query", source.fetch_latest(BACKOFF, Duration::from_secs(15))).await.unwrap();
     assert_eq!(first, weights(1, 10));
 
     // 4 Mi floats = 16 MiB in one Block publication.
@@ -94,8 +99,11 @@ async fn late_joiner_big_weights_and_garbage_rollouts() {
     assert_eq!(source.version(), Some(2));
 
     // A garbage payload and a valid rollout on the rollout key: one rejected, one accepted, both counted.
-    within(10, "garbage put", actor.put(keys::rollout(RUN, 0), b"definitely not a rollout".to_vec())).await.unwrap();
-    let publisher = within(10, "rollout publisher", MessagePublisher::rollouts(&actor, codec(), 0)).await.unwrap();
+    within(10, "garbage put", actor.put(keys::rollout(RUN, 0), b"definitely not a rollout".to_vec()))
+        .await
+        .unwrap();
+    let publisher =
+        within(10, "rollout publisher", MessagePublisher::rollouts(&actor, codec(), 0)).await.unwrap();
     within(10, "send rollout", publisher.send_rollout(&rollout())).await.unwrap();
     let mut counters = Counters::default();
     let mut accepted = None;
@@ -131,7 +139,9 @@ async fn actor_survives_a_learner_restart() {
     let learner = within(10, "learner reopen", omt_learner::net::open_session(&z)).await.unwrap();
     let broadcaster = within(10, "broadcaster again", Broadcaster::declare(&learner, codec())).await.unwrap();
     within(10, "publish v5", broadcaster.publish(&weights(5, 10))).await.unwrap();
-    let w = within(30, "query after restart", source.fetch_latest(BACKOFF, Duration::from_secs(25))).await.unwrap();
+    let w = within(30, "query after restart", source.fetch_latest(BACKOFF, Duration::from_secs(25)))
+        .await
+        .unwrap();
     assert_eq!(w.version, 5);
 
     within(10, "actor close", actor.close()).await.unwrap();

@@ -85,7 +85,10 @@ impl MessagePublisher {
     pub async fn send<M: Message>(&self, msg: &M) -> Result<usize, NetError> {
         let bytes = self.codec.encode(msg)?;
         let len = bytes.len();
-        self.publisher.put(bytes).await.map_err(net_err(format!("publishing on {}", self.publisher.key_expr())))?;
+        self.publisher
+            .put(bytes)
+            .await
+            .map_err(net_err(format!("publishing on {}", self.publisher.key_expr())))?;
         Ok(len)
     }
 
@@ -124,8 +127,10 @@ impl WeightSource {
     /// Subscribes to `codec`'s run's weight broadcasts (before any query, so no version is missed).
     pub async fn declare(session: &Session, codec: Codec) -> Result<WeightSource, NetError> {
         let key = keys::weights(codec.run());
-        let sub =
-            session.declare_subscriber(key.clone()).await.map_err(net_err(format!("subscribing to {key}")))?;
+        let sub = session
+            .declare_subscriber(key.clone())
+            .await
+            .map_err(net_err(format!("subscribing to {key}")))?;
         Ok(WeightSource { session: session.clone(), sub, codec, version: None, rejected: 0 })
     }
 

@@ -73,7 +73,13 @@ impl Counters {
     }
 
     /// Decodes `payload` with `codec` and checks its lag against `current_version`, counting the outcome.
-    pub fn admit(&mut self, codec: &Codec, payload: &[u8], current_version: u64, max_policy_lag: u64) -> Verdict {
+    pub fn admit(
+        &mut self,
+        codec: &Codec,
+        payload: &[u8],
+        current_version: u64,
+        max_policy_lag: u64,
+    ) -> Verdict {
         self.received += 1;
         let rollout = match codec.decode::<Rollout>(payload) {
             Ok(r) => r,
@@ -137,11 +143,20 @@ mod tests {
         let codec = Codec::new("r", Limits::default()).unwrap();
         let mut c = Counters::default();
         assert!(matches!(c.admit(&codec, &codec.encode(&rollout(8)).unwrap(), 10, 5), Verdict::Accepted(_)));
-        assert!(matches!(c.admit(&codec, &codec.encode(&rollout(2)).unwrap(), 10, 5), Verdict::Stale { lag: 8 }));
-        assert!(matches!(c.admit(&codec, &codec.encode(&rollout(11)).unwrap(), 10, 5), Verdict::Future { .. }));
+        assert!(matches!(
+            c.admit(&codec, &codec.encode(&rollout(2)).unwrap(), 10, 5),
+            Verdict::Stale { lag: 8 }
+        ));
+        assert!(matches!(
+            c.admit(&codec, &codec.encode(&rollout(11)).unwrap(), 10, 5),
+            Verdict::Future { .. }
+        ));
         assert!(matches!(c.admit(&codec, b"garbage", 10, 5), Verdict::Rejected(Reason::BadMagic)));
         let other = Codec::new("s", Limits::default()).unwrap();
-        assert!(matches!(c.admit(&codec, &other.encode(&rollout(9)).unwrap(), 10, 5), Verdict::Rejected(Reason::WrongRun)));
+        assert!(matches!(
+            c.admit(&codec, &other.encode(&rollout(9)).unwrap(), 10, 5),
+            Verdict::Rejected(Reason::WrongRun)
+        ));
         assert_eq!((c.received, c.accepted, c.dropped_stale, c.dropped_future, c.frames), (5, 1, 1, 1, 1));
         assert_eq!((c.rejected["bad_magic"], c.rejected["wrong_run"], c.rejected_total()), (1, 1, 2));
         assert!(c.balanced());

@@ -61,7 +61,9 @@ pub struct Checkpoint {
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
     /// The file system refused.
-    #[error("checkpoint {path}: {source} (fix: check that the run folder is writable and the disk not full)")]
+    #[error(
+        "checkpoint {path}: {source} (fix: check that the run folder is writable and the disk not full)"
+    )]
     Io {
         /// The file or folder.
         path: PathBuf,
@@ -110,8 +112,11 @@ fn updates_of(name: &str) -> Option<u64> {
 fn tensor_bytes(path: &Path, name: &str, t: &Tensor) -> Result<(Vec<usize>, Vec<u8>), CheckpointError> {
     let t = t.detach().to_device(tch::Device::Cpu).to_kind(tch::Kind::Float).contiguous();
     let shape = t.size().iter().map(|&d| d as usize).collect();
-    let values = Vec::<f32>::try_from(t.flatten(0, -1))
-        .map_err(|source| CheckpointError::Tensor { path: path.to_owned(), name: name.to_owned(), source })?;
+    let values = Vec::<f32>::try_from(t.flatten(0, -1)).map_err(|source| CheckpointError::Tensor {
+        path: path.to_owned(),
+        name: name.to_owned(),
+        source,
+    })?;
     Ok((shape, values.iter().flat_map(|v| v.to_le_bytes()).collect()))
 }
 
@@ -136,7 +141,9 @@ pub fn write(dir: &Path, ckpt: &Checkpoint) -> Result<PathBuf, CheckpointError> 
     let views = named
         .iter()
         .map(|(k, shape, bytes)| {
-            TensorView::new(Dtype::F32, shape.clone(), bytes).map(|v| (k.clone(), v)).map_err(|e| corrupt(format!("{e:?}")))
+            TensorView::new(Dtype::F32, shape.clone(), bytes)
+                .map(|v| (k.clone(), v))
+                .map_err(|e| corrupt(format!("{e:?}")))
         })
         .collect::<Result<Vec<_>, _>>()?;
     let meta_json = serde_json::to_string(&meta).map_err(|e| corrupt(e.to_string()))?;
@@ -159,7 +166,8 @@ pub fn write(dir: &Path, ckpt: &Checkpoint) -> Result<PathBuf, CheckpointError> 
 pub fn read(path: &Path) -> Result<Checkpoint, CheckpointError> {
     let bytes = std::fs::read(path).map_err(io_err(path))?;
     let corrupt = |detail: String| CheckpointError::Corrupt { path: path.to_owned(), detail };
-    let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| corrupt(format!("bad header: {e:?}")))?;
+    let (_, header) =
+        SafeTensors::read_metadata(&bytes).map_err(|e| corrupt(format!("bad header: {e:?}")))?;
     let meta_json = header
         .metadata()
         .as_ref()
@@ -174,7 +182,10 @@ pub fn read(path: &Path) -> Result<Checkpoint, CheckpointError> {
     tensors.sort_by(|a, b| a.0.cmp(&b.0));
     let checksum = tensors.iter().fold(FNV_OFFSET, |h, (_, v)| fnv1a(h, v.data()));
     if checksum != meta.checksum {
-        return Err(corrupt(format!("checksum {checksum:#x}, {:#x} written: the tensor bytes are damaged", meta.checksum)));
+        return Err(corrupt(format!(
+            "checksum {checksum:#x}, {:#x} written: the tensor bytes are damaged",
+            meta.checksum
+        )));
     }
     let mut model = Vec::new();
     let mut optimizer = Vec::new();
@@ -320,8 +331,11 @@ mod tests {
             write(dir.path(), &sample(u)).unwrap();
         }
         prune(dir.path(), 2).unwrap();
-        let names: Vec<String> =
-            list(dir.path()).unwrap().iter().map(|p| p.file_name().unwrap().to_string_lossy().into()).collect();
+        let names: Vec<String> = list(dir.path())
+            .unwrap()
+            .iter()
+            .map(|p| p.file_name().unwrap().to_string_lossy().into())
+            .collect();
         assert_eq!(names, [file_name(10), file_name(20)]);
         assert_eq!(latest(&dir.path().join("missing")).unwrap(), None);
     }

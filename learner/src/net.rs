@@ -15,7 +15,9 @@ use zenoh::Session;
 
 /// A Zenoh operation of the learner failed.
 #[derive(Debug, thiserror::Error)]
-#[error("zenoh: {what}: {detail} (fix: check the `zenoh` section of the config: endpoints, ports in use, mode)")]
+#[error(
+    "zenoh: {what}: {detail} (fix: check the `zenoh` section of the config: endpoints, ports in use, mode)"
+)]
 pub struct NetError {
     /// What the learner was doing.
     pub what: String,
