@@ -6,8 +6,8 @@
 
 pub mod action;
 pub mod cli;
-pub mod model;
 pub mod config;
+pub mod model;
 pub mod objects;
 pub mod osm;
 pub mod wire;
