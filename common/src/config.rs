@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+use crate::model::ModelConfig;
 use crate::objects::{split_of, Split};
 use crate::wire::{check_run_id, Limits, Precision};
 
@@ -35,31 +36,14 @@ impl Preset {
     }
 }
 
-/// Model names the config accepts (the `omt_common::model` variants).
-pub const MODEL_NAMES: [&str; 11] = [
-    "random",
-    "sp",
-    "baseline",
-    "baseline-lstm",
-    "omt",
-    "omt-no-object-memory",
-    "omt-no-scene-memory",
-    "omt-no-scene",
-    "omt-no-temporal-encoding",
-    "omt-no-transformer",
-    "omt-no-memory",
-];
-
 /// The whole configuration of a run.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
     /// Which preset the other values start from: "paper" or "quick".
     pub preset: Preset,
-    /// The model to train, one of [`MODEL_NAMES`].
-    pub model: String,
-    /// Memory size T of the Object-Scene Memory (4, 16 or 32 in the paper; the code's default 32).
-    pub memory: usize,
+    /// The network and its sizes (`[model]`, see `omt_common::model::ModelConfig`).
+    pub model: ModelConfig,
     /// Run naming and output folder.
     pub run: RunConfig,
     /// Environments: rooms, episode caps, rewards.
@@ -80,8 +64,7 @@ impl Default for Config {
     fn default() -> Self {
         Config {
             preset: Preset::Paper,
-            model: "omt".into(),
-            memory: 32,
+            model: ModelConfig::default(),
             run: RunConfig::default(),
             env: EnvConfig::default(),
             a3c: A3cConfig::default(),
@@ -405,7 +388,7 @@ impl Config {
             Preset::Paper => paper,
             Preset::Quick => Config {
                 preset,
-                memory: 4,
+                model: ModelConfig { memory: 4, ..paper.model.clone() },
                 env: EnvConfig {
                     rooms: ["FloorPlan1", "FloorPlan201", "FloorPlan301", "FloorPlan401"]
                         .map(String::from)
@@ -470,19 +453,8 @@ impl Config {
         let bad = |field: &'static str, value: String, fix: &str| {
             Err(ConfigError::Invalid { path: path.to_owned(), field, value, fix: fix.to_owned() })
         };
-        if !MODEL_NAMES.contains(&self.model.as_str()) {
-            return bad(
-                "model",
-                format!("{:?}", self.model),
-                &format!("use one of {}", MODEL_NAMES.join(", ")),
-            );
-        }
-        if !(1..=256).contains(&self.memory) {
-            return bad(
-                "memory",
-                self.memory.to_string(),
-                "use a memory size from 1 to 256 (paper: 4, 16, 32)",
-            );
+        if let Err(e) = self.model.validate() {
+            return bad("model", self.model.kind.name().to_owned(), &e.to_string());
         }
         if !self.run.id.is_empty() {
             if let Err(e) = check_run_id(&self.run.id) {
@@ -689,8 +661,11 @@ mod tests {
         assert!(e.contains("my.toml") && e.contains("gamma"), "{e}");
         let e = Config::from_toml("[a3c]\ngamma = 1.5\n", Path::new("my.toml")).unwrap_err().to_string();
         assert!(e.contains("my.toml") && e.contains("a3c.gamma") && e.contains("(0, 1]"), "{e}");
-        let e = Config::from_toml("model = \"omt2\"\n", Path::new("my.toml")).unwrap_err().to_string();
-        assert!(e.contains("model") && e.contains("baseline-lstm"), "{e}");
+        let e =
+            Config::from_toml("[model]\nkind = \"omt2\"\n", Path::new("my.toml")).unwrap_err().to_string();
+        assert!(e.contains("my.toml") && e.contains("omt2") && e.contains("baseline-lstm"), "{e}");
+        let e = Config::from_toml("[model]\nheads = 7\n", Path::new("my.toml")).unwrap_err().to_string();
+        assert!(e.contains("my.toml") && e.contains("heads"), "{e}");
         let e = Config::from_toml("[env]\nrooms = [\"FloorPlan22\"]\n", Path::new("m.toml"))
             .unwrap_err()
             .to_string();
