@@ -11,3 +11,4 @@ pub mod model;
 pub mod objects;
 pub mod osm;
 pub mod wire;
+pub mod wordvec;

@@ -1,7 +1,19 @@
-//! The `omt-sim` command line.
+//! The `omt-sim` command line: objects, render, map and stats (the dataset build lives in its own
+//! subcommands, added by the dataset code).
 
-use anyhow::Result;
-use clap::{Parser, Subcommand};
+use crate::image::Image;
+use crate::map::{draw_map, path_to_goal};
+use crate::render::{Geometry, RenderConfig, Renderer};
+use crate::scene::{generate, parse_scene_name, Scene, SCENE_NUMBERS};
+use crate::stats::{report, rooms_stats};
+use crate::table::StateTable;
+use crate::task::{object_grid, TaskConfig, GRID};
+use crate::world::{AgentState, World};
+use anyhow::{bail, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use omt_common::objects::{object_id, split_of, RoomType, Split, OBJECT_NAMES};
+use omt_common::wordvec::WordVectors;
+use std::path::PathBuf;
 
 /// omt's indoor simulator: rooms, views, maps and per-room datasets.
 #[derive(Parser, Debug)]
@@ -15,6 +27,76 @@ struct Cli {
 enum Command {
     /// List the object vocabulary and the paper's targets per room type.
     Objects,
+    /// Render one agent state: the RGB view, the view with labelled boxes, and the object grid (PNGs).
+    Render(RenderArgs),
+    /// Draw a room from above: walls, furniture, objects, reachable cells, optionally a shortest path.
+    Map(MapArgs),
+    /// Per room type: rooms, reachable cells, states, objects, target presence and visibility.
+    Stats(StatsArgs),
+}
+
+#[derive(Args, Debug)]
+struct RoomArgs {
+    /// Room name, FloorPlan1-30, 201-230, 301-330 or 401-430.
+    #[arg(long)]
+    scene: String,
+    /// Room generation seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+#[derive(Args, Debug)]
+struct RenderArgs {
+    #[command(flatten)]
+    room: RoomArgs,
+    /// Agent state `x,z,rotation,horizon`: cell column and row, rotation in degrees (0 = north, 90 =
+    /// east, multiples of 45), horizon -30 (up), 0 or 30 (down). Example: 3,4,90,0. `best` picks the
+    /// level state that sees the most object classes.
+    #[arg(allow_hyphen_values = true)]
+    state: String,
+    /// Target object for the object grid (default: the room type's first target present).
+    #[arg(long)]
+    target: Option<String>,
+    /// Output folder (created if missing).
+    #[arg(long, default_value = ".")]
+    out: PathBuf,
+    /// Image width.
+    #[arg(long, default_value_t = 400)]
+    width: usize,
+    /// Image height.
+    #[arg(long, default_value_t = 300)]
+    height: usize,
+}
+
+#[derive(Args, Debug)]
+struct MapArgs {
+    #[command(flatten)]
+    room: RoomArgs,
+    /// Output PNG file (default `<scene>_map.png`).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Draw the shortest path from this state (`x,z,rotation,horizon`) to where --target is visible.
+    #[arg(long, allow_hyphen_values = true, requires = "target")]
+    from: Option<String>,
+    /// Target for --from, and highlighted on the map.
+    #[arg(long)]
+    target: Option<String>,
+}
+
+#[derive(Args, Debug)]
+struct StatsArgs {
+    /// Rooms: all, train, val, eval, kitchen, living_room, bedroom, bathroom, or comma-separated names.
+    #[arg(long, default_value = "all")]
+    scenes: String,
+    /// Room generation seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Threads.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// Also write the per-room numbers as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
 }
 
 /// Parses the command line and runs the chosen subcommand.
@@ -22,10 +104,228 @@ pub fn run() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Objects => {
-            for ty in omt_common::objects::RoomType::ALL {
+            for ty in RoomType::ALL {
                 println!("{}: {}", ty.name(), ty.targets().join(", "));
             }
+            println!("vocabulary ({}): {}", OBJECT_NAMES.len(), OBJECT_NAMES.join(", "));
             Ok(())
         }
+        Command::Render(a) => render(a),
+        Command::Map(a) => map(a),
+        Command::Stats(a) => stats(a),
+    }
+}
+
+fn load(room: &RoomArgs) -> Result<Scene> {
+    Ok(generate(&room.scene, room.seed)?)
+}
+
+fn parse_target(name: &str, scene: &Scene) -> Result<u16> {
+    let id = object_id(name).with_context(|| {
+        format!(
+            "unknown target {name:?}: use an object name such as {} (list: `omt-sim objects`)",
+            scene.room_type.targets().join(", ")
+        )
+    })?;
+    if !scene.classes().contains(&id) {
+        bail!(
+            "target {name:?} is absent from {}: pick one of {}",
+            scene.name,
+            crate::env::present_targets(scene).join(", ")
+        );
+    }
+    Ok(id)
+}
+
+fn parse_state(text: &str, world: &World, scene: &Scene) -> Result<AgentState> {
+    let s = AgentState::parse(text)?;
+    if world.index(&s).is_none() {
+        return Err(crate::world::StateError::OffGrid(text.to_string(), scene.name.clone()).into());
+    }
+    Ok(s)
+}
+
+fn render(a: RenderArgs) -> Result<()> {
+    let scene = load(&a.room)?;
+    let world = World::new(&scene);
+    let target = match &a.target {
+        Some(t) => parse_target(t, &scene)?,
+        None => {
+            let present = crate::env::present_targets(&scene);
+            let first = present.first().or(scene.room_type.targets().first()).copied().unwrap_or("Undefined");
+            object_id(first).unwrap_or(0)
+        }
+    };
+    let state = if a.state == "best" { best_state(&scene)? } else { parse_state(&a.state, &world, &scene)? };
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(4);
+    let renderer =
+        Renderer::new(RenderConfig { width: a.width, height: a.height, threads, ..RenderConfig::default() })
+            .context("bad --width/--height")?;
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("cannot create output folder {}", a.out.display()))?;
+    let geom = Geometry::new(&scene);
+    let view = renderer.render_state(&geom, &state, true);
+    let dets = renderer.detections(&geom, &view);
+    let stem = format!("{}_{}", scene.name, state.label().replace([',', '-'], "_").replace("__", "_m"));
+    let rgb = Image::from_rgb(view.width, view.height, view.rgb.clone());
+    let p_rgb = a.out.join(format!("{stem}_rgb.png"));
+    rgb.save_png(&p_rgb)?;
+    // Boxes: red when visible (within 1.5 m), yellow otherwise; labels with distance.
+    let vis = TaskConfig::default().visibility_distance;
+    let mut boxed = rgb.clone();
+    for d in &dets {
+        let c = if d.distance <= vis { [255, 40, 40] } else { [255, 220, 0] };
+        let [x0, y0, x1, y1] = d.bbox.map(|v| v as i64);
+        boxed.outline(x0, y0, x1, y1, 1, c);
+        let text = format!("{} {:.1}", OBJECT_NAMES[d.class as usize], d.distance);
+        boxed.label(x0, (y0 - 7).max(0), &text, 1, [0, 0, 0], c);
+    }
+    let p_box = a.out.join(format!("{stem}_boxes.png"));
+    boxed.save_png(&p_box)?;
+    let grid = object_grid(&dets, target, view.width, view.height, WordVectors::global());
+    let cell = 16;
+    let mut gim = Image::new(GRID * cell, GRID * cell + 12, [0, 0, 0]);
+    for (y, row) in grid.iter().enumerate() {
+        for (x, v) in row.iter().enumerate() {
+            let g = (v.clamp(0.0, 1.0) * 255.0) as u8;
+            gim.fill(
+                (x * cell) as i64,
+                (y * cell) as i64,
+                ((x + 1) * cell) as i64 - 1,
+                ((y + 1) * cell) as i64 - 1,
+                [g, g, g],
+            );
+        }
+    }
+    gim.text(2, (GRID * cell + 3) as i64, OBJECT_NAMES[target as usize], 1, [255, 255, 0]);
+    let p_grid = a.out.join(format!("{stem}_grid.png"));
+    gim.save_png(&p_grid)?;
+    println!("{}\n{}\n{}", p_rgb.display(), p_box.display(), p_grid.display());
+    for d in &dets {
+        println!(
+            "{:<18} box {:?} pixels {:>6} distance {:.2} m{}",
+            OBJECT_NAMES[d.class as usize],
+            d.bbox,
+            d.pixels,
+            d.distance,
+            if d.distance <= vis { " visible" } else { "" }
+        );
+    }
+    Ok(())
+}
+
+/// The level state whose view has the most distinct classes (ties: the first).
+fn best_state(scene: &Scene) -> Result<AgentState> {
+    let renderer = Renderer::new(RenderConfig::default())?;
+    let table = StateTable::build(scene, &renderer, 2);
+    let score = |i: usize| {
+        let mut c: Vec<u16> = table.detections[i].iter().map(|d| d.class).collect();
+        c.sort_unstable();
+        c.dedup();
+        c.len()
+    };
+    let best = (0..table.world.num_states())
+        .filter(|&i| table.world.state(i).horizon == crate::world::LEVEL)
+        .max_by_key(|&i| (score(i), usize::MAX - i))
+        .context("the room has no reachable state")?;
+    Ok(table.world.state(best))
+}
+
+fn map(a: MapArgs) -> Result<()> {
+    let scene = load(&a.room)?;
+    let world = World::new(&scene);
+    let target = a.target.as_deref().map(|t| parse_target(t, &scene)).transpose()?;
+    let highlight: Vec<u16> = match target {
+        Some(t) => vec![t],
+        None => scene.room_type.targets().iter().filter_map(|t| object_id(t)).collect(),
+    };
+    let mut path = Vec::new();
+    if let (Some(from), Some(t)) = (&a.from, target) {
+        let start = parse_state(from, &world, &scene)?;
+        let renderer = Renderer::new(RenderConfig::default())?;
+        let table = StateTable::build(&scene, &renderer, 2);
+        let dist = table.goal_distances(t, TaskConfig::default().visibility_distance);
+        let s = table.world.index(&start).context("start state not in the table")?;
+        path = path_to_goal(&table.world, &dist, s);
+        if path.is_empty() {
+            bail!(
+                "no state of {} sees {} from {from}: pick another target or start",
+                scene.name,
+                OBJECT_NAMES[t as usize]
+            );
+        }
+        println!("shortest path: {} actions", path.len() - 1);
+    }
+    let im = draw_map(&scene, &world, &path, &highlight);
+    let out = a.out.unwrap_or_else(|| PathBuf::from(format!("{}_map.png", scene.name)));
+    im.save_png(&out)?;
+    println!("{}", out.display());
+    Ok(())
+}
+
+/// The room names a `--scenes` value selects.
+pub fn select_scenes(spec: &str) -> Result<Vec<String>> {
+    let all = SCENE_NUMBERS.iter().map(|n| (format!("FloorPlan{n}"), *n));
+    let pick =
+        |f: &dyn Fn(u32) -> bool| all.clone().filter(|(_, n)| f(*n)).map(|(s, _)| s).collect::<Vec<_>>();
+    let out = match spec {
+        "all" => pick(&|_| true),
+        "train" => pick(&|n| split_of(n) == Some(Split::Train)),
+        "val" => pick(&|n| split_of(n) == Some(Split::Val)),
+        "eval" => pick(&|n| split_of(n) == Some(Split::Eval)),
+        _ => match RoomType::ALL.iter().find(|t| t.name() == spec) {
+            Some(ty) => pick(&|n| RoomType::of_scene_number(n) == Some(*ty)),
+            None => {
+                let names: Vec<String> = spec.split(',').map(|s| s.trim().to_string()).collect();
+                for n in &names {
+                    parse_scene_name(n).with_context(|| {
+                        format!("bad --scenes {spec:?}: use all, train, val, eval, a room type (kitchen, living_room, bedroom, bathroom) or comma-separated room names")
+                    })?;
+                }
+                names
+            }
+        },
+    };
+    Ok(out)
+}
+
+fn stats(a: StatsArgs) -> Result<()> {
+    let names = select_scenes(&a.scenes)?;
+    if !(1..=64).contains(&a.threads) {
+        bail!("bad --threads {}: use 1 to 64", a.threads);
+    }
+    let renderer = Renderer::new(RenderConfig::default())?;
+    let t0 = std::time::Instant::now();
+    let rooms = rooms_stats(&names, a.seed, &renderer, a.threads, TaskConfig::default().visibility_distance)?;
+    let states: usize = rooms.iter().map(|r| r.states).sum();
+    print!("{}", report(&rooms));
+    println!(
+        "\n{} rooms, {states} states rendered in {:.1} s ({:.2} ms per view over {} threads)",
+        rooms.len(),
+        t0.elapsed().as_secs_f32(),
+        t0.elapsed().as_secs_f32() * 1000.0 / states.max(1) as f32,
+        a.threads
+    );
+    if let Some(p) = a.json {
+        let text = serde_json::to_string_pretty(&rooms)?;
+        std::fs::write(&p, text).with_context(|| format!("cannot write {}", p.display()))?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn scene_selections() {
+        assert_eq!(select_scenes("all").unwrap().len(), 120);
+        assert_eq!(select_scenes("train").unwrap().len(), 80);
+        assert_eq!(select_scenes("eval").unwrap().len(), 20);
+        assert_eq!(select_scenes("val").unwrap().len(), 20);
+        assert_eq!(select_scenes("bathroom").unwrap()[0], "FloorPlan401");
+        assert_eq!(select_scenes("FloorPlan1, FloorPlan2").unwrap(), vec!["FloorPlan1", "FloorPlan2"]);
+        let e = format!("{:#}", select_scenes("FloorPlan1,Kitchen9").unwrap_err());
+        assert!(e.contains("Kitchen9") && e.contains("living_room"), "{e}");
     }
 }

@@ -1,4 +1,20 @@
 //! omt-sim: an indoor simulator with AI2-THOR's task semantics.
+//!
+//! Data flow: [`scene`] generates a room, [`world`] turns its walkable cells into agent states and
+//! transitions, [`render`] draws a state's view and its boxes, [`task`] holds the episode rules
+//! (reward, termination, the object context grid) over per-state data, and [`env`] puts them together
+//! as `reset`/`step`. [`table`] computes the per-state data (boxes, goal distances) of a whole room,
+//! which the dataset builder stores. [`image`], [`map`] and [`stats`] serve people.
 
 pub mod cli;
 pub mod encoder;
+pub mod env;
+pub mod image;
+pub mod map;
+pub mod render;
+pub mod rng;
+pub mod scene;
+pub mod stats;
+pub mod table;
+pub mod task;
+pub mod world;

@@ -1,0 +1,1622 @@
+//! The room generator: iTHOR's 120 room names become rooms with type-specific furniture and object
+//! placement rules, deterministically from the name and a seed.
+//!
+//! The rules follow where things are in AI2-THOR (REFERENCE.md, issue 3): appliances on counter
+//! tops, the fridge against a wall, pillows on sofas, arm chairs and beds, the television on a stand
+//! or dresser facing the room, the light switch beside the door, the toilet paper on its hanger by the
+//! toilet, and so on. Every placement is checked against the floor plan, the other furniture, the
+//! door's clearance and the connectivity of the walkable cells, and retried a bounded number of times;
+//! a target that cannot be placed is simply absent (see [`Scene::absent_targets`]).
+
+use super::catalog::{small_size, style_of, Material};
+use super::{Aabb, Part, Scene, AGENT_HALF, CELL};
+use crate::rng::Rng;
+use omt_common::objects::{object_id, ObjectId, RoomType};
+
+/// All 120 iTHOR scene numbers, kitchens first.
+pub const SCENE_NUMBERS: [u32; 120] = {
+    let mut out = [0u32; 120];
+    let firsts = [1u32, 201, 301, 401];
+    let mut t = 0;
+    while t < 4 {
+        let mut k = 0;
+        while k < 30 {
+            out[t * 30 + k] = firsts[t] + k as u32;
+            k += 1;
+        }
+        t += 1;
+    }
+    out
+};
+
+/// Errors naming a room.
+#[derive(Debug, thiserror::Error)]
+pub enum GenError {
+    /// The name is not one of iTHOR's 120 rooms.
+    #[error("unknown room {0:?}: use FloorPlan1-30 (kitchens), FloorPlan201-230 (living rooms), FloorPlan301-330 (bedrooms) or FloorPlan401-430 (bathrooms)")]
+    UnknownScene(String),
+}
+
+/// The scene number and room type of an iTHOR name such as `FloorPlan201`.
+pub fn parse_scene_name(name: &str) -> Result<(u32, RoomType), GenError> {
+    let unknown = || GenError::UnknownScene(name.to_string());
+    let digits = name.strip_prefix("FloorPlan").ok_or_else(unknown)?;
+    if digits.starts_with('0') || digits.starts_with('+') {
+        return Err(unknown());
+    }
+    let n: u32 = digits.parse().map_err(|_| unknown())?;
+    let ty = RoomType::of_scene_number(n).ok_or_else(unknown)?;
+    Ok((n, ty))
+}
+
+/// Generates room `name` (an iTHOR name) with `seed`; the same pair always gives the same room.
+pub fn generate(name: &str, seed: u64) -> Result<Scene, GenError> {
+    let (_, ty) = parse_scene_name(name)?;
+    let mut b = Builder::new(name, ty, seed);
+    b.floor_plan();
+    b.door();
+    match ty {
+        RoomType::Kitchen => b.kitchen(),
+        RoomType::LivingRoom => b.living_room(),
+        RoomType::Bedroom => b.bedroom(),
+        RoomType::Bathroom => b.bathroom(),
+    }
+    Ok(b.scene)
+}
+
+/// The class id of a vocabulary name used by the generator (all are in the vocabulary: a test checks).
+fn id(name: &str) -> ObjectId {
+    object_id(name).unwrap_or(0)
+}
+
+/// A place on the floor with a front: local `u` runs along the width, `v` from the back (0) to the
+/// front (depth).
+#[derive(Clone, Copy, Debug)]
+struct Frame {
+    x0: f32,
+    z0: f32,
+    x1: f32,
+    z1: f32,
+    /// Direction the front faces: 0 north (+z), 1 east (+x), 2 south, 3 west.
+    facing: u8,
+    w: f32,
+    d: f32,
+}
+
+impl Frame {
+    fn new(cx: f32, cz: f32, w: f32, d: f32, facing: u8) -> Frame {
+        let (hx, hz) = if facing % 2 == 0 { (w / 2.0, d / 2.0) } else { (d / 2.0, w / 2.0) };
+        Frame { x0: cx - hx, z0: cz - hz, x1: cx + hx, z1: cz + hz, facing, w, d }
+    }
+
+    fn world(&self, u: f32, v: f32) -> (f32, f32) {
+        match self.facing {
+            0 => (self.x0 + u, self.z0 + v),
+            2 => (self.x1 - u, self.z1 - v),
+            1 => (self.x0 + v, self.z1 - u),
+            _ => (self.x1 - v, self.z0 + u),
+        }
+    }
+
+    fn aabb(&self, u0: f32, u1: f32, v0: f32, v1: f32, y0: f32, y1: f32) -> Aabb {
+        let (ax, az) = self.world(u0, v0);
+        let (bx, bz) = self.world(u1, v1);
+        Aabb::new([ax, y0, az], [bx, y1, bz])
+    }
+
+    fn rect(&self) -> [f32; 4] {
+        [self.x0, self.z0, self.x1, self.z1]
+    }
+
+    /// A point `out` metres in front of the middle of the front edge.
+    fn front_point(&self, out: f32) -> (f32, f32) {
+        self.world(self.w / 2.0, self.d + out)
+    }
+}
+
+/// A flat top where small objects can stand.
+#[derive(Clone, Debug)]
+struct Surface {
+    rect: [f32; 4],
+    y: f32,
+    facing: u8,
+    items: Vec<[f32; 4]>,
+    /// Largest object height that fits (shelves have a board above).
+    clearance: f32,
+}
+
+/// A wall edge: floor cell `(i, j)` with no floor in direction `dir` (0 N, 1 E, 2 S, 3 W).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct Slot {
+    i: i32,
+    j: i32,
+    dir: u8,
+}
+
+const DIRS: [(i32, i32); 4] = [(0, 1), (1, 0), (0, -1), (-1, 0)];
+
+impl Slot {
+    /// The wall line's point at the middle of this edge, and the unit vector along the wall.
+    fn wall_point(&self) -> (f32, f32) {
+        let (cx, cz) = Scene::cell_centre(self.i, self.j);
+        let (dx, dz) = DIRS[self.dir as usize];
+        (cx + dx as f32 * CELL / 2.0, cz + dz as f32 * CELL / 2.0)
+    }
+
+    /// The direction facing away from this wall, into the room.
+    fn inward(&self) -> u8 {
+        (self.dir + 2) % 4
+    }
+}
+
+struct Builder {
+    scene: Scene,
+    rng: Rng,
+    /// Footprints of everything standing on the floor (blocking or not), with heights.
+    floor_items: Vec<Aabb>,
+    /// Rectangles kept free (the door's way in).
+    reserved: Vec<[f32; 4]>,
+    surfaces: Vec<Surface>,
+    used_slots: Vec<Slot>,
+    walk: Vec<bool>,
+}
+
+impl Builder {
+    fn new(name: &str, ty: RoomType, seed: u64) -> Builder {
+        let mut rng = Rng::from_name(name, seed);
+        let (cols, rows) = match ty {
+            RoomType::Kitchen => (rng.int(8, 12), rng.int(7, 10)),
+            RoomType::LivingRoom => (rng.int(11, 15), rng.int(9, 12)),
+            RoomType::Bedroom => (rng.int(9, 12), rng.int(8, 10)),
+            RoomType::Bathroom => (rng.int(5, 7), rng.int(4, 6)),
+        };
+        let mut scene = Scene::empty(name, ty, cols as usize, rows as usize);
+        let vary = |rng: &mut Rng, c: [f32; 3], k: f32| {
+            let s = rng.range(1.0 - k, 1.0 + k);
+            [
+                (c[0] * s * rng.range(0.95, 1.05)).min(1.0),
+                (c[1] * s).min(1.0),
+                (c[2] * s * rng.range(0.95, 1.05)).min(1.0),
+            ]
+        };
+        let (floor_c, floor_m, wall_c, wall_m) = match ty {
+            RoomType::Kitchen => ([0.78, 0.76, 0.72], Material::Tile, [0.93, 0.9, 0.8], Material::Paint),
+            RoomType::LivingRoom => ([0.62, 0.44, 0.28], Material::Wood, [0.86, 0.82, 0.72], Material::Paint),
+            RoomType::Bedroom => ([0.62, 0.56, 0.5], Material::Carpet, [0.72, 0.8, 0.86], Material::Paint),
+            RoomType::Bathroom => {
+                ([0.85, 0.88, 0.9], Material::SmallTile, [0.8, 0.88, 0.92], Material::SmallTile)
+            }
+        };
+        scene.floor.color = vary(&mut rng, floor_c, 0.12);
+        scene.floor.material = floor_m;
+        scene.wall.color = vary(&mut rng, wall_c, 0.08);
+        scene.wall.material = wall_m;
+        scene.ceiling = rng.range(2.5, 2.8);
+        let walk = scene.inside.clone();
+        Builder {
+            scene,
+            rng,
+            floor_items: Vec::new(),
+            reserved: Vec::new(),
+            surfaces: Vec::new(),
+            used_slots: Vec::new(),
+            walk,
+        }
+    }
+
+    fn cols(&self) -> i32 {
+        self.scene.cols as i32
+    }
+
+    fn rows(&self) -> i32 {
+        self.scene.rows as i32
+    }
+
+    /// Rectangle, L-shape or a partition wall.
+    fn floor_plan(&mut self) {
+        let (c, r) = (self.cols(), self.rows());
+        let bath = self.scene.room_type == RoomType::Bathroom;
+        let roll = self.rng.f32();
+        if roll < 0.45 {
+            // rectangle
+        } else if roll < 0.78 || bath {
+            let a = self.rng.int((c / 4).max(2), c / 2 - 1);
+            let b = self.rng.int((r / 4).max(2), r / 2 - 1);
+            let (east, north) = (self.rng.chance(0.5), self.rng.chance(0.5));
+            for j in 0..b {
+                for i in 0..a {
+                    let ii = if east { c - 1 - i } else { i };
+                    let jj = if north { r - 1 - j } else { j };
+                    self.scene.inside[(jj * c + ii) as usize] = false;
+                }
+            }
+        } else {
+            // A partition: a wall stub one cell thick from a wall into the room.
+            let along_x = self.rng.chance(0.5);
+            let (span, other) = if along_x { (c, r) } else { (r, c) };
+            let at = self.rng.int(3, other - 4);
+            let len = self.rng.int(span * 3 / 10, span / 2);
+            let from_far = self.rng.chance(0.5);
+            for k in 0..len {
+                let k = if from_far { span - 1 - k } else { k };
+                let (i, j) = if along_x { (k, at) } else { (at, k) };
+                self.scene.inside[(j * c + i) as usize] = false;
+            }
+        }
+        self.scene.rebuild_walls();
+        self.walk = self.scene.inside.clone();
+    }
+
+    fn slots(&self) -> Vec<Slot> {
+        let mut out = Vec::new();
+        for j in 0..self.rows() {
+            for i in 0..self.cols() {
+                if !self.scene.is_inside(i, j) {
+                    continue;
+                }
+                for (dir, (dx, dz)) in DIRS.iter().enumerate() {
+                    if !self.scene.is_inside(i + dx, j + dz) {
+                        out.push(Slot { i, j, dir: dir as u8 });
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// The slot next to `s` along its wall (`step` = +1 or -1 along the wall's axis), if the wall goes on.
+    fn neighbour_slot(&self, s: Slot, step: i32) -> Option<Slot> {
+        let (dx, dz) = DIRS[s.dir as usize];
+        let (ai, aj) = if dx == 0 { (step, 0) } else { (0, step) };
+        let n = Slot { i: s.i + ai, j: s.j + aj, dir: s.dir };
+        (self.scene.is_inside(n.i, n.j) && !self.scene.is_inside(n.i + dx, n.j + dz)).then_some(n)
+    }
+
+    fn door(&mut self) {
+        let slots = self.slots();
+        for _ in 0..100 {
+            let s = slots[self.rng.index(slots.len())];
+            let Some(n) = self.neighbour_slot(s, 1) else { continue };
+            let (ax, az) = s.wall_point();
+            let (bx, bz) = n.wall_point();
+            let (mx, mz) = ((ax + bx) / 2.0, (az + bz) / 2.0);
+            let (dx, dz) = DIRS[s.dir as usize];
+            // The door panel: 0.9 m wide, 2.05 m high, just inside the wall.
+            let (hw, t) = (0.45, 0.03);
+            let aabb = if dx == 0 {
+                Aabb::new([mx - hw, 0.0, mz - dz as f32 * t], [mx + hw, 2.05, mz])
+            } else {
+                Aabb::new([mx - dx as f32 * t, 0.0, mz - hw], [mx, 2.05, mz + hw])
+            };
+            let c = self.rng.range(0.75, 1.1);
+            self.scene.structure.push(Part {
+                aabb,
+                color: [0.45 * c, 0.3 * c, 0.18 * c],
+                material: Material::Wood,
+            });
+            // Keep the way in free: the two door cells and two cells into the room.
+            let (ix, iz) = (-dx as f32, -dz as f32);
+            let far = (mx + ix * 1.0, mz + iz * 1.0);
+            self.reserved.push([
+                mx.min(far.0) - 0.5,
+                mz.min(far.1) - 0.5,
+                mx.max(far.0) + 0.5,
+                mz.max(far.1) + 0.5,
+            ]);
+            self.used_slots.extend([s, n]);
+            // The light switch beside the door, at 1.2 m.
+            let side = if self.rng.chance(0.5) { -1 } else { 1 };
+            for step in [side, -side] {
+                let next = if step == 1 { self.neighbour_slot(n, 1) } else { self.neighbour_slot(s, -1) };
+                if let Some(sw) = next {
+                    let (px, pz) = if step == 1 { n.wall_point() } else { s.wall_point() };
+                    let off = step as f32 * 0.4;
+                    let (px, pz) = if dx == 0 { (px + off, pz) } else { (px, pz + off) };
+                    self.wall_fixture(id("LightSwitch"), sw, (px, pz), 0.08, 1.15, 1.27, 0.02);
+                    break;
+                }
+            }
+            return;
+        }
+    }
+
+    /// Puts a thin box of class `class` on the wall of `slot` centred at `at`, `width` wide, between
+    /// heights `y0` and `y1`, `depth` thick.
+    #[allow(clippy::too_many_arguments)]
+    fn wall_fixture(
+        &mut self,
+        class: ObjectId,
+        slot: Slot,
+        at: (f32, f32),
+        width: f32,
+        y0: f32,
+        y1: f32,
+        depth: f32,
+    ) -> usize {
+        let (dx, dz) = DIRS[slot.dir as usize];
+        let (wx, wz) = slot.wall_point();
+        let hw = width / 2.0;
+        let aabb = if dx == 0 {
+            Aabb::new([at.0 - hw, y0, wz - dz as f32 * depth], [at.0 + hw, y1, wz])
+        } else {
+            Aabb::new([wx - dx as f32 * depth, y0, at.1 - hw], [wx, y1, at.1 + hw])
+        };
+        let part = self.part(class, aabb);
+        self.used_slots.push(slot);
+        if width > CELL {
+            self.used_slots
+                .extend([1, -1].iter().filter_map(|d| self.neighbour_slot(slot, *d)).collect::<Vec<_>>());
+        }
+        self.scene.add(class, vec![part], false)
+    }
+
+    /// A wall slot that is free, not behind anything taller than `y0`, with wall enough for `width`,
+    /// and (optionally) the closest to a point.
+    fn free_wall_slot(&mut self, y0: f32, near: Option<(f32, f32)>, width: f32) -> Option<Slot> {
+        let mut slots: Vec<Slot> = self
+            .slots()
+            .into_iter()
+            .filter(|s| !self.used_slots.contains(s))
+            // Wider than a cell: the wall must go on at both sides.
+            .filter(|s| {
+                width <= CELL - 0.02
+                    || [1, -1]
+                        .iter()
+                        .all(|d| self.neighbour_slot(*s, *d).is_some_and(|n| !self.used_slots.contains(&n)))
+            })
+            .filter(|s| {
+                let (wx, wz) = s.wall_point();
+                let (dx, dz) = DIRS[s.dir as usize];
+                let (fx, fz) = (wx - dx as f32 * 0.3, wz - dz as f32 * 0.3);
+                let r = [wx.min(fx) - 0.2, wz.min(fz) - 0.2, wx.max(fx) + 0.2, wz.max(fz) + 0.2];
+                !self.floor_items.iter().any(|b| b.max[1] > y0 && b.overlaps_xz(r[0], r[1], r[2], r[3]))
+            })
+            .collect();
+        if slots.is_empty() {
+            return None;
+        }
+        match near {
+            Some((x, z)) => {
+                slots.sort_by(|a, b| {
+                    let da = dist2(a.wall_point(), (x, z));
+                    let db = dist2(b.wall_point(), (x, z));
+                    da.total_cmp(&db)
+                });
+                Some(slots[0])
+            }
+            None => Some(slots[self.rng.index(slots.len())]),
+        }
+    }
+
+    /// A part of class `class`'s look with this instance's colour variation.
+    fn part(&mut self, class: ObjectId, aabb: Aabb) -> Part {
+        let (c, material) = style_of(class);
+        let s = self.rng.range(0.82, 1.12);
+        let color = [
+            (c[0] * s * self.rng.range(0.93, 1.07)).min(1.0),
+            (c[1] * s).min(1.0),
+            (c[2] * s * self.rng.range(0.93, 1.07)).min(1.0),
+        ];
+        Part { aabb, color, material }
+    }
+
+    fn part_color(aabb: Aabb, color: [f32; 3], material: Material) -> Part {
+        Part { aabb, color, material }
+    }
+
+    /// Whether a footprint fits: on the floor plan, clear of other floor items, the reserved way in,
+    /// and (for blocking items) without cutting any walkable cell off the rest.
+    fn fits(&self, r: [f32; 4], blocks: bool) -> bool {
+        let eps = 0.01;
+        if r[0] < -eps || r[1] < -eps {
+            return false;
+        }
+        // Every cell the footprint covers must have floor.
+        let (i0, i1) = ((r[0] / CELL + eps).floor() as i32, ((r[2] / CELL) - eps).floor() as i32);
+        let (j0, j1) = ((r[1] / CELL + eps).floor() as i32, ((r[3] / CELL) - eps).floor() as i32);
+        for j in j0..=j1 {
+            for i in i0..=i1 {
+                if !self.scene.is_inside(i, j) {
+                    return false;
+                }
+            }
+        }
+        let g = 0.03;
+        if self.floor_items.iter().any(|b| b.overlaps_xz(r[0] - g, r[1] - g, r[2] + g, r[3] + g)) {
+            return false;
+        }
+        if self.reserved.iter().any(|q| r[0] < q[2] && q[0] < r[2] && r[1] < q[3] && q[1] < r[3]) {
+            return false;
+        }
+        if blocks {
+            let before = largest_component(&self.walk, self.scene.cols, self.scene.rows);
+            let mut after = self.walk.clone();
+            let newly = block_rect(&mut after, self.scene.cols, self.scene.rows, r);
+            let left = largest_component(&after, self.scene.cols, self.scene.rows);
+            if left + newly < before || left < 4 {
+                return false;
+            }
+        }
+        true
+    }
+
+    fn commit(&mut self, r: [f32; 4], height: f32, blocks: bool) {
+        self.floor_items.push(Aabb::new([r[0], 0.0, r[1]], [r[2], height, r[3]]));
+        if blocks {
+            let (c, rr) = (self.scene.cols, self.scene.rows);
+            block_rect(&mut self.walk, c, rr, r);
+        }
+    }
+
+    /// A frame `w x d` with its back against a wall (facing into the room).
+    fn against_wall(&mut self, w: f32, d: f32, height: f32, prefer: Option<u8>) -> Option<Frame> {
+        let slots = self.slots();
+        for attempt in 0..120 {
+            let s = slots[self.rng.index(slots.len())];
+            if let Some(p) = prefer {
+                if attempt < 60 && s.inward() != p {
+                    continue;
+                }
+            }
+            let shift = self.rng.int(-1, 1) as f32 * 0.25;
+            if let Some(f) = self.frame_at_slot(s, w, d, shift) {
+                if self.fits(f.rect(), true) && self.approachable_after(&f) {
+                    self.commit(f.rect(), height, true);
+                    return Some(f);
+                }
+            }
+        }
+        None
+    }
+
+    fn frame_at_slot(&self, s: Slot, w: f32, d: f32, shift: f32) -> Option<Frame> {
+        let (wx, wz) = s.wall_point();
+        let (dx, dz) = DIRS[s.dir as usize];
+        let gap = 0.02;
+        let (cx, cz) = (wx - dx as f32 * (gap + d / 2.0), wz - dz as f32 * (gap + d / 2.0));
+        let (cx, cz) = if dx == 0 { (cx + shift, cz) } else { (cx, cz + shift) };
+        Some(Frame::new(cx, cz, w, d, s.inward()))
+    }
+
+    /// Whether, once `f` blocks its cells, the cell in front is still walkable.
+    fn approachable_after(&self, f: &Frame) -> bool {
+        let mut walk = self.walk.clone();
+        block_rect(&mut walk, self.scene.cols, self.scene.rows, f.rect());
+        [0.3, 0.55].iter().any(|out| {
+            let (x, z) = f.front_point(*out);
+            let (i, j) = ((x / CELL).floor() as i32, (z / CELL).floor() as i32);
+            self.scene.is_inside(i, j) && walk[(j * self.cols() + i) as usize]
+        })
+    }
+
+    /// A free-standing frame, near `near` when given (within `radius`), else anywhere.
+    fn free_standing(
+        &mut self,
+        w: f32,
+        d: f32,
+        height: f32,
+        near: Option<(f32, f32, f32)>,
+        facing: Option<u8>,
+    ) -> Option<Frame> {
+        let (xm, zm) = (self.cols() as f32 * CELL, self.rows() as f32 * CELL);
+        for _ in 0..150 {
+            let (cx, cz) = match near {
+                Some((x, z, rad)) => (x + self.rng.range(-rad, rad), z + self.rng.range(-rad, rad)),
+                None => (self.rng.range(0.5, xm - 0.5), self.rng.range(0.5, zm - 0.5)),
+            };
+            let (cx, cz) = ((cx * 4.0).round() / 4.0, (cz * 4.0).round() / 4.0);
+            let f = Frame::new(cx, cz, w, d, facing.unwrap_or(self.rng.int(0, 3) as u8));
+            if self.fits(f.rect(), true) && self.approachable_after(&f) {
+                self.commit(f.rect(), height, true);
+                return Some(f);
+            }
+        }
+        None
+    }
+
+    fn add_surface(&mut self, f: &Frame, u0: f32, u1: f32, v0: f32, v1: f32, y: f32, clearance: f32) {
+        let a = f.aabb(u0, u1, v0, v1, y, y);
+        self.surfaces.push(Surface {
+            rect: [a.min[0], a.min[2], a.max[0], a.max[2]],
+            y,
+            facing: f.facing,
+            items: Vec::new(),
+            clearance,
+        });
+    }
+
+    /// Puts a small object on one of `surfaces` (indices), trying each in random order.
+    fn put_on(&mut self, name: &str, surfaces: &[usize]) -> bool {
+        let Some(size) = small_size(name) else { return false };
+        let mut order: Vec<usize> = surfaces.to_vec();
+        for k in (1..order.len()).rev() {
+            order.swap(k, self.rng.index(k + 1));
+        }
+        for &si in &order {
+            let s = &self.surfaces[si];
+            if size[2] > s.clearance {
+                continue;
+            }
+            for _ in 0..20 {
+                let s = &self.surfaces[si];
+                let turn = self.rng.chance(0.3);
+                let (w, d) = if turn ^ (s.facing % 2 == 1) { (size[1], size[0]) } else { (size[0], size[1]) };
+                let inset = 0.02;
+                let (sw, sd) =
+                    (s.rect[2] - s.rect[0] - 2.0 * inset - w, s.rect[3] - s.rect[1] - 2.0 * inset - d);
+                if sw < 0.0 || sd < 0.0 {
+                    break;
+                }
+                let x = s.rect[0] + inset + self.rng.range(0.0, sw.max(1e-4)) + w / 2.0;
+                let z = s.rect[1] + inset + self.rng.range(0.0, sd.max(1e-4)) + d / 2.0;
+                let r = [x - w / 2.0, z - d / 2.0, x + w / 2.0, z + d / 2.0];
+                let g = 0.01;
+                if s.items
+                    .iter()
+                    .any(|q| r[0] - g < q[2] && q[0] < r[2] + g && r[1] - g < q[3] && q[1] < r[3] + g)
+                {
+                    continue;
+                }
+                let (y, facing) = (s.y, s.facing);
+                self.surfaces[si].items.push(r);
+                self.small_object(name, x, z, y, [w, d, size[2]], facing);
+                return true;
+            }
+        }
+        false
+    }
+
+    /// Puts a small object on the floor against a wall or beside furniture.
+    fn put_on_floor(&mut self, name: &str, blocks: bool) -> bool {
+        let Some(size) = small_size(name) else { return false };
+        let slots = self.slots();
+        for _ in 0..80 {
+            let s = slots[self.rng.index(slots.len())];
+            let shift = self.rng.range(-0.2, 0.2);
+            let Some(f) = self.frame_at_slot(s, size[0], size[1], shift) else { continue };
+            if self.fits(f.rect(), blocks) {
+                self.commit(f.rect(), size[2], blocks);
+                let (cx, cz) = ((f.x0 + f.x1) / 2.0, (f.z0 + f.z1) / 2.0);
+                let (w, d) = (f.x1 - f.x0, f.z1 - f.z0);
+                let idx = self.small_object(name, cx, cz, 0.0, [w, d, size[2]], f.facing);
+                self.scene.instances[idx].blocks = blocks;
+                return true;
+            }
+        }
+        false
+    }
+
+    /// Builds a small object's boxes centred at (x, z) standing on height `y`; `size` is in world axes.
+    fn small_object(&mut self, name: &str, x: f32, z: f32, y: f32, size: [f32; 3], facing: u8) -> usize {
+        let class = id(name);
+        let (hw, hd, h) = (size[0] / 2.0, size[1] / 2.0, size[2]);
+        let full = Aabb::new([x - hw, y, z - hd], [x + hw, y + h, z + hd]);
+        let sub = |fx0: f32, fx1: f32, fz0: f32, fz1: f32, fy0: f32, fy1: f32| {
+            Aabb::new(
+                [x - hw + fx0 * size[0], y + fy0 * h, z - hd + fz0 * size[1]],
+                [x - hw + fx1 * size[0], y + fy1 * h, z - hd + fz1 * size[1]],
+            )
+        };
+        // The "back" of an oriented object (screen of a laptop, door of a microwave) in unit coordinates.
+        let back = |t0: f32, t1: f32| match facing {
+            0 => (0.0, 1.0, t0, t1),
+            2 => (0.0, 1.0, 1.0 - t1, 1.0 - t0),
+            1 => (t0, t1, 0.0, 1.0),
+            _ => (1.0 - t1, 1.0 - t0, 0.0, 1.0),
+        };
+        let dark = [0.05, 0.05, 0.07];
+        let parts = match name {
+            "Laptop" => {
+                let (a, b, c, d) = back(0.0, 0.08);
+                let base = self.part(class, sub(0.0, 1.0, 0.0, 1.0, 0.0, 0.1));
+                let screen = self.part(class, sub(a, b, c, d, 0.1, 1.0));
+                vec![base, screen]
+            }
+            "Lamp" => {
+                let pole = Builder::part_color(
+                    sub(0.4, 0.6, 0.4, 0.6, 0.0, 0.55),
+                    [0.35, 0.3, 0.25],
+                    Material::Metal,
+                );
+                let foot =
+                    Builder::part_color(sub(0.3, 0.7, 0.3, 0.7, 0.0, 0.08), [0.3, 0.25, 0.2], Material::Wood);
+                let shade = self.part(class, sub(0.0, 1.0, 0.0, 1.0, 0.55, 1.0));
+                vec![foot, pole, shade]
+            }
+            "DeskLamp" => {
+                let foot = self.part(class, sub(0.2, 0.8, 0.2, 0.8, 0.0, 0.06));
+                let arm = self.part(class, sub(0.45, 0.55, 0.45, 0.55, 0.0, 0.85));
+                let head = Builder::part_color(
+                    sub(0.1, 0.9, 0.1, 0.9, 0.8, 1.0),
+                    [0.95, 0.9, 0.6],
+                    Material::Plastic,
+                );
+                vec![foot, arm, head]
+            }
+            "HousePlant" => {
+                let pot = Builder::part_color(
+                    sub(0.2, 0.8, 0.2, 0.8, 0.0, 0.35),
+                    [0.6, 0.32, 0.2],
+                    Material::Ceramic,
+                );
+                let leaves = self.part(class, sub(0.0, 1.0, 0.0, 1.0, 0.35, 1.0));
+                vec![pot, leaves]
+            }
+            "Microwave" | "CoffeeMachine" | "Toaster" => {
+                let body = self.part(class, full);
+                let (a, b, c, d) = back(0.9, 1.0);
+                let (a, b, c, d) =
+                    if facing % 2 == 0 { (0.1, 0.7, c, d + 0.005) } else { (a, b + 0.005, 0.1, 0.7) };
+                let (ya, yb) = if name == "Toaster" { (0.6, 1.01) } else { (0.15, 0.85) };
+                let window = Builder::part_color(sub(a, b, c, d, ya, yb), dark, Material::Screen);
+                vec![body, window]
+            }
+            _ => vec![self.part(class, full)],
+        };
+        self.scene.add(class, parts, false)
+    }
+
+    // ----- furniture -----------------------------------------------------------------------------
+
+    /// A table (TableTop, Desk, NightStand...) of class `class` with legs; returns its top surface.
+    fn table(&mut self, class: ObjectId, f: &Frame, h: f32, legs: bool) -> usize {
+        let top = self.part(class, f.aabb(0.0, f.w, 0.0, f.d, h - 0.04, h));
+        let mut parts = vec![top];
+        if legs {
+            let c = parts[0].color;
+            let m = parts[0].material;
+            let l = 0.05;
+            for (u, v) in [(0.0, 0.0), (f.w - l, 0.0), (0.0, f.d - l), (f.w - l, f.d - l)] {
+                parts.push(Builder::part_color(f.aabb(u, u + l, v, v + l, 0.0, h - 0.04), scale(c, 0.8), m));
+            }
+        } else {
+            let body = self.part(class, f.aabb(0.0, f.w, 0.02, f.d, 0.0, h - 0.04));
+            // A drawer line across the front.
+            let line = Builder::part_color(
+                f.aabb(0.05, f.w - 0.05, f.d, f.d + 0.01, h - 0.2, h - 0.17),
+                scale(body.color, 0.5),
+                Material::Wood,
+            );
+            parts.extend([body, line]);
+        }
+        self.scene.add(class, parts, true);
+        self.add_surface(f, 0.02, f.w - 0.02, 0.02, f.d - 0.02, h, 2.0);
+        self.surfaces.len() - 1
+    }
+
+    fn chair_near(&mut self, near: (f32, f32), facing: Option<u8>) {
+        let Some(f) = self.free_standing(0.45, 0.45, 0.9, Some((near.0, near.1, 0.5)), facing) else {
+            return;
+        };
+        let class = id("Chair");
+        let seat = self.part(class, f.aabb(0.0, f.w, 0.0, f.d, 0.42, 0.47));
+        let (c, m) = (seat.color, seat.material);
+        let mut parts = vec![seat, Builder::part_color(f.aabb(0.0, f.w, 0.0, 0.05, 0.47, 0.95), c, m)];
+        for (u, v) in [(0.0, 0.0), (f.w - 0.04, 0.0), (0.0, f.d - 0.04), (f.w - 0.04, f.d - 0.04)] {
+            parts.push(Builder::part_color(f.aabb(u, u + 0.04, v, v + 0.04, 0.0, 0.42), scale(c, 0.8), m));
+        }
+        self.scene.add(class, parts, true);
+    }
+
+    /// A bookcase with `levels` boards; returns the surfaces.
+    fn shelf(&mut self, f: &Frame, h: f32, levels: usize) -> Vec<usize> {
+        let class = id("Shelf");
+        let side = self.part(class, f.aabb(0.0, 0.03, 0.0, f.d, 0.0, h));
+        let (c, m) = (side.color, side.material);
+        let mut parts = vec![
+            side,
+            Builder::part_color(f.aabb(f.w - 0.03, f.w, 0.0, f.d, 0.0, h), c, m),
+            Builder::part_color(f.aabb(0.0, f.w, 0.0, 0.02, 0.0, h), scale(c, 0.7), m),
+        ];
+        let mut out = Vec::new();
+        let step = h / levels as f32;
+        for k in 0..=levels {
+            let y = (k as f32 * step).min(h - 0.03);
+            parts.push(Builder::part_color(f.aabb(0.0, f.w, 0.0, f.d, y, y + 0.03), c, m));
+            if k < levels {
+                self.add_surface(f, 0.04, f.w - 0.04, 0.03, f.d - 0.02, y + 0.03, step - 0.06);
+                out.push(self.surfaces.len() - 1);
+            }
+        }
+        self.scene.add(class, parts, true);
+        out
+    }
+
+    /// A window (with blinds or curtains) on a free wall.
+    fn window(&mut self, curtains: bool) {
+        let Some(s) = self.free_wall_slot(0.85, None, 1.4) else { return };
+        let at = s.wall_point();
+        self.wall_fixture(id("Window"), s, at, 0.9, 0.9, 2.0, 0.02);
+        if curtains {
+            let (dx, dz) = DIRS[s.dir as usize];
+            for side in [-1.0f32, 1.0] {
+                let off = side * 0.55;
+                let p = if dx == 0 { (at.0 + off, at.1) } else { (at.0, at.1 + off) };
+                let _ = dz;
+                self.wall_fixture(id("Curtains"), s, p, 0.22, 0.6, 2.2, 0.06);
+            }
+        } else {
+            self.wall_fixture(id("Blinds"), s, at, 0.95, 1.75, 2.02, 0.04);
+        }
+    }
+
+    /// A picture (Painting or Poster) on a free wall.
+    fn picture(&mut self, name: &str) {
+        let (w, h) = (self.rng.range(0.35, 0.6), self.rng.range(0.3, 0.55));
+        let Some(s) = self.free_wall_slot(1.2, None, w) else { return };
+        let at = s.wall_point();
+        let idx = self.wall_fixture(id(name), s, at, w, 1.35, 1.35 + h, 0.03);
+        // The picture itself: a random colour field over the class colour.
+        let mut p = self.scene.instances[idx].parts[0];
+        p.color = [self.rng.range(0.2, 0.9), self.rng.range(0.2, 0.9), self.rng.range(0.2, 0.9)];
+        p.aabb = shrink_on_wall(p.aabb, 0.04);
+        self.scene.instances[idx].parts.push(p);
+    }
+
+    fn scatter(&mut self, names: &[&str], n: usize, surfaces: &[usize]) {
+        for _ in 0..n {
+            let name = names[self.rng.index(names.len())];
+            self.put_on(name, surfaces);
+        }
+    }
+
+    // ----- rooms ---------------------------------------------------------------------------------
+
+    fn kitchen(&mut self) {
+        // Counter modules along one or two walls: cabinet or drawers below, a stone top, some with
+        // wall cabinets above.
+        let mut counters: Vec<(Frame, usize)> = Vec::new();
+        let slots = self.slots();
+        let start = slots[self.rng.index(slots.len())];
+        let mut runs = vec![start];
+        if self.rng.chance(0.65) {
+            // An L-shaped counter: a second run on a wall at right angles.
+            if let Some(s) = slots.iter().find(|s| s.dir == (start.dir + 1) % 4) {
+                runs.push(*s);
+            }
+        }
+        // A third run when the first two gave few modules (short walls, the door in the way).
+        runs.push(slots[self.rng.index(slots.len())]);
+        let counter_class = id("CounterTop");
+        for (k, first) in runs.into_iter().enumerate() {
+            if k == 2 && counters.len() >= 6 {
+                break;
+            }
+            let mut top_parts = Vec::new();
+            let mut line = vec![first];
+            for dir in [1, -1] {
+                let mut cur = first;
+                while let Some(n) = self.neighbour_slot(cur, dir) {
+                    line.push(n);
+                    cur = n;
+                }
+            }
+            let want = self.rng.int(4, 9) as usize;
+            line.truncate(want);
+            for s in line {
+                // 0.55 m deep: with the gap to the wall it stays clear of the next cell's agent square.
+                let Some(f) = self.frame_at_slot(s, 0.5, 0.55, 0.0) else { continue };
+                // Modules touch their neighbours: test a slightly narrower footprint.
+                let r = f.rect();
+                let narrow = [r[0] + 0.035, r[1] + 0.035, r[2] - 0.035, r[3] - 0.035];
+                if !(self.fits(narrow, true) && self.approachable_after(&f)) {
+                    continue;
+                }
+                self.commit(narrow, 0.94, true);
+                let drawer = self.rng.chance(0.3);
+                let class = id(if drawer { "Drawer" } else { "Cabinet" });
+                let body = self.part(class, f.aabb(0.01, f.w - 0.01, 0.0, f.d - 0.03, 0.08, 0.9));
+                let handle = Builder::part_color(
+                    f.aabb(0.2, 0.3, f.d - 0.03, f.d - 0.01, 0.75, 0.78),
+                    [0.6, 0.6, 0.62],
+                    Material::Metal,
+                );
+                let kick = Builder::part_color(
+                    f.aabb(0.0, f.w, 0.0, f.d - 0.06, 0.0, 0.08),
+                    [0.15, 0.12, 0.1],
+                    Material::Plastic,
+                );
+                self.scene.add(class, vec![body, handle], true);
+                self.scene.structure.push(kick);
+                top_parts.push(f.aabb(0.0, f.w, 0.0, f.d + 0.02, 0.9, 0.94));
+                self.add_surface(&f, 0.0, f.w, 0.03, f.d - 0.01, 0.94, 0.5);
+                counters.push((f, self.surfaces.len() - 1));
+                if self.rng.chance(0.6) {
+                    let up = self.part(id("Cabinet"), f.aabb(0.01, f.w - 0.01, 0.0, 0.35, 1.5, 2.15));
+                    self.scene.add(id("Cabinet"), vec![up], false);
+                }
+            }
+            if !top_parts.is_empty() {
+                let c = style_of(counter_class).0;
+                let s = self.rng.range(0.7, 1.2);
+                let parts = top_parts
+                    .into_iter()
+                    .map(|a| Builder::part_color(a, scale(c, s), Material::Stone))
+                    .collect();
+                self.scene.add(counter_class, parts, true);
+            }
+        }
+        let mut free: Vec<usize> = counters.iter().map(|c| c.1).collect();
+        let take = |b: &mut Builder, free: &mut Vec<usize>| -> Option<(Frame, usize)> {
+            if free.is_empty() {
+                return None;
+            }
+            let k = b.rng.index(free.len());
+            let si = free.swap_remove(k);
+            counters.iter().find(|c| c.1 == si).copied()
+        };
+        // The sink and the stove take a module each.
+        if let Some((f, si)) = take(self, &mut free) {
+            let whole = self.surfaces[si].rect;
+            self.surfaces[si].items.push(whole);
+            let sink = self.part(id("Sink"), f.aabb(0.04, f.w - 0.04, 0.1, f.d - 0.06, 0.94, 0.96));
+            self.scene.add(id("Sink"), vec![sink], false);
+            let basin = Builder::part_color(
+                f.aabb(0.08, f.w - 0.08, 0.14, f.d - 0.1, 0.94, 0.965),
+                [0.55, 0.57, 0.6],
+                Material::Metal,
+            );
+            self.scene.add(id("SinkBasin"), vec![basin], false);
+            let faucet = self.part(id("Faucet"), f.aabb(0.22, 0.28, 0.04, 0.1, 0.94, 1.2));
+            self.scene.add(id("Faucet"), vec![faucet], false);
+        }
+        if let Some((f, si)) = take(self, &mut free) {
+            let whole = self.surfaces[si].rect;
+            self.surfaces[si].items.push(whole);
+            for (u, v) in [(0.05, 0.08), (0.27, 0.08), (0.05, 0.32), (0.27, 0.32)] {
+                let b = self.part(id("StoveBurner"), f.aabb(u, u + 0.18, v, v + 0.18, 0.94, 0.955));
+                self.scene.add(id("StoveBurner"), vec![b], false);
+            }
+            for k in 0..4 {
+                let u = 0.06 + k as f32 * 0.1;
+                let knob = self.part(id("StoveKnob"), f.aabb(u, u + 0.05, f.d - 0.03, f.d, 0.8, 0.85));
+                self.scene.add(id("StoveKnob"), vec![knob], false);
+            }
+            if self.rng.chance(0.5) {
+                self.put_on("Pot", &[si]);
+            }
+        }
+        // The fridge: against a wall, never on a counter.
+        if let Some(f) = self.against_wall(0.8, 0.75, 1.85, None) {
+            let class = id("Fridge");
+            let body = self.part(class, f.aabb(0.0, f.w, 0.0, f.d, 0.0, 1.85));
+            let split = Builder::part_color(
+                f.aabb(0.02, f.w - 0.02, f.d, f.d + 0.01, 1.18, 1.2),
+                scale(body.color, 0.6),
+                Material::Metal,
+            );
+            let handle = Builder::part_color(
+                f.aabb(0.06, 0.1, f.d, f.d + 0.04, 0.8, 1.6),
+                [0.4, 0.4, 0.42],
+                Material::Metal,
+            );
+            self.scene.add(class, vec![body, split, handle], true);
+        }
+        let island = self.rows() >= 9 && self.cols() >= 10 && self.rng.chance(0.5);
+        let mut tables = Vec::new();
+        if island {
+            if let Some(f) = self.free_standing(1.5, 0.8, 0.94, None, None) {
+                let cab = self.part(id("Cabinet"), f.aabb(0.05, f.w - 0.05, 0.05, f.d - 0.05, 0.0, 0.9));
+                self.scene.add(id("Cabinet"), vec![cab], true);
+                let top = self.part(counter_class, f.aabb(0.0, f.w, 0.0, f.d, 0.9, 0.94));
+                self.scene.add(counter_class, vec![top], true);
+                self.add_surface(&f, 0.02, f.w - 0.02, 0.02, f.d - 0.02, 0.94, 2.0);
+                free.push(self.surfaces.len() - 1);
+            }
+        } else if self.rng.chance(0.6) {
+            if let Some(f) = self.free_standing(1.1, 0.75, 0.76, None, None) {
+                let si = self.table(id("TableTop"), &f, 0.76, true);
+                tables.push(si);
+                let (cx, cz) = ((f.x0 + f.x1) / 2.0, (f.z0 + f.z1) / 2.0);
+                for _ in 0..self.rng.int(1, 3) {
+                    self.chair_near((cx, cz), None);
+                }
+            }
+        }
+        // Appliances on counters (the targets Toaster, Microwave, CoffeeMachine).
+        for name in ["Microwave", "Toaster", "CoffeeMachine"] {
+            if self.rng.chance(0.9) {
+                self.put_on(name, &free);
+            }
+        }
+        if self.rng.chance(0.92) && !self.put_on_floor("GarbageCan", true) {
+            self.put_on_floor("GarbageCan", false);
+        }
+        let mut holders = free.clone();
+        holders.extend(&tables);
+        if self.rng.chance(0.9) {
+            self.put_on("Bowl", &holders);
+        }
+        let small = [
+            "Apple",
+            "Tomato",
+            "Bread",
+            "Pan",
+            "Knife",
+            "Fork",
+            "Spoon",
+            "Mug",
+            "Plate",
+            "Cup",
+            "Egg",
+            "Lettuce",
+            "Potato",
+            "Kettle",
+            "ButterKnife",
+            "DishSponge",
+            "PaperTowelRoll",
+            "PepperShaker",
+            "SaltShaker",
+            "Spatula",
+            "Ladle",
+            "WineBottle",
+            "SoapBottle",
+            "Glassbottle",
+            "Container",
+            "Vase",
+        ];
+        let n = self.rng.int(8, 16) as usize;
+        self.scatter(&small, n, &holders);
+        if self.rng.chance(0.3) {
+            self.put_on("HousePlant", &holders);
+        }
+        if self.rng.chance(0.75) {
+            self.window(false);
+        }
+        if self.rng.chance(0.3) {
+            self.picture("Painting");
+        }
+    }
+
+    fn living_room(&mut self) {
+        let sofa = self.against_wall(2.0, 0.9, 0.85, None);
+        let mut seats = Vec::new();
+        let mut tables = Vec::new();
+        if let Some(f) = sofa {
+            let class = id("Sofa");
+            let base = self.part(class, f.aabb(0.0, f.w, 0.0, f.d, 0.1, 0.45));
+            let (c, m) = (base.color, base.material);
+            let parts = vec![
+                base,
+                Builder::part_color(f.aabb(0.0, f.w, 0.0, 0.22, 0.45, 0.88), scale(c, 0.92), m),
+                Builder::part_color(f.aabb(0.0, 0.18, 0.0, f.d, 0.45, 0.62), scale(c, 0.85), m),
+                Builder::part_color(f.aabb(f.w - 0.18, f.w, 0.0, f.d, 0.45, 0.62), scale(c, 0.85), m),
+                Builder::part_color(
+                    f.aabb(0.05, f.w - 0.05, 0.05, f.d - 0.05, 0.0, 0.1),
+                    [0.15, 0.1, 0.08],
+                    Material::Wood,
+                ),
+            ];
+            self.scene.add(class, parts, true);
+            self.add_surface(&f, 0.2, f.w - 0.2, 0.24, f.d - 0.05, 0.45, 1.0);
+            seats.push(self.surfaces.len() - 1);
+            // The coffee table in front of the sofa.
+            let (fx, fz) = f.front_point(0.6);
+            if let Some(t) = self.free_standing(1.0, 0.6, 0.45, Some((fx, fz, 0.3)), Some(f.facing)) {
+                tables.push(self.table(id("TableTop"), &t, 0.45, true));
+            }
+        }
+        // The television on a low stand, facing the sofa when possible.
+        if self.rng.chance(0.94) {
+            let prefer = sofa.map(|f| (f.facing + 2) % 4);
+            if let Some(f) = self.against_wall(1.4, 0.45, 0.5, prefer) {
+                let si = self.table(id("Shelf"), &f, 0.5, false);
+                self.surfaces[si].items.push(f.aabb(0.3, 1.1, 0.0, 0.45, 0.0, 0.0).xz());
+                self.television(&f, 0.5);
+                tables.push(si);
+            }
+        }
+        for _ in 0..self.rng.int(1, 2) {
+            if let Some(f) = self
+                .against_wall(0.85, 0.85, 0.8, None)
+                .or_else(|| self.free_standing(0.85, 0.85, 0.8, None, None))
+            {
+                self.armchair(&f);
+                self.add_surface(&f, 0.15, f.w - 0.15, 0.22, f.d - 0.05, 0.42, 1.0);
+                seats.push(self.surfaces.len() - 1);
+            }
+        }
+        if self.rng.chance(0.6) {
+            if let Some(f) = self.against_wall(0.5, 0.5, 0.6, None) {
+                tables.push(self.table(id("TableTop"), &f, 0.6, true));
+            }
+        }
+        let mut shelves = Vec::new();
+        if self.rng.chance(0.65) {
+            if let Some(f) = self.against_wall(1.0, 0.35, 1.8, None) {
+                shelves = self.shelf(&f, 1.8, 4);
+            }
+        }
+        if self.rng.chance(0.45) && self.cols() >= 12 {
+            if let Some(f) = self.free_standing(1.2, 0.8, 0.76, None, None) {
+                tables.push(self.table(id("TableTop"), &f, 0.76, true));
+                let (cx, cz) = ((f.x0 + f.x1) / 2.0, (f.z0 + f.z1) / 2.0);
+                for _ in 0..self.rng.int(2, 4) {
+                    self.chair_near((cx, cz), None);
+                }
+            }
+        }
+        if self.rng.chance(0.5) {
+            if let Some(f) = self.free_standing(0.5, 0.5, 0.42, None, None) {
+                let p = self.part(id("Ottoman"), f.aabb(0.0, f.w, 0.0, f.d, 0.0, 0.42));
+                self.scene.add(id("Ottoman"), vec![p], true);
+            }
+        }
+        if self.rng.chance(0.88) {
+            let n = self.rng.int(1, 3);
+            for _ in 0..n {
+                self.pillow(&seats);
+            }
+        }
+        let mut tops = tables.clone();
+        tops.extend(&shelves);
+        let mut laptop_places = tables.clone();
+        laptop_places.extend(&seats);
+        if self.rng.chance(0.88) {
+            self.put_on("Laptop", &laptop_places);
+        }
+        if self.rng.chance(0.88) {
+            self.put_on("Bowl", &tops);
+        }
+        if self.rng.chance(0.9) && !self.put_on_floor("GarbageCan", true) {
+            self.put_on_floor("GarbageCan", false);
+        }
+        if self.rng.chance(0.6) {
+            self.put_on_floor("HousePlant", true);
+        }
+        if self.rng.chance(0.6) {
+            self.floor_lamp();
+        }
+        let small = [
+            "RemoteControl",
+            "Box",
+            "Newspaper",
+            "KeyChain",
+            "CreditCard",
+            "CellPhone",
+            "Vase",
+            "Statue",
+            "Candle",
+            "TissueBox",
+            "Book",
+            "Watch",
+        ];
+        let n = self.rng.int(5, 10) as usize;
+        self.scatter(&small, n, &tops);
+        for _ in 0..self.rng.int(1, 3) {
+            self.picture("Painting");
+        }
+        for _ in 0..self.rng.int(1, 2) {
+            self.window(true);
+        }
+    }
+
+    fn bedroom(&mut self) {
+        let double = self.rng.chance(0.6);
+        let w = if double { 1.6 } else { 1.0 };
+        let mut beds = Vec::new();
+        let mut tops = Vec::new();
+        if let Some(f) = self.against_wall(w, 2.0, 1.0, None) {
+            let class = id("Bed");
+            let frame =
+                Builder::part_color(f.aabb(0.0, f.w, 0.0, f.d, 0.0, 0.3), [0.4, 0.28, 0.18], Material::Wood);
+            let mattress = self.part(class, f.aabb(0.03, f.w - 0.03, 0.08, f.d - 0.03, 0.3, 0.55));
+            let blanket_c = [self.rng.range(0.2, 0.8), self.rng.range(0.2, 0.8), self.rng.range(0.3, 0.9)];
+            let blanket =
+                Builder::part_color(f.aabb(0.0, f.w, 0.75, f.d, 0.3, 0.58), blanket_c, Material::Fabric);
+            let head = Builder::part_color(
+                f.aabb(0.0, f.w, 0.0, 0.08, 0.0, 1.05),
+                [0.35, 0.24, 0.15],
+                Material::Wood,
+            );
+            self.scene.add(class, vec![frame, mattress, blanket, head], true);
+            self.add_surface(&f, 0.1, f.w - 0.1, 0.1, f.d - 0.1, 0.58, 1.0);
+            beds.push(self.surfaces.len() - 1);
+            // Night stands on either side of the head, against the same wall.
+            for side in [-1.0f32, 1.0] {
+                if !double && side > 0.0 && self.rng.chance(0.5) {
+                    continue;
+                }
+                let u = if side < 0.0 { -0.3 } else { f.w + 0.3 };
+                let (cx, cz) = f.world(u, 0.22);
+                let ns = Frame::new(cx, cz, 0.45, 0.4, f.facing);
+                if self.fits(ns.rect(), true) {
+                    self.commit(ns.rect(), 0.55, true);
+                    tops.push(self.table(id("NightStand"), &ns, 0.55, false));
+                }
+            }
+        }
+        let nightstands = tops.clone();
+        if self.rng.chance(0.9) && !self.put_on("Lamp", &nightstands) {
+            if let Some(f) = self.against_wall(0.45, 0.4, 0.55, None) {
+                let si = self.table(id("NightStand"), &f, 0.55, false);
+                tops.push(si);
+                self.put_on("Lamp", &[si]);
+            }
+        }
+        let mut dresser = None;
+        if self.rng.chance(0.75) {
+            if let Some(f) = self.against_wall(1.2, 0.5, 0.8, None) {
+                let si = self.table(id("Dresser"), &f, 0.8, false);
+                tops.push(si);
+                dresser = Some((f, si));
+            }
+        }
+        if let Some((f, si)) = dresser {
+            if self.rng.chance(0.3) {
+                self.surfaces[si].items.push(f.aabb(0.2, 1.0, 0.0, 0.5, 0.0, 0.0).xz());
+                self.television(&f, 0.8);
+            }
+        }
+        let mut desk = Vec::new();
+        if self.rng.chance(0.65) {
+            if let Some(f) = self.against_wall(1.2, 0.6, 0.75, None) {
+                let si = self.table(id("Desk"), &f, 0.75, true);
+                desk.push(si);
+                let p = f.front_point(0.3);
+                self.chair_near(p, Some((f.facing + 2) % 4));
+                if self.rng.chance(0.5) {
+                    self.put_on("DeskLamp", &[si]);
+                }
+            }
+        }
+        tops.extend(&desk);
+        let mut shelves = Vec::new();
+        if self.rng.chance(0.55) {
+            if let Some(f) = self.against_wall(0.9, 0.35, 1.6, None) {
+                shelves = self.shelf(&f, 1.6, 4);
+            }
+        }
+        let mut clock_places = nightstands.clone();
+        clock_places.extend(&desk);
+        if let Some((_, si)) = dresser {
+            clock_places.push(si);
+        }
+        if self.rng.chance(0.88) {
+            self.put_on("AlarmClock", &clock_places);
+        }
+        let mut book_places = tops.clone();
+        book_places.extend(&beds);
+        book_places.extend(&shelves);
+        if self.rng.chance(0.9) {
+            let n = self.rng.int(1, 3);
+            for _ in 0..n {
+                self.put_on("Book", &book_places);
+            }
+        }
+        if self.rng.chance(0.88) {
+            let on_floor = self.rng.chance(0.6);
+            if !(on_floor && self.put_on_floor("HousePlant", true)) {
+                let mut places = tops.clone();
+                places.extend(&shelves);
+                if !self.put_on("HousePlant", &places) {
+                    self.put_on_floor("HousePlant", true);
+                }
+            }
+        }
+        for _ in 0..self.rng.int(1, 2) {
+            self.pillow(&beds);
+        }
+        if self.rng.chance(0.4) {
+            self.put_on("TeddyBear", &beds);
+        }
+        if self.rng.chance(0.5) {
+            self.put_on("Laptop", &book_places);
+        }
+        if self.rng.chance(0.7) {
+            self.put_on_floor("GarbageCan", true);
+        }
+        if self.rng.chance(0.4) {
+            self.put_on_floor("LaundryHamper", true);
+        }
+        for name in ["BaseballBat", "BasketBall", "TennisRacket", "Box"] {
+            if self.rng.chance(0.25) {
+                self.put_on_floor(name, false);
+            }
+        }
+        let small = [
+            "CellPhone",
+            "KeyChain",
+            "CreditCard",
+            "Watch",
+            "Pen",
+            "Pencil",
+            "CD",
+            "Box",
+            "Mug",
+            "TissueBox",
+            "Candle",
+        ];
+        let mut places = tops.clone();
+        places.extend(&shelves);
+        let n = self.rng.int(3, 8) as usize;
+        self.scatter(&small, n, &places);
+        let kind = if self.rng.chance(0.5) { "Poster" } else { "Painting" };
+        self.picture(kind);
+        if self.rng.chance(0.8) {
+            let c = self.rng.chance(0.5);
+            self.window(c);
+        }
+        if self.rng.chance(0.4) {
+            if let Some(s) = self.free_wall_slot(1.0, None, 0.5) {
+                let at = s.wall_point();
+                self.wall_fixture(id("Mirror"), s, at, 0.5, 1.1, 1.9, 0.02);
+            }
+        }
+    }
+
+    fn bathroom(&mut self) {
+        let mut tops = Vec::new();
+        // The toilet, its paper hanger beside it on the same wall.
+        if let Some(f) = self.against_wall(0.42, 0.7, 0.8, None) {
+            let class = id("Toilet");
+            let bowl = self.part(class, f.aabb(0.04, f.w - 0.04, 0.2, f.d, 0.0, 0.4));
+            let (c, m) = (bowl.color, bowl.material);
+            let tank = Builder::part_color(f.aabb(0.0, f.w, 0.0, 0.2, 0.0, 0.8), scale(c, 0.97), m);
+            let seat = Builder::part_color(f.aabb(0.02, f.w - 0.02, 0.22, f.d, 0.4, 0.43), scale(c, 1.02), m);
+            self.scene.add(class, vec![bowl, tank, seat], true);
+            self.add_surface(&f, 0.02, f.w - 0.02, 0.01, 0.19, 0.8, 0.5);
+            tops.push(self.surfaces.len() - 1);
+            let u = if self.rng.chance(0.5) { -0.22 } else { f.w + 0.22 };
+            let u = if self.on_wall(&f, u) { u } else { f.w - u };
+            if self.rng.chance(0.95) && self.on_wall(&f, u) {
+                let (hx, hz) = f.world(u, 0.0);
+                let (hx2, hz2) = f.world(u, 0.08);
+                let holder = self.part(
+                    id("ToiletPaperHanger"),
+                    Aabb::new([hx, 0.68, hz], [hx2, 0.72, hz2]).widen_xz(0.08),
+                );
+                self.scene.add(id("ToiletPaperHanger"), vec![holder], false);
+                let (px, pz) = f.world(u, 0.09);
+                let roll =
+                    self.part(id("ToiletPaper"), Aabb::new([px, 0.6, pz], [px, 0.71, pz]).widen_xz(0.06));
+                self.scene.add(id("ToiletPaper"), vec![roll], false);
+            }
+            let (fx, fz) = f.front_point(0.0);
+            let _ = (fx, fz);
+        }
+        // The vanity: cabinet, counter top, sink, faucet, mirror above.
+        if let Some(f) = self.against_wall(0.9, 0.5, 0.9, None) {
+            let cab = self.part(id("Cabinet"), f.aabb(0.02, f.w - 0.02, 0.0, f.d - 0.04, 0.0, 0.82));
+            self.scene.add(id("Cabinet"), vec![cab], true);
+            let top = self.part(id("CounterTop"), f.aabb(0.0, f.w, 0.0, f.d, 0.82, 0.86));
+            self.scene.add(id("CounterTop"), vec![top], true);
+            let sink = self.part(id("Sink"), f.aabb(0.22, 0.68, 0.1, 0.44, 0.86, 0.92));
+            self.scene.add(id("Sink"), vec![sink], false);
+            let basin = self.part(id("SinkBasin"), f.aabb(0.27, 0.63, 0.14, 0.4, 0.86, 0.925));
+            self.scene.add(id("SinkBasin"), vec![Part { color: scale(basin.color, 0.8), ..basin }], false);
+            let faucet = self.part(id("Faucet"), f.aabb(0.42, 0.48, 0.02, 0.1, 0.86, 1.02));
+            self.scene.add(id("Faucet"), vec![faucet], false);
+            self.add_surface(&f, 0.02, 0.2, 0.05, f.d - 0.02, 0.86, 0.5);
+            tops.push(self.surfaces.len() - 1);
+            self.add_surface(&f, 0.7, f.w - 0.02, 0.05, f.d - 0.02, 0.86, 0.5);
+            tops.push(self.surfaces.len() - 1);
+            let m = f.aabb(0.15, 0.75, 0.0, 0.02, 1.15, 1.85);
+            let mirror = self.part(id("Mirror"), m);
+            self.scene.add(id("Mirror"), vec![mirror], false);
+            if self.rng.chance(0.7) && self.on_wall(&f, f.w + 0.2) {
+                let (hx, hz) = f.world(f.w + 0.2, 0.0);
+                let (hx2, hz2) = f.world(f.w + 0.2, 0.05);
+                let holder = self
+                    .part(id("HandTowelHolder"), Aabb::new([hx, 1.1, hz], [hx2, 1.13, hz2]).widen_xz(0.1));
+                self.scene.add(id("HandTowelHolder"), vec![holder], false);
+                let (tx, tz) = f.world(f.w + 0.2, 0.06);
+                let towel = self.part(id("HandTowel"), Aabb::new([tx, 0.8, tz], [tx, 1.1, tz]).widen_xz(0.1));
+                self.scene.add(id("HandTowel"), vec![towel], false);
+            }
+        }
+        // A bathtub, or a shower corner.
+        if self.rng.chance(0.7) {
+            if let Some(f) = self.against_wall(1.6, 0.75, 0.55, None) {
+                let class = id("Bathtub");
+                let c = style_of(class).0;
+                let rim = 0.08;
+                let parts = vec![
+                    Builder::part_color(f.aabb(0.0, f.w, 0.0, rim, 0.0, 0.55), c, Material::Ceramic),
+                    Builder::part_color(f.aabb(0.0, f.w, f.d - rim, f.d, 0.0, 0.55), c, Material::Ceramic),
+                    Builder::part_color(f.aabb(0.0, rim, 0.0, f.d, 0.0, 0.55), c, Material::Ceramic),
+                    Builder::part_color(f.aabb(f.w - rim, f.w, 0.0, f.d, 0.0, 0.55), c, Material::Ceramic),
+                ];
+                self.scene.add(class, parts, true);
+                let basin = self.part(id("BathtubBasin"), f.aabb(rim, f.w - rim, rim, f.d - rim, 0.0, 0.12));
+                self.scene.add(id("BathtubBasin"), vec![basin], false);
+                self.add_surface(&f, 0.05, f.w - 0.05, 0.0, rim, 0.55, 0.5);
+                tops.push(self.surfaces.len() - 1);
+                if self.rng.chance(0.4) {
+                    let cur =
+                        self.part(id("ShowerCurtain"), f.aabb(0.0, f.w * 0.6, f.d - 0.02, f.d, 0.6, 2.0));
+                    self.scene.add(id("ShowerCurtain"), vec![cur], false);
+                }
+                let head = self.part(id("ShowerHead"), f.aabb(0.1, 0.2, 0.0, 0.12, 1.85, 1.95));
+                self.scene.add(id("ShowerHead"), vec![head], false);
+            }
+        } else if let Some(f) = self.against_wall(0.9, 0.9, 2.0, None) {
+            let glass = self.part(id("ShowerGlass"), f.aabb(0.0, f.w, f.d - 0.02, f.d, 0.0, 1.9));
+            self.scene.add(id("ShowerGlass"), vec![glass], true);
+            let tray = Builder::part_color(
+                f.aabb(0.0, f.w, 0.0, f.d, 0.0, 0.05),
+                [0.9, 0.9, 0.92],
+                Material::Ceramic,
+            );
+            self.scene.structure.push(tray);
+            let head = self.part(id("ShowerHead"), f.aabb(0.4, 0.5, 0.0, 0.12, 1.85, 1.95));
+            self.scene.add(id("ShowerHead"), vec![head], false);
+        }
+        if self.rng.chance(0.92) {
+            self.put_on("SoapBottle", &tops);
+        }
+        if let Some(s) = self.free_wall_slot(0.95, None, 0.45) {
+            let at = s.wall_point();
+            self.wall_fixture(id("TowelHolder"), s, at, 0.45, 1.3, 1.33, 0.06);
+            self.wall_fixture(id("Towel"), s, at, 0.38, 0.85, 1.3, 0.05);
+        }
+        if self.rng.chance(0.7) {
+            self.put_on_floor("GarbageCan", false);
+        }
+        for name in ["Plunger", "ScrubBrush"] {
+            if self.rng.chance(0.5) {
+                self.put_on_floor(name, false);
+            }
+        }
+        let small =
+            ["SprayBottle", "SoapBar", "Candle", "TissueBox", "Cloth", "ToiletPaperRoll", "SoapBottle"];
+        let n = self.rng.int(2, 5) as usize;
+        self.scatter(&small, n, &tops);
+    }
+
+    /// Whether the wall behind frame `f` goes on at `u` along it (floor in front, none behind).
+    fn on_wall(&self, f: &Frame, u: f32) -> bool {
+        let cell = |(x, z): (f32, f32)| ((x / CELL).floor() as i32, (z / CELL).floor() as i32);
+        let (fi, fj) = cell(f.world(u, 0.1));
+        let (bi, bj) = cell(f.world(u, -0.15));
+        let margin = [u - 0.12, u + 0.12].iter().all(|&uu| {
+            let (i, j) = cell(f.world(uu, 0.1));
+            self.scene.is_inside(i, j)
+        });
+        margin && self.scene.is_inside(fi, fj) && !self.scene.is_inside(bi, bj)
+    }
+
+    fn television(&mut self, stand: &Frame, y: f32) {
+        let class = id("Television");
+        let w = self.rng.range(0.8, 1.1);
+        let u0 = (stand.w - w) / 2.0;
+        let foot = Builder::part_color(
+            stand.aabb(stand.w / 2.0 - 0.15, stand.w / 2.0 + 0.15, 0.1, 0.3, y, y + 0.04),
+            [0.1, 0.1, 0.1],
+            Material::Plastic,
+        );
+        let neck = Builder::part_color(
+            stand.aabb(stand.w / 2.0 - 0.04, stand.w / 2.0 + 0.04, 0.15, 0.2, y, y + 0.12),
+            [0.1, 0.1, 0.1],
+            Material::Plastic,
+        );
+        let bezel = Builder::part_color(
+            stand.aabb(u0, u0 + w, 0.15, 0.2, y + 0.1, y + 0.1 + w * 0.6),
+            [0.08, 0.08, 0.09],
+            Material::Plastic,
+        );
+        let screen =
+            self.part(class, stand.aabb(u0 + 0.03, u0 + w - 0.03, 0.2, 0.21, y + 0.13, y + 0.07 + w * 0.6));
+        self.scene.add(class, vec![foot, neck, bezel, screen], false);
+    }
+
+    fn armchair(&mut self, f: &Frame) {
+        let class = id("ArmChair");
+        let base = self.part(class, f.aabb(0.0, f.w, 0.0, f.d, 0.1, 0.42));
+        let (c, m) = (base.color, base.material);
+        let parts = vec![
+            base,
+            Builder::part_color(f.aabb(0.0, f.w, 0.0, 0.2, 0.42, 0.9), scale(c, 0.9), m),
+            Builder::part_color(f.aabb(0.0, 0.14, 0.0, f.d, 0.42, 0.62), scale(c, 0.85), m),
+            Builder::part_color(f.aabb(f.w - 0.14, f.w, 0.0, f.d, 0.42, 0.62), scale(c, 0.85), m),
+            Builder::part_color(
+                f.aabb(0.05, f.w - 0.05, 0.05, f.d - 0.05, 0.0, 0.1),
+                [0.15, 0.1, 0.08],
+                Material::Wood,
+            ),
+        ];
+        self.scene.add(class, parts, true);
+    }
+
+    fn pillow(&mut self, seats: &[usize]) {
+        self.put_on("Pillow", seats);
+    }
+
+    fn floor_lamp(&mut self) {
+        let slots = self.slots();
+        for _ in 0..60 {
+            let s = slots[self.rng.index(slots.len())];
+            let shift = self.rng.range(-0.2, 0.2);
+            let Some(f) = self.frame_at_slot(s, 0.35, 0.35, shift) else { continue };
+            if self.fits(f.rect(), true) {
+                self.commit(f.rect(), 1.6, true);
+                let class = id("FloorLamp");
+                let foot = Builder::part_color(
+                    f.aabb(0.07, 0.28, 0.07, 0.28, 0.0, 0.04),
+                    [0.2, 0.2, 0.2],
+                    Material::Metal,
+                );
+                let pole = Builder::part_color(
+                    f.aabb(0.16, 0.19, 0.16, 0.19, 0.0, 1.25),
+                    [0.2, 0.2, 0.2],
+                    Material::Metal,
+                );
+                let shade = self.part(class, f.aabb(0.0, 0.35, 0.0, 0.35, 1.25, 1.6));
+                self.scene.add(class, vec![foot, pole, shade], true);
+                return;
+            }
+        }
+    }
+}
+
+impl Aabb {
+    /// The floor footprint [x0, z0, x1, z1].
+    fn xz(&self) -> [f32; 4] {
+        [self.min[0], self.min[2], self.max[0], self.max[2]]
+    }
+
+    /// Widens a box that may be flat in x or z to at least `w` in the flat axis.
+    fn widen_xz(mut self, w: f32) -> Aabb {
+        for a in [0, 2] {
+            if self.max[a] - self.min[a] < w * 0.5 {
+                let c = 0.5 * (self.max[a] + self.min[a]);
+                self.min[a] = c - w / 2.0;
+                self.max[a] = c + w / 2.0;
+            }
+        }
+        self
+    }
+}
+
+/// A picture's inner box: shrunk along the wall, pushed out a little from the frame.
+fn shrink_on_wall(mut a: Aabb, m: f32) -> Aabb {
+    a.min[1] += m;
+    a.max[1] -= m;
+    let (wx, wz) = (a.max[0] - a.min[0], a.max[2] - a.min[2]);
+    if wx > wz {
+        a.min[0] += m;
+        a.max[0] -= m;
+        a.min[2] -= 0.005;
+        a.max[2] += 0.005;
+    } else {
+        a.min[2] += m;
+        a.max[2] -= m;
+        a.min[0] -= 0.005;
+        a.max[0] += 0.005;
+    }
+    a
+}
+
+fn scale(c: [f32; 3], s: f32) -> [f32; 3] {
+    [(c[0] * s).min(1.0), (c[1] * s).min(1.0), (c[2] * s).min(1.0)]
+}
+
+fn dist2(a: (f32, f32), b: (f32, f32)) -> f32 {
+    (a.0 - b.0).powi(2) + (a.1 - b.1).powi(2)
+}
+
+/// Marks the cells whose agent square overlaps rectangle `r` as blocked; returns how many changed.
+fn block_rect(w: &mut [bool], cols: usize, rows: usize, r: [f32; 4]) -> usize {
+    let mut n = 0;
+    for j in 0..rows as i32 {
+        for i in 0..cols as i32 {
+            let (cx, cz) = Scene::cell_centre(i, j);
+            let k = j as usize * cols + i as usize;
+            if w[k]
+                && r[0] < cx + AGENT_HALF
+                && cx - AGENT_HALF < r[2]
+                && r[1] < cz + AGENT_HALF
+                && cz - AGENT_HALF < r[3]
+            {
+                w[k] = false;
+                n += 1;
+            }
+        }
+    }
+    n
+}
+
+/// Size of the largest 4-connected group of true cells.
+pub(crate) fn largest_component(w: &[bool], cols: usize, rows: usize) -> usize {
+    let mut seen = vec![false; w.len()];
+    let mut best = 0;
+    let mut stack = Vec::new();
+    for s in 0..w.len() {
+        if !w[s] || seen[s] {
+            continue;
+        }
+        seen[s] = true;
+        stack.push(s);
+        let mut n = 0;
+        while let Some(k) = stack.pop() {
+            n += 1;
+            let (i, j) = ((k % cols) as i32, (k / cols) as i32);
+            for (dx, dz) in DIRS {
+                let (a, b) = (i + dx, j + dz);
+                if a >= 0 && b >= 0 && (a as usize) < cols && (b as usize) < rows {
+                    let q = b as usize * cols + a as usize;
+                    if w[q] && !seen[q] {
+                        seen[q] = true;
+                        stack.push(q);
+                    }
+                }
+            }
+        }
+        best = best.max(n);
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_parse_and_bad_names_say_what_is_valid() {
+        assert_eq!(parse_scene_name("FloorPlan1").unwrap(), (1, RoomType::Kitchen));
+        assert_eq!(parse_scene_name("FloorPlan430").unwrap(), (430, RoomType::Bathroom));
+        for bad in ["FloorPlan31", "FloorPlan0", "floorplan1", "FloorPlan01", "FloorPlan", "Kitchen1"] {
+            let e = parse_scene_name(bad).unwrap_err().to_string();
+            assert!(e.contains(bad) && e.contains("FloorPlan201-230"), "{e}");
+        }
+        assert_eq!(SCENE_NUMBERS[0], 1);
+        assert_eq!(SCENE_NUMBERS[30], 201);
+        assert_eq!(SCENE_NUMBERS[119], 430);
+    }
+
+    #[test]
+    fn generation_is_deterministic_and_seed_dependent() {
+        let a = generate("FloorPlan203", 0).unwrap();
+        let b = generate("FloorPlan203", 0).unwrap();
+        let c = generate("FloorPlan203", 1).unwrap();
+        assert_eq!(a.instances, b.instances);
+        assert_ne!(a.instances, c.instances);
+    }
+
+    #[test]
+    fn every_room_is_sane() {
+        for n in SCENE_NUMBERS {
+            let s = generate(&format!("FloorPlan{n}"), 0).unwrap();
+            let walk = s.walkable();
+            let reach = largest_component(&walk, s.cols, s.rows);
+            assert!(reach >= 8, "{}: only {reach} reachable cells", s.name);
+            // Objects stay inside the room's bounding box and below the ceiling.
+            for inst in &s.instances {
+                let b = inst.bounds();
+                assert!(
+                    b.min[0] >= -0.01 && b.max[0] <= s.cols as f32 * CELL + 0.01,
+                    "{} {}",
+                    s.name,
+                    inst.name()
+                );
+                assert!(
+                    b.min[2] >= -0.01 && b.max[2] <= s.rows as f32 * CELL + 0.01,
+                    "{} {}",
+                    s.name,
+                    inst.name()
+                );
+                assert!(b.max[1] <= s.ceiling, "{} {}", s.name, inst.name());
+            }
+            assert!(s.absent_targets().len() <= 2, "{}: absent {:?}", s.name, s.absent_targets());
+        }
+    }
+
+    #[test]
+    fn generator_names_are_in_the_vocabulary() {
+        for n in [
+            "CounterTop",
+            "Drawer",
+            "Shelf",
+            "NightStand",
+            "Dresser",
+            "Desk",
+            "ToiletPaperHanger",
+            "HandTowelHolder",
+            "Curtains",
+            "Blinds",
+            "Poster",
+        ] {
+            assert!(object_id(n).is_some(), "{n}");
+        }
+    }
+}

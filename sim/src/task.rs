@@ -1,0 +1,241 @@
+//! The rules of the object-goal task, over per-state data only: visibility, reward (paper eq. 6),
+//! termination, and the object context grid.
+//!
+//! Nothing here renders: an [`Episode`] is fed what the agent's resulting state shows (its boxes), so
+//! the live simulator ([`crate::env`]) and an environment over a precomputed per-state table give the
+//! same rewards for the same states by construction.
+
+use crate::render::Detection;
+use omt_common::action::Action;
+use omt_common::objects::ObjectId;
+use omt_common::wordvec::WordVectors;
+
+/// Side of the object context grid.
+pub const GRID: usize = 16;
+
+/// The task's numbers; the defaults are the paper's (and the reference code's where the paper is
+/// silent).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TaskConfig {
+    /// An object is visible when it has a box and is at most this far (metres; AI2-THOR's
+    /// `visibilityDistance`, the paper's 1.5 m).
+    pub visibility_distance: f32,
+    /// Reward for Done while the target is visible (paper eq. 6).
+    pub success_reward: f32,
+    /// Reward of a step that is neither a success nor a new largest target box.
+    pub step_reward: f32,
+    /// Clip every reward to [-1, 1] as the reference code does (so success gives +1); the paper does not.
+    pub clip_rewards: bool,
+    /// Episode cap in training (reference code).
+    pub max_steps_train: u32,
+    /// Episode cap in evaluation (paper, `ep_fail_threshold`).
+    pub max_steps_eval: u32,
+}
+
+impl Default for TaskConfig {
+    fn default() -> Self {
+        TaskConfig {
+            visibility_distance: 1.5,
+            success_reward: 5.0,
+            step_reward: -0.01,
+            clip_rewards: false,
+            max_steps_train: 200,
+            max_steps_eval: 300,
+        }
+    }
+}
+
+/// Whether an object of class `target` is visible in a state's boxes.
+pub fn target_visible(dets: &[Detection], target: ObjectId, visibility_distance: f32) -> bool {
+    dets.iter().any(|d| d.class == target && d.distance <= visibility_distance)
+}
+
+/// S_bbox: the largest box area of class `target` as a share of the image (0 when none is in view).
+/// Boxes count at any distance, as in the paper's eq. 6.
+pub fn target_area(dets: &[Detection], target: ObjectId, width: usize, height: usize) -> f32 {
+    dets.iter().filter(|d| d.class == target).map(|d| d.area_ratio(width, height)).fold(0.0, f32::max)
+}
+
+/// The 16x16 object context grid (Druon et al. 2020): for each box, at the cell of its centre
+/// `(x * 15 / w, y * 15 / h)`, the cosine similarity of the box's class and the target's word vectors,
+/// keeping the largest per cell; zero elsewhere. Indexed `[row][col]` = `[y][x]`, so it lies like the
+/// image (the reference stores `[x][y]`).
+pub fn object_grid(
+    dets: &[Detection],
+    target: ObjectId,
+    width: usize,
+    height: usize,
+    wv: &WordVectors,
+) -> [[f32; GRID]; GRID] {
+    let mut g = [[0f32; GRID]; GRID];
+    for d in dets {
+        let (cx, cy) = d.centre();
+        let gx = ((cx * (GRID - 1) as f32 / width as f32) as usize).min(GRID - 1);
+        let gy = ((cy * (GRID - 1) as f32 / height as f32) as usize).min(GRID - 1);
+        let sim = wv.cosine(d.class, target);
+        if sim > g[gy][gx] {
+            g[gy][gx] = sim;
+        }
+    }
+    g
+}
+
+/// What one step gave.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StepOutcome {
+    /// The reward (clipped when the config says so).
+    pub reward: f32,
+    /// The episode ended by the task: the agent chose Done.
+    pub terminated: bool,
+    /// The episode ended by the step cap (never together with `terminated`).
+    pub truncated: bool,
+    /// Done while the target was visible.
+    pub success: bool,
+}
+
+/// One episode's running state.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Episode {
+    /// The target class.
+    pub target: ObjectId,
+    /// Step cap.
+    pub max_steps: u32,
+    /// Steps taken.
+    pub steps: u32,
+    /// Largest target box share seen so far (starts at 0: the first view of the target is rewarded).
+    pub best_area: f32,
+    /// Whether the episode has ended.
+    pub finished: bool,
+}
+
+impl Episode {
+    /// A new episode for `target` with a step cap.
+    pub fn new(target: ObjectId, max_steps: u32) -> Episode {
+        Episode { target, max_steps, steps: 0, best_area: 0.0, finished: false }
+    }
+
+    /// Applies the rules to one step. `after` are the boxes of the state the action led to (for Done,
+    /// the current state); `width`/`height` the image size they are in.
+    ///
+    /// Eq. 6: +success_reward when Done and the target is visible; S_bbox when the target's box share
+    /// is larger than any before in this episode; step_reward otherwise. Done always ends the episode.
+    pub fn step(
+        &mut self,
+        cfg: &TaskConfig,
+        action: Action,
+        after: &[Detection],
+        width: usize,
+        height: usize,
+    ) -> StepOutcome {
+        self.steps += 1;
+        let mut out =
+            StepOutcome { reward: cfg.step_reward, terminated: false, truncated: false, success: false };
+        if action == Action::Done {
+            out.terminated = true;
+            if target_visible(after, self.target, cfg.visibility_distance) {
+                out.success = true;
+                out.reward = cfg.success_reward;
+            }
+        } else {
+            let area = target_area(after, self.target, width, height);
+            if area > self.best_area {
+                self.best_area = area;
+                out.reward = area;
+            }
+            out.truncated = self.steps >= self.max_steps;
+        }
+        if cfg.clip_rewards {
+            out.reward = out.reward.clamp(-1.0, 1.0);
+        }
+        self.finished = out.terminated || out.truncated;
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use omt_common::objects::object_id;
+
+    fn det(class: &str, bbox: [u16; 4], distance: f32) -> Detection {
+        Detection { instance: 0, class: object_id(class).unwrap(), bbox, pixels: 100, distance }
+    }
+
+    const W: usize = 400;
+    const H: usize = 300;
+
+    #[test]
+    fn visibility_is_a_box_within_one_and_a_half_metres() {
+        let bowl = object_id("Bowl").unwrap();
+        assert!(target_visible(&[det("Bowl", [0, 0, 10, 10], 1.5)], bowl, 1.5));
+        assert!(!target_visible(&[det("Bowl", [0, 0, 10, 10], 1.51)], bowl, 1.5));
+        assert!(!target_visible(&[det("Mug", [0, 0, 10, 10], 0.5)], bowl, 1.5));
+        assert!(!target_visible(&[], bowl, 1.5));
+    }
+
+    #[test]
+    fn every_reward_case() {
+        let cfg = TaskConfig::default();
+        let bowl = object_id("Bowl").unwrap();
+        let mut ep = Episode::new(bowl, 200);
+        // No target in view: step penalty.
+        let o = ep.step(&cfg, Action::MoveAhead, &[det("Mug", [0, 0, 40, 30], 1.0)], W, H);
+        assert_eq!((o.reward, o.terminated, o.truncated, o.success), (-0.01, false, false, false));
+        // Target far away but in view: a first box is the largest so far, S_bbox = 40*30/120000.
+        let far = [det("Bowl", [0, 0, 40, 30], 3.0)];
+        let o = ep.step(&cfg, Action::MoveAhead, &far, W, H);
+        assert!((o.reward - 0.01).abs() < 1e-6);
+        // The same box again is not higher: penalty.
+        assert_eq!(ep.step(&cfg, Action::RotateLeft, &far, W, H).reward, -0.01);
+        // A larger box: rewarded with its share.
+        let o = ep.step(&cfg, Action::MoveAhead, &[det("Bowl", [0, 0, 200, 150], 1.2)], W, H);
+        assert!((o.reward - 0.25).abs() < 1e-6);
+        // Done while the target is too far: episode ends, no success.
+        let mut ep2 = Episode::new(bowl, 200);
+        let o = ep2.step(&cfg, Action::Done, &far, W, H);
+        assert_eq!((o.reward, o.terminated, o.success), (-0.01, true, false));
+        assert!(ep2.finished);
+        // Done while visible: success.
+        let o = ep.step(&cfg, Action::Done, &[det("Bowl", [0, 0, 200, 150], 1.2)], W, H);
+        assert_eq!((o.reward, o.terminated, o.truncated, o.success), (5.0, true, false, true));
+        // Clipping turns success into +1.
+        let clip = TaskConfig { clip_rewards: true, ..TaskConfig::default() };
+        let o = Episode::new(bowl, 200).step(&clip, Action::Done, &[det("Bowl", [0, 0, 10, 10], 1.0)], W, H);
+        assert_eq!(o.reward, 1.0);
+    }
+
+    #[test]
+    fn the_cap_truncates_and_done_on_the_last_step_terminates() {
+        let cfg = TaskConfig::default();
+        let mut ep = Episode::new(13, 3);
+        assert!(!ep.step(&cfg, Action::MoveAhead, &[], W, H).truncated);
+        assert!(!ep.step(&cfg, Action::MoveAhead, &[], W, H).truncated);
+        let o = ep.step(&cfg, Action::MoveAhead, &[], W, H);
+        assert!(o.truncated && !o.terminated && ep.finished);
+        let mut ep = Episode::new(13, 1);
+        let o = ep.step(&cfg, Action::Done, &[], W, H);
+        assert!(o.terminated && !o.truncated);
+    }
+
+    #[test]
+    fn object_grid_cells_and_max() {
+        let wv = WordVectors::global();
+        let bowl = object_id("Bowl").unwrap();
+        let mug = object_id("Mug").unwrap();
+        // A box centred at (200, 150) -> cell (x 7, y 7); a bowl there too: the max (1.0) wins.
+        let dets = [
+            det("Mug", [190, 140, 210, 160], 2.0),
+            det("Bowl", [195, 145, 205, 155], 2.0),
+            det("Bowl", [398, 0, 400, 4], 9.0),
+        ];
+        let g = object_grid(&dets, bowl, W, H, wv);
+        assert!((g[7][7] - 1.0).abs() < 1e-5);
+        // Top-right corner: centre (399, 2) -> x = 399*15/400 = 14, y = 0: row 0, column 14.
+        assert!((g[0][14] - 1.0).abs() < 1e-5);
+        let nonzero = g.iter().flatten().filter(|v| **v != 0.0).count();
+        assert_eq!(nonzero, 2);
+        let only_mug = object_grid(&dets[..1], bowl, W, H, wv);
+        assert!((only_mug[7][7] - wv.cosine(mug, bowl)).abs() < 1e-6);
+    }
+}
