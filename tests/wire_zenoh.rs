@@ -55,7 +55,7 @@ fn rollout() -> Rollout {
         context: 0,
         features: Floats::from_f32(&[0.5; 8], Precision::F16),
         grids: Floats::from_f32(&[0.0; 2 * GRID_CELLS], Precision::F16),
-        episode_start: vec![true, false],
+        starts_episode: true,
         steps: Steps {
             actions: vec![2],
             behaviour_logp: vec![-2.2],
@@ -63,9 +63,9 @@ fn rollout() -> Rollout {
             terminated: vec![false],
             truncated: vec![false],
         },
-        segments: vec![Target { object: 14, word: vec![0.1; WORD_DIM] }],
+        target: Target { object: 14, word: vec![0.1; WORD_DIM] },
         recurrent: None,
-        episodes: vec![],
+        episode: None,
     }
 }
 

@@ -456,16 +456,16 @@ pub struct EpisodeSummary {
     pub spl: f32,
 }
 
-/// `max_t` steps of one environment, with the observations the learner needs to rebuild every step's
-/// memory window.
+/// Up to `max_t` steps of one environment within one episode, with the observations the learner needs
+/// to rebuild every step's memory window.
 ///
-/// Frames are the observations, in time order. The first `context` frames are the memory prefix (earlier
-/// frames of step 0's episode, not acted on here). Then each step acts on one frame, and the frame after
-/// it is its successor: the next step's frame when the episode goes on; when the episode ends after step
-/// `t` the successor is the episode's final observation (its value bootstraps a truncated step), and,
-/// unless `t` is the last step, the frame after that starts the next episode and carries
-/// `episode_start`. The last frame is the successor of the last step. [`Rollout::frame_of_step`] gives
-/// the layout; [`Rollout::episode_first_frame`] bounds a memory window.
+/// As in the reference A3C, an episode's end closes its rollout: only the last step may be terminated
+/// or truncated, so a rollout has one episode and one target, and may be shorter than `max_t`.
+/// Frames are the observations, in time order: `context` prefix frames (the earlier frames of the same
+/// episode that fill the memory window of step 0, at most T - 1; fewer only when the episode began
+/// there, which `starts_episode` says), then the frame each step acts on, then the successor of the
+/// last step (whose value bootstraps the return unless the last step terminated). Hence
+/// `frames = context + steps + 1`, and step t acts on frame `context + t`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Rollout {
     /// The actor process that produced it.
@@ -478,71 +478,36 @@ pub struct Rollout {
     pub feature_dim: u32,
     /// Number of prefix frames before the first step's frame.
     pub context: u32,
+    /// Frame 0 is the first frame of its episode (nothing earlier belongs in any memory window).
+    pub starts_episode: bool,
     /// Scene features, frames x F, row-major.
     pub features: Floats,
-    /// Object context grids, frames x 256, row-major.
+    /// Object context grids, frames x 256, row-major `[y][x]`.
     pub grids: Floats,
-    /// Per frame: this frame is the first of an episode (its memory window starts here).
-    pub episode_start: Vec<bool>,
     /// Per-step data.
     pub steps: Steps,
-    /// Target of each episode segment: 1 + the number of episodes that end before the last step.
-    pub segments: Vec<Target>,
+    /// The episode's target.
+    pub target: Target,
     /// Behaviour model's recurrent state before frame 0, for recurrent models.
     pub recurrent: Option<RecurrentState>,
-    /// Episodes that ended inside this rollout.
-    pub episodes: Vec<EpisodeSummary>,
+    /// The episode's summary, present exactly when the last step ends the episode.
+    pub episode: Option<EpisodeSummary>,
 }
 
 impl Rollout {
-    /// Number of episodes that end after a step other than the last one (each adds a successor frame
-    /// and a new segment).
-    fn inner_ends(&self) -> usize {
-        let n = self.steps.len();
-        (0..n.saturating_sub(1)).filter(|&t| self.steps.done(t)).count()
-    }
-
-    /// Number of frames the layout requires: context + steps + 1 + inner episode ends.
+    /// Number of frames the layout requires: context + steps + 1.
     pub fn expected_frames(&self) -> usize {
-        self.context as usize + self.steps.len() + 1 + self.inner_ends()
+        self.context as usize + self.steps.len() + 1
     }
 
-    /// Number of frames carried.
-    pub fn num_frames(&self) -> usize {
-        self.episode_start.len()
+    /// Frame that step `t` acts on; its successor is the next frame.
+    pub fn frame_of_step(&self, t: usize) -> usize {
+        self.context as usize + t
     }
 
-    /// Index of the frame each step acts on; its successor is the next index.
-    pub fn frame_of_step(&self) -> Vec<usize> {
-        let mut frame = self.context as usize;
-        let mut out = Vec::with_capacity(self.steps.len());
-        for t in 0..self.steps.len() {
-            out.push(frame);
-            frame += if self.steps.done(t) { 2 } else { 1 };
-        }
-        out
-    }
-
-    /// Segment (index into `segments`) of each step.
-    pub fn segment_of_step(&self) -> Vec<usize> {
-        let mut seg = 0;
-        let mut out = Vec::with_capacity(self.steps.len());
-        for t in 0..self.steps.len() {
-            out.push(seg);
-            if self.steps.done(t) {
-                seg += 1;
-            }
-        }
-        out
-    }
-
-    /// First frame of the episode that frame `frame` belongs to, within this rollout. The memory window
-    /// of `frame` with memory size T is `max(first, frame + 1 - T) ..= frame`.
-    pub fn episode_first_frame(&self, frame: usize) -> usize {
-        (0..=frame.min(self.num_frames().saturating_sub(1)))
-            .rev()
-            .find(|&f| self.episode_start[f])
-            .unwrap_or(0)
+    /// Whether the episode ends with this rollout's last step.
+    pub fn ends_episode(&self) -> bool {
+        self.steps.len().checked_sub(1).is_some_and(|t| self.steps.done(t))
     }
 
     /// Total environment steps carried (the learner's frame count).
@@ -618,36 +583,24 @@ impl Message for Rollout {
             return Err(err(Reason::BadFlags, format!("step {t} is both terminated and truncated")));
         }
 
+        if let Some(t) = (0..n - 1).find(|&t| self.steps.done(t)) {
+            return Err(err(
+                Reason::BadFlags,
+                format!("step {t} of {n} ends the episode: an episode end must close its rollout"),
+            ));
+        }
+
         let frames = self.expected_frames();
-        check_len("episode_start", self.episode_start.len(), frames)?;
         check_len("features", self.features.len(), frames * self.feature_dim as usize)?;
         check_len("grids", self.grids.len(), frames * GRID_CELLS)?;
         check_floats("features", &self.features)?;
         check_floats("grids", &self.grids)?;
-        // Episode starts are exactly the frames that follow an inner episode's successor frame, plus
-        // possibly frame 0.
-        let mut starts = vec![false; frames];
-        starts[0] = self.episode_start[0];
-        for (t, f) in self.frame_of_step().into_iter().enumerate() {
-            if self.steps.done(t) && t + 1 < n {
-                starts[f + 2] = true;
-            }
-        }
-        if let Some(f) = (0..frames).find(|&f| starts[f] != self.episode_start[f]) {
-            return Err(err(
-                Reason::BadFlags,
-                format!("episode_start[{f}] = {}, the step flags imply {}", self.episode_start[f], starts[f]),
-            ));
-        }
 
-        check_len("segments", self.segments.len(), 1 + self.inner_ends())?;
-        for (i, seg) in self.segments.iter().enumerate() {
-            if seg.object as usize >= NUM_OBJECTS {
-                return Err(err(Reason::OutOfRange, format!("segments[{i}].object = {}", seg.object)));
-            }
-            check_len(&format!("segments[{i}].word"), seg.word.len(), WORD_DIM)?;
-            check_finite(&format!("segments[{i}].word"), &seg.word)?;
+        if self.target.object as usize >= NUM_OBJECTS {
+            return Err(err(Reason::OutOfRange, format!("target.object = {}", self.target.object)));
         }
+        check_len("target.word", self.target.word.len(), WORD_DIM)?;
+        check_finite("target.word", &self.target.word)?;
 
         if let Some(rec) = &self.recurrent {
             let elems = rec.shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d as usize));
@@ -657,18 +610,29 @@ impl Message for Rollout {
             check_finite("recurrent.data", &rec.data)?;
         }
 
-        let ends = (0..n).filter(|&t| self.steps.done(t)).count();
-        check_max("episodes", self.episodes.len(), ends)?;
-        for (i, ep) in self.episodes.iter().enumerate() {
-            check_max(&format!("episodes[{i}].scene length"), ep.scene.len(), limits.max_name_len)?;
-            if ep.target as usize >= NUM_OBJECTS {
-                return Err(err(Reason::OutOfRange, format!("episodes[{i}].target = {}", ep.target)));
+        if self.episode.is_some() != self.ends_episode() {
+            return Err(err(
+                Reason::InconsistentSizes,
+                format!(
+                    "episode summary {}, but the last step {} the episode",
+                    if self.episode.is_some() { "present" } else { "missing" },
+                    if self.ends_episode() { "ends" } else { "does not end" }
+                ),
+            ));
+        }
+        if let Some(ep) = &self.episode {
+            check_max("episode.scene length", ep.scene.len(), limits.max_name_len)?;
+            if ep.target != self.target.object {
+                return Err(err(
+                    Reason::InconsistentSizes,
+                    format!("episode.target = {}, the rollout's target is {}", ep.target, self.target.object),
+                ));
             }
-            check_finite(&format!("episodes[{i}]"), &[ep.episode_return, ep.spl])?;
+            check_finite("episode", &[ep.episode_return, ep.spl])?;
             if !(0.0..=1.0).contains(&ep.spl) || (!ep.success && ep.spl != 0.0) {
                 return Err(err(
                     Reason::OutOfRange,
-                    format!("episodes[{i}].spl = {} (success {})", ep.spl, ep.success),
+                    format!("episode.spl = {} (success {})", ep.spl, ep.success),
                 ));
             }
         }
@@ -838,43 +802,38 @@ mod tests {
         Codec::new("test-run", Limits::default()).unwrap()
     }
 
-    /// A rollout of 5 steps with one episode terminating after step 1 and a prefix of 2 frames.
+    /// A rollout of 5 steps whose episode terminates at the last step, after a prefix of 2 frames.
     fn rollout(precision: Precision) -> Rollout {
         let steps = Steps {
-            actions: vec![0, 8, 1, 2, 3],
+            actions: vec![0, 1, 1, 2, 8],
             behaviour_logp: vec![-2.0, -1.5, -2.2, -0.1, -3.0],
-            rewards: vec![-0.01, 1.0, -0.01, 0.3, -0.01],
-            terminated: vec![false, true, false, false, false],
+            rewards: vec![-0.01, 0.2, -0.01, 0.3, 1.0],
+            terminated: vec![false, false, false, false, true],
             truncated: vec![false; 5],
         };
-        let frames = 2 + 5 + 1 + 1;
-        let mut episode_start = vec![false; frames];
-        episode_start[0] = true;
-        // step 1 acts on frame 3, its successor is 4, the next episode starts at 5.
-        episode_start[5] = true;
+        let frames = 2 + 5 + 1;
         let features: Vec<f32> = (0..frames * F).map(|i| i as f32 * 0.25).collect();
         let grids: Vec<f32> = (0..frames * GRID_CELLS).map(|i| (i % 7) as f32 / 7.0).collect();
-        let target = |o: u16| Target { object: o, word: (0..WORD_DIM).map(|i| i as f32 / 300.0).collect() };
         Rollout {
             actor: 3,
             env: 1,
             policy_version: 42,
             feature_dim: F as u32,
             context: 2,
+            starts_episode: true,
             features: Floats::from_f32(&features, precision),
             grids: Floats::from_f32(&grids, precision),
-            episode_start,
             steps,
-            segments: vec![target(14), target(16)],
+            target: Target { object: 14, word: (0..WORD_DIM).map(|i| i as f32 / 300.0).collect() },
             recurrent: Some(RecurrentState { shape: vec![2, 3], data: vec![0.5; 6] }),
-            episodes: vec![EpisodeSummary {
+            episode: Some(EpisodeSummary {
                 scene: "FloorPlan1".into(),
                 target: 14,
-                episode_return: 0.99,
-                length: 4,
+                episode_return: 1.48,
+                length: 7,
                 success: true,
                 spl: 0.75,
-            }],
+            }),
         }
     }
 
@@ -921,12 +880,12 @@ mod tests {
     #[test]
     fn layout_helpers_follow_the_episode_end() {
         let r = rollout(Precision::F32);
-        assert_eq!(r.frame_of_step(), vec![2, 3, 5, 6, 7]);
-        assert_eq!(r.segment_of_step(), vec![0, 0, 1, 1, 1]);
-        assert_eq!(r.num_frames(), r.expected_frames());
-        assert_eq!(r.episode_first_frame(4), 0); // the final frame of the first episode
-        assert_eq!(r.episode_first_frame(6), 5);
-        assert_eq!(r.episode_first_frame(8), 5);
+        assert_eq!((0..5).map(|t| r.frame_of_step(t)).collect::<Vec<_>>(), [2, 3, 4, 5, 6]);
+        assert_eq!(r.expected_frames(), 8);
+        assert!(r.ends_episode());
+        let mut open = r.clone();
+        open.steps.terminated[4] = false;
+        assert!(!open.ends_episode());
     }
 
     #[test]
@@ -1019,27 +978,41 @@ mod tests {
         assert_eq!(rollout_reason(|r| r.steps.actions[2] = 9), OutOfRange);
         assert_eq!(rollout_reason(|r| r.steps.rewards[0] = f32::NAN), NonFinite);
         assert_eq!(rollout_reason(|r| r.steps.behaviour_logp[4] = f32::NEG_INFINITY), NonFinite);
-        assert_eq!(rollout_reason(|r| r.features = Floats::F16(vec![0x7c00; 9 * F])), NonFinite);
-        assert_eq!(rollout_reason(|r| r.segments[1].word[0] = f32::INFINITY), NonFinite);
-        assert_eq!(rollout_reason(|r| r.steps.rewards.pop().map(drop).unwrap_or(())), InconsistentSizes);
+        assert_eq!(rollout_reason(|r| r.features = Floats::F16(vec![0x7c00; 8 * F])), NonFinite);
+        assert_eq!(rollout_reason(|r| r.target.word[0] = f32::INFINITY), NonFinite);
+        assert_eq!(rollout_reason(|r| r.episode.as_mut().unwrap().spl = f32::NAN), NonFinite);
+        assert_eq!(
+            rollout_reason(|r| {
+                r.steps.rewards.pop();
+            }),
+            InconsistentSizes
+        );
         assert_eq!(rollout_reason(|r| r.feature_dim = 7), InconsistentSizes);
-        assert_eq!(rollout_reason(|r| r.segments.pop().map(drop).unwrap_or(())), InconsistentSizes);
-        assert_eq!(rollout_reason(|r| r.segments[0].word.push(0.0)), InconsistentSizes);
+        assert_eq!(rollout_reason(|r| r.context = 3), InconsistentSizes);
+        assert_eq!(rollout_reason(|r| r.target.word.push(0.0)), InconsistentSizes);
         assert_eq!(rollout_reason(|r| r.recurrent.as_mut().unwrap().shape = vec![4, 4]), InconsistentSizes);
-        // Moving the episode end changes the frame count the layout needs.
-        assert_eq!(rollout_reason(|r| r.steps.terminated[1] = false), InconsistentSizes);
-        assert_eq!(rollout_reason(|r| r.episode_start[6] = true), BadFlags);
+        // The summary must be there exactly when the last step ends the episode, for its target.
+        assert_eq!(rollout_reason(|r| r.steps.terminated[4] = false), InconsistentSizes);
+        assert_eq!(rollout_reason(|r| r.episode = None), InconsistentSizes);
+        assert_eq!(rollout_reason(|r| r.episode.as_mut().unwrap().target = 16), InconsistentSizes);
+        // An episode end inside the rollout, or both flags at once.
         assert_eq!(rollout_reason(|r| r.steps.truncated[1] = true), BadFlags);
-        assert_eq!(rollout_reason(|r| r.segments[0].object = 147), OutOfRange);
-        assert_eq!(rollout_reason(|r| r.episodes[0].spl = 1.5), OutOfRange);
+        assert_eq!(rollout_reason(|r| r.steps.truncated[4] = true), BadFlags);
+        assert_eq!(rollout_reason(|r| r.target.object = 147), OutOfRange);
+        assert_eq!(rollout_reason(|r| r.episode.as_mut().unwrap().spl = 1.5), OutOfRange);
         assert_eq!(rollout_reason(|r| r.steps.behaviour_logp[0] = 0.5), OutOfRange);
-        assert_eq!(rollout_reason(|r| r.episodes.push(r.episodes[0].clone())), TooLong);
         assert_eq!(
             rollout_reason(|r| {
                 r.steps = Steps::default();
-                r.episodes.clear();
+                r.episode = None;
             }),
             InconsistentSizes
+        );
+        assert_eq!(
+            rollout_reason(|r| {
+                r.steps.actions = vec![0; 600];
+            }),
+            TooLong
         );
     }
 

@@ -100,7 +100,7 @@ impl Counters {
         }
         self.accepted += 1;
         self.frames += rollout.env_steps() as u64;
-        self.episodes += rollout.episodes.len() as u64;
+        self.episodes += u64::from(rollout.episode.is_some());
         Verdict::Accepted(Box::new(rollout))
     }
 
@@ -124,7 +124,7 @@ mod tests {
             context: 0,
             features: Floats::from_f32(&[0.0; 4], Precision::F32),
             grids: Floats::from_f32(&[0.0; 2 * GRID_CELLS], Precision::F32),
-            episode_start: vec![true, false],
+            starts_episode: true,
             steps: Steps {
                 actions: vec![1],
                 behaviour_logp: vec![-2.0],
@@ -132,9 +132,9 @@ mod tests {
                 terminated: vec![false],
                 truncated: vec![false],
             },
-            segments: vec![Target { object: 14, word: vec![0.0; WORD_DIM] }],
+            target: Target { object: 14, word: vec![0.0; WORD_DIM] },
             recurrent: None,
-            episodes: vec![],
+            episode: None,
         }
     }
 
