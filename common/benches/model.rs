@@ -3,6 +3,9 @@
 //! (T = 32, F = 1280), at 1 and 2 threads. The floor is the analytic FLOP count divided by the
 //! libtorch matmul rate measured here; the goal is a ratio within 2x.
 //!
+//! Each time is the fastest of several batches, so that other work on a shared machine inflates it
+//! as little as possible.
+//!
 //! Run: `cargo bench -p omt-common --bench model` (prints a table).
 
 use std::time::Instant;
@@ -16,21 +19,24 @@ const MEMORY: usize = 32;
 const ROLLOUTS: i64 = 16;
 const STEPS: i64 = 5;
 
-/// Forward FLOPs of embedding one step: f_v, f_o's two convolutions, f_m. The second number is
-/// the part whose input is data (f_v, conv1), which needs no input gradient in backward.
+/// Forward FLOPs of embedding one step: f_v, f_o's two convolutions, f_m, and the first encoder
+/// layer's projection of f_m's output (computed once per step, see `Omt::embed`). The second
+/// number is the part whose input is data (f_v, conv1), which needs no input gradient in backward.
 fn embed_flops(f: f64) -> (f64, f64) {
     let f_v = 2.0 * f * 512.0;
     let conv1 = 2.0 * 14.0 * 14.0 * 8.0 * 9.0;
     let conv2 = 2.0 * 10.0 * 10.0 * 16.0 * 8.0 * 25.0;
     let f_m = 2.0 * 912.0 * D;
-    (f_v + conv1 + conv2 + f_m, f_v + conv1)
+    let qkv = 2.0 * D * 3.0 * D;
+    (f_v + conv1 + conv2 + f_m + qkv, f_v + conv1)
 }
 
 /// Forward FLOPs of the Transformer (1 + 1 layers, 1 decoder token) and the head for one window
-/// of `t` slots.
+/// of `t` slots. The encoder's input projection comes with the cached slot embeddings; the
+/// decoder's one-token self-attention needs only its value projection.
 fn core_flops(t: f64, ff: f64) -> f64 {
-    let encoder = 2.0 * t * D * 3.0 * D + 4.0 * t * t * D + 2.0 * t * D * D + 4.0 * t * D * ff;
-    let decoder_self = 2.0 * D * 3.0 * D + 4.0 * D + 2.0 * D * D;
+    let encoder = 4.0 * t * t * D + 2.0 * t * D * D + 4.0 * t * D * ff;
+    let decoder_self = 2.0 * D * D + 2.0 * D * D;
     let decoder_cross = 2.0 * D * D + 2.0 * t * D * 2.0 * D + 4.0 * t * D + 2.0 * D * D;
     let decoder = decoder_self + decoder_cross + 4.0 * D * ff;
     let head = 2.0 * D * D + 2.0 * D * 10.0;
@@ -40,13 +46,9 @@ fn core_flops(t: f64, ff: f64) -> f64 {
 fn matmul_gflops(n: i64) -> f64 {
     let a = Tensor::randn([n, n], (Kind::Float, Device::Cpu));
     let b = Tensor::randn([n, n], (Kind::Float, Device::Cpu));
-    let _ = a.matmul(&b);
-    let reps = 20;
-    let start = Instant::now();
-    for _ in 0..reps {
+    let secs = fastest(10, 5, || {
         let _ = a.matmul(&b);
-    }
-    let secs = start.elapsed().as_secs_f64() / reps as f64;
+    });
     2.0 * (n as f64).powi(3) / secs / 1e9
 }
 
@@ -62,12 +64,22 @@ fn seconds_per_act(model: &Model) -> f64 {
     for i in 0..(2 * MEMORY) {
         step(i == 0);
     }
-    let reps = 400;
-    let start = Instant::now();
-    for _ in 0..reps {
+    fastest(20, 50, || {
         step(false);
-    }
-    start.elapsed().as_secs_f64() / reps as f64
+    })
+}
+
+/// Seconds per call of `f`: the fastest of `batches` batches of `reps` calls.
+fn fastest(batches: usize, reps: usize, mut f: impl FnMut()) -> f64 {
+    (0..batches)
+        .map(|_| {
+            let start = Instant::now();
+            for _ in 0..reps {
+                f();
+            }
+            start.elapsed().as_secs_f64() / reps as f64
+        })
+        .fold(f64::INFINITY, f64::min)
 }
 
 fn seconds_per_learn(model: &Model) -> f64 {
@@ -97,12 +109,7 @@ fn seconds_per_learn(model: &Model) -> f64 {
         }
     };
     pass();
-    let reps = 5;
-    let start = Instant::now();
-    for _ in 0..reps {
-        pass();
-    }
-    start.elapsed().as_secs_f64() / reps as f64
+    fastest(8, 1, pass)
 }
 
 fn main() {
@@ -115,7 +122,8 @@ fn main() {
     let s = (model.context_len() as i64 + STEPS + 1) as f64;
     let steps_embedded = ROLLOUTS as f64 * s;
     let windows = (ROLLOUTS * (STEPS + 1)) as f64;
-    let forward = steps_embedded * embed + windows * core_flops(t, ff);
+    let time_qkv = 2.0 * t * D * 3.0 * D;
+    let forward = steps_embedded * embed + windows * core_flops(t, ff) + time_qkv;
     // Backward costs two forwards, except where the input is data (no input gradient there).
     let learn_flops = 3.0 * forward - steps_embedded * embed_data;
 

@@ -309,8 +309,17 @@ pub struct ActOutput {
 #[derive(Debug)]
 enum StateKind {
     Stateless,
-    Memory { osm: ObjectSceneMemory, cache: Option<(u64, Tensor)> },
+    Memory { osm: ObjectSceneMemory, cache: Option<SlotCache> },
     Recurrent { h: Tensor, c: Tensor },
+}
+
+/// Slot embeddings `[K, T, width]` (physical order) and the slot part of the first projection, for
+/// one weights version.
+#[derive(Debug)]
+struct SlotCache {
+    version: u64,
+    embeddings: Tensor,
+    time_qkv: Option<Tensor>,
 }
 
 /// Per-environment acting state of K environments (memory and embedding cache, stacked features,
@@ -582,10 +591,12 @@ impl Model {
                 (Net::Omt(m), StateKind::Memory { osm, cache }) => {
                     let row = osm.push(obs.features, obs.grids, obs.episode_start)?;
                     let t = osm.capacity() as i64;
-                    let embeddings = match cache.take() {
-                        Some((version, e)) if version == self.version => {
-                            e.narrow(1, row as i64, 1).copy_(&m.embed(obs.features, obs.grids).unsqueeze(1));
-                            e
+                    let slots = match cache.take() {
+                        Some(c) if c.version == self.version => {
+                            c.embeddings
+                                .narrow(1, row as i64, 1)
+                                .copy_(&m.embed(obs.features, obs.grids).unsqueeze(1));
+                            c
                         }
                         // Row by row, with the batch shape of the cached path, so both give
                         // bit-identical embeddings.
@@ -598,21 +609,27 @@ impl Model {
                                     )
                                 })
                                 .collect();
-                            Tensor::stack(&rows, 1)
+                            SlotCache {
+                                version: self.version,
+                                embeddings: Tensor::stack(&rows, 1),
+                                time_qkv: m.time_qkv(),
+                            }
                         }
                     };
-                    let window = embeddings.index_select(1, &osm.slot_order());
-                    *cache = Some((self.version, embeddings));
+                    let window = slots.embeddings.index_select(1, &osm.slot_order());
                     let pad = osm.padding_mask();
-                    m.forward_window(
+                    let out = m.forward_window(
                         &window,
+                        slots.time_qkv.as_ref(),
                         &pad,
                         obs.features,
                         obs.grids,
                         obs.targets,
                         train,
                         options.attention,
-                    )
+                    );
+                    *cache = Some(slots);
+                    out
                 }
                 _ => {
                     return Err(ModelError::Config(
@@ -692,8 +709,9 @@ impl Model {
                 let (idx, pad) =
                     gather_windows(&batch.episode_start, r as usize, s as usize, batch.context, t, device);
                 let e = m.embed(&flat_f, &flat_g);
-                let window = e.index_select(0, &idx).view([b, t as i64, WORD_DIM]);
-                let (l, v, _) = m.forward_window(&window, &pad, &out_f(), &out_g(), &out_t(), train, false);
+                let window = e.index_select(0, &idx).view([b, t as i64, m.embed_width()]);
+                let (l, v, _) =
+                    m.forward_window(&window, None, &pad, &out_f(), &out_g(), &out_t(), train, false);
                 (l, v)
             }
             Net::Lstm(l) => {

@@ -96,6 +96,9 @@ pub struct Omt {
     time: Tensor,
     core: Core,
     head: Head,
+    /// The cached embedding also holds the first encoder layer's projection of f_m's output (see
+    /// [`Omt::embed`]).
+    packed: bool,
 }
 
 impl Omt {
@@ -141,7 +144,8 @@ impl Omt {
             + i64::from(layout.grid_at_head) * OMT_GRID_OUT
             + i64::from(layout.scene_at_head) * SCENE_OUT;
         let head = Head::new(p, head_in, WORD_DIM);
-        Omt { layout, memory: t, f_v, f_o, f_m, content_dim, time, core, head }
+        let packed = layout.core == CoreKind::Transformer && layout.temporal == Temporal::Sinusoidal;
+        Omt { layout, memory: t, f_v, f_o, f_m, content_dim, time, core, head, packed }
     }
 
     /// The layout this network was built with.
@@ -154,8 +158,11 @@ impl Omt {
         self.memory
     }
 
-    /// Content embedding of steps `features [N, F]`, `grids [N, 16, 16]` -> `[N, 300]`: what the
-    /// actor caches per slot and the learner gathers windows from. Independent of the slot.
+    /// Content embedding of steps `features [N, F]`, `grids [N, 16, 16]` -> `[N, embed_width]`:
+    /// what the actor caches per slot and the learner gathers windows from; independent of the
+    /// slot. With a Transformer and the sinusoidal encoding it is `[m, W_qkv m]`: since slot `s`
+    /// enters the encoder as `m + pe_s`, its packed projection is `W_qkv m + (W_qkv pe_s + b)`, and
+    /// the first half is a property of the step, computed once instead of once per window.
     pub fn embed(&self, features: &Tensor, grids: &Tensor) -> Tensor {
         let mut parts = Vec::with_capacity(2);
         if self.layout.scene_in_memory {
@@ -165,13 +172,41 @@ impl Omt {
             parts.push(self.grid().forward(grids));
         }
         let x = concat(parts);
-        match self.layout.temporal {
-            Temporal::Sinusoidal => self.f_m.forward(&x).relu(),
+        match (self.layout.temporal, self.first_in_proj()) {
+            (Temporal::Sinusoidal, Some((w, _))) if self.packed => {
+                let m = self.f_m.forward(&x).relu();
+                let wm = m.matmul(&w.tr());
+                Tensor::cat(&[m, wm], 1)
+            }
+            (Temporal::Sinusoidal, _) => self.f_m.forward(&x).relu(),
             // The time column is added per slot in `slot_inputs`; the ReLU waits for it.
-            Temporal::Exponential => {
+            (Temporal::Exponential, _) => {
                 x.linear(&self.f_m.ws.narrow(1, 0, self.content_dim), self.f_m.bs.as_ref())
             }
         }
+    }
+
+    /// Width of [`Omt::embed`]'s rows.
+    pub fn embed_width(&self) -> i64 {
+        if self.packed {
+            4 * WORD_DIM
+        } else {
+            WORD_DIM
+        }
+    }
+
+    fn first_in_proj(&self) -> Option<(&Tensor, &Tensor)> {
+        match &self.core {
+            Core::Transformer(tr) => tr.first_in_proj(),
+            Core::Mlp { .. } => None,
+        }
+    }
+
+    /// `W_qkv pe_s + b` for every slot `[T, 900]`, the slot part of the first encoder layer's
+    /// projection (None when the embedding is not packed). Valid for the current weights only.
+    pub fn time_qkv(&self) -> Option<Tensor> {
+        let (w, b) = self.first_in_proj()?;
+        self.packed.then(|| self.time.linear(w, Some(b)))
     }
 
     fn scene(&self) -> &SceneEncoder {
@@ -199,10 +234,12 @@ impl Omt {
     /// slots `[B, T]`, from content embeddings in slot order `window [B, T, 300]`, the padding mask
     /// `pad [B, T]` (true = empty), the current step's raw `features [B, F]` and `grids [B, 16, 16]`
     /// (read only by the parts that join at the head) and the target word vectors `[B, 300]`.
+    /// `time_qkv` is [`Omt::time_qkv`] for the current weights (computed here when `None`).
     #[allow(clippy::too_many_arguments)]
     pub fn forward_window(
         &self,
         window: &Tensor,
+        time_qkv: Option<&Tensor>,
         pad: &Tensor,
         features: &Tensor,
         grids: &Tensor,
@@ -210,11 +247,17 @@ impl Omt {
         train: bool,
         need_weights: bool,
     ) -> (Tensor, Tensor, Option<Tensor>) {
-        let x = self.slot_inputs(window);
+        let (x, qkv) = if self.packed {
+            let x = self.slot_inputs(&window.narrow(2, 0, WORD_DIM));
+            let time_qkv = time_qkv.map_or_else(|| self.time_qkv(), |t| Some(t.shallow_clone()));
+            (x, time_qkv.map(|t| window.narrow(2, WORD_DIM, 3 * WORD_DIM) + t.unsqueeze(0)))
+        } else {
+            (self.slot_inputs(window), None)
+        };
         let b = x.size()[0];
         let (out, weights) = match &self.core {
             Core::Transformer(tr) => {
-                let (out, w) = tr.forward(&x, pad, &targets.unsqueeze(1), train, need_weights);
+                let (out, w) = tr.forward(&x, qkv.as_ref(), pad, &targets.unsqueeze(1), train, need_weights);
                 (out.squeeze_dim(1), w.map(|w| w.squeeze_dim(1)))
             }
             Core::Mlp { fc1, fc2 } => {

@@ -55,36 +55,62 @@ impl MultiheadAttention {
         MultiheadAttention { in_proj_weight, in_proj_bias, out_proj, d_model, heads, dropout }
     }
 
-    /// Attention of `query [B, Lq, D]` over `source [B, Lk, D]`. `self_attention` says `source` is
-    /// `query` (one packed projection then). `pad [B, 1, 1, Lk]` is an additive mask (0 or -inf).
-    /// Returns the output and, if asked, the attention weights averaged over heads `[B, Lq, Lk]`.
+    /// The packed input projection `(in_proj_weight [3D, D], in_proj_bias [3D])`.
+    pub fn in_proj(&self) -> (&Tensor, &Tensor) {
+        (&self.in_proj_weight, &self.in_proj_bias)
+    }
+
+    /// Attention of `query [B, Lq, D]` over `source` (see [`Source`]). `pad [B, 1, 1, Lk]` is an
+    /// additive mask (0 or -inf). Returns the output and, if asked, the attention weights averaged
+    /// over heads `[B, Lq, Lk]`.
     pub fn forward(
         &self,
         query: &Tensor,
-        source: &Tensor,
-        self_attention: bool,
+        source: Source,
         pad: Option<&Tensor>,
         train: bool,
         need_weights: bool,
     ) -> (Tensor, Option<Tensor>) {
         let d = self.d_model;
         let (b, lq) = (query.size()[0], query.size()[1]);
-        let lk = source.size()[1];
-        let (q, k, v) = if self_attention {
-            let qkv = query.linear(&self.in_proj_weight, Some(&self.in_proj_bias));
-            let parts = qkv.chunk(3, -1);
-            (parts[0].shallow_clone(), parts[1].shallow_clone(), parts[2].shallow_clone())
-        } else {
-            let q =
-                query.linear(&self.in_proj_weight.narrow(0, 0, d), Some(&self.in_proj_bias.narrow(0, 0, d)));
-            let kv = source.linear(
-                &self.in_proj_weight.narrow(0, d, 2 * d),
-                Some(&self.in_proj_bias.narrow(0, d, 2 * d)),
-            );
-            let parts = kv.chunk(2, -1);
-            (q, parts[0].shallow_clone(), parts[1].shallow_clone())
-        };
         let head_dim = d / self.heads;
+        if matches!(source, Source::Query) && lq == 1 && !need_weights {
+            // One token attends to itself with weight softmax([x]) = 1 exactly, so the output is
+            // its value projection: Q and K are not needed. Dropout of that weight, per head, is
+            // kept.
+            let v = query.linear(
+                &self.in_proj_weight.narrow(0, 2 * d, d),
+                Some(&self.in_proj_bias.narrow(0, 2 * d, d)),
+            );
+            let v = if train && self.dropout > 0.0 {
+                let keep =
+                    Tensor::ones([b, 1, self.heads, 1], (v.kind(), v.device())).dropout(self.dropout, true);
+                (v.view([b, 1, self.heads, head_dim]) * keep).view([b, 1, d])
+            } else {
+                v
+            };
+            return (self.out_proj.forward(&v), None);
+        }
+        let (q, k, v, lk) = match source {
+            Source::Query | Source::Packed(_) => {
+                let qkv = match source {
+                    Source::Packed(qkv) => qkv.shallow_clone(),
+                    _ => query.linear(&self.in_proj_weight, Some(&self.in_proj_bias)),
+                };
+                let parts = qkv.chunk(3, -1);
+                (parts[0].shallow_clone(), parts[1].shallow_clone(), parts[2].shallow_clone(), lq)
+            }
+            Source::Memory(memory) => {
+                let q = query
+                    .linear(&self.in_proj_weight.narrow(0, 0, d), Some(&self.in_proj_bias.narrow(0, 0, d)));
+                let kv = memory.linear(
+                    &self.in_proj_weight.narrow(0, d, 2 * d),
+                    Some(&self.in_proj_bias.narrow(0, d, 2 * d)),
+                );
+                let parts = kv.chunk(2, -1);
+                (q, parts[0].shallow_clone(), parts[1].shallow_clone(), memory.size()[1])
+            }
+        };
         let split = |x: Tensor, l: i64| x.view([b, l, self.heads, head_dim]).transpose(1, 2);
         let q = split(q, lq) * (1.0 / (head_dim as f64).sqrt());
         let (k, v) = (split(k, lk), split(v, lk));
@@ -98,6 +124,18 @@ impl MultiheadAttention {
         let out = weights.dropout(self.dropout, train).matmul(&v).transpose(1, 2).reshape([b, lq, d]);
         (self.out_proj.forward(&out), averaged)
     }
+}
+
+/// What a [`MultiheadAttention`] attends over.
+#[derive(Clone, Copy, Debug)]
+pub enum Source<'a> {
+    /// The query itself (self-attention).
+    Query,
+    /// The query itself, with its packed projection `[B, L, 3D]` (bias included) already
+    /// computed.
+    Packed(&'a Tensor),
+    /// Another sequence `[B, Lk, D]` (decoder source attention).
+    Memory(&'a Tensor),
 }
 
 /// `torch.nn.TransformerEncoderLayer` (post-norm, ReLU).
@@ -146,8 +184,9 @@ impl EncoderLayer {
         }
     }
 
-    fn forward(&self, x: &Tensor, pad: Option<&Tensor>, train: bool) -> Tensor {
-        let (a, _) = self.self_attn.forward(x, x, true, pad, train, false);
+    fn forward(&self, x: &Tensor, qkv: Option<&Tensor>, pad: Option<&Tensor>, train: bool) -> Tensor {
+        let source = qkv.map_or(Source::Query, Source::Packed);
+        let (a, _) = self.self_attn.forward(x, source, pad, train, false);
         let x = self.norm1.forward(&(x + a.dropout(self.dropout, train)));
         let f = feed_forward(&x, &self.linear1, &self.linear2, self.dropout, train);
         self.norm2.forward(&(&x + f.dropout(self.dropout, train)))
@@ -177,9 +216,10 @@ impl DecoderLayer {
         train: bool,
         need_weights: bool,
     ) -> (Tensor, Option<Tensor>) {
-        let (a, _) = self.self_attn.forward(x, x, true, None, train, false);
+        let (a, _) = self.self_attn.forward(x, Source::Query, None, train, false);
         let x = self.norm1.forward(&(x + a.dropout(self.dropout, train)));
-        let (c, weights) = self.multihead_attn.forward(&x, memory, false, memory_pad, train, need_weights);
+        let (c, weights) =
+            self.multihead_attn.forward(&x, Source::Memory(memory), memory_pad, train, need_weights);
         let x = self.norm2.forward(&(&x + c.dropout(self.dropout, train)));
         let f = feed_forward(&x, &self.linear1, &self.linear2, self.dropout, train);
         (self.norm3.forward(&(&x + f.dropout(self.dropout, train))), weights)
@@ -212,13 +252,20 @@ impl Transformer {
         }
     }
 
+    /// The first encoder layer's packed input projection, if there is an encoder layer.
+    pub fn first_in_proj(&self) -> Option<(&Tensor, &Tensor)> {
+        self.encoder.first().map(|l| l.self_attn.in_proj())
+    }
+
     /// `src [B, T, D]` with `src_pad [B, T]` (`true` = empty slot, used as both
     /// `src_key_padding_mask` and `memory_key_padding_mask`), `tgt [B, L, D]`. Returns the decoder
     /// output `[B, L, D]` and, if asked, the last decoder layer's source-attention weights averaged
-    /// over heads `[B, L, T]`.
+    /// over heads `[B, L, T]`. `first_qkv [B, T, 3D]`, when given, is the first encoder layer's
+    /// packed projection of `src` (bias included), computed by the caller from cached parts.
     pub fn forward(
         &self,
         src: &Tensor,
+        first_qkv: Option<&Tensor>,
         src_pad: &Tensor,
         tgt: &Tensor,
         train: bool,
@@ -228,8 +275,9 @@ impl Transformer {
         let additive = Tensor::zeros([b, 1, 1, t], (src.kind(), src.device()))
             .masked_fill(&src_pad.view([b, 1, 1, t]), f64::NEG_INFINITY);
         let mut memory = src.shallow_clone();
-        for layer in &self.encoder {
-            memory = layer.forward(&memory, Some(&additive), train);
+        for (i, layer) in self.encoder.iter().enumerate() {
+            let qkv = if i == 0 { first_qkv } else { None };
+            memory = layer.forward(&memory, qkv, Some(&additive), train);
         }
         let memory = self.encoder_norm.forward(&memory);
         let mut x = tgt.shallow_clone();
