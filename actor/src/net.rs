@@ -11,7 +11,7 @@ use std::time::Duration;
 
 use omt_common::config::{Role, ZenohConfig};
 use omt_common::wire::{keys, Codec, Message, Rollout, Stats, Weights, WireError};
-use zenoh::handlers::FifoChannelHandler;
+use zenoh::handlers::{RingChannel, RingChannelHandler};
 use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::qos::CongestionControl;
 use zenoh::sample::Sample;
@@ -117,7 +117,7 @@ pub struct Backoff {
 /// The current weights of a run: the latest at start by query, then each newer broadcast version.
 pub struct WeightSource {
     session: Session,
-    sub: Subscriber<FifoChannelHandler<Sample>>,
+    sub: Subscriber<RingChannelHandler<Sample>>,
     codec: Codec,
     version: Option<u64>,
     rejected: u64,
@@ -127,8 +127,11 @@ impl WeightSource {
     /// Subscribes to `codec`'s run's weight broadcasts (before any query, so no version is missed).
     pub async fn declare(session: &Session, codec: Codec) -> Result<WeightSource, NetError> {
         let key = keys::weights(codec.run());
+        // Only the newest version matters: a ring of two drops older ones instead of queueing ~10 MB
+        // messages behind a slow actor.
         let sub = session
             .declare_subscriber(key.clone())
+            .with(RingChannel::new(2))
             .await
             .map_err(net_err(format!("subscribing to {key}")))?;
         Ok(WeightSource { session: session.clone(), sub, codec, version: None, rejected: 0 })
