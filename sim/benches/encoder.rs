@@ -12,7 +12,8 @@
 use std::time::{Duration, Instant};
 
 use omt_sim::encoder::{
-    EfficientNetLite0, Encoder, EncoderConfig, EncoderKind, ResNet50, RgbImage, DEFAULT_EFFICIENTNET_WEIGHTS,
+    EfficientNetLite0, Encoder, EncoderConfig, EncoderKind, Precision, ResNet50, RgbImage,
+    DEFAULT_EFFICIENTNET_WEIGHTS,
 };
 use tch::{Device, Kind, Tensor};
 
@@ -118,7 +119,7 @@ fn two_workers(config: &EncoderConfig, views: &[RgbImage<'_>], min_time: Duratio
 }
 
 /// A table row: label, network, input size, the views it encodes.
-type Row<'a> = (&'static str, EncoderKind, Option<[usize; 2]>, &'a [RgbImage<'a>]);
+type Row<'a> = (&'static str, EncoderKind, Option<[usize; 2]>, Precision, &'a [RgbImage<'a>]);
 
 fn main() {
     let quick = std::env::args().any(|a| a == "--quick");
@@ -144,29 +145,34 @@ fn main() {
     let squares: Vec<RgbImage<'_>> =
         (0..32).map(|_| RgbImage::new(224, 224, &square).expect("224")).collect();
 
+    let (lite, resnet50, f32, bf16) =
+        (EncoderKind::EfficientNetLite0, EncoderKind::ResNet50, Precision::F32, Precision::Bf16);
     let rows: Vec<Row<'_>> = vec![
-        ("lite0 400x300 native", EncoderKind::EfficientNetLite0, None, &views),
-        ("lite0 400x300 -> 320x240", EncoderKind::EfficientNetLite0, Some([320, 240]), &views),
-        ("lite0 400x300 -> 224x168", EncoderKind::EfficientNetLite0, Some([224, 168]), &views),
-        ("lite0 400x300 -> 160x120", EncoderKind::EfficientNetLite0, Some([160, 120]), &views),
-        ("lite0 224x224 native", EncoderKind::EfficientNetLite0, None, &squares),
-        ("resnet50 400x300 native", EncoderKind::ResNet50, None, &views),
-        ("resnet50 224x224 native", EncoderKind::ResNet50, None, &squares),
+        ("lite0 400x300 native", lite, None, f32, &views),
+        ("lite0 400x300 -> 320x240", lite, Some([320, 240]), f32, &views),
+        ("lite0 400x300 -> 224x168", lite, Some([224, 168]), f32, &views),
+        ("lite0 400x300 -> 160x120", lite, Some([160, 120]), f32, &views),
+        ("lite0 224x224 native", lite, None, f32, &squares),
+        ("lite0 400x300 native bf16", lite, None, bf16, &views),
+        ("lite0 400x300 -> 224x168 bf16", lite, Some([224, 168]), bf16, &views),
+        ("resnet50 400x300 native", resnet50, None, f32, &views),
+        ("resnet50 224x224 native", resnet50, None, f32, &squares),
     ];
     let batches: &[usize] = if quick { &[8] } else { &[1, 8, 32] };
     let min_time = Duration::from_millis(if quick { 300 } else { 1500 });
 
-    print!("{:<28} {:>7}", "network / input", "threads");
+    print!("{:<30} {:>7}", "network / input", "threads");
     for b in batches {
         print!(" {:>15}", format!("b={b} wall/cpu"));
     }
     println!();
-    for (label, kind, input_size, imgs) in rows {
+    for (label, kind, input_size, precision, imgs) in rows {
         let weights = if kind == EncoderKind::ResNet50 { resnet.clone() } else { effnet.clone() };
-        let config = EncoderConfig { kind, weights: Some(weights), input_size, ..EncoderConfig::default() };
+        let config =
+            EncoderConfig { kind, weights: Some(weights), input_size, precision, ..EncoderConfig::default() };
         let enc = Encoder::load(&config).expect("load encoder");
         for mode in ["1", "2", "2x1"] {
-            print!("{label:<28} {mode:>7}");
+            print!("{label:<30} {mode:>7}");
             for &b in batches {
                 // ResNet-50 is only for comparison: skip its slowest cells.
                 if kind == EncoderKind::ResNet50 && (b == 32 || mode == "2x1") {

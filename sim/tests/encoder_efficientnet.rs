@@ -5,7 +5,8 @@
 use std::path::Path;
 
 use omt_sim::encoder::{
-    Encoder, EncoderConfig, EncoderKind, RgbImage, DEFAULT_EFFICIENTNET_WEIGHTS, DEFAULT_INPUT_SIZE,
+    Encoder, EncoderConfig, EncoderKind, Precision, RgbImage, DEFAULT_EFFICIENTNET_WEIGHTS,
+    DEFAULT_INPUT_SIZE,
 };
 use tch::Tensor;
 
@@ -95,8 +96,27 @@ fn info_identifies_network_size_and_weights() {
     assert_eq!(info.weights_bytes, std::fs::metadata(DEFAULT_EFFICIENTNET_WEIGHTS).unwrap().len());
     assert_eq!(info.weights_fnv1a64.len(), 16);
     let v = info.version();
-    assert!(v.starts_with("efficientnet-lite0 1280-d @224x168 efficientnet_lite0.safetensors"), "{v}");
+    assert!(v.starts_with("efficientnet-lite0 1280-d @224x168 f32 efficientnet_lite0.safetensors"), "{v}");
     // The same file loaded again gives the same identity; another input size does not.
     assert_eq!(encoder(Some(DEFAULT_INPUT_SIZE)).info(), info);
     assert_ne!(encoder(None).info(), info);
+}
+
+#[test]
+fn bf16_stays_close_to_the_f32_reference() {
+    assert!(Path::new(DEFAULT_EFFICIENTNET_WEIGHTS).exists(), "run deploy/setup.sh first");
+    let config = EncoderConfig { precision: Precision::Bf16, ..EncoderConfig::default() };
+    let enc = Encoder::load(&config).unwrap();
+    assert_eq!(enc.info().precision, Precision::Bf16);
+    assert!(enc.info().version().contains(" bf16 "));
+    let (w, h, bufs) = images(&fixture("images_400x300"));
+    let got = enc.encode_batch(&[RgbImage::new(w, h, &bufs[0]).unwrap()]).unwrap();
+    assert_eq!(got.kind(), tch::Kind::Float);
+    let want = fixture("features_400x300_at_224x168");
+    let err = rel_error(&got, &want);
+    let cos = (&got * &want).sum(tch::Kind::Double).double_value(&[])
+        / (got.norm().double_value(&[]) * want.norm().double_value(&[]));
+    eprintln!("bf16 at 224x168: relative error {err:.2e}, cosine {cos:.5}");
+    // Not parity: bf16 keeps 8 bits of mantissa; the bounds are what the docs promise.
+    assert!(err < 0.1 && cos > 0.999, "relative error {err}, cosine {cos}");
 }

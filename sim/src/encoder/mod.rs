@@ -243,6 +243,36 @@ impl DeviceChoice {
     }
 }
 
+/// The number format the network computes in.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Precision {
+    /// 32-bit floats: the reference's numbers (parity with PyTorch to 1e-4).
+    #[default]
+    F32,
+    /// bfloat16 weights and activations, features returned as f32: about twice as fast on CPUs
+    /// with AMX or AVX512-BF16 (slower elsewhere), at a cost of about 3% relative error per feature
+    /// (cosine similarity to the f32 feature above 0.999); see `docs/encoder.md`.
+    Bf16,
+}
+
+impl Precision {
+    /// The name used in configs and metadata.
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+        }
+    }
+
+    fn kind(self) -> Kind {
+        match self {
+            Precision::F32 => Kind::Float,
+            Precision::Bf16 => Kind::BFloat16,
+        }
+    }
+}
+
 /// How to build an encoder.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -257,6 +287,9 @@ pub struct EncoderConfig {
     pub input_size: Option<[usize; 2]>,
     /// Where the network runs.
     pub device: DeviceChoice,
+    /// The number format of the computation.
+    #[serde(default)]
+    pub precision: Precision,
 }
 
 impl Default for EncoderConfig {
@@ -266,6 +299,7 @@ impl Default for EncoderConfig {
             weights: None,
             input_size: Some(DEFAULT_INPUT_SIZE),
             device: DeviceChoice::Cpu,
+            precision: Precision::F32,
         }
     }
 }
@@ -278,6 +312,7 @@ impl EncoderConfig {
             weights: Some(weights.into()),
             input_size: None,
             device: DeviceChoice::Cpu,
+            precision: Precision::F32,
         }
     }
 }
@@ -294,6 +329,8 @@ pub struct EncoderInfo {
     pub input_size: Option<[usize; 2]>,
     /// The input preprocessing, in words.
     pub preprocessing: String,
+    /// The number format of the computation.
+    pub precision: Precision,
     /// File name of the weights (without its folder, so a moved checkout still matches).
     pub weights_file: String,
     /// Size of the weights file in bytes.
@@ -304,17 +341,18 @@ pub struct EncoderInfo {
 
 impl EncoderInfo {
     /// One line for logs and metadata, e.g.
-    /// `efficientnet-lite0 1280-d @224x168 efficientnet_lite0.safetensors (18798912 B, fnv1a64 ...)`.
+    /// `efficientnet-lite0 1280-d @224x168 f32 efficientnet_lite0.safetensors (18798912 B, fnv1a64 ...)`.
     pub fn version(&self) -> String {
         let size = match self.input_size {
             Some([w, h]) => format!("{w}x{h}"),
             None => "native".to_string(),
         };
         format!(
-            "{} {}-d @{} {} ({} B, fnv1a64 {})",
+            "{} {}-d @{} {} {} ({} B, fnv1a64 {})",
             self.kind.name(),
             self.feature_dim,
             size,
+            self.precision.name(),
             self.weights_file,
             self.weights_bytes,
             self.weights_fnv1a64
@@ -347,12 +385,12 @@ impl Encoder {
                     None => (PathBuf::from(DEFAULT_EFFICIENTNET_WEIGHTS), efficientnet::FIX_DEFAULT),
                 };
                 let weights = WeightsFile::read(&path, fix)?;
-                Encoder::EfficientNetLite0(EfficientNetLite0::new(weights, config.input_size, device)?)
+                Encoder::EfficientNetLite0(EfficientNetLite0::new(weights, config, device)?)
             }
             EncoderKind::ResNet50 => {
                 let path = config.weights.as_ref().ok_or(EncoderError::NoResNetWeights)?;
                 let weights = WeightsFile::read(path, resnet::FIX)?;
-                Encoder::ResNet50(ResNet50::new(weights, config.input_size, device)?)
+                Encoder::ResNet50(ResNet50::new(weights, config, device)?)
             }
         })
     }
@@ -487,12 +525,13 @@ impl WeightsFile {
     }
 
     /// What identifies these weights in [`EncoderInfo`].
-    fn info(&self, kind: EncoderKind, input_size: Option<[usize; 2]>) -> EncoderInfo {
+    fn info(&self, config: &EncoderConfig) -> EncoderInfo {
         EncoderInfo {
-            kind,
-            feature_dim: kind.feature_dim(),
-            input_size,
-            preprocessing: kind.preprocessing().to_string(),
+            kind: config.kind,
+            feature_dim: config.kind.feature_dim(),
+            input_size: config.input_size,
+            preprocessing: config.kind.preprocessing().to_string(),
+            precision: config.precision,
             weights_file: self.path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
             weights_bytes: self.bytes,
             weights_fnv1a64: format!("{:016x}", self.fnv1a64),

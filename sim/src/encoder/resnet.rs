@@ -10,7 +10,7 @@
 use tch::nn::{self, ModuleT};
 use tch::{Device, Kind, Tensor};
 
-use super::{resize, EncoderError, EncoderInfo, EncoderKind, WeightsFile};
+use super::{resize, EncoderConfig, EncoderError, EncoderInfo, Precision, WeightsFile};
 
 pub(super) const FIX: &str =
     "export torchvision's ResNet-50 state dict with safetensors as docs/encoder.md describes";
@@ -27,6 +27,7 @@ pub struct ResNet50 {
     mean: Tensor,
     std: Tensor,
     input_size: Option<[usize; 2]>,
+    kind: Kind,
     device: Device,
     info: EncoderInfo,
 }
@@ -50,7 +51,7 @@ impl ResNet50 {
 
     pub(super) fn new(
         mut weights: WeightsFile,
-        input_size: Option<[usize; 2]>,
+        config: &EncoderConfig,
         device: Device,
     ) -> Result<Self, EncoderError> {
         let mut vs = nn::VarStore::new(device);
@@ -62,11 +63,16 @@ impl ResNet50 {
             tch::no_grad(|| var.f_copy_(&value))?;
         }
         vs.freeze();
-        let info = weights.info(EncoderKind::ResNet50, input_size);
+        if config.precision == Precision::Bf16 {
+            vs.bfloat16();
+        }
+        let kind = config.precision.kind();
+        let info = weights.info(config);
         let channel = |v: &[f64; 3]| -> Result<Tensor, EncoderError> {
             Ok(Tensor::f_from_slice(v)?.f_to_kind(Kind::Float)?.f_to_device(device)?.f_view([1, 3, 1, 1])?)
         };
-        Ok(Self { _vs: vs, net, mean: channel(&MEAN)?, std: channel(&STD)?, input_size, device, info })
+        let input_size = config.input_size;
+        Ok(Self { _vs: vs, net, mean: channel(&MEAN)?, std: channel(&STD)?, input_size, kind, device, info })
     }
 
     /// See [`super::Encoder::info`].
@@ -81,7 +87,8 @@ impl ResNet50 {
 
     /// `[B, 3, H, W]` RGB values in 0..255 (f32, on this network's device) -> `[B, 2048]`.
     pub(super) fn forward_pixels(&self, pixels: &Tensor) -> Result<Tensor, EncoderError> {
-        let xs = (resize(pixels, self.input_size)? / 255.0 - &self.mean) / &self.std;
-        Ok(self.net.forward_t(&xs, false))
+        let xs =
+            ((resize(pixels, self.input_size)? / 255.0 - &self.mean) / &self.std).f_to_kind(self.kind)?;
+        Ok(self.net.forward_t(&xs, false).f_to_kind(Kind::Float)?)
     }
 }
