@@ -2,14 +2,17 @@
 //! writes checkpoints.
 //!
 //! The modules follow the data flow: [`net`] (the rollout inbox) -> [`accounting`] (decode, validate,
-//! count) -> [`a3c`] (returns, V-trace, loss) -> [`rmsprop`] with [`schedule`] -> [`broadcast`] (weights
-//! out) and [`checkpoint`] (state to disk).
+//! count) -> [`batcher`] (wire rollouts to tensors) -> [`update`] ([`a3c`] returns, V-trace and loss,
+//! [`rmsprop`] at the [`schedule`]d rate) -> [`broadcast`] (weights out) and [`checkpoint`] (state to
+//! disk).
 
 pub mod a3c;
 pub mod accounting;
+pub mod batcher;
 pub mod broadcast;
 pub mod checkpoint;
 pub mod cli;
 pub mod net;
 pub mod rmsprop;
 pub mod schedule;
+pub mod update;
