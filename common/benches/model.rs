@@ -52,20 +52,37 @@ fn matmul_gflops(n: i64) -> f64 {
     2.0 * (n as f64).powi(3) / secs / 1e9
 }
 
-fn seconds_per_act(model: &Model) -> f64 {
+/// Rate of a batch-1 layer (`[1, 1280] x [1280, 512]`, f_v's shape): bound by reading the weights,
+/// not by arithmetic, which is why batch-1 acting cannot reach the matmul rate.
+fn matvec_gflops() -> f64 {
+    let x = Tensor::randn([1, 1280], (Kind::Float, Device::Cpu));
+    let w = Tensor::randn([512, 1280], (Kind::Float, Device::Cpu));
+    let secs = fastest(10, 200, || {
+        let _ = x.matmul(&w.tr());
+    });
+    2.0 * 1280.0 * 512.0 / secs / 1e9
+}
+
+/// Seconds per acting step at batch 1; `naive` drops the cache before each step, which is what
+/// a step right after new weights costs (every slot re-embedded, row by row, so that the result
+/// is bit-identical to the cached path).
+fn seconds_per_act(model: &Model, naive: bool) -> f64 {
     let mut state = model.new_actor_state(1).expect("one environment is a valid actor state");
     let obs_f = Tensor::randn([1, FEATURE_DIM], (Kind::Float, Device::Cpu));
     let obs_g = Tensor::rand([1, 16, 16], (Kind::Float, Device::Cpu));
     let obs_t = Tensor::randn([1, 300], (Kind::Float, Device::Cpu));
-    let mut step = |start: bool| {
+    let step = |state: &mut omt_common::model::ActorState, start: bool| {
         let obs = Observations { features: &obs_f, grids: &obs_g, targets: &obs_t, episode_start: &[start] };
-        model.act(&mut state, &obs, ActOptions::default()).expect("bench inputs have the model's shapes")
+        model.act(state, &obs, ActOptions::default()).expect("bench inputs have the model's shapes")
     };
     for i in 0..(2 * MEMORY) {
-        step(i == 0);
+        step(&mut state, i == 0);
     }
     fastest(20, 50, || {
-        step(false);
+        if naive {
+            state.invalidate();
+        }
+        step(&mut state, false);
     })
 }
 
@@ -144,7 +161,17 @@ fn main() {
             "",
             ""
         );
-        let act = seconds_per_act(&model);
+        let matvec = matvec_gflops();
+        println!(
+            "{:<44} {:>7} {:>12.2} {:>12.1} {:>12} {:>7}",
+            "libtorch matvec 1x1280x512 (f_v, batch 1)",
+            threads,
+            2.0 * 1280.0 * 512.0 / 1e6,
+            matvec,
+            "",
+            ""
+        );
+        let act = seconds_per_act(&model, false);
         let act_floor = act_flops / (peak * 1e9);
         println!(
             "{:<44} {:>7} {:>12.2} {:>12.1} {:>12.3} {:>7.2}",
@@ -154,6 +181,17 @@ fn main() {
             act_flops / act / 1e9,
             act * 1e3,
             act / act_floor
+        );
+        let naive = seconds_per_act(&model, true);
+        let naive_flops = act_flops + (MEMORY as f64 - 1.0) * embed;
+        println!(
+            "{:<44} {:>7} {:>12.2} {:>12.1} {:>12.3} {:>7.2}",
+            "act after new weights (32 slots re-embedded)",
+            threads,
+            naive_flops / 1e6,
+            naive_flops / naive / 1e9,
+            naive * 1e3,
+            naive / (naive_flops / (peak * 1e9))
         );
         let learn = seconds_per_learn(&model);
         let learn_floor = learn_flops / (peak * 1e9);

@@ -9,7 +9,7 @@ use std::collections::HashMap;
 
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use tch::nn::VarStore;
-use tch::{Kind, Tensor};
+use tch::{Device, Kind, Tensor};
 
 use super::ModelError;
 
@@ -26,8 +26,9 @@ pub fn export_safetensors(vs: &VarStore, metadata: HashMap<String, String>) -> R
     vars.sort_by(|a, b| a.0.cmp(&b.0));
     let mut buffers = Vec::with_capacity(vars.len());
     for (name, t) in &vars {
-        let data: Vec<f32> = Vec::<f32>::try_from(t.to_kind(Kind::Float).contiguous().view(-1))
-            .map_err(|e| ModelError::Export { reason: format!("tensor {name}: {e}") })?;
+        let data: Vec<f32> =
+            Vec::<f32>::try_from(t.to_device(Device::Cpu).to_kind(Kind::Float).contiguous().view(-1))
+                .map_err(|e| ModelError::Export { reason: format!("tensor {name}: {e}") })?;
         let bytes: Vec<u8> = data.iter().flat_map(|v| v.to_le_bytes()).collect();
         buffers.push((name.clone(), t.size().iter().map(|&d| d as usize).collect::<Vec<_>>(), bytes));
     }
