@@ -16,11 +16,11 @@ fn is_png(path: &Path) -> bool {
 fn render_writes_the_view_the_boxes_and_the_grid() {
     let dir = tempfile::tempdir().expect("temp dir");
     let out = dir.path().to_str().expect("utf-8 path");
-    // The map lists the reachable cells implicitly; `best` needs no knowledge of the layout.
+    // `best` needs no knowledge of the layout.
     let o = sim(&[
         "render",
         "--scene",
-        "FloorPlan201",
+        "FloorPlan401",
         "best",
         "--out",
         out,
@@ -39,9 +39,9 @@ fn render_writes_the_view_the_boxes_and_the_grid() {
     }
     // An explicit state in x,z,rotation,horizon form, taken from the first file name.
     let name = Path::new(files[0]).file_name().and_then(|n| n.to_str()).expect("file name");
-    let parts: Vec<&str> = name.trim_start_matches("FloorPlan201_").split('_').take(4).collect();
+    let parts: Vec<&str> = name.trim_start_matches("FloorPlan401_").split('_').take(4).collect();
     let state = format!("{},{},{},{}", parts[0], parts[1], parts[2], parts[3].replace('m', "-"));
-    let o = sim(&["render", "--scene", "FloorPlan201", &state, "--target", "Pillow", "--out", out]);
+    let o = sim(&["render", "--scene", "FloorPlan401", &state, "--target", "Sink", "--out", out]);
     assert!(o.status.success(), "state {state}: {}", String::from_utf8_lossy(&o.stderr));
 }
 
@@ -66,7 +66,7 @@ fn bad_input_names_the_input_and_the_fix() {
         (&["render", "--scene", "FloorPlan201", "1,1,7,0", "--out", out], &["1,1,7,0", "rotation"]),
         (&["render", "--scene", "FloorPlan201", "99,99,0,0", "--out", out], &["99,99,0,0", "omt-sim map"]),
         (
-            &["render", "--scene", "FloorPlan201", "best", "--target", "Spaceship", "--out", out],
+            &["render", "--scene", "FloorPlan401", "best", "--target", "Spaceship", "--out", out],
             &["Spaceship", "omt-sim objects"],
         ),
         (&["map", "--scene", "FloorPlan201", "--from", "1,1,0,0"], &["--target"]),

@@ -549,8 +549,8 @@ fn shade(
         if part.wall && hit[1] < 0.08 {
             s *= 0.55;
         }
-        for c in 0..3 {
-            o[c] = (part.color[c] * s * 255.0).clamp(0.0, 255.0) as u8;
+        for (o, c) in o.iter_mut().zip(part.color) {
+            *o = (c * s * 255.0).clamp(0.0, 255.0) as u8;
         }
     }
 }

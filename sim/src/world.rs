@@ -407,8 +407,8 @@ mod tests {
         // Goal: facing east at cell (3, 5), level.
         let goal: Vec<bool> = (0..w.num_states()).map(|i| w.state(i) == st(3, 5, 2)).collect();
         let d = goal_distances(w.transitions(), &goal);
-        for s in 0..w.num_states() {
-            assert_eq!(d[s], bfs_from(&w, s, &goal), "state {:?}", w.state(s));
+        for (s, ds) in d.iter().enumerate() {
+            assert_eq!(*ds, bfs_from(&w, s, &goal), "state {:?}", w.state(s));
         }
         // From (0, 0) facing north: 5 moves up... at least the Manhattan-like bound.
         assert!(d[w.index(&st(0, 0, 0)).unwrap()] >= 5);

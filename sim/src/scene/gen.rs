@@ -514,6 +514,7 @@ impl Builder {
         None
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn add_surface(&mut self, f: &Frame, u0: f32, u1: f32, v0: f32, v1: f32, y: f32, clearance: f32) {
         let a = f.aabb(u0, u1, v0, v1, y, y);
         self.surfaces.push(Surface {
