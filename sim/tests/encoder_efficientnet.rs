@@ -93,13 +93,28 @@ fn info_identifies_network_size_and_weights() {
     assert_eq!(enc.feature_dim(), 1280);
     assert_eq!(info.kind, EncoderKind::EfficientNetLite0);
     assert_eq!(info.weights_file, "efficientnet_lite0.safetensors");
-    assert_eq!(info.weights_bytes, std::fs::metadata(DEFAULT_EFFICIENTNET_WEIGHTS).unwrap().len());
+    // The converted file holds every tensor of the package's but the 49 `num_batches_tracked`.
+    assert_eq!(info.weights_values, 4_694_073 - 49);
     assert_eq!(info.weights_fnv1a64.len(), 16);
     let v = info.version();
-    assert!(v.starts_with("efficientnet-lite0 1280-d @224x168 f32 efficientnet_lite0.safetensors"), "{v}");
+    assert!(
+        v.starts_with(
+            "efficientnet-lite0 1280-d @224x168 f32 efficientnet_lite0.safetensors (4694024 values"
+        ),
+        "{v}"
+    );
     // The same file loaded again gives the same identity; another input size does not.
     assert_eq!(encoder(Some(DEFAULT_INPUT_SIZE)).info(), info);
     assert_ne!(encoder(None).info(), info);
+
+    // The same tensors written by another writer (no metadata, another header) keep the identity.
+    let dir = tempfile::tempdir().unwrap();
+    let copy = dir.path().join("efficientnet_lite0.safetensors");
+    let tensors = Tensor::read_safetensors(DEFAULT_EFFICIENTNET_WEIGHTS).unwrap();
+    Tensor::write_safetensors(&tensors, &copy).unwrap();
+    assert_ne!(std::fs::read(&copy).unwrap(), std::fs::read(DEFAULT_EFFICIENTNET_WEIGHTS).unwrap());
+    let config = EncoderConfig { weights: Some(copy), ..EncoderConfig::default() };
+    assert_eq!(Encoder::load(&config).unwrap().info(), info);
 }
 
 #[test]

@@ -333,28 +333,30 @@ pub struct EncoderInfo {
     pub precision: Precision,
     /// File name of the weights (without its folder, so a moved checkout still matches).
     pub weights_file: String,
-    /// Size of the weights file in bytes.
-    pub weights_bytes: u64,
-    /// FNV-1a 64-bit hash of the weights file, in hex.
+    /// Number of values in the weights file (all its tensors).
+    pub weights_values: u64,
+    /// FNV-1a 64-bit hash, in hex, of the file's tensors in name order (name, kind, shape, bytes).
+    /// It hashes the tensors rather than the file because the safetensors writer orders the header
+    /// (its metadata) differently from run to run: two conversions of the same weights match.
     pub weights_fnv1a64: String,
 }
 
 impl EncoderInfo {
     /// One line for logs and metadata, e.g.
-    /// `efficientnet-lite0 1280-d @224x168 f32 efficientnet_lite0.safetensors (18798912 B, fnv1a64 ...)`.
+    /// `efficientnet-lite0 1280-d @224x168 f32 efficientnet_lite0.safetensors (4694024 values, fnv1a64 ...)`.
     pub fn version(&self) -> String {
         let size = match self.input_size {
             Some([w, h]) => format!("{w}x{h}"),
             None => "native".to_string(),
         };
         format!(
-            "{} {}-d @{} {} {} ({} B, fnv1a64 {})",
+            "{} {}-d @{} {} {} ({} values, fnv1a64 {})",
             self.kind.name(),
             self.feature_dim,
             size,
             self.precision.name(),
             self.weights_file,
-            self.weights_bytes,
+            self.weights_values,
             self.weights_fnv1a64
         )
     }
@@ -473,28 +475,23 @@ struct WeightsFile {
     path: PathBuf,
     fix: &'static str,
     tensors: HashMap<String, Tensor>,
-    bytes: u64,
+    values: u64,
     fnv1a64: u64,
 }
 
 impl WeightsFile {
     /// Reads a safetensors file whole; `fix` tells the user how to get a good one.
     fn read(path: &Path, fix: &'static str) -> Result<Self, EncoderError> {
-        let content = std::fs::read(path).map_err(|e| {
-            if e.kind() == std::io::ErrorKind::NotFound {
+        if let Err(e) = std::fs::metadata(path) {
+            return Err(if e.kind() == std::io::ErrorKind::NotFound {
                 EncoderError::MissingWeights { path: path.to_path_buf(), fix }
             } else {
                 corrupt(path, e.to_string(), fix)
-            }
-        })?;
-        let tensors = Tensor::read_safetensors(path).map_err(|e| corrupt(path, e.to_string(), fix))?;
-        Ok(Self {
-            path: path.to_path_buf(),
-            fix,
-            tensors: tensors.into_iter().collect(),
-            bytes: content.len() as u64,
-            fnv1a64: fnv1a64(&content),
-        })
+            });
+        }
+        let mut tensors = Tensor::read_safetensors(path).map_err(|e| corrupt(path, e.to_string(), fix))?;
+        let (values, fnv1a64) = fingerprint(&mut tensors)?;
+        Ok(Self { path: path.to_path_buf(), fix, tensors: tensors.into_iter().collect(), values, fnv1a64 })
     }
 
     /// Removes tensor `name`, checking it is floating point of `shape`; returns it as f32 on `device`.
@@ -533,7 +530,7 @@ impl WeightsFile {
             preprocessing: config.kind.preprocessing().to_string(),
             precision: config.precision,
             weights_file: self.path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
-            weights_bytes: self.bytes,
+            weights_values: self.values,
             weights_fnv1a64: format!("{:016x}", self.fnv1a64),
         }
     }
@@ -543,9 +540,27 @@ fn corrupt(path: &Path, reason: String, fix: &'static str) -> EncoderError {
     EncoderError::CorruptWeights { path: path.to_path_buf(), reason, fix }
 }
 
-/// FNV-1a, 64 bit: a dependency-free fingerprint of the weights file (identification, not security).
-fn fnv1a64(bytes: &[u8]) -> u64 {
-    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3))
+/// Sorts the tensors by name and returns their number of values and FNV-1a hash (see
+/// [`EncoderInfo::weights_fnv1a64`]).
+fn fingerprint(tensors: &mut [(String, Tensor)]) -> Result<(u64, u64), EncoderError> {
+    tensors.sort_by(|a, b| a.0.cmp(&b.0));
+    let (mut values, mut hash) = (0, FNV_OFFSET);
+    for (name, t) in tensors.iter() {
+        hash = fnv1a64(hash, name.as_bytes());
+        hash = fnv1a64(hash, format!("{:?}{:?}", t.kind(), t.size()).as_bytes());
+        let raw = t.f_contiguous()?.f_flatten(0, -1)?.f_view_dtype(Kind::Uint8)?;
+        hash = fnv1a64(hash, &Vec::<u8>::try_from(raw)?);
+        values += t.numel() as u64;
+    }
+    Ok((values, hash))
+}
+
+const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+
+/// FNV-1a, 64 bit, continuing from `hash`: a dependency-free fingerprint (identification, not
+/// security).
+fn fnv1a64(hash: u64, bytes: &[u8]) -> u64 {
+    bytes.iter().fold(hash, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3))
 }
 
 #[cfg(test)]
@@ -554,9 +569,23 @@ mod tests {
 
     #[test]
     fn fnv1a64_matches_the_published_test_vectors() {
-        assert_eq!(fnv1a64(b""), 0xcbf29ce484222325);
-        assert_eq!(fnv1a64(b"a"), 0xaf63dc4c8601ec8c);
-        assert_eq!(fnv1a64(b"foobar"), 0x85944171f73967e8);
+        assert_eq!(fnv1a64(FNV_OFFSET, b""), 0xcbf29ce484222325);
+        assert_eq!(fnv1a64(FNV_OFFSET, b"a"), 0xaf63dc4c8601ec8c);
+        assert_eq!(fnv1a64(FNV_OFFSET, b"foobar"), 0x85944171f73967e8);
+        assert_eq!(fnv1a64(fnv1a64(FNV_OFFSET, b"foo"), b"bar"), 0x85944171f73967e8);
+    }
+
+    #[test]
+    fn the_fingerprint_ignores_order_and_sees_values_names_and_shapes() {
+        let a = || Tensor::from_slice(&[1.0f32, 2.0, 3.0, 4.0]);
+        let b = || Tensor::from_slice(&[7i64]);
+        let print = |mut ts: Vec<(String, Tensor)>| fingerprint(&mut ts).unwrap();
+        let base = print(vec![("a".into(), a()), ("b".into(), b())]);
+        assert_eq!(base.0, 5);
+        assert_eq!(print(vec![("b".into(), b()), ("a".into(), a())]), base);
+        assert_ne!(print(vec![("a".into(), a() * 2.0), ("b".into(), b())]), base);
+        assert_ne!(print(vec![("c".into(), a()), ("b".into(), b())]), base);
+        assert_ne!(print(vec![("a".into(), a().view([2, 2])), ("b".into(), b())]), base);
     }
 
     #[test]
