@@ -624,6 +624,19 @@ mod tests {
     }
 
     #[test]
+    fn device_choices_resolve_to_what_this_machine_has() {
+        assert_eq!(DeviceChoice::Cpu.resolve().unwrap(), Device::Cpu);
+        if tch::Cuda::is_available() {
+            assert_eq!(DeviceChoice::Cuda.resolve().unwrap(), Device::Cuda(0));
+            assert_eq!(DeviceChoice::Auto.resolve().unwrap(), Device::Cuda(0));
+        } else {
+            let err = DeviceChoice::Cuda.resolve().unwrap_err().to_string();
+            assert!(err.contains("no CUDA device") && err.contains("`cpu`"), "{err}");
+            assert_eq!(DeviceChoice::Auto.resolve().unwrap(), Device::Cpu);
+        }
+    }
+
+    #[test]
     fn an_encoder_can_move_to_a_worker_thread() {
         // Dataset builds run one encoder per worker; tch tensors are Send but not Sync.
         fn assert_send<T: Send>() {}
