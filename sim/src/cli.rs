@@ -156,7 +156,11 @@ fn render(a: RenderArgs) -> Result<()> {
             object_id(first).unwrap_or(0)
         }
     };
-    let state = if a.state == "best" { best_state(&scene, a.width, a.height)? } else { parse_state(&a.state, &world, &scene)? };
+    let state = if a.state == "best" {
+        best_state(&scene, a.width, a.height)?
+    } else {
+        parse_state(&a.state, &world, &scene)?
+    };
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(4);
     let renderer =
         Renderer::new(RenderConfig { width: a.width, height: a.height, threads, ..RenderConfig::default() })
@@ -216,7 +220,8 @@ fn render(a: RenderArgs) -> Result<()> {
 
 /// The level state whose view has the most distinct classes (ties: the first).
 fn best_state(scene: &Scene, width: usize, height: usize) -> Result<AgentState> {
-    let renderer = Renderer::new(RenderConfig { width, height, ..RenderConfig::default() }).context("bad --width/--height")?;
+    let renderer = Renderer::new(RenderConfig { width, height, ..RenderConfig::default() })
+        .context("bad --width/--height")?;
     let table = StateTable::build(scene, &renderer, 2);
     let score = |i: usize| {
         let mut c: Vec<u16> = table.detections[i].iter().map(|d| d.class).collect();

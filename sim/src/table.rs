@@ -2,7 +2,7 @@
 //! states and distances. This is what an environment needs besides the pixels, and what the dataset
 //! builder stores next to the features.
 
-use crate::render::{Detection, Geometry, Renderer};
+use crate::render::{Detection, Geometry, Renderer, View};
 use crate::scene::Scene;
 use crate::task::target_visible;
 use crate::world::{goal_distances, World};
@@ -24,6 +24,19 @@ pub struct StateTable {
 impl StateTable {
     /// Renders every reachable state of `scene` (boxes only) on `threads` threads.
     pub fn build(scene: &Scene, renderer: &Renderer, threads: usize) -> StateTable {
+        StateTable::build_with_views(scene, renderer, threads, false, &|_, _| {})
+    }
+
+    /// Renders every reachable state once, hands each view to `sink` (state index, view; called from
+    /// the worker threads, in no particular order) and keeps the boxes. With `rgb` the views are
+    /// shaded, so a dataset builder gets pixels and boxes from one pass.
+    pub fn build_with_views(
+        scene: &Scene,
+        renderer: &Renderer,
+        threads: usize,
+        rgb: bool,
+        sink: &(dyn Fn(usize, &View) + Sync),
+    ) -> StateTable {
         let world = World::new(scene);
         let geom = Geometry::new(scene);
         let n = world.num_states();
@@ -35,7 +48,10 @@ impl StateTable {
                 let (world, geom) = (&world, &geom);
                 sc.spawn(move || {
                     for (j, slot) in out.iter_mut().enumerate() {
-                        *slot = renderer.detect_state(geom, &world.state(k * chunk + j));
+                        let i = k * chunk + j;
+                        let view = renderer.render_state(geom, &world.state(i), rgb);
+                        *slot = renderer.detections(geom, &view);
+                        sink(i, &view);
                     }
                 });
             }
@@ -67,5 +83,41 @@ impl StateTable {
         c.sort_unstable();
         c.dedup();
         c
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::render::RenderConfig;
+    use crate::scene::{Aabb, Material, Part};
+    use omt_common::objects::{object_id, RoomType};
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    #[test]
+    fn one_pass_with_views_gives_the_same_boxes_and_goals() {
+        let mut s = Scene::empty("t", RoomType::Bedroom, 4, 4);
+        let lamp = Part {
+            aabb: Aabb::new([0.1, 0.0, 1.8], [0.3, 1.2, 2.0]),
+            color: [0.9; 3],
+            material: Material::Fabric,
+        };
+        s.add(object_id("Lamp").unwrap(), vec![lamp], true);
+        let r = Renderer::new(RenderConfig { width: 80, height: 60, ..RenderConfig::default() }).unwrap();
+        let a = StateTable::build(&s, &r, 1);
+        let seen = AtomicUsize::new(0);
+        let b = StateTable::build_with_views(&s, &r, 3, true, &|_, v| {
+            assert_eq!(v.rgb.len(), 80 * 60 * 3);
+            seen.fetch_add(1, Ordering::Relaxed);
+        });
+        assert_eq!(seen.load(Ordering::Relaxed), a.world.num_states());
+        assert_eq!(a.detections, b.detections);
+        let lamp = object_id("Lamp").unwrap();
+        let d = a.goal_distances(lamp, 1.5);
+        assert!(
+            d.contains(&0) && d.iter().all(|v| *v >= 0),
+            "the lamp is seen from some state, reachable from all"
+        );
+        assert_eq!(a.visible_classes(1.5), vec![lamp]);
     }
 }

@@ -15,6 +15,10 @@ pub use gen::{generate, parse_scene_name, GenError, SCENE_NUMBERS};
 
 use omt_common::objects::{ObjectId, RoomType, OBJECT_NAMES};
 
+/// Version of the room generator and renderer: bump it whenever a change alters rooms, views or boxes,
+/// so that stored datasets made by an older version are detected as stale.
+pub const GENERATOR_VERSION: u32 = 1;
+
 /// Grid cell size in metres (the paper's 0.5 m grid).
 pub const CELL: f32 = 0.5;
 /// Half-size of the agent's square footprint: a cell is blocked when furniture overlaps the square of
