@@ -1,0 +1,74 @@
+//! Learner capacity alone: frames per second of `update` (batcher included) on synthetic rollouts of
+//! 5 steps with full memory prefixes, for OMT-32 and OMT-4 at F = 1280 (EfficientNet-Lite0) and several
+//! batch sizes. Printed as a table.
+//!
+//! Run: `cargo bench -p omt-learner --bench capacity` (uses libtorch's default CPU threads, or CUDA when
+//! present).
+
+use std::time::Instant;
+
+use omt_common::config::A3cConfig;
+use omt_common::model::{Model, ModelConfig};
+use omt_common::wire::{Floats, Precision, Rollout, Steps, Target, GRID_CELLS, WORD_DIM};
+use omt_learner::batcher::build;
+use omt_learner::rmsprop::RmsProp;
+use omt_learner::update::{trainable, update};
+use tch::Device;
+
+const F: usize = 1280;
+
+fn rollout(context: usize, seed: usize) -> Rollout {
+    let frames = context + 6;
+    let features: Vec<f32> = (0..frames * F).map(|i| ((i * 31 + seed * 7) % 97) as f32 / 32.0).collect();
+    let grids: Vec<f32> =
+        (0..frames * GRID_CELLS).map(|i| if (i + seed) % 53 == 0 { 0.7 } else { 0.0 }).collect();
+    Rollout {
+        actor: 0,
+        env: seed as u32,
+        policy_version: 0,
+        feature_dim: F as u32,
+        context: context as u32,
+        starts_episode: false,
+        features: Floats::from_f32(&features, Precision::F32),
+        grids: Floats::from_f32(&grids, Precision::F32),
+        steps: Steps {
+            actions: vec![0, 1, 2, 0, 1],
+            behaviour_logp: vec![-2.2; 5],
+            rewards: vec![-0.01; 5],
+            terminated: vec![false; 5],
+            truncated: vec![false; 5],
+        },
+        target: Target { object: 14, word: vec![0.05; WORD_DIM] },
+        recurrent: None,
+        episode: None,
+    }
+}
+
+fn main() {
+    let device = Device::cuda_if_available();
+    println!("device {device:?}, {} CPU threads", tch::get_num_threads());
+    println!("| model | rollouts/update | update (batcher + learn) | frames/s |");
+    println!("|---|---|---|---|");
+    for memory in [32usize, 4] {
+        let config = ModelConfig { memory, ..ModelConfig::default() };
+        let mut model = Model::new(&config, F as i64, device).expect("OMT builds");
+        let mut opt = RmsProp::new(trainable(&model), 0.99, 0.1);
+        let a3c = A3cConfig::default();
+        for batch in [1usize, 4, 16] {
+            let rollouts: Vec<Rollout> = (0..batch).map(|i| rollout(model.context_len(), i)).collect();
+            let reps = 5;
+            let mut times = Vec::new();
+            for rep in 0..=reps {
+                let start = Instant::now();
+                let g = build(&rollouts, model.context_len(), F, None, 0.7, true, device).expect("batch");
+                update(&mut model, &mut opt, &[g], &a3c, 7e-4).expect("update");
+                if rep > 0 {
+                    times.push(start.elapsed().as_secs_f64());
+                }
+            }
+            times.sort_by(f64::total_cmp);
+            let t = times[times.len() / 2];
+            println!("| OMT-{memory} | {batch} | {:.1} ms | {:.0} |", t * 1e3, (batch * 5) as f64 / t);
+        }
+    }
+}
