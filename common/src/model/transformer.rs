@@ -112,16 +112,23 @@ impl MultiheadAttention {
             }
         };
         let split = |x: Tensor, l: i64| x.view([b, l, self.heads, head_dim]).transpose(1, 2);
-        let q = split(q, lq) * (1.0 / (head_dim as f64).sqrt());
-        let (k, v) = (split(k, lk), split(v, lk));
-        let scores = q.matmul(&k.transpose(-2, -1));
-        let scores = match pad {
-            Some(pad) => scores + pad,
-            None => scores,
+        let (q, k, v) = (split(q, lq), split(k, lk), split(v, lk));
+        let (out, averaged) = if need_weights {
+            let scores = (q * (1.0 / (head_dim as f64).sqrt())).matmul(&k.transpose(-2, -1));
+            let scores = match pad {
+                Some(pad) => scores + pad,
+                None => scores,
+            };
+            let weights = scores.softmax(-1, scores.kind());
+            let averaged = weights.mean_dim(1, false, weights.kind());
+            (weights.dropout(self.dropout, train).matmul(&v), Some(averaged))
+        } else {
+            // libtorch's fused kernel: the same softmax(q k^T / sqrt(d_head) + pad) v, with dropout
+            // on the weights, in one call instead of six.
+            let p = if train { self.dropout } else { 0.0 };
+            (Tensor::scaled_dot_product_attention(&q, &k, &v, pad, p, false, None, false), None)
         };
-        let weights = scores.softmax(-1, scores.kind());
-        let averaged = need_weights.then(|| weights.mean_dim(1, false, weights.kind()));
-        let out = weights.dropout(self.dropout, train).matmul(&v).transpose(1, 2).reshape([b, lq, d]);
+        let out = out.transpose(1, 2).reshape([b, lq, d]);
         (self.out_proj.forward(&out), averaged)
     }
 }
