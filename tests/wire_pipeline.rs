@@ -31,6 +31,8 @@ fn model(seed: i64) -> Model {
 
 #[test]
 fn rollouts_from_the_actor_train_the_learner_and_weights_come_back() {
+    // One intra-op thread: faster than libtorch's spinning pool on a shared two-core CI machine.
+    tch::set_num_threads(1);
     let codec = Codec::new("pipeline", Limits::default()).unwrap();
     let mut learner = model(1);
 
@@ -46,6 +48,7 @@ fn rollouts_from_the_actor_train_the_learner_and_weights_come_back() {
             reward: if end { 5.0 } else { -0.01 },
             terminated: end,
             truncated: false,
+            policy_epoch: 7,
             policy_version: 0,
             recurrent_before: None,
             episode: end.then(|| EpisodeSummary {
@@ -68,7 +71,7 @@ fn rollouts_from_the_actor_train_the_learner_and_weights_come_back() {
     let mut counters = Counters::default();
     let mut accepted: Vec<Rollout> = Vec::new();
     for p in &payloads {
-        match counters.admit(&codec, p, 0, 20) {
+        match counters.admit(&codec, p, (7, 0), 20) {
             Verdict::Accepted(r) => accepted.push(*r),
             other => panic!("rollout not accepted: {other:?}"),
         }
@@ -87,7 +90,7 @@ fn rollouts_from_the_actor_train_the_learner_and_weights_come_back() {
     }
 
     // Weights back to an actor's model: same outputs on the same batch.
-    let bytes = codec.encode(&Weights::from_var_store(1, learner.var_store()).unwrap()).unwrap();
+    let bytes = codec.encode(&Weights::from_var_store(7, 1, learner.var_store()).unwrap()).unwrap();
     let mut actor_model = model(2);
     codec.decode::<Weights>(&bytes).unwrap().load_into(actor_model.var_store_mut()).unwrap();
     actor_model.weights_changed();

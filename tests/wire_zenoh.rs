@@ -41,15 +41,20 @@ fn codec() -> Codec {
     Codec::new(RUN, Limits::default()).unwrap()
 }
 
-fn weights(version: u64, elements: usize) -> Weights {
+fn weights(epoch: u64, version: u64, elements: usize) -> Weights {
     let data = (0..elements).map(|i| (i % 1000) as f32 * 1e-3 + version as f32).collect();
-    Weights { version, tensors: vec![NamedTensor { name: "w".into(), shape: vec![elements as u32], data }] }
+    Weights {
+        epoch,
+        version,
+        tensors: vec![NamedTensor { name: "w".into(), shape: vec![elements as u32], data }],
+    }
 }
 
 fn rollout() -> Rollout {
     Rollout {
         actor: 0,
         env: 0,
+        policy_epoch: 1,
         policy_version: 1,
         feature_dim: 4,
         context: 0,
@@ -82,16 +87,16 @@ async fn late_joiner_big_weights_and_garbage_rollouts() {
     let broadcaster = within(10, "broadcaster", Broadcaster::declare(&learner, codec())).await.unwrap();
     let inbox = within(10, "inbox", RolloutInbox::declare(&learner, RUN, 16)).await.unwrap();
     // Published before any actor exists: only the queryable can hand it over.
-    within(10, "publish v1", broadcaster.publish(&weights(1, 10))).await.unwrap();
+    within(10, "publish v1", broadcaster.publish(&weights(1, 1, 10))).await.unwrap();
 
     let actor = within(10, "actor open", omt_actor::net::open_session(&z)).await.unwrap();
     let mut source = within(10, "weight source", WeightSource::declare(&actor, codec())).await.unwrap();
     let first =
         within(20, "late-joiner query", source.fetch_latest(BACKOFF, Duration::from_secs(15))).await.unwrap();
-    assert_eq!(first, weights(1, 10));
+    assert_eq!(first, weights(1, 1, 10));
 
     // 4 Mi floats = 16 MiB in one Block publication.
-    let big = weights(2, 4 << 20);
+    let big = weights(1, 2, 4 << 20);
     let sent = within(30, "publish v2", broadcaster.publish(&big)).await.unwrap();
     assert!(sent > 16 << 20);
     let got = within(30, "receive v2", source.next_newer()).await.expect("subscriber closed");
@@ -109,7 +114,7 @@ async fn late_joiner_big_weights_and_garbage_rollouts() {
     let mut accepted = None;
     for _ in 0..2 {
         let payload = within(10, "rollout payload", inbox.recv()).await.expect("inbox closed");
-        if let Verdict::Accepted(r) = counters.admit(&codec(), &payload, 2, 20) {
+        if let Verdict::Accepted(r) = counters.admit(&codec(), &payload, (1, 2), 20) {
             accepted = Some(r);
         }
     }
@@ -126,7 +131,7 @@ async fn actor_survives_a_learner_restart() {
     let z = zenoh_config(free_port());
     let learner = within(10, "learner open", omt_learner::net::open_session(&z)).await.unwrap();
     let broadcaster = within(10, "broadcaster", Broadcaster::declare(&learner, codec())).await.unwrap();
-    within(10, "publish v1", broadcaster.publish(&weights(1, 10))).await.unwrap();
+    within(10, "publish v1", broadcaster.publish(&weights(1, 1, 10))).await.unwrap();
     let actor = within(10, "actor open", omt_actor::net::open_session(&z)).await.unwrap();
     let mut source = within(10, "weight source", WeightSource::declare(&actor, codec())).await.unwrap();
     within(20, "first query", source.fetch_latest(BACKOFF, Duration::from_secs(15))).await.unwrap();
@@ -134,15 +139,17 @@ async fn actor_survives_a_learner_restart() {
     drop(broadcaster);
     within(10, "learner close", learner.close()).await.unwrap();
 
-    // A new learner on the same endpoint (as after a crash and `--resume`) with a newer version: the
-    // actor's session reconnects on its own and the weight source picks the version up by query.
+    // A new learner on the same endpoint (as after a crash and `--resume`), in a new epoch, whose
+    // version is below what the first one published: the actor's session reconnects on its own and the
+    // weight source takes the new epoch's weights by query.
     let learner = within(10, "learner reopen", omt_learner::net::open_session(&z)).await.unwrap();
     let broadcaster = within(10, "broadcaster again", Broadcaster::declare(&learner, codec())).await.unwrap();
-    within(10, "publish v5", broadcaster.publish(&weights(5, 10))).await.unwrap();
+    within(10, "publish epoch 2 v1", broadcaster.publish(&weights(2, 1, 10))).await.unwrap();
     let w = within(30, "query after restart", source.fetch_latest(BACKOFF, Duration::from_secs(25)))
         .await
         .unwrap();
-    assert_eq!(w.version, 5);
+    assert_eq!((w.epoch, w.version), (2, 1));
+    assert_eq!(source.current(), Some((2, 1)));
 
     within(10, "actor close", actor.close()).await.unwrap();
     within(10, "learner close", learner.close()).await.unwrap();

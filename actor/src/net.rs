@@ -1,5 +1,6 @@
 //! The actor's end of the Zenoh transport: its session, the rollout and stats publishers, and the
-//! [`WeightSource`] that gets the current weights at start and every newer version afterwards.
+//! [`WeightSource`] that gets the current weights at start and every newer version afterwards (a newer
+//! version of the same learner epoch, or any version of a new epoch, i.e. a restarted learner).
 //!
 //! Start-up order matters: the weights subscriber is declared before the first query, so a version
 //! published while the query is in flight still arrives; the query (`omt/<run>/weights/latest`) is
@@ -119,7 +120,7 @@ pub struct WeightSource {
     session: Session,
     sub: Subscriber<RingChannelHandler<Sample>>,
     codec: Codec,
-    version: Option<u64>,
+    current: Option<(u64, u64)>,
     rejected: u64,
 }
 
@@ -134,12 +135,17 @@ impl WeightSource {
             .with(RingChannel::new(2))
             .await
             .map_err(net_err(format!("subscribing to {key}")))?;
-        Ok(WeightSource { session: session.clone(), sub, codec, version: None, rejected: 0 })
+        Ok(WeightSource { session: session.clone(), sub, codec, current: None, rejected: 0 })
     }
 
     /// Version of the weights handed out last.
     pub fn version(&self) -> Option<u64> {
-        self.version
+        self.current.map(|(_, v)| v)
+    }
+
+    /// `(epoch, version)` of the weights handed out last.
+    pub fn current(&self) -> Option<(u64, u64)> {
+        self.current
     }
 
     /// Weight payloads that failed validation (each is logged).
@@ -149,8 +155,8 @@ impl WeightSource {
 
     fn accept(&mut self, payload: &[u8]) -> Option<Weights> {
         match self.codec.decode::<Weights>(payload) {
-            Ok(w) if self.version.is_none_or(|v| w.version > v) => {
-                self.version = Some(w.version);
+            Ok(w) if w.supersedes(self.current) => {
+                self.current = Some((w.epoch, w.version));
                 Some(w)
             }
             Ok(_) => None,

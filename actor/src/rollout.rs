@@ -32,6 +32,8 @@ pub struct StepRecord {
     pub terminated: bool,
     /// Step cap reached.
     pub truncated: bool,
+    /// Epoch of the weights that chose the action.
+    pub policy_epoch: u64,
     /// Version of the weights that chose the action.
     pub policy_version: u64,
     /// Recurrent state before this step (recurrent models only; used when the step opens a rollout).
@@ -59,7 +61,7 @@ pub struct RolloutBuilder {
     current: Option<Frame>,
     target: Option<Target>,
     steps: Steps,
-    version: u64,
+    policy: (u64, u64),
     recurrent: Option<RecurrentState>,
 }
 
@@ -79,7 +81,7 @@ impl RolloutBuilder {
             current: None,
             target: None,
             steps: Steps::default(),
-            version: 0,
+            policy: (0, 0),
             recurrent: None,
         }
     }
@@ -103,13 +105,13 @@ impl RolloutBuilder {
         if self.current.is_none() || self.target.is_none() {
             return out;
         }
-        if !self.steps.is_empty() && record.policy_version != self.version {
+        if !self.steps.is_empty() && (record.policy_epoch, record.policy_version) != self.policy {
             if let Some(r) = self.close() {
                 out.push(r);
             }
         }
         if self.steps.is_empty() {
-            self.version = record.policy_version;
+            self.policy = (record.policy_epoch, record.policy_version);
             self.recurrent = record.recurrent_before.clone();
         }
         let Some(acted) = self.current.replace(record.next) else { return out };
@@ -150,7 +152,8 @@ impl RolloutBuilder {
         let rollout = Rollout {
             actor: self.actor,
             env: self.env,
-            policy_version: self.version,
+            policy_epoch: self.policy.0,
+            policy_version: self.policy.1,
             feature_dim: successor.feature.len() as u32,
             context: context as u32,
             starts_episode: self.history_from_start,
@@ -192,6 +195,7 @@ mod tests {
             reward: -0.01,
             terminated: end,
             truncated: false,
+            policy_epoch: 1,
             policy_version: version,
             recurrent_before: None,
             episode: end.then(|| EpisodeSummary {

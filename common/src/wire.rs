@@ -472,6 +472,8 @@ pub struct Rollout {
     pub actor: u32,
     /// The environment inside that actor.
     pub env: u32,
+    /// [`Weights::epoch`] of the weights that chose the actions.
+    pub policy_epoch: u64,
     /// Weight version that chose the actions (for the policy-lag check and V-trace).
     pub policy_version: u64,
     /// Width F of a scene feature.
@@ -654,7 +656,12 @@ pub struct NamedTensor {
 /// A weight version, broadcast by the learner and served to late joiners.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Weights {
-    /// Increases by one with each published version; actors switch only to a higher one.
+    /// Identifies one learner incarnation (chosen at its start). A learner resumed from a checkpoint
+    /// publishes versions again from the checkpoint's, possibly below what its previous incarnation
+    /// published; actors therefore switch to any weights of a new epoch, and the learner drops rollouts of
+    /// another epoch as stale.
+    pub epoch: u64,
+    /// Increases by one with each published version within an epoch; actors switch only to a higher one.
     pub version: u64,
     /// Every trainable variable of the model, sorted by name.
     pub tensors: Vec<NamedTensor>,
@@ -706,8 +713,17 @@ pub enum WeightsError {
 }
 
 impl Weights {
+    /// Whether these weights should replace weights `(epoch, version)`: a new learner epoch, or a higher
+    /// version of the same one.
+    pub fn supersedes(&self, current: Option<(u64, u64)>) -> bool {
+        match current {
+            None => true,
+            Some((epoch, version)) => self.epoch != epoch || self.version > version,
+        }
+    }
+
     /// Snapshot of every variable of `vs` (moved to the CPU as f32), sorted by name.
-    pub fn from_var_store(version: u64, vs: &tch::nn::VarStore) -> Result<Weights, WeightsError> {
+    pub fn from_var_store(epoch: u64, version: u64, vs: &tch::nn::VarStore) -> Result<Weights, WeightsError> {
         let mut vars: Vec<(String, tch::Tensor)> = vs.variables().into_iter().collect();
         vars.sort_by(|a, b| a.0.cmp(&b.0));
         let mut tensors = Vec::with_capacity(vars.len());
@@ -717,7 +733,7 @@ impl Weights {
             let data = Vec::<f32>::try_from(t.flatten(0, -1))?;
             tensors.push(NamedTensor { name, shape, data });
         }
-        Ok(Weights { version, tensors })
+        Ok(Weights { epoch, version, tensors })
     }
 
     /// Copies every tensor into the variable of the same name in `vs`; the names and shapes must match
@@ -817,6 +833,7 @@ mod tests {
         Rollout {
             actor: 3,
             env: 1,
+            policy_epoch: 9,
             policy_version: 42,
             feature_dim: F as u32,
             context: 2,
@@ -839,6 +856,7 @@ mod tests {
 
     fn weights() -> Weights {
         Weights {
+            epoch: 9,
             version: 7,
             tensors: vec![
                 NamedTensor {
@@ -1039,7 +1057,9 @@ mod tests {
         };
         let src = make(1);
         let mut dst = make(2);
-        let w = Weights::from_var_store(5, &src).unwrap();
+        let w = Weights::from_var_store(9, 5, &src).unwrap();
+        assert!(w.supersedes(None) && w.supersedes(Some((9, 4))) && w.supersedes(Some((8, 50))));
+        assert!(!w.supersedes(Some((9, 5))));
         assert_eq!(w.tensors.iter().map(|t| t.name.as_str()).collect::<Vec<_>>(), ["l.bias", "l.weight"]);
         w.load_into(&mut dst).unwrap();
         for (name, t) in src.variables() {

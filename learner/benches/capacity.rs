@@ -25,6 +25,7 @@ fn rollout(context: usize, seed: usize) -> Rollout {
     Rollout {
         actor: 0,
         env: seed as u32,
+        policy_epoch: 0,
         policy_version: 0,
         feature_dim: F as u32,
         context: context as u32,

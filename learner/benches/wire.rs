@@ -33,6 +33,7 @@ fn rollout(feature_dim: usize, context: usize, steps: usize, precision: Precisio
     Rollout {
         actor: 0,
         env: 0,
+        policy_epoch: 1,
         policy_version: 1,
         feature_dim: feature_dim as u32,
         context: context as u32,
@@ -95,7 +96,7 @@ fn main() {
 
     for feature_dim in [1280i64, 2048] {
         let model = Model::new(&ModelConfig::default(), feature_dim, Device::Cpu).expect("OMT-32 builds");
-        let w = Weights::from_var_store(1, model.var_store()).expect("weights");
+        let w = Weights::from_var_store(1, 1, model.var_store()).expect("weights");
         let elements: usize = w.tensors.iter().map(|t| t.data.len()).sum();
         let bytes = codec.encode(&w).expect("valid weights");
         let enc = median(11, || drop(codec.encode(&w)));

@@ -16,7 +16,7 @@ pub struct Counters {
     pub accepted: u64,
     /// Invalid payloads, by [`Reason::label`] (every label present, zeros included).
     pub rejected: BTreeMap<String, u64>,
-    /// Valid rollouts from weights more than `max_policy_lag` versions old.
+    /// Valid rollouts from weights more than `max_policy_lag` versions old, or of another learner epoch.
     pub dropped_stale: u64,
     /// Valid rollouts claiming a weight version the learner has not published (a learner restarted
     /// without `--resume` under the same run id).
@@ -59,6 +59,12 @@ pub enum Verdict {
         /// Versions between the rollout's and the current weights.
         lag: u64,
     },
+    /// Valid but acted by weights of another learner epoch (published before a restart); counted as
+    /// stale.
+    OtherEpoch {
+        /// The epoch the rollout claims.
+        epoch: u64,
+    },
     /// Valid but from a version newer than the learner's.
     Future {
         /// The version the rollout claims.
@@ -72,12 +78,13 @@ impl Counters {
         self.rejected.values().sum()
     }
 
-    /// Decodes `payload` with `codec` and checks its lag against `current_version`, counting the outcome.
+    /// Decodes `payload` with `codec` and checks its lag against the learner's current weights
+    /// `(epoch, current_version)`, counting the outcome.
     pub fn admit(
         &mut self,
         codec: &Codec,
         payload: &[u8],
-        current_version: u64,
+        (epoch, current_version): (u64, u64),
         max_policy_lag: u64,
     ) -> Verdict {
         self.received += 1;
@@ -89,6 +96,10 @@ impl Counters {
                 return Verdict::Rejected(e.reason);
             }
         };
+        if rollout.policy_epoch != epoch {
+            self.dropped_stale += 1;
+            return Verdict::OtherEpoch { epoch: rollout.policy_epoch };
+        }
         if rollout.policy_version > current_version {
             self.dropped_future += 1;
             return Verdict::Future { version: rollout.policy_version };
@@ -119,6 +130,7 @@ mod tests {
         Rollout {
             actor: 0,
             env: 0,
+            policy_epoch: 3,
             policy_version: version,
             feature_dim: 2,
             context: 0,
@@ -142,22 +154,31 @@ mod tests {
     fn every_payload_lands_in_one_counter() {
         let codec = Codec::new("r", Limits::default()).unwrap();
         let mut c = Counters::default();
-        assert!(matches!(c.admit(&codec, &codec.encode(&rollout(8)).unwrap(), 10, 5), Verdict::Accepted(_)));
         assert!(matches!(
-            c.admit(&codec, &codec.encode(&rollout(2)).unwrap(), 10, 5),
+            c.admit(&codec, &codec.encode(&rollout(8)).unwrap(), (3, 10), 5),
+            Verdict::Accepted(_)
+        ));
+        assert!(matches!(
+            c.admit(&codec, &codec.encode(&rollout(2)).unwrap(), (3, 10), 5),
             Verdict::Stale { lag: 8 }
         ));
         assert!(matches!(
-            c.admit(&codec, &codec.encode(&rollout(11)).unwrap(), 10, 5),
+            c.admit(&codec, &codec.encode(&rollout(11)).unwrap(), (3, 10), 5),
             Verdict::Future { .. }
         ));
-        assert!(matches!(c.admit(&codec, b"garbage", 10, 5), Verdict::Rejected(Reason::BadMagic)));
+        assert!(matches!(c.admit(&codec, b"garbage", (3, 10), 5), Verdict::Rejected(Reason::BadMagic)));
         let other = Codec::new("s", Limits::default()).unwrap();
         assert!(matches!(
-            c.admit(&codec, &other.encode(&rollout(9)).unwrap(), 10, 5),
+            c.admit(&codec, &other.encode(&rollout(9)).unwrap(), (3, 10), 5),
             Verdict::Rejected(Reason::WrongRun)
         ));
-        assert_eq!((c.received, c.accepted, c.dropped_stale, c.dropped_future, c.frames), (5, 1, 1, 1, 1));
+        let mut old = rollout(9);
+        old.policy_epoch = 2;
+        assert!(matches!(
+            c.admit(&codec, &codec.encode(&old).unwrap(), (3, 10), 5),
+            Verdict::OtherEpoch { epoch: 2 }
+        ));
+        assert_eq!((c.received, c.accepted, c.dropped_stale, c.dropped_future, c.frames), (6, 1, 2, 1, 1));
         assert_eq!((c.rejected["bad_magic"], c.rejected["wrong_run"], c.rejected_total()), (1, 1, 2));
         assert!(c.balanced());
         assert_eq!(c.rejected.len(), Reason::ALL.len());

@@ -207,6 +207,7 @@ pub(crate) mod tests {
         Rollout {
             actor: 1,
             env: 0,
+            policy_epoch: 0,
             policy_version: 0,
             feature_dim: f as u32,
             context: context as u32,

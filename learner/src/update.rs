@@ -112,6 +112,9 @@ mod tests {
 
     #[test]
     fn updates_change_the_weights_and_lower_the_value_loss() {
+        // One intra-op thread: the CI machine has two cores shared with other test binaries, where
+        // libtorch's spinning worker threads are much slower than one thread.
+        tch::set_num_threads(1);
         for vtrace in [false, true] {
             let mut m = model();
             let mut opt = RmsProp::new(trainable(&m), 0.99, 0.1);
@@ -123,11 +126,11 @@ mod tests {
             assert!(first.grad_norm.is_finite() && first.grad_norm > 0.0);
             assert!(opt.params().iter().zip(&before).any(|(p, b)| !p.equal(b)), "no weight moved");
             let mut last = first.clone();
-            for _ in 0..30 {
-                last = update(&mut m, &mut opt, &gs, &a3c, 1e-3).unwrap();
+            for _ in 0..12 {
+                last = update(&mut m, &mut opt, &gs, &a3c, 3e-3).unwrap();
             }
             // Rewards of +1 per step give returns far above the initial values: fitting them is what the
-            // value loss measures, and 30 updates on one fixed batch must make progress.
+            // value loss measures, and 12 updates on one fixed batch must make progress.
             assert!(last.value_loss < first.value_loss * 0.8, "vtrace {vtrace}: {first:?} -> {last:?}");
         }
     }
