@@ -142,8 +142,16 @@ struct GPart {
     material: Material,
     /// 0 = structure, else instance index + 1.
     instance: u16,
-    /// Skirting at the bottom of walls.
-    wall: bool,
+    /// What it is, for shading.
+    kind: Kind,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Kind {
+    Object,
+    Wall,
+    Ceiling,
+    Other,
 }
 
 /// A scene's boxes in the renderer's form; build once per scene.
@@ -154,47 +162,34 @@ pub struct Geometry {
 }
 
 impl Geometry {
-    /// Collects floor, ceiling, walls, structure and instances.
+    /// Collects instances, floor, ceiling, walls and structure. Objects come first: they are in front
+    /// of the walls, so the depth test rejects most wall pixels they cover early.
     pub fn new(scene: &Scene) -> Geometry {
         let (xm, zm) = (scene.cols as f32 * CELL, scene.rows as f32 * CELL);
-        let mut parts = vec![
-            GPart {
-                aabb: Aabb::new([-0.1, -0.05, -0.1], [xm + 0.1, 0.0, zm + 0.1]),
-                color: scene.floor.color,
-                material: scene.floor.material,
-                instance: 0,
-                wall: false,
-            },
-            GPart {
-                aabb: Aabb::new([-0.1, scene.ceiling, -0.1], [xm + 0.1, scene.ceiling + 0.05, zm + 0.1]),
-                color: scene.ceiling_part.color,
-                material: scene.ceiling_part.material,
-                instance: 0,
-                wall: false,
-            },
-        ];
-        for w in &scene.walls {
-            parts.push(GPart { aabb: w.aabb, color: w.color, material: w.material, instance: 0, wall: true });
-        }
-        for w in &scene.structure {
-            parts.push(GPart {
-                aabb: w.aabb,
-                color: w.color,
-                material: w.material,
-                instance: 0,
-                wall: false,
-            });
-        }
+        let mut parts = Vec::new();
+        let mut push = |p: &crate::scene::Part, instance: u16, kind: Kind| {
+            parts.push(GPart { aabb: p.aabb, color: p.color, material: p.material, instance, kind });
+        };
         for (k, inst) in scene.instances.iter().enumerate() {
             for p in &inst.parts {
-                parts.push(GPart {
-                    aabb: p.aabb,
-                    color: p.color,
-                    material: p.material,
-                    instance: k as u16 + 1,
-                    wall: false,
-                });
+                push(p, k as u16 + 1, Kind::Object);
             }
+        }
+        let floor = crate::scene::Part {
+            aabb: Aabb::new([-0.1, -0.05, -0.1], [xm + 0.1, 0.0, zm + 0.1]),
+            ..scene.floor
+        };
+        push(&floor, 0, Kind::Other);
+        let ceiling = crate::scene::Part {
+            aabb: Aabb::new([-0.1, scene.ceiling, -0.1], [xm + 0.1, scene.ceiling + 0.05, zm + 0.1]),
+            ..scene.ceiling_part
+        };
+        push(&ceiling, 0, Kind::Ceiling);
+        for w in &scene.walls {
+            push(w, 0, Kind::Wall);
+        }
+        for w in &scene.structure {
+            push(w, 0, Kind::Other);
         }
         Geometry { parts, classes: scene.instances.iter().map(|i| i.class).collect() }
     }
@@ -239,9 +234,6 @@ impl Pose {
 pub struct Renderer {
     cfg: RenderConfig,
     focal: f32,
-    /// Ray directions per agent orientation (heading * 3 + horizon), made on first use: they do not
-    /// depend on the position, and normalising 120k rays is a tenth of a view's time.
-    rays: std::sync::Arc<[std::sync::OnceLock<Vec<[f32; 3]>>; 24]>,
 }
 
 impl Renderer {
@@ -249,11 +241,7 @@ impl Renderer {
     pub fn new(cfg: RenderConfig) -> Result<Renderer, RenderError> {
         cfg.validate()?;
         let focal = (cfg.height as f32 / 2.0) / (cfg.vfov_deg.to_radians() / 2.0).tan();
-        Ok(Renderer {
-            cfg,
-            focal,
-            rays: std::sync::Arc::new(std::array::from_fn(|_| std::sync::OnceLock::new())),
-        })
+        Ok(Renderer { cfg, focal })
     }
 
     /// The settings.
@@ -267,38 +255,10 @@ impl Renderer {
     }
 
     /// Renders the view from `pose`.
+    ///
+    /// Rays are not stored: a pixel's (unnormalised) ray `f + a r - b u` is recomputed where needed,
+    /// which keeps the raster loop in registers instead of streaming megabytes of directions.
     pub fn render(&self, geom: &Geometry, pose: &Pose, rgb: bool) -> View {
-        let yaw = pose.yaw_deg.rem_euclid(360.0);
-        let heading = (yaw / 45.0).round();
-        let horizon = crate::world::HORIZONS.iter().position(|h| *h as f32 == pose.pitch_deg);
-        match horizon {
-            Some(hz) if (heading * 45.0 - yaw).abs() < 1e-4 => {
-                let k = (heading as usize % 8) * 3 + hz;
-                let dirs = self.rays[k].get_or_init(|| self.ray_dirs(pose));
-                self.render_with(geom, pose, dirs, rgb)
-            }
-            _ => self.render_with(geom, pose, &self.ray_dirs(pose), rgb),
-        }
-    }
-
-    /// Unit ray directions of every pixel for a pose's orientation.
-    fn ray_dirs(&self, pose: &Pose) -> Vec<[f32; 3]> {
-        let (w, h) = (self.cfg.width, self.cfg.height);
-        let (f, r, u) = pose.basis();
-        let mut dirs = vec![[0f32; 3]; w * h];
-        for y in 0..h {
-            let b = (y as f32 + 0.5 - h as f32 / 2.0) / self.focal;
-            for x in 0..w {
-                let a = (x as f32 + 0.5 - w as f32 / 2.0) / self.focal;
-                let d = [f[0] + a * r[0] - b * u[0], f[1] + a * r[1] - b * u[1], f[2] + a * r[2] - b * u[2]];
-                let n = 1.0 / (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-                dirs[y * w + x] = [d[0] * n, d[1] * n, d[2] * n];
-            }
-        }
-        dirs
-    }
-
-    fn render_with(&self, geom: &Geometry, pose: &Pose, dirs: &[[f32; 3]], rgb: bool) -> View {
         let (w, h) = (self.cfg.width, self.cfg.height);
         let (f, r, u) = pose.basis();
         let mut depth = vec![f32::INFINITY; w * h];
@@ -308,11 +268,22 @@ impl Renderer {
         let threads = self.cfg.threads.min(h).max(1);
         let band = h.div_ceil(threads);
         let cam = Cam { eye: pose.eye, f, r, u, focal: self.focal, w, h };
-        if threads == 1 {
-            raster(geom, &cam, dirs, 0, h, &mut depth, &mut pid, &mut face);
+        let work = |y0: usize, y1: usize, d: &mut [f32], p: &mut [u16], fc: &mut [u8], o: &mut [u8]| {
+            raster(geom, &cam, y0, y1, d, p, fc);
             if rgb {
-                shade(geom, &cam, dirs, 0, &depth, &pid, &face, &mut out);
+                shade(geom, &cam, y0, d, p, fc, o);
             }
+            // The raster's depth is the parameter along the unnormalised ray; make it metres.
+            for (row, line) in d.chunks_mut(w).enumerate() {
+                let (_, b) = cam.ab(0, y0 + row);
+                for (x, t) in line.iter_mut().enumerate() {
+                    let (a, _) = cam.ab(x, 0);
+                    *t *= (1.0 + a * a + b * b).sqrt();
+                }
+            }
+        };
+        if threads == 1 {
+            work(0, h, &mut depth, &mut pid, &mut face, &mut out);
         } else {
             std::thread::scope(|sc| {
                 let rgb_chunks: Vec<&mut [u8]> = if rgb {
@@ -327,14 +298,10 @@ impl Renderer {
                     .zip(rgb_chunks)
                     .enumerate()
                 {
-                    let cam = &cam;
+                    let work = &work;
                     sc.spawn(move || {
                         let y0 = k * band;
-                        let y1 = (y0 + band).min(h);
-                        raster(geom, cam, dirs, y0, y1, d, p, fc);
-                        if rgb {
-                            shade(geom, cam, dirs, y0, d, p, fc, o);
-                        }
+                        work(y0, (y0 + band).min(h), d, p, fc, o);
                     });
                 }
             });
@@ -396,6 +363,15 @@ struct Cam {
 }
 
 impl Cam {
+    /// Screen offsets of pixel (x, y): the ray is `f + a r - b u`.
+    #[inline]
+    fn ab(&self, x: usize, y: usize) -> (f32, f32) {
+        (
+            (x as f32 + 0.5 - self.w as f32 / 2.0) / self.focal,
+            (y as f32 + 0.5 - self.h as f32 / 2.0) / self.focal,
+        )
+    }
+
     fn to_cam(&self, p: [f32; 3]) -> [f32; 3] {
         let d = [p[0] - self.eye[0], p[1] - self.eye[1], p[2] - self.eye[2]];
         [dot(d, self.r), dot(d, self.u), dot(d, self.f)]
@@ -414,7 +390,6 @@ const NEAR: f32 = 0.02;
 fn raster(
     geom: &Geometry,
     cam: &Cam,
-    dirs: &[[f32; 3]],
     y0: usize,
     y1: usize,
     depth: &mut [f32],
@@ -441,27 +416,30 @@ fn raster(
                 p[a2] = if k >= 2 { b.max[a2] } else { b.min[a2] };
                 *c = cam.to_cam(p);
             }
-            let Some((sx0, sy0, sx1, sy1)) = screen_rect(&corners, cam) else { continue };
-            let ys = sy0.max(y0);
-            let ye = sy1.min(y1);
-            if ys >= ye || sx0 >= sx1 {
-                continue;
-            }
+            let Some(poly) = project(&corners, cam) else { continue };
+            let ys = poly.y0.max(y0);
+            let ye = poly.y1.min(y1);
             let (lo1, hi1, lo2, hi2) =
                 (b.min[a1] - 1e-4, b.max[a1] + 1e-4, b.min[a2] - 1e-4, b.max[a2] + 1e-4);
             let off = plane - cam.eye[axis];
             let code = (axis as u8) * 2 + side;
+            let inv_f = 1.0 / cam.focal;
             for y in ys..ye {
+                let Some((xs, xe)) = poly.span(y, w) else { continue };
                 let row = (y - y0) * w;
-                for x in sx0..sx1 {
-                    let d = dirs[y * w + x];
-                    let t = off / d[axis];
+                // Along a row the ray is base + a r with a = (x + 0.5 - w/2) / focal.
+                let (_, bb) = cam.ab(0, y);
+                let base = [cam.f[0] - bb * cam.u[0], cam.f[1] - bb * cam.u[1], cam.f[2] - bb * cam.u[2]];
+                let a0 = (0.5 - w as f32 / 2.0) * inv_f;
+                for x in xs..xe {
                     let k = row + x;
+                    let a = a0 + x as f32 * inv_f;
+                    let t = off / (base[axis] + a * cam.r[axis]);
                     if !(t > 0.0 && t < depth[k]) {
                         continue;
                     }
-                    let h1 = cam.eye[a1] + t * d[a1];
-                    let h2 = cam.eye[a2] + t * d[a2];
+                    let h1 = cam.eye[a1] + t * (base[a1] + a * cam.r[a1]);
+                    let h2 = cam.eye[a2] + t * (base[a2] + a * cam.r[a2]);
                     if h1 >= lo1 && h1 <= hi1 && h2 >= lo2 && h2 <= hi2 {
                         depth[k] = t;
                         pid[k] = pi as u16;
@@ -473,20 +451,60 @@ fn raster(
     }
 }
 
-/// The screen rectangle (x0, y0, x1, y1; exclusive ends, clamped) covering a face given in camera
-/// space, after clipping it to the near plane.
-fn screen_rect(c: &[[f32; 3]; 4], cam: &Cam) -> Option<(usize, usize, usize, usize)> {
-    let mut pts = [[0f32; 3]; 8];
+/// A face projected to the screen: a convex polygon of up to 8 points and its row range.
+struct ScreenPoly {
+    pts: [[f32; 2]; 8],
+    n: usize,
+    y0: usize,
+    y1: usize,
+}
+
+impl ScreenPoly {
+    /// The pixel columns `[xs, xe)` that may be inside the polygon on row `y`, one pixel wider on each
+    /// side (the exact ray test decides). For a convex polygon, its part within a row band is spanned
+    /// by its edges clipped to the band.
+    fn span(&self, y: usize, w: usize) -> Option<(usize, usize)> {
+        let (b0, b1) = (y as f32 - 0.5, y as f32 + 1.5);
+        let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+        for k in 0..self.n {
+            let (p, q) = (self.pts[k], self.pts[(k + 1) % self.n]);
+            let (ya, yb) = (p[1].min(q[1]), p[1].max(q[1]));
+            if yb < b0 || ya > b1 {
+                continue;
+            }
+            let dy = q[1] - p[1];
+            if dy.abs() < 1e-6 {
+                lo = lo.min(p[0].min(q[0]));
+                hi = hi.max(p[0].max(q[0]));
+                continue;
+            }
+            let xa = p[0] + (b0.max(ya) - p[1]) / dy * (q[0] - p[0]);
+            let xb = p[0] + (b1.min(yb) - p[1]) / dy * (q[0] - p[0]);
+            lo = lo.min(xa.min(xb));
+            hi = hi.max(xa.max(xb));
+        }
+        if lo > hi {
+            return None;
+        }
+        let xs = ((lo - 1.0).max(0.0) as usize).min(w);
+        let xe = ((hi + 2.0).max(0.0) as usize).min(w);
+        (xs < xe).then_some((xs, xe))
+    }
+}
+
+/// Projects a face given in camera space to the screen after clipping it to the near plane.
+fn project(c: &[[f32; 3]; 4], cam: &Cam) -> Option<ScreenPoly> {
+    let mut pts3 = [[0f32; 3]; 8];
     let mut n = 0;
     for k in 0..4 {
         let (p, q) = (c[k], c[(k + 1) % 4]);
         if p[2] >= NEAR {
-            pts[n] = p;
+            pts3[n] = p;
             n += 1;
         }
         if (p[2] >= NEAR) != (q[2] >= NEAR) {
             let t = (NEAR - p[2]) / (q[2] - p[2]);
-            pts[n] = [p[0] + t * (q[0] - p[0]), p[1] + t * (q[1] - p[1]), NEAR];
+            pts3[n] = [p[0] + t * (q[0] - p[0]), p[1] + t * (q[1] - p[1]), NEAR];
             n += 1;
         }
     }
@@ -494,21 +512,22 @@ fn screen_rect(c: &[[f32; 3]; 4], cam: &Cam) -> Option<(usize, usize, usize, usi
         return None;
     }
     let (hw, hh) = (cam.w as f32 / 2.0, cam.h as f32 / 2.0);
-    let (mut x0, mut y0, mut x1, mut y1) =
-        (f32::INFINITY, f32::INFINITY, f32::NEG_INFINITY, f32::NEG_INFINITY);
-    for p in &pts[..n] {
-        let sx = hw + cam.focal * p[0] / p[2];
-        let sy = hh - cam.focal * p[1] / p[2];
-        x0 = x0.min(sx);
-        x1 = x1.max(sx);
-        y0 = y0.min(sy);
-        y1 = y1.max(sy);
+    let mut pts = [[0f32; 2]; 8];
+    let (mut ymin, mut ymax, mut xmin, mut xmax) =
+        (f32::INFINITY, f32::NEG_INFINITY, f32::INFINITY, f32::NEG_INFINITY);
+    for (s, p) in pts.iter_mut().zip(&pts3[..n]) {
+        *s = [hw + cam.focal * p[0] / p[2], hh - cam.focal * p[1] / p[2]];
+        ymin = ymin.min(s[1]);
+        ymax = ymax.max(s[1]);
+        xmin = xmin.min(s[0]);
+        xmax = xmax.max(s[0]);
     }
-    // One pixel of margin: the exact ray test decides, the rectangle only has to cover.
-    let cl = |v: f32, m: usize| (v.max(0.0) as usize).min(m);
-    let (x0, y0) = (cl(x0 - 1.0, cam.w), cl(y0 - 1.0, cam.h));
-    let (x1, y1) = (cl(x1 + 2.0, cam.w), cl(y1 + 2.0, cam.h));
-    (x0 < x1 && y0 < y1).then_some((x0, y0, x1, y1))
+    if xmax < -1.0 || xmin > cam.w as f32 + 1.0 {
+        return None;
+    }
+    let y0 = ((ymin - 1.0).max(0.0) as usize).min(cam.h);
+    let y1 = ((ymax + 2.0).max(0.0) as usize).min(cam.h);
+    (y0 < y1).then_some(ScreenPoly { pts, n, y0, y1 })
 }
 
 /// Light by face direction: code = axis * 2 + (0 for the face at min, i.e. normal -axis; 1 for +axis).
@@ -516,41 +535,35 @@ const LIGHT: [f32; 6] = [0.72, 0.84, 0.62, 1.0, 0.66, 0.9];
 
 /// Shades rows starting at `y0` (the slices hold those rows).
 #[allow(clippy::too_many_arguments)]
-fn shade(
-    geom: &Geometry,
-    cam: &Cam,
-    dirs: &[[f32; 3]],
-    y0: usize,
-    depth: &[f32],
-    pid: &[u16],
-    face: &[u8],
-    out: &mut [u8],
-) {
+fn shade(geom: &Geometry, cam: &Cam, y0: usize, depth: &[f32], pid: &[u16], face: &[u8], out: &mut [u8]) {
     let w = cam.w;
-    for (k, &p) in pid.iter().enumerate() {
-        let o = &mut out[k * 3..k * 3 + 3];
-        if p == u16::MAX {
-            o.copy_from_slice(&[0, 0, 0]);
-            continue;
-        }
-        let part = &geom.parts[p as usize];
-        let t = depth[k];
-        let d = dirs[y0 * w + k];
-        let hit = [cam.eye[0] + t * d[0], cam.eye[1] + t * d[1], cam.eye[2] + t * d[2]];
-        let code = face[k];
-        let axis = (code / 2) as usize;
-        let mut light = LIGHT[code as usize];
-        // The ceiling is lit from the room, not dark like the underside of furniture.
-        if p == 1 {
-            light = 0.95;
-        }
-        let tex = texture(part.material, hit, axis, part.instance);
-        let mut s = light * tex * (1.0 - (0.045 * t).min(0.3));
-        if part.wall && hit[1] < 0.08 {
-            s *= 0.55;
-        }
-        for (o, c) in o.iter_mut().zip(part.color) {
-            *o = (c * s * 255.0).clamp(0.0, 255.0) as u8;
+    for (row, ((pl, dl), (fl, ol))) in
+        pid.chunks(w).zip(depth.chunks(w)).zip(face.chunks(w).zip(out.chunks_mut(w * 3))).enumerate()
+    {
+        let (_, bb) = cam.ab(0, y0 + row);
+        let base = [cam.f[0] - bb * cam.u[0], cam.f[1] - bb * cam.u[1], cam.f[2] - bb * cam.u[2]];
+        for (x, ((&p, &t), (&code, o))) in pl.iter().zip(dl).zip(fl.iter().zip(ol.chunks_mut(3))).enumerate()
+        {
+            if p == u16::MAX {
+                o.copy_from_slice(&[0, 0, 0]);
+                continue;
+            }
+            let part = &geom.parts[p as usize];
+            let (a, _) = cam.ab(x, 0);
+            let d = [base[0] + a * cam.r[0], base[1] + a * cam.r[1], base[2] + a * cam.r[2]];
+            let dist = t * (1.0 + a * a + bb * bb).sqrt();
+            let hit = [cam.eye[0] + t * d[0], cam.eye[1] + t * d[1], cam.eye[2] + t * d[2]];
+            let axis = (code / 2) as usize;
+            // The ceiling is lit from the room, not dark like the underside of furniture.
+            let light = if part.kind == Kind::Ceiling { 0.95 } else { LIGHT[code as usize] };
+            let tex = texture(part.material, hit, axis, part.instance);
+            let mut s = light * tex * (1.0 - (0.045 * dist).min(0.3));
+            if part.kind == Kind::Wall && hit[1] < 0.08 {
+                s *= 0.55;
+            }
+            for (o, c) in o.iter_mut().zip(part.color) {
+                *o = (c * s * 255.0).clamp(0.0, 255.0) as u8;
+            }
         }
     }
 }
