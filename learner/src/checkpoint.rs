@@ -208,6 +208,61 @@ pub fn read(path: &Path) -> Result<Checkpoint, CheckpointError> {
     Ok(Checkpoint { meta, model, optimizer })
 }
 
+impl Checkpoint {
+    /// A checkpoint of the variables of `vs` and the state of `opt` at position `meta` (tensors are
+    /// copied, so training may go on while it is written).
+    pub fn capture(vs: &tch::nn::VarStore, opt: &crate::rmsprop::RmsProp, meta: Meta) -> Checkpoint {
+        let copy = |(n, t): (String, Tensor)| (n, t.detach().copy());
+        let mut model: Vec<(String, Tensor)> = vs.variables().into_iter().map(copy).collect();
+        model.sort_by(|a, b| a.0.cmp(&b.0));
+        let optimizer = opt.state().into_iter().map(copy).collect();
+        Checkpoint { meta, model, optimizer }
+    }
+
+    /// Copies the model tensors into the variables of `vs` and the square averages into `opt`; names and
+    /// shapes must match exactly (`path` names the checkpoint in the error).
+    pub fn restore(
+        &self,
+        path: &Path,
+        vs: &mut tch::nn::VarStore,
+        opt: &mut crate::rmsprop::RmsProp,
+    ) -> Result<(), CheckpointError> {
+        let mismatch = |detail: String| CheckpointError::Corrupt {
+            path: path.to_owned(),
+            detail: format!("{detail}; it was written for another [model] config"),
+        };
+        let vars = vs.variables();
+        if vars.len() != self.model.len() {
+            return Err(mismatch(format!(
+                "{} model tensors, the model has {}",
+                self.model.len(),
+                vars.len()
+            )));
+        }
+        tch::no_grad(|| {
+            for (name, saved) in &self.model {
+                let var =
+                    vars.get(name).ok_or_else(|| mismatch(format!("the model has no variable {name}")))?;
+                if var.size() != saved.size() {
+                    return Err(mismatch(format!(
+                        "{name} is {:?} here, {:?} saved",
+                        var.size(),
+                        saved.size()
+                    )));
+                }
+                let mut var = var.shallow_clone();
+                var.f_copy_(saved).map_err(|source| CheckpointError::Tensor {
+                    path: path.to_owned(),
+                    name: name.clone(),
+                    source,
+                })?;
+            }
+            Ok(())
+        })?;
+        opt.load_state(&self.optimizer).map_err(|e| mismatch(e.0))
+    }
+}
+
 /// The newest checkpoint in `dir` (by update count), or `None` when there is none (or no folder).
 pub fn latest(dir: &Path) -> Result<Option<PathBuf>, CheckpointError> {
     Ok(list(dir)?.pop())
@@ -322,6 +377,38 @@ mod tests {
         let second = write(dir.path(), &sample(2)).unwrap();
         assert_eq!(latest(dir.path()).unwrap(), Some(second));
         assert_eq!(list(dir.path()).unwrap().len(), 2);
+    }
+
+    #[test]
+    fn a_model_and_its_optimizer_resume_exactly() {
+        let make = |seed: i64| {
+            tch::manual_seed(seed);
+            let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+            let lin = tch::nn::linear(vs.root() / "l", 3, 2, Default::default());
+            let opt = crate::rmsprop::RmsProp::new(vs.variables().into_iter().collect(), 0.99, 0.1);
+            (vs, lin, opt)
+        };
+        let (vs, lin, mut opt) = make(1);
+        let x = Tensor::ones([4, 3], (Kind::Float, tch::Device::Cpu));
+        tch::nn::Module::forward(&lin, &x).sum(Kind::Float).backward();
+        opt.step(0.01);
+        let meta = sample(1).meta;
+        let dir = tempfile::tempdir().unwrap();
+        let path = write(dir.path(), &Checkpoint::capture(&vs, &opt, meta)).unwrap();
+        let (mut vs2, lin2, mut opt2) = make(2);
+        read(&path).unwrap().restore(&path, &mut vs2, &mut opt2).unwrap();
+        assert!(tch::nn::Module::forward(&lin, &x).equal(&tch::nn::Module::forward(&lin2, &x)));
+        for ((n1, s1), (n2, s2)) in opt.state().iter().zip(opt2.state().iter()) {
+            assert_eq!(n1, n2);
+            assert!(s1.equal(s2), "{n1}");
+        }
+        // Another model shape is refused with the file's name.
+        let vs3 = tch::nn::VarStore::new(tch::Device::Cpu);
+        let _l = tch::nn::linear(vs3.root() / "l", 5, 2, Default::default());
+        let mut vs3 = vs3;
+        let mut opt3 = crate::rmsprop::RmsProp::new(vs3.variables().into_iter().collect(), 0.99, 0.1);
+        let e = read(&path).unwrap().restore(&path, &mut vs3, &mut opt3).unwrap_err().to_string();
+        assert!(e.contains(&path.display().to_string()) && e.contains("[model]"), "{e}");
     }
 
     #[test]
