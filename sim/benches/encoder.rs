@@ -151,10 +151,12 @@ fn main() {
         ("lite0 400x300 native", lite, None, f32, &views),
         ("lite0 400x300 -> 320x240", lite, Some([320, 240]), f32, &views),
         ("lite0 400x300 -> 224x168", lite, Some([224, 168]), f32, &views),
+        ("lite0 400x300 -> 192x144", lite, Some([192, 144]), f32, &views),
         ("lite0 400x300 -> 160x120", lite, Some([160, 120]), f32, &views),
         ("lite0 224x224 native", lite, None, f32, &squares),
         ("lite0 400x300 native bf16", lite, None, bf16, &views),
         ("lite0 400x300 -> 224x168 bf16", lite, Some([224, 168]), bf16, &views),
+        ("lite0 400x300 -> 192x144 bf16", lite, Some([192, 144]), bf16, &views),
         ("resnet50 400x300 native", resnet50, None, f32, &views),
         ("resnet50 224x224 native", resnet50, None, f32, &squares),
     ];

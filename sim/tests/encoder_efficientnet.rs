@@ -68,9 +68,9 @@ fn parity_with_pytorch_at_400x300() {
 }
 
 #[test]
-fn parity_with_pytorch_resized_to_224x168() {
-    assert_eq!(DEFAULT_INPUT_SIZE, [224, 168], "the fixture covers the default input size");
-    check(Some(DEFAULT_INPUT_SIZE), "images_400x300", "features_400x300_at_224x168");
+fn parity_with_pytorch_resized_to_the_default_192x144() {
+    assert_eq!(DEFAULT_INPUT_SIZE, [192, 144], "the fixture covers the default input size");
+    check(Some(DEFAULT_INPUT_SIZE), "images_400x300", "features_400x300_at_192x144");
 }
 
 #[test]
@@ -99,7 +99,7 @@ fn info_identifies_network_size_and_weights() {
     let v = info.version();
     assert!(
         v.starts_with(
-            "efficientnet-lite0 1280-d @224x168 f32 efficientnet_lite0.safetensors (4694024 values"
+            "efficientnet-lite0 1280-d @192x144 f32 efficientnet_lite0.safetensors (4694024 values"
         ),
         "{v}"
     );
@@ -127,11 +127,11 @@ fn bf16_stays_close_to_the_f32_reference() {
     let (w, h, bufs) = images(&fixture("images_400x300"));
     let got = enc.encode_batch(&[RgbImage::new(w, h, &bufs[0]).unwrap()]).unwrap();
     assert_eq!(got.kind(), tch::Kind::Float);
-    let want = fixture("features_400x300_at_224x168");
+    let want = fixture("features_400x300_at_192x144");
     let err = rel_error(&got, &want);
     let cos = (&got * &want).sum(tch::Kind::Double).double_value(&[])
         / (got.norm().double_value(&[]) * want.norm().double_value(&[]));
-    eprintln!("bf16 at 224x168: relative error {err:.2e}, cosine {cos:.5}");
+    eprintln!("bf16 at 192x144: relative error {err:.2e}, cosine {cos:.5}");
     // Not parity: bf16 keeps 8 bits of mantissa; the bounds are what the docs promise.
     assert!(err < 0.1 && cos > 0.999, "relative error {err}, cosine {cos}");
 }

@@ -29,10 +29,10 @@ pub const DEFAULT_EFFICIENTNET_WEIGHTS: &str =
     concat!(env!("CARGO_MANIFEST_DIR"), "/../.venv/omt/efficientnet_lite0.safetensors");
 
 /// The input size (width, height) the default encoder resizes every view to. The renderer's 400x300
-/// views are shrunk to 224x168 (same aspect ratio, the width of EfficientNet-Lite0's ImageNet
-/// training size) because encoding at full size would not fit the 30-minute budget for building all
-/// 120 rooms on two cores; `docs/encoder.md` has the measurements.
-pub const DEFAULT_INPUT_SIZE: [usize; 2] = [224, 168];
+/// views are shrunk to 192x144 (same aspect ratio) because the 182,640 states of the 120 rooms must
+/// be rendered and encoded in 30 minutes on two cores: measured, that leaves about 5 minutes to
+/// spare at 192x144, and does not fit at 224x168 or at full size; `docs/encoder.md` has the numbers.
+pub const DEFAULT_INPUT_SIZE: [usize; 2] = [192, 144];
 
 /// What goes wrong when loading or running an encoder; every message names the input and the fix.
 #[derive(Debug, thiserror::Error)]
@@ -343,7 +343,7 @@ pub struct EncoderInfo {
 
 impl EncoderInfo {
     /// One line for logs and metadata, e.g.
-    /// `efficientnet-lite0 1280-d @224x168 f32 efficientnet_lite0.safetensors (4694024 values, fnv1a64 ...)`.
+    /// `efficientnet-lite0 1280-d @192x144 f32 efficientnet_lite0.safetensors (4694024 values, fnv1a64 ...)`.
     pub fn version(&self) -> String {
         let size = match self.input_size {
             Some([w, h]) => format!("{w}x{h}"),
