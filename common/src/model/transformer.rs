@@ -84,7 +84,7 @@ impl MultiheadAttention {
             );
             let v = if train && self.dropout > 0.0 {
                 let keep =
-                    Tensor::ones([b, 1, self.heads, 1], (v.kind(), v.device())).dropout(self.dropout, true);
+                    dropout(&Tensor::ones([b, 1, self.heads, 1], (v.kind(), v.device())), self.dropout, true);
                 (v.view([b, 1, self.heads, head_dim]) * keep).view([b, 1, d])
             } else {
                 v
@@ -121,7 +121,7 @@ impl MultiheadAttention {
             };
             let weights = scores.softmax(-1, scores.kind());
             let averaged = weights.mean_dim(1, false, weights.kind());
-            (weights.dropout(self.dropout, train).matmul(&v), Some(averaged))
+            (dropout(&weights, self.dropout, train).matmul(&v), Some(averaged))
         } else {
             // libtorch's fused kernel: the same softmax(q k^T / sqrt(d_head) + pad) v, with dropout
             // on the weights, in one call instead of six.
@@ -169,13 +169,23 @@ pub struct DecoderLayer {
     dropout: f64,
 }
 
+/// Inverted dropout as `torch.nn.functional.dropout`: zero each value with probability `p` and
+/// scale the rest by 1 / (1 - p). A uniform draw compared with `p` is about twice as fast on the
+/// CPU as libtorch's Bernoulli sampling, and dropout is a quarter of a training step here.
+pub fn dropout(x: &Tensor, p: f64, train: bool) -> Tensor {
+    if !train || p == 0.0 {
+        return x.shallow_clone();
+    }
+    x * x.rand_like().ge(p) * (1.0 / (1.0 - p))
+}
+
 fn layer_norm(p: nn::Path, d: i64) -> nn::LayerNorm {
     let config = nn::LayerNormConfig { eps: LAYER_NORM_EPS, ..Default::default() };
     nn::layer_norm(p, vec![d], config)
 }
 
-fn feed_forward(x: &Tensor, linear1: &nn::Linear, linear2: &nn::Linear, dropout: f64, train: bool) -> Tensor {
-    linear2.forward(&linear1.forward(x).relu().dropout(dropout, train))
+fn feed_forward(x: &Tensor, linear1: &nn::Linear, linear2: &nn::Linear, p: f64, train: bool) -> Tensor {
+    linear2.forward(&dropout(&linear1.forward(x).relu(), p, train))
 }
 
 impl EncoderLayer {
@@ -194,9 +204,9 @@ impl EncoderLayer {
     fn forward(&self, x: &Tensor, qkv: Option<&Tensor>, pad: Option<&Tensor>, train: bool) -> Tensor {
         let source = qkv.map_or(Source::Query, Source::Packed);
         let (a, _) = self.self_attn.forward(x, source, pad, train, false);
-        let x = self.norm1.forward(&(x + a.dropout(self.dropout, train)));
+        let x = self.norm1.forward(&(x + dropout(&a, self.dropout, train)));
         let f = feed_forward(&x, &self.linear1, &self.linear2, self.dropout, train);
-        self.norm2.forward(&(&x + f.dropout(self.dropout, train)))
+        self.norm2.forward(&(&x + dropout(&f, self.dropout, train)))
     }
 }
 
@@ -224,12 +234,12 @@ impl DecoderLayer {
         need_weights: bool,
     ) -> (Tensor, Option<Tensor>) {
         let (a, _) = self.self_attn.forward(x, Source::Query, None, train, false);
-        let x = self.norm1.forward(&(x + a.dropout(self.dropout, train)));
+        let x = self.norm1.forward(&(x + dropout(&a, self.dropout, train)));
         let (c, weights) =
             self.multihead_attn.forward(&x, Source::Memory(memory), memory_pad, train, need_weights);
-        let x = self.norm2.forward(&(&x + c.dropout(self.dropout, train)));
+        let x = self.norm2.forward(&(&x + dropout(&c, self.dropout, train)));
         let f = feed_forward(&x, &self.linear1, &self.linear2, self.dropout, train);
-        (self.norm3.forward(&(&x + f.dropout(self.dropout, train))), weights)
+        (self.norm3.forward(&(&x + dropout(&f, self.dropout, train))), weights)
     }
 }
 
