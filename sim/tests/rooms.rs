@@ -22,10 +22,17 @@ fn targets_are_visible_somewhere_and_distances_are_shortest() {
             let d = table.goal_distances(id, 1.5);
             assert!(d.contains(&0), "{name}: {t} is present but never visible");
             for (s, ds) in d.iter().enumerate() {
-                let best = table.world.transitions()[s].iter().filter(|n| **n >= 0).map(|n| d[*n as usize]).filter(|v| *v >= 0).min();
+                let best = table.world.transitions()[s]
+                    .iter()
+                    .filter(|n| **n >= 0)
+                    .map(|n| d[*n as usize])
+                    .filter(|v| *v >= 0)
+                    .min();
                 match *ds {
                     0 => assert!(table.goal_states(id, 1.5)[s]),
-                    -1 => assert!(best.is_none(), "{name} {t}: state {s} unreachable but a successor reaches"),
+                    -1 => {
+                        assert!(best.is_none(), "{name} {t}: state {s} unreachable but a successor reaches")
+                    }
                     v => assert_eq!(Some(v - 1), best, "{name} {t}: state {s}"),
                 }
             }
