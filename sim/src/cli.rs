@@ -33,6 +33,49 @@ enum Command {
     Map(MapArgs),
     /// Per room type: rooms, reachable cells, states, objects, target presence and visibility.
     Stats(StatsArgs),
+    /// Render and encode every reachable state of rooms into per-room dataset files (incremental).
+    Build(BuildArgs),
+}
+
+#[derive(Args, Debug)]
+struct BuildArgs {
+    /// Rooms: all, train, val, eval, kitchen, living_room, bedroom, bathroom, or comma-separated names.
+    #[arg(long)]
+    scenes: String,
+    /// Output folder, one `<room>.safetensors` per room.
+    #[arg(long, default_value = "data/rooms")]
+    out: PathBuf,
+    /// Room generation seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Image width.
+    #[arg(long, default_value_t = 400)]
+    width: usize,
+    /// Image height.
+    #[arg(long, default_value_t = 300)]
+    height: usize,
+    /// Encoder: efficientnet-lite0 (default, 1280-d) or resnet50 (2048-d, needs --weights).
+    #[arg(long, default_value = "efficientnet-lite0")]
+    encoder: String,
+    /// Encoder weights (safetensors); default: the EfficientNet-Lite0 file deploy/setup.sh converts.
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// `WxH` the views are resized to before the encoder, or `native` (default 224x168 for
+    /// EfficientNet-Lite0, native for ResNet-50).
+    #[arg(long)]
+    input_size: Option<String>,
+    /// Store features as f32 instead of f16.
+    #[arg(long)]
+    f32: bool,
+    /// Also store the RGB views.
+    #[arg(long)]
+    rgb: bool,
+    /// Worker threads (each with its own encoder on one libtorch thread).
+    #[arg(long, default_value_t = 2)]
+    workers: usize,
+    /// Rebuild rooms even when their file is up to date.
+    #[arg(long)]
+    force: bool,
 }
 
 #[derive(Args, Debug)]
@@ -113,6 +156,7 @@ pub fn run() -> Result<()> {
         Command::Render(a) => render(a),
         Command::Map(a) => map(a),
         Command::Stats(a) => stats(a),
+        Command::Build(a) => build(a),
     }
 }
 
@@ -316,6 +360,63 @@ fn stats(a: StatsArgs) -> Result<()> {
         std::fs::write(&p, text).with_context(|| format!("cannot write {}", p.display()))?;
     }
     Ok(())
+}
+
+fn build(a: BuildArgs) -> Result<()> {
+    use crate::builder::{build, BuildOptions};
+    use crate::dataset::FeaturePrecision;
+    use crate::encoder::{EncoderConfig, EncoderKind};
+    let scenes = select_scenes(&a.scenes)?;
+    let kind = EncoderKind::from_name(&a.encoder)
+        .with_context(|| format!("unknown --encoder {:?}: use efficientnet-lite0 or resnet50", a.encoder))?;
+    let mut encoder = match kind {
+        EncoderKind::ResNet50 => {
+            let w = a.weights.clone().context(
+                "--encoder resnet50 needs --weights FILE: torchvision's ResNet-50 state dict as safetensors (docs/encoder.md)",
+            )?;
+            EncoderConfig::resnet50(w)
+        }
+        EncoderKind::EfficientNetLite0 => {
+            EncoderConfig { weights: a.weights.clone(), ..EncoderConfig::default() }
+        }
+    };
+    if let Some(size) = &a.input_size {
+        encoder.input_size = parse_input_size(size)?;
+    }
+    let opts = BuildOptions {
+        out: a.out.clone(),
+        scene_seed: a.seed,
+        render: RenderConfig { width: a.width, height: a.height, ..RenderConfig::default() },
+        encoder,
+        precision: if a.f32 { FeaturePrecision::F32 } else { FeaturePrecision::F16 },
+        rgb: a.rgb,
+        workers: a.workers,
+        force: a.force,
+        progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        ..BuildOptions::default()
+    };
+    let t0 = std::time::Instant::now();
+    let report = build(&opts, &scenes)?;
+    let states: usize = report.built.iter().map(|b| b.1).sum();
+    println!(
+        "built {} room(s) ({} states) in {:.1} s, skipped {} up to date, replaced {} stale; files in {}",
+        report.built.len(),
+        states,
+        t0.elapsed().as_secs_f64(),
+        report.skipped.len(),
+        report.replaced.len(),
+        a.out.display()
+    );
+    Ok(())
+}
+
+fn parse_input_size(text: &str) -> Result<Option<[usize; 2]>> {
+    if text == "native" {
+        return Ok(None);
+    }
+    let bad = || format!("bad --input-size {text:?}: write WxH (for example 224x168) or native");
+    let (w, h) = text.split_once('x').with_context(bad)?;
+    Ok(Some([w.trim().parse().with_context(bad)?, h.trim().parse().with_context(bad)?]))
 }
 
 #[cfg(test)]

@@ -4,13 +4,18 @@
 //! transitions, [`render`] draws a state's view and its boxes, [`task`] holds the episode rules
 //! (reward, termination, the object context grid) over per-state data, and [`env`] puts them together
 //! as `reset`/`step`. [`table`] computes the per-state data (boxes, goal distances) of a whole room,
-//! which the dataset builder stores. [`image`], [`map`] and [`stats`] serve people.
+//! which the dataset builder stores. [`builder`] renders and encodes every state of a room once into a
+//! [`dataset`] file, and [`offline`] steps environments over those files by table lookup. [`image`],
+//! [`map`] and [`stats`] serve people.
 
+pub mod builder;
 pub mod cli;
+pub mod dataset;
 pub mod encoder;
 pub mod env;
 pub mod image;
 pub mod map;
+pub mod offline;
 pub mod render;
 pub mod rng;
 pub mod scene;

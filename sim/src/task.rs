@@ -68,12 +68,23 @@ pub fn object_grid(
     height: usize,
     wv: &WordVectors,
 ) -> [[f32; GRID]; GRID] {
+    object_grid_by(dets, width, height, |class| wv.cosine(class, target))
+}
+
+/// [`object_grid`] with the similarity to the target given per class, so that an environment can
+/// compute the 147 similarities once per episode instead of once per box.
+pub fn object_grid_by(
+    dets: &[Detection],
+    width: usize,
+    height: usize,
+    similarity: impl Fn(ObjectId) -> f32,
+) -> [[f32; GRID]; GRID] {
     let mut g = [[0f32; GRID]; GRID];
     for d in dets {
         let (cx, cy) = d.centre();
         let gx = ((cx * (GRID - 1) as f32 / width as f32) as usize).min(GRID - 1);
         let gy = ((cy * (GRID - 1) as f32 / height as f32) as usize).min(GRID - 1);
-        let sim = wv.cosine(d.class, target);
+        let sim = similarity(d.class);
         if sim > g[gy][gx] {
             g[gy][gx] = sim;
         }
