@@ -2,8 +2,8 @@
 //! 5 steps with full memory prefixes, for OMT-32 and OMT-4 at F = 1280 (EfficientNet-Lite0) and several
 //! batch sizes. Printed as a table.
 //!
-//! Run: `cargo bench -p omt-learner --bench capacity` (uses libtorch's default CPU threads, or CUDA when
-//! present).
+//! Run: `cargo bench -p omt-learner --bench capacity` (one CPU thread and libtorch's default, or CUDA
+//! when present).
 
 use std::time::Instant;
 
@@ -47,10 +47,12 @@ fn rollout(context: usize, seed: usize) -> Rollout {
 
 fn main() {
     let device = Device::cuda_if_available();
-    println!("device {device:?}, {} CPU threads", tch::get_num_threads());
-    println!("| model | rollouts/update | update (batcher + learn) | frames/s |");
-    println!("|---|---|---|---|");
-    for memory in [32usize, 4] {
+    let default_threads = tch::get_num_threads();
+    println!("device {device:?}");
+    println!("| model | CPU threads | rollouts/update | update (batcher + learn) | frames/s |");
+    println!("|---|---|---|---|---|");
+    for (memory, threads) in [(32usize, 1), (32, default_threads), (4, 1), (4, default_threads)] {
+        tch::set_num_threads(threads);
         let config = ModelConfig { memory, ..ModelConfig::default() };
         let mut model = Model::new(&config, F as i64, device).expect("OMT builds");
         let mut opt = RmsProp::new(trainable(&model), 0.99, 0.1);
@@ -69,7 +71,11 @@ fn main() {
             }
             times.sort_by(f64::total_cmp);
             let t = times[times.len() / 2];
-            println!("| OMT-{memory} | {batch} | {:.1} ms | {:.0} |", t * 1e3, (batch * 5) as f64 / t);
+            println!(
+                "| OMT-{memory} | {threads} | {batch} | {:.1} ms | {:.0} |",
+                t * 1e3,
+                (batch * 5) as f64 / t
+            );
         }
     }
 }
