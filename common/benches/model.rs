@@ -66,13 +66,15 @@ fn matvec_gflops() -> f64 {
 /// Seconds per acting step at batch 1; `naive` drops the cache before each step, which is what
 /// a step right after new weights costs (every slot re-embedded, row by row, so that the result
 /// is bit-identical to the cached path).
-fn seconds_per_act(model: &Model, naive: bool) -> f64 {
-    let mut state = model.new_actor_state(1).expect("one environment is a valid actor state");
-    let obs_f = Tensor::randn([1, FEATURE_DIM], (Kind::Float, Device::Cpu));
-    let obs_g = Tensor::rand([1, 16, 16], (Kind::Float, Device::Cpu));
-    let obs_t = Tensor::randn([1, 300], (Kind::Float, Device::Cpu));
+fn seconds_per_act(model: &Model, envs: usize, naive: bool) -> f64 {
+    let mut state = model.new_actor_state(envs).expect("at least one environment is a valid actor state");
+    let k = envs as i64;
+    let obs_f = Tensor::randn([k, FEATURE_DIM], (Kind::Float, Device::Cpu));
+    let obs_g = Tensor::rand([k, 16, 16], (Kind::Float, Device::Cpu));
+    let obs_t = Tensor::randn([k, 300], (Kind::Float, Device::Cpu));
     let step = |state: &mut omt_common::model::ActorState, start: bool| {
-        let obs = Observations { features: &obs_f, grids: &obs_g, targets: &obs_t, episode_start: &[start] };
+        let starts = vec![start; envs];
+        let obs = Observations { features: &obs_f, grids: &obs_g, targets: &obs_t, episode_start: &starts };
         model.act(state, &obs, ActOptions::default()).expect("bench inputs have the model's shapes")
     };
     for i in 0..(2 * MEMORY) {
@@ -171,7 +173,7 @@ fn main() {
             "",
             ""
         );
-        let act = seconds_per_act(&model, false);
+        let act = seconds_per_act(&model, 1, false);
         let act_floor = act_flops / (peak * 1e9);
         println!(
             "{:<44} {:>7} {:>12.2} {:>12.1} {:>12.3} {:>7.2}",
@@ -182,7 +184,7 @@ fn main() {
             act * 1e3,
             act / act_floor
         );
-        let naive = seconds_per_act(&model, true);
+        let naive = seconds_per_act(&model, 1, true);
         let naive_flops = act_flops + (MEMORY as f64 - 1.0) * embed;
         println!(
             "{:<44} {:>7} {:>12.2} {:>12.1} {:>12.3} {:>7.2}",
@@ -192,6 +194,16 @@ fn main() {
             naive_flops / naive / 1e9,
             naive * 1e3,
             naive / (naive_flops / (peak * 1e9))
+        );
+        let act8 = seconds_per_act(&model, 8, false);
+        println!(
+            "{:<44} {:>7} {:>12.2} {:>12.1} {:>12.3} {:>7.2}",
+            "act: 8 envs, 1 step (cached slots)",
+            threads,
+            8.0 * act_flops / 1e6,
+            8.0 * act_flops / act8 / 1e9,
+            act8 * 1e3,
+            act8 / (8.0 * act_flops / (peak * 1e9))
         );
         let learn = seconds_per_learn(&model);
         let learn_floor = learn_flops / (peak * 1e9);
