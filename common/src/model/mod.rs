@@ -656,6 +656,7 @@ impl Model {
             });
         }
         let (r, s) = (size[0], size[1]);
+        self.check("rollout features", &batch.features, &[r, s, self.feature_dim])?;
         self.check("rollout grids", &batch.grids, &[r, s, GRID_SIDE, GRID_SIDE])?;
         self.check("rollout targets", &batch.targets, &[r, s, WORD_DIM])?;
         if batch.context != self.context_len() {
