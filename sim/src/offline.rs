@@ -32,6 +32,9 @@ pub enum OfflineError {
     /// No tasks to sample from.
     #[error("no (room, target) tasks: the selected rooms have none of their type's targets")]
     NoTasks,
+    /// A task names a room index the dataset does not have.
+    #[error("task room index {room} is outside the dataset's {rooms} rooms: take tasks from Dataset::tasks")]
+    TaskRoom { room: usize, rooms: usize },
     /// `step` before `reset` or after the end.
     #[error("step called {0}: call reset first")]
     NotRunning(&'static str),
@@ -154,6 +157,20 @@ impl OfflineEnv {
         start: Option<usize>,
         rng: &mut Rng,
     ) -> Result<OfflineStep, OfflineError> {
+        self.reset_with(room, target, start, rng, None)
+    }
+
+    /// [`OfflineEnv::reset`] with the 147 target similarities given (a [`VecEnv`] computes them once
+    /// per task: at one episode per ~50 steps, recomputing 147 dot products of length 300 would cost
+    /// more than the steps themselves).
+    fn reset_with(
+        &mut self,
+        room: Arc<RoomData>,
+        target: ObjectId,
+        start: Option<usize>,
+        rng: &mut Rng,
+        similarity: Option<&[f32]>,
+    ) -> Result<OfflineStep, OfflineError> {
         let name = OBJECT_NAMES.get(target as usize).copied().unwrap_or("?");
         let row = room.meta.targets.iter().position(|t| t == name).ok_or_else(|| OfflineError::Target {
             target: name.to_string(),
@@ -177,24 +194,23 @@ impl OfflineEnv {
                 })
             }
             Some(s) => s,
-            None => {
-                let candidates: Vec<usize> = (0..dist.len()).filter(|&i| dist[i] > 0).collect();
-                if candidates.is_empty() {
+            None => match random_start(dist, rng) {
+                Some(s) => s,
+                None => {
                     return Err(OfflineError::Target {
                         target: name.to_string(),
                         scene: room.meta.scene.clone(),
                         targets: room.meta.targets.join(", "),
-                    });
+                    })
                 }
-                candidates[rng.index(candidates.len())]
-            }
+            },
         };
-        // Cosines against the room's own word vectors (the reference's for imported data), summed in
-        // the same order as `WordVectors::cosine`, so built rooms give the live simulator's grid.
-        let tv = &room.object_vector[target as usize * WORD_DIM..(target as usize + 1) * WORD_DIM];
-        for (c, s) in self.similarity.iter_mut().enumerate() {
-            let row = &room.object_vector[c * WORD_DIM..(c + 1) * WORD_DIM];
-            *s = row.iter().zip(tv).map(|(p, q)| p * q).sum();
+        let same_task = self.room.as_ref().is_some_and(|r| Arc::ptr_eq(r, &room)) && self.target == target;
+        match similarity {
+            Some(given) => self.similarity.copy_from_slice(given),
+            // The held Arc keeps the old room alive, so pointer equality means the same room.
+            None if same_task => {}
+            None => target_similarities(&room, target, &mut self.similarity),
         }
         let cap = if self.eval { self.task.max_steps_eval } else { self.task.max_steps_train };
         self.start_d = dist[state] as u32;
@@ -286,6 +302,34 @@ impl OfflineEnv {
     }
 }
 
+/// Cosines of every class with `target` against the room's own word vectors (the reference's for
+/// imported data), summed in the same order as `WordVectors::cosine`, so built rooms give the live
+/// simulator's grid.
+fn target_similarities(room: &RoomData, target: ObjectId, out: &mut [f32]) {
+    let tv = &room.object_vector[target as usize * WORD_DIM..(target as usize + 1) * WORD_DIM];
+    for (c, s) in out.iter_mut().enumerate() {
+        let row = &room.object_vector[c * WORD_DIM..(c + 1) * WORD_DIM];
+        *s = row.iter().zip(tv).map(|(p, q)| p * q).sum();
+    }
+}
+
+/// A uniformly drawn state with d* > 0, or `None` when there is none. Draws by rejection first
+/// (most states qualify, and a scan with a list of N candidates per episode costs more than the
+/// episode's steps), then falls back to drawing from the full list.
+fn random_start(dist: &[i32], rng: &mut Rng) -> Option<usize> {
+    if dist.is_empty() {
+        return None;
+    }
+    for _ in 0..32 {
+        let s = rng.index(dist.len());
+        if dist[s] > 0 {
+            return Some(s);
+        }
+    }
+    let candidates: Vec<usize> = (0..dist.len()).filter(|&i| dist[i] > 0).collect();
+    (!candidates.is_empty()).then(|| candidates[rng.index(candidates.len())])
+}
+
 /// How an episode went.
 #[derive(Clone, Debug, PartialEq)]
 pub struct EpisodeEnd {
@@ -334,6 +378,8 @@ pub struct VecStep {
 pub struct VecEnv {
     dataset: Arc<Dataset>,
     tasks: Vec<(usize, ObjectId)>,
+    /// The 147 target similarities of each task, row by row.
+    similarities: Vec<f32>,
     envs: Vec<OfflineEnv>,
     returns: Vec<f32>,
     rng: Rng,
@@ -352,9 +398,16 @@ impl VecEnv {
         if tasks.is_empty() {
             return Err(OfflineError::NoTasks);
         }
+        let mut similarities = vec![0.0; tasks.len() * NUM_OBJECTS];
+        for (&(room, target), out) in tasks.iter().zip(similarities.chunks_exact_mut(NUM_OBJECTS)) {
+            let rooms = dataset.rooms.len();
+            let room = dataset.rooms.get(room).ok_or(OfflineError::TaskRoom { room, rooms })?;
+            target_similarities(room, target, out);
+        }
         let mut v = VecEnv {
             dataset,
             tasks,
+            similarities,
             envs: (0..k).map(|_| OfflineEnv::new(task.clone(), eval)).collect(),
             returns: vec![0.0; k],
             rng: Rng::new(seed),
@@ -366,9 +419,11 @@ impl VecEnv {
     }
 
     fn reset_one(&mut self, i: usize) -> Result<(), OfflineError> {
-        let (room, target) = self.tasks[self.rng.index(self.tasks.len())];
+        let t = self.rng.index(self.tasks.len());
+        let (room, target) = self.tasks[t];
         let room = self.dataset.rooms[room].clone();
-        self.envs[i].reset(room, target, None, &mut self.rng)?;
+        let similarity = &self.similarities[t * NUM_OBJECTS..(t + 1) * NUM_OBJECTS];
+        self.envs[i].reset_with(room, target, None, &mut self.rng, Some(similarity))?;
         self.returns[i] = 0.0;
         Ok(())
     }
@@ -420,6 +475,23 @@ impl VecEnv {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn random_starts_are_states_with_positive_distance_drawn_uniformly() {
+        let mut rng = Rng::new(2);
+        assert_eq!(random_start(&[], &mut rng), None);
+        assert_eq!(random_start(&[0, -1, 0], &mut rng), None);
+        // One qualifying state among many: the rejection draws mostly miss, the fallback finds it.
+        let mut sparse = vec![0; 1000];
+        sparse[637] = 4;
+        assert_eq!(random_start(&sparse, &mut rng), Some(637));
+        let mut counts = [0usize; 4];
+        for _ in 0..4000 {
+            counts[random_start(&[2, 0, 1, 5], &mut rng).unwrap()] += 1;
+        }
+        assert_eq!(counts[1], 0);
+        assert!(counts.iter().enumerate().all(|(i, &c)| i == 1 || (1150..1520).contains(&c)), "{counts:?}");
+    }
 
     #[test]
     fn spl_cases() {
