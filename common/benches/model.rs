@@ -19,13 +19,17 @@ const MEMORY: usize = 32;
 const ROLLOUTS: i64 = 16;
 const STEPS: i64 = 5;
 
-/// Forward FLOPs of embedding one step: f_v, f_o's two convolutions, f_m, and the first encoder
-/// layer's projection of f_m's output (computed once per step, see `Omt::embed`). The second
-/// number is the part whose input is data (f_v, conv1), which needs no input gradient in backward.
-fn embed_flops(f: f64) -> (f64, f64) {
+/// Forward FLOPs of embedding one step: f_v, f_o (two convolutions, or their 7 x 7 composition
+/// in large batches, see `OmtGridEncoder::forward`), f_m, and the first encoder layer's
+/// projection of f_m's output (computed once per step, see `Omt::embed`). The second number is
+/// the part whose input is data (f_v and the first convolution), which needs no input gradient.
+fn embed_flops(f: f64, composed: bool) -> (f64, f64) {
     let f_v = 2.0 * f * 512.0;
-    let conv1 = 2.0 * 14.0 * 14.0 * 8.0 * 9.0;
-    let conv2 = 2.0 * 10.0 * 10.0 * 16.0 * 8.0 * 25.0;
+    let (conv1, conv2) = if composed {
+        (2.0 * 10.0 * 10.0 * 16.0 * 49.0, 0.0)
+    } else {
+        (2.0 * 14.0 * 14.0 * 8.0 * 9.0, 2.0 * 10.0 * 10.0 * 16.0 * 8.0 * 25.0)
+    };
     let f_m = 2.0 * 912.0 * D;
     let qkv = 2.0 * D * 3.0 * D;
     (f_v + conv1 + conv2 + f_m + qkv, f_v + conv1)
@@ -136,13 +140,14 @@ fn main() {
     let model = Model::new(&config, FEATURE_DIM, Device::Cpu).expect("the default omt config is valid");
     let ff = config.feedforward as f64;
     let t = MEMORY as f64;
-    let (embed, embed_data) = embed_flops(FEATURE_DIM as f64);
+    let (embed, _) = embed_flops(FEATURE_DIM as f64, false);
+    let (learn_embed, embed_data) = embed_flops(FEATURE_DIM as f64, true);
     let act_flops = embed + core_flops(t, ff);
     let s = (model.context_len() as i64 + STEPS + 1) as f64;
     let steps_embedded = ROLLOUTS as f64 * s;
     let windows = (ROLLOUTS * (STEPS + 1)) as f64;
     let time_qkv = 2.0 * t * D * 3.0 * D;
-    let forward = steps_embedded * embed + windows * core_flops(t, ff) + time_qkv;
+    let forward = steps_embedded * learn_embed + windows * core_flops(t, ff) + time_qkv;
     // Backward costs two forwards, except where the input is data (no input gradient there).
     let learn_flops = 3.0 * forward - steps_embedded * embed_data;
 

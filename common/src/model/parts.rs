@@ -33,6 +33,9 @@ pub struct OmtGridEncoder {
     conv2: nn::Conv2D,
 }
 
+/// Batches of at least this many grids run [`OmtGridEncoder`]'s convolutions composed.
+const COMPOSE_FROM: i64 = 32;
+
 /// Output width of [`OmtGridEncoder`]: 16 channels of 5 x 5.
 pub const OMT_GRID_OUT: i64 = 400;
 
@@ -46,10 +49,40 @@ impl OmtGridEncoder {
     }
 
     /// `[N, 16, 16] -> [N, 400]`.
+    ///
+    /// The two convolutions have no activation between them, so they are one 7 x 7 convolution
+    /// `1 -> 16` whose kernel is the composition of both (`conv1` and `conv2` stay the variables, so
+    /// the names and the gradients are those of the reference): a quarter of the arithmetic, and a
+    /// third of the time of a learner batch. Composing costs more than it saves for a few grids
+    /// (an actor's step), so small batches run the two convolutions.
     pub fn forward(&self, grids: &Tensor) -> Tensor {
         let n = grids.size()[0];
         let x = grids.view([n, 1, GRID_SIDE, GRID_SIDE]);
-        self.conv2.forward(&self.conv1.forward(&x)).relu().max_pool2d_default(2).view([n, OMT_GRID_OUT])
+        let y = if n >= COMPOSE_FROM {
+            let (kernel, bias) = self.composed();
+            x.conv2d(&kernel, Some(&bias), [1, 1], [0, 0], [1, 1], 1)
+        } else {
+            self.conv2.forward(&self.conv1.forward(&x))
+        };
+        y.relu().max_pool2d_default(2).view([n, OMT_GRID_OUT])
+    }
+
+    /// Kernel `[16, 1, 7, 7]` and bias `[16]` of `conv2(conv1(x))`, all convolutions valid:
+    /// `K[o] = sum_c W2[o, c] (full conv) W1[c]`, `b[o] = b2[o] + sum_c b1[c] sum_ij W2[o, c, i, j]`.
+    fn composed(&self) -> (Tensor, Tensor) {
+        let w2 = &self.conv2.ws;
+        let kernel = w2.conv_transpose2d(&self.conv1.ws, None::<Tensor>, [1, 1], [0, 0], [0, 0], 1, [1, 1]);
+        let b1 = self
+            .conv1
+            .bs
+            .as_ref()
+            .map_or_else(|| Tensor::zeros([8], (w2.kind(), w2.device())), |b| b.shallow_clone());
+        let through = w2.sum_dim_intlist([2, 3].as_slice(), false, w2.kind()).matmul(&b1);
+        let bias = match &self.conv2.bs {
+            Some(b2) => b2 + through,
+            None => through,
+        };
+        (kernel, bias)
     }
 }
 
@@ -155,6 +188,20 @@ mod tests {
         assert_eq!(exponential_time(0), 1.0);
         assert!((exponential_time(100) - (-1f32).exp()).abs() < 1e-7);
         assert!(exponential_time(31) < exponential_time(30));
+    }
+
+    #[test]
+    fn composed_grid_convolution_equals_the_two_convolutions() {
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let f_o = OmtGridEncoder::new(vs.root() / "f_o");
+        let n = COMPOSE_FROM + 3;
+        let g = Tensor::rand([n, 16, 16], (tch::Kind::Float, tch::Device::Cpu));
+        let x = g.view([n, 1, 16, 16]);
+        let direct = f_o.conv2.forward(&f_o.conv1.forward(&x)).relu().max_pool2d_default(2).view([n, 400]);
+        let d = (f_o.forward(&g) - &direct).abs().max().double_value(&[]);
+        // Equal up to float rounding (another summation order).
+        let scale = direct.abs().max().double_value(&[]);
+        assert!(d < 1e-6 * scale.max(1.0) * 4.0 && scale > 0.1, "{d:e} of {scale}");
     }
 
     #[test]
