@@ -100,7 +100,8 @@ fn a_create_dataset_file_imports_loads_and_steps() {
     assert_eq!(room.visible(12), &[] as &[u16], "boxed at horizon -30 but not listed as visible");
     assert_eq!(room.visible(0), &[] as &[u16]);
     assert_eq!(room.visible(11), &[] as &[u16], "ToiletPaper is boxed, never visible");
-    assert_eq!(room.visible(15), &[toilet]);
+    assert_eq!(room.visible(15), &[toilet], "listed by object id string");
+    assert_eq!(room.visible(16), &[toilet], "listed by class id");
 
     // Goal distances by BFS (the file's all-ones shortest_path_distance is ignored).
     let d = room.goal_row(sink).unwrap();
