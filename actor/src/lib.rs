@@ -7,3 +7,4 @@
 pub mod cli;
 pub mod net;
 pub mod rollout;
+pub mod worker;

@@ -4,7 +4,7 @@
 //! The modules follow the data flow: [`net`] (the rollout inbox) -> [`accounting`] (decode, validate,
 //! count) -> [`batcher`] (wire rollouts to tensors) -> [`update`] ([`a3c`] returns, V-trace and loss,
 //! [`rmsprop`] at the [`schedule`]d rate) -> [`broadcast`] (weights out) and [`checkpoint`] (state to
-//! disk).
+//! disk). [`train`] joins them into the `omt-learner train` process.
 
 pub mod a3c;
 pub mod accounting;
@@ -15,4 +15,5 @@ pub mod cli;
 pub mod net;
 pub mod rmsprop;
 pub mod schedule;
+pub mod train;
 pub mod update;

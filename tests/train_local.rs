@@ -1,0 +1,236 @@
+//! The user's "two-core CI with one actor": `omt-learner train` and one `omt-actor` as two real processes
+//! over Zenoh on a free loopback port, on a tiny dataset built by the real `omt-sim build`.
+//!
+//! It checks what a cluster run relies on: the actor's weight version advances (its rollouts carry
+//! versions above 0), rollouts are accepted, a checkpoint is written, a garbage payload on the rollout
+//! key is rejected and counted, SIGTERM stops the learner with a checkpoint, and `--resume` continues
+//! from it (frames and updates start where they stopped) while the same actor, never restarted, follows
+//! the new learner epoch. Every wait is under a timeout; the children are killed if the test fails.
+
+use std::future::IntoFuture;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use omt_common::config::ZenohConfig;
+use omt_common::wire::keys;
+use serde_json::Value;
+
+const RUN: &str = "ci-train";
+
+/// Kills the children it holds when dropped (a failed assertion must not leave processes behind).
+struct Children(Vec<(&'static str, Child)>);
+
+impl Children {
+    fn get(&mut self, name: &str) -> &mut Child {
+        &mut self.0.iter_mut().find(|(n, _)| *n == name).expect("child by name").1
+    }
+
+    fn take(&mut self, name: &str) -> Child {
+        let i = self.0.iter().position(|(n, _)| *n == name).expect("child by name");
+        self.0.remove(i).1
+    }
+}
+
+impl Drop for Children {
+    fn drop(&mut self) {
+        for (_, child) in &mut self.0 {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+fn wait_until<T>(secs: u64, what: &str, mut check: impl FnMut() -> Option<T>) -> T {
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    loop {
+        if let Some(v) = check() {
+            return v;
+        }
+        assert!(Instant::now() < deadline, "timed out after {secs} s: {what}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn wait_exit(child: &mut Child, secs: u64, what: &str) -> ExitStatus {
+    wait_until(secs, what, || child.try_wait().unwrap())
+}
+
+fn sigterm(child: &Child) {
+    let ok = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap().success();
+    assert!(ok, "kill -TERM {} failed", child.id());
+}
+
+fn lines(path: &Path) -> Vec<Value> {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    // A line being written may be incomplete: only whole lines count.
+    text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect()
+}
+
+fn spawn(bin: &str, args: &[&str], log: &Path) -> Child {
+    let log = std::fs::File::create(log).unwrap();
+    Command::new(omt_tests::bin(bin))
+        .args(args)
+        .env("RUST_LOG", "info")
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(log)
+        .spawn()
+        .unwrap_or_else(|e| panic!("starting {bin}: {e}"))
+}
+
+fn summary(run_dir: &Path) -> Value {
+    let text =
+        std::fs::read_to_string(run_dir.join("summary.json")).expect("summary.json written at the end");
+    serde_json::from_str(&text).unwrap()
+}
+
+fn checkpoints(run_dir: &Path) -> Vec<PathBuf> {
+    omt_learner::checkpoint::list(run_dir).unwrap()
+}
+
+/// Puts one garbage payload on an actor's rollout key from a separate Zenoh session.
+fn put_garbage(endpoint: &str) {
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
+    rt.block_on(async {
+        let mut z = ZenohConfig { connect_timeout_ms: 5000, ..ZenohConfig::default() };
+        z.actor.connect = vec![endpoint.to_owned()];
+        let session = tokio::time::timeout(Duration::from_secs(10), omt_actor::net::open_session(&z))
+            .await
+            .expect("garbage session open timed out")
+            .unwrap();
+        tokio::time::timeout(
+            Duration::from_secs(10),
+            session.put(keys::rollout(RUN, 99), b"garbage, not a rollout".to_vec()).into_future(),
+        )
+        .await
+        .expect("garbage put timed out")
+        .unwrap();
+        // Give the put time to leave before the session closes.
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let _ = tokio::time::timeout(Duration::from_secs(5), session.close().into_future()).await;
+    });
+}
+
+#[test]
+fn learner_and_one_actor_train_checkpoint_and_resume() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rooms = tmp.path().join("rooms");
+    let status = Command::new(omt_tests::bin("omt-sim"))
+        .args([
+            "build",
+            "--scenes",
+            "FloorPlan401",
+            "--width",
+            "96",
+            "--height",
+            "72",
+            "--input-size",
+            "64x48",
+        ])
+        .arg("--out")
+        .arg(&rooms)
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(status.success(), "omt-sim build failed");
+
+    let run_dir = tmp.path().join("run");
+    let config = tmp.path().join("config.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "preset = \"quick\"\n[model]\nkind = \"omt\"\nmemory = 4\n[run]\nid = \"{RUN}\"\ndir = {:?}\n\
+             [env]\ndataset_dir = {:?}\nrooms = [\"FloorPlan401\"]\n\
+             [learner]\ncheckpoint_every_updates = 5\npublish_interval_ms = 100\n[actor]\nenvs = 2\n\
+             [zenoh]\nconnect_timeout_ms = 2000\n",
+            tmp.path().join("runs").display().to_string(),
+            rooms.display().to_string()
+        ),
+    )
+    .unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let config_s = config.display().to_string();
+    let run_s = run_dir.display().to_string();
+    let learner_args = ["train", "--config", &config_s, "--run-dir", &run_s, "--listen", &endpoint];
+
+    let mut kids = Children(Vec::new());
+    let mut first: Vec<&str> = learner_args.to_vec();
+    first.extend(["--max-seconds", "90"]);
+    kids.0.push(("learner", spawn("omt-learner", &first, &tmp.path().join("learner1.log"))));
+    kids.0.push((
+        "actor",
+        spawn(
+            "omt-actor",
+            &["--config", &config_s, "--actor-id", "0", "--connect", &endpoint],
+            &tmp.path().join("actor.log"),
+        ),
+    ));
+
+    // The actor acts with newer weights than version 0, and a checkpoint exists.
+    let updates = run_dir.join("updates.jsonl");
+    wait_until(40, "rollouts acted by weights newer than version 0, and a checkpoint", || {
+        let seen = lines(&updates).iter().any(|l| l["actor_version_max"].as_u64().unwrap_or(0) >= 1);
+        (seen && !checkpoints(&run_dir).is_empty()).then_some(())
+    });
+
+    put_garbage(&endpoint);
+    wait_until(20, "the garbage payload counted as rejected (bad_magic)", || {
+        lines(&updates)
+            .last()
+            .filter(|l| l["counters"]["rejected"]["bad_magic"].as_u64().unwrap_or(0) >= 1)
+            .map(|_| ())
+    });
+
+    sigterm(kids.get("learner"));
+    let status = wait_exit(kids.get("learner"), 30, "learner exit after SIGTERM");
+    assert!(status.success(), "learner failed after SIGTERM: {status}");
+    kids.take("learner").wait().unwrap();
+    let s1 = summary(&run_dir);
+    let (frames1, updates1) = (s1["frames"].as_u64().unwrap(), s1["updates"].as_u64().unwrap());
+    let c = &s1["counters"];
+    assert!(c["accepted"].as_u64().unwrap() > 0, "no rollout accepted: {s1}");
+    assert!(c["rejected"]["bad_magic"].as_u64().unwrap() >= 1, "garbage not counted: {s1}");
+    let received = c["received"].as_u64().unwrap();
+    let accounted = c["accepted"].as_u64().unwrap()
+        + c["rejected"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum::<u64>()
+        + c["dropped_stale"].as_u64().unwrap()
+        + c["dropped_future"].as_u64().unwrap();
+    assert_eq!(received, accounted, "a payload went uncounted: {s1}");
+    assert!(frames1 > 0 && updates1 > 0);
+    let last = checkpoints(&run_dir).pop().expect("a final checkpoint");
+    let meta = omt_learner::checkpoint::read(&last).unwrap().meta;
+    assert_eq!(
+        (meta.frames, meta.updates),
+        (frames1, updates1),
+        "the SIGTERM checkpoint is not the last state"
+    );
+    let lines1 = lines(&updates).len();
+
+    // Resume on the same endpoint; the running actor follows the new learner epoch on its own.
+    let mut second: Vec<&str> = learner_args.to_vec();
+    second.extend(["--resume", "--max-frames", "200", "--max-seconds", "60"]);
+    kids.0.push(("learner", spawn("omt-learner", &second, &tmp.path().join("learner2.log"))));
+    let status = wait_exit(kids.get("learner"), 70, "resumed learner reaching --max-frames");
+    kids.take("learner").wait().unwrap();
+    assert!(status.success(), "resumed learner failed: {status}");
+    let s2 = summary(&run_dir);
+    assert_eq!(s2["start_frames"].as_u64(), Some(frames1), "{s2}");
+    assert_eq!(s2["start_updates"].as_u64(), Some(updates1), "{s2}");
+    assert!(s2["frames"].as_u64().unwrap() >= frames1 + 200, "resume stopped early: {s2}");
+    assert!(s2["updates"].as_u64().unwrap() > updates1, "{s2}");
+    assert_ne!(s2["epoch"], s1["epoch"], "a resumed learner needs a new epoch");
+    let after = lines(&updates);
+    let resumed = &after[lines1];
+    assert!(resumed["frames"].as_u64().unwrap() > frames1, "resumed frames restarted: {resumed}");
+    assert_eq!(resumed["update"].as_u64(), Some(updates1 + 1));
+
+    sigterm(kids.get("actor"));
+    let status = wait_exit(kids.get("actor"), 20, "actor exit after SIGTERM");
+    assert!(status.success(), "actor failed after SIGTERM: {status}");
+    kids.take("actor").wait().unwrap();
+}
