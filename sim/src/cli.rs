@@ -60,7 +60,7 @@ struct BuildArgs {
     /// Encoder weights (safetensors); default: the EfficientNet-Lite0 file deploy/setup.sh converts.
     #[arg(long)]
     weights: Option<PathBuf>,
-    /// `WxH` the views are resized to before the encoder, or `native` (default 224x168 for
+    /// `WxH` the views are resized to before the encoder, or `native` (default 192x144 for
     /// EfficientNet-Lite0, native for ResNet-50).
     #[arg(long)]
     input_size: Option<String>,
