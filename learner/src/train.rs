@@ -180,6 +180,7 @@ struct Actors {
     command: Vec<String>,
     exe: PathBuf,
     backoff: Vec<(Duration, Option<Instant>)>,
+    started: Vec<Instant>,
     restarts: u64,
 }
 
@@ -200,11 +201,19 @@ impl Actors {
         if !exe.exists() {
             bail!("--local-actors needs {} (fix: `cargo build --release --bins`)", exe.display());
         }
-        let mut a = Actors { children: Vec::new(), command, exe, backoff: Vec::new(), restarts: 0 };
+        let mut a = Actors {
+            children: Vec::new(),
+            command,
+            exe,
+            backoff: Vec::new(),
+            started: Vec::new(),
+            restarts: 0,
+        };
         for id in 0..n {
             let child = a.spawn_one(id)?;
             a.children.push(Some(child));
             a.backoff.push((Duration::from_secs(1), None));
+            a.started.push(Instant::now());
         }
         Ok(a)
     }
@@ -214,7 +223,12 @@ impl Actors {
         for id in 0..self.children.len() {
             if let Some(child) = &mut self.children[id] {
                 if let Ok(Some(status)) = child.try_wait() {
-                    let (wait, _) = self.backoff[id];
+                    // An actor that ran a while before it crashed starts over with a short wait.
+                    let wait = if self.started[id].elapsed() > Duration::from_secs(60) {
+                        Duration::from_secs(1)
+                    } else {
+                        self.backoff[id].0
+                    };
                     tracing::warn!("local actor {id} exited ({status}); restarting in {wait:?}");
                     self.children[id] = None;
                     self.backoff[id] = (wait, Some(Instant::now() + wait));
@@ -226,6 +240,7 @@ impl Actors {
                             self.restarts += 1;
                             tracing::info!("local actor {id} restarted ({} restarts so far)", self.restarts);
                             self.children[id] = Some(c);
+                            self.started[id] = Instant::now();
                         }
                         Err(e) => tracing::warn!("restarting local actor {id}: {e:#}"),
                     }
@@ -457,6 +472,11 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
                     .map(|(g, _)| g)
                     .unwrap_or_else(|p| p.into_inner().0);
             }
+            // Rollouts that aged past the lag limit while queued (the actors outpace the learner) are
+            // dropped here and counted, so the queue stays bounded by what the lag limit allows.
+            let before = q.len();
+            q.retain(|r| version.saturating_sub(r.policy_version) <= max_lag);
+            dropped_in_queue += (before - q.len()) as u64;
             let n = q.len().min(config.learner.batch_max_rollouts);
             q.drain(..n).collect()
         };
@@ -468,13 +488,6 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
                 publish(version, &model)?;
                 last_publish = Instant::now();
             }
-            continue;
-        }
-        // Rollouts that aged past the lag limit while queued (the learner was behind) are dropped here.
-        let (batch, old): (Vec<Rollout>, Vec<Rollout>) =
-            batch.into_iter().partition(|r| version.saturating_sub(r.policy_version) <= max_lag);
-        dropped_in_queue += old.len() as u64;
-        if batch.is_empty() {
             continue;
         }
         let lags: Vec<u64> = batch.iter().map(|r| version.saturating_sub(r.policy_version)).collect();
@@ -591,4 +604,37 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
 /// Training room names (all 80 training rooms when `env.rooms` is empty), as the actors open them.
 fn omt_actor_rooms(config: &Config) -> Vec<String> {
     config.room_numbers().into_iter().map(|n| format!("FloorPlan{n}")).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn port_zero_becomes_a_free_port_and_others_stay() {
+        let e = resolve_port("tcp/127.0.0.1:0").unwrap();
+        let port: u16 = e.strip_prefix("tcp/127.0.0.1:").unwrap().parse().unwrap();
+        assert_ne!(port, 0);
+        assert_eq!(resolve_port("tcp/127.0.0.1:7447").unwrap(), "tcp/127.0.0.1:7447");
+        assert_eq!(resolve_port("udp/127.0.0.1:0").unwrap(), "udp/127.0.0.1:0");
+    }
+
+    #[test]
+    fn run_folders_are_named_by_preset_model_seed_and_resume_finds_the_newest() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut config = Config::preset(omt_common::config::Preset::Quick);
+        config.run.dir = tmp.path().to_owned();
+        config.run.seed = 3;
+        let new = run_folder(&config, &TrainArgs::default()).unwrap();
+        let name = new.file_name().unwrap().to_string_lossy().into_owned();
+        assert!(name.starts_with("quick__omt__3__"), "{name}");
+        let resume = TrainArgs { resume: true, ..TrainArgs::default() };
+        assert!(run_folder(&config, &resume).is_err(), "nothing to resume yet");
+        for t in ["quick__omt__3__100", "quick__omt__3__200", "quick__omt__4__300"] {
+            std::fs::create_dir(tmp.path().join(t)).unwrap();
+        }
+        assert_eq!(run_folder(&config, &resume).unwrap(), tmp.path().join("quick__omt__3__200"));
+        let given = TrainArgs { run_dir: Some("/x".into()), resume: true, ..TrainArgs::default() };
+        assert_eq!(run_folder(&config, &given).unwrap(), PathBuf::from("/x"));
+    }
 }
