@@ -27,7 +27,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use omt_common::config::Config;
 use omt_common::model::{Model, ModelKind};
 use omt_common::objects::OBJECT_NAMES;
-use omt_common::wire::{check_run_id, Codec, Rollout, Weights};
+use omt_common::wire::{check_run_id, keys, Codec, Rollout, Sender, Stats, Weights};
 use serde_json::json;
 use tch::Device;
 
@@ -357,6 +357,12 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
     let session = rt.block_on(open_session(&config.zenoh))?;
     let broadcaster = rt.block_on(Broadcaster::declare(&session, codec.clone()))?;
     let inbox = rt.block_on(RolloutInbox::declare(&session, &run_id, 1024))?;
+    let stats_key = keys::stats(&run_id);
+    let stats_pub = rt
+        .block_on(session.declare_publisher(stats_key.clone()).into_future())
+        .map_err(|e| anyhow::anyhow!("declaring the publisher of {stats_key}: {e}"))?;
+    let mut last_stats = Instant::now();
+    let stats_every = Duration::from_millis(config.actor.stats_interval_ms);
     let shared = Arc::new(Shared {
         counters: Mutex::new(counters),
         queue: Mutex::new(VecDeque::new()),
@@ -551,6 +557,25 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
                 "{frames}/{end_frames} frames, {updates} updates, {fps:.0} frames/s, weights v{version}, ETA {left:.0} s"
             );
         }
+        if last_stats.elapsed() >= stats_every {
+            last_stats = Instant::now();
+            let heartbeat = Stats {
+                sender: Sender::Learner,
+                policy_version: version,
+                frames,
+                episodes: snapshot.episodes,
+                rollouts: snapshot.accepted,
+                uptime_s: secs,
+            };
+            match codec.encode(&heartbeat) {
+                Ok(bytes) => {
+                    if let Err(e) = rt.block_on(stats_pub.put(bytes).into_future()) {
+                        tracing::debug!("publishing the learner heartbeat: {e}");
+                    }
+                }
+                Err(e) => tracing::warn!("encoding the learner heartbeat: {e}"),
+            }
+        }
         if updates % config.learner.checkpoint_every_updates == 0 {
             let path = write_checkpoint(&model, &opt, frames, updates, version, lr)?;
             tracing::debug!("checkpoint {}", path.display());
@@ -565,6 +590,7 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
     }
     drain.abort();
     drop(broadcaster);
+    drop(stats_pub);
     if let Err(e) = rt.block_on(session.close().into_future()) {
         tracing::debug!("closing the session: {e}");
     }
