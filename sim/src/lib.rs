@@ -16,6 +16,7 @@ pub mod env;
 pub mod image;
 pub mod map;
 pub mod offline;
+pub mod relations;
 pub mod render;
 pub mod rng;
 pub mod scene;
