@@ -483,8 +483,11 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
             let before = q.len();
             q.retain(|r| version.saturating_sub(r.policy_version) <= max_lag);
             dropped_in_queue += (before - q.len()) as u64;
+            // Newest first: when the actors outpace the learner, the freshest rollouts (least policy
+            // lag, closest to the reference's on-policy A3C) are trained on and the oldest age out.
             let n = q.len().min(config.learner.batch_max_rollouts);
-            q.drain(..n).collect()
+            let from = q.len() - n;
+            q.drain(from..).collect()
         };
         if batch.is_empty() {
             // An idle learner republishes its weights: an actor that reconnected after this learner's
