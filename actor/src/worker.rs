@@ -197,7 +197,8 @@ pub fn run(args: &ActorArgs) -> Result<()> {
         if stop.load(Ordering::SeqCst) {
             return Ok(());
         }
-        match rt.block_on(source.fetch_latest(backoff, Duration::from_secs(10))) {
+        // Short rounds, so that a signal while no learner answers still ends the actor promptly.
+        match rt.block_on(source.fetch_latest(backoff, Duration::from_secs(3))) {
             Ok(w) => break w,
             Err(e) => tracing::warn!("{e}; still trying"),
         }
