@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use omt_common::action::{Action, NUM_ACTIONS};
 use omt_common::config::Config;
-use omt_common::model::{ActOptions, ActorState, Model, ModelKind, Observations};
+use omt_common::model::{ActOptions, ActorState, ModelKind, Observations};
 use omt_common::wire::{
     check_run_id, Codec, EpisodeSummary, RecurrentState, Rollout, Sender, Stats, Target, GRID_CELLS, WORD_DIM,
 };
@@ -168,7 +168,9 @@ pub fn run(args: &ActorArgs) -> Result<()> {
     let seed = config.run.seed.wrapping_mul(1_000_003).wrapping_add(u64::from(args.actor_id));
     let mut envs = VecEnv::new(dataset.clone(), tasks, k, task, false, seed)?;
     tch::manual_seed(seed as i64);
-    let mut model = Model::new(&config.model, feature_dim as i64, Device::Cpu)?;
+    let scene_seed = dataset.rooms.first().map_or(0, |r| r.meta.key.scene_seed);
+    let mut model =
+        omt_sim::relations::build_model(&config.model, feature_dim as i64, Device::Cpu, scene_seed)?;
     let mut state = model.new_actor_state(k)?;
 
     let rt = tokio::runtime::Builder::new_multi_thread()

@@ -310,7 +310,7 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
     let rooms = omt_actor_rooms(&config);
     let first = rooms.first().context("no training rooms in env.rooms")?;
     let meta_path = omt_sim::dataset::room_path(&config.env.dataset_dir, first);
-    let feature_dim = omt_sim::dataset::read_meta(&meta_path)
+    let key = omt_sim::dataset::read_meta(&meta_path)
         .with_context(|| {
             format!(
                 "reading {} (fix: build the rooms with `omt-sim build --scenes ... --out {}`)",
@@ -318,11 +318,11 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
                 config.env.dataset_dir.display()
             )
         })?
-        .key
-        .feature_dim;
+        .key;
+    let feature_dim = key.feature_dim;
     let dev = device(&config.learner.device)?;
     tch::manual_seed(config.run.seed as i64);
-    let mut model = Model::new(&config.model, feature_dim as i64, dev)?;
+    let mut model = omt_sim::relations::build_model(&config.model, feature_dim as i64, dev, key.scene_seed)?;
     let params = trainable(&model);
     let learns = !params.is_empty();
     let mut opt = RmsProp::new(params, config.optim.alpha, config.optim.eps);

@@ -11,7 +11,10 @@
 //! one; it also travels inside the sp model's weights (`gcn.adjacency`).
 
 use crate::scene::{generate, GenError, Scene, SCENE_NUMBERS};
+use omt_common::model::sp::SceneGraph;
+use omt_common::model::{Model, ModelConfig, ModelError, ModelKind};
 use omt_common::objects::{split_of, ObjectId, Split, NUM_OBJECTS};
+use omt_common::wordvec::WordVectors;
 use std::collections::BTreeSet;
 
 /// Vertical tolerance of "rests on", metres.
@@ -75,6 +78,33 @@ pub fn training_relations(seed: u64) -> Result<Vec<(ObjectId, ObjectId)>, GenErr
         .map(|n| generate(&format!("FloorPlan{n}"), seed))
         .collect::<Result<Vec<_>, _>>()?;
     Ok(relations(&scenes))
+}
+
+/// Errors building a model with its graph.
+#[derive(Debug, thiserror::Error)]
+pub enum GraphError {
+    /// The training rooms could not be generated.
+    #[error(transparent)]
+    Scene(#[from] GenError),
+    /// The model could not be built.
+    #[error(transparent)]
+    Model(#[from] ModelError),
+}
+
+/// Builds the network `cfg` names; for sp, with the graph of the training rooms of `scene_seed`
+/// (the seed the dataset was generated with), so that the actor and the learner agree.
+pub fn build_model(
+    cfg: &ModelConfig,
+    feature_dim: i64,
+    device: tch::Device,
+    scene_seed: u64,
+) -> Result<Model, GraphError> {
+    if cfg.kind != ModelKind::Sp {
+        return Ok(Model::new(cfg, feature_dim, device)?);
+    }
+    let graph =
+        SceneGraph::from_relations(&training_relations(scene_seed)?, WordVectors::global().as_flat())?;
+    Ok(Model::with_graph(cfg, feature_dim, device, &graph)?)
 }
 
 #[cfg(test)]
