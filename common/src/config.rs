@@ -116,7 +116,7 @@ pub struct EnvConfig {
 impl Default for EnvConfig {
     fn default() -> Self {
         EnvConfig {
-            dataset_dir: "data/scenes".into(),
+            dataset_dir: "data/rooms".into(),
             rooms: Vec::new(),
             train_episode_cap: 200,
             eval_episode_cap: 300,
