@@ -19,6 +19,20 @@ struct Cli {
 enum Cmd {
     /// Train: receive rollouts, update, broadcast weights, write metrics and checkpoints into a run folder.
     Train(TrainCli),
+    /// Plot a run folder's learning curves (success, SPL, return, length, losses) to a PNG.
+    Plot(PlotCli),
+}
+
+#[derive(clap::Args, Debug)]
+struct PlotCli {
+    /// The run folder (holds episodes.jsonl and updates.jsonl).
+    run_dir: PathBuf,
+    /// Output PNG (default: `<run_dir>/curves.png`).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Episodes per moving average.
+    #[arg(long, default_value_t = 200)]
+    window: usize,
 }
 
 #[derive(clap::Args, Debug)]
@@ -66,6 +80,12 @@ pub fn run() -> Result<()> {
                 threads: t.threads,
             })?;
             println!("{}", serde_json::to_string(&summary)?);
+            Ok(())
+        }
+        Cmd::Plot(p) => {
+            let out = p.out.unwrap_or_else(|| p.run_dir.join("curves.png"));
+            crate::plot::plot(&p.run_dir, &out, p.window)?;
+            println!("wrote {}", out.display());
             Ok(())
         }
     }

@@ -13,6 +13,7 @@ pub mod broadcast;
 pub mod checkpoint;
 pub mod cli;
 pub mod net;
+pub mod plot;
 pub mod rmsprop;
 pub mod schedule;
 pub mod train;

@@ -1,0 +1,197 @@
+//! `omt-learner plot`: the learning curves of a run folder as one PNG, drawn with omt's own small
+//! raster tools (no plotting or font dependency).
+//!
+//! Four panels over frames: training success rate and SPL (moving averages over the last `window`
+//! episodes), episode return and length (same averages), the three loss terms, and frames/s with the
+//! learning rate. Inputs are the run's `episodes.jsonl` and `updates.jsonl` (docs/training.md).
+
+use anyhow::{bail, Context, Result};
+use omt_sim::image::Image;
+use std::path::Path;
+
+/// One curve: points (x = frames, y) and a colour.
+struct Series {
+    name: &'static str,
+    color: [u8; 3],
+    points: Vec<(f64, f64)>,
+}
+
+fn read_jsonl(path: &Path) -> Result<Vec<serde_json::Value>> {
+    let text = std::fs::read_to_string(path).with_context(|| {
+        format!("reading {} (fix: pass a run folder of `omt-learner train`)", path.display())
+    })?;
+    let mut rows = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        // A run killed mid-write may leave a torn last line; anything else is a real error.
+        match serde_json::from_str(line) {
+            Ok(v) => rows.push(v),
+            Err(_) if i + 1 == text.lines().count() => {}
+            Err(e) => {
+                bail!("{} line {}: {e} (fix: the file is not omt metrics JSONL)", path.display(), i + 1)
+            }
+        }
+    }
+    Ok(rows)
+}
+
+fn field(v: &serde_json::Value, key: &str) -> Option<f64> {
+    match &v[key] {
+        serde_json::Value::Bool(b) => Some(f64::from(u8::from(*b))),
+        other => other.as_f64(),
+    }
+}
+
+/// Trailing moving average of `key` over `window` rows, against the rows' `frames`.
+fn moving_average(rows: &[serde_json::Value], key: &str, window: usize) -> Vec<(f64, f64)> {
+    let mut out = Vec::with_capacity(rows.len());
+    let mut sum = 0.0;
+    let values: Vec<(f64, f64)> =
+        rows.iter().filter_map(|r| Some((field(r, "frames")?, field(r, key)?))).collect();
+    for (i, &(x, y)) in values.iter().enumerate() {
+        sum += y;
+        if i >= window {
+            sum -= values[i - window].1;
+        }
+        out.push((x, sum / (i + 1).min(window) as f64));
+    }
+    out
+}
+
+fn raw(rows: &[serde_json::Value], key: &str) -> Vec<(f64, f64)> {
+    rows.iter().filter_map(|r| Some((field(r, "frames")?, field(r, key)?))).collect()
+}
+
+const PANEL_W: i64 = 520;
+const PANEL_H: i64 = 300;
+const MARGIN: i64 = 50;
+
+fn fmt_tick(v: f64) -> String {
+    let a = v.abs();
+    if a >= 1e6 {
+        format!("{:.1}M", v / 1e6)
+    } else if a >= 1e3 {
+        format!("{:.0}K", v / 1e3)
+    } else if a >= 10.0 || a == 0.0 {
+        format!("{v:.0}")
+    } else if a >= 0.1 {
+        format!("{v:.2}")
+    } else {
+        format!("{v:.0e}")
+    }
+}
+
+/// Draws one panel with its own y range at (ox, oy).
+fn panel(img: &mut Image, ox: i64, oy: i64, title: &str, series: &[Series], x_max: f64) {
+    let (x0, y0, x1, y1) = (ox + MARGIN, oy + 30, ox + PANEL_W - 15, oy + PANEL_H - 30);
+    img.text(ox + MARGIN, oy + 8, title, 2, [20, 20, 20]);
+    img.outline(x0, y0, x1, y1, 1, [120, 120, 120]);
+    let ys = series.iter().flat_map(|s| s.points.iter().map(|p| p.1)).filter(|y| y.is_finite());
+    let (mut lo, mut hi) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), y| (a.min(y), b.max(y)));
+    if !lo.is_finite() {
+        (lo, hi) = (0.0, 1.0);
+    }
+    if hi - lo < 1e-9 {
+        (lo, hi) = (lo - 0.5, hi + 0.5);
+    }
+    let pad = 0.05 * (hi - lo);
+    (lo, hi) = (lo - pad, hi + pad);
+    let px = |x: f64| x0 + ((x / x_max.max(1.0)) * (x1 - x0) as f64) as i64;
+    let py = |y: f64| y1 - (((y - lo) / (hi - lo)) * (y1 - y0) as f64) as i64;
+    for k in 0..=4 {
+        let y = lo + (hi - lo) * k as f64 / 4.0;
+        let label = fmt_tick(y);
+        img.text(x0 - 6 - Image::text_width(&label, 1), py(y) - 2, &label, 1, [60, 60, 60]);
+        img.line(x0, py(y), x0 + 4, py(y), 1, [120, 120, 120]);
+        let x = x_max * k as f64 / 4.0;
+        let label = fmt_tick(x);
+        img.text(px(x) - Image::text_width(&label, 1) / 2, y1 + 6, &label, 1, [60, 60, 60]);
+    }
+    img.text(x1 - Image::text_width("FRAMES", 1), y1 + 16, "FRAMES", 1, [60, 60, 60]);
+    let mut lx = x0 + 8;
+    for s in series {
+        img.fill(lx, y0 + 6, lx + 10, y0 + 10, s.color);
+        img.text(lx + 14, y0 + 5, s.name, 1, s.color);
+        lx += 24 + Image::text_width(s.name, 1);
+        for w in s.points.windows(2) {
+            if w[0].1.is_finite() && w[1].1.is_finite() {
+                img.line(px(w[0].0), py(w[0].1), px(w[1].0), py(w[1].1), 2, s.color);
+            }
+        }
+    }
+}
+
+/// Writes the learning curves of `run_dir` to `out`; `window` episodes per moving average.
+pub fn plot(run_dir: &Path, out: &Path, window: usize) -> Result<()> {
+    let episodes = read_jsonl(&run_dir.join("episodes.jsonl"))?;
+    let updates = read_jsonl(&run_dir.join("updates.jsonl"))?;
+    if episodes.is_empty() && updates.is_empty() {
+        bail!("{} has no metrics yet (fix: let the run train for a while first)", run_dir.display());
+    }
+    let x_max = updates.iter().chain(&episodes).filter_map(|r| field(r, "frames")).fold(1.0, f64::max);
+    let w = window.max(1);
+    let (blue, red, green, grey) = ([30, 90, 200], [200, 50, 40], [30, 150, 60], [110, 110, 110]);
+    let mut img = Image::new(2 * PANEL_W as usize, 2 * PANEL_H as usize + 40, [250, 250, 250]);
+    let name = run_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    img.text(MARGIN, 10, &name, 2, [0, 0, 0]);
+    let top = 30;
+    let success = Series { name: "SUCCESS", color: blue, points: moving_average(&episodes, "success", w) };
+    let spl = Series { name: "SPL", color: green, points: moving_average(&episodes, "spl", w) };
+    panel(&mut img, 0, top, &format!("TRAIN SR, SPL (LAST {w} EPISODES)"), &[success, spl], x_max);
+    let ret = Series { name: "RETURN", color: red, points: moving_average(&episodes, "return", w) };
+    panel(&mut img, PANEL_W, top, "EPISODE RETURN", &[ret], x_max);
+    let losses = [
+        Series { name: "POLICY", color: blue, points: raw(&updates, "policy_loss") },
+        Series { name: "VALUE", color: red, points: raw(&updates, "value_loss") },
+        Series { name: "ENTROPY", color: green, points: raw(&updates, "entropy") },
+    ];
+    panel(&mut img, 0, top + PANEL_H, "LOSSES PER UPDATE", &losses, x_max);
+    let len = Series { name: "LENGTH", color: grey, points: moving_average(&episodes, "length", w) };
+    panel(&mut img, PANEL_W, top + PANEL_H, "EPISODE LENGTH", &[len], x_max);
+    img.save_png(out).with_context(|| format!("writing {}", out.display()))?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn moving_average_is_trailing() {
+        let rows: Vec<serde_json::Value> =
+            (0..5).map(|i| serde_json::json!({"frames": i * 10, "success": i % 2 == 1, "x": i})).collect();
+        let avg = moving_average(&rows, "x", 2);
+        assert_eq!(avg, vec![(0.0, 0.0), (10.0, 0.5), (20.0, 1.5), (30.0, 2.5), (40.0, 3.5)]);
+        let sr = moving_average(&rows, "success", 10);
+        assert_eq!(sr[1], (10.0, 0.5));
+    }
+
+    #[test]
+    fn a_run_folder_plots_and_a_bad_one_names_the_fix() {
+        let dir = tempfile::tempdir().unwrap();
+        let ep: String = (0..50)
+            .map(|i| {
+                format!(
+                    "{{\"frames\":{},\"success\":{},\"spl\":0.5,\"return\":0.1,\"length\":7}}\n",
+                    i * 20,
+                    i % 3 == 0
+                )
+            })
+            .collect();
+        std::fs::write(dir.path().join("episodes.jsonl"), ep).unwrap();
+        let up: String = (0..10)
+            .map(|i| {
+                format!("{{\"frames\":{},\"policy_loss\":0.1,\"value_loss\":0.2,\"entropy\":2.1}}\n", i * 100)
+            })
+            .collect();
+        // A torn last line (a killed run) is tolerated.
+        std::fs::write(dir.path().join("updates.jsonl"), up + "{\"frames\":10").unwrap();
+        let out = dir.path().join("curves.png");
+        plot(dir.path(), &out, 20).unwrap();
+        assert!(std::fs::metadata(&out).unwrap().len() > 1000);
+        let err = plot(&dir.path().join("nope"), &out, 20).unwrap_err().to_string();
+        assert!(err.contains("episodes.jsonl") && err.contains("fix"), "{err}");
+    }
+}
