@@ -49,23 +49,6 @@ pub fn room_names(config: &Config) -> Vec<String> {
     config.room_numbers().into_iter().map(|n| format!("FloorPlan{n}")).collect()
 }
 
-/// Sets a flag on SIGINT or SIGTERM, from a task of `rt`.
-fn stop_flag(rt: &tokio::runtime::Runtime) -> Result<Arc<AtomicBool>> {
-    let stop = Arc::new(AtomicBool::new(false));
-    let flag = stop.clone();
-    let _guard = rt.enter();
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-        .context("installing the SIGTERM handler")?;
-    rt.spawn(async move {
-        tokio::select! {
-            _ = tokio::signal::ctrl_c() => {}
-            _ = term.recv() => {}
-        }
-        flag.store(true, Ordering::SeqCst);
-    });
-    Ok(stop)
-}
-
 /// The current observation of every environment.
 fn frames(envs: &VecEnv, feature_dim: usize) -> Vec<Frame> {
     (0..envs.len())
@@ -178,7 +161,7 @@ pub fn run(args: &ActorArgs) -> Result<()> {
         .enable_all()
         .build()
         .context("starting the Tokio runtime")?;
-    let stop = stop_flag(&rt)?;
+    let stop = omt_common::cli::stop_flag(&rt)?;
     let codec = Codec::new(&run_id, config.zenoh.limits()).map_err(anyhow::Error::msg)?;
     let session = rt.block_on(open_session(&config.zenoh))?;
     let mut source = rt.block_on(WeightSource::declare(&session, codec.clone()))?;

@@ -3,7 +3,10 @@
 //! Each `main.rs` is `omt_common::cli::main(run)`: tracing is filtered by `RUST_LOG` (default
 //! `info`), and an error is printed with its whole cause chain before a non-zero exit.
 
+use anyhow::Context;
 use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 
 /// Initialises tracing once for this process; `RUST_LOG` filters it (default `info`).
 pub fn init_tracing() {
@@ -23,4 +26,22 @@ pub fn main(run: impl FnOnce() -> anyhow::Result<()>) -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+/// A flag that a task of `rt` sets on SIGINT or SIGTERM, so that a process's loop can stop cleanly
+/// (final checkpoint, summary) instead of dying mid-write.
+pub fn stop_flag(rt: &tokio::runtime::Runtime) -> anyhow::Result<Arc<AtomicBool>> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    let _guard = rt.enter();
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+        .context("installing the SIGTERM handler")?;
+    rt.spawn(async move {
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {}
+            _ = term.recv() => {}
+        }
+        flag.store(true, Ordering::SeqCst);
+    });
+    Ok(stop)
 }

@@ -18,7 +18,7 @@ use std::future::IntoFuture;
 use std::io::{BufWriter, IsTerminal, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
@@ -142,23 +142,6 @@ fn device(name: &str) -> Result<Device> {
         }
         _ => Device::cuda_if_available(),
     })
-}
-
-/// Sets a flag on SIGINT or SIGTERM.
-fn stop_flag(rt: &tokio::runtime::Runtime) -> Result<Arc<AtomicBool>> {
-    let stop = Arc::new(AtomicBool::new(false));
-    let flag = stop.clone();
-    let _guard = rt.enter();
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-        .context("installing the SIGTERM handler")?;
-    rt.spawn(async move {
-        tokio::select! {
-            _ = tokio::signal::ctrl_c() => {}
-            _ = term.recv() => {}
-        }
-        flag.store(true, Ordering::SeqCst);
-    });
-    Ok(stop)
 }
 
 /// State shared by the inbox task and the update loop.
@@ -352,7 +335,7 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
         .enable_all()
         .build()
         .context("starting the Tokio runtime")?;
-    let stop = stop_flag(&rt)?;
+    let stop = omt_common::cli::stop_flag(&rt)?;
     let codec = Codec::new(&run_id, config.zenoh.limits()).map_err(anyhow::Error::msg)?;
     let session = rt.block_on(open_session(&config.zenoh))?;
     let broadcaster = rt.block_on(Broadcaster::declare(&session, codec.clone()))?;
