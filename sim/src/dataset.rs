@@ -336,8 +336,7 @@ impl<'a> Reader<'a> {
                 format!("tensor {name} is {:?} {:?}, expected {dtype:?} {shape:?}", t.dtype(), t.shape()),
             ));
         }
-        let data: &'a [u8] = self.st.tensor(name).map(|t| t.data()).map_err(|_| corrupt(self.path, name))?;
-        Ok(data)
+        Ok(t.data())
     }
 
     fn len_of(&self, name: &str) -> Result<usize, DatasetError> {
