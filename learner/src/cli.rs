@@ -21,6 +21,205 @@ enum Cmd {
     Train(TrainCli),
     /// Plot a run folder's learning curves (success, SPL, return, length, losses) to a PNG.
     Plot(PlotCli),
+    /// Evaluate a checkpoint (or `--model random`) on unseen rooms: SR and SPL per room type and target.
+    Eval(EvalCli),
+    /// One shard of an evaluation, records as JSON lines on stdout (started by `eval --workers`).
+    #[command(hide = true)]
+    EvalWorker(EvalWorkerCli),
+    /// Draw the paper's figures: a trajectory map (Fig. 3) or the decoder's attention (Fig. 1a).
+    Figure(FigureCli),
+}
+
+#[derive(clap::Args, Debug)]
+struct EvalCli {
+    /// A checkpoint file, or a run folder (its newest checkpoint).
+    #[arg(long, conflicts_with = "model", required_unless_present = "model")]
+    checkpoint: Option<PathBuf>,
+    /// A fresh network of this kind instead of a checkpoint: `random` is the paper's Random row; other
+    /// kinds are untrained (seeded by --seed).
+    #[arg(long)]
+    model: Option<String>,
+    /// Name of the method in the summary (default: the run folder's name, or the kind).
+    #[arg(long)]
+    label: Option<String>,
+    /// A config file for the dataset folder, the episode cap and a fresh network's [model] (default: the
+    /// checkpoint's saved config).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// The dataset folder (default: env.dataset_dir of the config).
+    #[arg(long)]
+    dataset: Option<PathBuf>,
+    /// Rooms: eval (22-26 of each type), train, val, all, a room type, or room names (comma-separated or
+    /// several values).
+    #[arg(long, num_args = 1.., default_values_t = vec!["eval".to_string()])]
+    scenes: Vec<String>,
+    /// Episodes per (room, target) (the paper: 250).
+    #[arg(long, default_value_t = crate::eval::PAPER_EPISODES)]
+    episodes: usize,
+    /// Seed of the starts and of the action sampling (and of a fresh network's weights).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Processes, each a shard of the episodes with one libtorch thread.
+    #[arg(long, default_value_t = 1)]
+    workers: usize,
+    /// Environments per model call.
+    #[arg(long, default_value_t = 8)]
+    envs: usize,
+    /// Take the most likely action instead of sampling from the softmax.
+    #[arg(long)]
+    greedy: bool,
+    /// Keep dropout on while acting, as the reference code does (then results depend on --workers and
+    /// --envs).
+    #[arg(long)]
+    dropout: bool,
+    /// Output folder (default: eval/ in the checkpoint's run folder, or <run.dir>/eval__<kind>__<seed>).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+impl EvalCli {
+    fn args(self) -> Result<crate::eval::EvalArgs> {
+        use crate::eval::policy::PolicySource;
+        let source = match (self.checkpoint, self.model) {
+            (Some(p), _) => PolicySource::Checkpoint(p),
+            (None, Some(m)) => match PolicySource::parse(&m) {
+                PolicySource::Fresh(k) => PolicySource::Fresh(k),
+                PolicySource::Checkpoint(_) => {
+                    let names: Vec<&str> =
+                        omt_common::model::ModelKind::ALL.iter().map(|k| k.name()).collect();
+                    anyhow::bail!(
+                        "--model {m:?} is no model kind: use one of {} (or --checkpoint FILE)",
+                        names.join(", ")
+                    )
+                }
+            },
+            (None, None) => anyhow::bail!("pass --checkpoint FILE (or a run folder) or --model random"),
+        };
+        Ok(crate::eval::EvalArgs {
+            source,
+            label: self.label,
+            config: self.config,
+            dataset: self.dataset,
+            scenes: self.scenes,
+            episodes: self.episodes,
+            seed: self.seed,
+            workers: self.workers,
+            envs: self.envs,
+            greedy: self.greedy,
+            dropout: self.dropout,
+            out: self.out,
+            exe: None,
+        })
+    }
+}
+
+#[derive(clap::Args, Debug)]
+struct FigureCli {
+    #[command(subcommand)]
+    figure: FigureKind,
+}
+
+#[derive(Subcommand, Debug)]
+enum FigureKind {
+    /// The paper's Fig. 3: one episode's map with the trajectory of each --method.
+    Trajectory {
+        /// A method: `[LABEL=]SOURCE`, SOURCE a checkpoint file, a run folder or a model kind (random);
+        /// repeat for several.
+        #[arg(long = "method", required = true)]
+        methods: Vec<String>,
+        #[command(flatten)]
+        episode: EpisodeCli,
+        /// Output PNG.
+        #[arg(long, default_value = "trajectory.png")]
+        out: PathBuf,
+    },
+    /// The paper's Fig. 1a: the decoder's attention over memory slots along one episode (omt networks).
+    Attention {
+        /// The method: `[LABEL=]SOURCE`, SOURCE an omt checkpoint file or run folder (or `omt` for an
+        /// untrained one).
+        #[arg(long)]
+        method: String,
+        #[command(flatten)]
+        episode: EpisodeCli,
+        /// Output PNG (the attention values go beside it as .json).
+        #[arg(long, default_value = "attention.png")]
+        out: PathBuf,
+    },
+}
+
+#[derive(clap::Args, Debug)]
+struct EpisodeCli {
+    /// The room, for example FloorPlan22.
+    #[arg(long)]
+    scene: String,
+    /// The target, for example Toaster.
+    #[arg(long)]
+    target: String,
+    /// Start state index (default: the evaluation's episode --rank of this room and target).
+    #[arg(long)]
+    start: Option<usize>,
+    /// Which of the evaluation's episodes of this (room, target): its `rank` in episodes.jsonl.
+    #[arg(long, default_value_t = 0)]
+    rank: usize,
+    /// The evaluation seed (starts and action sampling).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Take the most likely action instead of sampling.
+    #[arg(long)]
+    greedy: bool,
+    /// Keep dropout on while acting.
+    #[arg(long)]
+    dropout: bool,
+    /// A config for the dataset folder and the episode cap.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// The dataset folder.
+    #[arg(long)]
+    dataset: Option<PathBuf>,
+}
+
+impl From<EpisodeCli> for crate::figures::EpisodeChoice {
+    fn from(e: EpisodeCli) -> Self {
+        crate::figures::EpisodeChoice {
+            scene: e.scene,
+            target: e.target,
+            start: e.start,
+            rank: e.rank,
+            seed: e.seed,
+            greedy: e.greedy,
+            dropout: e.dropout,
+            config: e.config,
+            dataset: e.dataset,
+        }
+    }
+}
+
+impl From<FigureCli> for crate::figures::FigureArgs {
+    fn from(f: FigureCli) -> Self {
+        use crate::figures::{FigureArgs, Method};
+        match f.figure {
+            FigureKind::Trajectory { methods, episode, out } => FigureArgs::Trajectory {
+                methods: methods.iter().map(|m| Method::parse(m)).collect(),
+                episode: episode.into(),
+                out,
+            },
+            FigureKind::Attention { method, episode, out } => {
+                FigureArgs::Attention { method: Method::parse(&method), episode: episode.into(), out }
+            }
+        }
+    }
+}
+
+#[derive(clap::Args, Debug)]
+struct EvalWorkerCli {
+    /// This worker's shard.
+    #[arg(long)]
+    shard: usize,
+    /// Number of shards.
+    #[arg(long)]
+    shards: usize,
+    #[command(flatten)]
+    eval: EvalCli,
 }
 
 #[derive(clap::Args, Debug)]
@@ -82,6 +281,22 @@ pub fn run() -> Result<()> {
             println!("{}", serde_json::to_string(&summary)?);
             Ok(())
         }
+        Cmd::Eval(e) => {
+            let summary = crate::eval::evaluate(&e.args()?)?;
+            print!("{}", crate::eval::summary_markdown(&summary));
+            println!(
+                "\n{} episodes, {} steps in {:.1} s ({:.1} episodes/s, {:.0} steps/s); wrote {}",
+                summary.episodes,
+                summary.steps,
+                summary.elapsed_s,
+                summary.episodes_per_s,
+                summary.steps_per_s,
+                summary.out_dir.display()
+            );
+            Ok(())
+        }
+        Cmd::EvalWorker(w) => crate::eval::worker(&w.eval.args()?, w.shard, w.shards),
+        Cmd::Figure(f) => crate::figures::run(f.into()),
         Cmd::Plot(p) => {
             let out = p.out.unwrap_or_else(|| p.run_dir.join("curves.png"));
             crate::plot::plot(&p.run_dir, &out, p.window)?;

@@ -8,14 +8,27 @@ use crate::world::{AgentState, World};
 /// Pixels per grid cell in the map.
 pub const PX_PER_CELL: i64 = 48;
 
+/// Pixels between the image border and the room in [`draw_map`].
+pub const MAP_MARGIN: i64 = 24;
+
+/// The pixel of floor point (`x`, `z`) metres in [`draw_map`]'s image, so that other drawings (the
+/// learner's trajectory figure) can overlay it.
+pub fn map_pixel(scene: &Scene, x: f32, z: f32) -> (i64, i64) {
+    let cell = PX_PER_CELL as f32;
+    (
+        MAP_MARGIN + (x / CELL * cell) as i64,
+        MAP_MARGIN + scene.rows as i64 * PX_PER_CELL - (z / CELL * cell) as i64,
+    )
+}
+
 /// Draws the map; north (+z) is up, east (+x) right. `highlight` classes get a thick outline and a
 /// label (for example the room's targets).
 pub fn draw_map(scene: &Scene, world: &World, path: &[AgentState], highlight: &[u16]) -> Image {
-    let m = 24;
+    let m = MAP_MARGIN;
     let (w, h) = (scene.cols as i64 * PX_PER_CELL + 2 * m, scene.rows as i64 * PX_PER_CELL + 2 * m + 16);
     let mut im = Image::new(w as usize, h as usize, [40, 40, 44]);
-    let px = |x: f32| m + (x / CELL * PX_PER_CELL as f32) as i64;
-    let pz = |z: f32| m + scene.rows as i64 * PX_PER_CELL - (z / CELL * PX_PER_CELL as f32) as i64;
+    let px = |x: f32| map_pixel(scene, x, 0.0).0;
+    let pz = |z: f32| map_pixel(scene, 0.0, z).1;
     let to8 = |c: [f32; 3]| [(c[0] * 255.0) as u8, (c[1] * 255.0) as u8, (c[2] * 255.0) as u8];
     let floor = to8(scene.floor.color);
     for j in 0..scene.rows as i32 {

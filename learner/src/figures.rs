@@ -1,0 +1,488 @@
+//! `omt-learner figure`: the paper's two pictures of behaviour, drawn with omt's own raster tools.
+//!
+//! - `trajectory` (the paper's Fig. 3): the top-down map of one evaluation episode with the path of
+//!   each method in its own colour, the start marked, the target objects outlined, every visited cell
+//!   shaded by how often the methods stood on it, and a legend with each method's steps and outcome.
+//! - `attention` (the paper's Fig. 1a): the decoder's attention over the memory slots at each step of
+//!   one episode of an omt checkpoint, as a heat map (x: step, y: slot age, 0 newest), with the actions
+//!   under the columns and the outcome in the title.
+//!
+//! The episode is one of the evaluation's: the same (seed, room, target, rank) gives the same start
+//! and the same per-episode action RNG as `omt-learner eval`, so a figure shows an episode of
+//! `episodes.jsonl` (the `rank` field) unless `--start` overrides the start.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{bail, Context, Result};
+use omt_common::config::Config;
+use omt_common::model::Model;
+use omt_common::objects::{object_id, OBJECT_NAMES};
+use omt_sim::image::Image;
+use omt_sim::map::{draw_map, map_pixel, PX_PER_CELL};
+use omt_sim::offline::Dataset;
+use omt_sim::scene::Scene;
+use omt_sim::world::{AgentState, World};
+use serde::Serialize;
+
+use crate::eval::episodes::{run_episodes, ActPolicy, EpisodeSpec, EpisodeTrace};
+use crate::eval::metrics::EpisodeRecord;
+use crate::eval::policy::PolicySource;
+use crate::eval::{eval_task, load_policy};
+
+/// A method of a figure: a label and where its network comes from.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Method {
+    /// Legend name.
+    pub label: String,
+    /// Checkpoint or fresh network.
+    pub source: PolicySource,
+}
+
+impl Method {
+    /// Parses `LABEL=SOURCE` or `SOURCE` (a checkpoint file, a run folder, or a model kind such as
+    /// `random`); without a label the source's default label is used.
+    pub fn parse(text: &str) -> Method {
+        match text.split_once('=') {
+            Some((label, source)) if !label.is_empty() && !label.contains('/') => {
+                Method { label: label.to_owned(), source: PolicySource::parse(source) }
+            }
+            _ => {
+                let source = PolicySource::parse(text);
+                Method { label: source.default_label(), source }
+            }
+        }
+    }
+}
+
+/// Which episode a figure shows, and how it is acted.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EpisodeChoice {
+    /// Room name.
+    pub scene: String,
+    /// Target name.
+    pub target: String,
+    /// Start state index; `None` takes the evaluation's episode `rank` of (seed, room, target).
+    pub start: Option<usize>,
+    /// Rank of the episode in the evaluation's list of its (room, target).
+    pub rank: usize,
+    /// The evaluation seed.
+    pub seed: u64,
+    /// Take the most likely action instead of a softmax sample.
+    pub greedy: bool,
+    /// Dropout on while acting.
+    pub dropout: bool,
+    /// A config for the dataset folder and the episode cap.
+    pub config: Option<PathBuf>,
+    /// The dataset folder.
+    pub dataset: Option<PathBuf>,
+}
+
+/// What a figure command drew (printed as JSON).
+#[derive(Clone, Debug, Serialize)]
+pub struct FigureReport {
+    /// The PNG.
+    pub path: PathBuf,
+    /// Its width in pixels.
+    pub width: usize,
+    /// Its height in pixels.
+    pub height: usize,
+    /// The episode of each method, in legend order.
+    pub episodes: Vec<(String, EpisodeRecord)>,
+}
+
+/// The figures.
+#[derive(Clone, Debug, PartialEq)]
+pub enum FigureArgs {
+    /// Fig. 3: trajectories of `methods` on one map, written to the PNG.
+    Trajectory {
+        /// The methods, in legend order.
+        methods: Vec<Method>,
+        /// The episode.
+        episode: EpisodeChoice,
+        /// Output PNG.
+        out: PathBuf,
+    },
+    /// Fig. 1a: the attention of `method` along one episode, written to the PNG.
+    Attention {
+        /// An omt network with a Transformer.
+        method: Method,
+        /// The episode.
+        episode: EpisodeChoice,
+        /// Output PNG.
+        out: PathBuf,
+    },
+}
+
+/// Draws the figure and prints its report as one JSON line.
+pub fn run(args: FigureArgs) -> Result<()> {
+    tch::set_num_threads(1);
+    let report = match &args {
+        FigureArgs::Trajectory { methods, episode, out } => trajectory(methods, episode, out)?,
+        FigureArgs::Attention { method, episode, out } => attention(method, episode, out)?,
+    };
+    println!("{}", serde_json::to_string(&report)?);
+    Ok(())
+}
+
+/// One network and the episode it is shown on.
+struct Acted {
+    label: String,
+    trace: EpisodeTrace,
+    model: Model,
+}
+
+/// Plays the chosen episode with each method; returns the room's dataset and the traces.
+fn play(methods: &[Method], choice: &EpisodeChoice, attention: bool) -> Result<(Arc<Dataset>, Vec<Acted>)> {
+    if methods.is_empty() {
+        bail!("no --method given: pass at least one (a checkpoint, a run folder or random, optionally LABEL=...)");
+    }
+    let config = choice
+        .config
+        .as_deref()
+        .map(|p| Config::load(p).with_context(|| format!("--config {}", p.display())))
+        .transpose()?;
+    let scenes = crate::eval::resolve_scenes(std::slice::from_ref(&choice.scene))?;
+    if scenes.len() != 1 {
+        bail!("--scene {}: name one room, for example FloorPlan22", choice.scene);
+    }
+    let target = object_id(&choice.target).with_context(|| {
+        format!("unknown --target {:?}: use an object name such as Toaster or Sink", choice.target)
+    })?;
+    let mut out = Vec::new();
+    let mut room_data: Option<Arc<Dataset>> = None;
+    for m in methods {
+        let (model, cfg, dataset, _) =
+            load_policy(&m.source, config.clone(), choice.dataset.as_deref(), &scenes, choice.seed)
+                .with_context(|| format!("method {}", m.label))?;
+        let task = eval_task(&cfg, &dataset);
+        let room = dataset.rooms[0].clone();
+        if !room.meta.targets.iter().any(|t| t == &choice.target) {
+            bail!(
+                "--target {} has no goal states in {}: pick one of {}",
+                choice.target,
+                room.meta.scene,
+                room.meta.targets.join(", ")
+            );
+        }
+        let spec = match choice.start {
+            Some(start) => {
+                let row = room.goal_row(target).context("the target's goal row")?;
+                let d = *row.get(start).with_context(|| {
+                    format!("--start {start} is outside {}'s {} states", room.meta.scene, row.len())
+                })?;
+                if d < 0 {
+                    bail!("--start {start}: the target cannot be reached from it; pick another start");
+                }
+                EpisodeSpec { index: 0, room: 0, target, rank: choice.rank, start, d_star: d as u32 }
+            }
+            None => {
+                let list = crate::eval::episodes::episode_list(
+                    &dataset,
+                    &[(0, target)],
+                    choice.rank + 1,
+                    choice.seed,
+                    &task,
+                )?;
+                list.into_iter().last().context("an episode")?
+            }
+        };
+        if attention && !model.has_attention() {
+            bail!(
+                "method {} is a {} network, which has no Transformer attention: pass an omt checkpoint (omt or an ablation other than omt-no-transformer)",
+                m.label,
+                cfg.model.kind
+            );
+        }
+        let policy = ActPolicy { envs: 1, greedy: choice.greedy, dropout: choice.dropout, seed: choice.seed };
+        let mut traces = Vec::new();
+        run_episodes(&model, &dataset, &task, &[spec], policy, true, |t| {
+            traces.push(t);
+            Ok(())
+        })?;
+        let trace = traces.pop().context("the episode ran")?;
+        out.push(Acted { label: m.label.clone(), trace, model });
+        room_data.get_or_insert(dataset);
+    }
+    Ok((room_data.context("a dataset")?, out))
+}
+
+const PALETTE: [[u8; 3]; 6] =
+    [[255, 210, 0], [0, 200, 255], [255, 90, 60], [120, 255, 120], [230, 120, 255], [255, 255, 255]];
+
+fn blend(im: &mut Image, x0: i64, y0: i64, x1: i64, y1: i64, c: [u8; 3], alpha: f32) {
+    for y in y0.max(0)..y1.min(im.height as i64) {
+        for x in x0.max(0)..x1.min(im.width as i64) {
+            let k = (y as usize * im.width + x as usize) * 3;
+            for (ch, &v) in c.iter().enumerate() {
+                let old = f32::from(im.data[k + ch]);
+                im.data[k + ch] = (old + (f32::from(v) - old) * alpha).round() as u8;
+            }
+        }
+    }
+}
+
+/// A copy of `im` on a larger canvas (extra rows below, at least `width` wide).
+fn extend(im: &Image, width: usize, extra_rows: usize, bg: [u8; 3]) -> Image {
+    let w = im.width.max(width);
+    let mut out = Image::new(w, im.height + extra_rows, bg);
+    for y in 0..im.height {
+        let src = &im.data[y * im.width * 3..(y + 1) * im.width * 3];
+        out.data[y * w * 3..y * w * 3 + im.width * 3].copy_from_slice(src);
+    }
+    out
+}
+
+fn outcome(r: &EpisodeRecord) -> String {
+    if r.success {
+        "SUCCESS".to_owned()
+    } else if r.actions.last() == Some(&8) {
+        "FAILED (DONE TOO EARLY)".to_owned()
+    } else {
+        "FAILED (STEP CAP)".to_owned()
+    }
+}
+
+/// The room's geometry, regenerated from its name and the dataset's seed, checked against the file.
+fn room_geometry(dataset: &Dataset) -> Result<(Scene, World)> {
+    let room = &dataset.rooms[0];
+    if !room.meta.key.generator.starts_with("omt-sim generator") {
+        bail!(
+            "{} was made by {:?}, not by omt-sim's generator: the trajectory map needs the room's geometry (use rooms built with `omt-sim build`)",
+            room.meta.scene,
+            room.meta.key.generator
+        );
+    }
+    let scene = omt_sim::scene::generate(&room.meta.scene, room.meta.key.scene_seed)?;
+    let world = World::new(&scene);
+    if world.num_states() != room.num_states() || room.states.iter().any(|s| world.index(s).is_none()) {
+        bail!(
+            "{}: the regenerated room does not match its dataset file (another generator version); rebuild it with `omt-sim build --scenes {}`",
+            room.meta.scene,
+            room.meta.scene
+        );
+    }
+    Ok((scene, world))
+}
+
+/// Fig. 3: the map with every method's trajectory.
+pub fn trajectory(methods: &[Method], choice: &EpisodeChoice, out: &Path) -> Result<FigureReport> {
+    let (dataset, acted) = play(methods, choice, false)?;
+    let room = dataset.rooms[0].clone();
+    let (scene, world) = room_geometry(&dataset)?;
+    let target = object_id(&choice.target).unwrap_or(0);
+    let mut im = draw_map(&scene, &world, &[], &[target]);
+    // Visits over all methods: a cell seen by more steps is shaded more.
+    let mut visits: std::collections::BTreeMap<(i32, i32), usize> = Default::default();
+    for a in &acted {
+        for &s in &a.trace.states {
+            let st = room.states[s];
+            *visits.entry((st.x, st.z)).or_default() += 1;
+        }
+    }
+    let most = visits.values().copied().max().unwrap_or(1) as f32;
+    for (&(i, j), &n) in &visits {
+        let (cx, cz) = Scene::cell_centre(i, j);
+        let (x, y) = map_pixel(&scene, cx, cz);
+        let half = PX_PER_CELL / 2 - 2;
+        blend(&mut im, x - half, y - half, x + half, y + half, [255, 255, 255], 0.12 + 0.5 * n as f32 / most);
+    }
+    let point = |s: &AgentState, offset: i64| {
+        let (cx, cz) = Scene::cell_centre(s.x, s.z);
+        let (x, y) = map_pixel(&scene, cx, cz);
+        (x + offset, y + offset)
+    };
+    let n = acted.len() as i64;
+    for (k, a) in acted.iter().enumerate() {
+        let c = PALETTE[k % PALETTE.len()];
+        // Paths side by side, so that methods walking the same cells stay visible.
+        let offset = (k as i64 - (n - 1) / 2) * 5;
+        let states: Vec<AgentState> = a.trace.states.iter().map(|&s| room.states[s]).collect();
+        for pair in states.windows(2) {
+            let (p, q) = (point(&pair[0], offset), point(&pair[1], offset));
+            im.line(p.0, p.1, q.0, q.1, 3, c);
+        }
+        if let Some(last) = states.last() {
+            let (x, y) = point(last, offset);
+            if a.trace.record.success {
+                im.fill(x - 6, y - 6, x + 7, y + 7, c);
+            } else {
+                im.line(x - 7, y - 7, x + 7, y + 7, 3, c);
+                im.line(x - 7, y + 7, x + 7, y - 7, 3, c);
+            }
+        }
+    }
+    let start = room.states[acted[0].trace.states[0]];
+    let (sx, sy) = point(&start, 0);
+    im.fill(sx - 9, sy - 9, sx + 10, sy + 10, [0, 90, 255]);
+    let (dx, dz) = AgentState::delta(start.heading);
+    im.line(sx, sy, sx + dx as i64 * 18, sy - dz as i64 * 18, 3, [0, 90, 255]);
+    im.label(sx + 12, sy - 14, "START", 2, [255, 255, 255], [0, 60, 200]);
+
+    let line_h = 20usize;
+    let mut canvas = extend(&im, 640, 12 + line_h * (acted.len() + 1), [20, 20, 24]);
+    let base = im.height as i64 + 6;
+    let r0 = &acted[0].trace.record;
+    let head = format!(
+        "TARGET {} FROM {}, SHORTEST PATH {} STEPS",
+        OBJECT_NAMES[target as usize], r0.start_label, r0.d_star
+    );
+    canvas.text(12, base, &head, 2, [230, 230, 230]);
+    for (k, a) in acted.iter().enumerate() {
+        let y = base + ((k + 1) * line_h) as i64;
+        let c = PALETTE[k % PALETTE.len()];
+        canvas.fill(12, y, 40, y + 12, c);
+        let r = &a.trace.record;
+        canvas.text(48, y, &format!("{}: {} STEPS, {}", a.label, r.length, outcome(r)), 2, c);
+    }
+    canvas.save_png(out)?;
+    Ok(FigureReport {
+        path: out.to_owned(),
+        width: canvas.width,
+        height: canvas.height,
+        episodes: acted.into_iter().map(|a| (a.label, a.trace.record)).collect(),
+    })
+}
+
+/// A dark-blue-to-yellow ramp for values in [0, 1].
+fn heat(v: f32) -> [u8; 3] {
+    let v = v.clamp(0.0, 1.0);
+    let stops = [[20.0, 20.0, 70.0], [30.0, 120.0, 140.0], [120.0, 200.0, 80.0], [250.0, 230.0, 40.0]];
+    let x = v * (stops.len() - 1) as f32;
+    let i = (x.floor() as usize).min(stops.len() - 2);
+    let f = x - i as f32;
+    let mix = |a: f32, b: f32| (a + (b - a) * f).round() as u8;
+    [mix(stops[i][0], stops[i + 1][0]), mix(stops[i][1], stops[i + 1][1]), mix(stops[i][2], stops[i + 1][2])]
+}
+
+/// Pixel sizes of the attention figure: cell width and height, and the image size, for `steps`
+/// columns and `slots` rows.
+pub fn attention_layout(steps: usize, slots: usize) -> (usize, usize, usize, usize) {
+    let cw = (1200 / steps.max(1)).clamp(4, 24);
+    let ch = (320 / slots.max(1)).clamp(8, 40);
+    let (left, right, top, bottom) = (70, 70, 56, 64);
+    (cw, ch, left + steps * cw + right, top + slots * ch + bottom)
+}
+
+/// Fig. 1a: the decoder's attention over the memory slots along one episode.
+pub fn attention(method: &Method, choice: &EpisodeChoice, out: &Path) -> Result<FigureReport> {
+    let (_, mut acted) = play(std::slice::from_ref(method), choice, true)?;
+    let a = acted.pop().context("the episode ran")?;
+    let slots = a.model.config().memory;
+    let att = &a.trace.attention;
+    let steps = att.len();
+    if steps == 0 || att.iter().any(|row| row.len() != slots) {
+        bail!("the network returned no attention of {slots} slots per step");
+    }
+    let (cw, ch, w, h) = attention_layout(steps, slots);
+    let (left, top) = (70i64, 56i64);
+    let mut im = Image::new(w, h, [250, 250, 250]);
+    let r = &a.trace.record;
+    let title = format!(
+        "{} {} {}: {} IN {} STEPS, SHORTEST PATH {}",
+        a.label,
+        r.scene,
+        r.target,
+        outcome(r),
+        r.length,
+        r.d_star
+    );
+    im.text(8, 8, &title, 2, [20, 20, 20]);
+    im.text(8, 28, "ATTENTION OVER MEMORY SLOTS (ROW: SLOT AGE, 0 = NEWEST; GREY: EMPTY)", 1, [60, 60, 60]);
+    for (step, row) in att.iter().enumerate() {
+        for (slot, &v) in row.iter().enumerate() {
+            let x = left + (step * cw) as i64;
+            let y = top + (slot * ch) as i64;
+            // A slot older than the episode is padding: masked, its weight 0.
+            let c = if slot > step { [200, 200, 200] } else { heat(v) };
+            im.fill(x, y, x + cw as i64, y + ch as i64, c);
+        }
+    }
+    for slot in 0..slots {
+        if slots <= 16 || slot % 4 == 0 {
+            let y = top + (slot * ch + ch / 2) as i64 - 3;
+            im.text(
+                left - 8 - Image::text_width(&slot.to_string(), 1),
+                y,
+                &slot.to_string(),
+                1,
+                [20, 20, 20],
+            );
+        }
+    }
+    let grid_bottom = top + (slots * ch) as i64;
+    // The action of each step under its column (reference order: 0 MoveAhead .. 8 Done).
+    for (step, &act) in r.actions.iter().enumerate() {
+        let x = left + (step * cw) as i64;
+        if cw >= 5 {
+            im.text(x + (cw as i64 - 3) / 2, grid_bottom + 4, &act.to_string(), 1, [20, 20, 20]);
+        }
+        if step % 10 == 0 {
+            im.fill(x, grid_bottom + 12, x + 1, grid_bottom + 18, [20, 20, 20]);
+            im.text(x, grid_bottom + 20, &step.to_string(), 1, [20, 20, 20]);
+        }
+    }
+    im.text(
+        left,
+        grid_bottom + 34,
+        "ACTIONS: 0 AHEAD 1 ROTATE R 2 ROTATE L 3 BACK 4 UP 5 DOWN 6 RIGHT 7 LEFT 8 DONE, X: STEP",
+        1,
+        [60, 60, 60],
+    );
+    // Colour bar: 0 at the bottom, 1 at the top.
+    let bx = left + (steps * cw) as i64 + 20;
+    for y in 0..(slots * ch) as i64 {
+        let v = 1.0 - y as f32 / (slots * ch) as f32;
+        im.fill(bx, top + y, bx + 14, top + y + 1, heat(v));
+    }
+    im.text(bx + 18, top, "1", 1, [20, 20, 20]);
+    im.text(bx + 18, grid_bottom - 6, "0", 1, [20, 20, 20]);
+    im.save_png(out)?;
+    let json = out.with_extension("json");
+    let data = serde_json::json!({ "record": r, "slots": slots, "attention": att });
+    std::fs::write(&json, serde_json::to_string(&data)?)
+        .with_context(|| format!("writing {}", json.display()))?;
+    Ok(FigureReport {
+        path: out.to_owned(),
+        width: im.width,
+        height: im.height,
+        episodes: vec![(a.label, a.trace.record)],
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn methods_parse_with_and_without_labels() {
+        let m = Method::parse("OMT-4=runs/a/ckpt.safetensors");
+        assert_eq!(m.label, "OMT-4");
+        assert_eq!(m.source, PolicySource::Checkpoint("runs/a/ckpt.safetensors".into()));
+        assert_eq!(Method::parse("random").label, "random");
+        let path = Method::parse("runs/x=y/ckpt.safetensors");
+        assert_eq!(
+            path.source,
+            PolicySource::Checkpoint("runs/x=y/ckpt.safetensors".into()),
+            "a path with = stays a path"
+        );
+    }
+
+    #[test]
+    fn the_heat_ramp_runs_from_dark_to_bright() {
+        let lum = |c: [u8; 3]| c.iter().map(|&v| v as u32).sum::<u32>();
+        assert!(lum(heat(0.0)) < lum(heat(0.5)) && lum(heat(0.5)) < lum(heat(1.0)));
+        assert_eq!(heat(-1.0), heat(0.0));
+        assert_eq!(heat(2.0), heat(1.0));
+    }
+
+    #[test]
+    fn attention_layout_fits_long_and_short_episodes() {
+        let (cw, ch, w, h) = attention_layout(300, 32);
+        assert_eq!((cw, ch), (4, 10));
+        assert_eq!((w, h), (70 + 1200 + 70, 56 + 320 + 64));
+        let (cw, _, w, _) = attention_layout(10, 4);
+        assert_eq!(cw, 24);
+        assert_eq!(w, 70 + 240 + 70);
+    }
+}
