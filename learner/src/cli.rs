@@ -62,8 +62,8 @@ struct EvalCli {
     /// Processes, each a shard of the episodes with one libtorch thread.
     #[arg(long, default_value_t = 1)]
     workers: usize,
-    /// Environments per model call.
-    #[arg(long, default_value_t = 8)]
+    /// Environments per model call (results do not depend on it).
+    #[arg(long, default_value_t = 16)]
     envs: usize,
     /// Take the most likely action instead of sampling from the softmax.
     #[arg(long)]

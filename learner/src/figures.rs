@@ -152,7 +152,7 @@ fn play(methods: &[Method], choice: &EpisodeChoice, attention: bool) -> Result<(
     let mut out = Vec::new();
     let mut room_data: Option<Arc<Dataset>> = None;
     for m in methods {
-        let (model, cfg, dataset, _) =
+        let crate::eval::LoadedPolicy { model, config: cfg, dataset, .. } =
             load_policy(&m.source, config.clone(), choice.dataset.as_deref(), &scenes, choice.seed)
                 .with_context(|| format!("method {}", m.label))?;
         let task = eval_task(&cfg, &dataset);

@@ -193,7 +193,8 @@ mod tests {
     }
 
     fn close(a: Option<f64>, b: f64) -> bool {
-        a.is_some_and(|a| (a - b).abs() < 1e-9)
+        // Per-episode SPL is f32: 0.8 is stored as 0.800000012.
+        a.is_some_and(|a| (a - b).abs() < 1e-4)
     }
 
     #[test]

@@ -77,7 +77,7 @@ impl Default for EvalArgs {
             episodes: PAPER_EPISODES,
             seed: 0,
             workers: 1,
-            envs: 8,
+            envs: 16,
             greedy: false,
             dropout: false,
             out: None,
@@ -149,10 +149,33 @@ pub struct Prepared {
     pub model: Model,
     /// The method's name.
     pub label: String,
-    /// Checkpoint file and its (updates, frames), when there is one.
-    pub checkpoint: Option<(PathBuf, u64, u64)>,
+    /// The checkpoint, when there is one.
+    pub checkpoint: Option<CheckpointInfo>,
     /// Room names.
     pub scenes: Vec<String>,
+}
+
+/// Which checkpoint a network was loaded from.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CheckpointInfo {
+    /// The file.
+    pub path: PathBuf,
+    /// Updates of its run.
+    pub updates: u64,
+    /// Frames of its run.
+    pub frames: u64,
+}
+
+/// A network ready to act, with the config and rooms it acts in.
+pub struct LoadedPolicy {
+    /// The network, weights loaded.
+    pub model: Model,
+    /// The resolved config.
+    pub config: Config,
+    /// The rooms.
+    pub dataset: Arc<Dataset>,
+    /// The checkpoint, when there is one.
+    pub checkpoint: Option<CheckpointInfo>,
 }
 
 /// The room names that `specs` select (`eval`, `train`, `val`, `all`, a room type, comma-separated
@@ -215,7 +238,7 @@ pub fn load_policy(
     dataset_dir: Option<&Path>,
     scenes: &[String],
     seed: u64,
-) -> Result<(Model, Config, Arc<Dataset>, Option<(PathBuf, u64, u64)>)> {
+) -> Result<LoadedPolicy> {
     let (config, ckpt) = match source {
         PolicySource::Checkpoint(path) => {
             let ckpt = read_checkpoint(path)?;
@@ -235,14 +258,14 @@ pub fn load_policy(
     let scene_seed = dataset.rooms.first().map_or(0, |r| r.meta.key.scene_seed);
     tch::manual_seed(seed as i64);
     let mut model = policy::build(&config, dataset.feature_dim(), scene_seed)?;
-    let info = match ckpt {
+    let checkpoint = match ckpt {
         Some(c) => {
             restore(&mut model, &c.tensors, &c.path)?;
-            Some((c.path, c.updates, c.frames))
+            Some(CheckpointInfo { path: c.path, updates: c.updates, frames: c.frames })
         }
         None => None,
     };
-    Ok((model, config, dataset, info))
+    Ok(LoadedPolicy { model, config, dataset, checkpoint })
 }
 
 /// Validates `args` and loads the rooms and the network.
@@ -262,7 +285,7 @@ pub fn prepare(args: &EvalArgs) -> Result<Prepared> {
         .map(|p| Config::load(p).with_context(|| format!("--config {}", p.display())))
         .transpose()?;
     let scenes = resolve_scenes(&args.scenes)?;
-    let (model, config, dataset, checkpoint) =
+    let LoadedPolicy { model, config, dataset, checkpoint } =
         load_policy(&args.source, config, args.dataset.as_deref(), &scenes, args.seed)?;
     let task = eval_task(&config, &dataset);
     let label = args.label.clone().unwrap_or_else(|| args.source.default_label());
@@ -288,7 +311,7 @@ fn act_policy(args: &EvalArgs) -> ActPolicy {
 /// The default output folder.
 pub fn default_out(args: &EvalArgs, p: &Prepared) -> PathBuf {
     match &p.checkpoint {
-        Some((file, _, _)) => file.parent().unwrap_or(Path::new(".")).join("eval"),
+        Some(c) => c.path.parent().unwrap_or(Path::new(".")).join("eval"),
         None => p.config.run.dir.join(format!("eval__{}__{}", p.config.model.kind, args.seed)),
     }
 }
@@ -509,11 +532,11 @@ pub fn evaluate(args: &EvalArgs) -> Result<EvalSummary> {
         source: p
             .checkpoint
             .as_ref()
-            .map_or_else(|| format!("fresh {}", p.config.model.kind), |c| c.0.display().to_string()),
+            .map_or_else(|| format!("fresh {}", p.config.model.kind), |c| c.path.display().to_string()),
         model: p.config.model.kind.name().to_owned(),
         memory: p.config.model.memory,
-        checkpoint_updates: p.checkpoint.as_ref().map(|c| c.1),
-        checkpoint_frames: p.checkpoint.as_ref().map(|c| c.2),
+        checkpoint_updates: p.checkpoint.as_ref().map(|c| c.updates),
+        checkpoint_frames: p.checkpoint.as_ref().map(|c| c.frames),
         seed: args.seed,
         episodes_per_task: args.episodes,
         scenes: p.scenes.clone(),

@@ -1,0 +1,306 @@
+//! `omt-learner eval` and `omt-learner figure` as a user runs them: on two tiny evaluation rooms built by
+//! the real `omt-sim build`, with a checkpoint of a freshly initialised omt-4 written in the learner's
+//! checkpoint format (an untrained network acts as well as a trained one for what is checked here).
+//!
+//! Checked: the same seed gives identical episodes whether run in one process or two, with 1 or 4
+//! environments per model call; the summary agrees with the episode lines; `--model random` needs no
+//! checkpoint; bad inputs fail with the input named and the fix; both figures write PNGs of the size
+//! they report.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+
+use omt_common::config::{Config, Preset};
+use omt_learner::checkpoint::{self, Checkpoint, Meta};
+use serde_json::Value;
+
+const ROOMS: &str = "FloorPlan22,FloorPlan422";
+
+struct Fixture {
+    _tmp: tempfile::TempDir,
+    dir: PathBuf,
+    rooms: PathBuf,
+    ckpt: PathBuf,
+}
+
+fn fixture() -> Fixture {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().to_owned();
+    let rooms = dir.join("rooms");
+    let status = Command::new(omt_tests::bin("omt-sim"))
+        .args(["build", "--scenes", ROOMS, "--width", "96", "--height", "72", "--input-size", "64x48"])
+        .arg("--out")
+        .arg(&rooms)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(status.success(), "omt-sim build failed");
+    let mut config = Config::preset(Preset::Quick);
+    config.env.dataset_dir = rooms.clone();
+    let meta = omt_sim::dataset::read_meta(&omt_sim::dataset::room_path(&rooms, "FloorPlan22")).unwrap();
+    tch::manual_seed(3);
+    let model = omt_sim::relations::build_model(
+        &config.model,
+        meta.key.feature_dim as i64,
+        tch::Device::Cpu,
+        meta.key.scene_seed,
+    )
+    .unwrap();
+    let mut tensors: Vec<(String, tch::Tensor)> =
+        model.var_store().variables().into_iter().map(|(n, t)| (n, t.detach().copy())).collect();
+    tensors.sort_by(|a, b| a.0.cmp(&b.0));
+    let ckpt = Checkpoint {
+        meta: Meta {
+            format: checkpoint::FORMAT_VERSION,
+            frames: 1000,
+            updates: 10,
+            weights_version: 10,
+            lr: 7e-4,
+            counters: Default::default(),
+            config_toml: config.to_toml(),
+            checksum: 0,
+        },
+        model: tensors,
+        optimizer: Vec::new(),
+    };
+    let run = dir.join("run");
+    let ckpt = checkpoint::write(&run, &ckpt).unwrap();
+    Fixture { _tmp: tmp, dir, rooms, ckpt }
+}
+
+fn learner(args: &[&str]) -> Output {
+    Command::new(omt_tests::bin("omt-learner"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .stdin(Stdio::null())
+        .output()
+        .unwrap()
+}
+
+fn ok(args: &[&str]) -> String {
+    let out = learner(args);
+    assert!(out.status.success(), "omt-learner {args:?} failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8(out.stdout).unwrap()
+}
+
+fn fails(args: &[&str], wanted: &[&str]) {
+    let out = learner(args);
+    assert!(!out.status.success(), "omt-learner {args:?} should fail");
+    let err = String::from_utf8_lossy(&out.stderr);
+    for w in wanted {
+        assert!(err.contains(w), "omt-learner {args:?}: the error lacks {w:?}:\n{err}");
+    }
+}
+
+fn s(p: &Path) -> String {
+    p.display().to_string()
+}
+
+fn png_size(path: &Path) -> (u32, u32) {
+    let bytes = std::fs::read(path).unwrap();
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{} is not a PNG", path.display());
+    assert_eq!(&bytes[12..16], b"IHDR");
+    let be = |i: usize| u32::from_be_bytes([bytes[i], bytes[i + 1], bytes[i + 2], bytes[i + 3]]);
+    assert!(bytes.len() > 1000, "{} is nearly empty", path.display());
+    (be(16), be(20))
+}
+
+#[test]
+fn eval_is_deterministic_over_workers_and_batch_and_reports_what_it_ran() {
+    let f = fixture();
+    let (ckpt, rooms) = (s(&f.ckpt), s(&f.rooms));
+    let out = |name: &str| s(&f.dir.join(name));
+    let base = ["eval", "--checkpoint", &ckpt, "--dataset", &rooms, "--scenes", ROOMS, "--episodes", "3"];
+    let runs = [
+        ("one", vec!["--envs", "4"]),
+        ("two", vec!["--envs", "4", "--workers", "2"]),
+        ("single", vec!["--envs", "1"]),
+    ];
+    for (name, extra) in &runs {
+        let mut args: Vec<&str> = base.to_vec();
+        args.extend(extra.iter().copied());
+        let o = out(name);
+        args.extend(["--out", &o]);
+        let stdout = ok(&args);
+        assert!(stdout.contains("| **all** |"), "the markdown table is printed:\n{stdout}");
+    }
+    let read = |name: &str| std::fs::read_to_string(f.dir.join(name).join("episodes.jsonl")).unwrap();
+    let one = read("one");
+    assert_eq!(one, read("two"), "--workers 2 changed the episodes");
+    assert_eq!(one, read("single"), "--envs 1 changed the episodes");
+
+    let lines: Vec<Value> = one.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let summary: Value =
+        serde_json::from_str(&std::fs::read_to_string(f.dir.join("one").join("summary.json")).unwrap())
+            .unwrap();
+    let tasks = summary["tasks"].as_u64().unwrap() as usize;
+    assert!(tasks >= 2, "both rooms have targets: {summary}");
+    assert_eq!(lines.len(), tasks * 3);
+    assert_eq!(summary["all"]["overall"]["episodes"].as_u64(), Some(lines.len() as u64));
+    let successes = lines.iter().filter(|l| l["success"].as_bool().unwrap()).count();
+    let sr = summary["all"]["overall"]["sr"].as_f64().unwrap();
+    assert!((sr - 100.0 * successes as f64 / lines.len() as f64).abs() < 1e-9, "{sr} vs {successes}");
+    let long = lines.iter().filter(|l| l["d_star"].as_u64().unwrap() >= 5).count();
+    assert_eq!(summary["long"]["overall"]["episodes"].as_u64(), Some(long as u64));
+    for l in &lines {
+        let (d, len) = (l["d_star"].as_u64().unwrap(), l["length"].as_u64().unwrap());
+        let actions = l["actions"].as_array().unwrap();
+        assert!(d > 0, "a start with d* = 0: {l}");
+        assert!(len as usize == actions.len() && len <= 300, "{l}");
+        let done = actions.last().and_then(Value::as_u64) == Some(8);
+        assert!(done || len == 300, "an episode ends with Done or at the cap: {l}");
+        assert_eq!(l["moves"].as_u64().unwrap(), len - u64::from(done));
+    }
+    let md = std::fs::read_to_string(f.dir.join("one").join("summary.md")).unwrap();
+    assert!(md.contains("kitchen") && md.contains("bathroom"), "{md}");
+
+    // Another seed gives other episodes; random needs no checkpoint.
+    let other = out("seed1");
+    let mut args: Vec<&str> = base.to_vec();
+    args.extend(["--seed", "1", "--out", &other]);
+    ok(&args);
+    assert_ne!(one, read("seed1"));
+    let random = out("random");
+    ok(&[
+        "eval",
+        "--model",
+        "random",
+        "--dataset",
+        &rooms,
+        "--scenes",
+        ROOMS,
+        "--episodes",
+        "4",
+        "--out",
+        &random,
+    ]);
+    let rs: Value =
+        serde_json::from_str(&std::fs::read_to_string(f.dir.join("random").join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(rs["model"], "random");
+}
+
+#[test]
+fn bad_inputs_name_the_input_and_the_fix() {
+    let f = fixture();
+    let (ckpt, rooms) = (s(&f.ckpt), s(&f.rooms));
+    let missing = s(&f.dir.join("nope.safetensors"));
+    fails(
+        &["eval", "--checkpoint", &missing, "--dataset", &rooms, "--scenes", ROOMS],
+        &["nope.safetensors", "fix"],
+    );
+    let bad = f.dir.join("bad.safetensors");
+    std::fs::write(&bad, b"this is not a checkpoint, only some text long enough to parse").unwrap();
+    fails(
+        &["eval", "--checkpoint", &s(&bad), "--dataset", &rooms, "--scenes", ROOMS],
+        &["bad.safetensors", "fix"],
+    );
+    fails(
+        &["eval", "--checkpoint", &ckpt, "--dataset", &rooms],
+        &["omt-sim build --scenes eval", "FloorPlan"],
+    );
+    fails(
+        &["eval", "--checkpoint", &ckpt, "--dataset", &rooms, "--scenes", "FloorPlan999"],
+        &["FloorPlan999"],
+    );
+    fails(
+        &["eval", "--checkpoint", &ckpt, "--dataset", &rooms, "--scenes", ROOMS, "--episodes", "0"],
+        &["--episodes 0"],
+    );
+    fails(&["eval", "--model", "transformer9000", "--dataset", &rooms], &["transformer9000", "random"]);
+    fails(
+        &[
+            "figure",
+            "attention",
+            "--method",
+            "random",
+            "--dataset",
+            &rooms,
+            "--scene",
+            "FloorPlan22",
+            "--target",
+            "Toaster",
+        ],
+        &["no Transformer attention"],
+    );
+    fails(
+        &[
+            "figure",
+            "trajectory",
+            "--method",
+            "random",
+            "--dataset",
+            &rooms,
+            "--scene",
+            "FloorPlan22",
+            "--target",
+            "Sink",
+        ],
+        &["Sink", "pick one of"],
+    );
+}
+
+#[test]
+fn figures_write_pngs_of_the_reported_size() {
+    let f = fixture();
+    let (ckpt, rooms) = (s(&f.ckpt), s(&f.rooms));
+    let traj = f.dir.join("traj.png");
+    let method = format!("OMT-4={ckpt}");
+    let stdout = ok(&[
+        "figure",
+        "trajectory",
+        "--method",
+        &method,
+        "--method",
+        "random",
+        "--dataset",
+        &rooms,
+        "--scene",
+        "FloorPlan22",
+        "--target",
+        "Toaster",
+        "--out",
+        &s(&traj),
+    ]);
+    let report: Value = serde_json::from_str(stdout.trim()).unwrap();
+    let (w, h) = png_size(&traj);
+    assert_eq!((w as u64, h as u64), (report["width"].as_u64().unwrap(), report["height"].as_u64().unwrap()));
+    assert!(w >= 400 && h >= 300, "{w}x{h}");
+    let eps = report["episodes"].as_array().unwrap();
+    assert_eq!(eps.len(), 2);
+    assert_eq!(eps[0][0], "OMT-4");
+    assert_eq!(eps[0][1]["start"], eps[1][1]["start"], "every method starts where the others do");
+
+    let att = f.dir.join("att.png");
+    let stdout = ok(&[
+        "figure",
+        "attention",
+        "--method",
+        &ckpt,
+        "--dataset",
+        &rooms,
+        "--scene",
+        "FloorPlan422",
+        "--target",
+        "Sink",
+        "--out",
+        &s(&att),
+    ]);
+    let report: Value = serde_json::from_str(stdout.trim()).unwrap();
+    let steps = report["episodes"][0][1]["length"].as_u64().unwrap() as usize;
+    let (_, _, ew, eh) = omt_learner::figures::attention_layout(steps, 4);
+    assert_eq!(png_size(&att), (ew as u32, eh as u32), "the quick preset's omt has 4 slots");
+    let values: Value =
+        serde_json::from_str(&std::fs::read_to_string(att.with_extension("json")).unwrap()).unwrap();
+    let rows = values["attention"].as_array().unwrap();
+    assert_eq!(rows.len(), steps);
+    for (step, row) in rows.iter().enumerate() {
+        let row: Vec<f64> = row.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        assert!((row.iter().sum::<f64>() - 1.0).abs() < 1e-4, "step {step}: attention sums to 1: {row:?}");
+        assert!(
+            row.iter().skip(step + 1).all(|&v| v == 0.0),
+            "step {step}: empty slots get no weight: {row:?}"
+        );
+    }
+}
