@@ -285,7 +285,7 @@ pub fn trajectory(methods: &[Method], choice: &EpisodeChoice, out: &Path) -> Res
         let (cx, cz) = Scene::cell_centre(i, j);
         let (x, y) = map_pixel(&scene, cx, cz);
         let half = PX_PER_CELL / 2 - 2;
-        blend(&mut im, x - half, y - half, x + half, y + half, [255, 255, 255], 0.12 + 0.5 * n as f32 / most);
+        blend(&mut im, x - half, y - half, x + half, y + half, [70, 90, 220], 0.1 + 0.5 * n as f32 / most);
     }
     let point = |s: &AgentState, offset: i64| {
         let (cx, cz) = Scene::cell_centre(s.x, s.z);
@@ -333,7 +333,19 @@ pub fn trajectory(methods: &[Method], choice: &EpisodeChoice, out: &Path) -> Res
         let c = PALETTE[k % PALETTE.len()];
         canvas.fill(12, y, 40, y + 12, c);
         let r = &a.trace.record;
-        canvas.text(48, y, &format!("{}: {} STEPS, {}", a.label, r.length, outcome(r)), 2, c);
+        canvas.text(
+            48,
+            y,
+            &format!(
+                "{}: {} STEP{}, {}",
+                a.label,
+                r.length,
+                if r.length == 1 { "" } else { "S" },
+                outcome(r)
+            ),
+            2,
+            c,
+        );
     }
     canvas.save_png(out)?;
     Ok(FigureReport {
@@ -361,7 +373,8 @@ pub fn attention_layout(steps: usize, slots: usize) -> (usize, usize, usize, usi
     let cw = (1200 / steps.max(1)).clamp(4, 24);
     let ch = (320 / slots.max(1)).clamp(8, 40);
     let (left, right, top, bottom) = (70, 70, 56, 64);
-    (cw, ch, left + steps * cw + right, top + slots * ch + bottom)
+    // At least wide enough for the title and the action legend.
+    (cw, ch, (left + steps * cw + right).max(640), top + slots * ch + bottom)
 }
 
 /// Fig. 1a: the decoder's attention over the memory slots along one episode.
@@ -483,6 +496,6 @@ mod tests {
         assert_eq!((w, h), (70 + 1200 + 70, 56 + 320 + 64));
         let (cw, _, w, _) = attention_layout(10, 4);
         assert_eq!(cw, 24);
-        assert_eq!(w, 70 + 240 + 70);
+        assert_eq!(w, 640, "a short episode still fits its title");
     }
 }
