@@ -350,6 +350,9 @@ fn worker_args(args: &EvalArgs, shard: usize, shards: usize) -> Vec<OsString> {
         v.extend(["--dataset".into(), d.clone().into_os_string()]);
     }
     v.push("--scenes".into());
+    if args.scenes.is_empty() {
+        v.push("eval".into());
+    }
     v.extend(args.scenes.iter().map(OsString::from));
     v.extend(["--episodes".into(), args.episodes.to_string().into()]);
     v.extend(["--seed".into(), args.seed.to_string().into()]);
