@@ -78,7 +78,12 @@ pub fn read_checkpoint(path: &Path) -> Result<LoadedCheckpoint> {
             path.display()
         );
     };
-    let ckpt = checkpoint::read(&file)?;
+    let ckpt = checkpoint::read(&file).with_context(|| {
+        format!(
+            "evaluating {} (fix: pass a checkpoint that `omt-learner train` wrote, or its run folder)",
+            file.display()
+        )
+    })?;
     let config = Config::from_toml(&ckpt.meta.config_toml, &file)
         .with_context(|| format!("the config saved in checkpoint {}", file.display()))?;
     Ok(LoadedCheckpoint {
