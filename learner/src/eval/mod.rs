@@ -494,7 +494,8 @@ fn run_workers(args: &EvalArgs, total: usize, progress: &mut Progress) -> Result
 }
 
 /// Evaluates `args` end to end: episodes, then `episodes.jsonl`, `summary.json` and `summary.md` in
-/// the output folder. Returns the summary.
+/// the output folder. Returns the summary. Sets this process's libtorch to one thread (the results
+/// do not depend on it, the speed on a shared machine does).
 pub fn evaluate(args: &EvalArgs) -> Result<EvalSummary> {
     let started = Instant::now();
     tch::set_num_threads(1);
