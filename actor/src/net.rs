@@ -8,10 +8,11 @@
 //! restarted, simply waits for it. The session's connect endpoints are retried by Zenoh in the background
 //! (`exit_on_failure: false`), which is what lets an actor outlive a learner restart.
 
-use std::time::Duration;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
 use omt_common::config::{Role, ZenohConfig};
-use omt_common::wire::{keys, Codec, Message, Rollout, Stats, Weights, WireError};
+use omt_common::wire::{keys, Codec, Message, Rollout, Sender, Stats, Weights, WireError};
 use zenoh::handlers::{RingChannel, RingChannelHandler};
 use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::qos::CongestionControl;
@@ -221,5 +222,42 @@ impl WeightSource {
                 return Some(w);
             }
         }
+    }
+}
+
+/// How long a learner's pause request holds without a newer heartbeat: a learner that died while asking
+/// for a pause must not stall its actors for ever.
+pub const PAUSE_HOLDS_FOR: Duration = Duration::from_secs(1);
+
+/// The learner's flow-control flag as its heartbeats on `omt/<run>/stats` carry it (`docs/protocol.md`).
+pub struct FlowSignal {
+    _sub: Subscriber<()>,
+    latest: Arc<Mutex<Option<(bool, Instant)>>>,
+}
+
+impl FlowSignal {
+    /// Subscribes to the run's heartbeats; actors' heartbeats and invalid payloads are ignored.
+    pub async fn declare(session: &Session, codec: Codec) -> Result<FlowSignal, NetError> {
+        let key = keys::stats(codec.run());
+        let latest = Arc::new(Mutex::new(None));
+        let slot = latest.clone();
+        let sub = session
+            .declare_subscriber(key.clone())
+            .callback(move |sample: Sample| {
+                if let Ok(stats) = codec.decode::<Stats>(&sample.payload().to_bytes()) {
+                    if stats.sender == Sender::Learner {
+                        *slot.lock().unwrap_or_else(|p| p.into_inner()) = Some((stats.pause, Instant::now()));
+                    }
+                }
+            })
+            .await
+            .map_err(net_err(format!("subscribing to {key}")))?;
+        Ok(FlowSignal { _sub: sub, latest })
+    }
+
+    /// Whether the learner's latest heartbeat asks for a pause and is recent enough to hold.
+    pub fn paused(&self) -> bool {
+        let latest = *self.latest.lock().unwrap_or_else(|p| p.into_inner());
+        latest.is_some_and(|(pause, at)| pause && at.elapsed() < PAUSE_HOLDS_FOR)
     }
 }

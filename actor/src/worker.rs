@@ -26,7 +26,7 @@ use omt_sim::offline::{Dataset, VecEnv};
 use omt_sim::task::TaskConfig;
 use tch::{Device, Kind, Tensor};
 
-use crate::net::{open_session, Backoff, MessagePublisher, WeightSource};
+use crate::net::{open_session, Backoff, FlowSignal, MessagePublisher, WeightSource};
 use crate::rollout::{Frame, RolloutBuilder, StepRecord};
 
 /// What one actor process runs.
@@ -91,28 +91,28 @@ fn sample(logits: &Tensor) -> Result<(Vec<u8>, Vec<f32>)> {
 }
 
 /// Publishes `rollout`, retrying a failed publication a few times (a learner that restarts leaves the
-/// session briefly without a route); returns whether it went out.
+/// session briefly without a route); returns its size in bytes when it went out.
 fn publish(
     rt: &tokio::runtime::Runtime,
     publisher: &MessagePublisher,
     rollout: &Rollout,
     stop: &AtomicBool,
-) -> bool {
+) -> Option<usize> {
     let mut wait = Duration::from_millis(100);
     for attempt in 1..=5 {
         match rt.block_on(publisher.send_rollout(rollout)) {
-            Ok(_) => return true,
+            Ok(bytes) => return Some(bytes),
             Err(e) => {
                 tracing::warn!("publishing a rollout (attempt {attempt} of 5): {e}");
                 if stop.load(Ordering::SeqCst) {
-                    return false;
+                    return None;
                 }
                 std::thread::sleep(wait);
                 wait *= 2;
             }
         }
     }
-    false
+    None
 }
 
 /// Runs one actor until SIGINT/SIGTERM (or `max_steps`).
@@ -167,6 +167,7 @@ pub fn run(args: &ActorArgs) -> Result<()> {
     let mut source = rt.block_on(WeightSource::declare(&session, codec.clone()))?;
     let publisher = rt.block_on(MessagePublisher::rollouts(&session, codec.clone(), args.actor_id))?;
     let stats_pub = rt.block_on(MessagePublisher::stats(&session, codec.clone()))?;
+    let flow = rt.block_on(FlowSignal::declare(&session, codec.clone()))?;
     let backoff = Backoff {
         init: Duration::from_millis(config.actor.weights_retry_init_ms),
         max: Duration::from_millis(config.actor.weights_retry_max_ms),
@@ -209,10 +210,20 @@ pub fn run(args: &ActorArgs) -> Result<()> {
     let mut starts = vec![true; k];
     let (mut steps, mut episodes, mut published, mut lost) = (0u64, 0u64, 0u64, 0u64);
     let started = Instant::now();
+    // Where the time goes (the closing log line): publishing (encoding + Zenoh), and waiting on the
+    // learner's flow control.
+    let (mut publish_time, mut paused_time, mut bytes_out) = (Duration::ZERO, Duration::ZERO, 0u64);
     let mut last_stats = Instant::now();
     let stats_every = Duration::from_millis(config.actor.stats_interval_ms);
 
     while !stop.load(Ordering::SeqCst) && args.max_steps.is_none_or(|m| steps < m) {
+        if flow.paused() {
+            let since = Instant::now();
+            while flow.paused() && !stop.load(Ordering::SeqCst) {
+                std::thread::sleep(Duration::from_millis(2));
+            }
+            paused_time += since.elapsed();
+        }
         if let Some(w) = source.try_newer() {
             match w.load_into(model.var_store_mut()) {
                 Ok(()) => {
@@ -278,11 +289,15 @@ pub fn run(args: &ActorArgs) -> Result<()> {
                 next,
             };
             for rollout in builders[i].step(record) {
-                if publish(&rt, &publisher, &rollout, &stop) {
-                    published += 1;
-                } else {
-                    lost += 1;
+                let since = Instant::now();
+                match publish(&rt, &publisher, &rollout, &stop) {
+                    Some(bytes) => {
+                        published += 1;
+                        bytes_out += bytes as u64;
+                    }
+                    None => lost += 1,
                 }
+                publish_time += since.elapsed();
             }
             starts[i] = r.ended.is_some();
             if r.ended.is_some() {
@@ -300,6 +315,8 @@ pub fn run(args: &ActorArgs) -> Result<()> {
                 episodes,
                 rollouts: published,
                 uptime_s: started.elapsed().as_secs_f64(),
+                backlog: 0,
+                pause: false,
             };
             if let Err(e) = rt.block_on(stats_pub.send_stats(&stats)) {
                 tracing::warn!("publishing stats: {e}");
@@ -312,15 +329,20 @@ pub fn run(args: &ActorArgs) -> Result<()> {
         }
     }
     let secs = started.elapsed().as_secs_f64();
+    let share = |d: Duration| 100.0 * d.as_secs_f64() / secs.max(1e-9);
     tracing::info!(
-        "actor {}: stopping after {steps} steps ({:.0} steps/s), {episodes} episodes, {published} rollouts published, {lost} lost, weights version {}, {} weight payloads rejected",
+        "actor {}: stopping after {steps} steps ({:.0} steps/s), {episodes} episodes, {published} rollouts published, {lost} lost, weights version {}, {} weight payloads rejected; {:.0} bytes/step published, time publishing {:.1} %, paused by the learner {:.1} %",
         args.actor_id,
         steps as f64 / secs.max(1e-9),
         policy.1,
-        source.rejected()
+        source.rejected(),
+        bytes_out as f64 / steps.max(1) as f64,
+        share(publish_time),
+        share(paused_time),
     );
     drop(publisher);
     drop(stats_pub);
+    drop(flow);
     drop(source);
     if let Err(e) = rt.block_on(session.close().into_future()) {
         tracing::debug!("closing the session: {e}");

@@ -150,6 +150,21 @@ pub struct A3cConfig {
     pub vtrace_rho_clip: f64,
     /// V-trace clip of the trace coefficient c (IMPALA: 1).
     pub vtrace_c_clip: f64,
+    /// How an update combines the summed losses of its rollouts: `sum` (IMPALA and TorchBeast sum over
+    /// batch and time; a batch of B rollouts then steps like B of the reference's one-rollout A3C
+    /// updates) or `mean` (B times smaller steps).
+    pub batch_loss: BatchLoss,
+}
+
+/// How an update combines its rollouts' losses ([`A3cConfig::batch_loss`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BatchLoss {
+    /// Sum over rollouts (IMPALA, TorchBeast; B reference updates at once).
+    #[default]
+    Sum,
+    /// Mean over rollouts.
+    Mean,
 }
 
 impl Default for A3cConfig {
@@ -165,6 +180,7 @@ impl Default for A3cConfig {
             vtrace: false,
             vtrace_rho_clip: 1.0,
             vtrace_c_clip: 1.0,
+            batch_loss: BatchLoss::Sum,
         }
     }
 }
@@ -193,8 +209,8 @@ impl Default for OptimConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
-    /// Most rollouts in one update; the learner takes what has arrived, from 1 up to this. The loss is the
-    /// mean over rollouts of each rollout's summed loss, so one rollout alone is the reference's update.
+    /// Most rollouts in one update; the learner takes what has arrived, from 1 up to this. The rollouts'
+    /// summed losses are combined as `a3c.batch_loss` says; one rollout alone is the reference's update.
     pub batch_max_rollouts: usize,
     /// Least time between two weight publications, in milliseconds (each is one Block publication of the
     /// whole model).
@@ -205,6 +221,12 @@ pub struct LearnerConfig {
     pub keep_checkpoints: usize,
     /// "auto" (CUDA when present, else CPU), "cpu" or "cuda".
     pub device: String,
+    /// Flow control: when this many accepted rollouts wait in the learner's queue, its heartbeat asks the
+    /// actors to pause until half of them are trained on (`docs/protocol.md`); 0 turns it off.
+    pub max_backlog_rollouts: usize,
+    /// Interval of the learner's heartbeat (`omt/<run>/stats`, which carries the flow-control flag), in
+    /// milliseconds.
+    pub heartbeat_interval_ms: u64,
 }
 
 impl Default for LearnerConfig {
@@ -215,6 +237,8 @@ impl Default for LearnerConfig {
             checkpoint_every_updates: 1000,
             keep_checkpoints: 2,
             device: "auto".into(),
+            max_backlog_rollouts: 64,
+            heartbeat_interval_ms: 100,
         }
     }
 }
@@ -531,6 +555,13 @@ impl Config {
         }
         if l.checkpoint_every_updates == 0 {
             return bad("learner.checkpoint_every_updates", "0".into(), "use at least 1");
+        }
+        if l.heartbeat_interval_ms == 0 {
+            return bad(
+                "learner.heartbeat_interval_ms",
+                "0".into(),
+                "use a positive interval (default: 100)",
+            );
         }
         if l.keep_checkpoints == 0 {
             return bad("learner.keep_checkpoints", "0".into(), "keep at least 1 checkpoint");

@@ -22,7 +22,7 @@ use crate::action::NUM_ACTIONS;
 use crate::objects::NUM_OBJECTS;
 
 /// Version of the message layout; bump it on any change to a message or to the header.
-pub const PROTOCOL_VERSION: u16 = 1;
+pub const PROTOCOL_VERSION: u16 = 2;
 
 /// First four bytes of every omt payload, so that a stray publication on an omt key is told apart
 /// from a message of another version.
@@ -795,6 +795,12 @@ pub struct Stats {
     pub rollouts: u64,
     /// Seconds since the sender started.
     pub uptime_s: f64,
+    /// Rollouts queued at the learner, not yet trained on (learner); 0 from an actor.
+    pub backlog: u64,
+    /// The learner asks its actors to pause: its backlog reached `learner.max_backlog_rollouts` and has
+    /// not yet fallen to half of it (flow control: actors that outrun the learner only make rollouts
+    /// that age out, on CPU the learner needs). Always false from an actor.
+    pub pause: bool,
 }
 
 impl Message for Stats {
@@ -877,6 +883,8 @@ mod tests {
             episodes: 2,
             rollouts: 20,
             uptime_s: 1.5,
+            backlog: 0,
+            pause: false,
         }
     }
 
@@ -891,7 +899,7 @@ mod tests {
         assert_eq!(c.decode::<Weights>(&c.encode(&w).unwrap()).unwrap(), w);
         let s = stats();
         assert_eq!(c.decode::<Stats>(&c.encode(&s).unwrap()).unwrap(), s);
-        let s = Stats { sender: Sender::Learner, ..stats() };
+        let s = Stats { sender: Sender::Learner, backlog: 70, pause: true, ..stats() };
         assert_eq!(c.decode::<Stats>(&c.encode(&s).unwrap()).unwrap(), s);
     }
 

@@ -158,8 +158,16 @@ fn f16_effect() {
         let returns = n_step_returns(&tr);
         let adv = &returns - &v_det;
         let actions = Tensor::ones([r, n], (Kind::Int64, Device::Cpu));
-        let loss =
-            a3c_loss(&out.logits, &v, &actions, &returns, &adv, LossCoefs { value: 0.25, entropy: 0.01 });
+        let mask = Tensor::ones([r, n], (Kind::Float, Device::Cpu));
+        let loss = a3c_loss(
+            &out.logits,
+            &v,
+            &actions,
+            &returns,
+            &adv,
+            &mask,
+            LossCoefs { value: 0.25, entropy: 0.01 },
+        );
         (out.logits, out.values, loss.total.double_value(&[]))
     };
     let (l32, v32, loss32) = run(Precision::F32);

@@ -122,21 +122,24 @@ pub struct Loss {
 
 /// The reference A3C loss over `[B, T]` steps, summed over steps and averaged over rollouts:
 /// `logits` `[B, T, 9]` and `values` `[B, T]` with gradient; `actions` `[B, T]` i64; `value_targets` and
-/// `advantages` `[B, T]` without gradient (n-step returns and R - V, or V-trace's vs and pg advantages).
+/// `advantages` `[B, T]` without gradient (n-step returns and R - V, or V-trace's vs and pg advantages);
+/// `mask` `[B, T]` is 1 on real steps and 0 on the padding of rollouts shorter than T, which adds nothing.
 pub fn a3c_loss(
     logits: &Tensor,
     values: &Tensor,
     actions: &Tensor,
     value_targets: &Tensor,
     advantages: &Tensor,
+    mask: &Tensor,
     coefs: LossCoefs,
 ) -> Loss {
     let batch = logits.size()[0] as f64;
     let log_probs = logits.log_softmax(-1, Kind::Float);
     let taken = log_probs.gather(-1, &actions.unsqueeze(-1), false).squeeze_dim(-1);
-    let policy = -(taken * advantages.detach()).sum(Kind::Float) / batch;
-    let value = coefs.value * (values - value_targets.detach()).square().sum(Kind::Float) / batch;
-    let entropy = -(log_probs.exp() * &log_probs).sum(Kind::Float) / batch;
+    let policy = -(taken * advantages.detach() * mask).sum(Kind::Float) / batch;
+    let value = coefs.value * ((values - value_targets.detach()).square() * mask).sum(Kind::Float) / batch;
+    let step_entropy = -(log_probs.exp() * &log_probs).sum_dim_intlist(-1, false, Kind::Float);
+    let entropy = (step_entropy * mask).sum(Kind::Float) / batch;
     let total = &policy + &value - coefs.entropy * &entropy;
     Loss { total, policy, value, entropy }
 }
@@ -289,14 +292,19 @@ mod tests {
         let actions = Tensor::from_slice(&[0i64, 8]).reshape([1, 2]);
         let targets = t(&[&[2.0, 0.0]]);
         let adv = t(&[&[1.0, -2.0]]);
-        let l =
-            a3c_loss(&logits, &values, &actions, &targets, &adv, LossCoefs { value: 0.25, entropy: 0.01 });
+        let coefs = LossCoefs { value: 0.25, entropy: 0.01 };
+        let l = a3c_loss(&logits, &values, &actions, &targets, &adv, &t(&[&[1.0, 1.0]]), coefs);
         let ln9 = 9f64.ln();
         assert!((l.policy.double_value(&[]) - (ln9 * 1.0 - ln9 * 2.0)).abs() < 1e-5);
         assert!((l.value.double_value(&[]) - 0.25 * (1.0 + 4.0)).abs() < 1e-6);
         assert!((l.entropy.double_value(&[]) - 2.0 * ln9).abs() < 1e-5);
         let total = -ln9 + 1.25 - 0.01 * 2.0 * ln9;
         assert!((l.total.double_value(&[]) - total).abs() < 1e-5);
+        // A masked second step leaves only the first step's terms.
+        let l = a3c_loss(&logits, &values, &actions, &targets, &adv, &t(&[&[1.0, 0.0]]), coefs);
+        assert!((l.policy.double_value(&[]) - ln9).abs() < 1e-5);
+        assert!((l.value.double_value(&[]) - 0.25).abs() < 1e-6);
+        assert!((l.entropy.double_value(&[]) - ln9).abs() < 1e-5);
     }
 
     #[test]

@@ -6,10 +6,10 @@
 //! start is flagged at the first real frame (the model never lets a step see frames before its episode
 //! start). A rollout whose prefix is short without starting its episode was made by an actor with a
 //! smaller memory than the learner's model: that is a config mismatch, reported, not papered over.
-//! Rollouts are shorter than `max_t` when their episode ended, so [`group_by_steps`] splits a batch
-//! into groups of equal length, each one model call.
-
-use std::collections::BTreeMap;
+//! Rollouts are shorter than `max_t` when their episode ended; a batch pads them at the end to its
+//! longest rollout, with a step mask that keeps the padding out of the loss, so one batch is one model
+//! call (a group per length cost up to `max_t` forward and backward passes per update). Padding at the end
+//! changes nothing for the real steps: every network reads only a step's own and earlier frames.
 
 use omt_common::model::RolloutBatch;
 use omt_common::wire::{Rollout, GRID_CELLS, WORD_DIM};
@@ -48,20 +48,12 @@ pub enum BatchError {
         /// What is wrong.
         detail: String,
     },
-    /// An empty group.
+    /// An empty batch.
     #[error("no rollouts to batch")]
     Empty,
-    /// Rollouts of different lengths in one group (a learner bug: group them with `group_by_steps`).
-    #[error("rollouts of {first} and {other} steps in one batch; group them with batcher::group_by_steps")]
-    MixedLengths {
-        /// Steps of the first rollout.
-        first: usize,
-        /// Steps of another.
-        other: usize,
-    },
 }
 
-/// One group of R rollouts of n steps, ready for `Model::learn_forward` and the loss.
+/// R rollouts padded to n steps, ready for `Model::learn_forward` and the loss.
 pub struct Batch {
     /// The model's input (S = context_len + n + 1 frames per rollout).
     pub input: RolloutBatch,
@@ -73,21 +65,16 @@ pub struct Batch {
     pub rewards: Tensor,
     /// gamma, or 0 after termination, `[R, n]`.
     pub discounts: Tensor,
-    /// 1 where the next step continues the episode, `[R, n]` (0 at the last step).
+    /// 1 where the next step continues the episode, `[R, n]` (0 at each rollout's last real step).
     pub cont: Tensor,
-    /// Steps per rollout.
+    /// 1 on real steps, 0 on padding, `[R, n]`.
+    pub mask: Tensor,
+    /// Steps per row: the longest rollout's.
     pub steps: usize,
+    /// Real steps in all rows.
+    pub real_steps: usize,
     /// Rollouts.
     pub rollouts: usize,
-}
-
-/// Splits rollouts into groups of equal step count (shortest first).
-pub fn group_by_steps(rollouts: Vec<Rollout>) -> Vec<Vec<Rollout>> {
-    let mut groups: BTreeMap<usize, Vec<Rollout>> = BTreeMap::new();
-    for r in rollouts {
-        groups.entry(r.steps.len()).or_default().push(r);
-    }
-    groups.into_values().collect()
 }
 
 /// Recurrent state convention on the wire: shape `[2, layers, hidden]`, h then c.
@@ -112,8 +99,8 @@ fn recurrent(rollouts: &[Rollout], shape: [i64; 3], device: Device) -> Result<(T
     Ok((Tensor::cat(&hs, 1).to_device(device), Tensor::cat(&cs, 1).to_device(device)))
 }
 
-/// Builds one [`Batch`] from rollouts of equal length. `context_len` and `feature_dim` are the model's;
-/// `lstm_shape` is `Some([layers, _, hidden])` for recurrent models.
+/// Builds one [`Batch`], padding shorter rollouts to the longest. `context_len` and `feature_dim` are
+/// the model's; `lstm_shape` is `Some([layers, _, hidden])` for recurrent models.
 pub fn build(
     rollouts: &[Rollout],
     context_len: usize,
@@ -123,20 +110,17 @@ pub fn build(
     clip_rewards: bool,
     device: Device,
 ) -> Result<Batch, BatchError> {
-    let first = rollouts.first().ok_or(BatchError::Empty)?;
-    let n = first.steps.len();
+    let n = rollouts.iter().map(|r| r.steps.len()).max().ok_or(BatchError::Empty)?;
     let s = context_len + n + 1;
     let r = rollouts.len();
     let mut features = vec![0f32; r * s * feature_dim];
     let mut grids = vec![0f32; r * s * GRID_CELLS];
     let mut targets = vec![0f32; r * s * WORD_DIM];
     let mut episode_start = vec![false; r * s];
-    let (mut actions, mut logp, mut rewards, mut discounts, mut cont) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut actions, mut logp, mut rewards, mut discounts, mut cont, mut mask) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut real_steps = 0;
     for (i, ro) in rollouts.iter().enumerate() {
-        if ro.steps.len() != n {
-            return Err(BatchError::MixedLengths { first: n, other: ro.steps.len() });
-        }
         if ro.feature_dim as usize != feature_dim {
             return Err(BatchError::FeatureDim {
                 actor: ro.actor,
@@ -169,6 +153,16 @@ pub fn build(
         let (d, k) = step_flags(&ro.steps.terminated, &ro.steps.truncated, gamma);
         discounts.extend(d);
         cont.extend(k);
+        // Padding: zero discount and cont keep the return recursions from reading past the last real
+        // step; the mask keeps the padded steps out of the loss.
+        let len = ro.steps.len();
+        real_steps += len;
+        mask.extend((0..n).map(|t| if t < len { 1f32 } else { 0.0 }));
+        let fill = n - len;
+        actions.extend(std::iter::repeat_n(0i64, fill));
+        for v in [&mut logp, &mut rewards, &mut discounts, &mut cont] {
+            v.extend(std::iter::repeat_n(0f32, fill));
+        }
     }
     let (ri, si, ni) = (r as i64, s as i64, n as i64);
     let lstm_state = lstm_shape.map(|shape| recurrent(rollouts, shape, device)).transpose()?;
@@ -187,7 +181,9 @@ pub fn build(
         rewards: rn(&rewards),
         discounts: rn(&discounts),
         cont: rn(&cont),
+        mask: rn(&mask),
         steps: n,
+        real_steps,
         rollouts: r,
     })
 }
@@ -286,14 +282,20 @@ pub(crate) mod tests {
     }
 
     #[test]
-    fn groups_have_one_length() {
-        let rs = vec![
-            rollout(5, 0, true, false, 0.0),
-            rollout(2, 0, true, true, 0.0),
-            rollout(5, 0, true, false, 0.0),
-        ];
-        let lens: Vec<Vec<usize>> =
-            group_by_steps(rs).iter().map(|g| g.iter().map(|r| r.steps.len()).collect()).collect();
-        assert_eq!(lens, [vec![2], vec![5, 5]]);
+    fn shorter_rollouts_are_padded_at_the_end_and_masked() {
+        // Context 1; A has 3 steps, B 1 step that terminates (its bootstrap frame follows it).
+        let a = rollout(3, 1, false, false, 10.0);
+        let b = rollout(1, 1, false, true, 20.0);
+        let batch = build(&[a, b], 1, 4, None, 0.5, false, Device::Cpu).unwrap();
+        assert_eq!((batch.steps, batch.real_steps, batch.rollouts), (3, 4, 2));
+        let col = |i: i64| Vec::<f32>::try_from(batch.input.features.get(i).select(1, 0)).unwrap();
+        assert_eq!(col(0), [10.0, 11.0, 12.0, 13.0, 14.0]);
+        assert_eq!(col(1), [20.0, 21.0, 22.0, 0.0, 0.0]);
+        let flat = |t: &Tensor| Vec::<f32>::try_from(t.flatten(0, -1)).unwrap();
+        assert_eq!(flat(&batch.mask), [1.0, 1.0, 1.0, 1.0, 0.0, 0.0]);
+        assert_eq!(flat(&batch.rewards), [3.0, 3.0, 3.0, 3.0, 0.0, 0.0]);
+        assert_eq!(flat(&batch.discounts), [0.5, 0.5, 0.5, 0.0, 0.0, 0.0]);
+        assert_eq!(flat(&batch.cont), [1.0, 1.0, 0.0, 0.0, 0.0, 0.0]);
+        assert_eq!(Vec::<i64>::try_from(batch.actions.flatten(0, -1)).unwrap(), [0, 1, 2, 0, 0, 0]);
     }
 }

@@ -32,9 +32,10 @@ use serde_json::json;
 use tch::Device;
 
 use crate::accounting::{Counters, Verdict};
-use crate::batcher::{build, group_by_steps};
+use crate::batcher::build;
 use crate::broadcast::Broadcaster;
 use crate::checkpoint::{self, Checkpoint, Meta};
+use crate::flow::FlowControl;
 use crate::net::{open_session, RolloutInbox};
 use crate::rmsprop::RmsProp;
 use crate::schedule::learning_rate;
@@ -150,6 +151,42 @@ struct Shared {
     queue: Mutex<VecDeque<Rollout>>,
     ready: Condvar,
     version: AtomicU64,
+    /// Frames consumed, for heartbeats sent from the inbox task.
+    frames: AtomicU64,
+    flow: FlowControl,
+    started: Instant,
+}
+
+impl Shared {
+    /// The learner's heartbeat now, with the flow-control flag.
+    fn heartbeat(&self) -> Stats {
+        let (episodes, rollouts) = {
+            let c = lock(&self.counters);
+            (c.episodes, c.accepted)
+        };
+        Stats {
+            sender: Sender::Learner,
+            policy_version: self.version.load(Ordering::SeqCst),
+            frames: self.frames.load(Ordering::SeqCst),
+            episodes,
+            rollouts,
+            uptime_s: self.started.elapsed().as_secs_f64(),
+            backlog: lock(&self.queue).len() as u64,
+            pause: self.flow.paused(),
+        }
+    }
+}
+
+/// Publishes `stats`; a failure is only logged (heartbeats are periodic, the next one follows).
+async fn send_heartbeat(publisher: &zenoh::pubsub::Publisher<'static>, codec: &Codec, stats: &Stats) {
+    match codec.encode(stats) {
+        Ok(bytes) => {
+            if let Err(e) = publisher.put(bytes).await {
+                tracing::debug!("publishing the learner heartbeat: {e}");
+            }
+        }
+        Err(e) => tracing::warn!("encoding the learner heartbeat: {e}"),
+    }
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -341,28 +378,42 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
     let broadcaster = rt.block_on(Broadcaster::declare(&session, codec.clone()))?;
     let inbox = rt.block_on(RolloutInbox::declare(&session, &run_id, 1024))?;
     let stats_key = keys::stats(&run_id);
-    let stats_pub = rt
-        .block_on(session.declare_publisher(stats_key.clone()).into_future())
-        .map_err(|e| anyhow::anyhow!("declaring the publisher of {stats_key}: {e}"))?;
+    let stats_pub = Arc::new(
+        rt.block_on(session.declare_publisher(stats_key.clone()).into_future())
+            .map_err(|e| anyhow::anyhow!("declaring the publisher of {stats_key}: {e}"))?,
+    );
     let mut last_stats = Instant::now();
-    let stats_every = Duration::from_millis(config.actor.stats_interval_ms);
+    let stats_every = Duration::from_millis(config.learner.heartbeat_interval_ms);
     let shared = Arc::new(Shared {
         counters: Mutex::new(counters),
         queue: Mutex::new(VecDeque::new()),
         ready: Condvar::new(),
         version: AtomicU64::new(version),
+        frames: AtomicU64::new(frames),
+        flow: FlowControl::new(config.learner.max_backlog_rollouts),
+        started: Instant::now(),
     });
     let drain = {
         let shared = shared.clone();
         let codec = codec.clone();
+        let stats_pub = stats_pub.clone();
         let max_lag = config.a3c.max_policy_lag;
         rt.spawn(async move {
             while let Some(payload) = inbox.recv().await {
                 let current = (epoch, shared.version.load(Ordering::SeqCst));
                 let verdict = lock(&shared.counters).admit(&codec, &payload, current, max_lag);
                 if let Verdict::Accepted(r) = verdict {
-                    lock(&shared.queue).push_back(*r);
+                    let backlog = {
+                        let mut q = lock(&shared.queue);
+                        q.push_back(*r);
+                        q.len()
+                    };
                     shared.ready.notify_one();
+                    // The pause starts here, the moment the backlog reaches the limit: waiting for the
+                    // next periodic heartbeat would let the actors overshoot by an interval's rollouts.
+                    if shared.flow.observe(backlog).is_some() {
+                        send_heartbeat(&stats_pub, &codec, &shared.heartbeat()).await;
+                    }
                 }
             }
         })
@@ -452,6 +503,11 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
         if let Some(a) = &mut actors {
             a.supervise();
         }
+        if last_stats.elapsed() >= stats_every {
+            last_stats = Instant::now();
+            rt.block_on(send_heartbeat(&stats_pub, &codec, &shared.heartbeat()));
+        }
+        let flow_changed;
         let batch: Vec<Rollout> = {
             let mut q = lock(&shared.queue);
             if q.is_empty() {
@@ -470,8 +526,14 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
             // lag, closest to the reference's on-policy A3C) are trained on and the oldest age out.
             let n = q.len().min(config.learner.batch_max_rollouts);
             let from = q.len() - n;
-            q.drain(from..).collect()
+            let batch = q.drain(from..).collect();
+            flow_changed = shared.flow.observe(q.len()).is_some();
+            batch
         };
+        if flow_changed {
+            rt.block_on(send_heartbeat(&stats_pub, &codec, &shared.heartbeat()));
+            last_stats = Instant::now();
+        }
         if batch.is_empty() {
             // An idle learner republishes its weights: an actor that reconnected after this learner's
             // first publication (a restart, a slow link) would otherwise act on another epoch forever,
@@ -497,17 +559,14 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
         }
         lr = learning_rate(config.optim.lr, frames, config.a3c.total_frames, config.optim.lr_decay);
         let stats = if learns {
-            let groups = group_by_steps(batch)
-                .iter()
-                .map(|g| {
-                    build(g, ctx, feature_dim, lstm_shape, config.a3c.gamma, config.env.clip_rewards, dev)
-                })
-                .collect::<Result<Vec<_>, _>>()?;
-            Some(update(&mut model, &mut opt, &groups, &config.a3c, lr)?)
+            let batch =
+                build(&batch, ctx, feature_dim, lstm_shape, config.a3c.gamma, config.env.clip_rewards, dev)?;
+            Some(update(&mut model, &mut opt, std::slice::from_ref(&batch), &config.a3c, lr)?)
         } else {
             None
         };
         frames += steps as u64;
+        shared.frames.store(frames, Ordering::SeqCst);
         updates += 1;
         let snapshot = {
             let mut c = lock(&shared.counters);
@@ -542,25 +601,6 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
             tracing::info!(
                 "{frames}/{end_frames} frames, {updates} updates, {fps:.0} frames/s, weights v{version}, ETA {left:.0} s"
             );
-        }
-        if last_stats.elapsed() >= stats_every {
-            last_stats = Instant::now();
-            let heartbeat = Stats {
-                sender: Sender::Learner,
-                policy_version: version,
-                frames,
-                episodes: snapshot.episodes,
-                rollouts: snapshot.accepted,
-                uptime_s: secs,
-            };
-            match codec.encode(&heartbeat) {
-                Ok(bytes) => {
-                    if let Err(e) = rt.block_on(stats_pub.put(bytes).into_future()) {
-                        tracing::debug!("publishing the learner heartbeat: {e}");
-                    }
-                }
-                Err(e) => tracing::warn!("encoding the learner heartbeat: {e}"),
-            }
         }
         if updates % config.learner.checkpoint_every_updates == 0 {
             let path = write_checkpoint(&model, &opt, frames, updates, version, lr)?;

@@ -1,11 +1,13 @@
 //! One learner update: recompute the batch with gradients, build the targets (n-step returns, or V-trace
 //! when configured), take the A3C loss, clip the gradient norm, step RMSprop at the scheduled rate.
 //!
-//! The loss of a batch is the mean over its rollouts of each rollout's summed loss, so a batch of one
-//! rollout is exactly the reference's per-worker update, and groups of different lengths (episodes that
-//! ended early) weigh in by their number of rollouts.
+//! The loss of a batch combines each rollout's summed loss by `a3c.batch_loss`: their sum (default, as
+//! IMPALA and TorchBeast sum over batch and time, so a batch of B rollouts steps like B of the
+//! reference's one-rollout A3C updates applied at once) or their mean. Either way a batch of one rollout
+//! is exactly the reference's per-worker update, and groups of different lengths (episodes that ended
+//! early) weigh in by their number of rollouts.
 
-use omt_common::config::A3cConfig;
+use omt_common::config::{A3cConfig, BatchLoss};
 use omt_common::model::{Model, ModelError};
 use tch::Tensor;
 
@@ -16,11 +18,11 @@ use crate::rmsprop::RmsProp;
 /// What one update did, for the metrics.
 #[derive(Clone, Debug, PartialEq)]
 pub struct UpdateStats {
-    /// Policy loss (mean over rollouts of the per-rollout sum).
+    /// Policy loss (over the batch as `a3c.batch_loss` combines it).
     pub policy_loss: f64,
     /// Value loss, coefficient included.
     pub value_loss: f64,
-    /// Policy entropy (mean over rollouts of the per-rollout sum).
+    /// Policy entropy (over the batch as `a3c.batch_loss` combines it).
     pub entropy: f64,
     /// Global gradient norm before clipping.
     pub grad_norm: f64,
@@ -37,7 +39,8 @@ pub fn trainable(model: &Model) -> Vec<(String, Tensor)> {
     model.var_store().variables().into_iter().filter(|(_, t)| t.requires_grad()).collect()
 }
 
-/// Applies one update over `groups` (from `batcher::build`) with learning rate `lr`.
+/// Applies one update over `groups` (each from `batcher::build`; the learner passes one) with learning
+/// rate `lr`.
 pub fn update(
     model: &mut Model,
     opt: &mut RmsProp,
@@ -71,13 +74,17 @@ pub fn update(
             let adv = &returns - &v_det;
             (returns, adv)
         };
-        let loss = a3c_loss(&out.logits, &v, &g.actions, &targets, &advantages, coefs);
-        let weight = g.rollouts as f64 / total as f64;
+        let loss = a3c_loss(&out.logits, &v, &g.actions, &targets, &advantages, &g.mask, coefs);
+        // `a3c_loss` averages over the group's rollouts; scale back to the group's share.
+        let weight = match a3c.batch_loss {
+            BatchLoss::Sum => g.rollouts as f64,
+            BatchLoss::Mean => g.rollouts as f64 / total as f64,
+        };
         (loss.total * weight).backward();
         policy += loss.policy.double_value(&[]) * weight;
         value += loss.value.double_value(&[]) * weight;
         entropy += loss.entropy.double_value(&[]) * weight;
-        steps += g.rollouts * g.steps;
+        steps += g.real_steps;
     }
     let grad_norm = clip_grad_norm(&opt.params(), a3c.grad_clip);
     opt.step(lr);
@@ -88,7 +95,7 @@ pub fn update(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::batcher::{build, group_by_steps, tests::rollout};
+    use crate::batcher::{build, tests::rollout};
     use omt_common::model::{ModelConfig, ModelKind};
     use tch::Device;
 
@@ -98,16 +105,76 @@ mod tests {
         Model::new(&config, 4, Device::Cpu).unwrap()
     }
 
-    fn groups(model: &Model) -> Vec<Batch> {
-        let rs = vec![
+    fn rollouts() -> Vec<omt_common::wire::Rollout> {
+        vec![
             rollout(5, 3, false, false, 0.1),
             rollout(3, 1, true, true, 0.2),
             rollout(5, 0, true, false, 0.3),
-        ];
-        group_by_steps(rs)
-            .iter()
-            .map(|g| build(g, model.context_len(), 4, None, 0.7, true, Device::Cpu).unwrap())
-            .collect()
+        ]
+    }
+
+    fn groups(model: &Model) -> Vec<Batch> {
+        vec![build(&rollouts(), model.context_len(), 4, None, 0.7, true, Device::Cpu).unwrap()]
+    }
+
+    #[test]
+    fn a_padded_batch_equals_one_group_per_length() {
+        tch::set_num_threads(1);
+        for (vtrace, batch_loss) in
+            [(false, BatchLoss::Sum), (true, BatchLoss::Sum), (false, BatchLoss::Mean)]
+        {
+            let a3c = A3cConfig { vtrace, batch_loss, ..A3cConfig::default() };
+            let mut padded = model();
+            // Tests run in parallel and share libtorch's generator: copy the weights rather than reseed.
+            let mut grouped = model();
+            grouped.var_store_mut().copy(padded.var_store()).unwrap();
+            let mut opt = RmsProp::new(trainable(&padded), 0.99, 0.1);
+            let gs = groups(&padded);
+            let p = update(&mut padded, &mut opt, &gs, &a3c, 1e-3).unwrap();
+            let mut opt = RmsProp::new(trainable(&grouped), 0.99, 0.1);
+            let rs = rollouts();
+            let by_length: Vec<Batch> = [vec![rs[1].clone()], vec![rs[0].clone(), rs[2].clone()]]
+                .iter()
+                .map(|g| build(g, grouped.context_len(), 4, None, 0.7, true, Device::Cpu).unwrap())
+                .collect();
+            let g = update(&mut grouped, &mut opt, &by_length, &a3c, 1e-3).unwrap();
+            assert_eq!((p.rollouts, p.steps), (g.rollouts, g.steps));
+            for (x, y) in [
+                (p.policy_loss, g.policy_loss),
+                (p.value_loss, g.value_loss),
+                (p.entropy, g.entropy),
+                (p.grad_norm, g.grad_norm),
+            ] {
+                assert!((x - y).abs() <= 1e-5 * (1.0 + y.abs()), "vtrace {vtrace}: {p:?} vs {g:?}");
+            }
+            let other = grouped.var_store().variables();
+            for (n, a) in padded.var_store().variables() {
+                let d = (&a - &other[&n]).abs().max().double_value(&[]);
+                assert!(d < 1e-6, "{n} differs by {d}");
+            }
+        }
+    }
+
+    #[test]
+    fn sum_steps_the_batch_size_times_the_mean() {
+        tch::set_num_threads(1);
+        let base = model();
+        let run = |batch_loss| {
+            let mut m = model();
+            m.var_store_mut().copy(base.var_store()).unwrap();
+            let mut opt = RmsProp::new(trainable(&m), 0.99, 0.1);
+            let a3c = A3cConfig { batch_loss, grad_clip: 1e9, ..A3cConfig::default() };
+            let gs = groups(&m);
+            update(&mut m, &mut opt, &gs, &a3c, 1e-3).unwrap()
+        };
+        let (sum, mean) = (run(BatchLoss::Sum), run(BatchLoss::Mean));
+        for (s, m) in [
+            (sum.policy_loss, mean.policy_loss),
+            (sum.value_loss, mean.value_loss),
+            (sum.grad_norm, mean.grad_norm),
+        ] {
+            assert!((s - 3.0 * m).abs() <= 1e-4 * s.abs().max(1e-6), "{sum:?} vs {mean:?}");
+        }
     }
 
     #[test]
