@@ -10,7 +10,7 @@ use omt_common::wire::{
     Codec, EpisodeSummary, Limits, Precision, Rollout, Target, Weights, GRID_CELLS, WORD_DIM,
 };
 use omt_learner::accounting::{Counters, Verdict};
-use omt_learner::batcher::{build, group_by_steps};
+use omt_learner::batcher::build;
 use omt_learner::rmsprop::RmsProp;
 use omt_learner::update::{trainable, update};
 use tch::Device;
@@ -77,10 +77,8 @@ fn rollouts_from_the_actor_train_the_learner_and_weights_come_back() {
         }
     }
     assert_eq!((counters.accepted, counters.frames, counters.episodes), (3, 13, 1));
-    let groups: Vec<_> = group_by_steps(accepted)
-        .iter()
-        .map(|g| build(g, learner.context_len(), F, None, 0.7, true, Device::Cpu).unwrap())
-        .collect();
+    // One padded batch, as the learner builds it (rollouts of 5 and fewer steps).
+    let groups = vec![build(&accepted, learner.context_len(), F, None, 0.7, true, Device::Cpu).unwrap()];
     let mut opt = RmsProp::new(trainable(&learner), 0.99, 0.1);
     let a3c = A3cConfig::default();
     for _ in 0..2 {

@@ -28,6 +28,45 @@ enum Cmd {
     EvalWorker(EvalWorkerCli),
     /// Draw the paper's figures: a trajectory map (Fig. 3) or the decoder's attention (Fig. 1a).
     Figure(FigureCli),
+    /// The paper's Tables I and II: train every method for a frame budget and seeds, evaluate, write both
+    /// tables beside the paper's numbers; resumes where it stopped.
+    Tables(TablesCli),
+}
+
+#[derive(clap::Args, Debug)]
+struct TablesCli {
+    /// The training config every run starts from (rooms, hyperparameters); model kind and memory, seed and
+    /// a3c.total_frames are set per run.
+    #[arg(long)]
+    config: PathBuf,
+    /// Frames (environment steps) per trained run (default: the config's a3c.total_frames).
+    #[arg(long)]
+    frames: Option<u64>,
+    /// Training seeds (comma-separated).
+    #[arg(long, value_delimiter = ',', default_values_t = vec![0u64])]
+    seeds: Vec<u64>,
+    /// Methods (comma-separated; default all 17): random, sp, baseline, baseline-lstm, omt-32, omt-16,
+    /// omt-4, and omt-no-object-memory-32, omt-no-scene-memory-4, ... (the ablations at 32 and 4).
+    #[arg(long, value_delimiter = ',')]
+    methods: Vec<String>,
+    /// Evaluation episodes per (room, target) (the paper: 250).
+    #[arg(long, default_value_t = crate::eval::PAPER_EPISODES)]
+    episodes: usize,
+    /// Evaluation seed, the same for every method (so all meet the same episodes).
+    #[arg(long, default_value_t = 0)]
+    eval_seed: u64,
+    /// Evaluation rooms (default: the eval split, 22-26 of each type).
+    #[arg(long, value_delimiter = ',')]
+    scenes: Vec<String>,
+    /// omt-actor processes of each training run.
+    #[arg(long, default_value_t = 2)]
+    local_actors: usize,
+    /// Evaluation worker processes.
+    #[arg(long, default_value_t = 2)]
+    eval_workers: usize,
+    /// Output folder: runs/, evals/, tables.md, tables.json.
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(clap::Args, Debug)]
@@ -297,6 +336,28 @@ pub fn run() -> Result<()> {
         }
         Cmd::EvalWorker(w) => crate::eval::worker(&w.eval.args()?, w.shard, w.shards),
         Cmd::Figure(f) => crate::figures::run(f.into()),
+        Cmd::Tables(t) => {
+            let methods = if t.methods.is_empty() {
+                crate::tables::all_methods()
+            } else {
+                t.methods.iter().map(|m| crate::tables::Method::parse(m)).collect::<Result<_>>()?
+            };
+            let scenes = if t.scenes.is_empty() { vec!["eval".to_string()] } else { t.scenes };
+            crate::tables::tables(&crate::tables::TablesArgs {
+                config: t.config,
+                frames: t.frames,
+                seeds: t.seeds,
+                methods,
+                episodes: t.episodes,
+                eval_seed: t.eval_seed,
+                scenes,
+                local_actors: t.local_actors,
+                eval_workers: t.eval_workers,
+                out: t.out,
+                exe: None,
+            })?;
+            Ok(())
+        }
         Cmd::Plot(p) => {
             let out = p.out.unwrap_or_else(|| p.run_dir.join("curves.png"));
             crate::plot::plot(&p.run_dir, &out, p.window)?;

@@ -20,5 +20,6 @@ pub mod net;
 pub mod plot;
 pub mod rmsprop;
 pub mod schedule;
+pub mod tables;
 pub mod train;
 pub mod update;

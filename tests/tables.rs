@@ -1,0 +1,75 @@
+//! `omt-learner tables` end to end at a toy budget: two tiny rooms built by the real `omt-sim build`
+//! (one to train on, one unseen to evaluate on), Random and OMT-4 trained by real learner and actor
+//! processes, both tables written; a second invocation resumes (trains and evaluates nothing again) and
+//! writes the same tables.
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::SystemTime;
+
+use omt_common::config::{Config, Preset};
+
+fn modified(p: &Path) -> SystemTime {
+    std::fs::metadata(p).unwrap().modified().unwrap()
+}
+
+#[test]
+fn tables_train_evaluate_and_resume() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rooms = tmp.path().join("rooms");
+    let status = Command::new(omt_tests::bin("omt-sim"))
+        .args(["build", "--scenes", "FloorPlan1,FloorPlan22"])
+        .args(["--width", "96", "--height", "72", "--input-size", "64x48"])
+        .arg("--out")
+        .arg(&rooms)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(status.success(), "omt-sim build failed");
+    let mut config = Config::preset(Preset::Quick);
+    config.env.dataset_dir = rooms;
+    config.env.rooms = vec!["FloorPlan1".into()];
+    config.run.dir = tmp.path().join("runs");
+    let config_path = tmp.path().join("base.toml");
+    std::fs::write(&config_path, config.to_toml()).unwrap();
+    let out = tmp.path().join("tables");
+    let run = || {
+        let o = Command::new(omt_tests::bin("omt-learner"))
+            .args(["tables", "--methods", "random,omt-4", "--frames", "150", "--episodes", "3"])
+            .args(["--scenes", "FloorPlan22", "--local-actors", "1", "--eval-workers", "1"])
+            .arg("--config")
+            .arg(&config_path)
+            .arg("--out")
+            .arg(&out)
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::null())
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "omt-learner tables failed:\n{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8(o.stdout).unwrap()
+    };
+    let first = run();
+    let summary = out.join("runs/omt-4__s0/summary.json");
+    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    assert!(s["frames"].as_u64().unwrap() >= 150, "{s}");
+    let md = std::fs::read_to_string(out.join("tables.md")).unwrap();
+    assert_eq!(first.trim(), md.trim());
+    for want in
+        ["| Random |", "| OMT - 4 hist. |", "71.13 | 26.66 |", "| OMT (full) | - | - |", "6.10 | 1.30 |"]
+    {
+        assert!(md.contains(want), "tables.md lacks {want:?}:\n{md}");
+    }
+    let rows: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("tables.json")).unwrap()).unwrap();
+    assert_eq!(rows.as_array().unwrap().len(), 2);
+    // Each evaluation ran 3 episodes per target of FloorPlan22.
+    let episodes = rows[1]["episodes"].as_u64().unwrap();
+    assert!(episodes > 0 && episodes % 3 == 0, "{rows}");
+
+    let (trained, evaluated) = (modified(&summary), modified(&out.join("evals/omt-4__s0/summary.json")));
+    let second = run();
+    assert_eq!(second, first, "a resumed harness must write the same tables");
+    assert_eq!(modified(&summary), trained, "a finished run was trained again");
+    assert_eq!(modified(&out.join("evals/omt-4__s0/summary.json")), evaluated, "an evaluation was repeated");
+}
