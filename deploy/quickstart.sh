@@ -1,13 +1,41 @@
 #!/usr/bin/env bash
-# The README's main job on the built-in default: set up, build, build the `quick` preset's four
-# rooms (one per room type) into data/rooms, and train OMT on them with two local actors.
+# The README's main job on the built-in default: set up, build, build the `quick` preset's four rooms (one
+# per room type) and the unseen evaluation rooms (22-26 of each type) into data/rooms, train OMT on the four
+# rooms with two local actors, then evaluate the result and Random on the training rooms and on the unseen
+# rooms and print SR and SPL side by side. Arguments go to `omt-learner train` (for example --resume or
+# --max-seconds 300).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 export CARGO_BUILD_JOBS="${CARGO_BUILD_JOBS:-2}"
 bash deploy/setup.sh
 cargo build --release --workspace --bins
+bin=./target/release
+quick_rooms=FloorPlan1,FloorPlan201,FloorPlan301,FloorPlan401
 # Incremental: rooms already built with the same settings are skipped.
-./target/release/omt-sim build --scenes FloorPlan1,FloorPlan201,FloorPlan301,FloorPlan401 --out data/rooms
+"$bin/omt-sim" build --scenes "$quick_rooms" --out data/rooms
+"$bin/omt-sim" build --scenes eval --out data/rooms
 # config/quick.toml: preset quick (OMT with memory 4, the four rooms above, 150k frames).
-./target/release/omt-learner train --config config/quick.toml --local-actors 2 "$@"
+summary=$("$bin/omt-learner" train --config config/quick.toml --local-actors 2 "$@")
+run_dir=$(printf '%s' "$summary" | .venv/bin/python -c 'import json, sys; print(json.load(sys.stdin)["run_dir"])')
+echo "trained: $run_dir"
+episodes=${OMT_EVAL_EPISODES:-20}
+for scenes in "$quick_rooms" eval; do
+  name=$([ "$scenes" = eval ] && echo unseen || echo train)
+  "$bin/omt-learner" eval --checkpoint "$run_dir" --scenes "$scenes" --episodes "$episodes" --workers 2 \
+    --out "$run_dir/eval-$name" >/dev/null
+  "$bin/omt-learner" eval --model random --scenes "$scenes" --episodes "$episodes" --workers 2 \
+    --out "$run_dir/eval-$name-random" >/dev/null
+done
+.venv/bin/python - "$run_dir" "$episodes" <<'PY'
+import json, sys
+run, episodes = sys.argv[1:]
+def rate(path):
+    s = json.load(open(f"{run}/{path}/summary.json"))["all"]["overall"]
+    return f"{s['sr']:6.2f} {s['spl']:6.2f}  ({s['episodes']} episodes)"
+print(f"\nSR / SPL in %, {episodes} seeded episodes per (room, target), cap 300 (docs/evaluation.md):")
+for name, label in [("train", "training rooms (FloorPlan1, 201, 301, 401)"), ("unseen", "unseen rooms 22-26 of each type")]:
+    print(f"  {label}")
+    print(f"    OMT-4 (this run)  {rate('eval-' + name)}")
+    print(f"    Random            {rate('eval-' + name + '-random')}")
+PY

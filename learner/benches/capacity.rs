@@ -1,6 +1,7 @@
-//! Learner capacity alone: frames per second of `update` (batcher included) on synthetic rollouts of
-//! 5 steps with full memory prefixes, for OMT-32 and OMT-4 at F = 1280 (EfficientNet-Lite0) and several
-//! batch sizes. Printed as a table.
+//! Learner capacity alone: frames per second of `update` (batcher included) on synthetic rollouts with
+//! full memory prefixes, for OMT-32 and OMT-4 at F = 1280 (EfficientNet-Lite0) and several batch sizes:
+//! full 5-step rollouts, and a mix of 1 to 5 steps as a learner sees when episodes end early. Printed as
+//! a table.
 //!
 //! Run: `cargo bench -p omt-learner --bench capacity` (one CPU thread and libtorch's default, or CUDA
 //! when present).
@@ -17,8 +18,8 @@ use tch::Device;
 
 const F: usize = 1280;
 
-fn rollout(context: usize, seed: usize) -> Rollout {
-    let frames = context + 6;
+fn rollout(context: usize, seed: usize, steps: usize) -> Rollout {
+    let frames = context + steps + 1;
     let features: Vec<f32> = (0..frames * F).map(|i| ((i * 31 + seed * 7) % 97) as f32 / 32.0).collect();
     let grids: Vec<f32> =
         (0..frames * GRID_CELLS).map(|i| if (i + seed) % 53 == 0 { 0.7 } else { 0.0 }).collect();
@@ -33,11 +34,11 @@ fn rollout(context: usize, seed: usize) -> Rollout {
         features: Floats::from_f32(&features, Precision::F32),
         grids: Floats::from_f32(&grids, Precision::F32),
         steps: Steps {
-            actions: vec![0, 1, 2, 0, 1],
-            behaviour_logp: vec![-2.2; 5],
-            rewards: vec![-0.01; 5],
-            terminated: vec![false; 5],
-            truncated: vec![false; 5],
+            actions: (0..steps).map(|i| (i % 9) as u8).collect(),
+            behaviour_logp: vec![-2.2; steps],
+            rewards: vec![-0.01; steps],
+            terminated: vec![false; steps],
+            truncated: vec![false; steps],
         },
         target: Target { object: 14, word: vec![0.05; WORD_DIM] },
         recurrent: None,
@@ -49,16 +50,24 @@ fn main() {
     let device = Device::cuda_if_available();
     let default_threads = tch::get_num_threads();
     println!("device {device:?}");
-    println!("| model | CPU threads | rollouts/update | update (batcher + learn) | frames/s |");
-    println!("|---|---|---|---|---|");
+    println!(
+        "| model | CPU threads | rollouts/update | steps/rollout | update (batcher + learn) | frames/s |"
+    );
+    println!("|---|---|---|---|---|---|");
+    // Full 5-step rollouts, and the mix a learner sees when episodes end early (1 to 5 steps, mean 3):
+    // the batch is padded to its longest rollout, so short rollouts cost nearly as much as full ones.
+    type Mix = (&'static str, fn(usize) -> usize);
+    let mixes: [Mix; 2] = [("5", |_| 5), ("1-5 (mean 3)", |i| 1 + i % 5)];
     for (memory, threads) in [(32usize, 1), (32, default_threads), (4, 1), (4, default_threads)] {
         tch::set_num_threads(threads);
         let config = ModelConfig { memory, ..ModelConfig::default() };
         let mut model = Model::new(&config, F as i64, device).expect("OMT builds");
         let mut opt = RmsProp::new(trainable(&model), 0.99, 0.1);
         let a3c = A3cConfig::default();
-        for batch in [1usize, 4, 16] {
-            let rollouts: Vec<Rollout> = (0..batch).map(|i| rollout(model.context_len(), i)).collect();
+        for (batch, (mix, steps_of)) in [(1usize, mixes[0]), (4, mixes[0]), (16, mixes[0]), (16, mixes[1])] {
+            let rollouts: Vec<Rollout> =
+                (0..batch).map(|i| rollout(model.context_len(), i, steps_of(i))).collect();
+            let frames: usize = rollouts.iter().map(|r| r.steps.len()).sum();
             let reps = 5;
             let mut times = Vec::new();
             for rep in 0..=reps {
@@ -72,9 +81,9 @@ fn main() {
             times.sort_by(f64::total_cmp);
             let t = times[times.len() / 2];
             println!(
-                "| OMT-{memory} | {threads} | {batch} | {:.1} ms | {:.0} |",
+                "| OMT-{memory} | {threads} | {batch} | {mix} | {:.1} ms | {:.0} |",
                 t * 1e3,
-                (batch * 5) as f64 / t
+                frames as f64 / t
             );
         }
     }

@@ -301,6 +301,10 @@ struct TrainCli {
     /// libtorch CPU threads of the learner (one is fastest on a small shared machine).
     #[arg(long, default_value_t = 1)]
     threads: usize,
+    /// Benchmarking: accept and count rollouts without updating (the weights never change), to measure
+    /// what the actors and the transport deliver alone.
+    #[arg(long)]
+    consume_only: bool,
 }
 
 /// Parses the command line and runs.
@@ -316,6 +320,7 @@ pub fn run() -> Result<()> {
                 max_seconds: t.max_seconds,
                 listen: t.listen,
                 threads: t.threads,
+                consume_only: t.consume_only,
             })?;
             println!("{}", serde_json::to_string(&summary)?);
             Ok(())

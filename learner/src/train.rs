@@ -61,6 +61,9 @@ pub struct TrainArgs {
     pub listen: Vec<String>,
     /// Learner libtorch threads.
     pub threads: usize,
+    /// Accept, count and drop rollouts without updating (weights never change): measures what the actors
+    /// and the transport deliver, for the benchmark table.
+    pub consume_only: bool,
 }
 
 /// What a finished `train` reports (also written to `summary.json`).
@@ -344,7 +347,7 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
     tch::manual_seed(config.run.seed as i64);
     let mut model = omt_sim::relations::build_model(&config.model, feature_dim as i64, dev, key.scene_seed)?;
     let params = trainable(&model);
-    let learns = !params.is_empty();
+    let learns = !params.is_empty() && !args.consume_only;
     let mut opt = RmsProp::new(params, config.optim.alpha, config.optim.eps);
 
     let (mut frames, mut updates, mut version, mut counters) = (0u64, 0u64, 0u64, Counters::default());

@@ -1,0 +1,70 @@
+#!/usr/bin/env bash
+# End-to-end throughput table: one learner and N actors (separate processes over Zenoh on loopback) for
+# N in ACTORS (default "1 2 4"), each for SECS seconds (default 40), in two modes:
+#   train   - the learner trains (the real run),
+#   consume - the learner only accepts and counts rollouts (`--consume-only`): what the actors and the
+#             transport deliver without a learner to wait for.
+# Prints a markdown table: learner frames/s (steady state, after a 5 s warm-up), the actors' own steps/s,
+# Zenoh bytes per step and the share of actor time spent publishing (encode + put) and paused by the
+# learner's flow control. Learner capacity alone is `cargo bench -p omt-learner --bench capacity`.
+#
+# Environment: SECS, ACTORS, LEARNER_THREADS (the learner's libtorch threads, default 1), OUT.
+# Environment: SECS, ACTORS, LEARNER_THREADS (the learner's libtorch threads, default 1), OUT.
+# Usage: bash deploy/bench_e2e.sh [config]   (default config/quick.toml; builds nothing: run
+#        `cargo build --release --bins` first)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+CONFIG=${1:-config/quick.toml}
+SECS=${SECS:-40}
+ACTORS=${ACTORS:-"1 2 4"}
+BIN=target/release
+OUT=${OUT:-/tmp/omt-bench}
+for b in omt-learner omt-actor; do
+  [ -x "$BIN/$b" ] || { echo "missing $BIN/$b (fix: cargo build --release --bins)" >&2; exit 1; }
+done
+rm -rf "$OUT" && mkdir -p "$OUT"
+echo "| mode | actors | learner frames/s | actors' steps/s (sum) | bytes/step | publishing % | paused % |"
+echo "|---|---|---|---|---|---|---|"
+for mode in train consume; do
+  for n in $ACTORS; do
+    run="$mode-$n"
+    extra=()
+    [ "$mode" = consume ] && extra=(--consume-only)
+    RUST_LOG=info "$BIN/omt-learner" train --config "$CONFIG" --run-dir "$OUT/$run" \
+      --listen tcp/127.0.0.1:0 --threads "${LEARNER_THREADS:-1}" --max-seconds $((SECS + 20)) "${extra[@]}" >"$OUT/$run.learner.out" 2>"$OUT/$run.learner.log" &
+    learner=$!
+    port=""
+    for _ in $(seq 100); do
+      port=$(grep -o 'listening on \["tcp/127.0.0.1:[0-9]*' "$OUT/$run.learner.log" 2>/dev/null | grep -o '[0-9]*$' || true)
+      [ -n "$port" ] && break
+      sleep 0.2
+    done
+    [ -n "$port" ] || { echo "learner did not start; see $OUT/$run.learner.log" >&2; exit 1; }
+    pids=()
+    for i in $(seq 0 $((n - 1))); do
+      RUST_LOG=info "$BIN/omt-actor" --config "$CONFIG" --run-id "$run" --connect "tcp/127.0.0.1:$port" \
+        --actor-id "$i" 2>"$OUT/$run.actor$i.log" &
+      pids+=($!)
+    done
+    sleep "$SECS"
+    kill -TERM "${pids[@]}" 2>/dev/null || true
+    wait "${pids[@]}" 2>/dev/null || true
+    kill -TERM "$learner" 2>/dev/null || true
+    wait "$learner" 2>/dev/null || true
+    python3 - "$OUT" "$run" "$mode" "$n" <<'PY'
+import json, re, sys, glob
+out, run, mode, n = sys.argv[1:]
+ups = [json.loads(l) for l in open(f"{out}/{run}/updates.jsonl")]
+steady = [u for u in ups if u["elapsed_s"] >= 5.0] or ups
+fps = (steady[-1]["frames"] - steady[0]["frames"]) / max(steady[-1]["elapsed_s"] - steady[0]["elapsed_s"], 1e-9)
+rates, bytes_, pub, paused = [], [], [], []
+for log in glob.glob(f"{out}/{run}.actor*.log"):
+    text = open(log).read()
+    m = re.search(r"\(([0-9.]+) steps/s\).*?([0-9.]+) bytes/step published, time publishing ([0-9.]+) %, paused by the learner ([0-9.]+) %", text)
+    if m:
+        rates.append(float(m.group(1))); bytes_.append(float(m.group(2))); pub.append(float(m.group(3))); paused.append(float(m.group(4)))
+avg = lambda xs: sum(xs) / len(xs) if xs else float("nan")
+print(f"| {mode} | {n} | {fps:.0f} | {sum(rates):.0f} | {avg(bytes_):.0f} | {avg(pub):.1f} | {avg(paused):.1f} |")
+PY
+  done
+done
