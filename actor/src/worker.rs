@@ -145,6 +145,7 @@ pub fn run(args: &ActorArgs) -> Result<()> {
         clip_rewards: false,
         max_steps_train: config.env.train_episode_cap,
         max_steps_eval: config.env.eval_episode_cap,
+        bbox_reward_scale: config.env.bbox_reward_scale,
         ..TaskConfig::default()
     };
     let k = config.actor.envs;

@@ -111,6 +111,9 @@ pub struct EnvConfig {
     /// Clip each reward to [-1, 1] before the loss, as the reference code does (so success counts +1,
     /// not the paper's +5). The paper's results were trained this way.
     pub clip_rewards: bool,
+    /// Factor on the S_bbox reward of training episodes (1 = the paper's eq. 6, the target box's share of
+    /// the image).
+    pub bbox_reward_scale: f32,
 }
 
 impl Default for EnvConfig {
@@ -121,6 +124,7 @@ impl Default for EnvConfig {
             train_episode_cap: 200,
             eval_episode_cap: 300,
             clip_rewards: true,
+            bbox_reward_scale: 1.0,
         }
     }
 }
@@ -417,9 +421,13 @@ impl Config {
                     rooms: ["FloorPlan1", "FloorPlan201", "FloorPlan301", "FloorPlan401"]
                         .map(String::from)
                         .to_vec(),
+                    // At this budget the paper's S_bbox is too small to keep the policy from ending every
+                    // episode at once (docs/training.md); x5 is about the reference code's effective
+                    // magnitude (its box height |y1 + y2| inflates the area several times).
+                    bbox_reward_scale: 5.0,
                     ..paper.env
                 },
-                a3c: A3cConfig { total_frames: 150_000, ..paper.a3c },
+                a3c: A3cConfig { total_frames: 450_000, ..paper.a3c },
                 learner: LearnerConfig { checkpoint_every_updates: 200, ..paper.learner },
                 actor: ActorConfig { envs: 4, ..paper.actor },
                 ..paper
@@ -510,6 +518,10 @@ impl Config {
                 "0".into(),
                 "use a positive step cap (reference: 200 and 300)",
             );
+        }
+        let scale = self.env.bbox_reward_scale;
+        if !(scale.is_finite() && scale >= 0.0) {
+            return bad("env.bbox_reward_scale", scale.to_string(), "use a finite factor >= 0 (paper: 1)");
         }
         let a = &self.a3c;
         if !(1..=512).contains(&a.max_t) {

@@ -25,6 +25,8 @@ pub struct TaskConfig {
     pub success_reward: f32,
     /// Reward of a step that is neither a success nor a new largest target box.
     pub step_reward: f32,
+    /// Factor on the S_bbox reward (1 = the paper's eq. 6: the box's share of the image).
+    pub bbox_reward_scale: f32,
     /// Clip every reward to [-1, 1] as the reference code does (so success gives +1); the paper does not.
     pub clip_rewards: bool,
     /// Episode cap in training (reference code).
@@ -39,6 +41,7 @@ impl Default for TaskConfig {
             visibility_distance: 1.5,
             success_reward: 5.0,
             step_reward: -0.01,
+            bbox_reward_scale: 1.0,
             clip_rewards: false,
             max_steps_train: 200,
             max_steps_eval: 300,
@@ -152,7 +155,7 @@ impl Episode {
             let area = target_area(after, self.target, width, height);
             if area > self.best_area {
                 self.best_area = area;
-                out.reward = area;
+                out.reward = area * cfg.bbox_reward_scale;
             }
             out.truncated = self.steps >= self.max_steps;
         }
@@ -213,7 +216,12 @@ mod tests {
         // Clipping turns success into +1.
         let clip = TaskConfig { clip_rewards: true, ..TaskConfig::default() };
         let o = Episode::new(bowl, 200).step(&clip, Action::Done, &[det("Bowl", [0, 0, 10, 10], 1.0)], W, H);
-        assert_eq!(o.reward, 1.0);
+        assert_eq!(o.reward, 1.0); // A scaled S_bbox: the box's share times the factor; the step penalty and success are unchanged.
+        let scaled = TaskConfig { bbox_reward_scale: 5.0, ..TaskConfig::default() };
+        let mut ep3 = Episode::new(bowl, 200);
+        let o = ep3.step(&scaled, Action::MoveAhead, &[det("Bowl", [0, 0, 200, 150], 1.2)], W, H);
+        assert!((o.reward - 1.25).abs() < 1e-6);
+        assert_eq!(ep3.step(&scaled, Action::MoveAhead, &[], W, H).reward, -0.01);
     }
 
     #[test]
