@@ -428,6 +428,10 @@ impl Config {
                     ..paper.env
                 },
                 a3c: A3cConfig { total_frames: 450_000, ..paper.a3c },
+                // The summed batch loss steps like 16 of the reference's updates at once; at the paper's
+                // 7e-4 the quick runs' policy entropy collapsed now and then, at 2e-4 they learn steadily
+                // (docs/training.md).
+                optim: OptimConfig { lr: 2e-4, ..paper.optim },
                 learner: LearnerConfig { checkpoint_every_updates: 200, ..paper.learner },
                 actor: ActorConfig { envs: 4, ..paper.actor },
                 ..paper
