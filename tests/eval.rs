@@ -27,15 +27,7 @@ fn fixture() -> Fixture {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().to_owned();
     let rooms = dir.join("rooms");
-    let status = Command::new(omt_tests::bin("omt-sim"))
-        .args(["build", "--scenes", ROOMS, "--width", "96", "--height", "72", "--input-size", "64x48"])
-        .arg("--out")
-        .arg(&rooms)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(status.success(), "omt-sim build failed");
+    omt_tests::build_tiny_rooms(&rooms, ROOMS);
     let mut config = Config::preset(Preset::Quick);
     config.env.dataset_dir = rooms.clone();
     let meta = omt_sim::dataset::read_meta(&omt_sim::dataset::room_path(&rooms, "FloorPlan22")).unwrap();

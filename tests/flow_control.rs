@@ -48,25 +48,7 @@ fn max_queue(dir: &Path, rooms: &Path, backlog_limit: usize) -> u64 {
 fn a_long_queue_pauses_the_actors() {
     let tmp = tempfile::tempdir().unwrap();
     let rooms = tmp.path().join("rooms");
-    let status = Command::new(omt_tests::bin("omt-sim"))
-        .args([
-            "build",
-            "--scenes",
-            "FloorPlan401",
-            "--width",
-            "96",
-            "--height",
-            "72",
-            "--input-size",
-            "64x48",
-        ])
-        .arg("--out")
-        .arg(&rooms)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(status.success(), "omt-sim build failed");
+    omt_tests::build_tiny_rooms(&rooms, "FloorPlan401");
     let paused = max_queue(tmp.path(), &rooms, 6);
     let free = max_queue(tmp.path(), &rooms, 0);
     eprintln!("largest queue: {paused} rollouts with flow control (limit 6), {free} without");

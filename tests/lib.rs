@@ -1,4 +1,5 @@
-//! Helpers for omt's integration tests: locate the real binaries that `cargo build` produced.
+//! Helpers for omt's integration tests: locate the real binaries that `cargo build` produced, and build
+//! the tiny rooms the tests train and evaluate on.
 
 use std::path::PathBuf;
 
@@ -11,4 +12,17 @@ pub fn bin(name: &str) -> PathBuf {
     let path = dir.join(name);
     assert!(path.exists(), "{} not built: run `cargo build --release --bins` first", path.display());
     path
+}
+
+/// Builds `scenes` (comma-separated room names) with the real `omt-sim build` into `out` at the tiny size
+/// the integration tests use (96x72 views, 64x48 encoder input); panics with omt-sim's stderr on failure.
+pub fn build_tiny_rooms(out: &std::path::Path, scenes: &str) {
+    let output = std::process::Command::new(bin("omt-sim"))
+        .args(["build", "--scenes", scenes, "--width", "96", "--height", "72", "--input-size", "64x48"])
+        .arg("--out")
+        .arg(out)
+        .stdin(std::process::Stdio::null())
+        .output()
+        .expect("run omt-sim build");
+    assert!(output.status.success(), "omt-sim build failed:\n{}", String::from_utf8_lossy(&output.stderr));
 }

@@ -17,16 +17,7 @@ fn modified(p: &Path) -> SystemTime {
 fn tables_train_evaluate_and_resume() {
     let tmp = tempfile::tempdir().unwrap();
     let rooms = tmp.path().join("rooms");
-    let status = Command::new(omt_tests::bin("omt-sim"))
-        .args(["build", "--scenes", "FloorPlan1,FloorPlan22"])
-        .args(["--width", "96", "--height", "72", "--input-size", "64x48"])
-        .arg("--out")
-        .arg(&rooms)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(status.success(), "omt-sim build failed");
+    omt_tests::build_tiny_rooms(&rooms, "FloorPlan1,FloorPlan22");
     let mut config = Config::preset(Preset::Quick);
     config.env.dataset_dir = rooms;
     config.env.rooms = vec!["FloorPlan1".into()];

@@ -120,24 +120,7 @@ fn put_garbage(endpoint: &str) {
 fn learner_and_one_actor_train_checkpoint_and_resume() {
     let tmp = tempfile::tempdir().unwrap();
     let rooms = tmp.path().join("rooms");
-    let status = Command::new(omt_tests::bin("omt-sim"))
-        .args([
-            "build",
-            "--scenes",
-            "FloorPlan401",
-            "--width",
-            "96",
-            "--height",
-            "72",
-            "--input-size",
-            "64x48",
-        ])
-        .arg("--out")
-        .arg(&rooms)
-        .stdout(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(status.success(), "omt-sim build failed");
+    omt_tests::build_tiny_rooms(&rooms, "FloorPlan401");
 
     let run_dir = tmp.path().join("run");
     let config = tmp.path().join("config.toml");
