@@ -7,6 +7,18 @@ cd "$root"
 export CARGO_BUILD_JOBS="${CARGO_BUILD_JOBS:-2}"
 step() { echo "== $* ($(date +%H:%M:%S))"; }
 
+# cargo gives rustc /dev/null as stdin when it probes the target; if something replaced the device
+# with a plain file, that file's text is compiled and every build fails with "unknown start of token".
+if [[ ! -c /dev/null ]]; then
+  if [[ "$(id -u)" == 0 ]] && rm -f /dev/null && mknod -m 666 /dev/null c 1 3; then
+    echo "omt test: /dev/null was a plain file (something renamed a file over it); restored the device" >&2
+  else
+    echo "omt test: /dev/null is not the null device (a plain file replaced it), so cargo cannot build." >&2
+    echo "  Fix, as root: rm /dev/null && mknod -m 666 /dev/null c 1 3" >&2
+    exit 1
+  fi
+fi
+
 step "set-up"
 bash deploy/setup.sh
 step "rustfmt"

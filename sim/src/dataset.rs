@@ -273,7 +273,17 @@ pub fn write_room(path: &Path, arrays: &RoomArrays<'_>) -> Result<(), DatasetErr
 }
 
 /// Writes `bytes` to a temporary sibling of `path`, syncs it and renames it over `path`.
+///
+/// A `path` that exists and is not a regular file (`/dev/null`, a FIFO, `/dev/stdout`) is written
+/// in place: renaming over it would replace a device node with a plain file, for every process.
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {
+    if std::fs::metadata(path).is_ok_and(|m| !m.is_file() && !m.is_dir()) {
+        return std::fs::OpenOptions::new()
+            .write(true)
+            .open(path)
+            .and_then(|mut f| f.write_all(bytes))
+            .map_err(io(path));
+    }
     let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).map_err(io(dir))?;
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
@@ -672,5 +682,29 @@ mod tests {
         assert!(RoomData::load(&path, None).unwrap_err().to_string().contains("not a valid"));
         let missing = room_path(dir.path(), "FloorPlan2");
         assert!(RoomData::load(&missing, None).unwrap_err().to_string().contains("FloorPlan2"));
+    }
+
+    #[test]
+    fn atomic_writes_replace_files_but_write_into_fifos_and_devices() {
+        use std::os::unix::fs::FileTypeExt;
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("a.bin");
+        std::fs::write(&file, b"old").unwrap();
+        write_atomically(&file, b"new").unwrap();
+        assert_eq!(std::fs::read(&file).unwrap(), b"new");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1, "no temporary file left");
+
+        let fifo = dir.path().join("pipe");
+        let made = std::process::Command::new("mkfifo").arg(&fifo).status().unwrap();
+        assert!(made.success());
+        let reader = {
+            let fifo = fifo.clone();
+            std::thread::spawn(move || std::fs::read(fifo).unwrap())
+        };
+        write_atomically(&fifo, b"through the pipe").unwrap();
+        // Checked before the join: a replaced FIFO would leave the reader waiting for ever.
+        let kind = std::fs::symlink_metadata(&fifo).unwrap().file_type();
+        assert!(kind.is_fifo(), "the FIFO was replaced by {kind:?}");
+        assert_eq!(reader.join().unwrap(), b"through the pipe");
     }
 }
