@@ -4,12 +4,15 @@
 #   train   - the learner trains (the real run),
 #   consume - the learner only accepts and counts rollouts (`--consume-only`): what the actors and the
 #             transport deliver without a learner to wait for.
-# Prints a markdown table: learner frames/s (steady state, after a 5 s warm-up), the actors' own steps/s,
-# Zenoh bytes per step and the share of actor time spent publishing (encode + put) and paused by the
-# learner's flow control. Learner capacity alone is `cargo bench -p omt-learner --bench capacity`.
+# Prints a markdown table: learner frames/s (steady state, after a 5 s warm-up); in train mode also the
+# learner's capacity on the very rollouts it received (they are recorded with --record-rollouts and
+# replayed afterwards by `omt-learner replay` with nothing else running) and the share of it the run
+# reached; the actors' own steps/s, Zenoh bytes per step and the share of actor time spent publishing
+# (encode + put) and paused by the learner's flow control. Synthetic learner capacity is
+# `cargo bench -p omt-learner --bench capacity`.
 #
-# Environment: SECS, ACTORS, LEARNER_THREADS (the learner's libtorch threads, default 1), OUT.
-# Environment: SECS, ACTORS, LEARNER_THREADS (the learner's libtorch threads, default 1), OUT.
+# Environment: SECS, ACTORS, LEARNER_THREADS (the learner's libtorch threads, default 1), OUT,
+# REPLAY_SECS (default 20), RECORD_MB (default 400).
 # Usage: bash deploy/bench_e2e.sh [config]   (default config/quick.toml; builds nothing: run
 #        `cargo build --release --bins` first)
 set -euo pipefail
@@ -23,13 +26,14 @@ for b in omt-learner omt-actor; do
   [ -x "$BIN/$b" ] || { echo "missing $BIN/$b (fix: cargo build --release --bins)" >&2; exit 1; }
 done
 rm -rf "$OUT" && mkdir -p "$OUT"
-echo "| mode | actors | learner frames/s | actors' steps/s (sum) | bytes/step | publishing % | paused % |"
-echo "|---|---|---|---|---|---|---|"
+echo "| mode | actors | learner frames/s | learner alone on these rollouts | share | actors' steps/s (sum) | bytes/step | publishing % | paused % |"
+echo "|---|---|---|---|---|---|---|---|---|"
 for mode in train consume; do
   for n in $ACTORS; do
     run="$mode-$n"
     extra=()
     [ "$mode" = consume ] && extra=(--consume-only)
+    [ "$mode" = train ] && extra=(--record-rollouts "$OUT/$run.rec" --record-max-mb "${RECORD_MB:-400}")
     RUST_LOG=info "$BIN/omt-learner" train --config "$CONFIG" --run-dir "$OUT/$run" \
       --listen tcp/127.0.0.1:0 --threads "${LEARNER_THREADS:-1}" --max-seconds $((SECS + 20)) "${extra[@]}" >"$OUT/$run.learner.out" 2>"$OUT/$run.learner.log" &
     learner=$!
@@ -51,9 +55,16 @@ for mode in train consume; do
     wait "${pids[@]}" 2>/dev/null || true
     kill -TERM "$learner" 2>/dev/null || true
     wait "$learner" 2>/dev/null || true
-    python3 - "$OUT" "$run" "$mode" "$n" <<'PY'
+    alone=""
+    if [ "$mode" = train ]; then
+      "$BIN/omt-learner" replay --config "$CONFIG" --rollouts "$OUT/$run.rec" --seconds "${REPLAY_SECS:-20}" \
+        --threads "${LEARNER_THREADS:-1}" >"$OUT/$run.replay.json" 2>"$OUT/$run.replay.log"
+      alone="$OUT/$run.replay.json"
+      rm -f "$OUT/$run.rec"
+    fi
+    python3 - "$OUT" "$run" "$mode" "$n" "$alone" <<'PY'
 import json, re, sys, glob
-out, run, mode, n = sys.argv[1:]
+out, run, mode, n, alone = sys.argv[1:]
 ups = [json.loads(l) for l in open(f"{out}/{run}/updates.jsonl")]
 steady = [u for u in ups if u["elapsed_s"] >= 5.0] or ups
 fps = (steady[-1]["frames"] - steady[0]["frames"]) / max(steady[-1]["elapsed_s"] - steady[0]["elapsed_s"], 1e-9)
@@ -64,7 +75,12 @@ for log in glob.glob(f"{out}/{run}.actor*.log"):
     if m:
         rates.append(float(m.group(1))); bytes_.append(float(m.group(2))); pub.append(float(m.group(3))); paused.append(float(m.group(4)))
 avg = lambda xs: sum(xs) / len(xs) if xs else float("nan")
-print(f"| {mode} | {n} | {fps:.0f} | {sum(rates):.0f} | {avg(bytes_):.0f} | {avg(pub):.1f} | {avg(paused):.1f} |")
+cap = share = ""
+if alone:
+    rep = json.load(open(alone))
+    cap = f"{rep['fps']:.0f} ({100 * rep['real_fraction']:.0f} % real steps)"
+    share = f"{100 * fps / rep['fps']:.0f} %"
+print(f"| {mode} | {n} | {fps:.0f} | {cap} | {share} | {sum(rates):.0f} | {avg(bytes_):.0f} | {avg(pub):.1f} | {avg(paused):.1f} |")
 PY
   done
 done

@@ -142,8 +142,10 @@ fn learner_and_one_actor_train_checkpoint_and_resume() {
     let learner_args = ["train", "--config", &config_s, "--run-dir", &run_s, "--listen", &endpoint];
 
     let mut kids = Children(Vec::new());
+    let recording = tmp.path().join("rollouts.rec");
+    let recording_s = recording.display().to_string();
     let mut first: Vec<&str> = learner_args.to_vec();
-    first.extend(["--max-seconds", "90"]);
+    first.extend(["--max-seconds", "90", "--record-rollouts", &recording_s]);
     kids.0.push(("learner", spawn("omt-learner", &first, &tmp.path().join("learner1.log"))));
     kids.0.push((
         "actor",
@@ -160,6 +162,10 @@ fn learner_and_one_actor_train_checkpoint_and_resume() {
         let seen = lines(&updates).iter().any(|l| l["actor_version_max"].as_u64().unwrap_or(0) >= 1);
         (seen && !checkpoints(&run_dir).is_empty()).then_some(())
     });
+    // The actor lowered its own priority to actor.nice (default 19): field 19 of /proc/PID/stat.
+    let stat = std::fs::read_to_string(format!("/proc/{}/stat", kids.get("actor").id())).unwrap();
+    let nice: i32 = stat.rsplit_once(')').unwrap().1.split_whitespace().nth(16).unwrap().parse().unwrap();
+    assert_eq!(nice, 19, "actor niceness from {stat}");
 
     put_garbage(&endpoint);
     wait_until(20, "the garbage payload counted as rejected (bad_magic)", || {
@@ -193,6 +199,21 @@ fn learner_and_one_actor_train_checkpoint_and_resume() {
         "the SIGTERM checkpoint is not the last state"
     );
     let lines1 = lines(&updates).len();
+
+    // The recorded rollouts replay through the learner's update alone (the learner-capacity benchmark).
+    let out = Command::new(omt_tests::bin("omt-learner"))
+        .args(["replay", "--config", &config_s, "--rollouts", &recording_s, "--seconds", "1"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "replay failed: {}", String::from_utf8_lossy(&out.stderr));
+    let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let recorded = report["rollouts"].as_u64().unwrap();
+    assert_eq!(
+        recorded,
+        c["accepted"].as_u64().unwrap(),
+        "every accepted rollout recorded: {report} vs {s1}"
+    );
+    assert!(report["updates"].as_u64().unwrap() > 0 && report["fps"].as_f64().unwrap() > 0.0, "{report}");
 
     // Resume on the same endpoint; the running actor follows the new learner epoch on its own.
     let mut second: Vec<&str> = learner_args.to_vec();

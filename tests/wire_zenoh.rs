@@ -1,6 +1,7 @@
 //! The wire over real Zenoh sessions on loopback, in one process: the learner's weight queryable answers
 //! a late joiner, a multi-megabyte `Block` publication arrives intact, a garbage payload on a rollout key
-//! is rejected and counted while a valid rollout is accepted, and an actor outlives a learner restart.
+//! is rejected and counted while a valid rollout is accepted, an actor outlives a learner restart, and
+//! the learner's publisher thread sends the newest of versions handed over faster than it can send.
 //! Every await sits under a timeout, so a lost message fails the test instead of hanging it.
 
 use std::future::IntoFuture;
@@ -13,7 +14,7 @@ use omt_common::wire::{
     WORD_DIM,
 };
 use omt_learner::accounting::{Counters, Verdict};
-use omt_learner::broadcast::Broadcaster;
+use omt_learner::broadcast::{BackgroundPublisher, Broadcaster};
 use omt_learner::net::RolloutInbox;
 
 const RUN: &str = "wire-zenoh-test";
@@ -153,4 +154,47 @@ async fn actor_survives_a_learner_restart() {
 
     within(10, "actor close", actor.close()).await.unwrap();
     within(10, "learner close", learner.close()).await.unwrap();
+}
+
+#[test]
+fn the_publisher_thread_sends_the_newest_version_and_counts_the_rest() {
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let z = zenoh_config(free_port());
+    let learner = rt.block_on(within(10, "learner open", omt_learner::net::open_session(&z))).unwrap();
+    let broadcaster =
+        rt.block_on(within(10, "broadcaster", Broadcaster::declare(&learner, codec()))).unwrap();
+    let actor = rt.block_on(within(10, "actor open", omt_actor::net::open_session(&z))).unwrap();
+    let mut source =
+        rt.block_on(within(10, "weight source", WeightSource::declare(&actor, codec()))).unwrap();
+    let sent = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let publisher = {
+        let sent = sent.clone();
+        BackgroundPublisher::start(broadcaster, rt.handle().clone(), move |v, _| sent.lock().unwrap().push(v))
+            .unwrap()
+    };
+    // Ten 4 MiB versions handed over at once: the thread is still sending the first when the others
+    // arrive, so some are superseded; the last one always goes out, and every one is counted once.
+    let versions: Vec<Weights> = (1..=10).map(|v| weights(1, v, 1 << 20)).collect();
+    for w in versions {
+        publisher.offer(w);
+    }
+    assert!(publisher.flush(Duration::from_secs(30)), "the publisher thread did not finish");
+    let stats = publisher.stats();
+    assert_eq!(stats.published + stats.superseded, 10, "{stats:?}");
+    assert!(stats.superseded > 0 && stats.failed == 0, "{stats:?}");
+    let versions = sent.lock().unwrap().clone();
+    assert_eq!(versions.last(), Some(&10));
+    assert!(versions.windows(2).all(|w| w[0] < w[1]), "sent out of order: {versions:?}");
+    let newest = rt.block_on(within(20, "newest version", async {
+        loop {
+            let w = source.next_newer().await.expect("subscriber closed");
+            if w.version == 10 {
+                return w;
+            }
+        }
+    }));
+    assert!(newest == weights(1, 10, 1 << 20), "version 10 arrived altered");
+    drop(publisher);
+    rt.block_on(within(10, "actor close", actor.close())).unwrap();
+    rt.block_on(within(10, "learner close", learner.close())).unwrap();
 }

@@ -205,13 +205,13 @@ impl WeightSource {
     /// The newest valid broadcast that has already arrived and is newer than the current version, without
     /// waiting; older or invalid payloads are skipped.
     pub fn try_newer(&mut self) -> Option<Weights> {
-        let mut newest = None;
+        let mut arrived = Vec::new();
         while let Ok(Some(sample)) = self.sub.try_recv() {
-            if let Some(w) = self.accept(&sample.payload().to_bytes()) {
-                newest = Some(w);
-            }
+            arrived.push(sample);
         }
-        newest
+        // Newest first: each payload is ~10 MB to decode and check, and an older one is only needed when
+        // the newer ones are invalid.
+        arrived.iter().rev().find_map(|sample| self.accept(&sample.payload().to_bytes()))
     }
 
     /// Waits for the next broadcast newer than the current version.

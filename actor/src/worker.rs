@@ -115,6 +115,22 @@ fn publish(
     None
 }
 
+/// Lowers this process's scheduling priority to `nice` (`actor.nice`; 0 leaves it). A failure only warns:
+/// the actor works at any priority.
+fn set_niceness(nice: i32) {
+    if nice == 0 {
+        return;
+    }
+    // SAFETY: setpriority(2) with PRIO_PROCESS and who = 0 changes only this process's niceness; it
+    // reads no memory of ours.
+    let rc = unsafe { libc::setpriority(libc::PRIO_PROCESS as _, 0, nice) };
+    if rc == 0 {
+        tracing::debug!("actor niceness {nice}");
+    } else {
+        tracing::warn!("setting niceness {nice} (actor.nice): {}", std::io::Error::last_os_error());
+    }
+}
+
 /// Runs one actor until SIGINT/SIGTERM (or `max_steps`).
 pub fn run(args: &ActorArgs) -> Result<()> {
     let mut config = Config::load(&args.config)?;
@@ -130,6 +146,7 @@ pub fn run(args: &ActorArgs) -> Result<()> {
     }
     check_run_id(&run_id).map_err(anyhow::Error::msg)?;
     tch::set_num_threads(config.actor.threads as i32);
+    set_niceness(config.actor.nice);
 
     let rooms = room_names(&config);
     let dataset = Arc::new(Dataset::open(&config.env.dataset_dir, &rooms, None).with_context(|| {

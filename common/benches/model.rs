@@ -118,6 +118,7 @@ fn seconds_per_learn(model: &Model) -> f64 {
         episode_start: starts,
         context: model.context_len(),
         lstm_state: None,
+        lengths: None,
     };
     let vars = model.var_store().trainable_variables();
     let pass = || {

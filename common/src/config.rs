@@ -266,6 +266,10 @@ pub struct ActorConfig {
     pub weights_query_timeout_ms: u64,
     /// Interval of the actor's stats heartbeat, in milliseconds.
     pub stats_interval_ms: u64,
+    /// Scheduling niceness the actor process sets itself at start (0 to 19; 0 leaves it as started).
+    /// Where actors and the learner share cores, the learner's update is the bottleneck and the actors
+    /// have slack: a nice actor yields the CPU to it (measured in docs/training.md).
+    pub nice: i32,
 }
 
 impl Default for ActorConfig {
@@ -278,6 +282,7 @@ impl Default for ActorConfig {
             weights_retry_max_ms: 2000,
             weights_query_timeout_ms: 5000,
             stats_interval_ms: 1000,
+            nice: 19,
         }
     }
 }
@@ -527,6 +532,13 @@ impl Config {
         if !(scale.is_finite() && scale >= 0.0) {
             return bad("env.bbox_reward_scale", scale.to_string(), "use a finite factor >= 0 (paper: 1)");
         }
+        if !(0..=19).contains(&self.actor.nice) {
+            return bad(
+                "actor.nice",
+                self.actor.nice.to_string(),
+                "use 0 (unchanged) to 19 (yield the most); a negative niceness would need root",
+            );
+        }
         let a = &self.a3c;
         if !(1..=512).contains(&a.max_t) {
             return bad("a3c.max_t", a.max_t.to_string(), "use 1 to 512 steps per rollout (reference: 5)");
@@ -719,6 +731,8 @@ mod tests {
         assert!(e.contains("FloorPlan22") && e.contains("unseen"), "{e}");
         let e = Config::from_toml("preset = \"fast\"\n", Path::new("m.toml")).unwrap_err().to_string();
         assert!(e.contains("fast") && e.contains("m.toml"), "{e}");
+        let e = Config::from_toml("[actor]\nnice = -5\n", Path::new("m.toml")).unwrap_err().to_string();
+        assert!(e.contains("actor.nice") && e.contains("root"), "{e}");
         let e = Config::load(Path::new("/nonexistent/omt.toml")).unwrap_err().to_string();
         assert!(e.contains("/nonexistent/omt.toml") && e.contains("--config"), "{e}");
     }

@@ -1,7 +1,8 @@
 //! Learner capacity alone: frames per second of `update` (batcher included) on synthetic rollouts with
 //! full memory prefixes, for OMT-32 and OMT-4 at F = 1280 (EfficientNet-Lite0) and several batch sizes:
-//! full 5-step rollouts, and a mix of 1 to 5 steps as a learner sees when episodes end early. Printed as
-//! a table.
+//! full 5-step rollouts, and a mix of 1 to 5 steps as a learner sees when episodes end early, padded
+//! to one length: with the padded positions skipped by the network (what `train` does) and, for
+//! comparison in the same run, computed. Printed as a table.
 //!
 //! Run: `cargo bench -p omt-learner --bench capacity` (one CPU thread and libtorch's default, or CUDA
 //! when present).
@@ -51,9 +52,9 @@ fn main() {
     let default_threads = tch::get_num_threads();
     println!("device {device:?}");
     println!(
-        "| model | CPU threads | rollouts/update | steps/rollout | update (batcher + learn) | frames/s |"
+        "| model | CPU threads | rollouts/update | steps/rollout | padding | update (batcher + learn) | frames/s |"
     );
-    println!("|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|");
     // Full 5-step rollouts, and the mix a learner sees when episodes end early (1 to 5 steps, mean 3):
     // the batch is padded to its longest rollout, so short rollouts cost nearly as much as full ones.
     type Mix = (&'static str, fn(usize) -> usize);
@@ -64,7 +65,14 @@ fn main() {
         let mut model = Model::new(&config, F as i64, device).expect("OMT builds");
         let mut opt = RmsProp::new(trainable(&model), 0.99, 0.1);
         let a3c = A3cConfig::default();
-        for (batch, (mix, steps_of)) in [(1usize, mixes[0]), (4, mixes[0]), (16, mixes[0]), (16, mixes[1])] {
+        let rows = [
+            (1usize, mixes[0], true),
+            (4, mixes[0], true),
+            (16, mixes[0], true),
+            (16, mixes[1], true),
+            (16, mixes[1], false),
+        ];
+        for (batch, (mix, steps_of), skip) in rows {
             let rollouts: Vec<Rollout> =
                 (0..batch).map(|i| rollout(model.context_len(), i, steps_of(i))).collect();
             let frames: usize = rollouts.iter().map(|r| r.steps.len()).sum();
@@ -72,7 +80,10 @@ fn main() {
             let mut times = Vec::new();
             for rep in 0..=reps {
                 let start = Instant::now();
-                let g = build(&rollouts, model.context_len(), F, None, 0.7, true, device).expect("batch");
+                let mut g = build(&rollouts, model.context_len(), F, None, 0.7, true, device).expect("batch");
+                if !skip {
+                    g.input.lengths = None;
+                }
                 update(&mut model, &mut opt, &[g], &a3c, 7e-4).expect("update");
                 if rep > 0 {
                     times.push(start.elapsed().as_secs_f64());
@@ -81,7 +92,14 @@ fn main() {
             times.sort_by(f64::total_cmp);
             let t = times[times.len() / 2];
             println!(
-                "| OMT-{memory} | {threads} | {batch} | {mix} | {:.1} ms | {:.0} |",
+                "| OMT-{memory} | {threads} | {batch} | {mix} | {} | {:.1} ms | {:.0} |",
+                if mix == "5" {
+                    "none"
+                } else if skip {
+                    "skipped"
+                } else {
+                    "computed"
+                },
                 t * 1e3,
                 frames as f64 / t
             );

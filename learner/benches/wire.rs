@@ -138,6 +138,7 @@ fn f16_effect() {
             episode_start: episode_start.clone(),
             context: context as usize,
             lstm_state: None,
+            lengths: None,
         };
         let out = model.learn_forward(&batch, false).expect("learn_forward");
         let rewards = Tensor::from_slice(&values((r * n) as usize, 14, 0.02)) - 0.01;

@@ -120,6 +120,7 @@ pub fn build(
     let (mut actions, mut logp, mut rewards, mut discounts, mut cont, mut mask) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut real_steps = 0;
+    let mut lengths = Vec::with_capacity(r);
     for (i, ro) in rollouts.iter().enumerate() {
         if ro.feature_dim as usize != feature_dim {
             return Err(BatchError::FeatureDim {
@@ -157,6 +158,7 @@ pub fn build(
         // step; the mask keeps the padded steps out of the loss.
         let len = ro.steps.len();
         real_steps += len;
+        lengths.push(len);
         mask.extend((0..n).map(|t| if t < len { 1f32 } else { 0.0 }));
         let fill = n - len;
         actions.extend(std::iter::repeat_n(0i64, fill));
@@ -175,6 +177,7 @@ pub fn build(
             episode_start,
             context: context_len,
             lstm_state,
+            lengths: Some(lengths),
         },
         actions: Tensor::from_slice(&actions).view([ri, ni]).to_kind(Kind::Int64).to_device(device),
         behaviour_logp: rn(&logp),

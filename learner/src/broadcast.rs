@@ -2,8 +2,15 @@
 //! `CongestionControl::Block` (multi-megabyte messages are lost under Zenoh's default `Drop`), and the
 //! latest encoded version is kept for the queryable `omt/<run>/weights/latest`, which answers actors that
 //! join late or reconnect, so none waits for the next broadcast.
+//!
+//! [`BackgroundPublisher`] runs a [`Broadcaster`] on its own thread: the update loop only copies the
+//! weights out of the model and hands them over; encoding (~10 MB) and sending happen beside the next
+//! update. A version handed over while the previous one is still being sent replaces any version still
+//! waiting, so the thread always sends the newest and never queues.
 
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Condvar, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
 
 use omt_common::wire::{keys, Codec, Weights};
 use zenoh::pubsub::Publisher;
@@ -77,6 +84,134 @@ impl Broadcaster {
     /// Version the queryable currently serves.
     pub fn latest_version(&self) -> Option<u64> {
         self.latest.lock().unwrap_or_else(|p| p.into_inner()).as_ref().map(|(v, _)| *v)
+    }
+}
+
+/// What the publishing thread has done so far.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PublisherStats {
+    /// Versions sent.
+    pub published: u64,
+    /// Versions replaced by a newer one before they were sent.
+    pub superseded: u64,
+    /// Versions whose encoding or sending failed (each is logged).
+    pub failed: u64,
+    /// Time spent encoding and sending.
+    pub busy: Duration,
+    /// Bytes of the last version sent.
+    pub last_bytes: usize,
+}
+
+#[derive(Default)]
+struct Slot {
+    pending: Option<Weights>,
+    busy: bool,
+    stop: bool,
+    stats: PublisherStats,
+}
+
+type SharedSlot = Arc<(Mutex<Slot>, Condvar)>;
+
+fn lock(slot: &Mutex<Slot>) -> std::sync::MutexGuard<'_, Slot> {
+    slot.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// A [`Broadcaster`] on its own thread (see the module docs).
+pub struct BackgroundPublisher {
+    slot: SharedSlot,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl BackgroundPublisher {
+    /// Moves `broadcaster` onto a new thread that sends through `rt`. `on_published(version, bytes)` runs
+    /// on that thread after each version has gone out.
+    pub fn start(
+        broadcaster: Broadcaster,
+        rt: tokio::runtime::Handle,
+        on_published: impl Fn(u64, usize) + Send + 'static,
+    ) -> std::io::Result<BackgroundPublisher> {
+        let slot: SharedSlot = Arc::default();
+        let shared = slot.clone();
+        let thread = std::thread::Builder::new().name("omt-weights".into()).spawn(move || loop {
+            let weights = {
+                let (m, cv) = &*shared;
+                let mut s = lock(m);
+                while s.pending.is_none() && !s.stop {
+                    s = cv.wait(s).unwrap_or_else(|p| p.into_inner());
+                }
+                match s.pending.take() {
+                    Some(w) => {
+                        s.busy = true;
+                        w
+                    }
+                    None => return,
+                }
+            };
+            let since = Instant::now();
+            let sent = rt.block_on(broadcaster.publish(&weights));
+            let (m, cv) = &*shared;
+            let mut s = lock(m);
+            s.busy = false;
+            s.stats.busy += since.elapsed();
+            match sent {
+                Ok(bytes) => {
+                    s.stats.published += 1;
+                    s.stats.last_bytes = bytes;
+                    drop(s);
+                    on_published(weights.version, bytes);
+                }
+                Err(e) => {
+                    s.stats.failed += 1;
+                    drop(s);
+                    tracing::warn!("{e}");
+                }
+            }
+            cv.notify_all();
+        })?;
+        Ok(BackgroundPublisher { slot, thread: Some(thread) })
+    }
+
+    /// Hands `weights` to the thread, replacing a version that is still waiting; returns at once.
+    pub fn offer(&self, weights: Weights) {
+        let (m, cv) = &*self.slot;
+        let mut s = lock(m);
+        if s.pending.replace(weights).is_some() {
+            s.stats.superseded += 1;
+        }
+        cv.notify_all();
+    }
+
+    /// Waits until nothing is waiting or being sent, for at most `timeout`; true if so.
+    pub fn flush(&self, timeout: Duration) -> bool {
+        let (m, cv) = &*self.slot;
+        let deadline = Instant::now() + timeout;
+        let mut s = lock(m);
+        while s.pending.is_some() || s.busy {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return false;
+            }
+            s = cv.wait_timeout(s, left).map(|(g, _)| g).unwrap_or_else(|p| p.into_inner().0);
+        }
+        true
+    }
+
+    /// What the thread has done so far.
+    pub fn stats(&self) -> PublisherStats {
+        lock(&self.slot.0).stats
+    }
+}
+
+impl Drop for BackgroundPublisher {
+    /// Sends what is waiting (for up to 10 s), then ends the thread, which drops the broadcaster.
+    fn drop(&mut self) {
+        self.flush(Duration::from_secs(10));
+        let (m, cv) = &*self.slot;
+        lock(m).stop = true;
+        cv.notify_all();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
     }
 }
 

@@ -31,6 +31,25 @@ enum Cmd {
     /// The paper's Tables I and II: train every method for a frame budget and seeds, evaluate, write both
     /// tables beside the paper's numbers; resumes where it stopped.
     Tables(TablesCli),
+    /// Benchmark: the learner's frames/s alone on rollouts recorded by `train --record-rollouts` (no
+    /// actors, transport or publication beside it).
+    Replay(ReplayCli),
+}
+
+#[derive(clap::Args, Debug)]
+struct ReplayCli {
+    /// The config of the recorded run (model, batch size, optimizer).
+    #[arg(long)]
+    config: PathBuf,
+    /// The recording.
+    #[arg(long)]
+    rollouts: PathBuf,
+    /// Seconds of updates to measure (cycling over the recording).
+    #[arg(long, default_value_t = 20.0)]
+    seconds: f64,
+    /// libtorch CPU threads.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
 }
 
 #[derive(clap::Args, Debug)]
@@ -305,6 +324,12 @@ struct TrainCli {
     /// what the actors and the transport deliver alone.
     #[arg(long)]
     consume_only: bool,
+    /// Benchmarking: write every accepted rollout payload to this file, for `omt-learner replay`.
+    #[arg(long)]
+    record_rollouts: Option<PathBuf>,
+    /// Stop recording after this many MB.
+    #[arg(long, default_value_t = 256)]
+    record_max_mb: u64,
 }
 
 /// Parses the command line and runs.
@@ -321,6 +346,8 @@ pub fn run() -> Result<()> {
                 listen: t.listen,
                 threads: t.threads,
                 consume_only: t.consume_only,
+                record_rollouts: t.record_rollouts,
+                record_max_mb: t.record_max_mb,
             })?;
             println!("{}", serde_json::to_string(&summary)?);
             Ok(())
@@ -361,6 +388,11 @@ pub fn run() -> Result<()> {
                 out: t.out,
                 exe: None,
             })?;
+            Ok(())
+        }
+        Cmd::Replay(r) => {
+            let report = crate::replay::replay(&r.config, &r.rollouts, r.seconds, r.threads)?;
+            println!("{}", serde_json::to_string(&report)?);
             Ok(())
         }
         Cmd::Plot(p) => {

@@ -4,7 +4,8 @@
 //! The modules follow the data flow: [`net`] (the rollout inbox) -> [`accounting`] (decode, validate,
 //! count) -> [`batcher`] (wire rollouts to tensors) -> [`update`] ([`a3c`] returns, V-trace and loss,
 //! [`rmsprop`] at the [`schedule`]d rate) -> [`broadcast`] (weights out) and [`checkpoint`] (state to
-//! disk). [`flow`] asks actors to pause while the learner's queue is long. [`train`] joins them into the
+//! disk). [`flow`] asks actors to pause while the learner's queue is long; [`replay`] measures the learner alone on
+//! a recorded rollout stream. [`train`] joins them into the
 //! `omt-learner train` process.
 
 pub mod a3c;
@@ -18,6 +19,7 @@ pub mod figures;
 pub mod flow;
 pub mod net;
 pub mod plot;
+pub mod replay;
 pub mod rmsprop;
 pub mod schedule;
 pub mod tables;

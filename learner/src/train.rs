@@ -33,10 +33,11 @@ use tch::Device;
 
 use crate::accounting::{Counters, Verdict};
 use crate::batcher::build;
-use crate::broadcast::Broadcaster;
+use crate::broadcast::{BackgroundPublisher, Broadcaster};
 use crate::checkpoint::{self, Checkpoint, Meta};
 use crate::flow::FlowControl;
 use crate::net::{open_session, RolloutInbox};
+use crate::replay::Recorder;
 use crate::rmsprop::RmsProp;
 use crate::schedule::learning_rate;
 use crate::update::{trainable, update};
@@ -64,6 +65,10 @@ pub struct TrainArgs {
     /// Accept, count and drop rollouts without updating (weights never change): measures what the actors
     /// and the transport deliver, for the benchmark table.
     pub consume_only: bool,
+    /// Write every accepted rollout payload to this file (for `omt-learner replay`).
+    pub record_rollouts: Option<PathBuf>,
+    /// Stop recording after this many MB.
+    pub record_max_mb: u64,
 }
 
 /// What a finished `train` reports (also written to `summary.json`).
@@ -99,6 +104,74 @@ pub struct Summary {
     pub checkpoint: Option<PathBuf>,
     /// The accounting counters of this invocation's inbox (plus the resumed run's).
     pub counters: Counters,
+    /// Where the update loop's time went.
+    #[serde(default)]
+    pub loop_s: LoopTimes,
+    /// Seconds the publisher thread spent encoding and sending weights (beside the loop).
+    #[serde(default)]
+    pub publish_thread_s: f64,
+    /// Weight versions replaced by a newer one before the publisher thread sent them.
+    #[serde(default)]
+    pub weights_superseded: u64,
+}
+
+/// Where the update loop's wall time went, in seconds since this invocation started: waiting for
+/// rollouts, building the padded batch, the update (forward, backward, RMSprop), handing weights to the
+/// publisher (the copy out of the model), writing metrics lines, checkpoints, and the rest (heartbeats,
+/// actor supervision).
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LoopTimes {
+    /// Waiting for rollouts (an empty queue).
+    pub wait: f64,
+    /// Building the padded batch tensors.
+    pub build: f64,
+    /// Forward, backward and the RMSprop step.
+    pub update: f64,
+    /// Copying the weights out of the model for the publisher thread.
+    pub publish: f64,
+    /// Metrics lines (updates.jsonl, episodes.jsonl) and the progress bar.
+    pub write: f64,
+    /// Checkpoints.
+    pub checkpoint: f64,
+    /// Heartbeats, actor supervision.
+    pub other: f64,
+}
+
+impl LoopTimes {
+    fn json(&self) -> serde_json::Value {
+        serde_json::to_value(self).unwrap_or_default()
+    }
+
+    /// Total seconds accounted for.
+    pub fn total(&self) -> f64 {
+        self.wait + self.build + self.update + self.publish + self.write + self.checkpoint + self.other
+    }
+
+    /// One line of shares, for the log: "update 81 %, wait 9 %, ...".
+    pub fn shares(&self) -> String {
+        let t = self.total().max(1e-9);
+        [
+            ("update", self.update),
+            ("build", self.build),
+            ("wait", self.wait),
+            ("publish", self.publish),
+            ("write", self.write),
+            ("checkpoint", self.checkpoint),
+            ("other", self.other),
+        ]
+        .iter()
+        .map(|(k, v)| format!("{k} {:.1} %", 100.0 * v / t))
+        .collect::<Vec<_>>()
+        .join(", ")
+    }
+}
+
+/// Seconds since `mark`, which moves to now.
+fn lap(mark: &mut Instant) -> f64 {
+    let now = Instant::now();
+    let secs = now.duration_since(*mark).as_secs_f64();
+    *mark = now;
+    secs
 }
 
 fn unix_secs() -> u64 {
@@ -396,7 +469,14 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
         flow: FlowControl::new(config.learner.max_backlog_rollouts),
         started: Instant::now(),
     });
+    let recorder: Arc<Mutex<Option<Recorder>>> = Arc::new(Mutex::new(
+        args.record_rollouts
+            .as_deref()
+            .map(|p| Recorder::create(p, &run_id, args.record_max_mb.saturating_mul(1 << 20)))
+            .transpose()?,
+    ));
     let drain = {
+        let recorder = recorder.clone();
         let shared = shared.clone();
         let codec = codec.clone();
         let stats_pub = stats_pub.clone();
@@ -406,6 +486,9 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
                 let current = (epoch, shared.version.load(Ordering::SeqCst));
                 let verdict = lock(&shared.counters).admit(&codec, &payload, current, max_lag);
                 if let Verdict::Accepted(r) = verdict {
+                    if let Some(rec) = lock(&recorder).as_mut() {
+                        rec.record(&payload);
+                    }
                     let backlog = {
                         let mut q = lock(&shared.queue);
                         q.push_back(*r);
@@ -421,14 +504,25 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
             }
         })
     };
+    // Encoding and sending run on the publisher's thread; the loop only copies the weights out.
+    let publisher = {
+        let shared = shared.clone();
+        BackgroundPublisher::start(broadcaster, rt.handle().clone(), move |_, _| {
+            lock(&shared.counters).weights_published += 1;
+        })
+        .context("starting the weights publisher thread")?
+    };
     let publish = |version: u64, model: &Model| -> Result<()> {
         let w = Weights::from_var_store(epoch, version, model.var_store())?;
         shared.version.store(version, Ordering::SeqCst);
-        rt.block_on(broadcaster.publish(&w))?;
-        lock(&shared.counters).weights_published += 1;
+        publisher.offer(w);
         Ok(())
     };
     publish(version, &model)?;
+    // The first version is out (and served to queries) before any local actor starts.
+    if !publisher.flush(Duration::from_secs(30)) {
+        bail!("publishing the first weights took over 30 s");
+    }
     let listen = config.zenoh.learner.listen.clone();
     tracing::info!(
         "learner listening on {listen:?}, run id {run_id}, epoch {epoch}, weights version {version}"
@@ -491,6 +585,8 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
         };
 
     let mut lr = learning_rate(config.optim.lr, frames, config.a3c.total_frames, config.optim.lr_decay);
+    let mut times = LoopTimes::default();
+    let mut mark = Instant::now();
     loop {
         if stop.load(Ordering::SeqCst) {
             tracing::info!("signal: stopping");
@@ -510,6 +606,7 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
             last_stats = Instant::now();
             rt.block_on(send_heartbeat(&stats_pub, &codec, &shared.heartbeat()));
         }
+        times.other += lap(&mut mark);
         let flow_changed;
         let batch: Vec<Rollout> = {
             let mut q = lock(&shared.queue);
@@ -533,6 +630,7 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
             flow_changed = shared.flow.observe(q.len()).is_some();
             batch
         };
+        times.wait += lap(&mut mark);
         if flow_changed {
             rt.block_on(send_heartbeat(&stats_pub, &codec, &shared.heartbeat()));
             last_stats = Instant::now();
@@ -545,6 +643,7 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
                 publish(version, &model)?;
                 last_publish = Instant::now();
             }
+            times.publish += lap(&mut mark);
             continue;
         }
         let lags: Vec<u64> = batch.iter().map(|r| version.saturating_sub(r.policy_version)).collect();
@@ -561,10 +660,14 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
             }
         }
         lr = learning_rate(config.optim.lr, frames, config.a3c.total_frames, config.optim.lr_decay);
+        times.write += lap(&mut mark);
         let stats = if learns {
             let batch =
                 build(&batch, ctx, feature_dim, lstm_shape, config.a3c.gamma, config.env.clip_rewards, dev)?;
-            Some(update(&mut model, &mut opt, std::slice::from_ref(&batch), &config.a3c, lr)?)
+            times.build += lap(&mut mark);
+            let stats = update(&mut model, &mut opt, std::slice::from_ref(&batch), &config.a3c, lr)?;
+            times.update += lap(&mut mark);
+            Some(stats)
         } else {
             None
         };
@@ -581,6 +684,7 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
             publish(version, &model)?;
             last_publish = Instant::now();
         }
+        times.publish += lap(&mut mark);
         let secs = started.elapsed().as_secs_f64();
         let fps = (frames - start_frames) as f64 / secs.max(1e-9);
         update_lines.write(&json!({
@@ -594,7 +698,7 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
             "policy_lag_max": lags.iter().max(),
             "actor_version_max": actor_version_max, "weights_version": version,
             "queued": lock(&shared.queue).len(), "dropped_in_queue": dropped_in_queue,
-            "counters": snapshot,
+            "counters": snapshot, "loop_s": times.json(),
         }))?;
         bar.set_position(frames.min(end_frames));
         bar.set_message(format!("v{version} lag {:.1}", lags.iter().sum::<u64>() as f64 / lags.len() as f64));
@@ -605,9 +709,11 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
                 "{frames}/{end_frames} frames, {updates} updates, {fps:.0} frames/s, weights v{version}, ETA {left:.0} s"
             );
         }
+        times.write += lap(&mut mark);
         if updates % config.learner.checkpoint_every_updates == 0 {
             let path = write_checkpoint(&model, &opt, frames, updates, version, lr)?;
             tracing::debug!("checkpoint {}", path.display());
+            times.checkpoint += lap(&mut mark);
         }
     }
     bar.finish_and_clear();
@@ -618,7 +724,15 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
         a.kill_all();
     }
     drain.abort();
-    drop(broadcaster);
+    if let Some(rec) = lock(&recorder).take() {
+        let n = rec.finish()?;
+        tracing::info!(
+            "recorded {n} rollouts into {}",
+            args.record_rollouts.as_deref().unwrap_or(Path::new("?")).display()
+        );
+    }
+    let publisher_stats = publisher.stats();
+    drop(publisher);
     drop(stats_pub);
     if let Err(e) = rt.block_on(session.close().into_future()) {
         tracing::debug!("closing the session: {e}");
@@ -640,10 +754,20 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
         actor_restarts,
         checkpoint: last_checkpoint,
         counters,
+        loop_s: times,
+        publish_thread_s: publisher_stats.busy.as_secs_f64(),
+        weights_superseded: publisher_stats.superseded,
     };
     let text = serde_json::to_string_pretty(&summary).context("writing the summary")?;
     std::fs::write(run_dir.join("summary.json"), &text)
         .with_context(|| format!("writing summary.json into {}", run_dir.display()))?;
+    tracing::info!(
+        "update loop: {}; publisher thread busy {:.1} s ({} versions sent, {} superseded)",
+        times.shares(),
+        summary.publish_thread_s,
+        publisher_stats.published,
+        summary.weights_superseded
+    );
     tracing::info!(
         "done: {} frames ({:.0} frames/s), {} updates ({:.1}/s), weights v{}, checkpoint {:?}",
         summary.frames,

@@ -401,6 +401,11 @@ pub struct RolloutBatch {
     pub context: usize,
     /// baseline-lstm only: `(h, c)`, each `[layers, R, hidden]`, before the first step.
     pub lstm_state: Option<(Tensor, Tensor)>,
+    /// Real steps of each row when rows are padded at the end to one length (`None`: every row is
+    /// real). Output positions after a row's real steps and their successor frame are padding: the
+    /// windowed networks (OMT, its ablations, the baseline, SP) skip them and return zeros there;
+    /// baseline-lstm, which steps through every position anyway, computes them.
+    pub lengths: Option<Vec<usize>>,
 }
 
 /// What [`Model::learn_forward`] returns.
@@ -685,32 +690,64 @@ impl Model {
             });
         }
         let b = r * outputs;
+        let device = self.vs.device();
+        // The output positions computed: all, or each row's real steps and their successor frame.
+        let sel = match &batch.lengths {
+            Some(lengths) => {
+                if lengths.len() != r as usize || lengths.iter().any(|&l| l == 0 || l as i64 >= outputs) {
+                    return Err(ModelError::Input {
+                        input: "rollout lengths".into(),
+                        reason: format!(
+                            "are {lengths:?}; expected {r} values in 1..={} (one per row)",
+                            outputs - 1
+                        ),
+                    });
+                }
+                let idx: Vec<i64> = lengths
+                    .iter()
+                    .enumerate()
+                    .flat_map(|(i, &l)| (0..=l as i64).map(move |j| i as i64 * outputs + j))
+                    .collect();
+                // baseline-lstm steps through every position anyway: it computes them all.
+                ((idx.len() as i64) < b && !matches!(&self.net, Net::Lstm(_)))
+                    .then(|| Tensor::from_slice(&idx).to_device(device))
+            }
+            None => None,
+        };
+        let nb = sel.as_ref().map_or(b, |x| x.size()[0]);
+        let pick = |t: Tensor| match &sel {
+            Some(sel) => t.index_select(0, sel),
+            None => t,
+        };
         let flat_f = batch.features.reshape([r * s, self.feature_dim]);
         let flat_g = batch.grids.reshape([r * s, GRID_SIDE, GRID_SIDE]);
-        let out_f = || batch.features.narrow(1, c, outputs).reshape([b, self.feature_dim]);
-        let out_g = || batch.grids.narrow(1, c, outputs).reshape([b, GRID_SIDE, GRID_SIDE]);
-        let out_t = || batch.targets.narrow(1, c, outputs).reshape([b, WORD_DIM]);
-        let device = self.vs.device();
+        let out_f = || pick(batch.features.narrow(1, c, outputs).reshape([b, self.feature_dim]));
+        let out_g = || pick(batch.grids.narrow(1, c, outputs).reshape([b, GRID_SIDE, GRID_SIDE]));
+        let out_t = || pick(batch.targets.narrow(1, c, outputs).reshape([b, WORD_DIM]));
+        // Window gather indices `[nb * T]` and padding `[nb, T]` of the computed positions.
+        let windows = |t: usize| {
+            let (idx, pad) =
+                gather_windows(&batch.episode_start, r as usize, s as usize, batch.context, t, device);
+            (pick(idx.view([b, t as i64])).view([-1]), pick(pad))
+        };
         let (logits, values) = match &self.net {
             Net::Random => {
-                let values = Tensor::zeros([b], (Kind::Float, device));
-                (self.uniform(b), values)
+                let values = Tensor::zeros([nb], (Kind::Float, device));
+                (self.uniform(nb), values)
             }
             Net::Sp(sp) => sp.forward(&out_f(), &out_t()),
             Net::Baseline(base) => {
                 let t = self.window_len();
-                let (idx, pad) =
-                    gather_windows(&batch.episode_start, r as usize, s as usize, batch.context, t, device);
+                let (idx, pad) = windows(t);
                 let keep = pad.logical_not().unsqueeze(-1).to_kind(Kind::Float);
-                let stack = flat_f.index_select(0, &idx).view([b, t as i64, self.feature_dim]) * keep;
+                let stack = flat_f.index_select(0, &idx).view([nb, t as i64, self.feature_dim]) * keep;
                 base.forward(&stack, &out_g())
             }
             Net::Omt(m) => {
                 let t = self.window_len();
-                let (idx, pad) =
-                    gather_windows(&batch.episode_start, r as usize, s as usize, batch.context, t, device);
+                let (idx, pad) = windows(t);
                 let e = m.embed(&flat_f, &flat_g);
-                let window = e.index_select(0, &idx).view([b, t as i64, m.embed_width()]);
+                let window = e.index_select(0, &idx).view([nb, t as i64, m.embed_width()]);
                 let (l, v, _) =
                     m.forward_window(&window, None, &pad, &out_f(), &out_g(), &out_t(), train, false);
                 (l, v)
@@ -741,6 +778,14 @@ impl Model {
                 }
                 (Tensor::stack(&logits, 1).reshape([b, -1]), Tensor::stack(&values, 1).reshape([b]))
             }
+        };
+        // Skipped positions get zeros (masked out of any loss by the caller's step mask).
+        let (logits, values) = match &sel {
+            Some(sel) => (
+                Tensor::zeros([b, NUM_ACTIONS as i64], (logits.kind(), device)).index_copy(0, sel, &logits),
+                Tensor::zeros([b], (values.kind(), device)).index_copy(0, sel, &values),
+            ),
+            None => (logits, values),
         };
         let logits = logits.view([r, outputs, NUM_ACTIONS as i64]).narrow(1, 0, outputs - 1);
         Ok(LearnOutput { logits, values: values.view([r, outputs]) })

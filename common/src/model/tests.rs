@@ -82,6 +82,7 @@ fn batch(m: &Model, s: &Stream, first: i64, n: i64, lstm_state: Option<(Tensor, 
         episode_start,
         context: c as usize,
         lstm_state,
+        lengths: None,
     };
     assert_eq!(batch.features.size(), vec![envs, len, F]);
     batch
@@ -439,4 +440,78 @@ fn config_reads_kebab_names_and_rejects_unknown_fields() {
         let back: ModelConfig = toml::from_str(&toml::to_string(&ModelConfig::of(kind)).unwrap()).unwrap();
         assert_eq!(back.kind, kind);
     }
+}
+
+#[test]
+fn padded_positions_are_skipped_and_real_ones_unchanged() {
+    // Three rows of 5 steps; rows 1 and 2 have 2 and 4 real steps (then padding). With `lengths`,
+    // every kind gives the same outputs on each row's real steps and its successor frame as without,
+    // zeros after (windowed kinds), and the same gradients of a loss over those positions.
+    for kind in ModelKind::ALL {
+        let m = model(kind, 4, 3);
+        let s = stream(3, 12, &[(7, 2)], 4);
+        let state = (kind == ModelKind::BaselineLstm).then(|| {
+            let st = m.new_actor_state(3).unwrap();
+            st.lstm_state().unwrap()
+        });
+        let full = batch(&m, &s, 4, 5, state.as_ref().map(|(h, c)| (h.copy(), c.copy())));
+        let mut ragged = batch(&m, &s, 4, 5, state.as_ref().map(|(h, c)| (h.copy(), c.copy())));
+        ragged.lengths = Some(vec![5, 2, 4]);
+        let keep = Tensor::from_slice(&[
+            1f32, 1., 1., 1., 1., 1., //
+            1., 1., 1., 0., 0., 0., //
+            1., 1., 1., 1., 1., 0.,
+        ])
+        .view([3, 6]);
+        let loss_and_grads = |b: &RolloutBatch| {
+            m.var_store().variables().values().for_each(|v| {
+                let mut g = v.grad();
+                if g.defined() {
+                    let _ = g.zero_();
+                }
+            });
+            let out = m.learn_forward(b, false).unwrap();
+            let loss = (&out.values * &keep).sum(Kind::Float)
+                + (out.logits.log_softmax(-1, Kind::Float) * keep.narrow(1, 0, 5).unsqueeze(-1))
+                    .sum(Kind::Float);
+            if loss.requires_grad() {
+                loss.backward();
+            }
+            let mut grads: Vec<(String, Tensor)> = m
+                .var_store()
+                .variables()
+                .into_iter()
+                .filter(|(_, v)| v.grad().defined())
+                .map(|(k, v)| (k, v.grad().copy()))
+                .collect();
+            grads.sort_by(|a, b| a.0.cmp(&b.0));
+            (out, loss.double_value(&[]), grads)
+        };
+        let (a, la, ga) = loss_and_grads(&full);
+        let (b, lb, gb) = loss_and_grads(&ragged);
+        assert!((la - lb).abs() < 1e-4 * la.abs().max(1.0), "{kind}: loss {la} vs {lb}");
+        assert!(max_diff(&(&a.values * &keep), &(&b.values * &keep)) < 1e-5, "{kind}: values");
+        assert!(
+            max_diff(
+                &(&a.logits * keep.narrow(1, 0, 5).unsqueeze(-1)),
+                &(&b.logits * keep.narrow(1, 0, 5).unsqueeze(-1))
+            ) < 1e-5,
+            "{kind}: logits"
+        );
+        if matches!(kind, ModelKind::BaselineLstm | ModelKind::Random) {
+            continue;
+        }
+        assert_eq!(b.values.get(1).narrow(0, 3, 3).abs().sum(Kind::Float).double_value(&[]), 0.0, "{kind}");
+        assert_eq!(ga.len(), gb.len(), "{kind}");
+        for ((name, x), (_, y)) in ga.iter().zip(&gb) {
+            assert!(max_diff(x, y) < 1e-4 * (1.0 + x.abs().max().double_value(&[])), "{kind}: grad {name}");
+        }
+    }
+    // Lengths that do not fit the batch are an input error.
+    let m = model(ModelKind::Omt, 4, 3);
+    let s = stream(3, 12, &[], 4);
+    let mut bad = batch(&m, &s, 4, 5, None);
+    bad.lengths = Some(vec![5, 6, 1]);
+    let err = m.learn_forward(&bad, false).unwrap_err().to_string();
+    assert!(err.contains("lengths"), "{err}");
 }
