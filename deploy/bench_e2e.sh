@@ -5,14 +5,14 @@
 #   consume - the learner only accepts and counts rollouts (`--consume-only`): what the actors and the
 #             transport deliver without a learner to wait for.
 # Prints a markdown table: learner frames/s (steady state, after a 5 s warm-up); in train mode also the
-# learner's capacity on the very rollouts it received (they are recorded with --record-rollouts and
-# replayed afterwards by `omt-learner replay` with nothing else running) and the share of it the run
-# reached; the actors' own steps/s, Zenoh bytes per step and the share of actor time spent publishing
+# learner's capacity on the very batches it trained on in that steady state (recorded with
+# --record-rollouts --record-after-s 5 and replayed afterwards by `omt-learner replay` with nothing else
+# running) and the share of it the run reached; the actors' own steps/s, Zenoh bytes per step and the share of actor time spent publishing
 # (encode + put) and paused by the learner's flow control. Synthetic learner capacity is
 # `cargo bench -p omt-learner --bench capacity`.
 #
-# Environment: SECS, ACTORS, LEARNER_THREADS (the learner's libtorch threads, default 1), OUT,
-# REPLAY_SECS (default 20), RECORD_MB (default 400).
+# Environment: SECS, ACTORS, MODES (default "train consume"), LEARNER_THREADS (the learner's libtorch
+# threads, default 1), OUT, RECORD_MB (default 800).
 # Usage: bash deploy/bench_e2e.sh [config]   (default config/quick.toml; builds nothing: run
 #        `cargo build --release --bins` first)
 set -euo pipefail
@@ -26,14 +26,14 @@ for b in omt-learner omt-actor; do
   [ -x "$BIN/$b" ] || { echo "missing $BIN/$b (fix: cargo build --release --bins)" >&2; exit 1; }
 done
 rm -rf "$OUT" && mkdir -p "$OUT"
-echo "| mode | actors | learner frames/s | learner alone on these rollouts | share | actors' steps/s (sum) | bytes/step | publishing % | paused % |"
+echo "| mode | actors | learner frames/s | learner alone on the same batches | share | actors' steps/s (sum) | bytes/step | publishing % | paused % |"
 echo "|---|---|---|---|---|---|---|---|---|"
-for mode in train consume; do
+for mode in ${MODES:-train consume}; do
   for n in $ACTORS; do
     run="$mode-$n"
     extra=()
     [ "$mode" = consume ] && extra=(--consume-only)
-    [ "$mode" = train ] && extra=(--record-rollouts "$OUT/$run.rec" --record-max-mb "${RECORD_MB:-400}")
+    [ "$mode" = train ] && extra=(--record-rollouts "$OUT/$run.rec" --record-max-mb "${RECORD_MB:-800}" --record-after-s 5)
     RUST_LOG=info "$BIN/omt-learner" train --config "$CONFIG" --run-dir "$OUT/$run" \
       --listen tcp/127.0.0.1:0 --threads "${LEARNER_THREADS:-1}" --max-seconds $((SECS + 20)) "${extra[@]}" >"$OUT/$run.learner.out" 2>"$OUT/$run.learner.log" &
     learner=$!
@@ -57,7 +57,7 @@ for mode in train consume; do
     wait "$learner" 2>/dev/null || true
     alone=""
     if [ "$mode" = train ]; then
-      "$BIN/omt-learner" replay --config "$CONFIG" --rollouts "$OUT/$run.rec" --seconds "${REPLAY_SECS:-20}" \
+      "$BIN/omt-learner" replay --config "$CONFIG" --rollouts "$OUT/$run.rec" \
         --threads "${LEARNER_THREADS:-1}" >"$OUT/$run.replay.json" 2>"$OUT/$run.replay.log"
       alone="$OUT/$run.replay.json"
       rm -f "$OUT/$run.rec"

@@ -200,20 +200,21 @@ fn learner_and_one_actor_train_checkpoint_and_resume() {
     );
     let lines1 = lines(&updates).len();
 
-    // The recorded rollouts replay through the learner's update alone (the learner-capacity benchmark).
+    // The recorded batches replay through the learner's update alone (the learner-capacity benchmark).
     let out = Command::new(omt_tests::bin("omt-learner"))
-        .args(["replay", "--config", &config_s, "--rollouts", &recording_s, "--seconds", "1"])
+        .args(["replay", "--config", &config_s, "--rollouts", &recording_s])
         .output()
         .unwrap();
     assert!(out.status.success(), "replay failed: {}", String::from_utf8_lossy(&out.stderr));
     let report: Value = serde_json::from_slice(&out.stdout).unwrap();
-    let recorded = report["rollouts"].as_u64().unwrap();
-    assert_eq!(
-        recorded,
-        c["accepted"].as_u64().unwrap(),
-        "every accepted rollout recorded: {report} vs {s1}"
-    );
-    assert!(report["updates"].as_u64().unwrap() > 0 && report["fps"].as_f64().unwrap() > 0.0, "{report}");
+    // Every batch trained is recorded: as many batches as updates, as many rollouts as they trained on.
+    let trained: u64 = lines(&updates).iter().map(|l| l["rollouts"].as_u64().unwrap()).sum();
+    assert_eq!(report["batches"].as_u64().unwrap(), updates1, "{report}");
+    assert_eq!(report["rollouts"].as_u64().unwrap(), trained, "{report}");
+    // One pass by default: each recorded batch is replayed once, the same real steps as trained.
+    assert_eq!(report["updates"].as_u64().unwrap(), updates1, "{report}");
+    assert_eq!(report["frames"].as_u64().unwrap(), frames1, "{report}");
+    assert!(report["fps"].as_f64().unwrap() > 0.0, "{report}");
 
     // Resume on the same endpoint; the running actor follows the new learner epoch on its own.
     let mut second: Vec<&str> = learner_args.to_vec();

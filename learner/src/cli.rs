@@ -31,8 +31,8 @@ enum Cmd {
     /// The paper's Tables I and II: train every method for a frame budget and seeds, evaluate, write both
     /// tables beside the paper's numbers; resumes where it stopped.
     Tables(TablesCli),
-    /// Benchmark: the learner's frames/s alone on rollouts recorded by `train --record-rollouts` (no
-    /// actors, transport or publication beside it).
+    /// Benchmark: the learner's frames/s alone on the batches a run recorded with `train
+    /// --record-rollouts` (no actors, transport or publication beside it).
     Replay(ReplayCli),
 }
 
@@ -44,9 +44,9 @@ struct ReplayCli {
     /// The recording.
     #[arg(long)]
     rollouts: PathBuf,
-    /// Seconds of updates to measure (cycling over the recording).
-    #[arg(long, default_value_t = 20.0)]
-    seconds: f64,
+    /// Seconds of updates to measure, cycling over the recording (default: every batch once).
+    #[arg(long)]
+    seconds: Option<f64>,
     /// libtorch CPU threads.
     #[arg(long, default_value_t = 1)]
     threads: usize,
@@ -324,12 +324,16 @@ struct TrainCli {
     /// what the actors and the transport deliver alone.
     #[arg(long)]
     consume_only: bool,
-    /// Benchmarking: write every accepted rollout payload to this file, for `omt-learner replay`.
+    /// Benchmarking: write the batches the learner trains on (their rollout payloads, in order) to this
+    /// file, for `omt-learner replay`.
     #[arg(long)]
     record_rollouts: Option<PathBuf>,
     /// Stop recording after this many MB.
     #[arg(long, default_value_t = 256)]
     record_max_mb: u64,
+    /// Record only batches trained at least this many seconds after the start.
+    #[arg(long, default_value_t = 0.0)]
+    record_after_s: f64,
 }
 
 /// Parses the command line and runs.
@@ -348,6 +352,7 @@ pub fn run() -> Result<()> {
                 consume_only: t.consume_only,
                 record_rollouts: t.record_rollouts,
                 record_max_mb: t.record_max_mb,
+                record_after_s: t.record_after_s,
             })?;
             println!("{}", serde_json::to_string(&summary)?);
             Ok(())

@@ -1,11 +1,12 @@
 //! The learner's capacity on a real rollout stream: `omt-learner train --record-rollouts FILE` writes
-//! every accepted rollout payload as it arrived, and `omt-learner replay` runs the update loop's work
-//! (batch of up to `learner.batch_max_rollouts` in arrival order, padded batch, update) on those
-//! rollouts as fast as it can, with no actor, transport or publication beside it. End-to-end frames/s
-//! over replay frames/s is the share of the learner's capacity a run reaches (`deploy/bench_e2e.sh`).
+//! the batches its update loop trains on (their rollout payloads as they arrived, batch by batch), and
+//! `omt-learner replay` runs the same batches through the loop's work (padded batch, update) as fast as
+//! it can, with no actor, transport or publication beside it. End-to-end frames/s over replay frames/s
+//! is the share of the learner's capacity a run reaches (`deploy/bench_e2e.sh`).
 //!
-//! File format: the magic `OMTREC01`, the run id (u32 little-endian length, then UTF-8), then records of
-//! a u32 little-endian length and the wire payload (protocol-checked again when read).
+//! File format: the magic `OMTREC02`, the run id (u32 length, then UTF-8), then one record per batch:
+//! a u32 rollout count, then per rollout a u32 length and the wire payload (protocol-checked again when
+//! read). All integers little-endian.
 
 use std::fs::File;
 use std::io::{BufReader, BufWriter, Read, Write};
@@ -21,15 +22,15 @@ use crate::batcher::build;
 use crate::rmsprop::RmsProp;
 use crate::update::{trainable, update};
 
-const MAGIC: &[u8; 8] = b"OMTREC01";
+const MAGIC: &[u8; 8] = b"OMTREC02";
 
-/// Appends accepted rollout payloads to a recording, up to a byte budget.
+/// Appends batches of rollout payloads to a recording, up to a byte budget.
 pub struct Recorder {
     path: PathBuf,
     out: BufWriter<File>,
     left: u64,
-    /// Records written.
-    pub records: u64,
+    batches: u64,
+    rollouts: u64,
 }
 
 impl Recorder {
@@ -42,24 +43,27 @@ impl Recorder {
         out.write_all(MAGIC)?;
         out.write_all(&(run_id.len() as u32).to_le_bytes())?;
         out.write_all(run_id.as_bytes())?;
-        Ok(Recorder { path: path.to_owned(), out, left: max_bytes, records: 0 })
+        Ok(Recorder { path: path.to_owned(), out, left: max_bytes, batches: 0, rollouts: 0 })
     }
 
-    /// Writes one payload; false once the budget is spent (nothing more is written).
-    pub fn record(&mut self, payload: &[u8]) -> bool {
-        let need = payload.len() as u64 + 4;
+    /// Writes one batch; false once the budget is spent (nothing more is written).
+    pub fn record_batch(&mut self, payloads: &[&[u8]]) -> bool {
+        let need = 4 + payloads.iter().map(|p| p.len() as u64 + 4).sum::<u64>();
         if need > self.left {
             self.left = 0;
             return false;
         }
-        let written = self
-            .out
-            .write_all(&(payload.len() as u32).to_le_bytes())
-            .and_then(|()| self.out.write_all(payload));
+        let mut written = self.out.write_all(&(payloads.len() as u32).to_le_bytes());
+        for p in payloads {
+            written = written
+                .and_then(|()| self.out.write_all(&(p.len() as u32).to_le_bytes()))
+                .and_then(|()| self.out.write_all(p));
+        }
         match written {
             Ok(()) => {
                 self.left -= need;
-                self.records += 1;
+                self.batches += 1;
+                self.rollouts += payloads.len() as u64;
                 true
             }
             Err(e) => {
@@ -70,16 +74,17 @@ impl Recorder {
         }
     }
 
-    /// Flushes what is buffered.
-    pub fn finish(mut self) -> Result<u64> {
+    /// Flushes what is buffered; returns the batches and rollouts written.
+    pub fn finish(mut self) -> Result<(u64, u64)> {
         self.out.flush().with_context(|| format!("writing {}", self.path.display()))?;
-        Ok(self.records)
+        Ok((self.batches, self.rollouts))
     }
 }
 
-/// Reads a recording: its run id and its payloads. A record cut short at the end (the recording process
-/// was killed mid-write) is left out with a warning; any other damage is an error naming the file.
-pub fn read_recording(path: &Path) -> Result<(String, Vec<Vec<u8>>)> {
+/// Reads a recording: its run id and its batches of payloads. A batch cut short at the end (the
+/// recording process was killed mid-write) is left out with a warning; any other damage is an error
+/// naming the file.
+pub fn read_recording(path: &Path) -> Result<(String, Vec<Vec<Vec<u8>>>)> {
     let fix = "(fix: record again with `omt-learner train --record-rollouts FILE`)";
     let file = File::open(path)
         .with_context(|| format!("opening the rollout recording {} {fix}", path.display()))?;
@@ -88,10 +93,12 @@ pub fn read_recording(path: &Path) -> Result<(String, Vec<Vec<u8>>)> {
     r.read_exact(&mut magic)
         .ok()
         .filter(|()| &magic == MAGIC)
-        .with_context(|| format!("{} is not an omt rollout recording {fix}", path.display()))?;
-    let mut len = [0u8; 4];
-    r.read_exact(&mut len).with_context(|| format!("{}: truncated header {fix}", path.display()))?;
-    let n = u32::from_le_bytes(len) as usize;
+        .with_context(|| format!("{} is not an omt rollout recording (format 2) {fix}", path.display()))?;
+    let u32_at = |r: &mut BufReader<File>| {
+        let mut word = [0u8; 4];
+        r.read_exact(&mut word).map(|()| u32::from_le_bytes(word) as usize)
+    };
+    let n = u32_at(&mut r).with_context(|| format!("{}: truncated header {fix}", path.display()))?;
     if n > 256 {
         bail!("{}: a run id of {n} bytes: not an omt rollout recording {fix}", path.display());
     }
@@ -99,38 +106,50 @@ pub fn read_recording(path: &Path) -> Result<(String, Vec<Vec<u8>>)> {
     r.read_exact(&mut run).with_context(|| format!("{}: truncated header {fix}", path.display()))?;
     let run = String::from_utf8(run)
         .with_context(|| format!("{}: the run id is not UTF-8 {fix}", path.display()))?;
-    let mut payloads = Vec::new();
-    loop {
-        match r.read_exact(&mut len) {
-            Ok(()) => {}
+    let cut = |whole: usize| {
+        tracing::warn!("{}: the last batch is cut short; using the {whole} whole ones", path.display());
+    };
+    let mut batches = Vec::new();
+    'batches: loop {
+        let count = match u32_at(&mut r) {
+            Ok(c) => c,
             Err(e) if e.kind() == std::io::ErrorKind::UnexpectedEof => break,
             Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+        };
+        if count == 0 || count > 1 << 16 {
+            let at = batches.len();
+            bail!("{}: batch {at} claims {count} rollouts: the file is damaged {fix}", path.display());
         }
-        let n = u32::from_le_bytes(len) as usize;
-        if n > 1 << 30 {
-            bail!(
-                "{}: record {} claims {n} bytes: the file is damaged {fix}",
-                path.display(),
-                payloads.len()
-            );
+        let mut batch = Vec::with_capacity(count);
+        for _ in 0..count {
+            let Ok(len) = u32_at(&mut r) else {
+                cut(batches.len());
+                break 'batches;
+            };
+            if len > 1 << 30 {
+                let at = batches.len();
+                bail!(
+                    "{}: a rollout of {len} bytes in batch {at}: the file is damaged {fix}",
+                    path.display()
+                );
+            }
+            let mut p = vec![0u8; len];
+            if r.read_exact(&mut p).is_err() {
+                cut(batches.len());
+                break 'batches;
+            }
+            batch.push(p);
         }
-        let mut p = vec![0u8; n];
-        if r.read_exact(&mut p).is_err() {
-            tracing::warn!(
-                "{}: the last record is cut short; using the {} whole ones",
-                path.display(),
-                payloads.len()
-            );
-            break;
-        }
-        payloads.push(p);
+        batches.push(batch);
     }
-    Ok((run, payloads))
+    Ok((run, batches))
 }
 
 /// What `omt-learner replay` measured.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct ReplayReport {
+    /// Batches in the recording.
+    pub batches: usize,
     /// Rollouts in the recording.
     pub rollouts: usize,
     /// Updates run.
@@ -147,23 +166,32 @@ pub struct ReplayReport {
     pub real_fraction: f64,
 }
 
-/// Replays `recording` through the update for `seconds` (cycling over it), with `threads` libtorch
+/// Replays `recording` through the update: every batch once in recorded order, or for `seconds` of
+/// updates (cycling over it) when given, with `threads` libtorch
 /// threads and the model, optimizer and batch size of `config`.
-pub fn replay(config_path: &Path, recording: &Path, seconds: f64, threads: usize) -> Result<ReplayReport> {
+pub fn replay(
+    config_path: &Path,
+    recording: &Path,
+    seconds: Option<f64>,
+    threads: usize,
+) -> Result<ReplayReport> {
     let config = Config::load(config_path)?;
-    let (run, payloads) = read_recording(recording)?;
+    let (run, recorded) = read_recording(recording)?;
     let codec = Codec::new(&run, config.zenoh.limits()).map_err(anyhow::Error::msg)?;
-    let rollouts = payloads
+    let decode = |(i, p): (usize, &Vec<u8>)| {
+        codec.decode::<Rollout>(p).map_err(|e| anyhow::anyhow!("{}: batch {i}: {e}", recording.display()))
+    };
+    let batches = recorded
         .iter()
         .enumerate()
-        .map(|(i, p)| {
-            codec
-                .decode::<Rollout>(p)
-                .map_err(|e| anyhow::anyhow!("{}: record {i}: {e}", recording.display()))
-        })
+        .map(|(i, b)| b.iter().map(|p| decode((i, p))).collect::<Result<Vec<_>>>())
         .collect::<Result<Vec<_>>>()?;
-    let Some(first) = rollouts.first() else {
-        bail!("{} holds no rollouts (fix: record a run that received some)", recording.display());
+    drop(recorded);
+    let Some(first) = batches.first().and_then(|b| b.first()) else {
+        bail!(
+            "{} holds no batches (fix: record a run that trained, with --record-after-s below its length)",
+            recording.display()
+        );
     };
     if config.model.kind == ModelKind::Random {
         bail!("model random has nothing to update (fix: replay with the config of a trained kind)");
@@ -187,33 +215,32 @@ pub fn replay(config_path: &Path, recording: &Path, seconds: f64, threads: usize
         1,
         config.model.lstm_hidden as i64,
     ]);
-    let per = config.learner.batch_max_rollouts.max(1);
     let ctx = model.context_len();
     let (mut updates, mut frames, mut padded, mut used) = (0u64, 0u64, 0u64, 0u64);
     let mut busy = 0.0;
-    let mut at = 0;
-    // The first batch warms libtorch up and is not counted.
-    let mut warm = true;
-    while busy < seconds {
-        let end = (at + per).min(rollouts.len());
-        let batch = &rollouts[at..end];
-        at = if end == rollouts.len() { 0 } else { end };
+    let mut run = |batch: &[Rollout]| -> Result<(f64, crate::batcher::Batch)> {
         let started = Instant::now();
         let b =
             build(batch, ctx, feature_dim, lstm_shape, config.a3c.gamma, config.env.clip_rewards, device)?;
         update(&mut model, &mut opt, std::slice::from_ref(&b), &config.a3c, config.optim.lr)?;
-        if warm {
-            warm = false;
-            continue;
-        }
-        busy += started.elapsed().as_secs_f64();
+        Ok((started.elapsed().as_secs_f64(), b))
+    };
+    // The first batch once more before the clock starts: it warms libtorch up.
+    run(&batches[0])?;
+    let count = if seconds.is_some() { usize::MAX } else { batches.len() };
+    let mut i = 0;
+    while i < count && seconds.is_none_or(|s| busy < s) {
+        let (secs, b) = run(&batches[i % batches.len()])?;
+        i += 1;
+        busy += secs;
         updates += 1;
         frames += b.real_steps as u64;
         padded += (b.steps * b.rollouts) as u64;
         used += b.rollouts as u64;
     }
     Ok(ReplayReport {
-        rollouts: rollouts.len(),
+        batches: batches.len(),
+        rollouts: batches.iter().map(Vec::len).sum(),
         updates,
         frames,
         seconds: busy,
@@ -231,24 +258,30 @@ mod tests {
     fn recordings_round_trip_stop_at_the_budget_and_name_damage() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("r.rec");
-        let mut rec = Recorder::create(&path, "run-a", 30).unwrap();
-        assert!(rec.record(b"0123456789"));
-        assert!(rec.record(b"abc"));
-        assert!(!rec.record(b"0123456789"), "over the budget");
-        assert!(!rec.record(b"x"), "the budget is spent for good");
-        assert_eq!(rec.finish().unwrap(), 2);
-        let (run, payloads) = read_recording(&path).unwrap();
+        let mut rec = Recorder::create(&path, "run-a", 40).unwrap();
+        assert!(rec.record_batch(&[b"0123456789", b"ab"]));
+        assert!(rec.record_batch(&[b"abc"]));
+        assert!(!rec.record_batch(&[b"0123456789"]), "over the budget");
+        assert!(!rec.record_batch(&[b"x"]), "the budget is spent for good");
+        assert_eq!(rec.finish().unwrap(), (2, 3));
+        let (run, batches) = read_recording(&path).unwrap();
         assert_eq!(run, "run-a");
-        assert_eq!(payloads, vec![b"0123456789".to_vec(), b"abc".to_vec()]);
+        assert_eq!(batches, vec![vec![b"0123456789".to_vec(), b"ab".to_vec()], vec![b"abc".to_vec()]]);
 
-        // A record cut short at the end is left out; the whole ones are kept.
+        // A batch cut short at the end is left out; the whole ones are kept.
         let bytes = std::fs::read(&path).unwrap();
         std::fs::write(&path, &bytes[..bytes.len() - 2]).unwrap();
-        assert_eq!(read_recording(&path).unwrap().1, vec![b"0123456789".to_vec()]);
+        assert_eq!(read_recording(&path).unwrap().1.len(), 1);
 
         std::fs::write(&path, b"not a recording").unwrap();
         let err = format!("{:#}", read_recording(&path).unwrap_err());
         assert!(err.contains("not an omt rollout recording") && err.contains("--record-rollouts"), "{err}");
+        // A batch of 0 rollouts right after the header: damage, named.
+        let mut damaged = bytes[..8 + 4 + 5].to_vec();
+        damaged.extend_from_slice(&0u32.to_le_bytes());
+        std::fs::write(&path, &damaged).unwrap();
+        let err = format!("{:#}", read_recording(&path).unwrap_err());
+        assert!(err.contains("damaged") && err.contains("batch 0"), "{err}");
         let err = format!("{:#}", read_recording(&dir.path().join("missing.rec")).unwrap_err());
         assert!(err.contains("missing.rec"), "{err}");
     }

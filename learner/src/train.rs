@@ -65,10 +65,13 @@ pub struct TrainArgs {
     /// Accept, count and drop rollouts without updating (weights never change): measures what the actors
     /// and the transport deliver, for the benchmark table.
     pub consume_only: bool,
-    /// Write every accepted rollout payload to this file (for `omt-learner replay`).
+    /// Write the batches the loop trains on, as their rollout payloads, to this file (for `omt-learner
+    /// replay`).
     pub record_rollouts: Option<PathBuf>,
     /// Stop recording after this many MB.
     pub record_max_mb: u64,
+    /// Record only the batches trained this many seconds after the start (a benchmark's steady state).
+    pub record_after_s: f64,
 }
 
 /// What a finished `train` reports (also written to `summary.json`).
@@ -224,7 +227,8 @@ fn device(name: &str) -> Result<Device> {
 /// State shared by the inbox task and the update loop.
 struct Shared {
     counters: Mutex<Counters>,
-    queue: Mutex<VecDeque<Rollout>>,
+    /// Accepted rollouts, with their payload when the run records its batches.
+    queue: Mutex<VecDeque<(Rollout, Option<Vec<u8>>)>>,
     ready: Condvar,
     version: AtomicU64,
     /// Frames consumed, for heartbeats sent from the inbox task.
@@ -469,14 +473,13 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
         flow: FlowControl::new(config.learner.max_backlog_rollouts),
         started: Instant::now(),
     });
-    let recorder: Arc<Mutex<Option<Recorder>>> = Arc::new(Mutex::new(
-        args.record_rollouts
-            .as_deref()
-            .map(|p| Recorder::create(p, &run_id, args.record_max_mb.saturating_mul(1 << 20)))
-            .transpose()?,
-    ));
+    let mut recorder = args
+        .record_rollouts
+        .as_deref()
+        .map(|p| Recorder::create(p, &run_id, args.record_max_mb.saturating_mul(1 << 20)))
+        .transpose()?;
+    let recording = recorder.is_some();
     let drain = {
-        let recorder = recorder.clone();
         let shared = shared.clone();
         let codec = codec.clone();
         let stats_pub = stats_pub.clone();
@@ -486,12 +489,9 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
                 let current = (epoch, shared.version.load(Ordering::SeqCst));
                 let verdict = lock(&shared.counters).admit(&codec, &payload, current, max_lag);
                 if let Verdict::Accepted(r) = verdict {
-                    if let Some(rec) = lock(&recorder).as_mut() {
-                        rec.record(&payload);
-                    }
                     let backlog = {
                         let mut q = lock(&shared.queue);
-                        q.push_back(*r);
+                        q.push_back((*r, recording.then_some(payload)));
                         q.len()
                     };
                     shared.ready.notify_one();
@@ -528,6 +528,16 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
         "learner listening on {listen:?}, run id {run_id}, epoch {epoch}, weights version {version}"
     );
 
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    if args.local_actors * config.actor.threads.max(1) > cores {
+        tracing::warn!(
+            "{} local actors of {} thread(s) each oversubscribe this machine's {cores} cores beside the learner: \
+             they crowd each other and the learner (2 cores: 1 or 2 actors reach 88-94 % of the learner's \
+             capacity, 4 actors 63 %; docs/training.md). For more environments raise actor.envs instead",
+            args.local_actors,
+            config.actor.threads.max(1)
+        );
+    }
     let mut actors = if args.local_actors > 0 {
         let mut command =
             vec!["--config".to_owned(), args.config.display().to_string(), "--run-id".into(), run_id.clone()];
@@ -608,7 +618,7 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
         }
         times.other += lap(&mut mark);
         let flow_changed;
-        let batch: Vec<Rollout> = {
+        let batch: Vec<(Rollout, Option<Vec<u8>>)> = {
             let mut q = lock(&shared.queue);
             if q.is_empty() {
                 q = shared
@@ -620,7 +630,7 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
             // Rollouts that aged past the lag limit while queued (the actors outpace the learner) are
             // dropped here and counted, so the queue stays bounded by what the lag limit allows.
             let before = q.len();
-            q.retain(|r| version.saturating_sub(r.policy_version) <= max_lag);
+            q.retain(|(r, _)| version.saturating_sub(r.policy_version) <= max_lag);
             dropped_in_queue += (before - q.len()) as u64;
             // Newest first: when the actors outpace the learner, the freshest rollouts (least policy
             // lag, closest to the reference's on-policy A3C) are trained on and the oldest age out.
@@ -635,6 +645,14 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
             rt.block_on(send_heartbeat(&stats_pub, &codec, &shared.heartbeat()));
             last_stats = Instant::now();
         }
+        let batch: Vec<Rollout> = match &mut recorder {
+            Some(rec) if !batch.is_empty() && started.elapsed().as_secs_f64() >= args.record_after_s => {
+                let payloads: Vec<&[u8]> = batch.iter().filter_map(|(_, p)| p.as_deref()).collect();
+                rec.record_batch(&payloads);
+                batch.into_iter().map(|(r, _)| r).collect()
+            }
+            _ => batch.into_iter().map(|(r, _)| r).collect(),
+        };
         if batch.is_empty() {
             // An idle learner republishes its weights: an actor that reconnected after this learner's
             // first publication (a restart, a slow link) would otherwise act on another epoch forever,
@@ -724,12 +742,10 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
         a.kill_all();
     }
     drain.abort();
-    if let Some(rec) = lock(&recorder).take() {
-        let n = rec.finish()?;
-        tracing::info!(
-            "recorded {n} rollouts into {}",
-            args.record_rollouts.as_deref().unwrap_or(Path::new("?")).display()
-        );
+    if let Some(rec) = recorder.take() {
+        let (batches, rollouts) = rec.finish()?;
+        let path = args.record_rollouts.as_deref().unwrap_or(Path::new("?"));
+        tracing::info!("recorded {batches} batches ({rollouts} rollouts) into {}", path.display());
     }
     let publisher_stats = publisher.stats();
     drop(publisher);
