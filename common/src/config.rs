@@ -219,6 +219,10 @@ pub struct LearnerConfig {
     /// Least time between two weight publications, in milliseconds (each is one Block publication of the
     /// whole model).
     pub publish_interval_ms: u64,
+    /// Budget of weight traffic, MB per second over all actors: with N actors active (sending rollouts in
+    /// the last 5 s) the publications are at least N x (weights size) / budget apart, so many actors on
+    /// one host do not spend their CPU receiving weights (`docs/training.md`). 0: no budget.
+    pub weights_mb_per_s: f64,
     /// Write a checkpoint every this many updates (and on SIGINT/SIGTERM).
     pub checkpoint_every_updates: u64,
     /// Checkpoints kept in the run folder (older ones are deleted).
@@ -238,6 +242,7 @@ impl Default for LearnerConfig {
         LearnerConfig {
             batch_max_rollouts: 16,
             publish_interval_ms: 200,
+            weights_mb_per_s: 100.0,
             checkpoint_every_updates: 1000,
             keep_checkpoints: 2,
             device: "auto".into(),
@@ -591,6 +596,13 @@ impl Config {
                 "use a positive interval (default: 100)",
             );
         }
+        if !(l.weights_mb_per_s.is_finite() && l.weights_mb_per_s >= 0.0) {
+            return bad(
+                "learner.weights_mb_per_s",
+                l.weights_mb_per_s.to_string(),
+                "use a budget in MB/s >= 0 (0: none; default: 100)",
+            );
+        }
         if l.keep_checkpoints == 0 {
             return bad("learner.keep_checkpoints", "0".into(), "keep at least 1 checkpoint");
         }
@@ -731,6 +743,10 @@ mod tests {
         assert!(e.contains("FloorPlan22") && e.contains("unseen"), "{e}");
         let e = Config::from_toml("preset = \"fast\"\n", Path::new("m.toml")).unwrap_err().to_string();
         assert!(e.contains("fast") && e.contains("m.toml"), "{e}");
+        let e = Config::from_toml("[learner]\nweights_mb_per_s = -1\n", Path::new("m.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("learner.weights_mb_per_s") && e.contains("MB/s"), "{e}");
         let e = Config::from_toml("[actor]\nnice = -5\n", Path::new("m.toml")).unwrap_err().to_string();
         assert!(e.contains("actor.nice") && e.contains("root"), "{e}");
         let e = Config::load(Path::new("/nonexistent/omt.toml")).unwrap_err().to_string();

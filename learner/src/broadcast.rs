@@ -87,6 +87,18 @@ impl Broadcaster {
     }
 }
 
+/// The time between two weight publications: at least `min`, and long enough that sending one version of
+/// `bytes` to each of `actors` subscribers stays within `mb_per_s` megabytes per second (0: no budget).
+/// Every subscriber receives every version, so the traffic grows with the actors; on one host it is CPU
+/// the actors and the learner share.
+pub fn publish_interval(min: Duration, actors: usize, bytes: usize, mb_per_s: f64) -> Duration {
+    if mb_per_s <= 0.0 {
+        return min;
+    }
+    let budget = Duration::from_secs_f64(actors.max(1) as f64 * bytes as f64 / (mb_per_s * 1e6));
+    min.max(budget)
+}
+
 /// What the publishing thread has done so far.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct PublisherStats {
@@ -218,5 +230,24 @@ impl Drop for BackgroundPublisher {
 impl Drop for Broadcaster {
     fn drop(&mut self) {
         self.server.abort();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_publish_interval_keeps_weight_traffic_within_its_budget() {
+        let min = Duration::from_millis(200);
+        let ten_mb = 10_000_000;
+        // One actor: 10 MB per version within 100 MB/s allows 100 ms, so the minimum holds.
+        assert_eq!(publish_interval(min, 1, ten_mb, 100.0), min);
+        assert_eq!(publish_interval(min, 0, ten_mb, 100.0), min, "no actor seen yet counts as one");
+        // Four actors: 40 MB per version at 100 MB/s.
+        assert_eq!(publish_interval(min, 4, ten_mb, 100.0), Duration::from_millis(400));
+        assert_eq!(publish_interval(min, 64, ten_mb, 100.0), Duration::from_millis(6400));
+        // No budget: the minimum only.
+        assert_eq!(publish_interval(min, 64, ten_mb, 0.0), min);
     }
 }

@@ -33,7 +33,7 @@ use tch::Device;
 
 use crate::accounting::{Counters, Verdict};
 use crate::batcher::build;
-use crate::broadcast::{BackgroundPublisher, Broadcaster};
+use crate::broadcast::{publish_interval, BackgroundPublisher, Broadcaster};
 use crate::checkpoint::{self, Checkpoint, Meta};
 use crate::flow::FlowControl;
 use crate::net::{open_session, RolloutInbox};
@@ -574,6 +574,9 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
     let mut last_publish = Instant::now();
     let mut last_log = Instant::now();
     let publish_every = Duration::from_millis(config.learner.publish_interval_ms);
+    // The weight traffic budget: actors seen in the last 5 s, and the size of one version.
+    let weight_bytes: usize = model.var_store().variables().values().map(|t| t.numel() * 4).sum();
+    let mut seen: std::collections::HashMap<u32, Instant> = std::collections::HashMap::new();
     let mut dropped_in_queue = 0u64;
     let max_lag = config.a3c.max_policy_lag;
 
@@ -664,6 +667,13 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
             times.publish += lap(&mut mark);
             continue;
         }
+        let now = Instant::now();
+        for r in &batch {
+            seen.insert(r.actor, now);
+        }
+        seen.retain(|_, at| now.duration_since(*at) < Duration::from_secs(5));
+        let interval =
+            publish_interval(publish_every, seen.len(), weight_bytes, config.learner.weights_mb_per_s);
         let lags: Vec<u64> = batch.iter().map(|r| version.saturating_sub(r.policy_version)).collect();
         let actor_version_max = batch.iter().map(|r| r.policy_version).max().unwrap_or(0);
         let steps: usize = batch.iter().map(|r| r.steps.len()).sum();
@@ -697,7 +707,7 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
             c.updates = updates;
             c.clone()
         };
-        if last_publish.elapsed() >= publish_every {
+        if last_publish.elapsed() >= interval {
             version += 1;
             publish(version, &model)?;
             last_publish = Instant::now();
@@ -717,6 +727,7 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
             "actor_version_max": actor_version_max, "weights_version": version,
             "queued": lock(&shared.queue).len(), "dropped_in_queue": dropped_in_queue,
             "counters": snapshot, "loop_s": times.json(),
+            "actors_active": seen.len(), "publish_interval_ms": interval.as_millis() as u64,
         }))?;
         bar.set_position(frames.min(end_frames));
         bar.set_message(format!("v{version} lag {:.1}", lags.iter().sum::<u64>() as f64 / lags.len() as f64));
