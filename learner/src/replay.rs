@@ -20,6 +20,7 @@ use omt_common::wire::{Codec, Rollout};
 
 use crate::batcher::build;
 use crate::rmsprop::RmsProp;
+use crate::train::{learner_model, lstm_shape};
 use crate::update::{trainable, update};
 
 const MAGIC: &[u8; 8] = b"OMTREC02";
@@ -187,34 +188,20 @@ pub fn replay(
         .map(|(i, b)| b.iter().map(|p| decode((i, p))).collect::<Result<Vec<_>>>())
         .collect::<Result<Vec<_>>>()?;
     drop(recorded);
-    let Some(first) = batches.first().and_then(|b| b.first()) else {
+    if batches.is_empty() {
         bail!(
             "{} holds no batches (fix: record a run that trained, with --record-after-s below its length)",
             recording.display()
         );
-    };
+    }
     if config.model.kind == ModelKind::Random {
         bail!("model random has nothing to update (fix: replay with the config of a trained kind)");
     }
     tch::set_num_threads(threads.max(1) as i32);
-    let feature_dim = first.feature_dim as usize;
-    let rooms = &config.env.rooms;
-    let scene_seed = match rooms.first() {
-        Some(room) => {
-            let path = omt_sim::dataset::room_path(&config.env.dataset_dir, room);
-            omt_sim::dataset::read_meta(&path).map(|m| m.key.scene_seed).unwrap_or(config.run.seed)
-        }
-        None => config.run.seed,
-    };
-    let device = tch::Device::cuda_if_available();
-    tch::manual_seed(config.run.seed as i64);
-    let mut model = omt_sim::relations::build_model(&config.model, feature_dim as i64, device, scene_seed)?;
+    // The model exactly as `train` builds it; a recording of other features fails in `build` by name.
+    let (mut model, feature_dim, device) = learner_model(&config)?;
     let mut opt = RmsProp::new(trainable(&model), config.optim.alpha, config.optim.eps);
-    let lstm_shape = (config.model.kind == ModelKind::BaselineLstm).then_some([
-        config.model.lstm_layers as i64,
-        1,
-        config.model.lstm_hidden as i64,
-    ]);
+    let lstm_shape = lstm_shape(&config);
     let ctx = model.context_len();
     let (mut updates, mut frames, mut padded, mut used) = (0u64, 0u64, 0u64, 0u64);
     let mut busy = 0.0;

@@ -145,14 +145,8 @@ impl LoopTimes {
         serde_json::to_value(self).unwrap_or_default()
     }
 
-    /// Total seconds accounted for.
-    pub fn total(&self) -> f64 {
-        self.wait + self.build + self.update + self.publish + self.write + self.checkpoint + self.other
-    }
-
-    /// One line of shares, for the log: "update 81 %, wait 9 %, ...".
-    pub fn shares(&self) -> String {
-        let t = self.total().max(1e-9);
+    /// The parts by name, in the log's order.
+    fn parts(&self) -> [(&'static str, f64); 7] {
         [
             ("update", self.update),
             ("build", self.build),
@@ -162,10 +156,17 @@ impl LoopTimes {
             ("checkpoint", self.checkpoint),
             ("other", self.other),
         ]
-        .iter()
-        .map(|(k, v)| format!("{k} {:.1} %", 100.0 * v / t))
-        .collect::<Vec<_>>()
-        .join(", ")
+    }
+
+    /// Total seconds accounted for.
+    pub fn total(&self) -> f64 {
+        self.parts().iter().map(|(_, v)| v).sum()
+    }
+
+    /// One line of shares, for the log: "update 81 %, wait 9 %, ...".
+    pub fn shares(&self) -> String {
+        let t = self.total().max(1e-9);
+        self.parts().iter().map(|(k, v)| format!("{k} {:.1} %", 100.0 * v / t)).collect::<Vec<_>>().join(", ")
     }
 }
 
@@ -211,6 +212,36 @@ fn run_folder(config: &Config, args: &TrainArgs) -> Result<PathBuf> {
         });
     }
     Ok(config.run.dir.join(format!("{prefix}{}", unix_secs())))
+}
+
+/// The learner's network for `config`, on `learner.device`, seeded by `run.seed`, with the feature size
+/// and scene seed of the first training room's dataset. Returns it with its feature size and device.
+pub(crate) fn learner_model(config: &Config) -> Result<(Model, usize, Device)> {
+    let rooms = omt_actor_rooms(config);
+    let first = rooms.first().context("no training rooms in env.rooms")?;
+    let meta_path = omt_sim::dataset::room_path(&config.env.dataset_dir, first);
+    let key = omt_sim::dataset::read_meta(&meta_path)
+        .with_context(|| {
+            format!(
+                "reading {} (fix: build the rooms with `omt-sim build --scenes ... --out {}`)",
+                meta_path.display(),
+                config.env.dataset_dir.display()
+            )
+        })?
+        .key;
+    let dev = device(&config.learner.device)?;
+    tch::manual_seed(config.run.seed as i64);
+    let model = omt_sim::relations::build_model(&config.model, key.feature_dim as i64, dev, key.scene_seed)?;
+    Ok((model, key.feature_dim, dev))
+}
+
+/// The recurrent state shape `[layers, _, hidden]` the batcher wants, for baseline-lstm only.
+pub(crate) fn lstm_shape(config: &Config) -> Option<[i64; 3]> {
+    (config.model.kind == ModelKind::BaselineLstm).then_some([
+        config.model.lstm_layers as i64,
+        1,
+        config.model.lstm_hidden as i64,
+    ])
 }
 
 fn device(name: &str) -> Result<Device> {
@@ -407,22 +438,7 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
     std::fs::write(run_dir.join("config.toml"), &resolved)
         .with_context(|| format!("writing the resolved config into {}", run_dir.display()))?;
 
-    let rooms = omt_actor_rooms(&config);
-    let first = rooms.first().context("no training rooms in env.rooms")?;
-    let meta_path = omt_sim::dataset::room_path(&config.env.dataset_dir, first);
-    let key = omt_sim::dataset::read_meta(&meta_path)
-        .with_context(|| {
-            format!(
-                "reading {} (fix: build the rooms with `omt-sim build --scenes ... --out {}`)",
-                meta_path.display(),
-                config.env.dataset_dir.display()
-            )
-        })?
-        .key;
-    let feature_dim = key.feature_dim;
-    let dev = device(&config.learner.device)?;
-    tch::manual_seed(config.run.seed as i64);
-    let mut model = omt_sim::relations::build_model(&config.model, feature_dim as i64, dev, key.scene_seed)?;
+    let (mut model, feature_dim, dev) = learner_model(&config)?;
     let params = trainable(&model);
     let learns = !params.is_empty() && !args.consume_only;
     let mut opt = RmsProp::new(params, config.optim.alpha, config.optim.eps);
@@ -532,8 +548,8 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
     if args.local_actors * config.actor.threads.max(1) > cores {
         tracing::warn!(
             "{} local actors of {} thread(s) each oversubscribe this machine's {cores} cores beside the learner: \
-             they crowd each other and the learner (2 cores: 1 or 2 actors reach 88-94 % of the learner's \
-             capacity, 4 actors 63 %; docs/training.md). For more environments raise actor.envs instead",
+             they crowd each other and the learner (docs/training.md). For more environments raise \
+             actor.envs instead",
             args.local_actors,
             config.actor.threads.max(1)
         );
@@ -565,11 +581,7 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
         ProgressBar::hidden()
     };
     let ctx = model.context_len();
-    let lstm_shape = (config.model.kind == ModelKind::BaselineLstm).then_some([
-        config.model.lstm_layers as i64,
-        1,
-        config.model.lstm_hidden as i64,
-    ]);
+    let lstm_shape = lstm_shape(&config);
     let started = Instant::now();
     let mut last_publish = Instant::now();
     let mut last_log = Instant::now();
@@ -648,14 +660,13 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
             rt.block_on(send_heartbeat(&stats_pub, &codec, &shared.heartbeat()));
             last_stats = Instant::now();
         }
-        let batch: Vec<Rollout> = match &mut recorder {
-            Some(rec) if !batch.is_empty() && started.elapsed().as_secs_f64() >= args.record_after_s => {
+        if let Some(rec) = &mut recorder {
+            if !batch.is_empty() && started.elapsed().as_secs_f64() >= args.record_after_s {
                 let payloads: Vec<&[u8]> = batch.iter().filter_map(|(_, p)| p.as_deref()).collect();
                 rec.record_batch(&payloads);
-                batch.into_iter().map(|(r, _)| r).collect()
             }
-            _ => batch.into_iter().map(|(r, _)| r).collect(),
-        };
+        }
+        let batch: Vec<Rollout> = batch.into_iter().map(|(r, _)| r).collect();
         if batch.is_empty() {
             // An idle learner republishes its weights: an actor that reconnected after this learner's
             // first publication (a restart, a slow link) would otherwise act on another epoch forever,
