@@ -1550,6 +1550,7 @@ pub(crate) fn largest_component(w: &[bool], cols: usize, rows: usize) -> usize {
 
 #[cfg(test)]
 mod tests {
+    use super::super::{Instance, GENERATOR_VERSION};
     use super::*;
 
     #[test]
@@ -1619,5 +1620,169 @@ mod tests {
         ] {
             assert!(object_id(n).is_some(), "{n}");
         }
+    }
+
+    /// FNV-1a (64-bit) over a byte stream; every number goes in as its exact bits, little-endian.
+    struct Fnv(u64);
+
+    impl Fnv {
+        fn bytes(&mut self, b: &[u8]) {
+            for &x in b {
+                self.0 ^= x as u64;
+                self.0 = self.0.wrapping_mul(0x0100_0000_01b3);
+            }
+        }
+
+        fn u64(&mut self, v: u64) {
+            self.bytes(&v.to_le_bytes());
+        }
+
+        fn f32s(&mut self, v: &[f32]) {
+            for x in v {
+                self.bytes(&x.to_bits().to_le_bytes());
+            }
+        }
+
+        fn str(&mut self, s: &str) {
+            self.u64(s.len() as u64);
+            self.bytes(s.as_bytes());
+        }
+
+        fn bools(&mut self, v: &[bool]) {
+            self.u64(v.len() as u64);
+            self.bytes(&v.iter().map(|&b| b as u8).collect::<Vec<u8>>());
+        }
+
+        fn part(&mut self, p: &Part) {
+            let Part { aabb: Aabb { min, max }, color, material } = p;
+            self.f32s(min);
+            self.f32s(max);
+            self.f32s(color);
+            self.str(&format!("{material:?}"));
+        }
+
+        fn parts(&mut self, v: &[Part]) {
+            self.u64(v.len() as u64);
+            for p in v {
+                self.part(p);
+            }
+        }
+    }
+
+    /// A hash of everything `generate` returns for a room, plus its walkable cells and the size of the
+    /// largest walkable group. The patterns name every field, so a new field of `Scene`, `Instance` or
+    /// `Part` does not compile here until it is hashed too.
+    fn room_fingerprint(s: &Scene) -> u64 {
+        let Scene {
+            name,
+            room_type,
+            cols,
+            rows,
+            inside,
+            ceiling,
+            floor,
+            wall,
+            ceiling_part,
+            walls,
+            structure,
+            instances,
+        } = s;
+        let mut h = Fnv(0xcbf2_9ce4_8422_2325);
+        h.str(name);
+        h.str(&format!("{room_type:?}"));
+        h.u64(*cols as u64);
+        h.u64(*rows as u64);
+        h.bools(inside);
+        h.f32s(&[*ceiling]);
+        h.parts(&[*floor, *wall, *ceiling_part]);
+        h.parts(walls);
+        h.parts(structure);
+        h.u64(instances.len() as u64);
+        for Instance { class, parts, blocks } in instances {
+            h.u64(*class as u64);
+            h.parts(parts);
+            h.bools(&[*blocks]);
+        }
+        let walk = s.walkable();
+        h.bools(&walk);
+        h.u64(largest_component(&walk, *cols, *rows) as u64);
+        h.0
+    }
+
+    /// `room_fingerprint` of the 120 rooms at seed 0, in `SCENE_NUMBERS` order, 5 rooms a line.
+    #[rustfmt::skip]
+    const ROOM_FINGERPRINTS: [u64; 120] = [
+    // FloorPlan1-30
+    0x3bc5e655025928aa, 0xea1c642aa3e0b5c7, 0x82bdcb9e02d0a1c5, 0x803b6e6816b127c8, 0x6d4cab9c98122e51,
+    0xba0c7235df302d58, 0xb712433262e41989, 0x7c95b4e56fe6a473, 0x4be150d1feafc9b8, 0x0fd17eccc3cf1572,
+    0x3e65bdf230b51cf2, 0x5c21c5ac50872ff3, 0xb99f0be5c418fdb1, 0x33aadd8249b4da07, 0x7ef91172b82285b8,
+    0xf02b08f52c9741ce, 0x7dbf4612c6e6a0c5, 0x070d9b3df392d7cb, 0x84cd527f02664c0e, 0xe0a22a519fe7d284,
+    0x330555b2a88f9a5f, 0xd6603c51400026f9, 0x028e6ce4f1e00d61, 0x46859fbdee73d33a, 0xa29221d89ddd1c97,
+    0x4f7ba8c058126777, 0x4a6092f3330743f2, 0xafb27f936cb9e848, 0x990c05c068e5b2d8, 0x87330930e3e06ca1,
+    // FloorPlan201-230
+    0x2975aa6a6d38c00f, 0xfdb4fd6ef0c45109, 0x9c005f064db059a1, 0x3a59f6e2cfbd3e64, 0xb1214c34861e0ac1,
+    0x5b97721eaaff91df, 0x60651e1e29c615ae, 0xbdb6b110ca5632ab, 0x57bba5ca7d25ccab, 0x14a49011b846daee,
+    0x88f81040fd3b0ffb, 0x721c1d50c576fc87, 0xd892e41715e2edc8, 0x1f847a0f40306bc6, 0x03eb598919dcec9e,
+    0x27d762713c90cd27, 0x62ca8d49a66d829d, 0xfc6431c507b749e9, 0x65786c315c2cc59b, 0x0fbbf62e1423e87f,
+    0x696d4e367784ac8d, 0x0b205ecc056153c0, 0xdba7fdf0e927fa0e, 0xee593bba3ede504d, 0xebfcf716b8910b75,
+    0x1d90aa9d2db6f1e2, 0x038b72f131d72565, 0x05069e8c6d20b634, 0xda60140d6b939fcc, 0x6b5bed7b66053293,
+    // FloorPlan301-330
+    0x4e6787b0d71dfe69, 0x21ff3aa11f102820, 0x77e603c77c8308ba, 0x28fb434605c1f3de, 0x27877c4a4b5e8b16,
+    0xc079760c7bec0bbd, 0xd83984b8917f2934, 0xf3b889b308b0b4d9, 0x5667b210bd1555c9, 0x1f99078220738222,
+    0xa689f0b926b68a26, 0x7e0cdac68d2c2134, 0x35836a3a3eb0adbc, 0xf0e458cc9f16aebd, 0xabb0cab29ed516a8,
+    0x8c5a0477866c8609, 0x2a0df9b7d1f1d567, 0x6b0c2d7a75f4b08c, 0xa1ed9ce4b34ce29f, 0x8f6844e5892d36fb,
+    0x3150264aa8a68e5c, 0xfd0e6d6b25e59391, 0x1ee728d9d467e65a, 0x9a6cafcc8f39ab27, 0x59e89a911e8e9e51,
+    0x9dbc489c096a7c5b, 0x90c838000a90b689, 0xdc3d405959da4ae7, 0xe62032305b35268a, 0x9e9a7c2a9c414544,
+    // FloorPlan401-430
+    0xb6827dfe2807750c, 0x2144f149d5e1a751, 0x72e42f8ba32f1b4c, 0x7ce5eca10f48da20, 0xe0277bf56844365b,
+    0x36890c5217b50081, 0x8bdec435df122a27, 0xfac07d5f36778581, 0x6f3ee9638610a0d3, 0xfebfa186dd4373bb,
+    0x9ca15d56763d9777, 0x91f10a5a1d58ce0c, 0xb4c072e43fdd5ee3, 0x687932b928561220, 0x20e6bb8e93e61a0e,
+    0x98cb362e73a38f66, 0xeb939f4a3a909583, 0x4573b7babb969952, 0x74a0454203a4dfd2, 0xd20513dbfdb75614,
+    0xdb54967fd40039d2, 0x98844c71700bc5b1, 0x99fc597339854fa8, 0x46071ec4655158b4, 0x4050d4b6f7a3e1d1,
+    0xa5441fc61054f9c2, 0x0da38086db01d39a, 0x346c2990fe59fea2, 0x8196c06be0379db1, 0x0a0b16153b6f06bf,
+];
+
+    /// The table above as Rust source, for pasting when a change of the rooms is intended.
+    fn fingerprint_table(prints: &[u64]) -> String {
+        let mut out = String::new();
+        for (k, row) in prints.chunks(5).enumerate() {
+            if k % 6 == 0 {
+                let first = SCENE_NUMBERS[k * 5];
+                out += &format!("    // FloorPlan{}-{}\n", first, first + 29);
+            }
+            let cells: Vec<String> = row.iter().map(|p| format!("{p:#018x},")).collect();
+            out += &format!("    {}\n", cells.join(" "));
+        }
+        out
+    }
+
+    /// Guards refactors of the generator: every room must stay bit-identical (geometry, looks, objects,
+    /// walkable cells). Floating-point here is only + - * / floor round min max, so the bits are the
+    /// same on every IEEE machine.
+    #[test]
+    fn every_room_keeps_its_fingerprint() {
+        let prints: Vec<u64> = SCENE_NUMBERS
+            .iter()
+            .map(|n| room_fingerprint(&generate(&format!("FloorPlan{n}"), 0).unwrap()))
+            .collect();
+        let changed: Vec<String> = SCENE_NUMBERS
+            .iter()
+            .zip(prints.iter().zip(&ROOM_FINGERPRINTS))
+            .filter(|(_, (now, pinned))| now != pinned)
+            .map(|(n, _)| format!("FloorPlan{n}"))
+            .collect();
+        assert!(
+            changed.is_empty(),
+            "{} of 120 rooms are no longer what the generator made (seed 0): {}.\n\
+             If you meant only to restructure the code, it changed the output: find the change (an RNG \
+             call moved or dropped, a constant or an expression that is not bit-identical) and undo it.\n\
+             If you meant to change the rooms: bump GENERATOR_VERSION (now {GENERATOR_VERSION}) in \
+             sim/src/scene/mod.rs so that stored datasets are seen as stale, rebuild them, and replace \
+             the body of ROOM_FINGERPRINTS in {} with:\n{}",
+            changed.len(),
+            changed.join(" "),
+            file!(),
+            fingerprint_table(&prints)
+        );
     }
 }
