@@ -1,0 +1,132 @@
+//! The living-room recipe: a sofa against a wall with a coffee table in front, the television on a low
+//! stand facing the sofa, arm chairs, a side table, a bookcase, a dining table with chairs in large
+//! rooms, an ottoman, pillows on the seats, the laptop, the bowl, things on the floor, small things on
+//! tables and shelves, paintings and curtained windows.
+
+use super::{id, scale, Builder};
+use crate::scene::Material;
+
+impl Builder {
+    pub(super) fn living_room(&mut self) {
+        let sofa = self.against_wall(2.0, 0.9, 0.85, None);
+        let mut seats = Vec::new();
+        let mut tables = Vec::new();
+        if let Some(f) = sofa {
+            let class = id("Sofa");
+            let base = self.part(class, f.aabb(0.0, f.w, 0.0, f.d, 0.1, 0.45));
+            let (c, m) = (base.color, base.material);
+            let parts = vec![
+                base,
+                Builder::part_color(f.aabb(0.0, f.w, 0.0, 0.22, 0.45, 0.88), scale(c, 0.92), m),
+                Builder::part_color(f.aabb(0.0, 0.18, 0.0, f.d, 0.45, 0.62), scale(c, 0.85), m),
+                Builder::part_color(f.aabb(f.w - 0.18, f.w, 0.0, f.d, 0.45, 0.62), scale(c, 0.85), m),
+                Builder::part_color(
+                    f.aabb(0.05, f.w - 0.05, 0.05, f.d - 0.05, 0.0, 0.1),
+                    [0.15, 0.1, 0.08],
+                    Material::Wood,
+                ),
+            ];
+            self.scene.add(class, parts, true);
+            self.add_surface(&f, 0.2, f.w - 0.2, 0.24, f.d - 0.05, 0.45, 1.0);
+            seats.push(self.surfaces.len() - 1);
+            // The coffee table in front of the sofa.
+            let (fx, fz) = f.front_point(0.6);
+            if let Some(t) = self.free_standing(1.0, 0.6, 0.45, Some((fx, fz, 0.3)), Some(f.facing)) {
+                tables.push(self.table(id("TableTop"), &t, 0.45, true));
+            }
+        }
+        // The television on a low stand, facing the sofa when possible.
+        if self.rng.chance(0.94) {
+            let prefer = sofa.map(|f| (f.facing + 2) % 4);
+            if let Some(f) = self.against_wall(1.4, 0.45, 0.5, prefer) {
+                let si = self.table(id("Shelf"), &f, 0.5, false);
+                self.surfaces[si].items.push(f.aabb(0.3, 1.1, 0.0, 0.45, 0.0, 0.0).xz());
+                self.television(&f, 0.5);
+                tables.push(si);
+            }
+        }
+        for _ in 0..self.rng.int(1, 2) {
+            if let Some(f) = self
+                .against_wall(0.85, 0.85, 0.8, None)
+                .or_else(|| self.free_standing(0.85, 0.85, 0.8, None, None))
+            {
+                self.armchair(&f);
+                self.add_surface(&f, 0.15, f.w - 0.15, 0.22, f.d - 0.05, 0.42, 1.0);
+                seats.push(self.surfaces.len() - 1);
+            }
+        }
+        if self.rng.chance(0.6) {
+            if let Some(f) = self.against_wall(0.5, 0.5, 0.6, None) {
+                tables.push(self.table(id("TableTop"), &f, 0.6, true));
+            }
+        }
+        let mut shelves = Vec::new();
+        if self.rng.chance(0.65) {
+            if let Some(f) = self.against_wall(1.0, 0.35, 1.8, None) {
+                shelves = self.shelf(&f, 1.8, 4);
+            }
+        }
+        if self.rng.chance(0.45) && self.cols() >= 12 {
+            if let Some(f) = self.free_standing(1.2, 0.8, 0.76, None, None) {
+                tables.push(self.table(id("TableTop"), &f, 0.76, true));
+                let (cx, cz) = ((f.x0 + f.x1) / 2.0, (f.z0 + f.z1) / 2.0);
+                for _ in 0..self.rng.int(2, 4) {
+                    self.chair_near((cx, cz), None);
+                }
+            }
+        }
+        if self.rng.chance(0.5) {
+            if let Some(f) = self.free_standing(0.5, 0.5, 0.42, None, None) {
+                let p = self.part(id("Ottoman"), f.aabb(0.0, f.w, 0.0, f.d, 0.0, 0.42));
+                self.scene.add(id("Ottoman"), vec![p], true);
+            }
+        }
+        if self.rng.chance(0.88) {
+            let n = self.rng.int(1, 3);
+            for _ in 0..n {
+                self.pillow(&seats);
+            }
+        }
+        let mut tops = tables.clone();
+        tops.extend(&shelves);
+        let mut laptop_places = tables.clone();
+        laptop_places.extend(&seats);
+        if self.rng.chance(0.88) {
+            self.put_on("Laptop", &laptop_places);
+        }
+        if self.rng.chance(0.88) {
+            self.put_on("Bowl", &tops);
+        }
+        if self.rng.chance(0.9) && !self.put_on_floor("GarbageCan", true) {
+            self.put_on_floor("GarbageCan", false);
+        }
+        if self.rng.chance(0.6) {
+            self.put_on_floor("HousePlant", true);
+        }
+        if self.rng.chance(0.6) {
+            self.floor_lamp();
+        }
+        let small = [
+            "RemoteControl",
+            "Box",
+            "Newspaper",
+            "KeyChain",
+            "CreditCard",
+            "CellPhone",
+            "Vase",
+            "Statue",
+            "Candle",
+            "TissueBox",
+            "Book",
+            "Watch",
+        ];
+        let n = self.rng.int(5, 10) as usize;
+        self.scatter(&small, n, &tops);
+        for _ in 0..self.rng.int(1, 3) {
+            self.picture("Painting");
+        }
+        for _ in 0..self.rng.int(1, 2) {
+            self.window(true);
+        }
+    }
+}
