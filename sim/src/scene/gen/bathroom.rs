@@ -5,18 +5,35 @@
 use super::{id, scale, Builder};
 use crate::scene::{style_of, Aabb, Material, Part};
 
+/// Height of the toilet bowl; the seat lies on it.
+const BOWL_HEIGHT: f32 = 0.4;
+/// Height of the toilet's tank, whose lid is a surface.
+const TANK_HEIGHT: f32 = 0.8;
+/// Height of the vanity's counter top, on which the sink and the faucet stand.
+const VANITY_HEIGHT: f32 = 0.86;
+/// Thickness of the vanity's counter top.
+const VANITY_TOP_THICKNESS: f32 = 0.04;
+/// Height of the cabinet under the vanity's top.
+const VANITY_CABINET_HEIGHT: f32 = VANITY_HEIGHT - VANITY_TOP_THICKNESS;
+/// Height of the bathtub's walls, whose back rim is a surface.
+const BATHTUB_HEIGHT: f32 = 0.55;
+
 impl Builder {
     pub(super) fn bathroom(&mut self) {
         let mut tops = Vec::new();
         // The toilet, its paper hanger beside it on the same wall.
-        if let Some(f) = self.against_wall(0.42, 0.7, 0.8, None) {
+        if let Some(f) = self.against_wall(0.42, 0.7, TANK_HEIGHT, None) {
             let class = id("Toilet");
-            let bowl = self.part(class, f.aabb(0.04, f.w - 0.04, 0.2, f.d, 0.0, 0.4));
+            let bowl = self.part(class, f.aabb(0.04, f.w - 0.04, 0.2, f.d, 0.0, BOWL_HEIGHT));
             let (c, m) = (bowl.color, bowl.material);
-            let tank = Builder::part_color(f.aabb(0.0, f.w, 0.0, 0.2, 0.0, 0.8), scale(c, 0.97), m);
-            let seat = Builder::part_color(f.aabb(0.02, f.w - 0.02, 0.22, f.d, 0.4, 0.43), scale(c, 1.02), m);
+            let tank = Builder::part_color(f.aabb(0.0, f.w, 0.0, 0.2, 0.0, TANK_HEIGHT), scale(c, 0.97), m);
+            let seat = Builder::part_color(
+                f.aabb(0.02, f.w - 0.02, 0.22, f.d, BOWL_HEIGHT, BOWL_HEIGHT + 0.03),
+                scale(c, 1.02),
+                m,
+            );
             self.scene.add(class, vec![bowl, tank, seat], true);
-            self.add_surface(&f, 0.02, f.w - 0.02, 0.01, 0.19, 0.8, 0.5);
+            self.add_surface(&f, 0.02, f.w - 0.02, 0.01, 0.19, TANK_HEIGHT, 0.5);
             tops.push(self.surfaces.len() - 1);
             let u = if self.rng.chance(0.5) { -0.22 } else { f.w + 0.22 };
             let u = if self.on_wall(&f, u) { u } else { f.w - u };
@@ -38,19 +55,24 @@ impl Builder {
         }
         // The vanity: cabinet, counter top, sink, faucet, mirror above.
         if let Some(f) = self.against_wall(0.9, 0.5, 0.9, None) {
-            let cab = self.part(id("Cabinet"), f.aabb(0.02, f.w - 0.02, 0.0, f.d - 0.04, 0.0, 0.82));
+            let cab = self
+                .part(id("Cabinet"), f.aabb(0.02, f.w - 0.02, 0.0, f.d - 0.04, 0.0, VANITY_CABINET_HEIGHT));
             self.scene.add(id("Cabinet"), vec![cab], true);
-            let top = self.part(id("CounterTop"), f.aabb(0.0, f.w, 0.0, f.d, 0.82, 0.86));
+            let top =
+                self.part(id("CounterTop"), f.aabb(0.0, f.w, 0.0, f.d, VANITY_CABINET_HEIGHT, VANITY_HEIGHT));
             self.scene.add(id("CounterTop"), vec![top], true);
-            let sink = self.part(id("Sink"), f.aabb(0.22, 0.68, 0.1, 0.44, 0.86, 0.92));
+            let sink =
+                self.part(id("Sink"), f.aabb(0.22, 0.68, 0.1, 0.44, VANITY_HEIGHT, VANITY_HEIGHT + 0.06));
             self.scene.add(id("Sink"), vec![sink], false);
-            let basin = self.part(id("SinkBasin"), f.aabb(0.27, 0.63, 0.14, 0.4, 0.86, 0.925));
+            let basin = self
+                .part(id("SinkBasin"), f.aabb(0.27, 0.63, 0.14, 0.4, VANITY_HEIGHT, VANITY_HEIGHT + 0.065));
             self.scene.add(id("SinkBasin"), vec![Part { color: scale(basin.color, 0.8), ..basin }], false);
-            let faucet = self.part(id("Faucet"), f.aabb(0.42, 0.48, 0.02, 0.1, 0.86, 1.02));
+            let faucet =
+                self.part(id("Faucet"), f.aabb(0.42, 0.48, 0.02, 0.1, VANITY_HEIGHT, VANITY_HEIGHT + 0.16));
             self.scene.add(id("Faucet"), vec![faucet], false);
-            self.add_surface(&f, 0.02, 0.2, 0.05, f.d - 0.02, 0.86, 0.5);
+            self.add_surface(&f, 0.02, 0.2, 0.05, f.d - 0.02, VANITY_HEIGHT, 0.5);
             tops.push(self.surfaces.len() - 1);
-            self.add_surface(&f, 0.7, f.w - 0.02, 0.05, f.d - 0.02, 0.86, 0.5);
+            self.add_surface(&f, 0.7, f.w - 0.02, 0.05, f.d - 0.02, VANITY_HEIGHT, 0.5);
             tops.push(self.surfaces.len() - 1);
             let m = f.aabb(0.15, 0.75, 0.0, 0.02, 1.15, 1.85);
             let mirror = self.part(id("Mirror"), m);
@@ -68,20 +90,23 @@ impl Builder {
         }
         // A bathtub, or a shower corner.
         if self.rng.chance(0.7) {
-            if let Some(f) = self.against_wall(1.6, 0.75, 0.55, None) {
+            if let Some(f) = self.against_wall(1.6, 0.75, BATHTUB_HEIGHT, None) {
                 let class = id("Bathtub");
                 let c = style_of(class).0;
                 let rim = 0.08;
+                let wall = |u0, u1, v0, v1| {
+                    Builder::part_color(f.aabb(u0, u1, v0, v1, 0.0, BATHTUB_HEIGHT), c, Material::Ceramic)
+                };
                 let parts = vec![
-                    Builder::part_color(f.aabb(0.0, f.w, 0.0, rim, 0.0, 0.55), c, Material::Ceramic),
-                    Builder::part_color(f.aabb(0.0, f.w, f.d - rim, f.d, 0.0, 0.55), c, Material::Ceramic),
-                    Builder::part_color(f.aabb(0.0, rim, 0.0, f.d, 0.0, 0.55), c, Material::Ceramic),
-                    Builder::part_color(f.aabb(f.w - rim, f.w, 0.0, f.d, 0.0, 0.55), c, Material::Ceramic),
+                    wall(0.0, f.w, 0.0, rim),
+                    wall(0.0, f.w, f.d - rim, f.d),
+                    wall(0.0, rim, 0.0, f.d),
+                    wall(f.w - rim, f.w, 0.0, f.d),
                 ];
                 self.scene.add(class, parts, true);
                 let basin = self.part(id("BathtubBasin"), f.aabb(rim, f.w - rim, rim, f.d - rim, 0.0, 0.12));
                 self.scene.add(id("BathtubBasin"), vec![basin], false);
-                self.add_surface(&f, 0.05, f.w - 0.05, 0.0, rim, 0.55, 0.5);
+                self.add_surface(&f, 0.05, f.w - 0.05, 0.0, rim, BATHTUB_HEIGHT, 0.5);
                 tops.push(self.surfaces.len() - 1);
                 if self.rng.chance(0.4) {
                     let cur =

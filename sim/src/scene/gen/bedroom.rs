@@ -6,6 +6,23 @@
 use super::{id, Builder, Frame};
 use crate::scene::Material;
 
+/// Height of the bed frame, on which the mattress and the blanket lie.
+const BED_FRAME_HEIGHT: f32 = 0.3;
+/// Height of the blanket's top, where pillows, books and the teddy bear go.
+const BED_TOP: f32 = 0.58;
+/// A night stand's width along the wall.
+const NIGHTSTAND_WIDTH: f32 = 0.45;
+/// A night stand's depth from the wall.
+const NIGHTSTAND_DEPTH: f32 = 0.4;
+/// A night stand's height.
+const NIGHTSTAND_HEIGHT: f32 = 0.55;
+/// Height of the dresser (the television sometimes stands on it).
+const DRESSER_HEIGHT: f32 = 0.8;
+/// Height of the desk.
+const DESK_HEIGHT: f32 = 0.75;
+/// Height of the bookcase.
+const BOOKCASE_HEIGHT: f32 = 1.6;
+
 impl Builder {
     pub(super) fn bedroom(&mut self) {
         let double = self.rng.chance(0.6);
@@ -14,19 +31,26 @@ impl Builder {
         let mut tops = Vec::new();
         if let Some(f) = self.against_wall(w, 2.0, 1.0, None) {
             let class = id("Bed");
-            let frame =
-                Builder::part_color(f.aabb(0.0, f.w, 0.0, f.d, 0.0, 0.3), [0.4, 0.28, 0.18], Material::Wood);
-            let mattress = self.part(class, f.aabb(0.03, f.w - 0.03, 0.08, f.d - 0.03, 0.3, 0.55));
+            let frame = Builder::part_color(
+                f.aabb(0.0, f.w, 0.0, f.d, 0.0, BED_FRAME_HEIGHT),
+                [0.4, 0.28, 0.18],
+                Material::Wood,
+            );
+            let mattress =
+                self.part(class, f.aabb(0.03, f.w - 0.03, 0.08, f.d - 0.03, BED_FRAME_HEIGHT, 0.55));
             let blanket_c = [self.rng.range(0.2, 0.8), self.rng.range(0.2, 0.8), self.rng.range(0.3, 0.9)];
-            let blanket =
-                Builder::part_color(f.aabb(0.0, f.w, 0.75, f.d, 0.3, 0.58), blanket_c, Material::Fabric);
+            let blanket = Builder::part_color(
+                f.aabb(0.0, f.w, 0.75, f.d, BED_FRAME_HEIGHT, BED_TOP),
+                blanket_c,
+                Material::Fabric,
+            );
             let head = Builder::part_color(
                 f.aabb(0.0, f.w, 0.0, 0.08, 0.0, 1.05),
                 [0.35, 0.24, 0.15],
                 Material::Wood,
             );
             self.scene.add(class, vec![frame, mattress, blanket, head], true);
-            self.add_surface(&f, 0.1, f.w - 0.1, 0.1, f.d - 0.1, 0.58, 1.0);
+            self.add_surface(&f, 0.1, f.w - 0.1, 0.1, f.d - 0.1, BED_TOP, 1.0);
             beds.push(self.surfaces.len() - 1);
             // Night stands on either side of the head, against the same wall.
             for side in [-1.0f32, 1.0] {
@@ -35,25 +59,25 @@ impl Builder {
                 }
                 let u = if side < 0.0 { -0.3 } else { f.w + 0.3 };
                 let (cx, cz) = f.world(u, 0.22);
-                let ns = Frame::new(cx, cz, 0.45, 0.4, f.facing);
+                let ns = Frame::new(cx, cz, NIGHTSTAND_WIDTH, NIGHTSTAND_DEPTH, f.facing);
                 if self.fits(ns.rect(), true) {
-                    self.commit(ns.rect(), 0.55, true);
-                    tops.push(self.table(id("NightStand"), &ns, 0.55, false));
+                    self.commit(ns.rect(), NIGHTSTAND_HEIGHT, true);
+                    tops.push(self.table(id("NightStand"), &ns, NIGHTSTAND_HEIGHT, false));
                 }
             }
         }
         let nightstands = tops.clone();
         if self.rng.chance(0.9) && !self.put_on("Lamp", &nightstands) {
-            if let Some(f) = self.against_wall(0.45, 0.4, 0.55, None) {
-                let si = self.table(id("NightStand"), &f, 0.55, false);
+            if let Some(f) = self.against_wall(NIGHTSTAND_WIDTH, NIGHTSTAND_DEPTH, NIGHTSTAND_HEIGHT, None) {
+                let si = self.table(id("NightStand"), &f, NIGHTSTAND_HEIGHT, false);
                 tops.push(si);
                 self.put_on("Lamp", &[si]);
             }
         }
         let mut dresser = None;
         if self.rng.chance(0.75) {
-            if let Some(f) = self.against_wall(1.2, 0.5, 0.8, None) {
-                let si = self.table(id("Dresser"), &f, 0.8, false);
+            if let Some(f) = self.against_wall(1.2, 0.5, DRESSER_HEIGHT, None) {
+                let si = self.table(id("Dresser"), &f, DRESSER_HEIGHT, false);
                 tops.push(si);
                 dresser = Some((f, si));
             }
@@ -61,13 +85,13 @@ impl Builder {
         if let Some((f, si)) = dresser {
             if self.rng.chance(0.3) {
                 self.surfaces[si].items.push(f.aabb(0.2, 1.0, 0.0, 0.5, 0.0, 0.0).xz());
-                self.television(&f, 0.8);
+                self.television(&f, DRESSER_HEIGHT);
             }
         }
         let mut desk = Vec::new();
         if self.rng.chance(0.65) {
-            if let Some(f) = self.against_wall(1.2, 0.6, 0.75, None) {
-                let si = self.table(id("Desk"), &f, 0.75, true);
+            if let Some(f) = self.against_wall(1.2, 0.6, DESK_HEIGHT, None) {
+                let si = self.table(id("Desk"), &f, DESK_HEIGHT, true);
                 desk.push(si);
                 let p = f.front_point(0.3);
                 self.chair_near(p, Some((f.facing + 2) % 4));
@@ -79,8 +103,8 @@ impl Builder {
         tops.extend(&desk);
         let mut shelves = Vec::new();
         if self.rng.chance(0.55) {
-            if let Some(f) = self.against_wall(0.9, 0.35, 1.6, None) {
-                shelves = self.shelf(&f, 1.6, 4);
+            if let Some(f) = self.against_wall(0.9, 0.35, BOOKCASE_HEIGHT, None) {
+                shelves = self.shelf(&f, BOOKCASE_HEIGHT, 4);
             }
         }
         let mut clock_places = nightstands.clone();

@@ -3,9 +3,22 @@
 //! pictures) and each small object with parts (laptop, lamps, plant, appliances) is built from boxes.
 //! Where things go is decided by the room recipes and the placement engine in `mod.rs`.
 
-use super::{id, scale, Builder, Frame, DIRS};
+use super::{id, scale, Builder, Frame, DIRS, OPEN_ABOVE};
 use crate::scene::{Aabb, Material};
 use omt_common::objects::ObjectId;
+
+/// Height of a dining table (kitchen and living room).
+pub(super) const DINING_TABLE_HEIGHT: f32 = 0.76;
+/// Height of an arm chair's seat, where pillows and the laptop go.
+pub(super) const ARMCHAIR_SEAT: f32 = 0.42;
+/// Thickness of a table top; the legs or the body end below it.
+const TABLE_TOP_THICKNESS: f32 = 0.04;
+/// The side of the floor lamp's square footprint.
+const FLOOR_LAMP_SIZE: f32 = 0.35;
+/// The floor lamp's height (the top of its shade).
+const FLOOR_LAMP_HEIGHT: f32 = 1.6;
+/// How many wall positions `floor_lamp` tries.
+const FLOOR_LAMP_TRIES: usize = 60;
 
 impl Builder {
     /// Builds a small object's boxes centred at (x, z) standing on height `y`; `size` is in world axes.
@@ -88,17 +101,21 @@ impl Builder {
 
     /// A table (TableTop, Desk, NightStand...) of class `class` with legs; returns its top surface.
     pub(super) fn table(&mut self, class: ObjectId, f: &Frame, h: f32, legs: bool) -> usize {
-        let top = self.part(class, f.aabb(0.0, f.w, 0.0, f.d, h - 0.04, h));
+        let top = self.part(class, f.aabb(0.0, f.w, 0.0, f.d, h - TABLE_TOP_THICKNESS, h));
         let mut parts = vec![top];
         if legs {
             let c = parts[0].color;
             let m = parts[0].material;
             let l = 0.05;
             for (u, v) in [(0.0, 0.0), (f.w - l, 0.0), (0.0, f.d - l), (f.w - l, f.d - l)] {
-                parts.push(Builder::part_color(f.aabb(u, u + l, v, v + l, 0.0, h - 0.04), scale(c, 0.8), m));
+                parts.push(Builder::part_color(
+                    f.aabb(u, u + l, v, v + l, 0.0, h - TABLE_TOP_THICKNESS),
+                    scale(c, 0.8),
+                    m,
+                ));
             }
         } else {
-            let body = self.part(class, f.aabb(0.0, f.w, 0.02, f.d, 0.0, h - 0.04));
+            let body = self.part(class, f.aabb(0.0, f.w, 0.02, f.d, 0.0, h - TABLE_TOP_THICKNESS));
             // A drawer line across the front.
             let line = Builder::part_color(
                 f.aabb(0.05, f.w - 0.05, f.d, f.d + 0.01, h - 0.2, h - 0.17),
@@ -108,7 +125,7 @@ impl Builder {
             parts.extend([body, line]);
         }
         self.scene.add(class, parts, true);
-        self.add_surface(f, 0.02, f.w - 0.02, 0.02, f.d - 0.02, h, 2.0);
+        self.add_surface(f, 0.02, f.w - 0.02, 0.02, f.d - 0.02, h, OPEN_ABOVE);
         self.surfaces.len() - 1
     }
 
@@ -207,13 +224,13 @@ impl Builder {
 
     pub(super) fn armchair(&mut self, f: &Frame) {
         let class = id("ArmChair");
-        let base = self.part(class, f.aabb(0.0, f.w, 0.0, f.d, 0.1, 0.42));
+        let base = self.part(class, f.aabb(0.0, f.w, 0.0, f.d, 0.1, ARMCHAIR_SEAT));
         let (c, m) = (base.color, base.material);
         let parts = vec![
             base,
-            Builder::part_color(f.aabb(0.0, f.w, 0.0, 0.2, 0.42, 0.9), scale(c, 0.9), m),
-            Builder::part_color(f.aabb(0.0, 0.14, 0.0, f.d, 0.42, 0.62), scale(c, 0.85), m),
-            Builder::part_color(f.aabb(f.w - 0.14, f.w, 0.0, f.d, 0.42, 0.62), scale(c, 0.85), m),
+            Builder::part_color(f.aabb(0.0, f.w, 0.0, 0.2, ARMCHAIR_SEAT, 0.9), scale(c, 0.9), m),
+            Builder::part_color(f.aabb(0.0, 0.14, 0.0, f.d, ARMCHAIR_SEAT, 0.62), scale(c, 0.85), m),
+            Builder::part_color(f.aabb(f.w - 0.14, f.w, 0.0, f.d, ARMCHAIR_SEAT, 0.62), scale(c, 0.85), m),
             Builder::part_color(
                 f.aabb(0.05, f.w - 0.05, 0.05, f.d - 0.05, 0.0, 0.1),
                 [0.15, 0.1, 0.08],
@@ -229,12 +246,12 @@ impl Builder {
 
     pub(super) fn floor_lamp(&mut self) {
         let slots = self.slots();
-        for _ in 0..60 {
+        for _ in 0..FLOOR_LAMP_TRIES {
             let s = slots[self.rng.index(slots.len())];
             let shift = self.rng.range(-0.2, 0.2);
-            let Some(f) = self.frame_at_slot(s, 0.35, 0.35, shift) else { continue };
+            let Some(f) = self.frame_at_slot(s, FLOOR_LAMP_SIZE, FLOOR_LAMP_SIZE, shift) else { continue };
             if self.fits(f.rect(), true) {
-                self.commit(f.rect(), 1.6, true);
+                self.commit(f.rect(), FLOOR_LAMP_HEIGHT, true);
                 let class = id("FloorLamp");
                 let foot = Builder::part_color(
                     f.aabb(0.07, 0.28, 0.07, 0.28, 0.0, 0.04),
@@ -246,7 +263,8 @@ impl Builder {
                     [0.2, 0.2, 0.2],
                     Material::Metal,
                 );
-                let shade = self.part(class, f.aabb(0.0, 0.35, 0.0, 0.35, 1.25, 1.6));
+                let shade = self
+                    .part(class, f.aabb(0.0, FLOOR_LAMP_SIZE, 0.0, FLOOR_LAMP_SIZE, 1.25, FLOOR_LAMP_HEIGHT));
                 self.scene.add(class, vec![foot, pole, shade], true);
                 return;
             }

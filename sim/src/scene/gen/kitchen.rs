@@ -3,8 +3,24 @@
 //! against a wall, an island or a table with chairs, the targets Microwave, Toaster and CoffeeMachine
 //! on the counters, the garbage can, and kitchen things on counters and tables.
 
-use super::{id, scale, Builder, Frame};
-use crate::scene::{style_of, Material};
+use super::furniture::DINING_TABLE_HEIGHT;
+use super::{id, scale, Builder, Frame, OPEN_ABOVE};
+use crate::scene::{style_of, Material, CELL};
+
+/// Height of the counter tops, where the sink, the stove and the appliances stand.
+const COUNTER_HEIGHT: f32 = 0.94;
+/// Thickness of a stone counter top.
+const COUNTER_TOP_THICKNESS: f32 = 0.04;
+/// Height of the cabinets under a counter top.
+const CABINET_HEIGHT: f32 = COUNTER_HEIGHT - COUNTER_TOP_THICKNESS;
+/// Height of the recessed plinth (toe kick) under the counter cabinets.
+const KICK_HEIGHT: f32 = 0.08;
+/// A counter module's width along the wall: one wall slot.
+const MODULE_WIDTH: f32 = CELL;
+/// A counter module's depth: with the gap to the wall it stays clear of the next cell's agent square.
+const MODULE_DEPTH: f32 = 0.55;
+/// Height of the fridge.
+const FRIDGE_HEIGHT: f32 = 1.85;
 
 impl Builder {
     pub(super) fn kitchen(&mut self) {
@@ -39,32 +55,32 @@ impl Builder {
             let want = self.rng.int(4, 9) as usize;
             line.truncate(want);
             for s in line {
-                // 0.55 m deep: with the gap to the wall it stays clear of the next cell's agent square.
-                let Some(f) = self.frame_at_slot(s, 0.5, 0.55, 0.0) else { continue };
+                let Some(f) = self.frame_at_slot(s, MODULE_WIDTH, MODULE_DEPTH, 0.0) else { continue };
                 // Modules touch their neighbours: test a slightly narrower footprint.
                 let r = f.rect();
                 let narrow = [r[0] + 0.035, r[1] + 0.035, r[2] - 0.035, r[3] - 0.035];
                 if !(self.fits(narrow, true) && self.approachable_after(&f)) {
                     continue;
                 }
-                self.commit(narrow, 0.94, true);
+                self.commit(narrow, COUNTER_HEIGHT, true);
                 let drawer = self.rng.chance(0.3);
                 let class = id(if drawer { "Drawer" } else { "Cabinet" });
-                let body = self.part(class, f.aabb(0.01, f.w - 0.01, 0.0, f.d - 0.03, 0.08, 0.9));
+                let body =
+                    self.part(class, f.aabb(0.01, f.w - 0.01, 0.0, f.d - 0.03, KICK_HEIGHT, CABINET_HEIGHT));
                 let handle = Builder::part_color(
                     f.aabb(0.2, 0.3, f.d - 0.03, f.d - 0.01, 0.75, 0.78),
                     [0.6, 0.6, 0.62],
                     Material::Metal,
                 );
                 let kick = Builder::part_color(
-                    f.aabb(0.0, f.w, 0.0, f.d - 0.06, 0.0, 0.08),
+                    f.aabb(0.0, f.w, 0.0, f.d - 0.06, 0.0, KICK_HEIGHT),
                     [0.15, 0.12, 0.1],
                     Material::Plastic,
                 );
                 self.scene.add(class, vec![body, handle], true);
                 self.scene.structure.push(kick);
-                top_parts.push(f.aabb(0.0, f.w, 0.0, f.d + 0.02, 0.9, 0.94));
-                self.add_surface(&f, 0.0, f.w, 0.03, f.d - 0.01, 0.94, 0.5);
+                top_parts.push(f.aabb(0.0, f.w, 0.0, f.d + 0.02, CABINET_HEIGHT, COUNTER_HEIGHT));
+                self.add_surface(&f, 0.0, f.w, 0.03, f.d - 0.01, COUNTER_HEIGHT, 0.5);
                 counters.push((f, self.surfaces.len() - 1));
                 if self.rng.chance(0.6) {
                     let up = self.part(id("Cabinet"), f.aabb(0.01, f.w - 0.01, 0.0, 0.35, 1.5, 2.15));
@@ -94,22 +110,29 @@ impl Builder {
         if let Some((f, si)) = take(self, &mut free) {
             let whole = self.surfaces[si].rect;
             self.surfaces[si].items.push(whole);
-            let sink = self.part(id("Sink"), f.aabb(0.04, f.w - 0.04, 0.1, f.d - 0.06, 0.94, 0.96));
+            let sink = self.part(
+                id("Sink"),
+                f.aabb(0.04, f.w - 0.04, 0.1, f.d - 0.06, COUNTER_HEIGHT, COUNTER_HEIGHT + 0.02),
+            );
             self.scene.add(id("Sink"), vec![sink], false);
             let basin = Builder::part_color(
-                f.aabb(0.08, f.w - 0.08, 0.14, f.d - 0.1, 0.94, 0.965),
+                f.aabb(0.08, f.w - 0.08, 0.14, f.d - 0.1, COUNTER_HEIGHT, COUNTER_HEIGHT + 0.025),
                 [0.55, 0.57, 0.6],
                 Material::Metal,
             );
             self.scene.add(id("SinkBasin"), vec![basin], false);
-            let faucet = self.part(id("Faucet"), f.aabb(0.22, 0.28, 0.04, 0.1, 0.94, 1.2));
+            let faucet =
+                self.part(id("Faucet"), f.aabb(0.22, 0.28, 0.04, 0.1, COUNTER_HEIGHT, COUNTER_HEIGHT + 0.26));
             self.scene.add(id("Faucet"), vec![faucet], false);
         }
         if let Some((f, si)) = take(self, &mut free) {
             let whole = self.surfaces[si].rect;
             self.surfaces[si].items.push(whole);
             for (u, v) in [(0.05, 0.08), (0.27, 0.08), (0.05, 0.32), (0.27, 0.32)] {
-                let b = self.part(id("StoveBurner"), f.aabb(u, u + 0.18, v, v + 0.18, 0.94, 0.955));
+                let b = self.part(
+                    id("StoveBurner"),
+                    f.aabb(u, u + 0.18, v, v + 0.18, COUNTER_HEIGHT, COUNTER_HEIGHT + 0.015),
+                );
                 self.scene.add(id("StoveBurner"), vec![b], false);
             }
             for k in 0..4 {
@@ -122,9 +145,9 @@ impl Builder {
             }
         }
         // The fridge: against a wall, never on a counter.
-        if let Some(f) = self.against_wall(0.8, 0.75, 1.85, None) {
+        if let Some(f) = self.against_wall(0.8, 0.75, FRIDGE_HEIGHT, None) {
             let class = id("Fridge");
-            let body = self.part(class, f.aabb(0.0, f.w, 0.0, f.d, 0.0, 1.85));
+            let body = self.part(class, f.aabb(0.0, f.w, 0.0, f.d, 0.0, FRIDGE_HEIGHT));
             let split = Builder::part_color(
                 f.aabb(0.02, f.w - 0.02, f.d, f.d + 0.01, 1.18, 1.2),
                 scale(body.color, 0.6),
@@ -140,17 +163,19 @@ impl Builder {
         let island = self.rows() >= 9 && self.cols() >= 10 && self.rng.chance(0.5);
         let mut tables = Vec::new();
         if island {
-            if let Some(f) = self.free_standing(1.5, 0.8, 0.94, None, None) {
-                let cab = self.part(id("Cabinet"), f.aabb(0.05, f.w - 0.05, 0.05, f.d - 0.05, 0.0, 0.9));
+            if let Some(f) = self.free_standing(1.5, 0.8, COUNTER_HEIGHT, None, None) {
+                let cab =
+                    self.part(id("Cabinet"), f.aabb(0.05, f.w - 0.05, 0.05, f.d - 0.05, 0.0, CABINET_HEIGHT));
                 self.scene.add(id("Cabinet"), vec![cab], true);
-                let top = self.part(counter_class, f.aabb(0.0, f.w, 0.0, f.d, 0.9, 0.94));
+                let top =
+                    self.part(counter_class, f.aabb(0.0, f.w, 0.0, f.d, CABINET_HEIGHT, COUNTER_HEIGHT));
                 self.scene.add(counter_class, vec![top], true);
-                self.add_surface(&f, 0.02, f.w - 0.02, 0.02, f.d - 0.02, 0.94, 2.0);
+                self.add_surface(&f, 0.02, f.w - 0.02, 0.02, f.d - 0.02, COUNTER_HEIGHT, OPEN_ABOVE);
                 free.push(self.surfaces.len() - 1);
             }
         } else if self.rng.chance(0.6) {
-            if let Some(f) = self.free_standing(1.1, 0.75, 0.76, None, None) {
-                let si = self.table(id("TableTop"), &f, 0.76, true);
+            if let Some(f) = self.free_standing(1.1, 0.75, DINING_TABLE_HEIGHT, None, None) {
+                let si = self.table(id("TableTop"), &f, DINING_TABLE_HEIGHT, true);
                 tables.push(si);
                 let (cx, cz) = ((f.x0 + f.x1) / 2.0, (f.z0 + f.z1) / 2.0);
                 for _ in 0..self.rng.int(1, 3) {

@@ -3,8 +3,27 @@
 //! rooms, an ottoman, pillows on the seats, the laptop, the bowl, things on the floor, small things on
 //! tables and shelves, paintings and curtained windows.
 
+use super::furniture::{ARMCHAIR_SEAT, DINING_TABLE_HEIGHT};
 use super::{id, scale, Builder};
 use crate::scene::Material;
+
+/// Height of the sofa's seat, where pillows and the laptop go.
+const SOFA_SEAT: f32 = 0.45;
+/// Height of the coffee table in front of the sofa.
+const COFFEE_TABLE_HEIGHT: f32 = 0.45;
+/// Height of the low stand the television stands on.
+const TV_STAND_HEIGHT: f32 = 0.5;
+/// The side of an arm chair's square footprint.
+const ARMCHAIR_SIZE: f32 = 0.85;
+/// The height recorded for an arm chair's footprint, which wall fixtures behind it must clear (its
+/// back, built in `furniture.rs`, reaches 0.9 m).
+const ARMCHAIR_HEIGHT: f32 = 0.8;
+/// Height of the side table.
+const SIDE_TABLE_HEIGHT: f32 = 0.6;
+/// Height of the bookcase.
+const BOOKCASE_HEIGHT: f32 = 1.8;
+/// Height of the ottoman.
+const OTTOMAN_HEIGHT: f32 = 0.42;
 
 impl Builder {
     pub(super) fn living_room(&mut self) {
@@ -13,13 +32,13 @@ impl Builder {
         let mut tables = Vec::new();
         if let Some(f) = sofa {
             let class = id("Sofa");
-            let base = self.part(class, f.aabb(0.0, f.w, 0.0, f.d, 0.1, 0.45));
+            let base = self.part(class, f.aabb(0.0, f.w, 0.0, f.d, 0.1, SOFA_SEAT));
             let (c, m) = (base.color, base.material);
             let parts = vec![
                 base,
-                Builder::part_color(f.aabb(0.0, f.w, 0.0, 0.22, 0.45, 0.88), scale(c, 0.92), m),
-                Builder::part_color(f.aabb(0.0, 0.18, 0.0, f.d, 0.45, 0.62), scale(c, 0.85), m),
-                Builder::part_color(f.aabb(f.w - 0.18, f.w, 0.0, f.d, 0.45, 0.62), scale(c, 0.85), m),
+                Builder::part_color(f.aabb(0.0, f.w, 0.0, 0.22, SOFA_SEAT, 0.88), scale(c, 0.92), m),
+                Builder::part_color(f.aabb(0.0, 0.18, 0.0, f.d, SOFA_SEAT, 0.62), scale(c, 0.85), m),
+                Builder::part_color(f.aabb(f.w - 0.18, f.w, 0.0, f.d, SOFA_SEAT, 0.62), scale(c, 0.85), m),
                 Builder::part_color(
                     f.aabb(0.05, f.w - 0.05, 0.05, f.d - 0.05, 0.0, 0.1),
                     [0.15, 0.1, 0.08],
@@ -27,48 +46,50 @@ impl Builder {
                 ),
             ];
             self.scene.add(class, parts, true);
-            self.add_surface(&f, 0.2, f.w - 0.2, 0.24, f.d - 0.05, 0.45, 1.0);
+            self.add_surface(&f, 0.2, f.w - 0.2, 0.24, f.d - 0.05, SOFA_SEAT, 1.0);
             seats.push(self.surfaces.len() - 1);
             // The coffee table in front of the sofa.
             let (fx, fz) = f.front_point(0.6);
-            if let Some(t) = self.free_standing(1.0, 0.6, 0.45, Some((fx, fz, 0.3)), Some(f.facing)) {
-                tables.push(self.table(id("TableTop"), &t, 0.45, true));
+            if let Some(t) =
+                self.free_standing(1.0, 0.6, COFFEE_TABLE_HEIGHT, Some((fx, fz, 0.3)), Some(f.facing))
+            {
+                tables.push(self.table(id("TableTop"), &t, COFFEE_TABLE_HEIGHT, true));
             }
         }
         // The television on a low stand, facing the sofa when possible.
         if self.rng.chance(0.94) {
             let prefer = sofa.map(|f| (f.facing + 2) % 4);
-            if let Some(f) = self.against_wall(1.4, 0.45, 0.5, prefer) {
-                let si = self.table(id("Shelf"), &f, 0.5, false);
+            if let Some(f) = self.against_wall(1.4, 0.45, TV_STAND_HEIGHT, prefer) {
+                let si = self.table(id("Shelf"), &f, TV_STAND_HEIGHT, false);
                 self.surfaces[si].items.push(f.aabb(0.3, 1.1, 0.0, 0.45, 0.0, 0.0).xz());
-                self.television(&f, 0.5);
+                self.television(&f, TV_STAND_HEIGHT);
                 tables.push(si);
             }
         }
         for _ in 0..self.rng.int(1, 2) {
             if let Some(f) = self
-                .against_wall(0.85, 0.85, 0.8, None)
-                .or_else(|| self.free_standing(0.85, 0.85, 0.8, None, None))
+                .against_wall(ARMCHAIR_SIZE, ARMCHAIR_SIZE, ARMCHAIR_HEIGHT, None)
+                .or_else(|| self.free_standing(ARMCHAIR_SIZE, ARMCHAIR_SIZE, ARMCHAIR_HEIGHT, None, None))
             {
                 self.armchair(&f);
-                self.add_surface(&f, 0.15, f.w - 0.15, 0.22, f.d - 0.05, 0.42, 1.0);
+                self.add_surface(&f, 0.15, f.w - 0.15, 0.22, f.d - 0.05, ARMCHAIR_SEAT, 1.0);
                 seats.push(self.surfaces.len() - 1);
             }
         }
         if self.rng.chance(0.6) {
-            if let Some(f) = self.against_wall(0.5, 0.5, 0.6, None) {
-                tables.push(self.table(id("TableTop"), &f, 0.6, true));
+            if let Some(f) = self.against_wall(0.5, 0.5, SIDE_TABLE_HEIGHT, None) {
+                tables.push(self.table(id("TableTop"), &f, SIDE_TABLE_HEIGHT, true));
             }
         }
         let mut shelves = Vec::new();
         if self.rng.chance(0.65) {
-            if let Some(f) = self.against_wall(1.0, 0.35, 1.8, None) {
-                shelves = self.shelf(&f, 1.8, 4);
+            if let Some(f) = self.against_wall(1.0, 0.35, BOOKCASE_HEIGHT, None) {
+                shelves = self.shelf(&f, BOOKCASE_HEIGHT, 4);
             }
         }
         if self.rng.chance(0.45) && self.cols() >= 12 {
-            if let Some(f) = self.free_standing(1.2, 0.8, 0.76, None, None) {
-                tables.push(self.table(id("TableTop"), &f, 0.76, true));
+            if let Some(f) = self.free_standing(1.2, 0.8, DINING_TABLE_HEIGHT, None, None) {
+                tables.push(self.table(id("TableTop"), &f, DINING_TABLE_HEIGHT, true));
                 let (cx, cz) = ((f.x0 + f.x1) / 2.0, (f.z0 + f.z1) / 2.0);
                 for _ in 0..self.rng.int(2, 4) {
                     self.chair_near((cx, cz), None);
@@ -76,8 +97,8 @@ impl Builder {
             }
         }
         if self.rng.chance(0.5) {
-            if let Some(f) = self.free_standing(0.5, 0.5, 0.42, None, None) {
-                let p = self.part(id("Ottoman"), f.aabb(0.0, f.w, 0.0, f.d, 0.0, 0.42));
+            if let Some(f) = self.free_standing(0.5, 0.5, OTTOMAN_HEIGHT, None, None) {
+                let p = self.part(id("Ottoman"), f.aabb(0.0, f.w, 0.0, f.d, 0.0, OTTOMAN_HEIGHT));
                 self.scene.add(id("Ottoman"), vec![p], true);
             }
         }

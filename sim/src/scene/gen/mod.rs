@@ -24,6 +24,19 @@ use super::{Aabb, Part, Scene, AGENT_HALF, CELL};
 use crate::rng::Rng;
 use omt_common::objects::{object_id, ObjectId, RoomType};
 
+/// How many random wall slots `door` tries to find two cells of wall for the door.
+const DOOR_TRIES: usize = 100;
+/// How many placements `against_wall` tries; the first half only on walls facing the preferred way.
+const WALL_TRIES: usize = 120;
+/// How many positions `free_standing` tries.
+const FREE_TRIES: usize = 150;
+/// How many positions `put_on` tries on each surface.
+const SURFACE_TRIES: usize = 20;
+/// How many wall positions `put_on_floor` tries.
+const FLOOR_TRIES: usize = 80;
+/// The clearance of a surface with nothing above it (a table, a kitchen island).
+const OPEN_ABOVE: f32 = 2.0;
+
 /// All 120 iTHOR scene numbers, kitchens first.
 pub const SCENE_NUMBERS: [u32; 120] = {
     let mut out = [0u32; 120];
@@ -285,7 +298,7 @@ impl Builder {
 
     fn door(&mut self) {
         let slots = self.slots();
-        for _ in 0..100 {
+        for _ in 0..DOOR_TRIES {
             let s = slots[self.rng.index(slots.len())];
             let Some(n) = self.neighbour_slot(s, 1) else { continue };
             let (ax, az) = s.wall_point();
@@ -462,10 +475,10 @@ impl Builder {
     /// A frame `w x d` with its back against a wall (facing into the room).
     fn against_wall(&mut self, w: f32, d: f32, height: f32, prefer: Option<u8>) -> Option<Frame> {
         let slots = self.slots();
-        for attempt in 0..120 {
+        for attempt in 0..WALL_TRIES {
             let s = slots[self.rng.index(slots.len())];
             if let Some(p) = prefer {
-                if attempt < 60 && s.inward() != p {
+                if attempt < WALL_TRIES / 2 && s.inward() != p {
                     continue;
                 }
             }
@@ -510,7 +523,7 @@ impl Builder {
         facing: Option<u8>,
     ) -> Option<Frame> {
         let (xm, zm) = (self.cols() as f32 * CELL, self.rows() as f32 * CELL);
-        for _ in 0..150 {
+        for _ in 0..FREE_TRIES {
             let (cx, cz) = match near {
                 Some((x, z, rad)) => (x + self.rng.range(-rad, rad), z + self.rng.range(-rad, rad)),
                 None => (self.rng.range(0.5, xm - 0.5), self.rng.range(0.5, zm - 0.5)),
@@ -549,7 +562,7 @@ impl Builder {
             if size[2] > s.clearance {
                 continue;
             }
-            for _ in 0..20 {
+            for _ in 0..SURFACE_TRIES {
                 let s = &self.surfaces[si];
                 let turn = self.rng.chance(0.3);
                 let (w, d) = if turn ^ (s.facing % 2 == 1) { (size[1], size[0]) } else { (size[0], size[1]) };
@@ -582,7 +595,7 @@ impl Builder {
     fn put_on_floor(&mut self, name: &str, blocks: bool) -> bool {
         let Some(size) = small_size(name) else { return false };
         let slots = self.slots();
-        for _ in 0..80 {
+        for _ in 0..FLOOR_TRIES {
             let s = slots[self.rng.index(slots.len())];
             let shift = self.rng.range(-0.2, 0.2);
             let Some(f) = self.frame_at_slot(s, size[0], size[1], shift) else { continue };
