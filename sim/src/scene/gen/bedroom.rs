@@ -23,8 +23,96 @@ const DESK_HEIGHT: f32 = 0.75;
 /// Height of the bookcase.
 const BOOKCASE_HEIGHT: f32 = 1.6;
 
+/// Small things on the tops and shelves of a bedroom.
+const BEDROOM_THINGS: [&str; 11] = [
+    "CellPhone",
+    "KeyChain",
+    "CreditCard",
+    "Watch",
+    "Pen",
+    "Pencil",
+    "CD",
+    "Box",
+    "Mug",
+    "TissueBox",
+    "Candle",
+];
+
 impl Builder {
     pub(super) fn bedroom(&mut self) {
+        let (beds, nightstands) = self.bed_and_nightstands();
+        let mut tops = nightstands.clone();
+        if self.rng.chance(0.9) && !self.put_on("Lamp", &nightstands) {
+            if let Some(f) = self.against_wall(NIGHTSTAND_WIDTH, NIGHTSTAND_DEPTH, NIGHTSTAND_HEIGHT, None) {
+                let si = self.table(id("NightStand"), &f, NIGHTSTAND_HEIGHT, false);
+                tops.push(si);
+                self.put_on("Lamp", &[si]);
+            }
+        }
+        let dresser = self.dresser();
+        if let Some((_, si)) = dresser {
+            tops.push(si);
+        }
+        let desk: Vec<usize> = self.desk().into_iter().collect();
+        tops.extend(&desk);
+        let mut shelves = Vec::new();
+        if self.rng.chance(0.55) {
+            if let Some(f) = self.against_wall(0.9, 0.35, BOOKCASE_HEIGHT, None) {
+                shelves = self.shelf(&f, BOOKCASE_HEIGHT, 4);
+            }
+        }
+        let mut clock_places = nightstands.clone();
+        clock_places.extend(&desk);
+        if let Some((_, si)) = dresser {
+            clock_places.push(si);
+        }
+        if self.rng.chance(0.88) {
+            self.put_on("AlarmClock", &clock_places);
+        }
+        let mut book_places = tops.clone();
+        book_places.extend(&beds);
+        book_places.extend(&shelves);
+        if self.rng.chance(0.9) {
+            let n = self.rng.int(1, 3);
+            for _ in 0..n {
+                self.put_on("Book", &book_places);
+            }
+        }
+        if self.rng.chance(0.88) {
+            let mut places = tops.clone();
+            places.extend(&shelves);
+            self.bedroom_plant(&places);
+        }
+        for _ in 0..self.rng.int(1, 2) {
+            self.pillow(&beds);
+        }
+        if self.rng.chance(0.4) {
+            self.put_on("TeddyBear", &beds);
+        }
+        if self.rng.chance(0.5) {
+            self.put_on("Laptop", &book_places);
+        }
+        if self.rng.chance(0.7) {
+            self.put_on_floor("GarbageCan", true);
+        }
+        if self.rng.chance(0.4) {
+            self.put_on_floor("LaundryHamper", true);
+        }
+        for name in ["BaseballBat", "BasketBall", "TennisRacket", "Box"] {
+            if self.rng.chance(0.25) {
+                self.put_on_floor(name, false);
+            }
+        }
+        let mut places = tops.clone();
+        places.extend(&shelves);
+        let n = self.rng.int(3, 8) as usize;
+        self.scatter(&BEDROOM_THINGS, n, &places);
+        self.bedroom_walls();
+    }
+
+    /// The bed against a wall, single or double, and night stands on either side of its head
+    /// against the same wall; returns the bed's surface and the night stands' surfaces.
+    fn bed_and_nightstands(&mut self) -> (Vec<usize>, Vec<usize>) {
         let double = self.rng.chance(0.6);
         let w = if double { 1.6 } else { 1.0 };
         let mut beds = Vec::new();
@@ -66,111 +154,52 @@ impl Builder {
                 }
             }
         }
-        let nightstands = tops.clone();
-        if self.rng.chance(0.9) && !self.put_on("Lamp", &nightstands) {
-            if let Some(f) = self.against_wall(NIGHTSTAND_WIDTH, NIGHTSTAND_DEPTH, NIGHTSTAND_HEIGHT, None) {
-                let si = self.table(id("NightStand"), &f, NIGHTSTAND_HEIGHT, false);
-                tops.push(si);
-                self.put_on("Lamp", &[si]);
-            }
+        (beds, tops)
+    }
+
+    /// Sometimes a dresser against a wall, sometimes with the television on it; returns its frame
+    /// and surface.
+    fn dresser(&mut self) -> Option<(Frame, usize)> {
+        if !self.rng.chance(0.75) {
+            return None;
         }
-        let mut dresser = None;
-        if self.rng.chance(0.75) {
-            if let Some(f) = self.against_wall(1.2, 0.5, DRESSER_HEIGHT, None) {
-                let si = self.table(id("Dresser"), &f, DRESSER_HEIGHT, false);
-                tops.push(si);
-                dresser = Some((f, si));
-            }
+        let f = self.against_wall(1.2, 0.5, DRESSER_HEIGHT, None)?;
+        let si = self.table(id("Dresser"), &f, DRESSER_HEIGHT, false);
+        if self.rng.chance(0.3) {
+            self.surfaces[si].items.push(f.aabb(0.2, 1.0, 0.0, 0.5, 0.0, 0.0).xz());
+            self.television(&f, DRESSER_HEIGHT);
         }
-        if let Some((f, si)) = dresser {
-            if self.rng.chance(0.3) {
-                self.surfaces[si].items.push(f.aabb(0.2, 1.0, 0.0, 0.5, 0.0, 0.0).xz());
-                self.television(&f, DRESSER_HEIGHT);
-            }
+        Some((f, si))
+    }
+
+    /// Sometimes a desk against a wall with its chair, sometimes a desk lamp; returns its surface.
+    fn desk(&mut self) -> Option<usize> {
+        if !self.rng.chance(0.65) {
+            return None;
         }
-        let mut desk = Vec::new();
-        if self.rng.chance(0.65) {
-            if let Some(f) = self.against_wall(1.2, 0.6, DESK_HEIGHT, None) {
-                let si = self.table(id("Desk"), &f, DESK_HEIGHT, true);
-                desk.push(si);
-                let p = f.front_point(0.3);
-                self.chair_near(p, Some((f.facing + 2) % 4));
-                if self.rng.chance(0.5) {
-                    self.put_on("DeskLamp", &[si]);
-                }
-            }
-        }
-        tops.extend(&desk);
-        let mut shelves = Vec::new();
-        if self.rng.chance(0.55) {
-            if let Some(f) = self.against_wall(0.9, 0.35, BOOKCASE_HEIGHT, None) {
-                shelves = self.shelf(&f, BOOKCASE_HEIGHT, 4);
-            }
-        }
-        let mut clock_places = nightstands.clone();
-        clock_places.extend(&desk);
-        if let Some((_, si)) = dresser {
-            clock_places.push(si);
-        }
-        if self.rng.chance(0.88) {
-            self.put_on("AlarmClock", &clock_places);
-        }
-        let mut book_places = tops.clone();
-        book_places.extend(&beds);
-        book_places.extend(&shelves);
-        if self.rng.chance(0.9) {
-            let n = self.rng.int(1, 3);
-            for _ in 0..n {
-                self.put_on("Book", &book_places);
-            }
-        }
-        if self.rng.chance(0.88) {
-            let on_floor = self.rng.chance(0.6);
-            if !(on_floor && self.put_on_floor("HousePlant", true)) {
-                let mut places = tops.clone();
-                places.extend(&shelves);
-                if !self.put_on("HousePlant", &places) {
-                    self.put_on_floor("HousePlant", true);
-                }
-            }
-        }
-        for _ in 0..self.rng.int(1, 2) {
-            self.pillow(&beds);
-        }
-        if self.rng.chance(0.4) {
-            self.put_on("TeddyBear", &beds);
-        }
+        let f = self.against_wall(1.2, 0.6, DESK_HEIGHT, None)?;
+        let si = self.table(id("Desk"), &f, DESK_HEIGHT, true);
+        let p = f.front_point(0.3);
+        self.chair_near(p, Some((f.facing + 2) % 4));
         if self.rng.chance(0.5) {
-            self.put_on("Laptop", &book_places);
+            self.put_on("DeskLamp", &[si]);
         }
-        if self.rng.chance(0.7) {
-            self.put_on_floor("GarbageCan", true);
+        Some(si)
+    }
+
+    /// The house plant: on the floor or on one of `places`, whichever works.
+    fn bedroom_plant(&mut self, places: &[usize]) {
+        let on_floor = self.rng.chance(0.6);
+        if on_floor && self.put_on_floor("HousePlant", true) {
+            return;
         }
-        if self.rng.chance(0.4) {
-            self.put_on_floor("LaundryHamper", true);
+        if !self.put_on("HousePlant", places) {
+            self.put_on_floor("HousePlant", true);
         }
-        for name in ["BaseballBat", "BasketBall", "TennisRacket", "Box"] {
-            if self.rng.chance(0.25) {
-                self.put_on_floor(name, false);
-            }
-        }
-        let small = [
-            "CellPhone",
-            "KeyChain",
-            "CreditCard",
-            "Watch",
-            "Pen",
-            "Pencil",
-            "CD",
-            "Box",
-            "Mug",
-            "TissueBox",
-            "Candle",
-        ];
-        let mut places = tops.clone();
-        places.extend(&shelves);
-        let n = self.rng.int(3, 8) as usize;
-        self.scatter(&small, n, &places);
+    }
+
+    /// A poster or a painting, usually a window, sometimes a mirror.
+    fn bedroom_walls(&mut self) {
         let kind = if self.rng.chance(0.5) { "Poster" } else { "Painting" };
         self.picture(kind);
         if self.rng.chance(0.8) {

@@ -8,7 +8,7 @@ use crate::scene::{Aabb, Material};
 use omt_common::objects::ObjectId;
 
 /// Height of a dining table (kitchen and living room).
-pub(super) const DINING_TABLE_HEIGHT: f32 = 0.76;
+const DINING_TABLE_HEIGHT: f32 = 0.76;
 /// Height of an arm chair's seat, where pillows and the laptop go.
 pub(super) const ARMCHAIR_SEAT: f32 = 0.42;
 /// Thickness of a table top; the legs or the body end below it.
@@ -129,6 +129,18 @@ impl Builder {
         self.surfaces.len() - 1
     }
 
+    /// A free-standing dining table `w x d` with between `chairs.0` and `chairs.1` chairs around it;
+    /// returns its top surface.
+    pub(super) fn table_with_chairs(&mut self, w: f32, d: f32, chairs: (i32, i32)) -> Option<usize> {
+        let f = self.free_standing(w, d, DINING_TABLE_HEIGHT, None, None)?;
+        let si = self.table(id("TableTop"), &f, DINING_TABLE_HEIGHT, true);
+        let (cx, cz) = ((f.x0 + f.x1) / 2.0, (f.z0 + f.z1) / 2.0);
+        for _ in 0..self.rng.int(chairs.0, chairs.1) {
+            self.chair_near((cx, cz), None);
+        }
+        Some(si)
+    }
+
     pub(super) fn chair_near(&mut self, near: (f32, f32), facing: Option<u8>) {
         let Some(f) = self.free_standing(0.45, 0.45, 0.9, Some((near.0, near.1, 0.5)), facing) else {
             return;
@@ -173,11 +185,10 @@ impl Builder {
         let at = s.wall_point();
         self.wall_fixture(id("Window"), s, at, 0.9, 0.9, 2.0, 0.02);
         if curtains {
-            let (dx, dz) = DIRS[s.dir as usize];
+            let (dx, _) = DIRS[s.dir as usize];
             for side in [-1.0f32, 1.0] {
                 let off = side * 0.55;
                 let p = if dx == 0 { (at.0 + off, at.1) } else { (at.0, at.1 + off) };
-                let _ = dz;
                 self.wall_fixture(id("Curtains"), s, p, 0.22, 0.6, 2.2, 0.06);
             }
         } else {
