@@ -158,6 +158,15 @@ pub struct A3cConfig {
     /// batch and time; a batch of B rollouts then steps like B of the reference's one-rollout A3C
     /// updates) or `mean` (B times smaller steps).
     pub batch_loss: BatchLoss,
+    /// Normalise the policy-gradient advantages of each update to mean 0 and standard deviation 1 over
+    /// its real steps (PPO implementations, Sample Factory). Off = the reference.
+    pub advantage_norm: bool,
+    /// PPO-style clipped surrogate (Sample Factory's APPO): each batch is trained on this many epochs,
+    /// the ratio to the behaviour policy clipped to 1 +- `ppo_clip`, advantages fixed from the first
+    /// pass. 0 = the reference's plain A3C policy gradient, one step per batch.
+    pub ppo_epochs: usize,
+    /// PPO's ratio clip epsilon (Schulman 2017: 0.2).
+    pub ppo_clip: f64,
 }
 
 /// How an update combines its rollouts' losses ([`A3cConfig::batch_loss`]).
@@ -185,6 +194,9 @@ impl Default for A3cConfig {
             vtrace_rho_clip: 1.0,
             vtrace_c_clip: 1.0,
             batch_loss: BatchLoss::Sum,
+            advantage_norm: false,
+            ppo_epochs: 0,
+            ppo_clip: 0.2,
         }
     }
 }
@@ -560,10 +572,18 @@ impl Config {
             ("a3c.grad_clip", a.grad_clip),
             ("a3c.vtrace_rho_clip", a.vtrace_rho_clip),
             ("a3c.vtrace_c_clip", a.vtrace_c_clip),
+            ("a3c.ppo_clip", a.ppo_clip),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return bad(field, v.to_string(), "use a finite value > 0");
             }
+        }
+        if a.ppo_epochs > 16 {
+            return bad(
+                "a3c.ppo_epochs",
+                a.ppo_epochs.to_string(),
+                "use 0 (plain A3C) to 16 epochs per batch",
+            );
         }
         if a.total_frames == 0 {
             return bad("a3c.total_frames", "0".into(), "use a positive frame budget (paper: 25000000)");

@@ -133,10 +133,45 @@ pub fn a3c_loss(
     mask: &Tensor,
     coefs: LossCoefs,
 ) -> Loss {
+    actor_critic_loss(logits, values, actions, value_targets, advantages, mask, coefs, None)
+}
+
+/// The surrogate of PPO (Schulman 2017) in place of A3C's `log pi(a) A`: the behaviour policy's
+/// log-probabilities of the taken actions `[B, T]` and the ratio clip epsilon.
+#[derive(Clone, Copy)]
+pub struct Surrogate<'a> {
+    /// log mu(a_t) of the acting weights.
+    pub behaviour_logp: &'a Tensor,
+    /// The ratio pi / mu is clipped to 1 +- this.
+    pub clip: f64,
+}
+
+/// [`a3c_loss`], or with `surrogate` the clipped PPO objective
+/// `-min(rho A, clip(rho, 1 - eps, 1 + eps) A)` with rho = pi(a) / mu(a), as Sample Factory's APPO.
+#[allow(clippy::too_many_arguments)]
+pub fn actor_critic_loss(
+    logits: &Tensor,
+    values: &Tensor,
+    actions: &Tensor,
+    value_targets: &Tensor,
+    advantages: &Tensor,
+    mask: &Tensor,
+    coefs: LossCoefs,
+    surrogate: Option<Surrogate>,
+) -> Loss {
     let batch = logits.size()[0] as f64;
     let log_probs = logits.log_softmax(-1, Kind::Float);
     let taken = log_probs.gather(-1, &actions.unsqueeze(-1), false).squeeze_dim(-1);
-    let policy = -(taken * advantages.detach() * mask).sum(Kind::Float) / batch;
+    let adv = advantages.detach();
+    let objective = match surrogate {
+        None => taken * &adv,
+        Some(s) => {
+            let ratio = (taken - s.behaviour_logp).exp();
+            let clipped = ratio.clamp(1.0 - s.clip, 1.0 + s.clip);
+            (&ratio * &adv).minimum(&(clipped * &adv))
+        }
+    };
+    let policy = -(objective * mask).sum(Kind::Float) / batch;
     let value = coefs.value * ((values - value_targets.detach()).square() * mask).sum(Kind::Float) / batch;
     let step_entropy = -(log_probs.exp() * &log_probs).sum_dim_intlist(-1, false, Kind::Float);
     let entropy = (step_entropy * mask).sum(Kind::Float) / batch;
@@ -318,5 +353,35 @@ mod tests {
         // Under the limit nothing changes.
         assert!((clip_grad_norm(std::slice::from_ref(&p), 40.0) - 1.0).abs() < 1e-5);
         close(&p.grad(), &[0.6, 0.8]);
+    }
+
+    #[test]
+    fn ppo_surrogate_has_a3c_gradient_at_ratio_one_and_none_past_the_clip() {
+        let coefs = LossCoefs { value: 0.0, entropy: 0.0 };
+        let actions = Tensor::from_slice(&[2i64, 5]).view([1, 2]);
+        let targets = t(&[&[0.0, 0.0]]);
+        let values = t(&[&[0.0, 0.0]]);
+        let adv = t(&[&[1.0, -2.0]]);
+        let mask = t(&[&[1.0, 1.0]]);
+        let grad_of = |surrogate: Option<f64>, behaviour_shift: f32| {
+            let logits = Tensor::from_slice(&[0.3f32, -0.2, 0.5, 0.1, 0.0, -0.4, 0.2, 0.7, -0.1])
+                .view([1, 1, 9])
+                .repeat([1, 2, 1])
+                .set_requires_grad(true);
+            let behaviour = taken_log_probs(&logits.detach(), &actions) + f64::from(behaviour_shift);
+            let s = surrogate.map(|clip| Surrogate { behaviour_logp: &behaviour, clip });
+            let l = actor_critic_loss(&logits, &values, &actions, &targets, &adv, &mask, coefs, s);
+            l.total.backward();
+            logits.grad()
+        };
+        // rho = 1: d rho / d theta = d log pi / d theta, the A3C gradient.
+        let a3c = grad_of(None, 0.0);
+        let ppo = grad_of(Some(0.2), 0.0);
+        assert!((&a3c - &ppo).abs().max().double_value(&[]) < 1e-6);
+        // mu 1.5x smaller than pi (rho = 1.5 > 1.2): the positive-advantage step is clipped (no gradient),
+        // the negative one (rho A < clip(rho) A) still pushes down.
+        let clipped = grad_of(Some(0.2), -(1.5f32.ln()));
+        assert!(clipped.select(1, 0).abs().max().double_value(&[]) < 1e-7);
+        assert!(clipped.select(1, 1).abs().max().double_value(&[]) > 1e-3);
     }
 }

@@ -42,8 +42,19 @@ impl RmsProp {
 
     /// One update with learning rate `lr`; parameters without a gradient are left alone.
     pub fn step(&mut self, lr: f64) {
+        self.step_inner(lr, false);
+    }
+
+    /// [`RmsProp::step`], also measuring each parameter's step: `(name, |update|^2, |weights before|^2)`
+    /// for the parameters that had a gradient (the learner's update-to-weight ratios).
+    pub fn step_measured(&mut self, lr: f64) -> Vec<(String, f64, f64)> {
+        self.step_inner(lr, true)
+    }
+
+    fn step_inner(&mut self, lr: f64, measure: bool) -> Vec<(String, f64, f64)> {
+        let mut sizes = Vec::new();
         tch::no_grad(|| {
-            for ((_, p), s) in self.params.iter_mut().zip(&mut self.square_avg) {
+            for ((name, p), s) in self.params.iter_mut().zip(&mut self.square_avg) {
                 let g = p.grad();
                 if !g.defined() {
                     continue;
@@ -51,9 +62,15 @@ impl RmsProp {
                 let _ = s.g_mul_scalar_(self.alpha);
                 let _ = s.g_add_(&(g.square() * (1.0 - self.alpha)));
                 let update = &g / (s.sqrt() + self.eps) * lr;
+                if measure {
+                    let u = update.square().sum(tch::Kind::Double).double_value(&[]);
+                    let w = p.square().sum(tch::Kind::Double).double_value(&[]);
+                    sizes.push((name.clone(), u, w));
+                }
                 let _ = p.g_sub_(&update);
             }
-        })
+        });
+        sizes
     }
 
     /// The state to checkpoint: `(parameter name, square average)`, sorted by name.
@@ -108,6 +125,20 @@ mod tests {
         opt.step(0.1);
         let expect = 1.0 - 0.2 / 0.3 - 0.2 / (0.0796f64.sqrt() + 0.1);
         assert!((p.double_value(&[0]) - expect).abs() < 1e-6);
+    }
+
+    #[test]
+    fn measured_step_reports_the_step_and_the_weights_before_it() {
+        let p = Tensor::from_slice(&[1.0f32, -2.0]).set_requires_grad(true);
+        let mut opt = RmsProp::new(vec![("p".into(), p.shallow_clone())], 0.99, 0.1);
+        // g = (2, 2): each element steps 0.1 * 2 / 0.3 as in the hand value above.
+        (&p * 2.0).sum(Kind::Float).backward();
+        let sizes = opt.step_measured(0.1);
+        assert_eq!(sizes.len(), 1);
+        let (name, u, w) = &sizes[0];
+        assert_eq!(name, "p");
+        assert!((u - 2.0 * (0.2f64 / 0.3).powi(2)).abs() < 1e-6, "{u}");
+        assert!((w - 5.0).abs() < 1e-6, "{w}");
     }
 
     #[test]

@@ -732,6 +732,7 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
             "value_loss": stats.as_ref().map(|s| s.value_loss),
             "entropy": stats.as_ref().map(|s| s.entropy),
             "grad_norm": stats.as_ref().map(|s| s.grad_norm),
+            "health": stats.as_ref().map(|s| &s.health),
             "rollouts": lags.len(), "steps": steps,
             "policy_lag_mean": lags.iter().sum::<u64>() as f64 / lags.len() as f64,
             "policy_lag_max": lags.iter().max(),

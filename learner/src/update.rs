@@ -7,11 +7,17 @@
 //! is exactly the reference's per-worker update, and groups of different lengths (episodes that ended
 //! early) weigh in by their number of rollouts.
 
+use std::collections::BTreeMap;
+
 use omt_common::config::{A3cConfig, BatchLoss};
 use omt_common::model::{Model, ModelError};
-use tch::Tensor;
+use serde::{Deserialize, Serialize};
+use tch::{Kind, Tensor};
 
-use crate::a3c::{a3c_loss, clip_grad_norm, n_step_returns, taken_log_probs, vtrace, LossCoefs, Trajectory};
+use crate::a3c::{
+    actor_critic_loss, clip_grad_norm, n_step_returns, taken_log_probs, vtrace, LossCoefs, Surrogate,
+    Trajectory,
+};
 use crate::batcher::Batch;
 use crate::rmsprop::RmsProp;
 
@@ -32,6 +38,38 @@ pub struct UpdateStats {
     pub rollouts: usize,
     /// Environment steps in the update.
     pub steps: usize,
+    /// Learning-health metrics of the batch (first pass).
+    pub health: Health,
+}
+
+/// Learning-health metrics of one update, over the batch's real steps (`updates.jsonl` key `health`,
+/// drawn by `omt-learner plot`). They make a collapse visible as it happens: a policy that ends every
+/// episode at once shows `action_probs[8]` (Done) near 1 and low entropy; a value head that learned
+/// nothing an explained variance near 0; dying units a rising `dead_head_units`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Health {
+    /// Mean probability of each action (reference order; Done last) under the current weights.
+    pub action_probs: Vec<f64>,
+    /// Mean policy entropy per step (nats; uniform over 9 actions = 2.197).
+    pub entropy_per_step: f64,
+    /// 1 - Var(target - V) / Var(target) of the value head against its targets.
+    pub explained_variance: f64,
+    /// Mean of the policy-gradient advantages (before any normalisation).
+    pub advantage_mean: f64,
+    /// Standard deviation of the policy-gradient advantages (before any normalisation).
+    pub advantage_std: f64,
+    /// Global gradient norm after clipping (`grad_norm` is before).
+    pub grad_norm_clipped: f64,
+    /// Mean of log mu(a) - log pi(a) over the taken actions: how far the acting weights were from the
+    /// learner's (0 at no lag and no dropout).
+    pub behaviour_log_ratio: f64,
+    /// Share of the controller head's hidden ReLU units that are zero on every position of the batch.
+    pub dead_head_units: f64,
+    /// |step| / |weights| per parameter group (`f_v`, `f_o`, `f_m`, `transformer`, `head`, ...), mean
+    /// over the update's optimizer steps.
+    pub update_ratio: BTreeMap<String, f64>,
+    /// With PPO: share of steps whose ratio was clipped on the last epoch.
+    pub clip_fraction: f64,
 }
 
 /// The trainable variables of `model` by name, for [`RmsProp::new`].
@@ -39,8 +77,143 @@ pub fn trainable(model: &Model) -> Vec<(String, Tensor)> {
     model.var_store().variables().into_iter().filter(|(_, t)| t.requires_grad()).collect()
 }
 
+/// The health metrics' parameter group of a variable: its first path segment, with the controller
+/// head's three layers as one group `head`.
+pub fn param_group(name: &str) -> &str {
+    let first = name.split('.').next().unwrap_or(name);
+    match first {
+        "head" | "policy" | "value" => "head",
+        other => other,
+    }
+}
+
+/// Targets and advantages of one group, fixed from the first pass.
+struct Targets {
+    value: Tensor,
+    advantages: Tensor,
+}
+
+fn masked_mean_std(x: &Tensor, mask: &Tensor) -> (f64, f64) {
+    let n = mask.sum(Kind::Float).double_value(&[]).max(1.0);
+    let mean = (x * mask).sum(Kind::Float).double_value(&[]) / n;
+    let var = ((x - mean).square() * mask).sum(Kind::Float).double_value(&[]) / n;
+    (mean, var.max(0.0).sqrt())
+}
+
+fn targets_of(g: &Batch, values: &Tensor, logits: &Tensor, a3c: &A3cConfig) -> Targets {
+    let n = g.steps as i64;
+    let v_det = values.narrow(1, 0, n).detach();
+    let next_v = values.narrow(1, 1, n).detach();
+    let tr = Trajectory {
+        rewards: &g.rewards,
+        values: &v_det,
+        next_values: &next_v,
+        discounts: &g.discounts,
+        cont: &g.cont,
+    };
+    let (value, advantages) = if a3c.vtrace {
+        let target_logp = taken_log_probs(&logits.detach(), &g.actions);
+        let vt = vtrace(&tr, &g.behaviour_logp, &target_logp, a3c.vtrace_rho_clip, a3c.vtrace_c_clip);
+        (vt.vs, vt.pg_advantages)
+    } else {
+        let returns = n_step_returns(&tr);
+        let adv = &returns - &v_det;
+        (returns, adv)
+    };
+    Targets { value, advantages }
+}
+
+/// Sums of the health metrics over an update's groups, weighted by their real steps.
+#[derive(Default)]
+struct HealthSums {
+    steps: f64,
+    probs: Vec<f64>,
+    entropy: f64,
+    residual_var: f64,
+    target_var: f64,
+    adv_mean: f64,
+    adv_sq: f64,
+    log_ratio: f64,
+    dead: Option<f64>,
+}
+
+impl HealthSums {
+    fn add(&mut self, g: &Batch, model: &Model, logits: &Tensor, values: &Tensor, t: &Targets) {
+        tch::no_grad(|| {
+            let mask = &g.mask;
+            let n = mask.sum(Kind::Float).double_value(&[]);
+            let log_probs = logits.log_softmax(-1, Kind::Float);
+            let probs = log_probs.exp();
+            let m3 = mask.unsqueeze(-1);
+            let per_action = (&probs * &m3).sum_dim_intlist(&[0i64, 1][..], false, Kind::Double);
+            let per_action = Vec::<f64>::try_from(per_action).unwrap_or_default();
+            if self.probs.len() < per_action.len() {
+                self.probs.resize(per_action.len(), 0.0);
+            }
+            for (s, p) in self.probs.iter_mut().zip(per_action) {
+                *s += p;
+            }
+            let ent = -(&probs * &log_probs).sum_dim_intlist(-1, false, Kind::Float);
+            self.entropy += (ent * mask).sum(Kind::Float).double_value(&[]);
+            let v = values.narrow(1, 0, g.steps as i64);
+            let (_, res_std) = masked_mean_std(&(&t.value - &v), mask);
+            let (_, tgt_std) = masked_mean_std(&t.value, mask);
+            self.residual_var += res_std * res_std * n;
+            self.target_var += tgt_std * tgt_std * n;
+            let (am, asd) = masked_mean_std(&t.advantages, mask);
+            self.adv_mean += am * n;
+            self.adv_sq += (asd * asd + am * am) * n;
+            let taken = log_probs.gather(-1, &g.actions.unsqueeze(-1), false).squeeze_dim(-1);
+            self.log_ratio += ((&g.behaviour_logp - taken) * mask).sum(Kind::Float).double_value(&[]);
+            if let Some(h) = model.head_hidden() {
+                let dead = h.amax([0i64], false).le(0.0).to_kind(Kind::Float).mean(Kind::Float);
+                let d = dead.double_value(&[]);
+                self.dead = Some(self.dead.map_or(d, |x: f64| x.max(d)));
+            }
+            self.steps += n;
+        })
+    }
+
+    fn finish(self, grad_norm: f64, clip: f64) -> Health {
+        let n = self.steps.max(1.0);
+        let adv_mean = self.adv_mean / n;
+        Health {
+            action_probs: self.probs.iter().map(|p| p / n).collect(),
+            entropy_per_step: self.entropy / n,
+            explained_variance: if self.target_var > 0.0 {
+                1.0 - self.residual_var / self.target_var
+            } else {
+                0.0
+            },
+            advantage_mean: adv_mean,
+            advantage_std: (self.adv_sq / n - adv_mean * adv_mean).max(0.0).sqrt(),
+            grad_norm_clipped: grad_norm.min(clip),
+            behaviour_log_ratio: self.log_ratio / n,
+            dead_head_units: self.dead.unwrap_or(0.0),
+            update_ratio: BTreeMap::new(),
+            clip_fraction: 0.0,
+        }
+    }
+}
+
+/// Adds one optimizer step's per-parameter sizes into per-group ratios.
+fn add_ratios(into: &mut BTreeMap<String, (f64, f64)>, sizes: &[(String, f64, f64)]) {
+    let mut step: BTreeMap<&str, (f64, f64)> = BTreeMap::new();
+    for (name, u, w) in sizes {
+        let e = step.entry(param_group(name)).or_default();
+        e.0 += u;
+        e.1 += w;
+    }
+    for (group, (u, w)) in step {
+        let e = into.entry(group.to_owned()).or_default();
+        e.0 += (u / w.max(1e-30)).sqrt();
+        e.1 += 1.0;
+    }
+}
+
 /// Applies one update over `groups` (each from `batcher::build`; the learner passes one) with learning
-/// rate `lr`.
+/// rate `lr`: one A3C step, or with `a3c.ppo_epochs` that many clipped-surrogate steps on the same
+/// batch (targets and advantages fixed from the first pass).
 pub fn update(
     model: &mut Model,
     opt: &mut RmsProp,
@@ -50,46 +223,81 @@ pub fn update(
 ) -> Result<UpdateStats, ModelError> {
     let total: usize = groups.iter().map(|g| g.rollouts).sum();
     let coefs = LossCoefs { value: a3c.value_coef, entropy: a3c.entropy_coef };
-    opt.zero_grad();
-    let (mut policy, mut value, mut entropy, mut steps) = (0.0, 0.0, 0.0, 0);
-    for g in groups {
-        let out = model.learn_forward(&g.input, true)?;
-        let n = g.steps as i64;
-        let v = out.values.narrow(1, 0, n);
-        let v_det = v.detach();
-        let next_v = out.values.narrow(1, 1, n).detach();
-        let tr = Trajectory {
-            rewards: &g.rewards,
-            values: &v_det,
-            next_values: &next_v,
-            discounts: &g.discounts,
-            cont: &g.cont,
-        };
-        let (targets, advantages) = if a3c.vtrace {
-            let target_logp = taken_log_probs(&out.logits.detach(), &g.actions);
-            let vt = vtrace(&tr, &g.behaviour_logp, &target_logp, a3c.vtrace_rho_clip, a3c.vtrace_c_clip);
-            (vt.vs, vt.pg_advantages)
-        } else {
-            let returns = n_step_returns(&tr);
-            let adv = &returns - &v_det;
-            (returns, adv)
-        };
-        let loss = a3c_loss(&out.logits, &v, &g.actions, &targets, &advantages, &g.mask, coefs);
-        // `a3c_loss` averages over the group's rollouts; scale back to the group's share.
-        let weight = match a3c.batch_loss {
-            BatchLoss::Sum => g.rollouts as f64,
-            BatchLoss::Mean => g.rollouts as f64 / total as f64,
-        };
-        (loss.total * weight).backward();
-        policy += loss.policy.double_value(&[]) * weight;
-        value += loss.value.double_value(&[]) * weight;
-        entropy += loss.entropy.double_value(&[]) * weight;
-        steps += g.real_steps;
+    let epochs = a3c.ppo_epochs.max(1);
+    let (mut policy, mut value, mut entropy, mut first_norm) = (0.0, 0.0, 0.0, 0.0);
+    let steps: usize = groups.iter().map(|g| g.real_steps).sum();
+    let mut targets: Vec<Targets> = Vec::with_capacity(groups.len());
+    let mut sums = HealthSums::default();
+    let mut ratios: BTreeMap<String, (f64, f64)> = BTreeMap::new();
+    let (mut clipped, mut counted) = (0.0, 0.0);
+    for epoch in 0..epochs {
+        opt.zero_grad();
+        for (i, g) in groups.iter().enumerate() {
+            let out = model.learn_forward(&g.input, true)?;
+            let v = out.values.narrow(1, 0, g.steps as i64);
+            if epoch == 0 {
+                let mut t = targets_of(g, &out.values, &out.logits, a3c);
+                sums.add(g, model, &out.logits, &out.values, &t);
+                if a3c.advantage_norm {
+                    let (m, sd) = masked_mean_std(&t.advantages, &g.mask);
+                    t.advantages = (&t.advantages - m) / (sd + 1e-8);
+                }
+                targets.push(t);
+            }
+            let t = &targets[i];
+            let surrogate = (a3c.ppo_epochs > 0)
+                .then_some(Surrogate { behaviour_logp: &g.behaviour_logp, clip: a3c.ppo_clip });
+            if epoch + 1 == epochs && a3c.ppo_epochs > 0 {
+                tch::no_grad(|| {
+                    let ratio = (taken_log_probs(&out.logits, &g.actions) - &g.behaviour_logp).exp();
+                    let out_of = (ratio - 1.0).abs().gt(a3c.ppo_clip).to_kind(Kind::Float) * &g.mask;
+                    clipped += out_of.sum(Kind::Float).double_value(&[]);
+                    counted += g.mask.sum(Kind::Float).double_value(&[]);
+                });
+            }
+            let loss = actor_critic_loss(
+                &out.logits,
+                &v,
+                &g.actions,
+                &t.value,
+                &t.advantages,
+                &g.mask,
+                coefs,
+                surrogate,
+            );
+            // The loss averages over the group's rollouts; scale back to the group's share.
+            let weight = match a3c.batch_loss {
+                BatchLoss::Sum => g.rollouts as f64,
+                BatchLoss::Mean => g.rollouts as f64 / total as f64,
+            };
+            (loss.total * weight).backward();
+            if epoch == 0 {
+                policy += loss.policy.double_value(&[]) * weight;
+                value += loss.value.double_value(&[]) * weight;
+                entropy += loss.entropy.double_value(&[]) * weight;
+            }
+        }
+        let grad_norm = clip_grad_norm(&opt.params(), a3c.grad_clip);
+        if epoch == 0 {
+            first_norm = grad_norm;
+        }
+        let sizes = opt.step_measured(lr);
+        add_ratios(&mut ratios, &sizes);
+        model.weights_changed();
     }
-    let grad_norm = clip_grad_norm(&opt.params(), a3c.grad_clip);
-    opt.step(lr);
-    model.weights_changed();
-    Ok(UpdateStats { policy_loss: policy, value_loss: value, entropy, grad_norm, lr, rollouts: total, steps })
+    let mut health = sums.finish(first_norm, a3c.grad_clip);
+    health.update_ratio = ratios.into_iter().map(|(k, (sum, n))| (k, sum / n.max(1.0))).collect();
+    health.clip_fraction = if counted > 0.0 { clipped / counted } else { 0.0 };
+    Ok(UpdateStats {
+        policy_loss: policy,
+        value_loss: value,
+        entropy,
+        grad_norm: first_norm,
+        lr,
+        rollouts: total,
+        steps,
+        health,
+    })
 }
 
 #[cfg(test)]
@@ -199,6 +407,65 @@ mod tests {
             // Rewards of +1 per step give returns far above the initial values: fitting them is what the
             // value loss measures, and 12 updates on one fixed batch must make progress.
             assert!(last.value_loss < first.value_loss * 0.8, "vtrace {vtrace}: {first:?} -> {last:?}");
+        }
+    }
+
+    #[test]
+    fn health_metrics_describe_the_batch() {
+        tch::set_num_threads(1);
+        let mut m = model();
+        let mut opt = RmsProp::new(trainable(&m), 0.99, 0.1);
+        let gs = groups(&m);
+        let h = update(&mut m, &mut opt, &gs, &A3cConfig::default(), 1e-3).unwrap().health;
+        assert_eq!(h.action_probs.len(), 9);
+        assert!((h.action_probs.iter().sum::<f64>() - 1.0).abs() < 1e-4, "{h:?}");
+        assert!(h.entropy_per_step > 0.0 && h.entropy_per_step <= 9f64.ln() + 1e-6, "{h:?}");
+        assert!(h.explained_variance <= 1.0 && h.advantage_std > 0.0, "{h:?}");
+        assert!((0.0..=1.0).contains(&h.dead_head_units), "{h:?}");
+        for group in ["f_v", "f_o", "f_m", "transformer", "head"] {
+            let r = h.update_ratio.get(group).copied().unwrap_or(-1.0);
+            assert!(r > 0.0 && r < 1.0, "{group}: {r} in {h:?}");
+        }
+        assert!(h.grad_norm_clipped <= 40.0 && h.grad_norm_clipped > 0.0);
+        // The test rollouts carry a uniform behaviour log-prob: their log ratio is log(1/9) - log pi.
+        assert!(h.behaviour_log_ratio.is_finite());
+    }
+
+    #[test]
+    fn advantage_norm_and_ppo_epochs_train_and_report() {
+        tch::set_num_threads(1);
+        let base = model();
+        let run = |a3c: A3cConfig| {
+            let mut m = model();
+            m.var_store_mut().copy(base.var_store()).unwrap();
+            let mut opt = RmsProp::new(trainable(&m), 0.99, 0.1);
+            let gs = groups(&m);
+            let stats = update(&mut m, &mut opt, &gs, &a3c, 1e-3).unwrap();
+            (stats, m)
+        };
+        let (plain, plain_m) = run(A3cConfig::default());
+        let (normed, normed_m) = run(A3cConfig { advantage_norm: true, ..A3cConfig::default() });
+        // Same first pass, so the same health; a different policy step.
+        assert_eq!(plain.health.advantage_mean, normed.health.advantage_mean);
+        let moved = |a: &Model, b: &Model| {
+            let other = b.var_store().variables();
+            a.var_store().variables().iter().any(|(n, t)| !t.equal(&other[n]))
+        };
+        assert!(moved(&plain_m, &normed_m));
+        let (ppo, ppo_m) = run(A3cConfig { ppo_epochs: 3, ..A3cConfig::default() });
+        assert!(moved(&plain_m, &ppo_m));
+        assert!((0.0..=1.0).contains(&ppo.health.clip_fraction));
+        // Three optimizer steps: each group's mean ratio is still a per-step figure.
+        assert!(ppo.health.update_ratio["head"] < 1.0);
+        assert_eq!((ppo.rollouts, ppo.steps), (plain.rollouts, plain.steps));
+    }
+
+    #[test]
+    fn parameter_groups_follow_the_checkpoint_names() {
+        assert_eq!(param_group("f_v.weight"), "f_v");
+        assert_eq!(param_group("transformer.encoder.layers.0.linear1.weight"), "transformer");
+        for n in ["head.weight", "policy.bias", "value.weight"] {
+            assert_eq!(param_group(n), "head");
         }
     }
 }

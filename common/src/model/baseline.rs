@@ -20,7 +20,7 @@ pub struct Baseline {
     scene: SceneEncoder,
     grid: BaselineGridEncoder,
     merge: nn::Linear,
-    head: Head,
+    pub(crate) head: Head,
 }
 
 impl Baseline {
@@ -59,7 +59,7 @@ pub struct BaselineLstm {
     grid: BaselineGridEncoder,
     merge: nn::Linear,
     lstm: nn::LSTM,
-    head: Head,
+    pub(crate) head: Head,
     layers: i64,
     hidden: i64,
 }

@@ -8,6 +8,7 @@
 //! grid `[16, 16]` (row-major `[y][x]`) and the target word vector `[300]` (L2-normalised).
 
 pub mod baseline;
+pub mod init;
 pub mod omt;
 pub mod parts;
 pub mod sp;
@@ -195,6 +196,12 @@ pub struct ModelConfig {
     pub lstm_hidden: usize,
     /// GCN hidden width of `sp`.
     pub gcn_hidden: usize,
+    /// How fresh weights are drawn: "pytorch" (PyTorch's defaults, as the reference code starts) or
+    /// "kaiming" (tch's constructors; omt before this switch). See [`init`].
+    pub init: init::Init,
+    /// Factor on the fresh policy layer's weights (its bias is zeroed when not 1); 0.01 gives a
+    /// near-uniform first policy (CleanRL / Sample Factory). 1 = as drawn (the reference).
+    pub policy_init_scale: f64,
 }
 
 impl Default for ModelConfig {
@@ -211,6 +218,8 @@ impl Default for ModelConfig {
             lstm_layers: 3,
             lstm_hidden: 512,
             gcn_hidden: 256,
+            init: init::Init::Pytorch,
+            policy_init_scale: 1.0,
         }
     }
 }
@@ -239,6 +248,12 @@ impl ModelConfig {
             return Err(ModelError::Config(format!(
                 "heads = {} does not divide d_model 300; use 5 (the paper), 3, 4, 6 or 10",
                 self.heads
+            )));
+        }
+        if !(self.policy_init_scale.is_finite() && self.policy_init_scale > 0.0) {
+            return Err(ModelError::Config(format!(
+                "policy_init_scale = {} must be a finite factor > 0 (1 = as drawn, 0.01 = near-uniform first policy)",
+                self.policy_init_scale
             )));
         }
         if !(0.0..1.0).contains(&self.dropout) {
@@ -466,7 +481,20 @@ impl Model {
             }
             (kind, None) => return Err(ModelError::Config(format!("no network for kind {kind}"))),
         };
+        init::apply(&vs, config.init, config.policy_init_scale);
         Ok(Model { vs, net, config: config.clone(), feature_dim, version: 0 })
+    }
+
+    /// The controller head's hidden ReLU activations of the last forward pass, `[N, hidden]` (None for
+    /// `random`, or before any forward): what the learner's dead-unit metric reads.
+    pub fn head_hidden(&self) -> Option<Tensor> {
+        match &self.net {
+            Net::Random => None,
+            Net::Sp(m) => m.head.last_hidden(),
+            Net::Baseline(m) => m.head.last_hidden(),
+            Net::Lstm(m) => m.head.last_hidden(),
+            Net::Omt(m) => m.head.last_hidden(),
+        }
     }
 
     /// The config the model was built from.

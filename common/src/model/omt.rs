@@ -95,7 +95,7 @@ pub struct Omt {
     /// Sinusoidal encoding `[T, 300]` or exponential time `[T]`, per layout.
     time: Tensor,
     core: Core,
-    head: Head,
+    pub(crate) head: Head,
     /// The cached embedding also holds the first encoder layer's projection of f_m's output (see
     /// [`Omt::embed`]).
     packed: bool,

@@ -149,6 +149,9 @@ pub struct Head {
     hidden: nn::Linear,
     policy: nn::Linear,
     value: nn::Linear,
+    /// The hidden ReLU activations `[N, hidden]` of the last forward (detached), for the learner's
+    /// dead-unit metric; a reference to a tensor the forward made anyway, so it costs no copy.
+    last_hidden: std::sync::Mutex<Option<Tensor>>,
 }
 
 impl Head {
@@ -158,13 +161,22 @@ impl Head {
             hidden: nn::linear(p / "head", input, hidden, Default::default()),
             policy: nn::linear(p / "policy", hidden, NUM_ACTIONS as i64, Default::default()),
             value: nn::linear(p / "value", hidden, 1, Default::default()),
+            last_hidden: std::sync::Mutex::new(None),
         }
     }
 
     /// `[N, in] -> (logits [N, 9], value [N])`.
     pub fn forward(&self, x: &Tensor) -> (Tensor, Tensor) {
         let h = self.hidden.forward(x).relu();
+        if let Ok(mut last) = self.last_hidden.lock() {
+            *last = Some(h.detach());
+        }
         (self.policy.forward(&h), self.value.forward(&h).squeeze_dim(-1))
+    }
+
+    /// The hidden activations of the last forward, `[N, hidden]` (None before the first).
+    pub fn last_hidden(&self) -> Option<Tensor> {
+        self.last_hidden.lock().ok().and_then(|h| h.as_ref().map(Tensor::shallow_clone))
     }
 }
 

@@ -82,7 +82,7 @@ pub struct ScenePrior {
     node_vectors: Tensor,
     graph: nn::Linear,
     merge: nn::Linear,
-    head: Head,
+    pub(crate) head: Head,
 }
 
 impl ScenePrior {

@@ -1,0 +1,203 @@
+#!/usr/bin/env python3
+"""Learning ablations: train every arm of an arms file with several seeds, evaluate each run on the
+validation rooms (never the eval rooms), and print / write a table of SR and SPL with standard errors.
+
+    .venv/bin/python deploy/ablate.py config/ablations/quick.json --seeds 0,1,2 --out runs/ablate
+
+The arms file is JSON: {"base": "config/quick.toml", "eval_scenes": ["val"], "episodes": 20,
+"common": {"actor": {"nice": 0}}, "arms": {"name": {"model": {"init": "kaiming"}, "a3c": {...}}, ...}};
+each arm is the base config plus the common overrides plus its own (TOML sections and keys of config/default.toml). Every run's resolved config is saved in
+its run folder (config.toml) and the arm's overrides in <out>/<arm>__s<seed>/arm.json. Resumable: a
+run with an evaluation summary is skipped; a run folder with checkpoints but no summary is resumed.
+Progress is printed as each run starts and ends; the training itself logs every 5 s.
+"""
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+BIN = os.path.join(ROOT, "target", "release")
+
+
+def toml_value(v):
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    raise ValueError(f"cannot write {v!r} as TOML")
+
+
+def write_config(path, base, overrides, seed):
+    """The base file's text, then one table per overridden section (the base files set only `preset`)."""
+    with open(os.path.join(ROOT, base)) as f:
+        lines = [l for l in f.read().splitlines() if not l.lstrip().startswith("#") and l.strip()]
+    sections = {"run": {"seed": seed}}
+    for section, values in overrides.items():
+        sections.setdefault(section, {}).update(values)
+    body = "\n".join(lines) + "\n"
+    for section, values in sections.items():
+        body += f"\n[{section}]\n" + "".join(f"{k} = {toml_value(v)}\n" for k, v in values.items())
+    with open(path, "w") as f:
+        f.write(body)
+
+
+def run(cmd, log):
+    # OMT_ABLATE_NICE (e.g. -5 as root) lifts the experiment above builds sharing the machine.
+    nice = os.environ.get("OMT_ABLATE_NICE")
+    if nice:
+        cmd = ["nice", "-n", nice, *cmd]
+    with open(log, "a") as out:
+        p = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=out, text=True, cwd=ROOT)
+    if p.returncode != 0:
+        raise SystemExit(f"failed ({p.returncode}): {' '.join(cmd)}; see {log}")
+    return p.stdout
+
+
+def train_success(run_dir, last=1000):
+    eps = []
+    with open(os.path.join(run_dir, "episodes.jsonl")) as f:
+        for line in f:
+            try:
+                eps.append(json.loads(line))
+            except json.JSONDecodeError:
+                pass
+    tail = eps[-last:]
+    if not tail:
+        return None, None
+    return (100.0 * sum(e["success"] for e in tail) / len(tail), sum(e["length"] for e in tail) / len(tail))
+
+
+def one(arm, overrides, seed, spec, out, actors):
+    folder = os.path.join(out, f"{arm}__s{seed}")
+    run_dir = os.path.join(folder, "run")
+    evals = [(scenes, eval_dir(folder, scenes)) for scenes in spec["eval_scenes"]]
+    if all(os.path.exists(os.path.join(d, "summary.json")) for _, d in evals):
+        return folder
+    os.makedirs(folder, exist_ok=True)
+    cfg = os.path.join(folder, "config.toml")
+    write_config(cfg, spec["base"], overrides, seed)
+    with open(os.path.join(folder, "arm.json"), "w") as f:
+        json.dump({"arm": arm, "seed": seed, "base": spec["base"], "overrides": overrides}, f, indent=1)
+    log = os.path.join(folder, "log.txt")
+    started = time.time()
+    if not os.path.exists(os.path.join(run_dir, "summary.json")) or spec.get("retrain"):
+        resume = ["--resume"] if os.path.isdir(run_dir) and any(
+            n.startswith("ckpt-") for n in os.listdir(run_dir)) else []
+        print(f"[{time.strftime('%H:%M:%S')}] train {arm} seed {seed} {' '.join(resume)}", flush=True)
+        run([os.path.join(BIN, "omt-learner"), "train", "--config", cfg, "--run-dir", run_dir,
+             "--local-actors", str(actors), "--listen", "tcp/127.0.0.1:0", *resume], log)
+    for scenes, d in evals:
+        if os.path.exists(os.path.join(d, "summary.json")):
+            continue
+        print(f"[{time.strftime('%H:%M:%S')}] eval {arm} seed {seed} on {scenes}", flush=True)
+        run([os.path.join(BIN, "omt-learner"), "eval", "--checkpoint", run_dir, "--scenes", scenes,
+             "--episodes", str(spec["episodes"]), "--workers", "2", "--out", d], log)
+    print(f"[{time.strftime('%H:%M:%S')}] done {arm} seed {seed} in {time.time() - started:.0f} s", flush=True)
+    return folder
+
+
+def eval_dir(folder, scenes):
+    return os.path.join(folder, "eval-" + ("rooms" if "," in scenes or scenes.startswith("FloorPlan") else scenes))
+
+
+def mean_se(xs):
+    xs = [x for x in xs if x is not None]
+    if not xs:
+        return None, None
+    m = sum(xs) / len(xs)
+    if len(xs) < 2:
+        return m, None
+    var = sum((x - m) ** 2 for x in xs) / (len(xs) - 1)
+    return m, math.sqrt(var / len(xs))
+
+
+def fmt(m, se):
+    if m is None:
+        return "-"
+    return f"{m:.1f}" if se is None else f"{m:.1f} ± {se:.1f}"
+
+
+def table(spec, out, seeds):
+    rows = []
+    for arm in spec["arms"]:
+        row = {"arm": arm, "seeds": []}
+        per = {scenes: ([], []) for scenes in spec["eval_scenes"]}
+        tr, ln = [], []
+        for seed in seeds:
+            folder = os.path.join(out, f"{arm}__s{seed}")
+            paths = {sc: os.path.join(eval_dir(folder, sc), "summary.json") for sc in spec["eval_scenes"]}
+            if not all(os.path.exists(p) for p in paths.values()):
+                continue
+            for sc, p in paths.items():
+                s = json.load(open(p))["all"]["overall"]
+                per[sc][0].append(s["sr"])
+                per[sc][1].append(s["spl"])
+            t, l = train_success(os.path.join(folder, "run"))
+            tr.append(t)
+            ln.append(l)
+            row["seeds"].append(seed)
+        for sc, (sr, spl) in per.items():
+            row[sc] = {"sr": mean_se(sr), "spl": mean_se(spl), "sr_runs": sr, "spl_runs": spl}
+        row["train_sr_last1000"] = mean_se(tr)
+        row["train_len_last1000"] = mean_se(ln)
+        rows.append(row)
+    cols = spec["eval_scenes"]
+    lines = [f"SR / SPL (%) on each room set, {spec['episodes']} seeded episodes per (room, target), "
+             "mean ± standard error over seeds; training success and episode length over each run's last 1000 "
+             "training episodes.", "",
+             "| arm | seeds | " + " | ".join(f"SR {c} | SPL {c}" for c in cols) + " | training success | length |",
+             "|---|---|" + "---|---|" * len(cols) + "---|---|"]
+    for r in rows:
+        cells = " | ".join(f"{fmt(*r[c]['sr'])} | {fmt(*r[c]['spl'])}" for c in cols)
+        lines.append(f"| {r['arm']} | {','.join(map(str, r['seeds']))} | {cells} | "
+                     f"{fmt(*r['train_sr_last1000'])} | {fmt(*r['train_len_last1000'])} |")
+    return rows, "\n".join(lines)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("arms", help="the arms file (JSON)")
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--out", default="runs/ablate")
+    ap.add_argument("--only", default="", help="comma-separated arm names to run (default: all)")
+    ap.add_argument("--local-actors", type=int, default=2)
+    ap.add_argument("--table", action="store_true", help="only print the table of what has finished")
+    a = ap.parse_args()
+    spec = json.load(open(a.arms))
+    spec.setdefault("eval_scenes", ["val"])
+    if isinstance(spec["eval_scenes"], str):
+        spec["eval_scenes"] = [spec["eval_scenes"]]
+    spec.setdefault("episodes", 20)
+    seeds = [int(s) for s in a.seeds.split(",") if s]
+    only = [x for x in a.only.split(",") if x]
+    for name in only:
+        if name not in spec["arms"]:
+            raise SystemExit(f"--only {name}: no such arm in {a.arms}; arms are {', '.join(spec['arms'])}")
+    if not a.table:
+        for seed in seeds:
+            for arm, overrides in spec["arms"].items():
+                if only and arm not in only:
+                    continue
+                merged = {k: dict(v) for k, v in spec.get("common", {}).items()}
+                for section, values in overrides.items():
+                    merged.setdefault(section, {}).update(values)
+                one(arm, merged, seed, spec, a.out, a.local_actors)
+    rows, text = table(spec, a.out, seeds)
+    print(text)
+    os.makedirs(a.out, exist_ok=True)
+    with open(os.path.join(a.out, "results.json"), "w") as f:
+        json.dump(rows, f, indent=1)
+    with open(os.path.join(a.out, "results.md"), "w") as f:
+        f.write(text + "\n")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
