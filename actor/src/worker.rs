@@ -163,6 +163,7 @@ pub fn run(args: &ActorArgs) -> Result<()> {
         max_steps_train: config.env.train_episode_cap,
         max_steps_eval: config.env.eval_episode_cap,
         bbox_reward_scale: config.env.bbox_reward_scale,
+        failed_done_reward: config.env.failed_done_reward,
         ..TaskConfig::default()
     };
     let k = config.actor.envs;

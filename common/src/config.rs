@@ -114,6 +114,10 @@ pub struct EnvConfig {
     /// Factor on the S_bbox reward of training episodes (1 = the paper's eq. 6, the target box's share of
     /// the image).
     pub bbox_reward_scale: f32,
+    /// Reward of a Done that is not a success (it ends the episode). The paper's eq. 6 gives it the step
+    /// reward, -0.01, so a wrong Done costs a poor policy almost nothing against walking on; a larger
+    /// penalty makes giving up early cost what it should (docs/training.md).
+    pub failed_done_reward: f32,
 }
 
 impl Default for EnvConfig {
@@ -125,6 +129,7 @@ impl Default for EnvConfig {
             eval_episode_cap: 300,
             clip_rewards: true,
             bbox_reward_scale: 1.0,
+            failed_done_reward: -0.01,
         }
     }
 }
@@ -543,6 +548,14 @@ impl Config {
                 "env.train_episode_cap",
                 "0".into(),
                 "use a positive step cap (reference: 200 and 300)",
+            );
+        }
+        let failed = self.env.failed_done_reward;
+        if !(failed.is_finite() && (-5.0..=0.0).contains(&failed)) {
+            return bad(
+                "env.failed_done_reward",
+                failed.to_string(),
+                "use a penalty in [-5, 0] (paper: -0.01, the step reward)",
             );
         }
         let scale = self.env.bbox_reward_scale;

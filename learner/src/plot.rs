@@ -3,7 +3,11 @@
 //!
 //! Four panels over frames: training success rate and SPL (moving averages over the last `window`
 //! episodes), episode return and length (same averages), the three loss terms, and frames/s with the
-//! learning rate. Inputs are the run's `episodes.jsonl` and `updates.jsonl` (docs/training.md).
+//! learning rate. Runs whose updates carry learning-health metrics (`health` in `updates.jsonl`) get four
+//! more: action probabilities, policy and value health (entropy per step, explained variance, dead head
+//! units, advantage spread), gradient norms before and after clipping, and log10 of the update-to-weight
+//! ratio per parameter group; each a moving average over `HEALTH_WINDOW` updates. Inputs are the run's
+//! `episodes.jsonl` and `updates.jsonl` (docs/training.md).
 
 use anyhow::{bail, Context, Result};
 use omt_sim::image::Image;
@@ -11,7 +15,7 @@ use std::path::Path;
 
 /// One curve: points (x = frames, y) and a colour.
 struct Series {
-    name: &'static str,
+    name: String,
     color: [u8; 3],
     points: Vec<(f64, f64)>,
 }
@@ -113,8 +117,8 @@ fn panel(img: &mut Image, ox: i64, oy: i64, title: &str, series: &[Series], x_ma
     let mut lx = x0 + 8;
     for s in series {
         img.fill(lx, y0 + 6, lx + 10, y0 + 10, s.color);
-        img.text(lx + 14, y0 + 5, s.name, 1, s.color);
-        lx += 24 + Image::text_width(s.name, 1);
+        img.text(lx + 14, y0 + 5, &s.name, 1, s.color);
+        lx += 24 + Image::text_width(&s.name, 1);
         for w in s.points.windows(2) {
             if w[0].1.is_finite() && w[1].1.is_finite() {
                 img.line(px(w[0].0), py(w[0].1), px(w[1].0), py(w[1].1), 2, s.color);
@@ -133,25 +137,118 @@ pub fn plot(run_dir: &Path, out: &Path, window: usize) -> Result<()> {
     let x_max = updates.iter().chain(&episodes).filter_map(|r| field(r, "frames")).fold(1.0, f64::max);
     let w = window.max(1);
     let (blue, red, green, grey) = ([30, 90, 200], [200, 50, 40], [30, 150, 60], [110, 110, 110]);
-    let mut img = Image::new(2 * PANEL_W as usize, 2 * PANEL_H as usize + 40, [250, 250, 250]);
+    let rows = if updates.iter().any(|u| u["health"].is_object()) { 4 } else { 2 };
+    let mut img = Image::new(2 * PANEL_W as usize, rows * PANEL_H as usize + 40, [250, 250, 250]);
     let name = run_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     img.text(MARGIN, 10, &name, 2, [0, 0, 0]);
     let top = 30;
-    let success = Series { name: "SUCCESS", color: blue, points: moving_average(&episodes, "success", w) };
-    let spl = Series { name: "SPL", color: green, points: moving_average(&episodes, "spl", w) };
+    let success =
+        Series { name: "SUCCESS".into(), color: blue, points: moving_average(&episodes, "success", w) };
+    let spl = Series { name: "SPL".into(), color: green, points: moving_average(&episodes, "spl", w) };
     panel(&mut img, 0, top, &format!("TRAIN SR, SPL (LAST {w} EPISODES)"), &[success, spl], x_max);
-    let ret = Series { name: "RETURN", color: red, points: moving_average(&episodes, "return", w) };
+    let ret = Series { name: "RETURN".into(), color: red, points: moving_average(&episodes, "return", w) };
     panel(&mut img, PANEL_W, top, "EPISODE RETURN", &[ret], x_max);
     let losses = [
-        Series { name: "POLICY", color: blue, points: raw(&updates, "policy_loss") },
-        Series { name: "VALUE", color: red, points: raw(&updates, "value_loss") },
-        Series { name: "ENTROPY", color: green, points: raw(&updates, "entropy") },
+        Series { name: "POLICY".into(), color: blue, points: raw(&updates, "policy_loss") },
+        Series { name: "VALUE".into(), color: red, points: raw(&updates, "value_loss") },
+        Series { name: "ENTROPY".into(), color: green, points: raw(&updates, "entropy") },
     ];
     panel(&mut img, 0, top + PANEL_H, "LOSSES PER UPDATE", &losses, x_max);
-    let len = Series { name: "LENGTH", color: grey, points: moving_average(&episodes, "length", w) };
+    let len = Series { name: "LENGTH".into(), color: grey, points: moving_average(&episodes, "length", w) };
     panel(&mut img, PANEL_W, top + PANEL_H, "EPISODE LENGTH", &[len], x_max);
+    if updates.iter().any(|u| u["health"].is_object()) {
+        health_panels(&mut img, &updates, top + 2 * PANEL_H, x_max);
+    }
     img.save_png(out).with_context(|| format!("writing {}", out.display()))?;
     Ok(())
+}
+
+/// Updates per moving average of the health curves.
+const HEALTH_WINDOW: usize = 20;
+
+/// Trailing moving average over `HEALTH_WINDOW` updates of a value read from each update's `health`.
+fn health_curve(
+    updates: &[serde_json::Value],
+    get: impl Fn(&serde_json::Value) -> Option<f64>,
+) -> Vec<(f64, f64)> {
+    let rows: Vec<serde_json::Value> = updates
+        .iter()
+        .filter_map(|u| {
+            let y = get(&u["health"])?;
+            Some(serde_json::json!({"frames": field(u, "frames")?, "y": y}))
+        })
+        .collect();
+    moving_average(&rows, "y", HEALTH_WINDOW)
+}
+
+/// The four health panels (two rows) at height `oy`.
+fn health_panels(img: &mut Image, updates: &[serde_json::Value], oy: i64, x_max: f64) {
+    let (blue, red, green, grey) = ([30, 90, 200], [200, 50, 40], [30, 150, 60], [110, 110, 110]);
+    let (purple, orange) = ([130, 60, 170], [220, 130, 20]);
+    let prob = |i: usize| move |h: &serde_json::Value| h["action_probs"][i].as_f64();
+    let curve = |get: &dyn Fn(&serde_json::Value) -> Option<f64>| health_curve(updates, get);
+    let actions = [
+        Series { name: "DONE".into(), color: red, points: curve(&prob(8)) },
+        Series { name: "AHEAD".into(), color: blue, points: curve(&prob(0)) },
+        Series {
+            name: "ROTATE".into(),
+            color: green,
+            points: curve(&|h| Some(h["action_probs"][1].as_f64()? + h["action_probs"][2].as_f64()?)),
+        },
+        Series {
+            name: "LOOK".into(),
+            color: grey,
+            points: curve(&|h| Some(h["action_probs"][4].as_f64()? + h["action_probs"][5].as_f64()?)),
+        },
+    ];
+    panel(img, 0, oy, "MEAN ACTION PROBABILITY", &actions, x_max);
+    let policy = [
+        Series {
+            name: "ENTROPY/STEP".into(),
+            color: blue,
+            points: curve(&|h| h["entropy_per_step"].as_f64()),
+        },
+        Series {
+            name: "EXPL. VAR (>= -1)".into(),
+            color: red,
+            points: curve(&|h| h["explained_variance"].as_f64().map(|v| v.max(-1.0))),
+        },
+        Series {
+            name: "DEAD HEAD UNITS".into(),
+            color: grey,
+            points: curve(&|h| h["dead_head_units"].as_f64()),
+        },
+        Series { name: "ADV STD".into(), color: green, points: curve(&|h| h["advantage_std"].as_f64()) },
+    ];
+    panel(img, PANEL_W, oy, "POLICY AND VALUE HEALTH", &policy, x_max);
+    let grads = [
+        Series { name: "BEFORE CLIP".into(), color: red, points: raw(updates, "grad_norm") },
+        Series {
+            name: "AFTER CLIP".into(),
+            color: blue,
+            points: curve(&|h| h["grad_norm_clipped"].as_f64()),
+        },
+    ];
+    panel(img, 0, oy + PANEL_H, "GRADIENT NORM", &grads, x_max);
+    let colors = [blue, red, green, purple, orange, grey];
+    let mut groups: Vec<String> = updates
+        .iter()
+        .filter_map(|u| u["health"]["update_ratio"].as_object())
+        .flat_map(|m| m.keys().cloned())
+        .collect();
+    groups.sort();
+    groups.dedup();
+    let ratios: Vec<Series> = groups
+        .iter()
+        .take(colors.len())
+        .zip(colors)
+        .map(|(g, color)| Series {
+            name: g.to_uppercase(),
+            color,
+            points: curve(&|h| h["update_ratio"][g.as_str()].as_f64().filter(|r| *r > 0.0).map(f64::log10)),
+        })
+        .collect();
+    panel(img, PANEL_W, oy + PANEL_H, "LOG10 |STEP| / |WEIGHTS| PER GROUP", &ratios, x_max);
 }
 
 #[cfg(test)]
@@ -183,7 +280,13 @@ mod tests {
         std::fs::write(dir.path().join("episodes.jsonl"), ep).unwrap();
         let up: String = (0..10)
             .map(|i| {
-                format!("{{\"frames\":{},\"policy_loss\":0.1,\"value_loss\":0.2,\"entropy\":2.1}}\n", i * 100)
+                format!(
+                    "{{\"frames\":{},\"policy_loss\":0.1,\"value_loss\":0.2,\"entropy\":2.1,\"grad_norm\":3.0,\
+                     \"health\":{{\"action_probs\":[0.1,0.1,0.1,0.1,0.1,0.1,0.1,0.1,0.2],\"entropy_per_step\":2.1,\
+                     \"explained_variance\":0.3,\"dead_head_units\":0.1,\"advantage_std\":0.5,\
+                     \"grad_norm_clipped\":3.0,\"update_ratio\":{{\"f_v\":0.001,\"head\":0.01}}}}}}\n",
+                    i * 100
+                )
             })
             .collect();
         // A torn last line (a killed run) is tolerated.
@@ -191,6 +294,11 @@ mod tests {
         let out = dir.path().join("curves.png");
         plot(dir.path(), &out, 20).unwrap();
         assert!(std::fs::metadata(&out).unwrap().len() > 1000);
+        // With health metrics the figure has four rows of panels.
+        // (PNG: the IHDR chunk's height is the big-endian u32 at bytes 20..24.)
+        let bytes = std::fs::read(&out).unwrap();
+        let height = u32::from_be_bytes([bytes[20], bytes[21], bytes[22], bytes[23]]);
+        assert_eq!(height, 4 * PANEL_H as u32 + 40);
         let err = plot(&dir.path().join("nope"), &out, 20).unwrap_err().to_string();
         assert!(err.contains("episodes.jsonl") && err.contains("fix"), "{err}");
     }

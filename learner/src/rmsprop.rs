@@ -63,8 +63,9 @@ impl RmsProp {
                 let _ = s.g_add_(&(g.square() * (1.0 - self.alpha)));
                 let update = &g / (s.sqrt() + self.eps) * lr;
                 if measure {
-                    let u = update.square().sum(tch::Kind::Double).double_value(&[]);
-                    let w = p.square().sum(tch::Kind::Double).double_value(&[]);
+                    // One fused reduction each (a fraction of the step's own cost).
+                    let u = update.norm().double_value(&[]).powi(2);
+                    let w = p.norm().double_value(&[]).powi(2);
                     sizes.push((name.clone(), u, w));
                 }
                 let _ = p.g_sub_(&update);

@@ -27,6 +27,8 @@ pub struct TaskConfig {
     pub step_reward: f32,
     /// Factor on the S_bbox reward (1 = the paper's eq. 6: the box's share of the image).
     pub bbox_reward_scale: f32,
+    /// Reward of a Done that is not a success (paper eq. 6: the step reward, -0.01).
+    pub failed_done_reward: f32,
     /// Clip every reward to [-1, 1] as the reference code does (so success gives +1); the paper does not.
     pub clip_rewards: bool,
     /// Episode cap in training (reference code).
@@ -42,6 +44,7 @@ impl Default for TaskConfig {
             success_reward: 5.0,
             step_reward: -0.01,
             bbox_reward_scale: 1.0,
+            failed_done_reward: -0.01,
             clip_rewards: false,
             max_steps_train: 200,
             max_steps_eval: 300,
@@ -150,6 +153,8 @@ impl Episode {
             if target_visible(after, self.target, cfg.visibility_distance) {
                 out.success = true;
                 out.reward = cfg.success_reward;
+            } else {
+                out.reward = cfg.failed_done_reward;
             }
         } else {
             let area = target_area(after, self.target, width, height);
@@ -210,6 +215,10 @@ mod tests {
         let o = ep2.step(&cfg, Action::Done, &far, W, H);
         assert_eq!((o.reward, o.terminated, o.success), (-0.01, true, false));
         assert!(ep2.finished);
+        // A failed-Done penalty of its own, when configured.
+        let harsh = TaskConfig { failed_done_reward: -0.5, ..TaskConfig::default() };
+        let o = Episode::new(bowl, 200).step(&harsh, Action::Done, &far, W, H);
+        assert_eq!((o.reward, o.terminated, o.success), (-0.5, true, false));
         // Done while visible: success.
         let o = ep.step(&cfg, Action::Done, &[det("Bowl", [0, 0, 200, 150], 1.2)], W, H);
         assert_eq!((o.reward, o.terminated, o.truncated, o.success), (5.0, true, false, true));
