@@ -31,9 +31,35 @@ enum Cmd {
     /// The paper's Tables I and II: train every method for a frame budget and seeds, evaluate, write both
     /// tables beside the paper's numbers; resumes where it stopped.
     Tables(TablesCli),
+    /// The full-knowledge ceiling: solve every (room, target) exactly under the config's rewards and gamma,
+    /// act the optimum on eval's starts, print its SR / SPL and how often it prefers an immediate Done.
+    Oracle(OracleCli),
     /// Benchmark: the learner's frames/s alone on the batches a run recorded with `train
     /// --record-rollouts` (no actors, transport or publication beside it).
     Replay(ReplayCli),
+}
+
+#[derive(clap::Args, Debug)]
+struct OracleCli {
+    /// The run's config: env.clip_rewards, env.bbox_reward_scale, a3c.gamma, env.eval_episode_cap and the
+    /// dataset folder.
+    #[arg(long)]
+    config: PathBuf,
+    /// The dataset folder (default: env.dataset_dir of the config).
+    #[arg(long)]
+    dataset: Option<PathBuf>,
+    /// Rooms, as for eval: eval (22-26 of each type), train, val, all, a room type, or room names.
+    #[arg(long, num_args = 1.., default_values_t = vec!["eval".to_string()])]
+    scenes: Vec<String>,
+    /// Episodes per (room, target) (the paper: 250).
+    #[arg(long, default_value_t = crate::eval::PAPER_EPISODES)]
+    episodes: usize,
+    /// Seed of the starts (the same starts as eval --seed).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Write summary.json, summary.md and episodes.jsonl here.
+    #[arg(long)]
+    out: Option<PathBuf>,
 }
 
 #[derive(clap::Args, Debug)]
@@ -393,6 +419,18 @@ pub fn run() -> Result<()> {
                 out: t.out,
                 exe: None,
             })?;
+            Ok(())
+        }
+        Cmd::Oracle(o) => {
+            let summary = crate::oracle::oracle(&crate::oracle::OracleArgs {
+                config: o.config,
+                dataset: o.dataset,
+                scenes: o.scenes,
+                episodes: o.episodes,
+                seed: o.seed,
+                out: o.out,
+            })?;
+            print!("{}", crate::oracle::summary_markdown(&summary));
             Ok(())
         }
         Cmd::Replay(r) => {

@@ -6,7 +6,8 @@
 //! [`rmsprop`] at the [`schedule`]d rate) -> [`broadcast`] (weights out) and [`checkpoint`] (state to
 //! disk). [`flow`] asks actors to pause while the learner's queue is long; [`replay`] measures the learner alone on
 //! a recorded rollout stream. [`train`] joins them into the
-//! `omt-learner train` process.
+//! `omt-learner train` process. [`eval`] measures networks; [`oracle`] computes the full-knowledge
+//! optimum they are read against.
 
 pub mod a3c;
 pub mod accounting;
@@ -18,6 +19,7 @@ pub mod eval;
 pub mod figures;
 pub mod flow;
 pub mod net;
+pub mod oracle;
 pub mod plot;
 pub mod replay;
 pub mod rmsprop;
