@@ -122,6 +122,11 @@ fn the_oracle_acts_on_evals_starts_and_beats_random() {
     assert_eq!(done["starts"].as_u64(), Some(oe.len() as u64));
     let share = done["done_preferred"].as_f64().unwrap();
     assert!((0.0..=100.0).contains(&share), "{done}");
+    let late = done["late_give_up"].as_f64().unwrap();
+    assert!(
+        (sr(&os) + share + late - 100.0).abs() < 1e-6,
+        "SR, immediate Done and late give-up make 100 %: {os}"
+    );
     let preferred = oe.iter().filter(|e| e["done_preferred"].as_bool().unwrap()).count();
     assert!((share - 100.0 * preferred as f64 / oe.len() as f64).abs() < 1e-9, "{share} vs {preferred}");
     for e in &oe {

@@ -466,6 +466,10 @@ pub struct DoneShare {
     pub starts: usize,
     /// Percent of them where Done is an optimal first action.
     pub done_preferred: Option<f64>,
+    /// Percent of them where the optimum walks first (collecting S_bbox) and then gives up with a
+    /// failed Done. With SR and `done_preferred` it makes 100 % (no episode is capped; exact ties of
+    /// Done with a move aside, which the greedy policy breaks towards the move).
+    pub late_give_up: Option<f64>,
     /// Mean V*(start).
     pub mean_value: Option<f64>,
 }
@@ -779,14 +783,22 @@ fn act(
 /// The immediate-Done share and mean V*(start), overall, per room type (iTHOR order) and per target.
 fn done_shares(records: &[OracleRecord]) -> Vec<DoneShare> {
     fn share<'a>(group: String, rs: impl Iterator<Item = &'a OracleRecord>) -> DoneShare {
-        let (mut n, mut done, mut value) = (0usize, 0usize, 0f64);
+        let (mut n, mut done, mut late, mut value) = (0usize, 0usize, 0usize, 0f64);
         for r in rs {
             n += 1;
             done += usize::from(r.done_preferred);
+            let failed_done = !r.episode.success && r.episode.actions.ends_with(&[Action::Done as u8]);
+            late += usize::from(failed_done && r.episode.moves > 0);
             value += r.value;
         }
         let of = |x: f64| (n > 0).then(|| x / n as f64);
-        DoneShare { group, starts: n, done_preferred: of(100.0 * done as f64), mean_value: of(value) }
+        DoneShare {
+            group,
+            starts: n,
+            done_preferred: of(100.0 * done as f64),
+            late_give_up: of(100.0 * late as f64),
+            mean_value: of(value),
+        }
     }
     let mut out = vec![share("all".to_owned(), records.iter())];
     let mut targets = Vec::new();
@@ -829,14 +841,15 @@ pub fn summary_markdown(s: &OracleSummary) -> String {
     );
     let mut out = markdown(&title, &s.all, &s.long);
     out.push_str(
-        "\n### Starts where the optimum prefers an immediate Done\n\n| group | starts | immediate Done % | mean V*(start) |\n|---|---:|---:|---:|\n",
+        "\n### Starts where the optimum prefers an immediate Done\n\nimmediate Done: Done is an optimal first action; late give-up: the optimum walks first (collecting S_bbox), then ends with a failed Done.\n\n| group | starts | immediate Done % | late give-up % | mean V*(start) |\n|---|---:|---:|---:|---:|\n",
     );
     for d in &s.immediate_done {
         let name = if d.group.contains(" / ") { d.group.clone() } else { format!("**{}**", d.group) };
         out.push_str(&format!(
-            "| {name} | {} | {} | {} |\n",
+            "| {name} | {} | {} | {} | {} |\n",
             d.starts,
             pct(d.done_preferred, 2),
+            pct(d.late_give_up, 2),
             pct(d.mean_value, 4)
         ));
     }
