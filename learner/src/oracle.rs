@@ -487,6 +487,8 @@ pub struct RewardSetting {
     pub step_reward: f32,
     /// Reward of a success (after clipping).
     pub success_reward: f32,
+    /// Reward of a failed Done (clipped when the run clips).
+    pub failed_done_reward: f32,
     /// Visibility distance of the rooms (metres).
     pub visibility_distance: f32,
 }
@@ -621,6 +623,7 @@ pub fn oracle(args: &OracleArgs) -> Result<OracleSummary> {
     let task = TaskConfig {
         clip_rewards: config.env.clip_rewards,
         bbox_reward_scale: config.env.bbox_reward_scale,
+        failed_done_reward: config.env.failed_done_reward,
         ..eval.clone()
     };
     let gamma = config.a3c.gamma;
@@ -631,6 +634,7 @@ pub fn oracle(args: &OracleArgs) -> Result<OracleSummary> {
         bbox_reward_scale: task.bbox_reward_scale,
         step_reward: clip(task.step_reward),
         success_reward: clip(task.success_reward),
+        failed_done_reward: clip(task.failed_done_reward),
         visibility_distance: task.visibility_distance,
     };
     tracing::info!(
