@@ -79,7 +79,7 @@ def one(arm, overrides, seed, spec, out, actors):
     folder = os.path.join(out, f"{arm}__s{seed}")
     run_dir = os.path.join(folder, "run")
     evals = [(scenes, eval_dir(folder, scenes)) for scenes in spec["eval_scenes"]]
-    if all(os.path.exists(os.path.join(d, "summary.json")) for _, d in evals):
+    if all(os.path.exists(os.path.join(x, "summary.json")) for _, d in evals for x in (d, d.replace("eval-", "oracle-"))):
         return folder
     os.makedirs(folder, exist_ok=True)
     cfg = os.path.join(folder, "config.toml")
@@ -88,13 +88,18 @@ def one(arm, overrides, seed, spec, out, actors):
         json.dump({"arm": arm, "seed": seed, "base": spec["base"], "overrides": overrides}, f, indent=1)
     log = os.path.join(folder, "log.txt")
     started = time.time()
-    if not os.path.exists(os.path.join(run_dir, "summary.json")) or spec.get("retrain"):
+    if not os.path.exists(os.path.join(run_dir, "summary.json")):
         resume = ["--resume"] if os.path.isdir(run_dir) and any(
             n.startswith("ckpt-") for n in os.listdir(run_dir)) else []
         print(f"[{time.strftime('%H:%M:%S')}] train {arm} seed {seed} {' '.join(resume)}", flush=True)
         run([os.path.join(BIN, "omt-learner"), "train", "--config", cfg, "--run-dir", run_dir,
              "--local-actors", str(actors), "--listen", "tcp/127.0.0.1:0", *resume], log)
     for scenes, d in evals:
+        oracle_dir = d.replace("eval-", "oracle-")
+        if not os.path.exists(os.path.join(oracle_dir, "summary.json")):
+            # The full-knowledge optimum of the same rooms, starts and rewards: the ceiling of the arm.
+            run([os.path.join(BIN, "omt-learner"), "oracle", "--config", cfg, "--scenes", scenes,
+                 "--episodes", str(spec["episodes"]), "--out", oracle_dir], log)
         if os.path.exists(os.path.join(d, "summary.json")):
             continue
         print(f"[{time.strftime('%H:%M:%S')}] eval {arm} seed {seed} on {scenes}", flush=True)
@@ -129,7 +134,7 @@ def table(spec, out, seeds):
     rows = []
     for arm in spec["arms"]:
         row = {"arm": arm, "seeds": []}
-        per = {scenes: ([], []) for scenes in spec["eval_scenes"]}
+        per = {scenes: ([], [], []) for scenes in spec["eval_scenes"]}
         tr, ln = [], []
         for seed in seeds:
             folder = os.path.join(out, f"{arm}__s{seed}")
@@ -140,23 +145,30 @@ def table(spec, out, seeds):
                 s = json.load(open(p))["all"]["overall"]
                 per[sc][0].append(s["sr"])
                 per[sc][1].append(s["spl"])
+                o = p.replace(os.sep + "eval-", os.sep + "oracle-")
+                if os.path.exists(o):
+                    oracle_sr = json.load(open(o))["all"]["overall"]["sr"]
+                    per[sc][2].append(100.0 * s["sr"] / max(oracle_sr, 1e-9))
             t, l = train_success(os.path.join(folder, "run"))
             tr.append(t)
             ln.append(l)
             row["seeds"].append(seed)
-        for sc, (sr, spl) in per.items():
-            row[sc] = {"sr": mean_se(sr), "spl": mean_se(spl), "sr_runs": sr, "spl_runs": spl}
+        for sc, (sr, spl, share) in per.items():
+            row[sc] = {"sr": mean_se(sr), "spl": mean_se(spl), "sr_of_oracle": mean_se(share),
+                       "sr_runs": sr, "spl_runs": spl}
         row["train_sr_last1000"] = mean_se(tr)
         row["train_len_last1000"] = mean_se(ln)
         rows.append(row)
     cols = spec["eval_scenes"]
     lines = [f"SR / SPL (%) on each room set, {spec['episodes']} seeded episodes per (room, target), "
-             "mean ± standard error over seeds; training success and episode length over each run's last 1000 "
-             "training episodes.", "",
-             "| arm | seeds | " + " | ".join(f"SR {c} | SPL {c}" for c in cols) + " | training success | length |",
-             "|---|---|" + "---|---|" * len(cols) + "---|---|"]
+             "mean ± standard error over seeds; \"of oracle\": SR as a share of the full-knowledge optimum's SR on "
+             "the same starts and rewards (`omt-learner oracle`); training success and episode length over each "
+             "run's last 1000 training episodes.", "",
+             "| arm | seeds | " + " | ".join(f"SR {c} | SPL {c} | SR of oracle" for c in cols)
+             + " | training success | length |",
+             "|---|---|" + "---|---|---|" * len(cols) + "---|---|"]
     for r in rows:
-        cells = " | ".join(f"{fmt(*r[c]['sr'])} | {fmt(*r[c]['spl'])}" for c in cols)
+        cells = " | ".join(f"{fmt(*r[c]['sr'])} | {fmt(*r[c]['spl'])} | {fmt(*r[c]['sr_of_oracle'])}" for c in cols)
         lines.append(f"| {r['arm']} | {','.join(map(str, r['seeds']))} | {cells} | "
                      f"{fmt(*r['train_sr_last1000'])} | {fmt(*r['train_len_last1000'])} |")
     return rows, "\n".join(lines)
