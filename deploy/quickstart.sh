@@ -26,16 +26,23 @@ for scenes in "$quick_rooms" eval; do
     --out "$run_dir/eval-$name" >/dev/null
   "$bin/omt-learner" eval --model random --scenes "$scenes" --episodes "$episodes" --workers 2 \
     --out "$run_dir/eval-$name-random" >/dev/null
+  # The ceiling: the full-knowledge optimum on the same starts under the run's rewards (under a second).
+  "$bin/omt-learner" oracle --config "$run_dir/config.toml" --scenes "$scenes" --episodes "$episodes" \
+    --out "$run_dir/oracle-$name" >/dev/null
 done
 .venv/bin/python - "$run_dir" "$episodes" <<'PY'
 import json, sys
 run, episodes = sys.argv[1:]
-def rate(path):
-    s = json.load(open(f"{run}/{path}/summary.json"))["all"]["overall"]
-    return f"{s['sr']:6.2f} {s['spl']:6.2f}  ({s['episodes']} episodes)"
+def overall(path):
+    return json.load(open(f"{run}/{path}/summary.json"))["all"]["overall"]
+def rate(path, ceiling=None):
+    s = overall(path)
+    share = f", {100 * s['sr'] / max(overall(ceiling)['sr'], 1e-9):.0f} % of the oracle's SR" if ceiling else ""
+    return f"{s['sr']:6.2f} {s['spl']:6.2f}  ({s['episodes']} episodes{share})"
 print(f"\nSR / SPL in %, {episodes} seeded episodes per (room, target), cap 300 (docs/evaluation.md):")
 for name, label in [("train", "training rooms (FloorPlan1, 201, 301, 401)"), ("unseen", "unseen rooms 22-26 of each type")]:
     print(f"  {label}")
-    print(f"    OMT-4 (this run)  {rate('eval-' + name)}")
-    print(f"    Random            {rate('eval-' + name + '-random')}")
+    print(f"    OMT-4 (this run)  {rate('eval-' + name, 'oracle-' + name)}")
+    print(f"    Random            {rate('eval-' + name + '-random', 'oracle-' + name)}")
+    print(f"    oracle (optimum)  {rate('oracle-' + name)}")
 PY

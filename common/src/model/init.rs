@@ -91,7 +91,7 @@ fn pytorch_init(name: &str, t: &Tensor, vars: &std::collections::HashMap<String,
         // LayerNorm: weight 1, bias 0, as constructed.
         return;
     }
-    if parts.iter().any(|p| *p == "lstm") {
+    if parts.contains(&"lstm") {
         let hidden = vars
             .iter()
             .find(|(n, _)| n.contains("weight_hh"))
