@@ -18,6 +18,7 @@ import os
 import subprocess
 import sys
 import time
+import tomllib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.join(ROOT, "target", "release")
@@ -61,6 +62,17 @@ def run(cmd, log):
     return p.stdout
 
 
+def finished(run_dir):
+    """Whether the run trained its whole budget (a run stopped by a signal also writes summary.json)."""
+    try:
+        frames = json.load(open(os.path.join(run_dir, "summary.json")))["frames"]
+        with open(os.path.join(run_dir, "config.toml"), "rb") as f:
+            total = tomllib.load(f)["a3c"]["total_frames"]
+    except (OSError, KeyError, ValueError):
+        return False
+    return frames >= total
+
+
 def train_success(run_dir, last=1000):
     eps = []
     with open(os.path.join(run_dir, "episodes.jsonl")) as f:
@@ -88,7 +100,7 @@ def one(arm, overrides, seed, spec, out, actors):
         json.dump({"arm": arm, "seed": seed, "base": spec["base"], "overrides": overrides}, f, indent=1)
     log = os.path.join(folder, "log.txt")
     started = time.time()
-    if not os.path.exists(os.path.join(run_dir, "summary.json")):
+    if not finished(run_dir):
         resume = ["--resume"] if os.path.isdir(run_dir) and any(
             n.startswith("ckpt-") for n in os.listdir(run_dir)) else []
         print(f"[{time.strftime('%H:%M:%S')}] train {arm} seed {seed} {' '.join(resume)}", flush=True)
