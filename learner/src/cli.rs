@@ -37,6 +37,32 @@ enum Cmd {
     /// Benchmark: the learner's frames/s alone on the batches a run recorded with `train
     /// --record-rollouts` (no actors, transport or publication beside it).
     Replay(ReplayCli),
+    /// Export a checkpoint's network as a PyTorch state_dict in safetensors (for `omt_torch.load`).
+    Export(ExportCli),
+    /// Write a run folder's updates.jsonl and episodes.jsonl as TensorBoard event files (in <run>/tb/).
+    Tensorboard(TensorboardCli),
+}
+
+#[derive(clap::Args, Debug)]
+struct ExportCli {
+    /// A checkpoint file, or a run folder (its newest checkpoint).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// The safetensors file to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Scene-feature size, needed only for omt-no-scene when the run's dataset is not readable here.
+    #[arg(long)]
+    feature_dim: Option<usize>,
+}
+
+#[derive(clap::Args, Debug)]
+struct TensorboardCli {
+    /// The run folder (holds updates.jsonl and episodes.jsonl).
+    run_dir: PathBuf,
+    /// Output folder (default: `<run_dir>/tb`); event files already there are replaced.
+    #[arg(long)]
+    out: Option<PathBuf>,
 }
 
 #[derive(clap::Args, Debug)]
@@ -436,6 +462,42 @@ pub fn run() -> Result<()> {
         Cmd::Replay(r) => {
             let report = crate::replay::replay(&r.config, &r.rollouts, r.seconds, r.threads)?;
             println!("{}", serde_json::to_string(&report)?);
+            Ok(())
+        }
+        Cmd::Export(e) => {
+            let args = crate::export::ExportArgs {
+                checkpoint: e.checkpoint,
+                out: e.out,
+                feature_dim: e.feature_dim,
+            };
+            let r = crate::export::export(&args)?;
+            println!(
+                "wrote {}: {} ({} tensors, {} values, {}-d scene features) from {} ({} updates, {} frames)",
+                r.out.display(),
+                r.kind,
+                r.tensors,
+                r.values,
+                r.feature_dim,
+                r.checkpoint.display(),
+                r.updates,
+                r.frames
+            );
+            Ok(())
+        }
+        Cmd::Tensorboard(t) => {
+            let r = crate::tb::convert_run(&t.run_dir, t.out.as_deref())?;
+            println!(
+                "wrote {}: {} update and {} episode lines, {} scalars (replaced {} earlier event files); view with `tensorboard --logdir {}`",
+                r.file.display(),
+                r.updates,
+                r.episodes,
+                r.scalars,
+                r.replaced,
+                t.run_dir
+                    .parent()
+                    .filter(|p| !p.as_os_str().is_empty())
+                    .map_or_else(|| ".".to_string(), |p| p.display().to_string())
+            );
             Ok(())
         }
         Cmd::Plot(p) => {

@@ -4,10 +4,11 @@
 //! The modules follow the data flow: [`net`] (the rollout inbox) -> [`accounting`] (decode, validate,
 //! count) -> [`batcher`] (wire rollouts to tensors) -> [`update`] ([`a3c`] returns, V-trace and loss,
 //! [`rmsprop`] at the [`schedule`]d rate) -> [`broadcast`] (weights out) and [`checkpoint`] (state to
-//! disk). [`flow`] asks actors to pause while the learner's queue is long; [`replay`] measures the learner alone on
-//! a recorded rollout stream. [`train`] joins them into the
-//! `omt-learner train` process. [`eval`] measures networks; [`oracle`] computes the full-knowledge
-//! optimum they are read against.
+//! disk). [`flow`] asks actors to pause while the learner's queue is long; [`replay`] measures the
+//! learner alone on a recorded rollout stream. [`train`] joins them into the `omt-learner train`
+//! process. [`eval`] measures networks; [`oracle`] computes the full-knowledge optimum they are read
+//! against. [`tb`] writes the metrics as TensorBoard event files, and [`export`] turns a checkpoint's
+//! network into a PyTorch `state_dict` (for the `omt_torch` package in `python/`).
 
 pub mod a3c;
 pub mod accounting;
@@ -16,6 +17,7 @@ pub mod broadcast;
 pub mod checkpoint;
 pub mod cli;
 pub mod eval;
+pub mod export;
 pub mod figures;
 pub mod flow;
 pub mod net;
@@ -25,5 +27,6 @@ pub mod replay;
 pub mod rmsprop;
 pub mod schedule;
 pub mod tables;
+pub mod tb;
 pub mod train;
 pub mod update;

@@ -822,6 +822,12 @@ impl Model {
     /// All variables as safetensors bytes (PyTorch `state_dict` names), with the config, the
     /// feature size and the version in the metadata.
     pub fn export_weights(&self) -> Result<Vec<u8>, ModelError> {
+        self.export_weights_with(HashMap::new())
+    }
+
+    /// [`Model::export_weights`] with `extra` metadata entries beside the standard ones (an `extra`
+    /// key replaces a standard key of the same name), for `omt-learner export`'s provenance.
+    pub fn export_weights_with(&self, extra: HashMap<String, String>) -> Result<Vec<u8>, ModelError> {
         let mut meta = HashMap::new();
         meta.insert("omt.kind".to_string(), self.config.kind.name().to_string());
         meta.insert("omt.feature_dim".to_string(), self.feature_dim.to_string());
@@ -829,6 +835,7 @@ impl Model {
         let config =
             serde_json::to_string(&self.config).map_err(|e| ModelError::Export { reason: e.to_string() })?;
         meta.insert("omt.config".to_string(), config);
+        meta.extend(extra);
         weights::export_safetensors(&self.vs, meta)
     }
 

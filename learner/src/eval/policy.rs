@@ -59,6 +59,8 @@ pub struct LoadedCheckpoint {
     pub updates: u64,
     /// Frames of the run when it was written.
     pub frames: u64,
+    /// The weight version the run had published when it was written.
+    pub weights_version: u64,
 }
 
 /// Reads the checkpoint `path` (a file, or a run folder whose newest checkpoint is taken).
@@ -92,6 +94,7 @@ pub fn read_checkpoint(path: &Path) -> Result<LoadedCheckpoint> {
         tensors: ckpt.model,
         updates: ckpt.meta.updates,
         frames: ckpt.meta.frames,
+        weights_version: ckpt.meta.weights_version,
     })
 }
 
