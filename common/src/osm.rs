@@ -103,6 +103,12 @@ impl ObjectSceneMemory {
         self.len.get(env).copied().ok_or(OsmError::Env { env, envs: self.envs })
     }
 
+    /// Filled slots of the fullest environment: the models read only slots `0..max_len()` (the
+    /// slots after it are empty in every environment).
+    pub fn max_len(&self) -> usize {
+        self.len.iter().copied().max().unwrap_or(0)
+    }
+
     /// Physical row that holds slot `slot` (0 = newest).
     pub fn physical(&self, slot: usize) -> usize {
         (self.head + self.capacity - slot % self.capacity) % self.capacity
@@ -241,6 +247,9 @@ mod tests {
         mem.reset(1).unwrap();
         assert_eq!(mask(&mem, 1), vec![true, true, true]);
         assert_eq!(mem.len(0).unwrap(), 1);
+        assert_eq!(mem.max_len(), 1);
+        step(&mut mem, &[4.0, 40.0], &[false, false]);
+        assert_eq!(mem.max_len(), 2);
     }
 
     #[test]

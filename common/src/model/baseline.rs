@@ -41,11 +41,12 @@ impl Baseline {
         self.history
     }
 
-    /// `stack [B, history, F]` (slot order, empty slots already zero) and the current `grids
-    /// [B, 16, 16]` -> logits `[B, 9]`, value `[B]`.
+    /// `stack [B, w, F]` (slot order, newest first, empty slots already zero; `w <= history`, the
+    /// missing older slots count as empty) and the current `grids [B, 16, 16]` -> logits `[B, 9]`,
+    /// value `[B]`. An empty slot multiplies its weights by zeros, so leaving it out is exact.
     pub fn forward(&self, stack: &Tensor, grids: &Tensor) -> (Tensor, Tensor) {
         let b = stack.size()[0];
-        let v = self.scene.forward(&stack.reshape([b, -1]));
+        let v = self.scene.forward_leading(&stack.reshape([b, -1]));
         let o = self.grid.forward(grids);
         self.head.forward(&self.merge.forward(&Tensor::cat(&[v, o], 1)).relu())
     }

@@ -283,6 +283,10 @@ pub struct Model {
     config: ModelConfig,
     feature_dim: i64,
     version: u64,
+    /// Windows narrowed to their filled slots (see [`Model::set_window_trimming`]).
+    trim: bool,
+    /// Slots per window of each group of windows of the last windowed forward pass.
+    widths: std::sync::Mutex<Vec<usize>>,
 }
 
 /// One step of observations for K environments.
@@ -482,7 +486,15 @@ impl Model {
             (kind, None) => return Err(ModelError::Config(format!("no network for kind {kind}"))),
         };
         init::apply(&vs, config.init, config.policy_init_scale);
-        Ok(Model { vs, net, config: config.clone(), feature_dim, version: 0 })
+        Ok(Model {
+            vs,
+            net,
+            config: config.clone(),
+            feature_dim,
+            version: 0,
+            trim: true,
+            widths: std::sync::Mutex::new(Vec::new()),
+        })
     }
 
     /// The controller head's hidden ReLU activations of the last forward pass, `[N, hidden]` (None for
@@ -541,6 +553,39 @@ impl Model {
     /// Memory slots of a window (T for omt variants, 4 for baseline, 0 otherwise).
     fn window_len(&self) -> usize {
         self.context_len() + usize::from(matches!(self.net, Net::Omt(_) | Net::Baseline(_)))
+    }
+
+    /// Turns window trimming on (the default) or off. On, the windowed networks compute only the
+    /// filled slots of a memory window: [`Model::act`] reads the newest slots up to the fullest
+    /// environment's filled length, and [`Model::learn_forward`] embeds only the steps some window
+    /// reads and computes windows grouped by filled length, each group at its longest filled
+    /// length (the baseline's stack at the batch's longest). The slots left out are empty, which
+    /// the attention weighs exactly 0 and the baseline's and the MLP core's layers multiply by
+    /// zeros, so the outputs are those of the full windows up to float rounding; omt-no-transformer
+    /// keeps full windows (its MLP reads all T slots) and gains only the embeddings. Off computes
+    /// every window at its full width and embeds every step: the cost before trimming, for
+    /// benchmarks and the equality tests.
+    pub fn set_window_trimming(&mut self, on: bool) {
+        self.trim = on;
+    }
+
+    /// Whether windows are trimmed to their filled slots ([`Model::set_window_trimming`]).
+    pub fn window_trimming(&self) -> bool {
+        self.trim
+    }
+
+    /// Slots per window of the last windowed forward pass ([`Model::act`] or
+    /// [`Model::learn_forward`] of omt variants and baseline), one entry per group of windows
+    /// computed together (empty before the first, and for the other networks): what trimming
+    /// made of the full width T (or 4).
+    pub fn last_window_widths(&self) -> Vec<usize> {
+        self.widths.lock().map(|w| w.clone()).unwrap_or_default()
+    }
+
+    fn record_widths(&self, widths: Vec<usize>) {
+        if let Ok(mut w) = self.widths.lock() {
+            *w = widths;
+        }
     }
 
     /// Fresh acting state for `envs` environments (all memories empty).
@@ -609,8 +654,14 @@ impl Model {
                 }
                 (Net::Baseline(b), StateKind::Memory { osm, .. }) => {
                     osm.push(obs.features, obs.grids, obs.episode_start)?;
-                    let keep = osm.padding_mask().logical_not().unsqueeze(-1).to_kind(Kind::Float);
-                    let (l, v) = b.forward(&(osm.features_window() * keep), obs.grids);
+                    let w = if self.trim { osm.max_len() } else { osm.capacity() };
+                    self.record_widths(vec![w]);
+                    let w = w as i64;
+                    let order = osm.slot_order().narrow(0, 0, w);
+                    let keep =
+                        osm.padding_mask().narrow(1, 0, w).logical_not().unsqueeze(-1).to_kind(Kind::Float);
+                    let (l, v) =
+                        b.forward(&(osm.features_physical().index_select(1, &order) * keep), obs.grids);
                     (l, v, None)
                 }
                 (Net::Lstm(l), StateKind::Recurrent { h, c }) => {
@@ -632,14 +683,22 @@ impl Model {
                             c
                         }
                         // Row by row, with the batch shape of the cached path, so both give
-                        // bit-identical embeddings.
+                        // bit-identical embeddings. Trimming embeds only the rows of filled
+                        // slots: a row past every environment's filled slots is overwritten (and
+                        // embedded) before any environment reads it again, so zeros stand in.
                         _ => {
+                            let filled = if self.trim { osm.max_len() } else { osm.capacity() };
+                            let read: Vec<i64> = (0..filled).map(|s| osm.physical(s) as i64).collect();
                             let rows: Vec<Tensor> = (0..t)
                                 .map(|row| {
-                                    m.embed(
-                                        &osm.features_physical().select(1, row),
-                                        &osm.grids_physical().select(1, row),
-                                    )
+                                    if read.contains(&row) {
+                                        m.embed(
+                                            &osm.features_physical().select(1, row),
+                                            &osm.grids_physical().select(1, row),
+                                        )
+                                    } else {
+                                        Tensor::zeros([k, m.embed_width()], (Kind::Float, self.vs.device()))
+                                    }
                                 })
                                 .collect();
                             SlotCache {
@@ -649,8 +708,12 @@ impl Model {
                             }
                         }
                     };
-                    let window = slots.embeddings.index_select(1, &osm.slot_order());
-                    let pad = osm.padding_mask();
+                    // The newest slots up to the fullest environment's filled length (all T for
+                    // the MLP core, or untrimmed).
+                    let w = if self.trim && m.reads_narrow_windows() { osm.max_len() as i64 } else { t };
+                    self.record_widths(vec![w as usize]);
+                    let window = slots.embeddings.index_select(1, &osm.slot_order().narrow(0, 0, w));
+                    let pad = osm.padding_mask().narrow(1, 0, w);
                     let out = m.forward_window(
                         &window,
                         slots.time_qkv.as_ref(),
@@ -678,8 +741,9 @@ impl Model {
         Tensor::zeros([b, NUM_ACTIONS as i64], (Kind::Float, self.vs.device()))
     }
 
-    /// Recomputes a batch of rollouts with gradients (`train` turns dropout on): each step is
-    /// embedded once and the memory windows are gathered from those embeddings.
+    /// Recomputes a batch of rollouts with gradients (`train` turns dropout on): each step that a
+    /// memory window reads is embedded once and the windows, cut to their filled slots (see
+    /// [`Model::set_window_trimming`]), are gathered from those embeddings.
     pub fn learn_forward(&self, batch: &RolloutBatch, train: bool) -> Result<LearnOutput, ModelError> {
         let size = batch.features.size();
         if size.len() != 3 || size[2] != self.feature_dim {
@@ -720,7 +784,7 @@ impl Model {
         let b = r * outputs;
         let device = self.vs.device();
         // The output positions computed: all, or each row's real steps and their successor frame.
-        let sel = match &batch.lengths {
+        let positions: Option<Vec<i64>> = match &batch.lengths {
             Some(lengths) => {
                 if lengths.len() != r as usize || lengths.iter().any(|&l| l == 0 || l as i64 >= outputs) {
                     return Err(ModelError::Input {
@@ -737,11 +801,11 @@ impl Model {
                     .flat_map(|(i, &l)| (0..=l as i64).map(move |j| i as i64 * outputs + j))
                     .collect();
                 // baseline-lstm steps through every position anyway: it computes them all.
-                ((idx.len() as i64) < b && !matches!(&self.net, Net::Lstm(_)))
-                    .then(|| Tensor::from_slice(&idx).to_device(device))
+                ((idx.len() as i64) < b && !matches!(&self.net, Net::Lstm(_))).then_some(idx)
             }
             None => None,
         };
+        let sel = positions.as_ref().map(|p| ints(p, device));
         let nb = sel.as_ref().map_or(b, |x| x.size()[0]);
         let pick = |t: Tensor| match &sel {
             Some(sel) => t.index_select(0, sel),
@@ -752,11 +816,19 @@ impl Model {
         let out_f = || pick(batch.features.narrow(1, c, outputs).reshape([b, self.feature_dim]));
         let out_g = || pick(batch.grids.narrow(1, c, outputs).reshape([b, GRID_SIDE, GRID_SIDE]));
         let out_t = || pick(batch.targets.narrow(1, c, outputs).reshape([b, WORD_DIM]));
-        // Window gather indices `[nb * T]` and padding `[nb, T]` of the computed positions.
-        let windows = |t: usize| {
-            let (idx, pad) =
-                gather_windows(&batch.episode_start, r as usize, s as usize, batch.context, t, device);
-            (pick(idx.view([b, t as i64])).view([-1]), pick(pad))
+        // The windows of the computed positions.
+        let windows = |t: usize, widths: Widths| {
+            let all: Vec<i64>;
+            let computed = match &positions {
+                Some(p) => p.as_slice(),
+                None => {
+                    all = (0..b).collect();
+                    &all
+                }
+            };
+            let plan = WindowPlan::new(&batch.episode_start, s as usize, batch.context, t, computed, widths);
+            self.record_widths(plan.groups.iter().map(|g| g.width).collect());
+            plan
         };
         let (logits, values) = match &self.net {
             Net::Random => {
@@ -765,20 +837,47 @@ impl Model {
             }
             Net::Sp(sp) => sp.forward(&out_f(), &out_t()),
             Net::Baseline(base) => {
-                let t = self.window_len();
-                let (idx, pad) = windows(t);
-                let keep = pad.logical_not().unsqueeze(-1).to_kind(Kind::Float);
-                let stack = flat_f.index_select(0, &idx).view([nb, t as i64, self.feature_dim]) * keep;
-                base.forward(&stack, &out_g())
+                let plan = windows(self.window_len(), if self.trim { Widths::Longest } else { Widths::Full });
+                let grids = out_g();
+                let (mut logits, mut values) = (Vec::new(), Vec::new());
+                for g in &plan.groups {
+                    let (n, w) = (g.members.len() as i64, g.width as i64);
+                    let keep =
+                        bools(&g.pad, device).view([n, w]).logical_not().unsqueeze(-1).to_kind(Kind::Float);
+                    let stack =
+                        flat_f.index_select(0, &ints(&g.flat, device)).view([n, w, self.feature_dim]) * keep;
+                    let (l, v) = base.forward(&stack, &plan.members_of(g, &grids, device));
+                    logits.push(l);
+                    values.push(v);
+                }
+                (plan.in_order(logits, device), plan.in_order(values, device))
             }
             Net::Omt(m) => {
-                let t = self.window_len();
-                let (idx, pad) = windows(t);
-                let e = m.embed(&flat_f, &flat_g);
-                let window = e.index_select(0, &idx).view([nb, t as i64, m.embed_width()]);
-                let (l, v, _) =
-                    m.forward_window(&window, None, &pad, &out_f(), &out_g(), &out_t(), train, false);
-                (l, v)
+                let widths =
+                    if self.trim && m.reads_narrow_windows() { Widths::Buckets } else { Widths::Full };
+                let plan = windows(self.window_len(), widths);
+                // Trimmed: only the steps some window reads are embedded.
+                let compact = self.trim && !plan.reads_every_step();
+                let e = if compact {
+                    let rows = ints(&plan.rows, device);
+                    m.embed(&flat_f.index_select(0, &rows), &flat_g.index_select(0, &rows))
+                } else {
+                    m.embed(&flat_f, &flat_g)
+                };
+                let targets = out_t();
+                let outs: Vec<Tensor> = plan
+                    .groups
+                    .iter()
+                    .map(|g| {
+                        let (n, w) = (g.members.len() as i64, g.width as i64);
+                        let idx = ints(if compact { &g.compact } else { &g.flat }, device);
+                        let window = e.index_select(0, &idx).view([n, w, m.embed_width()]);
+                        let pad = bools(&g.pad, device).view([n, w]);
+                        let targets = plan.members_of(g, &targets, device);
+                        m.read_memory(&window, None, &pad, &targets, train, false).0
+                    })
+                    .collect();
+                m.controller(plan.in_order(outs, device), &out_f(), &out_g())
             }
             Net::Lstm(l) => {
                 let (h0, c0) = batch.lstm_state.as_ref().ok_or_else(|| ModelError::Input {
@@ -860,42 +959,166 @@ fn keep_mask(starts: &[bool], device: Device) -> Tensor {
     Tensor::from_slice(&keep).to_device(device)
 }
 
-/// Gather indices into the flattened `[R * S]` steps for the windows of the output steps
-/// (`context..S` of each sequence), `[R * (S - context) * T]`, and the padding mask `[R * (S -
-/// context), T]`. Slot `k` of output step `j` is step `j - k` when that step belongs to `j`'s
-/// episode; otherwise it is padding (its index points at `j` itself, any valid row would do).
-fn gather_windows(
-    starts: &[bool],
-    r: usize,
-    s: usize,
-    context: usize,
-    t: usize,
-    device: Device,
-) -> (Tensor, Tensor) {
-    let outputs = s - context;
-    let mut idx = Vec::with_capacity(r * outputs * t);
-    let mut pad = Vec::with_capacity(r * outputs * t);
-    for i in 0..r {
-        let mut begin = 0;
-        for j in 0..s {
-            if starts[i * s + j] {
-                begin = j;
-            }
-            if j < context {
-                continue;
-            }
-            for k in 0..t {
-                let present = k <= j - begin;
-                idx.push((i * s + if present { j - k } else { j }) as i64);
-                pad.push(!present);
+/// `[values.len()]` int64 on `device`.
+fn ints(values: &[i64], device: Device) -> Tensor {
+    Tensor::from_slice(values).to_device(device)
+}
+
+/// `[values.len()]` bool on `device`.
+fn bools(values: &[bool], device: Device) -> Tensor {
+    Tensor::from_slice(values).to_device(device)
+}
+
+/// How wide the learner's windows are.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Widths {
+    /// Every window at the full width T (untrimmed, and the MLP core).
+    Full,
+    /// One group at the longest filled length among the computed positions.
+    Longest,
+    /// Groups by filled length (up to [`MIN_BUCKET`], then powers of two), each at its longest.
+    Buckets,
+}
+
+/// Windows filled up to this many slots share one group, so that a batch of short episodes runs
+/// as one group: each group is one more pass through the core's libtorch calls, and splitting
+/// 1-4 from 5-8 slots would save few slots.
+const MIN_BUCKET: usize = 8;
+
+/// The memory windows of a learner batch's computed output positions, in groups of one width.
+///
+/// Slot `k` of the window of output step `j` (of its sequence) is step `j - k` when that step
+/// belongs to `j`'s episode and `k < T`; otherwise it is empty (its index points at `j` itself,
+/// any valid step would do). The empty slots are always the oldest, so a window keeps its filled
+/// slots when cut to its filled length; a group is cut to the longest filled length among its
+/// windows.
+#[derive(Debug)]
+struct WindowPlan {
+    /// The steps some window reads (rows of the flattened `[R * S]` batch), ascending.
+    rows: Vec<i64>,
+    /// Steps in the batch, R * S.
+    steps: usize,
+    /// Groups of windows computed together.
+    groups: Vec<WindowGroup>,
+    /// Where each computed position's output sits in the groups' outputs concatenated (`None`:
+    /// one group, in order).
+    order: Option<Vec<i64>>,
+}
+
+/// Windows of one width.
+#[derive(Debug)]
+struct WindowGroup {
+    /// Its positions, as indices into the computed positions, ascending.
+    members: Vec<i64>,
+    /// Slots per window.
+    width: usize,
+    /// Gather indices `[members * width]` into the flattened `[R * S]` steps.
+    flat: Vec<i64>,
+    /// The same into [`WindowPlan::rows`].
+    compact: Vec<i64>,
+    /// Padding `[members * width]`, true = empty slot.
+    pad: Vec<bool>,
+}
+
+impl WindowPlan {
+    /// The windows of memory `t` of the output positions `computed` (indices `i * (S - context) +
+    /// j` into the output steps `context..S` of each sequence `i`) of a batch of sequences of `s`
+    /// steps whose episode-start flags are `starts` (`R * S`, row-major).
+    fn new(starts: &[bool], s: usize, context: usize, t: usize, computed: &[i64], widths: Widths) -> Self {
+        let outputs = s - context;
+        // Each step's episode's first step, as a row of the flattened batch.
+        let mut begin = vec![0; starts.len()];
+        for (i, seq) in starts.chunks(s).enumerate() {
+            let mut first = i * s;
+            for (j, &start) in seq.iter().enumerate() {
+                if start {
+                    first = i * s + j;
+                }
+                begin[i * s + j] = first;
             }
         }
+        // Each computed position's step (flattened) and its filled slots.
+        let at: Vec<(usize, usize)> = computed
+            .iter()
+            .map(|&p| {
+                let p = p as usize;
+                let row = p / outputs * s + context + p % outputs;
+                (row, (row - begin[row] + 1).min(t))
+            })
+            .collect();
+        let key = |filled: usize| match widths {
+            Widths::Full | Widths::Longest => 0,
+            Widths::Buckets => filled.next_power_of_two().max(MIN_BUCKET),
+        };
+        let mut keys: Vec<usize> = at.iter().map(|&(_, filled)| key(filled)).collect();
+        keys.sort_unstable();
+        keys.dedup();
+        let mut read = vec![false; starts.len()];
+        for &(row, filled) in &at {
+            read[row + 1 - filled..=row].iter_mut().for_each(|r| *r = true);
+        }
+        let mut compact = vec![0; starts.len()];
+        let mut rows = Vec::new();
+        for (step, _) in read.iter().enumerate().filter(|(_, &r)| r) {
+            compact[step] = rows.len() as i64;
+            rows.push(step as i64);
+        }
+        let groups: Vec<WindowGroup> = keys
+            .into_iter()
+            .map(|group| {
+                let members: Vec<usize> = (0..at.len()).filter(|&m| key(at[m].1) == group).collect();
+                let width = match widths {
+                    Widths::Full => t,
+                    _ => members.iter().map(|&m| at[m].1).max().unwrap_or(t),
+                };
+                let (mut flat, mut pad) = (Vec::new(), Vec::new());
+                for &m in &members {
+                    let (row, filled) = at[m];
+                    for k in 0..width {
+                        flat.push(if k < filled { row - k } else { row } as i64);
+                        pad.push(k >= filled);
+                    }
+                }
+                WindowGroup {
+                    members: members.iter().map(|&m| m as i64).collect(),
+                    width,
+                    compact: flat.iter().map(|&x| compact[x as usize]).collect(),
+                    flat,
+                    pad,
+                }
+            })
+            .collect();
+        let order = (groups.len() > 1).then(|| {
+            let mut order = vec![0; at.len()];
+            for (place, &m) in groups.iter().flat_map(|g| &g.members).enumerate() {
+                order[m as usize] = place as i64;
+            }
+            order
+        });
+        WindowPlan { rows, steps: starts.len(), groups, order }
     }
-    let rows = (r * outputs) as i64;
-    (
-        Tensor::from_slice(&idx).to_device(device),
-        Tensor::from_slice(&pad).view([rows, t as i64]).to_device(device),
-    )
+
+    /// Whether every step of the batch is read by some window.
+    fn reads_every_step(&self) -> bool {
+        self.rows.len() == self.steps
+    }
+
+    /// The rows of `per_position` (one per computed position) that belong to `group`.
+    fn members_of(&self, group: &WindowGroup, per_position: &Tensor, device: Device) -> Tensor {
+        match self.order {
+            None => per_position.shallow_clone(),
+            Some(_) => per_position.index_select(0, &ints(&group.members, device)),
+        }
+    }
+
+    /// The groups' outputs (in group order) as one tensor in the order of the computed positions.
+    fn in_order(&self, mut outputs: Vec<Tensor>, device: Device) -> Tensor {
+        match &self.order {
+            Some(order) => Tensor::cat(&outputs, 0).index_select(0, &ints(order, device)),
+            // One group (there is at least one computed position).
+            None => outputs.pop().unwrap_or_else(|| unreachable!("a plan has one group per width")),
+        }
+    }
 }
 
 #[cfg(test)]

@@ -3,7 +3,10 @@
 //!
 //! A step is embedded once ("content" embedding, independent of the slot it sits in), so the actor
 //! can cache it and the learner can gather windows from it; the slot-dependent part (temporal
-//! encoding) is applied to a whole window by [`Omt::forward_window`].
+//! encoding) is applied to a whole window by [`Omt::forward_window`]. With the Transformer core a
+//! window may hold only its newest `w < T` slots when the older ones are empty (an episode younger
+//! than T): empty slots get exactly zero attention, so leaving them out changes nothing but the
+//! cost.
 
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
@@ -205,8 +208,13 @@ impl Omt {
     /// `W_qkv pe_s + b` for every slot `[T, 900]`, the slot part of the first encoder layer's
     /// projection (None when the embedding is not packed). Valid for the current weights only.
     pub fn time_qkv(&self) -> Option<Tensor> {
+        self.time_qkv_of(self.memory)
+    }
+
+    /// [`Omt::time_qkv`] of the newest `slots` slots only, `[slots, 900]`.
+    fn time_qkv_of(&self, slots: i64) -> Option<Tensor> {
         let (w, b) = self.first_in_proj()?;
-        self.packed.then(|| self.time.linear(w, Some(b)))
+        self.packed.then(|| self.time.narrow(0, 0, slots).linear(w, Some(b)))
     }
 
     fn scene(&self) -> &SceneEncoder {
@@ -219,22 +227,28 @@ impl Omt {
         self.f_o.as_ref().unwrap_or_else(|| unreachable!("layout reads grids but has no f_o"))
     }
 
-    /// Slot inputs of the core from content embeddings in slot order `[B, T, 300]`.
+    /// Whether the core reads windows narrower than T: the Transformer does (a window holds the
+    /// newest `w` slots, and the empty ones it leaves out would get exactly zero attention); the MLP
+    /// core reads the flattened T slots and takes full windows.
+    pub fn reads_narrow_windows(&self) -> bool {
+        self.layout.core == CoreKind::Transformer
+    }
+
+    /// Slot inputs of the core from content embeddings of the newest `w` slots in slot order `[B,
+    /// w, 300]` (`w <= T`): slot `s` keeps its encoding of `s` steps ago.
     fn slot_inputs(&self, window: &Tensor) -> Tensor {
+        let w = window.size()[1];
         match self.layout.temporal {
-            Temporal::Sinusoidal => window + self.time.unsqueeze(0),
+            Temporal::Sinusoidal => window + self.time.narrow(0, 0, w).unsqueeze(0),
             Temporal::Exponential => {
                 let w_time = self.f_m.ws.narrow(1, self.content_dim, 1).view([1, 1, WORD_DIM]);
-                (window + self.time.view([1, self.memory, 1]) * w_time).relu()
+                (window + self.time.narrow(0, 0, w).view([1, w, 1]) * w_time).relu()
             }
         }
     }
 
     /// Logits `[B, 9]`, value `[B]` and (Transformer core, if asked) the decoder's attention over
-    /// slots `[B, T]`, from content embeddings in slot order `window [B, T, 300]`, the padding mask
-    /// `pad [B, T]` (true = empty), the current step's raw `features [B, F]` and `grids [B, 16, 16]`
-    /// (read only by the parts that join at the head) and the target word vectors `[B, 300]`.
-    /// `time_qkv` is [`Omt::time_qkv`] for the current weights (computed here when `None`).
+    /// slots `[B, T]`: [`Omt::read_memory`] then [`Omt::controller`].
     #[allow(clippy::too_many_arguments)]
     pub fn forward_window(
         &self,
@@ -247,26 +261,62 @@ impl Omt {
         train: bool,
         need_weights: bool,
     ) -> (Tensor, Tensor, Option<Tensor>) {
+        let (out, weights) = self.read_memory(window, time_qkv, pad, targets, train, need_weights);
+        let (logits, value) = self.controller(out, features, grids);
+        (logits, value, weights)
+    }
+
+    /// The memory core's output `[B, 300]` and (Transformer core, if asked) the decoder's attention
+    /// over slots `[B, T]` (zero past the window), from content embeddings of the newest `w` slots
+    /// in slot order `window [B, w, embed_width]` (`w <= T`; slot 0 = newest), their padding mask
+    /// `pad [B, w]` (true = empty) and the target word vectors `[B, 300]`. A window narrower than T
+    /// gives what the full window gives when the slots it leaves out are empty, at the cost of `w`
+    /// slots. `time_qkv` is [`Omt::time_qkv`] for the current weights (computed here when `None`).
+    pub fn read_memory(
+        &self,
+        window: &Tensor,
+        time_qkv: Option<&Tensor>,
+        pad: &Tensor,
+        targets: &Tensor,
+        train: bool,
+        need_weights: bool,
+    ) -> (Tensor, Option<Tensor>) {
+        let w = window.size()[1];
         let (x, qkv) = if self.packed {
             let x = self.slot_inputs(&window.narrow(2, 0, WORD_DIM));
-            let time_qkv = time_qkv.map_or_else(|| self.time_qkv(), |t| Some(t.shallow_clone()));
+            let time_qkv = match time_qkv {
+                Some(t) => Some(t.narrow(0, 0, w)),
+                None => self.time_qkv_of(w),
+            };
             (x, time_qkv.map(|t| window.narrow(2, WORD_DIM, 3 * WORD_DIM) + t.unsqueeze(0)))
         } else {
             (self.slot_inputs(window), None)
         };
         let b = x.size()[0];
-        let (out, weights) = match &self.core {
+        match &self.core {
             Core::Transformer(tr) => {
-                let (out, w) = tr.forward(&x, qkv.as_ref(), pad, &targets.unsqueeze(1), train, need_weights);
-                (out.squeeze_dim(1), w.map(|w| w.squeeze_dim(1)))
+                let (out, weights) =
+                    tr.forward(&x, qkv.as_ref(), pad, &targets.unsqueeze(1), train, need_weights);
+                // The slots past the window are empty: their attention weight is 0.
+                let weights = weights.map(|a| a.squeeze_dim(1).constant_pad_nd([0, self.memory - w]));
+                (out.squeeze_dim(1), weights)
             }
             Core::Mlp { fc1, fc2 } => {
                 let keep = pad.logical_not().unsqueeze(-1).to_kind(Kind::Float);
-                let flat = (x * keep).view([b, self.memory * WORD_DIM]);
+                let x = x * keep;
+                // Zero rows for the slots past a narrow window: what an empty slot gives here.
+                let x = if w < self.memory { x.constant_pad_nd([0, 0, 0, self.memory - w]) } else { x };
+                let flat = x.view([b, self.memory * WORD_DIM]);
                 let h = fc1.forward(&Tensor::cat(&[flat, targets.shallow_clone()], 1)).relu();
                 (fc2.forward(&h).relu(), None)
             }
-        };
+        }
+    }
+
+    /// Logits `[B, 9]` and value `[B]` from the memory core's output `out [B, 300]` and, for the
+    /// parts that join at the head, the current step's raw `features [B, F]` and `grids [B, 16,
+    /// 16]`.
+    pub fn controller(&self, out: Tensor, features: &Tensor, grids: &Tensor) -> (Tensor, Tensor) {
         let mut parts = vec![out];
         if self.layout.grid_at_head {
             parts.push(self.grid().forward(grids));
@@ -274,8 +324,6 @@ impl Omt {
         if self.layout.scene_at_head {
             parts.push(self.scene().forward(features));
         }
-        let h = concat(parts);
-        let (logits, value) = self.head.forward(&h);
-        (logits, value, weights)
+        self.head.forward(&concat(parts))
     }
 }

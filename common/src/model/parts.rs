@@ -24,6 +24,14 @@ impl SceneEncoder {
     pub fn forward(&self, features: &Tensor) -> Tensor {
         self.fc.forward(features).relu()
     }
+
+    /// `[N, k] -> [N, out]` for an input of which only the first `k <= F` columns are given and
+    /// the rest are zeros: exactly [`SceneEncoder::forward`] of the zero-extended input, at the
+    /// cost of `k` columns (`k = F` is the same operation as `forward`).
+    pub fn forward_leading(&self, leading: &Tensor) -> Tensor {
+        let k = leading.size()[1];
+        leading.linear(&self.fc.ws.narrow(1, 0, k), self.fc.bs.as_ref()).relu()
+    }
 }
 
 /// OMT's f_o: `Conv(1->8, 3x3) -> Conv(8->16, 5x5) -> ReLU -> MaxPool 2`, 400 values.

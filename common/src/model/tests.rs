@@ -515,3 +515,174 @@ fn padded_positions_are_skipped_and_real_ones_unchanged() {
     let err = m.learn_forward(&bad, false).unwrap_err().to_string();
     assert!(err.contains("lengths"), "{err}");
 }
+
+/// The windowed kinds, whose windows trimming narrows (omt-no-transformer only embeds fewer
+/// steps: its MLP reads all T slots).
+const WINDOWED: [ModelKind; 7] = [
+    ModelKind::Omt,
+    ModelKind::OmtNoObjectMemory,
+    ModelKind::OmtNoSceneMemory,
+    ModelKind::OmtNoScene,
+    ModelKind::OmtNoTemporalEncoding,
+    ModelKind::OmtNoTransformer,
+    ModelKind::Baseline,
+];
+
+/// Outputs of one learner pass (dropout off) and the gradients of a loss that weighs every real
+/// position (`keep [R, n + 1]`) differently, by parameter name.
+fn outputs_and_grads(m: &Model, b: &RolloutBatch, keep: &Tensor) -> (LearnOutput, Vec<(String, Tensor)>) {
+    for v in m.var_store().variables().values() {
+        let mut g = v.grad();
+        if g.defined() {
+            let _ = g.zero_();
+        }
+    }
+    let out = m.learn_forward(b, false).unwrap();
+    let (r, n1) = (keep.size()[0], keep.size()[1]);
+    let weights = Tensor::arange(r * n1, (Kind::Float, Device::Cpu)).view([r, n1]).sin() * keep;
+    let n = n1 - 1;
+    let act_weights = Tensor::arange(r * n * 9, (Kind::Float, Device::Cpu)).view([r, n, 9]).cos()
+        * keep.narrow(1, 0, n).unsqueeze(-1);
+    let loss = (&out.values * &weights).sum(Kind::Float)
+        + (out.logits.log_softmax(-1, Kind::Float) * act_weights).sum(Kind::Float);
+    loss.backward();
+    let mut grads: Vec<(String, Tensor)> = m
+        .var_store()
+        .variables()
+        .into_iter()
+        .filter(|(_, v)| v.grad().defined())
+        .map(|(k, v)| (k, v.grad().copy()))
+        .collect();
+    grads.sort_by(|a, b| a.0.cmp(&b.0));
+    (out, grads)
+}
+
+/// `|a - b| <= 1e-5 * max|a|` (plus a floor for tensors that are all but zero).
+fn close(a: &Tensor, b: &Tensor) -> bool {
+    max_diff(a, b) <= 1e-5 * a.abs().max().double_value(&[]) + 1e-7
+}
+
+#[test]
+fn trimmed_windows_give_the_full_windows_outputs_and_gradients() {
+    // Memory 16; rollouts of 4 steps at steps 19..=23 (+ bootstrap), the context before them.
+    // "short": every episode is younger than T (filled 1..=7 slots). "mixed": env 0 and env 3's
+    // first two positions fill all 16 slots, the rest are short; with lengths, rows end early.
+    type Case = (&'static str, i64, Vec<(usize, usize)>, Option<Vec<usize>>, [usize; 2]);
+    let cases: [Case; 4] = [
+        ("short", 3, vec![(17, 0), (18, 1), (15, 2), (20, 2)], None, [7, 0]),
+        ("just started", 3, vec![(19, 0), (19, 1), (19, 2)], None, [5, 0]),
+        ("mixed", 4, vec![(17, 1), (15, 2), (20, 2), (21, 3)], None, [7, 16]),
+        ("mixed, ragged", 4, vec![(17, 1), (15, 2), (20, 2), (21, 3)], Some(vec![4, 2, 4, 3]), [5, 16]),
+    ];
+    for kind in WINDOWED {
+        let mut m = model(kind, 16, 21);
+        for (case, envs, restarts, lengths, [short, full]) in &cases {
+            let s = stream(*envs, 24, restarts, 22);
+            let mut b = batch(&m, &s, 19, 4, None);
+            b.lengths = lengths.clone();
+            let keep: Vec<f32> = (0..*envs as usize)
+                .flat_map(|i| {
+                    let l = lengths.as_ref().map_or(4, |l| l[i]);
+                    (0..5).map(move |j| if j <= l { 1.0 } else { 0.0 })
+                })
+                .collect();
+            let keep = Tensor::from_slice(&keep).view([*envs, 5]);
+            m.set_window_trimming(false);
+            let (a, ga) = outputs_and_grads(&m, &b, &keep);
+            let full_width = if kind == ModelKind::Baseline { 4 } else { 16 };
+            assert_eq!(m.last_window_widths(), vec![full_width], "{kind} {case}: untrimmed");
+            m.set_window_trimming(true);
+            let (t, gt) = outputs_and_grads(&m, &b, &keep);
+            let widths = match kind {
+                ModelKind::Baseline => vec![4.min(*short)],
+                ModelKind::OmtNoTransformer => vec![16],
+                _ if *full > 0 => vec![*short, *full],
+                _ => vec![*short],
+            };
+            assert_eq!(m.last_window_widths(), widths, "{kind} {case}: the trimmed widths");
+            let real = |x: &Tensor| x * &keep;
+            assert!(close(&real(&a.values), &real(&t.values)), "{kind} {case}: values");
+            let real_logits = |x: &Tensor| x * keep.narrow(1, 0, 4).unsqueeze(-1);
+            assert!(close(&real_logits(&a.logits), &real_logits(&t.logits)), "{kind} {case}: logits");
+            assert_eq!(ga.len(), m.var_store().trainable_variables().len(), "{kind} {case}");
+            assert_eq!(
+                ga.iter().map(|g| &g.0).collect::<Vec<_>>(),
+                gt.iter().map(|g| &g.0).collect::<Vec<_>>()
+            );
+            for ((name, x), (_, y)) in ga.iter().zip(&gt) {
+                assert!(close(x, y), "{kind} {case}: grad {name} differs by {:e}", max_diff(x, y));
+            }
+        }
+    }
+}
+
+#[test]
+fn the_actor_reads_only_filled_slots_and_acts_as_with_full_windows() {
+    // Memory 16, three environments: short episodes, and env 2's long one that fills the memory.
+    let restarts = [(4, 0), (9, 0), (13, 0), (22, 0), (6, 1), (11, 1), (19, 1), (12, 2), (24, 2)];
+    let steps = 28;
+    for kind in WINDOWED {
+        let mut m = model(kind, 16, 23);
+        let s = stream(3, steps, &restarts, 24);
+        let (mut full, mut trimmed, mut naive) =
+            (m.new_actor_state(3).unwrap(), m.new_actor_state(3).unwrap(), m.new_actor_state(3).unwrap());
+        let options = ActOptions { dropout: false, attention: m.has_attention() };
+        let mut narrow = 0;
+        for j in 0..steps {
+            m.set_window_trimming(false);
+            let a = act(&m, &mut full, &s, j, options);
+            m.set_window_trimming(true);
+            let b = act(&m, &mut trimmed, &s, j, options);
+            let filled = trimmed.memory().unwrap().max_len();
+            let width = if kind == ModelKind::OmtNoTransformer { 16 } else { filled };
+            assert_eq!(m.last_window_widths(), vec![width], "{kind} step {j}");
+            narrow += usize::from(width < full.memory().unwrap().capacity());
+            assert!(close(&a.logits, &b.logits) && close(&a.values, &b.values), "{kind} step {j}");
+            if let (Some(x), Some(y)) = (&a.attention, &b.attention) {
+                assert_eq!(y.size(), vec![3, 16], "{kind}");
+                assert!(close(x, y), "{kind} step {j}: attention");
+            }
+            // A re-embedding after new weights fills only the read rows, and gives the same.
+            naive.invalidate();
+            let c = act(&m, &mut naive, &s, j, options);
+            assert_eq!(max_diff(&b.logits, &c.logits), 0.0, "{kind} step {j}: re-embedded");
+            assert_eq!(max_diff(&b.values, &c.values), 0.0, "{kind} step {j}: re-embedded");
+        }
+        if kind == ModelKind::OmtNoTransformer {
+            assert_eq!(narrow, 0, "{kind}: its MLP reads all T slots");
+        } else if kind == ModelKind::Baseline {
+            // Narrower than its 4 frames only while every environment is younger than 4 steps.
+            assert!(narrow > 0, "{kind}: no step read fewer than 4 frames");
+        } else {
+            assert!(narrow > steps as usize / 2, "{kind}: {narrow} of {steps} steps read narrow windows");
+        }
+    }
+}
+
+#[test]
+fn window_plan_groups_by_filled_length_and_reads_only_filled_steps() {
+    // Two sequences of S = 12 with context 9 (T = 10): row 0's episode starts at step 8, row 1's
+    // at step 0. Output steps 9, 10, 11: row 0 fills 2, 3, 4 slots; row 1 fills 10.
+    let mut starts = vec![false; 24];
+    starts[8] = true;
+    starts[12] = true;
+    let computed: Vec<i64> = (0..6).collect();
+    let plan = WindowPlan::new(&starts, 12, 9, 10, &computed, Widths::Buckets);
+    let widths: Vec<usize> = plan.groups.iter().map(|g| g.width).collect();
+    assert_eq!(widths, vec![4, 10]);
+    assert_eq!(plan.groups[0].members, vec![0, 1, 2]);
+    assert_eq!(plan.order, Some(vec![0, 1, 2, 3, 4, 5]));
+    // Output step 10 of row 0 (position 1): slots 0..3 are steps 10, 9, 8, then one empty slot.
+    assert_eq!(&plan.groups[0].flat[4..8], &[10, 9, 8, 10]);
+    assert_eq!(&plan.groups[0].pad[4..8], &[false, false, false, true]);
+    // Steps 0..8 of row 0 are read by no window; all of row 1 (12..24) is read.
+    assert_eq!(plan.rows, [8, 9, 10, 11].into_iter().chain(12..24).collect::<Vec<i64>>());
+    assert_eq!(&plan.groups[0].compact[4..8], &[2, 1, 0, 2]);
+    assert!(!plan.reads_every_step());
+    let longest = WindowPlan::new(&starts, 12, 9, 10, &[0, 2, 1], Widths::Longest);
+    assert_eq!(longest.groups.len(), 1);
+    assert_eq!(longest.groups[0].width, 4);
+    assert_eq!(longest.order, None);
+    let full = WindowPlan::new(&starts, 12, 9, 10, &computed, Widths::Full);
+    assert_eq!(full.groups.iter().map(|g| g.width).collect::<Vec<_>>(), vec![10]);
+}
