@@ -3,6 +3,12 @@
 //! (T = 32, F = 1280), at 1 and 2 threads. The floor is the analytic FLOP count divided by the
 //! libtorch matmul rate measured here; the goal is a ratio within 2x.
 //!
+//! The "short episodes" rows are the case of issue 16: episodes of a few steps in a memory of 32,
+//! computed with the windows trimmed to their filled slots (the default) and, in the same run,
+//! at the full 32 slots (`Model::set_window_trimming(false)`). Their FLOP count is the work of
+//! the filled slots only, so the untrimmed row's "x floor" shows what computing the empty slots
+//! costs.
+//!
 //! Each time is the fastest of several batches, so that other work on a shared machine inflates it
 //! as little as possible.
 //!
@@ -70,7 +76,9 @@ fn matvec_gflops() -> f64 {
 /// Seconds per acting step at batch 1; `naive` drops the cache before each step, which is what
 /// a step right after new weights costs (every slot re-embedded, row by row, so that the result
 /// is bit-identical to the cached path).
-fn seconds_per_act(model: &Model, envs: usize, naive: bool) -> f64 {
+/// With `episode = Some(n)` every environment starts a new episode each `n` steps (so its memory
+/// holds at most `n` filled slots); `None` fills the memory.
+fn seconds_per_act(model: &Model, envs: usize, naive: bool, episode: Option<usize>) -> f64 {
     let mut state = model.new_actor_state(envs).expect("at least one environment is a valid actor state");
     let k = envs as i64;
     let obs_f = Tensor::randn([k, FEATURE_DIM], (Kind::Float, Device::Cpu));
@@ -81,14 +89,20 @@ fn seconds_per_act(model: &Model, envs: usize, naive: bool) -> f64 {
         let obs = Observations { features: &obs_f, grids: &obs_g, targets: &obs_t, episode_start: &starts };
         model.act(state, &obs, ActOptions::default()).expect("bench inputs have the model's shapes")
     };
-    for i in 0..(2 * MEMORY) {
-        step(&mut state, i == 0);
+    let mut i = 0;
+    let mut next = |state: &mut omt_common::model::ActorState| {
+        let start = episode.map_or(i == 0, |n| i % n == 0);
+        i += 1;
+        step(state, start);
+    };
+    for _ in 0..(2 * MEMORY) {
+        next(&mut state);
     }
     fastest(20, 50, || {
         if naive {
             state.invalidate();
         }
-        step(&mut state, false);
+        next(&mut state);
     })
 }
 
@@ -105,11 +119,13 @@ fn fastest(batches: usize, reps: usize, mut f: impl FnMut()) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
-fn seconds_per_learn(model: &Model) -> f64 {
+/// Seconds per learner pass; rollout `r`'s episode starts at step `start(r)` of its sequence of
+/// S = 31 + 5 + 1 steps (0: the whole memory is filled; 31: the episode starts with the rollout).
+fn seconds_per_learn(model: &Model, start: fn(usize) -> usize) -> f64 {
     let s = model.context_len() as i64 + STEPS + 1;
     let mut starts = vec![false; (ROLLOUTS * s) as usize];
     for r in 0..ROLLOUTS as usize {
-        starts[r * s as usize] = true;
+        starts[r * s as usize + start(r)] = true;
     }
     let batch = RolloutBatch {
         features: Tensor::randn([ROLLOUTS, s, FEATURE_DIM], (Kind::Float, Device::Cpu)),
@@ -136,9 +152,30 @@ fn seconds_per_learn(model: &Model) -> f64 {
     fastest(8, 1, pass)
 }
 
+/// The short-episode batch: rollout `r`'s episode began `r % 3` steps before its first step, so
+/// its windows fill 1 to 8 slots of 32.
+fn short_start(r: usize) -> usize {
+    MEMORY - 1 - r % 3
+}
+
+/// Forward FLOPs of the short-episode batch as trimming computes it: the steps the windows read
+/// embedded, and every window at the batch's longest filled length (one group), with its
+/// `W_qkv pe + b`.
+fn short_forward_flops(learn_embed: f64, ff: f64) -> (f64, f64) {
+    let (mut steps_read, mut width) = (0.0, 0usize);
+    for r in 0..ROLLOUTS as usize {
+        let before = MEMORY - 1 - short_start(r);
+        steps_read += (before + STEPS as usize + 1) as f64;
+        width = width.max(before + STEPS as usize + 1);
+    }
+    let w = width as f64;
+    let windows = (ROLLOUTS * (STEPS + 1)) as f64;
+    (steps_read * learn_embed + windows * core_flops(w, ff) + 2.0 * w * D * 3.0 * D, steps_read)
+}
+
 fn main() {
     let config = ModelConfig { kind: ModelKind::Omt, memory: MEMORY, ..Default::default() };
-    let model = Model::new(&config, FEATURE_DIM, Device::Cpu).expect("the default omt config is valid");
+    let mut model = Model::new(&config, FEATURE_DIM, Device::Cpu).expect("the default omt config is valid");
     let ff = config.feedforward as f64;
     let t = MEMORY as f64;
     let (embed, _) = embed_flops(FEATURE_DIM as f64, false);
@@ -151,6 +188,10 @@ fn main() {
     let forward = steps_embedded * learn_embed + windows * core_flops(t, ff) + time_qkv;
     // Backward costs two forwards, except where the input is data (no input gradient there).
     let learn_flops = 3.0 * forward - steps_embedded * embed_data;
+    let (short_forward, short_steps) = short_forward_flops(learn_embed, ff);
+    let short_learn_flops = 3.0 * short_forward - short_steps * embed_data;
+    // Acting with episodes of 5 steps: windows of 1 to 5 slots, 3 on average.
+    let short_act_flops = embed + (1..=5).map(|w| core_flops(w as f64, ff)).sum::<f64>() / 5.0;
 
     println!("omt-32, F = {FEATURE_DIM}, T = {MEMORY}, d = 300, 5 heads, ff = {ff}");
     println!(
@@ -179,7 +220,7 @@ fn main() {
             "",
             ""
         );
-        let act = seconds_per_act(&model, 1, false);
+        let act = seconds_per_act(&model, 1, false, None);
         let act_floor = act_flops / (peak * 1e9);
         println!(
             "{:<44} {:>7} {:>12.2} {:>12.1} {:>12.3} {:>7.2}",
@@ -190,7 +231,7 @@ fn main() {
             act * 1e3,
             act / act_floor
         );
-        let naive = seconds_per_act(&model, 1, true);
+        let naive = seconds_per_act(&model, 1, true, None);
         let naive_flops = act_flops + (MEMORY as f64 - 1.0) * embed;
         println!(
             "{:<44} {:>7} {:>12.2} {:>12.1} {:>12.3} {:>7.2}",
@@ -201,7 +242,7 @@ fn main() {
             naive * 1e3,
             naive / (naive_flops / (peak * 1e9))
         );
-        let act8 = seconds_per_act(&model, 8, false);
+        let act8 = seconds_per_act(&model, 8, false, None);
         println!(
             "{:<44} {:>7} {:>12.2} {:>12.1} {:>12.3} {:>7.2}",
             "act: 8 envs, 1 step (cached slots)",
@@ -211,7 +252,7 @@ fn main() {
             act8 * 1e3,
             act8 / (8.0 * act_flops / (peak * 1e9))
         );
-        let learn = seconds_per_learn(&model);
+        let learn = seconds_per_learn(&model, |_| 0);
         let learn_floor = learn_flops / (peak * 1e9);
         println!(
             "{:<44} {:>7} {:>12.1} {:>12.1} {:>12.1} {:>7.2}",
@@ -222,5 +263,30 @@ fn main() {
             learn * 1e3,
             learn / learn_floor
         );
+        for trim in [true, false] {
+            model.set_window_trimming(trim);
+            let how = if trim { "trimmed" } else { "32 slots" };
+            let act = seconds_per_act(&model, 1, false, Some(5));
+            println!(
+                "{:<44} {:>7} {:>12.2} {:>12.1} {:>12.3} {:>7.2}",
+                format!("act: 1 env, episodes of 5 steps, {how}"),
+                threads,
+                short_act_flops / 1e6,
+                short_act_flops / act / 1e9,
+                act * 1e3,
+                act / (short_act_flops / (peak * 1e9))
+            );
+            let learn = seconds_per_learn(&model, short_start);
+            println!(
+                "{:<44} {:>7} {:>12.1} {:>12.1} {:>12.1} {:>7.2}",
+                format!("learn: short episodes (1-8 slots), {how}"),
+                threads,
+                short_learn_flops / 1e6,
+                short_learn_flops / learn / 1e9,
+                learn * 1e3,
+                learn / (short_learn_flops / (peak * 1e9))
+            );
+        }
+        model.set_window_trimming(true);
     }
 }
