@@ -445,7 +445,11 @@ impl Config {
                 preset,
                 // tch's Kaiming draw learns 2.6x faster than PyTorch's default at this budget (training-room
                 // SR 20.5 % vs 7.9 %, docs/training.md "What makes it learn"); the paper preset keeps PyTorch's.
-                model: ModelConfig { memory: 4, init: crate::model::init::Init::Kaiming, ..paper.model.clone() },
+                model: ModelConfig {
+                    memory: 4,
+                    init: crate::model::init::Init::Kaiming,
+                    ..paper.model.clone()
+                },
                 env: EnvConfig {
                     rooms: ["FloorPlan1", "FloorPlan201", "FloorPlan301", "FloorPlan401"]
                         .map(String::from)
