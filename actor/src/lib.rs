@@ -1,10 +1,12 @@
 //! omt-actor: runs environments with a local copy of the model and publishes rollouts.
 //!
-//! [`rollout`] cuts each environment's steps into wire rollouts with their memory prefix; [`net`] is the
-//! actor's end of the wire: the session, the rollout and stats publishers, and the weight source (latest
-//! weights by query at start, newer versions by subscription).
+//! [`worker`] is the actor's loop ([`worker::Actor`]: start, step, report) and the `omt-actor` process
+//! around it; [`rollout`] cuts each environment's steps into wire rollouts with their memory prefix;
+//! [`link`] is where the rollouts go and the weights come from (Zenoh today); [`net`] is the actor's end of the Zenoh wire: the session, the rollout and stats publishers,
+//! and the weight source (latest weights by query at start, newer versions by subscription).
 
 pub mod cli;
+pub mod link;
 pub mod net;
 pub mod rollout;
 pub mod worker;

@@ -116,13 +116,55 @@ pub struct Backoff {
     pub query_timeout: Duration,
 }
 
+/// The check every weights payload passes before an actor loads it, whatever carried it: decode and
+/// validate, then take it only when it supersedes the weights handed out last (a newer version of the
+/// same learner epoch, or any version of a new epoch).
+#[derive(Clone, Debug)]
+pub struct WeightGate {
+    codec: Codec,
+    current: Option<(u64, u64)>,
+    rejected: u64,
+}
+
+impl WeightGate {
+    /// A gate for `codec`'s run that has handed out nothing yet.
+    pub fn new(codec: Codec) -> WeightGate {
+        WeightGate { codec, current: None, rejected: 0 }
+    }
+
+    /// `(epoch, version)` of the weights handed out last.
+    pub fn current(&self) -> Option<(u64, u64)> {
+        self.current
+    }
+
+    /// Weight payloads that failed validation (each is logged).
+    pub fn rejected(&self) -> u64 {
+        self.rejected
+    }
+
+    /// The weights in `payload` when they are valid and supersede the current ones.
+    pub fn accept(&mut self, payload: &[u8]) -> Option<Weights> {
+        match self.codec.decode::<Weights>(payload) {
+            Ok(w) if w.supersedes(self.current) => {
+                self.current = Some((w.epoch, w.version));
+                Some(w)
+            }
+            Ok(_) => None,
+            Err(e) => {
+                self.rejected += 1;
+                tracing::warn!("ignoring weights: {e}");
+                None
+            }
+        }
+    }
+}
+
 /// The current weights of a run: the latest at start by query, then each newer broadcast version.
 pub struct WeightSource {
     session: Session,
     sub: Subscriber<RingChannelHandler<Sample>>,
     codec: Codec,
-    current: Option<(u64, u64)>,
-    rejected: u64,
+    gate: WeightGate,
 }
 
 impl WeightSource {
@@ -136,37 +178,26 @@ impl WeightSource {
             .with(RingChannel::new(2))
             .await
             .map_err(net_err(format!("subscribing to {key}")))?;
-        Ok(WeightSource { session: session.clone(), sub, codec, current: None, rejected: 0 })
+        Ok(WeightSource { session: session.clone(), sub, gate: WeightGate::new(codec.clone()), codec })
     }
 
     /// Version of the weights handed out last.
     pub fn version(&self) -> Option<u64> {
-        self.current.map(|(_, v)| v)
+        self.gate.current().map(|(_, v)| v)
     }
 
     /// `(epoch, version)` of the weights handed out last.
     pub fn current(&self) -> Option<(u64, u64)> {
-        self.current
+        self.gate.current()
     }
 
     /// Weight payloads that failed validation (each is logged).
     pub fn rejected(&self) -> u64 {
-        self.rejected
+        self.gate.rejected()
     }
 
     fn accept(&mut self, payload: &[u8]) -> Option<Weights> {
-        match self.codec.decode::<Weights>(payload) {
-            Ok(w) if w.supersedes(self.current) => {
-                self.current = Some((w.epoch, w.version));
-                Some(w)
-            }
-            Ok(_) => None,
-            Err(e) => {
-                self.rejected += 1;
-                tracing::warn!("ignoring weights: {e}");
-                None
-            }
-        }
+        self.gate.accept(payload)
     }
 
     /// Asks the learner's queryable for the latest weights, retrying with `backoff` for up to `give_up`.

@@ -1,15 +1,15 @@
-//! The actor process's main loop: K offline environments stepped together through the local model,
-//! every step fed to a [`RolloutBuilder`] per environment, every closed rollout published to the learner.
+//! The actor's loop: K offline environments stepped together through the local model, every step fed to
+//! a [`RolloutBuilder`] per environment, every closed rollout sent to the learner over a [`Link`].
 //!
-//! The loop is synchronous on the calling thread (libtorch and the table-lookup environments are CPU
-//! work); the Zenoh session lives on a small Tokio runtime beside it, and each publication is one
-//! `block_on`. Weights: the latest by query at start (a late joiner never waits for the next broadcast),
-//! then every newer broadcast, polled between steps. A learner restart is survived because the session
-//! reconnects on its own and [`WeightSource`] takes any version of a new learner epoch; a failed
-//! publication is logged and retried, never fatal. SIGINT and SIGTERM end the loop after the current
-//! step.
+//! [`Actor`] is the loop (`start`, `step`, `report`); [`run`] is the `omt-actor` process around it: the
+//! config, niceness and libtorch threads, and a [`ZenohLink`] on a small Tokio runtime (libtorch and the
+//! table-lookup environments are CPU work on the calling thread; each Zenoh operation is one
+//! `block_on`). Weights: the latest by query at start (a late joiner never waits for the next
+//! broadcast), then every newer broadcast, polled between steps. A learner restart is survived because
+//! the session reconnects on its own and the weight gate takes any version of a new learner epoch; a
+//! failed publication is logged and retried, never fatal. SIGINT and SIGTERM end the loop after the
+//! current step.
 
-use std::future::IntoFuture;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -18,15 +18,15 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use omt_common::action::{Action, NUM_ACTIONS};
 use omt_common::config::Config;
-use omt_common::model::{ActOptions, ActorState, ModelKind, Observations};
+use omt_common::model::{ActOptions, ActorState, Model, ModelKind, Observations};
 use omt_common::wire::{
-    check_run_id, Codec, EpisodeSummary, RecurrentState, Rollout, Sender, Stats, Target, GRID_CELLS, WORD_DIM,
+    check_run_id, Codec, EpisodeSummary, RecurrentState, Sender, Stats, Target, GRID_CELLS, WORD_DIM,
 };
 use omt_sim::offline::{Dataset, VecEnv};
 use omt_sim::task::TaskConfig;
 use tch::{Device, Kind, Tensor};
 
-use crate::net::{open_session, Backoff, FlowSignal, MessagePublisher, WeightSource};
+use crate::link::{Link, ZenohLink};
 use crate::rollout::{Frame, RolloutBuilder, StepRecord};
 
 /// What one actor process runs.
@@ -90,31 +90,6 @@ fn sample(logits: &Tensor) -> Result<(Vec<u8>, Vec<f32>)> {
     Ok((actions.into_iter().map(|a| a as u8).collect(), logps))
 }
 
-/// Publishes `rollout`, retrying a failed publication a few times (a learner that restarts leaves the
-/// session briefly without a route); returns its size in bytes when it went out.
-fn publish(
-    rt: &tokio::runtime::Runtime,
-    publisher: &MessagePublisher,
-    rollout: &Rollout,
-    stop: &AtomicBool,
-) -> Option<usize> {
-    let mut wait = Duration::from_millis(100);
-    for attempt in 1..=5 {
-        match rt.block_on(publisher.send_rollout(rollout)) {
-            Ok(bytes) => return Some(bytes),
-            Err(e) => {
-                tracing::warn!("publishing a rollout (attempt {attempt} of 5): {e}");
-                if stop.load(Ordering::SeqCst) {
-                    return None;
-                }
-                std::thread::sleep(wait);
-                wait *= 2;
-            }
-        }
-    }
-    None
-}
-
 /// Lowers this process's scheduling priority to `nice` (`actor.nice`; 0 leaves it). A failure only warns:
 /// the actor works at any priority.
 fn set_niceness(nice: i32) {
@@ -131,24 +106,90 @@ fn set_niceness(nice: i32) {
     }
 }
 
-/// Runs one actor until SIGINT/SIGTERM (or `max_steps`).
-pub fn run(args: &ActorArgs) -> Result<()> {
-    let mut config = Config::load(&args.config)?;
-    if !args.connect.is_empty() {
-        config.zenoh.actor.connect = args.connect.clone();
-    }
-    let run_id = args.run_id.clone().unwrap_or_else(|| config.run.id.clone());
-    if run_id.is_empty() {
-        bail!(
-            "no run id: pass --run-id (the learner logs it, it is its run folder's name) or set run.id in {}",
-            args.config.display()
-        );
-    }
-    check_run_id(&run_id).map_err(anyhow::Error::msg)?;
-    tch::set_num_threads(config.actor.threads as i32);
-    set_niceness(config.actor.nice);
+/// What an actor has done so far, for its heartbeat and its closing log line.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ActorCounts {
+    /// Environment steps, all K environments together.
+    pub steps: u64,
+    /// Episodes finished.
+    pub episodes: u64,
+    /// Rollouts sent.
+    pub published: u64,
+    /// Rollouts lost (their publication failed).
+    pub lost: u64,
+    /// Bytes of the rollouts sent.
+    pub bytes_out: u64,
+    /// Time spent sending rollouts (encoding included).
+    pub publish_time: Duration,
+    /// Time spent waiting on the learner's flow control.
+    pub paused_time: Duration,
+}
 
-    let rooms = room_names(&config);
+/// What one [`Actor::step`] did.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Stepped {
+    /// Rollouts this step closed and sent.
+    pub sent: usize,
+    /// Rollouts this step closed that were lost.
+    pub lost: usize,
+    /// Episodes this step ended.
+    pub episodes: usize,
+}
+
+/// What a finished actor reports ([`Actor::report`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ActorReport {
+    /// The counts at the end.
+    pub counts: ActorCounts,
+    /// `(epoch, version)` of the weights it acted with last.
+    pub policy: (u64, u64),
+    /// Weight payloads rejected.
+    pub weights_rejected: u64,
+    /// Wall time since the start, seconds.
+    pub elapsed_s: f64,
+}
+
+/// One actor: K offline environments, the local model and its acting state, one [`RolloutBuilder`] per
+/// environment, and the [`Link`] its rollouts leave by and its weights arrive by.
+///
+/// One [`Actor::step`], in order: wait while the learner asks for a pause; load newer weights if any
+/// arrived; one batched model call on the K current observations; sample the K actions; step the K
+/// environments; hand each environment's step to its builder and send every rollout it closes; begin
+/// the next episode where one ended; send a heartbeat when one is due.
+pub struct Actor<L: Link> {
+    id: u32,
+    link: L,
+    stop: Arc<AtomicBool>,
+    envs: VecEnv,
+    feature_dim: usize,
+    model: Model,
+    state: ActorState,
+    builders: Vec<RolloutBuilder>,
+    /// The observation each environment acts on next.
+    current: Vec<Frame>,
+    /// Environments whose episode begins with the next step.
+    starts: Vec<bool>,
+    /// `(epoch, version)` of the acting weights.
+    policy: (u64, u64),
+    counts: ActorCounts,
+    started: Instant,
+    last_stats: Instant,
+    stats_every: Duration,
+}
+
+/// The environments of actor `actor_id`, with what the model needs from their dataset.
+struct Environments {
+    envs: VecEnv,
+    feature_dim: usize,
+    /// The rooms' generation seed (the scene-graph relations depend on it).
+    scene_seed: u64,
+    /// The environments' seed, which also seeds the actor's sampling.
+    seed: u64,
+}
+
+/// The training rooms of `config` as `actor.envs` environments seeded by the run seed and the actor id.
+fn environments(config: &Config, actor_id: u32) -> Result<Environments> {
+    let rooms = room_names(config);
     let dataset = Arc::new(Dataset::open(&config.env.dataset_dir, &rooms, None).with_context(|| {
         format!(
             "opening rooms {rooms:?} in {} (fix: build them with `omt-sim build --scenes ...`)",
@@ -165,124 +206,114 @@ pub fn run(args: &ActorArgs) -> Result<()> {
         bbox_reward_scale: config.env.bbox_reward_scale,
         ..TaskConfig::default()
     };
-    let k = config.actor.envs;
-    let seed = config.run.seed.wrapping_mul(1_000_003).wrapping_add(u64::from(args.actor_id));
-    let mut envs = VecEnv::new(dataset.clone(), tasks, k, task, false, seed)?;
-    tch::manual_seed(seed as i64);
+    let seed = config.run.seed.wrapping_mul(1_000_003).wrapping_add(u64::from(actor_id));
     let scene_seed = dataset.rooms.first().map_or(0, |r| r.meta.key.scene_seed);
-    let mut model =
-        omt_sim::relations::build_model(&config.model, feature_dim as i64, Device::Cpu, scene_seed)?;
-    let mut state = model.new_actor_state(k)?;
+    let envs = VecEnv::new(dataset, tasks, config.actor.envs, task, false, seed)?;
+    Ok(Environments { envs, feature_dim, scene_seed, seed })
+}
 
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()
-        .context("starting the Tokio runtime")?;
-    let stop = omt_common::cli::stop_flag(&rt)?;
-    let codec = Codec::new(&run_id, config.zenoh.limits()).map_err(anyhow::Error::msg)?;
-    let session = rt.block_on(open_session(&config.zenoh))?;
-    let mut source = rt.block_on(WeightSource::declare(&session, codec.clone()))?;
-    let publisher = rt.block_on(MessagePublisher::rollouts(&session, codec.clone(), args.actor_id))?;
-    let stats_pub = rt.block_on(MessagePublisher::stats(&session, codec.clone()))?;
-    let flow = rt.block_on(FlowSignal::declare(&session, codec.clone()))?;
-    let backoff = Backoff {
-        init: Duration::from_millis(config.actor.weights_retry_init_ms),
-        max: Duration::from_millis(config.actor.weights_retry_max_ms),
-        query_timeout: Duration::from_millis(config.actor.weights_query_timeout_ms),
-    };
-    tracing::info!(
-        "actor {} of run {run_id}: {k} envs over {} rooms, model {}, waiting for weights",
-        args.actor_id,
-        rooms.len(),
-        config.model.kind
-    );
-    let weights = loop {
-        if stop.load(Ordering::SeqCst) {
-            return Ok(());
-        }
-        // Short rounds, so that a signal while no learner answers still ends the actor promptly.
-        match rt.block_on(source.fetch_latest(backoff, Duration::from_secs(3))) {
-            Ok(w) => break w,
-            Err(e) => tracing::warn!("{e}; still trying"),
-        }
-    };
-    weights.load_into(model.var_store_mut())?;
-    model.weights_changed();
-    let mut policy = (weights.epoch, weights.version);
-    tracing::info!("actor {}: weights epoch {} version {}", args.actor_id, policy.0, policy.1);
-    if config.model.kind == ModelKind::Random {
-        tracing::info!("model random: uniform actions, the weights only set the policy epoch and version");
-    }
-
-    let precision = config.actor.observation_precision;
-    let mut builders: Vec<RolloutBuilder> = (0..k)
-        .map(|i| {
-            RolloutBuilder::new(args.actor_id, i as u32, config.a3c.max_t, model.context_len(), precision)
-        })
-        .collect();
-    let mut current = frames(&envs, feature_dim);
-    for (i, b) in builders.iter_mut().enumerate() {
-        b.begin_episode(target_of(&envs, i), current[i].clone());
-    }
-    let mut starts = vec![true; k];
-    let (mut steps, mut episodes, mut published, mut lost) = (0u64, 0u64, 0u64, 0u64);
-    let started = Instant::now();
-    // Where the time goes (the closing log line): publishing (encoding + Zenoh), and waiting on the
-    // learner's flow control.
-    let (mut publish_time, mut paused_time, mut bytes_out) = (Duration::ZERO, Duration::ZERO, 0u64);
-    let mut last_stats = Instant::now();
-    let stats_every = Duration::from_millis(config.actor.stats_interval_ms);
-
-    while !stop.load(Ordering::SeqCst) && args.max_steps.is_none_or(|m| steps < m) {
-        if flow.paused() {
-            let since = Instant::now();
-            while flow.paused() && !stop.load(Ordering::SeqCst) {
-                std::thread::sleep(Duration::from_millis(2));
-            }
-            paused_time += since.elapsed();
-        }
-        if let Some(w) = source.try_newer() {
-            match w.load_into(model.var_store_mut()) {
-                Ok(()) => {
-                    model.weights_changed();
-                    policy = (w.epoch, w.version);
-                }
-                Err(e) => tracing::warn!("ignoring weights version {}: {e}", w.version),
-            }
-        }
-        let features: Vec<f32> = current.iter().flat_map(|f| f.feature.iter().copied()).collect();
-        let grids: Vec<f32> = current.iter().flat_map(|f| f.grid.iter().copied()).collect();
-        let targets: Vec<f32> = (0..k).flat_map(|i| envs.env(i).target_vector().to_vec()).collect();
-        let (features, grids, targets) = (
-            Tensor::from_slice(&features).view([k as i64, feature_dim as i64]),
-            Tensor::from_slice(&grids).view([k as i64, 16, 16]),
-            Tensor::from_slice(&targets).view([k as i64, WORD_DIM as i64]),
+impl<L: Link> Actor<L> {
+    /// Opens the environments and builds the model of actor `actor_id` of `config`'s run, waits on `link`
+    /// for the first weights and begins every environment's first episode. `None` when `stop` was set
+    /// before the first weights came.
+    pub fn start(
+        config: &Config,
+        actor_id: u32,
+        mut link: L,
+        stop: Arc<AtomicBool>,
+    ) -> Result<Option<Actor<L>>> {
+        let Environments { envs, feature_dim, scene_seed, seed } = environments(config, actor_id)?;
+        let k = envs.len();
+        tch::manual_seed(seed as i64);
+        let mut model =
+            omt_sim::relations::build_model(&config.model, feature_dim as i64, Device::Cpu, scene_seed)?;
+        let state = model.new_actor_state(k)?;
+        tracing::info!(
+            "actor {actor_id} of run {}: {k} envs over {} rooms, model {}, waiting for weights",
+            config.run.id,
+            room_names(config).len(),
+            config.model.kind
         );
-        debug_assert_eq!(GRID_CELLS, 256);
-        let recurrent = recurrent_states(&state)?;
-        let obs =
-            Observations { features: &features, grids: &grids, targets: &targets, episode_start: &starts };
-        let out = model.act(&mut state, &obs, ActOptions { dropout: true, attention: false })?;
-        let (actions, logps) = sample(&out.logits)?;
+        let Some(weights) = link.first_weights(&stop)? else { return Ok(None) };
+        weights.load_into(model.var_store_mut())?;
+        model.weights_changed();
+        let policy = (weights.epoch, weights.version);
+        tracing::info!("actor {actor_id}: weights epoch {} version {}", policy.0, policy.1);
+        if config.model.kind == ModelKind::Random {
+            tracing::info!(
+                "model random: uniform actions, the weights only set the policy epoch and version"
+            );
+        }
+        let precision = config.actor.observation_precision;
+        let context = model.context_len();
+        let builders = (0..k)
+            .map(|i| RolloutBuilder::new(actor_id, i as u32, config.a3c.max_t, context, precision))
+            .collect();
+        let mut actor = Actor {
+            id: actor_id,
+            link,
+            stop,
+            current: frames(&envs, feature_dim),
+            envs,
+            feature_dim,
+            model,
+            state,
+            builders,
+            starts: vec![true; k],
+            policy,
+            counts: ActorCounts::default(),
+            started: Instant::now(),
+            last_stats: Instant::now(),
+            stats_every: Duration::from_millis(config.actor.stats_interval_ms),
+        };
+        for i in 0..k {
+            let (target, first) = (target_of(&actor.envs, i), actor.current[i].clone());
+            actor.builders[i].begin_episode(target, first);
+        }
+        Ok(Some(actor))
+    }
+
+    /// Whether a stop was asked for (SIGINT, SIGTERM, or the owner's flag).
+    pub fn stopped(&self) -> bool {
+        self.stop.load(Ordering::SeqCst)
+    }
+
+    /// What the actor has done so far.
+    pub fn counts(&self) -> ActorCounts {
+        self.counts
+    }
+
+    /// `(epoch, version)` of the weights the actor acts with.
+    pub fn policy(&self) -> (u64, u64) {
+        self.policy
+    }
+
+    /// One step of all K environments (see the type's docs).
+    pub fn step(&mut self) -> Result<Stepped> {
+        self.wait_while_paused();
+        self.load_newer_weights();
+        let k = self.envs.len();
+        let recurrent = recurrent_states(&self.state)?;
+        let (actions, logps) = self.act()?;
         let chosen: Vec<Action> = actions
             .iter()
             .map(|&a| Action::from_index(a as usize).unwrap_or(Action::ALL[NUM_ACTIONS - 1]))
             .collect();
         // The room of each environment before the step: a truncated episode's successor is read there.
-        let rooms_before: Vec<_> = (0..k).map(|i| envs.env(i).room().cloned()).collect();
-        let results = envs.step(&chosen)?;
-        let after = frames(&envs, feature_dim);
-        steps += k as u64;
+        let rooms_before: Vec<_> = (0..k).map(|i| self.envs.env(i).room().cloned()).collect();
+        let results = self.envs.step(&chosen)?;
+        let after = frames(&self.envs, self.feature_dim);
+        self.counts.steps += k as u64;
+        let mut stepped = Stepped::default();
         for (i, r) in results.into_iter().enumerate() {
             let next = match (&r.ended, r.step.truncated, &rooms_before[i]) {
                 // The environment is already reset: the successor's feature comes from the old room; its
                 // grid needs the old target's similarities, which the environment no longer has, so the
                 // last grid stands in (only the bootstrap value of a truncated step sees it).
                 (Some(_), true, Some(room)) => {
-                    let mut feature = vec![0f32; feature_dim];
+                    let mut feature = vec![0f32; self.feature_dim];
                     room.feature_into(r.step.state, &mut feature);
-                    Frame { feature, grid: current[i].grid.clone() }
+                    Frame { feature, grid: self.current[i].grid.clone() }
                 }
                 _ => after[i].clone(),
             };
@@ -300,70 +331,181 @@ pub fn run(args: &ActorArgs) -> Result<()> {
                 reward: r.step.reward,
                 terminated: r.step.terminated,
                 truncated: r.step.truncated,
-                policy_epoch: policy.0,
-                policy_version: policy.1,
+                policy_epoch: self.policy.0,
+                policy_version: self.policy.1,
                 recurrent_before: recurrent[i].clone(),
                 episode,
                 next,
             };
-            for rollout in builders[i].step(record) {
-                let since = Instant::now();
-                match publish(&rt, &publisher, &rollout, &stop) {
-                    Some(bytes) => {
-                        published += 1;
-                        bytes_out += bytes as u64;
-                    }
-                    None => lost += 1,
-                }
-                publish_time += since.elapsed();
-            }
-            starts[i] = r.ended.is_some();
+            self.send(i, record, &mut stepped);
+            self.starts[i] = r.ended.is_some();
             if r.ended.is_some() {
-                episodes += 1;
-                builders[i].begin_episode(target_of(&envs, i), after[i].clone());
+                self.counts.episodes += 1;
+                stepped.episodes += 1;
+                self.builders[i].begin_episode(target_of(&self.envs, i), after[i].clone());
             }
         }
-        current = after;
-        if last_stats.elapsed() >= stats_every {
-            last_stats = Instant::now();
-            let stats = Stats {
-                sender: Sender::Actor(args.actor_id),
-                policy_version: policy.1,
-                frames: steps,
-                episodes,
-                rollouts: published,
-                uptime_s: started.elapsed().as_secs_f64(),
-                backlog: 0,
-                pause: false,
-            };
-            if let Err(e) = rt.block_on(stats_pub.send_stats(&stats)) {
-                tracing::warn!("publishing stats: {e}");
+        self.current = after;
+        self.heartbeat_if_due();
+        Ok(stepped)
+    }
+
+    fn wait_while_paused(&mut self) {
+        if self.link.paused() {
+            let since = Instant::now();
+            while self.link.paused() && !self.stopped() {
+                std::thread::sleep(Duration::from_millis(2));
             }
-            tracing::debug!(
-                "actor {}: {steps} steps, {episodes} episodes, {published} rollouts, version {}",
-                args.actor_id,
-                policy.1
-            );
+            self.counts.paused_time += since.elapsed();
         }
     }
-    let secs = started.elapsed().as_secs_f64();
-    let share = |d: Duration| 100.0 * d.as_secs_f64() / secs.max(1e-9);
-    tracing::info!(
-        "actor {}: stopping after {steps} steps ({:.0} steps/s), {episodes} episodes, {published} rollouts published, {lost} lost, weights version {}, {} weight payloads rejected; {:.0} bytes/step published, time publishing {:.1} %, paused by the learner {:.1} %",
-        args.actor_id,
-        steps as f64 / secs.max(1e-9),
-        policy.1,
-        source.rejected(),
-        bytes_out as f64 / steps.max(1) as f64,
-        share(publish_time),
-        share(paused_time),
-    );
-    drop(publisher);
-    drop(stats_pub);
-    drop(flow);
-    drop(source);
-    if let Err(e) = rt.block_on(session.close().into_future()) {
-        tracing::debug!("closing the session: {e}");
+
+    fn load_newer_weights(&mut self) {
+        if let Some(w) = self.link.newer_weights() {
+            match w.load_into(self.model.var_store_mut()) {
+                Ok(()) => {
+                    self.model.weights_changed();
+                    self.policy = (w.epoch, w.version);
+                }
+                Err(e) => tracing::warn!("ignoring weights version {}: {e}", w.version),
+            }
+        }
     }
+
+    /// One batched model call on the current observations; the sampled actions and their
+    /// log-probabilities.
+    fn act(&mut self) -> Result<(Vec<u8>, Vec<f32>)> {
+        let k = self.envs.len();
+        let features: Vec<f32> = self.current.iter().flat_map(|f| f.feature.iter().copied()).collect();
+        let grids: Vec<f32> = self.current.iter().flat_map(|f| f.grid.iter().copied()).collect();
+        let targets: Vec<f32> = (0..k).flat_map(|i| self.envs.env(i).target_vector().to_vec()).collect();
+        let (features, grids, targets) = (
+            Tensor::from_slice(&features).view([k as i64, self.feature_dim as i64]),
+            Tensor::from_slice(&grids).view([k as i64, 16, 16]),
+            Tensor::from_slice(&targets).view([k as i64, WORD_DIM as i64]),
+        );
+        debug_assert_eq!(GRID_CELLS, 256);
+        let obs = Observations {
+            features: &features,
+            grids: &grids,
+            targets: &targets,
+            episode_start: &self.starts,
+        };
+        let out = self.model.act(&mut self.state, &obs, ActOptions { dropout: true, attention: false })?;
+        sample(&out.logits)
+    }
+
+    /// Hands environment `i`'s step to its builder and sends every rollout it closes.
+    fn send(&mut self, i: usize, record: StepRecord, stepped: &mut Stepped) {
+        for rollout in self.builders[i].step(record) {
+            let since = Instant::now();
+            match self.link.send_rollout(&rollout, &self.stop) {
+                Some(bytes) => {
+                    self.counts.published += 1;
+                    self.counts.bytes_out += bytes as u64;
+                    stepped.sent += 1;
+                }
+                None => {
+                    self.counts.lost += 1;
+                    stepped.lost += 1;
+                }
+            }
+            self.counts.publish_time += since.elapsed();
+        }
+    }
+
+    fn heartbeat_if_due(&mut self) {
+        if self.last_stats.elapsed() < self.stats_every {
+            return;
+        }
+        self.last_stats = Instant::now();
+        let c = self.counts;
+        let stats = Stats {
+            sender: Sender::Actor(self.id),
+            policy_version: self.policy.1,
+            frames: c.steps,
+            episodes: c.episodes,
+            rollouts: c.published,
+            uptime_s: self.started.elapsed().as_secs_f64(),
+            backlog: 0,
+            pause: false,
+        };
+        self.link.send_stats(&stats);
+        tracing::debug!(
+            "actor {}: {} steps, {} episodes, {} rollouts, version {}",
+            self.id,
+            c.steps,
+            c.episodes,
+            c.published,
+            self.policy.1
+        );
+    }
+
+    /// Logs the closing line (where the time went) and closes the link.
+    pub fn report(self) -> ActorReport {
+        let secs = self.started.elapsed().as_secs_f64();
+        let c = self.counts;
+        let share = |d: Duration| 100.0 * d.as_secs_f64() / secs.max(1e-9);
+        let report = ActorReport {
+            counts: c,
+            policy: self.policy,
+            weights_rejected: self.link.weights_rejected(),
+            elapsed_s: secs,
+        };
+        tracing::info!(
+            "actor {}: stopping after {} steps ({:.0} steps/s), {} episodes, {} rollouts published, {} lost, weights version {}, {} weight payloads rejected; {:.0} bytes/step published, time publishing {:.1} %, paused by the learner {:.1} %",
+            self.id,
+            c.steps,
+            c.steps as f64 / secs.max(1e-9),
+            c.episodes,
+            c.published,
+            c.lost,
+            self.policy.1,
+            report.weights_rejected,
+            c.bytes_out as f64 / c.steps.max(1) as f64,
+            share(c.publish_time),
+            share(c.paused_time),
+        );
+        self.link.close();
+        report
+    }
+}
+
+/// The config of `args` with its connect endpoints and run id applied, the run id checked.
+fn load_config(args: &ActorArgs) -> Result<Config> {
+    let mut config = Config::load(&args.config)?;
+    if !args.connect.is_empty() {
+        config.zenoh.actor.connect = args.connect.clone();
+    }
+    let run_id = args.run_id.clone().unwrap_or_else(|| config.run.id.clone());
+    if run_id.is_empty() {
+        bail!(
+            "no run id: pass --run-id (the learner logs it, it is its run folder's name) or set run.id in {}",
+            args.config.display()
+        );
+    }
+    check_run_id(&run_id).map_err(anyhow::Error::msg)?;
+    config.run.id = run_id;
+    Ok(config)
+}
+
+/// Runs one actor process until SIGINT/SIGTERM (or `max_steps`).
+pub fn run(args: &ActorArgs) -> Result<()> {
+    let config = load_config(args)?;
+    tch::set_num_threads(config.actor.threads as i32);
+    set_niceness(config.actor.nice);
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .context("starting the Tokio runtime")?;
+    let stop = omt_common::cli::stop_flag(&rt)?;
+    let codec = Codec::new(&config.run.id, config.zenoh.limits()).map_err(anyhow::Error::msg)?;
+    let link = ZenohLink::open(rt, &config, codec, args.actor_id)?;
+    let Some(mut actor) = Actor::start(&config, args.actor_id, link, stop)? else { return Ok(()) };
+    while !actor.stopped() && args.max_steps.is_none_or(|m| actor.counts().steps < m) {
+        actor.step()?;
+    }
+    actor.report();
     Ok(())
 }

@@ -4,9 +4,10 @@
 //! The modules follow the data flow: [`net`] (the rollout inbox) -> [`accounting`] (decode, validate,
 //! count) -> [`batcher`] (wire rollouts to tensors) -> [`update`] ([`a3c`] returns, V-trace and loss,
 //! [`rmsprop`] at the [`schedule`]d rate) -> [`broadcast`] (weights out) and [`checkpoint`] (state to
-//! disk). [`flow`] asks actors to pause while the learner's queue is long; [`replay`] measures the learner alone on
-//! a recorded rollout stream. [`train`] joins them into the
-//! `omt-learner train` process.
+//! disk). [`flow`] asks actors to pause while the learner's queue is long; [`replay`] measures the learner
+//! alone on a recorded rollout stream. [`train`] joins them into the `omt-learner train` process
+//! ([`train::Learner`], its metrics lines in [`metrics`]; the private `link` is where its rollouts come
+//! from and its weights go, `supervisor` restarts local actors).
 
 pub mod a3c;
 pub mod accounting;
@@ -17,11 +18,14 @@ pub mod cli;
 pub mod eval;
 pub mod figures;
 pub mod flow;
+mod link;
+pub mod metrics;
 pub mod net;
 pub mod plot;
 pub mod replay;
 pub mod rmsprop;
 pub mod schedule;
+mod supervisor;
 pub mod tables;
 pub mod train;
 pub mod update;

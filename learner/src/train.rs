@@ -1,25 +1,24 @@
 //! `omt-learner train`: the learner process end to end, joining the pieces of this crate.
 //!
-//! Two threads of work, because Zenoh closes a `Block` sender's link after about 5 s of waiting: a
-//! Tokio task drains the rollout inbox all the time, admitting each payload ([`Counters::admit`]: decode,
-//! validate, policy-lag check) and queueing the accepted rollouts; the calling thread runs the update
-//! loop: take up to `batch_max_rollouts` queued rollouts, update at the linearly decayed learning rate
-//! (a function of frames, the real environment steps consumed), publish new weights every
-//! `publish_interval_ms`, write the metrics, checkpoint every `checkpoint_every_updates` updates.
+//! [`Learner`] is the loop (`start`, `step`, `finish`; the type's docs list what one step does, in
+//! order); [`train`] runs it to the end. Rollouts arrive and weights leave through a `Link`
+//! (`link.rs`): over Zenoh a Tokio task drains the rollout inbox all the time (Zenoh closes a
+//! `Block` sender's link after about 5 s of waiting) and admits each payload into a queue, while the
+//! calling thread runs the loop: take up to `batch_max_rollouts` queued rollouts, update at the linearly
+//! decayed learning rate (a function of frames, the real environment steps consumed), publish new weights
+//! every `publish_interval_ms`, write the metrics, checkpoint every `checkpoint_every_updates` updates.
 //!
 //! The run folder holds `config.toml` (the resolved config), `updates.jsonl` (one line per update),
-//! `episodes.jsonl` (one line per finished episode), the checkpoints and, at the end, `summary.json`.
-//! SIGINT and SIGTERM end the loop after the current update with a final checkpoint, as does reaching
-//! the frame or time budget. `--local-actors N` spawns and supervises N `omt-actor` processes.
+//! `episodes.jsonl` (one line per finished episode; both [`crate::metrics`]), the checkpoints and, at the
+//! end, `summary.json`. SIGINT and SIGTERM end the loop after the current update with a final checkpoint,
+//! as does reaching the frame or time budget. `--local-actors N` spawns and supervises N `omt-actor`
+//! processes (`supervisor.rs`).
 
-use std::collections::VecDeque;
-use std::fs::File;
-use std::future::IntoFuture;
-use std::io::{BufWriter, IsTerminal, Write};
+use std::collections::HashMap;
+use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, Condvar, Mutex};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{bail, Context, Result};
@@ -27,20 +26,19 @@ use indicatif::{ProgressBar, ProgressStyle};
 use omt_common::config::Config;
 use omt_common::model::{Model, ModelKind};
 use omt_common::objects::OBJECT_NAMES;
-use omt_common::wire::{check_run_id, keys, Codec, Rollout, Sender, Stats, Weights};
-use serde_json::json;
+use omt_common::wire::{check_run_id, Codec, Rollout, Weights};
 use tch::Device;
 
-use crate::accounting::{Counters, Verdict};
+use crate::accounting::Counters;
 use crate::batcher::build;
-use crate::broadcast::{publish_interval, BackgroundPublisher, Broadcaster};
+use crate::broadcast::{publish_interval, PublisherStats};
 use crate::checkpoint::{self, Checkpoint, Meta};
-use crate::flow::FlowControl;
-use crate::net::{open_session, RolloutInbox};
+use crate::link::{lock, Link, Queued, Shared, ZenohLink};
+use crate::metrics::{EpisodeLine, Lines, UpdateLine};
 use crate::replay::Recorder;
 use crate::rmsprop::RmsProp;
 use crate::schedule::learning_rate;
-use crate::update::{trainable, update};
+use crate::update::{trainable, update, UpdateStats};
 
 /// What `omt-learner train` was asked to do.
 #[derive(Clone, Debug, Default)]
@@ -141,10 +139,6 @@ pub struct LoopTimes {
 }
 
 impl LoopTimes {
-    fn json(&self) -> serde_json::Value {
-        serde_json::to_value(self).unwrap_or_default()
-    }
-
     /// The parts by name, in the log's order.
     fn parts(&self) -> [(&'static str, f64); 7] {
         [
@@ -255,198 +249,162 @@ fn device(name: &str) -> Result<Device> {
     })
 }
 
-/// State shared by the inbox task and the update loop.
-struct Shared {
-    counters: Mutex<Counters>,
-    /// Accepted rollouts, with their payload when the run records its batches.
-    queue: Mutex<VecDeque<(Rollout, Option<Vec<u8>>)>>,
-    ready: Condvar,
-    version: AtomicU64,
-    /// Frames consumed, for heartbeats sent from the inbox task.
-    frames: AtomicU64,
-    flow: FlowControl,
+/// Why [`Learner::step`] ended the loop.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StopReason {
+    /// SIGINT or SIGTERM (or the caller's stop flag).
+    Signal,
+    /// The frame budget: `--max-frames`, or `a3c.total_frames`.
+    Frames,
+    /// `--max-seconds`.
+    Seconds,
+}
+
+/// What one [`Learner::step`] did.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Step {
+    /// One update on a batch of rollouts.
+    Trained,
+    /// No rollout to train on (an idle learner republishes its weights now and then).
+    Idle,
+    /// The loop is over: call [`Learner::finish`].
+    Stopped(StopReason),
+}
+
+/// The run a learner works in: what it was asked, its config, folder and identity.
+struct Run {
+    args: TrainArgs,
+    config: Config,
+    dir: PathBuf,
+    id: String,
+    /// The resolved config as `config.toml` holds it (and every checkpoint).
+    resolved: String,
+    /// This learner incarnation.
+    epoch: u64,
+}
+
+/// The network being trained, its optimizer, and what the batcher needs to feed it.
+struct Trainee {
+    model: Model,
+    opt: RmsProp,
+    feature_dim: usize,
+    dev: Device,
+    /// False under `--consume-only` and for models without trainable weights.
+    learns: bool,
+    context: usize,
+    lstm_shape: Option<[i64; 3]>,
+}
+
+/// Where the run stands.
+struct Progress {
+    frames: u64,
+    updates: u64,
+    /// The last weight version published.
+    version: u64,
+    lr: f64,
+    start_frames: u64,
+    start_updates: u64,
+    end_frames: u64,
+}
+
+/// The loop's clocks and intervals.
+struct Clocks {
     started: Instant,
+    last_publish: Instant,
+    last_log: Instant,
+    last_stats: Instant,
+    /// Where the last [`lap`] ended.
+    mark: Instant,
+    publish_every: Duration,
+    stats_every: Duration,
 }
 
-impl Shared {
-    /// The learner's heartbeat now, with the flow-control flag.
-    fn heartbeat(&self) -> Stats {
-        let (episodes, rollouts) = {
-            let c = lock(&self.counters);
-            (c.episodes, c.accepted)
-        };
-        Stats {
-            sender: Sender::Learner,
-            policy_version: self.version.load(Ordering::SeqCst),
-            frames: self.frames.load(Ordering::SeqCst),
-            episodes,
-            rollouts,
-            uptime_s: self.started.elapsed().as_secs_f64(),
-            backlog: lock(&self.queue).len() as u64,
-            pause: self.flow.paused(),
+impl Clocks {
+    fn new(config: &Config) -> Clocks {
+        let now = Instant::now();
+        Clocks {
+            started: now,
+            last_publish: now,
+            last_log: now,
+            last_stats: now,
+            mark: now,
+            publish_every: Duration::from_millis(config.learner.publish_interval_ms),
+            stats_every: Duration::from_millis(config.learner.heartbeat_interval_ms),
         }
     }
 }
 
-/// Publishes `stats`; a failure is only logged (heartbeats are periodic, the next one follows).
-async fn send_heartbeat(publisher: &zenoh::pubsub::Publisher<'static>, codec: &Codec, stats: &Stats) {
-    match codec.encode(stats) {
-        Ok(bytes) => {
-            if let Err(e) = publisher.put(bytes).await {
-                tracing::debug!("publishing the learner heartbeat: {e}");
-            }
-        }
-        Err(e) => tracing::warn!("encoding the learner heartbeat: {e}"),
-    }
+/// What a batch is, for its metrics line: the policy lag of each rollout, the newest acting version,
+/// the real steps.
+struct BatchFacts {
+    lags: Vec<u64>,
+    actor_version_max: u64,
+    steps: usize,
 }
 
-fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    // A panic elsewhere leaves the data as it was; the counters stay usable.
-    m.lock().unwrap_or_else(|p| p.into_inner())
-}
-
-/// Supervises local `omt-actor` children: restarts a crashed one with exponential backoff.
-struct Actors {
-    children: Vec<Option<Child>>,
-    command: Vec<String>,
-    exe: PathBuf,
-    backoff: Vec<(Duration, Option<Instant>)>,
-    started: Vec<Instant>,
-    restarts: u64,
-}
-
-impl Actors {
-    fn spawn_one(&self, id: usize) -> Result<Child> {
-        Command::new(&self.exe)
-            .args(&self.command)
-            .args(["--actor-id", &id.to_string()])
-            .stdin(Stdio::null())
-            .spawn()
-            .with_context(|| {
-                format!("starting {} (fix: build it with `cargo build --release --bins`)", self.exe.display())
-            })
-    }
-
-    fn start(n: usize, command: Vec<String>) -> Result<Actors> {
-        let exe = std::env::current_exe().context("locating this executable")?.with_file_name("omt-actor");
-        if !exe.exists() {
-            bail!("--local-actors needs {} (fix: `cargo build --release --bins`)", exe.display());
-        }
-        let mut a = Actors {
-            children: Vec::new(),
-            command,
-            exe,
-            backoff: Vec::new(),
-            started: Vec::new(),
-            restarts: 0,
-        };
-        for id in 0..n {
-            let child = a.spawn_one(id)?;
-            a.children.push(Some(child));
-            a.backoff.push((Duration::from_secs(1), None));
-            a.started.push(Instant::now());
-        }
-        Ok(a)
-    }
-
-    /// Restarts actors that exited; call often.
-    fn supervise(&mut self) {
-        for id in 0..self.children.len() {
-            if let Some(child) = &mut self.children[id] {
-                if let Ok(Some(status)) = child.try_wait() {
-                    // An actor that ran a while before it crashed starts over with a short wait.
-                    let wait = if self.started[id].elapsed() > Duration::from_secs(60) {
-                        Duration::from_secs(1)
-                    } else {
-                        self.backoff[id].0
-                    };
-                    tracing::warn!("local actor {id} exited ({status}); restarting in {wait:?}");
-                    self.children[id] = None;
-                    self.backoff[id] = (wait, Some(Instant::now() + wait));
-                }
-            } else if let (wait, Some(at)) = self.backoff[id] {
-                if Instant::now() >= at {
-                    match self.spawn_one(id) {
-                        Ok(c) => {
-                            self.restarts += 1;
-                            tracing::info!("local actor {id} restarted ({} restarts so far)", self.restarts);
-                            self.children[id] = Some(c);
-                            self.started[id] = Instant::now();
-                        }
-                        Err(e) => tracing::warn!("restarting local actor {id}: {e:#}"),
-                    }
-                    self.backoff[id] = ((wait * 2).min(Duration::from_secs(60)), None);
-                    if self.children[id].is_none() {
-                        self.backoff[id].1 = Some(Instant::now() + self.backoff[id].0);
-                    }
-                }
-            }
+impl BatchFacts {
+    fn of(batch: &[Rollout], version: u64) -> BatchFacts {
+        BatchFacts {
+            lags: batch.iter().map(|r| version.saturating_sub(r.policy_version)).collect(),
+            actor_version_max: batch.iter().map(|r| r.policy_version).max().unwrap_or(0),
+            steps: batch.iter().map(|r| r.steps.len()).sum(),
         }
     }
 
-    fn kill_all(&mut self) {
-        for child in self.children.iter_mut().flatten() {
-            // Actors keep no state worth saving; a kill is enough.
-            let _ = child.kill();
-            let _ = child.wait();
-        }
-        self.children.clear();
+    fn lag_mean(&self) -> f64 {
+        self.lags.iter().sum::<u64>() as f64 / self.lags.len().max(1) as f64
     }
 }
 
-impl Drop for Actors {
-    fn drop(&mut self) {
-        self.kill_all();
-    }
+/// Everything a learner starts from before its transport: the run, the model (resumed on `--resume`),
+/// the shared queue, the recorder, the codec of the run.
+struct Setup {
+    run: Run,
+    net: Trainee,
+    at: Progress,
+    shared: Arc<Shared>,
+    recorder: Option<Recorder>,
+    codec: Codec,
 }
 
-/// JSON-lines writer that flushes each line, so a reader (or a crash) sees whole lines only.
-struct Lines(BufWriter<File>);
-
-impl Lines {
-    fn open(path: &Path) -> Result<Lines> {
-        let f = std::fs::OpenOptions::new().create(true).append(true).open(path).with_context(|| {
-            format!("opening {} (fix: check that the run folder is writable)", path.display())
-        })?;
-        Ok(Lines(BufWriter::new(f)))
-    }
-
-    fn write(&mut self, value: &serde_json::Value) -> Result<()> {
-        writeln!(self.0, "{value}").and_then(|_| self.0.flush()).context("writing metrics")
-    }
-}
-
-/// Runs `omt-learner train`.
-pub fn train(args: &TrainArgs) -> Result<Summary> {
+/// Loads the config of `args` and prepares the run folder: `--listen` and free ports (Zenoh only), the run
+/// id, the resolved config written out.
+fn open_run(args: &TrainArgs) -> Result<Run> {
     let mut config = Config::load(&args.config)?;
     if !args.listen.is_empty() {
         config.zenoh.learner.listen = args.listen.clone();
     }
     config.zenoh.learner.listen =
         config.zenoh.learner.listen.iter().map(|e| resolve_port(e)).collect::<Result<_>>()?;
-    let run_dir = run_folder(&config, args)?;
-    std::fs::create_dir_all(&run_dir)
-        .with_context(|| format!("creating run folder {}", run_dir.display()))?;
+    let dir = run_folder(&config, args)?;
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating run folder {}", dir.display()))?;
     if config.run.id.is_empty() {
-        config.run.id = run_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        config.run.id = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     }
     check_run_id(&config.run.id).map_err(|e| anyhow::anyhow!("{e} (fix: set run.id in the config)"))?;
-    let run_id = config.run.id.clone();
+    let id = config.run.id.clone();
     tch::set_num_threads(args.threads.max(1) as i32);
     let resolved = config.to_toml();
-    tracing::info!("run {run_id} in {}; resolved config:\n{resolved}", run_dir.display());
-    std::fs::write(run_dir.join("config.toml"), &resolved)
-        .with_context(|| format!("writing the resolved config into {}", run_dir.display()))?;
+    tracing::info!("run {id} in {}; resolved config:\n{resolved}", dir.display());
+    std::fs::write(dir.join("config.toml"), &resolved)
+        .with_context(|| format!("writing the resolved config into {}", dir.display()))?;
+    // One incarnation of the learner; nanoseconds so that a quick restart still gets a new one.
+    let epoch = SystemTime::now().duration_since(UNIX_EPOCH).map_or(1, |d| d.as_nanos() as u64);
+    Ok(Run { args: args.clone(), config, dir, id, resolved, epoch })
+}
 
-    let (mut model, feature_dim, dev) = learner_model(&config)?;
+/// The model and optimizer of `run`, restored from its latest checkpoint on `--resume`, with the progress
+/// and counters they continue from.
+fn open_trainee(run: &Run) -> Result<(Trainee, Progress, Counters)> {
+    let config = &run.config;
+    let (mut model, feature_dim, dev) = learner_model(config)?;
     let params = trainable(&model);
-    let learns = !params.is_empty() && !args.consume_only;
+    let learns = !params.is_empty() && !run.args.consume_only;
     let mut opt = RmsProp::new(params, config.optim.alpha, config.optim.eps);
-
     let (mut frames, mut updates, mut version, mut counters) = (0u64, 0u64, 0u64, Counters::default());
-    if args.resume {
-        let path = checkpoint::latest(&run_dir)?.with_context(|| {
-            format!("--resume: no checkpoint in {} (fix: start without --resume)", run_dir.display())
+    if run.args.resume {
+        let path = checkpoint::latest(&run.dir)?.with_context(|| {
+            format!("--resume: no checkpoint in {} (fix: start without --resume)", run.dir.display())
         })?;
         let ckpt = checkpoint::read(&path)?;
         ckpt.restore(&path, model.var_store_mut(), &mut opt)?;
@@ -457,353 +415,470 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
         counters = ckpt.meta.counters.clone();
         tracing::info!("resumed from {}: {frames} frames, {updates} updates", path.display());
     }
-    let (start_frames, start_updates) = (frames, updates);
     let end_frames =
-        args.max_frames.map_or(config.a3c.total_frames, |m| (frames + m).min(config.a3c.total_frames));
-    // One incarnation of the learner; nanoseconds so that a quick restart still gets a new one.
-    let epoch = SystemTime::now().duration_since(UNIX_EPOCH).map_or(1, |d| d.as_nanos() as u64);
+        run.args.max_frames.map_or(config.a3c.total_frames, |m| (frames + m).min(config.a3c.total_frames));
+    let lr = learning_rate(config.optim.lr, frames, config.a3c.total_frames, config.optim.lr_decay);
+    let at =
+        Progress { frames, updates, version, lr, start_frames: frames, start_updates: updates, end_frames };
+    let net = Trainee {
+        context: model.context_len(),
+        lstm_shape: lstm_shape(config),
+        model,
+        opt,
+        feature_dim,
+        dev,
+        learns,
+    };
+    Ok((net, at, counters))
+}
 
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .context("starting the Tokio runtime")?;
-    let stop = omt_common::cli::stop_flag(&rt)?;
-    let codec = Codec::new(&run_id, config.zenoh.limits()).map_err(anyhow::Error::msg)?;
-    let session = rt.block_on(open_session(&config.zenoh))?;
-    let broadcaster = rt.block_on(Broadcaster::declare(&session, codec.clone()))?;
-    let inbox = rt.block_on(RolloutInbox::declare(&session, &run_id, 1024))?;
-    let stats_key = keys::stats(&run_id);
-    let stats_pub = Arc::new(
-        rt.block_on(session.declare_publisher(stats_key.clone()).into_future())
-            .map_err(|e| anyhow::anyhow!("declaring the publisher of {stats_key}: {e}"))?,
-    );
-    let mut last_stats = Instant::now();
-    let stats_every = Duration::from_millis(config.learner.heartbeat_interval_ms);
-    let shared = Arc::new(Shared {
-        counters: Mutex::new(counters),
-        queue: Mutex::new(VecDeque::new()),
-        ready: Condvar::new(),
-        version: AtomicU64::new(version),
-        frames: AtomicU64::new(frames),
-        flow: FlowControl::new(config.learner.max_backlog_rollouts),
-        started: Instant::now(),
-    });
-    let mut recorder = args
+fn setup(args: &TrainArgs) -> Result<Setup> {
+    let run = open_run(args)?;
+    let (net, at, counters) = open_trainee(&run)?;
+    let codec = Codec::new(&run.id, run.config.zenoh.limits()).map_err(anyhow::Error::msg)?;
+    let backlog = run.config.learner.max_backlog_rollouts;
+    let shared = Arc::new(Shared::new(counters, at.version, at.frames, backlog));
+    let recorder = args
         .record_rollouts
         .as_deref()
-        .map(|p| Recorder::create(p, &run_id, args.record_max_mb.saturating_mul(1 << 20)))
+        .map(|p| Recorder::create(p, &run.id, args.record_max_mb.saturating_mul(1 << 20)))
         .transpose()?;
-    let recording = recorder.is_some();
-    let drain = {
-        let shared = shared.clone();
-        let codec = codec.clone();
-        let stats_pub = stats_pub.clone();
-        let max_lag = config.a3c.max_policy_lag;
-        rt.spawn(async move {
-            while let Some(payload) = inbox.recv().await {
-                let current = (epoch, shared.version.load(Ordering::SeqCst));
-                let verdict = lock(&shared.counters).admit(&codec, &payload, current, max_lag);
-                if let Verdict::Accepted(r) = verdict {
-                    let backlog = {
-                        let mut q = lock(&shared.queue);
-                        q.push_back((*r, recording.then_some(payload)));
-                        q.len()
-                    };
-                    shared.ready.notify_one();
-                    // The pause starts here, the moment the backlog reaches the limit: waiting for the
-                    // next periodic heartbeat would let the actors overshoot by an interval's rollouts.
-                    if shared.flow.observe(backlog).is_some() {
-                        send_heartbeat(&stats_pub, &codec, &shared.heartbeat()).await;
-                    }
-                }
-            }
+    Ok(Setup { run, net, at, shared, recorder, codec })
+}
+
+/// The learner's loop, one [`Learner::step`] at a time.
+///
+/// One step, in order: the stop checks (signal, frame budget, `--max-seconds`); supervising local actors;
+/// a heartbeat when one is due; taking a batch (up to `batch_max_rollouts` queued rollouts, newest
+/// first, after dropping those that aged past the lag limit in the queue; waiting briefly when none is
+/// queued); recording it (`--record-rollouts`); then, for a non-empty batch: the episode lines, the
+/// learning rate at the current frames, the update (batch tensors, forward, backward, RMSprop), frames
+/// and updates advanced, a new weights version published when the interval has passed, the update line
+/// and progress, a checkpoint every `checkpoint_every_updates`. An empty batch only republishes the
+/// weights now and then.
+pub struct Learner {
+    run: Run,
+    net: Trainee,
+    at: Progress,
+    link: Link,
+    shared: Arc<Shared>,
+    stop: Arc<AtomicBool>,
+    recorder: Option<Recorder>,
+    update_lines: Lines,
+    episode_lines: Lines,
+    bar: ProgressBar,
+    clocks: Clocks,
+    times: LoopTimes,
+    /// Actors that sent rollouts, and when last (the weight traffic budget counts those of the last 5 s).
+    seen: HashMap<u32, Instant>,
+    /// Bytes of one weights version.
+    weight_bytes: usize,
+    dropped_in_queue: u64,
+}
+
+impl Learner {
+    /// Starts the learner process of `args` over Zenoh: the run folder, the model (resumed on
+    /// `--resume`), the session with its inbox task and weights publisher, the first weights version
+    /// published, and the `--local-actors`.
+    pub fn start(args: &TrainArgs) -> Result<Learner> {
+        let s = setup(args)?;
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()
+            .context("starting the Tokio runtime")?;
+        let stop = omt_common::cli::stop_flag(&rt)?;
+        let recording = s.recorder.is_some();
+        let link =
+            ZenohLink::open(rt, &s.run.config, s.codec.clone(), s.shared.clone(), s.run.epoch, recording)?;
+        let mut learner = Learner::assemble(s, Link::Zenoh(link), stop)?;
+        learner.publish()?;
+        // The first version is out (and served to queries) before any local actor starts.
+        learner.link.flush_first()?;
+        tracing::info!(
+            "learner listening on {:?}, run id {}, epoch {}, weights version {}",
+            learner.run.config.zenoh.learner.listen,
+            learner.run.id,
+            learner.run.epoch,
+            learner.at.version
+        );
+        learner.start_local_actors()?;
+        learner.clocks = Clocks::new(&learner.run.config);
+        Ok(learner)
+    }
+
+    fn assemble(s: Setup, link: Link, stop: Arc<AtomicBool>) -> Result<Learner> {
+        let Setup { run, net, at, shared, recorder, .. } = s;
+        let update_lines = Lines::open(&run.dir.join("updates.jsonl"))?;
+        let episode_lines = Lines::open(&run.dir.join("episodes.jsonl"))?;
+        let bar = if std::io::stderr().is_terminal() {
+            let bar = ProgressBar::new(at.end_frames);
+            bar.set_style(
+                ProgressStyle::with_template(
+                    "{elapsed_precise} [{wide_bar}] {pos}/{len} frames {per_sec} ETA {eta} {msg}",
+                )
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+            );
+            bar.set_position(at.frames);
+            bar
+        } else {
+            ProgressBar::hidden()
+        };
+        // The weight traffic budget: the size of one version.
+        let weight_bytes = net.model.var_store().variables().values().map(|t| t.numel() * 4).sum();
+        Ok(Learner {
+            clocks: Clocks::new(&run.config),
+            run,
+            net,
+            at,
+            link,
+            shared,
+            stop,
+            recorder,
+            update_lines,
+            episode_lines,
+            bar,
+            times: LoopTimes::default(),
+            seen: HashMap::new(),
+            weight_bytes,
+            dropped_in_queue: 0,
         })
-    };
-    // Encoding and sending run on the publisher's thread; the loop only copies the weights out.
-    let publisher = {
-        let shared = shared.clone();
-        BackgroundPublisher::start(broadcaster, rt.handle().clone(), move |_, _| {
-            lock(&shared.counters).weights_published += 1;
-        })
-        .context("starting the weights publisher thread")?
-    };
-    let publish = |version: u64, model: &Model| -> Result<()> {
-        let w = Weights::from_var_store(epoch, version, model.var_store())?;
-        shared.version.store(version, Ordering::SeqCst);
-        publisher.offer(w);
+    }
+
+    fn start_local_actors(&mut self) -> Result<()> {
+        let (n, threads) = (self.run.args.local_actors, self.run.config.actor.threads.max(1));
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        if n * threads > cores {
+            tracing::warn!(
+                "{n} local actors of {threads} thread(s) each oversubscribe this machine's {cores} cores beside the learner: \
+                 they crowd each other and the learner (docs/training.md). For more environments raise \
+                 actor.envs instead"
+            );
+        }
+        if n > 0 {
+            let config = self.run.args.config.display().to_string();
+            let command = vec!["--config".to_owned(), config, "--run-id".into(), self.run.id.clone()];
+            self.link.spawn_actors(n, command, &self.run.config.zenoh.learner.listen)?;
+        }
         Ok(())
-    };
-    publish(version, &model)?;
-    // The first version is out (and served to queries) before any local actor starts.
-    if !publisher.flush(Duration::from_secs(30)) {
-        bail!("publishing the first weights took over 30 s");
     }
-    let listen = config.zenoh.learner.listen.clone();
-    tracing::info!(
-        "learner listening on {listen:?}, run id {run_id}, epoch {epoch}, weights version {version}"
-    );
 
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    if args.local_actors * config.actor.threads.max(1) > cores {
-        tracing::warn!(
-            "{} local actors of {} thread(s) each oversubscribe this machine's {cores} cores beside the learner: \
-             they crowd each other and the learner (docs/training.md). For more environments raise \
-             actor.envs instead",
-            args.local_actors,
-            config.actor.threads.max(1)
-        );
+    /// The resolved config of the run (`run.id` filled in).
+    pub fn config(&self) -> &Config {
+        &self.run.config
     }
-    let mut actors = if args.local_actors > 0 {
-        let mut command =
-            vec!["--config".to_owned(), args.config.display().to_string(), "--run-id".into(), run_id.clone()];
-        for e in &listen {
-            command.extend(["--connect".to_owned(), e.replace("0.0.0.0", "127.0.0.1")]);
+
+    /// The run folder.
+    pub fn run_dir(&self) -> &Path {
+        &self.run.dir
+    }
+
+    /// `(frames, updates, weights version)` of the run so far.
+    pub fn progress(&self) -> (u64, u64, u64) {
+        (self.at.frames, self.at.updates, self.at.version)
+    }
+
+    /// Copies the weights out as version `at.version` and hands them to the actors.
+    fn publish(&mut self) -> Result<()> {
+        let w = Weights::from_var_store(self.run.epoch, self.at.version, self.net.model.var_store())?;
+        self.shared.version.store(self.at.version, Ordering::SeqCst);
+        self.link.offer(w);
+        Ok(())
+    }
+
+    fn heartbeat(&mut self) {
+        self.clocks.last_stats = Instant::now();
+        self.link.heartbeat(&self.shared);
+    }
+
+    /// Why the next [`Learner::step`] will stop the loop, if it will.
+    pub fn stop_reason(&self) -> Option<StopReason> {
+        if self.stop.load(Ordering::SeqCst) {
+            return Some(StopReason::Signal);
         }
-        Some(Actors::start(args.local_actors, command)?)
-    } else {
+        if self.at.frames >= self.at.end_frames {
+            return Some(StopReason::Frames);
+        }
+        if self.run.args.max_seconds.is_some_and(|s| self.clocks.started.elapsed().as_secs_f64() >= s) {
+            return Some(StopReason::Seconds);
+        }
         None
-    };
+    }
 
-    let mut update_lines = Lines::open(&run_dir.join("updates.jsonl"))?;
-    let mut episode_lines = Lines::open(&run_dir.join("episodes.jsonl"))?;
-    let bar = if std::io::stderr().is_terminal() {
-        let bar = ProgressBar::new(end_frames);
-        bar.set_style(
-            ProgressStyle::with_template(
-                "{elapsed_precise} [{wide_bar}] {pos}/{len} frames {per_sec} ETA {eta} {msg}",
-            )
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-        );
-        bar.set_position(frames);
-        bar
-    } else {
-        ProgressBar::hidden()
-    };
-    let ctx = model.context_len();
-    let lstm_shape = lstm_shape(&config);
-    let started = Instant::now();
-    let mut last_publish = Instant::now();
-    let mut last_log = Instant::now();
-    let publish_every = Duration::from_millis(config.learner.publish_interval_ms);
-    // The weight traffic budget: actors seen in the last 5 s, and the size of one version.
-    let weight_bytes: usize = model.var_store().variables().values().map(|t| t.numel() * 4).sum();
-    let mut seen: std::collections::HashMap<u32, Instant> = std::collections::HashMap::new();
-    let mut dropped_in_queue = 0u64;
-    let max_lag = config.a3c.max_policy_lag;
-
-    let write_checkpoint =
-        |model: &Model, opt: &RmsProp, frames: u64, updates: u64, version: u64, lr: f64| -> Result<PathBuf> {
-            let meta = Meta {
-                format: checkpoint::FORMAT_VERSION,
-                frames,
-                updates,
-                weights_version: version,
-                lr,
-                counters: lock(&shared.counters).clone(),
-                config_toml: resolved.clone(),
-                checksum: 0,
-            };
-            let path = checkpoint::write(&run_dir, &Checkpoint::capture(model.var_store(), opt, meta))?;
-            checkpoint::prune(&run_dir, config.learner.keep_checkpoints)?;
-            Ok(path)
-        };
-
-    let mut lr = learning_rate(config.optim.lr, frames, config.a3c.total_frames, config.optim.lr_decay);
-    let mut times = LoopTimes::default();
-    let mut mark = Instant::now();
-    loop {
-        if stop.load(Ordering::SeqCst) {
-            tracing::info!("signal: stopping");
-            break;
-        }
-        if frames >= end_frames {
-            break;
-        }
-        if args.max_seconds.is_some_and(|s| started.elapsed().as_secs_f64() >= s) {
-            tracing::info!("--max-seconds reached");
-            break;
-        }
-        if let Some(a) = &mut actors {
-            a.supervise();
-        }
-        if last_stats.elapsed() >= stats_every {
-            last_stats = Instant::now();
-            rt.block_on(send_heartbeat(&stats_pub, &codec, &shared.heartbeat()));
-        }
-        times.other += lap(&mut mark);
-        let flow_changed;
-        let batch: Vec<(Rollout, Option<Vec<u8>>)> = {
-            let mut q = lock(&shared.queue);
-            if q.is_empty() {
-                q = shared
-                    .ready
-                    .wait_timeout(q, Duration::from_millis(200))
-                    .map(|(g, _)| g)
-                    .unwrap_or_else(|p| p.into_inner().0);
+    /// One iteration of the loop (see the type's docs).
+    pub fn step(&mut self) -> Result<Step> {
+        if let Some(why) = self.stop_reason() {
+            match why {
+                StopReason::Signal => tracing::info!("signal: stopping"),
+                StopReason::Seconds => tracing::info!("--max-seconds reached"),
+                StopReason::Frames => {}
             }
-            // Rollouts that aged past the lag limit while queued (the actors outpace the learner) are
-            // dropped here and counted, so the queue stays bounded by what the lag limit allows.
-            let before = q.len();
-            q.retain(|(r, _)| version.saturating_sub(r.policy_version) <= max_lag);
-            dropped_in_queue += (before - q.len()) as u64;
-            // Newest first: when the actors outpace the learner, the freshest rollouts (least policy
-            // lag, closest to the reference's on-policy A3C) are trained on and the oldest age out.
-            let n = q.len().min(config.learner.batch_max_rollouts);
-            let from = q.len() - n;
-            let batch = q.drain(from..).collect();
-            flow_changed = shared.flow.observe(q.len()).is_some();
-            batch
-        };
-        times.wait += lap(&mut mark);
-        if flow_changed {
-            rt.block_on(send_heartbeat(&stats_pub, &codec, &shared.heartbeat()));
-            last_stats = Instant::now();
+            return Ok(Step::Stopped(why));
         }
-        if let Some(rec) = &mut recorder {
-            if !batch.is_empty() && started.elapsed().as_secs_f64() >= args.record_after_s {
+        self.link.supervise();
+        if self.clocks.last_stats.elapsed() >= self.clocks.stats_every {
+            self.heartbeat();
+        }
+        self.times.other += lap(&mut self.clocks.mark);
+        let (batch, flow_changed) = self.take_batch();
+        self.times.wait += lap(&mut self.clocks.mark);
+        if flow_changed {
+            self.heartbeat();
+        }
+        self.record(&batch);
+        let batch: Vec<Rollout> = batch.into_iter().map(|(r, _)| r).collect();
+        if batch.is_empty() {
+            self.republish_when_idle()?;
+            self.times.publish += lap(&mut self.clocks.mark);
+            return Ok(Step::Idle);
+        }
+        self.train_on(&batch)?;
+        Ok(Step::Trained)
+    }
+
+    /// The next batch and whether taking it changed the flow-control flag.
+    fn take_batch(&mut self) -> (Vec<Queued>, bool) {
+        let shared = self.shared.clone();
+        let mut q = lock(&shared.queue);
+        let patience = self.link.patience();
+        if q.is_empty() && !patience.is_zero() {
+            q = shared.ready.wait_timeout(q, patience).map(|(g, _)| g).unwrap_or_else(|p| p.into_inner().0);
+        }
+        // Rollouts that aged past the lag limit while queued (the actors outpace the learner) are
+        // dropped here and counted, so the queue stays bounded by what the lag limit allows.
+        let (version, max_lag) = (self.at.version, self.run.config.a3c.max_policy_lag);
+        let before = q.len();
+        q.retain(|(r, _)| version.saturating_sub(r.policy_version) <= max_lag);
+        self.dropped_in_queue += (before - q.len()) as u64;
+        // Newest first: when the actors outpace the learner, the freshest rollouts (least policy
+        // lag, closest to the reference's on-policy A3C) are trained on and the oldest age out.
+        let n = q.len().min(self.run.config.learner.batch_max_rollouts);
+        let from = q.len() - n;
+        let batch = q.drain(from..).collect();
+        (batch, shared.flow.observe(q.len()).is_some())
+    }
+
+    /// Writes the batch's payloads to the `--record-rollouts` file (after `--record-after-s`).
+    fn record(&mut self, batch: &[Queued]) {
+        if let Some(rec) = &mut self.recorder {
+            if !batch.is_empty()
+                && self.clocks.started.elapsed().as_secs_f64() >= self.run.args.record_after_s
+            {
                 let payloads: Vec<&[u8]> = batch.iter().filter_map(|(_, p)| p.as_deref()).collect();
                 rec.record_batch(&payloads);
             }
         }
-        let batch: Vec<Rollout> = batch.into_iter().map(|(r, _)| r).collect();
-        if batch.is_empty() {
-            // An idle learner republishes its weights: an actor that reconnected after this learner's
-            // first publication (a restart, a slow link) would otherwise act on another epoch forever,
-            // and its rollouts, all dropped, would never bring the update that publishes again.
-            if last_publish.elapsed() >= publish_every.max(Duration::from_secs(1)) {
-                publish(version, &model)?;
-                last_publish = Instant::now();
-            }
-            times.publish += lap(&mut mark);
-            continue;
+    }
+
+    /// An idle learner republishes its weights: an actor that reconnected after this learner's first
+    /// publication (a restart, a slow link) would otherwise act on another epoch forever, and its
+    /// rollouts, all dropped, would never bring the update that publishes again.
+    fn republish_when_idle(&mut self) -> Result<()> {
+        if self.clocks.last_publish.elapsed() >= self.clocks.publish_every.max(Duration::from_secs(1)) {
+            self.publish()?;
+            self.clocks.last_publish = Instant::now();
         }
-        let now = Instant::now();
-        for r in &batch {
-            seen.insert(r.actor, now);
-        }
-        seen.retain(|_, at| now.duration_since(*at) < Duration::from_secs(5));
-        let interval =
-            publish_interval(publish_every, seen.len(), weight_bytes, config.learner.weights_mb_per_s);
-        let lags: Vec<u64> = batch.iter().map(|r| version.saturating_sub(r.policy_version)).collect();
-        let actor_version_max = batch.iter().map(|r| r.policy_version).max().unwrap_or(0);
-        let steps: usize = batch.iter().map(|r| r.steps.len()).sum();
-        for r in &batch {
-            if let Some(e) = &r.episode {
-                episode_lines.write(&json!({
-                    "frames": frames, "actor": r.actor, "env": r.env, "scene": e.scene,
-                    "target": OBJECT_NAMES.get(e.target as usize).copied().unwrap_or("?"),
-                    "return": e.episode_return, "length": e.length, "success": e.success, "spl": e.spl,
-                    "policy_version": r.policy_version,
-                }))?;
-            }
-        }
-        lr = learning_rate(config.optim.lr, frames, config.a3c.total_frames, config.optim.lr_decay);
-        times.write += lap(&mut mark);
-        let stats = if learns {
-            let batch =
-                build(&batch, ctx, feature_dim, lstm_shape, config.a3c.gamma, config.env.clip_rewards, dev)?;
-            times.build += lap(&mut mark);
-            let stats = update(&mut model, &mut opt, std::slice::from_ref(&batch), &config.a3c, lr)?;
-            times.update += lap(&mut mark);
-            Some(stats)
-        } else {
-            None
-        };
-        frames += steps as u64;
-        shared.frames.store(frames, Ordering::SeqCst);
-        updates += 1;
-        let snapshot = {
-            let mut c = lock(&shared.counters);
-            c.updates = updates;
+        Ok(())
+    }
+
+    /// The non-empty half of a step: metrics, update, publication, checkpoint.
+    fn train_on(&mut self, batch: &[Rollout]) -> Result<()> {
+        let interval = self.note_actors(batch);
+        let facts = BatchFacts::of(batch, self.at.version);
+        self.write_episodes(batch)?;
+        let c = &self.run.config;
+        self.at.lr = learning_rate(c.optim.lr, self.at.frames, c.a3c.total_frames, c.optim.lr_decay);
+        self.times.write += lap(&mut self.clocks.mark);
+        let stats = self.learn(batch)?;
+        self.at.frames += facts.steps as u64;
+        self.shared.frames.store(self.at.frames, Ordering::SeqCst);
+        self.at.updates += 1;
+        let counters = {
+            let mut c = lock(&self.shared.counters);
+            c.updates = self.at.updates;
             c.clone()
         };
-        if last_publish.elapsed() >= interval {
-            version += 1;
-            publish(version, &model)?;
-            last_publish = Instant::now();
+        if self.clocks.last_publish.elapsed() >= interval {
+            self.at.version += 1;
+            self.publish()?;
+            self.clocks.last_publish = Instant::now();
         }
-        times.publish += lap(&mut mark);
-        let secs = started.elapsed().as_secs_f64();
-        let fps = (frames - start_frames) as f64 / secs.max(1e-9);
-        update_lines.write(&json!({
-            "update": updates, "frames": frames, "elapsed_s": secs, "fps": fps, "lr": lr,
-            "policy_loss": stats.as_ref().map(|s| s.policy_loss),
-            "value_loss": stats.as_ref().map(|s| s.value_loss),
-            "entropy": stats.as_ref().map(|s| s.entropy),
-            "grad_norm": stats.as_ref().map(|s| s.grad_norm),
-            "rollouts": lags.len(), "steps": steps,
-            "policy_lag_mean": lags.iter().sum::<u64>() as f64 / lags.len() as f64,
-            "policy_lag_max": lags.iter().max(),
-            "actor_version_max": actor_version_max, "weights_version": version,
-            "queued": lock(&shared.queue).len(), "dropped_in_queue": dropped_in_queue,
-            "counters": snapshot, "loop_s": times.json(),
-            "actors_active": seen.len(), "publish_interval_ms": interval.as_millis() as u64,
-        }))?;
-        bar.set_position(frames.min(end_frames));
-        bar.set_message(format!("v{version} lag {:.1}", lags.iter().sum::<u64>() as f64 / lags.len() as f64));
-        if bar.is_hidden() && last_log.elapsed() >= Duration::from_secs(5) {
-            last_log = Instant::now();
-            let left = end_frames.saturating_sub(frames) as f64 / fps.max(1e-9);
+        self.times.publish += lap(&mut self.clocks.mark);
+        let line = self.update_line(&facts, stats.as_ref(), counters, interval);
+        self.update_lines.write(&line)?;
+        self.show_progress(&line);
+        self.times.write += lap(&mut self.clocks.mark);
+        if self.at.updates % self.run.config.learner.checkpoint_every_updates == 0 {
+            let path = self.checkpoint()?;
+            tracing::debug!("checkpoint {}", path.display());
+            self.times.checkpoint += lap(&mut self.clocks.mark);
+        }
+        Ok(())
+    }
+
+    /// Notes the batch's actors as active; returns the publication interval their number allows.
+    fn note_actors(&mut self, batch: &[Rollout]) -> Duration {
+        let now = Instant::now();
+        for r in batch {
+            self.seen.insert(r.actor, now);
+        }
+        self.seen.retain(|_, at| now.duration_since(*at) < Duration::from_secs(5));
+        let budget = self.run.config.learner.weights_mb_per_s;
+        publish_interval(self.clocks.publish_every, self.seen.len(), self.weight_bytes, budget)
+    }
+
+    fn write_episodes(&mut self, batch: &[Rollout]) -> Result<()> {
+        for r in batch {
+            if let Some(e) = &r.episode {
+                self.episode_lines.write(&EpisodeLine {
+                    frames: self.at.frames,
+                    actor: r.actor,
+                    env: r.env,
+                    scene: e.scene.clone(),
+                    target: OBJECT_NAMES.get(e.target as usize).copied().unwrap_or("?").to_owned(),
+                    episode_return: e.episode_return,
+                    length: e.length,
+                    success: e.success,
+                    spl: e.spl,
+                    policy_version: r.policy_version,
+                })?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Builds the batch tensors and applies one update (none when the learner does not learn).
+    fn learn(&mut self, batch: &[Rollout]) -> Result<Option<UpdateStats>> {
+        if !self.net.learns {
+            return Ok(None);
+        }
+        let (n, c) = (&mut self.net, &self.run.config);
+        let b = build(batch, n.context, n.feature_dim, n.lstm_shape, c.a3c.gamma, c.env.clip_rewards, n.dev)?;
+        self.times.build += lap(&mut self.clocks.mark);
+        let stats = update(&mut n.model, &mut n.opt, std::slice::from_ref(&b), &c.a3c, self.at.lr)?;
+        self.times.update += lap(&mut self.clocks.mark);
+        Ok(Some(stats))
+    }
+
+    fn update_line(
+        &self,
+        facts: &BatchFacts,
+        stats: Option<&UpdateStats>,
+        counters: Counters,
+        interval: Duration,
+    ) -> UpdateLine {
+        let secs = self.clocks.started.elapsed().as_secs_f64();
+        UpdateLine {
+            update: self.at.updates,
+            frames: self.at.frames,
+            elapsed_s: secs,
+            fps: (self.at.frames - self.at.start_frames) as f64 / secs.max(1e-9),
+            lr: self.at.lr,
+            policy_loss: stats.map(|s| s.policy_loss),
+            value_loss: stats.map(|s| s.value_loss),
+            entropy: stats.map(|s| s.entropy),
+            grad_norm: stats.map(|s| s.grad_norm),
+            rollouts: facts.lags.len(),
+            steps: facts.steps,
+            policy_lag_mean: facts.lag_mean(),
+            policy_lag_max: facts.lags.iter().copied().max().unwrap_or(0),
+            actor_version_max: facts.actor_version_max,
+            weights_version: self.at.version,
+            queued: lock(&self.shared.queue).len(),
+            dropped_in_queue: self.dropped_in_queue,
+            counters,
+            loop_s: self.times,
+            actors_active: self.seen.len(),
+            publish_interval_ms: interval.as_millis() as u64,
+        }
+    }
+
+    /// The progress bar on a terminal, else a log line every 5 s.
+    fn show_progress(&mut self, line: &UpdateLine) {
+        let end = self.at.end_frames;
+        self.bar.set_position(line.frames.min(end));
+        self.bar.set_message(format!("v{} lag {:.1}", line.weights_version, line.policy_lag_mean));
+        if self.bar.is_hidden() && self.clocks.last_log.elapsed() >= Duration::from_secs(5) {
+            self.clocks.last_log = Instant::now();
+            let left = end.saturating_sub(line.frames) as f64 / line.fps.max(1e-9);
             tracing::info!(
-                "{frames}/{end_frames} frames, {updates} updates, {fps:.0} frames/s, weights v{version}, ETA {left:.0} s"
+                "{}/{end} frames, {} updates, {:.0} frames/s, weights v{}, ETA {left:.0} s",
+                line.frames,
+                line.update,
+                line.fps,
+                line.weights_version
             );
         }
-        times.write += lap(&mut mark);
-        if updates % config.learner.checkpoint_every_updates == 0 {
-            let path = write_checkpoint(&model, &opt, frames, updates, version, lr)?;
-            tracing::debug!("checkpoint {}", path.display());
-            times.checkpoint += lap(&mut mark);
+    }
+
+    /// Writes a checkpoint of the current state and prunes old ones; returns its path.
+    fn checkpoint(&self) -> Result<PathBuf> {
+        let meta = Meta {
+            format: checkpoint::FORMAT_VERSION,
+            frames: self.at.frames,
+            updates: self.at.updates,
+            weights_version: self.at.version,
+            lr: self.at.lr,
+            counters: lock(&self.shared.counters).clone(),
+            config_toml: self.run.resolved.clone(),
+            checksum: 0,
+        };
+        let path = checkpoint::write(
+            &self.run.dir,
+            &Checkpoint::capture(self.net.model.var_store(), &self.net.opt, meta),
+        )?;
+        checkpoint::prune(&self.run.dir, self.run.config.learner.keep_checkpoints)?;
+        Ok(path)
+    }
+
+    /// Ends the run: a final checkpoint, the recording closed, the link closed (local actors killed, the
+    /// last weights sent), `summary.json` written.
+    pub fn finish(mut self) -> Result<Summary> {
+        self.bar.finish_and_clear();
+        let elapsed_s = self.clocks.started.elapsed().as_secs_f64();
+        let last_checkpoint = Some(self.checkpoint()?);
+        if let Some(rec) = self.recorder.take() {
+            let (batches, rollouts) = rec.finish()?;
+            let path = self.run.args.record_rollouts.as_deref().unwrap_or(Path::new("?"));
+            tracing::info!("recorded {batches} batches ({rollouts} rollouts) into {}", path.display());
         }
+        let Learner { run, at, link, shared, times, dropped_in_queue, .. } = self;
+        let (publisher, actor_restarts) = link.close();
+        let counters = lock(&shared.counters).clone();
+        let summary = Summary {
+            run_dir: run.dir.clone(),
+            run_id: run.id,
+            epoch: run.epoch,
+            start_frames: at.start_frames,
+            frames: at.frames,
+            start_updates: at.start_updates,
+            updates: at.updates,
+            weights_version: at.version,
+            elapsed_s,
+            fps: (at.frames - at.start_frames) as f64 / elapsed_s.max(1e-9),
+            updates_per_s: (at.updates - at.start_updates) as f64 / elapsed_s.max(1e-9),
+            dropped_in_queue,
+            actor_restarts,
+            checkpoint: last_checkpoint,
+            counters,
+            loop_s: times,
+            publish_thread_s: publisher.busy.as_secs_f64(),
+            weights_superseded: publisher.superseded,
+        };
+        let text = serde_json::to_string_pretty(&summary).context("writing the summary")?;
+        std::fs::write(run.dir.join("summary.json"), &text)
+            .with_context(|| format!("writing summary.json into {}", run.dir.display()))?;
+        log_summary(&summary, &publisher);
+        Ok(summary)
     }
-    bar.finish_and_clear();
-    let elapsed_s = started.elapsed().as_secs_f64();
-    let last_checkpoint = Some(write_checkpoint(&model, &opt, frames, updates, version, lr)?);
-    let actor_restarts = actors.as_ref().map_or(0, |a| a.restarts);
-    if let Some(mut a) = actors.take() {
-        a.kill_all();
-    }
-    drain.abort();
-    if let Some(rec) = recorder.take() {
-        let (batches, rollouts) = rec.finish()?;
-        let path = args.record_rollouts.as_deref().unwrap_or(Path::new("?"));
-        tracing::info!("recorded {batches} batches ({rollouts} rollouts) into {}", path.display());
-    }
-    let publisher_stats = publisher.stats();
-    drop(publisher);
-    drop(stats_pub);
-    if let Err(e) = rt.block_on(session.close().into_future()) {
-        tracing::debug!("closing the session: {e}");
-    }
-    let counters = lock(&shared.counters).clone();
-    let summary = Summary {
-        run_dir: run_dir.clone(),
-        run_id,
-        epoch,
-        start_frames,
-        frames,
-        start_updates,
-        updates,
-        weights_version: version,
-        elapsed_s,
-        fps: (frames - start_frames) as f64 / elapsed_s.max(1e-9),
-        updates_per_s: (updates - start_updates) as f64 / elapsed_s.max(1e-9),
-        dropped_in_queue,
-        actor_restarts,
-        checkpoint: last_checkpoint,
-        counters,
-        loop_s: times,
-        publish_thread_s: publisher_stats.busy.as_secs_f64(),
-        weights_superseded: publisher_stats.superseded,
-    };
-    let text = serde_json::to_string_pretty(&summary).context("writing the summary")?;
-    std::fs::write(run_dir.join("summary.json"), &text)
-        .with_context(|| format!("writing summary.json into {}", run_dir.display()))?;
+}
+
+fn log_summary(summary: &Summary, publisher: &PublisherStats) {
     tracing::info!(
         "update loop: {}; publisher thread busy {:.1} s ({} versions sent, {} superseded)",
-        times.shares(),
+        summary.loop_s.shares(),
         summary.publish_thread_s,
-        publisher_stats.published,
+        publisher.published,
         summary.weights_superseded
     );
     tracing::info!(
@@ -815,7 +890,13 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
         summary.weights_version,
         summary.checkpoint
     );
-    Ok(summary)
+}
+
+/// Runs `omt-learner train`.
+pub fn train(args: &TrainArgs) -> Result<Summary> {
+    let mut learner = Learner::start(args)?;
+    while !matches!(learner.step()?, Step::Stopped(_)) {}
+    learner.finish()
 }
 
 /// Training room names (all 80 training rooms when `env.rooms` is empty), as the actors open them.

@@ -1,0 +1,129 @@
+//! Where an actor's rollouts go and where its weights come from: the [`Link`] that the actor loop
+//! ([`crate::worker::Actor`]) talks to, so that the loop does not depend on how they travel.
+//!
+//! [`ZenohLink`] is the actor process's end of the wire: rollouts and heartbeats published with `Block`,
+//! the latest weights by query at start and every newer broadcast after, the learner's pause flag.
+
+use std::future::IntoFuture;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use anyhow::Result;
+use omt_common::config::Config;
+use omt_common::wire::{Codec, Rollout, Stats, Weights};
+
+use crate::net::{open_session, Backoff, FlowSignal, MessagePublisher, WeightSource};
+
+/// An actor's transport: rollouts out, weights in, and the learner's pause flag.
+pub trait Link {
+    /// Waits for the first weights; `None` when `stop` was set first.
+    fn first_weights(&mut self, stop: &AtomicBool) -> Result<Option<Weights>>;
+    /// The newest weights that arrived and supersede the last ones handed out, without waiting.
+    fn newer_weights(&mut self) -> Option<Weights>;
+    /// Whether the learner asks its actors to pause now.
+    fn paused(&self) -> bool;
+    /// Encodes and sends `rollout`; its size in bytes, or `None` when it was lost (logged).
+    fn send_rollout(&mut self, rollout: &Rollout, stop: &AtomicBool) -> Option<usize>;
+    /// Sends a heartbeat; a failure is only logged (the next one follows).
+    fn send_stats(&mut self, stats: &Stats);
+    /// Weight payloads that failed validation so far.
+    fn weights_rejected(&self) -> u64;
+    /// Closes the link at the end of the actor.
+    fn close(self)
+    where
+        Self: Sized;
+}
+
+/// The actor process's Zenoh session with its publishers, weight source and flow signal, and the small
+/// Tokio runtime they live on (the actor loop itself is synchronous: each operation is one `block_on`).
+pub struct ZenohLink {
+    rt: tokio::runtime::Runtime,
+    session: zenoh::Session,
+    source: WeightSource,
+    publisher: MessagePublisher,
+    stats_pub: MessagePublisher,
+    flow: FlowSignal,
+    backoff: Backoff,
+}
+
+impl ZenohLink {
+    /// Opens the session of actor `actor` on `rt` as `config.zenoh` says, and declares everything the actor
+    /// uses (the weights subscriber before any query, so no version is missed).
+    pub fn open(rt: tokio::runtime::Runtime, config: &Config, codec: Codec, actor: u32) -> Result<ZenohLink> {
+        let session = rt.block_on(open_session(&config.zenoh))?;
+        let source = rt.block_on(WeightSource::declare(&session, codec.clone()))?;
+        let publisher = rt.block_on(MessagePublisher::rollouts(&session, codec.clone(), actor))?;
+        let stats_pub = rt.block_on(MessagePublisher::stats(&session, codec.clone()))?;
+        let flow = rt.block_on(FlowSignal::declare(&session, codec))?;
+        let backoff = Backoff {
+            init: Duration::from_millis(config.actor.weights_retry_init_ms),
+            max: Duration::from_millis(config.actor.weights_retry_max_ms),
+            query_timeout: Duration::from_millis(config.actor.weights_query_timeout_ms),
+        };
+        Ok(ZenohLink { rt, session, source, publisher, stats_pub, flow, backoff })
+    }
+}
+
+impl Link for ZenohLink {
+    fn first_weights(&mut self, stop: &AtomicBool) -> Result<Option<Weights>> {
+        loop {
+            if stop.load(Ordering::SeqCst) {
+                return Ok(None);
+            }
+            // Short rounds, so that a signal while no learner answers still ends the actor promptly.
+            match self.rt.block_on(self.source.fetch_latest(self.backoff, Duration::from_secs(3))) {
+                Ok(w) => return Ok(Some(w)),
+                Err(e) => tracing::warn!("{e}; still trying"),
+            }
+        }
+    }
+
+    fn newer_weights(&mut self) -> Option<Weights> {
+        self.source.try_newer()
+    }
+
+    fn paused(&self) -> bool {
+        self.flow.paused()
+    }
+
+    /// Retries a failed publication a few times: a learner that restarts leaves the session briefly
+    /// without a route.
+    fn send_rollout(&mut self, rollout: &Rollout, stop: &AtomicBool) -> Option<usize> {
+        let mut wait = Duration::from_millis(100);
+        for attempt in 1..=5 {
+            match self.rt.block_on(self.publisher.send_rollout(rollout)) {
+                Ok(bytes) => return Some(bytes),
+                Err(e) => {
+                    tracing::warn!("publishing a rollout (attempt {attempt} of 5): {e}");
+                    if stop.load(Ordering::SeqCst) {
+                        return None;
+                    }
+                    std::thread::sleep(wait);
+                    wait *= 2;
+                }
+            }
+        }
+        None
+    }
+
+    fn send_stats(&mut self, stats: &Stats) {
+        if let Err(e) = self.rt.block_on(self.stats_pub.send_stats(stats)) {
+            tracing::warn!("publishing stats: {e}");
+        }
+    }
+
+    fn weights_rejected(&self) -> u64 {
+        self.source.rejected()
+    }
+
+    fn close(self) {
+        let ZenohLink { rt, session, source, publisher, stats_pub, flow, .. } = self;
+        drop(publisher);
+        drop(stats_pub);
+        drop(flow);
+        drop(source);
+        if let Err(e) = rt.block_on(session.close().into_future()) {
+            tracing::debug!("closing the session: {e}");
+        }
+    }
+}

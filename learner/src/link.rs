@@ -1,0 +1,248 @@
+//! Where the learner's rollouts come from and where its weights go: the [`Link`] the update loop
+//! ([`crate::train::Learner`]) talks to, and the [`Shared`] queue of admitted rollouts between them.
+//!
+//! Over Zenoh ([`ZenohLink`]) a Tokio task drains the rollout inbox all the time, because Zenoh closes
+//! a `Block` sender's link after about 5 s of waiting: it admits each payload ([`Counters::admit`]:
+//! decode, validate, policy-lag check) and queues the accepted rollouts; weights go out on the
+//! [`BackgroundPublisher`]'s thread; heartbeats carry the flow-control flag.
+
+use std::collections::VecDeque;
+use std::future::IntoFuture;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use omt_common::config::Config;
+use omt_common::wire::{keys, Codec, Rollout, Sender, Stats, Weights};
+use zenoh::pubsub::Publisher;
+
+use crate::accounting::{Counters, Verdict};
+use crate::broadcast::{BackgroundPublisher, Broadcaster, PublisherStats};
+use crate::flow::FlowControl;
+use crate::net::{open_session, RolloutInbox};
+use crate::supervisor::Actors;
+
+/// Locks `m`; a panic elsewhere leaves the data as it was, so the counters stay usable.
+pub(crate) fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// An accepted rollout, with its payload when the run records its batches.
+pub(crate) type Queued = (Rollout, Option<Vec<u8>>);
+
+/// State shared by the inbox task and the update loop.
+pub(crate) struct Shared {
+    pub(crate) counters: Mutex<Counters>,
+    /// Accepted rollouts, oldest first.
+    pub(crate) queue: Mutex<VecDeque<Queued>>,
+    pub(crate) ready: Condvar,
+    pub(crate) version: AtomicU64,
+    /// Frames consumed, for heartbeats sent from the inbox task.
+    pub(crate) frames: AtomicU64,
+    pub(crate) flow: FlowControl,
+    started: Instant,
+}
+
+impl Shared {
+    /// The state of a learner at `version` with `frames` and `counters`, its queue empty.
+    pub(crate) fn new(counters: Counters, version: u64, frames: u64, max_backlog: usize) -> Shared {
+        Shared {
+            counters: Mutex::new(counters),
+            queue: Mutex::new(VecDeque::new()),
+            ready: Condvar::new(),
+            version: AtomicU64::new(version),
+            frames: AtomicU64::new(frames),
+            flow: FlowControl::new(max_backlog),
+            started: Instant::now(),
+        }
+    }
+
+    /// The learner's heartbeat now, with the flow-control flag.
+    fn heartbeat(&self) -> Stats {
+        let (episodes, rollouts) = {
+            let c = lock(&self.counters);
+            (c.episodes, c.accepted)
+        };
+        Stats {
+            sender: Sender::Learner,
+            policy_version: self.version.load(Ordering::SeqCst),
+            frames: self.frames.load(Ordering::SeqCst),
+            episodes,
+            rollouts,
+            uptime_s: self.started.elapsed().as_secs_f64(),
+            backlog: lock(&self.queue).len() as u64,
+            pause: self.flow.paused(),
+        }
+    }
+
+    /// Admits one payload against the current weights of learner `epoch` (counting the outcome) and
+    /// queues it when accepted, keeping the payload when `recording`. True when the backlog changed the
+    /// flow-control flag: the pause starts the moment the backlog reaches the limit, since waiting for
+    /// the next periodic heartbeat would let the actors overshoot by an interval's rollouts.
+    pub(crate) fn admit(
+        &self,
+        codec: &Codec,
+        payload: Vec<u8>,
+        epoch: u64,
+        max_lag: u64,
+        recording: bool,
+    ) -> bool {
+        let current = (epoch, self.version.load(Ordering::SeqCst));
+        let verdict = lock(&self.counters).admit(codec, &payload, current, max_lag);
+        let Verdict::Accepted(r) = verdict else { return false };
+        let backlog = {
+            let mut q = lock(&self.queue);
+            q.push_back((*r, recording.then_some(payload)));
+            q.len()
+        };
+        self.ready.notify_one();
+        self.flow.observe(backlog).is_some()
+    }
+}
+
+/// Publishes `stats`; a failure is only logged (heartbeats are periodic, the next one follows).
+async fn send_heartbeat(publisher: &Publisher<'static>, codec: &Codec, stats: &Stats) {
+    match codec.encode(stats) {
+        Ok(bytes) => {
+            if let Err(e) = publisher.put(bytes).await {
+                tracing::debug!("publishing the learner heartbeat: {e}");
+            }
+        }
+        Err(e) => tracing::warn!("encoding the learner heartbeat: {e}"),
+    }
+}
+
+/// The learner process's Zenoh side: its session and runtime, the inbox task, the weights publisher
+/// thread, the heartbeat publisher and the local actors it supervises.
+pub(crate) struct ZenohLink {
+    rt: tokio::runtime::Runtime,
+    session: zenoh::Session,
+    codec: Codec,
+    stats_pub: Arc<Publisher<'static>>,
+    drain: tokio::task::JoinHandle<()>,
+    publisher: BackgroundPublisher,
+    actors: Option<Actors>,
+}
+
+impl ZenohLink {
+    /// Opens the session on `rt` and starts the inbox task, which admits every payload into `shared`
+    /// against the weights of learner `epoch`.
+    pub(crate) fn open(
+        rt: tokio::runtime::Runtime,
+        config: &Config,
+        codec: Codec,
+        shared: Arc<Shared>,
+        epoch: u64,
+        recording: bool,
+    ) -> Result<ZenohLink> {
+        let run_id = codec.run().to_owned();
+        let session = rt.block_on(open_session(&config.zenoh))?;
+        let broadcaster = rt.block_on(Broadcaster::declare(&session, codec.clone()))?;
+        let inbox = rt.block_on(RolloutInbox::declare(&session, &run_id, 1024))?;
+        let stats_key = keys::stats(&run_id);
+        let stats_pub = Arc::new(
+            rt.block_on(session.declare_publisher(stats_key.clone()).into_future())
+                .map_err(|e| anyhow::anyhow!("declaring the publisher of {stats_key}: {e}"))?,
+        );
+        let drain = {
+            let shared = shared.clone();
+            let codec = codec.clone();
+            let stats_pub = stats_pub.clone();
+            let max_lag = config.a3c.max_policy_lag;
+            rt.spawn(async move {
+                while let Some(payload) = inbox.recv().await {
+                    if shared.admit(&codec, payload, epoch, max_lag, recording) {
+                        send_heartbeat(&stats_pub, &codec, &shared.heartbeat()).await;
+                    }
+                }
+            })
+        };
+        // Encoding and sending run on the publisher's thread; the loop only copies the weights out.
+        let publisher = BackgroundPublisher::start(broadcaster, rt.handle().clone(), move |_, _| {
+            lock(&shared.counters).weights_published += 1;
+        })
+        .context("starting the weights publisher thread")?;
+        Ok(ZenohLink { rt, session, codec, stats_pub, drain, publisher, actors: None })
+    }
+}
+
+/// Where the learner's rollouts come from and its weights go (see the module docs).
+pub(crate) enum Link {
+    /// The learner process over Zenoh.
+    Zenoh(ZenohLink),
+}
+
+impl Link {
+    /// Hands weights `w` to the actors: the publisher thread sends them (and counts them once sent).
+    pub(crate) fn offer(&mut self, w: Weights) {
+        match self {
+            Link::Zenoh(z) => z.publisher.offer(w),
+        }
+    }
+
+    /// Waits until the first version is out (and served to queries), so no local actor starts before it.
+    pub(crate) fn flush_first(&self) -> Result<()> {
+        let Link::Zenoh(z) = self;
+        if !z.publisher.flush(Duration::from_secs(30)) {
+            bail!("publishing the first weights took over 30 s");
+        }
+        Ok(())
+    }
+
+    /// Publishes the learner's heartbeat.
+    pub(crate) fn heartbeat(&self, shared: &Shared) {
+        let Link::Zenoh(z) = self;
+        z.rt.block_on(send_heartbeat(&z.stats_pub, &z.codec, &shared.heartbeat()));
+    }
+
+    /// Restarts local actors that exited.
+    pub(crate) fn supervise(&mut self) {
+        if let Link::Zenoh(ZenohLink { actors: Some(a), .. }) = self {
+            a.supervise();
+        }
+    }
+
+    /// Starts `n` local `omt-actor` processes with `command` (their config and run id), connected to
+    /// `listen`.
+    pub(crate) fn spawn_actors(
+        &mut self,
+        n: usize,
+        mut command: Vec<String>,
+        listen: &[String],
+    ) -> Result<()> {
+        let Link::Zenoh(z) = self;
+        for e in listen {
+            command.extend(["--connect".to_owned(), e.replace("0.0.0.0", "127.0.0.1")]);
+        }
+        z.actors = Some(Actors::start(n, command)?);
+        Ok(())
+    }
+
+    /// How long the loop waits for a rollout when its queue is empty.
+    pub(crate) fn patience(&self) -> Duration {
+        Duration::from_millis(200)
+    }
+
+    /// Ends the link: kills local actors, stops the inbox, sends what the publisher still holds, closes
+    /// the session. Returns the publisher's stats and the local actors' restarts.
+    pub(crate) fn close(self) -> (PublisherStats, u64) {
+        match self {
+            Link::Zenoh(z) => {
+                let ZenohLink { rt, session, stats_pub, drain, publisher, mut actors, .. } = z;
+                let restarts = actors.as_ref().map_or(0, |a| a.restarts);
+                if let Some(a) = &mut actors {
+                    a.kill_all();
+                }
+                drain.abort();
+                let stats = publisher.stats();
+                drop(publisher);
+                drop(stats_pub);
+                if let Err(e) = rt.block_on(session.close().into_future()) {
+                    tracing::debug!("closing the session: {e}");
+                }
+                (stats, restarts)
+            }
+        }
+    }
+}
