@@ -2,11 +2,14 @@
 //!
 //! [`worker`] is the actor's loop ([`worker::Actor`]: start, step, report) and the `omt-actor` process
 //! around it; [`rollout`] cuts each environment's steps into wire rollouts with their memory prefix;
-//! [`link`] is where the rollouts go and the weights come from (Zenoh today); [`net`] is the actor's end of the Zenoh wire: the session, the rollout and stats publishers,
+//! [`link`] is where the rollouts go and the weights come from (Zenoh, or the learner's serial mode in one
+//! process); [`net`] is the actor's end of the Zenoh wire: the session, the rollout and stats publishers,
 //! and the weight source (latest weights by query at start, newer versions by subscription).
+//! [`testing`] builds the tiny room the actor loop's unit tests (and the learner's) run on.
 
 pub mod cli;
 pub mod link;
 pub mod net;
 pub mod rollout;
+pub mod testing;
 pub mod worker;

@@ -1,18 +1,24 @@
 //! Where an actor's rollouts go and where its weights come from: the [`Link`] that the actor loop
-//! ([`crate::worker::Actor`]) talks to, so that the loop does not depend on how they travel.
+//! ([`crate::worker::Actor`]) talks to, so that the loop is the same over Zenoh and in one process.
 //!
 //! [`ZenohLink`] is the actor process's end of the wire: rollouts and heartbeats published with `Block`,
 //! the latest weights by query at start and every newer broadcast after, the learner's pause flag.
+//! [`SerialLink`] is the in-process channel of the learner's serial mode (`omt-learner train --serial`):
+//! it carries the same encoded wire messages, only through a channel instead of Zenoh. A serial actor's
+//! rollouts are encoded and validated as they are before a Zenoh publication (and decoded by the
+//! learner's admission gate), and its weights pass the same [`WeightGate`] as a broadcast.
 
 use std::future::IntoFuture;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use omt_common::config::Config;
 use omt_common::wire::{Codec, Rollout, Stats, Weights};
 
-use crate::net::{open_session, Backoff, FlowSignal, MessagePublisher, WeightSource};
+use crate::net::{open_session, Backoff, FlowSignal, MessagePublisher, WeightGate, WeightSource};
 
 /// An actor's transport: rollouts out, weights in, and the learner's pause flag.
 pub trait Link {
@@ -126,4 +132,87 @@ impl Link for ZenohLink {
             tracing::debug!("closing the session: {e}");
         }
     }
+}
+
+/// The newest encoded weights the learner handed to a serial actor (older ones are replaced, as a
+/// subscriber's ring drops them).
+type WeightSlot = Arc<Mutex<Option<Vec<u8>>>>;
+
+fn take(slot: &WeightSlot) -> Option<Vec<u8>> {
+    // A panic elsewhere leaves the bytes whole.
+    slot.lock().unwrap_or_else(|p| p.into_inner()).take()
+}
+
+/// The actor's end of serial mode's in-process channel (see the module docs); made by [`serial_pair`].
+pub struct SerialLink {
+    codec: Codec,
+    rollouts: mpsc::Sender<Vec<u8>>,
+    weights: WeightSlot,
+    gate: WeightGate,
+}
+
+/// The learner's end of serial mode's channel: encoded rollouts in, encoded weights out.
+pub struct SerialPeer {
+    rollouts: mpsc::Receiver<Vec<u8>>,
+    weights: WeightSlot,
+}
+
+/// A connected pair of serial-mode ends for `codec`'s run.
+pub fn serial_pair(codec: Codec) -> (SerialLink, SerialPeer) {
+    let (tx, rx) = mpsc::channel();
+    let weights = WeightSlot::default();
+    let gate = WeightGate::new(codec.clone());
+    (SerialLink { codec, rollouts: tx, weights: weights.clone(), gate }, SerialPeer { rollouts: rx, weights })
+}
+
+impl SerialPeer {
+    /// Hands an encoded weights message to the actor, replacing one it has not taken yet.
+    pub fn put_weights(&self, payload: Vec<u8>) {
+        *self.weights.lock().unwrap_or_else(|p| p.into_inner()) = Some(payload);
+    }
+
+    /// The next encoded rollout the actor sent, without waiting.
+    pub fn try_recv(&self) -> Option<Vec<u8>> {
+        self.rollouts.try_recv().ok()
+    }
+}
+
+impl Link for SerialLink {
+    fn first_weights(&mut self, _stop: &AtomicBool) -> Result<Option<Weights>> {
+        // The learner publishes its first version before it starts the actor.
+        take(&self.weights).and_then(|p| self.gate.accept(&p)).map(Some).context(
+            "serial mode: no valid weights from the learner before the actor started (a bug in the serial driver)",
+        )
+    }
+
+    fn newer_weights(&mut self) -> Option<Weights> {
+        take(&self.weights).and_then(|p| self.gate.accept(&p))
+    }
+
+    fn paused(&self) -> bool {
+        // The learner and the actor step in turn: a backlog cannot build up.
+        false
+    }
+
+    fn send_rollout(&mut self, rollout: &Rollout, _stop: &AtomicBool) -> Option<usize> {
+        let bytes = match self.codec.encode(rollout) {
+            Ok(b) => b,
+            Err(e) => {
+                tracing::warn!("encoding a rollout: {e}");
+                return None;
+            }
+        };
+        let len = bytes.len();
+        self.rollouts.send(bytes).ok().map(|()| len)
+    }
+
+    fn send_stats(&mut self, _stats: &Stats) {
+        // Nobody listens in one process: the learner reads the actor's counts from its rollouts.
+    }
+
+    fn weights_rejected(&self) -> u64 {
+        self.gate.rejected()
+    }
+
+    fn close(self) {}
 }

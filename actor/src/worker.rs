@@ -8,7 +8,8 @@
 //! broadcast), then every newer broadcast, polled between steps. A learner restart is survived because
 //! the session reconnects on its own and the weight gate takes any version of a new learner epoch; a
 //! failed publication is logged and retried, never fatal. SIGINT and SIGTERM end the loop after the
-//! current step.
+//! current step. The learner's serial mode drives the same [`Actor`] over a
+//! [`crate::link::SerialLink`].
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -273,7 +274,7 @@ impl<L: Link> Actor<L> {
         Ok(Some(actor))
     }
 
-    /// Whether a stop was asked for (SIGINT, SIGTERM, or the owner's flag).
+    /// Whether a stop was asked for (SIGINT, SIGTERM, or the serial driver).
     pub fn stopped(&self) -> bool {
         self.stop.load(Ordering::SeqCst)
     }
@@ -508,4 +509,110 @@ pub fn run(args: &ActorArgs) -> Result<()> {
     }
     actor.report();
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::link::{serial_pair, SerialPeer};
+    use crate::testing::{tiny_rooms, TINY_ROOM};
+    use omt_common::config::Preset;
+    use omt_common::wire::{Rollout, Weights};
+
+    const EPOCH: u64 = 7;
+
+    fn config() -> Config {
+        let mut config = Config::preset(Preset::Quick);
+        config.env.dataset_dir = tiny_rooms();
+        config.env.rooms = vec![TINY_ROOM.into()];
+        config.model.memory = 4;
+        config.actor.envs = 2;
+        config.run.id = "unit-actor".into();
+        config
+    }
+
+    /// Weights `version` of a model as the learner builds it for `config`.
+    fn weights(config: &Config, version: u64) -> Weights {
+        let rooms = room_names(config);
+        let dataset = Dataset::open(&config.env.dataset_dir, &rooms, None).unwrap();
+        let scene_seed = dataset.rooms[0].meta.key.scene_seed;
+        let model = omt_sim::relations::build_model(
+            &config.model,
+            dataset.feature_dim() as i64,
+            Device::Cpu,
+            scene_seed,
+        )
+        .unwrap();
+        Weights::from_var_store(EPOCH, version, model.var_store()).unwrap()
+    }
+
+    fn received(codec: &Codec, peer: &SerialPeer) -> Vec<Rollout> {
+        std::iter::from_fn(|| peer.try_recv()).map(|p| codec.decode::<Rollout>(&p).unwrap()).collect()
+    }
+
+    #[test]
+    fn the_actor_loop_sends_valid_rollouts_and_follows_new_weights() {
+        tch::set_num_threads(1);
+        let config = config();
+        let codec = Codec::new(&config.run.id, config.zenoh.limits()).unwrap();
+        let (link, peer) = serial_pair(codec.clone());
+        peer.put_weights(codec.encode(&weights(&config, 0)).unwrap());
+        let stop = Arc::new(AtomicBool::new(false));
+        let mut actor = Actor::start(&config, 3, link, stop).unwrap().expect("weights were there");
+        assert_eq!(actor.policy(), (EPOCH, 0));
+
+        let mut sent = 0;
+        for _ in 0..12 {
+            sent += actor.step().unwrap().sent;
+        }
+        let first = received(&codec, &peer);
+        assert_eq!(first.len(), sent);
+        // Two environments, five steps per rollout at most: twelve steps close at least two each.
+        assert!(first.len() >= 4, "{} rollouts", first.len());
+        let f = first[0].feature_dim as usize;
+        let context_len = config.model.memory - 1;
+        for r in &first {
+            assert_eq!((r.actor, r.policy_epoch, r.policy_version), (3, EPOCH, 0));
+            assert!(r.env < 2);
+            let n = r.steps.len();
+            assert!((1..=config.a3c.max_t).contains(&n), "{n} steps");
+            assert!(r.context as usize <= context_len);
+            // The memory prefix, the acted frames and the successor.
+            let frames = r.context as usize + n + 1;
+            assert_eq!(r.features.to_f32().len(), frames * f);
+            assert_eq!(r.grids.to_f32().len(), frames * GRID_CELLS);
+            assert_eq!(r.target.word.len(), WORD_DIM);
+            assert!(r.steps.actions.iter().all(|&a| (a as usize) < NUM_ACTIONS));
+            assert!(r.steps.behaviour_logp.iter().all(|&l| l.is_finite() && l <= 0.0));
+            // A rollout shorter than max_t ended its episode (no weight change has cut one yet).
+            assert!(n == config.a3c.max_t || r.ends_episode(), "{r:?}");
+            assert_eq!(r.episode.is_some(), r.ends_episode());
+        }
+        let episodes = first.iter().filter(|r| r.episode.is_some()).count() as u64;
+        assert_eq!(actor.counts().episodes, episodes);
+        assert_eq!(actor.counts().steps, 24);
+
+        // A payload that fails validation is counted and changes nothing; version 1 is picked up at the
+        // next step and cuts the open rollouts.
+        peer.put_weights(b"not weights".to_vec());
+        actor.step().unwrap();
+        assert_eq!(actor.policy(), (EPOCH, 0));
+        peer.put_weights(codec.encode(&weights(&config, 1)).unwrap());
+        for _ in 0..6 {
+            actor.step().unwrap();
+        }
+        assert_eq!(actor.policy(), (EPOCH, 1));
+        let later = received(&codec, &peer);
+        assert!(later.iter().any(|r| r.policy_version == 1), "no rollout of version 1");
+        for env in 0..2 {
+            let versions: Vec<u64> =
+                later.iter().filter(|r| r.env == env).map(|r| r.policy_version).collect();
+            assert!(versions.windows(2).all(|w| w[0] <= w[1]), "env {env}: {versions:?}");
+        }
+        let report = actor.report();
+        assert_eq!(report.weights_rejected, 1);
+        assert_eq!(report.counts.published as usize, first.len() + later.len());
+        assert_eq!(report.counts.steps, 2 * (12 + 1 + 6));
+        assert_eq!(report.policy, (EPOCH, 1));
+    }
 }

@@ -334,6 +334,10 @@ struct TrainCli {
     /// Record only batches trained at least this many seconds after the start.
     #[arg(long, default_value_t = 0.0)]
     record_after_s: f64,
+    /// Serial mode, for tests and debugging: one actor and the learner step in turn in this process,
+    /// without Zenoh (the same code paths; slower than separate processes).
+    #[arg(long)]
+    serial: bool,
 }
 
 /// Parses the command line and runs.
@@ -353,6 +357,7 @@ pub fn run() -> Result<()> {
                 record_rollouts: t.record_rollouts,
                 record_max_mb: t.record_max_mb,
                 record_after_s: t.record_after_s,
+                serial: t.serial,
             })?;
             println!("{}", serde_json::to_string(&summary)?);
             Ok(())

@@ -7,7 +7,8 @@
 //! disk). [`flow`] asks actors to pause while the learner's queue is long; [`replay`] measures the learner
 //! alone on a recorded rollout stream. [`train`] joins them into the `omt-learner train` process
 //! ([`train::Learner`], its metrics lines in [`metrics`]; the private `link` is where its rollouts come
-//! from and its weights go, `supervisor` restarts local actors).
+//! from and its weights go, `supervisor` restarts local actors); [`serial`] runs it with one actor in the
+//! same process.
 
 pub mod a3c;
 pub mod accounting;
@@ -25,6 +26,7 @@ pub mod plot;
 pub mod replay;
 pub mod rmsprop;
 pub mod schedule;
+pub mod serial;
 mod supervisor;
 pub mod tables;
 pub mod train;

@@ -4,7 +4,10 @@
 //! Over Zenoh ([`ZenohLink`]) a Tokio task drains the rollout inbox all the time, because Zenoh closes
 //! a `Block` sender's link after about 5 s of waiting: it admits each payload ([`Counters::admit`]:
 //! decode, validate, policy-lag check) and queues the accepted rollouts; weights go out on the
-//! [`BackgroundPublisher`]'s thread; heartbeats carry the flow-control flag.
+//! [`BackgroundPublisher`]'s thread; heartbeats carry the flow-control flag. In serial mode
+//! ([`Link::Serial`], `omt-learner train --serial`) the encoded rollouts of the one in-process actor are
+//! admitted by the same [`Shared::admit`] when the loop collects them, and each weights version is
+//! encoded and handed to the actor as a broadcast would be.
 
 use std::collections::VecDeque;
 use std::future::IntoFuture;
@@ -13,6 +16,7 @@ use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
+use omt_actor::link::SerialPeer;
 use omt_common::config::Config;
 use omt_common::wire::{keys, Codec, Rollout, Sender, Stats, Weights};
 use zenoh::pubsub::Publisher;
@@ -167,33 +171,65 @@ impl ZenohLink {
     }
 }
 
+/// The serial-mode side: the learner's end of the in-process channel to its one actor.
+pub(crate) struct SerialEnd {
+    codec: Codec,
+    peer: SerialPeer,
+    stats: PublisherStats,
+    max_lag: u64,
+    recording: bool,
+}
+
+impl SerialEnd {
+    /// The learner's end `peer` for `codec`'s run, admitting rollouts up to `max_lag` versions old.
+    pub(crate) fn new(codec: Codec, peer: SerialPeer, max_lag: u64, recording: bool) -> SerialEnd {
+        SerialEnd { codec, peer, stats: PublisherStats::default(), max_lag, recording }
+    }
+}
+
 /// Where the learner's rollouts come from and its weights go (see the module docs).
 pub(crate) enum Link {
     /// The learner process over Zenoh.
     Zenoh(ZenohLink),
+    /// One in-process actor (serial mode).
+    Serial(SerialEnd),
 }
 
 impl Link {
-    /// Hands weights `w` to the actors: the publisher thread sends them (and counts them once sent).
-    pub(crate) fn offer(&mut self, w: Weights) {
+    /// Hands weights `w` to the actors: the publisher thread sends them (and counts them once sent); in
+    /// serial mode they are encoded and put where the actor looks for a newer broadcast.
+    pub(crate) fn offer(&mut self, shared: &Shared, w: Weights) -> Result<()> {
         match self {
             Link::Zenoh(z) => z.publisher.offer(w),
-        }
-    }
-
-    /// Waits until the first version is out (and served to queries), so no local actor starts before it.
-    pub(crate) fn flush_first(&self) -> Result<()> {
-        let Link::Zenoh(z) = self;
-        if !z.publisher.flush(Duration::from_secs(30)) {
-            bail!("publishing the first weights took over 30 s");
+            Link::Serial(s) => {
+                let since = Instant::now();
+                let bytes =
+                    s.codec.encode(&w).with_context(|| format!("encoding weights version {}", w.version))?;
+                s.stats.last_bytes = bytes.len();
+                s.peer.put_weights(bytes);
+                s.stats.published += 1;
+                s.stats.busy += since.elapsed();
+                lock(&shared.counters).weights_published += 1;
+            }
         }
         Ok(())
     }
 
-    /// Publishes the learner's heartbeat.
+    /// Waits until the first version is out (and served to queries), so no local actor starts before it.
+    pub(crate) fn flush_first(&self) -> Result<()> {
+        if let Link::Zenoh(z) = self {
+            if !z.publisher.flush(Duration::from_secs(30)) {
+                bail!("publishing the first weights took over 30 s");
+            }
+        }
+        Ok(())
+    }
+
+    /// Publishes the learner's heartbeat (serial mode has nobody to tell).
     pub(crate) fn heartbeat(&self, shared: &Shared) {
-        let Link::Zenoh(z) = self;
-        z.rt.block_on(send_heartbeat(&z.stats_pub, &z.codec, &shared.heartbeat()));
+        if let Link::Zenoh(z) = self {
+            z.rt.block_on(send_heartbeat(&z.stats_pub, &z.codec, &shared.heartbeat()));
+        }
     }
 
     /// Restarts local actors that exited.
@@ -211,7 +247,7 @@ impl Link {
         mut command: Vec<String>,
         listen: &[String],
     ) -> Result<()> {
-        let Link::Zenoh(z) = self;
+        let Link::Zenoh(z) = self else { bail!("--local-actors needs the Zenoh transport (drop --serial)") };
         for e in listen {
             command.extend(["--connect".to_owned(), e.replace("0.0.0.0", "127.0.0.1")]);
         }
@@ -219,9 +255,23 @@ impl Link {
         Ok(())
     }
 
-    /// How long the loop waits for a rollout when its queue is empty.
+    /// Admits what arrived in serial mode (over Zenoh, the inbox task does it as payloads arrive).
+    pub(crate) fn collect(&mut self, shared: &Shared, epoch: u64) {
+        if let Link::Serial(s) = self {
+            while let Some(payload) = s.peer.try_recv() {
+                // Nobody to pause: the actor and the learner step in turn.
+                let _ = shared.admit(&s.codec, payload, epoch, s.max_lag, s.recording);
+            }
+        }
+    }
+
+    /// How long the loop waits for a rollout when its queue is empty: none in serial mode, where nothing
+    /// arrives while the learner waits.
     pub(crate) fn patience(&self) -> Duration {
-        Duration::from_millis(200)
+        match self {
+            Link::Zenoh(_) => Duration::from_millis(200),
+            Link::Serial(_) => Duration::ZERO,
+        }
     }
 
     /// Ends the link: kills local actors, stops the inbox, sends what the publisher still holds, closes
@@ -243,6 +293,7 @@ impl Link {
                 }
                 (stats, restarts)
             }
+            Link::Serial(s) => (s.stats, 0),
         }
     }
 }

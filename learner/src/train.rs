@@ -7,6 +7,7 @@
 //! calling thread runs the loop: take up to `batch_max_rollouts` queued rollouts, update at the linearly
 //! decayed learning rate (a function of frames, the real environment steps consumed), publish new weights
 //! every `publish_interval_ms`, write the metrics, checkpoint every `checkpoint_every_updates` updates.
+//! `--serial` runs the same loop with one in-process actor instead ([`crate::serial`]).
 //!
 //! The run folder holds `config.toml` (the resolved config), `updates.jsonl` (one line per update),
 //! `episodes.jsonl` (one line per finished episode; both [`crate::metrics`]), the checkpoints and, at the
@@ -23,6 +24,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
+use omt_actor::link::{serial_pair, SerialLink};
 use omt_common::config::Config;
 use omt_common::model::{Model, ModelKind};
 use omt_common::objects::OBJECT_NAMES;
@@ -31,9 +33,11 @@ use tch::Device;
 
 use crate::accounting::Counters;
 use crate::batcher::build;
+#[cfg(test)]
+use crate::batcher::Batch;
 use crate::broadcast::{publish_interval, PublisherStats};
 use crate::checkpoint::{self, Checkpoint, Meta};
-use crate::link::{lock, Link, Queued, Shared, ZenohLink};
+use crate::link::{lock, Link, Queued, SerialEnd, Shared, ZenohLink};
 use crate::metrics::{EpisodeLine, Lines, UpdateLine};
 use crate::replay::Recorder;
 use crate::rmsprop::RmsProp;
@@ -70,6 +74,9 @@ pub struct TrainArgs {
     pub record_max_mb: u64,
     /// Record only the batches trained this many seconds after the start (a benchmark's steady state).
     pub record_after_s: f64,
+    /// Serial mode: one actor and the learner step in turn in this process, without Zenoh
+    /// ([`crate::serial`]).
+    pub serial: bool,
 }
 
 /// What a finished `train` reports (also written to `summary.json`).
@@ -371,11 +378,13 @@ struct Setup {
 /// id, the resolved config written out.
 fn open_run(args: &TrainArgs) -> Result<Run> {
     let mut config = Config::load(&args.config)?;
-    if !args.listen.is_empty() {
-        config.zenoh.learner.listen = args.listen.clone();
+    if !args.serial {
+        if !args.listen.is_empty() {
+            config.zenoh.learner.listen = args.listen.clone();
+        }
+        config.zenoh.learner.listen =
+            config.zenoh.learner.listen.iter().map(|e| resolve_port(e)).collect::<Result<_>>()?;
     }
-    config.zenoh.learner.listen =
-        config.zenoh.learner.listen.iter().map(|e| resolve_port(e)).collect::<Result<_>>()?;
     let dir = run_folder(&config, args)?;
     std::fs::create_dir_all(&dir).with_context(|| format!("creating run folder {}", dir.display()))?;
     if config.run.id.is_empty() {
@@ -446,6 +455,10 @@ fn setup(args: &TrainArgs) -> Result<Setup> {
     Ok(Setup { run, net, at, shared, recorder, codec })
 }
 
+/// A test's look at every batch, with the model it is about to update.
+#[cfg(test)]
+pub(crate) type Probe = Box<dyn FnMut(&Model, &Batch)>;
+
 /// The learner's loop, one [`Learner::step`] at a time.
 ///
 /// One step, in order: the stop checks (signal, frame budget, `--max-seconds`); supervising local actors;
@@ -474,6 +487,9 @@ pub struct Learner {
     /// Bytes of one weights version.
     weight_bytes: usize,
     dropped_in_queue: u64,
+    /// Sees every batch before its update (tests).
+    #[cfg(test)]
+    pub(crate) probe: Option<Probe>,
 }
 
 impl Learner {
@@ -505,6 +521,32 @@ impl Learner {
         learner.start_local_actors()?;
         learner.clocks = Clocks::new(&learner.run.config);
         Ok(learner)
+    }
+
+    /// Starts the learner of `args` in serial mode: as [`Learner::start`], but its rollouts come from and
+    /// its weights go to the returned in-process link, for the one actor of [`crate::serial`]. `stop`
+    /// ends the loop like a signal.
+    pub fn start_serial(args: &TrainArgs, stop: Arc<AtomicBool>) -> Result<(Learner, SerialLink)> {
+        if args.local_actors > 0 {
+            bail!("--serial runs its one actor in this process (fix: drop --local-actors)");
+        }
+        if !args.listen.is_empty() {
+            bail!("--serial opens no Zenoh session (fix: drop --listen)");
+        }
+        let s = setup(args)?;
+        let (actor_end, peer) = serial_pair(s.codec.clone());
+        let end =
+            SerialEnd::new(s.codec.clone(), peer, s.run.config.a3c.max_policy_lag, s.recorder.is_some());
+        let mut learner = Learner::assemble(s, Link::Serial(end), stop)?;
+        learner.publish()?;
+        tracing::info!(
+            "serial mode: one actor in this process, run id {}, epoch {}, weights version {}",
+            learner.run.id,
+            learner.run.epoch,
+            learner.at.version
+        );
+        learner.clocks = Clocks::new(&learner.run.config);
+        Ok((learner, actor_end))
     }
 
     fn assemble(s: Setup, link: Link, stop: Arc<AtomicBool>) -> Result<Learner> {
@@ -542,6 +584,8 @@ impl Learner {
             seen: HashMap::new(),
             weight_bytes,
             dropped_in_queue: 0,
+            #[cfg(test)]
+            probe: None,
         })
     }
 
@@ -578,12 +622,17 @@ impl Learner {
         (self.at.frames, self.at.updates, self.at.version)
     }
 
+    /// Counts the time since the loop's last lap as waiting for rollouts: serial mode calls it after the
+    /// actor's turn, which is what the learner waits for there.
+    pub fn waited(&mut self) {
+        self.times.wait += lap(&mut self.clocks.mark);
+    }
+
     /// Copies the weights out as version `at.version` and hands them to the actors.
     fn publish(&mut self) -> Result<()> {
         let w = Weights::from_var_store(self.run.epoch, self.at.version, self.net.model.var_store())?;
         self.shared.version.store(self.at.version, Ordering::SeqCst);
-        self.link.offer(w);
-        Ok(())
+        self.link.offer(&self.shared, w)
     }
 
     fn heartbeat(&mut self) {
@@ -638,6 +687,7 @@ impl Learner {
 
     /// The next batch and whether taking it changed the flow-control flag.
     fn take_batch(&mut self) -> (Vec<Queued>, bool) {
+        self.link.collect(&self.shared, self.run.epoch);
         let shared = self.shared.clone();
         let mut q = lock(&shared.queue);
         let patience = self.link.patience();
@@ -755,6 +805,10 @@ impl Learner {
         let (n, c) = (&mut self.net, &self.run.config);
         let b = build(batch, n.context, n.feature_dim, n.lstm_shape, c.a3c.gamma, c.env.clip_rewards, n.dev)?;
         self.times.build += lap(&mut self.clocks.mark);
+        #[cfg(test)]
+        if let Some(probe) = &mut self.probe {
+            probe(&n.model, &b);
+        }
         let stats = update(&mut n.model, &mut n.opt, std::slice::from_ref(&b), &c.a3c, self.at.lr)?;
         self.times.update += lap(&mut self.clocks.mark);
         Ok(Some(stats))
@@ -892,8 +946,11 @@ fn log_summary(summary: &Summary, publisher: &PublisherStats) {
     );
 }
 
-/// Runs `omt-learner train`.
+/// Runs `omt-learner train`: the Zenoh learner, or serial mode with `--serial`.
 pub fn train(args: &TrainArgs) -> Result<Summary> {
+    if args.serial {
+        return crate::serial::train(args);
+    }
     let mut learner = Learner::start(args)?;
     while !matches!(learner.step()?, Step::Stopped(_)) {}
     learner.finish()
