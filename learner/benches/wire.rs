@@ -10,7 +10,7 @@ use omt_common::model::{Model, ModelConfig, RolloutBatch};
 use omt_common::wire::{
     Codec, EpisodeSummary, Floats, Limits, Precision, Rollout, Steps, Target, Weights, GRID_CELLS, WORD_DIM,
 };
-use omt_learner::a3c::{a3c_loss, n_step_returns, step_flags, LossCoefs, Trajectory};
+use omt_learner::a3c::{actor_critic_loss, n_step_returns, step_flags, LossCoefs, Trajectory};
 use tch::{Device, Kind, Tensor};
 
 /// Deterministic values in [0, scale), like post-ReLU pooled features.
@@ -160,15 +160,8 @@ fn f16_effect() {
         let adv = &returns - &v_det;
         let actions = Tensor::ones([r, n], (Kind::Int64, Device::Cpu));
         let mask = Tensor::ones([r, n], (Kind::Float, Device::Cpu));
-        let loss = a3c_loss(
-            &out.logits,
-            &v,
-            &actions,
-            &returns,
-            &adv,
-            &mask,
-            LossCoefs { value: 0.25, entropy: 0.01 },
-        );
+        let coefs = LossCoefs { value: 0.25, entropy: 0.01 };
+        let loss = actor_critic_loss(&out.logits, &v, &actions, &returns, &adv, &mask, coefs, None);
         (out.logits, out.values, loss.total.double_value(&[]))
     };
     let (l32, v32, loss32) = run(Precision::F32);

@@ -120,22 +120,6 @@ pub struct Loss {
     pub entropy: Tensor,
 }
 
-/// The reference A3C loss over `[B, T]` steps, summed over steps and averaged over rollouts:
-/// `logits` `[B, T, 9]` and `values` `[B, T]` with gradient; `actions` `[B, T]` i64; `value_targets` and
-/// `advantages` `[B, T]` without gradient (n-step returns and R - V, or V-trace's vs and pg advantages);
-/// `mask` `[B, T]` is 1 on real steps and 0 on the padding of rollouts shorter than T, which adds nothing.
-pub fn a3c_loss(
-    logits: &Tensor,
-    values: &Tensor,
-    actions: &Tensor,
-    value_targets: &Tensor,
-    advantages: &Tensor,
-    mask: &Tensor,
-    coefs: LossCoefs,
-) -> Loss {
-    actor_critic_loss(logits, values, actions, value_targets, advantages, mask, coefs, None)
-}
-
 /// The surrogate of PPO (Schulman 2017) in place of A3C's `log pi(a) A`: the behaviour policy's
 /// log-probabilities of the taken actions `[B, T]` and the ratio clip epsilon.
 #[derive(Clone, Copy)]
@@ -146,7 +130,11 @@ pub struct Surrogate<'a> {
     pub clip: f64,
 }
 
-/// [`a3c_loss`], or with `surrogate` the clipped PPO objective
+/// The reference A3C loss over `[B, T]` steps, summed over steps and averaged over rollouts:
+/// `logits` `[B, T, 9]` and `values` `[B, T]` with gradient; `actions` `[B, T]` i64; `value_targets` and
+/// `advantages` `[B, T]` without gradient (n-step returns and R - V, or V-trace's vs and pg advantages);
+/// `mask` `[B, T]` is 1 on real steps and 0 on the padding of rollouts shorter than T, which adds nothing.
+/// With `surrogate` the policy term is the clipped PPO objective
 /// `-min(rho A, clip(rho, 1 - eps, 1 + eps) A)` with rho = pi(a) / mu(a), as Sample Factory's APPO.
 #[allow(clippy::too_many_arguments)]
 pub fn actor_critic_loss(
@@ -328,7 +316,8 @@ mod tests {
         let targets = t(&[&[2.0, 0.0]]);
         let adv = t(&[&[1.0, -2.0]]);
         let coefs = LossCoefs { value: 0.25, entropy: 0.01 };
-        let l = a3c_loss(&logits, &values, &actions, &targets, &adv, &t(&[&[1.0, 1.0]]), coefs);
+        let l =
+            actor_critic_loss(&logits, &values, &actions, &targets, &adv, &t(&[&[1.0, 1.0]]), coefs, None);
         let ln9 = 9f64.ln();
         assert!((l.policy.double_value(&[]) - (ln9 * 1.0 - ln9 * 2.0)).abs() < 1e-5);
         assert!((l.value.double_value(&[]) - 0.25 * (1.0 + 4.0)).abs() < 1e-6);
@@ -336,7 +325,8 @@ mod tests {
         let total = -ln9 + 1.25 - 0.01 * 2.0 * ln9;
         assert!((l.total.double_value(&[]) - total).abs() < 1e-5);
         // A masked second step leaves only the first step's terms.
-        let l = a3c_loss(&logits, &values, &actions, &targets, &adv, &t(&[&[1.0, 0.0]]), coefs);
+        let l =
+            actor_critic_loss(&logits, &values, &actions, &targets, &adv, &t(&[&[1.0, 0.0]]), coefs, None);
         assert!((l.policy.double_value(&[]) - ln9).abs() < 1e-5);
         assert!((l.value.double_value(&[]) - 0.25).abs() < 1e-6);
         assert!((l.entropy.double_value(&[]) - ln9).abs() < 1e-5);

@@ -14,13 +14,12 @@
 //! each step checked against the model, and scored with eval's metrics (docs/evaluation.md).
 
 use std::collections::VecDeque;
-use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 use omt_common::action::{Action, NUM_ACTIONS};
 use omt_common::config::Config;
 use omt_common::objects::{ObjectId, RoomType, OBJECT_NAMES};
@@ -573,18 +572,10 @@ struct Progress {
 
 impl Progress {
     fn new(total: usize) -> Progress {
-        let bar = if std::io::stderr().is_terminal() {
-            let bar = ProgressBar::new(total as u64);
-            bar.set_style(
-                ProgressStyle::with_template(
-                    "{elapsed_precise} [{wide_bar}] {pos}/{len} tasks ETA {eta} {msg}",
-                )
-                .unwrap_or_else(|_| ProgressStyle::default_bar()),
-            );
-            bar
-        } else {
-            ProgressBar::hidden()
-        };
+        let bar = crate::eval::terminal_bar(
+            total as u64,
+            "{elapsed_precise} [{wide_bar}] {pos}/{len} tasks ETA {eta} {msg}",
+        );
         let now = Instant::now();
         Progress { bar, total, started: now, last_log: now }
     }
@@ -880,20 +871,7 @@ pub fn summary_markdown(s: &OracleSummary) -> String {
 
 fn write_outputs(dir: &Path, records: &[OracleRecord], summary: &OracleSummary) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating the output folder {}", dir.display()))?;
-    let path = dir.join("episodes.jsonl");
-    let mut text = String::new();
-    for r in records {
-        text.push_str(&serde_json::to_string(r)?);
-        text.push('\n');
-    }
-    std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
-    let path = dir.join("summary.json");
-    std::fs::write(&path, serde_json::to_string_pretty(summary)?)
-        .with_context(|| format!("writing {}", path.display()))?;
-    let path = dir.join("summary.md");
-    std::fs::write(&path, summary_markdown(summary))
-        .with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
+    crate::eval::write_run_outputs(dir, records, summary, &summary_markdown(summary))
 }
 
 #[cfg(test)]

@@ -16,14 +16,13 @@
 //! processes (`supervisor.rs`).
 
 use std::collections::HashMap;
-use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{bail, Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 use omt_actor::link::{serial_pair, SerialLink};
 use omt_common::config::Config;
 use omt_common::model::{Model, ModelKind};
@@ -556,19 +555,11 @@ impl Learner {
         let update_lines = Lines::open(&run.dir.join("updates.jsonl"))?;
         let episode_lines = Lines::open(&run.dir.join("episodes.jsonl"))?;
         let tb = crate::tb::TbWriter::create(&run.dir.join(crate::tb::TB_DIR))?;
-        let bar = if std::io::stderr().is_terminal() {
-            let bar = ProgressBar::new(at.end_frames);
-            bar.set_style(
-                ProgressStyle::with_template(
-                    "{elapsed_precise} [{wide_bar}] {pos}/{len} frames {per_sec} ETA {eta} {msg}",
-                )
-                .unwrap_or_else(|_| ProgressStyle::default_bar()),
-            );
-            bar.set_position(at.frames);
-            bar
-        } else {
-            ProgressBar::hidden()
-        };
+        let bar = crate::eval::terminal_bar(
+            at.end_frames,
+            "{elapsed_precise} [{wide_bar}] {pos}/{len} frames {per_sec} ETA {eta} {msg}",
+        );
+        bar.set_position(at.frames);
         // The weight traffic budget: the size of one version.
         let weight_bytes = net.model.var_store().variables().values().map(|t| t.numel() * 4).sum();
         Ok(Learner {

@@ -379,18 +379,10 @@ struct Progress {
 
 impl Progress {
     fn new(total: usize) -> Progress {
-        let bar = if std::io::stderr().is_terminal() {
-            let bar = ProgressBar::new(total as u64);
-            bar.set_style(
-                ProgressStyle::with_template(
-                    "{elapsed_precise} [{wide_bar}] {pos}/{len} episodes {per_sec} ETA {eta} {msg}",
-                )
-                .unwrap_or_else(|_| ProgressStyle::default_bar()),
-            );
-            bar
-        } else {
-            ProgressBar::hidden()
-        };
+        let bar = terminal_bar(
+            total as u64,
+            "{elapsed_precise} [{wide_bar}] {pos}/{len} episodes {per_sec} ETA {eta} {msg}",
+        );
         let now = Instant::now();
         Progress { bar, total, done: 0, steps: 0, successes: 0, started: now, last_log: now }
     }
@@ -579,6 +571,17 @@ pub fn summary_markdown(s: &EvalSummary) -> String {
 }
 
 fn write_outputs(dir: &Path, records: &[EpisodeRecord], summary: &EvalSummary) -> Result<()> {
+    write_run_outputs(dir, records, summary, &summary_markdown(summary))
+}
+
+/// Writes an evaluation-like output folder: `episodes.jsonl` (one record a line), `summary.json` and
+/// `summary.md` (eval and oracle write the same three files).
+pub fn write_run_outputs<R: serde::Serialize, S: serde::Serialize>(
+    dir: &Path,
+    records: &[R],
+    summary: &S,
+    markdown: &str,
+) -> Result<()> {
     let path = dir.join("episodes.jsonl");
     let mut text = String::new();
     for r in records {
@@ -590,7 +593,17 @@ fn write_outputs(dir: &Path, records: &[EpisodeRecord], summary: &EvalSummary) -
     std::fs::write(&path, serde_json::to_string_pretty(summary)?)
         .with_context(|| format!("writing {}", path.display()))?;
     let path = dir.join("summary.md");
-    std::fs::write(&path, summary_markdown(summary))
-        .with_context(|| format!("writing {}", path.display()))?;
+    std::fs::write(&path, markdown).with_context(|| format!("writing {}", path.display()))?;
     Ok(())
+}
+
+/// A progress bar drawn with `template` when stderr is a terminal, else a hidden one (the caller then
+/// logs a line now and then): the one bar style of train, eval and oracle.
+pub fn terminal_bar(len: u64, template: &str) -> ProgressBar {
+    if !std::io::stderr().is_terminal() {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(len);
+    bar.set_style(ProgressStyle::with_template(template).unwrap_or_else(|_| ProgressStyle::default_bar()));
+    bar
 }
