@@ -95,6 +95,9 @@ mod tests {
         config.env.dataset_dir = tiny_rooms();
         config.env.rooms = vec![TINY_ROOM.into()];
         config.model.memory = 4;
+        // Short episodes, so that a run of 150 frames ends several whatever the fresh policy's taste for
+        // Done (tch's Kaiming draw of the quick preset rarely chooses it at first).
+        config.env.train_episode_cap = 20;
         config.actor.envs = 2;
         config.run.dir = dir.join("runs");
         config.learner.checkpoint_every_updates = 5;
