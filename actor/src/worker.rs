@@ -496,11 +496,7 @@ pub fn run(args: &ActorArgs) -> Result<()> {
     let config = load_config(args)?;
     tch::set_num_threads(config.actor.threads as i32);
     set_niceness(config.actor.nice);
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()
-        .context("starting the Tokio runtime")?;
+    let rt = omt_common::cli::small_runtime()?;
     let stop = omt_common::cli::stop_flag(&rt)?;
     let codec = Codec::new(&config.run.id, config.zenoh.limits()).map_err(anyhow::Error::msg)?;
     let link = ZenohLink::open(rt, &config, codec, args.actor_id)?;

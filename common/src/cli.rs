@@ -28,6 +28,16 @@ pub fn main(run: impl FnOnce() -> anyhow::Result<()>) -> ExitCode {
     }
 }
 
+/// A Tokio runtime with one worker thread: the actor's Zenoh session and the signal handlers need no
+/// more, and the CPU stays with libtorch.
+pub fn small_runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .context("starting the Tokio runtime")
+}
+
 /// A flag that a task of `rt` sets on SIGINT or SIGTERM, so that a process's loop can stop cleanly
 /// (final checkpoint, summary) instead of dying mid-write.
 pub fn stop_flag(rt: &tokio::runtime::Runtime) -> anyhow::Result<Arc<AtomicBool>> {

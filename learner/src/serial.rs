@@ -64,11 +64,7 @@ impl Serial {
 /// Runs `omt-learner train --serial` until the frame or time budget, SIGINT or SIGTERM.
 pub fn train(args: &TrainArgs) -> Result<Summary> {
     // Only the signal handlers run on this runtime.
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()
-        .context("starting the Tokio runtime")?;
+    let rt = omt_common::cli::small_runtime()?;
     let stop = omt_common::cli::stop_flag(&rt)?;
     let mut serial = Serial::start(args, stop)?;
     while !matches!(serial.step()?, Step::Stopped(_)) {}
