@@ -3,10 +3,11 @@
 //! into three LSTM layers whose state is carried across steps and reset at episode end. The target
 //! enters both only through the grid.
 
-use tch::nn::{self, Module, RNN};
+use tch::nn;
 use tch::Tensor;
 
 use super::parts::{BaselineGridEncoder, Head, SceneEncoder, BASELINE_GRID_OUT};
+use super::precision::{like, linear};
 use super::ModelConfig;
 
 /// Width of the scene encoder, the merge layer and the head.
@@ -48,7 +49,7 @@ impl Baseline {
         let b = stack.size()[0];
         let v = self.scene.forward_leading(&stack.reshape([b, -1]));
         let o = self.grid.forward(grids);
-        self.head.forward(&self.merge.forward(&Tensor::cat(&[v, o], 1)).relu())
+        self.head.forward(&linear(&self.merge, &Tensor::cat(&[v, o], 1)).relu())
     }
 }
 
@@ -59,7 +60,9 @@ pub struct BaselineLstm {
     scene: SceneEncoder,
     grid: BaselineGridEncoder,
     merge: nn::Linear,
-    lstm: nn::LSTM,
+    /// The LSTM's variables in libtorch's order (`weight_ih_l0`, `weight_hh_l0`, `bias_ih_l0`,
+    /// `bias_hh_l0`, then the next layer), made by `nn::lstm`, which names them as PyTorch does.
+    lstm: Vec<Tensor>,
     pub(crate) head: Head,
     layers: i64,
     hidden: i64,
@@ -71,11 +74,20 @@ impl BaselineLstm {
     pub fn new(p: &nn::Path, config: &ModelConfig, feature_dim: i64) -> Self {
         let (layers, hidden) = (config.lstm_layers as i64, config.lstm_hidden as i64);
         let rnn = nn::RNNConfig { num_layers: layers, batch_first: true, ..Default::default() };
+        let path = p / "lstm";
+        nn::lstm(&path, HIDDEN, hidden, rnn);
+        let lstm = (0..layers)
+            .flat_map(|l| ["weight_ih", "weight_hh", "bias_ih", "bias_hh"].map(|w| format!("{w}_l{l}")))
+            .map(|name| {
+                // nn::lstm has just made every one of these variables.
+                path.get(&name).unwrap_or_else(|| unreachable!("nn::lstm makes lstm.{name}"))
+            })
+            .collect();
         BaselineLstm {
             scene: SceneEncoder::new(p / "scene", feature_dim, HIDDEN),
             grid: BaselineGridEncoder::new(p / "grid"),
             merge: nn::linear(p / "merge", HIDDEN + BASELINE_GRID_OUT, HIDDEN, Default::default()),
-            lstm: nn::lstm(p / "lstm", HIDDEN, hidden, rnn),
+            lstm,
             head: Head::new(p, hidden, HIDDEN),
             layers,
             hidden,
@@ -91,14 +103,25 @@ impl BaselineLstm {
     pub fn embed(&self, features: &Tensor, grids: &Tensor) -> Tensor {
         let v = self.scene.forward(features);
         let o = self.grid.forward(grids);
-        self.merge.forward(&Tensor::cat(&[v, o], 1)).relu()
+        linear(&self.merge, &Tensor::cat(&[v, o], 1)).relu()
     }
 
     /// One step for a batch: `x [B, 512]` from [`Self::embed`], state `(h, c)` -> logits `[B, 9]`,
-    /// value `[B]`, next state.
+    /// value `[B]`, next state (the LSTM in the kind of `x`, its state cast to it).
     pub fn step(&self, x: &Tensor, h: &Tensor, c: &Tensor) -> (Tensor, Tensor, (Tensor, Tensor)) {
-        let state = nn::LSTMState((h.shallow_clone(), c.shallow_clone()));
-        let (out, nn::LSTMState((h, c))) = self.lstm.seq_init(&x.unsqueeze(1), &state);
+        let weights: Vec<Tensor> = self.lstm.iter().map(|w| like(w, x)).collect();
+        // As nn::LSTM's seq_init with its default config: biases, no dropout, one direction,
+        // batch first.
+        let (out, h, c) = x.unsqueeze(1).lstm(
+            &[like(h, x), like(c, x)],
+            &weights,
+            true,
+            self.layers,
+            0.0,
+            true,
+            false,
+            true,
+        );
         let (logits, value) = self.head.forward(&out.squeeze_dim(1));
         (logits, value, (h, c))
     }

@@ -11,6 +11,7 @@ pub mod baseline;
 pub mod init;
 pub mod omt;
 pub mod parts;
+pub mod precision;
 pub mod sp;
 pub mod transformer;
 pub mod weights;
@@ -27,6 +28,8 @@ use crate::action::NUM_ACTIONS;
 use crate::osm::{ObjectSceneMemory, OsmError, GRID_SIDE};
 use baseline::{Baseline, BaselineLstm};
 use omt::{CoreKind, Omt, OmtLayout};
+use precision::to;
+pub use precision::Precision;
 use sp::{SceneGraph, ScenePrior};
 
 /// Width of word vectors and of the Transformer (`d_model`).
@@ -287,6 +290,19 @@ pub struct Model {
     trim: bool,
     /// Slots per window of each group of windows of the last windowed forward pass.
     widths: std::sync::Mutex<Vec<usize>>,
+    /// The number format of [`Model::act`] and [`Model::learn_forward`].
+    precision: Precision,
+    /// bf16 acting: the network again over bf16 copies of the variables (see [`Model::act`]).
+    shadow: std::sync::Mutex<Option<Shadow>>,
+}
+
+/// The network over bf16 copies of the model's variables (the head's kept f32), for acting in bf16
+/// without casting every weight at every step; refreshed when the weights version changes.
+#[derive(Debug)]
+struct Shadow {
+    version: u64,
+    vs: VarStore,
+    net: Net,
 }
 
 /// One step of observations for K environments.
@@ -472,8 +488,30 @@ impl Model {
             )));
         }
         let vs = VarStore::new(device);
+        let net = Model::net(&vs, config, feature_dim, graph)?;
+        init::apply(&vs, config.init, config.policy_init_scale);
+        Ok(Model {
+            vs,
+            net,
+            config: config.clone(),
+            feature_dim,
+            version: 0,
+            trim: true,
+            widths: std::sync::Mutex::new(Vec::new()),
+            precision: Precision::F32,
+            shadow: std::sync::Mutex::new(None),
+        })
+    }
+
+    /// The network of `config` with its variables in `vs`.
+    fn net(
+        vs: &VarStore,
+        config: &ModelConfig,
+        feature_dim: i64,
+        graph: Option<&SceneGraph>,
+    ) -> Result<Net, ModelError> {
         let root = vs.root();
-        let net = match (config.kind, OmtLayout::of(config.kind)) {
+        Ok(match (config.kind, OmtLayout::of(config.kind)) {
             (_, Some(layout)) => Net::Omt(Omt::new(&root, config, layout, feature_dim)),
             (ModelKind::Random, _) => Net::Random,
             (ModelKind::Baseline, _) => Net::Baseline(Baseline::new(&root, config, feature_dim)),
@@ -484,17 +522,27 @@ impl Model {
                 Net::Sp(ScenePrior::new(&root, config, feature_dim, graph))
             }
             (kind, None) => return Err(ModelError::Config(format!("no network for kind {kind}"))),
-        };
-        init::apply(&vs, config.init, config.policy_init_scale);
-        Ok(Model {
-            vs,
-            net,
-            config: config.clone(),
-            feature_dim,
-            version: 0,
-            trim: true,
-            widths: std::sync::Mutex::new(Vec::new()),
         })
+    }
+
+    /// The number format [`Model::act`] and [`Model::learn_forward`] compute in (f32 unless set).
+    pub fn precision(&self) -> Precision {
+        self.precision
+    }
+
+    /// Sets the number format of [`Model::act`] and [`Model::learn_forward`]
+    /// (`actor.precision`, `learner.precision`). The variables stay f32 either way: in bf16 the
+    /// learner's forward casts them in the autograd graph, so their gradients, the optimizer and its
+    /// state stay f32, and the actor acts on bf16 copies made once per weights version (the head
+    /// stays f32 in both). Logits, values and attention weights are f32 in both formats; see
+    /// `docs/models.md` for how far bf16 ones are from f32 ones.
+    pub fn set_precision(&mut self, precision: Precision) {
+        self.precision = precision;
+        if precision == Precision::F32 {
+            if let Ok(mut shadow) = self.shadow.lock() {
+                *shadow = None;
+            }
+        }
     }
 
     /// The controller head's hidden ReLU activations of the last forward pass, `[N, hidden]` (None for
@@ -628,7 +676,9 @@ impl Model {
     }
 
     /// One step for K environments without gradient: stores `obs` in their memories (clearing those
-    /// whose episode starts), and returns logits `[K, 9]` and values `[K]`.
+    /// whose episode starts), and returns logits `[K, 9]` and values `[K]`. In bf16
+    /// ([`Model::set_precision`]) it runs on bf16 copies of the weights, made again after each
+    /// change of the weights version.
     pub fn act(
         &self,
         state: &mut ActorState,
@@ -642,14 +692,75 @@ impl Model {
         if obs.episode_start.len() != state.envs {
             return Err(OsmError::Flags { envs: state.envs, found: obs.episode_start.len() }.into());
         }
+        match self.precision {
+            Precision::F32 => self.act_on(&self.net, Kind::Float, state, obs, options),
+            Precision::Bf16 => {
+                // A panic while the copies were refreshed leaves their version stale, so they are
+                // refreshed again: the lock's poison carries no risk.
+                let mut slot = self.shadow.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+                let shadow = self.refreshed_shadow(&mut slot)?;
+                self.act_on(&shadow.net, Kind::BFloat16, state, obs, options)
+            }
+        }
+    }
+
+    /// The bf16 copies of the current weights in `slot`, made or refreshed when stale.
+    fn refreshed_shadow<'a>(&self, slot: &'a mut Option<Shadow>) -> Result<&'a Shadow, ModelError> {
+        let shadow = match slot.take() {
+            Some(s) => s,
+            None => {
+                let vs = VarStore::new(self.vs.device());
+                // sp's graph is two of its variables: the copy below overwrites these zeros.
+                let graph = SceneGraph {
+                    adjacency: vec![0.0; crate::objects::NUM_OBJECTS * crate::objects::NUM_OBJECTS],
+                    node_vectors: vec![0.0; crate::objects::NUM_OBJECTS * WORD_DIM as usize],
+                };
+                let net = tch::no_grad(|| Model::net(&vs, &self.config, self.feature_dim, Some(&graph)))?;
+                for (name, mut v) in vs.variables() {
+                    // The head computes in f32 (parts::Head); its three layers are its variables.
+                    if !matches!(name.split('.').next(), Some("head" | "policy" | "value")) {
+                        let bf16 = v.to_kind(Kind::BFloat16);
+                        tch::no_grad(|| v.set_data(&bf16));
+                    }
+                }
+                Shadow { version: self.version.wrapping_sub(1), vs, net }
+            }
+        };
+        let shadow = if shadow.version == self.version {
+            shadow
+        } else {
+            let master = self.vs.variables();
+            tch::no_grad(|| {
+                for (name, mut v) in shadow.vs.variables() {
+                    let source = master.get(&name).ok_or_else(|| ModelError::MissingTensor { name })?;
+                    v.f_copy_(source)?;
+                }
+                Ok::<(), ModelError>(())
+            })?;
+            Shadow { version: self.version, ..shadow }
+        };
+        Ok(slot.insert(shadow))
+    }
+
+    /// [`Model::act`] of `net` (this model's or its bf16 copy), computing in `kind`.
+    fn act_on(
+        &self,
+        net: &Net,
+        kind: Kind,
+        state: &mut ActorState,
+        obs: &Observations,
+        options: ActOptions,
+    ) -> Result<ActOutput, ModelError> {
+        let k = state.envs as i64;
         let train = options.dropout;
+        let (features, grids, targets) = (to(obs.features, kind), to(obs.grids, kind), to(obs.targets, kind));
         tch::no_grad(|| {
-            let (logits, values, attention) = match (&self.net, &mut state.kind) {
+            let (logits, values, attention) = match (net, &mut state.kind) {
                 (Net::Random, _) => {
                     (self.uniform(k), Tensor::zeros([k], (Kind::Float, self.vs.device())), None)
                 }
                 (Net::Sp(sp), _) => {
-                    let (l, v) = sp.forward(obs.features, obs.targets);
+                    let (l, v) = sp.forward(&features, &targets);
                     (l, v, None)
                 }
                 (Net::Baseline(b), StateKind::Memory { osm, .. }) => {
@@ -658,28 +769,28 @@ impl Model {
                     self.record_widths(vec![w]);
                     let w = w as i64;
                     let order = osm.slot_order().narrow(0, 0, w);
-                    let keep =
-                        osm.padding_mask().narrow(1, 0, w).logical_not().unsqueeze(-1).to_kind(Kind::Float);
-                    let (l, v) =
-                        b.forward(&(osm.features_physical().index_select(1, &order) * keep), obs.grids);
+                    let keep = osm.padding_mask().narrow(1, 0, w).logical_not().unsqueeze(-1).to_kind(kind);
+                    let stack = to(&osm.features_physical().index_select(1, &order), kind) * keep;
+                    let (l, v) = b.forward(&stack, &grids);
                     (l, v, None)
                 }
                 (Net::Lstm(l), StateKind::Recurrent { h, c }) => {
                     let keep = keep_mask(obs.episode_start, h.device()).view([1, k, 1]);
-                    let x = l.embed(obs.features, obs.grids);
+                    let x = l.embed(&features, &grids);
                     let (logits, v, (h2, c2)) = l.step(&x, &(&*h * &keep), &(&*c * &keep));
-                    *h = h2;
-                    *c = c2;
+                    // The state is kept (and shipped in rollouts) in f32.
+                    *h = to(&h2, Kind::Float);
+                    *c = to(&c2, Kind::Float);
                     (logits, v, None)
                 }
                 (Net::Omt(m), StateKind::Memory { osm, cache }) => {
                     let row = osm.push(obs.features, obs.grids, obs.episode_start)?;
                     let t = osm.capacity() as i64;
                     let slots = match cache.take() {
-                        Some(c) if c.version == self.version => {
+                        Some(c) if c.version == self.version && c.embeddings.kind() == kind => {
                             c.embeddings
                                 .narrow(1, row as i64, 1)
-                                .copy_(&m.embed(obs.features, obs.grids).unsqueeze(1));
+                                .copy_(&m.embed(&features, &grids).unsqueeze(1));
                             c
                         }
                         // Row by row, with the batch shape of the cached path, so both give
@@ -693,18 +804,18 @@ impl Model {
                                 .map(|row| {
                                     if read.contains(&row) {
                                         m.embed(
-                                            &osm.features_physical().select(1, row),
-                                            &osm.grids_physical().select(1, row),
+                                            &to(&osm.features_physical().select(1, row), kind),
+                                            &to(&osm.grids_physical().select(1, row), kind),
                                         )
                                     } else {
-                                        Tensor::zeros([k, m.embed_width()], (Kind::Float, self.vs.device()))
+                                        Tensor::zeros([k, m.embed_width()], (kind, self.vs.device()))
                                     }
                                 })
                                 .collect();
                             SlotCache {
                                 version: self.version,
                                 embeddings: Tensor::stack(&rows, 1),
-                                time_qkv: m.time_qkv(),
+                                time_qkv: m.time_qkv(kind),
                             }
                         }
                     };
@@ -718,9 +829,9 @@ impl Model {
                         &window,
                         slots.time_qkv.as_ref(),
                         &pad,
-                        obs.features,
-                        obs.grids,
-                        obs.targets,
+                        &features,
+                        &grids,
+                        &targets,
                         train,
                         options.attention,
                     );
@@ -811,11 +922,14 @@ impl Model {
             Some(sel) => t.index_select(0, sel),
             None => t,
         };
-        let flat_f = batch.features.reshape([r * s, self.feature_dim]);
-        let flat_g = batch.grids.reshape([r * s, GRID_SIDE, GRID_SIDE]);
-        let out_f = || pick(batch.features.narrow(1, c, outputs).reshape([b, self.feature_dim]));
-        let out_g = || pick(batch.grids.narrow(1, c, outputs).reshape([b, GRID_SIDE, GRID_SIDE]));
-        let out_t = || pick(batch.targets.narrow(1, c, outputs).reshape([b, WORD_DIM]));
+        // The inputs in the kind of the computation (aliases in f32).
+        let kind = self.precision.kind();
+        let (features, grids) = (to(&batch.features, kind), to(&batch.grids, kind));
+        let flat_f = features.reshape([r * s, self.feature_dim]);
+        let flat_g = grids.reshape([r * s, GRID_SIDE, GRID_SIDE]);
+        let out_f = || pick(features.narrow(1, c, outputs).reshape([b, self.feature_dim]));
+        let out_g = || pick(grids.narrow(1, c, outputs).reshape([b, GRID_SIDE, GRID_SIDE]));
+        let out_t = || pick(to(&batch.targets.narrow(1, c, outputs), kind).reshape([b, WORD_DIM]));
         // The windows of the computed positions.
         let windows = |t: usize, widths: Widths| {
             let all: Vec<i64>;
@@ -842,8 +956,7 @@ impl Model {
                 let (mut logits, mut values) = (Vec::new(), Vec::new());
                 for g in &plan.groups {
                     let (n, w) = (g.members.len() as i64, g.width as i64);
-                    let keep =
-                        bools(&g.pad, device).view([n, w]).logical_not().unsqueeze(-1).to_kind(Kind::Float);
+                    let keep = bools(&g.pad, device).view([n, w]).logical_not().unsqueeze(-1).to_kind(kind);
                     let stack =
                         flat_f.index_select(0, &ints(&g.flat, device)).view([n, w, self.feature_dim]) * keep;
                     let (l, v) = base.forward(&stack, &plan.members_of(g, &grids, device));
@@ -894,7 +1007,7 @@ impl Model {
                     let starts: Vec<bool> =
                         (0..r as usize).map(|i| batch.episode_start[i * s as usize + j]).collect();
                     if starts.iter().any(|&x| x) {
-                        let keep = keep_mask(&starts, device).view([1, r, 1]);
+                        let keep = keep_mask(&starts, device).view([1, r, 1]).to_kind(h.kind());
                         h = h.multiply(&keep);
                         cell = cell.multiply(&keep);
                     }

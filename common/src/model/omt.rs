@@ -8,12 +8,13 @@
 //! than T): empty slots get exactly zero attention, so leaving them out changes nothing but the
 //! cost.
 
-use tch::nn::{self, Module};
+use tch::nn;
 use tch::{Kind, Tensor};
 
 use super::parts::{
     concat, exponential_time, sinusoidal_encoding, Head, OmtGridEncoder, SceneEncoder, OMT_GRID_OUT,
 };
+use super::precision::{like, linear, to};
 use super::transformer::{Transformer, TransformerDims};
 use super::{ModelConfig, ModelKind, WORD_DIM};
 
@@ -177,14 +178,15 @@ impl Omt {
         let x = concat(parts);
         match (self.layout.temporal, self.first_in_proj()) {
             (Temporal::Sinusoidal, Some((w, _))) if self.packed => {
-                let m = self.f_m.forward(&x).relu();
-                let wm = m.matmul(&w.tr());
+                let m = linear(&self.f_m, &x).relu();
+                let wm = m.matmul(&like(w, &m).tr());
                 Tensor::cat(&[m, wm], 1)
             }
-            (Temporal::Sinusoidal, _) => self.f_m.forward(&x).relu(),
+            (Temporal::Sinusoidal, _) => linear(&self.f_m, &x).relu(),
             // The time column is added per slot in `slot_inputs`; the ReLU waits for it.
             (Temporal::Exponential, _) => {
-                x.linear(&self.f_m.ws.narrow(1, 0, self.content_dim), self.f_m.bs.as_ref())
+                let bias = self.f_m.bs.as_ref().map(|b| like(b, &x));
+                x.linear(&like(&self.f_m.ws.narrow(1, 0, self.content_dim), &x), bias.as_ref())
             }
         }
     }
@@ -205,16 +207,18 @@ impl Omt {
         }
     }
 
-    /// `W_qkv pe_s + b` for every slot `[T, 900]`, the slot part of the first encoder layer's
-    /// projection (None when the embedding is not packed). Valid for the current weights only.
-    pub fn time_qkv(&self) -> Option<Tensor> {
-        self.time_qkv_of(self.memory)
+    /// `W_qkv pe_s + b` for every slot `[T, 900]` in `kind` (computed in f32), the slot part of
+    /// the first encoder layer's projection (None when the embedding is not packed). Valid for the
+    /// current weights only.
+    pub fn time_qkv(&self, kind: Kind) -> Option<Tensor> {
+        self.time_qkv_of(self.memory, kind)
     }
 
     /// [`Omt::time_qkv`] of the newest `slots` slots only, `[slots, 900]`.
-    fn time_qkv_of(&self, slots: i64) -> Option<Tensor> {
+    fn time_qkv_of(&self, slots: i64, kind: Kind) -> Option<Tensor> {
         let (w, b) = self.first_in_proj()?;
-        self.packed.then(|| self.time.narrow(0, 0, slots).linear(w, Some(b)))
+        let f32 = |t: &Tensor| to(t, Kind::Float);
+        self.packed.then(|| to(&self.time.narrow(0, 0, slots).linear(&f32(w), Some(&f32(b))), kind))
     }
 
     fn scene(&self) -> &SceneEncoder {
@@ -239,10 +243,10 @@ impl Omt {
     fn slot_inputs(&self, window: &Tensor) -> Tensor {
         let w = window.size()[1];
         match self.layout.temporal {
-            Temporal::Sinusoidal => window + self.time.narrow(0, 0, w).unsqueeze(0),
+            Temporal::Sinusoidal => window + like(&self.time.narrow(0, 0, w), window).unsqueeze(0),
             Temporal::Exponential => {
-                let w_time = self.f_m.ws.narrow(1, self.content_dim, 1).view([1, 1, WORD_DIM]);
-                (window + self.time.narrow(0, 0, w).view([1, w, 1]) * w_time).relu()
+                let w_time = like(&self.f_m.ws.narrow(1, self.content_dim, 1), window).view([1, 1, WORD_DIM]);
+                (window + like(&self.time.narrow(0, 0, w), window).view([1, w, 1]) * w_time).relu()
             }
         }
     }
@@ -286,7 +290,7 @@ impl Omt {
             let x = self.slot_inputs(&window.narrow(2, 0, WORD_DIM));
             let time_qkv = match time_qkv {
                 Some(t) => Some(t.narrow(0, 0, w)),
-                None => self.time_qkv_of(w),
+                None => self.time_qkv_of(w, window.kind()),
             };
             (x, time_qkv.map(|t| window.narrow(2, WORD_DIM, 3 * WORD_DIM) + t.unsqueeze(0)))
         } else {
@@ -302,13 +306,14 @@ impl Omt {
                 (out.squeeze_dim(1), weights)
             }
             Core::Mlp { fc1, fc2 } => {
-                let keep = pad.logical_not().unsqueeze(-1).to_kind(Kind::Float);
+                let keep = pad.logical_not().unsqueeze(-1).to_kind(x.kind());
                 let x = x * keep;
                 // Zero rows for the slots past a narrow window: what an empty slot gives here.
                 let x = if w < self.memory { x.constant_pad_nd([0, 0, 0, self.memory - w]) } else { x };
                 let flat = x.view([b, self.memory * WORD_DIM]);
-                let h = fc1.forward(&Tensor::cat(&[flat, targets.shallow_clone()], 1)).relu();
-                (fc2.forward(&h).relu(), None)
+                let targets = like(targets, &flat);
+                let h = linear(fc1, &Tensor::cat(&[flat, targets], 1)).relu();
+                (linear(fc2, &h).relu(), None)
             }
         }
     }

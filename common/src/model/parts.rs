@@ -2,9 +2,10 @@
 //! the scene encoder f_v, the two grid encoders (OMT's f_o and the baseline's), the temporal
 //! encodings, and the actor-critic head. A variant swaps a part instead of copying a network.
 
-use tch::nn::{self, Module};
-use tch::Tensor;
+use tch::nn;
+use tch::{Kind, Tensor};
 
+use super::precision::{conv2d, like, linear, to};
 use crate::action::NUM_ACTIONS;
 use crate::osm::GRID_SIDE;
 
@@ -22,7 +23,7 @@ impl SceneEncoder {
 
     /// `[N, F] -> [N, out]`.
     pub fn forward(&self, features: &Tensor) -> Tensor {
-        self.fc.forward(features).relu()
+        linear(&self.fc, features).relu()
     }
 
     /// `[N, k] -> [N, out]` for an input of which only the first `k <= F` columns are given and
@@ -30,7 +31,8 @@ impl SceneEncoder {
     /// cost of `k` columns (`k = F` is the same operation as `forward`).
     pub fn forward_leading(&self, leading: &Tensor) -> Tensor {
         let k = leading.size()[1];
-        leading.linear(&self.fc.ws.narrow(1, 0, k), self.fc.bs.as_ref()).relu()
+        let bias = self.fc.bs.as_ref().map(|b| like(b, leading));
+        leading.linear(&like(&self.fc.ws.narrow(1, 0, k), leading), bias.as_ref()).relu()
     }
 }
 
@@ -67,17 +69,18 @@ impl OmtGridEncoder {
         let n = grids.size()[0];
         let x = grids.view([n, 1, GRID_SIDE, GRID_SIDE]);
         let y = if n >= COMPOSE_FROM {
-            let (kernel, bias) = self.composed();
+            let (kernel, bias) = self.composed(x.kind());
             x.conv2d(&kernel, Some(&bias), [1, 1], [0, 0], [1, 1], 1)
         } else {
-            self.conv2.forward(&self.conv1.forward(&x))
+            conv2d(&self.conv2, &conv2d(&self.conv1, &x))
         };
         y.relu().max_pool2d_default(2).view([n, OMT_GRID_OUT])
     }
 
     /// Kernel `[16, 1, 7, 7]` and bias `[16]` of `conv2(conv1(x))`, all convolutions valid:
-    /// `K[o] = sum_c W2[o, c] (full conv) W1[c]`, `b[o] = b2[o] + sum_c b1[c] sum_ij W2[o, c, i, j]`.
-    fn composed(&self) -> (Tensor, Tensor) {
+    /// `K[o] = sum_c W2[o, c] (full conv) W1[c]`, `b[o] = b2[o] + sum_c b1[c] sum_ij W2[o, c, i, j]`,
+    /// composed in the variables' kind and then cast to `kind` (a bf16 kernel is the f32 one rounded).
+    fn composed(&self, kind: Kind) -> (Tensor, Tensor) {
         let w2 = &self.conv2.ws;
         let kernel = w2.conv_transpose2d(&self.conv1.ws, None::<Tensor>, [1, 1], [0, 0], [0, 0], 1, [1, 1]);
         let b1 = self
@@ -90,7 +93,7 @@ impl OmtGridEncoder {
             Some(b2) => b2 + through,
             None => through,
         };
-        (kernel, bias)
+        (to(&kernel, kind), to(&bias, kind))
     }
 }
 
@@ -118,8 +121,8 @@ impl BaselineGridEncoder {
     pub fn forward(&self, grids: &Tensor) -> Tensor {
         let n = grids.size()[0];
         let x = grids.view([n, 1, GRID_SIDE, GRID_SIDE]);
-        let x = self.conv1.forward(&x).relu().max_pool2d_default(2);
-        self.conv2.forward(&x).relu().max_pool2d_default(2).view([n, BASELINE_GRID_OUT])
+        let x = conv2d(&self.conv1, &x).relu().max_pool2d_default(2);
+        conv2d(&self.conv2, &x).relu().max_pool2d_default(2).view([n, BASELINE_GRID_OUT])
     }
 }
 
@@ -173,13 +176,14 @@ impl Head {
         }
     }
 
-    /// `[N, in] -> (logits [N, 9], value [N])`.
+    /// `[N, in] -> (logits [N, 9], value [N])`, in f32 whatever the kind of `x`: the head is a
+    /// small part of the work, and the logits and values it gives feed the softmax and the loss.
     pub fn forward(&self, x: &Tensor) -> (Tensor, Tensor) {
-        let h = self.hidden.forward(x).relu();
+        let h = linear(&self.hidden, &to(x, Kind::Float)).relu();
         if let Ok(mut last) = self.last_hidden.lock() {
             *last = Some(h.detach());
         }
-        (self.policy.forward(&h), self.value.forward(&h).squeeze_dim(-1))
+        (linear(&self.policy, &h), linear(&self.value, &h).squeeze_dim(-1))
     }
 
     /// The hidden activations of the last forward, `[N, hidden]` (None before the first).
@@ -190,6 +194,8 @@ impl Head {
 
 #[cfg(test)]
 mod tests {
+    use tch::nn::Module;
+
     use super::*;
 
     #[test]

@@ -11,10 +11,11 @@
 //! non-trainable variables (`gcn.adjacency`, `gcn.node_vectors`), so it travels with the weights
 //! and an actor runs the learner's graph.
 
-use tch::nn::{self, Module};
+use tch::nn;
 use tch::Tensor;
 
 use super::parts::{Head, SceneEncoder};
+use super::precision::{like, linear};
 use super::{ModelConfig, ModelError, WORD_DIM};
 use crate::objects::{ObjectId, NUM_OBJECTS};
 
@@ -122,20 +123,21 @@ impl ScenePrior {
     pub fn forward(&self, features: &Tensor, targets: &Tensor) -> (Tensor, Tensor) {
         let b = features.size()[0];
         let n = NUM_OBJECTS as i64;
-        let score = self.node_score.forward(features).sigmoid().unsqueeze(-1);
-        let words = self.node_vectors.unsqueeze(0).expand([b, n, WORD_DIM], false);
+        let score = linear(&self.node_score, features).sigmoid().unsqueeze(-1);
+        let words = like(&self.node_vectors, features).unsqueeze(0).expand([b, n, WORD_DIM], false);
         let mut x = Tensor::cat(&[words, score], 2);
+        let adjacency = like(&self.adjacency, features);
         let last = self.gcn.len() - 1;
         for (i, layer) in self.gcn.iter().enumerate() {
-            x = self.adjacency.matmul(&layer.forward(&x));
+            x = adjacency.matmul(&linear(layer, &x));
             if i < last {
                 x = x.relu();
             }
         }
-        let graph = self.graph.forward(&x.view([b, n])).relu();
+        let graph = linear(&self.graph, &x.view([b, n])).relu();
         let v = self.scene.forward(features);
-        let t = self.target.forward(targets).relu();
-        let joint = self.merge.forward(&Tensor::cat(&[v, t, graph], 1)).relu();
+        let t = linear(&self.target, targets).relu();
+        let joint = linear(&self.merge, &Tensor::cat(&[v, t, graph], 1)).relu();
         self.head.forward(&joint)
     }
 }

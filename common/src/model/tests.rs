@@ -727,3 +727,138 @@ fn window_plan_groups_by_filled_length_and_reads_only_filled_steps() {
     let full = WindowPlan::new(&starts, 12, 9, 10, &computed, Widths::Full);
     assert_eq!(full.groups.iter().map(|g| g.width).collect::<Vec<_>>(), vec![10]);
 }
+
+/// `max |b - a| / max |a|` (0 when they are equal).
+fn relative_error(a: &Tensor, b: &Tensor) -> f64 {
+    let d = max_diff(a, b);
+    if d == 0.0 {
+        0.0
+    } else {
+        d / a.abs().max().double_value(&[]).max(1e-30)
+    }
+}
+
+/// Cosine of the angle between `a` and `b` (both flattened).
+fn cosine(a: &Tensor, b: &Tensor) -> f64 {
+    let (a, b) = (a.to_kind(Kind::Double), b.to_kind(Kind::Double));
+    let dot = (&a * &b).sum(Kind::Double).double_value(&[]);
+    dot / (a.norm().double_value(&[]) * b.norm().double_value(&[])).max(1e-300)
+}
+
+/// How far bf16 outputs may be from f32 ones, relative to the largest f32 output (docs/models.md;
+/// measured at most 0.5% on logits and 1.0% on values over every kind and four seeds).
+const BF16_TOLERANCE: f64 = 0.02;
+
+/// The least cosine between a bf16 and the f32 gradient over all variables (docs/models.md; measured
+/// at least 0.988, omt-no-transformer, and 0.995 for the other kinds).
+const BF16_GRAD_COSINE: f64 = 0.98;
+
+/// The f32 and bf16 passes of a learner batch of `m` (every kind but random has gradients).
+fn learn_both(m: &mut Model, b: &RolloutBatch, keep: &Tensor) -> [(LearnOutput, Vec<(String, Tensor)>); 2] {
+    [Precision::F32, Precision::Bf16].map(|p| {
+        m.set_precision(p);
+        if m.config().kind == ModelKind::Random {
+            (m.learn_forward(b, false).unwrap(), Vec::new())
+        } else {
+            outputs_and_grads(m, b, keep)
+        }
+    })
+}
+
+#[test]
+fn bf16_outputs_are_f32_ones_within_the_stated_tolerance() {
+    // Memory 8: env 0 restarts at step 5 and env 1 at step 9 (short windows), env 2 fills its memory.
+    for kind in ModelKind::ALL {
+        let mut m = model(kind, 8, 31);
+        let s = stream(3, 14, &[(5, 0), (9, 1)], 32);
+        let (first, n) = (9, 4);
+        let mut states = [m.new_actor_state(3).unwrap(), m.new_actor_state(3).unwrap()];
+        let mut outputs: [Vec<ActOutput>; 2] = [Vec::new(), Vec::new()];
+        let mut lstm = None;
+        for j in 0..=first + n {
+            if j == first {
+                lstm = states[0].lstm_state();
+            }
+            for (i, p) in [Precision::F32, Precision::Bf16].into_iter().enumerate() {
+                m.set_precision(p);
+                outputs[i].push(act(&m, &mut states[i], &s, j, ActOptions::default()));
+            }
+        }
+        let series = |i: usize, pick: fn(&ActOutput) -> &Tensor| {
+            Tensor::stack(&outputs[i].iter().map(pick).collect::<Vec<_>>(), 0)
+        };
+        for (what, pick) in
+            [("logits", (|o| &o.logits) as fn(&ActOutput) -> &Tensor), ("values", |o| &o.values)]
+        {
+            let (a, b) = (series(0, pick), series(1, pick));
+            assert_eq!(b.kind(), Kind::Float, "{kind}: acting {what} come out f32");
+            let e = relative_error(&a, &b);
+            assert!(e <= BF16_TOLERANCE, "{kind}: acting {what} in bf16 are {e:.2e} off f32");
+        }
+        let keep = Tensor::ones([3, n + 1], (Kind::Float, Device::Cpu));
+        let b = batch(&m, &s, first, n, lstm);
+        let [(a, _), (b, _)] = learn_both(&mut m, &b, &keep);
+        for (what, x, y) in [("logits", &a.logits, &b.logits), ("values", &a.values, &b.values)] {
+            assert_eq!(y.kind(), Kind::Float, "{kind}: learner {what} come out f32");
+            let e = relative_error(x, y);
+            assert!(e <= BF16_TOLERANCE, "{kind}: learner {what} in bf16 are {e:.2e} off f32");
+        }
+    }
+}
+
+#[test]
+fn bf16_gradients_land_in_the_f32_variables_and_point_the_f32_way() {
+    for kind in ModelKind::ALL.into_iter().filter(|&k| k != ModelKind::Random) {
+        let mut m = model(kind, 8, 33);
+        let s = stream(3, 14, &[(5, 0), (9, 1)], 34);
+        let lstm =
+            (kind == ModelKind::BaselineLstm).then(|| m.new_actor_state(3).unwrap().lstm_state().unwrap());
+        let keep = Tensor::ones([3, 5], (Kind::Float, Device::Cpu));
+        let b = batch(&m, &s, 9, 4, lstm);
+        let [(_, f), (_, b)] = learn_both(&mut m, &b, &keep);
+        assert_eq!(f.len(), m.var_store().trainable_variables().len(), "{kind}");
+        assert_eq!(f.iter().map(|g| &g.0).collect::<Vec<_>>(), b.iter().map(|g| &g.0).collect::<Vec<_>>());
+        for ((name, x), (_, y)) in f.iter().zip(&b) {
+            assert_eq!(y.kind(), Kind::Float, "{kind}: grad {name}");
+            assert!(y.isfinite().all().int64_value(&[]) == 1, "{kind}: grad {name} is not finite");
+            let c = cosine(x, y);
+            assert!(c > 0.9, "{kind}: grad {name} at cosine {c:.4} to the f32 one");
+        }
+        let flat =
+            |g: &[(String, Tensor)]| Tensor::cat(&g.iter().map(|(_, t)| t.view(-1)).collect::<Vec<_>>(), 0);
+        let (x, y) = (flat(&f), flat(&b));
+        let c = cosine(&x, &y);
+        assert!(c > BF16_GRAD_COSINE, "{kind}: the bf16 gradient is at cosine {c:.4} to the f32 one");
+        let ratio = y.norm().double_value(&[]) / x.norm().double_value(&[]);
+        assert!((ratio - 1.0).abs() < 0.05, "{kind}: the bf16 gradient's norm is {ratio:.3} of the f32 one");
+        assert!(m.var_store().variables().values().all(|v| v.kind() == Kind::Float), "{kind}: f32 variables");
+    }
+}
+
+#[test]
+fn bf16_acting_follows_new_weights_and_precision_switches() {
+    let mut m = model(ModelKind::Omt, 4, 35);
+    let other = model(ModelKind::Omt, 4, 36).export_weights().unwrap();
+    let s = stream(2, 7, &[], 37);
+    m.set_precision(Precision::Bf16);
+    assert_eq!(m.precision(), Precision::Bf16);
+    let mut state = m.new_actor_state(2).unwrap();
+    for j in 0..5 {
+        act(&m, &mut state, &s, j, ActOptions::default());
+    }
+    // New weights: the bf16 copies and the slot cache follow them.
+    m.load_weights(&other).unwrap();
+    let after = act(&m, &mut state, &s, 5, ActOptions::default());
+    let fresh = |m: &Model| {
+        let mut st = m.new_actor_state(2).unwrap();
+        (0..6).map(|j| act(m, &mut st, &s, j, ActOptions::default())).last().unwrap()
+    };
+    assert_eq!(max_diff(&after.logits, &fresh(&m).logits), 0.0);
+    // Back to f32: exactly the f32 outputs, the bf16 cache re-embedded.
+    m.set_precision(Precision::F32);
+    let f32_after = act(&m, &mut state, &s, 6, ActOptions::default());
+    let mut st = m.new_actor_state(2).unwrap();
+    let expected = (0..7).map(|j| act(&m, &mut st, &s, j, ActOptions::default())).last().unwrap();
+    assert_eq!(max_diff(&f32_after.logits, &expected.logits), 0.0);
+    assert!(m.var_store().variables().values().all(|v| v.kind() == Kind::Float));
+}

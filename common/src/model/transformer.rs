@@ -5,8 +5,10 @@
 //!
 //! Layout is batch-first (`[batch, tokens, d_model]`), as `batch_first=True` in PyTorch.
 
-use tch::nn::{self, Module};
-use tch::Tensor;
+use tch::nn;
+use tch::{Kind, Tensor};
+
+use super::precision::{like, linear};
 
 /// LayerNorm epsilon of `torch.nn.Transformer`.
 const LAYER_NORM_EPS: f64 = 1e-5;
@@ -79,8 +81,8 @@ impl MultiheadAttention {
             // its value projection: Q and K are not needed. Dropout of that weight, per head, is
             // kept.
             let v = query.linear(
-                &self.in_proj_weight.narrow(0, 2 * d, d),
-                Some(&self.in_proj_bias.narrow(0, 2 * d, d)),
+                &like(&self.in_proj_weight.narrow(0, 2 * d, d), query),
+                Some(&like(&self.in_proj_bias.narrow(0, 2 * d, d), query)),
             );
             let v = if train && self.dropout > 0.0 {
                 let keep =
@@ -89,23 +91,26 @@ impl MultiheadAttention {
             } else {
                 v
             };
-            return (self.out_proj.forward(&v), None);
+            return (linear(&self.out_proj, &v), None);
         }
         let (q, k, v, lk) = match source {
             Source::Query | Source::Packed(_) => {
                 let qkv = match source {
                     Source::Packed(qkv) => qkv.shallow_clone(),
-                    _ => query.linear(&self.in_proj_weight, Some(&self.in_proj_bias)),
+                    _ => query
+                        .linear(&like(&self.in_proj_weight, query), Some(&like(&self.in_proj_bias, query))),
                 };
                 let parts = qkv.chunk(3, -1);
                 (parts[0].shallow_clone(), parts[1].shallow_clone(), parts[2].shallow_clone(), lq)
             }
             Source::Memory(memory) => {
-                let q = query
-                    .linear(&self.in_proj_weight.narrow(0, 0, d), Some(&self.in_proj_bias.narrow(0, 0, d)));
+                let q = query.linear(
+                    &like(&self.in_proj_weight.narrow(0, 0, d), query),
+                    Some(&like(&self.in_proj_bias.narrow(0, 0, d), query)),
+                );
                 let kv = memory.linear(
-                    &self.in_proj_weight.narrow(0, d, 2 * d),
-                    Some(&self.in_proj_bias.narrow(0, d, 2 * d)),
+                    &like(&self.in_proj_weight.narrow(0, d, 2 * d), memory),
+                    Some(&like(&self.in_proj_bias.narrow(0, d, 2 * d), memory)),
                 );
                 let parts = kv.chunk(2, -1);
                 (q, parts[0].shallow_clone(), parts[1].shallow_clone(), memory.size()[1])
@@ -113,15 +118,20 @@ impl MultiheadAttention {
         };
         let split = |x: Tensor, l: i64| x.view([b, l, self.heads, head_dim]).transpose(1, 2);
         let (q, k, v) = (split(q, lq), split(k, lk), split(v, lk));
-        let (out, averaged) = if need_weights {
+        // The explicit softmax for the weights, and for bf16 with gradients: libtorch's fused kernel
+        // in bf16 is slower than f32 in its backward on this CPU and draws its dropout in bf16
+        // (measured 48 vs 13 ms for 96 windows of 32 slots, 1 thread); acting in bf16 keeps it.
+        let explicit = need_weights || (q.kind() != Kind::Float && q.requires_grad());
+        let (out, averaged) = if explicit {
             let scores = (q * (1.0 / (head_dim as f64).sqrt())).matmul(&k.transpose(-2, -1));
             let scores = match pad {
                 Some(pad) => scores + pad,
                 None => scores,
             };
-            let weights = scores.softmax(-1, scores.kind());
-            let averaged = weights.mean_dim(1, false, weights.kind());
-            (dropout(&weights, self.dropout, train).matmul(&v), Some(averaged))
+            // The softmax in f32 whatever the kind of the scores (a no-op cast in f32).
+            let weights = scores.softmax(-1, Kind::Float);
+            let averaged = need_weights.then(|| weights.mean_dim(1, false, Kind::Float));
+            (like(&dropout(&weights, self.dropout, train), &v).matmul(&v), averaged)
         } else {
             // libtorch's fused kernel: the same softmax(q k^T / sqrt(d_head) + pad) v, with dropout
             // on the weights, in one call instead of six.
@@ -129,7 +139,7 @@ impl MultiheadAttention {
             (Tensor::scaled_dot_product_attention(&q, &k, &v, pad, p, false, None, false), None)
         };
         let out = out.transpose(1, 2).reshape([b, lq, d]);
-        (self.out_proj.forward(&out), averaged)
+        (linear(&self.out_proj, &out), averaged)
     }
 }
 
@@ -171,12 +181,13 @@ pub struct DecoderLayer {
 
 /// Inverted dropout as `torch.nn.functional.dropout`: zero each value with probability `p` and
 /// scale the rest by 1 / (1 - p). A uniform draw compared with `p` is about twice as fast on the
-/// CPU as libtorch's Bernoulli sampling, and dropout is a quarter of a training step here.
+/// CPU as libtorch's Bernoulli sampling, and dropout is a quarter of a training step here. The
+/// draw is f32 whatever the kind of `x` (libtorch draws bf16 several times slower).
 pub fn dropout(x: &Tensor, p: f64, train: bool) -> Tensor {
     if !train || p == 0.0 {
         return x.shallow_clone();
     }
-    x * x.rand_like().ge(p) * (1.0 / (1.0 - p))
+    x * Tensor::rand(x.size(), (Kind::Float, x.device())).ge(p) * (1.0 / (1.0 - p))
 }
 
 fn layer_norm(p: nn::Path, d: i64) -> nn::LayerNorm {
@@ -185,7 +196,11 @@ fn layer_norm(p: nn::Path, d: i64) -> nn::LayerNorm {
 }
 
 fn feed_forward(x: &Tensor, linear1: &nn::Linear, linear2: &nn::Linear, p: f64, train: bool) -> Tensor {
-    linear2.forward(&dropout(&linear1.forward(x).relu(), p, train))
+    linear(linear2, &dropout(&linear(linear1, x).relu(), p, train))
+}
+
+fn norm(layer: &nn::LayerNorm, x: &Tensor) -> Tensor {
+    super::precision::layer_norm(layer, x, LAYER_NORM_EPS)
 }
 
 impl EncoderLayer {
@@ -204,9 +219,9 @@ impl EncoderLayer {
     fn forward(&self, x: &Tensor, qkv: Option<&Tensor>, pad: Option<&Tensor>, train: bool) -> Tensor {
         let source = qkv.map_or(Source::Query, Source::Packed);
         let (a, _) = self.self_attn.forward(x, source, pad, train, false);
-        let x = self.norm1.forward(&(x + dropout(&a, self.dropout, train)));
+        let x = norm(&self.norm1, &(x + dropout(&a, self.dropout, train)));
         let f = feed_forward(&x, &self.linear1, &self.linear2, self.dropout, train);
-        self.norm2.forward(&(&x + dropout(&f, self.dropout, train)))
+        norm(&self.norm2, &(&x + dropout(&f, self.dropout, train)))
     }
 }
 
@@ -234,12 +249,12 @@ impl DecoderLayer {
         need_weights: bool,
     ) -> (Tensor, Option<Tensor>) {
         let (a, _) = self.self_attn.forward(x, Source::Query, None, train, false);
-        let x = self.norm1.forward(&(x + dropout(&a, self.dropout, train)));
+        let x = norm(&self.norm1, &(x + dropout(&a, self.dropout, train)));
         let (c, weights) =
             self.multihead_attn.forward(&x, Source::Memory(memory), memory_pad, train, need_weights);
-        let x = self.norm2.forward(&(&x + dropout(&c, self.dropout, train)));
+        let x = norm(&self.norm2, &(&x + dropout(&c, self.dropout, train)));
         let f = feed_forward(&x, &self.linear1, &self.linear2, self.dropout, train);
-        (self.norm3.forward(&(&x + dropout(&f, self.dropout, train))), weights)
+        (norm(&self.norm3, &(&x + dropout(&f, self.dropout, train))), weights)
     }
 }
 
@@ -296,7 +311,7 @@ impl Transformer {
             let qkv = if i == 0 { first_qkv } else { None };
             memory = layer.forward(&memory, qkv, Some(&additive), train);
         }
-        let memory = self.encoder_norm.forward(&memory);
+        let memory = norm(&self.encoder_norm, &memory);
         let mut x = tgt.shallow_clone();
         let mut weights = None;
         for layer in &self.decoder {
@@ -304,6 +319,6 @@ impl Transformer {
             x = y;
             weights = w;
         }
-        (self.decoder_norm.forward(&x), weights)
+        (norm(&self.decoder_norm, &x), weights)
     }
 }

@@ -243,35 +243,11 @@ impl DeviceChoice {
     }
 }
 
-/// The number format the network computes in.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Precision {
-    /// 32-bit floats: the reference's numbers (parity with PyTorch to 1e-4).
-    #[default]
-    F32,
-    /// bfloat16 weights and activations, features returned as f32: about twice as fast on CPUs
-    /// with AMX or AVX512-BF16 (slower elsewhere), at a cost of about 3% relative error per feature
-    /// (cosine similarity to the f32 feature above 0.999); see `docs/encoder.md`.
-    Bf16,
-}
-
-impl Precision {
-    /// The name used in configs and metadata.
-    pub fn name(self) -> &'static str {
-        match self {
-            Precision::F32 => "f32",
-            Precision::Bf16 => "bf16",
-        }
-    }
-
-    fn kind(self) -> Kind {
-        match self {
-            Precision::F32 => Kind::Float,
-            Precision::Bf16 => Kind::BFloat16,
-        }
-    }
-}
+// The number format the network computes in, the one type of the navigation models'
+// `learner.precision` and `actor.precision` too. For the encoder, bf16 is about twice as fast on CPUs
+// with AMX or AVX512-BF16 (slower elsewhere), at a cost of about 3% relative error per feature
+// (cosine similarity to the f32 feature above 0.999); see `docs/encoder.md`.
+pub use omt_common::model::Precision;
 
 /// How to build an encoder.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
