@@ -229,12 +229,14 @@ impl<L: Link> Actor<L> {
         tch::manual_seed(seed as i64);
         let mut model =
             omt_sim::relations::build_model(&config.model, feature_dim as i64, Device::Cpu, scene_seed)?;
+        model.set_precision(config.actor.precision);
         let state = model.new_actor_state(k)?;
         tracing::info!(
-            "actor {actor_id} of run {}: {k} envs over {} rooms, model {}, waiting for weights",
+            "actor {actor_id} of run {}: {k} envs over {} rooms, model {} in {}, waiting for weights",
             config.run.id,
             room_names(config).len(),
-            config.model.kind
+            config.model.kind,
+            config.actor.precision.name()
         );
         let Some(weights) = link.first_weights(&stop)? else { return Ok(None) };
         weights.load_into(model.var_store_mut())?;
@@ -273,6 +275,11 @@ impl<L: Link> Actor<L> {
             actor.builders[i].begin_episode(target, first);
         }
         Ok(Some(actor))
+    }
+
+    /// The model the actor acts with (its weights version and number format).
+    pub fn model(&self) -> &Model {
+        &self.model
     }
 
     /// Whether a stop was asked for (SIGINT, SIGTERM, or the serial driver).

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::model::ModelConfig;
+use crate::model::{self, ModelConfig};
 use crate::objects::{split_of, Split};
 use crate::wire::{check_run_id, Limits, Precision};
 
@@ -249,6 +249,10 @@ pub struct LearnerConfig {
     /// Flow control: when this many accepted rollouts wait in the learner's queue, its heartbeat asks the
     /// actors to pause until half of them are trained on (`docs/protocol.md`); 0 turns it off.
     pub max_backlog_rollouts: usize,
+    /// Number format of the update's forward and backward: "f32" or "bf16" (bf16 matrix products on
+    /// f32 master weights, whose gradients and RMSprop state stay f32; several times faster on CPUs
+    /// with AMX, `docs/training.md`). f32 until a learning check shows bf16 learns as well.
+    pub precision: model::Precision,
     /// Interval of the learner's heartbeat (`omt/<run>/stats`, which carries the flow-control flag), in
     /// milliseconds.
     pub heartbeat_interval_ms: u64,
@@ -265,6 +269,7 @@ impl Default for LearnerConfig {
             device: "auto".into(),
             max_backlog_rollouts: 64,
             heartbeat_interval_ms: 100,
+            precision: model::Precision::F32,
         }
     }
 }
@@ -279,6 +284,10 @@ pub struct ActorConfig {
     pub envs: usize,
     /// Precision of observations in rollouts: "f32" (exact) or "f16" (half the bytes).
     pub observation_precision: Precision,
+    /// Number format of the actor's model: "f32" or "bf16" (bf16 copies of the weights, made once per
+    /// weights version; logits and values stay f32). f32 until a learning check shows bf16 learns as
+    /// well.
+    pub precision: model::Precision,
     /// First wait between two queries for the latest weights at start, in milliseconds (doubles up to
     /// `weights_retry_max_ms`).
     pub weights_retry_init_ms: u64,
@@ -300,6 +309,7 @@ impl Default for ActorConfig {
             threads: 1,
             envs: 1,
             observation_precision: Precision::F32,
+            precision: model::Precision::F32,
             weights_retry_init_ms: 100,
             weights_retry_max_ms: 2000,
             weights_query_timeout_ms: 5000,
@@ -788,6 +798,13 @@ mod tests {
         assert!(e.contains("learner.weights_mb_per_s") && e.contains("MB/s"), "{e}");
         let e = Config::from_toml("[actor]\nnice = -5\n", Path::new("m.toml")).unwrap_err().to_string();
         assert!(e.contains("actor.nice") && e.contains("root"), "{e}");
+        for section in ["learner", "actor"] {
+            let text = format!("[{section}]\nprecision = \"fp16\"\n");
+            let e = Config::from_toml(&text, Path::new("m.toml")).unwrap_err().to_string();
+            assert!(e.contains("m.toml") && e.contains("precision") && e.contains("bf16"), "{e}");
+        }
+        let c = Config::from_toml("[learner]\nprecision = \"bf16\"\n", Path::new("m.toml")).unwrap();
+        assert_eq!((c.learner.precision, c.actor.precision), (model::Precision::Bf16, model::Precision::F32));
         let e = Config::load(Path::new("/nonexistent/omt.toml")).unwrap_err().to_string();
         assert!(e.contains("/nonexistent/omt.toml") && e.contains("--config"), "{e}");
     }

@@ -79,6 +79,7 @@ mod tests {
 
     use omt_actor::testing::{tiny_rooms, TINY_ROOM};
     use omt_common::config::{Config, Preset};
+    use omt_common::model::Precision;
 
     use super::*;
     use crate::a3c::taken_log_probs;
@@ -201,5 +202,40 @@ mod tests {
             gaps.len()
         );
         assert!(worst <= 1e-4, "learner and actor log-probs differ by up to {worst}: {gaps:?}");
+    }
+
+    #[test]
+    fn serial_mode_learns_and_acts_in_bf16_when_configured() {
+        // learner.precision and actor.precision reach the two models of serial mode. Without dropout
+        // or lag the learner still recomputes the actor's log-probs, up to bf16 rounding (the two
+        // round the same weights, over batches of other shapes).
+        let dir = tempfile::tempdir().unwrap();
+        let config = config_file(dir.path(), |c| {
+            c.model.dropout = 0.0;
+            c.a3c.max_policy_lag = 0;
+            c.learner.precision = Precision::Bf16;
+            c.actor.precision = Precision::Bf16;
+        });
+        let args = args(dir.path(), config, 100);
+        let mut serial = Serial::start(&args, Arc::new(AtomicBool::new(false))).unwrap();
+        assert_eq!(serial.actor.model().precision(), Precision::Bf16);
+        let gaps: Rc<RefCell<Vec<(Precision, f64)>>> = Rc::default();
+        let seen = gaps.clone();
+        serial.learner.probe = Some(Box::new(move |model, batch| {
+            let out = model.learn_forward(&batch.input, false).unwrap();
+            let logp = taken_log_probs(&out.logits, &batch.actions);
+            let gap = ((logp - &batch.behaviour_logp).abs() * &batch.mask).max().double_value(&[]);
+            seen.borrow_mut().push((model.precision(), gap));
+        }));
+        while !matches!(serial.step().unwrap(), Step::Stopped(_)) {}
+        let (summary, _) = serial.finish().unwrap();
+        let gaps = gaps.borrow();
+        assert!(summary.updates >= 3 && gaps.len() as u64 == summary.updates, "{summary:?}");
+        assert!(gaps.iter().all(|g| g.0 == Precision::Bf16), "{gaps:?}");
+        let worst = gaps.iter().map(|g| g.1).fold(0.0, f64::max);
+        println!("bf16 actor and learner: largest log-prob gap {worst:e}");
+        assert!(worst <= 0.1, "bf16 learner and actor log-probs differ by up to {worst}: {gaps:?}");
+        let updates: Vec<UpdateLine> = lines(&dir.path().join("run").join("updates.jsonl"));
+        assert!(updates.iter().all(|u| u.policy_loss.is_some_and(f64::is_finite)));
     }
 }

@@ -231,7 +231,10 @@ pub(crate) fn learner_model(config: &Config) -> Result<(Model, usize, Device)> {
         .key;
     let dev = device(&config.learner.device)?;
     tch::manual_seed(config.run.seed as i64);
-    let model = omt_sim::relations::build_model(&config.model, key.feature_dim as i64, dev, key.scene_seed)?;
+    let mut model =
+        omt_sim::relations::build_model(&config.model, key.feature_dim as i64, dev, key.scene_seed)?;
+    // The update's number format; the variables, their gradients and RMSprop's state stay f32.
+    model.set_precision(config.learner.precision);
     Ok((model, key.feature_dim, dev))
 }
 

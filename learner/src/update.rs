@@ -304,7 +304,7 @@ pub fn update(
 mod tests {
     use super::*;
     use crate::batcher::{build, tests::rollout};
-    use omt_common::model::{ModelConfig, ModelKind};
+    use omt_common::model::{ModelConfig, ModelKind, Precision};
     use tch::Device;
 
     fn model() -> Model {
@@ -458,6 +458,46 @@ mod tests {
         // Three optimizer steps: each group's mean ratio is still a per-step figure.
         assert!(ppo.health.update_ratio["head"] < 1.0);
         assert_eq!((ppo.rollouts, ppo.steps), (plain.rollouts, plain.steps));
+    }
+
+    #[test]
+    fn a_bf16_update_steps_the_f32_weights_as_the_f32_update_does() {
+        // learner.precision = "bf16": the forward and backward in bf16, the weights, their gradients
+        // and RMSprop's square averages in f32, and a step close to the f32 one.
+        tch::set_num_threads(1);
+        let base = model();
+        let run = |precision| {
+            let mut m = model();
+            m.var_store_mut().copy(base.var_store()).unwrap();
+            m.set_precision(precision);
+            let mut opt = RmsProp::new(trainable(&m), 0.99, 0.1);
+            let gs = groups(&m);
+            let stats = update(&mut m, &mut opt, &gs, &A3cConfig::default(), 1e-3).unwrap();
+            (stats, m, opt)
+        };
+        let (f, fm, _) = run(Precision::F32);
+        let (b, bm, bopt) = run(Precision::Bf16);
+        assert!(bm.var_store().variables().values().all(|v| v.kind() == Kind::Float));
+        assert!(bopt.state().iter().all(|(_, s)| s.kind() == Kind::Float));
+        assert!(bopt.params().iter().all(|p| p.grad().kind() == Kind::Float));
+        for (what, x, y) in
+            [("policy loss", f.policy_loss, b.policy_loss), ("value loss", f.value_loss, b.value_loss)]
+        {
+            assert!((x - y).abs() <= 0.02 * x.abs().max(1e-3), "{what}: f32 {x}, bf16 {y}");
+        }
+        assert!((f.grad_norm - b.grad_norm).abs() <= 0.05 * f.grad_norm, "{f:?} vs {b:?}");
+        // The step of each variable points the f32 step's way.
+        let (start, fv, bv) =
+            (base.var_store().variables(), fm.var_store().variables(), bm.var_store().variables());
+        let (mut dot, mut nf, mut nb) = (0.0, 0.0, 0.0);
+        for (name, w) in &start {
+            let (sf, sb) = ((&fv[name] - w).to_kind(Kind::Double), (&bv[name] - w).to_kind(Kind::Double));
+            dot += (&sf * &sb).sum(Kind::Double).double_value(&[]);
+            nf += sf.square().sum(Kind::Double).double_value(&[]);
+            nb += sb.square().sum(Kind::Double).double_value(&[]);
+        }
+        let cosine = dot / (nf * nb).sqrt();
+        assert!(cosine > 0.95, "the bf16 step is at cosine {cosine} to the f32 one");
     }
 
     #[test]
