@@ -2,7 +2,11 @@
 //! full memory prefixes, for OMT-32 and OMT-4 at F = 1280 (EfficientNet-Lite0) and several batch sizes:
 //! full 5-step rollouts, and a mix of 1 to 5 steps as a learner sees when episodes end early, padded
 //! to one length: with the padded positions skipped by the network (what `train` does) and, for
-//! comparison in the same run, computed. Printed as a table.
+//! comparison in the same run, computed. Every row in both `learner.precision`s, f32 and bf16 (the
+//! same weights, the repetitions interleaved, so that the ratio is measured under one load), printed
+//! as a table, with how far the bf16 outputs of the 16-rollout batch are from the f32 ones. Times are
+//! medians of wall time; the one-thread rows also give the ratio of on-CPU time (the update runs on
+//! the calling thread then), which other work on a shared machine barely moves.
 //!
 //! Run: `cargo bench -p omt-learner --bench capacity` (one CPU thread and libtorch's default, or CUDA
 //! when present).
@@ -10,12 +14,12 @@
 use std::time::Instant;
 
 use omt_common::config::A3cConfig;
-use omt_common::model::{Model, ModelConfig};
+use omt_common::model::{self, Model, ModelConfig};
 use omt_common::wire::{Floats, Precision, Rollout, Steps, Target, GRID_CELLS, WORD_DIM};
 use omt_learner::batcher::build;
 use omt_learner::rmsprop::RmsProp;
 use omt_learner::update::{trainable, update};
-use tch::Device;
+use tch::{Device, Tensor};
 
 const F: usize = 1280;
 
@@ -47,24 +51,49 @@ fn rollout(context: usize, seed: usize, steps: usize) -> Rollout {
     }
 }
 
+/// Nanoseconds the calling thread has run on a CPU (Linux `/proc/thread-self/schedstat`), if readable.
+fn thread_cpu_ns() -> Option<u64> {
+    std::fs::read_to_string("/proc/thread-self/schedstat").ok()?.split_whitespace().next()?.parse().ok()
+}
+
+/// The median of `times`.
+fn median(mut times: Vec<f64>) -> f64 {
+    times.sort_by(f64::total_cmp);
+    times[times.len() / 2]
+}
+
+/// `max |b - a| / max |a|`.
+fn relative_error(a: &Tensor, b: &Tensor) -> f64 {
+    (a - b).abs().max().double_value(&[]) / a.abs().max().double_value(&[]).max(1e-30)
+}
+
 fn main() {
     let device = Device::cuda_if_available();
     let default_threads = tch::get_num_threads();
     println!("device {device:?}");
     println!(
-        "| model | CPU threads | rollouts/update | steps/rollout | padding | update (batcher + learn) | frames/s |"
+        "| model | CPU threads | rollouts/update | steps/rollout | padding | f32 update | f32 frames/s | bf16 update | bf16 frames/s | speed-up bf16 | on-CPU speed-up |"
     );
-    println!("|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
     // Full 5-step rollouts, and the mix a learner sees when episodes end early (1 to 5 steps, mean 3):
     // the batch is padded to its longest rollout, so short rollouts cost nearly as much as full ones.
     type Mix = (&'static str, fn(usize) -> usize);
     let mixes: [Mix; 2] = [("5", |_| 5), ("1-5 (mean 3)", |i| 1 + i % 5)];
+    let mut errors = Vec::new();
     for (memory, threads) in [(32usize, 1), (32, default_threads), (4, 1), (4, default_threads)] {
         tch::set_num_threads(threads);
         let config = ModelConfig { memory, ..ModelConfig::default() };
-        let mut model = Model::new(&config, F as i64, device).expect("OMT builds");
-        let mut opt = RmsProp::new(trainable(&model), 0.99, 0.1);
+        // The same initial weights in both precisions.
+        let mut models = [
+            Model::new(&config, F as i64, device).expect("OMT builds"),
+            Model::new(&config, F as i64, device).expect("OMT builds"),
+        ];
+        let (first, second) = models.split_at_mut(1);
+        second[0].var_store_mut().copy(first[0].var_store()).expect("same variables");
+        second[0].set_precision(model::Precision::Bf16);
+        let mut opts = models.each_ref().map(|m| RmsProp::new(trainable(m), 0.99, 0.1));
         let a3c = A3cConfig::default();
+        let context = models[0].context_len();
         let rows = [
             (1usize, mixes[0], true),
             (4, mixes[0], true),
@@ -73,26 +102,44 @@ fn main() {
             (16, mixes[1], false),
         ];
         for (batch, (mix, steps_of), skip) in rows {
-            let rollouts: Vec<Rollout> =
-                (0..batch).map(|i| rollout(model.context_len(), i, steps_of(i))).collect();
+            let rollouts: Vec<Rollout> = (0..batch).map(|i| rollout(context, i, steps_of(i))).collect();
             let frames: usize = rollouts.iter().map(|r| r.steps.len()).sum();
+            if threads == 1 && batch == 16 && skip && mix == "5" {
+                let g = build(&rollouts, context, F, None, 0.7, true, device).expect("batch");
+                let [f, b] = models.each_ref().map(|m| m.learn_forward(&g.input, false).expect("forward"));
+                errors.push((
+                    memory,
+                    relative_error(&f.logits, &b.logits),
+                    relative_error(&f.values, &b.values),
+                ));
+            }
             let reps = 5;
-            let mut times = Vec::new();
+            let (mut times, mut cpu) = ([Vec::new(), Vec::new()], [Vec::new(), Vec::new()]);
             for rep in 0..=reps {
-                let start = Instant::now();
-                let mut g = build(&rollouts, model.context_len(), F, None, 0.7, true, device).expect("batch");
-                if !skip {
-                    g.input.lengths = None;
-                }
-                update(&mut model, &mut opt, &[g], &a3c, 7e-4).expect("update");
-                if rep > 0 {
-                    times.push(start.elapsed().as_secs_f64());
+                for (i, (model, opt)) in models.iter_mut().zip(&mut opts).enumerate() {
+                    let (start, on_cpu) = (Instant::now(), thread_cpu_ns());
+                    let mut g = build(&rollouts, context, F, None, 0.7, true, device).expect("batch");
+                    if !skip {
+                        g.input.lengths = None;
+                    }
+                    update(model, opt, &[g], &a3c, 7e-4).expect("update");
+                    if rep > 0 {
+                        times[i].push(start.elapsed().as_secs_f64());
+                        if let (Some(a), Some(b)) = (on_cpu, thread_cpu_ns()) {
+                            cpu[i].push((b - a) as f64);
+                        }
+                    }
                 }
             }
-            times.sort_by(f64::total_cmp);
-            let t = times[times.len() / 2];
+            let [f, b] = times.map(median);
+            let on_cpu = if threads == 1 && !cpu[0].is_empty() {
+                let [f, b] = cpu.map(median);
+                format!("{:.2}", f / b)
+            } else {
+                String::new()
+            };
             println!(
-                "| OMT-{memory} | {threads} | {batch} | {mix} | {} | {:.1} ms | {:.0} |",
+                "| OMT-{memory} | {threads} | {batch} | {mix} | {} | {:.1} ms | {:.0} | {:.1} ms | {:.0} | {:.2} | {on_cpu} |",
                 if mix == "5" {
                     "none"
                 } else if skip {
@@ -100,9 +147,17 @@ fn main() {
                 } else {
                     "computed"
                 },
-                t * 1e3,
-                frames as f64 / t
+                f * 1e3,
+                frames as f64 / f,
+                b * 1e3,
+                frames as f64 / b,
+                f / b
             );
         }
+    }
+    for (memory, logits, values) in errors {
+        println!(
+            "OMT-{memory}, 16 rollouts of 5 steps, fresh weights: bf16 logits {logits:.1e}, values {values:.1e} of the largest f32 one off"
+        );
     }
 }
