@@ -8,12 +8,14 @@
 //! turns each gradient back to f32 on them, and the optimizer and its state never see bf16. Only
 //! the matrix-heavy parts compute in bf16 (the encoders, the memory core, the Transformer's
 //! projections and feed-forward); the LayerNorms and the attention softmax take bf16 in and out but
-//! accumulate in f32 inside libtorch's kernels, and the actor-critic head runs in f32, so logits,
-//! values and the loss are f32 (see `docs/models.md` for the measured error).
+//! accumulate in f32 inside libtorch's kernels, and the grid encoders (one input channel) and the
+//! actor-critic head run in f32, so logits, values and the loss are f32 (see `docs/models.md` for
+//! the measured error).
 //!
 //! CPU autocast is not reachable from tch 0.27 (`tch::autocast` drives only the CUDA autocast
-//! state), and casting around every matrix product, as autocast does, spends most of the gain on
-//! casts: explicit bf16 activations measured 2.5x faster than that on the OMT-32 update.
+//! state), and casting around every matrix product, as autocast does, spends much of the gain on
+//! casts: on a PyTorch replica of the OMT-32 update, bf16 activations measured 1.8x the f32 speed,
+//! CPU autocast and casts around each linear layer 1.4x (`docs/models.md`).
 
 use serde::{Deserialize, Serialize};
 use tch::nn;
