@@ -51,9 +51,12 @@ fn rollout(context: usize, seed: usize, steps: usize) -> Rollout {
     }
 }
 
-/// Nanoseconds the calling thread has run on a CPU (Linux `/proc/thread-self/schedstat`), if readable.
+/// Nanoseconds the calling thread has run on a CPU (`CLOCK_THREAD_CPUTIME_ID`), if the clock reads.
 fn thread_cpu_ns() -> Option<u64> {
-    std::fs::read_to_string("/proc/thread-self/schedstat").ok()?.split_whitespace().next()?.parse().ok()
+    let mut t = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: `t` is a valid, writable timespec for the duration of the call.
+    let ok = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) } == 0;
+    ok.then(|| t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64)
 }
 
 /// The median of `times`.
@@ -94,6 +97,13 @@ fn main() {
         let mut opts = models.each_ref().map(|m| RmsProp::new(trainable(m), 0.99, 0.1));
         let a3c = A3cConfig::default();
         let context = models[0].context_len();
+        if threads == 1 {
+            // Before any update: afterwards the two models' weights have parted.
+            let rollouts: Vec<Rollout> = (0..16).map(|i| rollout(context, i, 5)).collect();
+            let g = build(&rollouts, context, F, None, 0.7, true, device).expect("batch");
+            let [f, b] = models.each_ref().map(|m| m.learn_forward(&g.input, false).expect("forward"));
+            errors.push((memory, relative_error(&f.logits, &b.logits), relative_error(&f.values, &b.values)));
+        }
         let rows = [
             (1usize, mixes[0], true),
             (4, mixes[0], true),
@@ -104,15 +114,6 @@ fn main() {
         for (batch, (mix, steps_of), skip) in rows {
             let rollouts: Vec<Rollout> = (0..batch).map(|i| rollout(context, i, steps_of(i))).collect();
             let frames: usize = rollouts.iter().map(|r| r.steps.len()).sum();
-            if threads == 1 && batch == 16 && skip && mix == "5" {
-                let g = build(&rollouts, context, F, None, 0.7, true, device).expect("batch");
-                let [f, b] = models.each_ref().map(|m| m.learn_forward(&g.input, false).expect("forward"));
-                errors.push((
-                    memory,
-                    relative_error(&f.logits, &b.logits),
-                    relative_error(&f.values, &b.values),
-                ));
-            }
             let reps = 5;
             let (mut times, mut cpu) = ([Vec::new(), Vec::new()], [Vec::new(), Vec::new()]);
             for rep in 0..=reps {

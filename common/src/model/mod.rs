@@ -732,7 +732,7 @@ impl Model {
             let master = self.vs.variables();
             tch::no_grad(|| {
                 for (name, mut v) in shadow.vs.variables() {
-                    let source = master.get(&name).ok_or_else(|| ModelError::MissingTensor { name })?;
+                    let source = master.get(&name).ok_or(ModelError::MissingTensor { name })?;
                     v.f_copy_(source)?;
                 }
                 Ok::<(), ModelError>(())

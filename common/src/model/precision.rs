@@ -14,8 +14,8 @@
 //!
 //! CPU autocast is not reachable from tch 0.27 (`tch::autocast` drives only the CUDA autocast
 //! state), and casting around every matrix product, as autocast does, spends much of the gain on
-//! casts: on a PyTorch replica of the OMT-32 update, bf16 activations measured 1.8x the f32 speed,
-//! CPU autocast and casts around each linear layer 1.4x (`docs/models.md`).
+//! casts: on a PyTorch replica of the OMT-32 update, bf16 activations measured 1.9x the f32 speed,
+//! CPU autocast 1.6x and casts around each linear layer 1.4x (`docs/models.md`).
 
 use serde::{Deserialize, Serialize};
 use tch::nn;
