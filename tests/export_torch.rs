@@ -55,18 +55,24 @@ fn meta(config: &Config) -> Meta {
 }
 
 /// A fresh network of `kind` (sp with the graph of the generated training rooms), saved as a run
-/// folder's checkpoint by the learner's writer; returns the run folder.
-fn write_run(root: &Path, kind: ModelKind, seed: i64) -> PathBuf {
+/// folder's checkpoint by the learner's writer; returns the run folder. With `feature_norm`, the
+/// network normalises its scene features with made-up statistics.
+fn write_run(root: &Path, kind: ModelKind, seed: i64, feature_norm: bool) -> PathBuf {
     let defaults = Config::default();
     let config = Config {
         // The paper's sizes, but a narrower LSTM (128, not 512): the same names, a tenth of the time.
-        model: ModelConfig { kind, memory: MEMORY, lstm_hidden: 128, ..ModelConfig::of(kind) },
+        model: ModelConfig { kind, memory: MEMORY, lstm_hidden: 128, feature_norm, ..ModelConfig::of(kind) },
         // No dataset: the export must find the feature size in the weights (or be told it).
         env: EnvConfig { dataset_dir: root.join("no-dataset"), ..defaults.env.clone() },
         ..defaults
     };
     tch::manual_seed(seed);
-    let model = omt_sim::relations::build_model(&config.model, FEATURE_DIM, Device::Cpu, 0).unwrap();
+    let mut model = omt_sim::relations::build_model(&config.model, FEATURE_DIM, Device::Cpu, 0).unwrap();
+    if feature_norm {
+        let (mean, std): (Vec<f32>, Vec<f32>) =
+            (0..FEATURE_DIM).map(|i| ((i as f32).cos() * 0.3, 0.4 + 0.05 * i as f32)).unzip();
+        model.set_feature_norm(&mean, &std).unwrap();
+    }
     let vars: Vec<(String, Tensor)> =
         model.var_store().variables().into_iter().filter(|(_, t)| t.requires_grad()).collect();
     let opt = RmsProp::new(vars, config.optim.alpha, config.optim.eps);
@@ -192,7 +198,8 @@ fn every_kind_exports_and_pytorch_gives_the_same_outputs() {
     let obs = observations();
     let mut expected = HashMap::new();
     for (i, kind) in kinds().into_iter().enumerate() {
-        let run = write_run(dir.path(), kind, i as i64 + 1);
+        // Every other kind normalises its features (model.feature_norm), which PyTorch must match.
+        let run = write_run(dir.path(), kind, i as i64 + 1, i % 2 == 1);
         let original = checkpoint::read(&checkpoint::latest(&run).unwrap().unwrap()).unwrap();
         let out = dir.path().join(format!("{}.safetensors", kind.name()));
         // omt-no-scene's weights never see a scene feature, and this run has no dataset to ask.
@@ -280,12 +287,12 @@ fn random_and_unknown_feature_sizes_are_refused_with_the_fix() {
     assert!(!dir.path().join("r.safetensors").exists());
 
     // omt-no-scene without --feature-dim and without a readable dataset names the flag.
-    let run = write_run(dir.path(), ModelKind::OmtNoScene, 1);
+    let run = write_run(dir.path(), ModelKind::OmtNoScene, 1, false);
     let o = export(&run, &dir.path().join("n.safetensors"), &[]);
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && stderr.contains("--feature-dim"), "{stderr}");
     // A wrong --feature-dim for weights that show the size is refused.
-    let run = write_run(dir.path(), ModelKind::Baseline, 1);
+    let run = write_run(dir.path(), ModelKind::Baseline, 1, false);
     let o = export(&run, &dir.path().join("b.safetensors"), &["--feature-dim", "7"]);
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && stderr.contains("disagrees"), "{stderr}");

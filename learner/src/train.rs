@@ -231,8 +231,42 @@ pub(crate) fn learner_model(config: &Config) -> Result<(Model, usize, Device)> {
         .key;
     let dev = device(&config.learner.device)?;
     tch::manual_seed(config.run.seed as i64);
-    let model = omt_sim::relations::build_model(&config.model, key.feature_dim as i64, dev, key.scene_seed)?;
+    let mut model =
+        omt_sim::relations::build_model(&config.model, key.feature_dim as i64, dev, key.scene_seed)?;
+    if config.model.feature_norm {
+        let (mean, std) = training_feature_statistics(config, &rooms, key.feature_dim)?;
+        model.set_feature_norm(&mean, &std)?;
+    }
     Ok((model, key.feature_dim, dev))
+}
+
+/// Per-dimension mean and standard deviation of the scene features of every state of the training
+/// `rooms`, for `model.feature_norm` (a resumed run takes the checkpoint's instead).
+fn training_feature_statistics(
+    config: &Config,
+    rooms: &[String],
+    dim: usize,
+) -> Result<(Vec<f32>, Vec<f32>)> {
+    let mut rows: Vec<f32> = Vec::new();
+    for room in rooms {
+        let path = omt_sim::dataset::room_path(&config.env.dataset_dir, room);
+        let data = omt_sim::dataset::RoomData::load(&path, None)
+            .with_context(|| format!("reading {} for model.feature_norm", path.display()))?;
+        if data.feature_dim() != dim {
+            bail!(
+                "{} has {}-d features, {} has {dim}-d (fix: build every room with the same encoder)",
+                path.display(),
+                data.feature_dim(),
+                rooms[0]
+            );
+        }
+        let start = rows.len();
+        rows.resize(start + data.num_states() * dim, 0.0);
+        for (i, out) in rows[start..].chunks_exact_mut(dim).enumerate() {
+            data.feature_into(i, out);
+        }
+    }
+    Ok(omt_common::model::feature_statistics(rows.chunks_exact(dim), dim))
 }
 
 /// The recurrent state shape `[layers, _, hidden]` the batcher wants, for baseline-lstm only.

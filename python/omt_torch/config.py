@@ -59,6 +59,9 @@ class ModelConfig:
     init: str = "pytorch"
     #: Factor on a fresh policy layer's weights (its bias zeroed when not 1).
     policy_init_scale: float = 1.0
+    #: Normalise scene features per dimension, (x - mean) / std, before the network; the statistics are
+    #: the buffers `feature_norm.mean` and `feature_norm.std` of the state_dict.
+    feature_norm: bool = False
     #: Fields this version does not know (kept, and written back by `to_dict`).
     extra: dict = field(default_factory=dict)
 

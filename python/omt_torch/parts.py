@@ -79,6 +79,19 @@ def exponential_time(slots: int) -> torch.Tensor:
     return torch.exp(-torch.arange(slots, dtype=torch.float64) / 100.0).float()
 
 
+class FeatureNorm(nn.Module):
+    """`model.feature_norm`: (x - mean) / std per scene-feature dimension, with the buffers `mean` and
+    `std` `[F]` (the training rooms' statistics, set by the Rust learner; ones and zeros when fresh)."""
+
+    def __init__(self, feature_dim: int):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(feature_dim))
+        self.register_buffer("std", torch.ones(feature_dim))
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return (features - self.mean) / self.std
+
+
 class Policy(nn.Module):
     """Base of every omt network: knows its config, its feature size and how many window slots its
     `forward` reads, and owns the actor-critic head `head` (Linear + ReLU), `policy` (-> 9 logits)
@@ -100,6 +113,10 @@ class Policy(nn.Module):
         self.config = config
         self.kind = config.kind
         self.feature_dim = int(feature_dim)
+        if getattr(config, "feature_norm", False):
+            self.feature_norm = FeatureNorm(self.feature_dim)
+            # `forward`'s first argument is always the scene features.
+            self.register_forward_pre_hook(lambda module, args: (module.feature_norm(args[0]), *args[1:]))
 
     def _make_head(self, inputs: int, hidden: int) -> None:
         self.head = nn.Linear(inputs, hidden)

@@ -202,6 +202,12 @@ pub struct ModelConfig {
     /// Factor on the fresh policy layer's weights (its bias is zeroed when not 1); 0.01 gives a
     /// near-uniform first policy (CleanRL / Sample Factory). 1 = as drawn (the reference).
     pub policy_init_scale: f64,
+    /// Normalise every scene feature per dimension, (x - mean) / std, before the network, with the
+    /// statistics of the training rooms' features (observation normalisation, as Sample Factory and
+    /// CleanRL do with running statistics; omt's features are frozen and finite, so the exact ones
+    /// are used). The statistics are model variables (`feature_norm.mean`, `feature_norm.std`, not
+    /// trained), so checkpoints and broadcast weights carry them. Off = the reference.
+    pub feature_norm: bool,
 }
 
 impl Default for ModelConfig {
@@ -220,6 +226,7 @@ impl Default for ModelConfig {
             gcn_hidden: 256,
             init: init::Init::Pytorch,
             policy_init_scale: 1.0,
+            feature_norm: false,
         }
     }
 }
@@ -287,6 +294,8 @@ pub struct Model {
     trim: bool,
     /// Slots per window of each group of windows of the last windowed forward pass.
     widths: std::sync::Mutex<Vec<usize>>,
+    /// `feature_norm.mean` and `feature_norm.std` `[F]` when `config.feature_norm`.
+    feature_norm: Option<(Tensor, Tensor)>,
 }
 
 /// One step of observations for K environments.
@@ -486,6 +495,10 @@ impl Model {
             (kind, None) => return Err(ModelError::Config(format!("no network for kind {kind}"))),
         };
         init::apply(&vs, config.init, config.policy_init_scale);
+        let feature_norm = config.feature_norm.then(|| {
+            let norm = root.sub("feature_norm");
+            (norm.zeros_no_train("mean", &[feature_dim]), norm.ones_no_train("std", &[feature_dim]))
+        });
         Ok(Model {
             vs,
             net,
@@ -494,6 +507,7 @@ impl Model {
             version: 0,
             trim: true,
             widths: std::sync::Mutex::new(Vec::new()),
+            feature_norm,
         })
     }
 
@@ -642,6 +656,8 @@ impl Model {
         if obs.episode_start.len() != state.envs {
             return Err(OsmError::Flags { envs: state.envs, found: obs.episode_start.len() }.into());
         }
+        let normed = self.normalised(obs.features);
+        let obs = &Observations { features: &normed, ..*obs };
         let train = options.dropout;
         tch::no_grad(|| {
             let (logits, values, attention) = match (&self.net, &mut state.kind) {
@@ -811,9 +827,10 @@ impl Model {
             Some(sel) => t.index_select(0, sel),
             None => t,
         };
-        let flat_f = batch.features.reshape([r * s, self.feature_dim]);
+        let features = self.normalised(&batch.features);
+        let flat_f = features.reshape([r * s, self.feature_dim]);
         let flat_g = batch.grids.reshape([r * s, GRID_SIDE, GRID_SIDE]);
-        let out_f = || pick(batch.features.narrow(1, c, outputs).reshape([b, self.feature_dim]));
+        let out_f = || pick(features.narrow(1, c, outputs).reshape([b, self.feature_dim]));
         let out_g = || pick(batch.grids.narrow(1, c, outputs).reshape([b, GRID_SIDE, GRID_SIDE]));
         let out_t = || pick(batch.targets.narrow(1, c, outputs).reshape([b, WORD_DIM]));
         // The windows of the computed positions.
@@ -947,10 +964,70 @@ impl Model {
         Ok(())
     }
 
+    /// Installs the scene-feature statistics of `config.feature_norm` (per dimension, `[F]` each);
+    /// standard deviations below [`FEATURE_STD_FLOOR`] are raised to it, so constant dimensions map
+    /// to 0 rather than blow up. Bumps the version like a weights load.
+    pub fn set_feature_norm(&mut self, mean: &[f32], std: &[f32]) -> Result<(), ModelError> {
+        let Some((m, sd)) = &self.feature_norm else {
+            return Err(ModelError::Config(
+                "set_feature_norm on a model without model.feature_norm = true".into(),
+            ));
+        };
+        let f = self.feature_dim as usize;
+        if mean.len() != f || std.len() != f {
+            return Err(ModelError::Input {
+                input: "feature statistics".into(),
+                reason: format!("have {} means and {} deviations, expected {f} each", mean.len(), std.len()),
+            });
+        }
+        if mean.iter().chain(std).any(|v| !v.is_finite()) {
+            return Err(ModelError::Input {
+                input: "feature statistics".into(),
+                reason: "contain a non-finite value; check the dataset's features".into(),
+            });
+        }
+        let floored: Vec<f32> = std.iter().map(|&v| v.max(FEATURE_STD_FLOOR)).collect();
+        tch::no_grad(|| {
+            m.shallow_clone().copy_(&Tensor::from_slice(mean).to_device(m.device()));
+            sd.shallow_clone().copy_(&Tensor::from_slice(&floored).to_device(sd.device()));
+        });
+        self.version += 1;
+        Ok(())
+    }
+
+    /// The scene features as the network sees them: normalised with `feature_norm`'s statistics,
+    /// or unchanged.
+    fn normalised(&self, features: &Tensor) -> Tensor {
+        match &self.feature_norm {
+            Some((mean, std)) => (features - mean) / std,
+            None => features.shallow_clone(),
+        }
+    }
+
     /// Whether the network has a Transformer core (and so attention weights to show).
     pub fn has_attention(&self) -> bool {
         matches!(&self.net, Net::Omt(m) if m.layout().core == CoreKind::Transformer)
     }
+}
+
+/// Least standard deviation of a scene-feature dimension under `model.feature_norm`.
+pub const FEATURE_STD_FLOOR: f32 = 1e-2;
+
+/// Per-dimension mean and (population) standard deviation of scene features given as rows of
+/// `dim` values, accumulated in f64: the statistics [`Model::set_feature_norm`] takes.
+pub fn feature_statistics<'a>(rows: impl IntoIterator<Item = &'a [f32]>, dim: usize) -> (Vec<f32>, Vec<f32>) {
+    let (mut n, mut sum, mut sq) = (0f64, vec![0f64; dim], vec![0f64; dim]);
+    for row in rows {
+        for ((s, q), &x) in sum.iter_mut().zip(&mut sq).zip(row) {
+            *s += x as f64;
+            *q += x as f64 * x as f64;
+        }
+        n += 1.0;
+    }
+    let n = n.max(1.0);
+    let mean: Vec<f64> = sum.iter().map(|s| s / n).collect();
+    let std = sq.iter().zip(&mean).map(|(q, m)| ((q / n - m * m).max(0.0)).sqrt() as f32).collect();
+    (mean.into_iter().map(|m| m as f32).collect(), std)
 }
 
 /// `1.0` for environments that continue, `0.0` for those whose episode starts: `[K]`.

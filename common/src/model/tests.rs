@@ -727,3 +727,72 @@ fn window_plan_groups_by_filled_length_and_reads_only_filled_steps() {
     let full = WindowPlan::new(&starts, 12, 9, 10, &computed, Widths::Full);
     assert_eq!(full.groups.iter().map(|g| g.width).collect::<Vec<_>>(), vec![10]);
 }
+
+#[test]
+fn feature_norm_equals_the_plain_model_on_normalised_features_and_travels_with_the_weights() {
+    let (mean, std): (Vec<f32>, Vec<f32>) =
+        (0..F).map(|i| ((i as f32 * 0.7).sin(), 0.5 + 0.1 * i as f32)).unzip();
+    let options = ActOptions { dropout: false, attention: false };
+    let lstm = |m: &Model| m.new_actor_state(2).unwrap().lstm_state();
+    for kind in ModelKind::ALL {
+        let plain = model(kind, 4, 31);
+        let cfg = ModelConfig { feature_norm: true, ..config(kind, 4) };
+        let mut normed = Model::with_graph(&cfg, F, Device::Cpu, &graph()).unwrap();
+        let theirs = plain.var_store().variables();
+        tch::no_grad(|| {
+            for (name, v) in normed.var_store().variables() {
+                if let Some(t) = theirs.get(&name) {
+                    v.shallow_clone().copy_(t);
+                }
+            }
+        });
+        normed.set_feature_norm(&mean, &std).unwrap();
+        let s = stream(2, 8, &[(5, 1)], 32);
+        let pre = Stream {
+            features: (&s.features - Tensor::from_slice(&mean)) / Tensor::from_slice(&std),
+            grids: s.grids.shallow_clone(),
+            targets: s.targets.shallow_clone(),
+            starts: s.starts.clone(),
+        };
+        let (mut a, mut b) = (plain.new_actor_state(2).unwrap(), normed.new_actor_state(2).unwrap());
+        for j in 0..8 {
+            let (x, y) = (act(&plain, &mut a, &pre, j, options), act(&normed, &mut b, &s, j, options));
+            assert!(max_diff(&x.logits, &y.logits) < 1e-5, "{kind}: act logits at step {j}");
+        }
+        let (x, y) = (
+            plain.learn_forward(&batch(&plain, &pre, 0, 3, lstm(&plain)), false).unwrap(),
+            normed.learn_forward(&batch(&normed, &s, 0, 3, lstm(&normed)), false).unwrap(),
+        );
+        assert!(max_diff(&x.values, &y.values) < 1e-5, "{kind}: learner values");
+        // The statistics are variables: a fresh model loading the weights acts the same.
+        let mut fresh = Model::with_graph(&cfg, F, Device::Cpu, &graph()).unwrap();
+        fresh.load_weights(&normed.export_weights().unwrap()).unwrap();
+        let z = fresh.learn_forward(&batch(&fresh, &s, 0, 3, lstm(&fresh)), false).unwrap();
+        assert!(max_diff(&z.values, &y.values) < 1e-6, "{kind}: after export and load");
+        let trainable = normed.var_store().trainable_variables().len();
+        assert_eq!(
+            trainable,
+            plain.var_store().trainable_variables().len(),
+            "{kind}: statistics are not trained"
+        );
+    }
+}
+
+#[test]
+fn feature_norm_statistics_are_exact_and_bad_ones_are_refused() {
+    let rows: [&[f32]; 3] = [&[1.0, 5.0], &[2.0, 5.0], &[3.0, 5.0]];
+    let (mean, std) = feature_statistics(rows, 2);
+    assert_eq!(mean, vec![2.0, 5.0]);
+    assert!((std[0] - (2.0f32 / 3.0).sqrt()).abs() < 1e-6 && std[1] == 0.0, "{std:?}");
+    let mut m =
+        Model::new(&ModelConfig { feature_norm: true, ..config(ModelKind::Omt, 4) }, 2, Device::Cpu).unwrap();
+    m.set_feature_norm(&mean, &std).unwrap();
+    let vars = m.var_store().variables();
+    assert_eq!(Vec::<f32>::try_from(&vars["feature_norm.std"]).unwrap()[1], FEATURE_STD_FLOOR, "floored");
+    let err = m.set_feature_norm(&[0.0], &[1.0]).unwrap_err().to_string();
+    assert!(err.contains("expected 2"), "{err}");
+    let err = m.set_feature_norm(&[f32::NAN, 0.0], &[1.0, 1.0]).unwrap_err().to_string();
+    assert!(err.contains("non-finite"), "{err}");
+    let mut plain = Model::new(&config(ModelKind::Omt, 4), 2, Device::Cpu).unwrap();
+    assert!(plain.set_feature_norm(&mean, &std).unwrap_err().to_string().contains("model.feature_norm"));
+}
