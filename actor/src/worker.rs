@@ -206,6 +206,7 @@ fn environments(config: &Config, actor_id: u32) -> Result<Environments> {
         max_steps_eval: config.env.eval_episode_cap,
         bbox_reward_scale: config.env.bbox_reward_scale,
         failed_done_reward: config.env.failed_done_reward,
+        progress_reward: config.env.progress_reward,
         ..TaskConfig::default()
     };
     let seed = config.run.seed.wrapping_mul(1_000_003).wrapping_add(u64::from(actor_id));

@@ -118,6 +118,10 @@ pub struct EnvConfig {
     /// reward, -0.01, so a wrong Done costs a poor policy almost nothing against walking on; a larger
     /// penalty makes giving up early cost what it should (docs/training.md).
     pub failed_done_reward: f32,
+    /// Reward per action of progress towards the target in training episodes: each move adds
+    /// `progress_reward x (d(s) - d(s'))`, d = the fewest actions to a state where the target is
+    /// visible (Habitat's ObjectNav distance reward, in actions). 0 = the paper's eq. 6.
+    pub progress_reward: f32,
 }
 
 impl Default for EnvConfig {
@@ -130,6 +134,7 @@ impl Default for EnvConfig {
             clip_rewards: true,
             bbox_reward_scale: 1.0,
             failed_done_reward: -0.01,
+            progress_reward: 0.0,
         }
     }
 }
@@ -562,6 +567,14 @@ impl Config {
                 "env.failed_done_reward",
                 failed.to_string(),
                 "use a penalty in [-5, 0] (paper: -0.01, the step reward)",
+            );
+        }
+        let progress = self.env.progress_reward;
+        if !(progress.is_finite() && (0.0..=1.0).contains(&progress)) {
+            return bad(
+                "env.progress_reward",
+                progress.to_string(),
+                "use a reward per action of progress in [0, 1] (0 = the paper; 0.05 is a fifth of a clipped success over 4 actions)",
             );
         }
         let scale = self.env.bbox_reward_scale;

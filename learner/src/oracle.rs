@@ -77,6 +77,25 @@ pub struct RoomMdp {
     pub done_reward: Vec<f32>,
     /// Whether Done in the state succeeds.
     pub success: Vec<bool>,
+    /// `env.progress_reward`'s part of move rewards, when it is on.
+    pub progress: Option<ProgressReward>,
+}
+
+/// The progress reward (`env.progress_reward`): a move x -> t pays
+/// `clip(raw(t) + reward x (dist[x] - dist[t]))`, the same sum in the same order as
+/// [`Episode::step_with_progress`], so the oracle's rewards equal the environment's bit for bit.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ProgressReward {
+    /// Reward per action of progress.
+    pub reward: f32,
+    /// Whether the sum is clipped to [-1, 1].
+    pub clip: bool,
+    /// Goal distance of each state in actions (-1 = unknown or unreachable: no progress counted).
+    pub dist: Vec<i32>,
+    /// Unclipped [`RoomMdp::up_reward`].
+    pub up_raw: Vec<f32>,
+    /// Unclipped [`RoomMdp::flat_reward`].
+    pub flat_raw: Vec<f32>,
 }
 
 /// What one action does in the augmented MDP.
@@ -144,7 +163,16 @@ impl RoomMdp {
             flat_reward: Vec::with_capacity(n),
             done_reward: Vec::with_capacity(n),
             success: Vec::with_capacity(n),
+            progress: None,
         };
+        let raw_task = TaskConfig { clip_rewards: false, ..task.clone() };
+        let mut progress = (task.progress_reward != 0.0).then(|| ProgressReward {
+            reward: task.progress_reward,
+            clip: task.clip_rewards,
+            dist: vec![-1; n],
+            up_raw: Vec::with_capacity(n),
+            flat_raw: Vec::with_capacity(n),
+        });
         for (s, dets) in detections.iter().enumerate() {
             let (up, area, _) = rule(task, target, Action::MoveAhead, dets, width, height, 0.0);
             let (flat, after, _) = rule(task, target, Action::MoveAhead, dets, width, height, area);
@@ -157,20 +185,71 @@ impl RoomMdp {
                     "state {s}: a new largest box pays {up}, less than an ordinary step ({flat})"
                 )));
             }
+            if let Some(p) = &mut progress {
+                let (up, area, _) = rule(&raw_task, target, Action::MoveAhead, dets, width, height, 0.0);
+                let (flat, _, _) = rule(&raw_task, target, Action::MoveAhead, dets, width, height, area);
+                p.up_raw.push(if area > 0.0 { up } else { flat });
+                p.flat_raw.push(flat);
+            }
             mdp.area.push(area);
             mdp.up_reward.push(if area > 0.0 { up } else { flat });
             mdp.flat_reward.push(flat);
             mdp.done_reward.push(done);
             mdp.success.push(success);
         }
+        mdp.progress = progress;
         Ok(mdp)
+    }
+
+    /// Sets the goal distances (actions to a state where the target is visible, -1 = unreachable) that
+    /// the progress reward counts; without them, or with it off, moves pay no progress.
+    pub fn set_goal_distance(&mut self, dist: &[i32]) -> Result<(), OracleError> {
+        if dist.len() != self.num_states() {
+            return Err(OracleError::Room(format!(
+                "{} goal distances for {} states",
+                dist.len(),
+                self.num_states()
+            )));
+        }
+        if let Some(p) = &mut self.progress {
+            p.dist.copy_from_slice(dist);
+        }
+        Ok(())
+    }
+
+    /// The reward of a move from `x` into `t`, on a new largest box (`up`) or not.
+    fn move_reward(&self, x: usize, t: usize, up: bool) -> f32 {
+        match &self.progress {
+            None => {
+                if up {
+                    self.up_reward[t]
+                } else {
+                    self.flat_reward[t]
+                }
+            }
+            Some(p) => {
+                let raw = if up { p.up_raw[t] } else { p.flat_raw[t] };
+                let (a, b) = (p.dist[x], p.dist[t]);
+                let progress = if a >= 0 && b >= 0 { a - b } else { 0 };
+                let r = raw + p.reward * progress as f32;
+                if p.clip {
+                    r.clamp(-1.0, 1.0)
+                } else {
+                    r
+                }
+            }
+        }
     }
 
     /// The MDP of `target` in a built room under `task`.
     pub fn from_room(room: &RoomData, target: ObjectId, task: &TaskConfig) -> Result<RoomMdp, OracleError> {
         let dets: Vec<&[Detection]> = (0..room.num_states()).map(|i| room.detections(i)).collect();
         let (w, h) = (room.meta.key.render.width, room.meta.key.render.height);
-        RoomMdp::new(&room.transitions, &dets, target, task, w, h)
+        let mut mdp = RoomMdp::new(&room.transitions, &dets, target, task, w, h)?;
+        if let Some(dist) = room.goal_row(target) {
+            mdp.set_goal_distance(dist)?;
+        }
+        Ok(mdp)
     }
 
     /// Number of states.
@@ -332,9 +411,9 @@ fn bellman(
     for &t in &mdp.next[x] {
         let t = t as usize;
         let q = if level_of[t] as usize > level {
-            f64::from(mdp.up_reward[t]) + gamma * own[t]
+            f64::from(mdp.move_reward(x, t, true)) + gamma * own[t]
         } else {
-            f64::from(mdp.flat_reward[t]) + gamma * value[t]
+            f64::from(mdp.move_reward(x, t, false)) + gamma * value[t]
         };
         if q > best {
             best = q;
@@ -365,9 +444,9 @@ impl Solved {
         let t = self.mdp.next[state][action as usize] as usize;
         let own = self.level_of[t] as usize;
         if own > level {
-            Transition { state: t, level: own, reward: self.mdp.up_reward[t], done: false }
+            Transition { state: t, level: own, reward: self.mdp.move_reward(state, t, true), done: false }
         } else {
-            Transition { state: t, level, reward: self.mdp.flat_reward[t], done: false }
+            Transition { state: t, level, reward: self.mdp.move_reward(state, t, false), done: false }
         }
     }
 
@@ -490,6 +569,9 @@ pub struct RewardSetting {
     pub failed_done_reward: f32,
     /// Visibility distance of the rooms (metres).
     pub visibility_distance: f32,
+    /// Reward per action of progress (`env.progress_reward`; 0 = off).
+    #[serde(default)]
+    pub progress_reward: f32,
 }
 
 /// What the solves took.
@@ -615,6 +697,7 @@ pub fn oracle(args: &OracleArgs) -> Result<OracleSummary> {
         clip_rewards: config.env.clip_rewards,
         bbox_reward_scale: config.env.bbox_reward_scale,
         failed_done_reward: config.env.failed_done_reward,
+        progress_reward: config.env.progress_reward,
         ..eval.clone()
     };
     let gamma = config.a3c.gamma;
@@ -627,6 +710,7 @@ pub fn oracle(args: &OracleArgs) -> Result<OracleSummary> {
         success_reward: clip(task.success_reward),
         failed_done_reward: clip(task.failed_done_reward),
         visibility_distance: task.visibility_distance,
+        progress_reward: task.progress_reward,
     };
     tracing::info!(
         "oracle: {} (room, target) tasks in {} rooms, {} starts each, gamma {gamma}, clip {}, S_bbox x{}, cap {}",
@@ -1017,6 +1101,38 @@ mod tests {
         assert!(close(far.value(0, 0), -0.01 * (1.0 + 0.9 + 0.81 + 0.729) + 0.9f64.powi(4)));
     }
 
+    #[test]
+    fn the_progress_reward_pays_each_action_closer_and_makes_the_walk_pay() {
+        let task = TaskConfig { clip_rewards: true, progress_reward: 0.05, ..TaskConfig::default() };
+        let boxes = [vec![], vec![boxed("Mug", 30, 1.0)], vec![], vec![], vec![boxed("Bowl", 0, 1.0)]];
+        let dets: Vec<&[Detection]> = boxes.iter().map(|b| b.as_slice()).collect();
+        let bowl = object_id("Bowl").unwrap();
+        let mut mdp = RoomMdp::new(&corridor(), &dets, bowl, &task, W, H).unwrap();
+        assert!(mdp.set_goal_distance(&[4, 3]).is_err(), "one distance per state");
+        mdp.set_goal_distance(&[4, 3, 2, 1, 0]).unwrap();
+        let s = solve(mdp, 0.1).unwrap();
+        // Without progress, Done at 0 and 1 is optimal under gamma 0.1 (the test above); with it, every
+        // step closer pays -0.01 + 0.05.
+        assert!(close(s.value(3, 0), 0.04 + 0.1), "{}", s.value(3, 0));
+        assert!(close(s.value(2, 0), 0.04 + 0.1 * 0.14));
+        assert!(close(s.value(0, 0), 0.04 + 0.1 * (0.04 + 0.1 * (0.04 + 0.1 * 0.14))));
+        assert!((0..4).all(|x| s.greedy(x, 0) == Action::MoveAhead));
+        let q = s.q(2, 0);
+        assert!(
+            close(q[Action::MoveBack as usize], -0.06 + 0.1 * s.value(1, 0)),
+            "a step away costs 0.05: {q:?}"
+        );
+        assert!(
+            close(q[Action::RotateLeft as usize], -0.01 + 0.1 * s.value(2, 0)),
+            "a blocked move: no progress"
+        );
+        assert_eq!(s.step(2, 0, Action::MoveAhead).reward, 0.04);
+        assert!(s.residual() < 1e-12);
+        // Plain value iteration agrees.
+        let v = dense(&s);
+        assert!((0..5).all(|x| close(v[0][x], s.value(x, 0))));
+    }
+
     /// Plain value iteration over the full (level, state) grid, swept until nothing changes by 1e-14.
     fn dense(s: &Solved) -> Vec<Vec<f64>> {
         let (n, levels) = (s.mdp.num_states(), s.levels.len());
@@ -1030,9 +1146,9 @@ mod tests {
                         let t = t as usize;
                         let own = s.level_of_area(s.mdp.area[t]);
                         let q = if s.mdp.area[t] > s.levels[l] {
-                            f64::from(s.mdp.up_reward[t]) + s.gamma * v[own][t]
+                            f64::from(s.mdp.move_reward(x, t, true)) + s.gamma * v[own][t]
                         } else {
-                            f64::from(s.mdp.flat_reward[t]) + s.gamma * v[l][t]
+                            f64::from(s.mdp.move_reward(x, t, false)) + s.gamma * v[l][t]
                         };
                         best = best.max(q);
                     }

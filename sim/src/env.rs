@@ -248,11 +248,14 @@ impl SimEnv {
             self.run = Some(run);
             return Err(EnvError::NotRunning("after the episode ended"));
         }
+        let before = run.dist[run.state];
         run.state = run.room.table.world.next(run.state, action);
         let (w, h) = (self.cfg.render.width, self.cfg.render.height);
-        let out = run.episode.step(&self.cfg.task, action, &run.room.table.detections[run.state], w, h);
-        let obs = self.observe(&run);
         let d = run.dist[run.state];
+        let progress = if before >= 0 && d >= 0 { before - d } else { 0 };
+        let dets = &run.room.table.detections[run.state];
+        let out = run.episode.step_with_progress(&self.cfg.task, action, dets, w, h, progress);
+        let obs = self.observe(&run);
         let info = Info {
             state: run.room.table.world.state(run.state),
             success: out.success,

@@ -237,6 +237,7 @@ impl OfflineEnv {
         if self.episode.finished {
             return Err(OfflineError::NotRunning("after the episode ended"));
         }
+        let before = room.goal_distance[self.target_row][self.state];
         if action != Action::Done {
             let next = room.transitions[self.state][action as usize];
             if next >= 0 {
@@ -244,8 +245,10 @@ impl OfflineEnv {
             }
         }
         let (w, h) = (room.meta.key.render.width, room.meta.key.render.height);
-        let out = self.episode.step(&self.task, action, room.detections(self.state), w, h);
         let d = room.goal_distance[self.target_row][self.state];
+        let progress = if before >= 0 && d >= 0 { before - d } else { 0 };
+        let out =
+            self.episode.step_with_progress(&self.task, action, room.detections(self.state), w, h, progress);
         Ok(OfflineStep {
             state: self.state,
             reward: out.reward,

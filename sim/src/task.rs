@@ -29,6 +29,12 @@ pub struct TaskConfig {
     pub bbox_reward_scale: f32,
     /// Reward of a Done that is not a success (paper eq. 6: the step reward, -0.01).
     pub failed_done_reward: f32,
+    /// Reward per action of progress towards the target: every move adds
+    /// `progress_reward x (d(s) - d(s'))`, d = the fewest actions to a state where the target is
+    /// visible (the dataset's goal distances), so a step closer pays +k, a step away -k. Habitat's
+    /// ObjectNav distance reward, counted in actions; the simulator's knowledge, for training. 0 = the
+    /// paper's eq. 6.
+    pub progress_reward: f32,
     /// Clip every reward to [-1, 1] as the reference code does (so success gives +1); the paper does not.
     pub clip_rewards: bool,
     /// Episode cap in training (reference code).
@@ -45,6 +51,7 @@ impl Default for TaskConfig {
             step_reward: -0.01,
             bbox_reward_scale: 1.0,
             failed_done_reward: -0.01,
+            progress_reward: 0.0,
             clip_rewards: false,
             max_steps_train: 200,
             max_steps_eval: 300,
@@ -145,6 +152,21 @@ impl Episode {
         width: usize,
         height: usize,
     ) -> StepOutcome {
+        self.step_with_progress(cfg, action, after, width, height, 0)
+    }
+
+    /// [`Episode::step`] for a move that changed the goal distance by `progress` = d(s) - d(s')
+    /// actions (0 when unknown): the move's reward gains `cfg.progress_reward x progress` before
+    /// clipping. Done gains nothing.
+    pub fn step_with_progress(
+        &mut self,
+        cfg: &TaskConfig,
+        action: Action,
+        after: &[Detection],
+        width: usize,
+        height: usize,
+        progress: i32,
+    ) -> StepOutcome {
         self.steps += 1;
         let mut out =
             StepOutcome { reward: cfg.step_reward, terminated: false, truncated: false, success: false };
@@ -162,6 +184,7 @@ impl Episode {
                 self.best_area = area;
                 out.reward = area * cfg.bbox_reward_scale;
             }
+            out.reward += cfg.progress_reward * progress as f32;
             out.truncated = self.steps >= self.max_steps;
         }
         if cfg.clip_rewards {
@@ -231,6 +254,36 @@ mod tests {
         let o = ep3.step(&scaled, Action::MoveAhead, &[det("Bowl", [0, 0, 200, 150], 1.2)], W, H);
         assert!((o.reward - 1.25).abs() < 1e-6);
         assert_eq!(ep3.step(&scaled, Action::MoveAhead, &[], W, H).reward, -0.01);
+    }
+
+    #[test]
+    fn progress_pays_per_action_closer_and_costs_per_action_away() {
+        let bowl = object_id("Bowl").unwrap();
+        let cfg = TaskConfig { progress_reward: 0.05, ..TaskConfig::default() };
+        let far = [det("Bowl", [0, 0, 40, 30], 3.0)];
+        let mut ep = Episode::new(bowl, 200);
+        let o = ep.step_with_progress(&cfg, Action::MoveAhead, &[], W, H, 1);
+        assert!((o.reward - 0.04).abs() < 1e-6, "closer: -0.01 + 0.05, got {}", o.reward);
+        let o = ep.step_with_progress(&cfg, Action::MoveBack, &[], W, H, -1);
+        assert!((o.reward + 0.06).abs() < 1e-6, "away: -0.01 - 0.05, got {}", o.reward);
+        // On top of S_bbox; Done gains nothing; clipping applies to the sum.
+        let o = ep.step_with_progress(&cfg, Action::MoveAhead, &far, W, H, 1);
+        assert!((o.reward - 0.06).abs() < 1e-6, "S_bbox 0.01 + 0.05, got {}", o.reward);
+        let o = Episode::new(bowl, 200).step_with_progress(&cfg, Action::Done, &far, W, H, 0);
+        assert_eq!(o.reward, -0.01);
+        let clip = TaskConfig { progress_reward: 2.0, clip_rewards: true, ..TaskConfig::default() };
+        let o = Episode::new(bowl, 200).step_with_progress(&clip, Action::MoveAhead, &[], W, H, 1);
+        assert_eq!(o.reward, 1.0);
+        // Off (the paper): progress changes nothing.
+        let o = Episode::new(bowl, 200).step_with_progress(
+            &TaskConfig::default(),
+            Action::MoveAhead,
+            &[],
+            W,
+            H,
+            3,
+        );
+        assert_eq!(o.reward, -0.01);
     }
 
     #[test]

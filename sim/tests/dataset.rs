@@ -42,9 +42,12 @@ fn a_built_room_steps_like_the_live_simulator() {
     assert_eq!(room.feature_dim(), 1280);
     assert!(!room.meta.targets.is_empty());
 
-    let cfg = EnvConfig { render: small_render(), ..EnvConfig::default() };
+    // With the progress reward on, both pay it from their own goal distances.
+    let task = TaskConfig { progress_reward: 0.05, ..TaskConfig::default() };
+    let cfg = EnvConfig { render: small_render(), task: task.clone(), ..EnvConfig::default() };
     let mut live = SimEnv::new(cfg, 7).unwrap();
-    let mut offline = OfflineEnv::new(TaskConfig::default(), false);
+    let mut offline = OfflineEnv::new(task, false);
+    let mut paid_progress = 0;
     let encoder = Encoder::load(&opts.encoder).unwrap();
     let mut rng = Rng::new(11);
     let mut compared_features = 0;
@@ -72,11 +75,17 @@ fn a_built_room_steps_like_the_live_simulator() {
             assert!(err < 2e-3, "stored feature differs by {err} (relative)");
             compared_features += 1;
         }
+        let mut d = first.steps_to_goal as i32;
         for _ in 0..40 {
             // Mostly moves, sometimes Done, as a policy would.
             let a = if rng.chance(0.05) { Action::Done } else { Action::ALL[rng.index(8)] };
             let l = live.step(a).unwrap();
             let o = offline.step(a).unwrap();
+            let progress = d - o.steps_to_goal as i32;
+            d = o.steps_to_goal as i32;
+            if progress != 0 && (o.reward - (-0.01 + 0.05 * progress as f32)).abs() < 1e-6 {
+                paid_progress += 1;
+            }
             assert_eq!(room.states[o.state], l.info.state, "state after {a:?}");
             assert_eq!(
                 (l.reward, l.terminated, l.truncated, l.info.success, l.info.steps_to_goal),
@@ -91,6 +100,7 @@ fn a_built_room_steps_like_the_live_simulator() {
         }
     }
     assert_eq!(compared_features, 4);
+    assert!(paid_progress > 20, "steps that changed the goal distance paid 0.05 per action: {paid_progress}");
     assert!(compared_steps > 200, "{compared_steps}");
 
     // The vectorised form: K environments, each reset at its episode's end.
