@@ -59,6 +59,8 @@ class ModelConfig:
     init: str = "pytorch"
     #: Factor on a fresh policy layer's weights (its bias zeroed when not 1).
     policy_init_scale: float = 1.0
+    #: Factor on a fresh value layer's weights (its bias zeroed when not 1).
+    value_init_scale: float = 1.0
     #: Normalise scene features per dimension, (x - mean) / std, before the network; the statistics are
     #: the buffers `feature_norm.mean` and `feature_norm.std` of the state_dict.
     feature_norm: bool = False

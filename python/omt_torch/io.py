@@ -37,7 +37,7 @@ def _config(config: ConfigLike) -> ModelConfig:
 def build(config: ConfigLike, feature_dim: int) -> Policy:
     """A fresh network of `config` (a ModelConfig, its dict, or just a kind name such as "omt") for
     `feature_dim`-d scene features, with PyTorch's default initialisation and the config's
-    `policy_init_scale`. A fresh sp has an empty graph: install one with `set_graph`."""
+    `policy_init_scale` and `value_init_scale`. A fresh sp has an empty graph: install one with `set_graph`."""
     config = _config(config)
     if feature_dim < 1:
         raise ValueError(f"feature_dim = {feature_dim}; pass the dataset's scene-feature size (1280 or 2048)")
@@ -47,10 +47,11 @@ def build(config: ConfigLike, feature_dim: int) -> Policy:
         model = {"random": RandomPolicy, "sp": ScenePrior, "baseline": Baseline, "baseline-lstm": BaselineLstm}[
             config.kind
         ](config, feature_dim)
-    if config.policy_init_scale != 1.0 and hasattr(model, "policy"):
-        with torch.no_grad():
-            model.policy.weight.mul_(config.policy_init_scale)
-            model.policy.bias.zero_()
+    for scale, layer in ((config.policy_init_scale, "policy"), (config.value_init_scale, "value")):
+        if scale != 1.0 and hasattr(model, layer):
+            with torch.no_grad():
+                getattr(model, layer).weight.mul_(scale)
+                getattr(model, layer).bias.zero_()
     return model
 
 

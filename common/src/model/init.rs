@@ -13,7 +13,8 @@
 //!
 //! `model.policy_init_scale` then multiplies the policy layer's weights and zeroes its bias, so the
 //! first policy is close to uniform (the small policy-output gain of CleanRL's and Sample Factory's
-//! PPO, 0.01); 1 leaves the draw alone.
+//! PPO, 0.01); 1 leaves the draw alone. `model.value_init_scale` does the same to the value layer,
+//! so the first value estimates are close to 0 rather than noise as large as the returns.
 
 use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
@@ -52,7 +53,7 @@ fn fan_in(weight: &Tensor) -> f64 {
 
 /// Redraws the variables of `vs` by `init` and scales the policy output by `policy_scale` (see the
 /// module doc). Variable names are the checkpoint's (`f_v.weight`, `transformer.encoder.layers.0...`).
-pub fn apply(vs: &VarStore, init: Init, policy_scale: f64) {
+pub fn apply(vs: &VarStore, init: Init, policy_scale: f64, value_scale: f64) {
     // Only trainable variables: constants such as sp's adjacency and node vectors keep their values.
     let vars: std::collections::HashMap<String, Tensor> =
         vs.variables().into_iter().filter(|(_, t)| t.requires_grad()).collect();
@@ -62,12 +63,15 @@ pub fn apply(vs: &VarStore, init: Init, policy_scale: f64) {
                 pytorch_init(name, t, &vars);
             }
         }
-        if policy_scale != 1.0 {
+        for (scale, layer) in [(policy_scale, "policy"), (value_scale, "value")] {
+            if scale == 1.0 {
+                continue;
+            }
             for (name, t) in &vars {
-                if is_policy_output(name) {
+                if is_output(name, layer) {
                     let mut t = t.shallow_clone();
                     if name.ends_with("weight") {
-                        let _ = t.g_mul_scalar_(policy_scale);
+                        let _ = t.g_mul_scalar_(scale);
                     } else {
                         let _ = t.zero_();
                     }
@@ -77,10 +81,10 @@ pub fn apply(vs: &VarStore, init: Init, policy_scale: f64) {
     });
 }
 
-/// The policy logits layer: `policy.weight` / `policy.bias` under any prefix.
-fn is_policy_output(name: &str) -> bool {
+/// The output layer `layer` (`policy` or `value`): `<layer>.weight` / `<layer>.bias` under any prefix.
+fn is_output(name: &str, layer: &str) -> bool {
     let base = name.rsplit('.').nth(1);
-    base == Some("policy") && (name.ends_with(".weight") || name.ends_with(".bias"))
+    base == Some(layer) && (name.ends_with(".weight") || name.ends_with(".bias"))
 }
 
 fn pytorch_init(name: &str, t: &Tensor, vars: &std::collections::HashMap<String, Tensor>) {
@@ -186,5 +190,10 @@ mod tests {
         assert_eq!(bound_of(&v["policy.bias"]), 0.0);
         // Nothing else is scaled.
         assert!(bound_of(&v["value.weight"]) > 0.5 * kaiming_300);
+        let quiet = ModelConfig { value_init_scale: 0.01, ..config };
+        let v = Model::new(&quiet, 64, Device::Cpu).unwrap().var_store().variables();
+        assert!(bound_of(&v["value.weight"]) <= 0.01 * kaiming_300 + 1e-7);
+        assert_eq!(bound_of(&v["value.bias"]), 0.0);
+        assert!(bound_of(&v["policy.weight"]) > 0.5 * kaiming_300, "the policy keeps its draw");
     }
 }

@@ -202,6 +202,9 @@ pub struct ModelConfig {
     /// Factor on the fresh policy layer's weights (its bias is zeroed when not 1); 0.01 gives a
     /// near-uniform first policy (CleanRL / Sample Factory). 1 = as drawn (the reference).
     pub policy_init_scale: f64,
+    /// Factor on the fresh value layer's weights (its bias is zeroed when not 1); 0.01 starts the
+    /// value estimates near 0. 1 = as drawn (the reference).
+    pub value_init_scale: f64,
     /// Normalise every scene feature per dimension, (x - mean) / std, before the network, with the
     /// statistics of the training rooms' features (observation normalisation, as Sample Factory and
     /// CleanRL do with running statistics; omt's features are frozen and finite, so the exact ones
@@ -226,6 +229,7 @@ impl Default for ModelConfig {
             gcn_hidden: 256,
             init: init::Init::Pytorch,
             policy_init_scale: 1.0,
+            value_init_scale: 1.0,
             feature_norm: false,
         }
     }
@@ -261,6 +265,12 @@ impl ModelConfig {
             return Err(ModelError::Config(format!(
                 "policy_init_scale = {} must be a finite factor > 0 (1 = as drawn, 0.01 = near-uniform first policy)",
                 self.policy_init_scale
+            )));
+        }
+        if !(self.value_init_scale.is_finite() && self.value_init_scale > 0.0) {
+            return Err(ModelError::Config(format!(
+                "value_init_scale = {} must be a finite factor > 0 (1 = as drawn, 0.01 = first values near 0)",
+                self.value_init_scale
             )));
         }
         if !(0.0..1.0).contains(&self.dropout) {
@@ -494,7 +504,7 @@ impl Model {
             }
             (kind, None) => return Err(ModelError::Config(format!("no network for kind {kind}"))),
         };
-        init::apply(&vs, config.init, config.policy_init_scale);
+        init::apply(&vs, config.init, config.policy_init_scale, config.value_init_scale);
         let feature_norm = config.feature_norm.then(|| {
             let norm = root.sub("feature_norm");
             (norm.zeros_no_train("mean", &[feature_dim]), norm.ones_no_train("std", &[feature_dim]))
