@@ -24,6 +24,9 @@ pub enum Preset {
     Paper,
     /// One room per type and a small frame budget, to see learning within minutes on a small machine.
     Quick,
+    /// The quick preset's learning settings on all 80 training rooms, with a budget of about 90
+    /// minutes per method on 2 cores (resumable): the budget of the small-machine Table I.
+    Medium,
 }
 
 impl Preset {
@@ -32,6 +35,7 @@ impl Preset {
         match self {
             Preset::Paper => "paper",
             Preset::Quick => "quick",
+            Preset::Medium => "medium",
         }
     }
 }
@@ -40,7 +44,7 @@ impl Preset {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
-    /// Which preset the other values start from: "paper" or "quick".
+    /// Which preset the other values start from: "paper", "quick" or "medium".
     pub preset: Preset,
     /// The network and its sizes (`[model]`, see `omt_common::model::ModelConfig`).
     pub model: ModelConfig,
@@ -474,6 +478,17 @@ impl Config {
                 actor: ActorConfig { envs: 4, ..paper.actor },
                 ..paper
             },
+            Preset::Medium => {
+                let quick = Config::preset(Preset::Quick);
+                Config {
+                    preset,
+                    env: EnvConfig { rooms: Vec::new(), ..quick.env },
+                    // About 90 minutes at the quick preset's 700-900 frames/s on 2 cores.
+                    a3c: A3cConfig { total_frames: 4_000_000, ..quick.a3c },
+                    learner: LearnerConfig { checkpoint_every_updates: 1000, ..quick.learner },
+                    ..quick
+                }
+            }
         }
     }
 
@@ -748,6 +763,20 @@ mod tests {
     }
 
     #[test]
+    fn medium_file_is_the_medium_preset() {
+        let config = Config::load(&repo_file("config/medium.toml")).unwrap();
+        assert_eq!(config, Config::preset(Preset::Medium));
+        assert_eq!(config.room_numbers().len(), 80, "all training rooms");
+        let quick = Config::preset(Preset::Quick);
+        assert_eq!(
+            (&config.model, config.optim.lr),
+            (&quick.model, quick.optim.lr),
+            "quick's learning settings"
+        );
+        config.validate(Path::new("<medium>")).unwrap();
+    }
+
+    #[test]
     fn defaults_are_the_reference_values() {
         let c = Config::default();
         assert_eq!((c.a3c.gamma, c.a3c.max_t, c.a3c.value_coef, c.a3c.entropy_coef), (0.7, 5, 0.25, 0.01));
@@ -770,7 +799,7 @@ mod tests {
 
     #[test]
     fn resolved_config_reads_back() {
-        for p in [Preset::Paper, Preset::Quick] {
+        for p in [Preset::Paper, Preset::Quick, Preset::Medium] {
             let c = Config::preset(p);
             assert_eq!(Config::from_toml(&c.to_toml(), Path::new("resolved.toml")).unwrap(), c);
         }
