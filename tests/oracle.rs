@@ -139,10 +139,13 @@ fn the_oracle_acts_on_evals_starts_and_beats_random() {
         }
     }
 
-    // The quick preset's S_bbox x5 is another reward: solved for it, on the same starts.
+    // The quick preset's S_bbox x5 and progress reward are another reward: solved for it, on the same
+    // starts, and every step the environment paid equals the model's (the oracle checks it bit for bit).
     ok(dir, &["oracle", "--config", &quick, "--scenes", ROOMS, "--episodes", "6", "--out", &q]);
     let qs = json(dir.join("oracle-quick/summary.json"));
     assert_eq!(qs["rewards"]["bbox_reward_scale"].as_f64(), Some(5.0));
+    assert!((qs["rewards"]["progress_reward"].as_f64().unwrap() - 0.1).abs() < 1e-6, "{qs}");
+    assert!(qs["max_value_gap"].as_f64().unwrap() < 1e-9, "{qs}");
     assert!(sr(&qs) >= sr(&rs), "{qs}");
 
     let (success, _, stderr) =

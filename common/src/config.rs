@@ -467,6 +467,9 @@ impl Config {
                     // episode at once (docs/training.md); x5 is about the reference code's effective
                     // magnitude (its box height |y1 + y2| inflates the area several times).
                     bbox_reward_scale: 5.0,
+                    // Shortest-path progress pays 0.1 per action: SR 15.8 -> 35.8 % and SPL 6.9 -> 18.2 % on the
+                    // training rooms at this budget (docs/training.md "What makes it learn").
+                    progress_reward: 0.1,
                     ..paper.env
                 },
                 a3c: A3cConfig { total_frames: 450_000, ..paper.a3c },
