@@ -8,7 +8,17 @@ without re-rendering. This tool converts each HDF5 file into `<out>/<scene>.safe
 
 Usage (with the repository's virtual environment, which deploy/setup.sh makes):
     .venv/bin/python deploy/import_ai2thor.py FloorPlan1.hdf5 [more files or folders] --out data/ai2thor
-Options: --f32 (full-precision features; default f16), --rgb (store the `observation` views).
+Options: --f32 (full-precision features; default f16), --rgb (store the `observation` views),
+--view K (which of the K features per state of `resnet_feature` [N, K, 2048] to keep; default 0).
+
+Three things real files need (docs/dataset.md, "Real AI2-THOR data", says why for each):
+- `resnet_feature` is [N, K, 2048] as create_dataset.py writes it (K = 1 there); [N, 2048] is read too.
+  omt's rooms hold one feature per state, so one view is kept (--view, default 0) and the other K - 1
+  are dropped with a warning; with K = 1 nothing is lost.
+- AI2-THOR's reachable positions lie on a 0.5 m lattice whose origin is often not a multiple of 0.5 m
+  (x = -1.25, -0.75, ...): the origin is found from the data (per axis), never assumed to be 0.
+- Newer AI2-THOR builds report object types outside the 147 names: a few are mapped to the vocabulary
+  class that names the same kind of thing (ALIASES below); the rest are dropped, and both are counted.
 
 The object vocabulary, the paper targets and the format version are read from the Rust sources
 (common/src/objects.rs, sim/src/dataset.rs), so this tool cannot drift from the library.
@@ -37,6 +47,23 @@ GENERATOR = "ai2thor-import"
 ENCODER = "keras-resnet50 (reference create_dataset.py)"
 # The render settings that are not in the data: RenderConfig's defaults (sim/src/render.rs).
 RENDER_DEFAULTS = {"vfov_deg": 90.0, "eye_height": 1.5, "min_box_pixels": 10, "threads": 1}
+# A position more than this far from its lattice point (in cells: 0.1 = 5 cm) is reported as off the lattice.
+OFF_LATTICE = 0.1
+
+# Object types of newer AI2-THOR builds that are outside the 147 names, mapped to the vocabulary class
+# that names the same kind of thing. A box of a mapped type enters the grid with that class's word
+# vector. Nothing maps onto a paper target (checked at start): a new type must never add goal states.
+# Types not listed here (Desktop, GarbageBag, Stool, RoomDecor, Floor, ...) are dropped and counted:
+# Desktop is not a Laptop and GarbageBag is not a GarbageCan (both targets), and Stool could be a
+# Chair or a Footstool, so no class clearly fits.
+ALIASES = {
+    "DiningTable": "TableTop",  # the vocabulary's table class (older builds' name for dining tables)
+    "CoffeeTable": "TableTop",
+    "SideTable": "TableTop",
+    "TVStand": "Shelf",  # the low stand under the television, shelves and top: the nearest furniture class
+    "ShelvingUnit": "Shelf",
+    "Bottle": "Glassbottle",  # the vocabulary's name for the glass bottle
+}
 
 
 class ImportFailure(Exception):
@@ -63,6 +90,17 @@ def read_vocabulary():
     if len(names) != 147 or sorted(targets) != ["Bathroom", "Bedroom", "Kitchen", "LivingRoom"]:
         raise ImportFailure(f"{src_path}: cannot read OBJECT_NAMES or the room targets; is the checkout complete?")
     return names, targets
+
+
+def check_aliases(names, targets):
+    """ALIASES must map onto vocabulary classes that are no paper target (see ALIASES)."""
+    target_names = {t for ts in targets.values() for t in ts}
+    for new, ours in ALIASES.items():
+        if new in names or ours not in names or ours in target_names:
+            raise ImportFailure(
+                f"ALIASES[{new!r}] = {ours!r}: an alias must map a type outside the vocabulary onto a "
+                f"vocabulary class that is no paper target; fix the table in {Path(__file__).name}"
+            )
 
 
 def read_format_version():
@@ -98,7 +136,8 @@ def dataset(f, path, name, ndim=None, rows=None, required=True):
         )
     d = f[name]
     if ndim is not None and d.ndim not in ((ndim,) if isinstance(ndim, int) else ndim):
-        raise ImportFailure(f"{path}: dataset `{name}` has shape {d.shape}, expected {ndim} dimensions (see docs/dataset.md)")
+        want = " or ".join(str(k) for k in ((ndim,) if isinstance(ndim, int) else ndim))
+        raise ImportFailure(f"{path}: dataset `{name}` has shape {d.shape}, expected {want} dimensions (see docs/dataset.md)")
     if rows is not None and d.shape[0] != rows:
         raise ImportFailure(f"{path}: dataset `{name}` has {d.shape[0]} rows, but `resnet_feature` has {rows} states")
     return d
@@ -134,12 +173,33 @@ def object_index(f, path):
     return {str(k): int(v) for k, v in ids.items()}
 
 
+def lattice_cells(u):
+    """Integer cells of coordinates `u` (in grid units) on a lattice of spacing 1 whose origin is unknown.
+
+    Returns (cells, origin, residual): cells start at 0; origin in [0, 1) is the lattice offset, found
+    as the circular mean of the fractional parts (robust to float noise around the 0/1 wrap) and then
+    refined by the median offset from the nearest lattice points; residual is each coordinate's
+    distance to its lattice point. Rounding x / 0.5 instead would put x = -1.25 and -0.75 (-2.5 and
+    -1.5 cells) both into cell -2.
+    """
+    u = np.asarray(u, dtype=np.float64)
+    origin = (np.angle(np.exp(2j * np.pi * u).mean()) / (2 * np.pi)) % 1.0
+    off = u - origin - np.round(u - origin)
+    # Rounded so that an origin a hair below 1 (float noise around 0) reads as 0.
+    origin = round(origin + float(np.median(off)), 6) % 1.0
+    cells = np.round(u - origin)
+    residual = np.abs(u - origin - cells)
+    return (cells - cells.min()).astype(np.int64), origin, residual
+
+
 def states_of(path, location, rotation):
-    """[N, 4] int32 (cell x, cell z, heading, horizon index) from location and rotation.
+    """[N, 4] int32 (cell x, cell z, heading, horizon index) from location and rotation, and the
+    lattice origin (x, z) in metres.
 
     rotation [N, 3] (what create_dataset.py writes): rows are AI2-THOR rotation (x, yaw, horizon),
     location rows are (x, height, z). rotation [N] (the layout REFERENCE.md describes): the yaw,
-    with location rows (x, z, horizon).
+    with location rows (x, z, horizon). Cells are counted from the lattice the positions lie on
+    (`lattice_cells`), per axis.
     """
     location = np.asarray(location, dtype=np.float64)
     rotation = np.asarray(rotation, dtype=np.float64)
@@ -149,10 +209,20 @@ def states_of(path, location, rotation):
         x, z, yaw, hor = location[:, 0], location[:, 2], rotation[:, 1], rotation[:, 2]
     else:
         x, z, yaw, hor = location[:, 0], location[:, 1], rotation, location[:, 2]
-    cx, cz = np.round(x / GRID_METRES), np.round(z / GRID_METRES)
-    off = np.maximum(np.abs(x / GRID_METRES - cx), np.abs(z / GRID_METRES - cz))
-    if (off > 0.1).any():
-        warn(path, f"{int((off > 0.1).sum())} positions are off the {GRID_METRES} m grid; rounded to the nearest cell")
+    if not (np.isfinite(x).all() and np.isfinite(z).all()):
+        raise ImportFailure(f"{path}: `location` holds values that are not finite: the file is damaged, re-create it")
+    cx, ox, rx = lattice_cells(x / GRID_METRES)
+    cz, oz, rz = lattice_cells(z / GRID_METRES)
+    origin = (ox * GRID_METRES, oz * GRID_METRES)
+    off = np.maximum(rx, rz)
+    if (off > OFF_LATTICE).any():
+        warn(
+            path,
+            f"{int((off > OFF_LATTICE).sum())} of {len(off)} positions are more than {OFF_LATTICE * GRID_METRES * 100:g} cm "
+            f"off the {GRID_METRES} m lattice with origin x {origin[0]:.3f} m, z {origin[1]:.3f} m (the one most positions "
+            f"lie on; up to {off.max() * GRID_METRES * 100:.0f} cm off); rounded to the nearest lattice point. "
+            f"Is this a {GRID_METRES} m grid file?",
+        )
     heading = np.round(yaw / 45.0)
     if (np.abs(yaw / 45.0 - heading) > 1.0 / 45.0).any():
         warn(path, "some yaws are not multiples of 45 degrees; rounded to the nearest")
@@ -162,11 +232,15 @@ def states_of(path, location, rotation):
     bad = np.abs(hor - np.array(HORIZONS)[hi]) > 1.0
     if bad.any():
         warn(path, f"{int(bad.sum())} horizons are not -30, 0 or 30 (e.g. {hor[bad][0]:g}); clamped to the nearest")
-    states = np.stack([cx - cx.min(), cz - cz.min(), heading, hi], axis=1).astype(np.int32)
+    states = np.stack([cx, cz, heading, hi], axis=1).astype(np.int32)
     unique = len({tuple(s) for s in states.tolist()})
     if unique < len(states):
-        warn(path, f"{len(states) - unique} states repeat another's (cell, heading, horizon)")
-    return states
+        warn(
+            path,
+            f"{len(states) - unique} states repeat another's (cell, heading, horizon): maps and figures "
+            f"draw them on one cell (transitions still come from `graph`)",
+        )
+    return states, origin
 
 
 def transitions_of(path, graph, n):
@@ -209,7 +283,76 @@ def goal_distances(transitions, goal):
 # --- one file -----------------------------------------------------------------------------------
 
 
-def import_file(path, out_dir, names, targets_of, fmt, f32, rgb):
+class TypeCounts:
+    """Boxes (and visibility entries) of types outside the vocabulary: mapped by ALIASES, or dropped."""
+
+    def __init__(self):
+        self.mapped = {}  # type -> boxes
+        self.dropped = {}  # type -> [boxes, states with such a box]
+        self.dropped_visible = 0  # visibility entries of dropped types
+
+    def add(self, other):
+        for t, k in other.mapped.items():
+            self.mapped[t] = self.mapped.get(t, 0) + k
+        for t, (b, st) in other.dropped.items():
+            have = self.dropped.setdefault(t, [0, 0])
+            have[0] += b
+            have[1] += st
+        self.dropped_visible += other.dropped_visible
+
+    def describe(self):
+        def many(k, what):
+            return f"{k} {what}" + ("" if k == 1 else ("es" if what.endswith("x") else "s"))
+
+        parts = []
+        if self.mapped:
+            parts.append(
+                "mapped to vocabulary classes: "
+                + ", ".join(f"{t} -> {ALIASES[t]} ({many(k, 'box')})" for t, k in sorted(self.mapped.items()))
+            )
+        if self.dropped:
+            boxes = sum(b for b, _ in self.dropped.values())
+            parts.append(
+                f"dropped ({many(boxes, 'box')} of {many(len(self.dropped), 'type')} outside the 147 names"
+                + (f", and {self.dropped_visible} visibility entries" if self.dropped_visible else "")
+                + "): "
+                + ", ".join(
+                    f"{t} ({many(b, 'box')} in {many(st, 'state')})" for t, (b, st) in sorted(self.dropped.items())
+                )
+            )
+        return "; ".join(parts)
+
+
+def read_features(f, path, view, f32):
+    """`resnet_feature` [N, K, F] (create_dataset.py, K = 1) or [N, F]: one view per state, [N, F]."""
+    feats = dataset(f, path, "resnet_feature", ndim=(2, 3))
+    if feats.shape[0] == 0 or (feats.ndim == 3 and feats.shape[1] == 0):
+        raise ImportFailure(f"{path}: `resnet_feature` has shape {feats.shape}: no features; re-create the file")
+    if feats.ndim == 2:
+        if view != 0:
+            raise ImportFailure(f"{path}: --view {view}, but `resnet_feature` is [N, F] with one feature per state: drop --view")
+        data = feats[()]
+    else:
+        k = feats.shape[1]
+        if view >= k:
+            raise ImportFailure(f"{path}: --view {view}, but `resnet_feature` has {k} views per state (0..{k - 1})")
+        if k > 1:
+            warn(
+                path,
+                f"`resnet_feature` has {k} views per state; omt keeps view {view} and drops the other {k - 1} "
+                f"(the reference reader draws one at random per visit; omt's rooms hold one feature per state)",
+            )
+        data = feats[:, view, :]
+    features = np.asarray(data, dtype=np.float32 if f32 else np.float16)
+    if not np.isfinite(features).all():
+        bad = int((~np.isfinite(features)).sum())
+        raise ImportFailure(f"{path}: {bad} feature values are not finite (or overflow f16): re-create the file, or use --f32")
+    return np.ascontiguousarray(features)
+
+
+def import_file(path, out_dir, names, targets_of, fmt, f32, rgb, view=0):
+    """Imports one HDF5 file; returns (out path, states, boxes, targets, absent targets, bytes,
+    lattice origin (x, z) in metres, TypeCounts)."""
     import h5py
     from safetensors.numpy import save
 
@@ -221,10 +364,8 @@ def import_file(path, out_dir, names, targets_of, fmt, f32, rgb):
     except OSError as e:
         raise ImportFailure(f"{path}: not a readable HDF5 file ({e}): re-create or re-download it")
     with f:
-        feats = dataset(f, path, "resnet_feature", ndim=2)
-        n, fdim = feats.shape
-        if n == 0:
-            raise ImportFailure(f"{path}: `resnet_feature` has no states: re-create the file")
+        features = read_features(f, path, view, f32)
+        n, fdim = features.shape
         location = dataset(f, path, "location", ndim=2, rows=n)
         if location.shape[1] != 3:
             raise ImportFailure(f"{path}: `location` has shape {location.shape}; expected [N, 3]")
@@ -236,7 +377,7 @@ def import_file(path, out_dir, names, targets_of, fmt, f32, rgb):
         ov = np.asarray(dataset(f, path, "object_vector", ndim=2)[()], dtype=np.float32)
         ref_ids = object_index(f, path)
 
-        states = states_of(path, location[()], rotation[()])
+        states, origin = states_of(path, location[()], rotation[()])
         transitions = transitions_of(path, graph[()], n)
         boxes = json_rows(path, bbox, "bbox")
         visibility = json_rows(path, vis_d, "object_visibility") if vis_d is not None else None
@@ -264,9 +405,14 @@ def import_file(path, out_dir, names, targets_of, fmt, f32, rgb):
         if rgb and obs is None:
             raise ImportFailure(f"{path}: --rgb needs the `observation` dataset, which this file lacks: drop --rgb")
 
+        def class_of(ty):
+            """Our class of an object type (through ALIASES), or None for a type that is dropped."""
+            c = ours.get(ty)
+            return ours.get(ALIASES.get(ty, ""), None) if c is None else c
+
         # Boxes and visibility.
         instances = {}
-        unknown_types = {}
+        counts = TypeCounts()
         det_offsets, vis_offsets = [0], [0]
         d_class, d_inst, d_box, d_pix, d_dist, visible = [], [], [], [], [], []
         visible_without_box = 0
@@ -282,18 +428,24 @@ def import_file(path, out_dir, names, targets_of, fmt, f32, rgb):
                 for e in entries:
                     if isinstance(e, str):
                         vis_ids.add(e)
-                        c = ours.get(e.split("|")[0])
+                        c = class_of(e.split("|")[0])
                     else:
-                        c = ours.get(ref_name.get(int(e), ""))
+                        c = class_of(ref_name.get(int(e), ""))
                     if c is not None:
                         vis_classes.add(c)
+                    else:
+                        counts.dropped_visible += 1
             seen = set()
+            dropped_here = set()
             for obj, b in row.items():
                 ty = obj.split("|")[0]
-                c = ours.get(ty)
+                c = class_of(ty)
                 if c is None:
-                    unknown_types[ty] = unknown_types.get(ty, 0) + 1
+                    counts.dropped.setdefault(ty, [0, 0])[0] += 1
+                    dropped_here.add(ty)
                     continue
+                if ty not in ours:
+                    counts.mapped[ty] = counts.mapped.get(ty, 0) + 1
                 if not (isinstance(b, list) and len(b) == 4):
                     raise ImportFailure(f"{path}: `bbox` row {i} object {obj}: expected [x1, y1, x2, y2], got {b!r}")
                 x1, x2 = (int(np.clip(round(float(v)), 0, width)) for v in (b[0], b[2]))
@@ -309,16 +461,18 @@ def import_file(path, out_dir, names, targets_of, fmt, f32, rgb):
                 d_dist.append(0.0 if is_vis else FAR)
                 if is_vis:
                     seen.add(c)
+            for ty in dropped_here:
+                counts.dropped[ty][1] += 1
             visible_without_box += len(vis_classes - {d_class[k] for k in range(det_offsets[-1], len(d_class))})
             visible.extend(sorted(seen))
             det_offsets.append(len(d_class))
             vis_offsets.append(len(visible))
         if len(instances) > 65535:
             raise ImportFailure(f"{path}: more than 65535 object instances; omt stores instance ids as u16")
-        if unknown_types or unknown_names:
-            warn(path, "object types outside the 147-name vocabulary, their boxes skipped: "
-                 + ", ".join(f"{t} ({k} boxes)" for t, k in sorted(unknown_types.items()))
-                 + (f"; names in object_ids: {', '.join(unknown_names)}" if unknown_names else ""))
+        if counts.mapped or counts.dropped:
+            warn(path, "object types outside the 147-name vocabulary: " + counts.describe())
+        if unknown_names:
+            warn(path, f"names in object_ids outside the vocabulary (their word vectors unused): {', '.join(unknown_names)}")
         if visible_without_box:
             warn(path, f"{visible_without_box} (state, visible object) pairs have no box and cannot count as visible")
 
@@ -333,14 +487,9 @@ def import_file(path, out_dir, names, targets_of, fmt, f32, rgb):
             else:
                 absent.append(name)
 
-        features = np.asarray(feats[()], dtype=np.float32 if f32 else np.float16)
-        if not np.isfinite(features).all():
-            bad = int((~np.isfinite(features)).sum())
-            raise ImportFailure(f"{path}: {bad} feature values are not finite (or overflow f16): re-create the file, or use --f32")
-
         d = len(d_class)
         tensors = {
-            "features": np.ascontiguousarray(features),
+            "features": features,
             "states": states,
             "transitions": np.ascontiguousarray(transitions),
             "det_offsets": np.array(det_offsets, dtype=np.int32),
@@ -388,7 +537,7 @@ def import_file(path, out_dir, names, targets_of, fmt, f32, rgb):
     finally:
         if tmp.exists():
             tmp.unlink()
-    return out, n, d, targets, absent, len(data)
+    return out, n, d, targets, absent, len(data), origin, counts
 
 
 def inputs(paths):
@@ -413,7 +562,16 @@ def main(argv=None):
     ap.add_argument("--out", required=True, type=Path, help="folder for the <scene>.safetensors files")
     ap.add_argument("--f32", action="store_true", help="store features in f32 (default f16)")
     ap.add_argument("--rgb", action="store_true", help="store the `observation` views")
+    ap.add_argument(
+        "--view",
+        type=int,
+        default=0,
+        metavar="K",
+        help="which feature of `resnet_feature` [N, K, 2048] to keep per state (default 0; create_dataset.py writes K = 1)",
+    )
     args = ap.parse_args(argv)
+    if args.view < 0:
+        ap.error("--view must be >= 0")
     try:
         import h5py  # noqa: F401
     except ImportError:
@@ -421,6 +579,7 @@ def main(argv=None):
         return 2
     try:
         names, targets_of = read_vocabulary()
+        check_aliases(names, targets_of)
         fmt = read_format_version()
         files = inputs(args.inputs)
         args.out.mkdir(parents=True, exist_ok=True)
@@ -428,22 +587,29 @@ def main(argv=None):
         print(f"import_ai2thor: error: {e}", file=sys.stderr)
         return 1
     failed = 0
+    counts = TypeCounts()
     for k, path in enumerate(files, 1):
         start = time.time()
         print(f"[{k}/{len(files)}] {path} ...", file=sys.stderr, flush=True)
         try:
-            out, n, d, targets, absent, size = import_file(path, args.out, names, targets_of, fmt, args.f32, args.rgb)
+            out, n, d, targets, absent, size, origin, room_counts = import_file(
+                path, args.out, names, targets_of, fmt, args.f32, args.rgb, args.view
+            )
         except ImportFailure as e:
             print(f"import_ai2thor: error: {e}", file=sys.stderr)
             failed += 1
             continue
+        counts.add(room_counts)
         print(
-            f"[{k}/{len(files)}] {path.name}: {n} states, {d} boxes, targets {', '.join(targets) or 'none'}"
+            f"[{k}/{len(files)}] {path.name}: {n} states on the {GRID_METRES} m lattice with origin "
+            f"x {origin[0]:.2f} m, z {origin[1]:.2f} m, {d} boxes, targets {', '.join(targets) or 'none'}"
             + (f" (absent: {', '.join(absent)})" if absent else "")
             + f" -> {out} ({size / 1e6:.1f} MB, {time.time() - start:.1f} s)",
             file=sys.stderr,
             flush=True,
         )
+    if counts.mapped or counts.dropped:
+        print(f"import_ai2thor: object types outside the vocabulary, all files: {counts.describe()}", file=sys.stderr)
     if failed:
         print(f"import_ai2thor: {failed} of {len(files)} files failed", file=sys.stderr)
     return 1 if failed else 0

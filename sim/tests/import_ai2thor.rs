@@ -1,7 +1,11 @@
 //! Real AI2-THOR data in the reference `create_dataset.py` layout imports into omt's format: a
 //! small HDF5 file written by h5py (`fixtures/ai2thor/make_fixture.py`, whose docstring gives the
-//! room) goes through `deploy/import_ai2thor.py`, and the result loads and steps. Needs the
-//! virtual environment that `deploy/setup.sh` makes (h5py, numpy, safetensors).
+//! room) goes through `deploy/import_ai2thor.py`, and the result loads and steps. Files as newer
+//! AI2-THOR builds make them (issue 15, item 6: `resnet_feature` [N, K, 2048], positions on a
+//! shifted 0.5 m lattice, object types outside the 147 names) import without merged states, with the
+//! chosen view and the stated type mapping; `fixtures/ai2thor/check_lattice.py` checks the lattice fit
+//! on many origins. Needs the virtual environment that `deploy/setup.sh` makes (h5py, numpy,
+//! safetensors).
 
 use omt_common::action::Action;
 use omt_common::objects::object_id;
@@ -135,6 +139,105 @@ fn a_create_dataset_file_imports_loads_and_steps() {
     env.reset(room, sink, Some(12), &mut rng).unwrap();
     let done = env.step(Action::Done).unwrap();
     assert!(done.terminated && !done.success);
+}
+
+/// Issue 15, item 6: a file as create_dataset.py writes it with a newer AI2-THOR build (features
+/// [N, 1, 2048], positions on a lattice shifted by a quarter cell with float noise, and object types
+/// outside the vocabulary) gives the same room as the `new` layout, and says what it mapped and dropped.
+#[test]
+fn a_newer_ai2thor_file_keeps_its_cells_and_maps_or_counts_new_types() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = import(dir.path(), "thor", "FloorPlan401.hdf5", &[]);
+    assert!(out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !stderr.contains("repeat another's") && !stderr.contains("off the"),
+        "no merged or off-lattice states: {stderr}"
+    );
+    assert!(stderr.contains("origin x 0.25 m, z 0.25 m"), "the lattice origin is reported: {stderr}");
+    for report in [
+        "CoffeeTable -> TableTop (1 box)",
+        "DiningTable -> TableTop (2 boxes)",
+        "SideTable -> TableTop (1 box)",
+        "TVStand -> Shelf (1 box)",
+        "dropped (3 boxes of 2 types outside the 147 names, and 1 visibility entries)",
+        "Desktop (2 boxes in 2 states)",
+        "Widget (1 box in 1 state)",
+    ] {
+        assert!(stderr.contains(report), "{report:?} is reported: {stderr}");
+    }
+    let room = RoomData::load(&room_path(&dir.path().join("out"), SCENE), None).unwrap();
+    assert_eq!(room.num_states(), 24);
+    let mut cells = std::collections::HashSet::new();
+    for i in 0..24 {
+        let (p, r, h) = state(i);
+        let want = AgentState { x: 0, z: p as i32, heading: 2 * r as u8, horizon: h as u8 };
+        assert_eq!(room.states[i], want, "state {i}");
+        assert!(cells.insert(room.states[i]), "state {i} shares a cell");
+        let f = room.feature(i);
+        assert!(f.iter().enumerate().all(|(j, &v)| v == (4 * i + j % 4) as f32 / 4.0), "feature {i}");
+    }
+    // Mapped types become their vocabulary class; dropped ones leave no box.
+    let table = object_id("TableTop").unwrap();
+    let shelf = object_id("Shelf").unwrap();
+    let boxes = |i: usize| room.detections(i).iter().map(|d| (d.class, d.bbox)).collect::<Vec<_>>();
+    assert_eq!(
+        boxes(4),
+        vec![(table, [20, 100, 220, 300])],
+        "DiningTable kept as TableTop; Widget, Desktop dropped"
+    );
+    assert_eq!(boxes(5), vec![(table, [20, 150, 220, 300])]);
+    assert_eq!(boxes(7), vec![(table, [100, 200, 300, 300])], "CoffeeTable");
+    assert_eq!(boxes(10), vec![(table, [0, 180, 60, 260])], "SideTable");
+    assert_eq!(boxes(19), vec![(shelf, [150, 160, 250, 240])], "TVStand");
+    assert!(boxes(20).is_empty(), "a Desktop is not a Laptop");
+    assert_eq!(room.visible(4), &[] as &[u16], "the listed Desktop is dropped, the table is not listed");
+    // The room's task is the `new` layout's.
+    assert_eq!(room.meta.targets, vec!["Sink".to_string()]);
+    assert_eq!(room.visible(13), &[object_id("Sink").unwrap()]);
+    let d = room.goal_row(object_id("Sink").unwrap()).unwrap();
+    assert_eq!((d[13], d[12], d[0], d[6]), (0, 1, 2, 4));
+}
+
+/// Issue 15, item 6: K features per state; one view is kept (`--view`, default 0), the others are
+/// dropped with a warning, and a view that is not in the file is refused by name.
+#[test]
+fn of_k_views_per_state_the_chosen_one_is_kept() {
+    for (flags, add) in [(&[][..], 0.0), (&["--view", "2"][..], 200.0)] {
+        let dir = tempfile::tempdir().unwrap();
+        let out = import(dir.path(), "thor3", "FloorPlan401.hdf5", flags);
+        assert!(out.status.success());
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        let view = if add == 0.0 { 0 } else { 2 };
+        assert!(
+            stderr.contains(&format!("3 views per state; omt keeps view {view} and drops the other 2")),
+            "{stderr}"
+        );
+        let room = RoomData::load(&room_path(&dir.path().join("out"), SCENE), None).unwrap();
+        assert_eq!(room.feature_dim(), 2048);
+        for i in [0, 7, 23] {
+            let f = room.feature(i);
+            assert!(
+                f.iter().enumerate().all(|(j, &v)| v == (4 * i + j % 4) as f32 / 4.0 + add),
+                "feature {i}"
+            );
+        }
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let out = import(dir.path(), "thor3", "FloorPlan401.hdf5", &["--view", "3"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr)
+        .contains("--view 3, but `resnet_feature` has 3 views per state (0..2)"));
+    assert!(!room_path(&dir.path().join("out"), SCENE).exists());
+}
+
+/// Issue 15, item 6: the lattice origin is found from the data on many origins, with holes and float
+/// noise, and plain rounding would have failed these checks (the script says how).
+#[test]
+fn positions_on_shifted_lattices_keep_their_own_cells() {
+    let script = repo().join("sim/tests/fixtures/ai2thor/check_lattice.py");
+    let out = run(&[script.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
 }
 
 #[test]
