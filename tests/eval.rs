@@ -201,6 +201,27 @@ fn bad_inputs_name_the_input_and_the_fix() {
         &["--episodes 0"],
     );
     fails(&["eval", "--model", "transformer9000", "--dataset", &rooms], &["transformer9000", "random"]);
+    // Issue 15, item 4: the rooms were built at 1.5 m; a run at 1.0 m would disagree with their d*.
+    let near = f.dir.join("near.toml");
+    std::fs::write(&near, "[env]\nvisibility_distance = 1.0\n").unwrap();
+    fails(
+        &["eval", "--model", "random", "--config", &s(&near), "--dataset", &rooms, "--scenes", ROOMS],
+        &["FloorPlan22", "visibility distance 1.5 m", "is 1 m", "omt-sim build --visibility-distance 1"],
+    );
+    // Rooms built at 1.0 m carry it in their key and evaluate under that config.
+    let near_rooms = f.dir.join("near-rooms");
+    omt_tests::build_tiny_rooms_with(&near_rooms, "FloorPlan422", &["--visibility-distance", "1.0"]);
+    let meta =
+        omt_sim::dataset::read_meta(&omt_sim::dataset::room_path(&near_rooms, "FloorPlan422")).unwrap();
+    assert_eq!(meta.key.visibility_distance, 1.0);
+    let out = s(&f.dir.join("near-eval"));
+    let near_args = ["--model", "random", "--config", &s(&near), "--dataset", &s(&near_rooms)];
+    ok(&[&["eval"][..], &near_args, &["--scenes", "FloorPlan422", "--episodes", "2", "--out", &out]]
+        .concat());
+    fails(
+        &["eval", "--model", "random", "--dataset", &s(&near_rooms), "--scenes", "FloorPlan422"],
+        &["FloorPlan422", "visibility distance 1 m", "is 1.5 m", "set env.visibility_distance = 1"],
+    );
     fails(
         &[
             "figure",

@@ -17,8 +17,14 @@ pub fn bin(name: &str) -> PathBuf {
 /// Builds `scenes` (comma-separated room names) with the real `omt-sim build` into `out` at the tiny size
 /// the integration tests use (96x72 views, 64x48 encoder input); panics with omt-sim's stderr on failure.
 pub fn build_tiny_rooms(out: &std::path::Path, scenes: &str) {
+    build_tiny_rooms_with(out, scenes, &[]);
+}
+
+/// [`build_tiny_rooms`] with more `omt-sim build` options, for example `--visibility-distance 1.0`.
+pub fn build_tiny_rooms_with(out: &std::path::Path, scenes: &str, extra: &[&str]) {
     let output = std::process::Command::new(bin("omt-sim"))
         .args(["build", "--scenes", scenes, "--width", "96", "--height", "72", "--input-size", "64x48"])
+        .args(extra)
         .arg("--out")
         .arg(out)
         .stdin(std::process::Stdio::null())

@@ -197,18 +197,11 @@ fn environments(config: &Config, actor_id: u32) -> Result<Environments> {
             config.env.dataset_dir.display()
         )
     })?);
+    dataset.check_visibility(config.env.visibility_distance)?;
     let feature_dim = dataset.feature_dim();
     let tasks = dataset.tasks();
     // Rewards travel unclipped: the learner clips them when `env.clip_rewards` says so.
-    let task = TaskConfig {
-        clip_rewards: false,
-        max_steps_train: config.env.train_episode_cap,
-        max_steps_eval: config.env.eval_episode_cap,
-        bbox_reward_scale: config.env.bbox_reward_scale,
-        failed_done_reward: config.env.failed_done_reward,
-        progress_reward: config.env.progress_reward,
-        ..TaskConfig::default()
-    };
+    let task = TaskConfig { clip_rewards: false, ..TaskConfig::of_env(&config.env) };
     let seed = config.run.seed.wrapping_mul(1_000_003).wrapping_add(u64::from(actor_id));
     let scene_seed = dataset.rooms.first().map_or(0, |r| r.meta.key.scene_seed);
     let envs = VecEnv::new(dataset, tasks, config.actor.envs, task, false, seed)?;
@@ -546,6 +539,22 @@ mod tests {
 
     fn received(codec: &Codec, peer: &SerialPeer) -> Vec<Rollout> {
         std::iter::from_fn(|| peer.try_recv()).map(|p| codec.decode::<Rollout>(&p).unwrap()).collect()
+    }
+
+    /// Issue 15, item 4: the task's numbers come from `[env]`, and rooms of another visibility distance
+    /// are refused with the fix.
+    #[test]
+    fn environments_take_the_task_numbers_of_the_config() {
+        let mut config = config();
+        config.env.success_reward = 7.0;
+        config.env.step_reward = -0.02;
+        let envs = environments(&config, 0).unwrap().envs;
+        let task = envs.env(0).task();
+        assert_eq!((task.success_reward, task.step_reward, task.visibility_distance), (7.0, -0.02, 1.5));
+        assert!(!task.clip_rewards, "rewards travel unclipped");
+        config.env.visibility_distance = 1.0;
+        let e = format!("{:#}", environments(&config, 0).err().expect("a visibility mismatch is refused"));
+        assert!(e.contains("visibility distance 1.5 m") && e.contains("--visibility-distance 1"), "{e}");
     }
 
     #[test]

@@ -108,8 +108,19 @@ pub struct EnvConfig {
     pub train_episode_cap: u32,
     /// Step cap of an evaluation episode (paper and code: 300).
     pub eval_episode_cap: u32,
+    /// Reward of a Done while the target is visible (paper eq. 6: +5). It also ends evaluation
+    /// episodes' returns.
+    pub success_reward: f32,
+    /// Reward of a step that is neither a success nor a new largest target box (paper eq. 6: -0.01).
+    pub step_reward: f32,
+    /// An object counts as visible when it has a box and is at most this many metres away (AI2-THOR's
+    /// `visibilityDistance`, the paper's 1.5 m). Part of every room's dataset key: the goal states and
+    /// d* of a room are computed with it at build time, so it must equal the rooms' value (`omt-sim
+    /// build --visibility-distance` makes rooms with another; a mismatch is an error at start).
+    pub visibility_distance: f32,
     /// Clip each reward to [-1, 1] before the loss, as the reference code does (so success counts +1,
-    /// not the paper's +5). The paper's results were trained this way.
+    /// not the paper's +5, and a scaled S_bbox above 1 counts 1). The paper's results were trained this
+    /// way.
     pub clip_rewards: bool,
     /// Factor on the S_bbox reward of training episodes (1 = the paper's eq. 6, the target box's share of
     /// the image).
@@ -131,6 +142,9 @@ impl Default for EnvConfig {
             rooms: Vec::new(),
             train_episode_cap: 200,
             eval_episode_cap: 300,
+            success_reward: 5.0,
+            step_reward: -0.01,
+            visibility_distance: 1.5,
             clip_rewards: true,
             bbox_reward_scale: 1.0,
             failed_done_reward: -0.01,
@@ -561,6 +575,26 @@ impl Config {
                 "use a positive step cap (reference: 200 and 300)",
             );
         }
+        let success = self.env.success_reward;
+        if !(success.is_finite() && success > 0.0) {
+            return bad(
+                "env.success_reward",
+                success.to_string(),
+                "use a positive reward for a success (paper: 5; clip_rewards = true counts it as at most 1)",
+            );
+        }
+        let step = self.env.step_reward;
+        if !(step.is_finite() && (-1.0..=0.0).contains(&step)) {
+            return bad("env.step_reward", step.to_string(), "use a cost per step in [-1, 0] (paper: -0.01)");
+        }
+        let vis = self.env.visibility_distance;
+        if !(vis.is_finite() && vis > 0.0 && vis <= 100.0) {
+            return bad(
+                "env.visibility_distance",
+                vis.to_string(),
+                "use a distance in metres in (0, 100] (paper and AI2-THOR: 1.5), equal to the rooms' (omt-sim build --visibility-distance)",
+            );
+        }
         let failed = self.env.failed_done_reward;
         if !(failed.is_finite() && (-5.0..=0.0).contains(&failed)) {
             return bad(
@@ -740,6 +774,27 @@ mod tests {
         assert_eq!(config, Config::default());
     }
 
+    /// Every field has its documented line in default.toml (serde's defaults would hide a missing one).
+    #[test]
+    fn default_file_names_every_field() {
+        fn keys(t: &toml::Table, prefix: &str, out: &mut Vec<String>) {
+            for (k, v) in t {
+                let name = format!("{prefix}{k}");
+                match v {
+                    toml::Value::Table(sub) => keys(sub, &format!("{name}."), out),
+                    _ => out.push(name),
+                }
+            }
+        }
+        let text = std::fs::read_to_string(repo_file("config/default.toml")).unwrap();
+        let (mut file, mut all) = (Vec::new(), Vec::new());
+        keys(&toml::from_str(&text).unwrap(), "", &mut file);
+        keys(&toml::Table::try_from(Config::default()).unwrap(), "", &mut all);
+        file.sort();
+        all.sort();
+        assert_eq!(file, all);
+    }
+
     #[test]
     fn quick_file_is_the_quick_preset() {
         let config = Config::load(&repo_file("config/quick.toml")).unwrap();
@@ -754,6 +809,7 @@ mod tests {
         assert_eq!((c.a3c.grad_clip, c.a3c.total_frames), (40.0, 25_000_000));
         assert_eq!((c.optim.lr, c.optim.alpha, c.optim.eps), (7e-4, 0.99, 0.1));
         assert_eq!((c.env.train_episode_cap, c.env.eval_episode_cap), (200, 300));
+        assert_eq!((c.env.success_reward, c.env.step_reward, c.env.visibility_distance), (5.0, -0.01, 1.5));
         assert_eq!(c.room_numbers().len(), 80);
         c.validate(Path::new("<defaults>")).unwrap();
         Config::preset(Preset::Quick).validate(Path::new("<quick>")).unwrap();
@@ -799,6 +855,23 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("learner.weights_mb_per_s") && e.contains("MB/s"), "{e}");
+        for (text, field) in [
+            ("success_reward = 0.0", "env.success_reward"),
+            ("step_reward = 0.5", "env.step_reward"),
+            ("step_reward = nan", "env.step_reward"),
+            ("visibility_distance = 0.0", "env.visibility_distance"),
+            ("visibility_distance = inf", "env.visibility_distance"),
+        ] {
+            let e =
+                Config::from_toml(&format!("[env]\n{text}\n"), Path::new("m.toml")).unwrap_err().to_string();
+            assert!(e.contains("m.toml") && e.contains(field) && e.contains("paper"), "{e}");
+        }
+        let c = Config::from_toml(
+            "[env]\nsuccess_reward = 10.0\nstep_reward = -0.05\nvisibility_distance = 1.0\n",
+            Path::new("m.toml"),
+        )
+        .unwrap();
+        assert_eq!((c.env.success_reward, c.env.step_reward, c.env.visibility_distance), (10.0, -0.05, 1.0));
         let e = Config::from_toml("[actor]\nnice = -5\n", Path::new("m.toml")).unwrap_err().to_string();
         assert!(e.contains("actor.nice") && e.contains("root"), "{e}");
         let e = Config::load(Path::new("/nonexistent/omt.toml")).unwrap_err().to_string();

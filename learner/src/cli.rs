@@ -67,7 +67,7 @@ struct TensorboardCli {
 
 #[derive(clap::Args, Debug)]
 struct OracleCli {
-    /// The run's config: env.clip_rewards, env.bbox_reward_scale, a3c.gamma, env.eval_episode_cap and the
+    /// The run's config: its [env] rewards and visibility distance, a3c.gamma, env.eval_episode_cap and the
     /// dataset folder.
     #[arg(long)]
     config: PathBuf,

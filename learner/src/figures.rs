@@ -155,7 +155,7 @@ fn play(methods: &[Method], choice: &EpisodeChoice, attention: bool) -> Result<(
         let crate::eval::LoadedPolicy { model, config: cfg, dataset, .. } =
             load_policy(&m.source, config.clone(), choice.dataset.as_deref(), &scenes, choice.seed)
                 .with_context(|| format!("method {}", m.label))?;
-        let task = eval_task(&cfg, &dataset);
+        let task = eval_task(&cfg, &dataset).with_context(|| format!("method {}", m.label))?;
         let room = dataset.rooms[0].clone();
         if !room.meta.targets.iter().any(|t| t == &choice.target) {
             bail!(

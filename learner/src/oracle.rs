@@ -504,8 +504,8 @@ fn greedy_of(q: &[f64; NUM_ACTIONS]) -> Action {
 /// What `omt-learner oracle` is asked to do.
 #[derive(Clone, Debug, PartialEq)]
 pub struct OracleArgs {
-    /// The run's config: rewards (`env.clip_rewards`, `env.bbox_reward_scale`), `a3c.gamma`, the
-    /// evaluation cap and the dataset folder.
+    /// The run's config: its `[env]` rewards and visibility distance, `a3c.gamma`, the evaluation cap and
+    /// the dataset folder.
     pub config: PathBuf,
     /// The dataset folder (default: `env.dataset_dir` of the config).
     pub dataset: Option<PathBuf>,
@@ -691,15 +691,9 @@ pub fn oracle(args: &OracleArgs) -> Result<OracleSummary> {
         bail!("the rooms {} have none of their type's targets (fix: pick other --scenes)", scenes.join(", "));
     }
     // The starts are exactly eval's; the rewards are the run's (the learner's view: scaled, clipped).
-    let eval = eval_task(&config, &dataset);
+    let eval = eval_task(&config, &dataset)?;
     let specs = episode_list(&dataset, &tasks, args.episodes, args.seed, &eval)?;
-    let task = TaskConfig {
-        clip_rewards: config.env.clip_rewards,
-        bbox_reward_scale: config.env.bbox_reward_scale,
-        failed_done_reward: config.env.failed_done_reward,
-        progress_reward: config.env.progress_reward,
-        ..eval.clone()
-    };
+    let task = TaskConfig::of_env(&config.env);
     let gamma = config.a3c.gamma;
     let clip = |r: f32| if task.clip_rewards { r.clamp(-1.0, 1.0) } else { r };
     let rewards = RewardSetting {

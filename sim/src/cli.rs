@@ -70,6 +70,11 @@ struct BuildArgs {
     /// Also store the RGB views.
     #[arg(long)]
     rgb: bool,
+    /// Metres within which a boxed object is visible (AI2-THOR's and the paper's 1.5). Part of each
+    /// file's key: training and evaluation refuse rooms whose value is not the config's
+    /// `env.visibility_distance`.
+    #[arg(long, default_value_t = TaskConfig::default().visibility_distance)]
+    visibility_distance: f32,
     /// Worker threads (each with its own encoder on one libtorch thread).
     #[arg(long, default_value_t = 2)]
     workers: usize,
@@ -367,6 +372,12 @@ fn build(a: BuildArgs) -> Result<()> {
     use crate::dataset::FeaturePrecision;
     use crate::encoder::{EncoderConfig, EncoderKind};
     let scenes = select_scenes(&a.scenes)?;
+    if !(a.visibility_distance.is_finite() && a.visibility_distance > 0.0 && a.visibility_distance <= 100.0) {
+        bail!(
+            "--visibility-distance {}: use metres in (0, 100] (paper and AI2-THOR: 1.5)",
+            a.visibility_distance
+        );
+    }
     let kind = EncoderKind::from_name(&a.encoder)
         .with_context(|| format!("unknown --encoder {:?}: use efficientnet-lite0 or resnet50", a.encoder))?;
     let mut encoder = match kind {
@@ -390,6 +401,7 @@ fn build(a: BuildArgs) -> Result<()> {
         encoder,
         precision: if a.f32 { FeaturePrecision::F32 } else { FeaturePrecision::F16 },
         rgb: a.rgb,
+        visibility_distance: a.visibility_distance,
         workers: a.workers,
         force: a.force,
         progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),

@@ -29,6 +29,12 @@ pub enum OfflineError {
     /// A start index outside the room, or one from which the goal is unreachable.
     #[error("start state {start} of {scene} is {why}: pick a state with 0 <= d* (see `omt-sim map`)")]
     Start { start: usize, scene: String, why: &'static str },
+    /// A room built with another visibility distance than the run's.
+    #[error(
+        "{scene} was built with visibility distance {have} m, but env.visibility_distance is {want} m; a room's \
+         goal states and d* are computed with it when the room is made (fix: {fix})"
+    )]
+    Visibility { scene: String, have: f32, want: f32, fix: String },
     /// No tasks to sample from.
     #[error("no (room, target) tasks: the selected rooms have none of their type's targets")]
     NoTasks,
@@ -78,6 +84,19 @@ impl Dataset {
         Ok(Dataset { rooms })
     }
 
+    /// Checks that every room was made with `visibility_distance` (the run's `env.visibility_distance`):
+    /// success, goal states and d* must follow one rule, and the last two are fixed in the file.
+    pub fn check_visibility(&self, visibility_distance: f32) -> Result<(), OfflineError> {
+        match self
+            .rooms
+            .iter()
+            .find_map(|r| visibility_mismatch(&r.meta.scene, &r.meta.key, visibility_distance))
+        {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
+    }
+
     /// Feature size of the rooms (0 for an empty set).
     pub fn feature_dim(&self) -> usize {
         self.rooms.first().map_or(0, |r| r.feature_dim())
@@ -95,6 +114,26 @@ impl Dataset {
         }
         out
     }
+}
+
+/// The error for a room of `scene` with `key` under the run's `want`, if they differ. Imported rooms
+/// carry the reference's visibility lists, which no other distance can remake.
+fn visibility_mismatch(scene: &str, key: &BuildKey, want: f32) -> Option<OfflineError> {
+    let have = key.visibility_distance;
+    if have == want {
+        return None;
+    }
+    let fix = if key.generator == "ai2thor-import" {
+        format!(
+            "imported rooms keep the reference's own visibility lists, so set env.visibility_distance = {have}"
+        )
+    } else {
+        format!(
+            "set env.visibility_distance = {have}, or rebuild the rooms with \
+             `omt-sim build --visibility-distance {want} --scenes ... --out ...` (it replaces rooms of another key)"
+        )
+    };
+    Some(OfflineError::Visibility { scene: scene.to_owned(), have, want, fix })
 }
 
 /// One step's result (the observation is read with [`OfflineEnv::grid`] and
@@ -287,6 +326,11 @@ impl OfflineEnv {
             }
             None => &[],
         }
+    }
+
+    /// The task's rules this environment steps by.
+    pub fn task(&self) -> &TaskConfig {
+        &self.task
     }
 
     /// The target.
@@ -494,6 +538,28 @@ mod tests {
         }
         assert_eq!(counts[1], 0);
         assert!(counts.iter().enumerate().all(|(i, &c)| i == 1 || (1150..1520).contains(&c)), "{counts:?}");
+    }
+
+    #[test]
+    fn a_room_of_another_visibility_distance_is_named_with_the_fix() {
+        let key = BuildKey {
+            format: crate::dataset::FORMAT_VERSION,
+            generator: "omt-sim generator 1".into(),
+            scene_seed: 0,
+            render: crate::render::RenderConfig::default(),
+            visibility_distance: 1.5,
+            encoder: "none".into(),
+            feature_dim: 3,
+            precision: crate::dataset::FeaturePrecision::F16,
+            rgb: false,
+        };
+        assert!(visibility_mismatch("FloorPlan1", &key, 1.5).is_none());
+        let e = visibility_mismatch("FloorPlan1", &key, 1.0).unwrap().to_string();
+        assert!(e.contains("FloorPlan1") && e.contains("1.5 m") && e.contains("is 1 m"), "{e}");
+        assert!(e.contains("omt-sim build --visibility-distance 1") && e.contains("= 1.5"), "{e}");
+        let imported = BuildKey { generator: "ai2thor-import".into(), ..key };
+        let e = visibility_mismatch("FloorPlan401", &imported, 2.0).unwrap().to_string();
+        assert!(e.contains("reference's own visibility lists") && !e.contains("omt-sim build"), "{e}");
     }
 
     #[test]

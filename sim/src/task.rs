@@ -59,6 +59,26 @@ impl Default for TaskConfig {
     }
 }
 
+impl TaskConfig {
+    /// The rules a run's `[env]` config gives (rewards, visibility, caps, clipping as configured). Every
+    /// place that steps episodes for a run starts from this, so a new number of the task is wired once:
+    /// the actor (rewards unclipped on the wire), evaluation (eq. 6 shape with the config's numbers) and
+    /// the oracle.
+    pub fn of_env(env: &omt_common::config::EnvConfig) -> TaskConfig {
+        TaskConfig {
+            visibility_distance: env.visibility_distance,
+            success_reward: env.success_reward,
+            step_reward: env.step_reward,
+            bbox_reward_scale: env.bbox_reward_scale,
+            failed_done_reward: env.failed_done_reward,
+            progress_reward: env.progress_reward,
+            clip_rewards: env.clip_rewards,
+            max_steps_train: env.train_episode_cap,
+            max_steps_eval: env.eval_episode_cap,
+        }
+    }
+}
+
 /// Whether an object of class `target` is visible in a state's boxes.
 pub fn target_visible(dets: &[Detection], target: ObjectId, visibility_distance: f32) -> bool {
     dets.iter().any(|d| d.class == target && d.distance <= visibility_distance)
@@ -254,6 +274,42 @@ mod tests {
         let o = ep3.step(&scaled, Action::MoveAhead, &[det("Bowl", [0, 0, 200, 150], 1.2)], W, H);
         assert!((o.reward - 1.25).abs() < 1e-6);
         assert_eq!(ep3.step(&scaled, Action::MoveAhead, &[], W, H).reward, -0.01);
+    }
+
+    #[test]
+    fn the_env_config_gives_every_number_and_its_defaults_are_the_task_defaults() {
+        let defaults = omt_common::config::EnvConfig::default();
+        // The config's defaults are the task's, except the reference code's clipping.
+        assert_eq!(TaskConfig::of_env(&defaults), TaskConfig { clip_rewards: true, ..TaskConfig::default() });
+        let env = omt_common::config::EnvConfig {
+            visibility_distance: 1.0,
+            success_reward: 10.0,
+            step_reward: -0.05,
+            bbox_reward_scale: 5.0,
+            failed_done_reward: -0.5,
+            progress_reward: 0.05,
+            clip_rewards: false,
+            train_episode_cap: 20,
+            eval_episode_cap: 30,
+            ..defaults
+        };
+        let t = TaskConfig::of_env(&env);
+        assert_eq!(
+            (t.visibility_distance, t.success_reward, t.step_reward, t.bbox_reward_scale),
+            (1.0, 10.0, -0.05, 5.0)
+        );
+        assert_eq!((t.failed_done_reward, t.progress_reward, t.clip_rewards), (-0.5, 0.05, false));
+        assert_eq!((t.max_steps_train, t.max_steps_eval), (20, 30));
+        // The numbers reach the rewards: a step, a too-far Done, a success.
+        let bowl = object_id("Bowl").unwrap();
+        let far = [det("Bowl", [0, 0, 40, 30], 1.2)];
+        let mut ep = Episode::new(bowl, 20);
+        assert_eq!(ep.step(&t, Action::MoveAhead, &[], W, H).reward, -0.05);
+        let o = Episode::new(bowl, 20).step(&t, Action::Done, &far, W, H);
+        assert_eq!((o.reward, o.success), (-0.5, false), "1.2 m is beyond 1.0 m");
+        let near = [det("Bowl", [0, 0, 40, 30], 0.9)];
+        let o = ep.step(&t, Action::Done, &near, W, H);
+        assert_eq!((o.reward, o.success), (10.0, true));
     }
 
     #[test]

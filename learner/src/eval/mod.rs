@@ -193,18 +193,18 @@ pub fn resolve_scenes(specs: &[String]) -> Result<Vec<String>> {
     Ok(names)
 }
 
-/// Episode rules: the config's evaluation cap, the dataset's visibility distance, unclipped rewards.
-pub fn eval_task(config: &Config, dataset: &Dataset) -> TaskConfig {
-    let mut task = TaskConfig {
+/// Episode rules: the paper's eq. 6 with the config's numbers (`env.success_reward`,
+/// `env.step_reward`, a failed Done costing a step, no S_bbox scale, no progress reward), unclipped;
+/// the config's evaluation cap and visibility distance, which the rooms must have been made with.
+pub fn eval_task(config: &Config, dataset: &Dataset) -> Result<TaskConfig> {
+    dataset.check_visibility(config.env.visibility_distance)?;
+    Ok(TaskConfig {
         clip_rewards: false,
-        max_steps_train: config.env.train_episode_cap,
-        max_steps_eval: config.env.eval_episode_cap,
-        ..TaskConfig::default()
-    };
-    if let Some(room) = dataset.rooms.first() {
-        task.visibility_distance = room.meta.key.visibility_distance;
-    }
-    task
+        bbox_reward_scale: 1.0,
+        failed_done_reward: config.env.step_reward,
+        progress_reward: 0.0,
+        ..TaskConfig::of_env(&config.env)
+    })
 }
 
 /// Opens `scenes` of `dir`, naming the build command that makes missing rooms.
@@ -287,7 +287,7 @@ pub fn prepare(args: &EvalArgs) -> Result<Prepared> {
     let scenes = resolve_scenes(&args.scenes)?;
     let LoadedPolicy { model, config, dataset, checkpoint } =
         load_policy(&args.source, config, args.dataset.as_deref(), &scenes, args.seed)?;
-    let task = eval_task(&config, &dataset);
+    let task = eval_task(&config, &dataset)?;
     let label = args.label.clone().unwrap_or_else(|| args.source.default_label());
     Ok(Prepared { config, dataset, task, model, label, checkpoint, scenes })
 }
