@@ -201,6 +201,39 @@ fn bad_inputs_name_the_input_and_the_fix() {
         &["--episodes 0"],
     );
     fails(&["eval", "--model", "transformer9000", "--dataset", &rooms], &["transformer9000", "random"]);
+    // Issue 15, item 3: the device is checked before any work, and said at start.
+    fails(
+        &["eval", "--model", "random", "--dataset", &rooms, "--scenes", ROOMS, "--device", "gpu"],
+        &["--device gpu", "\"gpu\"", "\"auto\""],
+    );
+    if !tch::Cuda::is_available() {
+        fails(
+            &["eval", "--model", "random", "--dataset", &rooms, "--scenes", ROOMS, "--device", "cuda"],
+            &["--device cuda", "\"cuda\" was asked for", "fix"],
+        );
+    }
+    let out = s(&f.dir.join("auto-eval"));
+    let o = Command::new(omt_tests::bin("omt-learner"))
+        .args([
+            "eval",
+            "--model",
+            "random",
+            "--dataset",
+            &rooms,
+            "--scenes",
+            "FloorPlan422",
+            "--episodes",
+            "1",
+        ])
+        .args(["--device", "auto", "--workers", "2", "--out", &out])
+        .env("RUST_LOG", "info")
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    let want = if tch::Cuda::is_available() { "eval: device cuda:0 (" } else { "eval: device cpu (" };
+    assert!(err.contains(want) && err.contains("libtorch_cuda"), "{err}");
     // Issue 15, item 4: the rooms were built at 1.5 m; a run at 1.0 m would disagree with their d*.
     let near = f.dir.join("near.toml");
     std::fs::write(&near, "[env]\nvisibility_distance = 1.0\n").unwrap();

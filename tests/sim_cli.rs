@@ -58,7 +58,7 @@ fn map_writes_a_png_with_an_optional_path() {
 fn bad_input_names_the_input_and_the_fix() {
     let dir = tempfile::tempdir().expect("temp dir");
     let out = dir.path().to_str().expect("utf-8 path");
-    let cases: [(&[&str], &[&str]); 5] = [
+    let cases: [(&[&str], &[&str]); 7] = [
         (
             &["render", "--scene", "FloorPlan999", "1,1,0,0", "--out", out],
             &["FloorPlan999", "FloorPlan201-230"],
@@ -70,6 +70,15 @@ fn bad_input_names_the_input_and_the_fix() {
             &["Spaceship", "omt-sim objects"],
         ),
         (&["map", "--scene", "FloorPlan201", "--from", "1,1,0,0"], &["--target"]),
+        // Issue 15, items 3 and 4: build options checked before any work.
+        (
+            &["build", "--scenes", "FloorPlan401", "--device", "tpu", "--out", out],
+            &["--device", "\"tpu\"", "\"cpu\""],
+        ),
+        (
+            &["build", "--scenes", "FloorPlan401", "--visibility-distance", "0", "--out", out],
+            &["--visibility-distance 0", "1.5"],
+        ),
     ];
     for (args, needles) in cases {
         let o = sim(args);
@@ -79,4 +88,45 @@ fn bad_input_names_the_input_and_the_fix() {
             assert!(err.contains(n), "{args:?}: {err:?} lacks {n:?}");
         }
     }
+    // Without a CUDA device libtorch can use, `--device cuda` is refused with the fix, before any work.
+    if !tch::Cuda::is_available() {
+        let o = sim(&["build", "--scenes", "FloorPlan401", "--device", "cuda", "--out", out]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && err.contains("\"cuda\" was asked for") && err.contains("fix"),
+            "{err}"
+        );
+        assert!(std::fs::read_dir(out).map(|d| d.count()).unwrap_or(0) == 0, "nothing was built");
+    }
+}
+
+/// Issue 15, item 3: the build says which device it encodes on.
+#[test]
+fn build_logs_its_device() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let o = Command::new(omt_tests::bin("omt-sim"))
+        .args([
+            "build",
+            "--scenes",
+            "FloorPlan401",
+            "--width",
+            "96",
+            "--height",
+            "72",
+            "--input-size",
+            "64x48",
+        ])
+        .args(["--device", "auto", "--out"])
+        .arg(dir.path())
+        .env("RUST_LOG", "info")
+        .output()
+        .expect("run omt-sim");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    let want = if tch::Cuda::is_available() {
+        "omt-sim build: device cuda:0 ("
+    } else {
+        "omt-sim build: device cpu ("
+    };
+    assert!(err.contains(want) && err.contains("libtorch_cuda"), "{err}");
 }

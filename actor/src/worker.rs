@@ -219,6 +219,8 @@ impl<L: Link> Actor<L> {
         stop: Arc<AtomicBool>,
     ) -> Result<Option<Actor<L>>> {
         let Environments { envs, feature_dim, scene_seed, seed } = environments(config, actor_id)?;
+        // Actors act on the CPU by design (small batches, many processes): no GPU warning here.
+        omt_common::device::log_device(&format!("actor {actor_id}"), Device::Cpu, false);
         let k = envs.len();
         tch::manual_seed(seed as i64);
         let mut model =

@@ -7,6 +7,7 @@
 pub mod action;
 pub mod cli;
 pub mod config;
+pub mod device;
 pub mod model;
 pub mod objects;
 pub mod osm;

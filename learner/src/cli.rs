@@ -182,6 +182,10 @@ struct EvalCli {
     /// --envs).
     #[arg(long)]
     dropout: bool,
+    /// Where the network runs: cpu (default), cuda (an error naming the fix if libtorch sees no CUDA
+    /// device) or auto. Every worker uses it.
+    #[arg(long, default_value = "cpu")]
+    device: String,
     /// Output folder (default: eval/ in the checkpoint's run folder, or <run.dir>/eval__<kind>__<seed>).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -217,6 +221,7 @@ impl EvalCli {
             envs: self.envs,
             greedy: self.greedy,
             dropout: self.dropout,
+            device: self.device,
             out: self.out,
             exe: None,
         })

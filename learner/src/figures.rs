@@ -152,9 +152,15 @@ fn play(methods: &[Method], choice: &EpisodeChoice, attention: bool) -> Result<(
     let mut out = Vec::new();
     let mut room_data: Option<Arc<Dataset>> = None;
     for m in methods {
-        let crate::eval::LoadedPolicy { model, config: cfg, dataset, .. } =
-            load_policy(&m.source, config.clone(), choice.dataset.as_deref(), &scenes, choice.seed)
-                .with_context(|| format!("method {}", m.label))?;
+        let crate::eval::LoadedPolicy { model, config: cfg, dataset, .. } = load_policy(
+            &m.source,
+            config.clone(),
+            choice.dataset.as_deref(),
+            &scenes,
+            choice.seed,
+            tch::Device::Cpu,
+        )
+        .with_context(|| format!("method {}", m.label))?;
         let task = eval_task(&cfg, &dataset).with_context(|| format!("method {}", m.label))?;
         let room = dataset.rooms[0].clone();
         if !room.meta.targets.iter().any(|t| t == &choice.target) {

@@ -229,7 +229,8 @@ pub(crate) fn learner_model(config: &Config) -> Result<(Model, usize, Device)> {
             )
         })?
         .key;
-    let dev = device(&config.learner.device)?;
+    let dev = omt_common::device::resolve(&config.learner.device).context("learner.device")?;
+    omt_common::device::log_device("learner", dev, true);
     tch::manual_seed(config.run.seed as i64);
     let mut model =
         omt_sim::relations::build_model(&config.model, key.feature_dim as i64, dev, key.scene_seed)?;
@@ -276,17 +277,6 @@ pub(crate) fn lstm_shape(config: &Config) -> Option<[i64; 3]> {
         1,
         config.model.lstm_hidden as i64,
     ])
-}
-
-fn device(name: &str) -> Result<Device> {
-    Ok(match name {
-        "cpu" => Device::Cpu,
-        "cuda" if tch::Cuda::is_available() => Device::Cuda(0),
-        "cuda" => {
-            bail!("learner.device = \"cuda\" but libtorch sees no CUDA device (fix: use \"auto\" or \"cpu\")")
-        }
-        _ => Device::cuda_if_available(),
-    })
 }
 
 /// Why [`Learner::step`] ended the loop.

@@ -78,6 +78,9 @@ struct BuildArgs {
     /// Worker threads (each with its own encoder on one libtorch thread).
     #[arg(long, default_value_t = 2)]
     workers: usize,
+    /// Where the encoder runs: cpu (default), cuda (an error if libtorch sees no CUDA device) or auto.
+    #[arg(long, default_value = "cpu")]
+    device: String,
     /// Rebuild rooms even when their file is up to date.
     #[arg(long)]
     force: bool,
@@ -370,7 +373,7 @@ fn stats(a: StatsArgs) -> Result<()> {
 fn build(a: BuildArgs) -> Result<()> {
     use crate::builder::{build, BuildOptions};
     use crate::dataset::FeaturePrecision;
-    use crate::encoder::{EncoderConfig, EncoderKind};
+    use crate::encoder::{DeviceChoice, EncoderConfig, EncoderKind};
     let scenes = select_scenes(&a.scenes)?;
     if !(a.visibility_distance.is_finite() && a.visibility_distance > 0.0 && a.visibility_distance <= 100.0) {
         bail!(
@@ -394,6 +397,10 @@ fn build(a: BuildArgs) -> Result<()> {
     if let Some(size) = &a.input_size {
         encoder.input_size = parse_input_size(size)?;
     }
+    // Resolved here first: its error names the fix (an OMT_CUDA=1 build, or cpu).
+    let device = omt_common::device::resolve(&a.device).context("--device")?;
+    encoder.device = if device == tch::Device::Cpu { DeviceChoice::Cpu } else { DeviceChoice::Cuda };
+    omt_common::device::log_device("omt-sim build", device, a.device != "cpu");
     let opts = BuildOptions {
         out: a.out.clone(),
         scene_seed: a.seed,

@@ -16,7 +16,7 @@ use omt_common::wordvec::WORD_DIM;
 use omt_sim::offline::{spl, Dataset, OfflineEnv};
 use omt_sim::rng::Rng;
 use omt_sim::task::{TaskConfig, GRID};
-use tch::{Kind, Tensor};
+use tch::{Device, Kind, Tensor};
 
 use super::metrics::EpisodeRecord;
 
@@ -210,19 +210,23 @@ pub fn run_episodes(
                 }
             }
         }
+        let dev = model.var_store().device();
         let (tf, tg, tt) = (
-            Tensor::from_slice(&features).view([k as i64, fd as i64]),
-            Tensor::from_slice(&grids).view([k as i64, GRID as i64, GRID as i64]),
-            Tensor::from_slice(&targets).view([k as i64, WORD_DIM as i64]),
+            Tensor::from_slice(&features).view([k as i64, fd as i64]).to_device(dev),
+            Tensor::from_slice(&grids).view([k as i64, GRID as i64, GRID as i64]).to_device(dev),
+            Tensor::from_slice(&targets).view([k as i64, WORD_DIM as i64]).to_device(dev),
         );
         let obs = Observations { features: &tf, grids: &tg, targets: &tt, episode_start: &starts };
         let out = model.act(&mut state, &obs, ActOptions { dropout: policy.dropout, attention })?;
-        let logits = Vec::<f32>::try_from(out.logits.to_kind(Kind::Float).contiguous().view([-1]))
-            .context("reading the policy logits")?;
+        let logits = Vec::<f32>::try_from(
+            out.logits.to_device(Device::Cpu).to_kind(Kind::Float).contiguous().view([-1]),
+        )
+        .context("reading the policy logits")?;
         let att: Option<Vec<f32>> = match &out.attention {
-            Some(a) => {
-                Some(Vec::<f32>::try_from(a.contiguous().view([-1])).context("reading the attention")?)
-            }
+            Some(a) => Some(
+                Vec::<f32>::try_from(a.to_device(Device::Cpu).contiguous().view([-1]))
+                    .context("reading the attention")?,
+            ),
             None => None,
         };
         for (i, slot) in slots.iter_mut().enumerate() {

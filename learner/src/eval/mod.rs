@@ -60,6 +60,8 @@ pub struct EvalArgs {
     pub greedy: bool,
     /// Dropout on while acting (the reference's behaviour; not deterministic across --workers/--envs).
     pub dropout: bool,
+    /// Where the network runs: `cpu`, `cuda` or `auto` ([`omt_common::device::resolve`]).
+    pub device: String,
     /// Output folder (default: `eval/` in the checkpoint's run folder, or `<run.dir>/eval__<kind>__<seed>`).
     pub out: Option<PathBuf>,
     /// The executable that `--workers` starts (default: this one).
@@ -80,6 +82,7 @@ impl Default for EvalArgs {
             envs: 16,
             greedy: false,
             dropout: false,
+            device: "cpu".into(),
             out: None,
             exe: None,
         }
@@ -238,6 +241,7 @@ pub fn load_policy(
     dataset_dir: Option<&Path>,
     scenes: &[String],
     seed: u64,
+    device: tch::Device,
 ) -> Result<LoadedPolicy> {
     let (config, ckpt) = match source {
         PolicySource::Checkpoint(path) => {
@@ -257,7 +261,7 @@ pub fn load_policy(
     let dataset = Arc::new(open_rooms(&dir, scenes)?);
     let scene_seed = dataset.rooms.first().map_or(0, |r| r.meta.key.scene_seed);
     tch::manual_seed(seed as i64);
-    let mut model = policy::build(&config, dataset.feature_dim(), scene_seed)?;
+    let mut model = policy::build(&config, dataset.feature_dim(), scene_seed, device)?;
     let checkpoint = match ckpt {
         Some(c) => {
             restore(&mut model, &c.tensors, &c.path)?;
@@ -285,8 +289,12 @@ pub fn prepare(args: &EvalArgs) -> Result<Prepared> {
         .map(|p| Config::load(p).with_context(|| format!("--config {}", p.display())))
         .transpose()?;
     let scenes = resolve_scenes(&args.scenes)?;
+    let device =
+        omt_common::device::resolve(&args.device).with_context(|| format!("--device {}", args.device))?;
+    // A warning about unreachable GPUs only when the user asked for a GPU-capable choice.
+    omt_common::device::log_device("eval", device, args.device != "cpu");
     let LoadedPolicy { model, config, dataset, checkpoint } =
-        load_policy(&args.source, config, args.dataset.as_deref(), &scenes, args.seed)?;
+        load_policy(&args.source, config, args.dataset.as_deref(), &scenes, args.seed, device)?;
     let task = eval_task(&config, &dataset)?;
     let label = args.label.clone().unwrap_or_else(|| args.source.default_label());
     Ok(Prepared { config, dataset, task, model, label, checkpoint, scenes })
@@ -363,6 +371,7 @@ fn worker_args(args: &EvalArgs, shard: usize, shards: usize) -> Vec<OsString> {
     if args.dropout {
         v.push("--dropout".into());
     }
+    v.extend(["--device".into(), args.device.clone().into()]);
     v
 }
 

@@ -136,9 +136,9 @@ pub fn restore(model: &mut Model, tensors: &[(String, tch::Tensor)], path: &Path
 }
 
 /// Builds the network of `config.model` for `feature_dim`-d features (sp with the relation graph of the
-/// rooms generated with `scene_seed`), on the CPU.
-pub fn build(config: &Config, feature_dim: usize, scene_seed: u64) -> Result<Model> {
-    omt_sim::relations::build_model(&config.model, feature_dim as i64, Device::Cpu, scene_seed)
+/// rooms generated with `scene_seed`), on `device`.
+pub fn build(config: &Config, feature_dim: usize, scene_seed: u64, device: Device) -> Result<Model> {
+    omt_sim::relations::build_model(&config.model, feature_dim as i64, device, scene_seed)
         .with_context(|| format!("building the {} network", config.model.kind))
 }
 
@@ -166,12 +166,12 @@ mod tests {
             model: omt_common::model::ModelConfig { memory: 4, ..Default::default() },
             ..Config::default()
         };
-        let a = build(&cfg, 32, 0).unwrap();
-        let mut b = build(&cfg, 48, 0).unwrap();
+        let a = build(&cfg, 32, 0, Device::Cpu).unwrap();
+        let mut b = build(&cfg, 48, 0, Device::Cpu).unwrap();
         let tensors: Vec<(String, tch::Tensor)> = a.var_store().variables().into_iter().collect();
         let e = restore(&mut b, &tensors, Path::new("x.safetensors")).unwrap_err().to_string();
         assert!(e.contains("x.safetensors") && e.contains("48-d"), "{e}");
-        let mut c = build(&cfg, 32, 0).unwrap();
+        let mut c = build(&cfg, 32, 0, Device::Cpu).unwrap();
         restore(&mut c, &tensors, Path::new("x.safetensors")).unwrap();
         for (name, t) in a.var_store().variables() {
             assert!(t.equal(&c.var_store().variables()[&name]), "{name}");
