@@ -67,7 +67,7 @@ struct TensorboardCli {
 
 #[derive(clap::Args, Debug)]
 struct OracleCli {
-    /// The run's config: env.clip_rewards, env.bbox_reward_scale, a3c.gamma, env.eval_episode_cap and the
+    /// The run's config: its [env] rewards and visibility distance, a3c.gamma, env.eval_episode_cap and the
     /// dataset folder.
     #[arg(long)]
     config: PathBuf,
@@ -182,6 +182,10 @@ struct EvalCli {
     /// --envs).
     #[arg(long)]
     dropout: bool,
+    /// Where the network runs: cpu (default), cuda (an error naming the fix if libtorch sees no CUDA
+    /// device) or auto. Every worker uses it.
+    #[arg(long, default_value = "cpu")]
+    device: String,
     /// Output folder (default: eval/ in the checkpoint's run folder, or <run.dir>/eval__<kind>__<seed>).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -217,6 +221,7 @@ impl EvalCli {
             envs: self.envs,
             greedy: self.greedy,
             dropout: self.dropout,
+            device: self.device,
             out: self.out,
             exe: None,
         })
