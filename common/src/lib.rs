@@ -11,5 +11,6 @@ pub mod device;
 pub mod model;
 pub mod objects;
 pub mod osm;
+pub mod testing;
 pub mod wire;
 pub mod wordvec;

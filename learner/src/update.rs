@@ -308,9 +308,11 @@ mod tests {
     use tch::Device;
 
     fn model() -> Model {
-        tch::manual_seed(0);
         let config = ModelConfig { kind: ModelKind::Omt, memory: 4, dropout: 0.0, ..ModelConfig::default() };
-        Model::new(&config, 4, Device::Cpu).unwrap()
+        let m = Model::new(&config, 4, Device::Cpu).unwrap();
+        // Weights of this seed alone, whatever other tests draw from libtorch's generator meanwhile.
+        omt_common::testing::deterministic_weights(&m, 0);
+        m
     }
 
     fn rollouts() -> Vec<omt_common::wire::Rollout> {
@@ -402,10 +404,12 @@ mod tests {
             assert!(opt.params().iter().zip(&before).any(|(p, b)| !p.equal(b)), "no weight moved");
             let mut last = first.clone();
             for _ in 0..12 {
-                last = update(&mut m, &mut opt, &gs, &a3c, 3e-3).unwrap();
+                last = update(&mut m, &mut opt, &gs, &a3c, 1e-3).unwrap();
             }
             // Rewards of +1 per step give returns far above the initial values: fitting them is what the
-            // value loss measures, and 12 updates on one fixed batch must make progress.
+            // value loss measures, and 12 updates on one fixed batch must make progress (to 0.14-0.16 of
+            // the first loss here; at 3e-3 the policy collapsed onto one action now and then and the
+            // clipped gradient starved the value head: a flaky failure in CI).
             assert!(last.value_loss < first.value_loss * 0.8, "vtrace {vtrace}: {first:?} -> {last:?}");
         }
     }

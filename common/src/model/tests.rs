@@ -4,6 +4,7 @@
 
 use super::*;
 use crate::objects::NUM_OBJECTS;
+use crate::testing::{deterministic_weights, uniform};
 
 const F: i64 = 16;
 
@@ -16,45 +17,11 @@ fn graph() -> SceneGraph {
     SceneGraph::from_relations(&[(13, 27), (16, 27), (45, 77)], &vectors).unwrap()
 }
 
-/// A fresh model whose weights depend on `seed` alone. libtorch's generator is one for the whole
-/// test binary and tests run in parallel, so a `manual_seed` here would not fix the draw: another
-/// test's draws can interleave. Every variable that is not constant at creation (the constant ones
-/// are LayerNorm's ones and zeroed biases) is redrawn from [`uniform`], U(+-1 / sqrt(fan_in)).
+/// A fresh model whose weights depend on `seed` alone (see [`crate::testing`]).
 fn model(kind: ModelKind, memory: usize, seed: i64) -> Model {
     let m = Model::with_graph(&config(kind, memory), F, Device::Cpu, &graph()).unwrap();
-    let mut vars: Vec<(String, Tensor)> = m.var_store().variables().into_iter().collect();
-    vars.sort_by(|a, b| a.0.cmp(&b.0));
-    tch::no_grad(|| {
-        for (i, (_, v)) in vars.iter_mut().enumerate() {
-            if v.numel() < 2 || (v.max() - v.min()).double_value(&[]) == 0.0 {
-                continue;
-            }
-            let size = v.size();
-            let fan_in: i64 = if size.len() >= 2 { size[1..].iter().product() } else { size[0] };
-            let bound = 1.0 / (fan_in as f64).sqrt();
-            let fresh = (uniform(&size, seed as u64 * 1000 + i as u64) * 2.0 - 1.0) * bound;
-            v.copy_(&fresh);
-        }
-    });
+    deterministic_weights(&m, seed as u64);
     m
-}
-
-/// U(0, 1) values of `shape` from a SplitMix64 stream of `seed`: the same on every run, whatever
-/// the other tests draw from libtorch's shared generator meanwhile.
-fn uniform(shape: &[i64], seed: u64) -> Tensor {
-    let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xD1B5_4A32_D192_ED03;
-    let n: i64 = shape.iter().product();
-    let values: Vec<f32> = (0..n)
-        .map(|_| {
-            state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = state;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^= z >> 31;
-            (z >> 40) as f32 / (1u64 << 24) as f32
-        })
-        .collect();
-    Tensor::from_slice(&values).view(shape)
 }
 
 /// Unit-variance values of `shape` (uniform, scaled): a deterministic stand-in for `randn`.
