@@ -17,6 +17,9 @@ fn max_queue(dir: &Path, rooms: &Path, backlog_limit: usize) -> u64 {
     config.learner.batch_max_rollouts = 1;
     config.learner.max_backlog_rollouts = backlog_limit;
     config.actor.envs = 8;
+    // The actor must outpace the learner whatever else runs on the machine: at the default niceness
+    // of 19 a loaded CI machine starved it and the run without flow control never built a queue.
+    config.actor.nice = 0;
     let name = format!("flow-{backlog_limit}");
     let config_path = dir.join(format!("{name}.toml"));
     std::fs::write(&config_path, config.to_toml()).unwrap();
