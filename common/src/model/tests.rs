@@ -33,7 +33,7 @@ fn model(kind: ModelKind, memory: usize, seed: i64) -> Model {
             let fan_in: i64 = if size.len() >= 2 { size[1..].iter().product() } else { size[0] };
             let bound = 1.0 / (fan_in as f64).sqrt();
             let fresh = (uniform(&size, seed as u64 * 1000 + i as u64) * 2.0 - 1.0) * bound;
-            let _ = v.copy_(&fresh);
+            v.copy_(&fresh);
         }
     });
     m
