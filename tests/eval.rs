@@ -48,6 +48,7 @@ fn fixture() -> Fixture {
             frames: 1000,
             updates: 10,
             weights_version: 10,
+            epoch: 1,
             lr: 7e-4,
             counters: Default::default(),
             config_toml: config.to_toml(),

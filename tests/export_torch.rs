@@ -47,6 +47,7 @@ fn meta(config: &Config) -> Meta {
         frames: 1234,
         updates: 7,
         weights_version: 3,
+        epoch: 1,
         lr: 7e-4,
         counters: Default::default(),
         config_toml: config.to_toml(),

@@ -7,7 +7,7 @@ use omt_actor::rollout::{Frame, RolloutBuilder, StepRecord};
 use omt_common::config::A3cConfig;
 use omt_common::model::{Model, ModelConfig, ModelKind};
 use omt_common::wire::{
-    Codec, EpisodeSummary, Limits, Precision, Rollout, Target, Weights, GRID_CELLS, WORD_DIM,
+    Codec, EpisodeSummary, Limits, ModelFit, Precision, Rollout, Target, Weights, GRID_CELLS, WORD_DIM,
 };
 use omt_learner::accounting::{Counters, Verdict};
 use omt_learner::batcher::build;
@@ -70,8 +70,9 @@ fn rollouts_from_the_actor_train_the_learner_and_weights_come_back() {
     // Learner side: admit, batch, update.
     let mut counters = Counters::default();
     let mut accepted: Vec<Rollout> = Vec::new();
+    let fit = ModelFit { feature_dim: F, context: learner.context_len(), recurrent: None };
     for p in &payloads {
-        match counters.admit(&codec, p, (7, 0), 20) {
+        match counters.admit(&codec, p, (7, 0), 20, &fit) {
             Verdict::Accepted(r) => accepted.push(*r),
             other => panic!("rollout not accepted: {other:?}"),
         }

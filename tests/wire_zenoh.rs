@@ -1,17 +1,18 @@
 //! The wire over real Zenoh sessions on loopback, in one process: the learner's weight queryable answers
 //! a late joiner, a multi-megabyte `Block` publication arrives intact, a garbage payload on a rollout key
 //! is rejected and counted while a valid rollout is accepted, an actor outlives a learner restart, and
-//! the learner's publisher thread sends the newest of versions handed over faster than it can send.
-//! Every await sits under a timeout, so a lost message fails the test instead of hanging it.
+//! the learner's publisher thread sends the newest of versions handed over faster than it can send, a
+//! forged weights message (issue 13) freezes no actor, and actors obey only the pause of the learner
+//! epoch whose weights they run. Every await sits under a timeout, so a lost message fails the test instead of hanging it.
 
 use std::future::IntoFuture;
 use std::time::Duration;
 
-use omt_actor::net::{Backoff, MessagePublisher, WeightSource};
+use omt_actor::net::{Backoff, FlowSignal, MessagePublisher, WeightSource};
 use omt_common::config::ZenohConfig;
 use omt_common::wire::{
-    keys, Codec, Floats, Limits, NamedTensor, Precision, Rollout, Steps, Target, Weights, GRID_CELLS,
-    WORD_DIM,
+    keys, Codec, Floats, Limits, ModelFit, NamedTensor, Precision, Rollout, Sender, Stats, Steps, Target,
+    Weights, WeightsError, GRID_CELLS, WORD_DIM,
 };
 use omt_learner::accounting::{Counters, Verdict};
 use omt_learner::broadcast::{BackgroundPublisher, Broadcaster};
@@ -75,6 +76,11 @@ fn rollout() -> Rollout {
     }
 }
 
+/// A loader for tests without a model: every weights message "loads".
+fn take(_: &Weights) -> Result<(), WeightsError> {
+    Ok(())
+}
+
 const BACKOFF: Backoff = Backoff {
     init: Duration::from_millis(50),
     max: Duration::from_millis(500),
@@ -93,14 +99,16 @@ async fn late_joiner_big_weights_and_garbage_rollouts() {
     let actor = within(10, "actor open", omt_actor::net::open_session(&z)).await.unwrap();
     let mut source = within(10, "weight source", WeightSource::declare(&actor, codec())).await.unwrap();
     let first =
-        within(20, "late-joiner query", source.fetch_latest(BACKOFF, Duration::from_secs(15))).await.unwrap();
+        within(20, "late-joiner query", source.fetch_latest(BACKOFF, Duration::from_secs(15), &mut take))
+            .await
+            .unwrap();
     assert_eq!(first, weights(1, 1, 10));
 
     // 4 Mi floats = 16 MiB in one Block publication.
     let big = weights(1, 2, 4 << 20);
     let sent = within(30, "publish v2", broadcaster.publish(&big)).await.unwrap();
     assert!(sent > 16 << 20);
-    let got = within(30, "receive v2", source.next_newer()).await.expect("subscriber closed");
+    let got = within(30, "receive v2", source.next_newer(&mut take)).await.expect("subscriber closed");
     assert!(got == big, "the 16 MiB weights arrived altered");
     assert_eq!(source.version(), Some(2));
 
@@ -112,10 +120,11 @@ async fn late_joiner_big_weights_and_garbage_rollouts() {
         within(10, "rollout publisher", MessagePublisher::rollouts(&actor, codec(), 0)).await.unwrap();
     within(10, "send rollout", publisher.send_rollout(&rollout())).await.unwrap();
     let mut counters = Counters::default();
+    let fit = ModelFit { feature_dim: 4, context: 0, recurrent: None };
     let mut accepted = None;
     for _ in 0..2 {
         let payload = within(10, "rollout payload", inbox.recv()).await.expect("inbox closed");
-        if let Verdict::Accepted(r) = counters.admit(&codec(), &payload, (1, 2), 20) {
+        if let Verdict::Accepted(r) = counters.admit(&codec(), &payload, (1, 2), 20, &fit) {
             accepted = Some(r);
         }
     }
@@ -135,7 +144,9 @@ async fn actor_survives_a_learner_restart() {
     within(10, "publish v1", broadcaster.publish(&weights(1, 1, 10))).await.unwrap();
     let actor = within(10, "actor open", omt_actor::net::open_session(&z)).await.unwrap();
     let mut source = within(10, "weight source", WeightSource::declare(&actor, codec())).await.unwrap();
-    within(20, "first query", source.fetch_latest(BACKOFF, Duration::from_secs(15))).await.unwrap();
+    within(20, "first query", source.fetch_latest(BACKOFF, Duration::from_secs(15), &mut take))
+        .await
+        .unwrap();
 
     drop(broadcaster);
     within(10, "learner close", learner.close()).await.unwrap();
@@ -146,9 +157,10 @@ async fn actor_survives_a_learner_restart() {
     let learner = within(10, "learner reopen", omt_learner::net::open_session(&z)).await.unwrap();
     let broadcaster = within(10, "broadcaster again", Broadcaster::declare(&learner, codec())).await.unwrap();
     within(10, "publish epoch 2 v1", broadcaster.publish(&weights(2, 1, 10))).await.unwrap();
-    let w = within(30, "query after restart", source.fetch_latest(BACKOFF, Duration::from_secs(25)))
-        .await
-        .unwrap();
+    let w =
+        within(30, "query after restart", source.fetch_latest(BACKOFF, Duration::from_secs(25), &mut take))
+            .await
+            .unwrap();
     assert_eq!((w.epoch, w.version), (2, 1));
     assert_eq!(source.current(), Some((2, 1)));
 
@@ -187,7 +199,7 @@ fn the_publisher_thread_sends_the_newest_version_and_counts_the_rest() {
     assert!(versions.windows(2).all(|w| w[0] < w[1]), "sent out of order: {versions:?}");
     let newest = rt.block_on(within(20, "newest version", async {
         loop {
-            let w = source.next_newer().await.expect("subscriber closed");
+            let w = source.next_newer(&mut take).await.expect("subscriber closed");
             if w.version == 10 {
                 return w;
             }
@@ -197,4 +209,98 @@ fn the_publisher_thread_sends_the_newest_version_and_counts_the_rest() {
     drop(publisher);
     rt.block_on(within(10, "actor close", actor.close())).unwrap();
     rt.block_on(within(10, "learner close", learner.close())).unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_forged_weights_message_does_not_freeze_the_actor() {
+    // Issue 13: a 100-byte message with version u64::MAX and a wrong shape on the run's weights key, put
+    // beside the broadcaster, used to lock every actor on its old weights for the rest of the run. (It is
+    // put on the learner's session: the actor's only neighbour, which does not route between two of its
+    // clients in this configuration.)
+    let z = zenoh_config(free_port());
+    let learner = within(10, "learner open", omt_learner::net::open_session(&z)).await.unwrap();
+    let broadcaster = within(10, "broadcaster", Broadcaster::declare(&learner, codec())).await.unwrap();
+    let model = tch::nn::VarStore::new(tch::Device::Cpu);
+    let _layer = tch::nn::linear(model.root() / "w", 3, 2, Default::default());
+    let honest = |version| Weights::from_var_store(5, version, &model).unwrap();
+    within(10, "publish v1", broadcaster.publish(&honest(1))).await.unwrap();
+
+    let actor = within(10, "actor open", omt_actor::net::open_session(&z)).await.unwrap();
+    let mut source = within(10, "weight source", WeightSource::declare(&actor, codec())).await.unwrap();
+    let mut actor_model = tch::nn::VarStore::new(tch::Device::Cpu);
+    let _actor_layer = tch::nn::linear(actor_model.root() / "w", 3, 2, Default::default());
+    let mut load = |w: &Weights| w.load_into(&mut actor_model);
+    let first = within(20, "first query", source.fetch_latest(BACKOFF, Duration::from_secs(15), &mut load))
+        .await
+        .unwrap();
+    assert_eq!((first.epoch, first.version), (5, 1));
+
+    let mut forged = honest(u64::MAX);
+    forged.tensors[0].shape = vec![1, 2];
+    let forged = codec().encode(&forged).unwrap();
+    // Repeated until the actor's source has seen (and refused) it: a put is not acknowledged.
+    within(10, "the forgery arriving", async {
+        while source.rejected() == 0 {
+            learner.put(keys::weights(RUN), forged.clone()).await.unwrap();
+            tokio::time::sleep(Duration::from_millis(50)).await;
+            assert!(source.try_newer(&mut load).is_none(), "the forgery loaded");
+        }
+    })
+    .await;
+    assert_eq!(source.current(), Some((5, 1)));
+    within(10, "publish v2", broadcaster.publish(&honest(2))).await.unwrap();
+    let got = within(20, "honest v2 after the forgery", source.next_newer(&mut load)).await.unwrap();
+    assert_eq!((got.epoch, got.version), (5, 2), "the forgery froze the actor");
+    assert_eq!(source.current(), Some((5, 2)));
+
+    drop(broadcaster);
+    for s in [actor, learner] {
+        within(10, "close", s.close()).await.unwrap();
+    }
+}
+
+/// Puts `payload` on `publisher` until `arrived` says the receiver saw one.
+async fn put_until(publisher: &zenoh::pubsub::Publisher<'_>, payload: Vec<u8>, arrived: impl Fn() -> bool) {
+    while !arrived() {
+        publisher.put(payload.clone()).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn actors_obey_only_the_pause_of_the_epoch_they_run() {
+    // Two learners on one run id (a zombie after a partition): only the heartbeats of the learner whose
+    // weights the actor runs may pause it.
+    let z = zenoh_config(free_port());
+    let learner = within(10, "learner open", omt_learner::net::open_session(&z)).await.unwrap();
+    let actor = within(10, "actor open", omt_actor::net::open_session(&z)).await.unwrap();
+    let flow = within(10, "flow signal", FlowSignal::declare(&actor, codec())).await.unwrap();
+    flow.follow(6);
+    let beats = within(10, "stats publisher", learner.declare_publisher(keys::stats(RUN)).into_future())
+        .await
+        .unwrap();
+    let pause = |epoch| {
+        codec()
+            .encode(&Stats {
+                sender: Sender::Learner,
+                epoch,
+                policy_version: 0,
+                frames: 0,
+                episodes: 0,
+                rollouts: 0,
+                uptime_s: 1.0,
+                backlog: 100,
+                pause: true,
+            })
+            .unwrap()
+    };
+    // The zombie (epoch 5) asks for a pause: ignored, and counted as ignored.
+    within(10, "a heartbeat of epoch 5 arriving", put_until(&beats, pause(5), || flow.ignored() > 0)).await;
+    assert!(!flow.paused(), "a pause of another epoch stalled the actor");
+    // The learner the actor follows asks for one: obeyed.
+    within(10, "the pause of epoch 6 obeyed", put_until(&beats, pause(6), || flow.paused())).await;
+    drop(beats);
+    for s in [actor, learner] {
+        within(10, "close", s.close()).await.unwrap();
+    }
 }

@@ -2,7 +2,9 @@
 //! ([`crate::worker::Actor`]) talks to, so that the loop is the same over Zenoh and in one process.
 //!
 //! [`ZenohLink`] is the actor process's end of the wire: rollouts and heartbeats published with `Block`,
-//! the latest weights by query at start and every newer broadcast after, the learner's pause flag.
+//! the latest weights by query at start and every newer broadcast after, the learner's pause flag (of the
+//! epoch whose weights the actor runs). Weights reach the actor only through a [`Loader`]: the link hands
+//! each candidate to it and counts the actor's version as advanced only when it loaded.
 //! [`SerialLink`] is the in-process channel of the learner's serial mode (`omt-learner train --serial`):
 //! it carries the same encoded wire messages, only through a channel instead of Zenoh. A serial actor's
 //! rollouts are encoded and validated as they are before a Zenoh publication (and decoded by the
@@ -18,21 +20,22 @@ use anyhow::{Context, Result};
 use omt_common::config::Config;
 use omt_common::wire::{Codec, Rollout, Stats, Weights};
 
-use crate::net::{open_session, Backoff, FlowSignal, MessagePublisher, WeightGate, WeightSource};
+use crate::net::{open_session, Backoff, FlowSignal, Loader, MessagePublisher, WeightGate, WeightSource};
 
 /// An actor's transport: rollouts out, weights in, and the learner's pause flag.
 pub trait Link {
-    /// Waits for the first weights; `None` when `stop` was set first.
-    fn first_weights(&mut self, stop: &AtomicBool) -> Result<Option<Weights>>;
-    /// The newest weights that arrived and supersede the last ones handed out, without waiting.
-    fn newer_weights(&mut self) -> Option<Weights>;
-    /// Whether the learner asks its actors to pause now.
+    /// Waits for the first weights that load through `load`; `None` when `stop` was set first.
+    fn first_weights(&mut self, stop: &AtomicBool, load: &mut Loader<'_>) -> Result<Option<Weights>>;
+    /// Loads, without waiting, the newest weights that arrived, succeed the running ones and load through
+    /// `load`; returns them.
+    fn newer_weights(&mut self, load: &mut Loader<'_>) -> Option<Weights>;
+    /// Whether the learner whose weights the actor runs asks its actors to pause now.
     fn paused(&self) -> bool;
     /// Encodes and sends `rollout`; its size in bytes, or `None` when it was lost (logged).
     fn send_rollout(&mut self, rollout: &Rollout, stop: &AtomicBool) -> Option<usize>;
     /// Sends a heartbeat; a failure is only logged (the next one follows).
     fn send_stats(&mut self, stats: &Stats);
-    /// Weight payloads that failed validation so far.
+    /// Weight payloads refused so far (invalid, fenced off, too far ahead, or not loadable).
     fn weights_rejected(&self) -> u64;
     /// Closes the link at the end of the actor.
     fn close(self)
@@ -71,21 +74,26 @@ impl ZenohLink {
 }
 
 impl Link for ZenohLink {
-    fn first_weights(&mut self, stop: &AtomicBool) -> Result<Option<Weights>> {
+    fn first_weights(&mut self, stop: &AtomicBool, load: &mut Loader<'_>) -> Result<Option<Weights>> {
         loop {
             if stop.load(Ordering::SeqCst) {
                 return Ok(None);
             }
             // Short rounds, so that a signal while no learner answers still ends the actor promptly.
-            match self.rt.block_on(self.source.fetch_latest(self.backoff, Duration::from_secs(3))) {
-                Ok(w) => return Ok(Some(w)),
+            match self.rt.block_on(self.source.fetch_latest(self.backoff, Duration::from_secs(3), load)) {
+                Ok(w) => {
+                    self.flow.follow(w.epoch);
+                    return Ok(Some(w));
+                }
                 Err(e) => tracing::warn!("{e}; still trying"),
             }
         }
     }
 
-    fn newer_weights(&mut self) -> Option<Weights> {
-        self.source.try_newer()
+    fn newer_weights(&mut self, load: &mut Loader<'_>) -> Option<Weights> {
+        let w = self.source.try_newer(load)?;
+        self.flow.follow(w.epoch);
+        Some(w)
     }
 
     fn paused(&self) -> bool {
@@ -178,15 +186,15 @@ impl SerialPeer {
 }
 
 impl Link for SerialLink {
-    fn first_weights(&mut self, _stop: &AtomicBool) -> Result<Option<Weights>> {
+    fn first_weights(&mut self, _stop: &AtomicBool, load: &mut Loader<'_>) -> Result<Option<Weights>> {
         // The learner publishes its first version before it starts the actor.
-        take(&self.weights).and_then(|p| self.gate.accept(&p)).map(Some).context(
+        take(&self.weights).and_then(|p| self.gate.accept(&p, load)).map(Some).context(
             "serial mode: no valid weights from the learner before the actor started (a bug in the serial driver)",
         )
     }
 
-    fn newer_weights(&mut self) -> Option<Weights> {
-        take(&self.weights).and_then(|p| self.gate.accept(&p))
+    fn newer_weights(&mut self, load: &mut Loader<'_>) -> Option<Weights> {
+        take(&self.weights).and_then(|p| self.gate.accept(&p, load))
     }
 
     fn paused(&self) -> bool {

@@ -5,8 +5,9 @@
 //! config, niceness and libtorch threads, and a [`ZenohLink`] on a small Tokio runtime (libtorch and the
 //! table-lookup environments are CPU work on the calling thread; each Zenoh operation is one
 //! `block_on`). Weights: the latest by query at start (a late joiner never waits for the next
-//! broadcast), then every newer broadcast, polled between steps. A learner restart is survived because
-//! the session reconnects on its own and the weight gate takes any version of a new learner epoch; a
+//! broadcast), then every newer broadcast, polled between steps; the acting version advances only when
+//! the weights loaded into the model (`net::WeightGate`). A learner restart is survived because the
+//! session reconnects on its own and the weight gate takes any version of a higher learner epoch; a
 //! failed publication is logged and retried, never fatal. SIGINT and SIGTERM end the loop after the
 //! current step. The learner's serial mode drives the same [`Actor`] over a
 //! [`crate::link::SerialLink`].
@@ -21,7 +22,8 @@ use omt_common::action::{Action, NUM_ACTIONS};
 use omt_common::config::Config;
 use omt_common::model::{ActOptions, ActorState, Model, ModelKind, Observations};
 use omt_common::wire::{
-    check_run_id, Codec, EpisodeSummary, RecurrentState, Sender, Stats, Target, GRID_CELLS, WORD_DIM,
+    check_run_id, Codec, EpisodeSummary, RecurrentState, Sender, Stats, Target, Weights, WeightsError,
+    GRID_CELLS, WORD_DIM,
 };
 use omt_sim::offline::{Dataset, VecEnv};
 use omt_sim::task::TaskConfig;
@@ -79,6 +81,13 @@ fn recurrent_states(state: &ActorState) -> Result<Vec<Option<RecurrentState>>> {
             Ok(Some(RecurrentState { shape: vec![2, layers as u32, hidden as u32], data }))
         })
         .collect()
+}
+
+/// Copies `w` into `model` (nothing when they do not fit) and tells the model its weights changed.
+fn load(model: &mut Model, w: &Weights) -> Result<(), WeightsError> {
+    w.load_into(model.var_store_mut())?;
+    model.weights_changed();
+    Ok(())
 }
 
 /// Samples one action per row of `logits` `[K, 9]`; returns the actions and their log-probabilities.
@@ -236,9 +245,9 @@ impl<L: Link> Actor<L> {
             room_names(config).len(),
             config.model.kind
         );
-        let Some(weights) = link.first_weights(&stop)? else { return Ok(None) };
-        weights.load_into(model.var_store_mut())?;
-        model.weights_changed();
+        let Some(weights) = link.first_weights(&stop, &mut |w| load(&mut model, w))? else {
+            return Ok(None);
+        };
         let policy = (weights.epoch, weights.version);
         tracing::info!("actor {actor_id}: weights epoch {} version {}", policy.0, policy.1);
         if config.model.kind == ModelKind::Random {
@@ -363,14 +372,9 @@ impl<L: Link> Actor<L> {
     }
 
     fn load_newer_weights(&mut self) {
-        if let Some(w) = self.link.newer_weights() {
-            match w.load_into(self.model.var_store_mut()) {
-                Ok(()) => {
-                    self.model.weights_changed();
-                    self.policy = (w.epoch, w.version);
-                }
-                Err(e) => tracing::warn!("ignoring weights version {}: {e}", w.version),
-            }
+        let model = &mut self.model;
+        if let Some(w) = self.link.newer_weights(&mut |w| load(model, w)) {
+            self.policy = (w.epoch, w.version);
         }
     }
 
@@ -424,6 +428,7 @@ impl<L: Link> Actor<L> {
         let c = self.counts;
         let stats = Stats {
             sender: Sender::Actor(self.id),
+            epoch: self.policy.0,
             policy_version: self.policy.1,
             frames: c.steps,
             episodes: c.episodes,
@@ -511,7 +516,7 @@ pub fn run(args: &ActorArgs) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::link::{serial_pair, SerialPeer};
+    use crate::link::{serial_pair, SerialLink, SerialPeer};
     use crate::testing::{tiny_rooms, TINY_ROOM};
     use omt_common::config::Preset;
     use omt_common::wire::{Rollout, Weights};
@@ -611,5 +616,45 @@ mod tests {
         assert_eq!(report.counts.published as usize, first.len() + later.len());
         assert_eq!(report.counts.steps, 2 * (12 + 1 + 6));
         assert_eq!(report.policy, (EPOCH, 1));
+    }
+
+    /// Weights `version` of `epoch` with the tensors of `config`'s model.
+    fn weights_of(config: &Config, epoch: u64, version: u64) -> Weights {
+        Weights { epoch, version, ..weights(config, 0) }
+    }
+
+    #[test]
+    fn forged_or_fenced_weights_never_freeze_the_actor() {
+        // Issue 13: one forged message (version u64::MAX, a wrong shape) used to lock every actor on its
+        // old weights for the rest of the run, and weights of an older learner epoch were taken too.
+        tch::set_num_threads(1);
+        let config = config();
+        let codec = Codec::new(&config.run.id, config.zenoh.limits()).unwrap();
+        let (link, peer) = serial_pair(codec.clone());
+        peer.put_weights(codec.encode(&weights(&config, 0)).unwrap());
+        let stop = Arc::new(AtomicBool::new(false));
+        let mut actor = Actor::start(&config, 3, link, stop).unwrap().expect("weights were there");
+        assert_eq!(actor.policy(), (EPOCH, 0));
+        let offer = |actor: &mut Actor<SerialLink>, w: &Weights| {
+            peer.put_weights(codec.encode(w).unwrap());
+            actor.step().unwrap();
+            actor.policy()
+        };
+
+        let mut forged = weights_of(&config, EPOCH, u64::MAX);
+        forged.tensors[0].shape.push(1);
+        assert_eq!(offer(&mut actor, &forged), (EPOCH, 0), "a wrong shape must not load");
+        assert_eq!(offer(&mut actor, &weights_of(&config, EPOCH, 1)), (EPOCH, 1), "frozen by a forgery");
+        // A loadable forgery far ahead (a replayed broadcast with a new version) is refused too.
+        assert_eq!(offer(&mut actor, &weights_of(&config, EPOCH, u64::MAX)), (EPOCH, 1));
+        assert_eq!(offer(&mut actor, &weights_of(&config, EPOCH, 2)), (EPOCH, 2));
+        // Epochs only move up: an older learner (a zombie after a partition) is fenced off.
+        assert_eq!(offer(&mut actor, &weights_of(&config, EPOCH - 1, 50)), (EPOCH, 2));
+        assert_eq!(offer(&mut actor, &weights_of(&config, EPOCH + 1, 0)), (EPOCH + 1, 0));
+        assert_eq!(offer(&mut actor, &weights_of(&config, EPOCH, 3)), (EPOCH + 1, 0));
+        assert_eq!(offer(&mut actor, &weights_of(&config, EPOCH + 1, 1)), (EPOCH + 1, 1));
+        let report = actor.report();
+        assert_eq!(report.policy, (EPOCH + 1, 1));
+        assert_eq!(report.weights_rejected, 4, "every refused payload is counted");
     }
 }

@@ -13,7 +13,7 @@ use thiserror::Error;
 
 use crate::model::ModelConfig;
 use crate::objects::{split_of, Split};
-use crate::wire::{check_run_id, Limits, Precision};
+use crate::wire::{bounds, check_run_id, Limits, Precision};
 
 /// A named set of defaults that a config file starts from.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -252,6 +252,11 @@ pub struct LearnerConfig {
     /// Interval of the learner's heartbeat (`omt/<run>/stats`, which carries the flow-control flag), in
     /// milliseconds.
     pub heartbeat_interval_ms: u64,
+    /// Updates skipped in a row because their loss or gradient norm was not finite after which the run
+    /// stops (through its normal exit: final checkpoint of the last finite weights, `summary.json`): the
+    /// run has diverged, or its input is poisoned. A skipped update changes nothing and is counted
+    /// (`skipped_nonfinite`).
+    pub max_nonfinite_updates: u64,
 }
 
 impl Default for LearnerConfig {
@@ -265,6 +270,7 @@ impl Default for LearnerConfig {
             device: "auto".into(),
             max_backlog_rollouts: 64,
             heartbeat_interval_ms: 100,
+            max_nonfinite_updates: 10,
         }
     }
 }
@@ -565,8 +571,12 @@ impl Config {
             );
         }
         let scale = self.env.bbox_reward_scale;
-        if !(scale.is_finite() && scale >= 0.0) {
-            return bad("env.bbox_reward_scale", scale.to_string(), "use a finite factor >= 0 (paper: 1)");
+        if !(scale.is_finite() && (0.0..=bounds::MAX_ABS_REWARD).contains(&scale)) {
+            return bad(
+                "env.bbox_reward_scale",
+                scale.to_string(),
+                "use a factor in [0, 1000], the rewards' bound on the wire (paper: 1)",
+            );
         }
         if !(0..=19).contains(&self.actor.nice) {
             return bad(
@@ -627,6 +637,9 @@ impl Config {
         }
         if l.checkpoint_every_updates == 0 {
             return bad("learner.checkpoint_every_updates", "0".into(), "use at least 1");
+        }
+        if l.max_nonfinite_updates == 0 {
+            return bad("learner.max_nonfinite_updates", "0".into(), "use at least 1 (default: 10)");
         }
         if l.heartbeat_interval_ms == 0 {
             return bad(

@@ -6,9 +6,10 @@
 //! bincode 1.3 (fixed-width integers, little endian, a byte limit). A decoder first reads the header
 //! alone, so a peer running another protocol version gets [`Reason::WrongVersion`] rather than a
 //! confusing layout error, then decodes the body and runs its `validate`: sizes that agree with each
-//! other, finite values, actions below 9, bounded lengths. Anything else is a [`WireError`] whose
-//! [`Reason`] is a stable counter label; no input can make a decoder panic. `docs/protocol.md` is the
-//! prose version of this module.
+//! other, finite values within the [`bounds`], actions below 9, bounded lengths. Anything else is a
+//! [`WireError`] whose [`Reason`] is a stable counter label; no input can make a decoder panic. What the
+//! wire alone cannot know, whether a rollout fits the receiving model, is [`Rollout::check_fit`] against
+//! a [`ModelFit`]. `docs/protocol.md` is the prose version of this module.
 
 use std::collections::HashSet;
 
@@ -22,7 +23,7 @@ use crate::action::NUM_ACTIONS;
 use crate::objects::NUM_OBJECTS;
 
 /// Version of the message layout; bump it on any change to a message or to the header.
-pub const PROTOCOL_VERSION: u16 = 2;
+pub const PROTOCOL_VERSION: u16 = 3;
 
 /// First four bytes of every omt payload, so that a stray publication on an omt key is told apart
 /// from a message of another version.
@@ -33,6 +34,31 @@ pub const GRID_CELLS: usize = 256;
 
 /// Length of a target word vector (the 300-d word vectors of `REFERENCE.md`).
 pub const WORD_DIM: usize = 300;
+
+/// The magnitudes a decoded rollout's values may have ([`Reason::Extreme`] beyond them).
+///
+/// Finite is not enough: a value of 3e38 passes a finiteness check and overflows the first layer, and one
+/// such rollout made every weight NaN within one update (issue 13). Each bound sits far above what an
+/// honest actor sends and far below what overflows f32 arithmetic in the learner's update.
+pub mod bounds {
+    /// Largest |scene feature|: the largest f16 value, so a feature means the same in either
+    /// [`super::Precision`] (the datasets' features lie in 0 to 5.6, `docs/dataset.md`).
+    pub const MAX_ABS_FEATURE: f32 = 65504.0;
+    /// Largest |object context grid cell|: cells are cosine similarities (in [0, 1] as the sim writes
+    /// them), with room for rounding.
+    pub const MAX_ABS_GRID: f32 = 1.01;
+    /// Largest |word vector element|: the vectors are L2-normalised, so no element exceeds 1.
+    pub const MAX_ABS_WORD: f32 = 1.01;
+    /// Largest |reward| (unclipped): the task gives +5, -0.01 and S_bbox x `env.bbox_reward_scale`
+    /// (at most the scale, which the config keeps at or below this bound).
+    pub const MAX_ABS_REWARD: f32 = 1000.0;
+    /// Smallest behaviour log-probability of a taken action: an action of probability e^-50 (2e-22) is
+    /// never sampled, while V-trace and PPO ratios `exp(log pi - log mu)` stay below e^50, far from
+    /// overflow.
+    pub const MIN_BEHAVIOUR_LOGP: f32 = -50.0;
+    /// Largest |recurrent state value| (an LSTM's h lies in [-1, 1]; its c grows by at most 1 a step).
+    pub const MAX_ABS_RECURRENT: f32 = 65504.0;
+}
 
 /// The Zenoh key expressions of one run. `run` must pass [`check_run_id`].
 pub mod keys {
@@ -92,6 +118,8 @@ pub enum Reason {
     WrongRun,
     /// A NaN or infinite value.
     NonFinite,
+    /// A finite value beyond its [`bounds`] (a feature of 3e38, a log-probability of -1e30, ...).
+    Extreme,
     /// Lengths that disagree with each other.
     InconsistentSizes,
     /// A value outside its range (action >= 9, object id >= 147, SPL outside [0, 1], ...).
@@ -100,11 +128,14 @@ pub enum Reason {
     TooLong,
     /// Episode flags that contradict each other.
     BadFlags,
+    /// A valid message that does not fit the receiver's model ([`Rollout::check_fit`]): another feature
+    /// size, a memory prefix too short without its episode start, a missing or foreign recurrent state.
+    ModelMismatch,
 }
 
 impl Reason {
     /// Every reason, in counter order.
-    pub const ALL: [Reason; 12] = [
+    pub const ALL: [Reason; 14] = [
         Reason::TooLarge,
         Reason::Truncated,
         Reason::Malformed,
@@ -113,10 +144,12 @@ impl Reason {
         Reason::WrongKind,
         Reason::WrongRun,
         Reason::NonFinite,
+        Reason::Extreme,
         Reason::InconsistentSizes,
         Reason::OutOfRange,
         Reason::TooLong,
         Reason::BadFlags,
+        Reason::ModelMismatch,
     ];
 
     /// Stable snake_case label, used as a counter name and in metrics files.
@@ -130,10 +163,12 @@ impl Reason {
             Reason::WrongKind => "wrong_kind",
             Reason::WrongRun => "wrong_run",
             Reason::NonFinite => "non_finite",
+            Reason::Extreme => "extreme_value",
             Reason::InconsistentSizes => "inconsistent_sizes",
             Reason::OutOfRange => "out_of_range",
             Reason::TooLong => "too_long",
             Reason::BadFlags => "bad_flags",
+            Reason::ModelMismatch => "model_mismatch",
         }
     }
 
@@ -146,8 +181,13 @@ impl Reason {
             Reason::WrongVersion => "run the same omt version on every actor and the learner",
             Reason::WrongKind => "publish each message kind on its own key (docs/protocol.md)",
             Reason::WrongRun => "give every process of a run the same `run.id`, and different runs different ids",
-            Reason::NonFinite | Reason::OutOfRange | Reason::InconsistentSizes | Reason::BadFlags => {
-                "the sender built an invalid message: this is a bug in the sender"
+            Reason::NonFinite
+            | Reason::Extreme
+            | Reason::OutOfRange
+            | Reason::InconsistentSizes
+            | Reason::BadFlags => "the sender built an invalid message: this is a bug in the sender",
+            Reason::ModelMismatch => {
+                "give the actors and the learner the same `[model]` config and datasets built with the same encoder"
             }
             Reason::TooLong => "raise the wire limits in the config, or send shorter rollouts",
         }
@@ -323,6 +363,11 @@ fn decode_error(e: &bincode::Error) -> WireError {
     }
 }
 
+/// Whether `x` is finite and of magnitude at most `max_abs` (false for NaN and infinities).
+fn within(x: f32, max_abs: f32) -> bool {
+    x.is_finite() && x.abs() <= max_abs
+}
+
 /// Precision of observations on the wire.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -385,6 +430,18 @@ impl Floats {
         match self {
             Floats::F32(v) => v.iter().position(|x| !x.is_finite()),
             Floats::F16(v) => v.iter().position(|&b| !f16::from_bits(b).is_finite()),
+        }
+    }
+
+    /// The first value that is not finite or whose magnitude exceeds `max_abs`, with its index.
+    fn first_outside(&self, max_abs: f32) -> Option<(usize, f32)> {
+        let outside = |x: f32| !within(x, max_abs);
+        match self {
+            Floats::F32(v) => v.iter().position(|&x| outside(x)).map(|i| (i, v[i])),
+            Floats::F16(v) => v
+                .iter()
+                .position(|&b| outside(f16::from_bits(b).to_f32()))
+                .map(|i| (i, f16::from_bits(v[i]).to_f32())),
         }
     }
 }
@@ -535,9 +592,26 @@ fn check_finite(what: &str, values: &[f32]) -> Result<(), WireError> {
     }
 }
 
-fn check_floats(what: &str, values: &Floats) -> Result<(), WireError> {
-    match values.first_non_finite() {
-        Some(i) => Err(err(Reason::NonFinite, format!("{what}[{i}] is not finite"))),
+/// The error of value `x` at `what[i]` outside `[-max_abs, max_abs]`: non-finite or extreme.
+fn outside(what: &str, i: usize, x: f32, max_abs: f32) -> WireError {
+    if x.is_finite() {
+        err(Reason::Extreme, format!("{what}[{i}] = {x:e}, beyond the bound {max_abs}"))
+    } else {
+        err(Reason::NonFinite, format!("{what}[{i}] = {x}"))
+    }
+}
+
+/// Checks that every value is finite and of magnitude at most `max_abs` (one pass).
+fn check_bounded(what: &str, values: &[f32], max_abs: f32) -> Result<(), WireError> {
+    match values.iter().position(|&x| !within(x, max_abs)) {
+        Some(i) => Err(outside(what, i, values[i], max_abs)),
+        None => Ok(()),
+    }
+}
+
+fn check_floats(what: &str, values: &Floats, max_abs: f32) -> Result<(), WireError> {
+    match values.first_outside(max_abs) {
+        Some((i, x)) => Err(outside(what, i, x, max_abs)),
         None => Ok(()),
     }
 }
@@ -574,11 +648,21 @@ impl Message for Rollout {
             ));
         }
         check_finite("behaviour_logp", &self.steps.behaviour_logp)?;
-        check_finite("rewards", &self.steps.rewards)?;
+        check_bounded("rewards", &self.steps.rewards, bounds::MAX_ABS_REWARD)?;
         if let Some(t) = self.steps.behaviour_logp.iter().position(|&l| l > 0.0) {
             return Err(err(
                 Reason::OutOfRange,
                 format!("behaviour_logp[{t}] = {} > 0", self.steps.behaviour_logp[t]),
+            ));
+        }
+        if let Some(t) = self.steps.behaviour_logp.iter().position(|&l| l < bounds::MIN_BEHAVIOUR_LOGP) {
+            return Err(err(
+                Reason::Extreme,
+                format!(
+                    "behaviour_logp[{t}] = {:e}, below the floor {}",
+                    self.steps.behaviour_logp[t],
+                    bounds::MIN_BEHAVIOUR_LOGP
+                ),
             ));
         }
         if let Some(t) = (0..n).find(|&t| self.steps.terminated[t] && self.steps.truncated[t]) {
@@ -595,21 +679,21 @@ impl Message for Rollout {
         let frames = self.expected_frames();
         check_len("features", self.features.len(), frames * self.feature_dim as usize)?;
         check_len("grids", self.grids.len(), frames * GRID_CELLS)?;
-        check_floats("features", &self.features)?;
-        check_floats("grids", &self.grids)?;
+        check_floats("features", &self.features, bounds::MAX_ABS_FEATURE)?;
+        check_floats("grids", &self.grids, bounds::MAX_ABS_GRID)?;
 
         if self.target.object as usize >= NUM_OBJECTS {
             return Err(err(Reason::OutOfRange, format!("target.object = {}", self.target.object)));
         }
         check_len("target.word", self.target.word.len(), WORD_DIM)?;
-        check_finite("target.word", &self.target.word)?;
+        check_bounded("target.word", &self.target.word, bounds::MAX_ABS_WORD)?;
 
         if let Some(rec) = &self.recurrent {
             let elems = rec.shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d as usize));
             let elems = elems.ok_or_else(|| err(Reason::TooLong, "recurrent shape overflows"))?;
             check_max("recurrent elements", elems, limits.max_recurrent_elements)?;
             check_len("recurrent.data", rec.data.len(), elems)?;
-            check_finite("recurrent.data", &rec.data)?;
+            check_bounded("recurrent.data", &rec.data, bounds::MAX_ABS_RECURRENT)?;
         }
 
         if self.episode.is_some() != self.ends_episode() {
@@ -642,6 +726,53 @@ impl Message for Rollout {
     }
 }
 
+/// What a rollout must be to fit the receiving learner's model; the wire alone cannot know it, so the
+/// learner's gate checks it after decoding ([`Rollout::check_fit`]).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ModelFit {
+    /// The model's scene feature width F.
+    pub feature_dim: usize,
+    /// Prefix frames the model's memory window needs (`Model::context_len`, T - 1 for OMT).
+    pub context: usize,
+    /// Shape `[2, layers, hidden]` of the recurrent state the model needs (baseline-lstm), or `None`
+    /// for a model without one.
+    pub recurrent: Option<Vec<u32>>,
+}
+
+impl Rollout {
+    /// Checks that this (valid) rollout fits the model `fit` describes: the same feature width; a
+    /// memory prefix of at least `fit.context` frames unless the episode began within it (a longer
+    /// one is fine: an actor with a larger memory sends more, the learner keeps the newest); the
+    /// recurrent state exactly when the model has one, of its shape. A mismatch is
+    /// [`Reason::ModelMismatch`]: a config difference between sender and receiver, not a broken message.
+    pub fn check_fit(&self, fit: &ModelFit) -> Result<(), WireError> {
+        let mismatch = |detail: String| err(Reason::ModelMismatch, format!("actor {}: {detail}", self.actor));
+        if self.feature_dim as usize != fit.feature_dim {
+            return Err(mismatch(format!(
+                "scene features of {} values, the model takes {}",
+                self.feature_dim, fit.feature_dim
+            )));
+        }
+        if (self.context as usize) < fit.context && !self.starts_episode {
+            return Err(mismatch(format!(
+                "{} context frames without the episode start, the model's memory needs {}",
+                self.context, fit.context
+            )));
+        }
+        match (&fit.recurrent, &self.recurrent) {
+            (None, None) => Ok(()),
+            (Some(want), Some(got)) if got.shape == *want => Ok(()),
+            (Some(want), Some(got)) => {
+                Err(mismatch(format!("recurrent state of shape {:?}, the model's is {want:?}", got.shape)))
+            }
+            (Some(want), None) => Err(mismatch(format!("no recurrent state, the model needs {want:?}"))),
+            (None, Some(got)) => {
+                Err(mismatch(format!("a recurrent state {:?}, the model has none", got.shape)))
+            }
+        }
+    }
+}
+
 /// One named parameter tensor, f32, row-major.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct NamedTensor {
@@ -656,12 +787,14 @@ pub struct NamedTensor {
 /// A weight version, broadcast by the learner and served to late joiners.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Weights {
-    /// Identifies one learner incarnation (chosen at its start). A learner resumed from a checkpoint
-    /// publishes versions again from the checkpoint's, possibly below what its previous incarnation
-    /// published; actors therefore switch to any weights of a new epoch, and the learner drops rollouts of
-    /// another epoch as stale.
+    /// Identifies one learner incarnation (chosen at its start, above the epoch of the checkpoint it
+    /// resumes). A learner resumed from a checkpoint publishes versions again from the checkpoint's,
+    /// possibly below what its previous incarnation published; actors therefore switch to any version of
+    /// a higher epoch, never to a lower epoch (fencing: an old learner that is still running cannot take
+    /// its actors back), and the learner drops rollouts of another epoch as stale.
     pub epoch: u64,
-    /// Increases by one with each published version within an epoch; actors switch only to a higher one.
+    /// Increases by one with each published version within an epoch; actors switch only to a higher one,
+    /// at most a bounded step ahead ([`Weights::succession`]).
     pub version: u64,
     /// Every trainable variable of the model, sorted by name.
     pub tensors: Vec<NamedTensor>,
@@ -712,13 +845,35 @@ pub enum WeightsError {
     Tch(#[from] tch::TchError),
 }
 
+/// How weights relate to the weights `(epoch, version)` a receiver runs ([`Weights::succession`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Succession {
+    /// A higher epoch, or a higher version of the same epoch within the allowed step: take it.
+    Newer,
+    /// The same epoch at the same or a lower version: already superseded, ignore it.
+    NotNewer,
+    /// A lower epoch: fenced off (a learner that a newer one replaced).
+    OlderEpoch,
+    /// The same epoch, more versions ahead than allowed: a forged or corrupted version number.
+    TooFarAhead,
+}
+
 impl Weights {
-    /// Whether these weights should replace weights `(epoch, version)`: a new learner epoch, or a higher
-    /// version of the same one.
-    pub fn supersedes(&self, current: Option<(u64, u64)>) -> bool {
-        match current {
-            None => true,
-            Some((epoch, version)) => self.epoch != epoch || self.version > version,
+    /// How these weights relate to the running weights `current`: any weights follow none; a higher
+    /// epoch is newer whatever its version; within one epoch a version is newer when it is above the
+    /// current one by at most `max_step`.
+    pub fn succession(&self, current: Option<(u64, u64)>, max_step: u64) -> Succession {
+        let Some((epoch, version)) = current else { return Succession::Newer };
+        if self.epoch > epoch {
+            Succession::Newer
+        } else if self.epoch < epoch {
+            Succession::OlderEpoch
+        } else if self.version <= version {
+            Succession::NotNewer
+        } else if self.version - version > max_step {
+            Succession::TooFarAhead
+        } else {
+            Succession::Newer
         }
     }
 
@@ -737,7 +892,8 @@ impl Weights {
     }
 
     /// Copies every tensor into the variable of the same name in `vs`; the names and shapes must match
-    /// exactly, both ways.
+    /// exactly, both ways. Every name and shape is checked before the first copy, so weights that do
+    /// not fit leave the model as it was (a forged message cannot half-overwrite it).
     pub fn load_into(&self, vs: &mut tch::nn::VarStore) -> Result<(), WeightsError> {
         let mismatch = |detail: String| WeightsError::Mismatch { version: self.version, detail };
         let vars = vs.variables();
@@ -748,21 +904,24 @@ impl Weights {
                 vars.len()
             )));
         }
+        let shape_of = |nt: &NamedTensor| nt.shape.iter().map(|&d| d as i64).collect::<Vec<i64>>();
+        for nt in &self.tensors {
+            let Some(var) = vars.get(&nt.name) else {
+                return Err(mismatch(format!("the model has no variable {:?}", nt.name)));
+            };
+            if var.size() != shape_of(nt) {
+                return Err(mismatch(format!(
+                    "{:?} is {:?} here, {:?} received",
+                    nt.name,
+                    var.size(),
+                    shape_of(nt)
+                )));
+            }
+        }
         tch::no_grad(|| {
             for nt in &self.tensors {
-                let Some(var) = vars.get(&nt.name) else {
-                    return Err(mismatch(format!("the model has no variable {:?}", nt.name)));
-                };
-                let shape: Vec<i64> = nt.shape.iter().map(|&d| d as i64).collect();
-                if var.size() != shape {
-                    return Err(mismatch(format!(
-                        "{:?} is {:?} here, {:?} received",
-                        nt.name,
-                        var.size(),
-                        shape
-                    )));
-                }
-                let src = tch::Tensor::from_slice(&nt.data).reshape(&shape);
+                let Some(var) = vars.get(&nt.name) else { continue };
+                let src = tch::Tensor::from_slice(&nt.data).reshape(shape_of(nt));
                 let mut var = var.shallow_clone();
                 var.f_copy_(&src)?;
             }
@@ -785,6 +944,10 @@ pub enum Sender {
 pub struct Stats {
     /// Who sends it.
     pub sender: Sender,
+    /// The learner's epoch (learner), or the epoch of the weights the sender runs (actor). Actors obey
+    /// only the `pause` of a learner heartbeat of the epoch whose weights they run, so a second learner on
+    /// the run id (an old one still running) cannot stall them.
+    pub epoch: u64,
     /// Weight version the sender runs (actor) or last published (learner).
     pub policy_version: u64,
     /// Environment steps taken (actor) or consumed (learner).
@@ -878,6 +1041,7 @@ mod tests {
     fn stats() -> Stats {
         Stats {
             sender: Sender::Actor(2),
+            epoch: 9,
             policy_version: 3,
             frames: 100,
             episodes: 2,
@@ -1043,6 +1207,32 @@ mod tests {
     }
 
     #[test]
+    fn extreme_values_are_rejected_and_the_bounds_themselves_pass() {
+        // Issue 13: finite values up to 3.4e38 used to pass and poisoned the model in one update.
+        let extreme: [fn(&mut Rollout); 8] = [
+            |r| r.features = Floats::F32(vec![3.0e38; r.features.len()]),
+            |r| r.features = Floats::F32(vec![-7.0e4; r.features.len()]),
+            |r| r.grids = Floats::F32(vec![1.5; r.grids.len()]),
+            |r| r.target.word[3] = -2.0,
+            |r| r.steps.rewards[2] = 3.4e38,
+            |r| r.steps.rewards[0] = -1.0e4,
+            |r| r.steps.behaviour_logp[1] = -1.0e30,
+            |r| r.recurrent.as_mut().unwrap().data[0] = 1.0e9,
+        ];
+        for (i, edit) in extreme.into_iter().enumerate() {
+            assert_eq!(rollout_reason(edit).label(), "extreme_value", "edit {i}");
+        }
+        let mut at_bounds = rollout(Precision::F32);
+        at_bounds.features = Floats::F32(vec![65504.0; at_bounds.features.len()]);
+        at_bounds.grids = Floats::F32(vec![1.0; at_bounds.grids.len()]);
+        at_bounds.target.word[0] = -1.0;
+        at_bounds.steps.rewards[0] = -1000.0;
+        at_bounds.steps.behaviour_logp[0] = -50.0;
+        let c = codec();
+        assert_eq!(c.decode::<Rollout>(&c.encode(&at_bounds).unwrap()).unwrap(), at_bounds);
+    }
+
+    #[test]
     fn invalid_weights_are_rejected_with_their_reason() {
         let check = |edit: fn(&mut Weights)| {
             let mut w = weights();
@@ -1066,17 +1256,67 @@ mod tests {
         let src = make(1);
         let mut dst = make(2);
         let w = Weights::from_var_store(9, 5, &src).unwrap();
-        assert!(w.supersedes(None) && w.supersedes(Some((9, 4))) && w.supersedes(Some((8, 50))));
-        assert!(!w.supersedes(Some((9, 5))));
+        assert_eq!(w.tensors.len(), 2);
+        let mut forged = w.clone();
+        forged.tensors[1].shape = vec![4, 3];
+        forged.tensors[1].data = vec![7.0; 12];
+        forged.tensors[0].data = vec![7.0; 3];
+        // The bias fits, the weight does not: nothing is copied, not even the bias.
+        let before: Vec<_> = dst.variables().into_iter().map(|(n, t)| (n, t.copy())).collect();
+        assert!(matches!(forged.load_into(&mut dst), Err(WeightsError::Mismatch { .. })));
+        for (name, t) in &before {
+            assert!(t.equal(&dst.variables()[name]), "{name} was overwritten by weights that do not fit");
+        }
         assert_eq!(w.tensors.iter().map(|t| t.name.as_str()).collect::<Vec<_>>(), ["l.bias", "l.weight"]);
         w.load_into(&mut dst).unwrap();
         for (name, t) in src.variables() {
             assert!(t.equal(&dst.variables()[&name]), "{name}");
         }
-        let mut wrong = w.clone();
-        wrong.tensors[1].shape = vec![4, 3];
-        wrong.tensors[1].data = vec![0.0; 12];
-        assert!(matches!(wrong.load_into(&mut dst), Err(WeightsError::Mismatch { .. })));
+    }
+
+    #[test]
+    fn epochs_only_move_up_and_versions_a_bounded_step() {
+        use Succession::*;
+        let w = |epoch, version| Weights { epoch, version, tensors: Vec::new() };
+        assert_eq!(w(9, 5).succession(None, 10), Newer);
+        assert_eq!(w(9, 5).succession(Some((9, 4)), 10), Newer);
+        assert_eq!(w(9, 14).succession(Some((9, 4)), 10), Newer);
+        assert_eq!(w(9, 15).succession(Some((9, 4)), 10), TooFarAhead);
+        assert_eq!(w(9, u64::MAX).succession(Some((9, 4)), 10), TooFarAhead);
+        assert_eq!(w(9, 4).succession(Some((9, 4)), 10), NotNewer);
+        assert_eq!(w(9, 0).succession(Some((9, 4)), 10), NotNewer);
+        // A resumed learner (higher epoch) may restart below; an older epoch never comes back.
+        assert_eq!(w(10, 0).succession(Some((9, 4)), 10), Newer);
+        assert_eq!(w(8, 50).succession(Some((9, 4)), 10), OlderEpoch);
+    }
+
+    #[test]
+    fn model_fit_is_checked_after_decoding() {
+        let fit = ModelFit { feature_dim: F, context: 2, recurrent: None };
+        let plain = rollout(Precision::F32);
+        let fit_reason = |edit: &dyn Fn(&mut Rollout), fit: &ModelFit| {
+            let mut r = plain.clone();
+            edit(&mut r);
+            r.check_fit(fit).err().map(|e| e.reason)
+        };
+        let recurrent_fit = ModelFit { recurrent: Some(vec![2, 3]), ..fit.clone() };
+        assert_eq!(fit_reason(&|r| r.recurrent = None, &fit), None);
+        // A longer prefix (an actor with a larger memory) fits; a shorter one only from the episode start.
+        assert_eq!(fit_reason(&|r| r.recurrent = None, &ModelFit { context: 1, ..fit.clone() }), None);
+        assert_eq!(fit_reason(&|r| r.recurrent = None, &ModelFit { context: 5, ..fit.clone() }), None);
+        let short = |r: &mut Rollout| {
+            r.recurrent = None;
+            r.starts_episode = false;
+        };
+        assert_eq!(fit_reason(&short, &ModelFit { context: 5, ..fit.clone() }), Some(Reason::ModelMismatch));
+        assert_eq!(fit_reason(&|_| {}, &recurrent_fit), None);
+        assert_eq!(fit_reason(&|_| {}, &fit), Some(Reason::ModelMismatch));
+        assert_eq!(fit_reason(&|r| r.recurrent = None, &recurrent_fit), Some(Reason::ModelMismatch));
+        let other_shape = ModelFit { recurrent: Some(vec![3, 2]), ..fit.clone() };
+        assert_eq!(fit_reason(&|_| {}, &other_shape), Some(Reason::ModelMismatch));
+        let e = plain.check_fit(&ModelFit { feature_dim: F + 1, ..recurrent_fit }).unwrap_err();
+        assert_eq!(e.reason, Reason::ModelMismatch);
+        assert!(e.to_string().contains("same `[model]` config"), "{e}");
     }
 
     #[test]

@@ -1,10 +1,13 @@
-//! The learner's counters, and the one gate every received rollout passes: decode, validate, check
-//! the policy lag. Each payload ends in exactly one counter, so nothing is dropped silently:
-//! `received = accepted + sum(rejected) + dropped_stale + dropped_future`.
+//! The learner's counters, and the one gate every received rollout passes: decode, validate (sizes,
+//! finite values within the wire's bounds), check that it fits the model, check the policy lag. Each
+//! payload ends in exactly one counter, so nothing is dropped silently:
+//! `received = accepted + sum(rejected) + dropped_stale + dropped_future`. The counters also hold the
+//! update loop's failure counts (`skipped_nonfinite`, `checkpoints_refused`), so that `summary.json`,
+//! every `updates.jsonl` line and every checkpoint carry them.
 
 use std::collections::BTreeMap;
 
-use omt_common::wire::{Codec, Reason, Rollout};
+use omt_common::wire::{Codec, ModelFit, Reason, Rollout};
 use serde::{Deserialize, Serialize};
 
 /// Running totals of the learner; saved in checkpoints and written to the metrics.
@@ -29,6 +32,14 @@ pub struct Counters {
     pub updates: u64,
     /// Weight versions published.
     pub weights_published: u64,
+    /// Updates skipped because their loss or gradient norm was not finite (nothing applied); a run of
+    /// `learner.max_nonfinite_updates` in a row stops the run.
+    #[serde(default)]
+    pub skipped_nonfinite: u64,
+    /// Checkpoints not written because a model or optimizer tensor was not finite (the previous
+    /// checkpoint stays the latest).
+    #[serde(default)]
+    pub checkpoints_refused: u64,
 }
 
 impl Default for Counters {
@@ -43,6 +54,8 @@ impl Default for Counters {
             episodes: 0,
             updates: 0,
             weights_published: 0,
+            skipped_nonfinite: 0,
+            checkpoints_refused: 0,
         }
     }
 }
@@ -78,24 +91,41 @@ impl Counters {
         self.rejected.values().sum()
     }
 
-    /// Decodes `payload` with `codec` and checks its lag against the learner's current weights
-    /// `(epoch, current_version)`, counting the outcome.
+    /// Counts a rejection by its reason.
+    fn reject(&mut self, e: &omt_common::wire::WireError) -> Verdict {
+        *self.rejected.entry(e.reason.label().to_owned()).or_insert(0) += 1;
+        tracing::debug!("rejected rollout: {e}");
+        Verdict::Rejected(e.reason)
+    }
+
+    /// Adds a zero for every rejection label missing (counters of a checkpoint written by an older
+    /// build), so that every label is present.
+    pub fn with_every_label(mut self) -> Counters {
+        for r in Reason::ALL {
+            self.rejected.entry(r.label().to_owned()).or_insert(0);
+        }
+        self
+    }
+
+    /// Decodes `payload` with `codec`, checks that it fits the model `fit` and checks its lag against
+    /// the learner's current weights `(epoch, current_version)`, counting the outcome.
     pub fn admit(
         &mut self,
         codec: &Codec,
         payload: &[u8],
         (epoch, current_version): (u64, u64),
         max_policy_lag: u64,
+        fit: &ModelFit,
     ) -> Verdict {
         self.received += 1;
         let rollout = match codec.decode::<Rollout>(payload) {
             Ok(r) => r,
-            Err(e) => {
-                *self.rejected.entry(e.reason.label().to_owned()).or_insert(0) += 1;
-                tracing::debug!("rejected rollout: {e}");
-                return Verdict::Rejected(e.reason);
-            }
+            Err(e) => return self.reject(&e),
         };
+        // Before the lag checks: a rollout that cannot fit is counted as what it is whatever its age.
+        if let Err(e) = rollout.check_fit(fit) {
+            return self.reject(&e);
+        }
         if rollout.policy_epoch != epoch {
             self.dropped_stale += 1;
             return Verdict::OtherEpoch { epoch: rollout.policy_epoch };
@@ -150,37 +180,54 @@ mod tests {
         }
     }
 
+    const FIT: ModelFit = ModelFit { feature_dim: 2, context: 0, recurrent: None };
+
     #[test]
     fn every_payload_lands_in_one_counter() {
         let codec = Codec::new("r", Limits::default()).unwrap();
         let mut c = Counters::default();
+        let mut wide = rollout(9);
+        wide.feature_dim = 1;
+        wide.features = Floats::from_f32(&[0.0; 2], Precision::F32);
         assert!(matches!(
-            c.admit(&codec, &codec.encode(&rollout(8)).unwrap(), (3, 10), 5),
+            c.admit(&codec, &codec.encode(&wide).unwrap(), (3, 10), 5, &FIT),
+            Verdict::Rejected(Reason::ModelMismatch)
+        ));
+        assert!(matches!(
+            c.admit(&codec, &codec.encode(&rollout(8)).unwrap(), (3, 10), 5, &FIT),
             Verdict::Accepted(_)
         ));
         assert!(matches!(
-            c.admit(&codec, &codec.encode(&rollout(2)).unwrap(), (3, 10), 5),
+            c.admit(&codec, &codec.encode(&rollout(2)).unwrap(), (3, 10), 5, &FIT),
             Verdict::Stale { lag: 8 }
         ));
         assert!(matches!(
-            c.admit(&codec, &codec.encode(&rollout(11)).unwrap(), (3, 10), 5),
+            c.admit(&codec, &codec.encode(&rollout(11)).unwrap(), (3, 10), 5, &FIT),
             Verdict::Future { .. }
         ));
-        assert!(matches!(c.admit(&codec, b"garbage", (3, 10), 5), Verdict::Rejected(Reason::BadMagic)));
+        assert!(matches!(c.admit(&codec, b"garbage", (3, 10), 5, &FIT), Verdict::Rejected(Reason::BadMagic)));
         let other = Codec::new("s", Limits::default()).unwrap();
         assert!(matches!(
-            c.admit(&codec, &other.encode(&rollout(9)).unwrap(), (3, 10), 5),
+            c.admit(&codec, &other.encode(&rollout(9)).unwrap(), (3, 10), 5, &FIT),
             Verdict::Rejected(Reason::WrongRun)
         ));
         let mut old = rollout(9);
         old.policy_epoch = 2;
         assert!(matches!(
-            c.admit(&codec, &codec.encode(&old).unwrap(), (3, 10), 5),
+            c.admit(&codec, &codec.encode(&old).unwrap(), (3, 10), 5, &FIT),
             Verdict::OtherEpoch { epoch: 2 }
         ));
-        assert_eq!((c.received, c.accepted, c.dropped_stale, c.dropped_future, c.frames), (6, 1, 2, 1, 1));
-        assert_eq!((c.rejected["bad_magic"], c.rejected["wrong_run"], c.rejected_total()), (1, 1, 2));
+        assert_eq!((c.received, c.accepted, c.dropped_stale, c.dropped_future, c.frames), (7, 1, 2, 1, 1));
+        assert_eq!(
+            (c.rejected["bad_magic"], c.rejected["wrong_run"], c.rejected["model_mismatch"]),
+            (1, 1, 1)
+        );
+        assert_eq!(c.rejected_total(), 3);
         assert!(c.balanced());
         assert_eq!(c.rejected.len(), Reason::ALL.len());
+        // Counters of an older checkpoint lack the newer labels: they come back as zeros.
+        let mut old = Counters::default();
+        old.rejected.remove("model_mismatch");
+        assert_eq!(old.with_every_label(), Counters::default());
     }
 }

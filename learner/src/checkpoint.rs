@@ -8,6 +8,11 @@
 //! file in the same folder, is fsynced, then renamed over the final name, and the folder is fsynced:
 //! a crash at any point leaves either the new checkpoint or none, never a partial one, and the previous
 //! checkpoints untouched.
+//!
+//! A checkpoint holds finite tensors only: [`write`] refuses a model or optimizer state with a NaN or
+//! an infinity ([`CheckpointError::NonFinite`]), and [`read`] refuses one too, so a diverged state can
+//! neither replace a good checkpoint nor be resumed from. [`prune`] never deletes the newest checkpoint
+//! that reads back whole, even when that means keeping more than asked.
 
 use std::collections::HashMap;
 use std::io::Write;
@@ -37,6 +42,10 @@ pub struct Meta {
     pub updates: u64,
     /// Last weight version published.
     pub weights_version: u64,
+    /// Epoch of the learner incarnation that wrote it; a resumed learner takes a higher one, so that its
+    /// actors follow it and not the old one (epochs only move up). 0 in checkpoints of older builds.
+    #[serde(default)]
+    pub epoch: u64,
     /// Learning rate of the next update.
     pub lr: f64,
     /// The learner's counters.
@@ -77,6 +86,16 @@ pub enum CheckpointError {
         path: PathBuf,
         /// What is wrong.
         detail: String,
+    },
+    /// A tensor holds a NaN or an infinity: the state diverged, and is not written (or not resumed).
+    #[error("checkpoint {path}: tensor {name} holds {value} (fix: the run diverged or trained on poisoned input; resume from an earlier checkpoint, with a lower optim.lr if it repeats)")]
+    NonFinite {
+        /// The file.
+        path: PathBuf,
+        /// The tensor.
+        name: String,
+        /// Its first non-finite value.
+        value: f32,
     },
     /// A tensor could not be converted.
     #[error("checkpoint {path}: tensor {name}: {source}")]
@@ -120,6 +139,18 @@ fn tensor_bytes(path: &Path, name: &str, t: &Tensor) -> Result<(Vec<usize>, Vec<
     Ok((shape, values.iter().flat_map(|v| v.to_le_bytes()).collect()))
 }
 
+/// Checks that the little-endian f32 `bytes` of tensor `name` are all finite.
+fn check_finite(path: &Path, name: &str, bytes: &[u8]) -> Result<(), CheckpointError> {
+    let value =
+        bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).find(|v| !v.is_finite());
+    match value {
+        Some(value) => {
+            Err(CheckpointError::NonFinite { path: path.to_owned(), name: name.to_owned(), value })
+        }
+        None => Ok(()),
+    }
+}
+
 /// Writes `ckpt` into folder `dir` (created if needed) as [`file_name`]`(meta.updates)`, atomically;
 /// returns the file's path.
 pub fn write(dir: &Path, ckpt: &Checkpoint) -> Result<PathBuf, CheckpointError> {
@@ -130,6 +161,7 @@ pub fn write(dir: &Path, ckpt: &Checkpoint) -> Result<PathBuf, CheckpointError> 
         for (name, t) in list {
             let key = format!("{prefix}{name}");
             let (shape, bytes) = tensor_bytes(&path, &key, t)?;
+            check_finite(&path, &key, &bytes)?;
             named.push((key, shape, bytes));
         }
     }
@@ -193,6 +225,7 @@ pub fn read(path: &Path) -> Result<Checkpoint, CheckpointError> {
         if view.dtype() != Dtype::F32 {
             return Err(corrupt(format!("tensor {name} is {:?}, expected F32", view.dtype())));
         }
+        check_finite(path, &name, view.data())?;
         let values: Vec<f32> =
             view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
         let shape: Vec<i64> = view.shape().iter().map(|&d| d as i64).collect();
@@ -286,12 +319,23 @@ pub fn list(dir: &Path) -> Result<Vec<PathBuf>, CheckpointError> {
     Ok(found.into_iter().map(|(_, p)| p).collect())
 }
 
-/// Deletes all but the newest `keep` checkpoints in `dir`.
+/// Deletes all but the newest `keep` checkpoints in `dir`, except the newest good one (it [`read`]s
+/// back: whole, verified, finite), which is never deleted: when the newest `keep` are all damaged, a
+/// resume still has a state to continue from. Normally the newest is good and is the only one read.
 pub fn prune(dir: &Path, keep: usize) -> Result<(), CheckpointError> {
     let all = list(dir)?;
+    let good = all.iter().rposition(|p| match read(p) {
+        Ok(_) => true,
+        Err(e) => {
+            tracing::warn!("{e}");
+            false
+        }
+    });
     let excess = all.len().saturating_sub(keep);
-    for path in &all[..excess] {
-        std::fs::remove_file(path).map_err(io_err(path))?;
+    for (i, path) in all[..excess].iter().enumerate() {
+        if Some(i) != good {
+            std::fs::remove_file(path).map_err(io_err(path))?;
+        }
     }
     Ok(())
 }
@@ -312,6 +356,7 @@ mod tests {
             frames: 12_345 * updates,
             updates,
             weights_version: updates / 2,
+            epoch: 17,
             lr: 6.5e-4,
             counters: Counters::default(),
             config_toml: "model = \"omt\"\n".into(),
@@ -409,6 +454,45 @@ mod tests {
         let mut opt3 = crate::rmsprop::RmsProp::new(vs3.variables().into_iter().collect(), 0.99, 0.1);
         let e = read(&path).unwrap().restore(&path, &mut vs3, &mut opt3).unwrap_err().to_string();
         assert!(e.contains(&path.display().to_string()) && e.contains("[model]"), "{e}");
+    }
+
+    #[test]
+    fn non_finite_tensors_are_refused_and_nothing_is_left_behind() {
+        // Issue 13: a NaN model must never replace a good checkpoint.
+        let dir = tempfile::tempdir().unwrap();
+        for (what, poison) in [("model", f32::NAN), ("optimizer", f32::INFINITY)] {
+            let mut ckpt = sample(7);
+            let list = if what == "model" { &mut ckpt.model } else { &mut ckpt.optimizer };
+            list[1].1 = Tensor::from_slice(&[0.5f32, poison]);
+            let e =
+                write(dir.path(), &ckpt).expect_err("a non-finite checkpoint must be refused").to_string();
+            assert!(e.contains("head.bias") && e.contains("fix"), "{e}");
+        }
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0, "no file, no temporary file");
+    }
+
+    #[test]
+    fn pruning_keeps_the_newest_good_checkpoint() {
+        // The two newest are damaged (a crash mid-disk, a bad sector): pruning to two must still keep the
+        // newest readable, finite checkpoint, the only one a resume can continue from.
+        let dir = tempfile::tempdir().unwrap();
+        for u in [1, 2, 3, 4] {
+            write(dir.path(), &sample(u)).unwrap();
+        }
+        for u in [3, 4] {
+            let path = dir.path().join(file_name(u));
+            let mut bytes = std::fs::read(&path).unwrap();
+            let last = bytes.len() - 3;
+            bytes[last] ^= 0x40;
+            std::fs::write(&path, bytes).unwrap();
+        }
+        prune(dir.path(), 2).unwrap();
+        let names: Vec<String> = list(dir.path())
+            .unwrap()
+            .iter()
+            .map(|p| p.file_name().unwrap().to_string_lossy().into())
+            .collect();
+        assert_eq!(names, [file_name(2), file_name(3), file_name(4)]);
     }
 
     #[test]

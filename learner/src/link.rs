@@ -3,7 +3,7 @@
 //!
 //! Over Zenoh ([`ZenohLink`]) a Tokio task drains the rollout inbox all the time, because Zenoh closes
 //! a `Block` sender's link after about 5 s of waiting: it admits each payload ([`Counters::admit`]:
-//! decode, validate, policy-lag check) and queues the accepted rollouts; weights go out on the
+//! decode, validate, model fit, policy-lag check) and queues the accepted rollouts; weights go out on the
 //! [`BackgroundPublisher`]'s thread; heartbeats carry the flow-control flag. In serial mode
 //! ([`Link::Serial`], `omt-learner train --serial`) the encoded rollouts of the one in-process actor are
 //! admitted by the same [`Shared::admit`] when the loop collects them, and each weights version is
@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use omt_actor::link::SerialPeer;
 use omt_common::config::Config;
-use omt_common::wire::{keys, Codec, Rollout, Sender, Stats, Weights};
+use omt_common::wire::{keys, Codec, ModelFit, Rollout, Sender, Stats, Weights};
 use zenoh::pubsub::Publisher;
 
 use crate::accounting::{Counters, Verdict};
@@ -45,12 +45,23 @@ pub(crate) struct Shared {
     /// Frames consumed, for heartbeats sent from the inbox task.
     pub(crate) frames: AtomicU64,
     pub(crate) flow: FlowControl,
+    /// This learner incarnation: rollouts of other epochs are stale, heartbeats carry it.
+    epoch: u64,
+    /// What a rollout must be to fit the model being trained.
+    fit: ModelFit,
     started: Instant,
 }
 
 impl Shared {
-    /// The state of a learner at `version` with `frames` and `counters`, its queue empty.
-    pub(crate) fn new(counters: Counters, version: u64, frames: u64, max_backlog: usize) -> Shared {
+    /// The state of learner `epoch` at `version` with `frames` and `counters`, its queue empty, admitting
+    /// rollouts that `fit` its model.
+    pub(crate) fn new(
+        counters: Counters,
+        (epoch, version): (u64, u64),
+        frames: u64,
+        max_backlog: usize,
+        fit: ModelFit,
+    ) -> Shared {
         Shared {
             counters: Mutex::new(counters),
             queue: Mutex::new(VecDeque::new()),
@@ -58,6 +69,8 @@ impl Shared {
             version: AtomicU64::new(version),
             frames: AtomicU64::new(frames),
             flow: FlowControl::new(max_backlog),
+            epoch,
+            fit,
             started: Instant::now(),
         }
     }
@@ -70,6 +83,7 @@ impl Shared {
         };
         Stats {
             sender: Sender::Learner,
+            epoch: self.epoch,
             policy_version: self.version.load(Ordering::SeqCst),
             frames: self.frames.load(Ordering::SeqCst),
             episodes,
@@ -80,20 +94,13 @@ impl Shared {
         }
     }
 
-    /// Admits one payload against the current weights of learner `epoch` (counting the outcome) and
-    /// queues it when accepted, keeping the payload when `recording`. True when the backlog changed the
+    /// Admits one payload against the model and the current weights (counting the outcome) and queues it
+    /// when accepted, keeping the payload when `recording`. True when the backlog changed the
     /// flow-control flag: the pause starts the moment the backlog reaches the limit, since waiting for
     /// the next periodic heartbeat would let the actors overshoot by an interval's rollouts.
-    pub(crate) fn admit(
-        &self,
-        codec: &Codec,
-        payload: Vec<u8>,
-        epoch: u64,
-        max_lag: u64,
-        recording: bool,
-    ) -> bool {
-        let current = (epoch, self.version.load(Ordering::SeqCst));
-        let verdict = lock(&self.counters).admit(codec, &payload, current, max_lag);
+    pub(crate) fn admit(&self, codec: &Codec, payload: Vec<u8>, max_lag: u64, recording: bool) -> bool {
+        let current = (self.epoch, self.version.load(Ordering::SeqCst));
+        let verdict = lock(&self.counters).admit(codec, &payload, current, max_lag, &self.fit);
         let Verdict::Accepted(r) = verdict else { return false };
         let backlog = {
             let mut q = lock(&self.queue);
@@ -130,14 +137,12 @@ pub(crate) struct ZenohLink {
 }
 
 impl ZenohLink {
-    /// Opens the session on `rt` and starts the inbox task, which admits every payload into `shared`
-    /// against the weights of learner `epoch`.
+    /// Opens the session on `rt` and starts the inbox task, which admits every payload into `shared`.
     pub(crate) fn open(
         rt: tokio::runtime::Runtime,
         config: &Config,
         codec: Codec,
         shared: Arc<Shared>,
-        epoch: u64,
         recording: bool,
     ) -> Result<ZenohLink> {
         let run_id = codec.run().to_owned();
@@ -156,7 +161,7 @@ impl ZenohLink {
             let max_lag = config.a3c.max_policy_lag;
             rt.spawn(async move {
                 while let Some(payload) = inbox.recv().await {
-                    if shared.admit(&codec, payload, epoch, max_lag, recording) {
+                    if shared.admit(&codec, payload, max_lag, recording) {
                         send_heartbeat(&stats_pub, &codec, &shared.heartbeat()).await;
                     }
                 }
@@ -256,11 +261,11 @@ impl Link {
     }
 
     /// Admits what arrived in serial mode (over Zenoh, the inbox task does it as payloads arrive).
-    pub(crate) fn collect(&mut self, shared: &Shared, epoch: u64) {
+    pub(crate) fn collect(&mut self, shared: &Shared) {
         if let Link::Serial(s) = self {
             while let Some(payload) = s.peer.try_recv() {
                 // Nobody to pause: the actor and the learner step in turn.
-                let _ = shared.admit(&s.codec, payload, epoch, s.max_lag, s.recording);
+                let _ = shared.admit(&s.codec, payload, s.max_lag, s.recording);
             }
         }
     }

@@ -68,7 +68,7 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
     let stop = omt_common::cli::stop_flag(&rt)?;
     let mut serial = Serial::start(args, stop)?;
     while !matches!(serial.step()?, Step::Stopped(_)) {}
-    Ok(serial.finish()?.0)
+    crate::train::diverged_is_an_error(serial.finish()?.0)
 }
 
 #[cfg(test)]
@@ -130,7 +130,7 @@ mod tests {
         let stopped = loop {
             match serial.step().unwrap() {
                 Step::Trained => trained += 1,
-                Step::Idle => {}
+                Step::Idle | Step::Skipped => {}
                 Step::Stopped(why) => break why,
             }
         };

@@ -12,7 +12,9 @@
 //! The run folder holds `config.toml` (the resolved config), `updates.jsonl` (one line per update),
 //! `episodes.jsonl` (one line per finished episode; both [`crate::metrics`]), the checkpoints and, at the
 //! end, `summary.json`. SIGINT and SIGTERM end the loop after the current update with a final checkpoint,
-//! as does reaching the frame or time budget. `--local-actors N` spawns and supervises N `omt-actor`
+//! as does reaching the frame or time budget, or `learner.max_nonfinite_updates` updates in a row whose
+//! loss or gradient norm was not finite (each skipped, nothing applied; the run then exits with an error
+//! after its final checkpoint and summary). `--local-actors N` spawns and supervises N `omt-actor`
 //! processes (`supervisor.rs`).
 
 use std::collections::HashMap;
@@ -27,7 +29,7 @@ use omt_actor::link::{serial_pair, SerialLink};
 use omt_common::config::Config;
 use omt_common::model::{Model, ModelKind};
 use omt_common::objects::OBJECT_NAMES;
-use omt_common::wire::{check_run_id, Codec, Rollout, Weights};
+use omt_common::wire::{check_run_id, Codec, ModelFit, Rollout, Weights};
 use tch::Device;
 
 use crate::accounting::Counters;
@@ -41,7 +43,7 @@ use crate::metrics::{EpisodeLine, Lines, UpdateLine};
 use crate::replay::Recorder;
 use crate::rmsprop::RmsProp;
 use crate::schedule::learning_rate;
-use crate::update::{trainable, update, UpdateStats};
+use crate::update::{trainable, update, UpdateError, UpdateStats};
 
 /// What `omt-learner train` was asked to do.
 #[derive(Clone, Debug, Default)]
@@ -120,6 +122,9 @@ pub struct Summary {
     /// Weight versions replaced by a newer one before the publisher thread sent them.
     #[serde(default)]
     pub weights_superseded: u64,
+    /// Why the loop ended.
+    #[serde(default)]
+    pub stop_reason: Option<StopReason>,
 }
 
 /// Where the update loop's wall time went, in seconds since this invocation started: waiting for
@@ -256,7 +261,8 @@ fn device(name: &str) -> Result<Device> {
 }
 
 /// Why [`Learner::step`] ended the loop.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum StopReason {
     /// SIGINT or SIGTERM (or the caller's stop flag).
     Signal,
@@ -264,6 +270,10 @@ pub enum StopReason {
     Frames,
     /// `--max-seconds`.
     Seconds,
+    /// `learner.max_nonfinite_updates` updates in a row were skipped for a non-finite loss or gradient
+    /// norm: the run diverged or its input is poisoned. `train` returns an error after the final
+    /// checkpoint (of the last finite weights) and the summary.
+    NonFinite,
 }
 
 /// What one [`Learner::step`] did.
@@ -273,6 +283,9 @@ pub enum Step {
     Trained,
     /// No rollout to train on (an idle learner republishes its weights now and then).
     Idle,
+    /// An update on a batch was skipped: its loss or gradient norm was not finite (counted as
+    /// `skipped_nonfinite`; nothing applied, frames and updates unchanged).
+    Skipped,
     /// The loop is over: call [`Learner::finish`].
     Stopped(StopReason),
 }
@@ -340,6 +353,14 @@ impl Clocks {
     }
 }
 
+/// What [`Learner`]'s `learn` did with a batch.
+enum Learned {
+    /// The update was applied (its stats; none when the learner does not learn).
+    Applied(Option<UpdateStats>),
+    /// Skipped for a non-finite loss or gradient norm: nothing applied.
+    Skipped,
+}
+
 /// What a batch is, for its metrics line: the policy lag of each rollout, the newest acting version,
 /// the real steps.
 struct BatchFacts {
@@ -402,14 +423,15 @@ fn open_run(args: &TrainArgs) -> Result<Run> {
 }
 
 /// The model and optimizer of `run`, restored from its latest checkpoint on `--resume`, with the progress
-/// and counters they continue from.
-fn open_trainee(run: &Run) -> Result<(Trainee, Progress, Counters)> {
+/// and counters they continue from and the epoch of the learner that wrote the checkpoint (0 without).
+fn open_trainee(run: &Run) -> Result<(Trainee, Progress, Counters, u64)> {
     let config = &run.config;
     let (mut model, feature_dim, dev) = learner_model(config)?;
     let params = trainable(&model);
     let learns = !params.is_empty() && !run.args.consume_only;
     let mut opt = RmsProp::new(params, config.optim.alpha, config.optim.eps);
     let (mut frames, mut updates, mut version, mut counters) = (0u64, 0u64, 0u64, Counters::default());
+    let mut resumed_epoch = 0;
     if run.args.resume {
         let path = checkpoint::latest(&run.dir)?.with_context(|| {
             format!("--resume: no checkpoint in {} (fix: start without --resume)", run.dir.display())
@@ -420,7 +442,8 @@ fn open_trainee(run: &Run) -> Result<(Trainee, Progress, Counters)> {
         frames = ckpt.meta.frames;
         updates = ckpt.meta.updates;
         version = ckpt.meta.weights_version;
-        counters = ckpt.meta.counters.clone();
+        counters = ckpt.meta.counters.clone().with_every_label();
+        resumed_epoch = ckpt.meta.epoch;
         tracing::info!("resumed from {}: {frames} frames, {updates} updates", path.display());
     }
     let end_frames =
@@ -437,15 +460,28 @@ fn open_trainee(run: &Run) -> Result<(Trainee, Progress, Counters)> {
         dev,
         learns,
     };
-    Ok((net, at, counters))
+    Ok((net, at, counters, resumed_epoch))
+}
+
+/// What a rollout must be to fit `net`'s model: its feature width, memory prefix and recurrent state.
+fn model_fit(net: &Trainee) -> ModelFit {
+    ModelFit {
+        feature_dim: net.feature_dim,
+        context: net.context,
+        recurrent: net.lstm_shape.map(|[layers, _, hidden]| vec![2, layers as u32, hidden as u32]),
+    }
 }
 
 fn setup(args: &TrainArgs) -> Result<Setup> {
-    let run = open_run(args)?;
-    let (net, at, counters) = open_trainee(&run)?;
+    let mut run = open_run(args)?;
+    let (net, at, counters, resumed_epoch) = open_trainee(&run)?;
+    // Epochs only move up (actors fence lower ones off): above the resumed learner's even when this
+    // host's clock is behind the one that wrote the checkpoint.
+    run.epoch = run.epoch.max(resumed_epoch.saturating_add(1));
     let codec = Codec::new(&run.id, run.config.zenoh.limits()).map_err(anyhow::Error::msg)?;
     let backlog = run.config.learner.max_backlog_rollouts;
-    let shared = Arc::new(Shared::new(counters, at.version, at.frames, backlog));
+    let shared =
+        Arc::new(Shared::new(counters, (run.epoch, at.version), at.frames, backlog, model_fit(&net)));
     let recorder = args
         .record_rollouts
         .as_deref()
@@ -488,6 +524,12 @@ pub struct Learner {
     /// Bytes of one weights version.
     weight_bytes: usize,
     dropped_in_queue: u64,
+    /// Updates skipped in a row for a non-finite loss or gradient norm.
+    nonfinite_in_row: u64,
+    /// Why the loop stopped, once it has.
+    stopped: Option<StopReason>,
+    /// The last checkpoint written.
+    last_checkpoint: Option<PathBuf>,
     /// Sees every batch before its update (tests).
     #[cfg(test)]
     pub(crate) probe: Option<Probe>,
@@ -506,8 +548,7 @@ impl Learner {
             .context("starting the Tokio runtime")?;
         let stop = omt_common::cli::stop_flag(&rt)?;
         let recording = s.recorder.is_some();
-        let link =
-            ZenohLink::open(rt, &s.run.config, s.codec.clone(), s.shared.clone(), s.run.epoch, recording)?;
+        let link = ZenohLink::open(rt, &s.run.config, s.codec.clone(), s.shared.clone(), recording)?;
         let mut learner = Learner::assemble(s, Link::Zenoh(link), stop)?;
         learner.publish()?;
         // The first version is out (and served to queries) before any local actor starts.
@@ -579,6 +620,9 @@ impl Learner {
             seen: HashMap::new(),
             weight_bytes,
             dropped_in_queue: 0,
+            nonfinite_in_row: 0,
+            stopped: None,
+            last_checkpoint: None,
             #[cfg(test)]
             probe: None,
         })
@@ -646,6 +690,9 @@ impl Learner {
         if self.run.args.max_seconds.is_some_and(|s| self.clocks.started.elapsed().as_secs_f64() >= s) {
             return Some(StopReason::Seconds);
         }
+        if self.nonfinite_in_row >= self.run.config.learner.max_nonfinite_updates {
+            return Some(StopReason::NonFinite);
+        }
         None
     }
 
@@ -656,7 +703,12 @@ impl Learner {
                 StopReason::Signal => tracing::info!("signal: stopping"),
                 StopReason::Seconds => tracing::info!("--max-seconds reached"),
                 StopReason::Frames => {}
+                StopReason::NonFinite => tracing::error!(
+                    "{} updates in a row had a non-finite loss or gradient norm: stopping with the last finite weights",
+                    self.nonfinite_in_row
+                ),
             }
+            self.stopped = Some(why);
             return Ok(Step::Stopped(why));
         }
         self.link.supervise();
@@ -676,13 +728,12 @@ impl Learner {
             self.times.publish += lap(&mut self.clocks.mark);
             return Ok(Step::Idle);
         }
-        self.train_on(&batch)?;
-        Ok(Step::Trained)
+        self.train_on(&batch)
     }
 
     /// The next batch and whether taking it changed the flow-control flag.
     fn take_batch(&mut self) -> (Vec<Queued>, bool) {
-        self.link.collect(&self.shared, self.run.epoch);
+        self.link.collect(&self.shared);
         let shared = self.shared.clone();
         let mut q = lock(&shared.queue);
         let patience = self.link.patience();
@@ -727,14 +778,14 @@ impl Learner {
     }
 
     /// The non-empty half of a step: metrics, update, publication, checkpoint.
-    fn train_on(&mut self, batch: &[Rollout]) -> Result<()> {
+    fn train_on(&mut self, batch: &[Rollout]) -> Result<Step> {
         let interval = self.note_actors(batch);
         let facts = BatchFacts::of(batch, self.at.version);
         self.write_episodes(batch)?;
         let c = &self.run.config;
         self.at.lr = learning_rate(c.optim.lr, self.at.frames, c.a3c.total_frames, c.optim.lr_decay);
         self.times.write += lap(&mut self.clocks.mark);
-        let stats = self.learn(batch)?;
+        let Learned::Applied(stats) = self.learn(batch)? else { return Ok(Step::Skipped) };
         self.at.frames += facts.steps as u64;
         self.shared.frames.store(self.at.frames, Ordering::SeqCst);
         self.at.updates += 1;
@@ -755,11 +806,12 @@ impl Learner {
         self.show_progress(&line);
         self.times.write += lap(&mut self.clocks.mark);
         if self.at.updates % self.run.config.learner.checkpoint_every_updates == 0 {
-            let path = self.checkpoint()?;
-            tracing::debug!("checkpoint {}", path.display());
+            if let Some(path) = self.checkpoint()? {
+                tracing::debug!("checkpoint {}", path.display());
+            }
             self.times.checkpoint += lap(&mut self.clocks.mark);
         }
-        Ok(())
+        Ok(Step::Trained)
     }
 
     /// Notes the batch's actors as active; returns the publication interval their number allows.
@@ -795,10 +847,11 @@ impl Learner {
         Ok(())
     }
 
-    /// Builds the batch tensors and applies one update (none when the learner does not learn).
-    fn learn(&mut self, batch: &[Rollout]) -> Result<Option<UpdateStats>> {
+    /// Builds the batch tensors and applies one update (none when the learner does not learn), or skips
+    /// it for a non-finite loss or gradient norm (counted).
+    fn learn(&mut self, batch: &[Rollout]) -> Result<Learned> {
         if !self.net.learns {
-            return Ok(None);
+            return Ok(Learned::Applied(None));
         }
         let (n, c) = (&mut self.net, &self.run.config);
         let b = build(batch, n.context, n.feature_dim, n.lstm_shape, c.a3c.gamma, c.env.clip_rewards, n.dev)?;
@@ -807,9 +860,30 @@ impl Learner {
         if let Some(probe) = &mut self.probe {
             probe(&n.model, &b);
         }
-        let stats = update(&mut n.model, &mut n.opt, std::slice::from_ref(&b), &c.a3c, self.at.lr)?;
+        let result = update(&mut n.model, &mut n.opt, std::slice::from_ref(&b), &c.a3c, self.at.lr);
         self.times.update += lap(&mut self.clocks.mark);
-        Ok(Some(stats))
+        match result {
+            Ok(stats) => {
+                self.nonfinite_in_row = 0;
+                Ok(Learned::Applied(Some(stats)))
+            }
+            Err(e @ UpdateError::NonFinite { step, .. }) => {
+                if step > 0 {
+                    // The earlier, finite PPO epochs were applied.
+                    n.model.weights_changed();
+                }
+                self.nonfinite_in_row += 1;
+                lock(&self.shared.counters).skipped_nonfinite += 1;
+                tracing::warn!(
+                    "update {} ({} in a row, limit learner.max_nonfinite_updates = {}): {e}",
+                    self.at.updates + 1,
+                    self.nonfinite_in_row,
+                    c.learner.max_nonfinite_updates
+                );
+                Ok(Learned::Skipped)
+            }
+            Err(e) => Err(e.into()),
+        }
     }
 
     fn update_line(
@@ -864,24 +938,35 @@ impl Learner {
         }
     }
 
-    /// Writes a checkpoint of the current state and prunes old ones; returns its path.
-    fn checkpoint(&self) -> Result<PathBuf> {
+    /// Writes a checkpoint of the current state and prunes old ones; returns its path, or `None` when
+    /// it was refused for a non-finite tensor (counted and logged; the previous checkpoint stays the
+    /// latest, and the run goes on: its non-finite guard stops it if it keeps diverging).
+    fn checkpoint(&mut self) -> Result<Option<PathBuf>> {
         let meta = Meta {
             format: checkpoint::FORMAT_VERSION,
             frames: self.at.frames,
             updates: self.at.updates,
             weights_version: self.at.version,
+            epoch: self.run.epoch,
             lr: self.at.lr,
             counters: lock(&self.shared.counters).clone(),
             config_toml: self.run.resolved.clone(),
             checksum: 0,
         };
-        let path = checkpoint::write(
-            &self.run.dir,
-            &Checkpoint::capture(self.net.model.var_store(), &self.net.opt, meta),
-        )?;
-        checkpoint::prune(&self.run.dir, self.run.config.learner.keep_checkpoints)?;
-        Ok(path)
+        let ckpt = Checkpoint::capture(self.net.model.var_store(), &self.net.opt, meta);
+        match checkpoint::write(&self.run.dir, &ckpt) {
+            Ok(path) => {
+                checkpoint::prune(&self.run.dir, self.run.config.learner.keep_checkpoints)?;
+                self.last_checkpoint = Some(path.clone());
+                Ok(Some(path))
+            }
+            Err(e @ checkpoint::CheckpointError::NonFinite { .. }) => {
+                lock(&self.shared.counters).checkpoints_refused += 1;
+                tracing::error!("{e}");
+                Ok(None)
+            }
+            Err(e) => Err(e.into()),
+        }
     }
 
     /// Ends the run: a final checkpoint, the recording closed, the link closed (local actors killed, the
@@ -890,13 +975,14 @@ impl Learner {
         self.bar.finish_and_clear();
         self.tb.flush()?;
         let elapsed_s = self.clocks.started.elapsed().as_secs_f64();
-        let last_checkpoint = Some(self.checkpoint()?);
+        self.checkpoint()?;
+        let last_checkpoint = self.last_checkpoint.clone();
         if let Some(rec) = self.recorder.take() {
             let (batches, rollouts) = rec.finish()?;
             let path = self.run.args.record_rollouts.as_deref().unwrap_or(Path::new("?"));
             tracing::info!("recorded {batches} batches ({rollouts} rollouts) into {}", path.display());
         }
-        let Learner { run, at, link, shared, times, dropped_in_queue, .. } = self;
+        let Learner { run, at, link, shared, times, dropped_in_queue, stopped, .. } = self;
         let (publisher, actor_restarts) = link.close();
         let counters = lock(&shared.counters).clone();
         let summary = Summary {
@@ -918,6 +1004,7 @@ impl Learner {
             loop_s: times,
             publish_thread_s: publisher.busy.as_secs_f64(),
             weights_superseded: publisher.superseded,
+            stop_reason: stopped,
         };
         let text = serde_json::to_string_pretty(&summary).context("writing the summary")?;
         std::fs::write(run.dir.join("summary.json"), &text)
@@ -953,13 +1040,31 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
     }
     let mut learner = Learner::start(args)?;
     while !matches!(learner.step()?, Step::Stopped(_)) {}
-    learner.finish()
+    diverged_is_an_error(learner.finish()?)
+}
+
+/// The summary of a finished run, or an error when it stopped for non-finite updates (after its final
+/// checkpoint and summary were written), so that scripts see a failed run.
+pub(crate) fn diverged_is_an_error(summary: Summary) -> Result<Summary> {
+    if summary.stop_reason == Some(StopReason::NonFinite) {
+        bail!(
+            "the run stopped after learner.max_nonfinite_updates updates in a row with a non-finite loss or \
+             gradient norm ({} skipped in all); the last finite state is in {:?} and the counters in summary.json \
+             (fix: resume with a lower optim.lr or a3c.grad_clip, or find what the actors send)",
+            summary.counters.skipped_nonfinite,
+            summary.checkpoint
+        );
+    }
+    Ok(summary)
 }
 
 /// Training room names (all 80 training rooms when `env.rooms` is empty), as the actors open them.
 fn omt_actor_rooms(config: &Config) -> Vec<String> {
     config.room_numbers().into_iter().map(|n| format!("FloorPlan{n}")).collect()
 }
+
+#[cfg(test)]
+mod reliability_tests;
 
 #[cfg(test)]
 mod tests {

@@ -6,6 +6,11 @@
 //! reference's one-rollout A3C updates applied at once) or their mean. Either way a batch of one rollout
 //! is exactly the reference's per-worker update, and groups of different lengths (episodes that ended
 //! early) weigh in by their number of rollouts.
+//!
+//! A guard stands before every optimizer step: when the loss or the global gradient norm is not finite,
+//! the step is not taken and [`update`] returns [`UpdateError::NonFinite`]. Without it one bad batch
+//! (input that passed the wire's checks, or a run that diverges) writes NaN into every weight and into
+//! RMSprop's square averages for good: `clip_grad_norm` with a NaN norm clips nothing.
 
 use std::collections::BTreeMap;
 
@@ -20,6 +25,25 @@ use crate::a3c::{
 };
 use crate::batcher::Batch;
 use crate::rmsprop::RmsProp;
+
+/// Why [`update`] did not apply an update.
+#[derive(Debug, thiserror::Error)]
+pub enum UpdateError {
+    /// The model refused the batch.
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    /// The loss or the gradient norm was NaN or infinite; that optimizer step was not taken (with
+    /// `a3c.ppo_epochs`, the steps of earlier epochs, all finite, stay applied).
+    #[error("{what} is {value} at optimizer step {step} of the update: the step was skipped (fix: if this repeats, lower optim.lr or a3c.grad_clip, and check what the actors send)")]
+    NonFinite {
+        /// `"loss"` or `"gradient norm"`.
+        what: &'static str,
+        /// The value.
+        value: f64,
+        /// The optimizer step (PPO epoch) it happened at, from 0.
+        step: usize,
+    },
+}
 
 /// What one update did, for the metrics.
 #[derive(Clone, Debug, PartialEq)]
@@ -220,7 +244,7 @@ pub fn update(
     groups: &[Batch],
     a3c: &A3cConfig,
     lr: f64,
-) -> Result<UpdateStats, ModelError> {
+) -> Result<UpdateStats, UpdateError> {
     let total: usize = groups.iter().map(|g| g.rollouts).sum();
     let coefs = LossCoefs { value: a3c.value_coef, entropy: a3c.entropy_coef };
     let epochs = a3c.ppo_epochs.max(1);
@@ -232,6 +256,7 @@ pub fn update(
     let (mut clipped, mut counted) = (0.0, 0.0);
     for epoch in 0..epochs {
         opt.zero_grad();
+        let mut total_loss = 0.0;
         for (i, g) in groups.iter().enumerate() {
             let out = model.learn_forward(&g.input, true)?;
             let v = out.values.narrow(1, 0, g.steps as i64);
@@ -270,7 +295,9 @@ pub fn update(
                 BatchLoss::Sum => g.rollouts as f64,
                 BatchLoss::Mean => g.rollouts as f64 / total as f64,
             };
-            (loss.total * weight).backward();
+            let weighted = loss.total * weight;
+            total_loss += weighted.double_value(&[]);
+            weighted.backward();
             if epoch == 0 {
                 policy += loss.policy.double_value(&[]) * weight;
                 value += loss.value.double_value(&[]) * weight;
@@ -278,6 +305,12 @@ pub fn update(
             }
         }
         let grad_norm = clip_grad_norm(&opt.params(), a3c.grad_clip);
+        for (what, value) in [("loss", total_loss), ("gradient norm", grad_norm)] {
+            if !value.is_finite() {
+                opt.zero_grad();
+                return Err(UpdateError::NonFinite { what, value, step: epoch });
+            }
+        }
         if epoch == 0 {
             first_norm = grad_norm;
         }
@@ -458,6 +491,36 @@ mod tests {
         // Three optimizer steps: each group's mean ratio is still a per-step figure.
         assert!(ppo.health.update_ratio["head"] < 1.0);
         assert_eq!((ppo.rollouts, ppo.steps), (plain.rollouts, plain.steps));
+    }
+
+    #[test]
+    fn a_non_finite_loss_changes_nothing() {
+        // Issue 13: features that overflow the forward pass (finite on the wire before its bounds) used to
+        // make every weight and RMSprop square average NaN in one update.
+        tch::set_num_threads(1);
+        for ppo_epochs in [0, 2] {
+            let mut m = model();
+            let mut opt = RmsProp::new(trainable(&m), 0.99, 0.1);
+            let a3c = A3cConfig { ppo_epochs, ..A3cConfig::default() };
+            let gs = groups(&m);
+            update(&mut m, &mut opt, &gs, &a3c, 1e-3).unwrap();
+            let weights: Vec<Tensor> = opt.params().iter().map(|p| p.copy()).collect();
+            let state: Vec<Tensor> = opt.state().into_iter().map(|(_, t)| t.copy()).collect();
+            let mut poisoned = rollouts();
+            poisoned[1].features = omt_common::wire::Floats::F32(vec![1e38; poisoned[1].features.len()]);
+            let bad = vec![build(&poisoned, m.context_len(), 4, None, 0.7, true, Device::Cpu).unwrap()];
+            let e = update(&mut m, &mut opt, &bad, &a3c, 1e-3).unwrap_err();
+            assert!(matches!(e, UpdateError::NonFinite { step: 0, .. }), "{e}");
+            assert!(e.to_string().contains("skipped"), "{e}");
+            for (p, w) in opt.params().iter().zip(&weights) {
+                assert!(p.equal(w), "a weight moved on a skipped update");
+            }
+            for ((_, s), w) in opt.state().iter().zip(&state) {
+                assert!(s.equal(w), "RMSprop state moved on a skipped update");
+            }
+            // The next good batch trains as before.
+            assert!(update(&mut m, &mut opt, &gs, &a3c, 1e-3).unwrap().grad_norm.is_finite());
+        }
     }
 
     #[test]

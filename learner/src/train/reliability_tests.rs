@@ -1,0 +1,217 @@
+//! Issue 13 regression tests of the learner loop: hostile or mismatched rollouts go through the real
+//! gate of a serial-mode learner (the same `Shared::admit` as over Zenoh) and must be counted without
+//! stopping the run; a batch that makes the update non-finite is skipped, and enough of them in a row end
+//! the run through its normal exit (final checkpoint, `summary.json`).
+
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+use bincode::Options;
+use omt_actor::link::{Link as _, SerialLink};
+use omt_actor::testing::{tiny_rooms, TINY_ROOM};
+use omt_common::config::{Config, Preset};
+use omt_common::model::ModelKind;
+use omt_common::wire::{
+    Floats, Header, Kind, Precision, RecurrentState, Rollout, Steps, Target, GRID_CELLS, MAGIC,
+    PROTOCOL_VERSION, WORD_DIM,
+};
+
+use super::*;
+use tch::Tensor;
+
+/// A serial-mode learner on the tiny room (memory 4 unless `edit` says otherwise), with the actor end of
+/// its in-process link, so that tests send it rollouts of their own.
+fn learner(dir: &Path, edit: impl FnOnce(&mut Config)) -> (Learner, SerialLink) {
+    let mut config = Config::preset(Preset::Quick);
+    config.env.dataset_dir = tiny_rooms();
+    config.env.rooms = vec![TINY_ROOM.into()];
+    config.model.memory = 4;
+    config.run.dir = dir.join("runs");
+    config.learner.publish_interval_ms = 0;
+    config.learner.weights_mb_per_s = 0.0;
+    edit(&mut config);
+    let path = dir.join("config.toml");
+    std::fs::write(&path, config.to_toml()).unwrap();
+    let args = TrainArgs {
+        config: path,
+        run_dir: Some(dir.join("run")),
+        max_frames: Some(10_000),
+        threads: 1,
+        serial: true,
+        ..TrainArgs::default()
+    };
+    Learner::start_serial(&args, Arc::new(AtomicBool::new(false))).unwrap()
+}
+
+/// A wire-valid rollout of two steps (the episode goes on) for `learner`'s current weights, with `f`
+/// feature values per frame and `context` prefix frames.
+fn rollout(learner: &Learner, f: usize, context: usize, starts: bool) -> Rollout {
+    let frames = context + 3;
+    Rollout {
+        actor: 5,
+        env: 0,
+        policy_epoch: learner.run.epoch,
+        policy_version: learner.at.version,
+        feature_dim: f as u32,
+        context: context as u32,
+        starts_episode: starts,
+        features: Floats::from_f32(&vec![0.25; frames * f], Precision::F32),
+        grids: Floats::from_f32(&vec![0.5; frames * GRID_CELLS], Precision::F32),
+        steps: Steps {
+            actions: vec![1, 2],
+            behaviour_logp: vec![-2.2, -2.1],
+            rewards: vec![-0.01, 0.3],
+            terminated: vec![false, false],
+            truncated: vec![false, false],
+        },
+        target: Target { object: 14, word: vec![0.05; WORD_DIM] },
+        recurrent: None,
+        episode: None,
+    }
+}
+
+fn send(link: &mut SerialLink, r: &Rollout) {
+    assert!(link.send_rollout(r, &AtomicBool::new(false)).is_some(), "a valid rollout must encode");
+}
+
+/// `r` encoded as a hostile peer would: a valid header, no validation of the body.
+fn hostile(learner: &Learner, r: &Rollout) -> Vec<u8> {
+    let header =
+        Header { magic: MAGIC, protocol: PROTOCOL_VERSION, kind: Kind::Rollout, run: learner.run.id.clone() };
+    bincode::DefaultOptions::new().with_fixint_encoding().serialize(&(&header, r)).unwrap()
+}
+
+fn summary_json(learner_dir: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(learner_dir.join("summary.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn rollouts_that_do_not_fit_the_model_are_counted_and_training_goes_on() {
+    tch::set_num_threads(1);
+    let dir = tempfile::tempdir().unwrap();
+    let (mut learner, mut link) = learner(dir.path(), |_| {});
+    let f = learner.net.feature_dim;
+    assert_eq!(learner.net.context, 3);
+    // Another encoder (feature size), and a memory prefix shorter than the model's without the episode
+    // start: neither fits, both must be rejected at the gate.
+    send(&mut link, &rollout(&learner, f + 1, 3, false));
+    send(&mut link, &rollout(&learner, f, 1, false));
+    // An actor with memory 32 joining this memory-4 run: 31 prefix frames, of which the batcher keeps
+    // the newest 3. It fits and is trained on, as a plain one is.
+    send(&mut link, &rollout(&learner, f, 31, false));
+    send(&mut link, &rollout(&learner, f, 3, false));
+    assert_eq!(learner.step().unwrap(), Step::Trained);
+    let c = lock(&learner.shared.counters).clone();
+    assert_eq!(c.rejected.get("model_mismatch").copied(), Some(2), "{c:?}");
+    assert_eq!((c.received, c.accepted), (4, 2), "{c:?}");
+    assert!(c.balanced(), "{c:?}");
+    // The run goes on and ends normally.
+    send(&mut link, &rollout(&learner, f, 0, true));
+    assert_eq!(learner.step().unwrap(), Step::Trained);
+    let run_dir = learner.run_dir().to_owned();
+    let summary = learner.finish().unwrap();
+    assert_eq!(summary.updates, 2);
+    assert!(summary.checkpoint.is_some());
+    assert_eq!(summary_json(&run_dir)["counters"]["rejected"]["model_mismatch"], 2);
+}
+
+#[test]
+fn a_recurrent_model_rejects_rollouts_without_its_state() {
+    tch::set_num_threads(1);
+    let dir = tempfile::tempdir().unwrap();
+    let (mut learner, mut link) = learner(dir.path(), |c| {
+        c.model.kind = ModelKind::BaselineLstm;
+        c.model.lstm_layers = 1;
+        c.model.lstm_hidden = 8;
+    });
+    let f = learner.net.feature_dim;
+    let context = learner.net.context;
+    let with_state = |shape: Vec<u32>| {
+        let mut r = rollout(&learner, f, context, true);
+        let n = shape.iter().product::<u32>() as usize;
+        r.recurrent = Some(RecurrentState { shape, data: vec![0.0; n] });
+        r
+    };
+    send(&mut link, &rollout(&learner, f, context, true));
+    send(&mut link, &with_state(vec![2, 1, 16]));
+    send(&mut link, &with_state(vec![2, 1, 8]));
+    assert_eq!(learner.step().unwrap(), Step::Trained);
+    let c = lock(&learner.shared.counters).clone();
+    assert_eq!(c.rejected.get("model_mismatch").copied(), Some(2), "{c:?}");
+    assert_eq!(c.accepted, 1, "{c:?}");
+    learner.finish().unwrap();
+}
+
+#[test]
+fn extreme_values_are_rejected_at_the_gate() {
+    tch::set_num_threads(1);
+    let dir = tempfile::tempdir().unwrap();
+    let (mut learner, mut link) = learner(dir.path(), |_| {});
+    let f = learner.net.feature_dim;
+    let plain = rollout(&learner, f, 3, false);
+    let edits: [fn(&mut Rollout); 5] = [
+        |r| r.features = Floats::F32(vec![3.0e38; r.features.len()]),
+        |r| r.grids = Floats::F32(vec![-1.0e30; r.grids.len()]),
+        |r| r.target.word[7] = 2.0e20,
+        |r| r.steps.rewards[1] = 3.4e38,
+        |r| r.steps.behaviour_logp[0] = -1.0e30,
+    ];
+    // The same gate as the Zenoh inbox task's, with the run's codec.
+    let codec = Codec::new(&learner.run.id, learner.run.config.zenoh.limits()).unwrap();
+    for edit in edits {
+        let mut r = plain.clone();
+        edit(&mut r);
+        learner.shared.admit(&codec, hostile(&learner, &r), 20, false);
+    }
+    send(&mut link, &plain);
+    assert_eq!(learner.step().unwrap(), Step::Trained);
+    let c = lock(&learner.shared.counters).clone();
+    assert_eq!((c.received, c.accepted, c.rejected_total()), (6, 1, 5), "{c:?}");
+    assert_eq!(c.rejected["extreme_value"], 5, "{c:?}");
+    for (name, t) in learner.net.model.var_store().variables() {
+        assert!(t.isfinite().all().int64_value(&[]) == 1, "{name} is not finite after the update");
+    }
+    learner.finish().unwrap();
+}
+
+#[test]
+fn non_finite_updates_are_skipped_and_a_run_of_them_ends_the_run_normally() {
+    tch::set_num_threads(1);
+    let dir = tempfile::tempdir().unwrap();
+    let (mut learner, _link) = learner(dir.path(), |_| {});
+    let f = learner.net.feature_dim;
+    let before: Vec<(String, Tensor)> =
+        learner.net.model.var_store().variables().into_iter().map(|(n, t)| (n, t.copy())).collect();
+    // A diverging run (or input the gate let through) as the loop sees it: features so large that the
+    // forward pass overflows. The rollouts go straight into the queue, behind the gate.
+    let mut poison = rollout(&learner, f, 3, false);
+    poison.features = Floats::F32(vec![1.0e38; poison.features.len()]);
+    let mut stopped = None;
+    for _ in 0..30 {
+        lock(&learner.shared.queue).push_back((poison.clone(), None));
+        match learner.step().unwrap() {
+            Step::Stopped(why) => {
+                stopped = Some(why);
+                break;
+            }
+            Step::Trained | Step::Idle | Step::Skipped => {}
+        }
+    }
+    assert_eq!(stopped, Some(StopReason::NonFinite), "the learner kept updating on non-finite losses");
+    // Nothing was applied: the weights are those of the start, and finite.
+    let now = learner.net.model.var_store().variables();
+    for (name, t) in &before {
+        assert!(t.equal(&now[name]), "{name} changed on a skipped update");
+    }
+    let run_dir = learner.run_dir().to_owned();
+    let summary = learner.finish().unwrap();
+    let ckpt = summary.checkpoint.clone().expect("the normal exit writes a final checkpoint");
+    crate::checkpoint::read(&ckpt).unwrap();
+    assert_eq!((summary.updates, summary.frames), (0, 0), "a skipped update is not an update");
+    let written = summary_json(&run_dir);
+    assert_eq!(written["counters"]["skipped_nonfinite"], 10, "{written}");
+    assert_eq!(written["stop_reason"], "non_finite", "{written}");
+    // `train` reports the stop as an error, after the checkpoint and the summary.
+    let e = diverged_is_an_error(summary).unwrap_err().to_string();
+    assert!(e.contains("non-finite") && e.contains("summary.json"), "{e}");
+}
