@@ -13,7 +13,7 @@ use thiserror::Error;
 
 use crate::model::{self, ModelConfig};
 use crate::objects::{split_of, Split};
-use crate::wire::{check_run_id, Limits, Precision};
+use crate::wire::{bounds, check_run_id, Limits, Precision};
 
 /// A named set of defaults that a config file starts from.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -24,6 +24,9 @@ pub enum Preset {
     Paper,
     /// One room per type and a small frame budget, to see learning within minutes on a small machine.
     Quick,
+    /// The quick preset's learning settings on all 80 training rooms, with a budget of about 90
+    /// minutes per method on 2 cores (resumable): the budget of the small-machine Table I.
+    Medium,
 }
 
 impl Preset {
@@ -32,6 +35,7 @@ impl Preset {
         match self {
             Preset::Paper => "paper",
             Preset::Quick => "quick",
+            Preset::Medium => "medium",
         }
     }
 }
@@ -40,7 +44,7 @@ impl Preset {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
-    /// Which preset the other values start from: "paper" or "quick".
+    /// Which preset the other values start from: "paper", "quick" or "medium".
     pub preset: Preset,
     /// The network and its sizes (`[model]`, see `omt_common::model::ModelConfig`).
     pub model: ModelConfig,
@@ -108,8 +112,19 @@ pub struct EnvConfig {
     pub train_episode_cap: u32,
     /// Step cap of an evaluation episode (paper and code: 300).
     pub eval_episode_cap: u32,
+    /// Reward of a Done while the target is visible (paper eq. 6: +5). It also ends evaluation
+    /// episodes' returns.
+    pub success_reward: f32,
+    /// Reward of a step that is neither a success nor a new largest target box (paper eq. 6: -0.01).
+    pub step_reward: f32,
+    /// An object counts as visible when it has a box and is at most this many metres away (AI2-THOR's
+    /// `visibilityDistance`, the paper's 1.5 m). Part of every room's dataset key: the goal states and
+    /// d* of a room are computed with it at build time, so it must equal the rooms' value (`omt-sim
+    /// build --visibility-distance` makes rooms with another; a mismatch is an error at start).
+    pub visibility_distance: f32,
     /// Clip each reward to [-1, 1] before the loss, as the reference code does (so success counts +1,
-    /// not the paper's +5). The paper's results were trained this way.
+    /// not the paper's +5, and a scaled S_bbox above 1 counts 1). The paper's results were trained this
+    /// way.
     pub clip_rewards: bool,
     /// Factor on the S_bbox reward of training episodes (1 = the paper's eq. 6, the target box's share of
     /// the image).
@@ -118,6 +133,10 @@ pub struct EnvConfig {
     /// reward, -0.01, so a wrong Done costs a poor policy almost nothing against walking on; a larger
     /// penalty makes giving up early cost what it should (docs/training.md).
     pub failed_done_reward: f32,
+    /// Reward per action of progress towards the target in training episodes: each move adds
+    /// `progress_reward x (d(s) - d(s'))`, d = the fewest actions to a state where the target is
+    /// visible (Habitat's ObjectNav distance reward, in actions). 0 = the paper's eq. 6.
+    pub progress_reward: f32,
 }
 
 impl Default for EnvConfig {
@@ -127,9 +146,13 @@ impl Default for EnvConfig {
             rooms: Vec::new(),
             train_episode_cap: 200,
             eval_episode_cap: 300,
+            success_reward: 5.0,
+            step_reward: -0.01,
+            visibility_distance: 1.5,
             clip_rewards: true,
             bbox_reward_scale: 1.0,
             failed_done_reward: -0.01,
+            progress_reward: 0.0,
         }
     }
 }
@@ -250,12 +273,18 @@ pub struct LearnerConfig {
     /// actors to pause until half of them are trained on (`docs/protocol.md`); 0 turns it off.
     pub max_backlog_rollouts: usize,
     /// Number format of the update's forward and backward: "f32" or "bf16" (bf16 matrix products on
-    /// f32 master weights, whose gradients and RMSprop state stay f32; several times faster on CPUs
-    /// with AMX, `docs/training.md`). f32 until a learning check shows bf16 learns as well.
+    /// f32 master weights, whose gradients and RMSprop state stay f32; 1.8x faster for OMT-32's
+    /// 16-rollout update on an AMX CPU, `docs/training.md`). f32 until a learning check shows bf16
+    /// learns as well.
     pub precision: model::Precision,
     /// Interval of the learner's heartbeat (`omt/<run>/stats`, which carries the flow-control flag), in
     /// milliseconds.
     pub heartbeat_interval_ms: u64,
+    /// Updates skipped in a row because their loss or gradient norm was not finite after which the run
+    /// stops (through its normal exit: final checkpoint of the last finite weights, `summary.json`): the
+    /// run has diverged, or its input is poisoned. A skipped update changes nothing and is counted
+    /// (`skipped_nonfinite`).
+    pub max_nonfinite_updates: u64,
 }
 
 impl Default for LearnerConfig {
@@ -269,6 +298,7 @@ impl Default for LearnerConfig {
             device: "auto".into(),
             max_backlog_rollouts: 64,
             heartbeat_interval_ms: 100,
+            max_nonfinite_updates: 10,
             precision: model::Precision::F32,
         }
     }
@@ -285,8 +315,8 @@ pub struct ActorConfig {
     /// Precision of observations in rollouts: "f32" (exact) or "f16" (half the bytes).
     pub observation_precision: Precision,
     /// Number format of the actor's model: "f32" or "bf16" (bf16 copies of the weights, made once per
-    /// weights version; logits and values stay f32). f32 until a learning check shows bf16 learns as
-    /// well.
+    /// weights version; logits and values stay f32). Acting a few environments gains nothing from
+    /// bf16 (`docs/models.md`); f32 until a learning check shows bf16 learns as well.
     pub precision: model::Precision,
     /// First wait between two queries for the latest weights at start, in milliseconds (doubles up to
     /// `weights_retry_max_ms`).
@@ -468,6 +498,9 @@ impl Config {
                     // episode at once (docs/training.md); x5 is about the reference code's effective
                     // magnitude (its box height |y1 + y2| inflates the area several times).
                     bbox_reward_scale: 5.0,
+                    // Shortest-path progress pays 0.1 per action: SR 15.8 -> 35.8 % and SPL 6.9 -> 18.2 % on the
+                    // training rooms at this budget (docs/training.md "What makes it learn").
+                    progress_reward: 0.1,
                     ..paper.env
                 },
                 a3c: A3cConfig { total_frames: 450_000, ..paper.a3c },
@@ -479,6 +512,17 @@ impl Config {
                 actor: ActorConfig { envs: 4, ..paper.actor },
                 ..paper
             },
+            Preset::Medium => {
+                let quick = Config::preset(Preset::Quick);
+                Config {
+                    preset,
+                    env: EnvConfig { rooms: Vec::new(), ..quick.env },
+                    // About 90 minutes at the quick preset's 700-900 frames/s on 2 cores.
+                    a3c: A3cConfig { total_frames: 4_000_000, ..quick.a3c },
+                    learner: LearnerConfig { checkpoint_every_updates: 1000, ..quick.learner },
+                    ..quick
+                }
+            }
         }
     }
 
@@ -566,6 +610,26 @@ impl Config {
                 "use a positive step cap (reference: 200 and 300)",
             );
         }
+        let success = self.env.success_reward;
+        if !(success.is_finite() && success > 0.0) {
+            return bad(
+                "env.success_reward",
+                success.to_string(),
+                "use a positive reward for a success (paper: 5; clip_rewards = true counts it as at most 1)",
+            );
+        }
+        let step = self.env.step_reward;
+        if !(step.is_finite() && (-1.0..=0.0).contains(&step)) {
+            return bad("env.step_reward", step.to_string(), "use a cost per step in [-1, 0] (paper: -0.01)");
+        }
+        let vis = self.env.visibility_distance;
+        if !(vis.is_finite() && vis > 0.0 && vis <= 100.0) {
+            return bad(
+                "env.visibility_distance",
+                vis.to_string(),
+                "use a distance in metres in (0, 100] (paper and AI2-THOR: 1.5), equal to the rooms' (omt-sim build --visibility-distance)",
+            );
+        }
         let failed = self.env.failed_done_reward;
         if !(failed.is_finite() && (-5.0..=0.0).contains(&failed)) {
             return bad(
@@ -574,9 +638,21 @@ impl Config {
                 "use a penalty in [-5, 0] (paper: -0.01, the step reward)",
             );
         }
+        let progress = self.env.progress_reward;
+        if !(progress.is_finite() && (0.0..=1.0).contains(&progress)) {
+            return bad(
+                "env.progress_reward",
+                progress.to_string(),
+                "use a reward per action of progress in [0, 1] (0 = the paper; 0.05 is a fifth of a clipped success over 4 actions)",
+            );
+        }
         let scale = self.env.bbox_reward_scale;
-        if !(scale.is_finite() && scale >= 0.0) {
-            return bad("env.bbox_reward_scale", scale.to_string(), "use a finite factor >= 0 (paper: 1)");
+        if !(scale.is_finite() && (0.0..=bounds::MAX_ABS_REWARD).contains(&scale)) {
+            return bad(
+                "env.bbox_reward_scale",
+                scale.to_string(),
+                "use a factor in [0, 1000], the rewards' bound on the wire (paper: 1)",
+            );
         }
         if !(0..=19).contains(&self.actor.nice) {
             return bad(
@@ -637,6 +713,9 @@ impl Config {
         }
         if l.checkpoint_every_updates == 0 {
             return bad("learner.checkpoint_every_updates", "0".into(), "use at least 1");
+        }
+        if l.max_nonfinite_updates == 0 {
+            return bad("learner.max_nonfinite_updates", "0".into(), "use at least 1 (default: 10)");
         }
         if l.heartbeat_interval_ms == 0 {
             return bad(
@@ -737,11 +816,46 @@ mod tests {
         assert_eq!(config, Config::default());
     }
 
+    /// Every field has its documented line in default.toml (serde's defaults would hide a missing one).
+    #[test]
+    fn default_file_names_every_field() {
+        fn keys(t: &toml::Table, prefix: &str, out: &mut Vec<String>) {
+            for (k, v) in t {
+                let name = format!("{prefix}{k}");
+                match v {
+                    toml::Value::Table(sub) => keys(sub, &format!("{name}."), out),
+                    _ => out.push(name),
+                }
+            }
+        }
+        let text = std::fs::read_to_string(repo_file("config/default.toml")).unwrap();
+        let (mut file, mut all) = (Vec::new(), Vec::new());
+        keys(&toml::from_str(&text).unwrap(), "", &mut file);
+        keys(&toml::Table::try_from(Config::default()).unwrap(), "", &mut all);
+        file.sort();
+        all.sort();
+        assert_eq!(file, all);
+    }
+
     #[test]
     fn quick_file_is_the_quick_preset() {
         let config = Config::load(&repo_file("config/quick.toml")).unwrap();
         assert_eq!(config, Config::preset(Preset::Quick));
         assert_eq!(config.room_numbers(), vec![1, 201, 301, 401]);
+    }
+
+    #[test]
+    fn medium_file_is_the_medium_preset() {
+        let config = Config::load(&repo_file("config/medium.toml")).unwrap();
+        assert_eq!(config, Config::preset(Preset::Medium));
+        assert_eq!(config.room_numbers().len(), 80, "all training rooms");
+        let quick = Config::preset(Preset::Quick);
+        assert_eq!(
+            (&config.model, config.optim.lr),
+            (&quick.model, quick.optim.lr),
+            "quick's learning settings"
+        );
+        config.validate(Path::new("<medium>")).unwrap();
     }
 
     #[test]
@@ -751,6 +865,7 @@ mod tests {
         assert_eq!((c.a3c.grad_clip, c.a3c.total_frames), (40.0, 25_000_000));
         assert_eq!((c.optim.lr, c.optim.alpha, c.optim.eps), (7e-4, 0.99, 0.1));
         assert_eq!((c.env.train_episode_cap, c.env.eval_episode_cap), (200, 300));
+        assert_eq!((c.env.success_reward, c.env.step_reward, c.env.visibility_distance), (5.0, -0.01, 1.5));
         assert_eq!(c.room_numbers().len(), 80);
         c.validate(Path::new("<defaults>")).unwrap();
         Config::preset(Preset::Quick).validate(Path::new("<quick>")).unwrap();
@@ -767,7 +882,7 @@ mod tests {
 
     #[test]
     fn resolved_config_reads_back() {
-        for p in [Preset::Paper, Preset::Quick] {
+        for p in [Preset::Paper, Preset::Quick, Preset::Medium] {
             let c = Config::preset(p);
             assert_eq!(Config::from_toml(&c.to_toml(), Path::new("resolved.toml")).unwrap(), c);
         }
@@ -796,6 +911,23 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("learner.weights_mb_per_s") && e.contains("MB/s"), "{e}");
+        for (text, field) in [
+            ("success_reward = 0.0", "env.success_reward"),
+            ("step_reward = 0.5", "env.step_reward"),
+            ("step_reward = nan", "env.step_reward"),
+            ("visibility_distance = 0.0", "env.visibility_distance"),
+            ("visibility_distance = inf", "env.visibility_distance"),
+        ] {
+            let e =
+                Config::from_toml(&format!("[env]\n{text}\n"), Path::new("m.toml")).unwrap_err().to_string();
+            assert!(e.contains("m.toml") && e.contains(field) && e.contains("paper"), "{e}");
+        }
+        let c = Config::from_toml(
+            "[env]\nsuccess_reward = 10.0\nstep_reward = -0.05\nvisibility_distance = 1.0\n",
+            Path::new("m.toml"),
+        )
+        .unwrap();
+        assert_eq!((c.env.success_reward, c.env.step_reward, c.env.visibility_distance), (10.0, -0.05, 1.0));
         let e = Config::from_toml("[actor]\nnice = -5\n", Path::new("m.toml")).unwrap_err().to_string();
         assert!(e.contains("actor.nice") && e.contains("root"), "{e}");
         for section in ["learner", "actor"] {

@@ -7,8 +7,10 @@
 pub mod action;
 pub mod cli;
 pub mod config;
+pub mod device;
 pub mod model;
 pub mod objects;
 pub mod osm;
+pub mod testing;
 pub mod wire;
 pub mod wordvec;

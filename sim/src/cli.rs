@@ -70,9 +70,17 @@ struct BuildArgs {
     /// Also store the RGB views.
     #[arg(long)]
     rgb: bool,
+    /// Metres within which a boxed object is visible (AI2-THOR's and the paper's 1.5). Part of each
+    /// file's key: training and evaluation refuse rooms whose value is not the config's
+    /// `env.visibility_distance`.
+    #[arg(long, default_value_t = TaskConfig::default().visibility_distance)]
+    visibility_distance: f32,
     /// Worker threads (each with its own encoder on one libtorch thread).
     #[arg(long, default_value_t = 2)]
     workers: usize,
+    /// Where the encoder runs: cpu (default), cuda (an error if libtorch sees no CUDA device) or auto.
+    #[arg(long, default_value = "cpu")]
+    device: String,
     /// Rebuild rooms even when their file is up to date.
     #[arg(long)]
     force: bool,
@@ -365,8 +373,14 @@ fn stats(a: StatsArgs) -> Result<()> {
 fn build(a: BuildArgs) -> Result<()> {
     use crate::builder::{build, BuildOptions};
     use crate::dataset::FeaturePrecision;
-    use crate::encoder::{EncoderConfig, EncoderKind};
+    use crate::encoder::{DeviceChoice, EncoderConfig, EncoderKind};
     let scenes = select_scenes(&a.scenes)?;
+    if !(a.visibility_distance.is_finite() && a.visibility_distance > 0.0 && a.visibility_distance <= 100.0) {
+        bail!(
+            "--visibility-distance {}: use metres in (0, 100] (paper and AI2-THOR: 1.5)",
+            a.visibility_distance
+        );
+    }
     let kind = EncoderKind::from_name(&a.encoder)
         .with_context(|| format!("unknown --encoder {:?}: use efficientnet-lite0 or resnet50", a.encoder))?;
     let mut encoder = match kind {
@@ -383,6 +397,10 @@ fn build(a: BuildArgs) -> Result<()> {
     if let Some(size) = &a.input_size {
         encoder.input_size = parse_input_size(size)?;
     }
+    // Resolved here first: its error names the fix (an OMT_CUDA=1 build, or cpu).
+    let device = omt_common::device::resolve(&a.device).context("--device")?;
+    encoder.device = if device == tch::Device::Cpu { DeviceChoice::Cpu } else { DeviceChoice::Cuda };
+    omt_common::device::log_device("omt-sim build", device, a.device != "cpu");
     let opts = BuildOptions {
         out: a.out.clone(),
         scene_seed: a.seed,
@@ -390,6 +408,7 @@ fn build(a: BuildArgs) -> Result<()> {
         encoder,
         precision: if a.f32 { FeaturePrecision::F32 } else { FeaturePrecision::F16 },
         rgb: a.rgb,
+        visibility_distance: a.visibility_distance,
         workers: a.workers,
         force: a.force,
         progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),

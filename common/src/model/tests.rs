@@ -4,6 +4,7 @@
 
 use super::*;
 use crate::objects::NUM_OBJECTS;
+use crate::testing::{deterministic_weights, uniform};
 
 const F: i64 = 16;
 
@@ -16,45 +17,11 @@ fn graph() -> SceneGraph {
     SceneGraph::from_relations(&[(13, 27), (16, 27), (45, 77)], &vectors).unwrap()
 }
 
-/// A fresh model whose weights depend on `seed` alone. libtorch's generator is one for the whole
-/// test binary and tests run in parallel, so a `manual_seed` here would not fix the draw: another
-/// test's draws can interleave. Every variable that is not constant at creation (the constant ones
-/// are LayerNorm's ones and zeroed biases) is redrawn from [`uniform`], U(+-1 / sqrt(fan_in)).
+/// A fresh model whose weights depend on `seed` alone (see [`crate::testing`]).
 fn model(kind: ModelKind, memory: usize, seed: i64) -> Model {
     let m = Model::with_graph(&config(kind, memory), F, Device::Cpu, &graph()).unwrap();
-    let mut vars: Vec<(String, Tensor)> = m.var_store().variables().into_iter().collect();
-    vars.sort_by(|a, b| a.0.cmp(&b.0));
-    tch::no_grad(|| {
-        for (i, (_, v)) in vars.iter_mut().enumerate() {
-            if v.numel() < 2 || (v.max() - v.min()).double_value(&[]) == 0.0 {
-                continue;
-            }
-            let size = v.size();
-            let fan_in: i64 = if size.len() >= 2 { size[1..].iter().product() } else { size[0] };
-            let bound = 1.0 / (fan_in as f64).sqrt();
-            let fresh = (uniform(&size, seed as u64 * 1000 + i as u64) * 2.0 - 1.0) * bound;
-            let _ = v.copy_(&fresh);
-        }
-    });
+    deterministic_weights(&m, seed as u64);
     m
-}
-
-/// U(0, 1) values of `shape` from a SplitMix64 stream of `seed`: the same on every run, whatever
-/// the other tests draw from libtorch's shared generator meanwhile.
-fn uniform(shape: &[i64], seed: u64) -> Tensor {
-    let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xD1B5_4A32_D192_ED03;
-    let n: i64 = shape.iter().product();
-    let values: Vec<f32> = (0..n)
-        .map(|_| {
-            state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = state;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^= z >> 31;
-            (z >> 40) as f32 / (1u64 << 24) as f32
-        })
-        .collect();
-    Tensor::from_slice(&values).view(shape)
 }
 
 /// Unit-variance values of `shape` (uniform, scaled): a deterministic stand-in for `randn`.
@@ -726,6 +693,75 @@ fn window_plan_groups_by_filled_length_and_reads_only_filled_steps() {
     assert_eq!(longest.order, None);
     let full = WindowPlan::new(&starts, 12, 9, 10, &computed, Widths::Full);
     assert_eq!(full.groups.iter().map(|g| g.width).collect::<Vec<_>>(), vec![10]);
+}
+
+#[test]
+fn feature_norm_equals_the_plain_model_on_normalised_features_and_travels_with_the_weights() {
+    let (mean, std): (Vec<f32>, Vec<f32>) =
+        (0..F).map(|i| ((i as f32 * 0.7).sin(), 0.5 + 0.1 * i as f32)).unzip();
+    let options = ActOptions { dropout: false, attention: false };
+    let lstm = |m: &Model| m.new_actor_state(2).unwrap().lstm_state();
+    for kind in ModelKind::ALL {
+        let plain = model(kind, 4, 31);
+        let cfg = ModelConfig { feature_norm: true, ..config(kind, 4) };
+        let mut normed = Model::with_graph(&cfg, F, Device::Cpu, &graph()).unwrap();
+        let theirs = plain.var_store().variables();
+        tch::no_grad(|| {
+            for (name, v) in normed.var_store().variables() {
+                if let Some(t) = theirs.get(&name) {
+                    v.shallow_clone().copy_(t);
+                }
+            }
+        });
+        normed.set_feature_norm(&mean, &std).unwrap();
+        let s = stream(2, 8, &[(5, 1)], 32);
+        let pre = Stream {
+            features: (&s.features - Tensor::from_slice(&mean)) / Tensor::from_slice(&std),
+            grids: s.grids.shallow_clone(),
+            targets: s.targets.shallow_clone(),
+            starts: s.starts.clone(),
+        };
+        let (mut a, mut b) = (plain.new_actor_state(2).unwrap(), normed.new_actor_state(2).unwrap());
+        for j in 0..8 {
+            let (x, y) = (act(&plain, &mut a, &pre, j, options), act(&normed, &mut b, &s, j, options));
+            assert!(max_diff(&x.logits, &y.logits) < 1e-5, "{kind}: act logits at step {j}");
+        }
+        let (x, y) = (
+            plain.learn_forward(&batch(&plain, &pre, 0, 3, lstm(&plain)), false).unwrap(),
+            normed.learn_forward(&batch(&normed, &s, 0, 3, lstm(&normed)), false).unwrap(),
+        );
+        assert!(max_diff(&x.values, &y.values) < 1e-5, "{kind}: learner values");
+        // The statistics are variables: a fresh model loading the weights acts the same.
+        let mut fresh = Model::with_graph(&cfg, F, Device::Cpu, &graph()).unwrap();
+        fresh.load_weights(&normed.export_weights().unwrap()).unwrap();
+        let z = fresh.learn_forward(&batch(&fresh, &s, 0, 3, lstm(&fresh)), false).unwrap();
+        assert!(max_diff(&z.values, &y.values) < 1e-6, "{kind}: after export and load");
+        let trainable = normed.var_store().trainable_variables().len();
+        assert_eq!(
+            trainable,
+            plain.var_store().trainable_variables().len(),
+            "{kind}: statistics are not trained"
+        );
+    }
+}
+
+#[test]
+fn feature_norm_statistics_are_exact_and_bad_ones_are_refused() {
+    let rows: [&[f32]; 3] = [&[1.0, 5.0], &[2.0, 5.0], &[3.0, 5.0]];
+    let (mean, std) = feature_statistics(rows, 2);
+    assert_eq!(mean, vec![2.0, 5.0]);
+    assert!((std[0] - (2.0f32 / 3.0).sqrt()).abs() < 1e-6 && std[1] == 0.0, "{std:?}");
+    let mut m =
+        Model::new(&ModelConfig { feature_norm: true, ..config(ModelKind::Omt, 4) }, 2, Device::Cpu).unwrap();
+    m.set_feature_norm(&mean, &std).unwrap();
+    let vars = m.var_store().variables();
+    assert_eq!(Vec::<f32>::try_from(&vars["feature_norm.std"]).unwrap()[1], FEATURE_STD_FLOOR, "floored");
+    let err = m.set_feature_norm(&[0.0], &[1.0]).unwrap_err().to_string();
+    assert!(err.contains("expected 2"), "{err}");
+    let err = m.set_feature_norm(&[f32::NAN, 0.0], &[1.0, 1.0]).unwrap_err().to_string();
+    assert!(err.contains("non-finite"), "{err}");
+    let mut plain = Model::new(&config(ModelKind::Omt, 4), 2, Device::Cpu).unwrap();
+    assert!(plain.set_feature_norm(&mean, &std).unwrap_err().to_string().contains("model.feature_norm"));
 }
 
 /// `max |b - a| / max |a|` (0 when they are equal).
