@@ -11,8 +11,12 @@
 # (encode + put) and paused by the learner's flow control. Synthetic learner capacity is
 # `cargo bench -p omt-learner --bench capacity`.
 #
-# Environment: SECS, ACTORS, MODES (default "train consume"), LEARNER_THREADS (the learner's libtorch
-# threads, default 1), OUT, RECORD_MB (default 800).
+# Each train row runs once per learner precision in PRECISIONS (default "f32 bf16", `learner.precision`),
+# the precisions of one actor count back to back, so their ratio is measured under the same load; the
+# consume rows do not update and run once (f32). The actors act in f32 (`actor.precision`: docs/models.md).
+#
+# Environment: SECS, ACTORS, MODES (default "train consume"), PRECISIONS (default "f32 bf16"),
+# LEARNER_THREADS (the learner's libtorch threads, default 1), OUT, RECORD_MB (default 800).
 # Usage: bash deploy/bench_e2e.sh [config]   (default config/quick.toml; builds nothing: run
 #        `cargo build --release --bins` first)
 set -euo pipefail
@@ -26,15 +30,30 @@ for b in omt-learner omt-actor; do
   [ -x "$BIN/$b" ] || { echo "missing $BIN/$b (fix: cargo build --release --bins)" >&2; exit 1; }
 done
 rm -rf "$OUT" && mkdir -p "$OUT"
-echo "| mode | actors | learner frames/s | learner alone on the same batches | share | actors' steps/s (sum) | bytes/step | publishing % | paused % |"
-echo "|---|---|---|---|---|---|---|---|---|"
+# The config with `learner.precision` set: a copy of CONFIG with the key added to its [learner] table
+# (or a new table), so the preset and every other field stay as the file says.
+with_precision() {
+  local src=$1 precision=$2 dst=$3
+  if grep -q '^\[learner\]' "$src"; then
+    sed "s/^\[learner\]$/[learner]\nprecision = \"$precision\"/" "$src" >"$dst"
+  else
+    { cat "$src"; printf '\n[learner]\nprecision = "%s"\n' "$precision"; } >"$dst"
+  fi
+}
+echo "| mode | precision | actors | learner frames/s | learner alone on the same batches | share | actors' steps/s (sum) | bytes/step | publishing % | paused % |"
+echo "|---|---|---|---|---|---|---|---|---|---|"
 for mode in ${MODES:-train consume}; do
   for n in $ACTORS; do
-    run="$mode-$n"
+   precisions=${PRECISIONS:-"f32 bf16"}
+   [ "$mode" = consume ] && precisions=f32
+   for precision in $precisions; do
+    run="$mode-$precision-$n"
+    CONF="$OUT/$run.toml"
+    with_precision "$CONFIG" "$precision" "$CONF"
     extra=()
     [ "$mode" = consume ] && extra=(--consume-only)
     [ "$mode" = train ] && extra=(--record-rollouts "$OUT/$run.rec" --record-max-mb "${RECORD_MB:-800}" --record-after-s 5)
-    RUST_LOG=info "$BIN/omt-learner" train --config "$CONFIG" --run-dir "$OUT/$run" \
+    RUST_LOG=info "$BIN/omt-learner" train --config "$CONF" --run-dir "$OUT/$run" \
       --listen tcp/127.0.0.1:0 --threads "${LEARNER_THREADS:-1}" --max-seconds $((SECS + 20)) "${extra[@]}" >"$OUT/$run.learner.out" 2>"$OUT/$run.learner.log" &
     learner=$!
     port=""
@@ -46,7 +65,7 @@ for mode in ${MODES:-train consume}; do
     [ -n "$port" ] || { echo "learner did not start; see $OUT/$run.learner.log" >&2; exit 1; }
     pids=()
     for i in $(seq 0 $((n - 1))); do
-      RUST_LOG=info "$BIN/omt-actor" --config "$CONFIG" --run-id "$run" --connect "tcp/127.0.0.1:$port" \
+      RUST_LOG=info "$BIN/omt-actor" --config "$CONF" --run-id "$run" --connect "tcp/127.0.0.1:$port" \
         --actor-id "$i" 2>"$OUT/$run.actor$i.log" &
       pids+=($!)
     done
@@ -57,14 +76,14 @@ for mode in ${MODES:-train consume}; do
     wait "$learner" 2>/dev/null || true
     alone=""
     if [ "$mode" = train ]; then
-      "$BIN/omt-learner" replay --config "$CONFIG" --rollouts "$OUT/$run.rec" \
+      "$BIN/omt-learner" replay --config "$CONF" --rollouts "$OUT/$run.rec" \
         --threads "${LEARNER_THREADS:-1}" >"$OUT/$run.replay.json" 2>"$OUT/$run.replay.log"
       alone="$OUT/$run.replay.json"
       rm -f "$OUT/$run.rec"
     fi
-    python3 - "$OUT" "$run" "$mode" "$n" "$alone" <<'PY'
+    python3 - "$OUT" "$run" "$mode" "$n" "$alone" "$precision" <<'PY'
 import json, re, sys, glob
-out, run, mode, n, alone = sys.argv[1:]
+out, run, mode, n, alone, precision = sys.argv[1:]
 ups = [json.loads(l) for l in open(f"{out}/{run}/updates.jsonl")]
 steady = [u for u in ups if u["elapsed_s"] >= 5.0] or ups
 fps = (steady[-1]["frames"] - steady[0]["frames"]) / max(steady[-1]["elapsed_s"] - steady[0]["elapsed_s"], 1e-9)
@@ -80,7 +99,8 @@ if alone:
     rep = json.load(open(alone))
     cap = f"{rep['fps']:.0f} ({100 * rep['real_fraction']:.0f} % real steps)"
     share = f"{100 * fps / rep['fps']:.0f} %"
-print(f"| {mode} | {n} | {fps:.0f} | {cap} | {share} | {sum(rates):.0f} | {avg(bytes_):.0f} | {avg(pub):.1f} | {avg(paused):.1f} |")
+print(f"| {mode} | {precision} | {n} | {fps:.0f} | {cap} | {share} | {sum(rates):.0f} | {avg(bytes_):.0f} | {avg(pub):.1f} | {avg(paused):.1f} |")
 PY
+   done
   done
 done
