@@ -14,7 +14,7 @@ use tch::{Kind, Tensor};
 use super::parts::{
     concat, exponential_time, sinusoidal_encoding, Head, OmtGridEncoder, SceneEncoder, OMT_GRID_OUT,
 };
-use super::precision::{like, linear, to};
+use super::precision::{like, linear, linear_with, to};
 use super::transformer::{Transformer, TransformerDims};
 use super::{ModelConfig, ModelKind, WORD_DIM};
 
@@ -185,8 +185,7 @@ impl Omt {
             (Temporal::Sinusoidal, _) => linear(&self.f_m, &x).relu(),
             // The time column is added per slot in `slot_inputs`; the ReLU waits for it.
             (Temporal::Exponential, _) => {
-                let bias = self.f_m.bs.as_ref().map(|b| like(b, &x));
-                x.linear(&like(&self.f_m.ws.narrow(1, 0, self.content_dim), &x), bias.as_ref())
+                linear_with(&x, &self.f_m.ws.narrow(1, 0, self.content_dim), self.f_m.bs.as_ref())
             }
         }
     }

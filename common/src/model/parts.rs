@@ -5,7 +5,7 @@
 use tch::nn;
 use tch::{Kind, Tensor};
 
-use super::precision::{conv2d, like, linear, to};
+use super::precision::{conv2d, like, linear, linear_with, to};
 use crate::action::NUM_ACTIONS;
 use crate::osm::GRID_SIDE;
 
@@ -31,8 +31,7 @@ impl SceneEncoder {
     /// cost of `k` columns (`k = F` is the same operation as `forward`).
     pub fn forward_leading(&self, leading: &Tensor) -> Tensor {
         let k = leading.size()[1];
-        let bias = self.fc.bs.as_ref().map(|b| like(b, leading));
-        leading.linear(&like(&self.fc.ws.narrow(1, 0, k), leading), bias.as_ref()).relu()
+        linear_with(leading, &self.fc.ws.narrow(1, 0, k), self.fc.bs.as_ref()).relu()
     }
 }
 

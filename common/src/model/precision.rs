@@ -68,7 +68,45 @@ pub fn to(t: &Tensor, kind: Kind) -> Tensor {
 
 /// `nn::Linear::forward` in the kind of `x`.
 pub fn linear(layer: &nn::Linear, x: &Tensor) -> Tensor {
-    x.linear(&like(&layer.ws, x), layer.bs.as_ref().map(|b| like(b, x)).as_ref())
+    linear_with(x, &layer.ws, layer.bs.as_ref())
+}
+
+/// `x W^T + b` in the kind of `x` (`w` and `b` cast to it). In bf16 the rows of the product (every
+/// dimension of `x` but the last, flattened) are padded with zero rows up to [`bucket_rows`] and
+/// cut back after it: oneDNN compiles a bf16 matrix-product kernel for every new shape, and a
+/// learner's batches have a different number of rows in nearly every call (the filled-slot
+/// windows), so without the buckets a fifth of a real OMT-32 update went into compiling kernels
+/// (`docs/training.md`, "Where the update's time goes"). Each row's result is the same with or
+/// without the padding rows; f32 (MKL, no per-shape kernels) is never padded.
+pub fn linear_with(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
+    let (w, b) = (like(w, x), b.map(|b| like(b, x)));
+    let size = x.size();
+    let cols = size.last().copied().unwrap_or(1).max(1);
+    let rows = x.numel() as i64 / cols;
+    let padded = bucket_rows(rows);
+    if x.kind() != Kind::BFloat16 || padded == rows || size.len() < 2 {
+        return x.linear(&w, b.as_ref());
+    }
+    let y = x
+        .reshape([rows, cols])
+        .constant_pad_nd([0, 0, 0, padded - rows])
+        .linear(&w, b.as_ref())
+        .narrow(0, 0, rows);
+    let mut out = size;
+    if let Some(last) = out.last_mut() {
+        *last = y.size()[1];
+    }
+    y.reshape(out)
+}
+
+/// The row count a bf16 matrix product of `rows` rows is padded to: `rows` itself up to 8, then the
+/// next multiple of 1/8 of its power of two (at most 8 sizes per octave, at most 12.5 % padding).
+pub fn bucket_rows(rows: i64) -> i64 {
+    if rows <= 8 {
+        return rows;
+    }
+    let step = 1i64 << (63 - rows.leading_zeros() as i64 - 3);
+    (rows + step - 1) / step * step
 }
 
 /// `nn::Conv2D::forward` (stride 1, no padding, as every convolution of the models) in the kind
@@ -98,6 +136,28 @@ mod tests {
         y.to_kind(Kind::Float).sum(Kind::Float).backward();
         assert_eq!(l.ws.grad().kind(), Kind::Float);
         assert_eq!(l.ws.kind(), Kind::Float);
+    }
+
+    #[test]
+    fn bf16_rows_are_padded_to_few_sizes_and_give_the_unpadded_rows() {
+        assert_eq!((1..=8).map(bucket_rows).collect::<Vec<_>>(), (1..=8).collect::<Vec<_>>());
+        assert_eq!([9, 16, 17, 18, 19, 100, 129, 2500].map(bucket_rows), [9, 16, 18, 18, 20, 104, 144, 2560]);
+        let sizes: std::collections::BTreeSet<i64> = (1..=2560).map(bucket_rows).collect();
+        assert!(sizes.len() <= 8 + 8 * 9, "{} sizes", sizes.len());
+        for rows in 1..=2560 {
+            let padded = bucket_rows(rows);
+            assert!(padded >= rows && (padded - rows) * 8 <= rows, "{rows} -> {padded}");
+        }
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let l = nn::linear(vs.root() / "l", 8, 4, Default::default());
+        let x = Tensor::rand([3, 7, 8], (Kind::Float, tch::Device::Cpu)).to_kind(Kind::BFloat16);
+        let padded = linear(&l, &x);
+        let plain = x
+            .linear(&l.ws.to_kind(Kind::BFloat16), l.bs.as_ref().map(|b| b.to_kind(Kind::BFloat16)).as_ref());
+        assert_eq!(padded.size(), [3, 7, 4]);
+        assert_eq!(padded.kind(), Kind::BFloat16);
+        let diff = (padded.to_kind(Kind::Float) - plain.to_kind(Kind::Float)).abs().max().double_value(&[]);
+        assert!(diff <= 1e-2, "padded rows changed the result by {diff}");
     }
 
     #[test]

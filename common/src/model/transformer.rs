@@ -8,7 +8,7 @@
 use tch::nn;
 use tch::{Kind, Tensor};
 
-use super::precision::{like, linear};
+use super::precision::{linear, linear_with, to};
 
 /// LayerNorm epsilon of `torch.nn.Transformer`.
 const LAYER_NORM_EPS: f64 = 1e-5;
@@ -80,9 +80,10 @@ impl MultiheadAttention {
             // One token attends to itself with weight softmax([x]) = 1 exactly, so the output is
             // its value projection: Q and K are not needed. Dropout of that weight, per head, is
             // kept.
-            let v = query.linear(
-                &like(&self.in_proj_weight.narrow(0, 2 * d, d), query),
-                Some(&like(&self.in_proj_bias.narrow(0, 2 * d, d), query)),
+            let v = linear_with(
+                query,
+                &self.in_proj_weight.narrow(0, 2 * d, d),
+                Some(&self.in_proj_bias.narrow(0, 2 * d, d)),
             );
             let v = if train && self.dropout > 0.0 {
                 let keep =
@@ -97,20 +98,21 @@ impl MultiheadAttention {
             Source::Query | Source::Packed(_) => {
                 let qkv = match source {
                     Source::Packed(qkv) => qkv.shallow_clone(),
-                    _ => query
-                        .linear(&like(&self.in_proj_weight, query), Some(&like(&self.in_proj_bias, query))),
+                    _ => linear_with(query, &self.in_proj_weight, Some(&self.in_proj_bias)),
                 };
                 let parts = qkv.chunk(3, -1);
                 (parts[0].shallow_clone(), parts[1].shallow_clone(), parts[2].shallow_clone(), lq)
             }
             Source::Memory(memory) => {
-                let q = query.linear(
-                    &like(&self.in_proj_weight.narrow(0, 0, d), query),
-                    Some(&like(&self.in_proj_bias.narrow(0, 0, d), query)),
+                let q = linear_with(
+                    query,
+                    &self.in_proj_weight.narrow(0, 0, d),
+                    Some(&self.in_proj_bias.narrow(0, 0, d)),
                 );
-                let kv = memory.linear(
-                    &like(&self.in_proj_weight.narrow(0, d, 2 * d), memory),
-                    Some(&like(&self.in_proj_bias.narrow(0, d, 2 * d), memory)),
+                let kv = linear_with(
+                    memory,
+                    &self.in_proj_weight.narrow(0, d, 2 * d),
+                    Some(&self.in_proj_bias.narrow(0, d, 2 * d)),
                 );
                 let parts = kv.chunk(2, -1);
                 (q, parts[0].shallow_clone(), parts[1].shallow_clone(), memory.size()[1])
@@ -122,7 +124,12 @@ impl MultiheadAttention {
         // in bf16 is slower than f32 in its backward on this CPU and draws its dropout in bf16
         // (measured 48 vs 13 ms for 96 windows of 32 slots, 1 thread); acting in bf16 keeps it.
         let explicit = need_weights || (q.kind() != Kind::Float && q.requires_grad());
+        let kind = q.kind();
         let (out, averaged) = if explicit {
+            // The two attention products in f32: their shapes ([B, heads, L, 60] with B and L
+            // changing from batch to batch) are too small for bf16 to gain, and oneDNN compiles a
+            // bf16 kernel for every new shape (`precision::linear_with`); MKL's f32 has no such cost.
+            let (q, k, v) = (to(&q, Kind::Float), to(&k, Kind::Float), to(&v, Kind::Float));
             let scores = (q * (1.0 / (head_dim as f64).sqrt())).matmul(&k.transpose(-2, -1));
             let scores = match pad {
                 Some(pad) => scores + pad,
@@ -131,7 +138,7 @@ impl MultiheadAttention {
             // The softmax in f32 whatever the kind of the scores (a no-op cast in f32).
             let weights = scores.softmax(-1, Kind::Float);
             let averaged = need_weights.then(|| weights.mean_dim(1, false, Kind::Float));
-            (like(&dropout(&weights, self.dropout, train), &v).matmul(&v), averaged)
+            (to(&dropout(&weights, self.dropout, train).matmul(&v), kind), averaged)
         } else {
             // libtorch's fused kernel: the same softmax(q k^T / sqrt(d_head) + pad) v, with dropout
             // on the weights, in one call instead of six.
