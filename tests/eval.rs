@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 
 use omt_common::config::{Config, Preset};
-use omt_learner::checkpoint::{self, Checkpoint, Meta};
+use omt_learner::train::checkpoint::{self, Checkpoint, Meta};
 use serde_json::Value;
 
 const ROOMS: &str = "FloorPlan22,FloorPlan422";
@@ -336,7 +336,7 @@ fn figures_write_pngs_of_the_reported_size() {
     ]);
     let report: Value = serde_json::from_str(stdout.trim()).unwrap();
     let steps = report["episodes"][0][1]["length"].as_u64().unwrap() as usize;
-    let (_, _, ew, eh) = omt_learner::figures::attention_layout(steps, 4);
+    let (_, _, ew, eh) = omt_learner::eval::figures::attention_layout(steps, 4);
     assert_eq!(png_size(&att), (ew as u32, eh as u32), "the quick preset's omt has 4 slots");
     let values: Value =
         serde_json::from_str(&std::fs::read_to_string(att.with_extension("json")).unwrap()).unwrap();

@@ -8,9 +8,9 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use omt_learner::accounting::Counters;
-use omt_learner::tb::{self, TbWriter};
-use omt_learner::update::Health;
+use omt_learner::train::accounting::Counters;
+use omt_learner::train::tb::{self, TbWriter};
+use omt_learner::train::update::Health;
 use omt_tests::bin;
 use serde_json::{json, Value};
 

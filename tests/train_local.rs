@@ -90,7 +90,7 @@ fn summary(run_dir: &Path) -> Value {
 }
 
 fn checkpoints(run_dir: &Path) -> Vec<PathBuf> {
-    omt_learner::checkpoint::list(run_dir).unwrap()
+    omt_learner::train::checkpoint::list(run_dir).unwrap()
 }
 
 /// Puts one garbage payload on an actor's rollout key from a separate Zenoh session.
@@ -192,7 +192,7 @@ fn learner_and_one_actor_train_checkpoint_and_resume() {
     assert_eq!(received, accounted, "a payload went uncounted: {s1}");
     assert!(frames1 > 0 && updates1 > 0);
     let last = checkpoints(&run_dir).pop().expect("a final checkpoint");
-    let meta = omt_learner::checkpoint::read(&last).unwrap().meta;
+    let meta = omt_learner::train::checkpoint::read(&last).unwrap().meta;
     assert_eq!(
         (meta.frames, meta.updates),
         (frames1, updates1),

@@ -9,10 +9,10 @@ use omt_common::model::{Model, ModelConfig, ModelKind};
 use omt_common::wire::{
     Codec, EpisodeSummary, Limits, ModelFit, Precision, Rollout, Target, Weights, GRID_CELLS, WORD_DIM,
 };
-use omt_learner::accounting::{Counters, Verdict};
-use omt_learner::batcher::build;
-use omt_learner::rmsprop::RmsProp;
-use omt_learner::update::{trainable, update};
+use omt_learner::train::accounting::{Counters, Verdict};
+use omt_learner::train::batcher::build;
+use omt_learner::train::rmsprop::RmsProp;
+use omt_learner::train::update::{trainable, update};
 use tch::Device;
 
 const F: usize = 6;

@@ -14,9 +14,9 @@ use omt_common::wire::{
     keys, Codec, Floats, Limits, ModelFit, NamedTensor, Precision, Rollout, Sender, Stats, Steps, Target,
     Weights, WeightsError, GRID_CELLS, WORD_DIM,
 };
-use omt_learner::accounting::{Counters, Verdict};
-use omt_learner::broadcast::{BackgroundPublisher, Broadcaster};
-use omt_learner::net::RolloutInbox;
+use omt_learner::train::accounting::{Counters, Verdict};
+use omt_learner::train::broadcast::{BackgroundPublisher, Broadcaster};
+use omt_learner::train::net::RolloutInbox;
 
 const RUN: &str = "wire-zenoh-test";
 
@@ -90,7 +90,7 @@ const BACKOFF: Backoff = Backoff {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn late_joiner_big_weights_and_garbage_rollouts() {
     let z = zenoh_config(free_port());
-    let learner = within(10, "learner open", omt_learner::net::open_session(&z)).await.unwrap();
+    let learner = within(10, "learner open", omt_learner::train::net::open_session(&z)).await.unwrap();
     let broadcaster = within(10, "broadcaster", Broadcaster::declare(&learner, codec())).await.unwrap();
     let inbox = within(10, "inbox", RolloutInbox::declare(&learner, RUN, 16)).await.unwrap();
     // Published before any actor exists: only the queryable can hand it over.
@@ -139,7 +139,7 @@ async fn late_joiner_big_weights_and_garbage_rollouts() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn actor_survives_a_learner_restart() {
     let z = zenoh_config(free_port());
-    let learner = within(10, "learner open", omt_learner::net::open_session(&z)).await.unwrap();
+    let learner = within(10, "learner open", omt_learner::train::net::open_session(&z)).await.unwrap();
     let broadcaster = within(10, "broadcaster", Broadcaster::declare(&learner, codec())).await.unwrap();
     within(10, "publish v1", broadcaster.publish(&weights(1, 1, 10))).await.unwrap();
     let actor = within(10, "actor open", omt_actor::net::open_session(&z)).await.unwrap();
@@ -154,7 +154,7 @@ async fn actor_survives_a_learner_restart() {
     // A new learner on the same endpoint (as after a crash and `--resume`), in a new epoch, whose
     // version is below what the first one published: the actor's session reconnects on its own and the
     // weight source takes the new epoch's weights by query.
-    let learner = within(10, "learner reopen", omt_learner::net::open_session(&z)).await.unwrap();
+    let learner = within(10, "learner reopen", omt_learner::train::net::open_session(&z)).await.unwrap();
     let broadcaster = within(10, "broadcaster again", Broadcaster::declare(&learner, codec())).await.unwrap();
     within(10, "publish epoch 2 v1", broadcaster.publish(&weights(2, 1, 10))).await.unwrap();
     let w =
@@ -172,7 +172,7 @@ async fn actor_survives_a_learner_restart() {
 fn the_publisher_thread_sends_the_newest_version_and_counts_the_rest() {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
     let z = zenoh_config(free_port());
-    let learner = rt.block_on(within(10, "learner open", omt_learner::net::open_session(&z))).unwrap();
+    let learner = rt.block_on(within(10, "learner open", omt_learner::train::net::open_session(&z))).unwrap();
     let broadcaster =
         rt.block_on(within(10, "broadcaster", Broadcaster::declare(&learner, codec()))).unwrap();
     let actor = rt.block_on(within(10, "actor open", omt_actor::net::open_session(&z))).unwrap();
@@ -218,7 +218,7 @@ async fn a_forged_weights_message_does_not_freeze_the_actor() {
     // put on the learner's session: the actor's only neighbour, which does not route between two of its
     // clients in this configuration.)
     let z = zenoh_config(free_port());
-    let learner = within(10, "learner open", omt_learner::net::open_session(&z)).await.unwrap();
+    let learner = within(10, "learner open", omt_learner::train::net::open_session(&z)).await.unwrap();
     let broadcaster = within(10, "broadcaster", Broadcaster::declare(&learner, codec())).await.unwrap();
     let model = tch::nn::VarStore::new(tch::Device::Cpu);
     let _layer = tch::nn::linear(model.root() / "w", 3, 2, Default::default());
@@ -272,7 +272,7 @@ async fn actors_obey_only_the_pause_of_the_epoch_they_run() {
     // Two learners on one run id (a zombie after a partition): only the heartbeats of the learner whose
     // weights the actor runs may pause it.
     let z = zenoh_config(free_port());
-    let learner = within(10, "learner open", omt_learner::net::open_session(&z)).await.unwrap();
+    let learner = within(10, "learner open", omt_learner::train::net::open_session(&z)).await.unwrap();
     let actor = within(10, "actor open", omt_actor::net::open_session(&z)).await.unwrap();
     let flow = within(10, "flow signal", FlowSignal::declare(&actor, codec())).await.unwrap();
     flow.follow(6);

@@ -16,9 +16,9 @@ use std::time::Instant;
 use omt_common::config::A3cConfig;
 use omt_common::model::{self, Model, ModelConfig};
 use omt_common::wire::{Floats, Precision, Rollout, Steps, Target, GRID_CELLS, WORD_DIM};
-use omt_learner::batcher::build;
-use omt_learner::rmsprop::RmsProp;
-use omt_learner::update::{trainable, update};
+use omt_learner::train::batcher::build;
+use omt_learner::train::rmsprop::RmsProp;
+use omt_learner::train::update::{trainable, update};
 use tch::{Device, Tensor};
 
 const F: usize = 1280;

@@ -293,9 +293,9 @@ struct EpisodeCli {
     dataset: Option<PathBuf>,
 }
 
-impl From<EpisodeCli> for crate::figures::EpisodeChoice {
+impl From<EpisodeCli> for crate::eval::figures::EpisodeChoice {
     fn from(e: EpisodeCli) -> Self {
-        crate::figures::EpisodeChoice {
+        crate::eval::figures::EpisodeChoice {
             scene: e.scene,
             target: e.target,
             start: e.start,
@@ -309,9 +309,9 @@ impl From<EpisodeCli> for crate::figures::EpisodeChoice {
     }
 }
 
-impl From<FigureCli> for crate::figures::FigureArgs {
+impl From<FigureCli> for crate::eval::figures::FigureArgs {
     fn from(f: FigureCli) -> Self {
-        use crate::figures::{FigureArgs, Method};
+        use crate::eval::figures::{FigureArgs, Method};
         match f.figure {
             FigureKind::Trajectory { methods, episode, out } => FigureArgs::Trajectory {
                 methods: methods.iter().map(|m| Method::parse(m)).collect(),
@@ -434,15 +434,15 @@ pub fn run() -> Result<()> {
             Ok(())
         }
         Cmd::EvalWorker(w) => crate::eval::worker(&w.eval.args()?, w.shard, w.shards),
-        Cmd::Figure(f) => crate::figures::run(f.into()),
+        Cmd::Figure(f) => crate::eval::figures::run(f.into()),
         Cmd::Tables(t) => {
             let methods = if t.methods.is_empty() {
-                crate::tables::all_methods()
+                crate::eval::tables::all_methods()
             } else {
-                t.methods.iter().map(|m| crate::tables::Method::parse(m)).collect::<Result<_>>()?
+                t.methods.iter().map(|m| crate::eval::tables::Method::parse(m)).collect::<Result<_>>()?
             };
             let scenes = if t.scenes.is_empty() { vec!["eval".to_string()] } else { t.scenes };
-            crate::tables::tables(&crate::tables::TablesArgs {
+            crate::eval::tables::tables(&crate::eval::tables::TablesArgs {
                 config: t.config,
                 frames: t.frames,
                 seeds: t.seeds,
@@ -458,7 +458,7 @@ pub fn run() -> Result<()> {
             Ok(())
         }
         Cmd::Oracle(o) => {
-            let summary = crate::oracle::oracle(&crate::oracle::OracleArgs {
+            let summary = crate::eval::oracle::oracle(&crate::eval::oracle::OracleArgs {
                 config: o.config,
                 dataset: o.dataset,
                 scenes: o.scenes,
@@ -466,21 +466,21 @@ pub fn run() -> Result<()> {
                 seed: o.seed,
                 out: o.out,
             })?;
-            print!("{}", crate::oracle::summary_markdown(&summary));
+            print!("{}", crate::eval::oracle::summary_markdown(&summary));
             Ok(())
         }
         Cmd::Replay(r) => {
-            let report = crate::replay::replay(&r.config, &r.rollouts, r.seconds, r.threads)?;
+            let report = crate::train::replay::replay(&r.config, &r.rollouts, r.seconds, r.threads)?;
             println!("{}", serde_json::to_string(&report)?);
             Ok(())
         }
         Cmd::Export(e) => {
-            let args = crate::export::ExportArgs {
+            let args = crate::eval::export::ExportArgs {
                 checkpoint: e.checkpoint,
                 out: e.out,
                 feature_dim: e.feature_dim,
             };
-            let r = crate::export::export(&args)?;
+            let r = crate::eval::export::export(&args)?;
             println!(
                 "wrote {}: {} ({} tensors, {} values, {}-d scene features) from {} ({} updates, {} frames)",
                 r.out.display(),
@@ -495,7 +495,7 @@ pub fn run() -> Result<()> {
             Ok(())
         }
         Cmd::Tensorboard(t) => {
-            let r = crate::tb::convert_run(&t.run_dir, t.out.as_deref())?;
+            let r = crate::train::tb::convert_run(&t.run_dir, t.out.as_deref())?;
             println!(
                 "wrote {}: {} update and {} episode lines, {} scalars (replaced {} earlier event files); view with `tensorboard --logdir {}`",
                 r.file.display(),
@@ -512,7 +512,7 @@ pub fn run() -> Result<()> {
         }
         Cmd::Plot(p) => {
             let out = p.out.unwrap_or_else(|| p.run_dir.join("curves.png"));
-            crate::plot::plot(&p.run_dir, &out, p.window)?;
+            crate::eval::plot::plot(&p.run_dir, &out, p.window)?;
             println!("wrote {}", out.display());
             Ok(())
         }

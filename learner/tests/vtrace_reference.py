@@ -1,4 +1,4 @@
-"""Reference numbers for learner/src/a3c.rs `vtrace_matches_the_numpy_reference`.
+"""Reference numbers for learner/src/train/a3c.rs `vtrace_matches_the_numpy_reference`.
 
 A numpy transcription of IMPALA's `vtrace.from_importance_weights` (deepmind/scalable_agent,
 time-major, one batch row), where an episode end is a zero discount. Run:

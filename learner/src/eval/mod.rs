@@ -7,10 +7,20 @@
 //! before any work, runs the list in this process or in `--workers` copies of itself (each a shard of the
 //! list, one libtorch thread each, records streamed back as JSON lines on their stdout), shows progress,
 //! and writes `episodes.jsonl`, `summary.json` and `summary.md` (docs/evaluation.md).
+//!
+//! The folder is the crate's second room: the tools run on a training run's checkpoints and metrics
+//! afterwards, beside the command above: [`oracle`] (the full-knowledge optimum), [`figures`] and
+//! [`tables`] (the paper's figures and tables from checkpoints), [`plot`] (learning curves from the
+//! metrics files) and [`export`] (a checkpoint's network as a PyTorch `state_dict`).
 
 pub mod episodes;
+pub mod export;
+pub mod figures;
 pub mod metrics;
+pub mod oracle;
+pub mod plot;
 pub mod policy;
+pub mod tables;
 
 use std::ffi::OsString;
 use std::io::{BufRead, BufReader, IsTerminal, Write};

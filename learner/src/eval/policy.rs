@@ -14,7 +14,7 @@ use omt_common::config::Config;
 use omt_common::model::{Model, ModelKind};
 use tch::Device;
 
-use crate::checkpoint;
+use crate::train::checkpoint;
 
 /// Where an evaluated network comes from.
 #[derive(Clone, Debug, PartialEq)]

@@ -206,7 +206,7 @@ fn non_finite_updates_are_skipped_and_a_run_of_them_ends_the_run_normally() {
     let run_dir = learner.run_dir().to_owned();
     let summary = learner.finish().unwrap();
     let ckpt = summary.checkpoint.clone().expect("the normal exit writes a final checkpoint");
-    crate::checkpoint::read(&ckpt).unwrap();
+    crate::train::checkpoint::read(&ckpt).unwrap();
     assert_eq!((summary.updates, summary.frames), (0, 0), "a skipped update is not an update");
     let written = summary_json(&run_dir);
     assert_eq!(written["counters"]["skipped_nonfinite"], 10, "{written}");

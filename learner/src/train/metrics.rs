@@ -12,7 +12,7 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
-use crate::accounting::Counters;
+use crate::train::accounting::Counters;
 use crate::train::LoopTimes;
 
 /// One line of `updates.jsonl`: what one update did, and the learner's state after it.
@@ -37,7 +37,7 @@ pub struct UpdateLine {
     /// Global gradient norm before clipping.
     pub grad_norm: Option<f64>,
     /// Learning-health metrics of the batch (`null` when nothing was trained).
-    pub health: Option<crate::update::Health>,
+    pub health: Option<crate::train::update::Health>,
     /// Rollouts in the update.
     pub rollouts: usize,
     /// Environment steps in the update.

@@ -212,7 +212,7 @@ fn finished(run_dir: &Path, frames: u64) -> bool {
 }
 
 fn has_checkpoint(run_dir: &Path) -> bool {
-    crate::checkpoint::latest(run_dir).ok().flatten().is_some()
+    crate::train::checkpoint::latest(run_dir).ok().flatten().is_some()
 }
 
 /// Trains `m` with `seed` for `frames` in `run_dir` (resuming a stopped run) as a child process.

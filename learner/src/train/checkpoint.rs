@@ -22,7 +22,7 @@ use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
 
-use crate::accounting::Counters;
+use crate::train::accounting::Counters;
 
 /// Version of the checkpoint layout; bump it when [`Meta`] or the tensor naming changes.
 pub const FORMAT_VERSION: u32 = 1;
@@ -244,7 +244,7 @@ pub fn read(path: &Path) -> Result<Checkpoint, CheckpointError> {
 impl Checkpoint {
     /// A checkpoint of the variables of `vs` and the state of `opt` at position `meta` (tensors are
     /// copied, so training may go on while it is written).
-    pub fn capture(vs: &tch::nn::VarStore, opt: &crate::rmsprop::RmsProp, meta: Meta) -> Checkpoint {
+    pub fn capture(vs: &tch::nn::VarStore, opt: &crate::train::rmsprop::RmsProp, meta: Meta) -> Checkpoint {
         let copy = |(n, t): (String, Tensor)| (n, t.detach().copy());
         let mut model: Vec<(String, Tensor)> = vs.variables().into_iter().map(copy).collect();
         model.sort_by(|a, b| a.0.cmp(&b.0));
@@ -258,7 +258,7 @@ impl Checkpoint {
         &self,
         path: &Path,
         vs: &mut tch::nn::VarStore,
-        opt: &mut crate::rmsprop::RmsProp,
+        opt: &mut crate::train::rmsprop::RmsProp,
     ) -> Result<(), CheckpointError> {
         let mismatch = |detail: String| CheckpointError::Corrupt {
             path: path.to_owned(),
@@ -430,7 +430,7 @@ mod tests {
             tch::manual_seed(seed);
             let vs = tch::nn::VarStore::new(tch::Device::Cpu);
             let lin = tch::nn::linear(vs.root() / "l", 3, 2, Default::default());
-            let opt = crate::rmsprop::RmsProp::new(vs.variables().into_iter().collect(), 0.99, 0.1);
+            let opt = crate::train::rmsprop::RmsProp::new(vs.variables().into_iter().collect(), 0.99, 0.1);
             (vs, lin, opt)
         };
         let (vs, lin, mut opt) = make(1);
@@ -451,7 +451,7 @@ mod tests {
         let vs3 = tch::nn::VarStore::new(tch::Device::Cpu);
         let _l = tch::nn::linear(vs3.root() / "l", 5, 2, Default::default());
         let mut vs3 = vs3;
-        let mut opt3 = crate::rmsprop::RmsProp::new(vs3.variables().into_iter().collect(), 0.99, 0.1);
+        let mut opt3 = crate::train::rmsprop::RmsProp::new(vs3.variables().into_iter().collect(), 0.99, 0.1);
         let e = read(&path).unwrap().restore(&path, &mut vs3, &mut opt3).unwrap_err().to_string();
         assert!(e.contains(&path.display().to_string()) && e.contains("[model]"), "{e}");
     }

@@ -4,7 +4,7 @@
 //! The session settings come from `omt_common::config::ZenohConfig::session_json`, so the actor and
 //! the learner open sessions the same way without sharing code that knows Zenoh (omt-common has no
 //! Zenoh dependency); what is left here is one `zenoh::open` call. Payloads are handed on as raw bytes:
-//! decoding, validation and counting happen in [`crate::accounting`], in one place.
+//! decoding, validation and counting happen in [`crate::train::accounting`], in one place.
 
 use omt_common::config::{Role, ZenohConfig};
 use omt_common::wire::keys;

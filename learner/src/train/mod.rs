@@ -7,15 +7,32 @@
 //! calling thread runs the loop: take up to `batch_max_rollouts` queued rollouts, update at the linearly
 //! decayed learning rate (a function of frames, the real environment steps consumed), publish new weights
 //! every `publish_interval_ms`, write the metrics, checkpoint every `checkpoint_every_updates` updates.
-//! `--serial` runs the same loop with one in-process actor instead ([`crate::serial`]).
+//! `--serial` runs the same loop with one in-process actor instead ([`crate::train::serial`]).
 //!
 //! The run folder holds `config.toml` (the resolved config), `updates.jsonl` (one line per update),
-//! `episodes.jsonl` (one line per finished episode; both [`crate::metrics`]), the checkpoints and, at the
+//! `episodes.jsonl` (one line per finished episode; both [`crate::train::metrics`]), the checkpoints and, at the
 //! end, `summary.json`. SIGINT and SIGTERM end the loop after the current update with a final checkpoint,
 //! as does reaching the frame or time budget, or `learner.max_nonfinite_updates` updates in a row whose
 //! loss or gradient norm was not finite (each skipped, nothing applied; the run then exits with an error
 //! after its final checkpoint and summary). `--local-actors N` spawns and supervises N `omt-actor`
 //! processes (`supervisor.rs`).
+
+pub mod a3c;
+pub mod accounting;
+pub mod batcher;
+pub mod broadcast;
+pub mod checkpoint;
+pub mod flow;
+mod link;
+pub mod metrics;
+pub mod net;
+pub mod replay;
+pub mod rmsprop;
+pub mod schedule;
+pub mod serial;
+mod supervisor;
+pub mod tb;
+pub mod update;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -32,18 +49,18 @@ use omt_common::objects::OBJECT_NAMES;
 use omt_common::wire::{check_run_id, Codec, ModelFit, Rollout, Weights};
 use tch::Device;
 
-use crate::accounting::Counters;
-use crate::batcher::build;
+use crate::train::accounting::Counters;
+use crate::train::batcher::build;
 #[cfg(test)]
-use crate::batcher::Batch;
-use crate::broadcast::{publish_interval, PublisherStats};
-use crate::checkpoint::{self, Checkpoint, Meta};
-use crate::link::{lock, Link, Queued, SerialEnd, Shared, ZenohLink};
-use crate::metrics::{EpisodeLine, Lines, UpdateLine};
-use crate::replay::Recorder;
-use crate::rmsprop::RmsProp;
-use crate::schedule::learning_rate;
-use crate::update::{trainable, update, UpdateError, UpdateStats};
+use crate::train::batcher::Batch;
+use crate::train::broadcast::{publish_interval, PublisherStats};
+use crate::train::checkpoint::{Checkpoint, Meta};
+use crate::train::link::{lock, Link, Queued, SerialEnd, Shared, ZenohLink};
+use crate::train::metrics::{EpisodeLine, Lines, UpdateLine};
+use crate::train::replay::Recorder;
+use crate::train::rmsprop::RmsProp;
+use crate::train::schedule::learning_rate;
+use crate::train::update::{trainable, update, UpdateError, UpdateStats};
 
 /// What `omt-learner train` was asked to do.
 #[derive(Clone, Debug, Default)]
@@ -76,7 +93,7 @@ pub struct TrainArgs {
     /// Record only the batches trained this many seconds after the start (a benchmark's steady state).
     pub record_after_s: f64,
     /// Serial mode: one actor and the learner step in turn in this process, without Zenoh
-    /// ([`crate::serial`]).
+    /// ([`crate::train::serial`]).
     pub serial: bool,
 }
 
@@ -541,7 +558,7 @@ pub struct Learner {
     update_lines: Lines,
     episode_lines: Lines,
     /// The same metrics as TensorBoard event files in `tb/` (`tensorboard --logdir runs`).
-    tb: crate::tb::TbWriter,
+    tb: crate::train::tb::TbWriter,
     bar: ProgressBar,
     clocks: Clocks,
     times: LoopTimes,
@@ -592,7 +609,7 @@ impl Learner {
     }
 
     /// Starts the learner of `args` in serial mode: as [`Learner::start`], but its rollouts come from and
-    /// its weights go to the returned in-process link, for the one actor of [`crate::serial`]. `stop`
+    /// its weights go to the returned in-process link, for the one actor of [`crate::train::serial`]. `stop`
     /// ends the loop like a signal.
     pub fn start_serial(args: &TrainArgs, stop: Arc<AtomicBool>) -> Result<(Learner, SerialLink)> {
         if args.local_actors > 0 {
@@ -621,7 +638,7 @@ impl Learner {
         let Setup { run, net, at, shared, recorder, .. } = s;
         let update_lines = Lines::open(&run.dir.join("updates.jsonl"))?;
         let episode_lines = Lines::open(&run.dir.join("episodes.jsonl"))?;
-        let tb = crate::tb::TbWriter::create(&run.dir.join(crate::tb::TB_DIR))?;
+        let tb = crate::train::tb::TbWriter::create(&run.dir.join(crate::train::tb::TB_DIR))?;
         let bar = crate::eval::terminal_bar(
             at.end_frames,
             "{elapsed_precise} [{wide_bar}] {pos}/{len} frames {per_sec} ETA {eta} {msg}",
@@ -1062,7 +1079,7 @@ fn log_summary(summary: &Summary, publisher: &PublisherStats) {
 /// Runs `omt-learner train`: the Zenoh learner, or serial mode with `--serial`.
 pub fn train(args: &TrainArgs) -> Result<Summary> {
     if args.serial {
-        return crate::serial::train(args);
+        return crate::train::serial::train(args);
     }
     let mut learner = Learner::start(args)?;
     while !matches!(learner.step()?, Step::Stopped(_)) {}

@@ -15,7 +15,7 @@ use omt_common::model::RolloutBatch;
 use omt_common::wire::{Rollout, GRID_CELLS, WORD_DIM};
 use tch::{Device, Kind, Tensor};
 
-use crate::a3c::step_flags;
+use crate::train::a3c::step_flags;
 
 /// A rollout does not fit the learner's model.
 #[derive(Debug, thiserror::Error)]

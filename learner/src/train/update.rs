@@ -19,12 +19,12 @@ use omt_common::model::{Model, ModelError};
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
-use crate::a3c::{
+use crate::train::a3c::{
     actor_critic_loss, clip_grad_norm, n_step_returns, taken_log_probs, vtrace, LossCoefs, Surrogate,
     Trajectory,
 };
-use crate::batcher::Batch;
-use crate::rmsprop::RmsProp;
+use crate::train::batcher::Batch;
+use crate::train::rmsprop::RmsProp;
 
 /// Why [`update`] did not apply an update.
 #[derive(Debug, thiserror::Error)]
@@ -336,7 +336,7 @@ pub fn update(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::batcher::{build, tests::rollout};
+    use crate::train::batcher::{build, tests::rollout};
     use omt_common::model::{ModelConfig, ModelKind, Precision};
     use tch::Device;
 

@@ -21,11 +21,11 @@ use omt_common::config::Config;
 use omt_common::wire::{keys, Codec, ModelFit, Rollout, Sender, Stats, Weights};
 use zenoh::pubsub::Publisher;
 
-use crate::accounting::{Counters, Verdict};
-use crate::broadcast::{BackgroundPublisher, Broadcaster, PublisherStats};
-use crate::flow::FlowControl;
-use crate::net::{open_session, RolloutInbox};
-use crate::supervisor::Actors;
+use crate::train::accounting::{Counters, Verdict};
+use crate::train::broadcast::{BackgroundPublisher, Broadcaster, PublisherStats};
+use crate::train::flow::FlowControl;
+use crate::train::net::{open_session, RolloutInbox};
+use crate::train::supervisor::Actors;
 
 /// Locks `m`; a panic elsewhere leaves the data as it was, so the counters stay usable.
 pub(crate) fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {

@@ -18,10 +18,10 @@ use omt_common::config::Config;
 use omt_common::model::ModelKind;
 use omt_common::wire::{Codec, Rollout};
 
-use crate::batcher::build;
-use crate::rmsprop::RmsProp;
+use crate::train::batcher::build;
+use crate::train::rmsprop::RmsProp;
+use crate::train::update::{trainable, update};
 use crate::train::{learner_model, lstm_shape};
-use crate::update::{trainable, update};
 
 const MAGIC: &[u8; 8] = b"OMTREC02";
 
@@ -205,7 +205,7 @@ pub fn replay(
     let ctx = model.context_len();
     let (mut updates, mut frames, mut padded, mut used) = (0u64, 0u64, 0u64, 0u64);
     let mut busy = 0.0;
-    let mut run = |batch: &[Rollout]| -> Result<(f64, crate::batcher::Batch)> {
+    let mut run = |batch: &[Rollout]| -> Result<(f64, crate::train::batcher::Batch)> {
         let started = Instant::now();
         let b =
             build(batch, ctx, feature_dim, lstm_shape, config.a3c.gamma, config.env.clip_rewards, device)?;

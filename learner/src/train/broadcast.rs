@@ -17,7 +17,7 @@ use zenoh::pubsub::Publisher;
 use zenoh::qos::CongestionControl;
 use zenoh::Session;
 
-use crate::net::{net_err, NetError};
+use crate::train::net::{net_err, NetError};
 
 /// The latest encoded weights and their version.
 type Latest = Arc<Mutex<Option<(u64, Arc<Vec<u8>>)>>>;

@@ -82,8 +82,8 @@ mod tests {
     use omt_common::model::Precision;
 
     use super::*;
-    use crate::a3c::taken_log_probs;
-    use crate::metrics::{EpisodeLine, UpdateLine};
+    use crate::train::a3c::taken_log_probs;
+    use crate::train::metrics::{EpisodeLine, UpdateLine};
 
     /// A config file for the tiny room in `dir`: omt with memory 4, two environments, a weights version
     /// per update; `edit` changes it further.
@@ -150,9 +150,12 @@ mod tests {
 
         let run = dir.path().join("run");
         let ckpt = summary.checkpoint.clone().expect("a final checkpoint");
-        let meta = crate::checkpoint::read(&ckpt).unwrap().meta;
+        let meta = crate::train::checkpoint::read(&ckpt).unwrap().meta;
         assert_eq!((meta.frames, meta.updates), (summary.frames, summary.updates));
-        assert!(crate::checkpoint::list(&run).unwrap().len() >= 2, "a periodic and the final checkpoint");
+        assert!(
+            crate::train::checkpoint::list(&run).unwrap().len() >= 2,
+            "a periodic and the final checkpoint"
+        );
         let written: Summary =
             serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).unwrap()).unwrap();
         assert_eq!((written.frames, written.updates), (summary.frames, summary.updates));
