@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# Table I at the medium budget (issue 11): Random, Baseline and OMT-4 trained on the 80 training rooms
+# with the `medium` preset (the quick preset's learning settings, 4M frames, about 90 minutes per method
+# on 2 cores), evaluated on the unseen eval rooms (22-26 of each type), written to docs/results/medium/.
+# Resumable: run it again after a stop and it continues the unfinished training run from its newest
+# checkpoint (the tables harness skips finished runs and evaluations); room builds are incremental.
+#
+#   bash deploy/medium_table.sh            (SEEDS=0 EPISODES=50 METHODS=random,baseline,omt-4 by default)
+#
+# Needs the release binaries (cargo build --release --bins) and deploy/setup.sh's venv.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bin=./target/release
+SEEDS=${SEEDS:-0}
+EPISODES=${EPISODES:-50}
+METHODS=${METHODS:-random,baseline,omt-4}
+OUT=${OUT:-runs/tables-medium}
+for b in omt-sim omt-learner omt-actor; do
+  [ -x "$bin/$b" ] || { echo "missing $bin/$b (fix: cargo build --release --bins)" >&2; exit 1; }
+done
+"$bin/omt-sim" build --scenes train --out data/rooms
+"$bin/omt-sim" build --scenes eval --out data/rooms
+"$bin/omt-learner" tables --config config/medium.toml --methods "$METHODS" --seeds "$SEEDS" \
+  --episodes "$EPISODES" --local-actors 2 --eval-workers 2 --out "$OUT"
+mkdir -p docs/results/medium
+cp "$OUT/tables.md" "$OUT/tables.json" docs/results/medium/
+# Curves of every trained run, named by method and seed.
+for run in "$OUT"/runs/*/; do
+  name=$(basename "$run")
+  "$bin/omt-learner" plot "$run" --out "docs/results/medium/curves_$name.png" --window 1000
+done
+echo "Table I (medium) in docs/results/medium/tables.md"
