@@ -503,7 +503,10 @@ impl Config {
                     progress_reward: 0.1,
                     ..paper.env
                 },
-                a3c: A3cConfig { total_frames: 450_000, ..paper.a3c },
+                // 700k frames: about 11 minutes at 1090 frames/s on 2 cores (at most 14 at 840). Against
+                // 450k, 3 seeds: SPL 17.7 -> 22.4 % on the training rooms and 15.0 -> 17.1 % on val, SR
+                // 38.2 -> 42.7 % and 34.2 -> 33.8 % (docs/training.md "What makes it learn").
+                a3c: A3cConfig { total_frames: 700_000, ..paper.a3c },
                 // The summed batch loss steps like 16 of the reference's updates at once; at the paper's
                 // 7e-4 the quick runs' policy entropy collapsed now and then, at 2e-4 they learn steadily
                 // (docs/training.md).
