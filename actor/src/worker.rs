@@ -47,11 +47,6 @@ pub struct ActorArgs {
     pub max_steps: Option<u64>,
 }
 
-/// Training room names of `config` (all 80 training rooms when `env.rooms` is empty).
-pub fn room_names(config: &Config) -> Vec<String> {
-    config.room_numbers().into_iter().map(|n| format!("FloorPlan{n}")).collect()
-}
-
 /// The current observation of every environment.
 fn frames(envs: &VecEnv, feature_dim: usize) -> Vec<Frame> {
     (0..envs.len())
@@ -199,7 +194,7 @@ struct Environments {
 
 /// The training rooms of `config` as `actor.envs` environments seeded by the run seed and the actor id.
 fn environments(config: &Config, actor_id: u32) -> Result<Environments> {
-    let rooms = room_names(config);
+    let rooms = config.room_names();
     let dataset = Arc::new(Dataset::open(&config.env.dataset_dir, &rooms, None).with_context(|| {
         format!(
             "opening rooms {rooms:?} in {} (fix: build them with `omt-sim build --scenes ...`)",
@@ -239,7 +234,7 @@ impl<L: Link> Actor<L> {
         tracing::info!(
             "actor {actor_id} of run {}: {k} envs over {} rooms, model {} in {}, waiting for weights",
             config.run.id,
-            room_names(config).len(),
+            config.room_names().len(),
             config.model.kind,
             config.actor.precision.name()
         );
@@ -538,7 +533,7 @@ mod tests {
 
     /// Weights `version` of a model as the learner builds it for `config`.
     fn weights(config: &Config, version: u64) -> Weights {
-        let rooms = room_names(config);
+        let rooms = config.room_names();
         let dataset = Dataset::open(&config.env.dataset_dir, &rooms, None).unwrap();
         let scene_seed = dataset.rooms[0].meta.key.scene_seed;
         let model = omt_sim::relations::build_model(

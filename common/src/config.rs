@@ -571,6 +571,11 @@ impl Config {
         self.env.rooms.iter().filter_map(|r| scene_number(r)).collect()
     }
 
+    /// The training rooms' names as the actors open them (`FloorPlan{n}` of [`Config::room_numbers`]).
+    pub fn room_names(&self) -> Vec<String> {
+        self.room_numbers().into_iter().map(|n| format!("FloorPlan{n}")).collect()
+    }
+
     /// Checks every range; `path` names the file in the error.
     pub fn validate(&self, path: &Path) -> Result<(), ConfigError> {
         let bad = |field: &'static str, value: String, fix: &str| {

@@ -20,6 +20,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::action::NUM_ACTIONS;
+use crate::model::weights::{copy_named, FitError};
 use crate::objects::NUM_OBJECTS;
 
 /// Version of the message layout; bump it on any change to a message or to the header.
@@ -891,41 +892,23 @@ impl Weights {
         Ok(Weights { epoch, version, tensors })
     }
 
-    /// Copies every tensor into the variable of the same name in `vs`; the names and shapes must match
-    /// exactly, both ways. Every name and shape is checked before the first copy, so weights that do
-    /// not fit leave the model as it was (a forged message cannot half-overwrite it).
+    /// Copies every tensor into the variable of the same name in `vs` ([`copy_named`]): the names and
+    /// shapes must match exactly, both ways, and every value be finite. All of it is checked before the
+    /// first copy, so weights that do not fit leave the model as it was (a forged message cannot
+    /// half-overwrite it).
     pub fn load_into(&self, vs: &mut tch::nn::VarStore) -> Result<(), WeightsError> {
         let mismatch = |detail: String| WeightsError::Mismatch { version: self.version, detail };
-        let vars = vs.variables();
-        if vars.len() != self.tensors.len() {
-            return Err(mismatch(format!(
-                "{} tensors received, the model has {}",
-                self.tensors.len(),
-                vars.len()
-            )));
-        }
-        let shape_of = |nt: &NamedTensor| nt.shape.iter().map(|&d| d as i64).collect::<Vec<i64>>();
+        let mut tensors = Vec::with_capacity(self.tensors.len());
         for nt in &self.tensors {
-            let Some(var) = vars.get(&nt.name) else {
-                return Err(mismatch(format!("the model has no variable {:?}", nt.name)));
-            };
-            if var.size() != shape_of(nt) {
-                return Err(mismatch(format!(
-                    "{:?} is {:?} here, {:?} received",
-                    nt.name,
-                    var.size(),
-                    shape_of(nt)
-                )));
-            }
+            let shape: Vec<i64> = nt.shape.iter().map(|&d| d as i64).collect();
+            let t = tch::Tensor::from_slice(&nt.data).f_reshape(&shape).map_err(|_| {
+                mismatch(format!("{:?} holds {} values, not a {shape:?} tensor", nt.name, nt.data.len()))
+            })?;
+            tensors.push((nt.name.clone(), t));
         }
-        tch::no_grad(|| {
-            for nt in &self.tensors {
-                let Some(var) = vars.get(&nt.name) else { continue };
-                let src = tch::Tensor::from_slice(&nt.data).reshape(shape_of(nt));
-                let mut var = var.shallow_clone();
-                var.f_copy_(&src)?;
-            }
-            Ok(())
+        copy_named(vs, &tensors).map_err(|e| match e {
+            FitError::Tensor { source, .. } => WeightsError::Tch(source),
+            e => mismatch(e.to_string()),
         })
     }
 }

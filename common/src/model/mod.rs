@@ -80,6 +80,14 @@ pub enum ModelError {
         /// The file's shape.
         found: Vec<i64>,
     },
+    /// A tensor holds a NaN or an infinity.
+    #[error(
+        "weights tensor {name} holds a NaN or infinite value; load weights of a run that did not diverge"
+    )]
+    NonFiniteTensor {
+        /// Variable name.
+        name: String,
+    },
     /// A tensor is not f32.
     #[error("weights tensor {name} is {found}, expected F32; export with Model::export_weights")]
     TensorDtype {

@@ -5,7 +5,7 @@
 //! `load_state_dict(safetensors.torch.load_file(path))`; renaming a variable is a format change
 //! (the round-trip tests in `model` guard the names).
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use tch::nn::VarStore;
@@ -51,37 +51,148 @@ pub fn read_metadata(bytes: &[u8]) -> Result<HashMap<String, String>, ModelError
     Ok(meta.metadata().clone().unwrap_or_default())
 }
 
-/// Copies the tensors of safetensors `bytes` into the variables of `vs`. Every variable must be
-/// present with its shape and dtype f32, and no tensor may be left over; nothing is written
-/// unless all of them match.
+/// Copies the tensors of safetensors `bytes` into the variables of `vs` ([`copy_named`]). Every
+/// variable must be present with its shape and dtype f32, and no tensor may be left over; nothing is
+/// written unless all of them match.
 pub fn import_safetensors(vs: &VarStore, bytes: &[u8]) -> Result<(), ModelError> {
     let file = SafeTensors::deserialize(bytes)
         .map_err(|e| ModelError::CorruptWeights { reason: format!("{e:?}") })?;
-    let vars = vs.variables();
-    let mut names: Vec<&String> = vars.keys().collect();
+    let mut names = file.names();
     names.sort();
     let mut loaded = Vec::with_capacity(names.len());
     for name in names {
-        let view = file.tensor(name).map_err(|_| ModelError::MissingTensor { name: name.clone() })?;
-        let expected: Vec<i64> = vars[name].size();
-        let found: Vec<i64> = view.shape().iter().map(|&d| d as i64).collect();
-        if found != expected {
-            return Err(ModelError::TensorShape { name: name.clone(), expected, found });
-        }
+        let view = file.tensor(name).map_err(|e| ModelError::CorruptWeights { reason: format!("{e:?}") })?;
         if view.dtype() != Dtype::F32 {
             return Err(ModelError::TensorDtype { name: name.clone(), found: format!("{:?}", view.dtype()) });
         }
+        let shape: Vec<i64> = view.shape().iter().map(|&d| d as i64).collect();
         let data: Vec<f32> =
             view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-        loaded.push((name.clone(), Tensor::from_slice(&data).view(found.as_slice())));
+        loaded.push((name.clone(), Tensor::from_slice(&data).view(shape.as_slice())));
     }
-    if let Some(extra) = file.names().into_iter().find(|n| !vars.contains_key(n.as_str())) {
-        return Err(ModelError::UnexpectedTensor { name: extra.clone() });
+    copy_named(vs, &loaded).map_err(|e| match e {
+        FitError::Missing(name) => ModelError::MissingTensor { name },
+        FitError::Unknown(name) | FitError::Duplicate(name) => ModelError::UnexpectedTensor { name },
+        FitError::Shape { name, expected, found } => ModelError::TensorShape { name, expected, found },
+        FitError::NonFinite(name) => ModelError::NonFiniteTensor { name },
+        FitError::Tensor { source, .. } => ModelError::Torch(source),
+    })
+}
+
+/// Why named tensors do not fit the variables of a model ([`copy_named`]).
+#[derive(Debug, thiserror::Error)]
+pub enum FitError {
+    /// A tensor's name is no variable of the model.
+    #[error("the model has no variable {0:?}")]
+    Unknown(String),
+    /// A name is given twice.
+    #[error("{0:?} is given twice")]
+    Duplicate(String),
+    /// A variable of the model is not given.
+    #[error("the model's variable {0:?} is not given")]
+    Missing(String),
+    /// A tensor's shape differs from its variable's.
+    #[error("{name:?} is {expected:?} in the model, {found:?} given")]
+    Shape {
+        /// Variable name.
+        name: String,
+        /// The model's shape.
+        expected: Vec<i64>,
+        /// The given tensor's shape.
+        found: Vec<i64>,
+    },
+    /// A tensor holds a NaN or an infinity.
+    #[error("{0:?} holds a NaN or infinite value")]
+    NonFinite(String),
+    /// The copy itself failed.
+    #[error("copying {name:?}: {source}")]
+    Tensor {
+        /// Variable name.
+        name: String,
+        /// libtorch's error.
+        source: tch::TchError,
+    },
+}
+
+/// Copies each `(name, tensor)` into the variable of that name in `vs`: the one function through which
+/// weights messages, checkpoints and safetensors files reach a model. Every variable must be given
+/// exactly once, with its shape and finite values, and no other name; all of it is checked before the
+/// first copy, so tensors that do not fit (another network, a forged message) leave the model as it
+/// was. Tensors may be on any device and of any float kind; they are copied to the variable's.
+pub fn copy_named(vs: &VarStore, tensors: &[(String, Tensor)]) -> Result<(), FitError> {
+    let vars = vs.variables();
+    let mut seen = HashSet::with_capacity(tensors.len());
+    let mut pairs = Vec::with_capacity(tensors.len());
+    for (name, t) in tensors {
+        let Some(var) = vars.get(name) else { return Err(FitError::Unknown(name.clone())) };
+        if !seen.insert(name.as_str()) {
+            return Err(FitError::Duplicate(name.clone()));
+        }
+        if var.size() != t.size() {
+            return Err(FitError::Shape { name: name.clone(), expected: var.size(), found: t.size() });
+        }
+        let finite = t
+            .f_isfinite()
+            .and_then(|f| f.f_all())
+            .and_then(|a| bool::try_from(&a))
+            .map_err(|source| FitError::Tensor { name: name.clone(), source })?;
+        if !finite {
+            return Err(FitError::NonFinite(name.clone()));
+        }
+        pairs.push((name, var.shallow_clone(), t));
+    }
+    let mut names: Vec<&String> = vars.keys().collect();
+    names.sort();
+    if let Some(missing) = names.into_iter().find(|n| !seen.contains(n.as_str())) {
+        return Err(FitError::Missing(missing.clone()));
     }
     tch::no_grad(|| {
-        for (name, t) in &loaded {
-            vars[name].shallow_clone().copy_(&t.to_device(vars[name].device()));
+        for (name, mut var, t) in pairs {
+            var.f_copy_(t).map_err(|source| FitError::Tensor { name: name.clone(), source })?;
         }
-    });
-    Ok(())
+        Ok(())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn store() -> VarStore {
+        let vs = VarStore::new(Device::Cpu);
+        let root = vs.root();
+        let _ = root.zeros("a", &[2, 3]);
+        let _ = root.zeros("b", &[4]);
+        vs
+    }
+
+    fn given(a: Tensor, b: Tensor) -> Vec<(String, Tensor)> {
+        vec![("a".to_owned(), a), ("b".to_owned(), b)]
+    }
+
+    #[test]
+    fn copy_named_checks_everything_before_the_first_copy() {
+        let vs = store();
+        let ones = || Tensor::ones([2, 3], (Kind::Float, Device::Cpu));
+        let b = || Tensor::ones([4], (Kind::Float, Device::Cpu));
+        let nan_b = Tensor::from_slice(&[1.0f32, f32::NAN, 1.0, 1.0]);
+        let cases: Vec<(Vec<(String, Tensor)>, &str)> = vec![
+            (given(ones(), nan_b), "NaN"),
+            (given(ones(), Tensor::ones([5], (Kind::Float, Device::Cpu))), "[4] in the model, [5] given"),
+            (vec![("a".to_owned(), ones())], "\"b\" is not given"),
+            (vec![("a".to_owned(), ones()), ("a".to_owned(), ones())], "given twice"),
+            (
+                vec![("a".to_owned(), ones()), ("b".to_owned(), b()), ("c".to_owned(), b())],
+                "no variable \"c\"",
+            ),
+        ];
+        for (tensors, says) in cases {
+            let e = copy_named(&vs, &tensors).unwrap_err().to_string();
+            assert!(e.contains(says), "{e}");
+            let a = &vs.variables()["a"];
+            assert_eq!(a.abs().sum(Kind::Float).double_value(&[]), 0.0, "nothing written: {e}");
+        }
+        copy_named(&vs, &given(ones() * 2, b())).unwrap();
+        assert_eq!(vs.variables()["a"].sum(Kind::Float).double_value(&[]), 12.0);
+    }
 }

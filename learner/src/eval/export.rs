@@ -134,7 +134,7 @@ fn resolve_feature_dim(
         (None, Some(given)) if given > 0 => Ok(given),
         (None, Some(_)) => bail!("--feature-dim must be at least 1"),
         (None, None) => {
-            let room = config.room_numbers().first().map(|n| format!("FloorPlan{n}"));
+            let room = config.room_names().into_iter().next();
             let meta = room
                 .as_deref()
                 .map(|r| omt_sim::dataset::room_path(&config.env.dataset_dir, r))

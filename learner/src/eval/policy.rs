@@ -11,6 +11,7 @@ use std::str::FromStr;
 
 use anyhow::{bail, Context, Result};
 use omt_common::config::Config;
+use omt_common::model::weights::copy_named;
 use omt_common::model::{Model, ModelKind};
 use tch::Device;
 
@@ -98,38 +99,16 @@ pub fn read_checkpoint(path: &Path) -> Result<LoadedCheckpoint> {
     })
 }
 
-/// Copies `tensors` into the variables of `model`; every name and shape must match.
+/// Copies `tensors` into the variables of `model` ([`copy_named`]: every name and shape must match,
+/// every value be finite).
 pub fn restore(model: &mut Model, tensors: &[(String, tch::Tensor)], path: &Path) -> Result<()> {
-    let vars = model.var_store().variables();
-    let fd = model.feature_dim();
-    let fix = format!(
-        "the checkpoint was written for another network or feature size; this {} expects {fd}-d scene features: evaluate on rooms built with the training run's encoder",
-        model.config().kind
-    );
-    if vars.len() != tensors.len() {
-        bail!(
-            "checkpoint {}: {} model tensors, the network has {} ({fix})",
+    copy_named(model.var_store(), tensors).map_err(|e| {
+        anyhow::anyhow!(
+            "checkpoint {}: {e} (the checkpoint was written for another network or feature size; this {} expects {}-d scene features: evaluate on rooms built with the training run's encoder)",
             path.display(),
-            tensors.len(),
-            vars.len()
-        );
-    }
-    tch::no_grad(|| -> Result<()> {
-        for (name, saved) in tensors {
-            let var = vars.get(name).with_context(|| {
-                format!("checkpoint {}: the network has no variable {name} ({fix})", path.display())
-            })?;
-            if var.size() != saved.size() {
-                bail!(
-                    "checkpoint {}: {name} is {:?} in the checkpoint, {:?} in the network ({fix})",
-                    path.display(),
-                    saved.size(),
-                    var.size()
-                );
-            }
-            var.shallow_clone().f_copy_(saved).with_context(|| format!("copying {name}"))?;
-        }
-        Ok(())
+            model.config().kind,
+            model.feature_dim()
+        )
     })?;
     model.weights_changed();
     Ok(())

@@ -18,6 +18,7 @@ use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use omt_common::model::weights::{copy_named, FitError};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
@@ -252,8 +253,9 @@ impl Checkpoint {
         Checkpoint { meta, model, optimizer }
     }
 
-    /// Copies the model tensors into the variables of `vs` and the square averages into `opt`; names and
-    /// shapes must match exactly (`path` names the checkpoint in the error).
+    /// Copies the model tensors into the variables of `vs` ([`copy_named`]: names and shapes must match
+    /// exactly, values be finite, nothing is written unless all fit) and the square averages into `opt`
+    /// (`path` names the checkpoint in the error).
     pub fn restore(
         &self,
         path: &Path,
@@ -264,33 +266,11 @@ impl Checkpoint {
             path: path.to_owned(),
             detail: format!("{detail}; it was written for another [model] config"),
         };
-        let vars = vs.variables();
-        if vars.len() != self.model.len() {
-            return Err(mismatch(format!(
-                "{} model tensors, the model has {}",
-                self.model.len(),
-                vars.len()
-            )));
-        }
-        tch::no_grad(|| {
-            for (name, saved) in &self.model {
-                let var =
-                    vars.get(name).ok_or_else(|| mismatch(format!("the model has no variable {name}")))?;
-                if var.size() != saved.size() {
-                    return Err(mismatch(format!(
-                        "{name} is {:?} here, {:?} saved",
-                        var.size(),
-                        saved.size()
-                    )));
-                }
-                let mut var = var.shallow_clone();
-                var.f_copy_(saved).map_err(|source| CheckpointError::Tensor {
-                    path: path.to_owned(),
-                    name: name.clone(),
-                    source,
-                })?;
+        copy_named(vs, &self.model).map_err(|e| match e {
+            FitError::Tensor { name, source } => {
+                CheckpointError::Tensor { path: path.to_owned(), name, source }
             }
-            Ok(())
+            e => mismatch(e.to_string()),
         })?;
         opt.load_state(&self.optimizer).map_err(|e| mismatch(e.0))
     }

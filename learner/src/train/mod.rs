@@ -239,7 +239,7 @@ fn run_folder(config: &Config, args: &TrainArgs) -> Result<PathBuf> {
 /// The learner's network for `config`, on `learner.device`, seeded by `run.seed`, with the feature size
 /// and scene seed of the first training room's dataset. Returns it with its feature size and device.
 pub(crate) fn learner_model(config: &Config) -> Result<(Model, usize, Device)> {
-    let rooms = omt_actor_rooms(config);
+    let rooms = config.room_names();
     let first = rooms.first().context("no training rooms in env.rooms")?;
     let meta_path = omt_sim::dataset::room_path(&config.env.dataset_dir, first);
     let key = omt_sim::dataset::read_meta(&meta_path)
@@ -1099,11 +1099,6 @@ pub(crate) fn diverged_is_an_error(summary: Summary) -> Result<Summary> {
         );
     }
     Ok(summary)
-}
-
-/// Training room names (all 80 training rooms when `env.rooms` is empty), as the actors open them.
-fn omt_actor_rooms(config: &Config) -> Vec<String> {
-    config.room_numbers().into_iter().map(|n| format!("FloorPlan{n}")).collect()
 }
 
 #[cfg(test)]
