@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+use crate::device::DeviceChoice;
 use crate::model::{self, ModelConfig};
 use crate::objects::{split_of, Split};
 use crate::wire::{bounds, check_run_id, Limits, Precision};
@@ -268,7 +269,7 @@ pub struct LearnerConfig {
     /// Checkpoints kept in the run folder (older ones are deleted).
     pub keep_checkpoints: usize,
     /// "auto" (CUDA when present, else CPU), "cpu" or "cuda".
-    pub device: String,
+    pub device: DeviceChoice,
     /// Flow control: when this many accepted rollouts wait in the learner's queue, its heartbeat asks the
     /// actors to pause until half of them are trained on (`docs/protocol.md`); 0 turns it off.
     pub max_backlog_rollouts: usize,
@@ -295,7 +296,7 @@ impl Default for LearnerConfig {
             weights_mb_per_s: 100.0,
             checkpoint_every_updates: 1000,
             keep_checkpoints: 2,
-            device: "auto".into(),
+            device: DeviceChoice::Auto,
             max_backlog_rollouts: 64,
             heartbeat_interval_ms: 100,
             max_nonfinite_updates: 10,
@@ -364,7 +365,7 @@ pub struct Endpoints {
 #[serde(deny_unknown_fields, default)]
 pub struct ZenohConfig {
     /// Zenoh mode of every omt session: "peer" or "client" ("client" needs a router among `connect`).
-    pub mode: String,
+    pub mode: ZenohMode,
     /// Endpoints of the learner (it listens; actors connect to it).
     pub learner: Endpoints,
     /// Endpoints of each actor.
@@ -383,7 +384,7 @@ pub struct ZenohConfig {
 impl Default for ZenohConfig {
     fn default() -> Self {
         ZenohConfig {
-            mode: "peer".into(),
+            mode: ZenohMode::Peer,
             learner: Endpoints { connect: Vec::new(), listen: vec!["tcp/127.0.0.1:7447".into()] },
             actor: Endpoints { connect: vec!["tcp/127.0.0.1:7447".into()], listen: Vec::new() },
             multicast_scouting: false,
@@ -392,6 +393,17 @@ impl Default for ZenohConfig {
             max_message_bytes: 256 << 20,
         }
     }
+}
+
+/// The Zenoh mode of a session (`zenoh.mode`), written as Zenoh spells it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ZenohMode {
+    /// Sessions talk to each other directly.
+    #[default]
+    Peer,
+    /// Sessions talk through a Zenoh router, which must be among the `connect` endpoints.
+    Client,
 }
 
 /// Which side of the wire a Zenoh session is for.
@@ -739,9 +751,6 @@ impl Config {
         if l.keep_checkpoints == 0 {
             return bad("learner.keep_checkpoints", "0".into(), "keep at least 1 checkpoint");
         }
-        if !["auto", "cpu", "cuda"].contains(&l.device.as_str()) {
-            return bad("learner.device", format!("{:?}", l.device), "use \"auto\", \"cpu\" or \"cuda\"");
-        }
         let ac = &self.actor;
         if !(1..=256).contains(&ac.threads) {
             return bad("actor.threads", ac.threads.to_string(), "use 1 to 256 threads");
@@ -760,9 +769,6 @@ impl Config {
             return bad("actor.weights_query_timeout_ms", "0".into(), "use positive intervals");
         }
         let z = &self.zenoh;
-        if !["peer", "client"].contains(&z.mode.as_str()) {
-            return bad("zenoh.mode", format!("{:?}", z.mode), "use \"peer\" or \"client\"");
-        }
         for (field, ep) in [("zenoh.learner", &z.learner), ("zenoh.actor", &z.actor)] {
             if let Some(e) = ep.connect.iter().chain(&ep.listen).find(|e| !e.contains('/')) {
                 return bad(
@@ -942,6 +948,20 @@ mod tests {
         }
         let c = Config::from_toml("[learner]\nprecision = \"bf16\"\n", Path::new("m.toml")).unwrap();
         assert_eq!((c.learner.precision, c.actor.precision), (model::Precision::Bf16, model::Precision::F32));
+        for (text, value) in
+            [("[learner]\ndevice = \"gpu\"\n", "gpu"), ("[zenoh]\nmode = \"router\"\n", "router")]
+        {
+            let e = Config::from_toml(text, Path::new("m.toml")).unwrap_err().to_string();
+            assert!(e.contains("m.toml") && e.contains(value) && e.contains("expected"), "{e}");
+        }
+        let c = Config::from_toml(
+            "[learner]\ndevice = \"cuda\"\n[zenoh]\nmode = \"client\"\n",
+            Path::new("m.toml"),
+        )
+        .unwrap();
+        assert_eq!((c.learner.device, c.zenoh.mode), (DeviceChoice::Cuda, ZenohMode::Client));
+        let session: serde_json::Value = serde_json::from_str(&c.zenoh.session_json(Role::Actor)).unwrap();
+        assert_eq!(session["mode"], "client", "Zenoh's spelling");
         let e = Config::load(Path::new("/nonexistent/omt.toml")).unwrap_err().to_string();
         assert!(e.contains("/nonexistent/omt.toml") && e.contains("--config"), "{e}");
     }

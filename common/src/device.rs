@@ -5,8 +5,61 @@
 //! (`common/build.rs`). So every process logs the device it uses, and a process that could compute on
 //! a GPU warns when the machine has NVIDIA GPUs that libtorch cannot use, with the fix.
 
+use std::fmt;
 use std::path::Path;
+use std::str::FromStr;
+
+use serde::{Deserialize, Serialize};
 use tch::Device;
+
+/// Where a process computes: `learner.device` in the config, `--device` of `omt-learner eval` and
+/// `omt-sim build`, and the scene encoder's device. Written `"auto"`, `"cpu"` or `"cuda"`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DeviceChoice {
+    /// CUDA when libtorch sees a device, else the CPU.
+    #[default]
+    Auto,
+    /// The CPU.
+    Cpu,
+    /// The first CUDA device; an error naming the fix when there is none.
+    Cuda,
+}
+
+impl DeviceChoice {
+    /// The libtorch device this choice means on this machine.
+    pub fn resolve(self) -> Result<Device, DeviceError> {
+        resolve_with(self, &CudaStatus::probe())
+    }
+
+    /// The choice as written in configs and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            DeviceChoice::Auto => "auto",
+            DeviceChoice::Cpu => "cpu",
+            DeviceChoice::Cuda => "cuda",
+        }
+    }
+}
+
+impl fmt::Display for DeviceChoice {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for DeviceChoice {
+    type Err = DeviceError;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "auto" => Ok(DeviceChoice::Auto),
+            "cpu" => Ok(DeviceChoice::Cpu),
+            "cuda" => Ok(DeviceChoice::Cuda),
+            other => Err(DeviceError::Unknown(other.to_owned())),
+        }
+    }
+}
 
 /// A device name that cannot be used here.
 #[derive(Debug, thiserror::Error)]
@@ -80,19 +133,12 @@ impl CudaStatus {
     }
 }
 
-/// Parses `auto` (CUDA when libtorch sees a device, else the CPU), `cpu` or `cuda` (the first CUDA
-/// device, an error naming the fix when there is none).
-pub fn resolve(name: &str) -> Result<Device, DeviceError> {
-    resolve_with(name, &CudaStatus::probe())
-}
-
-fn resolve_with(name: &str, status: &CudaStatus) -> Result<Device, DeviceError> {
-    match name {
-        "cpu" => Ok(Device::Cpu),
-        "auto" if status.devices > 0 => Ok(Device::Cuda(0)),
-        "auto" => Ok(Device::Cpu),
-        "cuda" if status.devices > 0 => Ok(Device::Cuda(0)),
-        "cuda" => Err(match status.problem() {
+fn resolve_with(choice: DeviceChoice, status: &CudaStatus) -> Result<Device, DeviceError> {
+    match choice {
+        DeviceChoice::Cpu => Ok(Device::Cpu),
+        DeviceChoice::Auto | DeviceChoice::Cuda if status.devices > 0 => Ok(Device::Cuda(0)),
+        DeviceChoice::Auto => Ok(Device::Cpu),
+        DeviceChoice::Cuda => Err(match status.problem() {
             Some((why, fix)) => DeviceError::NoCuda { why, fix },
             None => DeviceError::NoCuda {
                 why: "libtorch sees no CUDA device and the machine lists no NVIDIA GPU".to_owned(),
@@ -100,7 +146,6 @@ fn resolve_with(name: &str, status: &CudaStatus) -> Result<Device, DeviceError> 
                     .to_owned(),
             },
         }),
-        other => Err(DeviceError::Unknown(other.to_owned())),
     }
 }
 
@@ -179,16 +224,21 @@ mod tests {
     #[test]
     fn names_resolve_to_what_the_machine_offers() {
         let gpu = CudaStatus { gpus: 1, linked: true, devices: 1 };
-        assert_eq!(resolve_with("cpu", &gpu).unwrap(), Device::Cpu);
-        assert_eq!(resolve_with("auto", &gpu).unwrap(), Device::Cuda(0));
-        assert_eq!(resolve_with("cuda", &gpu).unwrap(), Device::Cuda(0));
-        assert_eq!(resolve_with("auto", &NONE).unwrap(), Device::Cpu);
-        let e = resolve_with("cuda", &CudaStatus { gpus: 1, ..NONE }).unwrap_err().to_string();
+        let at = |name: &str, status: &CudaStatus| resolve_with(name.parse()?, status);
+        assert_eq!(at("cpu", &gpu).unwrap(), Device::Cpu);
+        assert_eq!(at("auto", &gpu).unwrap(), Device::Cuda(0));
+        assert_eq!(at("cuda", &gpu).unwrap(), Device::Cuda(0));
+        assert_eq!(at("auto", &NONE).unwrap(), Device::Cpu);
+        let e = at("cuda", &CudaStatus { gpus: 1, ..NONE }).unwrap_err().to_string();
         assert!(e.contains("\"cuda\"") && e.contains("OMT_CUDA=1") && e.contains("\"cpu\""), "{e}");
-        let e = resolve_with("cuda", &NONE).unwrap_err().to_string();
+        let e = at("cuda", &NONE).unwrap_err().to_string();
         assert!(e.contains("no NVIDIA GPU"), "{e}");
-        let e = resolve_with("gpu", &NONE).unwrap_err().to_string();
+        let e = at("gpu", &NONE).unwrap_err().to_string();
         assert!(e.contains("\"gpu\"") && e.contains("\"auto\""), "{e}");
+        for c in [DeviceChoice::Auto, DeviceChoice::Cpu, DeviceChoice::Cuda] {
+            assert_eq!(c.to_string().parse::<DeviceChoice>().unwrap(), c);
+            assert_eq!(serde_json::to_string(&c).unwrap(), format!("\"{c}\""), "the config's spelling");
+        }
     }
 
     #[test]

@@ -185,7 +185,7 @@ struct EvalCli {
     /// Where the network runs: cpu (default), cuda (an error naming the fix if libtorch sees no CUDA
     /// device) or auto. Every worker uses it.
     #[arg(long, default_value = "cpu")]
-    device: String,
+    device: omt_common::device::DeviceChoice,
     /// Output folder (default: eval/ in the checkpoint's run folder, or <run.dir>/eval__<kind>__<seed>).
     #[arg(long)]
     out: Option<PathBuf>,

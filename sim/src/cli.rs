@@ -11,6 +11,7 @@ use crate::task::{object_grid, TaskConfig, GRID};
 use crate::world::{AgentState, World};
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
+use omt_common::device::DeviceChoice;
 use omt_common::objects::{object_id, split_of, RoomType, Split, OBJECT_NAMES};
 use omt_common::wordvec::WordVectors;
 use std::path::PathBuf;
@@ -80,7 +81,7 @@ struct BuildArgs {
     workers: usize,
     /// Where the encoder runs: cpu (default), cuda (an error if libtorch sees no CUDA device) or auto.
     #[arg(long, default_value = "cpu")]
-    device: String,
+    device: DeviceChoice,
     /// Rebuild rooms even when their file is up to date.
     #[arg(long)]
     force: bool,
@@ -373,7 +374,7 @@ fn stats(a: StatsArgs) -> Result<()> {
 fn build(a: BuildArgs) -> Result<()> {
     use crate::builder::{build, BuildOptions};
     use crate::dataset::FeaturePrecision;
-    use crate::encoder::{DeviceChoice, EncoderConfig, EncoderKind};
+    use crate::encoder::{EncoderConfig, EncoderKind};
     let scenes = select_scenes(&a.scenes)?;
     if !(a.visibility_distance.is_finite() && a.visibility_distance > 0.0 && a.visibility_distance <= 100.0) {
         bail!(
@@ -398,9 +399,9 @@ fn build(a: BuildArgs) -> Result<()> {
         encoder.input_size = parse_input_size(size)?;
     }
     // Resolved here first: its error names the fix (an OMT_CUDA=1 build, or cpu).
-    let device = omt_common::device::resolve(&a.device).context("--device")?;
+    let device = a.device.resolve().context("--device")?;
     encoder.device = if device == tch::Device::Cpu { DeviceChoice::Cpu } else { DeviceChoice::Cuda };
-    omt_common::device::log_device("omt-sim build", device, a.device != "cpu");
+    omt_common::device::log_device("omt-sim build", device, a.device != DeviceChoice::Cpu);
     let opts = BuildOptions {
         out: a.out.clone(),
         scene_seed: a.seed,

@@ -32,6 +32,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use omt_common::config::Config;
+use omt_common::device::DeviceChoice;
 use omt_common::model::Model;
 use omt_sim::offline::Dataset;
 use omt_sim::task::TaskConfig;
@@ -70,8 +71,8 @@ pub struct EvalArgs {
     pub greedy: bool,
     /// Dropout on while acting (the reference's behaviour; not deterministic across --workers/--envs).
     pub dropout: bool,
-    /// Where the network runs: `cpu`, `cuda` or `auto` ([`omt_common::device::resolve`]).
-    pub device: String,
+    /// Where the network runs: `cpu`, `cuda` or `auto`.
+    pub device: DeviceChoice,
     /// Output folder (default: `eval/` in the checkpoint's run folder, or `<run.dir>/eval__<kind>__<seed>`).
     pub out: Option<PathBuf>,
     /// The executable that `--workers` starts (default: this one).
@@ -92,7 +93,7 @@ impl Default for EvalArgs {
             envs: 16,
             greedy: false,
             dropout: false,
-            device: "cpu".into(),
+            device: DeviceChoice::Cpu,
             out: None,
             exe: None,
         }
@@ -299,10 +300,9 @@ pub fn prepare(args: &EvalArgs) -> Result<Prepared> {
         .map(|p| Config::load(p).with_context(|| format!("--config {}", p.display())))
         .transpose()?;
     let scenes = resolve_scenes(&args.scenes)?;
-    let device =
-        omt_common::device::resolve(&args.device).with_context(|| format!("--device {}", args.device))?;
+    let device = args.device.resolve().with_context(|| format!("--device {}", args.device))?;
     // A warning about unreachable GPUs only when the user asked for a GPU-capable choice.
-    omt_common::device::log_device("eval", device, args.device != "cpu");
+    omt_common::device::log_device("eval", device, args.device != DeviceChoice::Cpu);
     let LoadedPolicy { model, config, dataset, checkpoint } =
         load_policy(&args.source, config, args.dataset.as_deref(), &scenes, args.seed, device)?;
     let task = eval_task(&config, &dataset)?;
@@ -381,7 +381,7 @@ fn worker_args(args: &EvalArgs, shard: usize, shards: usize) -> Vec<OsString> {
     if args.dropout {
         v.push("--dropout".into());
     }
-    v.extend(["--device".into(), args.device.clone().into()]);
+    v.extend(["--device".into(), args.device.name().into()]);
     v
 }
 

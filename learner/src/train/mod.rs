@@ -251,7 +251,7 @@ pub(crate) fn learner_model(config: &Config) -> Result<(Model, usize, Device)> {
             )
         })?
         .key;
-    let dev = omt_common::device::resolve(&config.learner.device).context("learner.device")?;
+    let dev = config.learner.device.resolve().context("learner.device")?;
     omt_common::device::log_device("learner", dev, true);
     tch::manual_seed(config.run.seed as i64);
     let mut model =

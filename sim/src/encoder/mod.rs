@@ -16,6 +16,7 @@ mod resnet;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
+use omt_common::device::{DeviceChoice, DeviceError};
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
@@ -91,9 +92,9 @@ pub enum EncoderError {
          safetensors as docs/encoder.md describes and pass its path"
     )]
     NoResNetWeights,
-    /// CUDA was asked for but libtorch sees no GPU.
-    #[error("encoder device `cuda` was requested but no CUDA device is available; use `cpu` or `auto`")]
-    NoCuda,
+    /// The device asked for is not on this machine.
+    #[error("encoder: {0}")]
+    Device(#[from] DeviceError),
     /// An image's buffer does not match its size.
     #[error("image of {width}x{height} has {len} bytes, expected {expected} (RGB u8, row-major, HxWx3)")]
     BadImage {
@@ -214,31 +215,6 @@ impl EncoderKind {
         match self {
             EncoderKind::EfficientNetLite0 => "rgb u8 -> (x - 127) / 128",
             EncoderKind::ResNet50 => "rgb u8 -> (x / 255 - [0.485, 0.456, 0.406]) / [0.229, 0.224, 0.225]",
-        }
-    }
-}
-
-/// Where the encoder runs.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum DeviceChoice {
-    /// The CPU (default: dataset builds run on the actors' machines).
-    #[default]
-    Cpu,
-    /// The first CUDA device; an error if there is none.
-    Cuda,
-    /// CUDA if available, else the CPU.
-    Auto,
-}
-
-impl DeviceChoice {
-    /// The libtorch device this choice means on this machine.
-    pub fn resolve(self) -> Result<Device, EncoderError> {
-        match self {
-            DeviceChoice::Cpu => Ok(Device::Cpu),
-            DeviceChoice::Cuda if tch::Cuda::is_available() => Ok(Device::Cuda(0)),
-            DeviceChoice::Cuda => Err(EncoderError::NoCuda),
-            DeviceChoice::Auto => Ok(Device::cuda_if_available()),
         }
     }
 }
@@ -607,7 +583,7 @@ mod tests {
             assert_eq!(DeviceChoice::Auto.resolve().unwrap(), Device::Cuda(0));
         } else {
             let err = DeviceChoice::Cuda.resolve().unwrap_err().to_string();
-            assert!(err.contains("no CUDA device") && err.contains("`cpu`"), "{err}");
+            assert!(err.contains("no CUDA device") && err.contains("\"cpu\""), "{err}");
             assert_eq!(DeviceChoice::Auto.resolve().unwrap(), Device::Cpu);
         }
     }
