@@ -11,8 +11,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use omt_common::config::{Config, EnvConfig};
+use omt_common::dims::shape::WORD_DIM;
 use omt_common::model::sp::SceneGraph;
-use omt_common::model::{weights, ActOptions, Model, ModelConfig, ModelKind, Observations, WORD_DIM};
+use omt_common::model::{weights, ActOptions, Model, ModelConfig, ModelKind, Observations};
 use omt_common::objects::NUM_OBJECTS;
 use omt_learner::train::checkpoint::{self, Checkpoint, Meta};
 use omt_learner::train::rmsprop::RmsProp;

@@ -5,10 +5,9 @@
 
 use omt_actor::rollout::{Frame, RolloutBuilder, StepRecord};
 use omt_common::config::A3cConfig;
+use omt_common::dims::{GRID_CELLS, WORD_DIM};
 use omt_common::model::{Model, ModelConfig, ModelKind};
-use omt_common::wire::{
-    Codec, EpisodeSummary, Limits, ModelFit, Precision, Rollout, Target, Weights, GRID_CELLS, WORD_DIM,
-};
+use omt_common::wire::{Codec, EpisodeSummary, Limits, ModelFit, Precision, Rollout, Target, Weights};
 use omt_learner::train::accounting::{Counters, Verdict};
 use omt_learner::train::batcher::build;
 use omt_learner::train::rmsprop::RmsProp;

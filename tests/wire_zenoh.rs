@@ -10,9 +10,10 @@ use std::time::Duration;
 
 use omt_actor::net::{Backoff, FlowSignal, MessagePublisher, WeightSource};
 use omt_common::config::ZenohConfig;
+use omt_common::dims::{GRID_CELLS, WORD_DIM};
 use omt_common::wire::{
     keys, Codec, Floats, Limits, ModelFit, NamedTensor, Precision, Rollout, Sender, Stats, Steps, Target,
-    Weights, WeightsError, GRID_CELLS, WORD_DIM,
+    Weights, WeightsError,
 };
 use omt_learner::train::accounting::{Counters, Verdict};
 use omt_learner::train::broadcast::{BackgroundPublisher, Broadcaster};

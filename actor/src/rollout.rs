@@ -178,7 +178,8 @@ impl RolloutBuilder {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use omt_common::wire::{Codec, Limits, GRID_CELLS, WORD_DIM};
+    use omt_common::dims::{GRID_CELLS, WORD_DIM};
+    use omt_common::wire::{Codec, Limits};
 
     fn frame(i: usize) -> Frame {
         Frame { feature: vec![i as f32; 2], grid: vec![0.0; GRID_CELLS] }

@@ -20,10 +20,10 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use omt_common::action::{Action, NUM_ACTIONS};
 use omt_common::config::Config;
+use omt_common::dims::{GRID_CELLS, WORD_DIM};
 use omt_common::model::{ActOptions, ActorState, Model, ModelKind, Observations};
 use omt_common::wire::{
     check_run_id, Codec, EpisodeSummary, RecurrentState, Sender, Stats, Target, Weights, WeightsError,
-    GRID_CELLS, WORD_DIM,
 };
 use omt_sim::offline::{Dataset, VecEnv};
 use omt_sim::task::TaskConfig;

@@ -8,6 +8,7 @@ pub mod action;
 pub mod cli;
 pub mod config;
 pub mod device;
+pub mod dims;
 pub mod model;
 pub mod objects;
 pub mod osm;

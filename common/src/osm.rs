@@ -10,8 +10,7 @@
 
 use tch::{Device, Kind, Tensor};
 
-/// Side of the object context grid (16 x 16 cells, row-major `[y][x]`).
-pub const GRID_SIDE: i64 = 16;
+use crate::dims::shape::GRID_SIDE;
 
 /// Errors of the memory: each names the input at fault and how to fix it.
 #[derive(Debug, thiserror::Error, PartialEq)]

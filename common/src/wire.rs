@@ -20,6 +20,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::action::NUM_ACTIONS;
+use crate::dims::{GRID_CELLS, WORD_DIM};
 use crate::model::weights::{copy_named, FitError};
 use crate::objects::NUM_OBJECTS;
 
@@ -29,12 +30,6 @@ pub const PROTOCOL_VERSION: u16 = 3;
 /// First four bytes of every omt payload, so that a stray publication on an omt key is told apart
 /// from a message of another version.
 pub const MAGIC: [u8; 4] = *b"OMTw";
-
-/// Cells of the object context grid (16 x 16, row-major as the sim writes it).
-pub const GRID_CELLS: usize = 256;
-
-/// Length of a target word vector (the 300-d word vectors of `REFERENCE.md`).
-pub const WORD_DIM: usize = 300;
 
 /// The magnitudes a decoded rollout's values may have ([`Reason::Extreme`] beyond them).
 ///

@@ -6,10 +6,8 @@
 //! process agrees on it without a file to ship. `common/data/word_vectors.txt` lists, per id, the
 //! words that were used, and a test checks it against [`OBJECT_NAMES`].
 
+use crate::dims::WORD_DIM;
 use crate::objects::{ObjectId, NUM_OBJECTS, OBJECT_NAMES};
-
-/// Length of one word vector.
-pub const WORD_DIM: usize = 300;
 
 const RAW: &[u8] = include_bytes!("../data/word_vectors.f32");
 const NAMES_CHECK: &str = include_str!("../data/word_vectors.txt");

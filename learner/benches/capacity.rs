@@ -14,8 +14,9 @@
 use std::time::Instant;
 
 use omt_common::config::A3cConfig;
+use omt_common::dims::{GRID_CELLS, WORD_DIM};
 use omt_common::model::{self, Model, ModelConfig};
-use omt_common::wire::{Floats, Precision, Rollout, Steps, Target, GRID_CELLS, WORD_DIM};
+use omt_common::wire::{Floats, Precision, Rollout, Steps, Target};
 use omt_learner::train::batcher::build;
 use omt_learner::train::rmsprop::RmsProp;
 use omt_learner::train::update::{trainable, update};

@@ -6,10 +6,9 @@
 
 use std::time::Instant;
 
+use omt_common::dims::{GRID_CELLS, WORD_DIM};
 use omt_common::model::{Model, ModelConfig, RolloutBatch};
-use omt_common::wire::{
-    Codec, EpisodeSummary, Floats, Limits, Precision, Rollout, Steps, Target, Weights, GRID_CELLS, WORD_DIM,
-};
+use omt_common::wire::{Codec, EpisodeSummary, Floats, Limits, Precision, Rollout, Steps, Target, Weights};
 use omt_learner::train::a3c::{actor_critic_loss, n_step_returns, step_flags, LossCoefs, Trajectory};
 use tch::{Device, Kind, Tensor};
 

@@ -7,11 +7,12 @@ use crate::render::{Geometry, RenderConfig, Renderer};
 use crate::scene::{generate, parse_scene_name, Scene, SCENE_NUMBERS};
 use crate::stats::{report, rooms_stats};
 use crate::table::StateTable;
-use crate::task::{object_grid, TaskConfig, GRID};
+use crate::task::{object_grid, TaskConfig};
 use crate::world::{AgentState, World};
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use omt_common::device::DeviceChoice;
+use omt_common::dims::GRID_SIDE;
 use omt_common::objects::{object_id, split_of, RoomType, Split, OBJECT_NAMES};
 use omt_common::wordvec::WordVectors;
 use std::path::PathBuf;
@@ -241,7 +242,7 @@ fn render(a: RenderArgs) -> Result<()> {
     boxed.save_png(&p_box)?;
     let grid = object_grid(&dets, target, view.width, view.height, WordVectors::global());
     let cell = 16;
-    let mut gim = Image::new(GRID * cell, GRID * cell + 12, [0, 0, 0]);
+    let mut gim = Image::new(GRID_SIDE * cell, GRID_SIDE * cell + 12, [0, 0, 0]);
     for (y, row) in grid.iter().enumerate() {
         for (x, v) in row.iter().enumerate() {
             let g = (v.clamp(0.0, 1.0) * 255.0) as u8;
@@ -254,7 +255,7 @@ fn render(a: RenderArgs) -> Result<()> {
             );
         }
     }
-    gim.text(2, (GRID * cell + 3) as i64, OBJECT_NAMES[target as usize], 1, [255, 255, 0]);
+    gim.text(2, (GRID_SIDE * cell + 3) as i64, OBJECT_NAMES[target as usize], 1, [255, 255, 0]);
     let p_grid = a.out.join(format!("{stem}_grid.png"));
     gim.save_png(&p_grid)?;
     println!("{}\n{}\n{}", p_rgb.display(), p_box.display(), p_grid.display());

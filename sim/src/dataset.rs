@@ -19,8 +19,8 @@
 use crate::render::{Detection, RenderConfig};
 use crate::world::{AgentState, MOVES};
 use half::f16;
+use omt_common::dims::WORD_DIM;
 use omt_common::objects::{ObjectId, RoomType, NUM_OBJECTS, OBJECT_NAMES};
-use omt_common::wordvec::WORD_DIM;
 use safetensors::tensor::{Dtype, TensorView};
 use safetensors::SafeTensors;
 use serde::{Deserialize, Serialize};

@@ -9,11 +9,12 @@ use crate::render::{Detection, Geometry, RenderConfig, RenderError, Renderer, Vi
 use crate::rng::Rng;
 use crate::scene::{generate, GenError, Scene};
 use crate::table::StateTable;
-use crate::task::{object_grid, target_visible, Episode, TaskConfig, GRID};
+use crate::task::{object_grid, target_visible, Episode, TaskConfig};
 use crate::world::{AgentState, StateError};
 use omt_common::action::Action;
+use omt_common::dims::{GRID_SIDE, WORD_DIM};
 use omt_common::objects::{object_id, ObjectId};
-use omt_common::wordvec::{WordVectors, WORD_DIM};
+use omt_common::wordvec::WordVectors;
 use std::collections::HashMap;
 use std::sync::Arc;
 
@@ -59,7 +60,7 @@ pub struct Observation {
     /// Its boxes.
     pub detections: Vec<Detection>,
     /// The object context grid, `[y][x]`.
-    pub grid: [[f32; GRID]; GRID],
+    pub grid: [[f32; GRID_SIDE]; GRID_SIDE],
     /// The target class.
     pub target: ObjectId,
     /// The target's word vector.

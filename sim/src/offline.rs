@@ -7,10 +7,10 @@
 
 use crate::dataset::{room_path, BuildKey, DatasetError, RoomData};
 use crate::rng::Rng;
-use crate::task::{object_grid_by, Episode, TaskConfig, GRID};
+use crate::task::{object_grid_by, Episode, TaskConfig};
 use omt_common::action::Action;
+use omt_common::dims::{GRID_SIDE, WORD_DIM};
 use omt_common::objects::{object_id, ObjectId, NUM_OBJECTS, OBJECT_NAMES};
-use omt_common::wordvec::WORD_DIM;
 use std::path::Path;
 use std::sync::Arc;
 
@@ -301,13 +301,13 @@ impl OfflineEnv {
     }
 
     /// The object context grid of the current state, `[y][x]`.
-    pub fn grid(&self) -> [[f32; GRID]; GRID] {
+    pub fn grid(&self) -> [[f32; GRID_SIDE]; GRID_SIDE] {
         match &self.room {
             Some(room) => {
                 let (w, h) = (room.meta.key.render.width, room.meta.key.render.height);
                 object_grid_by(room.detections(self.state), w, h, |c| self.similarity[c as usize])
             }
-            None => [[0.0; GRID]; GRID],
+            None => [[0.0; GRID_SIDE]; GRID_SIDE],
         }
     }
 

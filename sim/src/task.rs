@@ -7,11 +7,9 @@
 
 use crate::render::Detection;
 use omt_common::action::Action;
+use omt_common::dims::GRID_SIDE;
 use omt_common::objects::ObjectId;
 use omt_common::wordvec::WordVectors;
-
-/// Side of the object context grid.
-pub const GRID: usize = 16;
 
 /// The task's numbers; the defaults are the paper's (and the reference code's where the paper is
 /// silent).
@@ -100,7 +98,7 @@ pub fn object_grid(
     width: usize,
     height: usize,
     wv: &WordVectors,
-) -> [[f32; GRID]; GRID] {
+) -> [[f32; GRID_SIDE]; GRID_SIDE] {
     object_grid_by(dets, width, height, |class| wv.cosine(class, target))
 }
 
@@ -111,12 +109,12 @@ pub fn object_grid_by(
     width: usize,
     height: usize,
     similarity: impl Fn(ObjectId) -> f32,
-) -> [[f32; GRID]; GRID] {
-    let mut g = [[0f32; GRID]; GRID];
+) -> [[f32; GRID_SIDE]; GRID_SIDE] {
+    let mut g = [[0f32; GRID_SIDE]; GRID_SIDE];
     for d in dets {
         let (cx, cy) = d.centre();
-        let gx = ((cx * (GRID - 1) as f32 / width as f32) as usize).min(GRID - 1);
-        let gy = ((cy * (GRID - 1) as f32 / height as f32) as usize).min(GRID - 1);
+        let gx = ((cx * (GRID_SIDE - 1) as f32 / width as f32) as usize).min(GRID_SIDE - 1);
+        let gy = ((cy * (GRID_SIDE - 1) as f32 / height as f32) as usize).min(GRID_SIDE - 1);
         let sim = similarity(d.class);
         if sim > g[gy][gx] {
             g[gy][gx] = sim;

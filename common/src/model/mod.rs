@@ -25,15 +25,13 @@ use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
 use crate::action::NUM_ACTIONS;
-use crate::osm::{ObjectSceneMemory, OsmError, GRID_SIDE};
+use crate::dims::shape::{GRID_SIDE, WORD_DIM};
+use crate::osm::{ObjectSceneMemory, OsmError};
 use baseline::{Baseline, BaselineLstm};
 use omt::{CoreKind, Omt, OmtLayout};
 use precision::to;
 pub use precision::Precision;
 use sp::{SceneGraph, ScenePrior};
-
-/// Width of word vectors and of the Transformer (`d_model`).
-pub const WORD_DIM: i64 = 300;
 
 /// Errors of the models; each names the input at fault and the fix.
 #[derive(Debug, thiserror::Error)]

@@ -16,7 +16,8 @@ use super::parts::{
 };
 use super::precision::{like, linear, to};
 use super::transformer::{Transformer, TransformerDims};
-use super::{ModelConfig, ModelKind, WORD_DIM};
+use super::{ModelConfig, ModelKind};
+use crate::dims::shape::WORD_DIM;
 
 /// Width of f_v's output.
 const SCENE_OUT: i64 = 512;

@@ -7,7 +7,7 @@ use tch::{Kind, Tensor};
 
 use super::precision::{conv2d, like, linear, to};
 use crate::action::NUM_ACTIONS;
-use crate::osm::GRID_SIDE;
+use crate::dims::shape::GRID_SIDE;
 
 /// f_v: `Linear(F -> out) + ReLU` on a scene feature.
 #[derive(Debug)]

@@ -16,7 +16,8 @@ use tch::Tensor;
 
 use super::parts::{Head, SceneEncoder};
 use super::precision::{like, linear};
-use super::{ModelConfig, ModelError, WORD_DIM};
+use super::{ModelConfig, ModelError};
+use crate::dims::shape::WORD_DIM;
 use crate::objects::{ObjectId, NUM_OBJECTS};
 
 const HIDDEN: i64 = 512;

@@ -10,12 +10,12 @@
 
 use anyhow::{bail, Context, Result};
 use omt_common::action::{Action, NUM_ACTIONS};
+use omt_common::dims::{GRID_SIDE, WORD_DIM};
 use omt_common::model::{ActOptions, Model, Observations};
 use omt_common::objects::{ObjectId, OBJECT_NAMES};
-use omt_common::wordvec::WORD_DIM;
 use omt_sim::offline::{spl, Dataset, OfflineEnv};
 use omt_sim::rng::Rng;
-use omt_sim::task::{TaskConfig, GRID};
+use omt_sim::task::TaskConfig;
 use tch::{Device, Kind, Tensor};
 
 use super::metrics::EpisodeRecord;
@@ -182,14 +182,14 @@ pub fn run_episodes(
         slots.push(start_next(&mut next)?);
     }
     let mut features = vec![0f32; k * fd];
-    let mut grids = vec![0f32; k * GRID * GRID];
+    let mut grids = vec![0f32; k * GRID_SIDE * GRID_SIDE];
     let mut targets = vec![0f32; k * WORD_DIM];
     let mut starts = vec![true; k];
     while slots.iter().any(Option::is_some) {
         for (i, slot) in slots.iter_mut().enumerate() {
             let (f, g, t) = (
                 &mut features[i * fd..(i + 1) * fd],
-                &mut grids[i * GRID * GRID..(i + 1) * GRID * GRID],
+                &mut grids[i * GRID_SIDE * GRID_SIDE..(i + 1) * GRID_SIDE * GRID_SIDE],
                 &mut targets[i * WORD_DIM..(i + 1) * WORD_DIM],
             );
             match slot {
@@ -213,7 +213,7 @@ pub fn run_episodes(
         let dev = model.var_store().device();
         let (tf, tg, tt) = (
             Tensor::from_slice(&features).view([k as i64, fd as i64]).to_device(dev),
-            Tensor::from_slice(&grids).view([k as i64, GRID as i64, GRID as i64]).to_device(dev),
+            Tensor::from_slice(&grids).view([k as i64, GRID_SIDE as i64, GRID_SIDE as i64]).to_device(dev),
             Tensor::from_slice(&targets).view([k as i64, WORD_DIM as i64]).to_device(dev),
         );
         let obs = Observations { features: &tf, grids: &tg, targets: &tt, episode_start: &starts };

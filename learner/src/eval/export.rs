@@ -17,8 +17,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use omt_common::config::Config;
+use omt_common::dims::WORD_DIM;
 use omt_common::model::sp::SceneGraph;
-use omt_common::model::{Model, ModelConfig, ModelKind, WORD_DIM};
+use omt_common::model::{Model, ModelConfig, ModelKind};
 use omt_common::objects::NUM_OBJECTS;
 use tch::Tensor;
 
@@ -71,7 +72,7 @@ pub fn export(args: &ExportArgs) -> Result<ExportReport> {
     let feature_dim = resolve_feature_dim(&ckpt.config, &ckpt.tensors, args.feature_dim, &ckpt.path)?;
     // Any graph will do for sp: its adjacency and node vectors are tensors of the checkpoint.
     let n = NUM_OBJECTS;
-    let graph = SceneGraph { adjacency: vec![0.0; n * n], node_vectors: vec![0.0; n * WORD_DIM as usize] };
+    let graph = SceneGraph { adjacency: vec![0.0; n * n], node_vectors: vec![0.0; n * WORD_DIM] };
     let mut model = Model::with_graph(model_config, feature_dim as i64, tch::Device::Cpu, &graph)
         .with_context(|| format!("building the {} network of {}", model_config.kind, ckpt.path.display()))?;
     policy::restore(&mut model, &ckpt.tensors, &ckpt.path)?;

@@ -154,7 +154,8 @@ impl Counters {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use omt_common::wire::{Floats, Limits, Precision, Steps, Target, GRID_CELLS, WORD_DIM};
+    use omt_common::dims::{GRID_CELLS, WORD_DIM};
+    use omt_common::wire::{Floats, Limits, Precision, Steps, Target};
 
     fn rollout(version: u64) -> Rollout {
         Rollout {

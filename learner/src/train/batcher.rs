@@ -11,8 +11,9 @@
 //! call (a group per length cost up to `max_t` forward and backward passes per update). Padding at the end
 //! changes nothing for the real steps: every network reads only a step's own and earlier frames.
 
+use omt_common::dims::{GRID_CELLS, WORD_DIM};
 use omt_common::model::RolloutBatch;
-use omt_common::wire::{Rollout, GRID_CELLS, WORD_DIM};
+use omt_common::wire::Rollout;
 use tch::{Device, Kind, Tensor};
 
 use crate::train::a3c::step_flags;

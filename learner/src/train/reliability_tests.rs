@@ -10,10 +10,10 @@ use bincode::Options;
 use omt_actor::link::{Link as _, SerialLink};
 use omt_actor::testing::{tiny_rooms, TINY_ROOM};
 use omt_common::config::{Config, Preset};
+use omt_common::dims::{GRID_CELLS, WORD_DIM};
 use omt_common::model::ModelKind;
 use omt_common::wire::{
-    Floats, Header, Kind, Precision, RecurrentState, Rollout, Steps, Target, GRID_CELLS, MAGIC,
-    PROTOCOL_VERSION, WORD_DIM,
+    Floats, Header, Kind, Precision, RecurrentState, Rollout, Steps, Target, MAGIC, PROTOCOL_VERSION,
 };
 
 use super::*;
