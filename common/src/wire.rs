@@ -20,6 +20,8 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::action::NUM_ACTIONS;
+use crate::dims::{GRID_CELLS, WORD_DIM};
+use crate::model::weights::{copy_named, FitError};
 use crate::objects::NUM_OBJECTS;
 
 /// Version of the message layout; bump it on any change to a message or to the header.
@@ -28,12 +30,6 @@ pub const PROTOCOL_VERSION: u16 = 3;
 /// First four bytes of every omt payload, so that a stray publication on an omt key is told apart
 /// from a message of another version.
 pub const MAGIC: [u8; 4] = *b"OMTw";
-
-/// Cells of the object context grid (16 x 16, row-major as the sim writes it).
-pub const GRID_CELLS: usize = 256;
-
-/// Length of a target word vector (the 300-d word vectors of `REFERENCE.md`).
-pub const WORD_DIM: usize = 300;
 
 /// The magnitudes a decoded rollout's values may have ([`Reason::Extreme`] beyond them).
 ///
@@ -891,41 +887,23 @@ impl Weights {
         Ok(Weights { epoch, version, tensors })
     }
 
-    /// Copies every tensor into the variable of the same name in `vs`; the names and shapes must match
-    /// exactly, both ways. Every name and shape is checked before the first copy, so weights that do
-    /// not fit leave the model as it was (a forged message cannot half-overwrite it).
+    /// Copies every tensor into the variable of the same name in `vs` ([`copy_named`]): the names and
+    /// shapes must match exactly, both ways, and every value be finite. All of it is checked before the
+    /// first copy, so weights that do not fit leave the model as it was (a forged message cannot
+    /// half-overwrite it).
     pub fn load_into(&self, vs: &mut tch::nn::VarStore) -> Result<(), WeightsError> {
         let mismatch = |detail: String| WeightsError::Mismatch { version: self.version, detail };
-        let vars = vs.variables();
-        if vars.len() != self.tensors.len() {
-            return Err(mismatch(format!(
-                "{} tensors received, the model has {}",
-                self.tensors.len(),
-                vars.len()
-            )));
-        }
-        let shape_of = |nt: &NamedTensor| nt.shape.iter().map(|&d| d as i64).collect::<Vec<i64>>();
+        let mut tensors = Vec::with_capacity(self.tensors.len());
         for nt in &self.tensors {
-            let Some(var) = vars.get(&nt.name) else {
-                return Err(mismatch(format!("the model has no variable {:?}", nt.name)));
-            };
-            if var.size() != shape_of(nt) {
-                return Err(mismatch(format!(
-                    "{:?} is {:?} here, {:?} received",
-                    nt.name,
-                    var.size(),
-                    shape_of(nt)
-                )));
-            }
+            let shape: Vec<i64> = nt.shape.iter().map(|&d| d as i64).collect();
+            let t = tch::Tensor::from_slice(&nt.data).f_reshape(&shape).map_err(|_| {
+                mismatch(format!("{:?} holds {} values, not a {shape:?} tensor", nt.name, nt.data.len()))
+            })?;
+            tensors.push((nt.name.clone(), t));
         }
-        tch::no_grad(|| {
-            for nt in &self.tensors {
-                let Some(var) = vars.get(&nt.name) else { continue };
-                let src = tch::Tensor::from_slice(&nt.data).reshape(shape_of(nt));
-                let mut var = var.shallow_clone();
-                var.f_copy_(&src)?;
-            }
-            Ok(())
+        copy_named(vs, &tensors).map_err(|e| match e {
+            FitError::Tensor { source, .. } => WeightsError::Tch(source),
+            e => mismatch(e.to_string()),
         })
     }
 }

@@ -7,10 +7,12 @@ use crate::render::{Geometry, RenderConfig, Renderer};
 use crate::scene::{generate, parse_scene_name, Scene, SCENE_NUMBERS};
 use crate::stats::{report, rooms_stats};
 use crate::table::StateTable;
-use crate::task::{object_grid, TaskConfig, GRID};
+use crate::task::{object_grid, TaskConfig};
 use crate::world::{AgentState, World};
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
+use omt_common::device::DeviceChoice;
+use omt_common::dims::GRID_SIDE;
 use omt_common::objects::{object_id, split_of, RoomType, Split, OBJECT_NAMES};
 use omt_common::wordvec::WordVectors;
 use std::path::PathBuf;
@@ -80,7 +82,7 @@ struct BuildArgs {
     workers: usize,
     /// Where the encoder runs: cpu (default), cuda (an error if libtorch sees no CUDA device) or auto.
     #[arg(long, default_value = "cpu")]
-    device: String,
+    device: DeviceChoice,
     /// Rebuild rooms even when their file is up to date.
     #[arg(long)]
     force: bool,
@@ -240,7 +242,7 @@ fn render(a: RenderArgs) -> Result<()> {
     boxed.save_png(&p_box)?;
     let grid = object_grid(&dets, target, view.width, view.height, WordVectors::global());
     let cell = 16;
-    let mut gim = Image::new(GRID * cell, GRID * cell + 12, [0, 0, 0]);
+    let mut gim = Image::new(GRID_SIDE * cell, GRID_SIDE * cell + 12, [0, 0, 0]);
     for (y, row) in grid.iter().enumerate() {
         for (x, v) in row.iter().enumerate() {
             let g = (v.clamp(0.0, 1.0) * 255.0) as u8;
@@ -253,7 +255,7 @@ fn render(a: RenderArgs) -> Result<()> {
             );
         }
     }
-    gim.text(2, (GRID * cell + 3) as i64, OBJECT_NAMES[target as usize], 1, [255, 255, 0]);
+    gim.text(2, (GRID_SIDE * cell + 3) as i64, OBJECT_NAMES[target as usize], 1, [255, 255, 0]);
     let p_grid = a.out.join(format!("{stem}_grid.png"));
     gim.save_png(&p_grid)?;
     println!("{}\n{}\n{}", p_rgb.display(), p_box.display(), p_grid.display());
@@ -373,7 +375,7 @@ fn stats(a: StatsArgs) -> Result<()> {
 fn build(a: BuildArgs) -> Result<()> {
     use crate::builder::{build, BuildOptions};
     use crate::dataset::FeaturePrecision;
-    use crate::encoder::{DeviceChoice, EncoderConfig, EncoderKind};
+    use crate::encoder::{EncoderConfig, EncoderKind};
     let scenes = select_scenes(&a.scenes)?;
     if !(a.visibility_distance.is_finite() && a.visibility_distance > 0.0 && a.visibility_distance <= 100.0) {
         bail!(
@@ -398,9 +400,9 @@ fn build(a: BuildArgs) -> Result<()> {
         encoder.input_size = parse_input_size(size)?;
     }
     // Resolved here first: its error names the fix (an OMT_CUDA=1 build, or cpu).
-    let device = omt_common::device::resolve(&a.device).context("--device")?;
+    let device = a.device.resolve().context("--device")?;
     encoder.device = if device == tch::Device::Cpu { DeviceChoice::Cpu } else { DeviceChoice::Cuda };
-    omt_common::device::log_device("omt-sim build", device, a.device != "cpu");
+    omt_common::device::log_device("omt-sim build", device, a.device != DeviceChoice::Cpu);
     let opts = BuildOptions {
         out: a.out.clone(),
         scene_seed: a.seed,
