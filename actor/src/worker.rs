@@ -25,7 +25,7 @@ use omt_common::wire::{
     check_run_id, Codec, EpisodeSummary, RecurrentState, Sender, Stats, Target, Weights, WeightsError,
     GRID_CELLS, WORD_DIM,
 };
-use omt_sim::offline::{Dataset, VecEnv};
+use omt_sim::offline::{same_build, training_key, Dataset, VecEnv};
 use omt_sim::task::TaskConfig;
 use tch::{Device, Kind, Tensor};
 
@@ -91,10 +91,30 @@ fn load(model: &mut Model, w: &Weights) -> Result<(), WeightsError> {
 }
 
 /// Samples one action per row of `logits` `[K, 9]`; returns the actions and their log-probabilities.
+///
+/// A NaN or infinite logit is an error naming the environment, never a panic (libtorch's
+/// `multinomial` aborts on such probabilities). It is not skipped: the weights an actor runs passed the
+/// wire's checks, so a non-finite output means broken inputs (a dataset feature) or diverged weights,
+/// which the actor cannot repair and which the learner, running the same model on the same rollout,
+/// would only skip as a non-finite update. The actor stops with the error; a supervised local actor is
+/// restarted and fetches the learner's current weights afresh.
 fn sample(logits: &Tensor) -> Result<(Vec<u8>, Vec<f32>)> {
-    let logp = logits.log_softmax(-1, Kind::Float);
-    let picked = logp.exp().multinomial(1, true);
-    let taken = logp.gather(1, &picked, false).squeeze_dim(1);
+    let rows =
+        Vec::<f32>::try_from(logits.to_kind(Kind::Float).flatten(0, -1)).context("reading the logits")?;
+    let width = logits.size().last().copied().unwrap_or(1).max(1) as usize;
+    if let Some(i) = rows.iter().position(|x| !x.is_finite()) {
+        bail!(
+            "the policy's logits of environment {} are not finite ({} at action {}): the acting weights \
+             diverged or an observation is broken (fix: check the learner's skipped_nonfinite counter and \
+             the dataset; a restarted actor fetches the learner's current weights)",
+            i / width,
+            rows[i],
+            i % width
+        );
+    }
+    let logp = logits.f_log_softmax(-1, Kind::Float).context("log-softmax of the logits")?;
+    let picked = logp.f_exp()?.f_multinomial(1, true).context("sampling the actions")?;
+    let taken = logp.f_gather(1, &picked, false)?.squeeze_dim(1);
     let actions = Vec::<i64>::try_from(picked.squeeze_dim(1)).context("reading sampled actions")?;
     let logps = Vec::<f32>::try_from(taken).context("reading log-probabilities")?;
     Ok((actions.into_iter().map(|a| a as u8).collect(), logps))
@@ -200,12 +220,21 @@ struct Environments {
 /// The training rooms of `config` as `actor.envs` environments seeded by the run seed and the actor id.
 fn environments(config: &Config, actor_id: u32) -> Result<Environments> {
     let rooms = room_names(config);
-    let dataset = Arc::new(Dataset::open(&config.env.dataset_dir, &rooms, None).with_context(|| {
+    let opening = || {
         format!(
             "opening rooms {rooms:?} in {} (fix: build them with `omt-sim build --scenes ...`)",
             config.env.dataset_dir.display()
         )
-    })?);
+    };
+    // The check the learner applies before it builds its model: every room of the first one's key.
+    let key = training_key(&config.env.dataset_dir, &rooms).with_context(opening)?;
+    let dataset = Arc::new(Dataset::open(&config.env.dataset_dir, &rooms, None).with_context(opening)?);
+    if let Some(room) = dataset.rooms.iter().find(|r| !same_build(&key, &r.meta.key)) {
+        bail!(
+            "{} changed while it was opened (fix: do not rebuild rooms under a running actor)",
+            room.path.display()
+        );
+    }
     dataset.check_visibility(config.env.visibility_distance)?;
     let feature_dim = dataset.feature_dim();
     let tasks = dataset.tasks();
@@ -553,6 +582,54 @@ mod tests {
 
     fn received(codec: &Codec, peer: &SerialPeer) -> Vec<Rollout> {
         std::iter::from_fn(|| peer.try_recv()).map(|p| codec.decode::<Rollout>(&p).unwrap()).collect()
+    }
+
+    /// Issue 13, item 5: sampling used a panicking `multinomial`, so a NaN or infinite logit (a model
+    /// that overflowed) brought the actor down with a libtorch panic instead of an error naming it.
+    #[test]
+    fn non_finite_logits_are_an_error_not_a_panic() {
+        let fine = Tensor::from_slice(&[0.0f32; 18]).view([2, 9]);
+        let (actions, logps) = sample(&fine).unwrap();
+        assert_eq!(actions.len(), 2);
+        assert!(logps.iter().all(|l| (l - (1.0f32 / 9.0).ln()).abs() < 1e-5), "{logps:?}");
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            let mut values = [0.0f32; 18];
+            values[12] = bad;
+            let logits = Tensor::from_slice(&values).view([2, 9]);
+            let e = std::panic::catch_unwind(|| sample(&logits))
+                .unwrap_or_else(|_| panic!("sampling logits with {bad} panicked"));
+            let e = format!("{:#}", e.err().unwrap_or_else(|| panic!("logits with {bad} were sampled")));
+            assert!(e.contains("environment 1") && e.contains("not finite"), "{e}");
+        }
+    }
+
+    /// Issue 13, item 5: the learner builds its model from the build key of the first training room;
+    /// the actor opened the rooms without comparing their keys, so a room built with another scene
+    /// seed (or camera, or encoder of the same width) was acted on by a model made for other data.
+    #[test]
+    fn rooms_of_another_build_key_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = |scene: &str| omt_sim::dataset::room_path(dir.path(), scene);
+        std::fs::copy(omt_sim::dataset::room_path(&tiny_rooms(), TINY_ROOM), file(TINY_ROOM)).unwrap();
+        let other = "FloorPlan402";
+        let opts = omt_sim::builder::BuildOptions {
+            out: dir.path().to_owned(),
+            scene_seed: 7,
+            render: omt_sim::render::RenderConfig { width: 96, height: 72, ..Default::default() },
+            encoder: omt_sim::encoder::EncoderConfig { input_size: Some([64, 48]), ..Default::default() },
+            workers: 1,
+            progress: false,
+            ..omt_sim::builder::BuildOptions::default()
+        };
+        omt_sim::builder::build(&opts, &[other.to_owned()]).unwrap();
+        let mut config = config();
+        config.env.dataset_dir = dir.path().to_owned();
+        config.env.rooms = vec![TINY_ROOM.into(), other.into()];
+        let e = format!("{:#}", environments(&config, 0).err().expect("rooms of two build keys were opened"));
+        assert!(e.contains(other) && e.contains("seed 7 vs 0") && e.contains(TINY_ROOM), "{e}");
+        // One room alone is its own key.
+        config.env.rooms = vec![other.into()];
+        environments(&config, 0).unwrap();
     }
 
     /// Issue 15, item 4: the task's numbers come from `[env]`, and rooms of another visibility distance

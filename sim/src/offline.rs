@@ -5,7 +5,7 @@
 //! same states, without pixels); [`VecEnv`] steps K of them over a list of (room, target) tasks,
 //! resetting each at its episode end to a new random task and start, as actors need.
 
-use crate::dataset::{room_path, BuildKey, DatasetError, RoomData};
+use crate::dataset::{key_difference, read_meta, room_path, BuildKey, DatasetError, RoomData};
 use crate::rng::Rng;
 use crate::task::{object_grid_by, Episode, TaskConfig, GRID};
 use omt_common::action::Action;
@@ -35,6 +35,16 @@ pub enum OfflineError {
          goal states and d* are computed with it when the room is made (fix: {fix})"
     )]
     Visibility { scene: String, have: f32, want: f32, fix: String },
+    /// Training rooms built with different keys: the learner builds its model from the first one's.
+    #[error(
+        "{scene} was built with another key than {first} ({why}); the learner builds its model from the key \
+         of the first training room ({first}), so every training room must share it (fix: rebuild the rooms \
+         with one set of `omt-sim build` options, or train on rooms of one build)"
+    )]
+    MixedKeys { first: String, scene: String, why: String },
+    /// No rooms named.
+    #[error("no rooms: name at least one training room (env.rooms)")]
+    NoRooms,
     /// No tasks to sample from.
     #[error("no (room, target) tasks: the selected rooms have none of their type's targets")]
     NoTasks,
@@ -53,21 +63,53 @@ pub struct Dataset {
     pub rooms: Vec<Arc<RoomData>>,
 }
 
+/// The file of `scene` in `dir`, or the error that names the build command when there is none.
+fn existing_room(dir: &Path, scene: &str) -> Result<std::path::PathBuf, OfflineError> {
+    let path = room_path(dir, scene);
+    if !path.exists() {
+        return Err(
+            DatasetError::Missing { scene: scene.to_owned(), path, dir: dir.display().to_string() }.into()
+        );
+    }
+    Ok(path)
+}
+
+/// Whether rooms of keys `a` and `b` hold data of one build: everything but the storage choices (feature
+/// precision, stored views) must agree.
+pub fn same_build(a: &BuildKey, b: &BuildKey) -> bool {
+    *a == BuildKey { precision: a.precision, rgb: a.rgb, ..b.clone() }
+}
+
+/// The build key of the training rooms `scenes` in `dir`, read from the file headers only: the first
+/// room's, which the learner builds its model from (feature size, scene seed), after checking that
+/// every other room shares it ([`same_build`]). The learner and every actor call it, so both refuse a
+/// mixed dataset the same way.
+pub fn training_key(dir: &Path, scenes: &[String]) -> Result<BuildKey, OfflineError> {
+    let mut first: Option<(&str, BuildKey)> = None;
+    for scene in scenes {
+        let key = read_meta(&existing_room(dir, scene)?)?.key;
+        match &first {
+            None => first = Some((scene, key)),
+            Some((name, want)) if !same_build(want, &key) => {
+                return Err(OfflineError::MixedKeys {
+                    first: (*name).to_owned(),
+                    scene: scene.clone(),
+                    why: key_difference(want, &key),
+                })
+            }
+            Some(_) => {}
+        }
+    }
+    first.map(|(_, key)| key).ok_or(OfflineError::NoRooms)
+}
+
 impl Dataset {
     /// Opens the files of `scenes` in `dir`; with `expected`, files made with another key are
     /// refused as stale.
     pub fn open(dir: &Path, scenes: &[String], expected: Option<&BuildKey>) -> Result<Dataset, OfflineError> {
         let mut rooms: Vec<Arc<RoomData>> = Vec::with_capacity(scenes.len());
         for scene in scenes {
-            let path = room_path(dir, scene);
-            if !path.exists() {
-                return Err(DatasetError::Missing {
-                    scene: scene.clone(),
-                    path,
-                    dir: dir.display().to_string(),
-                }
-                .into());
-            }
+            let path = existing_room(dir, scene)?;
             let room = RoomData::load(&path, expected)?;
             if let Some(first) = rooms.first() {
                 if first.feature_dim() != room.feature_dim() {
