@@ -28,6 +28,10 @@ struct Cli {
     /// SIGTERM.
     #[arg(long)]
     max_steps: Option<u64>,
+    /// How many times this actor id was started before under the same learner (`omt-learner train
+    /// --local-actors` passes its restarts); part of the environment seed.
+    #[arg(long, default_value_t = 0)]
+    incarnation: u32,
 }
 
 /// Parses the command line and runs.
@@ -39,5 +43,6 @@ pub fn run() -> Result<()> {
         run_id: cli.run_id,
         connect: cli.connect,
         max_steps: cli.max_steps,
+        incarnation: cli.incarnation,
     })
 }

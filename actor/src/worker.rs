@@ -9,7 +9,9 @@
 //! the weights loaded into the model (`net::WeightGate`). A learner restart is survived because the
 //! session reconnects on its own and the weight gate takes any version of a higher learner epoch; a
 //! failed publication is logged and retried, never fatal. SIGINT and SIGTERM end the loop after the
-//! current step. The learner's serial mode drives the same [`Actor`] over a
+//! current step. The environments are seeded only once the first weights are in: their seed
+//! ([`env_seed`]) takes the learner's epoch and the actor's incarnation, so that neither a resumed
+//! learner's actors nor a restarted actor replay the episodes of the run's start. The learner's serial mode drives the same [`Actor`] over a
 //! [`crate::link::SerialLink`].
 
 use std::path::PathBuf;
@@ -45,6 +47,9 @@ pub struct ActorArgs {
     pub connect: Vec<String>,
     /// Stop after this many environment steps (all K environments together); `None` runs until a signal.
     pub max_steps: Option<u64>,
+    /// How many times this actor id was started before under the same learner (its supervisor's
+    /// restarts); part of the environment seed ([`env_seed`]).
+    pub incarnation: u32,
 }
 
 /// Training room names of `config` (all 80 training rooms when `env.rooms` is empty).
@@ -207,18 +212,17 @@ pub struct Actor<L: Link> {
     stats_every: Duration,
 }
 
-/// The environments of actor `actor_id`, with what the model needs from their dataset.
-struct Environments {
-    envs: VecEnv,
+/// The training rooms of a run, opened and checked, with what the model needs from them.
+struct Rooms {
+    dataset: Arc<Dataset>,
     feature_dim: usize,
     /// The rooms' generation seed (the scene-graph relations depend on it).
     scene_seed: u64,
-    /// The environments' seed, which also seeds the actor's sampling.
-    seed: u64,
 }
 
-/// The training rooms of `config` as `actor.envs` environments seeded by the run seed and the actor id.
-fn environments(config: &Config, actor_id: u32) -> Result<Environments> {
+/// Opens the training rooms of `config` after the check the learner applies before it builds its
+/// model (every room of the first one's build key), and checks their visibility distance.
+fn open_rooms(config: &Config) -> Result<Rooms> {
     let rooms = room_names(config);
     let opening = || {
         format!(
@@ -226,7 +230,6 @@ fn environments(config: &Config, actor_id: u32) -> Result<Environments> {
             config.env.dataset_dir.display()
         )
     };
-    // The check the learner applies before it builds its model: every room of the first one's key.
     let key = training_key(&config.env.dataset_dir, &rooms).with_context(opening)?;
     let dataset = Arc::new(Dataset::open(&config.env.dataset_dir, &rooms, None).with_context(opening)?);
     if let Some(room) = dataset.rooms.iter().find(|r| !same_build(&key, &r.meta.key)) {
@@ -236,33 +239,56 @@ fn environments(config: &Config, actor_id: u32) -> Result<Environments> {
         );
     }
     dataset.check_visibility(config.env.visibility_distance)?;
-    let feature_dim = dataset.feature_dim();
-    let tasks = dataset.tasks();
+    Ok(Rooms { feature_dim: dataset.feature_dim(), scene_seed: key.scene_seed, dataset })
+}
+
+/// SplitMix64's finaliser: a bijection of `u64` that spreads every input bit over the output.
+fn mix(x: u64) -> u64 {
+    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// The seed of the environments (and the sampling) of `incarnation` of actor `actor_id` in a run of
+/// `run_seed`, under the learner of `epoch`: a resumed learner (a higher epoch) and a restarted actor (a
+/// higher incarnation) begin new episodes instead of replaying those of the run's start.
+pub fn env_seed(run_seed: u64, actor_id: u32, epoch: u64, incarnation: u32) -> u64 {
+    mix(mix(mix(mix(run_seed) ^ u64::from(actor_id)) ^ epoch) ^ u64::from(incarnation))
+}
+
+/// `actor.envs` environments over `rooms` with `seed`.
+fn environments(config: &Config, rooms: &Rooms, seed: u64) -> Result<VecEnv> {
     // Rewards travel unclipped: the learner clips them when `env.clip_rewards` says so.
     let task = TaskConfig { clip_rewards: false, ..TaskConfig::of_env(&config.env) };
-    let seed = config.run.seed.wrapping_mul(1_000_003).wrapping_add(u64::from(actor_id));
-    let scene_seed = dataset.rooms.first().map_or(0, |r| r.meta.key.scene_seed);
-    let envs = VecEnv::new(dataset, tasks, config.actor.envs, task, false, seed)?;
-    Ok(Environments { envs, feature_dim, scene_seed, seed })
+    let tasks = rooms.dataset.tasks();
+    Ok(VecEnv::new(rooms.dataset.clone(), tasks, config.actor.envs, task, false, seed)?)
 }
 
 impl<L: Link> Actor<L> {
     /// Opens the environments and builds the model of actor `actor_id` of `config`'s run, waits on `link`
     /// for the first weights and begins every environment's first episode. `None` when `stop` was set
-    /// before the first weights came.
-    pub fn start(
+    /// before the first weights came. The first start of the id ([`Actor::start_incarnation`] 0).
+    pub fn start(config: &Config, actor_id: u32, link: L, stop: Arc<AtomicBool>) -> Result<Option<Actor<L>>> {
+        Actor::start_incarnation(config, actor_id, 0, link, stop)
+    }
+
+    /// [`Actor::start`] for the `incarnation`-th restart of actor `actor_id` under one learner (its
+    /// supervisor counts them): the environments are seeded by [`env_seed`] of the run seed, the id, the
+    /// epoch of the first weights and the incarnation, so no start replays an earlier one's episodes.
+    pub fn start_incarnation(
         config: &Config,
         actor_id: u32,
+        incarnation: u32,
         mut link: L,
         stop: Arc<AtomicBool>,
     ) -> Result<Option<Actor<L>>> {
-        let Environments { envs, feature_dim, scene_seed, seed } = environments(config, actor_id)?;
+        let rooms = open_rooms(config)?;
         // Actors act on the CPU by design (small batches, many processes): no GPU warning here.
         omt_common::device::log_device(&format!("actor {actor_id}"), Device::Cpu, false);
-        let k = envs.len();
-        tch::manual_seed(seed as i64);
-        let mut model =
-            omt_sim::relations::build_model(&config.model, feature_dim as i64, Device::Cpu, scene_seed)?;
+        let k = config.actor.envs;
+        let fd = rooms.feature_dim as i64;
+        let mut model = omt_sim::relations::build_model(&config.model, fd, Device::Cpu, rooms.scene_seed)?;
         model.set_precision(config.actor.precision);
         let state = model.new_actor_state(k)?;
         tracing::info!(
@@ -282,6 +308,10 @@ impl<L: Link> Actor<L> {
                 "model random: uniform actions, the weights only set the policy epoch and version"
             );
         }
+        let seed = env_seed(config.run.seed, actor_id, weights.epoch, incarnation);
+        tch::manual_seed(seed as i64);
+        let envs = environments(config, &rooms, seed)?;
+        let feature_dim = rooms.feature_dim;
         let precision = config.actor.observation_precision;
         let context = model.context_len();
         let builders = (0..k)
@@ -537,7 +567,10 @@ pub fn run(args: &ActorArgs) -> Result<()> {
     let stop = omt_common::cli::stop_flag(&rt)?;
     let codec = Codec::new(&config.run.id, config.zenoh.limits()).map_err(anyhow::Error::msg)?;
     let link = ZenohLink::open(rt, &config, codec, args.actor_id)?;
-    let Some(mut actor) = Actor::start(&config, args.actor_id, link, stop)? else { return Ok(()) };
+    let Some(mut actor) = Actor::start_incarnation(&config, args.actor_id, args.incarnation, link, stop)?
+    else {
+        return Ok(());
+    };
     while !actor.stopped() && args.max_steps.is_none_or(|m| actor.counts().steps < m) {
         actor.step()?;
     }
@@ -625,11 +658,11 @@ mod tests {
         let mut config = config();
         config.env.dataset_dir = dir.path().to_owned();
         config.env.rooms = vec![TINY_ROOM.into(), other.into()];
-        let e = format!("{:#}", environments(&config, 0).err().expect("rooms of two build keys were opened"));
+        let e = format!("{:#}", open_rooms(&config).err().expect("rooms of two build keys were opened"));
         assert!(e.contains(other) && e.contains("seed 7 vs 0") && e.contains(TINY_ROOM), "{e}");
         // One room alone is its own key.
         config.env.rooms = vec![other.into()];
-        environments(&config, 0).unwrap();
+        open_rooms(&config).unwrap();
     }
 
     /// Issue 15, item 4: the task's numbers come from `[env]`, and rooms of another visibility distance
@@ -639,12 +672,12 @@ mod tests {
         let mut config = config();
         config.env.success_reward = 7.0;
         config.env.step_reward = -0.02;
-        let envs = environments(&config, 0).unwrap().envs;
+        let envs = environments(&config, &open_rooms(&config).unwrap(), 0).unwrap();
         let task = envs.env(0).task();
         assert_eq!((task.success_reward, task.step_reward, task.visibility_distance), (7.0, -0.02, 1.5));
         assert!(!task.clip_rewards, "rewards travel unclipped");
         config.env.visibility_distance = 1.0;
-        let e = format!("{:#}", environments(&config, 0).err().expect("a visibility mismatch is refused"));
+        let e = format!("{:#}", open_rooms(&config).err().expect("a visibility mismatch is refused"));
         assert!(e.contains("visibility distance 1.5 m") && e.contains("--visibility-distance 1"), "{e}");
     }
 
@@ -712,6 +745,39 @@ mod tests {
         assert_eq!(report.counts.published as usize, first.len() + later.len());
         assert_eq!(report.counts.steps, 2 * (12 + 1 + 6));
         assert_eq!(report.policy, (EPOCH, 1));
+    }
+
+    /// The (room, start state, target) each environment of `incarnation` of actor `id` begins with when
+    /// its first weights are of learner `epoch`.
+    fn first_episodes(config: &Config, id: u32, epoch: u64, incarnation: u32) -> Vec<(String, usize, u16)> {
+        let codec = Codec::new(&config.run.id, config.zenoh.limits()).unwrap();
+        let (link, peer) = serial_pair(codec.clone());
+        peer.put_weights(codec.encode(&weights_of(config, epoch, 0)).unwrap());
+        let stop = Arc::new(AtomicBool::new(false));
+        let actor = Actor::start_incarnation(config, id, incarnation, link, stop)
+            .unwrap()
+            .expect("weights were there");
+        (0..actor.envs.len())
+            .map(|i| {
+                let env = actor.envs.env(i);
+                (env.room().map(|r| r.meta.scene.clone()).unwrap_or_default(), env.state(), env.target())
+            })
+            .collect()
+    }
+
+    /// Issue 13, item 6: the environments were seeded by the run seed and the actor id only, so a
+    /// resumed learner's actors (and a restarted actor) replayed the episodes of the run's start. The
+    /// learner's epoch (a resumed learner raises it) now enters the seed.
+    #[test]
+    fn a_new_learner_epoch_gives_new_episodes() {
+        tch::set_num_threads(1);
+        let mut config = config();
+        config.actor.envs = 4;
+        let first = first_episodes(&config, 3, EPOCH, 0);
+        assert_eq!(first_episodes(&config, 3, EPOCH, 0), first, "one epoch, one seed: the same episodes");
+        assert_ne!(first_episodes(&config, 3, EPOCH + 1, 0), first, "a resumed learner replays the episodes");
+        assert_ne!(first_episodes(&config, 3, EPOCH, 1), first, "a restarted actor replays the episodes");
+        assert_ne!(first_episodes(&config, 4, EPOCH, 0), first, "two actors share their episodes");
     }
 
     /// Weights `version` of `epoch` with the tensors of `config`'s model.
