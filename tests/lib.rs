@@ -1,7 +1,10 @@
 //! Helpers for omt's integration tests: locate the real binaries that `cargo build` produced, and build
-//! the tiny rooms the tests train and evaluate on.
+//! the tiny rooms the tests train and evaluate on; [`process`] starts, finds and signals processes for
+//! the fault tests.
 
 use std::path::PathBuf;
+
+pub mod process;
 
 /// Path of the built binary `name` (for example `omt-sim`) in the same target profile folder as this
 /// test executable. The test command builds the binaries first (`deploy/test.sh`).

@@ -1,0 +1,71 @@
+//! Issue 13, item 6: the local actors of `omt-learner train --local-actors N` are supervised and never
+//! outlive their learner. A kill -9 of the actor child is answered by a restart (`actor_restarts == 1`
+//! in `summary.json`) whose rollouts are trained on again; a kill -9 of the learner takes its local actor
+//! with it within a few seconds (the children ask the kernel for SIGKILL when their parent dies), where
+//! it used to run on for ever and meet a second copy of itself after `--resume`.
+
+use omt_tests::process::{
+    alive, children_named, free_port, lines, signal, spawn, summary, tiny_config, wait_exit, wait_until,
+    Children, Strays,
+};
+
+const RUN: &str = "ci-supervision";
+
+/// Rollouts accepted so far, from the last whole line of `updates.jsonl`.
+fn accepted(updates: &std::path::Path) -> u64 {
+    lines(updates).last().and_then(|l| l["counters"]["accepted"].as_u64()).unwrap_or(0)
+}
+
+#[test]
+fn local_actors_are_restarted_and_die_with_their_learner() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rooms = tmp.path().join("rooms");
+    omt_tests::build_tiny_rooms(&rooms, "FloorPlan401");
+    let config = tiny_config(tmp.path(), &rooms, RUN, "");
+    let run_dir = tmp.path().join("run");
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let (config_s, run_s) = (config.display().to_string(), run_dir.display().to_string());
+    let args =
+        ["train", "--config", &config_s, "--run-dir", &run_s, "--listen", &endpoint, "--local-actors", "1"];
+    let updates = run_dir.join("updates.jsonl");
+    let mut kids = Children::default();
+    let mut strays = Strays::default();
+
+    // A supervised actor killed with SIGKILL is restarted, and its successor's rollouts are trained on.
+    let mut first_args = args.to_vec();
+    first_args.extend(["--max-seconds", "150"]);
+    kids.0.push(("learner", spawn("omt-learner", &first_args, &tmp.path().join("learner1.log"))));
+    let learner = kids.get("learner").id();
+    let actor = wait_until(60, "the local actor started", || children_named(learner, "omt-actor").pop());
+    strays.0.push(actor);
+    wait_until(60, "rollouts of the local actor trained on", || (accepted(&updates) > 0).then_some(()));
+    signal(actor, "KILL");
+    let restarted = wait_until(30, "the killed actor restarted", || {
+        children_named(learner, "omt-actor").into_iter().find(|&p| p != actor)
+    });
+    strays.0.push(restarted);
+    let before = accepted(&updates);
+    wait_until(60, "rollouts of the restarted actor trained on", || {
+        (accepted(&updates) >= before + 4).then_some(())
+    });
+    signal(learner, "TERM");
+    let status = wait_exit(kids.get("learner"), 30, "learner exit after SIGTERM");
+    assert!(status.success(), "learner failed after SIGTERM: {status}");
+    kids.take("learner");
+    let s = summary(&run_dir);
+    assert_eq!(s["actor_restarts"].as_u64(), Some(1), "{s}");
+    assert!(!alive(restarted), "the learner's normal end left its actor {restarted} running");
+
+    // A learner killed with SIGKILL takes its local actor with it.
+    let mut second_args = args.to_vec();
+    second_args.extend(["--resume", "--max-seconds", "150"]);
+    kids.0.push(("learner", spawn("omt-learner", &second_args, &tmp.path().join("learner2.log"))));
+    let learner = kids.get("learner").id();
+    let actor = wait_until(60, "the resumed learner's actor", || children_named(learner, "omt-actor").pop());
+    strays.0.push(actor);
+    let before = accepted(&updates);
+    wait_until(60, "rollouts of the resumed run's actor", || (accepted(&updates) > before).then_some(()));
+    signal(learner, "KILL");
+    wait_exit(kids.get("learner"), 10, "learner exit after SIGKILL");
+    wait_until(5, "the local actor of a learner killed with SIGKILL gone", || (!alive(actor)).then_some(()));
+}
