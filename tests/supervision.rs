@@ -44,6 +44,9 @@ fn local_actors_are_restarted_and_die_with_their_learner() {
         children_named(learner, "omt-actor").into_iter().find(|&p| p != actor)
     });
     strays.0.push(restarted);
+    let cmdline = std::fs::read(format!("/proc/{restarted}/cmdline")).unwrap_or_default();
+    let cmdline = String::from_utf8_lossy(&cmdline).replace('\0', " ");
+    assert!(cmdline.contains("--incarnation 1"), "the restart is not a new incarnation: {cmdline}");
     let before = accepted(&updates);
     wait_until(60, "rollouts of the restarted actor trained on", || {
         (accepted(&updates) >= before + 4).then_some(())
@@ -51,7 +54,7 @@ fn local_actors_are_restarted_and_die_with_their_learner() {
     signal(learner, "TERM");
     let status = wait_exit(kids.get("learner"), 30, "learner exit after SIGTERM");
     assert!(status.success(), "learner failed after SIGTERM: {status}");
-    kids.take("learner");
+    kids.take("learner").wait().unwrap();
     let s = summary(&run_dir);
     assert_eq!(s["actor_restarts"].as_u64(), Some(1), "{s}");
     assert!(!alive(restarted), "the learner's normal end left its actor {restarted} running");

@@ -309,6 +309,7 @@ impl<L: Link> Actor<L> {
             );
         }
         let seed = env_seed(config.run.seed, actor_id, weights.epoch, incarnation);
+        tracing::info!("actor {actor_id}: incarnation {incarnation}, environment seed {seed:#018x}");
         tch::manual_seed(seed as i64);
         let envs = environments(config, &rooms, seed)?;
         let feature_dim = rooms.feature_dim;

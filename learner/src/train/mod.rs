@@ -519,8 +519,14 @@ fn setup(args: &TrainArgs) -> Result<Setup> {
     let mut run = open_run(args)?;
     let (net, at, counters, resumed_epoch) = open_trainee(&run)?;
     // Epochs only move up (actors fence lower ones off): above the resumed learner's even when this
-    // host's clock is behind the one that wrote the checkpoint.
-    run.epoch = run.epoch.max(resumed_epoch.saturating_add(1));
+    // host's clock is behind the one that wrote the checkpoint. The actors' environment seed takes the
+    // epoch, so serial mode, which has no wire to fence, counts its epochs instead of reading the clock:
+    // a serial run of one seed sees the same episodes every time, and a resumed one new episodes.
+    run.epoch = if args.serial {
+        resumed_epoch.saturating_add(1)
+    } else {
+        run.epoch.max(resumed_epoch.saturating_add(1))
+    };
     let codec = Codec::new(&run.id, run.config.zenoh.limits()).map_err(anyhow::Error::msg)?;
     let backlog = run.config.learner.max_backlog_rollouts;
     let shared =
