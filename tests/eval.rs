@@ -205,7 +205,7 @@ fn bad_inputs_name_the_input_and_the_fix() {
     // Issue 15, item 3: the device is checked before any work, and said at start.
     fails(
         &["eval", "--model", "random", "--dataset", &rooms, "--scenes", ROOMS, "--device", "gpu"],
-        &["--device gpu", "\"gpu\"", "\"auto\""],
+        &["'gpu' for '--device", "\"gpu\"", "\"auto\""],
     );
     if !tch::Cuda::is_available() {
         fails(
