@@ -9,84 +9,18 @@
 
 use std::future::IntoFuture;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
-use std::time::{Duration, Instant};
+use std::process::{Child, Command};
+use std::time::Duration;
 
 use omt_common::config::ZenohConfig;
 use omt_common::wire::keys;
+use omt_tests::process::{free_port, lines, signal, spawn, summary, wait_exit, wait_until, Children};
 use serde_json::Value;
 
 const RUN: &str = "ci-train";
 
-/// Kills the children it holds when dropped (a failed assertion must not leave processes behind).
-struct Children(Vec<(&'static str, Child)>);
-
-impl Children {
-    fn get(&mut self, name: &str) -> &mut Child {
-        &mut self.0.iter_mut().find(|(n, _)| *n == name).expect("child by name").1
-    }
-
-    fn take(&mut self, name: &str) -> Child {
-        let i = self.0.iter().position(|(n, _)| *n == name).expect("child by name");
-        self.0.remove(i).1
-    }
-}
-
-impl Drop for Children {
-    fn drop(&mut self) {
-        for (_, child) in &mut self.0 {
-            let _ = child.kill();
-            let _ = child.wait();
-        }
-    }
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
-fn wait_until<T>(secs: u64, what: &str, mut check: impl FnMut() -> Option<T>) -> T {
-    let deadline = Instant::now() + Duration::from_secs(secs);
-    loop {
-        if let Some(v) = check() {
-            return v;
-        }
-        assert!(Instant::now() < deadline, "timed out after {secs} s: {what}");
-        std::thread::sleep(Duration::from_millis(100));
-    }
-}
-
-fn wait_exit(child: &mut Child, secs: u64, what: &str) -> ExitStatus {
-    wait_until(secs, what, || child.try_wait().unwrap())
-}
-
 fn sigterm(child: &Child) {
-    let ok = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap().success();
-    assert!(ok, "kill -TERM {} failed", child.id());
-}
-
-fn lines(path: &Path) -> Vec<Value> {
-    let text = std::fs::read_to_string(path).unwrap_or_default();
-    // A line being written may be incomplete: only whole lines count.
-    text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect()
-}
-
-fn spawn(bin: &str, args: &[&str], log: &Path) -> Child {
-    let log = std::fs::File::create(log).unwrap();
-    Command::new(omt_tests::bin(bin))
-        .args(args)
-        .env("RUST_LOG", "info")
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(log)
-        .spawn()
-        .unwrap_or_else(|e| panic!("starting {bin}: {e}"))
-}
-
-fn summary(run_dir: &Path) -> Value {
-    let text =
-        std::fs::read_to_string(run_dir.join("summary.json")).expect("summary.json written at the end");
-    serde_json::from_str(&text).unwrap()
+    signal(child.id(), "TERM");
 }
 
 fn checkpoints(run_dir: &Path) -> Vec<PathBuf> {
