@@ -80,11 +80,14 @@ pub fn linear(layer: &nn::Linear, x: &Tensor) -> Tensor {
 /// without the padding rows; f32 (MKL, no per-shape kernels) is never padded.
 pub fn linear_with(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
     let (w, b) = (like(w, x), b.map(|b| like(b, x)));
+    if x.kind() != Kind::BFloat16 {
+        return x.linear(&w, b.as_ref());
+    }
     let size = x.size();
     let cols = size.last().copied().unwrap_or(1).max(1);
     let rows = x.numel() as i64 / cols;
     let padded = bucket_rows(rows);
-    if x.kind() != Kind::BFloat16 || padded == rows || size.len() < 2 {
+    if padded == rows || size.len() < 2 {
         return x.linear(&w, b.as_ref());
     }
     let y = x
