@@ -30,16 +30,7 @@ for b in omt-learner omt-actor; do
   [ -x "$BIN/$b" ] || { echo "missing $BIN/$b (fix: cargo build --release --bins)" >&2; exit 1; }
 done
 rm -rf "$OUT" && mkdir -p "$OUT"
-# The config with `learner.precision` set: a copy of CONFIG with the key added to its [learner] table
-# (or a new table), so the preset and every other field stay as the file says.
-with_precision() {
-  local src=$1 precision=$2 dst=$3
-  if grep -q '^\[learner\]' "$src"; then
-    sed "s/^\[learner\]$/[learner]\nprecision = \"$precision\"/" "$src" >"$dst"
-  else
-    { cat "$src"; printf '\n[learner]\nprecision = "%s"\n' "$precision"; } >"$dst"
-  fi
-}
+source deploy/config_precision.sh
 echo "| mode | precision | actors | learner frames/s | learner alone on the same batches | share | actors' steps/s (sum) | bytes/step | publishing % | paused % |"
 echo "|---|---|---|---|---|---|---|---|---|---|"
 for mode in ${MODES:-train consume}; do

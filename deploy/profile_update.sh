@@ -25,17 +25,14 @@ OUT=${OUT:-/tmp/omt-profile}
 BIN=target/release
 command -v perf >/dev/null || { echo "perf is missing (fix: apt-get install linux-perf)" >&2; exit 1; }
 [ -x "$BIN/omt-learner" ] || { echo "missing $BIN/omt-learner (fix: cargo build --release --bins)" >&2; exit 1; }
+source deploy/config_precision.sh
 rm -rf "$OUT" && mkdir -p "$OUT"
 echo "recording ${RECORD_S:-120} s of serial training with $CONFIG ..." >&2
 "$BIN/omt-learner" train --config "$CONFIG" --serial --max-seconds "${RECORD_S:-120}" --record-after-s 10 \
   --record-rollouts "$OUT/stream.rec" --run-dir "$OUT/run" >"$OUT/train.out" 2>"$OUT/train.log"
 for precision in f32 bf16; do
   conf="$OUT/$precision.toml"
-  if grep -q '^\[learner\]' "$CONFIG"; then
-    sed "s/^\[learner\]$/[learner]\nprecision = \"$precision\"/" "$CONFIG" >"$conf"
-  else
-    { cat "$CONFIG"; printf '\n[learner]\nprecision = "%s"\n' "$precision"; } >"$conf"
-  fi
+  with_precision "$CONFIG" "$precision" "$conf"
   echo "replaying in $precision under perf ($SECS s) ..." >&2
   perf record -q -F 499 -g -o "$OUT/$precision.perf" "$BIN/omt-learner" replay --config "$conf" \
     --rollouts "$OUT/stream.rec" --seconds "$SECS" >"$OUT/$precision.json" 2>"$OUT/$precision.replay.log"
