@@ -7,16 +7,18 @@
 #
 #   bash deploy/medium_table.sh            (SEEDS=0 EPISODES=50 METHODS=random,baseline,omt-4 by default)
 #
-# Needs the release binaries (cargo build --release --bins) and deploy/setup.sh's venv.
+# Needs the release binaries (cargo build --release --bins) and deploy/setup.sh's venv. BIN=dir runs
+# the binaries of another folder (a copy of target/release, so that rebuilding does not change the
+# omt-actor a resumed run restarts: its build key would no longer match the learner's).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bin=./target/release
+bin=${BIN:-./target/release}
 SEEDS=${SEEDS:-0}
 EPISODES=${EPISODES:-50}
 METHODS=${METHODS:-random,baseline,omt-4}
 OUT=${OUT:-runs/tables-medium}
 for b in omt-sim omt-learner omt-actor; do
-  [ -x "$bin/$b" ] || { echo "missing $bin/$b (fix: cargo build --release --bins)" >&2; exit 1; }
+  [ -x "$bin/$b" ] || { echo "missing $bin/$b (fix: cargo build --release --bins, or BIN=<folder with the three binaries>)" >&2; exit 1; }
 done
 "$bin/omt-sim" build --scenes train --out data/rooms
 "$bin/omt-sim" build --scenes eval --out data/rooms
