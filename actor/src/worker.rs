@@ -20,8 +20,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use omt_common::action::{Action, NUM_ACTIONS};
 use omt_common::config::Config;
-use omt_common::dims::{GRID_CELLS, WORD_DIM};
-use omt_common::model::{ActOptions, ActorState, Model, ModelKind, Observations};
+use omt_common::model::{ActOptions, ActorState, Model, ModelKind, ObservationBatch};
 use omt_common::wire::{
     check_run_id, Codec, EpisodeSummary, RecurrentState, Sender, Stats, Target, Weights, WeightsError,
 };
@@ -379,23 +378,17 @@ impl<L: Link> Actor<L> {
     /// One batched model call on the current observations; the sampled actions and their
     /// log-probabilities.
     fn act(&mut self) -> Result<(Vec<u8>, Vec<f32>)> {
-        let k = self.envs.len();
-        let features: Vec<f32> = self.current.iter().flat_map(|f| f.feature.iter().copied()).collect();
-        let grids: Vec<f32> = self.current.iter().flat_map(|f| f.grid.iter().copied()).collect();
-        let targets: Vec<f32> = (0..k).flat_map(|i| self.envs.env(i).target_vector().to_vec()).collect();
-        let (features, grids, targets) = (
-            Tensor::from_slice(&features).view([k as i64, self.feature_dim as i64]),
-            Tensor::from_slice(&grids).view([k as i64, 16, 16]),
-            Tensor::from_slice(&targets).view([k as i64, WORD_DIM as i64]),
-        );
-        debug_assert_eq!(GRID_CELLS, 256);
-        let obs = Observations {
-            features: &features,
-            grids: &grids,
-            targets: &targets,
-            episode_start: &self.starts,
-        };
-        let out = self.model.act(&mut self.state, &obs, ActOptions { dropout: true, attention: false })?;
+        let mut batch = ObservationBatch::new(self.envs.len(), self.feature_dim);
+        for (i, frame) in self.current.iter().enumerate() {
+            let row = batch.row(i).context("one frame per environment")?;
+            row.fill(&frame.feature, &frame.grid, self.envs.env(i).target_vector(), self.starts[i])?;
+        }
+        let obs = batch.tensors(Device::Cpu);
+        let out = self.model.act(
+            &mut self.state,
+            &obs.observations(),
+            ActOptions { dropout: true, attention: false },
+        )?;
         sample(&out.logits)
     }
 
@@ -514,6 +507,7 @@ pub fn run(args: &ActorArgs) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use omt_common::dims::{GRID_CELLS, WORD_DIM};
     use crate::link::{serial_pair, SerialLink, SerialPeer};
     use crate::testing::{tiny_rooms, TINY_ROOM};
     use omt_common::config::Preset;

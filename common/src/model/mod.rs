@@ -8,6 +8,7 @@
 //! grid `[16, 16]` (row-major `[y][x]`) and the target word vector `[300]` (L2-normalised).
 
 pub mod baseline;
+pub mod batch;
 pub mod init;
 pub mod omt;
 pub mod parts;
@@ -28,6 +29,7 @@ use crate::action::NUM_ACTIONS;
 use crate::dims::shape::{GRID_SIDE, WORD_DIM};
 use crate::osm::{ObjectSceneMemory, OsmError};
 use baseline::{Baseline, BaselineLstm};
+pub use batch::{ObservationBatch, ObservationRow, ObservationTensors};
 use omt::{CoreKind, Omt, OmtLayout};
 use precision::to;
 pub use precision::Precision;

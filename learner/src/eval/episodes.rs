@@ -10,13 +10,12 @@
 
 use anyhow::{bail, Context, Result};
 use omt_common::action::{Action, NUM_ACTIONS};
-use omt_common::dims::{GRID_SIDE, WORD_DIM};
-use omt_common::model::{ActOptions, Model, Observations};
+use omt_common::model::{ActOptions, Model, ObservationBatch};
 use omt_common::objects::{ObjectId, OBJECT_NAMES};
 use omt_sim::offline::{spl, Dataset, OfflineEnv};
 use omt_sim::rng::Rng;
 use omt_sim::task::TaskConfig;
-use tch::{Device, Kind, Tensor};
+use tch::{Device, Kind};
 
 use super::metrics::EpisodeRecord;
 
@@ -181,42 +180,25 @@ pub fn run_episodes(
     for _ in 0..k {
         slots.push(start_next(&mut next)?);
     }
-    let mut features = vec![0f32; k * fd];
-    let mut grids = vec![0f32; k * GRID_SIDE * GRID_SIDE];
-    let mut targets = vec![0f32; k * WORD_DIM];
-    let mut starts = vec![true; k];
+    let mut batch = ObservationBatch::new(k, fd);
     while slots.iter().any(Option::is_some) {
         for (i, slot) in slots.iter_mut().enumerate() {
-            let (f, g, t) = (
-                &mut features[i * fd..(i + 1) * fd],
-                &mut grids[i * GRID_SIDE * GRID_SIDE..(i + 1) * GRID_SIDE * GRID_SIDE],
-                &mut targets[i * WORD_DIM..(i + 1) * WORD_DIM],
-            );
+            let row = batch.row(i).context("one row per slot")?;
             match slot {
                 Some(a) => {
-                    a.env.feature_into(f);
-                    for (out, v) in g.iter_mut().zip(a.env.grid().iter().flatten()) {
+                    a.env.feature_into(row.feature);
+                    for (out, v) in row.grid.iter_mut().zip(a.env.grid().iter().flatten()) {
                         *out = *v;
                     }
-                    t.copy_from_slice(a.env.target_vector());
-                    starts[i] = a.fresh;
+                    row.target.copy_from_slice(a.env.target_vector());
+                    *row.start = a.fresh;
                     a.fresh = false;
                 }
-                None => {
-                    f.fill(0.0);
-                    g.fill(0.0);
-                    t.fill(0.0);
-                    starts[i] = true;
-                }
+                None => row.clear(),
             }
         }
-        let dev = model.var_store().device();
-        let (tf, tg, tt) = (
-            Tensor::from_slice(&features).view([k as i64, fd as i64]).to_device(dev),
-            Tensor::from_slice(&grids).view([k as i64, GRID_SIDE as i64, GRID_SIDE as i64]).to_device(dev),
-            Tensor::from_slice(&targets).view([k as i64, WORD_DIM as i64]).to_device(dev),
-        );
-        let obs = Observations { features: &tf, grids: &tg, targets: &tt, episode_start: &starts };
+        let tensors = batch.tensors(model.var_store().device());
+        let obs = tensors.observations();
         let out = model.act(&mut state, &obs, ActOptions { dropout: policy.dropout, attention })?;
         let logits = Vec::<f32>::try_from(
             out.logits.to_device(Device::Cpu).to_kind(Kind::Float).contiguous().view([-1]),
