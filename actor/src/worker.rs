@@ -31,18 +31,25 @@ use tch::{Device, Kind, Tensor};
 use crate::link::{Link, ZenohLink};
 use crate::rollout::{Frame, RolloutBuilder, StepRecord};
 
-/// What one actor process runs.
-#[derive(Clone, Debug)]
+/// What one actor process runs (`omt-actor`'s command line).
+#[derive(Clone, Debug, clap::Args)]
 pub struct ActorArgs {
-    /// The run's config file (the learner's).
+    /// The run's config file (the same one the learner reads).
+    #[arg(long)]
     pub config: PathBuf,
-    /// This actor's id (rollout key `omt/<run>/rollout/<id>`, and part of its environment seed).
+    /// This actor's id: its rollout key `omt/<run>/rollout/<id>` and part of its environment seed.
+    #[arg(long, default_value_t = 0)]
     pub actor_id: u32,
-    /// Run id; `None` takes `run.id` of the config.
+    /// Run id (the learner logs it; by default its run folder's name); default: `run.id` of the config.
+    #[arg(long)]
     pub run_id: Option<String>,
-    /// Endpoints to connect to instead of `zenoh.actor.connect`.
+    /// Zenoh endpoint of the learner, for example tcp/10.0.0.1:7447 (repeatable); default:
+    /// `zenoh.actor.connect` of the config.
+    #[arg(long)]
     pub connect: Vec<String>,
-    /// Stop after this many environment steps (all K environments together); `None` runs until a signal.
+    /// Stop after this many environment steps (all environments together); default: run until SIGINT or
+    /// SIGTERM.
+    #[arg(long)]
     pub max_steps: Option<u64>,
 }
 
@@ -507,10 +514,10 @@ pub fn run(args: &ActorArgs) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use omt_common::dims::{GRID_CELLS, WORD_DIM};
     use crate::link::{serial_pair, SerialLink, SerialPeer};
     use crate::testing::{tiny_rooms, TINY_ROOM};
     use omt_common::config::Preset;
+    use omt_common::dims::{GRID_CELLS, WORD_DIM};
     use omt_common::wire::{Rollout, Weights};
 
     const EPOCH: u64 = 7;

@@ -25,15 +25,18 @@ use tch::Tensor;
 
 use crate::eval::policy;
 
-/// What to export.
-#[derive(Clone, Debug)]
+/// What to export (`omt-learner export`'s command line).
+#[derive(Clone, Debug, clap::Args)]
 pub struct ExportArgs {
     /// A checkpoint file, or a run folder (its newest checkpoint).
+    #[arg(long)]
     pub checkpoint: PathBuf,
     /// The safetensors file to write.
+    #[arg(long)]
     pub out: PathBuf,
-    /// Scene-feature size, for the one kind whose weights do not show it (`omt-no-scene`) when the
-    /// run's dataset cannot be read; checked against the weights otherwise.
+    /// Scene-feature size, needed only for omt-no-scene when the run's dataset is not readable here
+    /// (checked against the weights otherwise).
+    #[arg(long)]
     pub feature_dim: Option<usize>,
 }
 

@@ -53,28 +53,42 @@ impl Method {
             }
         }
     }
+
+    /// [`Method::parse`] as a command-line value parser (it accepts every text).
+    pub fn from_arg(text: &str) -> Result<Method, std::convert::Infallible> {
+        Ok(Method::parse(text))
+    }
 }
 
-/// Which episode a figure shows, and how it is acted.
-#[derive(Clone, Debug, PartialEq)]
+/// Which episode a figure shows, and how it is acted (the figure commands' episode options).
+#[derive(Clone, Debug, PartialEq, clap::Args)]
 pub struct EpisodeChoice {
-    /// Room name.
+    /// The room, for example FloorPlan22.
+    #[arg(long)]
     pub scene: String,
-    /// Target name.
+    /// The target, for example Toaster.
+    #[arg(long)]
     pub target: String,
-    /// Start state index; `None` takes the evaluation's episode `rank` of (seed, room, target).
+    /// Start state index (default: the evaluation's episode --rank of this room and target).
+    #[arg(long)]
     pub start: Option<usize>,
-    /// Rank of the episode in the evaluation's list of its (room, target).
+    /// Which of the evaluation's episodes of this (room, target): its `rank` in episodes.jsonl.
+    #[arg(long, default_value_t = 0)]
     pub rank: usize,
-    /// The evaluation seed.
+    /// The evaluation seed (starts and action sampling).
+    #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Take the most likely action instead of a softmax sample.
+    /// Take the most likely action instead of sampling.
+    #[arg(long)]
     pub greedy: bool,
-    /// Dropout on while acting.
+    /// Keep dropout on while acting.
+    #[arg(long)]
     pub dropout: bool,
     /// A config for the dataset folder and the episode cap.
+    #[arg(long)]
     pub config: Option<PathBuf>,
     /// The dataset folder.
+    #[arg(long)]
     pub dataset: Option<PathBuf>,
 }
 
@@ -91,25 +105,31 @@ pub struct FigureReport {
     pub episodes: Vec<(String, EpisodeRecord)>,
 }
 
-/// The figures.
-#[derive(Clone, Debug, PartialEq)]
+/// The figures (`omt-learner figure`'s subcommands).
+#[derive(Clone, Debug, PartialEq, clap::Subcommand)]
 pub enum FigureArgs {
-    /// Fig. 3: trajectories of `methods` on one map, written to the PNG.
+    /// The paper's Fig. 3: one episode's map with the trajectory of each --method.
     Trajectory {
-        /// The methods, in legend order.
+        /// A method: `[LABEL=]SOURCE`, SOURCE a checkpoint file, a run folder or a model kind (random);
+        /// repeat for several (the legend's order).
+        #[arg(long = "method", required = true, value_parser = Method::from_arg)]
         methods: Vec<Method>,
-        /// The episode.
+        #[command(flatten)]
         episode: EpisodeChoice,
         /// Output PNG.
+        #[arg(long, default_value = "trajectory.png")]
         out: PathBuf,
     },
-    /// Fig. 1a: the attention of `method` along one episode, written to the PNG.
+    /// The paper's Fig. 1a: the decoder's attention over memory slots along one episode (omt networks).
     Attention {
-        /// An omt network with a Transformer.
+        /// The method: `[LABEL=]SOURCE`, SOURCE an omt checkpoint file or run folder (or `omt` for an
+        /// untrained one).
+        #[arg(long, value_parser = Method::from_arg)]
         method: Method,
-        /// The episode.
+        #[command(flatten)]
         episode: EpisodeChoice,
-        /// Output PNG.
+        /// Output PNG (the attention values go beside it as .json).
+        #[arg(long, default_value = "attention.png")]
         out: PathBuf,
     },
 }

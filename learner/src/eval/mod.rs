@@ -45,37 +45,55 @@ use policy::{read_checkpoint, restore, PolicySource};
 /// Episodes per (room, target) of the paper's protocol.
 pub const PAPER_EPISODES: usize = 250;
 
-/// What `omt-learner eval` is asked to do.
-#[derive(Clone, Debug, PartialEq)]
+/// What `omt-learner eval` is asked to do: its command line, but for the network, which the command
+/// line names with `--checkpoint` or `--model` (`cli.rs`).
+#[derive(Clone, Debug, PartialEq, clap::Args)]
 pub struct EvalArgs {
     /// The network: a checkpoint (file or run folder) or a fresh one of a kind (`random`).
+    #[arg(skip = PolicySource::Fresh(omt_common::model::ModelKind::Random))]
     pub source: PolicySource,
-    /// Name in the summary (default: the run folder's name, or the model kind).
+    /// Name of the method in the summary (default: the run folder's name, or the kind).
+    #[arg(long)]
     pub label: Option<String>,
-    /// A config file for the dataset folder, the episode cap and (for a fresh network) `[model]`;
-    /// default: the checkpoint's saved config, or the built-in defaults.
+    /// A config file for the dataset folder, the episode cap and a fresh network's [model] (default: the
+    /// checkpoint's saved config, or the built-in defaults).
+    #[arg(long)]
     pub config: Option<PathBuf>,
-    /// The dataset folder (default: `env.dataset_dir` of the config).
+    /// The dataset folder (default: env.dataset_dir of the config).
+    #[arg(long)]
     pub dataset: Option<PathBuf>,
-    /// Which rooms: `eval` (22-26 of each type), `train`, `val`, `all`, a room type, or room names.
+    /// Rooms: eval (22-26 of each type), train, val, all, a room type, or room names (comma-separated or
+    /// several values).
+    #[arg(long, num_args = 1.., default_values_t = vec!["eval".to_string()])]
     pub scenes: Vec<String>,
-    /// Episodes per (room, target).
+    /// Episodes per (room, target) (the paper: 250).
+    #[arg(long, default_value_t = PAPER_EPISODES)]
     pub episodes: usize,
-    /// Seed of the starts, the action sampling and a fresh network's weights.
+    /// Seed of the starts and of the action sampling (and of a fresh network's weights).
+    #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Processes (1 runs in this process).
+    /// Processes, each a shard of the episodes with one libtorch thread (1 runs in this process).
+    #[arg(long, default_value_t = 1)]
     pub workers: usize,
-    /// Environments per model call.
+    /// Environments per model call (results do not depend on it).
+    #[arg(long, default_value_t = 16)]
     pub envs: usize,
-    /// The most likely action instead of a softmax sample.
+    /// Take the most likely action instead of sampling from the softmax.
+    #[arg(long)]
     pub greedy: bool,
-    /// Dropout on while acting (the reference's behaviour; not deterministic across --workers/--envs).
+    /// Keep dropout on while acting, as the reference code does (then results depend on --workers and
+    /// --envs).
+    #[arg(long)]
     pub dropout: bool,
-    /// Where the network runs: `cpu`, `cuda` or `auto`.
+    /// Where the network runs: cpu (default), cuda (an error naming the fix if libtorch sees no CUDA
+    /// device) or auto. Every worker uses it.
+    #[arg(long, default_value = "cpu")]
     pub device: DeviceChoice,
-    /// Output folder (default: `eval/` in the checkpoint's run folder, or `<run.dir>/eval__<kind>__<seed>`).
+    /// Output folder (default: eval/ in the checkpoint's run folder, or <run.dir>/eval__<kind>__<seed>).
+    #[arg(long)]
     pub out: Option<PathBuf>,
     /// The executable that `--workers` starts (default: this one).
+    #[arg(skip)]
     pub exe: Option<PathBuf>,
 }
 

@@ -501,21 +501,27 @@ fn greedy_of(q: &[f64; NUM_ACTIONS]) -> Action {
     Action::ALL[i]
 }
 
-/// What `omt-learner oracle` is asked to do.
-#[derive(Clone, Debug, PartialEq)]
+/// What `omt-learner oracle` is asked to do (its command line).
+#[derive(Clone, Debug, PartialEq, clap::Args)]
 pub struct OracleArgs {
-    /// The run's config: its `[env]` rewards and visibility distance, `a3c.gamma`, the evaluation cap and
-    /// the dataset folder.
+    /// The run's config: its [env] rewards and visibility distance, a3c.gamma, env.eval_episode_cap and the
+    /// dataset folder.
+    #[arg(long)]
     pub config: PathBuf,
-    /// The dataset folder (default: `env.dataset_dir` of the config).
+    /// The dataset folder (default: env.dataset_dir of the config).
+    #[arg(long)]
     pub dataset: Option<PathBuf>,
-    /// Which rooms, as for `omt-learner eval`.
+    /// Rooms, as for eval: eval (22-26 of each type), train, val, all, a room type, or room names.
+    #[arg(long, num_args = 1.., default_values_t = vec!["eval".to_string()])]
     pub scenes: Vec<String>,
-    /// Episodes per (room, target).
+    /// Episodes per (room, target) (the paper: 250).
+    #[arg(long, default_value_t = PAPER_EPISODES)]
     pub episodes: usize,
-    /// Seed of the starts (the same list as `omt-learner eval --seed`).
+    /// Seed of the starts (the same starts as eval --seed).
+    #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Where to write `summary.json`, `summary.md` and `episodes.jsonl` (nothing is written without).
+    /// Write summary.json, summary.md and episodes.jsonl here (nothing is written without).
+    #[arg(long)]
     pub out: Option<PathBuf>,
 }
 

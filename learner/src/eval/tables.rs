@@ -132,31 +132,44 @@ pub fn paper_result(m: Method) -> Option<(f64, f64)> {
     })
 }
 
-/// What `omt-learner tables` is asked to do.
-#[derive(Clone, Debug)]
+/// What `omt-learner tables` is asked to do (its command line).
+#[derive(Clone, Debug, clap::Args)]
 pub struct TablesArgs {
-    /// The training config every run starts from (rooms, budget, hyperparameters); `[model]` kind and
-    /// memory, `run.seed` and `a3c.total_frames` are set per run.
+    /// The training config every run starts from (rooms, hyperparameters); model kind and memory, seed and
+    /// a3c.total_frames are set per run.
+    #[arg(long)]
     pub config: PathBuf,
-    /// Frames (environment steps) per trained run; default: the config's `a3c.total_frames`.
+    /// Frames (environment steps) per trained run (default: the config's a3c.total_frames).
+    #[arg(long)]
     pub frames: Option<u64>,
-    /// Training seeds.
+    /// Training seeds (comma-separated).
+    #[arg(long, value_delimiter = ',', default_values_t = vec![0u64])]
     pub seeds: Vec<u64>,
-    /// Methods (default: every method of both tables).
+    /// Methods (comma-separated; default, and when empty, all 17): random, sp, baseline, baseline-lstm,
+    /// omt-32, omt-16, omt-4, and omt-no-object-memory-32, omt-no-scene-memory-4, ... (the ablations at
+    /// 32 and 4).
+    #[arg(long, value_delimiter = ',', value_parser = Method::parse)]
     pub methods: Vec<Method>,
-    /// Evaluation episodes per (room, target).
+    /// Evaluation episodes per (room, target) (the paper: 250).
+    #[arg(long, default_value_t = crate::eval::PAPER_EPISODES)]
     pub episodes: usize,
-    /// Evaluation seed, the same for every method.
+    /// Evaluation seed, the same for every method (so all meet the same episodes).
+    #[arg(long, default_value_t = 0)]
     pub eval_seed: u64,
-    /// Evaluation rooms (default: the eval split).
+    /// Evaluation rooms (default, and when empty: the eval split, 22-26 of each type).
+    #[arg(long, value_delimiter = ',', default_values_t = vec!["eval".to_string()])]
     pub scenes: Vec<String>,
-    /// Local actors of each training run.
+    /// omt-actor processes of each training run.
+    #[arg(long, default_value_t = 2)]
     pub local_actors: usize,
     /// Evaluation worker processes.
+    #[arg(long, default_value_t = 2)]
     pub eval_workers: usize,
-    /// Output folder.
+    /// Output folder: runs/, evals/, tables.md, tables.json.
+    #[arg(long)]
     pub out: PathBuf,
     /// The `omt-learner` executable that trains (default: this one).
+    #[arg(skip)]
     pub exe: Option<PathBuf>,
 }
 
@@ -282,12 +295,10 @@ pub fn tables(args: &TablesArgs) -> Result<Vec<Row>> {
     if args.seeds.is_empty() {
         bail!("--seeds is empty: give at least one training seed, for example --seeds 0");
     }
-    if args.methods.is_empty() {
-        bail!("--methods is empty: name at least one method, or leave it out for all of them");
-    }
+    let methods = if args.methods.is_empty() { all_methods() } else { args.methods.clone() };
+    let scenes = if args.scenes.is_empty() { vec!["eval".to_string()] } else { args.scenes.clone() };
     let started = Instant::now();
-    let jobs: Vec<(Method, u64)> = args
-        .methods
+    let jobs: Vec<(Method, u64)> = methods
         .iter()
         .flat_map(|&m| {
             // Random has no parameters: one evaluation, whatever the seeds.
@@ -297,7 +308,7 @@ pub fn tables(args: &TablesArgs) -> Result<Vec<Row>> {
         .collect();
     let mut rows = Vec::new();
     let mut done = 0;
-    for &m in &args.methods {
+    for &m in &methods {
         let mut evals = Vec::new();
         for &(jm, seed) in jobs.iter().filter(|(jm, _)| *jm == m) {
             done += 1;
@@ -332,7 +343,7 @@ pub fn tables(args: &TablesArgs) -> Result<Vec<Row>> {
                 source,
                 label: Some(jm.name()),
                 config: Some(args.config.clone()),
-                scenes: args.scenes.clone(),
+                scenes: scenes.clone(),
                 episodes: args.episodes,
                 seed: args.eval_seed,
                 workers: args.eval_workers,

@@ -62,38 +62,54 @@ use crate::train::rmsprop::RmsProp;
 use crate::train::schedule::learning_rate;
 use crate::train::update::{trainable, update, UpdateError, UpdateStats};
 
-/// What `omt-learner train` was asked to do.
-#[derive(Clone, Debug, Default)]
+/// What `omt-learner train` was asked to do (its command line).
+#[derive(Clone, Debug, Default, clap::Args)]
 pub struct TrainArgs {
-    /// The config file.
+    /// The run's config file (TOML; config/default.toml lists every field).
+    #[arg(long)]
     pub config: PathBuf,
-    /// `omt-actor` processes to spawn and supervise on this machine.
+    /// Spawn and supervise this many `omt-actor` processes on this machine.
+    #[arg(long, default_value_t = 0)]
     pub local_actors: usize,
-    /// Continue the run in `run_dir` (or the newest matching run under `run.dir`) from its latest
-    /// checkpoint.
+    /// Continue from the latest checkpoint of --run-dir (default: the newest run of this preset, model
+    /// and seed under run.dir).
+    #[arg(long)]
     pub resume: bool,
-    /// The run folder; default: a new `{preset}__{model}__{seed}__{unix time}` under `run.dir`.
+    /// The run folder (default: a new `{preset}__{model}__{seed}__{unix time}` under run.dir).
+    #[arg(long)]
     pub run_dir: Option<PathBuf>,
-    /// Stop after this many frames in this invocation (the run's `a3c.total_frames` still bounds).
+    /// Stop after this many frames (environment steps) in this invocation (the run's a3c.total_frames
+    /// still bounds).
+    #[arg(long)]
     pub max_frames: Option<u64>,
     /// Stop after this many seconds.
+    #[arg(long)]
     pub max_seconds: Option<f64>,
-    /// Listen endpoints instead of `zenoh.learner.listen`; a port of 0 picks a free port.
+    /// Zenoh listen endpoint instead of zenoh.learner.listen, for example tcp/0.0.0.0:7447 (repeatable);
+    /// port 0 picks a free port.
+    #[arg(long)]
     pub listen: Vec<String>,
-    /// Learner libtorch threads.
+    /// libtorch CPU threads of the learner (one is fastest on a small shared machine).
+    #[arg(long, default_value_t = 1)]
     pub threads: usize,
-    /// Accept, count and drop rollouts without updating (weights never change): measures what the actors
-    /// and the transport deliver, for the benchmark table.
+    /// Benchmarking: accept and count rollouts without updating (the weights never change), to measure
+    /// what the actors and the transport deliver alone.
+    #[arg(long)]
     pub consume_only: bool,
-    /// Write the batches the loop trains on, as their rollout payloads, to this file (for `omt-learner
-    /// replay`).
+    /// Benchmarking: write the batches the learner trains on (their rollout payloads, in order) to this
+    /// file, for `omt-learner replay`.
+    #[arg(long)]
     pub record_rollouts: Option<PathBuf>,
     /// Stop recording after this many MB.
+    #[arg(long, default_value_t = 256)]
     pub record_max_mb: u64,
-    /// Record only the batches trained this many seconds after the start (a benchmark's steady state).
+    /// Record only batches trained at least this many seconds after the start (a benchmark's steady
+    /// state).
+    #[arg(long, default_value_t = 0.0)]
     pub record_after_s: f64,
-    /// Serial mode: one actor and the learner step in turn in this process, without Zenoh
-    /// ([`crate::train::serial`]).
+    /// Serial mode, for tests and debugging: one actor and the learner step in turn in this process,
+    /// without Zenoh (the same code paths, `train::serial`; slower than separate processes).
+    #[arg(long)]
     pub serial: bool,
 }
 
