@@ -8,7 +8,7 @@
 //! they report.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::process::{Command, Output};
 
 use omt_common::config::{Config, Preset};
 use omt_learner::train::checkpoint::{self, Checkpoint, Meta};
@@ -63,12 +63,9 @@ fn fixture() -> Fixture {
 }
 
 fn learner(args: &[&str]) -> Output {
-    Command::new(omt_tests::bin("omt-learner"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .stdin(Stdio::null())
-        .output()
-        .unwrap()
+    let mut cmd = Command::new(omt_tests::bin("omt-learner"));
+    cmd.args(args).env("RUST_LOG", "warn");
+    omt_tests::output_within(&mut cmd, 600, &format!("omt-learner {args:?}"))
 }
 
 fn ok(args: &[&str]) -> String {
@@ -205,7 +202,7 @@ fn bad_inputs_name_the_input_and_the_fix() {
     // Issue 15, item 3: the device is checked before any work, and said at start.
     fails(
         &["eval", "--model", "random", "--dataset", &rooms, "--scenes", ROOMS, "--device", "gpu"],
-        &["--device gpu", "\"gpu\"", "\"auto\""],
+        &["--device", "\"gpu\"", "\"auto\""],
     );
     if !tch::Cuda::is_available() {
         fails(
@@ -214,23 +211,12 @@ fn bad_inputs_name_the_input_and_the_fix() {
         );
     }
     let out = s(&f.dir.join("auto-eval"));
-    let o = Command::new(omt_tests::bin("omt-learner"))
-        .args([
-            "eval",
-            "--model",
-            "random",
-            "--dataset",
-            &rooms,
-            "--scenes",
-            "FloorPlan422",
-            "--episodes",
-            "1",
-        ])
+    let mut auto = Command::new(omt_tests::bin("omt-learner"));
+    auto.args(["eval", "--model", "random", "--dataset", &rooms])
+        .args(["--scenes", "FloorPlan422", "--episodes", "1"])
         .args(["--device", "auto", "--workers", "2", "--out", &out])
-        .env("RUST_LOG", "info")
-        .stdin(Stdio::null())
-        .output()
-        .unwrap();
+        .env("RUST_LOG", "info");
+    let o = omt_tests::output_within(&mut auto, 600, "omt-learner eval --device auto");
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{err}");
     let want = if tch::Cuda::is_available() { "eval: device cuda:0 (" } else { "eval: device cpu (" };

@@ -84,15 +84,9 @@ fn write_run(root: &Path, kind: ModelKind, seed: i64, feature_norm: bool) -> Pat
 }
 
 fn export(run: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
-    Command::new(bin("omt-learner"))
-        .arg("export")
-        .arg("--checkpoint")
-        .arg(run)
-        .arg("--out")
-        .arg(out)
-        .args(extra)
-        .output()
-        .unwrap()
+    let mut cmd = Command::new(bin("omt-learner"));
+    cmd.arg("export").arg("--checkpoint").arg(run).arg("--out").arg(out).args(extra);
+    omt_tests::output_within(&mut cmd, 300, "omt-learner export")
 }
 
 /// Features, grids, targets and episode starts `[STEPS, ENVS, ...]`: environment 0 restarts at step
@@ -246,7 +240,7 @@ fn every_kind_exports_and_pytorch_gives_the_same_outputs() {
     let mut cmd = Command::new(python());
     cmd.arg(&script).arg(dir.path()).arg(&ckpt).env("PYTHONPATH", repo().join("python"));
     cmd.args(kinds().iter().map(|k| k.name()));
-    let o = cmd.output().unwrap();
+    let o = omt_tests::output_within(&mut cmd, 600, "tests/export_torch.py");
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "tests/export_torch.py failed:\n{stderr}");
     let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();

@@ -24,17 +24,17 @@ fn max_queue(dir: &Path, rooms: &Path, backlog_limit: usize) -> u64 {
     let config_path = dir.join(format!("{name}.toml"));
     std::fs::write(&config_path, config.to_toml()).unwrap();
     let run_dir = dir.join(&name);
-    let status = Command::new(omt_tests::bin("omt-learner"))
+    let mut train = Command::new(omt_tests::bin("omt-learner"));
+    train
         .args(["train", "--local-actors", "1", "--max-seconds", "6", "--listen", "tcp/127.0.0.1:0"])
         .arg("--config")
         .arg(&config_path)
         .arg("--run-dir")
         .arg(&run_dir)
         .env("RUST_LOG", "warn")
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .status()
-        .unwrap();
+        .stdout(Stdio::null());
+    // 6 s of training, then the final checkpoint; the rest is start-up on a loaded machine.
+    let status = omt_tests::status_within(&mut train, 180, "omt-learner train --max-seconds 6");
     assert!(status.success(), "omt-learner train failed");
     let text = std::fs::read_to_string(run_dir.join("updates.jsonl")).unwrap();
     let updates: Vec<serde_json::Value> = text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();

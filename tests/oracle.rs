@@ -7,8 +7,7 @@
 //! fix. Every run sits under a deadline and is killed when it passes.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::process::Command;
 
 use omt_common::config::{Config, Preset};
 use serde_json::Value;
@@ -16,33 +15,16 @@ use serde_json::Value;
 const ROOMS: &str = "FloorPlan22,FloorPlan422";
 
 /// Runs `omt-learner args` with a deadline; returns (success, stdout, stderr).
-fn learner(dir: &Path, args: &[&str], secs: u64) -> (bool, String, String) {
-    let (out, err) = (dir.join("stdout.txt"), dir.join("stderr.txt"));
-    let mut child = Command::new(omt_tests::bin("omt-learner"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .stdin(Stdio::null())
-        .stdout(std::fs::File::create(&out).unwrap())
-        .stderr(std::fs::File::create(&err).unwrap())
-        .spawn()
-        .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(secs);
-    let status = loop {
-        if let Some(status) = child.try_wait().unwrap() {
-            break status;
-        }
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!("omt-learner {args:?} still running after {secs} s");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    };
-    (status.success(), std::fs::read_to_string(out).unwrap(), std::fs::read_to_string(err).unwrap())
+fn learner(args: &[&str], secs: u64) -> (bool, String, String) {
+    let mut cmd = Command::new(omt_tests::bin("omt-learner"));
+    cmd.args(args).env("RUST_LOG", "warn");
+    let out = omt_tests::output_within(&mut cmd, secs, &format!("omt-learner {args:?}"));
+    let text = |b: Vec<u8>| String::from_utf8(b).expect("UTF-8 output");
+    (out.status.success(), text(out.stdout), text(out.stderr))
 }
 
-fn ok(dir: &Path, args: &[&str]) -> String {
-    let (success, stdout, stderr) = learner(dir, args, 300);
+fn ok(args: &[&str]) -> String {
+    let (success, stdout, stderr) = learner(args, 300);
     assert!(success, "omt-learner {args:?} failed:\n{stderr}");
     stdout
 }
@@ -76,29 +58,26 @@ fn the_oracle_acts_on_evals_starts_and_beats_random() {
     let out = |name: &str| s(&dir.join(name));
 
     let (o, r, q) = (out("oracle"), out("random"), out("oracle-quick"));
-    let stdout = ok(dir, &["oracle", "--config", &paper, "--scenes", ROOMS, "--episodes", "6", "--out", &o]);
+    let stdout = ok(&["oracle", "--config", &paper, "--scenes", ROOMS, "--episodes", "6", "--out", &o]);
     for want in
         ["| **all** |", "immediate Done", "| **kitchen** |", "| **bathroom** |", "gamma 0.7", "clipped"]
     {
         assert!(stdout.contains(want), "the printed report lacks {want:?}:\n{stdout}");
     }
     assert_eq!(std::fs::read_to_string(dir.join("oracle/summary.md")).unwrap(), stdout);
-    ok(
-        dir,
-        &[
-            "eval",
-            "--model",
-            "random",
-            "--dataset",
-            &s(&rooms),
-            "--scenes",
-            ROOMS,
-            "--episodes",
-            "6",
-            "--out",
-            &r,
-        ],
-    );
+    ok(&[
+        "eval",
+        "--model",
+        "random",
+        "--dataset",
+        &s(&rooms),
+        "--scenes",
+        ROOMS,
+        "--episodes",
+        "6",
+        "--out",
+        &r,
+    ]);
 
     let (os, rs) = (json(dir.join("oracle/summary.json")), json(dir.join("random/summary.json")));
     let (oe, re) = (lines(dir.join("oracle/episodes.jsonl")), lines(dir.join("random/episodes.jsonl")));
@@ -141,7 +120,7 @@ fn the_oracle_acts_on_evals_starts_and_beats_random() {
 
     // The quick preset's S_bbox x5 and progress reward are another reward: solved for it, on the same
     // starts, and every step the environment paid equals the model's (the oracle checks it bit for bit).
-    ok(dir, &["oracle", "--config", &quick, "--scenes", ROOMS, "--episodes", "6", "--out", &q]);
+    ok(&["oracle", "--config", &quick, "--scenes", ROOMS, "--episodes", "6", "--out", &q]);
     let qs = json(dir.join("oracle-quick/summary.json"));
     assert_eq!(qs["rewards"]["bbox_reward_scale"].as_f64(), Some(5.0));
     assert!((qs["rewards"]["progress_reward"].as_f64().unwrap() - 0.1).abs() < 1e-6, "{qs}");
@@ -149,8 +128,8 @@ fn the_oracle_acts_on_evals_starts_and_beats_random() {
     assert!(sr(&qs) >= sr(&rs), "{qs}");
 
     let (success, _, stderr) =
-        learner(dir, &["oracle", "--config", &paper, "--scenes", ROOMS, "--episodes", "0"], 60);
+        learner(&["oracle", "--config", &paper, "--scenes", ROOMS, "--episodes", "0"], 60);
     assert!(!success && stderr.contains("--episodes 0"), "{stderr}");
-    let (success, _, stderr) = learner(dir, &["oracle", "--config", &paper, "--scenes", "FloorPlan23"], 60);
+    let (success, _, stderr) = learner(&["oracle", "--config", &paper, "--scenes", "FloorPlan23"], 60);
     assert!(!success && stderr.contains("omt-sim build --scenes"), "{stderr}");
 }

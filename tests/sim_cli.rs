@@ -5,7 +5,7 @@ use std::path::Path;
 use std::process::{Command, Output};
 
 fn sim(args: &[&str]) -> Output {
-    Command::new(omt_tests::bin("omt-sim")).args(args).output().expect("run omt-sim")
+    omt_tests::output_within(Command::new(omt_tests::bin("omt-sim")).args(args), 300, "omt-sim")
 }
 
 fn is_png(path: &Path) -> bool {
@@ -104,7 +104,8 @@ fn bad_input_names_the_input_and_the_fix() {
 #[test]
 fn build_logs_its_device() {
     let dir = tempfile::tempdir().expect("temp dir");
-    let o = Command::new(omt_tests::bin("omt-sim"))
+    let mut build = Command::new(omt_tests::bin("omt-sim"));
+    build
         .args([
             "build",
             "--scenes",
@@ -118,9 +119,8 @@ fn build_logs_its_device() {
         ])
         .args(["--device", "auto", "--out"])
         .arg(dir.path())
-        .env("RUST_LOG", "info")
-        .output()
-        .expect("run omt-sim");
+        .env("RUST_LOG", "info");
+    let o = omt_tests::output_within(&mut build, 600, "omt-sim build --device auto");
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{err}");
     let want = if tch::Cuda::is_available() {

@@ -4,7 +4,7 @@
 //! writes the same tables.
 
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::SystemTime;
 
 use omt_common::config::{Config, Preset};
@@ -26,17 +26,17 @@ fn tables_train_evaluate_and_resume() {
     std::fs::write(&config_path, config.to_toml()).unwrap();
     let out = tmp.path().join("tables");
     let run = || {
-        let o = Command::new(omt_tests::bin("omt-learner"))
+        let mut tables = Command::new(omt_tests::bin("omt-learner"));
+        tables
             .args(["tables", "--methods", "random,omt-4", "--frames", "150", "--episodes", "3"])
             .args(["--scenes", "FloorPlan22", "--local-actors", "1", "--eval-workers", "1"])
             .arg("--config")
             .arg(&config_path)
             .arg("--out")
             .arg(&out)
-            .env("RUST_LOG", "warn")
-            .stdin(Stdio::null())
-            .output()
-            .unwrap();
+            .env("RUST_LOG", "warn");
+        // Two short trainings and three evaluations, on a loaded 2-core machine.
+        let o = omt_tests::output_within(&mut tables, 1200, "omt-learner tables");
         assert!(o.status.success(), "omt-learner tables failed:\n{}", String::from_utf8_lossy(&o.stderr));
         String::from_utf8(o.stdout).unwrap()
     };

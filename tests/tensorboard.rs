@@ -11,7 +11,7 @@ use std::process::Command;
 use omt_learner::train::accounting::Counters;
 use omt_learner::train::tb::{self, TbWriter};
 use omt_learner::train::update::Health;
-use omt_tests::bin;
+use omt_tests::{bin, output_within};
 use serde_json::{json, Value};
 
 fn repo() -> PathBuf {
@@ -100,7 +100,11 @@ fn tensorboard_reads_back_every_scalar_of_a_run() {
     std::fs::write(run.join("episodes.jsonl"), jsonl(&episodes)).unwrap();
 
     // After the fact, with the binary.
-    let o = Command::new(bin("omt-learner")).arg("tensorboard").arg(&run).output().unwrap();
+    let o = output_within(
+        Command::new(bin("omt-learner")).arg("tensorboard").arg(&run),
+        120,
+        "omt-learner tensorboard",
+    );
     assert!(o.status.success(), "omt-learner tensorboard: {}", String::from_utf8_lossy(&o.stderr));
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(stdout.contains("6 update and 10 episode lines"), "{stdout}");
@@ -121,12 +125,9 @@ fn tensorboard_reads_back_every_scalar_of_a_run() {
     episodes.iter().for_each(|l| add(&mut expected, tb::episode_scalars(l)));
 
     let converted = run.join(tb::TB_DIR);
-    let o = Command::new(python())
-        .arg(repo().join("tests/tensorboard_read.py"))
-        .arg(&converted)
-        .arg(&live)
-        .output()
-        .unwrap();
+    let mut read = Command::new(python());
+    read.arg(repo().join("tests/tensorboard_read.py")).arg(&converted).arg(&live);
+    let o = output_within(&mut read, 300, "tests/tensorboard_read.py");
     assert!(o.status.success(), "tensorboard_read.py: {}", String::from_utf8_lossy(&o.stderr));
     let read: BTreeMap<String, BTreeMap<String, Vec<(u64, f64)>>> =
         serde_json::from_slice(&o.stdout).unwrap();

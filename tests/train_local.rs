@@ -9,61 +9,15 @@
 
 use std::future::IntoFuture;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
-use std::time::{Duration, Instant};
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
 
 use omt_common::config::ZenohConfig;
 use omt_common::wire::keys;
+use omt_tests::{free_port, output_within, sigterm, wait_until, Children};
 use serde_json::Value;
 
 const RUN: &str = "ci-train";
-
-/// Kills the children it holds when dropped (a failed assertion must not leave processes behind).
-struct Children(Vec<(&'static str, Child)>);
-
-impl Children {
-    fn get(&mut self, name: &str) -> &mut Child {
-        &mut self.0.iter_mut().find(|(n, _)| *n == name).expect("child by name").1
-    }
-
-    fn take(&mut self, name: &str) -> Child {
-        let i = self.0.iter().position(|(n, _)| *n == name).expect("child by name");
-        self.0.remove(i).1
-    }
-}
-
-impl Drop for Children {
-    fn drop(&mut self) {
-        for (_, child) in &mut self.0 {
-            let _ = child.kill();
-            let _ = child.wait();
-        }
-    }
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
-fn wait_until<T>(secs: u64, what: &str, mut check: impl FnMut() -> Option<T>) -> T {
-    let deadline = Instant::now() + Duration::from_secs(secs);
-    loop {
-        if let Some(v) = check() {
-            return v;
-        }
-        assert!(Instant::now() < deadline, "timed out after {secs} s: {what}");
-        std::thread::sleep(Duration::from_millis(100));
-    }
-}
-
-fn wait_exit(child: &mut Child, secs: u64, what: &str) -> ExitStatus {
-    wait_until(secs, what, || child.try_wait().unwrap())
-}
-
-fn sigterm(child: &Child) {
-    let ok = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap().success();
-    assert!(ok, "kill -TERM {} failed", child.id());
-}
 
 fn lines(path: &Path) -> Vec<Value> {
     let text = std::fs::read_to_string(path).unwrap_or_default();
@@ -141,20 +95,20 @@ fn learner_and_one_actor_train_checkpoint_and_resume() {
     let run_s = run_dir.display().to_string();
     let learner_args = ["train", "--config", &config_s, "--run-dir", &run_s, "--listen", &endpoint];
 
-    let mut kids = Children(Vec::new());
+    let mut kids = Children::default();
     let recording = tmp.path().join("rollouts.rec");
     let recording_s = recording.display().to_string();
     let mut first: Vec<&str> = learner_args.to_vec();
     first.extend(["--max-seconds", "90", "--record-rollouts", &recording_s]);
-    kids.0.push(("learner", spawn("omt-learner", &first, &tmp.path().join("learner1.log"))));
-    kids.0.push((
+    kids.push("learner", spawn("omt-learner", &first, &tmp.path().join("learner1.log")));
+    kids.push(
         "actor",
         spawn(
             "omt-actor",
             &["--config", &config_s, "--actor-id", "0", "--connect", &endpoint],
             &tmp.path().join("actor.log"),
         ),
-    ));
+    );
 
     // The actor acts with newer weights than version 0, and a checkpoint exists.
     let updates = run_dir.join("updates.jsonl");
@@ -176,9 +130,8 @@ fn learner_and_one_actor_train_checkpoint_and_resume() {
     });
 
     sigterm(kids.get("learner"));
-    let status = wait_exit(kids.get("learner"), 30, "learner exit after SIGTERM");
+    let status = kids.wait_exit("learner", 30, "learner exit after SIGTERM");
     assert!(status.success(), "learner failed after SIGTERM: {status}");
-    kids.take("learner").wait().unwrap();
     let s1 = summary(&run_dir);
     let (frames1, updates1) = (s1["frames"].as_u64().unwrap(), s1["updates"].as_u64().unwrap());
     let c = &s1["counters"];
@@ -201,10 +154,9 @@ fn learner_and_one_actor_train_checkpoint_and_resume() {
     let lines1 = lines(&updates).len();
 
     // The recorded batches replay through the learner's update alone (the learner-capacity benchmark).
-    let out = Command::new(omt_tests::bin("omt-learner"))
-        .args(["replay", "--config", &config_s, "--rollouts", &recording_s])
-        .output()
-        .unwrap();
+    let mut replay = Command::new(omt_tests::bin("omt-learner"));
+    replay.args(["replay", "--config", &config_s, "--rollouts", &recording_s]);
+    let out = output_within(&mut replay, 300, "omt-learner replay");
     assert!(out.status.success(), "replay failed: {}", String::from_utf8_lossy(&out.stderr));
     let report: Value = serde_json::from_slice(&out.stdout).unwrap();
     // Every batch trained is recorded: as many batches as updates, as many rollouts as they trained on.
@@ -219,9 +171,8 @@ fn learner_and_one_actor_train_checkpoint_and_resume() {
     // Resume on the same endpoint; the running actor follows the new learner epoch on its own.
     let mut second: Vec<&str> = learner_args.to_vec();
     second.extend(["--resume", "--max-frames", "200", "--max-seconds", "60"]);
-    kids.0.push(("learner", spawn("omt-learner", &second, &tmp.path().join("learner2.log"))));
-    let status = wait_exit(kids.get("learner"), 70, "resumed learner reaching --max-frames");
-    kids.take("learner").wait().unwrap();
+    kids.push("learner", spawn("omt-learner", &second, &tmp.path().join("learner2.log")));
+    let status = kids.wait_exit("learner", 70, "resumed learner reaching --max-frames");
     assert!(status.success(), "resumed learner failed: {status}");
     let s2 = summary(&run_dir);
     assert_eq!(s2["start_frames"].as_u64(), Some(frames1), "{s2}");
@@ -235,7 +186,6 @@ fn learner_and_one_actor_train_checkpoint_and_resume() {
     assert_eq!(resumed["update"].as_u64(), Some(updates1 + 1));
 
     sigterm(kids.get("actor"));
-    let status = wait_exit(kids.get("actor"), 20, "actor exit after SIGTERM");
+    let status = kids.wait_exit("actor", 20, "actor exit after SIGTERM");
     assert!(status.success(), "actor failed after SIGTERM: {status}");
-    kids.take("actor").wait().unwrap();
 }

@@ -18,19 +18,9 @@ use omt_common::wire::{
 use omt_learner::train::accounting::{Counters, Verdict};
 use omt_learner::train::broadcast::{BackgroundPublisher, Broadcaster};
 use omt_learner::train::net::RolloutInbox;
+use omt_tests::{free_port, within};
 
 const RUN: &str = "wire-zenoh-test";
-
-async fn within<T>(secs: u64, what: &str, fut: impl IntoFuture<Output = T>) -> T {
-    match tokio::time::timeout(Duration::from_secs(secs), fut).await {
-        Ok(v) => v,
-        Err(_) => panic!("timed out after {secs} s: {what}"),
-    }
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
 
 fn zenoh_config(port: u16) -> ZenohConfig {
     let endpoint = format!("tcp/127.0.0.1:{port}");
