@@ -7,6 +7,9 @@
 //! checkpoint; bad inputs fail with the input named and the fix; both figures write PNGs of the size
 //! they report.
 
+// An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
+#![allow(clippy::unwrap_used)]
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 

@@ -6,6 +6,9 @@
 //! Needs the virtual environment that `deploy/setup.sh` makes (torch, safetensors). One Python
 //! process checks every kind.
 
+// An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
+#![allow(clippy::unwrap_used)]
+
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -4,6 +4,9 @@
 //! limit; with flow control off the same run's queue grows far past it. Both runs are checked, so the
 //! first check could not pass by accident on a learner that keeps up.
 
+// An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
+#![allow(clippy::unwrap_used)]
+
 use std::path::Path;
 use std::process::{Command, Stdio};
 

@@ -6,6 +6,9 @@
 //! the paper's default rewards the immediate-Done share is printed and written; a bad input names the
 //! fix. Every run sits under a deadline and is killed when it passes.
 
+// An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
+#![allow(clippy::unwrap_used)]
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 

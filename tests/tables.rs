@@ -3,6 +3,9 @@
 //! processes, both tables written; a second invocation resumes (trains and evaluates nothing again) and
 //! writes the same tables.
 
+// An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
+#![allow(clippy::unwrap_used)]
+
 use std::path::Path;
 use std::process::Command;
 use std::time::SystemTime;

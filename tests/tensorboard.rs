@@ -4,6 +4,9 @@
 //! (`EventAccumulator`, in the venv that `deploy/setup.sh` makes): every scalar is there, under its
 //! CleanRL name, at step = frames, with its value (as f32, the format's precision).
 
+// An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
+#![allow(clippy::unwrap_used)]
+
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -7,6 +7,9 @@
 //! from it (frames and updates start where they stopped) while the same actor, never restarted, follows
 //! the new learner epoch. Every wait is under a timeout; the children are killed if the test fails.
 
+// An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
+#![allow(clippy::unwrap_used)]
+
 use std::future::IntoFuture;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};

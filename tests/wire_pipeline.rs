@@ -3,11 +3,14 @@
 //! learner, batched for the real OMT model and used for updates; then the updated weights travel back as
 //! a `Weights` message into a second model, which must compute exactly what the first computes.
 
+// An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
+#![allow(clippy::unwrap_used)]
+
 use omt_actor::rollout::{Frame, RolloutBuilder, StepRecord};
 use omt_common::config::A3cConfig;
 use omt_common::dims::{GRID_CELLS, WORD_DIM};
 use omt_common::model::{Model, ModelConfig, ModelKind};
-use omt_common::wire::{Codec, EpisodeSummary, Limits, ModelFit, Precision, Rollout, Target, Weights};
+use omt_common::wire::{Codec, EpisodeSummary, Limits, ModelFit, Rollout, StoredPrecision, Target, Weights};
 use omt_learner::train::accounting::{Counters, Verdict};
 use omt_learner::train::batcher::build;
 use omt_learner::train::rmsprop::RmsProp;
@@ -36,7 +39,7 @@ fn rollouts_from_the_actor_train_the_learner_and_weights_come_back() {
     let mut learner = model(1);
 
     // Actor side: one episode of 13 steps ending with Done, precision f16 as on a busy network.
-    let mut builder = RolloutBuilder::new(0, 0, 5, learner.context_len(), Precision::F16);
+    let mut builder = RolloutBuilder::new(0, 0, 5, learner.context_len(), StoredPrecision::F16);
     builder.begin_episode(Target { object: 14, word: vec![0.05; WORD_DIM] }, frame(0));
     let mut payloads = Vec::new();
     for i in 0..13 {

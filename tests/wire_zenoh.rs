@@ -5,6 +5,9 @@
 //! forged weights message (issue 13) freezes no actor, and actors obey only the pause of the learner
 //! epoch whose weights they run. Every await sits under a timeout, so a lost message fails the test instead of hanging it.
 
+// An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
+#![allow(clippy::unwrap_used)]
+
 use std::future::IntoFuture;
 use std::time::Duration;
 
@@ -12,8 +15,8 @@ use omt_actor::net::{Backoff, FlowSignal, MessagePublisher, WeightSource};
 use omt_common::config::ZenohConfig;
 use omt_common::dims::{GRID_CELLS, WORD_DIM};
 use omt_common::wire::{
-    keys, Codec, Floats, Limits, ModelFit, NamedTensor, Precision, Rollout, Sender, Stats, Steps, Target,
-    Weights, WeightsError,
+    keys, Codec, Floats, Limits, ModelFit, NamedTensor, Rollout, Sender, Stats, Steps, StoredPrecision,
+    Target, Weights, WeightsError,
 };
 use omt_learner::train::accounting::{Counters, Verdict};
 use omt_learner::train::broadcast::{BackgroundPublisher, Broadcaster};
@@ -51,8 +54,8 @@ fn rollout() -> Rollout {
         policy_version: 1,
         feature_dim: 4,
         context: 0,
-        features: Floats::from_f32(&[0.5; 8], Precision::F16),
-        grids: Floats::from_f32(&[0.0; 2 * GRID_CELLS], Precision::F16),
+        features: Floats::from_f32(&[0.5; 8], StoredPrecision::F16),
+        grids: Floats::from_f32(&[0.0; 2 * GRID_CELLS], StoredPrecision::F16),
         starts_episode: true,
         steps: Steps {
             actions: vec![2],

@@ -8,7 +8,7 @@
 
 use std::collections::VecDeque;
 
-use omt_common::wire::{EpisodeSummary, Floats, Precision, RecurrentState, Rollout, Steps, Target};
+use omt_common::wire::{EpisodeSummary, Floats, RecurrentState, Rollout, Steps, StoredPrecision, Target};
 
 /// One observation: scene feature `[F]` and object context grid `[256]`.
 #[derive(Clone, Debug, PartialEq)]
@@ -50,7 +50,7 @@ pub struct RolloutBuilder {
     env: u32,
     max_t: usize,
     context: usize,
-    precision: Precision,
+    precision: StoredPrecision,
     /// Frames of the current episode before the open rollout's first step (at most `context`).
     history: VecDeque<Frame>,
     /// Whether `history` reaches back to the episode's first frame.
@@ -68,7 +68,13 @@ pub struct RolloutBuilder {
 impl RolloutBuilder {
     /// A builder for environment `env` of actor `actor`: rollouts of at most `max_t` steps, memory prefixes
     /// of at most `context` frames, observations in `precision`.
-    pub fn new(actor: u32, env: u32, max_t: usize, context: usize, precision: Precision) -> RolloutBuilder {
+    pub fn new(
+        actor: u32,
+        env: u32,
+        max_t: usize,
+        context: usize,
+        precision: StoredPrecision,
+    ) -> RolloutBuilder {
         RolloutBuilder {
             actor,
             env,
@@ -218,7 +224,7 @@ mod tests {
     #[test]
     fn an_episode_becomes_rollouts_with_their_memory_prefix() {
         let codec = Codec::new("r", Limits::default()).unwrap();
-        let mut b = RolloutBuilder::new(0, 1, 5, 3, Precision::F32);
+        let mut b = RolloutBuilder::new(0, 1, 5, 3, StoredPrecision::F32);
         b.begin_episode(target(), frame(0));
         let mut out = Vec::new();
         for i in 0..12 {
@@ -245,7 +251,7 @@ mod tests {
 
     #[test]
     fn a_weight_change_cuts_the_rollout() {
-        let mut b = RolloutBuilder::new(0, 0, 5, 3, Precision::F16);
+        let mut b = RolloutBuilder::new(0, 0, 5, 3, StoredPrecision::F16);
         b.begin_episode(target(), frame(0));
         let mut out = Vec::new();
         for i in 0..2 {
@@ -261,6 +267,6 @@ mod tests {
         }
         assert_eq!(out.len(), 2);
         assert_eq!((out[1].policy_version, out[1].context, out[1].steps.len()), (2, 2, 5));
-        assert_eq!(out[1].features.precision(), Precision::F16);
+        assert_eq!(out[1].features.precision(), StoredPrecision::F16);
     }
 }

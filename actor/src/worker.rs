@@ -24,7 +24,8 @@ use omt_common::model::{ActOptions, ActorState, Model, ModelKind, ObservationBat
 use omt_common::wire::{
     check_run_id, Codec, EpisodeSummary, RecurrentState, Sender, Stats, Target, Weights, WeightsError,
 };
-use omt_sim::offline::{Dataset, VecEnv};
+use omt_sim::dataset::Dataset;
+use omt_sim::offline::VecEnv;
 use omt_sim::task::TaskConfig;
 use tch::{Device, Kind, Tensor};
 
@@ -489,7 +490,7 @@ fn load_config(args: &ActorArgs) -> Result<Config> {
             args.config.display()
         );
     }
-    check_run_id(&run_id).map_err(anyhow::Error::msg)?;
+    check_run_id(&run_id)?;
     config.run.id = run_id;
     Ok(config)
 }
@@ -501,7 +502,7 @@ pub fn run(args: &ActorArgs) -> Result<()> {
     set_niceness(config.actor.nice);
     let rt = omt_common::cli::small_runtime()?;
     let stop = omt_common::cli::stop_flag(&rt)?;
-    let codec = Codec::new(&config.run.id, config.zenoh.limits()).map_err(anyhow::Error::msg)?;
+    let codec = Codec::new(&config.run.id, config.zenoh.limits())?;
     let link = ZenohLink::open(rt, &config, codec, args.actor_id)?;
     let Some(mut actor) = Actor::start(&config, args.actor_id, link, stop)? else { return Ok(()) };
     while !actor.stopped() && args.max_steps.is_none_or(|m| actor.counts().steps < m) {

@@ -14,7 +14,7 @@ use thiserror::Error;
 use crate::device::DeviceChoice;
 use crate::model::{self, ModelConfig};
 use crate::objects::{split_of, Split};
-use crate::wire::{bounds, check_run_id, Limits, Precision};
+use crate::wire::{bounds, check_run_id, Limits, StoredPrecision};
 
 /// A named set of defaults that a config file starts from.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -313,8 +313,8 @@ pub struct ActorConfig {
     pub threads: usize,
     /// Environments K run by one actor, stepped together through one batched model call.
     pub envs: usize,
-    /// Precision of observations in rollouts: "f32" (exact) or "f16" (half the bytes).
-    pub observation_precision: Precision,
+    /// StoredPrecision of observations in rollouts: "f32" (exact) or "f16" (half the bytes).
+    pub observation_precision: StoredPrecision,
     /// Number format of the actor's model: "f32" or "bf16" (bf16 copies of the weights, made once per
     /// weights version; logits and values stay f32). Acting a few environments gains nothing from
     /// bf16 (`docs/models.md`); f32 until a learning check shows bf16 learns as well.
@@ -339,7 +339,7 @@ impl Default for ActorConfig {
         ActorConfig {
             threads: 1,
             envs: 1,
-            observation_precision: Precision::F32,
+            observation_precision: StoredPrecision::F32,
             precision: model::Precision::F32,
             weights_retry_init_ms: 100,
             weights_retry_max_ms: 2000,
@@ -598,7 +598,7 @@ impl Config {
         }
         if !self.run.id.is_empty() {
             if let Err(e) = check_run_id(&self.run.id) {
-                return bad("run.id", format!("{:?}", self.run.id), &e);
+                return bad("run.id", format!("{:?}", self.run.id), &e.to_string());
             }
         }
         for room in &self.env.rooms {

@@ -38,7 +38,7 @@ pub const MAGIC: [u8; 4] = *b"OMTw";
 /// honest actor sends and far below what overflows f32 arithmetic in the learner's update.
 pub mod bounds {
     /// Largest |scene feature|: the largest f16 value, so a feature means the same in either
-    /// [`super::Precision`] (the datasets' features lie in 0 to 5.6, `docs/dataset.md`).
+    /// [`super::StoredPrecision`] (the datasets' features lie in 0 to 5.6, `docs/dataset.md`).
     pub const MAX_ABS_FEATURE: f32 = 65504.0;
     /// Largest |object context grid cell|: cells are cosine similarities (in [0, 1] as the sim writes
     /// them), with room for rounding.
@@ -84,13 +84,16 @@ pub mod keys {
     }
 }
 
+/// A run id that cannot be one chunk of a Zenoh key expression ([`check_run_id`]).
+#[derive(Clone, Debug, PartialEq, Eq, Error)]
+#[error("run id {0:?} cannot be part of a Zenoh key: use 1-128 characters from A-Z, a-z, 0-9, '_', '-', '.'")]
+pub struct RunIdError(pub String);
+
 /// Checks that `run` can be one chunk of a key expression: 1-128 characters of `A-Z a-z 0-9 _ - .`.
-pub fn check_run_id(run: &str) -> Result<(), String> {
+pub fn check_run_id(run: &str) -> Result<(), RunIdError> {
     let ok_char = |c: char| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.');
     if run.is_empty() || run.len() > 128 || !run.chars().all(ok_char) {
-        return Err(format!(
-            "run id {run:?} cannot be part of a Zenoh key: use 1-128 characters from A-Z, a-z, 0-9, '_', '-', '.'"
-        ));
+        return Err(RunIdError(run.to_owned()));
     }
     Ok(())
 }
@@ -282,7 +285,7 @@ pub struct Codec {
 
 impl Codec {
     /// A codec for run `run`; the id must pass [`check_run_id`].
-    pub fn new(run: &str, limits: Limits) -> Result<Codec, String> {
+    pub fn new(run: &str, limits: Limits) -> Result<Codec, RunIdError> {
         check_run_id(run)?;
         Ok(Codec { run: run.to_owned(), limits })
     }
@@ -364,17 +367,17 @@ fn within(x: f32, max_abs: f32) -> bool {
     x.is_finite() && x.abs() <= max_abs
 }
 
-/// Precision of observations on the wire.
+/// StoredPrecision of observations on the wire.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
-pub enum Precision {
+pub enum StoredPrecision {
     /// 4 bytes per value, exact.
     F32,
     /// 2 bytes per value (IEEE half); values beyond +-65504 become infinite and are rejected.
     F16,
 }
 
-/// A flat array of observation values in one [`Precision`].
+/// A flat array of observation values in one [`StoredPrecision`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum Floats {
     /// Exact values.
@@ -385,10 +388,10 @@ pub enum Floats {
 
 impl Floats {
     /// Packs `values` in `precision`.
-    pub fn from_f32(values: &[f32], precision: Precision) -> Floats {
+    pub fn from_f32(values: &[f32], precision: StoredPrecision) -> Floats {
         match precision {
-            Precision::F32 => Floats::F32(values.to_vec()),
-            Precision::F16 => Floats::F16(values.iter().map(|&v| f16::from_f32(v).to_bits()).collect()),
+            StoredPrecision::F32 => Floats::F32(values.to_vec()),
+            StoredPrecision::F16 => Floats::F16(values.iter().map(|&v| f16::from_f32(v).to_bits()).collect()),
         }
     }
 
@@ -406,10 +409,10 @@ impl Floats {
     }
 
     /// The precision the values travel in.
-    pub fn precision(&self) -> Precision {
+    pub fn precision(&self) -> StoredPrecision {
         match self {
-            Floats::F32(_) => Precision::F32,
-            Floats::F16(_) => Precision::F16,
+            Floats::F32(_) => StoredPrecision::F32,
+            Floats::F16(_) => StoredPrecision::F16,
         }
     }
 
@@ -966,7 +969,7 @@ mod tests {
     }
 
     /// A rollout of 5 steps whose episode terminates at the last step, after a prefix of 2 frames.
-    fn rollout(precision: Precision) -> Rollout {
+    fn rollout(precision: StoredPrecision) -> Rollout {
         let steps = Steps {
             actions: vec![0, 1, 1, 2, 8],
             behaviour_logp: vec![-2.0, -1.5, -2.2, -0.1, -3.0],
@@ -1033,7 +1036,7 @@ mod tests {
     #[test]
     fn every_message_round_trips() {
         let c = codec();
-        for p in [Precision::F32, Precision::F16] {
+        for p in [StoredPrecision::F32, StoredPrecision::F16] {
             let r = rollout(p);
             assert_eq!(c.decode::<Rollout>(&c.encode(&r).unwrap()).unwrap(), r);
         }
@@ -1047,7 +1050,7 @@ mod tests {
 
     #[test]
     fn layout_helpers_follow_the_episode_end() {
-        let r = rollout(Precision::F32);
+        let r = rollout(StoredPrecision::F32);
         assert_eq!((0..5).map(|t| r.frame_of_step(t)).collect::<Vec<_>>(), [2, 3, 4, 5, 6]);
         assert_eq!(r.expected_frames(), 8);
         assert!(r.ends_episode());
@@ -1059,8 +1062,8 @@ mod tests {
     #[test]
     fn f16_observations_are_close_and_smaller() {
         let c = codec();
-        let r32 = rollout(Precision::F32);
-        let r16 = rollout(Precision::F16);
+        let r32 = rollout(StoredPrecision::F32);
+        let r16 = rollout(StoredPrecision::F16);
         let (b32, b16) = (c.encode(&r32).unwrap().len(), c.encode(&r16).unwrap().len());
         // Every observation value (features and grids) travels in 2 bytes instead of 4.
         let values = r32.features.len() + r32.grids.len();
@@ -1077,7 +1080,7 @@ mod tests {
     #[test]
     fn truncated_payloads_are_rejected_at_every_length() {
         let c = codec();
-        let bytes = c.encode(&rollout(Precision::F16)).unwrap();
+        let bytes = c.encode(&rollout(StoredPrecision::F16)).unwrap();
         for len in 0..bytes.len() {
             let r = reason(c.decode::<Rollout>(&bytes[..len]));
             assert!(matches!(r, Reason::Truncated | Reason::BadMagic), "len {len}: {r:?}");
@@ -1134,7 +1137,7 @@ mod tests {
     }
 
     fn rollout_reason(edit: impl FnOnce(&mut Rollout)) -> Reason {
-        let mut r = rollout(Precision::F32);
+        let mut r = rollout(StoredPrecision::F32);
         edit(&mut r);
         assert_eq!(reason(codec().encode(&r)), reason(codec().decode::<Rollout>(&raw(&r, Kind::Rollout))));
         reason(codec().decode::<Rollout>(&raw(&r, Kind::Rollout)))
@@ -1200,7 +1203,7 @@ mod tests {
         for (i, edit) in extreme.into_iter().enumerate() {
             assert_eq!(rollout_reason(edit).label(), "extreme_value", "edit {i}");
         }
-        let mut at_bounds = rollout(Precision::F32);
+        let mut at_bounds = rollout(StoredPrecision::F32);
         at_bounds.features = Floats::F32(vec![65504.0; at_bounds.features.len()]);
         at_bounds.grids = Floats::F32(vec![1.0; at_bounds.grids.len()]);
         at_bounds.target.word[0] = -1.0;
@@ -1271,7 +1274,7 @@ mod tests {
     #[test]
     fn model_fit_is_checked_after_decoding() {
         let fit = ModelFit { feature_dim: F, context: 2, recurrent: None };
-        let plain = rollout(Precision::F32);
+        let plain = rollout(StoredPrecision::F32);
         let fit_reason = |edit: &dyn Fn(&mut Rollout), fit: &ModelFit| {
             let mut r = plain.clone();
             edit(&mut r);

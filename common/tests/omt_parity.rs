@@ -4,6 +4,9 @@
 //! API with full, wrapped and partly filled memories. Runs without Python (the fixture is
 //! committed); rerun the script after changing the reference.
 
+// An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
+#![allow(clippy::unwrap_used)]
+
 use std::collections::HashMap;
 
 use omt_common::model::{ActOptions, Model, ModelConfig, ModelKind, Observations};

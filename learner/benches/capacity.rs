@@ -16,7 +16,7 @@ use std::time::Instant;
 use omt_common::config::A3cConfig;
 use omt_common::dims::{GRID_CELLS, WORD_DIM};
 use omt_common::model::{self, Model, ModelConfig};
-use omt_common::wire::{Floats, Precision, Rollout, Steps, Target};
+use omt_common::wire::{Floats, Rollout, Steps, StoredPrecision, Target};
 use omt_learner::train::batcher::build;
 use omt_learner::train::rmsprop::RmsProp;
 use omt_learner::train::update::{trainable, update};
@@ -37,8 +37,8 @@ fn rollout(context: usize, seed: usize, steps: usize) -> Rollout {
         feature_dim: F as u32,
         context: context as u32,
         starts_episode: false,
-        features: Floats::from_f32(&features, Precision::F32),
-        grids: Floats::from_f32(&grids, Precision::F32),
+        features: Floats::from_f32(&features, StoredPrecision::F32),
+        grids: Floats::from_f32(&grids, StoredPrecision::F32),
         steps: Steps {
             actions: (0..steps).map(|i| (i % 9) as u8).collect(),
             behaviour_logp: vec![-2.2; steps],

@@ -8,7 +8,9 @@ use std::time::Instant;
 
 use omt_common::dims::{GRID_CELLS, WORD_DIM};
 use omt_common::model::{Model, ModelConfig, RolloutBatch};
-use omt_common::wire::{Codec, EpisodeSummary, Floats, Limits, Precision, Rollout, Steps, Target, Weights};
+use omt_common::wire::{
+    Codec, EpisodeSummary, Floats, Limits, Rollout, Steps, StoredPrecision, Target, Weights,
+};
 use omt_learner::train::a3c::{actor_critic_loss, n_step_returns, step_flags, LossCoefs, Trajectory};
 use tch::{Device, Kind, Tensor};
 
@@ -25,7 +27,7 @@ fn values(n: usize, seed: u64, scale: f32) -> Vec<f32> {
         .collect()
 }
 
-fn rollout(feature_dim: usize, context: usize, steps: usize, precision: Precision) -> Rollout {
+fn rollout(feature_dim: usize, context: usize, steps: usize, precision: StoredPrecision) -> Rollout {
     let frames = context + steps + 1;
     let mut terminated = vec![false; steps];
     terminated[steps - 1] = true;
@@ -78,7 +80,7 @@ fn main() {
     println!("| message | precision | bytes | bytes/step | encode | decode |");
     println!("|---|---|---|---|---|---|");
     for (feature_dim, context) in [(1280, 0), (1280, 31), (2048, 0), (2048, 31)] {
-        for precision in [Precision::F32, Precision::F16] {
+        for precision in [StoredPrecision::F32, StoredPrecision::F16] {
             let r = rollout(feature_dim, context, 5, precision);
             let bytes = codec.encode(&r).expect("valid rollout");
             let enc = median(200, || drop(codec.encode(&r)));
@@ -127,7 +129,7 @@ fn f16_effect() {
     for row in 0..r as usize {
         episode_start[row * s as usize] = true;
     }
-    let run = |precision: Precision| {
+    let run = |precision: StoredPrecision| {
         let fl = Floats::from_f32(&feats, precision).to_f32();
         let gr = Floats::from_f32(&grids, precision).to_f32();
         let batch = RolloutBatch {
@@ -163,8 +165,8 @@ fn f16_effect() {
         let loss = actor_critic_loss(&out.logits, &v, &actions, &returns, &adv, &mask, coefs, None);
         (out.logits, out.values, loss.total.double_value(&[]))
     };
-    let (l32, v32, loss32) = run(Precision::F32);
-    let (l16, v16, loss16) = run(Precision::F16);
+    let (l32, v32, loss32) = run(StoredPrecision::F32);
+    let (l16, v16, loss16) = run(StoredPrecision::F16);
     let dl = (&l32 - &l16).abs().max().double_value(&[]);
     let dv = (&v32 - &v16).abs().max().double_value(&[]);
     println!();

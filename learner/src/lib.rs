@@ -16,7 +16,8 @@
 //! measures networks, [`eval::oracle`] computes the full-knowledge optimum they are read against,
 //! [`eval::figures`], [`eval::tables`] and [`eval::plot`] draw the results, and [`eval::export`] turns
 //! a checkpoint's network into a PyTorch `state_dict` (for the `omt_torch` package in `python/`).
-//! [`cli`] is the command line of both.
+//! [`cli`] is the command line of both. Every network here is built by `omt_sim::relations::build_model`,
+//! as the actors' are, so that all processes get the same network for a config.
 
 pub mod cli;
 pub mod eval;

@@ -13,8 +13,9 @@
 use omt_common::action::Action;
 use omt_common::objects::object_id;
 use omt_sim::builder::{build, BuildOptions};
+use omt_sim::dataset::Dataset;
 use omt_sim::encoder::EncoderConfig;
-use omt_sim::offline::{Dataset, OfflineEnv, VecEnv};
+use omt_sim::offline::{OfflineEnv, VecEnv};
 use omt_sim::rng::Rng;
 use omt_sim::task::TaskConfig;
 use std::hint::black_box;

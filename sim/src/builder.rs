@@ -7,8 +7,7 @@
 //! one two-thread encoder on two cores: docs/encoder.md). Files are written atomically.
 
 use crate::dataset::{
-    room_path, write_room, BuildKey, DatasetError, FeaturePrecision, RoomArrays, RoomData, RoomMeta,
-    FORMAT_VERSION,
+    room_path, write_room, BuildKey, DatasetError, RoomArrays, RoomData, RoomMeta, FORMAT_VERSION,
 };
 use crate::encoder::{Encoder, EncoderConfig, EncoderError, RgbImage};
 use crate::render::{Detection, Geometry, RenderConfig, RenderError, Renderer};
@@ -17,6 +16,7 @@ use crate::task::{target_visible, TaskConfig};
 use crate::world::{goal_distances, World};
 use indicatif::{ProgressBar, ProgressStyle};
 use omt_common::objects::{object_id, OBJECT_NAMES};
+use omt_common::wire::StoredPrecision;
 use omt_common::wordvec::WordVectors;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -35,7 +35,7 @@ pub struct BuildOptions {
     /// The frozen encoder.
     pub encoder: EncoderConfig,
     /// How features are stored.
-    pub precision: FeaturePrecision,
+    pub precision: StoredPrecision,
     /// Also store the RGB views.
     pub rgb: bool,
     /// Worker threads, each with its own encoder.
@@ -56,7 +56,7 @@ impl Default for BuildOptions {
             render: RenderConfig::default(),
             visibility_distance: TaskConfig::default().visibility_distance,
             encoder: EncoderConfig::default(),
-            precision: FeaturePrecision::F16,
+            precision: StoredPrecision::F16,
             rgb: false,
             workers: 2,
             batch: 8,

@@ -4,7 +4,7 @@
 use crate::image::Image;
 use crate::map::{draw_map, path_to_goal};
 use crate::render::{Geometry, RenderConfig, Renderer};
-use crate::scene::{generate, parse_scene_name, Scene, SCENE_NUMBERS};
+use crate::scene::{generate, select_scenes, Scene};
 use crate::stats::{report, rooms_stats};
 use crate::table::StateTable;
 use crate::task::{object_grid, TaskConfig};
@@ -13,7 +13,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use omt_common::device::DeviceChoice;
 use omt_common::dims::GRID_SIDE;
-use omt_common::objects::{object_id, split_of, RoomType, Split, OBJECT_NAMES};
+use omt_common::objects::{object_id, RoomType, OBJECT_NAMES};
 use omt_common::wordvec::WordVectors;
 use std::path::PathBuf;
 
@@ -322,32 +322,6 @@ fn map(a: MapArgs) -> Result<()> {
     Ok(())
 }
 
-/// The room names a `--scenes` value selects.
-pub fn select_scenes(spec: &str) -> Result<Vec<String>> {
-    let all = SCENE_NUMBERS.iter().map(|n| (format!("FloorPlan{n}"), *n));
-    let pick =
-        |f: &dyn Fn(u32) -> bool| all.clone().filter(|(_, n)| f(*n)).map(|(s, _)| s).collect::<Vec<_>>();
-    let out = match spec {
-        "all" => pick(&|_| true),
-        "train" => pick(&|n| split_of(n) == Some(Split::Train)),
-        "val" => pick(&|n| split_of(n) == Some(Split::Val)),
-        "eval" => pick(&|n| split_of(n) == Some(Split::Eval)),
-        _ => match RoomType::ALL.iter().find(|t| t.name() == spec) {
-            Some(ty) => pick(&|n| RoomType::of_scene_number(n) == Some(*ty)),
-            None => {
-                let names: Vec<String> = spec.split(',').map(|s| s.trim().to_string()).collect();
-                for n in &names {
-                    parse_scene_name(n).with_context(|| {
-                        format!("bad --scenes {spec:?}: use all, train, val, eval, a room type (kitchen, living_room, bedroom, bathroom) or comma-separated room names")
-                    })?;
-                }
-                names
-            }
-        },
-    };
-    Ok(out)
-}
-
 fn stats(a: StatsArgs) -> Result<()> {
     let names = select_scenes(&a.scenes)?;
     if !(1..=64).contains(&a.threads) {
@@ -374,8 +348,8 @@ fn stats(a: StatsArgs) -> Result<()> {
 
 fn build(a: BuildArgs) -> Result<()> {
     use crate::builder::{build, BuildOptions};
-    use crate::dataset::FeaturePrecision;
     use crate::encoder::{EncoderConfig, EncoderKind};
+    use omt_common::wire::StoredPrecision;
     let scenes = select_scenes(&a.scenes)?;
     if !(a.visibility_distance.is_finite() && a.visibility_distance > 0.0 && a.visibility_distance <= 100.0) {
         bail!(
@@ -408,7 +382,7 @@ fn build(a: BuildArgs) -> Result<()> {
         scene_seed: a.seed,
         render: RenderConfig { width: a.width, height: a.height, ..RenderConfig::default() },
         encoder,
-        precision: if a.f32 { FeaturePrecision::F32 } else { FeaturePrecision::F16 },
+        precision: if a.f32 { StoredPrecision::F32 } else { StoredPrecision::F16 },
         rgb: a.rgb,
         visibility_distance: a.visibility_distance,
         workers: a.workers,
@@ -438,21 +412,4 @@ fn parse_input_size(text: &str) -> Result<Option<[usize; 2]>> {
     let bad = || format!("bad --input-size {text:?}: write WxH (for example 224x168) or native");
     let (w, h) = text.split_once('x').with_context(bad)?;
     Ok(Some([w.trim().parse().with_context(bad)?, h.trim().parse().with_context(bad)?]))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn scene_selections() {
-        assert_eq!(select_scenes("all").unwrap().len(), 120);
-        assert_eq!(select_scenes("train").unwrap().len(), 80);
-        assert_eq!(select_scenes("eval").unwrap().len(), 20);
-        assert_eq!(select_scenes("val").unwrap().len(), 20);
-        assert_eq!(select_scenes("bathroom").unwrap()[0], "FloorPlan401");
-        assert_eq!(select_scenes("FloorPlan1, FloorPlan2").unwrap(), vec!["FloorPlan1", "FloorPlan2"]);
-        let e = format!("{:#}", select_scenes("FloorPlan1,Kitchen9").unwrap_err());
-        assert!(e.contains("Kitchen9") && e.contains("living_room"), "{e}");
-    }
 }

@@ -20,30 +20,21 @@ use crate::render::{Detection, RenderConfig};
 use crate::world::{AgentState, MOVES};
 use half::f16;
 use omt_common::dims::WORD_DIM;
-use omt_common::objects::{ObjectId, RoomType, NUM_OBJECTS, OBJECT_NAMES};
+use omt_common::objects::{object_id, ObjectId, RoomType, NUM_OBJECTS, OBJECT_NAMES};
+use omt_common::wire::StoredPrecision;
 use safetensors::tensor::{Dtype, TensorView};
 use safetensors::SafeTensors;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 /// Version of the file layout; a change of tensors or metadata bumps it.
 pub const FORMAT_VERSION: u32 = 1;
 
 /// The safetensors metadata key that holds the JSON [`RoomMeta`].
 const META_KEY: &str = "omt";
-
-/// How features are stored.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "lowercase")]
-pub enum FeaturePrecision {
-    /// Half precision: half the size; relative error below 1e-3 (see docs/dataset.md).
-    #[default]
-    F16,
-    /// Full precision.
-    F32,
-}
 
 /// What made a dataset file. Two files with equal keys hold the same data for the same room.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -64,7 +55,7 @@ pub struct BuildKey {
     /// Feature length.
     pub feature_dim: usize,
     /// How features are stored.
-    pub precision: FeaturePrecision,
+    pub precision: StoredPrecision,
     /// Whether the RGB views are stored.
     pub rgb: bool,
 }
@@ -105,6 +96,15 @@ pub enum DatasetError {
     /// Made by another format version, generator or configuration than asked for.
     #[error("{path} is stale or foreign ({why}): rebuild it with `omt-sim build` (it rebuilds stale files)")]
     Stale { path: PathBuf, why: String },
+    /// Rooms of one dataset with different feature sizes.
+    #[error("{a} has {fa}-d features but {b} has {fb}-d: build all rooms with one encoder")]
+    MixedFeatures { a: String, fa: usize, b: String, fb: usize },
+    /// A room built with another visibility distance than the run's.
+    #[error(
+        "{scene} was built with visibility distance {have} m, but env.visibility_distance is {want} m; a room's \
+         goal states and d* are computed with it when the room is made (fix: {fix})"
+    )]
+    Visibility { scene: String, have: f32, want: f32, fix: String },
 }
 
 /// One room's data, loaded. Features stay memory-mapped.
@@ -207,10 +207,10 @@ pub fn write_room(path: &Path, arrays: &RoomArrays<'_>) -> Result<(), DatasetErr
     check(arrays.object_vector.len() == NUM_OBJECTS * WORD_DIM, "object vectors are not 147 x 300")?;
 
     let features = match meta.key.precision {
-        FeaturePrecision::F16 => {
+        StoredPrecision::F16 => {
             bytes_of(&arrays.features.iter().map(|&x| f16::from_f32(x)).collect::<Vec<_>>())
         }
-        FeaturePrecision::F32 => bytes_of(arrays.features),
+        StoredPrecision::F32 => bytes_of(arrays.features),
     };
     let states: Vec<i32> =
         arrays.states.iter().flat_map(|s| [s.x, s.z, s.heading as i32, s.horizon as i32]).collect();
@@ -300,10 +300,10 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {
     result.map_err(io(path))
 }
 
-fn feature_dtype(p: FeaturePrecision) -> Dtype {
+fn feature_dtype(p: StoredPrecision) -> Dtype {
     match p {
-        FeaturePrecision::F16 => Dtype::F16,
-        FeaturePrecision::F32 => Dtype::F32,
+        StoredPrecision::F16 => Dtype::F16,
+        StoredPrecision::F32 => Dtype::F32,
     }
 }
 
@@ -505,13 +505,13 @@ impl RoomData {
         let f = self.feature_dim();
         let (start, _) = self.features_at;
         match self.meta.key.precision {
-            FeaturePrecision::F16 => {
+            StoredPrecision::F16 => {
                 let bytes = &self.map[start + i * f * 2..start + (i + 1) * f * 2];
                 for (o, b) in out.iter_mut().zip(le::<2>(bytes)) {
                     *o = f16::from_le_bytes(b).to_f32();
                 }
             }
-            FeaturePrecision::F32 => {
+            StoredPrecision::F32 => {
                 let bytes = &self.map[start + i * f * 4..start + (i + 1) * f * 4];
                 for (o, b) in out.iter_mut().zip(le::<4>(bytes)) {
                     *o = f32::from_le_bytes(b);
@@ -585,9 +585,121 @@ pub fn key_difference(want: &BuildKey, have: &BuildKey) -> String {
     format!("file has {}, asked for the second", diffs.join(", "))
 }
 
+/// A set of loaded rooms, what actors and evaluation open ([`crate::offline`] steps environments over
+/// them).
+#[derive(Debug)]
+pub struct Dataset {
+    /// Rooms in the order asked for.
+    pub rooms: Vec<Arc<RoomData>>,
+}
+
+impl Dataset {
+    /// Opens the files of `scenes` in `dir`; with `expected`, files made with another key are
+    /// refused as stale.
+    pub fn open(dir: &Path, scenes: &[String], expected: Option<&BuildKey>) -> Result<Dataset, DatasetError> {
+        let mut rooms: Vec<Arc<RoomData>> = Vec::with_capacity(scenes.len());
+        for scene in scenes {
+            let path = room_path(dir, scene);
+            if !path.exists() {
+                return Err(DatasetError::Missing {
+                    scene: scene.clone(),
+                    path,
+                    dir: dir.display().to_string(),
+                });
+            }
+            let room = RoomData::load(&path, expected)?;
+            if let Some(first) = rooms.first() {
+                if first.feature_dim() != room.feature_dim() {
+                    return Err(DatasetError::MixedFeatures {
+                        a: first.meta.scene.clone(),
+                        fa: first.feature_dim(),
+                        b: room.meta.scene.clone(),
+                        fb: room.feature_dim(),
+                    });
+                }
+            }
+            rooms.push(Arc::new(room));
+        }
+        Ok(Dataset { rooms })
+    }
+
+    /// Checks that every room was made with `visibility_distance` (the run's `env.visibility_distance`):
+    /// success, goal states and d* must follow one rule, and the last two are fixed in the file.
+    pub fn check_visibility(&self, visibility_distance: f32) -> Result<(), DatasetError> {
+        match self
+            .rooms
+            .iter()
+            .find_map(|r| visibility_mismatch(&r.meta.scene, &r.meta.key, visibility_distance))
+        {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
+    }
+
+    /// Feature size of the rooms (0 for an empty set).
+    pub fn feature_dim(&self) -> usize {
+        self.rooms.first().map_or(0, |r| r.feature_dim())
+    }
+
+    /// Every (room index, target) pair with goal states, in room then target order.
+    pub fn tasks(&self) -> Vec<(usize, ObjectId)> {
+        let mut out = Vec::new();
+        for (i, room) in self.rooms.iter().enumerate() {
+            for t in &room.meta.targets {
+                if let Some(id) = object_id(t) {
+                    out.push((i, id));
+                }
+            }
+        }
+        out
+    }
+}
+
+/// The error for a room of `scene` with `key` under the run's `want`, if they differ. Imported rooms
+/// carry the reference's visibility lists, which no other distance can remake.
+fn visibility_mismatch(scene: &str, key: &BuildKey, want: f32) -> Option<DatasetError> {
+    let have = key.visibility_distance;
+    if have == want {
+        return None;
+    }
+    let fix = if key.generator == "ai2thor-import" {
+        format!(
+            "imported rooms keep the reference's own visibility lists, so set env.visibility_distance = {have}"
+        )
+    } else {
+        format!(
+            "set env.visibility_distance = {have}, or rebuild the rooms with \
+             `omt-sim build --visibility-distance {want} --scenes ... --out ...` (it replaces rooms of another key)"
+        )
+    };
+    Some(DatasetError::Visibility { scene: scene.to_owned(), have, want, fix })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_room_of_another_visibility_distance_is_named_with_the_fix() {
+        let key = BuildKey {
+            format: FORMAT_VERSION,
+            generator: "omt-sim generator 1".into(),
+            scene_seed: 0,
+            render: RenderConfig::default(),
+            visibility_distance: 1.5,
+            encoder: "none".into(),
+            feature_dim: 3,
+            precision: StoredPrecision::F16,
+            rgb: false,
+        };
+        assert!(visibility_mismatch("FloorPlan1", &key, 1.5).is_none());
+        let e = visibility_mismatch("FloorPlan1", &key, 1.0).unwrap().to_string();
+        assert!(e.contains("FloorPlan1") && e.contains("1.5 m") && e.contains("is 1 m"), "{e}");
+        assert!(e.contains("omt-sim build --visibility-distance 1") && e.contains("= 1.5"), "{e}");
+        let imported = BuildKey { generator: "ai2thor-import".into(), ..key };
+        let e = visibility_mismatch("FloorPlan401", &imported, 2.0).unwrap().to_string();
+        assert!(e.contains("reference's own visibility lists") && !e.contains("omt-sim build"), "{e}");
+    }
 
     fn key() -> BuildKey {
         BuildKey {
@@ -598,7 +710,7 @@ mod tests {
             visibility_distance: 1.5,
             encoder: "none".into(),
             feature_dim: 3,
-            precision: FeaturePrecision::F16,
+            precision: StoredPrecision::F16,
             rgb: true,
         }
     }

@@ -18,10 +18,11 @@ use omt_common::wordvec::WordVectors;
 use std::collections::HashMap;
 use std::sync::Arc;
 
-/// Environment settings.
+/// Settings of one live [`SimEnv`] (not the run config's `[env]` section, `omt_common::config::EnvConfig`,
+/// from which actors build their offline environments).
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
-pub struct EnvConfig {
+pub struct SimEnvConfig {
     /// Camera and boxes.
     pub render: RenderConfig,
     /// Rewards, visibility, caps.
@@ -115,7 +116,7 @@ struct Running {
 
 /// The live simulator environment.
 pub struct SimEnv {
-    cfg: EnvConfig,
+    cfg: SimEnvConfig,
     renderer: Renderer,
     rooms: HashMap<String, Arc<Room>>,
     run: Option<Running>,
@@ -125,7 +126,7 @@ pub struct SimEnv {
 
 impl SimEnv {
     /// An environment; `seed` drives random starts.
-    pub fn new(cfg: EnvConfig, seed: u64) -> Result<SimEnv, EnvError> {
+    pub fn new(cfg: SimEnvConfig, seed: u64) -> Result<SimEnv, EnvError> {
         let renderer = Renderer::new(cfg.render.clone())?;
         Ok(SimEnv {
             cfg,
@@ -322,9 +323,9 @@ mod tests {
     }
 
     fn env() -> SimEnv {
-        let cfg = EnvConfig {
+        let cfg = SimEnvConfig {
             render: RenderConfig { width: 160, height: 120, ..RenderConfig::default() },
-            ..EnvConfig::default()
+            ..SimEnvConfig::default()
         };
         let mut e = SimEnv::new(cfg, 1).unwrap();
         e.insert_scene(scene());
@@ -380,10 +381,10 @@ mod tests {
 
     #[test]
     fn random_starts_are_not_goals_and_the_cap_truncates() {
-        let cfg = EnvConfig {
+        let cfg = SimEnvConfig {
             render: RenderConfig { width: 160, height: 120, ..RenderConfig::default() },
             task: TaskConfig { max_steps_train: 3, ..TaskConfig::default() },
-            ..EnvConfig::default()
+            ..SimEnvConfig::default()
         };
         let mut e = SimEnv::new(cfg, 7).unwrap();
         e.insert_scene(scene());

@@ -1,17 +1,16 @@
-//! Environments over built rooms: a step is a transition-table lookup, the task rules of
+//! Environments over built rooms (a [`crate::dataset::Dataset`]): a step is a transition-table lookup, the task rules of
 //! [`crate::task`] on the stored boxes, and a 16x16 grid. No rendering, no CNN.
 //!
 //! [`OfflineEnv`] is one environment with `reset`/`step` (what [`crate::env::SimEnv`] gives for the
 //! same states, without pixels); [`VecEnv`] steps K of them over a list of (room, target) tasks,
 //! resetting each at its episode end to a new random task and start, as actors need.
 
-use crate::dataset::{room_path, BuildKey, DatasetError, RoomData};
+use crate::dataset::{Dataset, DatasetError, RoomData};
 use crate::rng::Rng;
 use crate::task::{object_grid_by, Episode, TaskConfig};
 use omt_common::action::Action;
 use omt_common::dims::{GRID_SIDE, WORD_DIM};
-use omt_common::objects::{object_id, ObjectId, NUM_OBJECTS, OBJECT_NAMES};
-use std::path::Path;
+use omt_common::objects::{ObjectId, NUM_OBJECTS, OBJECT_NAMES};
 use std::sync::Arc;
 
 /// Errors naming the bad input.
@@ -20,21 +19,12 @@ pub enum OfflineError {
     /// A dataset file could not be used.
     #[error(transparent)]
     Dataset(#[from] DatasetError),
-    /// Rooms of one dataset with different feature sizes.
-    #[error("{a} has {fa}-d features but {b} has {fb}-d: build all rooms with one encoder")]
-    MixedFeatures { a: String, fa: usize, b: String, fb: usize },
     /// The target has no goal states in the room.
     #[error("target {target} has no goal states in {scene}: pick one of {targets}")]
     Target { target: String, scene: String, targets: String },
     /// A start index outside the room, or one from which the goal is unreachable.
     #[error("start state {start} of {scene} is {why}: pick a state with 0 <= d* (see `omt-sim map`)")]
     Start { start: usize, scene: String, why: &'static str },
-    /// A room built with another visibility distance than the run's.
-    #[error(
-        "{scene} was built with visibility distance {have} m, but env.visibility_distance is {want} m; a room's \
-         goal states and d* are computed with it when the room is made (fix: {fix})"
-    )]
-    Visibility { scene: String, have: f32, want: f32, fix: String },
     /// No tasks to sample from.
     #[error("no (room, target) tasks: the selected rooms have none of their type's targets")]
     NoTasks,
@@ -44,96 +34,6 @@ pub enum OfflineError {
     /// `step` before `reset` or after the end.
     #[error("step called {0}: call reset first")]
     NotRunning(&'static str),
-}
-
-/// A set of loaded rooms.
-#[derive(Debug)]
-pub struct Dataset {
-    /// Rooms in the order asked for.
-    pub rooms: Vec<Arc<RoomData>>,
-}
-
-impl Dataset {
-    /// Opens the files of `scenes` in `dir`; with `expected`, files made with another key are
-    /// refused as stale.
-    pub fn open(dir: &Path, scenes: &[String], expected: Option<&BuildKey>) -> Result<Dataset, OfflineError> {
-        let mut rooms: Vec<Arc<RoomData>> = Vec::with_capacity(scenes.len());
-        for scene in scenes {
-            let path = room_path(dir, scene);
-            if !path.exists() {
-                return Err(DatasetError::Missing {
-                    scene: scene.clone(),
-                    path,
-                    dir: dir.display().to_string(),
-                }
-                .into());
-            }
-            let room = RoomData::load(&path, expected)?;
-            if let Some(first) = rooms.first() {
-                if first.feature_dim() != room.feature_dim() {
-                    return Err(OfflineError::MixedFeatures {
-                        a: first.meta.scene.clone(),
-                        fa: first.feature_dim(),
-                        b: room.meta.scene.clone(),
-                        fb: room.feature_dim(),
-                    });
-                }
-            }
-            rooms.push(Arc::new(room));
-        }
-        Ok(Dataset { rooms })
-    }
-
-    /// Checks that every room was made with `visibility_distance` (the run's `env.visibility_distance`):
-    /// success, goal states and d* must follow one rule, and the last two are fixed in the file.
-    pub fn check_visibility(&self, visibility_distance: f32) -> Result<(), OfflineError> {
-        match self
-            .rooms
-            .iter()
-            .find_map(|r| visibility_mismatch(&r.meta.scene, &r.meta.key, visibility_distance))
-        {
-            Some(e) => Err(e),
-            None => Ok(()),
-        }
-    }
-
-    /// Feature size of the rooms (0 for an empty set).
-    pub fn feature_dim(&self) -> usize {
-        self.rooms.first().map_or(0, |r| r.feature_dim())
-    }
-
-    /// Every (room index, target) pair with goal states, in room then target order.
-    pub fn tasks(&self) -> Vec<(usize, ObjectId)> {
-        let mut out = Vec::new();
-        for (i, room) in self.rooms.iter().enumerate() {
-            for t in &room.meta.targets {
-                if let Some(id) = object_id(t) {
-                    out.push((i, id));
-                }
-            }
-        }
-        out
-    }
-}
-
-/// The error for a room of `scene` with `key` under the run's `want`, if they differ. Imported rooms
-/// carry the reference's visibility lists, which no other distance can remake.
-fn visibility_mismatch(scene: &str, key: &BuildKey, want: f32) -> Option<OfflineError> {
-    let have = key.visibility_distance;
-    if have == want {
-        return None;
-    }
-    let fix = if key.generator == "ai2thor-import" {
-        format!(
-            "imported rooms keep the reference's own visibility lists, so set env.visibility_distance = {have}"
-        )
-    } else {
-        format!(
-            "set env.visibility_distance = {have}, or rebuild the rooms with \
-             `omt-sim build --visibility-distance {want} --scenes ... --out ...` (it replaces rooms of another key)"
-        )
-    };
-    Some(OfflineError::Visibility { scene: scene.to_owned(), have, want, fix })
 }
 
 /// One step's result (the observation is read with [`OfflineEnv::grid`] and
@@ -538,28 +438,6 @@ mod tests {
         }
         assert_eq!(counts[1], 0);
         assert!(counts.iter().enumerate().all(|(i, &c)| i == 1 || (1150..1520).contains(&c)), "{counts:?}");
-    }
-
-    #[test]
-    fn a_room_of_another_visibility_distance_is_named_with_the_fix() {
-        let key = BuildKey {
-            format: crate::dataset::FORMAT_VERSION,
-            generator: "omt-sim generator 1".into(),
-            scene_seed: 0,
-            render: crate::render::RenderConfig::default(),
-            visibility_distance: 1.5,
-            encoder: "none".into(),
-            feature_dim: 3,
-            precision: crate::dataset::FeaturePrecision::F16,
-            rgb: false,
-        };
-        assert!(visibility_mismatch("FloorPlan1", &key, 1.5).is_none());
-        let e = visibility_mismatch("FloorPlan1", &key, 1.0).unwrap().to_string();
-        assert!(e.contains("FloorPlan1") && e.contains("1.5 m") && e.contains("is 1 m"), "{e}");
-        assert!(e.contains("omt-sim build --visibility-distance 1") && e.contains("= 1.5"), "{e}");
-        let imported = BuildKey { generator: "ai2thor-import".into(), ..key };
-        let e = visibility_mismatch("FloorPlan401", &imported, 2.0).unwrap().to_string();
-        assert!(e.contains("reference's own visibility lists") && !e.contains("omt-sim build"), "{e}");
     }
 
     #[test]

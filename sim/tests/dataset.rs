@@ -4,11 +4,13 @@
 
 use omt_common::action::Action;
 use omt_common::objects::object_id;
+use omt_common::wire::StoredPrecision;
 use omt_sim::builder::{build, BuildOptions};
-use omt_sim::dataset::{room_path, FeaturePrecision, RoomData};
+use omt_sim::dataset::Dataset;
+use omt_sim::dataset::{room_path, RoomData};
 use omt_sim::encoder::{Encoder, EncoderConfig, RgbImage};
-use omt_sim::env::{EnvConfig, SimEnv};
-use omt_sim::offline::{Dataset, OfflineEnv, VecEnv};
+use omt_sim::env::{SimEnv, SimEnvConfig};
+use omt_sim::offline::{OfflineEnv, VecEnv};
 use omt_sim::render::RenderConfig;
 use omt_sim::rng::Rng;
 use omt_sim::task::TaskConfig;
@@ -44,7 +46,7 @@ fn a_built_room_steps_like_the_live_simulator() {
 
     // With the progress reward on, both pay it from their own goal distances.
     let task = TaskConfig { progress_reward: 0.05, ..TaskConfig::default() };
-    let cfg = EnvConfig { render: small_render(), task: task.clone(), ..EnvConfig::default() };
+    let cfg = SimEnvConfig { render: small_render(), task: task.clone(), ..SimEnvConfig::default() };
     let mut live = SimEnv::new(cfg, 7).unwrap();
     let mut offline = OfflineEnv::new(task, false);
     let mut paid_progress = 0;
@@ -137,7 +139,7 @@ fn builds_are_incremental_and_damaged_or_stale_files_are_rebuilt() {
     RoomData::load(&path, None).unwrap();
 
     // Another configuration (f32 features) makes the file stale.
-    let f32 = BuildOptions { precision: FeaturePrecision::F32, ..options(dir.path()) };
+    let f32 = BuildOptions { precision: StoredPrecision::F32, ..options(dir.path()) };
     let redo = build(&f32, &scenes).unwrap();
     assert_eq!(redo.built.len(), 1);
     assert!(redo.replaced[0].1.contains("precision"), "{:?}", redo.replaced);

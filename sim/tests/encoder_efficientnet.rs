@@ -2,6 +2,9 @@
 //! weights that deploy/setup.sh converts (issue 4: relative error < 1e-4). The expected features were
 //! computed by `fixtures/encoder/gen_fixture.py` with PyPI `efficientnet-lite-pytorch`.
 
+// An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
+#![allow(clippy::unwrap_used)]
+
 use std::path::Path;
 
 use omt_sim::encoder::{

@@ -1,6 +1,9 @@
 //! Bad encoder weights give errors that name the file and the fix (issue 4, "Bad input"). These
 //! tests write their own files, so they need no downloaded weights.
 
+// An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
+#![allow(clippy::unwrap_used)]
+
 use std::path::Path;
 
 use omt_sim::encoder::{EfficientNetLite0, Encoder, EncoderConfig, RgbImage};

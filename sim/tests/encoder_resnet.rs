@@ -7,6 +7,9 @@
 //! safetensors file with torchvision's extra entries (`fc`, `num_batches_tracked`), and loads that
 //! file through the user-facing loader.
 
+// An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
+#![allow(clippy::unwrap_used)]
+
 use omt_sim::encoder::{Encoder, EncoderConfig, EncoderKind, ResNet50, RgbImage};
 use tch::{Device, Kind, Tensor};
 

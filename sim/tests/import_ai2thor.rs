@@ -7,10 +7,15 @@
 //! on many origins. Needs the virtual environment that `deploy/setup.sh` makes (h5py, numpy,
 //! safetensors).
 
+// An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
+#![allow(clippy::unwrap_used)]
+
 use omt_common::action::Action;
 use omt_common::objects::object_id;
-use omt_sim::dataset::{room_path, FeaturePrecision, RoomData, FORMAT_VERSION};
-use omt_sim::offline::{Dataset, OfflineEnv};
+use omt_common::wire::StoredPrecision;
+use omt_sim::dataset::Dataset;
+use omt_sim::dataset::{room_path, RoomData, FORMAT_VERSION};
+use omt_sim::offline::OfflineEnv;
 use omt_sim::rng::Rng;
 use omt_sim::task::TaskConfig;
 use omt_sim::world::AgentState;
@@ -69,7 +74,7 @@ fn a_create_dataset_file_imports_loads_and_steps() {
     assert_eq!(key.format, FORMAT_VERSION);
     assert_eq!(
         (key.generator.as_str(), key.feature_dim, key.precision),
-        ("ai2thor-import", 2048, FeaturePrecision::F16)
+        ("ai2thor-import", 2048, StoredPrecision::F16)
     );
     assert_eq!((key.render.width, key.render.height, key.visibility_distance), (400, 300, 1.5));
     assert_eq!(room.num_states(), 24);
@@ -248,7 +253,7 @@ fn the_older_layout_and_f32_import_and_say_what_they_assume() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("NO `object_visibility`") && stderr.contains("6 columns"), "{stderr}");
     let room = RoomData::load(&room_path(&dir.path().join("out"), SCENE), None).unwrap();
-    assert_eq!(room.meta.key.precision, FeaturePrecision::F32);
+    assert_eq!(room.meta.key.precision, StoredPrecision::F32);
     assert!(!room.meta.key.rgb);
     // rotation [N] is the yaw, and location is (x, z, horizon).
     assert_eq!(room.states[16], AgentState { x: 0, z: 1, heading: 2, horizon: 1 });

@@ -18,9 +18,9 @@ use anyhow::{bail, Context, Result};
 use omt_common::config::Config;
 use omt_common::model::Model;
 use omt_common::objects::{object_id, OBJECT_NAMES};
+use omt_sim::dataset::Dataset;
 use omt_sim::image::Image;
 use omt_sim::map::{draw_map, map_pixel, PX_PER_CELL};
-use omt_sim::offline::Dataset;
 use omt_sim::scene::Scene;
 use omt_sim::world::{AgentState, World};
 use serde::Serialize;
@@ -30,33 +30,34 @@ use crate::eval::metrics::EpisodeRecord;
 use crate::eval::policy::PolicySource;
 use crate::eval::{eval_task, load_policy};
 
-/// A method of a figure: a label and where its network comes from.
+/// A method of a figure: a legend label and where its network comes from (the `--method
+/// [LABEL=]SOURCE` of `omt-learner figure`; a method of the tables is [`crate::eval::tables::Method`]).
 #[derive(Clone, Debug, PartialEq)]
-pub struct Method {
+pub struct LabelledPolicy {
     /// Legend name.
     pub label: String,
     /// Checkpoint or fresh network.
     pub source: PolicySource,
 }
 
-impl Method {
+impl LabelledPolicy {
     /// Parses `LABEL=SOURCE` or `SOURCE` (a checkpoint file, a run folder, or a model kind such as
     /// `random`); without a label the source's default label is used.
-    pub fn parse(text: &str) -> Method {
+    pub fn parse(text: &str) -> LabelledPolicy {
         match text.split_once('=') {
             Some((label, source)) if !label.is_empty() && !label.contains('/') => {
-                Method { label: label.to_owned(), source: PolicySource::parse(source) }
+                LabelledPolicy { label: label.to_owned(), source: PolicySource::parse(source) }
             }
             _ => {
                 let source = PolicySource::parse(text);
-                Method { label: source.default_label(), source }
+                LabelledPolicy { label: source.default_label(), source }
             }
         }
     }
 
-    /// [`Method::parse`] as a command-line value parser (it accepts every text).
-    pub fn from_arg(text: &str) -> Result<Method, std::convert::Infallible> {
-        Ok(Method::parse(text))
+    /// [`LabelledPolicy::parse`] as a command-line value parser (it accepts every text).
+    pub fn from_arg(text: &str) -> Result<LabelledPolicy, std::convert::Infallible> {
+        Ok(LabelledPolicy::parse(text))
     }
 }
 
@@ -112,8 +113,8 @@ pub enum FigureArgs {
     Trajectory {
         /// A method: `[LABEL=]SOURCE`, SOURCE a checkpoint file, a run folder or a model kind (random);
         /// repeat for several (the legend's order).
-        #[arg(long = "method", required = true, value_parser = Method::from_arg)]
-        methods: Vec<Method>,
+        #[arg(long = "method", required = true, value_parser = LabelledPolicy::from_arg)]
+        methods: Vec<LabelledPolicy>,
         #[command(flatten)]
         episode: EpisodeChoice,
         /// Output PNG.
@@ -124,8 +125,8 @@ pub enum FigureArgs {
     Attention {
         /// The method: `[LABEL=]SOURCE`, SOURCE an omt checkpoint file or run folder (or `omt` for an
         /// untrained one).
-        #[arg(long, value_parser = Method::from_arg)]
-        method: Method,
+        #[arg(long, value_parser = LabelledPolicy::from_arg)]
+        method: LabelledPolicy,
         #[command(flatten)]
         episode: EpisodeChoice,
         /// Output PNG (the attention values go beside it as .json).
@@ -153,7 +154,11 @@ struct Acted {
 }
 
 /// Plays the chosen episode with each method; returns the room's dataset and the traces.
-fn play(methods: &[Method], choice: &EpisodeChoice, attention: bool) -> Result<(Arc<Dataset>, Vec<Acted>)> {
+fn play(
+    methods: &[LabelledPolicy],
+    choice: &EpisodeChoice,
+    attention: bool,
+) -> Result<(Arc<Dataset>, Vec<Acted>)> {
     if methods.is_empty() {
         bail!("no --method given: pass at least one (a checkpoint, a run folder or random, optionally LABEL=...)");
     }
@@ -292,7 +297,7 @@ fn room_geometry(dataset: &Dataset) -> Result<(Scene, World)> {
 }
 
 /// Fig. 3: the map with every method's trajectory.
-pub fn trajectory(methods: &[Method], choice: &EpisodeChoice, out: &Path) -> Result<FigureReport> {
+pub fn trajectory(methods: &[LabelledPolicy], choice: &EpisodeChoice, out: &Path) -> Result<FigureReport> {
     let (dataset, acted) = play(methods, choice, false)?;
     let room = dataset.rooms[0].clone();
     let (scene, world) = room_geometry(&dataset)?;
@@ -404,7 +409,7 @@ pub fn attention_layout(steps: usize, slots: usize) -> (usize, usize, usize, usi
 }
 
 /// Fig. 1a: the decoder's attention over the memory slots along one episode.
-pub fn attention(method: &Method, choice: &EpisodeChoice, out: &Path) -> Result<FigureReport> {
+pub fn attention(method: &LabelledPolicy, choice: &EpisodeChoice, out: &Path) -> Result<FigureReport> {
     let (_, mut acted) = play(std::slice::from_ref(method), choice, true)?;
     let a = acted.pop().context("the episode ran")?;
     let slots = a.model.config().memory;
@@ -495,11 +500,11 @@ mod tests {
 
     #[test]
     fn methods_parse_with_and_without_labels() {
-        let m = Method::parse("OMT-4=runs/a/ckpt.safetensors");
+        let m = LabelledPolicy::parse("OMT-4=runs/a/ckpt.safetensors");
         assert_eq!(m.label, "OMT-4");
         assert_eq!(m.source, PolicySource::Checkpoint("runs/a/ckpt.safetensors".into()));
-        assert_eq!(Method::parse("random").label, "random");
-        let path = Method::parse("runs/x=y/ckpt.safetensors");
+        assert_eq!(LabelledPolicy::parse("random").label, "random");
+        let path = LabelledPolicy::parse("runs/x=y/ckpt.safetensors");
         assert_eq!(
             path.source,
             PolicySource::Checkpoint("runs/x=y/ckpt.safetensors".into()),

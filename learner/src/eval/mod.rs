@@ -34,7 +34,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use omt_common::config::Config;
 use omt_common::device::DeviceChoice;
 use omt_common::model::Model;
-use omt_sim::offline::Dataset;
+use omt_sim::dataset::Dataset;
 use omt_sim::task::TaskConfig;
 use serde::{Deserialize, Serialize};
 
@@ -216,7 +216,7 @@ pub fn resolve_scenes(specs: &[String]) -> Result<Vec<String>> {
     let mut names: Vec<String> = Vec::new();
     let specs: &[String] = if specs.is_empty() { &["eval".to_owned()] } else { specs };
     for spec in specs {
-        for name in omt_sim::cli::select_scenes(spec).with_context(|| format!("--scenes {spec}"))? {
+        for name in omt_sim::scene::select_scenes(spec).with_context(|| format!("--scenes {spec}"))? {
             if !names.contains(&name) {
                 names.push(name);
             }

@@ -155,7 +155,7 @@ impl Counters {
 mod tests {
     use super::*;
     use omt_common::dims::{GRID_CELLS, WORD_DIM};
-    use omt_common::wire::{Floats, Limits, Precision, Steps, Target};
+    use omt_common::wire::{Floats, Limits, Steps, StoredPrecision, Target};
 
     fn rollout(version: u64) -> Rollout {
         Rollout {
@@ -165,8 +165,8 @@ mod tests {
             policy_version: version,
             feature_dim: 2,
             context: 0,
-            features: Floats::from_f32(&[0.0; 4], Precision::F32),
-            grids: Floats::from_f32(&[0.0; 2 * GRID_CELLS], Precision::F32),
+            features: Floats::from_f32(&[0.0; 4], StoredPrecision::F32),
+            grids: Floats::from_f32(&[0.0; 2 * GRID_CELLS], StoredPrecision::F32),
             starts_episode: true,
             steps: Steps {
                 actions: vec![1],
@@ -189,7 +189,7 @@ mod tests {
         let mut c = Counters::default();
         let mut wide = rollout(9);
         wide.feature_dim = 1;
-        wide.features = Floats::from_f32(&[0.0; 2], Precision::F32);
+        wide.features = Floats::from_f32(&[0.0; 2], StoredPrecision::F32);
         assert!(matches!(
             c.admit(&codec, &codec.encode(&wide).unwrap(), (3, 10), 5, &FIT),
             Verdict::Rejected(Reason::ModelMismatch)

@@ -195,7 +195,7 @@ pub fn build(
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use omt_common::wire::{EpisodeSummary, Floats, Precision, Steps, Target};
+    use omt_common::wire::{EpisodeSummary, Floats, Steps, StoredPrecision, Target};
 
     /// A rollout whose frame j has every feature equal to `base + j` (so positions can be read back).
     pub(crate) fn rollout(n: usize, context: usize, starts: bool, terminated: bool, base: f32) -> Rollout {
@@ -212,8 +212,8 @@ pub(crate) mod tests {
             feature_dim: f as u32,
             context: context as u32,
             starts_episode: starts,
-            features: Floats::from_f32(&features, Precision::F32),
-            grids: Floats::from_f32(&vec![0.5; frames * GRID_CELLS], Precision::F32),
+            features: Floats::from_f32(&features, StoredPrecision::F32),
+            grids: Floats::from_f32(&vec![0.5; frames * GRID_CELLS], StoredPrecision::F32),
             steps: Steps {
                 actions: (0..n as u8).collect(),
                 behaviour_logp: vec![-2.0; n],

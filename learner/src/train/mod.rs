@@ -537,7 +537,7 @@ fn setup(args: &TrainArgs) -> Result<Setup> {
     // Epochs only move up (actors fence lower ones off): above the resumed learner's even when this
     // host's clock is behind the one that wrote the checkpoint.
     run.epoch = run.epoch.max(resumed_epoch.saturating_add(1));
-    let codec = Codec::new(&run.id, run.config.zenoh.limits()).map_err(anyhow::Error::msg)?;
+    let codec = Codec::new(&run.id, run.config.zenoh.limits())?;
     let backlog = run.config.learner.max_backlog_rollouts;
     let shared =
         Arc::new(Shared::new(counters, (run.epoch, at.version), at.frames, backlog, model_fit(&net)));

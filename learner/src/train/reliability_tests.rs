@@ -13,7 +13,7 @@ use omt_common::config::{Config, Preset};
 use omt_common::dims::{GRID_CELLS, WORD_DIM};
 use omt_common::model::ModelKind;
 use omt_common::wire::{
-    Floats, Header, Kind, Precision, RecurrentState, Rollout, Steps, Target, MAGIC, PROTOCOL_VERSION,
+    Floats, Header, Kind, RecurrentState, Rollout, Steps, StoredPrecision, Target, MAGIC, PROTOCOL_VERSION,
 };
 
 use super::*;
@@ -55,8 +55,8 @@ fn rollout(learner: &Learner, f: usize, context: usize, starts: bool) -> Rollout
         feature_dim: f as u32,
         context: context as u32,
         starts_episode: starts,
-        features: Floats::from_f32(&vec![0.25; frames * f], Precision::F32),
-        grids: Floats::from_f32(&vec![0.5; frames * GRID_CELLS], Precision::F32),
+        features: Floats::from_f32(&vec![0.25; frames * f], StoredPrecision::F32),
+        grids: Floats::from_f32(&vec![0.5; frames * GRID_CELLS], StoredPrecision::F32),
         steps: Steps {
             actions: vec![1, 2],
             behaviour_logp: vec![-2.2, -2.1],

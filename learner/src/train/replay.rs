@@ -178,7 +178,7 @@ pub fn replay(
 ) -> Result<ReplayReport> {
     let config = Config::load(config_path)?;
     let (run, recorded) = read_recording(recording)?;
-    let codec = Codec::new(&run, config.zenoh.limits()).map_err(anyhow::Error::msg)?;
+    let codec = Codec::new(&run, config.zenoh.limits())?;
     let decode = |(i, p): (usize, &Vec<u8>)| {
         codec.decode::<Rollout>(p).map_err(|e| anyhow::anyhow!("{}: batch {i}: {e}", recording.display()))
     };

@@ -13,7 +13,7 @@ mod gen;
 pub use catalog::{style_of, Material};
 pub use gen::{generate, parse_scene_name, GenError, SCENE_NUMBERS};
 
-use omt_common::objects::{ObjectId, RoomType, OBJECT_NAMES};
+use omt_common::objects::{split_of, ObjectId, RoomType, Split, OBJECT_NAMES};
 
 /// Version of the room generator and renderer: bump it whenever a change alters rooms, views or boxes,
 /// so that stored datasets made by an older version are detected as stale.
@@ -24,6 +24,45 @@ pub const CELL: f32 = 0.5;
 /// Half-size of the agent's square footprint: a cell is blocked when furniture overlaps the square of
 /// this half-size around its centre.
 pub const AGENT_HALF: f32 = 0.15;
+
+/// A scene selection ([`select_scenes`]) that names something else than rooms.
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "bad --scenes {spec:?}: use all, train, val, eval, a room type (kitchen, living_room, bedroom, bathroom) or comma-separated room names"
+)]
+pub struct SelectError {
+    /// The selection as given.
+    pub spec: String,
+    /// Why its first bad name is not a room.
+    #[source]
+    pub source: GenError,
+}
+
+/// The room names a `--scenes` value selects (of `omt-sim` and of the learner's eval, oracle and
+/// tables): `all`, a split (`train`, `val`, `eval`), a room type (`kitchen`, ...), or comma-separated
+/// room names.
+pub fn select_scenes(spec: &str) -> Result<Vec<String>, SelectError> {
+    let all = SCENE_NUMBERS.iter().map(|n| (format!("FloorPlan{n}"), *n));
+    let pick =
+        |f: &dyn Fn(u32) -> bool| all.clone().filter(|(_, n)| f(*n)).map(|(s, _)| s).collect::<Vec<_>>();
+    let out = match spec {
+        "all" => pick(&|_| true),
+        "train" => pick(&|n| split_of(n) == Some(Split::Train)),
+        "val" => pick(&|n| split_of(n) == Some(Split::Val)),
+        "eval" => pick(&|n| split_of(n) == Some(Split::Eval)),
+        _ => match RoomType::ALL.iter().find(|t| t.name() == spec) {
+            Some(ty) => pick(&|n| RoomType::of_scene_number(n) == Some(*ty)),
+            None => {
+                let names: Vec<String> = spec.split(',').map(|s| s.trim().to_string()).collect();
+                for n in &names {
+                    parse_scene_name(n).map_err(|source| SelectError { spec: spec.to_owned(), source })?;
+                }
+                names
+            }
+        },
+    };
+    Ok(out)
+}
 
 /// An axis-aligned box.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -284,6 +323,19 @@ fn mark_blocked(w: &mut [bool], cols: usize, rows: usize, b: &Aabb) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn scene_selections() {
+        assert_eq!(select_scenes("all").unwrap().len(), 120);
+        assert_eq!(select_scenes("train").unwrap().len(), 80);
+        assert_eq!(select_scenes("eval").unwrap().len(), 20);
+        assert_eq!(select_scenes("val").unwrap().len(), 20);
+        assert_eq!(select_scenes("bathroom").unwrap()[0], "FloorPlan401");
+        assert_eq!(select_scenes("FloorPlan1, FloorPlan2").unwrap(), vec!["FloorPlan1", "FloorPlan2"]);
+        let e = select_scenes("FloorPlan1,Kitchen9").unwrap_err();
+        let e = format!("{e}: {}", e.source);
+        assert!(e.contains("Kitchen9") && e.contains("living_room"), "{e}");
+    }
 
     #[test]
     fn furniture_blocks_the_cells_under_it_only() {
