@@ -590,29 +590,61 @@ impl Config {
 
     /// Checks every range; `path` names the file in the error.
     pub fn validate(&self, path: &Path) -> Result<(), ConfigError> {
-        let bad = |field: &'static str, value: String, fix: &str| {
-            Err(ConfigError::Invalid { path: path.to_owned(), field, value, fix: fix.to_owned() })
-        };
+        self.check_model_and_run()
+            .and_then(|()| self.env.check())
+            .and_then(|()| self.actor.check_nice())
+            .and_then(|()| self.a3c.check())
+            .and_then(|()| self.optim.check())
+            .and_then(|()| self.learner.check())
+            .and_then(|()| self.actor.check())
+            .and_then(|()| self.zenoh.check())
+            .map_err(|Invalid { field, value, fix }| ConfigError::Invalid {
+                path: path.to_owned(),
+                field,
+                value,
+                fix,
+            })
+    }
+
+    fn check_model_and_run(&self) -> Result<(), Invalid> {
         if let Err(e) = self.model.validate() {
-            return bad("model", self.model.kind.name().to_owned(), &e.to_string());
+            return invalid("model", self.model.kind.name().to_owned(), e.to_string());
         }
         if !self.run.id.is_empty() {
             if let Err(e) = check_run_id(&self.run.id) {
-                return bad("run.id", format!("{:?}", self.run.id), &e.to_string());
+                return invalid("run.id", format!("{:?}", self.run.id), e.to_string());
             }
         }
-        for room in &self.env.rooms {
+        Ok(())
+    }
+}
+
+/// A field's value outside its range and the fix: a [`ConfigError::Invalid`] without the file.
+struct Invalid {
+    field: &'static str,
+    value: String,
+    fix: String,
+}
+
+/// The [`Invalid`] error of `field` = `value`, to be fixed as `fix` says.
+fn invalid(field: &'static str, value: String, fix: impl Into<String>) -> Result<(), Invalid> {
+    Err(Invalid { field, value, fix: fix.into() })
+}
+
+impl EnvConfig {
+    fn check(&self) -> Result<(), Invalid> {
+        for room in &self.rooms {
             match scene_number(room).map(split_of) {
                 Some(Some(Split::Train)) => {}
                 Some(Some(_)) => {
-                    return bad(
+                    return invalid(
                         "env.rooms",
                         room.clone(),
                         "train only on training rooms (1-20 of each type); evaluation rooms must stay unseen",
                     )
                 }
                 _ => {
-                    return bad(
+                    return invalid(
                         "env.rooms",
                         room.clone(),
                         "name iTHOR rooms as FloorPlan<N>, for example FloorPlan1",
@@ -620,74 +652,81 @@ impl Config {
                 }
             }
         }
-        if self.env.train_episode_cap == 0 || self.env.eval_episode_cap == 0 {
-            return bad(
+        if self.train_episode_cap == 0 || self.eval_episode_cap == 0 {
+            return invalid(
                 "env.train_episode_cap",
                 "0".into(),
                 "use a positive step cap (reference: 200 and 300)",
             );
         }
-        let success = self.env.success_reward;
+        let success = self.success_reward;
         if !(success.is_finite() && success > 0.0) {
-            return bad(
+            return invalid(
                 "env.success_reward",
                 success.to_string(),
                 "use a positive reward for a success (paper: 5; clip_rewards = true counts it as at most 1)",
             );
         }
-        let step = self.env.step_reward;
+        let step = self.step_reward;
         if !(step.is_finite() && (-1.0..=0.0).contains(&step)) {
-            return bad("env.step_reward", step.to_string(), "use a cost per step in [-1, 0] (paper: -0.01)");
-        }
-        let vis = self.env.visibility_distance;
-        if !(vis.is_finite() && vis > 0.0 && vis <= 100.0) {
-            return bad(
-                "env.visibility_distance",
-                vis.to_string(),
-                "use a distance in metres in (0, 100] (paper and AI2-THOR: 1.5), equal to the rooms' (omt-sim build --visibility-distance)",
+            return invalid(
+                "env.step_reward",
+                step.to_string(),
+                "use a cost per step in [-1, 0] (paper: -0.01)",
             );
         }
-        let failed = self.env.failed_done_reward;
+        let vis = self.visibility_distance;
+        if !(vis.is_finite() && vis > 0.0 && vis <= 100.0) {
+            return invalid(
+            "env.visibility_distance",
+            vis.to_string(),
+            "use a distance in metres in (0, 100] (paper and AI2-THOR: 1.5), equal to the rooms' (omt-sim build --visibility-distance)",
+        );
+        }
+        let failed = self.failed_done_reward;
         if !(failed.is_finite() && (-5.0..=0.0).contains(&failed)) {
-            return bad(
+            return invalid(
                 "env.failed_done_reward",
                 failed.to_string(),
                 "use a penalty in [-5, 0] (paper: -0.01, the step reward)",
             );
         }
-        let progress = self.env.progress_reward;
+        let progress = self.progress_reward;
         if !(progress.is_finite() && (0.0..=1.0).contains(&progress)) {
-            return bad(
-                "env.progress_reward",
-                progress.to_string(),
-                "use a reward per action of progress in [0, 1] (0 = the paper; 0.05 is a fifth of a clipped success over 4 actions)",
-            );
+            return invalid(
+            "env.progress_reward",
+            progress.to_string(),
+            "use a reward per action of progress in [0, 1] (0 = the paper; 0.05 is a fifth of a clipped success over 4 actions)",
+        );
         }
-        let scale = self.env.bbox_reward_scale;
+        let scale = self.bbox_reward_scale;
         if !(scale.is_finite() && (0.0..=bounds::MAX_ABS_REWARD).contains(&scale)) {
-            return bad(
+            return invalid(
                 "env.bbox_reward_scale",
                 scale.to_string(),
                 "use a factor in [0, 1000], the rewards' bound on the wire (paper: 1)",
             );
         }
-        if !(0..=19).contains(&self.actor.nice) {
-            return bad(
-                "actor.nice",
-                self.actor.nice.to_string(),
-                "use 0 (unchanged) to 19 (yield the most); a negative niceness would need root",
+        Ok(())
+    }
+}
+
+impl A3cConfig {
+    fn check(&self) -> Result<(), Invalid> {
+        let a = self;
+        if !(1..=512).contains(&a.max_t) {
+            return invalid(
+                "a3c.max_t",
+                a.max_t.to_string(),
+                "use 1 to 512 steps per rollout (reference: 5)",
             );
         }
-        let a = &self.a3c;
-        if !(1..=512).contains(&a.max_t) {
-            return bad("a3c.max_t", a.max_t.to_string(), "use 1 to 512 steps per rollout (reference: 5)");
-        }
         if !(a.gamma > 0.0 && a.gamma <= 1.0) {
-            return bad("a3c.gamma", a.gamma.to_string(), "use a discount in (0, 1] (reference: 0.7)");
+            return invalid("a3c.gamma", a.gamma.to_string(), "use a discount in (0, 1] (reference: 0.7)");
         }
         for (field, v) in [("a3c.value_coef", a.value_coef), ("a3c.entropy_coef", a.entropy_coef)] {
             if !(v.is_finite() && v >= 0.0) {
-                return bad(field, v.to_string(), "use a finite coefficient >= 0");
+                return invalid(field, v.to_string(), "use a finite coefficient >= 0");
             }
         }
         for (field, v) in [
@@ -697,81 +736,116 @@ impl Config {
             ("a3c.ppo_clip", a.ppo_clip),
         ] {
             if !(v.is_finite() && v > 0.0) {
-                return bad(field, v.to_string(), "use a finite value > 0");
+                return invalid(field, v.to_string(), "use a finite value > 0");
             }
         }
         if a.ppo_epochs > 16 {
-            return bad(
+            return invalid(
                 "a3c.ppo_epochs",
                 a.ppo_epochs.to_string(),
                 "use 0 (plain A3C) to 16 epochs per batch",
             );
         }
         if a.total_frames == 0 {
-            return bad("a3c.total_frames", "0".into(), "use a positive frame budget (paper: 25000000)");
+            return invalid("a3c.total_frames", "0".into(), "use a positive frame budget (paper: 25000000)");
         }
-        let o = &self.optim;
+        Ok(())
+    }
+}
+
+impl OptimConfig {
+    fn check(&self) -> Result<(), Invalid> {
+        let o = self;
         if !(o.lr.is_finite() && o.lr > 0.0) {
-            return bad("optim.lr", o.lr.to_string(), "use a learning rate > 0 (reference: 7e-4)");
+            return invalid("optim.lr", o.lr.to_string(), "use a learning rate > 0 (reference: 7e-4)");
         }
         if !(0.0..1.0).contains(&o.alpha) {
-            return bad(
+            return invalid(
                 "optim.alpha",
                 o.alpha.to_string(),
                 "use a smoothing constant in [0, 1) (reference: 0.99)",
             );
         }
         if !(o.eps.is_finite() && o.eps > 0.0) {
-            return bad("optim.eps", o.eps.to_string(), "use an epsilon > 0 (reference: 0.1)");
+            return invalid("optim.eps", o.eps.to_string(), "use an epsilon > 0 (reference: 0.1)");
         }
-        let l = &self.learner;
+        Ok(())
+    }
+}
+
+impl LearnerConfig {
+    fn check(&self) -> Result<(), Invalid> {
+        let l = self;
         if l.batch_max_rollouts == 0 {
-            return bad("learner.batch_max_rollouts", "0".into(), "use at least 1");
+            return invalid("learner.batch_max_rollouts", "0".into(), "use at least 1");
         }
         if l.checkpoint_every_updates == 0 {
-            return bad("learner.checkpoint_every_updates", "0".into(), "use at least 1");
+            return invalid("learner.checkpoint_every_updates", "0".into(), "use at least 1");
         }
         if l.max_nonfinite_updates == 0 {
-            return bad("learner.max_nonfinite_updates", "0".into(), "use at least 1 (default: 10)");
+            return invalid("learner.max_nonfinite_updates", "0".into(), "use at least 1 (default: 10)");
         }
         if l.heartbeat_interval_ms == 0 {
-            return bad(
+            return invalid(
                 "learner.heartbeat_interval_ms",
                 "0".into(),
                 "use a positive interval (default: 100)",
             );
         }
         if !(l.weights_mb_per_s.is_finite() && l.weights_mb_per_s >= 0.0) {
-            return bad(
+            return invalid(
                 "learner.weights_mb_per_s",
                 l.weights_mb_per_s.to_string(),
                 "use a budget in MB/s >= 0 (0: none; default: 100)",
             );
         }
         if l.keep_checkpoints == 0 {
-            return bad("learner.keep_checkpoints", "0".into(), "keep at least 1 checkpoint");
+            return invalid("learner.keep_checkpoints", "0".into(), "keep at least 1 checkpoint");
         }
-        let ac = &self.actor;
+        Ok(())
+    }
+}
+
+impl ActorConfig {
+    fn check_nice(&self) -> Result<(), Invalid> {
+        if !(0..=19).contains(&self.nice) {
+            return invalid(
+                "actor.nice",
+                self.nice.to_string(),
+                "use 0 (unchanged) to 19 (yield the most); a negative niceness would need root",
+            );
+        }
+        Ok(())
+    }
+
+    fn check(&self) -> Result<(), Invalid> {
+        let ac = self;
         if !(1..=256).contains(&ac.threads) {
-            return bad("actor.threads", ac.threads.to_string(), "use 1 to 256 threads");
+            return invalid("actor.threads", ac.threads.to_string(), "use 1 to 256 threads");
         }
         if !(1..=1024).contains(&ac.envs) {
-            return bad("actor.envs", ac.envs.to_string(), "use 1 to 1024 environments per actor");
+            return invalid("actor.envs", ac.envs.to_string(), "use 1 to 1024 environments per actor");
         }
         if ac.weights_retry_init_ms == 0 || ac.weights_retry_max_ms < ac.weights_retry_init_ms {
-            return bad(
+            return invalid(
                 "actor.weights_retry_init_ms",
                 ac.weights_retry_init_ms.to_string(),
                 "use 0 < weights_retry_init_ms <= weights_retry_max_ms",
             );
         }
         if ac.weights_query_timeout_ms == 0 || ac.stats_interval_ms == 0 {
-            return bad("actor.weights_query_timeout_ms", "0".into(), "use positive intervals");
+            return invalid("actor.weights_query_timeout_ms", "0".into(), "use positive intervals");
         }
-        let z = &self.zenoh;
+        Ok(())
+    }
+}
+
+impl ZenohConfig {
+    fn check(&self) -> Result<(), Invalid> {
+        let z = self;
         for (field, ep) in [("zenoh.learner", &z.learner), ("zenoh.actor", &z.actor)] {
             if let Some(e) = ep.connect.iter().chain(&ep.listen).find(|e| !e.contains('/')) {
-                return bad(
+                return invalid(
                     field,
                     format!("{e:?}"),
                     "write endpoints as <proto>/<address>, for example tcp/127.0.0.1:7447",
@@ -779,14 +853,14 @@ impl Config {
             }
         }
         if z.actor.connect.is_empty() && !z.multicast_scouting {
-            return bad(
+            return invalid(
                 "zenoh.actor.connect",
                 "[]".into(),
                 "give actors the learner's endpoint (or turn zenoh.multicast_scouting on)",
             );
         }
         if z.rx_buffer_size < 65_535 || z.max_message_bytes < 1 << 20 {
-            return bad(
+            return invalid(
                 "zenoh.rx_buffer_size",
                 z.rx_buffer_size.to_string(),
                 "use rx_buffer_size >= 65535 and max_message_bytes >= 1 MiB",

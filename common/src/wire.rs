@@ -626,6 +626,17 @@ impl Message for Rollout {
     const KIND: Kind = Kind::Rollout;
 
     fn validate(&self, limits: &Limits) -> Result<(), WireError> {
+        self.check_sizes(limits)?;
+        self.check_steps()?;
+        self.check_observations(limits)?;
+        self.check_episode(limits)
+    }
+}
+
+/// The parts of [`Rollout`]'s validation, in the order they run.
+impl Rollout {
+    /// Step count, context and feature width within the limits; one value per step in every array.
+    fn check_sizes(&self, limits: &Limits) -> Result<(), WireError> {
         let n = self.steps.len();
         if n == 0 {
             return Err(err(Reason::InconsistentSizes, "rollout has no steps"));
@@ -640,6 +651,12 @@ impl Message for Rollout {
         check_len("rewards", self.steps.rewards.len(), n)?;
         check_len("terminated", self.steps.terminated.len(), n)?;
         check_len("truncated", self.steps.truncated.len(), n)?;
+        Ok(())
+    }
+
+    /// Actions, behaviour log-probabilities, rewards and the end-of-episode flags of every step.
+    fn check_steps(&self) -> Result<(), WireError> {
+        let n = self.steps.len();
         if let Some(t) = self.steps.actions.iter().position(|&a| a as usize >= NUM_ACTIONS) {
             return Err(err(
                 Reason::OutOfRange,
@@ -674,7 +691,11 @@ impl Message for Rollout {
                 format!("step {t} of {n} ends the episode: an episode end must close its rollout"),
             ));
         }
+        Ok(())
+    }
 
+    /// The observations (features, grids), the target and the recurrent state: sizes and bounds.
+    fn check_observations(&self, limits: &Limits) -> Result<(), WireError> {
         let frames = self.expected_frames();
         check_len("features", self.features.len(), frames * self.feature_dim as usize)?;
         check_len("grids", self.grids.len(), frames * GRID_CELLS)?;
@@ -694,7 +715,11 @@ impl Message for Rollout {
             check_len("recurrent.data", rec.data.len(), elems)?;
             check_bounded("recurrent.data", &rec.data, bounds::MAX_ABS_RECURRENT)?;
         }
+        Ok(())
+    }
 
+    /// The episode summary: present exactly when the rollout ends an episode, and consistent with it.
+    fn check_episode(&self, limits: &Limits) -> Result<(), WireError> {
         if self.episode.is_some() != self.ends_episode() {
             return Err(err(
                 Reason::InconsistentSizes,

@@ -786,7 +786,6 @@ impl Model {
         options: ActOptions,
     ) -> Result<ActOutput, ModelError> {
         let k = state.envs as i64;
-        let train = options.dropout;
         let (features, grids, targets) = (to(obs.features, kind), to(obs.grids, kind), to(obs.targets, kind));
         tch::no_grad(|| {
             let (logits, values, attention) = match (net, &mut state.kind) {
@@ -818,59 +817,15 @@ impl Model {
                     (logits, v, None)
                 }
                 (Net::Omt(m), StateKind::Memory { osm, cache }) => {
-                    let row = osm.push(obs.features, obs.grids, obs.episode_start)?;
-                    let t = osm.capacity() as i64;
-                    let slots = match cache.take() {
-                        Some(c) if c.version == self.version && c.embeddings.kind() == kind => {
-                            c.embeddings
-                                .narrow(1, row as i64, 1)
-                                .copy_(&m.embed(&features, &grids).unsqueeze(1));
-                            c
-                        }
-                        // Row by row, with the batch shape of the cached path, so both give
-                        // bit-identical embeddings. Trimming embeds only the rows of filled
-                        // slots: a row past every environment's filled slots is overwritten (and
-                        // embedded) before any environment reads it again, so zeros stand in.
-                        _ => {
-                            let filled = if self.trim { osm.max_len() } else { osm.capacity() };
-                            let read: Vec<i64> = (0..filled).map(|s| osm.physical(s) as i64).collect();
-                            let rows: Vec<Tensor> = (0..t)
-                                .map(|row| {
-                                    if read.contains(&row) {
-                                        m.embed(
-                                            &to(&osm.features_physical().select(1, row), kind),
-                                            &to(&osm.grids_physical().select(1, row), kind),
-                                        )
-                                    } else {
-                                        Tensor::zeros([k, m.embed_width()], (kind, self.vs.device()))
-                                    }
-                                })
-                                .collect();
-                            SlotCache {
-                                version: self.version,
-                                embeddings: Tensor::stack(&rows, 1),
-                                time_qkv: m.time_qkv(kind),
-                            }
-                        }
+                    let inputs = ActInputs {
+                        obs,
+                        envs: k,
+                        features: &features,
+                        grids: &grids,
+                        targets: &targets,
+                        kind,
                     };
-                    // The newest slots up to the fullest environment's filled length (all T for
-                    // the MLP core, or untrimmed).
-                    let w = if self.trim && m.reads_narrow_windows() { osm.max_len() as i64 } else { t };
-                    self.record_widths(vec![w as usize]);
-                    let window = slots.embeddings.index_select(1, &osm.slot_order().narrow(0, 0, w));
-                    let pad = osm.padding_mask().narrow(1, 0, w);
-                    let out = m.forward_window(
-                        &window,
-                        slots.time_qkv.as_ref(),
-                        &pad,
-                        &features,
-                        &grids,
-                        &targets,
-                        train,
-                        options.attention,
-                    );
-                    *cache = Some(slots);
-                    out
+                    self.act_omt(m, osm, cache, &inputs, options)?
                 }
                 _ => {
                     return Err(ModelError::Config(
@@ -882,6 +837,72 @@ impl Model {
         })
     }
 
+    /// [`Model::act`] of omt: embeds the new step into the slot cache (all slots anew when the
+    /// weights or the kind changed) and reads the memory window.
+    fn act_omt(
+        &self,
+        m: &Omt,
+        osm: &mut ObjectSceneMemory,
+        cache: &mut Option<SlotCache>,
+        inputs: &ActInputs,
+        options: ActOptions,
+    ) -> Result<(Tensor, Tensor, Option<Tensor>), ModelError> {
+        let (kind, k) = (inputs.kind, inputs.envs);
+        let row = osm.push(inputs.obs.features, inputs.obs.grids, inputs.obs.episode_start)?;
+        let t = osm.capacity() as i64;
+        let slots = match cache.take() {
+            Some(c) if c.version == self.version && c.embeddings.kind() == kind => {
+                c.embeddings
+                    .narrow(1, row as i64, 1)
+                    .copy_(&m.embed(inputs.features, inputs.grids).unsqueeze(1));
+                c
+            }
+            // Row by row, with the batch shape of the cached path, so both give
+            // bit-identical embeddings. Trimming embeds only the rows of filled
+            // slots: a row past every environment's filled slots is overwritten (and
+            // embedded) before any environment reads it again, so zeros stand in.
+            _ => {
+                let filled = if self.trim { osm.max_len() } else { osm.capacity() };
+                let read: Vec<i64> = (0..filled).map(|s| osm.physical(s) as i64).collect();
+                let rows: Vec<Tensor> = (0..t)
+                    .map(|row| {
+                        if read.contains(&row) {
+                            m.embed(
+                                &to(&osm.features_physical().select(1, row), kind),
+                                &to(&osm.grids_physical().select(1, row), kind),
+                            )
+                        } else {
+                            Tensor::zeros([k, m.embed_width()], (kind, self.vs.device()))
+                        }
+                    })
+                    .collect();
+                SlotCache {
+                    version: self.version,
+                    embeddings: Tensor::stack(&rows, 1),
+                    time_qkv: m.time_qkv(kind),
+                }
+            }
+        };
+        // The newest slots up to the fullest environment's filled length (all T for
+        // the MLP core, or untrimmed).
+        let w = if self.trim && m.reads_narrow_windows() { osm.max_len() as i64 } else { t };
+        self.record_widths(vec![w as usize]);
+        let window = slots.embeddings.index_select(1, &osm.slot_order().narrow(0, 0, w));
+        let pad = osm.padding_mask().narrow(1, 0, w);
+        let out = m.forward_window(
+            &window,
+            slots.time_qkv.as_ref(),
+            &pad,
+            inputs.features,
+            inputs.grids,
+            inputs.targets,
+            options.dropout,
+            options.attention,
+        );
+        *cache = Some(slots);
+        Ok(out)
+    }
+
     fn uniform(&self, b: i64) -> Tensor {
         Tensor::zeros([b, NUM_ACTIONS as i64], (Kind::Float, self.vs.device()))
     }
@@ -890,6 +911,55 @@ impl Model {
     /// memory window reads is embedded once and the windows, cut to their filled slots (see
     /// [`Model::set_window_trimming`]), are gathered from those embeddings.
     pub fn learn_forward(&self, batch: &RolloutBatch, train: bool) -> Result<LearnOutput, ModelError> {
+        let (r, s) = self.check_rollout_batch(batch)?;
+        let c = batch.context as i64;
+        let outputs = s - c;
+        let b = r * outputs;
+        let device = self.vs.device();
+        let positions = self.output_positions(batch, r, outputs)?;
+        // The inputs in the kind of the computation (aliases in f32), the features normalised first.
+        let kind = self.precision.kind();
+        let (features, grids) = (to(&self.normalised(&batch.features), kind), to(&batch.grids, kind));
+        let inputs = LearnInputs {
+            batch,
+            r,
+            s,
+            c,
+            outputs,
+            kind,
+            device,
+            flat_f: features.reshape([r * s, self.feature_dim]),
+            flat_g: grids.reshape([r * s, GRID_SIDE, GRID_SIDE]),
+            features,
+            grids,
+            sel: positions.as_ref().map(|p| ints(p, device)),
+            positions,
+        };
+        let nb = inputs.sel.as_ref().map_or(b, |x| x.size()[0]);
+        let (logits, values) = match &self.net {
+            Net::Random => {
+                let values = Tensor::zeros([nb], (Kind::Float, device));
+                (self.uniform(nb), values)
+            }
+            Net::Sp(sp) => sp.forward(&inputs.out_f(self.feature_dim), &inputs.out_t()),
+            Net::Baseline(base) => self.learn_baseline(base, &inputs),
+            Net::Omt(m) => self.learn_omt(m, &inputs, train),
+            Net::Lstm(l) => self.learn_lstm(l, &inputs)?,
+        };
+        // Skipped positions get zeros (masked out of any loss by the caller's step mask).
+        let (logits, values) = match &inputs.sel {
+            Some(sel) => (
+                Tensor::zeros([b, NUM_ACTIONS as i64], (logits.kind(), device)).index_copy(0, sel, &logits),
+                Tensor::zeros([b], (values.kind(), device)).index_copy(0, sel, &values),
+            ),
+            None => (logits, values),
+        };
+        let logits = logits.view([r, outputs, NUM_ACTIONS as i64]).narrow(1, 0, outputs - 1);
+        Ok(LearnOutput { logits, values: values.view([r, outputs]) })
+    }
+
+    /// Checks the shapes, context and flags of `batch` against this model; returns (R, S).
+    fn check_rollout_batch(&self, batch: &RolloutBatch) -> Result<(i64, i64), ModelError> {
         let size = batch.features.size();
         if size.len() != 3 || size[2] != self.feature_dim {
             return Err(ModelError::Input {
@@ -926,143 +996,131 @@ impl Model {
                 reason: format!("has {} flags, expected R * S = {}", batch.episode_start.len(), r * s),
             });
         }
-        let b = r * outputs;
-        let device = self.vs.device();
-        // The output positions computed: all, or each row's real steps and their successor frame.
-        let positions: Option<Vec<i64>> = match &batch.lengths {
-            Some(lengths) => {
-                if lengths.len() != r as usize || lengths.iter().any(|&l| l == 0 || l as i64 >= outputs) {
-                    return Err(ModelError::Input {
-                        input: "rollout lengths".into(),
-                        reason: format!(
-                            "are {lengths:?}; expected {r} values in 1..={} (one per row)",
-                            outputs - 1
-                        ),
-                    });
-                }
-                let idx: Vec<i64> = lengths
-                    .iter()
-                    .enumerate()
-                    .flat_map(|(i, &l)| (0..=l as i64).map(move |j| i as i64 * outputs + j))
-                    .collect();
-                // baseline-lstm steps through every position anyway: it computes them all.
-                ((idx.len() as i64) < b && !matches!(&self.net, Net::Lstm(_))).then_some(idx)
-            }
-            None => None,
-        };
-        let sel = positions.as_ref().map(|p| ints(p, device));
-        let nb = sel.as_ref().map_or(b, |x| x.size()[0]);
-        let pick = |t: Tensor| match &sel {
-            Some(sel) => t.index_select(0, sel),
-            None => t,
-        };
-        // The inputs in the kind of the computation (aliases in f32), the features normalised first.
-        let kind = self.precision.kind();
-        let (features, grids) = (to(&self.normalised(&batch.features), kind), to(&batch.grids, kind));
-        let flat_f = features.reshape([r * s, self.feature_dim]);
-        let flat_g = grids.reshape([r * s, GRID_SIDE, GRID_SIDE]);
-        let out_f = || pick(features.narrow(1, c, outputs).reshape([b, self.feature_dim]));
-        let out_g = || pick(grids.narrow(1, c, outputs).reshape([b, GRID_SIDE, GRID_SIDE]));
-        let out_t = || pick(to(&batch.targets.narrow(1, c, outputs), kind).reshape([b, WORD_DIM]));
-        // The windows of the computed positions.
-        let windows = |t: usize, widths: Widths| {
-            let all: Vec<i64>;
-            let computed = match &positions {
-                Some(p) => p.as_slice(),
-                None => {
-                    all = (0..b).collect();
-                    &all
-                }
-            };
-            let plan = WindowPlan::new(&batch.episode_start, s as usize, batch.context, t, computed, widths);
-            self.record_widths(plan.groups.iter().map(|g| g.width).collect());
-            plan
-        };
-        let (logits, values) = match &self.net {
-            Net::Random => {
-                let values = Tensor::zeros([nb], (Kind::Float, device));
-                (self.uniform(nb), values)
-            }
-            Net::Sp(sp) => sp.forward(&out_f(), &out_t()),
-            Net::Baseline(base) => {
-                let plan = windows(self.window_len(), if self.trim { Widths::Longest } else { Widths::Full });
-                let grids = out_g();
-                let (mut logits, mut values) = (Vec::new(), Vec::new());
-                for g in &plan.groups {
-                    let (n, w) = (g.members.len() as i64, g.width as i64);
-                    let keep = bools(&g.pad, device).view([n, w]).logical_not().unsqueeze(-1).to_kind(kind);
-                    let stack =
-                        flat_f.index_select(0, &ints(&g.flat, device)).view([n, w, self.feature_dim]) * keep;
-                    let (l, v) = base.forward(&stack, &plan.members_of(g, &grids, device));
-                    logits.push(l);
-                    values.push(v);
-                }
-                (plan.in_order(logits, device), plan.in_order(values, device))
-            }
-            Net::Omt(m) => {
-                let widths =
-                    if self.trim && m.reads_narrow_windows() { Widths::Buckets } else { Widths::Full };
-                let plan = windows(self.window_len(), widths);
-                // Trimmed: only the steps some window reads are embedded.
-                let compact = self.trim && !plan.reads_every_step();
-                let e = if compact {
-                    let rows = ints(&plan.rows, device);
-                    m.embed(&flat_f.index_select(0, &rows), &flat_g.index_select(0, &rows))
-                } else {
-                    m.embed(&flat_f, &flat_g)
-                };
-                let targets = out_t();
-                let outs: Vec<Tensor> = plan
-                    .groups
-                    .iter()
-                    .map(|g| {
-                        let (n, w) = (g.members.len() as i64, g.width as i64);
-                        let idx = ints(if compact { &g.compact } else { &g.flat }, device);
-                        let window = e.index_select(0, &idx).view([n, w, m.embed_width()]);
-                        let pad = bools(&g.pad, device).view([n, w]);
-                        let targets = plan.members_of(g, &targets, device);
-                        m.read_memory(&window, None, &pad, &targets, train, false).0
-                    })
-                    .collect();
-                m.controller(plan.in_order(outs, device), &out_f(), &out_g())
-            }
-            Net::Lstm(l) => {
-                let (h0, c0) = batch.lstm_state.as_ref().ok_or_else(|| ModelError::Input {
-                    input: "rollout lstm_state".into(),
-                    reason: "is missing; baseline-lstm rollouts ship (h, c) from ActorState::lstm_state before their first step".into(),
-                })?;
-                let shape = l.state_shape(r);
-                self.check("rollout lstm_state h", h0, &shape)?;
-                self.check("rollout lstm_state c", c0, &shape)?;
-                let x = l.embed(&flat_f, &flat_g).view([r, s, -1]);
-                let (mut h, mut cell) = (h0.to_device(device), c0.to_device(device));
-                let (mut logits, mut values) = (Vec::new(), Vec::new());
-                for j in 0..s as usize {
-                    let starts: Vec<bool> =
-                        (0..r as usize).map(|i| batch.episode_start[i * s as usize + j]).collect();
-                    if starts.iter().any(|&x| x) {
-                        let keep = keep_mask(&starts, device).view([1, r, 1]).to_kind(h.kind());
-                        h = h.multiply(&keep);
-                        cell = cell.multiply(&keep);
-                    }
-                    let (lg, v, (h2, c2)) = l.step(&x.select(1, j as i64), &h, &cell);
-                    (h, cell) = (h2, c2);
-                    logits.push(lg);
-                    values.push(v);
-                }
-                (Tensor::stack(&logits, 1).reshape([b, -1]), Tensor::stack(&values, 1).reshape([b]))
+        Ok((r, s))
+    }
+
+    /// The output positions to compute: `None` for all, or each row's real steps and their successor
+    /// frame when `batch.lengths` leaves some out.
+    fn output_positions(
+        &self,
+        batch: &RolloutBatch,
+        r: i64,
+        outputs: i64,
+    ) -> Result<Option<Vec<i64>>, ModelError> {
+        let Some(lengths) = &batch.lengths else { return Ok(None) };
+        if lengths.len() != r as usize || lengths.iter().any(|&l| l == 0 || l as i64 >= outputs) {
+            return Err(ModelError::Input {
+                input: "rollout lengths".into(),
+                reason: format!("are {lengths:?}; expected {r} values in 1..={} (one per row)", outputs - 1),
+            });
+        }
+        let idx: Vec<i64> = lengths
+            .iter()
+            .enumerate()
+            .flat_map(|(i, &l)| (0..=l as i64).map(move |j| i as i64 * outputs + j))
+            .collect();
+        // baseline-lstm steps through every position anyway: it computes them all.
+        Ok(((idx.len() as i64) < r * outputs && !matches!(&self.net, Net::Lstm(_))).then_some(idx))
+    }
+
+    /// The windows of the computed positions of `inputs`, `t` slots long, cut as `widths` says.
+    fn window_plan(&self, inputs: &LearnInputs, t: usize, widths: Widths) -> WindowPlan {
+        let all: Vec<i64>;
+        let computed = match &inputs.positions {
+            Some(p) => p.as_slice(),
+            None => {
+                all = (0..inputs.r * inputs.outputs).collect();
+                &all
             }
         };
-        // Skipped positions get zeros (masked out of any loss by the caller's step mask).
-        let (logits, values) = match &sel {
-            Some(sel) => (
-                Tensor::zeros([b, NUM_ACTIONS as i64], (logits.kind(), device)).index_copy(0, sel, &logits),
-                Tensor::zeros([b], (values.kind(), device)).index_copy(0, sel, &values),
-            ),
-            None => (logits, values),
+        let batch = inputs.batch;
+        let plan =
+            WindowPlan::new(&batch.episode_start, inputs.s as usize, batch.context, t, computed, widths);
+        self.record_widths(plan.groups.iter().map(|g| g.width).collect());
+        plan
+    }
+
+    /// [`Model::learn_forward`] of the baseline: each window's stacked raw features.
+    fn learn_baseline(&self, base: &Baseline, inputs: &LearnInputs) -> (Tensor, Tensor) {
+        let (kind, device) = (inputs.kind, inputs.device);
+        let plan = self.window_plan(
+            inputs,
+            self.window_len(),
+            if self.trim { Widths::Longest } else { Widths::Full },
+        );
+        let grids = inputs.out_g();
+        let (mut logits, mut values) = (Vec::new(), Vec::new());
+        for g in &plan.groups {
+            let (n, w) = (g.members.len() as i64, g.width as i64);
+            let keep = bools(&g.pad, device).view([n, w]).logical_not().unsqueeze(-1).to_kind(kind);
+            let stack =
+                inputs.flat_f.index_select(0, &ints(&g.flat, device)).view([n, w, self.feature_dim]) * keep;
+            let (l, v) = base.forward(&stack, &plan.members_of(g, &grids, device));
+            logits.push(l);
+            values.push(v);
+        }
+        (plan.in_order(logits, device), plan.in_order(values, device))
+    }
+
+    /// [`Model::learn_forward`] of omt: every step a window reads embedded once, the windows gathered
+    /// from the embeddings.
+    fn learn_omt(&self, m: &Omt, inputs: &LearnInputs, train: bool) -> (Tensor, Tensor) {
+        let device = inputs.device;
+        let widths = if self.trim && m.reads_narrow_windows() { Widths::Buckets } else { Widths::Full };
+        let plan = self.window_plan(inputs, self.window_len(), widths);
+        // Trimmed: only the steps some window reads are embedded.
+        let compact = self.trim && !plan.reads_every_step();
+        let e = if compact {
+            let rows = ints(&plan.rows, device);
+            m.embed(&inputs.flat_f.index_select(0, &rows), &inputs.flat_g.index_select(0, &rows))
+        } else {
+            m.embed(&inputs.flat_f, &inputs.flat_g)
         };
-        let logits = logits.view([r, outputs, NUM_ACTIONS as i64]).narrow(1, 0, outputs - 1);
-        Ok(LearnOutput { logits, values: values.view([r, outputs]) })
+        let targets = inputs.out_t();
+        let outs: Vec<Tensor> = plan
+            .groups
+            .iter()
+            .map(|g| {
+                let (n, w) = (g.members.len() as i64, g.width as i64);
+                let idx = ints(if compact { &g.compact } else { &g.flat }, device);
+                let window = e.index_select(0, &idx).view([n, w, m.embed_width()]);
+                let pad = bools(&g.pad, device).view([n, w]);
+                let targets = plan.members_of(g, &targets, device);
+                m.read_memory(&window, None, &pad, &targets, train, false).0
+            })
+            .collect();
+        m.controller(plan.in_order(outs, device), &inputs.out_f(self.feature_dim), &inputs.out_g())
+    }
+
+    /// [`Model::learn_forward`] of baseline-lstm: every step of every row in turn from the shipped
+    /// state, cleared at episode starts.
+    fn learn_lstm(&self, l: &BaselineLstm, inputs: &LearnInputs) -> Result<(Tensor, Tensor), ModelError> {
+        let (batch, r, s, device) = (inputs.batch, inputs.r, inputs.s, inputs.device);
+        let (h0, c0) = batch.lstm_state.as_ref().ok_or_else(|| ModelError::Input {
+            input: "rollout lstm_state".into(),
+            reason: "is missing; baseline-lstm rollouts ship (h, c) from ActorState::lstm_state before their first step".into(),
+        })?;
+        let shape = l.state_shape(r);
+        self.check("rollout lstm_state h", h0, &shape)?;
+        self.check("rollout lstm_state c", c0, &shape)?;
+        let x = l.embed(&inputs.flat_f, &inputs.flat_g).view([r, s, -1]);
+        let (mut h, mut cell) = (h0.to_device(device), c0.to_device(device));
+        let (mut logits, mut values) = (Vec::new(), Vec::new());
+        for j in 0..s as usize {
+            let starts: Vec<bool> =
+                (0..r as usize).map(|i| batch.episode_start[i * s as usize + j]).collect();
+            if starts.iter().any(|&x| x) {
+                let keep = keep_mask(&starts, device).view([1, r, 1]).to_kind(h.kind());
+                h = h.multiply(&keep);
+                cell = cell.multiply(&keep);
+            }
+            let (lg, v, (h2, c2)) = l.step(&x.select(1, j as i64), &h, &cell);
+            (h, cell) = (h2, c2);
+            logits.push(lg);
+            values.push(v);
+        }
+        let b = r * inputs.outputs;
+        Ok((Tensor::stack(&logits, 1).reshape([b, -1]), Tensor::stack(&values, 1).reshape([b])))
     }
 
     /// All variables as safetensors bytes (PyTorch `state_dict` names), with the config, the
@@ -1158,6 +1216,67 @@ pub fn feature_statistics<'a>(rows: impl IntoIterator<Item = &'a [f32]>, dim: us
     let mean: Vec<f64> = sum.iter().map(|s| s / n).collect();
     let std = sq.iter().zip(&mean).map(|(q, m)| ((q / n - m * m).max(0.0)).sqrt() as f32).collect();
     (mean.into_iter().map(|m| m as f32).collect(), std)
+}
+
+/// One step's observations for [`Model::act`], with the inputs in the computation's kind.
+struct ActInputs<'a> {
+    obs: &'a Observations<'a>,
+    /// Environments K.
+    envs: i64,
+    features: &'a Tensor,
+    grids: &'a Tensor,
+    targets: &'a Tensor,
+    kind: Kind,
+}
+
+/// A rollout batch prepared for [`Model::learn_forward`]: its inputs in the computation's kind and
+/// the output positions computed.
+struct LearnInputs<'a> {
+    batch: &'a RolloutBatch,
+    /// Rollouts R, steps S (context included), context steps C, output positions per rollout S - C.
+    r: i64,
+    s: i64,
+    c: i64,
+    outputs: i64,
+    kind: Kind,
+    device: Device,
+    /// Features `[R, S, F]` and grids `[R, S, 16, 16]`, in `kind`.
+    features: Tensor,
+    grids: Tensor,
+    /// The same, one row per step: `[R * S, F]` and `[R * S, 16, 16]`.
+    flat_f: Tensor,
+    flat_g: Tensor,
+    /// The positions computed (`None`: all R x (S - C)), and as an index tensor.
+    positions: Option<Vec<i64>>,
+    sel: Option<Tensor>,
+}
+
+impl LearnInputs<'_> {
+    /// `t` of the output positions, `[R * (S - C), ...]`, cut to the computed ones.
+    fn pick(&self, t: Tensor) -> Tensor {
+        match &self.sel {
+            Some(sel) => t.index_select(0, sel),
+            None => t,
+        }
+    }
+
+    /// The features of the computed positions.
+    fn out_f(&self, feature_dim: i64) -> Tensor {
+        let b = self.r * self.outputs;
+        self.pick(self.features.narrow(1, self.c, self.outputs).reshape([b, feature_dim]))
+    }
+
+    /// The grids of the computed positions.
+    fn out_g(&self) -> Tensor {
+        let b = self.r * self.outputs;
+        self.pick(self.grids.narrow(1, self.c, self.outputs).reshape([b, GRID_SIDE, GRID_SIDE]))
+    }
+
+    /// The target word vectors of the computed positions, in the computation's kind.
+    fn out_t(&self) -> Tensor {
+        let b = self.r * self.outputs;
+        self.pick(to(&self.batch.targets.narrow(1, self.c, self.outputs), self.kind).reshape([b, WORD_DIM]))
+    }
 }
 
 /// `1.0` for environments that continue, `0.0` for those whose episode starts: `[K]`.
