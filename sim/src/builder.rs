@@ -186,76 +186,9 @@ fn build_room(
     bar: &ProgressBar,
 ) -> Result<(), BuildError> {
     let n = world.num_states();
-    let f = key.feature_dim;
-    let (w, h) = (opts.render.width, opts.render.height);
-    let geom = Geometry::new(scene);
-    let mut features = vec![0f32; n * f];
-    let mut detections: Vec<Vec<Detection>> = vec![Vec::new(); n];
-    let mut rgb = if opts.rgb { vec![0u8; n * w * h * 3] } else { Vec::new() };
-    let chunk = n.div_ceil(encoders.len()).max(1);
-    let batch = opts.batch.max(1);
-    let results: Vec<Result<(), BuildError>> = std::thread::scope(|sc| {
-        let mut handles = Vec::new();
-        let rgb_chunks: Vec<Option<&mut [u8]>> = if opts.rgb {
-            rgb.chunks_mut(chunk * w * h * 3).map(Some).collect()
-        } else {
-            (0..n.div_ceil(chunk)).map(|_| None).collect()
-        };
-        let parts = features.chunks_mut(chunk * f).zip(detections.chunks_mut(chunk)).zip(rgb_chunks);
-        for (k, (((feat, dets), mut pixels), encoder)) in parts.zip(encoders.iter_mut()).enumerate() {
-            let geom = &geom;
-            handles.push(sc.spawn(move || -> Result<(), BuildError> {
-                // OpenMP keeps the thread count per thread: one intra-op thread per worker.
-                tch::set_num_threads(1);
-                let first = k * chunk;
-                let count = dets.len();
-                let mut start = 0;
-                while start < count {
-                    let end = (start + batch).min(count);
-                    let views: Vec<_> = (start..end)
-                        .map(|j| renderer.render_state(geom, &world.state(first + j), true))
-                        .collect();
-                    for (j, view) in views.iter().enumerate() {
-                        dets[start + j] = renderer.detections(geom, view);
-                        if let Some(px) = pixels.as_deref_mut() {
-                            px[(start + j) * w * h * 3..(start + j + 1) * w * h * 3]
-                                .copy_from_slice(&view.rgb);
-                        }
-                    }
-                    let images = views
-                        .iter()
-                        .map(|v| RgbImage::new(v.width, v.height, &v.rgb))
-                        .collect::<Result<Vec<_>, _>>()?;
-                    let out = encoder.encode_batch(&images)?;
-                    let values = Vec::<f32>::try_from(out.flatten(0, -1)).map_err(EncoderError::from)?;
-                    feat[start * f..end * f].copy_from_slice(&values);
-                    bar.inc((end - start) as u64);
-                    start = end;
-                }
-                Ok(())
-            }));
-        }
-        handles
-            .into_iter()
-            .map(|h| h.join().unwrap_or_else(|_| Err(BuildError::Worker(scene.name.clone()))))
-            .collect()
-    });
-    results.into_iter().collect::<Result<Vec<()>, _>>()?;
-
-    let mut targets = Vec::new();
-    let mut goal_rows = Vec::new();
-    let mut absent = Vec::new();
-    for &t in scene.room_type.targets() {
-        let Some(id) = object_id(t) else { continue };
-        let goal: Vec<bool> =
-            detections.iter().map(|d| target_visible(d, id, opts.visibility_distance)).collect();
-        if goal.iter().any(|&g| g) {
-            targets.push(t.to_string());
-            goal_rows.push(goal_distances(world.transitions(), &goal));
-        } else {
-            absent.push(t.to_string());
-        }
-    }
+    let Views { features, detections, rgb } =
+        render_and_encode(opts, key, scene, world, renderer, encoders, bar)?;
+    let (targets, goal_rows, absent) = goal_targets(scene, world, &detections, opts.visibility_distance);
     let meta = RoomMeta {
         key: key.clone(),
         scene: scene.name.clone(),
@@ -280,4 +213,123 @@ fn build_room(
         },
     )?;
     Ok(())
+}
+
+/// What the states of a room show: features `[N x F]`, boxes, and the RGB views when asked.
+struct Views {
+    features: Vec<f32>,
+    detections: Vec<Vec<Detection>>,
+    rgb: Vec<u8>,
+}
+
+/// Renders and encodes every state of `world`, the states split in one chunk per encoder, each
+/// chunk on its own thread.
+fn render_and_encode(
+    opts: &BuildOptions,
+    key: &BuildKey,
+    scene: &Scene,
+    world: &World,
+    renderer: &Renderer,
+    encoders: &mut [Encoder],
+    bar: &ProgressBar,
+) -> Result<Views, BuildError> {
+    let n = world.num_states();
+    let f = key.feature_dim;
+    let (w, h) = (opts.render.width, opts.render.height);
+    let geom = Geometry::new(scene);
+    let mut features = vec![0f32; n * f];
+    let mut detections: Vec<Vec<Detection>> = vec![Vec::new(); n];
+    let mut rgb = if opts.rgb { vec![0u8; n * w * h * 3] } else { Vec::new() };
+    let chunk = n.div_ceil(encoders.len()).max(1);
+    let results: Vec<Result<(), BuildError>> = std::thread::scope(|sc| {
+        let mut handles = Vec::new();
+        let rgb_chunks: Vec<Option<&mut [u8]>> = if opts.rgb {
+            rgb.chunks_mut(chunk * w * h * 3).map(Some).collect()
+        } else {
+            (0..n.div_ceil(chunk)).map(|_| None).collect()
+        };
+        let parts = features.chunks_mut(chunk * f).zip(detections.chunks_mut(chunk)).zip(rgb_chunks);
+        for (k, (((feat, dets), pixels), encoder)) in parts.zip(encoders.iter_mut()).enumerate() {
+            let part = Chunk { first: k * chunk, feat, dets, pixels };
+            let geom = &geom;
+            handles.push(sc.spawn(move || encode_chunk(opts, f, world, renderer, geom, encoder, part, bar)));
+        }
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|_| Err(BuildError::Worker(scene.name.clone()))))
+            .collect()
+    });
+    results.into_iter().collect::<Result<Vec<()>, _>>()?;
+    Ok(Views { features, detections, rgb })
+}
+
+/// One thread's share of a room's states, from state `first`, and where their outputs go.
+struct Chunk<'a> {
+    first: usize,
+    feat: &'a mut [f32],
+    dets: &'a mut [Vec<Detection>],
+    pixels: Option<&'a mut [u8]>,
+}
+
+/// Renders and encodes the states of `part` in batches of `opts.batch`, with `f`-d features.
+#[allow(clippy::too_many_arguments)]
+fn encode_chunk(
+    opts: &BuildOptions,
+    f: usize,
+    world: &World,
+    renderer: &Renderer,
+    geom: &Geometry,
+    encoder: &mut Encoder,
+    mut part: Chunk<'_>,
+    bar: &ProgressBar,
+) -> Result<(), BuildError> {
+    // OpenMP keeps the thread count per thread: one intra-op thread per worker.
+    tch::set_num_threads(1);
+    let (w, h) = (opts.render.width, opts.render.height);
+    let batch = opts.batch.max(1);
+    let count = part.dets.len();
+    let mut start = 0;
+    while start < count {
+        let end = (start + batch).min(count);
+        let views: Vec<_> =
+            (start..end).map(|j| renderer.render_state(geom, &world.state(part.first + j), true)).collect();
+        for (j, view) in views.iter().enumerate() {
+            part.dets[start + j] = renderer.detections(geom, view);
+            if let Some(px) = part.pixels.as_deref_mut() {
+                px[(start + j) * w * h * 3..(start + j + 1) * w * h * 3].copy_from_slice(&view.rgb);
+            }
+        }
+        let images =
+            views.iter().map(|v| RgbImage::new(v.width, v.height, &v.rgb)).collect::<Result<Vec<_>, _>>()?;
+        let out = encoder.encode_batch(&images)?;
+        let values = Vec::<f32>::try_from(out.flatten(0, -1)).map_err(EncoderError::from)?;
+        part.feat[start * f..end * f].copy_from_slice(&values);
+        bar.inc((end - start) as u64);
+        start = end;
+    }
+    Ok(())
+}
+
+/// The room type's targets visible from some state within `visibility_distance` with their goal
+/// distances, and those that are not.
+fn goal_targets(
+    scene: &Scene,
+    world: &World,
+    detections: &[Vec<Detection>],
+    visibility_distance: f32,
+) -> (Vec<String>, Vec<Vec<i32>>, Vec<String>) {
+    let mut targets = Vec::new();
+    let mut goal_rows = Vec::new();
+    let mut absent = Vec::new();
+    for &t in scene.room_type.targets() {
+        let Some(id) = object_id(t) else { continue };
+        let goal: Vec<bool> = detections.iter().map(|d| target_visible(d, id, visibility_distance)).collect();
+        if goal.iter().any(|&g| g) {
+            targets.push(t.to_string());
+            goal_rows.push(goal_distances(world.transitions(), &goal));
+        } else {
+            absent.push(t.to_string());
+        }
+    }
+    (targets, goal_rows, absent)
 }

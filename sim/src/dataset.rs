@@ -371,83 +371,16 @@ impl RoomData {
         let map = map_file(path)?;
         let st = SafeTensors::deserialize(&map).map_err(|e| corrupt(path, format!("safetensors: {e:?}")))?;
         let meta = parse_meta(path, &map)?;
-        if meta.key.format != FORMAT_VERSION {
-            return Err(DatasetError::Stale {
-                path: path.to_path_buf(),
-                why: format!("format {} where this omt reads {FORMAT_VERSION}", meta.key.format),
-            });
-        }
-        if let Some(k) = expected {
-            if *k != meta.key {
-                return Err(DatasetError::Stale {
-                    path: path.to_path_buf(),
-                    why: key_difference(k, &meta.key),
-                });
-            }
-        }
-        let names_ok = meta.object_names.len() == NUM_OBJECTS
-            && meta.object_names.iter().zip(OBJECT_NAMES.iter()).all(|(a, b)| a == b);
-        if !names_ok {
-            return Err(corrupt(path, "object_names differ from the 147-name reference vocabulary"));
-        }
+        check_meta(path, &meta, expected)?;
         let r = Reader { path, st: &st, base: map.as_ptr() as usize };
         let n = meta.num_states;
         let f = meta.key.feature_dim;
         let features = r.tensor("features", feature_dtype(meta.key.precision), &[n, f])?;
         let features_at = r.at(features);
-        let states: Vec<AgentState> = le::<4>(r.tensor("states", Dtype::I32, &[n, 4])?)
-            .map(i32::from_le_bytes)
-            .collect::<Vec<_>>()
-            .chunks_exact(4)
-            .map(|c| AgentState { x: c[0], z: c[1], heading: c[2] as u8, horizon: c[3] as u8 })
-            .collect();
-        let trans: Vec<i32> =
-            le::<4>(r.tensor("transitions", Dtype::I32, &[n, MOVES])?).map(i32::from_le_bytes).collect();
-        let transitions: Vec<[i32; MOVES]> = trans
-            .chunks_exact(MOVES)
-            .map(|c| {
-                let mut row = [0i32; MOVES];
-                row.copy_from_slice(c);
-                row
-            })
-            .collect();
-        if transitions.iter().flatten().any(|&t| t < -1 || t >= n as i32) {
-            return Err(corrupt(path, "a transition points outside the states"));
-        }
-        let det_offsets = offsets(&r, "det_offsets", n)?;
-        let d = r.len_of("det_class")?;
-        if det_offsets.last().copied() != Some(d as u32) {
-            return Err(corrupt(path, "det_offsets do not end at the number of boxes"));
-        }
-        let class: Vec<u16> =
-            le::<2>(r.tensor("det_class", Dtype::U16, &[d])?).map(u16::from_le_bytes).collect();
-        let instance: Vec<u16> =
-            le::<2>(r.tensor("det_instance", Dtype::U16, &[d])?).map(u16::from_le_bytes).collect();
-        let bbox: Vec<u16> =
-            le::<2>(r.tensor("det_bbox", Dtype::U16, &[d, 4])?).map(u16::from_le_bytes).collect();
-        let pixels: Vec<u32> =
-            le::<4>(r.tensor("det_pixels", Dtype::U32, &[d])?).map(u32::from_le_bytes).collect();
-        let distance: Vec<f32> =
-            le::<4>(r.tensor("det_distance", Dtype::F32, &[d])?).map(f32::from_le_bytes).collect();
-        if class.iter().any(|&c| c as usize >= NUM_OBJECTS) {
-            return Err(corrupt(path, "a box has an object id outside 0..147"));
-        }
-        let detections = (0..d)
-            .map(|i| Detection {
-                instance: instance[i],
-                class: class[i],
-                bbox: [bbox[4 * i], bbox[4 * i + 1], bbox[4 * i + 2], bbox[4 * i + 3]],
-                pixels: pixels[i],
-                distance: distance[i],
-            })
-            .collect();
-        let visible_offsets = offsets(&r, "visible_offsets", n)?;
-        let v = r.len_of("visible_objects")?;
-        if visible_offsets.last().copied() != Some(v as u32) {
-            return Err(corrupt(path, "visible_offsets do not end at the number of entries"));
-        }
-        let visible: Vec<u16> =
-            le::<2>(r.tensor("visible_objects", Dtype::U16, &[v])?).map(u16::from_le_bytes).collect();
+        let states = read_states(&r, n)?;
+        let transitions = read_transitions(&r, n)?;
+        let (detections, det_offsets) = read_detections(&r, n)?;
+        let (visible, visible_offsets) = read_visible(&r, n)?;
         let t = meta.targets.len();
         let goal: Vec<i32> =
             le::<4>(r.tensor("goal_distance", Dtype::I32, &[t, n])?).map(i32::from_le_bytes).collect();
@@ -545,6 +478,99 @@ impl RoomData {
     pub fn index_of(&self, s: &AgentState) -> Option<usize> {
         self.states.iter().position(|x| x == s)
     }
+}
+
+/// Refuses a file of another format version, of another key than `expected`, or with another object
+/// vocabulary.
+fn check_meta(path: &Path, meta: &RoomMeta, expected: Option<&BuildKey>) -> Result<(), DatasetError> {
+    if meta.key.format != FORMAT_VERSION {
+        return Err(DatasetError::Stale {
+            path: path.to_path_buf(),
+            why: format!("format {} where this omt reads {FORMAT_VERSION}", meta.key.format),
+        });
+    }
+    if let Some(k) = expected {
+        if *k != meta.key {
+            return Err(DatasetError::Stale { path: path.to_path_buf(), why: key_difference(k, &meta.key) });
+        }
+    }
+    let names_ok = meta.object_names.len() == NUM_OBJECTS
+        && meta.object_names.iter().zip(OBJECT_NAMES.iter()).all(|(a, b)| a == b);
+    if !names_ok {
+        return Err(corrupt(path, "object_names differ from the 147-name reference vocabulary"));
+    }
+    Ok(())
+}
+
+/// The agent state of each of the `n` states.
+fn read_states(r: &Reader<'_>, n: usize) -> Result<Vec<AgentState>, DatasetError> {
+    Ok(le::<4>(r.tensor("states", Dtype::I32, &[n, 4])?)
+        .map(i32::from_le_bytes)
+        .collect::<Vec<_>>()
+        .chunks_exact(4)
+        .map(|c| AgentState { x: c[0], z: c[1], heading: c[2] as u8, horizon: c[3] as u8 })
+        .collect())
+}
+
+/// The next state per action of each of the `n` states (-1 = blocked), all within the states.
+fn read_transitions(r: &Reader<'_>, n: usize) -> Result<Vec<[i32; MOVES]>, DatasetError> {
+    let trans: Vec<i32> =
+        le::<4>(r.tensor("transitions", Dtype::I32, &[n, MOVES])?).map(i32::from_le_bytes).collect();
+    let transitions: Vec<[i32; MOVES]> = trans
+        .chunks_exact(MOVES)
+        .map(|c| {
+            let mut row = [0i32; MOVES];
+            row.copy_from_slice(c);
+            row
+        })
+        .collect();
+    if transitions.iter().flatten().any(|&t| t < -1 || t >= n as i32) {
+        return Err(corrupt(r.path, "a transition points outside the states"));
+    }
+    Ok(transitions)
+}
+
+/// The boxes of all `n` states and their offsets.
+fn read_detections(r: &Reader<'_>, n: usize) -> Result<(Vec<Detection>, Vec<u32>), DatasetError> {
+    let det_offsets = offsets(r, "det_offsets", n)?;
+    let d = r.len_of("det_class")?;
+    if det_offsets.last().copied() != Some(d as u32) {
+        return Err(corrupt(r.path, "det_offsets do not end at the number of boxes"));
+    }
+    let class: Vec<u16> = le::<2>(r.tensor("det_class", Dtype::U16, &[d])?).map(u16::from_le_bytes).collect();
+    let instance: Vec<u16> =
+        le::<2>(r.tensor("det_instance", Dtype::U16, &[d])?).map(u16::from_le_bytes).collect();
+    let bbox: Vec<u16> =
+        le::<2>(r.tensor("det_bbox", Dtype::U16, &[d, 4])?).map(u16::from_le_bytes).collect();
+    let pixels: Vec<u32> =
+        le::<4>(r.tensor("det_pixels", Dtype::U32, &[d])?).map(u32::from_le_bytes).collect();
+    let distance: Vec<f32> =
+        le::<4>(r.tensor("det_distance", Dtype::F32, &[d])?).map(f32::from_le_bytes).collect();
+    if class.iter().any(|&c| c as usize >= NUM_OBJECTS) {
+        return Err(corrupt(r.path, "a box has an object id outside 0..147"));
+    }
+    let detections = (0..d)
+        .map(|i| Detection {
+            instance: instance[i],
+            class: class[i],
+            bbox: [bbox[4 * i], bbox[4 * i + 1], bbox[4 * i + 2], bbox[4 * i + 3]],
+            pixels: pixels[i],
+            distance: distance[i],
+        })
+        .collect();
+    Ok((detections, det_offsets))
+}
+
+/// The visible object ids of all `n` states and their offsets.
+fn read_visible(r: &Reader<'_>, n: usize) -> Result<(Vec<ObjectId>, Vec<u32>), DatasetError> {
+    let visible_offsets = offsets(r, "visible_offsets", n)?;
+    let v = r.len_of("visible_objects")?;
+    if visible_offsets.last().copied() != Some(v as u32) {
+        return Err(corrupt(r.path, "visible_offsets do not end at the number of entries"));
+    }
+    let visible: Vec<u16> =
+        le::<2>(r.tensor("visible_objects", Dtype::U16, &[v])?).map(u16::from_le_bytes).collect();
+    Ok((visible, visible_offsets))
 }
 
 fn offsets(r: &Reader<'_>, name: &str, n: usize) -> Result<Vec<u32>, DatasetError> {

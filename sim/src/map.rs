@@ -27,9 +27,25 @@ pub fn draw_map(scene: &Scene, world: &World, path: &[AgentState], highlight: &[
     let m = MAP_MARGIN;
     let (w, h) = (scene.cols as i64 * PX_PER_CELL + 2 * m, scene.rows as i64 * PX_PER_CELL + 2 * m + 16);
     let mut im = Image::new(w as usize, h as usize, [40, 40, 44]);
+    draw_floor(&mut im, scene);
+    draw_furniture(&mut im, scene);
+    draw_walls_and_cells(&mut im, scene, world);
+    draw_labels(&mut im, scene, highlight);
+    draw_path(&mut im, scene, path);
+    let title = format!("{} {}x{} CELLS OF 0.5 M, N UP", scene.name, scene.cols, scene.rows);
+    im.text(m, h - 14, &title, 2, [230, 230, 230]);
+    im
+}
+
+/// A colour of `[0, 1]` channels as bytes.
+fn to8(c: [f32; 3]) -> [u8; 3] {
+    [(c[0] * 255.0) as u8, (c[1] * 255.0) as u8, (c[2] * 255.0) as u8]
+}
+
+/// The floor cells with their grid lines.
+fn draw_floor(im: &mut Image, scene: &Scene) {
     let px = |x: f32| map_pixel(scene, x, 0.0).0;
     let pz = |z: f32| map_pixel(scene, 0.0, z).1;
-    let to8 = |c: [f32; 3]| [(c[0] * 255.0) as u8, (c[1] * 255.0) as u8, (c[2] * 255.0) as u8];
     let floor = to8(scene.floor.color);
     for j in 0..scene.rows as i32 {
         for i in 0..scene.cols as i32 {
@@ -42,6 +58,12 @@ pub fn draw_map(scene: &Scene, world: &World, path: &[AgentState], highlight: &[
             im.outline(px(x0), pz(z0 + CELL), px(x0 + CELL) + 1, pz(z0) + 1, 1, [90, 90, 90]);
         }
     }
+}
+
+/// The furniture and objects, floor items first and things on top of them later.
+fn draw_furniture(im: &mut Image, scene: &Scene) {
+    let px = |x: f32| map_pixel(scene, x, 0.0).0;
+    let pz = |z: f32| map_pixel(scene, 0.0, z).1;
     // Floor items first, then things on top of them (higher bottoms drawn later).
     let mut order: Vec<usize> = (0..scene.instances.len()).collect();
     order.sort_by(|a, b| scene.instances[*a].bounds().max[1].total_cmp(&scene.instances[*b].bounds().max[1]));
@@ -72,6 +94,12 @@ pub fn draw_map(scene: &Scene, world: &World, path: &[AgentState], highlight: &[
             dark,
         );
     }
+}
+
+/// The walls and the door, and a dot at the centre of each reachable cell.
+fn draw_walls_and_cells(im: &mut Image, scene: &Scene, world: &World) {
+    let px = |x: f32| map_pixel(scene, x, 0.0).0;
+    let pz = |z: f32| map_pixel(scene, 0.0, z).1;
     for part in scene.walls.iter().chain(&scene.structure) {
         let b = &part.aabb;
         let c = if scene.structure.contains(part) { [150, 90, 40] } else { [230, 230, 230] };
@@ -82,6 +110,12 @@ pub fn draw_map(scene: &Scene, world: &World, path: &[AgentState], highlight: &[
         let (cx, cz) = Scene::cell_centre(i, j);
         im.fill(px(cx) - 3, pz(cz) - 3, px(cx) + 3, pz(cz) + 3, [40, 170, 60]);
     }
+}
+
+/// Labels of the `highlight` classes (outlined) and of large furniture.
+fn draw_labels(im: &mut Image, scene: &Scene, highlight: &[u16]) {
+    let px = |x: f32| map_pixel(scene, x, 0.0).0;
+    let pz = |z: f32| map_pixel(scene, 0.0, z).1;
     // Labels for highlighted classes and large furniture.
     for inst in &scene.instances {
         let b = inst.bounds();
@@ -104,6 +138,12 @@ pub fn draw_map(scene: &Scene, world: &World, path: &[AgentState], highlight: &[
             im.label(x, pz(c[2]) - 3, t, 1, [255, 255, 255], if hot { [150, 20, 120] } else { [30, 30, 30] });
         }
     }
+}
+
+/// The path: a line through the cells, a heading mark at each state (first blue, last red).
+fn draw_path(im: &mut Image, scene: &Scene, path: &[AgentState]) {
+    let px = |x: f32| map_pixel(scene, x, 0.0).0;
+    let pz = |z: f32| map_pixel(scene, 0.0, z).1;
     // The path: a line through the cells, a triangle-ish heading mark at each state.
     for pair in path.windows(2) {
         let (a, b) = (Scene::cell_centre(pair[0].x, pair[0].z), Scene::cell_centre(pair[1].x, pair[1].z));
@@ -123,9 +163,6 @@ pub fn draw_map(scene: &Scene, world: &World, path: &[AgentState], highlight: &[
         im.fill(x - 4, y - 4, x + 4, y + 4, c);
         im.line(x, y, x + dx as i64 * 14, y - dz as i64 * 14, 2, c);
     }
-    let title = format!("{} {}x{} CELLS OF 0.5 M, N UP", scene.name, scene.cols, scene.rows);
-    im.text(m, h - 14, &title, 2, [230, 230, 230]);
-    im
 }
 
 /// The shortest path of states from `start` to a goal state, following decreasing goal distances
