@@ -160,7 +160,8 @@ pub fn build(opts: &BuildOptions, scenes: &[String]) -> Result<BuildReport, Buil
     for (scene, world) in &todo {
         bar.set_message(scene.name.clone());
         let t0 = Instant::now();
-        build_room(opts, &key, scene, world, &renderer, &mut encoders, &bar)?;
+        let room = Room { opts, key: &key, scene, world, renderer: &renderer, bar: &bar };
+        build_room(&room, &mut encoders)?;
         let secs = t0.elapsed().as_secs_f64();
         tracing::info!(
             "built {} ({} states, {:.1} s, {:.2} ms/view)",
@@ -175,19 +176,21 @@ pub fn build(opts: &BuildOptions, scenes: &[String]) -> Result<BuildReport, Buil
     Ok(report)
 }
 
+/// One room to build and what builds it.
+struct Room<'a> {
+    opts: &'a BuildOptions,
+    key: &'a BuildKey,
+    scene: &'a Scene,
+    world: &'a World,
+    renderer: &'a Renderer,
+    bar: &'a ProgressBar,
+}
+
 /// Renders, encodes and writes one room.
-fn build_room(
-    opts: &BuildOptions,
-    key: &BuildKey,
-    scene: &Scene,
-    world: &World,
-    renderer: &Renderer,
-    encoders: &mut [Encoder],
-    bar: &ProgressBar,
-) -> Result<(), BuildError> {
+fn build_room(room: &Room<'_>, encoders: &mut [Encoder]) -> Result<(), BuildError> {
+    let Room { opts, key, scene, world, .. } = *room;
     let n = world.num_states();
-    let Views { features, detections, rgb } =
-        render_and_encode(opts, key, scene, world, renderer, encoders, bar)?;
+    let Views { features, detections, rgb } = render_and_encode(room, encoders)?;
     let (targets, goal_rows, absent) = goal_targets(scene, world, &detections, opts.visibility_distance);
     let meta = RoomMeta {
         key: key.clone(),
@@ -224,15 +227,8 @@ struct Views {
 
 /// Renders and encodes every state of `world`, the states split in one chunk per encoder, each
 /// chunk on its own thread.
-fn render_and_encode(
-    opts: &BuildOptions,
-    key: &BuildKey,
-    scene: &Scene,
-    world: &World,
-    renderer: &Renderer,
-    encoders: &mut [Encoder],
-    bar: &ProgressBar,
-) -> Result<Views, BuildError> {
+fn render_and_encode(room: &Room<'_>, encoders: &mut [Encoder]) -> Result<Views, BuildError> {
+    let Room { opts, key, scene, world, renderer, bar } = *room;
     let n = world.num_states();
     let f = key.feature_dim;
     let (w, h) = (opts.render.width, opts.render.height);
