@@ -10,10 +10,10 @@
 
 use anyhow::{bail, Context, Result};
 use omt_common::action::{Action, NUM_ACTIONS};
-use omt_common::model::{ActOptions, Model, ObservationBatch};
+use omt_common::model::{ActOptions, ActOutput, Model, ObservationBatch};
 use omt_common::objects::{ObjectId, OBJECT_NAMES};
 use omt_sim::dataset::Dataset;
-use omt_sim::offline::{spl, OfflineEnv};
+use omt_sim::offline::{spl, OfflineEnv, OfflineStep};
 use omt_sim::rng::Rng;
 use omt_sim::task::TaskConfig;
 use tch::{Device, Kind};
@@ -153,65 +153,25 @@ pub fn run_episodes(
         bail!("--envs 0: use at least 1 environment per model call");
     }
     let k = policy.envs.min(specs.len());
-    let fd = dataset.feature_dim();
     let attention = trace && model.has_attention();
     let mut state = model.new_actor_state(k)?;
-    let mut next = 0usize;
-    let start_next = |next: &mut usize| -> Result<Option<Active>> {
-        let Some(spec) = specs.get(*next).cloned() else { return Ok(None) };
-        *next += 1;
-        let room =
-            dataset.rooms.get(spec.room).with_context(|| format!("episode room index {}", spec.room))?;
-        let mut env = OfflineEnv::new(task.clone(), true);
-        let mut unused = Rng::new(0);
-        env.reset(room.clone(), spec.target, Some(spec.start), &mut unused)?;
-        let rng = action_rng(&room.meta.scene, spec.target, spec.rank, policy.seed);
-        Ok(Some(Active {
-            states: vec![spec.start],
-            spec,
-            env,
-            rng,
-            actions: Vec::new(),
-            attention: Vec::new(),
-            ret: 0.0,
-            fresh: true,
-        }))
-    };
+    let mut pending = specs.iter();
+    let mut start_next =
+        || pending.next().map(|spec| start_episode(dataset, task, spec, policy.seed)).transpose();
     let mut slots: Vec<Option<Active>> = Vec::with_capacity(k);
     for _ in 0..k {
-        slots.push(start_next(&mut next)?);
+        slots.push(start_next()?);
     }
-    let mut batch = ObservationBatch::new(k, fd);
+    let mut batch = ObservationBatch::new(k, dataset.feature_dim());
     while slots.iter().any(Option::is_some) {
-        for (i, slot) in slots.iter_mut().enumerate() {
-            let row = batch.row(i).context("one row per slot")?;
-            match slot {
-                Some(a) => {
-                    a.env.feature_into(row.feature);
-                    for (out, v) in row.grid.iter_mut().zip(a.env.grid().iter().flatten()) {
-                        *out = *v;
-                    }
-                    row.target.copy_from_slice(a.env.target_vector());
-                    *row.start = a.fresh;
-                    a.fresh = false;
-                }
-                None => row.clear(),
-            }
-        }
+        fill_batch(&mut batch, &mut slots)?;
         let tensors = batch.tensors(model.var_store().device());
-        let obs = tensors.observations();
-        let out = model.act(&mut state, &obs, ActOptions { dropout: policy.dropout, attention })?;
-        let logits = Vec::<f32>::try_from(
-            out.logits.to_device(Device::Cpu).to_kind(Kind::Float).contiguous().view([-1]),
-        )
-        .context("reading the policy logits")?;
-        let att: Option<Vec<f32>> = match &out.attention {
-            Some(a) => Some(
-                Vec::<f32>::try_from(a.to_device(Device::Cpu).contiguous().view([-1]))
-                    .context("reading the attention")?,
-            ),
-            None => None,
-        };
+        let out = model.act(
+            &mut state,
+            &tensors.observations(),
+            ActOptions { dropout: policy.dropout, attention },
+        )?;
+        let (logits, att) = read_outputs(&out)?;
         for (i, slot) in slots.iter_mut().enumerate() {
             let Some(a) = slot else { continue };
             let row = &logits[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS];
@@ -228,32 +188,92 @@ pub fn run_episodes(
                 }
             }
             if step.terminated || step.truncated {
-                let moves = step.steps - u32::from(step.terminated);
                 let Some(finished) = slot.take() else { continue };
-                let room = &dataset.rooms[finished.spec.room];
-                let s = finished.spec.start;
-                let record = EpisodeRecord {
-                    index: finished.spec.index,
-                    scene: room.meta.scene.clone(),
-                    room_type: room.meta.room_type.name().to_owned(),
-                    target: target_name(finished.spec.target).to_owned(),
-                    rank: finished.spec.rank,
-                    start: s,
-                    start_label: room.states.get(s).map_or_else(String::new, |st| st.label()),
-                    d_star: finished.spec.d_star,
-                    length: step.steps,
-                    moves,
-                    success: step.success,
-                    spl: spl(step.success, step.start_steps_to_goal, moves),
-                    episode_return: finished.ret,
-                    actions: finished.actions,
-                };
-                done(EpisodeTrace { record, states: finished.states, attention: finished.attention })?;
-                *slot = start_next(&mut next)?;
+                done(finish_episode(dataset, finished, &step))?;
+                *slot = start_next()?;
             }
         }
     }
     Ok(())
+}
+
+/// Resets an environment to the start of `spec`, with its own action RNG of `seed`.
+fn start_episode(dataset: &Dataset, task: &TaskConfig, spec: &EpisodeSpec, seed: u64) -> Result<Active> {
+    let spec = spec.clone();
+    let room = dataset.rooms.get(spec.room).with_context(|| format!("episode room index {}", spec.room))?;
+    let mut env = OfflineEnv::new(task.clone(), true);
+    let mut unused = Rng::new(0);
+    env.reset(room.clone(), spec.target, Some(spec.start), &mut unused)?;
+    let rng = action_rng(&room.meta.scene, spec.target, spec.rank, seed);
+    Ok(Active {
+        states: vec![spec.start],
+        spec,
+        env,
+        rng,
+        actions: Vec::new(),
+        attention: Vec::new(),
+        ret: 0.0,
+        fresh: true,
+    })
+}
+
+/// Writes each slot's current observation into its row of `batch` (zeros for an empty slot).
+fn fill_batch(batch: &mut ObservationBatch, slots: &mut [Option<Active>]) -> Result<()> {
+    for (i, slot) in slots.iter_mut().enumerate() {
+        let row = batch.row(i).context("one row per slot")?;
+        match slot {
+            Some(a) => {
+                a.env.feature_into(row.feature);
+                for (out, v) in row.grid.iter_mut().zip(a.env.grid().iter().flatten()) {
+                    *out = *v;
+                }
+                row.target.copy_from_slice(a.env.target_vector());
+                *row.start = a.fresh;
+                a.fresh = false;
+            }
+            None => row.clear(),
+        }
+    }
+    Ok(())
+}
+
+/// The logits `[K x 9]` and, when returned, the attention `[K x T]` of one model call, flat on the CPU.
+fn read_outputs(out: &ActOutput) -> Result<(Vec<f32>, Option<Vec<f32>>)> {
+    let logits =
+        Vec::<f32>::try_from(out.logits.to_device(Device::Cpu).to_kind(Kind::Float).contiguous().view([-1]))
+            .context("reading the policy logits")?;
+    let att = match &out.attention {
+        Some(a) => Some(
+            Vec::<f32>::try_from(a.to_device(Device::Cpu).contiguous().view([-1]))
+                .context("reading the attention")?,
+        ),
+        None => None,
+    };
+    Ok((logits, att))
+}
+
+/// The record of an episode that ended with `step`.
+fn finish_episode(dataset: &Dataset, finished: Active, step: &OfflineStep) -> EpisodeTrace {
+    let moves = step.steps - u32::from(step.terminated);
+    let room = &dataset.rooms[finished.spec.room];
+    let s = finished.spec.start;
+    let record = EpisodeRecord {
+        index: finished.spec.index,
+        scene: room.meta.scene.clone(),
+        room_type: room.meta.room_type.name().to_owned(),
+        target: target_name(finished.spec.target).to_owned(),
+        rank: finished.spec.rank,
+        start: s,
+        start_label: room.states.get(s).map_or_else(String::new, |st| st.label()),
+        d_star: finished.spec.d_star,
+        length: step.steps,
+        moves,
+        success: step.success,
+        spl: spl(step.success, step.start_steps_to_goal, moves),
+        episode_return: finished.ret,
+        actions: finished.actions,
+    };
+    EpisodeTrace { record, states: finished.states, attention: finished.attention }
 }
 
 #[cfg(test)]

@@ -17,11 +17,12 @@ use std::sync::Arc;
 use anyhow::{bail, Context, Result};
 use omt_common::config::Config;
 use omt_common::model::Model;
-use omt_common::objects::{object_id, OBJECT_NAMES};
-use omt_sim::dataset::Dataset;
+use omt_common::objects::{object_id, ObjectId, OBJECT_NAMES};
+use omt_sim::dataset::{Dataset, RoomData};
 use omt_sim::image::Image;
 use omt_sim::map::{draw_map, map_pixel, PX_PER_CELL};
 use omt_sim::scene::Scene;
+use omt_sim::task::TaskConfig;
 use omt_sim::world::{AgentState, World};
 use serde::Serialize;
 
@@ -187,37 +188,7 @@ fn play(
         )
         .with_context(|| format!("method {}", m.label))?;
         let task = eval_task(&cfg, &dataset).with_context(|| format!("method {}", m.label))?;
-        let room = dataset.rooms[0].clone();
-        if !room.meta.targets.iter().any(|t| t == &choice.target) {
-            bail!(
-                "--target {} has no goal states in {}: pick one of {}",
-                choice.target,
-                room.meta.scene,
-                room.meta.targets.join(", ")
-            );
-        }
-        let spec = match choice.start {
-            Some(start) => {
-                let row = room.goal_row(target).context("the target's goal row")?;
-                let d = *row.get(start).with_context(|| {
-                    format!("--start {start} is outside {}'s {} states", room.meta.scene, row.len())
-                })?;
-                if d < 0 {
-                    bail!("--start {start}: the target cannot be reached from it; pick another start");
-                }
-                EpisodeSpec { index: 0, room: 0, target, rank: choice.rank, start, d_star: d as u32 }
-            }
-            None => {
-                let list = crate::eval::episodes::episode_list(
-                    &dataset,
-                    &[(0, target)],
-                    choice.rank + 1,
-                    choice.seed,
-                    &task,
-                )?;
-                list.into_iter().last().context("an episode")?
-            }
-        };
+        let spec = episode_spec(&dataset, &task, target, choice)?;
         if attention && !model.has_attention() {
             bail!(
                 "method {} is a {} network, which has no Transformer attention: pass an omt checkpoint (omt or an ablation other than omt-no-transformer)",
@@ -236,6 +207,47 @@ fn play(
         room_data.get_or_insert(dataset);
     }
     Ok((room_data.context("a dataset")?, out))
+}
+
+/// The episode `choice` names in the one room of `dataset`: from `--start`, or the evaluation's
+/// episode `--rank` of (seed, room, target).
+fn episode_spec(
+    dataset: &Dataset,
+    task: &TaskConfig,
+    target: ObjectId,
+    choice: &EpisodeChoice,
+) -> Result<EpisodeSpec> {
+    let room = dataset.rooms[0].clone();
+    if !room.meta.targets.iter().any(|t| t == &choice.target) {
+        bail!(
+            "--target {} has no goal states in {}: pick one of {}",
+            choice.target,
+            room.meta.scene,
+            room.meta.targets.join(", ")
+        );
+    }
+    match choice.start {
+        Some(start) => {
+            let row = room.goal_row(target).context("the target's goal row")?;
+            let d = *row.get(start).with_context(|| {
+                format!("--start {start} is outside {}'s {} states", room.meta.scene, row.len())
+            })?;
+            if d < 0 {
+                bail!("--start {start}: the target cannot be reached from it; pick another start");
+            }
+            Ok(EpisodeSpec { index: 0, room: 0, target, rank: choice.rank, start, d_star: d as u32 })
+        }
+        None => {
+            let list = crate::eval::episodes::episode_list(
+                dataset,
+                &[(0, target)],
+                choice.rank + 1,
+                choice.seed,
+                task,
+            )?;
+            list.into_iter().last().context("an episode")
+        }
+    }
 }
 
 const PALETTE: [[u8; 3]; 6] =
@@ -303,9 +315,29 @@ pub fn trajectory(methods: &[LabelledPolicy], choice: &EpisodeChoice, out: &Path
     let (scene, world) = room_geometry(&dataset)?;
     let target = object_id(&choice.target).unwrap_or(0);
     let mut im = draw_map(&scene, &world, &[], &[target]);
-    // Visits over all methods: a cell seen by more steps is shaded more.
+    shade_visits(&mut im, &scene, &room, &acted);
+    draw_paths(&mut im, &scene, &room, &acted);
+    let canvas = with_legend(&im, &acted, target);
+    canvas.save_png(out)?;
+    Ok(FigureReport {
+        path: out.to_owned(),
+        width: canvas.width,
+        height: canvas.height,
+        episodes: acted.into_iter().map(|a| (a.label, a.trace.record)).collect(),
+    })
+}
+
+/// The pixel of state `s`'s cell centre on the map of `scene`, moved by `offset` both ways.
+fn map_point(scene: &Scene, s: &AgentState, offset: i64) -> (i64, i64) {
+    let (cx, cz) = Scene::cell_centre(s.x, s.z);
+    let (x, y) = map_pixel(scene, cx, cz);
+    (x + offset, y + offset)
+}
+
+/// Shades each cell by the steps all methods spent in it: a cell seen by more steps is shaded more.
+fn shade_visits(im: &mut Image, scene: &Scene, room: &RoomData, acted: &[Acted]) {
     let mut visits: std::collections::BTreeMap<(i32, i32), usize> = Default::default();
-    for a in &acted {
+    for a in acted {
         for &s in &a.trace.states {
             let st = room.states[s];
             *visits.entry((st.x, st.z)).or_default() += 1;
@@ -314,15 +346,15 @@ pub fn trajectory(methods: &[LabelledPolicy], choice: &EpisodeChoice, out: &Path
     let most = visits.values().copied().max().unwrap_or(1) as f32;
     for (&(i, j), &n) in &visits {
         let (cx, cz) = Scene::cell_centre(i, j);
-        let (x, y) = map_pixel(&scene, cx, cz);
+        let (x, y) = map_pixel(scene, cx, cz);
         let half = PX_PER_CELL / 2 - 2;
-        blend(&mut im, x - half, y - half, x + half, y + half, [70, 90, 220], 0.1 + 0.5 * n as f32 / most);
+        blend(im, x - half, y - half, x + half, y + half, [70, 90, 220], 0.1 + 0.5 * n as f32 / most);
     }
-    let point = |s: &AgentState, offset: i64| {
-        let (cx, cz) = Scene::cell_centre(s.x, s.z);
-        let (x, y) = map_pixel(&scene, cx, cz);
-        (x + offset, y + offset)
-    };
+}
+
+/// Each method's path in its colour, ending in a square (success) or a cross, and the start marked
+/// with its heading.
+fn draw_paths(im: &mut Image, scene: &Scene, room: &RoomData, acted: &[Acted]) {
     let n = acted.len() as i64;
     for (k, a) in acted.iter().enumerate() {
         let c = PALETTE[k % PALETTE.len()];
@@ -330,11 +362,11 @@ pub fn trajectory(methods: &[LabelledPolicy], choice: &EpisodeChoice, out: &Path
         let offset = (k as i64 - (n - 1) / 2) * 5;
         let states: Vec<AgentState> = a.trace.states.iter().map(|&s| room.states[s]).collect();
         for pair in states.windows(2) {
-            let (p, q) = (point(&pair[0], offset), point(&pair[1], offset));
+            let (p, q) = (map_point(scene, &pair[0], offset), map_point(scene, &pair[1], offset));
             im.line(p.0, p.1, q.0, q.1, 3, c);
         }
         if let Some(last) = states.last() {
-            let (x, y) = point(last, offset);
+            let (x, y) = map_point(scene, last, offset);
             if a.trace.record.success {
                 im.fill(x - 6, y - 6, x + 7, y + 7, c);
             } else {
@@ -344,14 +376,17 @@ pub fn trajectory(methods: &[LabelledPolicy], choice: &EpisodeChoice, out: &Path
         }
     }
     let start = room.states[acted[0].trace.states[0]];
-    let (sx, sy) = point(&start, 0);
+    let (sx, sy) = map_point(scene, &start, 0);
     im.fill(sx - 9, sy - 9, sx + 10, sy + 10, [0, 90, 255]);
     let (dx, dz) = AgentState::delta(start.heading);
     im.line(sx, sy, sx + dx as i64 * 18, sy - dz as i64 * 18, 3, [0, 90, 255]);
     im.label(sx + 12, sy - 14, "START", 2, [255, 255, 255], [0, 60, 200]);
+}
 
+/// The map with a legend below: the episode, and each method's colour, length and outcome.
+fn with_legend(im: &Image, acted: &[Acted], target: ObjectId) -> Image {
     let line_h = 20usize;
-    let mut canvas = extend(&im, 640, 12 + line_h * (acted.len() + 1), [20, 20, 24]);
+    let mut canvas = extend(im, 640, 12 + line_h * (acted.len() + 1), [20, 20, 24]);
     let base = im.height as i64 + 6;
     let r0 = &acted[0].trace.record;
     let head = format!(
@@ -364,27 +399,10 @@ pub fn trajectory(methods: &[LabelledPolicy], choice: &EpisodeChoice, out: &Path
         let c = PALETTE[k % PALETTE.len()];
         canvas.fill(12, y, 40, y + 12, c);
         let r = &a.trace.record;
-        canvas.text(
-            48,
-            y,
-            &format!(
-                "{}: {} STEP{}, {}",
-                a.label,
-                r.length,
-                if r.length == 1 { "" } else { "S" },
-                outcome(r)
-            ),
-            2,
-            c,
-        );
+        let plural = if r.length == 1 { "" } else { "S" };
+        canvas.text(48, y, &format!("{}: {} STEP{plural}, {}", a.label, r.length, outcome(r)), 2, c);
     }
-    canvas.save_png(out)?;
-    Ok(FigureReport {
-        path: out.to_owned(),
-        width: canvas.width,
-        height: canvas.height,
-        episodes: acted.into_iter().map(|a| (a.label, a.trace.record)).collect(),
-    })
+    canvas
 }
 
 /// A dark-blue-to-yellow ramp for values in [0, 1].
@@ -403,7 +421,7 @@ fn heat(v: f32) -> [u8; 3] {
 pub fn attention_layout(steps: usize, slots: usize) -> (usize, usize, usize, usize) {
     let cw = (1200 / steps.max(1)).clamp(4, 24);
     let ch = (320 / slots.max(1)).clamp(8, 40);
-    let (left, right, top, bottom) = (70, 70, 56, 64);
+    let (left, right, top, bottom) = (ATTENTION_LEFT as usize, 70, ATTENTION_TOP as usize, 64);
     // At least wide enough for the title and the action legend.
     (cw, ch, (left + steps * cw + right).max(640), top + slots * ch + bottom)
 }
@@ -418,8 +436,8 @@ pub fn attention(method: &LabelledPolicy, choice: &EpisodeChoice, out: &Path) ->
     if steps == 0 || att.iter().any(|row| row.len() != slots) {
         bail!("the network returned no attention of {slots} slots per step");
     }
-    let (cw, ch, w, h) = attention_layout(steps, slots);
-    let (left, top) = (70i64, 56i64);
+    let layout = attention_layout(steps, slots);
+    let (_, _, w, h) = layout;
     let mut im = Image::new(w, h, [250, 250, 250]);
     let r = &a.trace.record;
     let title = format!(
@@ -433,6 +451,31 @@ pub fn attention(method: &LabelledPolicy, choice: &EpisodeChoice, out: &Path) ->
     );
     im.text(8, 8, &title, 2, [20, 20, 20]);
     im.text(8, 28, "ATTENTION OVER MEMORY SLOTS (ROW: SLOT AGE, 0 = NEWEST; GREY: EMPTY)", 1, [60, 60, 60]);
+    draw_attention_grid(&mut im, att, slots, layout);
+    draw_step_axis(&mut im, &r.actions, slots, layout);
+    draw_colour_bar(&mut im, steps, slots, layout);
+    im.save_png(out)?;
+    let json = out.with_extension("json");
+    let data = serde_json::json!({ "record": r, "slots": slots, "attention": att });
+    std::fs::write(&json, serde_json::to_string(&data)?)
+        .with_context(|| format!("writing {}", json.display()))?;
+    Ok(FigureReport {
+        path: out.to_owned(),
+        width: im.width,
+        height: im.height,
+        episodes: vec![(a.label, a.trace.record)],
+    })
+}
+
+/// The left and top margins of the attention figure, in pixels.
+const ATTENTION_LEFT: i64 = 70;
+const ATTENTION_TOP: i64 = 56;
+
+/// One cell per (step, slot), coloured by its weight (grey where the slot is older than the episode),
+/// and the slot ages on the left.
+fn draw_attention_grid(im: &mut Image, att: &[Vec<f32>], slots: usize, layout: (usize, usize, usize, usize)) {
+    let (cw, ch, _, _) = layout;
+    let (left, top) = (ATTENTION_LEFT, ATTENTION_TOP);
     for (step, row) in att.iter().enumerate() {
         for (slot, &v) in row.iter().enumerate() {
             let x = left + (step * cw) as i64;
@@ -454,9 +497,15 @@ pub fn attention(method: &LabelledPolicy, choice: &EpisodeChoice, out: &Path) ->
             );
         }
     }
-    let grid_bottom = top + (slots * ch) as i64;
+}
+
+/// The action of each step under its column, a tick every 10 steps, and the action legend.
+fn draw_step_axis(im: &mut Image, actions: &[u8], slots: usize, layout: (usize, usize, usize, usize)) {
+    let (cw, ch, _, _) = layout;
+    let left = ATTENTION_LEFT;
+    let grid_bottom = ATTENTION_TOP + (slots * ch) as i64;
     // The action of each step under its column (reference order: 0 MoveAhead .. 8 Done).
-    for (step, &act) in r.actions.iter().enumerate() {
+    for (step, &act) in actions.iter().enumerate() {
         let x = left + (step * cw) as i64;
         if cw >= 5 {
             im.text(x + (cw as i64 - 3) / 2, grid_bottom + 4, &act.to_string(), 1, [20, 20, 20]);
@@ -473,25 +522,20 @@ pub fn attention(method: &LabelledPolicy, choice: &EpisodeChoice, out: &Path) ->
         1,
         [60, 60, 60],
     );
-    // Colour bar: 0 at the bottom, 1 at the top.
-    let bx = left + (steps * cw) as i64 + 20;
+}
+
+/// The colour bar right of the grid: 0 at the bottom, 1 at the top.
+fn draw_colour_bar(im: &mut Image, steps: usize, slots: usize, layout: (usize, usize, usize, usize)) {
+    let (cw, ch, _, _) = layout;
+    let top = ATTENTION_TOP;
+    let grid_bottom = top + (slots * ch) as i64;
+    let bx = ATTENTION_LEFT + (steps * cw) as i64 + 20;
     for y in 0..(slots * ch) as i64 {
         let v = 1.0 - y as f32 / (slots * ch) as f32;
         im.fill(bx, top + y, bx + 14, top + y + 1, heat(v));
     }
     im.text(bx + 18, top, "1", 1, [20, 20, 20]);
     im.text(bx + 18, grid_bottom - 6, "0", 1, [20, 20, 20]);
-    im.save_png(out)?;
-    let json = out.with_extension("json");
-    let data = serde_json::json!({ "record": r, "slots": slots, "attention": att });
-    std::fs::write(&json, serde_json::to_string(&data)?)
-        .with_context(|| format!("writing {}", json.display()))?;
-    Ok(FigureReport {
-        path: out.to_owned(),
-        width: im.width,
-        height: im.height,
-        episodes: vec![(a.label, a.trace.record)],
-    })
 }
 
 #[cfg(test)]

@@ -31,7 +31,7 @@ use omt_sim::task::{Episode, TaskConfig};
 use omt_sim::world::MOVES;
 use serde::{Deserialize, Serialize};
 
-use crate::eval::episodes::episode_list;
+use crate::eval::episodes::{episode_list, EpisodeSpec};
 use crate::eval::metrics::{breakdown, markdown, Breakdown, EpisodeRecord, LONG_EPISODE_D};
 use crate::eval::{eval_task, open_rooms, resolve_scenes, PAPER_EPISODES};
 
@@ -701,17 +701,6 @@ pub fn oracle(args: &OracleArgs) -> Result<OracleSummary> {
     let specs = episode_list(&dataset, &tasks, args.episodes, args.seed, &eval)?;
     let task = TaskConfig::of_env(&config.env);
     let gamma = config.a3c.gamma;
-    let clip = |r: f32| if task.clip_rewards { r.clamp(-1.0, 1.0) } else { r };
-    let rewards = RewardSetting {
-        gamma,
-        clip_rewards: task.clip_rewards,
-        bbox_reward_scale: task.bbox_reward_scale,
-        step_reward: clip(task.step_reward),
-        success_reward: clip(task.success_reward),
-        failed_done_reward: clip(task.failed_done_reward),
-        visibility_distance: task.visibility_distance,
-        progress_reward: task.progress_reward,
-    };
     tracing::info!(
         "oracle: {} (room, target) tasks in {} rooms, {} starts each, gamma {gamma}, clip {}, S_bbox x{}, cap {}",
         tasks.len(),
@@ -723,46 +712,16 @@ pub fn oracle(args: &OracleArgs) -> Result<OracleSummary> {
     );
 
     let mut progress = Progress::new(tasks.len());
-    let mut records: Vec<OracleRecord> = Vec::with_capacity(specs.len());
-    let mut stats = SolverStats {
-        method: "value iteration on (state, best-area level), levels from the highest down".to_owned(),
-        tolerance: 0.0,
-        tie_tolerance: TIE_TOLERANCE,
-        max_states: 0,
-        max_levels: 0,
-        mean_levels: 0.0,
-        updates: 0,
-        evaluations: 0,
-        solve_s: 0.0,
-    };
-    let (mut capped, mut max_gap, mut successes) = (0usize, 0f64, 0usize);
+    let mut tally = Tally::new(specs.len());
     for (k, &(room_index, target)) in tasks.iter().enumerate() {
         let room = &dataset.rooms[room_index];
         let what = format!("{} / {}", room.meta.scene, target_name(target));
-        let t0 = Instant::now();
-        let mdp = RoomMdp::from_room(room, target, &task).with_context(|| format!("the MDP of {what}"))?;
-        let solved = solve(mdp, gamma).with_context(|| format!("solving {what}"))?;
-        stats.solve_s += t0.elapsed().as_secs_f64();
-        stats.max_states = stats.max_states.max(solved.mdp.num_states());
-        stats.max_levels = stats.max_levels.max(solved.levels.len());
-        stats.mean_levels += solved.levels.len() as f64 / tasks.len() as f64;
-        stats.updates += solved.updates;
-        stats.evaluations += solved.evaluations;
-        for spec in specs.iter().filter(|s| s.room == room_index && s.target == target) {
-            let r = act(&solved, room, &task, spec)
-                .with_context(|| format!("acting the optimum in {what} from state {}", spec.start))?;
-            // An episode ends with Done or at the cap.
-            if !r.episode.actions.ends_with(&[Action::Done as u8]) {
-                capped += 1;
-            } else {
-                max_gap = max_gap.max((r.discounted_return - r.value).abs());
-            }
-            successes += usize::from(r.episode.success);
-            records.push(r);
-        }
-        progress.done(k + 1, &what, successes, records.len());
+        let starts = specs.iter().filter(|s| s.room == room_index && s.target == target);
+        tally.solve_and_act(&what, room, target, &task, gamma, starts, tasks.len())?;
+        progress.done(k + 1, &what, tally.successes, tally.records.len());
     }
     progress.bar.finish_and_clear();
+    let Tally { mut records, stats, capped, max_gap, .. } = tally;
     if max_gap > VALUE_CHECK_TOLERANCE {
         bail!(
             "the greedy episodes collected up to {max_gap:e} less or more than V*(start): the oracle's model and the environment disagree (a bug: please report it)"
@@ -774,7 +733,7 @@ pub fn oracle(args: &OracleArgs) -> Result<OracleSummary> {
         label: "oracle".to_owned(),
         config: args.config.clone(),
         preset: config.preset.name().to_owned(),
-        rewards,
+        rewards: RewardSetting::of(&task, gamma),
         seed: args.seed,
         episodes_per_task: args.episodes,
         scenes,
@@ -795,6 +754,95 @@ pub fn oracle(args: &OracleArgs) -> Result<OracleSummary> {
         write_outputs(dir, &records, &summary)?;
     }
     Ok(summary)
+}
+
+impl RewardSetting {
+    /// The rewards of `task` as the learner sees them (clipped when it clips) and `gamma`.
+    fn of(task: &TaskConfig, gamma: f64) -> RewardSetting {
+        let clip = |r: f32| if task.clip_rewards { r.clamp(-1.0, 1.0) } else { r };
+        RewardSetting {
+            gamma,
+            clip_rewards: task.clip_rewards,
+            bbox_reward_scale: task.bbox_reward_scale,
+            step_reward: clip(task.step_reward),
+            success_reward: clip(task.success_reward),
+            failed_done_reward: clip(task.failed_done_reward),
+            visibility_distance: task.visibility_distance,
+            progress_reward: task.progress_reward,
+        }
+    }
+}
+
+/// What the oracle has solved and acted so far.
+struct Tally {
+    records: Vec<OracleRecord>,
+    stats: SolverStats,
+    /// Episodes that reached the cap instead of ending with Done.
+    capped: usize,
+    /// The largest difference between an episode's discounted return and V*(start).
+    max_gap: f64,
+    successes: usize,
+}
+
+impl Tally {
+    fn new(episodes: usize) -> Tally {
+        Tally {
+            records: Vec::with_capacity(episodes),
+            stats: SolverStats {
+                method: "value iteration on (state, best-area level), levels from the highest down"
+                    .to_owned(),
+                tolerance: 0.0,
+                tie_tolerance: TIE_TOLERANCE,
+                max_states: 0,
+                max_levels: 0,
+                mean_levels: 0.0,
+                updates: 0,
+                evaluations: 0,
+                solve_s: 0.0,
+            },
+            capped: 0,
+            max_gap: 0.0,
+            successes: 0,
+        }
+    }
+
+    /// Solves (`room`, `target`), named `what` in errors, and acts its optimum from each of `starts`;
+    /// `tasks` is the number of (room, target) pairs of the run, for the mean level count.
+    #[allow(clippy::too_many_arguments)]
+    fn solve_and_act<'a>(
+        &mut self,
+        what: &str,
+        room: &Arc<RoomData>,
+        target: ObjectId,
+        task: &TaskConfig,
+        gamma: f64,
+        starts: impl Iterator<Item = &'a EpisodeSpec>,
+        tasks: usize,
+    ) -> Result<()> {
+        let t0 = Instant::now();
+        let mdp = RoomMdp::from_room(room, target, task).with_context(|| format!("the MDP of {what}"))?;
+        let solved = solve(mdp, gamma).with_context(|| format!("solving {what}"))?;
+        let stats = &mut self.stats;
+        stats.solve_s += t0.elapsed().as_secs_f64();
+        stats.max_states = stats.max_states.max(solved.mdp.num_states());
+        stats.max_levels = stats.max_levels.max(solved.levels.len());
+        stats.mean_levels += solved.levels.len() as f64 / tasks as f64;
+        stats.updates += solved.updates;
+        stats.evaluations += solved.evaluations;
+        for spec in starts {
+            let r = act(&solved, room, task, spec)
+                .with_context(|| format!("acting the optimum in {what} from state {}", spec.start))?;
+            // An episode ends with Done or at the cap.
+            if !r.episode.actions.ends_with(&[Action::Done as u8]) {
+                self.capped += 1;
+            } else {
+                self.max_gap = self.max_gap.max((r.discounted_return - r.value).abs());
+            }
+            self.successes += usize::from(r.episode.success);
+            self.records.push(r);
+        }
+        Ok(())
+    }
 }
 
 /// Acts the greedy policy of `solved` in the real environment from `spec`'s start, checking every

@@ -114,12 +114,8 @@ pub fn build(
     let n = rollouts.iter().map(|r| r.steps.len()).max().ok_or(BatchError::Empty)?;
     let s = context_len + n + 1;
     let r = rollouts.len();
-    let mut features = vec![0f32; r * s * feature_dim];
-    let mut grids = vec![0f32; r * s * GRID_CELLS];
-    let mut targets = vec![0f32; r * s * WORD_DIM];
-    let mut episode_start = vec![false; r * s];
-    let (mut actions, mut logp, mut rewards, mut discounts, mut cont, mut mask) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut frames = Frames::new(r, s, feature_dim);
+    let mut steps = StepRows::default();
     let mut real_steps = 0;
     let mut lengths = Vec::with_capacity(r);
     for (i, ro) in rollouts.iter().enumerate() {
@@ -134,62 +130,114 @@ pub fn build(
         if c < context_len && !ro.starts_episode {
             return Err(BatchError::ShortContext { actor: ro.actor, got: c, want: context_len });
         }
-        // Keep the newest `context_len` prefix frames; `pad` zero frames go in front.
-        let skip = c.saturating_sub(context_len);
-        let pad = context_len.saturating_sub(c);
-        let used = ro.expected_frames() - skip;
-        let f = ro.features.to_f32();
-        let g = ro.grids.to_f32();
-        let row = i * s + pad;
-        features[row * feature_dim..(row + used) * feature_dim].copy_from_slice(&f[skip * feature_dim..]);
-        grids[row * GRID_CELLS..(row + used) * GRID_CELLS].copy_from_slice(&g[skip * GRID_CELLS..]);
-        for j in 0..s {
-            targets[(i * s + j) * WORD_DIM..(i * s + j + 1) * WORD_DIM].copy_from_slice(&ro.target.word);
-        }
-        if ro.starts_episode && skip == 0 {
-            episode_start[row] = true;
-        }
-        actions.extend(ro.steps.actions.iter().map(|&a| a as i64));
-        logp.extend_from_slice(&ro.steps.behaviour_logp);
-        rewards.extend(ro.steps.rewards.iter().map(|&x| if clip_rewards { x.clamp(-1.0, 1.0) } else { x }));
-        let (d, k) = step_flags(&ro.steps.terminated, &ro.steps.truncated, gamma);
-        discounts.extend(d);
-        cont.extend(k);
-        // Padding: zero discount and cont keep the return recursions from reading past the last real
-        // step; the mask keeps the padded steps out of the loss.
-        let len = ro.steps.len();
-        real_steps += len;
-        lengths.push(len);
-        mask.extend((0..n).map(|t| if t < len { 1f32 } else { 0.0 }));
-        let fill = n - len;
-        actions.extend(std::iter::repeat_n(0i64, fill));
-        for v in [&mut logp, &mut rewards, &mut discounts, &mut cont] {
-            v.extend(std::iter::repeat_n(0f32, fill));
-        }
+        frames.write(i, ro, context_len);
+        steps.push(ro, n, gamma, clip_rewards);
+        real_steps += ro.steps.len();
+        lengths.push(ro.steps.len());
     }
     let (ri, si, ni) = (r as i64, s as i64, n as i64);
     let lstm_state = lstm_shape.map(|shape| recurrent(rollouts, shape, device)).transpose()?;
     let rn = |v: &[f32]| Tensor::from_slice(v).view([ri, ni]).to_device(device);
     Ok(Batch {
         input: RolloutBatch {
-            features: Tensor::from_slice(&features).view([ri, si, feature_dim as i64]).to_device(device),
-            grids: Tensor::from_slice(&grids).view([ri, si, 16, 16]).to_device(device),
-            targets: Tensor::from_slice(&targets).view([ri, si, WORD_DIM as i64]).to_device(device),
-            episode_start,
+            features: Tensor::from_slice(&frames.features)
+                .view([ri, si, feature_dim as i64])
+                .to_device(device),
+            grids: Tensor::from_slice(&frames.grids).view([ri, si, 16, 16]).to_device(device),
+            targets: Tensor::from_slice(&frames.targets).view([ri, si, WORD_DIM as i64]).to_device(device),
+            episode_start: frames.episode_start,
             context: context_len,
             lstm_state,
             lengths: Some(lengths),
         },
-        actions: Tensor::from_slice(&actions).view([ri, ni]).to_kind(Kind::Int64).to_device(device),
-        behaviour_logp: rn(&logp),
-        rewards: rn(&rewards),
-        discounts: rn(&discounts),
-        cont: rn(&cont),
-        mask: rn(&mask),
+        actions: Tensor::from_slice(&steps.actions).view([ri, ni]).to_kind(Kind::Int64).to_device(device),
+        behaviour_logp: rn(&steps.logp),
+        rewards: rn(&steps.rewards),
+        discounts: rn(&steps.discounts),
+        cont: rn(&steps.cont),
+        mask: rn(&steps.mask),
         steps: n,
         real_steps,
         rollouts: r,
     })
+}
+
+/// The frames of a batch, `[R, S]` rows of features, grids and targets, and the episode starts.
+struct Frames {
+    /// Frames per rollout S: the context, the longest rollout's steps and the bootstrap frame.
+    s: usize,
+    feature_dim: usize,
+    features: Vec<f32>,
+    grids: Vec<f32>,
+    targets: Vec<f32>,
+    episode_start: Vec<bool>,
+}
+
+impl Frames {
+    fn new(r: usize, s: usize, feature_dim: usize) -> Frames {
+        Frames {
+            s,
+            feature_dim,
+            features: vec![0f32; r * s * feature_dim],
+            grids: vec![0f32; r * s * GRID_CELLS],
+            targets: vec![0f32; r * s * WORD_DIM],
+            episode_start: vec![false; r * s],
+        }
+    }
+
+    /// Writes rollout `ro` into row `i`: the newest `context_len` of its prefix frames (zero frames
+    /// in front when it has fewer), its steps' frames, its target on every frame.
+    fn write(&mut self, i: usize, ro: &Rollout, context_len: usize) {
+        let (s, fd) = (self.s, self.feature_dim);
+        let c = ro.context as usize;
+        let skip = c.saturating_sub(context_len);
+        let pad = context_len.saturating_sub(c);
+        let used = ro.expected_frames() - skip;
+        let f = ro.features.to_f32();
+        let g = ro.grids.to_f32();
+        let row = i * s + pad;
+        self.features[row * fd..(row + used) * fd].copy_from_slice(&f[skip * fd..]);
+        self.grids[row * GRID_CELLS..(row + used) * GRID_CELLS].copy_from_slice(&g[skip * GRID_CELLS..]);
+        for j in 0..s {
+            self.targets[(i * s + j) * WORD_DIM..(i * s + j + 1) * WORD_DIM].copy_from_slice(&ro.target.word);
+        }
+        if ro.starts_episode && skip == 0 {
+            self.episode_start[row] = true;
+        }
+    }
+}
+
+/// The per-step rows of a batch, `[R, N]` each, padded with zeros past each rollout's steps.
+#[derive(Default)]
+struct StepRows {
+    actions: Vec<i64>,
+    logp: Vec<f32>,
+    rewards: Vec<f32>,
+    discounts: Vec<f32>,
+    cont: Vec<f32>,
+    mask: Vec<f32>,
+}
+
+impl StepRows {
+    /// Appends the `n` step rows of rollout `ro` (rewards clipped to [-1, 1] with `clip_rewards`).
+    fn push(&mut self, ro: &Rollout, n: usize, gamma: f64, clip_rewards: bool) {
+        self.actions.extend(ro.steps.actions.iter().map(|&a| a as i64));
+        self.logp.extend_from_slice(&ro.steps.behaviour_logp);
+        self.rewards
+            .extend(ro.steps.rewards.iter().map(|&x| if clip_rewards { x.clamp(-1.0, 1.0) } else { x }));
+        let (d, k) = step_flags(&ro.steps.terminated, &ro.steps.truncated, gamma);
+        self.discounts.extend(d);
+        self.cont.extend(k);
+        // Padding: zero discount and cont keep the return recursions from reading past the last real
+        // step; the mask keeps the padded steps out of the loss.
+        let len = ro.steps.len();
+        self.mask.extend((0..n).map(|t| if t < len { 1f32 } else { 0.0 }));
+        let fill = n - len;
+        self.actions.extend(std::iter::repeat_n(0i64, fill));
+        for v in [&mut self.logp, &mut self.rewards, &mut self.discounts, &mut self.cont] {
+            v.extend(std::iter::repeat_n(0f32, fill));
+        }
+    }
 }
 
 #[cfg(test)]

@@ -15,7 +15,7 @@
 use std::collections::BTreeMap;
 
 use omt_common::config::{A3cConfig, BatchLoss};
-use omt_common::model::{Model, ModelError};
+use omt_common::model::{LearnOutput, Model, ModelError};
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
@@ -246,66 +246,30 @@ pub fn update(
     lr: f64,
 ) -> Result<UpdateStats, UpdateError> {
     let total: usize = groups.iter().map(|g| g.rollouts).sum();
-    let coefs = LossCoefs { value: a3c.value_coef, entropy: a3c.entropy_coef };
-    let epochs = a3c.ppo_epochs.max(1);
-    let (mut policy, mut value, mut entropy, mut first_norm) = (0.0, 0.0, 0.0, 0.0);
+    let pass = Pass {
+        a3c,
+        coefs: LossCoefs { value: a3c.value_coef, entropy: a3c.entropy_coef },
+        epochs: a3c.ppo_epochs.max(1),
+        rollouts: total,
+    };
     let steps: usize = groups.iter().map(|g| g.real_steps).sum();
     let mut targets: Vec<Targets> = Vec::with_capacity(groups.len());
     let mut sums = HealthSums::default();
     let mut ratios: BTreeMap<String, (f64, f64)> = BTreeMap::new();
-    let (mut clipped, mut counted) = (0.0, 0.0);
-    for epoch in 0..epochs {
+    let (mut first, mut last) = (EpochSums::default(), EpochSums::default());
+    let mut first_norm = 0.0;
+    for epoch in 0..pass.epochs {
         opt.zero_grad();
-        let mut total_loss = 0.0;
+        let mut epoch_sums = EpochSums::default();
         for (i, g) in groups.iter().enumerate() {
             let out = model.learn_forward(&g.input, true)?;
-            let v = out.values.narrow(1, 0, g.steps as i64);
             if epoch == 0 {
-                let mut t = targets_of(g, &out.values, &out.logits, a3c);
-                sums.add(g, model, &out.logits, &out.values, &t);
-                if a3c.advantage_norm {
-                    let (m, sd) = masked_mean_std(&t.advantages, &g.mask);
-                    t.advantages = (&t.advantages - m) / (sd + 1e-8);
-                }
-                targets.push(t);
+                targets.push(pass.targets(g, model, &out, &mut sums));
             }
-            let t = &targets[i];
-            let surrogate = (a3c.ppo_epochs > 0)
-                .then_some(Surrogate { behaviour_logp: &g.behaviour_logp, clip: a3c.ppo_clip });
-            if epoch + 1 == epochs && a3c.ppo_epochs > 0 {
-                tch::no_grad(|| {
-                    let ratio = (taken_log_probs(&out.logits, &g.actions) - &g.behaviour_logp).exp();
-                    let out_of = (ratio - 1.0).abs().gt(a3c.ppo_clip).to_kind(Kind::Float) * &g.mask;
-                    clipped += out_of.sum(Kind::Float).double_value(&[]);
-                    counted += g.mask.sum(Kind::Float).double_value(&[]);
-                });
-            }
-            let loss = actor_critic_loss(
-                &out.logits,
-                &v,
-                &g.actions,
-                &t.value,
-                &t.advantages,
-                &g.mask,
-                coefs,
-                surrogate,
-            );
-            // The loss averages over the group's rollouts; scale back to the group's share.
-            let weight = match a3c.batch_loss {
-                BatchLoss::Sum => g.rollouts as f64,
-                BatchLoss::Mean => g.rollouts as f64 / total as f64,
-            };
-            let weighted = loss.total * weight;
-            total_loss += weighted.double_value(&[]);
-            weighted.backward();
-            if epoch == 0 {
-                policy += loss.policy.double_value(&[]) * weight;
-                value += loss.value.double_value(&[]) * weight;
-                entropy += loss.entropy.double_value(&[]) * weight;
-            }
+            pass.backward(g, &out, &targets[i], epoch, &mut epoch_sums);
         }
         let grad_norm = clip_grad_norm(&opt.params(), a3c.grad_clip);
-        for (what, value) in [("loss", total_loss), ("gradient norm", grad_norm)] {
+        for (what, value) in [("loss", epoch_sums.loss), ("gradient norm", grad_norm)] {
             if !value.is_finite() {
                 opt.zero_grad();
                 return Err(UpdateError::NonFinite { what, value, step: epoch });
@@ -313,24 +277,104 @@ pub fn update(
         }
         if epoch == 0 {
             first_norm = grad_norm;
+            first = epoch_sums;
+        } else {
+            last = epoch_sums;
         }
         let sizes = opt.step_measured(lr);
         add_ratios(&mut ratios, &sizes);
         model.weights_changed();
     }
+    // The clip fraction is measured in the last epoch (the first when there is one).
+    let (clipped, counted) =
+        if pass.epochs > 1 { (last.clipped, last.counted) } else { (first.clipped, first.counted) };
     let mut health = sums.finish(first_norm, a3c.grad_clip);
     health.update_ratio = ratios.into_iter().map(|(k, (sum, n))| (k, sum / n.max(1.0))).collect();
     health.clip_fraction = if counted > 0.0 { clipped / counted } else { 0.0 };
     Ok(UpdateStats {
-        policy_loss: policy,
-        value_loss: value,
-        entropy,
+        policy_loss: first.policy,
+        value_loss: first.value,
+        entropy: first.entropy,
         grad_norm: first_norm,
         lr,
         rollouts: total,
         steps,
         health,
     })
+}
+
+/// The settings every group of one [`update`] is trained with.
+struct Pass<'a> {
+    a3c: &'a A3cConfig,
+    coefs: LossCoefs,
+    /// Passes over the batch: `a3c.ppo_epochs`, at least 1.
+    epochs: usize,
+    /// Rollouts in all groups.
+    rollouts: usize,
+}
+
+/// What one epoch's pass over the groups adds up: the weighted loss and its parts, and (with PPO, in
+/// the last epoch) the steps whose ratio was clipped out of those counted.
+#[derive(Default)]
+struct EpochSums {
+    loss: f64,
+    policy: f64,
+    value: f64,
+    entropy: f64,
+    clipped: f64,
+    counted: f64,
+}
+
+impl Pass<'_> {
+    /// The value targets and advantages of group `g` from the first pass's outputs (normalised when
+    /// `a3c.advantage_norm`), its health sums added to `sums`.
+    fn targets(&self, g: &Batch, model: &Model, out: &LearnOutput, sums: &mut HealthSums) -> Targets {
+        let mut t = targets_of(g, &out.values, &out.logits, self.a3c);
+        sums.add(g, model, &out.logits, &out.values, &t);
+        if self.a3c.advantage_norm {
+            let (m, sd) = masked_mean_std(&t.advantages, &g.mask);
+            t.advantages = (&t.advantages - m) / (sd + 1e-8);
+        }
+        t
+    }
+
+    /// Back-propagates group `g`'s loss in `epoch`, weighted by its share of the batch, into the
+    /// gradients; adds the loss (and in the last PPO epoch the clip counts) to `sums`.
+    fn backward(&self, g: &Batch, out: &LearnOutput, t: &Targets, epoch: usize, sums: &mut EpochSums) {
+        let a3c = self.a3c;
+        let v = out.values.narrow(1, 0, g.steps as i64);
+        let surrogate = (a3c.ppo_epochs > 0)
+            .then_some(Surrogate { behaviour_logp: &g.behaviour_logp, clip: a3c.ppo_clip });
+        if epoch + 1 == self.epochs && a3c.ppo_epochs > 0 {
+            tch::no_grad(|| {
+                let ratio = (taken_log_probs(&out.logits, &g.actions) - &g.behaviour_logp).exp();
+                let out_of = (ratio - 1.0).abs().gt(a3c.ppo_clip).to_kind(Kind::Float) * &g.mask;
+                sums.clipped += out_of.sum(Kind::Float).double_value(&[]);
+                sums.counted += g.mask.sum(Kind::Float).double_value(&[]);
+            });
+        }
+        let loss = actor_critic_loss(
+            &out.logits,
+            &v,
+            &g.actions,
+            &t.value,
+            &t.advantages,
+            &g.mask,
+            self.coefs,
+            surrogate,
+        );
+        // The loss averages over the group's rollouts; scale back to the group's share.
+        let weight = match a3c.batch_loss {
+            BatchLoss::Sum => g.rollouts as f64,
+            BatchLoss::Mean => g.rollouts as f64 / self.rollouts as f64,
+        };
+        let weighted = loss.total * weight;
+        sums.loss += weighted.double_value(&[]);
+        weighted.backward();
+        sums.policy += loss.policy.double_value(&[]) * weight;
+        sums.value += loss.value.double_value(&[]) * weight;
+        sums.entropy += loss.entropy.double_value(&[]) * weight;
+    }
 }
 
 #[cfg(test)]
