@@ -2,7 +2,7 @@
 
 use std::process::Command;
 
-use omt_tests::output_within;
+use omt_tests::process::output_within;
 
 #[test]
 fn every_binary_answers_help() {

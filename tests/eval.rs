@@ -68,7 +68,7 @@ fn fixture() -> Fixture {
 fn learner(args: &[&str]) -> Output {
     let mut cmd = Command::new(omt_tests::bin("omt-learner"));
     cmd.args(args).env("RUST_LOG", "warn");
-    omt_tests::output_within(&mut cmd, 600, &format!("omt-learner {args:?}"))
+    omt_tests::process::output_within(&mut cmd, 600, &format!("omt-learner {args:?}"))
 }
 
 fn ok(args: &[&str]) -> String {
@@ -205,7 +205,7 @@ fn bad_inputs_name_the_input_and_the_fix() {
     // Issue 15, item 3: the device is checked before any work, and said at start.
     fails(
         &["eval", "--model", "random", "--dataset", &rooms, "--scenes", ROOMS, "--device", "gpu"],
-        &["--device", "\"gpu\"", "\"auto\""],
+        &["'gpu' for '--device", "\"gpu\"", "\"auto\""],
     );
     if !tch::Cuda::is_available() {
         fails(
@@ -219,7 +219,7 @@ fn bad_inputs_name_the_input_and_the_fix() {
         .args(["--scenes", "FloorPlan422", "--episodes", "1"])
         .args(["--device", "auto", "--workers", "2", "--out", &out])
         .env("RUST_LOG", "info");
-    let o = omt_tests::output_within(&mut auto, 600, "omt-learner eval --device auto");
+    let o = omt_tests::process::output_within(&mut auto, 600, "omt-learner eval --device auto");
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{err}");
     let want = if tch::Cuda::is_available() { "eval: device cuda:0 (" } else { "eval: device cpu (" };

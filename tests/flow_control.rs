@@ -37,7 +37,7 @@ fn max_queue(dir: &Path, rooms: &Path, backlog_limit: usize) -> u64 {
         .env("RUST_LOG", "warn")
         .stdout(Stdio::null());
     // 6 s of training, then the final checkpoint; the rest is start-up on a loaded machine.
-    let status = omt_tests::status_within(&mut train, 180, "omt-learner train --max-seconds 6");
+    let status = omt_tests::process::status_within(&mut train, 180, "omt-learner train --max-seconds 6");
     assert!(status.success(), "omt-learner train failed");
     let text = std::fs::read_to_string(run_dir.join("updates.jsonl")).unwrap();
     let updates: Vec<serde_json::Value> = text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();

@@ -21,7 +21,7 @@ const ROOMS: &str = "FloorPlan22,FloorPlan422";
 fn learner(args: &[&str], secs: u64) -> (bool, String, String) {
     let mut cmd = Command::new(omt_tests::bin("omt-learner"));
     cmd.args(args).env("RUST_LOG", "warn");
-    let out = omt_tests::output_within(&mut cmd, secs, &format!("omt-learner {args:?}"));
+    let out = omt_tests::process::output_within(&mut cmd, secs, &format!("omt-learner {args:?}"));
     let text = |b: Vec<u8>| String::from_utf8(b).expect("UTF-8 output");
     (out.status.success(), text(out.stdout), text(out.stderr))
 }

@@ -5,7 +5,7 @@ use std::path::Path;
 use std::process::{Command, Output};
 
 fn sim(args: &[&str]) -> Output {
-    omt_tests::output_within(Command::new(omt_tests::bin("omt-sim")).args(args), 300, "omt-sim")
+    omt_tests::process::output_within(Command::new(omt_tests::bin("omt-sim")).args(args), 300, "omt-sim")
 }
 
 fn is_png(path: &Path) -> bool {
@@ -120,7 +120,7 @@ fn build_logs_its_device() {
         .args(["--device", "auto", "--out"])
         .arg(dir.path())
         .env("RUST_LOG", "info");
-    let o = omt_tests::output_within(&mut build, 600, "omt-sim build --device auto");
+    let o = omt_tests::process::output_within(&mut build, 600, "omt-sim build --device auto");
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{err}");
     let want = if tch::Cuda::is_available() {

@@ -39,7 +39,7 @@ fn tables_train_evaluate_and_resume() {
             .arg(&out)
             .env("RUST_LOG", "warn");
         // Two short trainings and three evaluations, on a loaded 2-core machine.
-        let o = omt_tests::output_within(&mut tables, 1200, "omt-learner tables");
+        let o = omt_tests::process::output_within(&mut tables, 1200, "omt-learner tables");
         assert!(o.status.success(), "omt-learner tables failed:\n{}", String::from_utf8_lossy(&o.stderr));
         String::from_utf8(o.stdout).unwrap()
     };

@@ -14,7 +14,8 @@ use std::process::Command;
 use omt_learner::train::accounting::Counters;
 use omt_learner::train::tb::{self, TbWriter};
 use omt_learner::train::update::Health;
-use omt_tests::{bin, output_within};
+use omt_tests::bin;
+use omt_tests::process::output_within;
 use serde_json::{json, Value};
 
 fn repo() -> PathBuf {

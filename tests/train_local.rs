@@ -12,39 +12,15 @@
 
 use std::future::IntoFuture;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::Duration;
 
 use omt_common::config::ZenohConfig;
 use omt_common::wire::keys;
-use omt_tests::{free_port, output_within, sigterm, wait_until, Children};
+use omt_tests::process::{free_port, lines, output_within, sigterm, spawn, summary, wait_until, Children};
 use serde_json::Value;
 
 const RUN: &str = "ci-train";
-
-fn lines(path: &Path) -> Vec<Value> {
-    let text = std::fs::read_to_string(path).unwrap_or_default();
-    // A line being written may be incomplete: only whole lines count.
-    text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect()
-}
-
-fn spawn(bin: &str, args: &[&str], log: &Path) -> Child {
-    let log = std::fs::File::create(log).unwrap();
-    Command::new(omt_tests::bin(bin))
-        .args(args)
-        .env("RUST_LOG", "info")
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(log)
-        .spawn()
-        .unwrap_or_else(|e| panic!("starting {bin}: {e}"))
-}
-
-fn summary(run_dir: &Path) -> Value {
-    let text =
-        std::fs::read_to_string(run_dir.join("summary.json")).expect("summary.json written at the end");
-    serde_json::from_str(&text).unwrap()
-}
 
 fn checkpoints(run_dir: &Path) -> Vec<PathBuf> {
     omt_learner::train::checkpoint::list(run_dir).unwrap()

@@ -21,7 +21,7 @@ use omt_common::wire::{
 use omt_learner::train::accounting::{Counters, Verdict};
 use omt_learner::train::broadcast::{BackgroundPublisher, Broadcaster};
 use omt_learner::train::net::RolloutInbox;
-use omt_tests::{free_port, within};
+use omt_tests::process::{free_port, within};
 
 const RUN: &str = "wire-zenoh-test";
 

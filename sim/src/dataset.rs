@@ -99,6 +99,16 @@ pub enum DatasetError {
     /// Rooms of one dataset with different feature sizes.
     #[error("{a} has {fa}-d features but {b} has {fb}-d: build all rooms with one encoder")]
     MixedFeatures { a: String, fa: usize, b: String, fb: usize },
+    /// Training rooms built with different keys: the learner builds its model from the first one's.
+    #[error(
+        "{scene} was built with another key than {first} ({why}); the learner builds its model from the key \
+         of the first training room ({first}), so every training room must share it (fix: rebuild the rooms \
+         with one set of `omt-sim build` options, or train on rooms of one build)"
+    )]
+    MixedKeys { first: String, scene: String, why: String },
+    /// No rooms named.
+    #[error("no rooms: name at least one training room (env.rooms)")]
+    NoRooms,
     /// A room built with another visibility distance than the run's.
     #[error(
         "{scene} was built with visibility distance {have} m, but env.visibility_distance is {want} m; a room's \
@@ -611,6 +621,44 @@ pub fn key_difference(want: &BuildKey, have: &BuildKey) -> String {
     format!("file has {}, asked for the second", diffs.join(", "))
 }
 
+/// The file of `scene` in `dir`, or the error that names the build command when there is none.
+fn existing_room(dir: &Path, scene: &str) -> Result<PathBuf, DatasetError> {
+    let path = room_path(dir, scene);
+    if !path.exists() {
+        return Err(DatasetError::Missing { scene: scene.to_owned(), path, dir: dir.display().to_string() });
+    }
+    Ok(path)
+}
+
+/// Whether rooms of keys `a` and `b` hold data of one build: everything but the storage choices (feature
+/// precision, stored views) must agree.
+pub fn same_build(a: &BuildKey, b: &BuildKey) -> bool {
+    *a == BuildKey { precision: a.precision, rgb: a.rgb, ..b.clone() }
+}
+
+/// The build key of the training rooms `scenes` in `dir`, read from the file headers only: the first
+/// room's, which the learner builds its model from (feature size, scene seed), after checking that
+/// every other room shares it ([`same_build`]). The learner and every actor call it, so both refuse a
+/// mixed dataset the same way.
+pub fn training_key(dir: &Path, scenes: &[String]) -> Result<BuildKey, DatasetError> {
+    let mut first: Option<(&str, BuildKey)> = None;
+    for scene in scenes {
+        let key = read_meta(&existing_room(dir, scene)?)?.key;
+        match &first {
+            None => first = Some((scene, key)),
+            Some((name, want)) if !same_build(want, &key) => {
+                return Err(DatasetError::MixedKeys {
+                    first: (*name).to_owned(),
+                    scene: scene.clone(),
+                    why: key_difference(want, &key),
+                })
+            }
+            Some(_) => {}
+        }
+    }
+    first.map(|(_, key)| key).ok_or(DatasetError::NoRooms)
+}
+
 /// A set of loaded rooms, what actors and evaluation open ([`crate::offline`] steps environments over
 /// them).
 #[derive(Debug)]
@@ -625,14 +673,7 @@ impl Dataset {
     pub fn open(dir: &Path, scenes: &[String], expected: Option<&BuildKey>) -> Result<Dataset, DatasetError> {
         let mut rooms: Vec<Arc<RoomData>> = Vec::with_capacity(scenes.len());
         for scene in scenes {
-            let path = room_path(dir, scene);
-            if !path.exists() {
-                return Err(DatasetError::Missing {
-                    scene: scene.clone(),
-                    path,
-                    dir: dir.display().to_string(),
-                });
-            }
+            let path = existing_room(dir, scene)?;
             let room = RoomData::load(&path, expected)?;
             if let Some(first) = rooms.first() {
                 if first.feature_dim() != room.feature_dim() {
