@@ -34,7 +34,7 @@ fn local_actors_are_restarted_and_die_with_their_learner() {
     // A supervised actor killed with SIGKILL is restarted, and its successor's rollouts are trained on.
     let mut first_args = args.to_vec();
     first_args.extend(["--max-seconds", "150"]);
-    kids.0.push(("learner", spawn("omt-learner", &first_args, &tmp.path().join("learner1.log"))));
+    kids.push("learner", spawn("omt-learner", &first_args, &tmp.path().join("learner1.log")));
     let learner = kids.get("learner").id();
     let actor = wait_until(60, "the local actor started", || children_named(learner, "omt-actor").pop());
     strays.0.push(actor);
@@ -52,9 +52,8 @@ fn local_actors_are_restarted_and_die_with_their_learner() {
         (accepted(&updates) >= before + 4).then_some(())
     });
     signal(learner, "TERM");
-    let status = wait_exit(kids.get("learner"), 30, "learner exit after SIGTERM");
+    let status = kids.wait_exit("learner", 30, "learner exit after SIGTERM");
     assert!(status.success(), "learner failed after SIGTERM: {status}");
-    kids.take("learner").wait().unwrap();
     let s = summary(&run_dir);
     assert_eq!(s["actor_restarts"].as_u64(), Some(1), "{s}");
     assert!(!alive(restarted), "the learner's normal end left its actor {restarted} running");
@@ -62,7 +61,7 @@ fn local_actors_are_restarted_and_die_with_their_learner() {
     // A learner killed with SIGKILL takes its local actor with it.
     let mut second_args = args.to_vec();
     second_args.extend(["--resume", "--max-seconds", "150"]);
-    kids.0.push(("learner", spawn("omt-learner", &second_args, &tmp.path().join("learner2.log"))));
+    kids.push("learner", spawn("omt-learner", &second_args, &tmp.path().join("learner2.log")));
     let learner = kids.get("learner").id();
     let actor = wait_until(60, "the resumed learner's actor", || children_named(learner, "omt-actor").pop());
     strays.0.push(actor);

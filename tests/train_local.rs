@@ -7,21 +7,20 @@
 //! from it (frames and updates start where they stopped) while the same actor, never restarted, follows
 //! the new learner epoch. Every wait is under a timeout; the children are killed if the test fails.
 
+// An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
+#![allow(clippy::unwrap_used)]
+
 use std::future::IntoFuture;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command};
+use std::process::Command;
 use std::time::Duration;
 
 use omt_common::config::ZenohConfig;
 use omt_common::wire::keys;
-use omt_tests::process::{free_port, lines, signal, spawn, summary, wait_exit, wait_until, Children};
+use omt_tests::process::{free_port, lines, output_within, sigterm, spawn, summary, wait_until, Children};
 use serde_json::Value;
 
 const RUN: &str = "ci-train";
-
-fn sigterm(child: &Child) {
-    signal(child.id(), "TERM");
-}
 
 fn checkpoints(run_dir: &Path) -> Vec<PathBuf> {
     omt_learner::train::checkpoint::list(run_dir).unwrap()
@@ -75,20 +74,20 @@ fn learner_and_one_actor_train_checkpoint_and_resume() {
     let run_s = run_dir.display().to_string();
     let learner_args = ["train", "--config", &config_s, "--run-dir", &run_s, "--listen", &endpoint];
 
-    let mut kids = Children(Vec::new());
+    let mut kids = Children::default();
     let recording = tmp.path().join("rollouts.rec");
     let recording_s = recording.display().to_string();
     let mut first: Vec<&str> = learner_args.to_vec();
     first.extend(["--max-seconds", "90", "--record-rollouts", &recording_s]);
-    kids.0.push(("learner", spawn("omt-learner", &first, &tmp.path().join("learner1.log"))));
-    kids.0.push((
+    kids.push("learner", spawn("omt-learner", &first, &tmp.path().join("learner1.log")));
+    kids.push(
         "actor",
         spawn(
             "omt-actor",
             &["--config", &config_s, "--actor-id", "0", "--connect", &endpoint],
             &tmp.path().join("actor.log"),
         ),
-    ));
+    );
 
     // The actor acts with newer weights than version 0, and a checkpoint exists.
     let updates = run_dir.join("updates.jsonl");
@@ -110,9 +109,8 @@ fn learner_and_one_actor_train_checkpoint_and_resume() {
     });
 
     sigterm(kids.get("learner"));
-    let status = wait_exit(kids.get("learner"), 30, "learner exit after SIGTERM");
+    let status = kids.wait_exit("learner", 30, "learner exit after SIGTERM");
     assert!(status.success(), "learner failed after SIGTERM: {status}");
-    kids.take("learner").wait().unwrap();
     let s1 = summary(&run_dir);
     let (frames1, updates1) = (s1["frames"].as_u64().unwrap(), s1["updates"].as_u64().unwrap());
     let c = &s1["counters"];
@@ -135,10 +133,9 @@ fn learner_and_one_actor_train_checkpoint_and_resume() {
     let lines1 = lines(&updates).len();
 
     // The recorded batches replay through the learner's update alone (the learner-capacity benchmark).
-    let out = Command::new(omt_tests::bin("omt-learner"))
-        .args(["replay", "--config", &config_s, "--rollouts", &recording_s])
-        .output()
-        .unwrap();
+    let mut replay = Command::new(omt_tests::bin("omt-learner"));
+    replay.args(["replay", "--config", &config_s, "--rollouts", &recording_s]);
+    let out = output_within(&mut replay, 300, "omt-learner replay");
     assert!(out.status.success(), "replay failed: {}", String::from_utf8_lossy(&out.stderr));
     let report: Value = serde_json::from_slice(&out.stdout).unwrap();
     // Every batch trained is recorded: as many batches as updates, as many rollouts as they trained on.
@@ -153,9 +150,8 @@ fn learner_and_one_actor_train_checkpoint_and_resume() {
     // Resume on the same endpoint; the running actor follows the new learner epoch on its own.
     let mut second: Vec<&str> = learner_args.to_vec();
     second.extend(["--resume", "--max-frames", "200", "--max-seconds", "60"]);
-    kids.0.push(("learner", spawn("omt-learner", &second, &tmp.path().join("learner2.log"))));
-    let status = wait_exit(kids.get("learner"), 70, "resumed learner reaching --max-frames");
-    kids.take("learner").wait().unwrap();
+    kids.push("learner", spawn("omt-learner", &second, &tmp.path().join("learner2.log")));
+    let status = kids.wait_exit("learner", 70, "resumed learner reaching --max-frames");
     assert!(status.success(), "resumed learner failed: {status}");
     let s2 = summary(&run_dir);
     assert_eq!(s2["start_frames"].as_u64(), Some(frames1), "{s2}");
@@ -169,7 +165,6 @@ fn learner_and_one_actor_train_checkpoint_and_resume() {
     assert_eq!(resumed["update"].as_u64(), Some(updates1 + 1));
 
     sigterm(kids.get("actor"));
-    let status = wait_exit(kids.get("actor"), 20, "actor exit after SIGTERM");
+    let status = kids.wait_exit("actor", 20, "actor exit after SIGTERM");
     assert!(status.success(), "actor failed after SIGTERM: {status}");
-    kids.take("actor").wait().unwrap();
 }

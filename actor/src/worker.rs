@@ -22,33 +22,41 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use omt_common::action::{Action, NUM_ACTIONS};
 use omt_common::config::Config;
-use omt_common::dims::{GRID_CELLS, WORD_DIM};
-use omt_common::model::{ActOptions, ActorState, Model, ModelKind, Observations};
+use omt_common::model::{ActOptions, ActorState, Model, ModelKind, ObservationBatch};
 use omt_common::wire::{
     check_run_id, Codec, EpisodeSummary, RecurrentState, Sender, Stats, Target, Weights, WeightsError,
 };
-use omt_sim::offline::{same_build, training_key, Dataset, VecEnv};
+use omt_sim::dataset::{same_build, training_key, Dataset};
+use omt_sim::offline::VecEnv;
 use omt_sim::task::TaskConfig;
 use tch::{Device, Kind, Tensor};
 
 use crate::link::{Link, ZenohLink};
 use crate::rollout::{Frame, RolloutBuilder, StepRecord};
 
-/// What one actor process runs.
-#[derive(Clone, Debug)]
+/// What one actor process runs (`omt-actor`'s command line).
+#[derive(Clone, Debug, clap::Args)]
 pub struct ActorArgs {
-    /// The run's config file (the learner's).
+    /// The run's config file (the same one the learner reads).
+    #[arg(long)]
     pub config: PathBuf,
-    /// This actor's id (rollout key `omt/<run>/rollout/<id>`, and part of its environment seed).
+    /// This actor's id: its rollout key `omt/<run>/rollout/<id>` and part of its environment seed.
+    #[arg(long, default_value_t = 0)]
     pub actor_id: u32,
-    /// Run id; `None` takes `run.id` of the config.
+    /// Run id (the learner logs it; by default its run folder's name); default: `run.id` of the config.
+    #[arg(long)]
     pub run_id: Option<String>,
-    /// Endpoints to connect to instead of `zenoh.actor.connect`.
+    /// Zenoh endpoint of the learner, for example tcp/10.0.0.1:7447 (repeatable); default:
+    /// `zenoh.actor.connect` of the config.
+    #[arg(long)]
     pub connect: Vec<String>,
-    /// Stop after this many environment steps (all K environments together); `None` runs until a signal.
+    /// Stop after this many environment steps (all environments together); default: run until SIGINT or
+    /// SIGTERM.
+    #[arg(long)]
     pub max_steps: Option<u64>,
-    /// How many times this actor id was started before under the same learner (its supervisor's
-    /// restarts); part of the environment seed ([`env_seed`]).
+    /// How many times this actor id was started before under the same learner (`omt-learner train
+    /// --local-actors` passes its restarts); part of the environment seed (`env_seed`).
+    #[arg(long, default_value_t = 0)]
     pub incarnation: u32,
 }
 
@@ -439,23 +447,17 @@ impl<L: Link> Actor<L> {
     /// One batched model call on the current observations; the sampled actions and their
     /// log-probabilities.
     fn act(&mut self) -> Result<(Vec<u8>, Vec<f32>)> {
-        let k = self.envs.len();
-        let features: Vec<f32> = self.current.iter().flat_map(|f| f.feature.iter().copied()).collect();
-        let grids: Vec<f32> = self.current.iter().flat_map(|f| f.grid.iter().copied()).collect();
-        let targets: Vec<f32> = (0..k).flat_map(|i| self.envs.env(i).target_vector().to_vec()).collect();
-        let (features, grids, targets) = (
-            Tensor::from_slice(&features).view([k as i64, self.feature_dim as i64]),
-            Tensor::from_slice(&grids).view([k as i64, 16, 16]),
-            Tensor::from_slice(&targets).view([k as i64, WORD_DIM as i64]),
-        );
-        debug_assert_eq!(GRID_CELLS, 256);
-        let obs = Observations {
-            features: &features,
-            grids: &grids,
-            targets: &targets,
-            episode_start: &self.starts,
-        };
-        let out = self.model.act(&mut self.state, &obs, ActOptions { dropout: true, attention: false })?;
+        let mut batch = ObservationBatch::new(self.envs.len(), self.feature_dim);
+        for (i, frame) in self.current.iter().enumerate() {
+            let row = batch.row(i).context("one frame per environment")?;
+            row.fill(&frame.feature, &frame.grid, self.envs.env(i).target_vector(), self.starts[i])?;
+        }
+        let obs = batch.tensors(Device::Cpu);
+        let out = self.model.act(
+            &mut self.state,
+            &obs.observations(),
+            ActOptions { dropout: true, attention: false },
+        )?;
         sample(&out.logits)
     }
 
@@ -549,7 +551,7 @@ fn load_config(args: &ActorArgs) -> Result<Config> {
             args.config.display()
         );
     }
-    check_run_id(&run_id).map_err(anyhow::Error::msg)?;
+    check_run_id(&run_id)?;
     config.run.id = run_id;
     Ok(config)
 }
@@ -561,7 +563,7 @@ pub fn run(args: &ActorArgs) -> Result<()> {
     set_niceness(config.actor.nice);
     let rt = omt_common::cli::small_runtime()?;
     let stop = omt_common::cli::stop_flag(&rt)?;
-    let codec = Codec::new(&config.run.id, config.zenoh.limits()).map_err(anyhow::Error::msg)?;
+    let codec = Codec::new(&config.run.id, config.zenoh.limits())?;
     let link = ZenohLink::open(rt, &config, codec, args.actor_id)?;
     let Some(mut actor) = Actor::start_incarnation(&config, args.actor_id, args.incarnation, link, stop)?
     else {
@@ -580,6 +582,7 @@ mod tests {
     use crate::link::{serial_pair, SerialLink, SerialPeer};
     use crate::testing::{tiny_rooms, TINY_ROOM};
     use omt_common::config::Preset;
+    use omt_common::dims::{GRID_CELLS, WORD_DIM};
     use omt_common::wire::{Rollout, Weights};
 
     const EPOCH: u64 = 7;

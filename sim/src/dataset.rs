@@ -20,30 +20,21 @@ use crate::render::{Detection, RenderConfig};
 use crate::world::{AgentState, MOVES};
 use half::f16;
 use omt_common::dims::WORD_DIM;
-use omt_common::objects::{ObjectId, RoomType, NUM_OBJECTS, OBJECT_NAMES};
+use omt_common::objects::{object_id, ObjectId, RoomType, NUM_OBJECTS, OBJECT_NAMES};
+use omt_common::wire::StoredPrecision;
 use safetensors::tensor::{Dtype, TensorView};
 use safetensors::SafeTensors;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 /// Version of the file layout; a change of tensors or metadata bumps it.
 pub const FORMAT_VERSION: u32 = 1;
 
 /// The safetensors metadata key that holds the JSON [`RoomMeta`].
 const META_KEY: &str = "omt";
-
-/// How features are stored.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "lowercase")]
-pub enum FeaturePrecision {
-    /// Half precision: half the size; relative error below 1e-3 (see docs/dataset.md).
-    #[default]
-    F16,
-    /// Full precision.
-    F32,
-}
 
 /// What made a dataset file. Two files with equal keys hold the same data for the same room.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -64,7 +55,7 @@ pub struct BuildKey {
     /// Feature length.
     pub feature_dim: usize,
     /// How features are stored.
-    pub precision: FeaturePrecision,
+    pub precision: StoredPrecision,
     /// Whether the RGB views are stored.
     pub rgb: bool,
 }
@@ -105,6 +96,25 @@ pub enum DatasetError {
     /// Made by another format version, generator or configuration than asked for.
     #[error("{path} is stale or foreign ({why}): rebuild it with `omt-sim build` (it rebuilds stale files)")]
     Stale { path: PathBuf, why: String },
+    /// Rooms of one dataset with different feature sizes.
+    #[error("{a} has {fa}-d features but {b} has {fb}-d: build all rooms with one encoder")]
+    MixedFeatures { a: String, fa: usize, b: String, fb: usize },
+    /// Training rooms built with different keys: the learner builds its model from the first one's.
+    #[error(
+        "{scene} was built with another key than {first} ({why}); the learner builds its model from the key \
+         of the first training room ({first}), so every training room must share it (fix: rebuild the rooms \
+         with one set of `omt-sim build` options, or train on rooms of one build)"
+    )]
+    MixedKeys { first: String, scene: String, why: String },
+    /// No rooms named.
+    #[error("no rooms: name at least one training room (env.rooms)")]
+    NoRooms,
+    /// A room built with another visibility distance than the run's.
+    #[error(
+        "{scene} was built with visibility distance {have} m, but env.visibility_distance is {want} m; a room's \
+         goal states and d* are computed with it when the room is made (fix: {fix})"
+    )]
+    Visibility { scene: String, have: f32, want: f32, fix: String },
 }
 
 /// One room's data, loaded. Features stay memory-mapped.
@@ -207,10 +217,10 @@ pub fn write_room(path: &Path, arrays: &RoomArrays<'_>) -> Result<(), DatasetErr
     check(arrays.object_vector.len() == NUM_OBJECTS * WORD_DIM, "object vectors are not 147 x 300")?;
 
     let features = match meta.key.precision {
-        FeaturePrecision::F16 => {
+        StoredPrecision::F16 => {
             bytes_of(&arrays.features.iter().map(|&x| f16::from_f32(x)).collect::<Vec<_>>())
         }
-        FeaturePrecision::F32 => bytes_of(arrays.features),
+        StoredPrecision::F32 => bytes_of(arrays.features),
     };
     let states: Vec<i32> =
         arrays.states.iter().flat_map(|s| [s.x, s.z, s.heading as i32, s.horizon as i32]).collect();
@@ -300,10 +310,10 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {
     result.map_err(io(path))
 }
 
-fn feature_dtype(p: FeaturePrecision) -> Dtype {
+fn feature_dtype(p: StoredPrecision) -> Dtype {
     match p {
-        FeaturePrecision::F16 => Dtype::F16,
-        FeaturePrecision::F32 => Dtype::F32,
+        StoredPrecision::F16 => Dtype::F16,
+        StoredPrecision::F32 => Dtype::F32,
     }
 }
 
@@ -371,83 +381,16 @@ impl RoomData {
         let map = map_file(path)?;
         let st = SafeTensors::deserialize(&map).map_err(|e| corrupt(path, format!("safetensors: {e:?}")))?;
         let meta = parse_meta(path, &map)?;
-        if meta.key.format != FORMAT_VERSION {
-            return Err(DatasetError::Stale {
-                path: path.to_path_buf(),
-                why: format!("format {} where this omt reads {FORMAT_VERSION}", meta.key.format),
-            });
-        }
-        if let Some(k) = expected {
-            if *k != meta.key {
-                return Err(DatasetError::Stale {
-                    path: path.to_path_buf(),
-                    why: key_difference(k, &meta.key),
-                });
-            }
-        }
-        let names_ok = meta.object_names.len() == NUM_OBJECTS
-            && meta.object_names.iter().zip(OBJECT_NAMES.iter()).all(|(a, b)| a == b);
-        if !names_ok {
-            return Err(corrupt(path, "object_names differ from the 147-name reference vocabulary"));
-        }
+        check_meta(path, &meta, expected)?;
         let r = Reader { path, st: &st, base: map.as_ptr() as usize };
         let n = meta.num_states;
         let f = meta.key.feature_dim;
         let features = r.tensor("features", feature_dtype(meta.key.precision), &[n, f])?;
         let features_at = r.at(features);
-        let states: Vec<AgentState> = le::<4>(r.tensor("states", Dtype::I32, &[n, 4])?)
-            .map(i32::from_le_bytes)
-            .collect::<Vec<_>>()
-            .chunks_exact(4)
-            .map(|c| AgentState { x: c[0], z: c[1], heading: c[2] as u8, horizon: c[3] as u8 })
-            .collect();
-        let trans: Vec<i32> =
-            le::<4>(r.tensor("transitions", Dtype::I32, &[n, MOVES])?).map(i32::from_le_bytes).collect();
-        let transitions: Vec<[i32; MOVES]> = trans
-            .chunks_exact(MOVES)
-            .map(|c| {
-                let mut row = [0i32; MOVES];
-                row.copy_from_slice(c);
-                row
-            })
-            .collect();
-        if transitions.iter().flatten().any(|&t| t < -1 || t >= n as i32) {
-            return Err(corrupt(path, "a transition points outside the states"));
-        }
-        let det_offsets = offsets(&r, "det_offsets", n)?;
-        let d = r.len_of("det_class")?;
-        if det_offsets.last().copied() != Some(d as u32) {
-            return Err(corrupt(path, "det_offsets do not end at the number of boxes"));
-        }
-        let class: Vec<u16> =
-            le::<2>(r.tensor("det_class", Dtype::U16, &[d])?).map(u16::from_le_bytes).collect();
-        let instance: Vec<u16> =
-            le::<2>(r.tensor("det_instance", Dtype::U16, &[d])?).map(u16::from_le_bytes).collect();
-        let bbox: Vec<u16> =
-            le::<2>(r.tensor("det_bbox", Dtype::U16, &[d, 4])?).map(u16::from_le_bytes).collect();
-        let pixels: Vec<u32> =
-            le::<4>(r.tensor("det_pixels", Dtype::U32, &[d])?).map(u32::from_le_bytes).collect();
-        let distance: Vec<f32> =
-            le::<4>(r.tensor("det_distance", Dtype::F32, &[d])?).map(f32::from_le_bytes).collect();
-        if class.iter().any(|&c| c as usize >= NUM_OBJECTS) {
-            return Err(corrupt(path, "a box has an object id outside 0..147"));
-        }
-        let detections = (0..d)
-            .map(|i| Detection {
-                instance: instance[i],
-                class: class[i],
-                bbox: [bbox[4 * i], bbox[4 * i + 1], bbox[4 * i + 2], bbox[4 * i + 3]],
-                pixels: pixels[i],
-                distance: distance[i],
-            })
-            .collect();
-        let visible_offsets = offsets(&r, "visible_offsets", n)?;
-        let v = r.len_of("visible_objects")?;
-        if visible_offsets.last().copied() != Some(v as u32) {
-            return Err(corrupt(path, "visible_offsets do not end at the number of entries"));
-        }
-        let visible: Vec<u16> =
-            le::<2>(r.tensor("visible_objects", Dtype::U16, &[v])?).map(u16::from_le_bytes).collect();
+        let states = read_states(&r, n)?;
+        let transitions = read_transitions(&r, n)?;
+        let (detections, det_offsets) = read_detections(&r, n)?;
+        let (visible, visible_offsets) = read_visible(&r, n)?;
         let t = meta.targets.len();
         let goal: Vec<i32> =
             le::<4>(r.tensor("goal_distance", Dtype::I32, &[t, n])?).map(i32::from_le_bytes).collect();
@@ -505,13 +448,13 @@ impl RoomData {
         let f = self.feature_dim();
         let (start, _) = self.features_at;
         match self.meta.key.precision {
-            FeaturePrecision::F16 => {
+            StoredPrecision::F16 => {
                 let bytes = &self.map[start + i * f * 2..start + (i + 1) * f * 2];
                 for (o, b) in out.iter_mut().zip(le::<2>(bytes)) {
                     *o = f16::from_le_bytes(b).to_f32();
                 }
             }
-            FeaturePrecision::F32 => {
+            StoredPrecision::F32 => {
                 let bytes = &self.map[start + i * f * 4..start + (i + 1) * f * 4];
                 for (o, b) in out.iter_mut().zip(le::<4>(bytes)) {
                     *o = f32::from_le_bytes(b);
@@ -545,6 +488,99 @@ impl RoomData {
     pub fn index_of(&self, s: &AgentState) -> Option<usize> {
         self.states.iter().position(|x| x == s)
     }
+}
+
+/// Refuses a file of another format version, of another key than `expected`, or with another object
+/// vocabulary.
+fn check_meta(path: &Path, meta: &RoomMeta, expected: Option<&BuildKey>) -> Result<(), DatasetError> {
+    if meta.key.format != FORMAT_VERSION {
+        return Err(DatasetError::Stale {
+            path: path.to_path_buf(),
+            why: format!("format {} where this omt reads {FORMAT_VERSION}", meta.key.format),
+        });
+    }
+    if let Some(k) = expected {
+        if *k != meta.key {
+            return Err(DatasetError::Stale { path: path.to_path_buf(), why: key_difference(k, &meta.key) });
+        }
+    }
+    let names_ok = meta.object_names.len() == NUM_OBJECTS
+        && meta.object_names.iter().zip(OBJECT_NAMES.iter()).all(|(a, b)| a == b);
+    if !names_ok {
+        return Err(corrupt(path, "object_names differ from the 147-name reference vocabulary"));
+    }
+    Ok(())
+}
+
+/// The agent state of each of the `n` states.
+fn read_states(r: &Reader<'_>, n: usize) -> Result<Vec<AgentState>, DatasetError> {
+    Ok(le::<4>(r.tensor("states", Dtype::I32, &[n, 4])?)
+        .map(i32::from_le_bytes)
+        .collect::<Vec<_>>()
+        .chunks_exact(4)
+        .map(|c| AgentState { x: c[0], z: c[1], heading: c[2] as u8, horizon: c[3] as u8 })
+        .collect())
+}
+
+/// The next state per action of each of the `n` states (-1 = blocked), all within the states.
+fn read_transitions(r: &Reader<'_>, n: usize) -> Result<Vec<[i32; MOVES]>, DatasetError> {
+    let trans: Vec<i32> =
+        le::<4>(r.tensor("transitions", Dtype::I32, &[n, MOVES])?).map(i32::from_le_bytes).collect();
+    let transitions: Vec<[i32; MOVES]> = trans
+        .chunks_exact(MOVES)
+        .map(|c| {
+            let mut row = [0i32; MOVES];
+            row.copy_from_slice(c);
+            row
+        })
+        .collect();
+    if transitions.iter().flatten().any(|&t| t < -1 || t >= n as i32) {
+        return Err(corrupt(r.path, "a transition points outside the states"));
+    }
+    Ok(transitions)
+}
+
+/// The boxes of all `n` states and their offsets.
+fn read_detections(r: &Reader<'_>, n: usize) -> Result<(Vec<Detection>, Vec<u32>), DatasetError> {
+    let det_offsets = offsets(r, "det_offsets", n)?;
+    let d = r.len_of("det_class")?;
+    if det_offsets.last().copied() != Some(d as u32) {
+        return Err(corrupt(r.path, "det_offsets do not end at the number of boxes"));
+    }
+    let class: Vec<u16> = le::<2>(r.tensor("det_class", Dtype::U16, &[d])?).map(u16::from_le_bytes).collect();
+    let instance: Vec<u16> =
+        le::<2>(r.tensor("det_instance", Dtype::U16, &[d])?).map(u16::from_le_bytes).collect();
+    let bbox: Vec<u16> =
+        le::<2>(r.tensor("det_bbox", Dtype::U16, &[d, 4])?).map(u16::from_le_bytes).collect();
+    let pixels: Vec<u32> =
+        le::<4>(r.tensor("det_pixels", Dtype::U32, &[d])?).map(u32::from_le_bytes).collect();
+    let distance: Vec<f32> =
+        le::<4>(r.tensor("det_distance", Dtype::F32, &[d])?).map(f32::from_le_bytes).collect();
+    if class.iter().any(|&c| c as usize >= NUM_OBJECTS) {
+        return Err(corrupt(r.path, "a box has an object id outside 0..147"));
+    }
+    let detections = (0..d)
+        .map(|i| Detection {
+            instance: instance[i],
+            class: class[i],
+            bbox: [bbox[4 * i], bbox[4 * i + 1], bbox[4 * i + 2], bbox[4 * i + 3]],
+            pixels: pixels[i],
+            distance: distance[i],
+        })
+        .collect();
+    Ok((detections, det_offsets))
+}
+
+/// The visible object ids of all `n` states and their offsets.
+fn read_visible(r: &Reader<'_>, n: usize) -> Result<(Vec<ObjectId>, Vec<u32>), DatasetError> {
+    let visible_offsets = offsets(r, "visible_offsets", n)?;
+    let v = r.len_of("visible_objects")?;
+    if visible_offsets.last().copied() != Some(v as u32) {
+        return Err(corrupt(r.path, "visible_offsets do not end at the number of entries"));
+    }
+    let visible: Vec<u16> =
+        le::<2>(r.tensor("visible_objects", Dtype::U16, &[v])?).map(u16::from_le_bytes).collect();
+    Ok((visible, visible_offsets))
 }
 
 fn offsets(r: &Reader<'_>, name: &str, n: usize) -> Result<Vec<u32>, DatasetError> {
@@ -585,9 +621,152 @@ pub fn key_difference(want: &BuildKey, have: &BuildKey) -> String {
     format!("file has {}, asked for the second", diffs.join(", "))
 }
 
+/// The file of `scene` in `dir`, or the error that names the build command when there is none.
+fn existing_room(dir: &Path, scene: &str) -> Result<PathBuf, DatasetError> {
+    let path = room_path(dir, scene);
+    if !path.exists() {
+        return Err(DatasetError::Missing { scene: scene.to_owned(), path, dir: dir.display().to_string() });
+    }
+    Ok(path)
+}
+
+/// Whether rooms of keys `a` and `b` hold data of one build: everything but the storage choices (feature
+/// precision, stored views) must agree.
+pub fn same_build(a: &BuildKey, b: &BuildKey) -> bool {
+    *a == BuildKey { precision: a.precision, rgb: a.rgb, ..b.clone() }
+}
+
+/// The build key of the training rooms `scenes` in `dir`, read from the file headers only: the first
+/// room's, which the learner builds its model from (feature size, scene seed), after checking that
+/// every other room shares it ([`same_build`]). The learner and every actor call it, so both refuse a
+/// mixed dataset the same way.
+pub fn training_key(dir: &Path, scenes: &[String]) -> Result<BuildKey, DatasetError> {
+    let mut first: Option<(&str, BuildKey)> = None;
+    for scene in scenes {
+        let key = read_meta(&existing_room(dir, scene)?)?.key;
+        match &first {
+            None => first = Some((scene, key)),
+            Some((name, want)) if !same_build(want, &key) => {
+                return Err(DatasetError::MixedKeys {
+                    first: (*name).to_owned(),
+                    scene: scene.clone(),
+                    why: key_difference(want, &key),
+                })
+            }
+            Some(_) => {}
+        }
+    }
+    first.map(|(_, key)| key).ok_or(DatasetError::NoRooms)
+}
+
+/// A set of loaded rooms, what actors and evaluation open ([`crate::offline`] steps environments over
+/// them).
+#[derive(Debug)]
+pub struct Dataset {
+    /// Rooms in the order asked for.
+    pub rooms: Vec<Arc<RoomData>>,
+}
+
+impl Dataset {
+    /// Opens the files of `scenes` in `dir`; with `expected`, files made with another key are
+    /// refused as stale.
+    pub fn open(dir: &Path, scenes: &[String], expected: Option<&BuildKey>) -> Result<Dataset, DatasetError> {
+        let mut rooms: Vec<Arc<RoomData>> = Vec::with_capacity(scenes.len());
+        for scene in scenes {
+            let path = existing_room(dir, scene)?;
+            let room = RoomData::load(&path, expected)?;
+            if let Some(first) = rooms.first() {
+                if first.feature_dim() != room.feature_dim() {
+                    return Err(DatasetError::MixedFeatures {
+                        a: first.meta.scene.clone(),
+                        fa: first.feature_dim(),
+                        b: room.meta.scene.clone(),
+                        fb: room.feature_dim(),
+                    });
+                }
+            }
+            rooms.push(Arc::new(room));
+        }
+        Ok(Dataset { rooms })
+    }
+
+    /// Checks that every room was made with `visibility_distance` (the run's `env.visibility_distance`):
+    /// success, goal states and d* must follow one rule, and the last two are fixed in the file.
+    pub fn check_visibility(&self, visibility_distance: f32) -> Result<(), DatasetError> {
+        match self
+            .rooms
+            .iter()
+            .find_map(|r| visibility_mismatch(&r.meta.scene, &r.meta.key, visibility_distance))
+        {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
+    }
+
+    /// Feature size of the rooms (0 for an empty set).
+    pub fn feature_dim(&self) -> usize {
+        self.rooms.first().map_or(0, |r| r.feature_dim())
+    }
+
+    /// Every (room index, target) pair with goal states, in room then target order.
+    pub fn tasks(&self) -> Vec<(usize, ObjectId)> {
+        let mut out = Vec::new();
+        for (i, room) in self.rooms.iter().enumerate() {
+            for t in &room.meta.targets {
+                if let Some(id) = object_id(t) {
+                    out.push((i, id));
+                }
+            }
+        }
+        out
+    }
+}
+
+/// The error for a room of `scene` with `key` under the run's `want`, if they differ. Imported rooms
+/// carry the reference's visibility lists, which no other distance can remake.
+fn visibility_mismatch(scene: &str, key: &BuildKey, want: f32) -> Option<DatasetError> {
+    let have = key.visibility_distance;
+    if have == want {
+        return None;
+    }
+    let fix = if key.generator == "ai2thor-import" {
+        format!(
+            "imported rooms keep the reference's own visibility lists, so set env.visibility_distance = {have}"
+        )
+    } else {
+        format!(
+            "set env.visibility_distance = {have}, or rebuild the rooms with \
+             `omt-sim build --visibility-distance {want} --scenes ... --out ...` (it replaces rooms of another key)"
+        )
+    };
+    Some(DatasetError::Visibility { scene: scene.to_owned(), have, want, fix })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_room_of_another_visibility_distance_is_named_with_the_fix() {
+        let key = BuildKey {
+            format: FORMAT_VERSION,
+            generator: "omt-sim generator 1".into(),
+            scene_seed: 0,
+            render: RenderConfig::default(),
+            visibility_distance: 1.5,
+            encoder: "none".into(),
+            feature_dim: 3,
+            precision: StoredPrecision::F16,
+            rgb: false,
+        };
+        assert!(visibility_mismatch("FloorPlan1", &key, 1.5).is_none());
+        let e = visibility_mismatch("FloorPlan1", &key, 1.0).unwrap().to_string();
+        assert!(e.contains("FloorPlan1") && e.contains("1.5 m") && e.contains("is 1 m"), "{e}");
+        assert!(e.contains("omt-sim build --visibility-distance 1") && e.contains("= 1.5"), "{e}");
+        let imported = BuildKey { generator: "ai2thor-import".into(), ..key };
+        let e = visibility_mismatch("FloorPlan401", &imported, 2.0).unwrap().to_string();
+        assert!(e.contains("reference's own visibility lists") && !e.contains("omt-sim build"), "{e}");
+    }
 
     fn key() -> BuildKey {
         BuildKey {
@@ -598,7 +777,7 @@ mod tests {
             visibility_distance: 1.5,
             encoder: "none".into(),
             feature_dim: 3,
-            precision: FeaturePrecision::F16,
+            precision: StoredPrecision::F16,
             rgb: true,
         }
     }
