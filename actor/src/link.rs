@@ -18,9 +18,11 @@ use std::time::Duration;
 
 use anyhow::{Context, Result};
 use omt_common::config::Config;
-use omt_common::wire::{Codec, Rollout, Stats, Weights};
+use omt_common::wire::{Codec, Kind, Rollout, Stats, Weights};
 
-use crate::net::{open_session, Backoff, FlowSignal, Loader, MessagePublisher, WeightGate, WeightSource};
+use crate::net::{
+    open_session_receiving, Backoff, FlowSignal, Loader, MessagePublisher, WeightGate, WeightSource,
+};
 
 /// An actor's transport: rollouts out, weights in, and the learner's pause flag.
 pub trait Link {
@@ -59,7 +61,10 @@ impl ZenohLink {
     /// Opens the session of actor `actor` on `rt` as `config.zenoh` says, and declares everything the actor
     /// uses (the weights subscriber before any query, so no version is missed).
     pub fn open(rt: tokio::runtime::Runtime, config: &Config, codec: Codec, actor: u32) -> Result<ZenohLink> {
-        let session = rt.block_on(open_session(&config.zenoh))?;
+        // Weights are the largest message an actor receives.
+        let receive = codec.limits().max_bytes(Kind::Weights).max(codec.limits().max_bytes(Kind::Stats))
+            + omt_common::wire::TRANSPORT_MARGIN;
+        let session = rt.block_on(open_session_receiving(&config.zenoh, receive))?;
         let source = rt.block_on(WeightSource::declare(&session, codec.clone()))?;
         let publisher = rt.block_on(MessagePublisher::rollouts(&session, codec.clone(), actor))?;
         let stats_pub = rt.block_on(MessagePublisher::stats(&session, codec.clone()))?;

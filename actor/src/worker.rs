@@ -24,8 +24,8 @@ use omt_common::action::{Action, NUM_ACTIONS};
 use omt_common::config::Config;
 use omt_common::model::{ActOptions, ActorState, Model, ModelKind, Observations};
 use omt_common::wire::{
-    check_run_id, Codec, EpisodeSummary, RecurrentState, Sender, Stats, Target, Weights, WeightsError,
-    GRID_CELLS, WORD_DIM,
+    check_run_id, Codec, EpisodeSummary, Limits, RecurrentState, RunSizes, Sender, Stats, Target, Weights,
+    WeightsError, GRID_CELLS, WORD_DIM,
 };
 use omt_sim::offline::{same_build, training_key, Dataset, VecEnv};
 use omt_sim::task::TaskConfig;
@@ -242,6 +242,33 @@ fn open_rooms(config: &Config) -> Result<Rooms> {
     Ok(Rooms { feature_dim: dataset.feature_dim(), scene_seed: key.scene_seed, dataset })
 }
 
+/// What an actor opens and builds before its link: the training rooms and the model (on the CPU, in
+/// `actor.precision`). Its [`Prepared::limits`] are the run's wire limits, derived as the learner derives
+/// them.
+pub struct Prepared {
+    rooms: Rooms,
+    model: Model,
+}
+
+impl Prepared {
+    /// Opens the training rooms of `config` and builds its model.
+    pub fn new(config: &Config) -> Result<Prepared> {
+        let rooms = open_rooms(config)?;
+        // Actors act on the CPU by design (small batches, many processes): no GPU warning here.
+        omt_common::device::log_device("actor", Device::Cpu, false);
+        let fd = rooms.feature_dim as i64;
+        let mut model = omt_sim::relations::build_model(&config.model, fd, Device::Cpu, rooms.scene_seed)?;
+        model.set_precision(config.actor.precision);
+        Ok(Prepared { rooms, model })
+    }
+
+    /// The wire limits of `config`'s run for this model (`Limits::of_run`).
+    pub fn limits(&self, config: &Config) -> Result<Limits> {
+        Limits::of_run(&RunSizes::of_model(&self.model, config.a3c.max_t), config.zenoh.max_message_bytes)
+            .map_err(|e| anyhow::anyhow!("the wire limits of run {}: {e}", config.run.id))
+    }
+}
+
 /// SplitMix64's finaliser: a bijection of `u64` that spreads every input bit over the output.
 fn mix(x: u64) -> u64 {
     let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
@@ -280,16 +307,24 @@ impl<L: Link> Actor<L> {
         config: &Config,
         actor_id: u32,
         incarnation: u32,
+        link: L,
+        stop: Arc<AtomicBool>,
+    ) -> Result<Option<Actor<L>>> {
+        Actor::start_prepared(config, Prepared::new(config)?, actor_id, incarnation, link, stop)
+    }
+
+    /// [`Actor::start_incarnation`] on rooms and a model already opened and built (the process opens
+    /// them before its link, whose wire limits follow the model).
+    pub fn start_prepared(
+        config: &Config,
+        prepared: Prepared,
+        actor_id: u32,
+        incarnation: u32,
         mut link: L,
         stop: Arc<AtomicBool>,
     ) -> Result<Option<Actor<L>>> {
-        let rooms = open_rooms(config)?;
-        // Actors act on the CPU by design (small batches, many processes): no GPU warning here.
-        omt_common::device::log_device(&format!("actor {actor_id}"), Device::Cpu, false);
+        let Prepared { rooms, mut model } = prepared;
         let k = config.actor.envs;
-        let fd = rooms.feature_dim as i64;
-        let mut model = omt_sim::relations::build_model(&config.model, fd, Device::Cpu, rooms.scene_seed)?;
-        model.set_precision(config.actor.precision);
         let state = model.new_actor_state(k)?;
         tracing::info!(
             "actor {actor_id} of run {}: {k} envs over {} rooms, model {} in {}, waiting for weights",
@@ -566,10 +601,11 @@ pub fn run(args: &ActorArgs) -> Result<()> {
     set_niceness(config.actor.nice);
     let rt = omt_common::cli::small_runtime()?;
     let stop = omt_common::cli::stop_flag(&rt)?;
-    let codec = Codec::new(&config.run.id, config.zenoh.limits()).map_err(anyhow::Error::msg)?;
+    let prepared = Prepared::new(&config)?;
+    let codec = Codec::new(&config.run.id, prepared.limits(&config)?).map_err(anyhow::Error::msg)?;
     let link = ZenohLink::open(rt, &config, codec, args.actor_id)?;
-    let Some(mut actor) = Actor::start_incarnation(&config, args.actor_id, args.incarnation, link, stop)?
-    else {
+    let (id, incarnation) = (args.actor_id, args.incarnation);
+    let Some(mut actor) = Actor::start_prepared(&config, prepared, id, incarnation, link, stop)? else {
         return Ok(());
     };
     while !actor.stopped() && args.max_steps.is_none_or(|m| actor.counts().steps < m) {

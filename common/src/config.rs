@@ -13,7 +13,9 @@ use thiserror::Error;
 
 use crate::model::{self, ModelConfig};
 use crate::objects::{split_of, Split};
-use crate::wire::{bounds, check_run_id, Limits, Precision};
+use crate::wire::{
+    bounds, check_run_id, rollout_bytes, Limits, Precision, FOREIGN_CONTEXT, FOREIGN_RECURRENT, GRID_CELLS,
+};
 
 /// A named set of defaults that a config file starts from.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -412,9 +414,11 @@ impl ZenohConfig {
         }
     }
 
-    /// The Zenoh session configuration of `role`, as JSON (valid JSON5) for `zenoh::Config::from_json5`.
-    /// Kept as JSON so that omt-common needs no Zenoh dependency.
-    pub fn session_json(&self, role: Role) -> String {
+    /// The Zenoh session configuration of `role`, as JSON (valid JSON5) for `zenoh::Config::from_json5`,
+    /// reassembling messages of at most `max_receive_bytes` (the largest message kind that side receives:
+    /// rollouts for the learner, weights for an actor; within `max_message_bytes`). Kept as JSON so that
+    /// omt-common needs no Zenoh dependency.
+    pub fn session_json(&self, role: Role, max_receive_bytes: u64) -> String {
         let ep = self.endpoints(role);
         serde_json::json!({
             "mode": self.mode,
@@ -428,15 +432,24 @@ impl ZenohConfig {
             "scouting": { "multicast": { "enabled": self.multicast_scouting } },
             "transport": { "link": { "rx": {
                 "buffer_size": self.rx_buffer_size,
-                "max_message_size": self.max_message_bytes,
+                "max_message_size": max_receive_bytes.min(self.max_message_bytes),
             } } },
         })
         .to_string()
     }
 
-    /// The wire limits these settings imply.
+    /// The widest wire limits under these settings: every message kind up to `max_message_bytes`. A
+    /// run's processes use [`Limits::of_run`], derived from its config and model; these serve where no
+    /// model is at hand (reading a recording).
     pub fn limits(&self) -> Limits {
-        Limits { max_message_bytes: self.max_message_bytes, ..Limits::default() }
+        let m = self.max_message_bytes;
+        Limits {
+            max_message_bytes: m,
+            max_rollout_bytes: m,
+            max_weights_bytes: m,
+            max_stats_bytes: m,
+            ..Limits::default()
+        }
     }
 }
 
@@ -781,7 +794,49 @@ impl Config {
                 "use rx_buffer_size >= 65535 and max_message_bytes >= 1 MiB",
             );
         }
+        if let Some((field, value, fix)) = self.unencodable_rollouts() {
+            return bad(field, value, &fix);
+        }
         Ok(())
+    }
+
+    /// The field that makes this config's largest rollout (with the widest scene features the wire
+    /// carries) exceed `zenoh.max_message_bytes`, its value and the fix; `None` when every rollout fits.
+    /// A run opens its real limits from its dataset and model ([`Limits::of_run`]); this check refuses
+    /// at load a config that no dataset could run.
+    fn unencodable_rollouts(&self) -> Option<(&'static str, String, String)> {
+        let (m, max) = (&self.model, self.zenoh.max_message_bytes);
+        let (f, names, t) =
+            (Limits::default().max_feature_dim, Limits::default().max_name_len, self.a3c.max_t);
+        let context = m.context_len().max(FOREIGN_CONTEXT);
+        let worst = rollout_bytes(t, context, f, m.recurrent_elements().max(FOREIGN_RECURRENT), names);
+        if worst <= max {
+            return None;
+        }
+        let per_frame = 4 * (f + GRID_CELLS) as u64;
+        let why = |limit: String| {
+            format!(
+                "a rollout of this config takes up to {worst} bytes (with {f}-d scene features, the widest the wire \
+                 carries), above zenoh.max_message_bytes = {max} (fix: use {limit}, or raise zenoh.max_message_bytes)"
+            )
+        };
+        if m.recurrent_elements() > 0 {
+            let rest = rollout_bytes(t, context, f, 0, names);
+            let hidden = max.saturating_sub(rest) / (4 * 2 * m.lstm_layers.max(1) as u64);
+            return Some((
+                "model.lstm_hidden",
+                m.lstm_hidden.to_string(),
+                why(format!("lstm_hidden <= {hidden}")),
+            ));
+        }
+        let frames = max.saturating_sub(rollout_bytes(t, 0, f, 0, names)) / per_frame;
+        let (field, value) = if m.kind == model::ModelKind::Baseline {
+            ("model.baseline_history", m.baseline_history)
+        } else {
+            ("model.memory", m.memory)
+        };
+        let name = field.trim_start_matches("model.");
+        Some((field, value.to_string(), why(format!("{name} <= {}", frames + 1))))
     }
 }
 
@@ -941,14 +996,39 @@ mod tests {
         assert!(e.contains("/nonexistent/omt.toml") && e.contains("--config"), "{e}");
     }
 
+    /// Issue 13, item 4: the wire capped a rollout's memory prefix at 128 frames whatever the config, so
+    /// `model.memory` above 129 made every rollout fail to encode (retried, then silently lost); now the
+    /// limits follow the config, and a config whose rollouts cannot fit in `zenoh.max_message_bytes`
+    /// even so is refused at load, naming the field.
+    #[test]
+    fn a_config_whose_rollouts_cannot_be_encoded_is_refused_at_load() {
+        let c = Config::from_toml("[model]\nmemory = 200\n", Path::new("m.toml")).unwrap();
+        assert_eq!(c.model.memory, 200);
+        for (text, field) in [
+            ("[model]\nmemory = 100000\n", "model.memory"),
+            ("[model]\nkind = \"baseline\"\nbaseline_history = 100000\n", "model.baseline_history"),
+            ("[model]\nkind = \"baseline-lstm\"\nlstm_hidden = 100000000\n", "model.lstm_hidden"),
+        ] {
+            let e =
+                Config::from_toml(text, Path::new("m.toml")).err().unwrap_or_else(|| panic!("{text} loaded"));
+            let e = e.to_string();
+            assert!(
+                e.contains("m.toml") && e.contains(field) && e.contains("zenoh.max_message_bytes"),
+                "{e}"
+            );
+        }
+    }
+
     #[test]
     fn session_json_has_the_endpoints_and_no_multicast() {
         let z = ZenohConfig::default();
-        let v: serde_json::Value = serde_json::from_str(&z.session_json(Role::Actor)).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&z.session_json(Role::Actor, 5 << 20)).unwrap();
         assert_eq!(v["connect"]["endpoints"][0], "tcp/127.0.0.1:7447");
         assert_eq!(v["scouting"]["multicast"]["enabled"], false);
         assert_eq!(v["transport"]["link"]["rx"]["buffer_size"], 16 << 20);
-        let v: serde_json::Value = serde_json::from_str(&z.session_json(Role::Learner)).unwrap();
+        assert_eq!(v["transport"]["link"]["rx"]["max_message_size"], 5 << 20);
+        let v: serde_json::Value = serde_json::from_str(&z.session_json(Role::Learner, 1 << 40)).unwrap();
+        assert_eq!(v["transport"]["link"]["rx"]["max_message_size"], z.max_message_bytes);
         assert_eq!(v["listen"]["endpoints"][0], "tcp/127.0.0.1:7447");
     }
 }

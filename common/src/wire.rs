@@ -174,7 +174,9 @@ impl Reason {
 
     fn fix(self) -> &'static str {
         match self {
-            Reason::TooLarge => "raise `zenoh.max_message_bytes` on both sides, or send smaller messages",
+            Reason::TooLarge => {
+                "give every process of the run the same config and dataset (the byte limit of each message kind follows a3c.max_t, the model and the feature size), or raise `zenoh.max_message_bytes`"
+            }
             Reason::Truncated | Reason::Malformed | Reason::BadMagic => {
                 "only omt processes of the same build may publish on omt/<run>/...; check what else publishes there"
             }
@@ -189,7 +191,9 @@ impl Reason {
             Reason::ModelMismatch => {
                 "give the actors and the learner the same `[model]` config and datasets built with the same encoder"
             }
-            Reason::TooLong => "raise the wire limits in the config, or send shorter rollouts",
+            Reason::TooLong => {
+                "give every process of the run the same config (rollouts have at most a3c.max_t steps; the other limits follow the model)"
+            }
         }
     }
 }
@@ -210,10 +214,22 @@ fn err(reason: Reason, detail: impl Into<String>) -> WireError {
 
 /// Bounds that every decoded message must respect; they keep a hostile or buggy peer from making the
 /// learner allocate without limit.
+///
+/// [`Limits::default`] is the widest the wire allows; a run uses [`Limits::of_run`], derived from its
+/// config and model: rollouts of at most `a3c.max_t` steps, a byte limit per message kind from the sizes
+/// that kind really has (a rollout's frames, features and state; the model's weights), so that a
+/// payload is refused by its length alone (`too_large`) before anything is decoded.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Limits {
-    /// Largest payload accepted, in bytes.
+    /// Largest payload of any kind, in bytes (`zenoh.max_message_bytes`, also Zenoh's defragmentation
+    /// limit).
     pub max_message_bytes: u64,
+    /// Largest [`Rollout`] payload, in bytes.
+    pub max_rollout_bytes: u64,
+    /// Largest [`Weights`] payload, in bytes.
+    pub max_weights_bytes: u64,
+    /// Largest [`Stats`] payload, in bytes.
+    pub max_stats_bytes: u64,
     /// Most steps in one rollout.
     pub max_steps: usize,
     /// Most context (memory prefix) frames before a rollout's first step.
@@ -234,6 +250,9 @@ impl Default for Limits {
     fn default() -> Self {
         Limits {
             max_message_bytes: 256 << 20,
+            max_rollout_bytes: 256 << 20,
+            max_weights_bytes: 256 << 20,
+            max_stats_bytes: 256 << 20,
             max_steps: 512,
             max_context: 128,
             max_feature_dim: 8192,
@@ -242,6 +261,149 @@ impl Default for Limits {
             max_recurrent_elements: 1 << 20,
             max_name_len: 256,
         }
+    }
+}
+
+/// Bytes of header, length prefixes and scalar fields any message may add to its arrays (a run id is
+/// at most 64 bytes; every message has fewer than 64 fields).
+const FRAMING_BYTES: u64 = 1024;
+
+/// Bytes a Zenoh session's reassembly limit allows beyond the largest payload it receives, for Zenoh's
+/// own framing (key expression, encoding, extensions).
+pub const TRANSPORT_MARGIN: u64 = 64 << 10;
+
+/// Bytes of the largest [`Stats`] payload (a few scalars).
+pub const STATS_BYTES: u64 = 4096;
+
+/// Context frames a run accepts however small its own model's memory: an actor of a larger memory
+/// (up to the paper's 32 and beyond) may join, and the learner keeps the newest frames it needs.
+pub const FOREIGN_CONTEXT: usize = 128;
+
+/// Recurrent state values a run accepts however small its own model's state: the paper's
+/// baseline-lstm (`[2, 3, 512]`), so that a rollout of another LSTM size is told apart as a model
+/// mismatch ([`Rollout::check_fit`]) rather than refused as too long.
+pub const FOREIGN_RECURRENT: usize = 2 * 3 * 512;
+
+/// An upper bound on the bytes of a rollout with `steps` steps, `context` prefix frames, features of
+/// `feature_dim` values and `recurrent` values of recurrent state, in f32 (f16 takes less), with an
+/// episode summary whose scene name has `name_len` bytes.
+pub fn rollout_bytes(
+    steps: usize,
+    context: usize,
+    feature_dim: usize,
+    recurrent: usize,
+    name_len: usize,
+) -> u64 {
+    let frames = (context + steps + 1) as u64;
+    let per_frame = 4 * (feature_dim as u64 + GRID_CELLS as u64);
+    // Per step: action u8, behaviour log-prob and reward f32, two flags.
+    let per_step = 1 + 4 + 4 + 1 + 1;
+    FRAMING_BYTES
+        + frames.saturating_mul(per_frame)
+        + steps as u64 * per_step
+        + 4 * WORD_DIM as u64
+        + 4 * recurrent as u64
+        + 8 * 4
+        + name_len as u64
+}
+
+/// The bytes of a [`Weights`] payload of tensors `(name length, dimensions, elements)`.
+pub fn weights_bytes(tensors: impl IntoIterator<Item = (usize, usize, usize)>) -> u64 {
+    let body: u64 = tensors
+        .into_iter()
+        .map(|(name, dims, elems)| 3 * 8 + name as u64 + 4 * dims as u64 + 4 * elems as u64)
+        .sum();
+    FRAMING_BYTES + body
+}
+
+/// What a run's messages are made of, from its config and model ([`Limits::of_run`]).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RunSizes {
+    /// Steps per rollout at most (`a3c.max_t`).
+    pub max_t: usize,
+    /// Prefix frames the model's memory uses (`ModelConfig::context_len`).
+    pub context: usize,
+    /// Scene feature width (the dataset's).
+    pub feature_dim: usize,
+    /// f32 values of the recurrent state a rollout carries (0 without).
+    pub recurrent: usize,
+    /// `(name length, dimensions, elements)` of every variable of the model (one weights message).
+    pub tensors: Vec<(usize, usize, usize)>,
+}
+
+impl RunSizes {
+    /// The sizes of a run of `model` with rollouts of at most `max_t` steps.
+    pub fn of_model(model: &crate::model::Model, max_t: usize) -> RunSizes {
+        let tensors = model
+            .var_store()
+            .variables()
+            .iter()
+            .map(|(name, t)| (name.len(), t.size().len(), t.numel()))
+            .collect();
+        RunSizes {
+            max_t,
+            context: model.context_len(),
+            feature_dim: model.feature_dim().max(0) as usize,
+            recurrent: model.config().recurrent_elements(),
+            tensors,
+        }
+    }
+}
+
+impl Limits {
+    /// The limits of a run of `sizes` under a transport that carries at most `max_message_bytes`: steps
+    /// up to `max_t`, prefixes up to the model's context or [`FOREIGN_CONTEXT`], whichever is larger, a
+    /// recurrent state up to the model's or [`FOREIGN_RECURRENT`], exactly the model's weights, and byte
+    /// limits per kind from those sizes. An
+    /// error (naming the size and the fix) when a message of this run would not fit the transport.
+    pub fn of_run(sizes: &RunSizes, max_message_bytes: u64) -> Result<Limits, String> {
+        let wide = Limits::default();
+        if sizes.feature_dim == 0 || sizes.feature_dim > wide.max_feature_dim {
+            return Err(format!(
+                "scene features of {} values: the wire carries 1 to {} (fix: build the rooms with another encoder)",
+                sizes.feature_dim, wide.max_feature_dim
+            ));
+        }
+        let max_context = sizes.context.max(FOREIGN_CONTEXT);
+        let max_recurrent = sizes.recurrent.max(FOREIGN_RECURRENT);
+        let max_rollout_bytes =
+            rollout_bytes(sizes.max_t, max_context, sizes.feature_dim, max_recurrent, wide.max_name_len);
+        let max_weights_bytes = weights_bytes(sizes.tensors.iter().copied());
+        for (what, bytes, fix) in [
+            ("a rollout", max_rollout_bytes, "a smaller model.memory, a3c.max_t or recurrent state"),
+            ("one weights version", max_weights_bytes, "a smaller model"),
+        ] {
+            if bytes > max_message_bytes {
+                return Err(format!(
+                    "{what} of this run takes up to {bytes} bytes, above zenoh.max_message_bytes = {max_message_bytes} \
+                     (fix: raise zenoh.max_message_bytes on every process, or use {fix})"
+                ));
+            }
+        }
+        let weight_elements = sizes.tensors.iter().map(|&(_, _, e)| e).sum();
+        Ok(Limits {
+            max_message_bytes,
+            max_rollout_bytes,
+            max_weights_bytes,
+            max_stats_bytes: STATS_BYTES.min(max_message_bytes),
+            max_steps: sizes.max_t,
+            max_context,
+            max_feature_dim: wide.max_feature_dim,
+            max_tensors: sizes.tensors.len(),
+            max_weight_elements: weight_elements,
+            max_recurrent_elements: max_recurrent,
+            max_name_len: wide.max_name_len,
+        })
+    }
+
+    /// The byte limit of a message of `kind`: its own, within the transport's.
+    pub fn max_bytes(&self, kind: Kind) -> u64 {
+        let own = match kind {
+            Kind::Rollout => self.max_rollout_bytes,
+            Kind::Weights => self.max_weights_bytes,
+            Kind::Stats => self.max_stats_bytes,
+        };
+        own.min(self.max_message_bytes)
     }
 }
 
@@ -301,11 +463,11 @@ impl Codec {
         &self.limits
     }
 
-    fn options(&self) -> impl Options {
+    fn options(&self, kind: Kind) -> impl Options {
         bincode::DefaultOptions::new()
             .with_fixint_encoding()
             .with_little_endian()
-            .with_limit(self.limits.max_message_bytes)
+            .with_limit(self.limits.max_bytes(kind))
     }
 
     /// Validates `msg` and encodes it with its header. A validation error here is a sender bug.
@@ -313,22 +475,24 @@ impl Codec {
         msg.validate(&self.limits)?;
         let header =
             Header { magic: MAGIC, protocol: PROTOCOL_VERSION, kind: M::KIND, run: self.run.clone() };
-        self.options().serialize(&(&header, msg)).map_err(|e| decode_error(&e))
+        self.options(M::KIND).serialize(&(&header, msg)).map_err(|e| decode_error(&e))
     }
 
-    /// Decodes and validates a message of kind `M`; never panics, whatever `bytes` hold.
+    /// Decodes and validates a message of kind `M`; never panics, whatever `bytes` hold. A payload
+    /// longer than the byte limit of its kind is refused before anything is decoded.
     pub fn decode<M: Message>(&self, bytes: &[u8]) -> Result<M, WireError> {
-        if bytes.len() as u64 > self.limits.max_message_bytes {
+        let limit = self.limits.max_bytes(M::KIND);
+        if bytes.len() as u64 > limit {
             return Err(err(
                 Reason::TooLarge,
-                format!("{} bytes, limit {}", bytes.len(), self.limits.max_message_bytes),
+                format!("{} bytes, limit {limit} for a {:?}", bytes.len(), M::KIND),
             ));
         }
         if bytes.len() < MAGIC.len() || bytes[..MAGIC.len()] != MAGIC {
             return Err(err(Reason::BadMagic, "payload does not start with the omt magic bytes"));
         }
         let header: Header =
-            self.options().allow_trailing_bytes().deserialize(bytes).map_err(|e| decode_error(&e))?;
+            self.options(M::KIND).allow_trailing_bytes().deserialize(bytes).map_err(|e| decode_error(&e))?;
         if header.protocol != PROTOCOL_VERSION {
             return Err(err(
                 Reason::WrongVersion,
@@ -347,7 +511,7 @@ impl Codec {
                 format!("run {:?} received, this is run {:?}", header.run, self.run),
             ));
         }
-        let (_, msg): (Header, M) = self.options().deserialize(bytes).map_err(|e| decode_error(&e))?;
+        let (_, msg): (Header, M) = self.options(M::KIND).deserialize(bytes).map_err(|e| decode_error(&e))?;
         msg.validate(&self.limits)?;
         Ok(msg)
     }
@@ -1021,6 +1185,50 @@ mod tests {
                 spl: 0.75,
             }),
         }
+    }
+
+    /// The byte bounds of [`Limits::of_run`] hold the largest message of a run, with little to spare,
+    /// and each kind is refused by its own limit.
+    #[test]
+    fn run_limits_fit_the_largest_messages_and_refuse_larger_ones() {
+        let mut r = rollout(Precision::F32);
+        let (steps, context, rec) = (r.steps.len(), 9, r.recurrent.as_ref().unwrap().data.len());
+        r.context = context as u32;
+        let frames = context + steps + 1;
+        r.features = Floats::from_f32(&vec![0.5; frames * F], Precision::F32);
+        r.grids = Floats::from_f32(&vec![0.5; frames * GRID_CELLS], Precision::F32);
+        r.episode.as_mut().unwrap().scene = "x".repeat(256);
+        let w = weights();
+        let tensors = w.tensors.iter().map(|t| (t.name.len(), t.shape.len(), t.data.len())).collect();
+        let sizes = RunSizes { max_t: steps, context, feature_dim: F, recurrent: rec, tensors };
+        let limits = Limits::of_run(&sizes, 1 << 30).unwrap();
+        let max = (limits.max_steps, limits.max_context, limits.max_recurrent_elements);
+        assert_eq!(max, (5, FOREIGN_CONTEXT, FOREIGN_RECURRENT));
+        // The prefix allowance is FOREIGN_CONTEXT frames; at exactly the model's context the bound is tight.
+        let tight = rollout_bytes(steps, context, F, rec, 256);
+        let c = Codec::new("test-run", limits.clone()).unwrap();
+        let (rb, wb) = (c.encode(&r).unwrap().len() as u64, c.encode(&w).unwrap().len() as u64);
+        assert!(rb <= tight && tight - rb < 2048, "rollout of {rb} bytes, bound {tight}");
+        assert!(wb <= limits.max_weights_bytes && limits.max_weights_bytes - wb < 2048, "weights {wb}");
+        assert!(limits.max_bytes(Kind::Stats) < 1 << 13);
+        // A payload longer than its kind's limit is refused by its length, before decoding.
+        let long = vec![0u8; limits.max_rollout_bytes as usize + 1];
+        assert_eq!(c.decode::<Rollout>(&long).unwrap_err().reason, Reason::TooLarge);
+        assert_eq!(c.decode::<Stats>(&vec![0u8; 1 << 13]).unwrap_err().reason, Reason::TooLarge);
+        // One step more than max_t is too long.
+        let mut longer = rollout(Precision::F32);
+        longer.steps.actions.insert(0, 1);
+        longer.steps.behaviour_logp.insert(0, -1.0);
+        longer.steps.rewards.insert(0, 0.0);
+        longer.steps.terminated.insert(0, false);
+        longer.steps.truncated.insert(0, false);
+        longer.features = Floats::from_f32(&vec![0.5; 9 * F], Precision::F32);
+        longer.grids = Floats::from_f32(&vec![0.5; 9 * GRID_CELLS], Precision::F32);
+        assert_eq!(c.encode(&longer).unwrap_err().reason, Reason::TooLong);
+        // A run whose rollouts the transport cannot carry is refused, naming the fix.
+        let e = Limits::of_run(&RunSizes { feature_dim: 8192, context: 4000, ..sizes.clone() }, 64 << 20);
+        assert!(e.unwrap_err().contains("zenoh.max_message_bytes"));
+        assert!(Limits::of_run(&RunSizes { feature_dim: 0, ..sizes }, 1 << 30).is_err());
     }
 
     fn weights() -> Weights {

@@ -244,6 +244,29 @@ impl ModelConfig {
         ModelConfig { kind, ..Default::default() }
     }
 
+    /// Earlier frames a step's memory window reaches back to ([`Model::context_len`] of this config's
+    /// network): `memory - 1` for omt and its ablations, `baseline_history - 1` for baseline, 0 for
+    /// the others. A rollout carries up to this many frames before its first step.
+    pub fn context_len(&self) -> usize {
+        if OmtLayout::of(self.kind).is_some() {
+            self.memory.saturating_sub(1)
+        } else if self.kind == ModelKind::Baseline {
+            self.baseline_history.saturating_sub(1)
+        } else {
+            0
+        }
+    }
+
+    /// f32 values of the recurrent state a rollout carries (`[2, layers, hidden]` for baseline-lstm,
+    /// none for the others).
+    pub fn recurrent_elements(&self) -> usize {
+        if self.kind == ModelKind::BaselineLstm {
+            2usize.saturating_mul(self.lstm_layers).saturating_mul(self.lstm_hidden)
+        } else {
+            0
+        }
+    }
+
     /// Checks the sizes; the error names the field and the fix.
     pub fn validate(&self) -> Result<(), ModelError> {
         let positive = [
@@ -615,11 +638,7 @@ impl Model {
     /// Steps of context a rollout needs before its first step ([`RolloutBatch::context`]): T - 1
     /// for omt variants, 3 for baseline, 0 otherwise.
     pub fn context_len(&self) -> usize {
-        match &self.net {
-            Net::Omt(_) => self.config.memory - 1,
-            Net::Baseline(b) => b.history() as usize - 1,
-            _ => 0,
-        }
+        self.config.context_len()
     }
 
     /// Memory slots of a window (T for omt variants, 4 for baseline, 0 otherwise).

@@ -91,13 +91,6 @@ impl Counters {
         self.rejected.values().sum()
     }
 
-    /// Counts a rejection by its reason.
-    fn reject(&mut self, e: &omt_common::wire::WireError) -> Verdict {
-        *self.rejected.entry(e.reason.label().to_owned()).or_insert(0) += 1;
-        tracing::debug!("rejected rollout: {e}");
-        Verdict::Rejected(e.reason)
-    }
-
     /// Adds a zero for every rejection label missing (counters of a checkpoint written by an older
     /// build), so that every label is present.
     pub fn with_every_label(mut self) -> Counters {
@@ -113,42 +106,70 @@ impl Counters {
         &mut self,
         codec: &Codec,
         payload: &[u8],
-        (epoch, current_version): (u64, u64),
+        current: (u64, u64),
         max_policy_lag: u64,
         fit: &ModelFit,
     ) -> Verdict {
+        let verdict = judge(codec, payload, current, max_policy_lag, fit);
+        self.count(&verdict);
+        verdict
+    }
+
+    /// Counts the outcome of one received payload ([`judge`] gave it, outside any lock).
+    pub fn count(&mut self, verdict: &Verdict) {
         self.received += 1;
-        let rollout = match codec.decode::<Rollout>(payload) {
-            Ok(r) => r,
-            Err(e) => return self.reject(&e),
-        };
-        // Before the lag checks: a rollout that cannot fit is counted as what it is whatever its age.
-        if let Err(e) = rollout.check_fit(fit) {
-            return self.reject(&e);
+        match verdict {
+            Verdict::Accepted(rollout) => {
+                self.accepted += 1;
+                self.frames += rollout.env_steps() as u64;
+                self.episodes += u64::from(rollout.episode.is_some());
+            }
+            Verdict::Rejected(reason) => *self.rejected.entry(reason.label().to_owned()).or_insert(0) += 1,
+            Verdict::Stale { .. } | Verdict::OtherEpoch { .. } => self.dropped_stale += 1,
+            Verdict::Future { .. } => self.dropped_future += 1,
         }
-        if rollout.policy_epoch != epoch {
-            self.dropped_stale += 1;
-            return Verdict::OtherEpoch { epoch: rollout.policy_epoch };
-        }
-        if rollout.policy_version > current_version {
-            self.dropped_future += 1;
-            return Verdict::Future { version: rollout.policy_version };
-        }
-        let lag = current_version - rollout.policy_version;
-        if lag > max_policy_lag {
-            self.dropped_stale += 1;
-            return Verdict::Stale { lag };
-        }
-        self.accepted += 1;
-        self.frames += rollout.env_steps() as u64;
-        self.episodes += u64::from(rollout.episode.is_some());
-        Verdict::Accepted(Box::new(rollout))
     }
 
     /// Whether every received payload is in exactly one outcome counter.
     pub fn balanced(&self) -> bool {
         self.received == self.accepted + self.rejected_total() + self.dropped_stale + self.dropped_future
     }
+}
+
+/// What happens to `payload`: decoded with `codec` (within the byte and size limits of the run),
+/// checked to fit the model `fit`, and its lag checked against the learner's current weights
+/// `(epoch, current_version)`. Counts nothing and takes no lock, so the inbox decodes while the loop
+/// reads the counters; [`Counters::count`] records the verdict.
+pub fn judge(
+    codec: &Codec,
+    payload: &[u8],
+    (epoch, current_version): (u64, u64),
+    max_policy_lag: u64,
+    fit: &ModelFit,
+) -> Verdict {
+    let reject = |e: omt_common::wire::WireError| {
+        tracing::debug!("rejected rollout: {e}");
+        Verdict::Rejected(e.reason)
+    };
+    let rollout = match codec.decode::<Rollout>(payload) {
+        Ok(r) => r,
+        Err(e) => return reject(e),
+    };
+    // Before the lag checks: a rollout that cannot fit is counted as what it is whatever its age.
+    if let Err(e) = rollout.check_fit(fit) {
+        return reject(e);
+    }
+    if rollout.policy_epoch != epoch {
+        return Verdict::OtherEpoch { epoch: rollout.policy_epoch };
+    }
+    if rollout.policy_version > current_version {
+        return Verdict::Future { version: rollout.policy_version };
+    }
+    let lag = current_version - rollout.policy_version;
+    if lag > max_policy_lag {
+        return Verdict::Stale { lag };
+    }
+    Verdict::Accepted(Box::new(rollout))
 }
 
 #[cfg(test)]

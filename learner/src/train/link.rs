@@ -18,13 +18,13 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use omt_actor::link::SerialPeer;
 use omt_common::config::Config;
-use omt_common::wire::{keys, Codec, ModelFit, Rollout, Sender, Stats, Weights};
+use omt_common::wire::{keys, Codec, Kind, ModelFit, Rollout, Sender, Stats, Weights};
 use zenoh::pubsub::Publisher;
 
-use crate::train::accounting::{Counters, Verdict};
+use crate::train::accounting::{judge, Counters, Verdict};
 use crate::train::broadcast::{BackgroundPublisher, Broadcaster, PublisherStats};
 use crate::train::flow::FlowControl;
-use crate::train::net::{open_session, RolloutInbox};
+use crate::train::net::{open_session_receiving, RolloutInbox};
 use crate::train::supervisor::Actors;
 
 /// Locks `m`; a panic elsewhere leaves the data as it was, so the counters stay usable.
@@ -100,7 +100,9 @@ impl Shared {
     /// the next periodic heartbeat would let the actors overshoot by an interval's rollouts.
     pub(crate) fn admit(&self, codec: &Codec, payload: Vec<u8>, max_lag: u64, recording: bool) -> bool {
         let current = (self.epoch, self.version.load(Ordering::SeqCst));
-        let verdict = lock(&self.counters).admit(codec, &payload, current, max_lag, &self.fit);
+        // Decoded outside the counters' lock: the loop reads them for every update line.
+        let verdict = judge(codec, &payload, current, max_lag, &self.fit);
+        lock(&self.counters).count(&verdict);
         let Verdict::Accepted(r) = verdict else { return false };
         let backlog = {
             let mut q = lock(&self.queue);
@@ -146,7 +148,10 @@ impl ZenohLink {
         recording: bool,
     ) -> Result<ZenohLink> {
         let run_id = codec.run().to_owned();
-        let session = rt.block_on(open_session(&config.zenoh))?;
+        // Rollouts are the largest message the learner receives.
+        let receive = codec.limits().max_bytes(Kind::Rollout).max(codec.limits().max_bytes(Kind::Stats))
+            + omt_common::wire::TRANSPORT_MARGIN;
+        let session = rt.block_on(open_session_receiving(&config.zenoh, receive))?;
         let broadcaster = rt.block_on(Broadcaster::declare(&session, codec.clone()))?;
         let inbox = rt.block_on(RolloutInbox::declare(&session, &run_id, 1024))?;
         let stats_key = keys::stats(&run_id);
@@ -267,6 +272,15 @@ impl Link {
                 // Nobody to pause: the actor and the learner step in turn.
                 let _ = shared.admit(&s.codec, payload, s.max_lag, s.recording);
             }
+        }
+    }
+
+    /// The codec rollouts are admitted and weights encoded with (tests send through the real gate).
+    #[cfg(test)]
+    pub(crate) fn codec(&self) -> &Codec {
+        match self {
+            Link::Zenoh(z) => &z.codec,
+            Link::Serial(s) => &s.codec,
         }
     }
 

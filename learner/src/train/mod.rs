@@ -46,7 +46,7 @@ use omt_actor::link::{serial_pair, SerialLink};
 use omt_common::config::Config;
 use omt_common::model::{Model, ModelKind};
 use omt_common::objects::OBJECT_NAMES;
-use omt_common::wire::{check_run_id, Codec, ModelFit, Rollout, Weights};
+use omt_common::wire::{check_run_id, Codec, Limits, ModelFit, Rollout, RunSizes, Weights};
 use tch::Device;
 
 use crate::train::accounting::Counters;
@@ -240,17 +240,14 @@ fn run_folder(config: &Config, args: &TrainArgs) -> Result<PathBuf> {
 /// and scene seed of the first training room's dataset. Returns it with its feature size and device.
 pub(crate) fn learner_model(config: &Config) -> Result<(Model, usize, Device)> {
     let rooms = omt_actor_rooms(config);
-    let first = rooms.first().context("no training rooms in env.rooms")?;
-    let meta_path = omt_sim::dataset::room_path(&config.env.dataset_dir, first);
-    let key = omt_sim::dataset::read_meta(&meta_path)
-        .with_context(|| {
-            format!(
-                "reading {} (fix: build the rooms with `omt-sim build --scenes ... --out {}`)",
-                meta_path.display(),
-                config.env.dataset_dir.display()
-            )
-        })?
-        .key;
+    // The check every actor applies too: every training room of the first one's build key.
+    let key = omt_sim::offline::training_key(&config.env.dataset_dir, &rooms).with_context(|| {
+        format!(
+            "reading the training rooms' headers in {} (fix: build the rooms with `omt-sim build --scenes ... --out {}`)",
+            config.env.dataset_dir.display(),
+            config.env.dataset_dir.display()
+        )
+    })?;
     let dev = omt_common::device::resolve(&config.learner.device).context("learner.device")?;
     omt_common::device::log_device("learner", dev, true);
     tch::manual_seed(config.run.seed as i64);
@@ -527,7 +524,12 @@ fn setup(args: &TrainArgs) -> Result<Setup> {
     } else {
         run.epoch.max(resumed_epoch.saturating_add(1))
     };
-    let codec = Codec::new(&run.id, run.config.zenoh.limits()).map_err(anyhow::Error::msg)?;
+    // The wire limits of this run: rollouts of its max_t, prefixes, features and recurrent state, and
+    // weights of its model, each kind with its own byte limit.
+    let sizes = RunSizes::of_model(&net.model, run.config.a3c.max_t);
+    let limits = Limits::of_run(&sizes, run.config.zenoh.max_message_bytes)
+        .map_err(|e| anyhow::anyhow!("the wire limits of run {}: {e}", run.id))?;
+    let codec = Codec::new(&run.id, limits).map_err(anyhow::Error::msg)?;
     let backlog = run.config.learner.max_backlog_rollouts;
     let shared =
         Arc::new(Shared::new(counters, (run.epoch, at.version), at.frames, backlog, model_fit(&net)));

@@ -32,9 +32,15 @@ pub fn net_err(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> NetError
 }
 
 /// Opens the learner's session: its listen endpoints, multicast scouting as configured, the large
-/// receive buffer for weights.
+/// receive buffer; messages up to `zenoh.max_message_bytes` are reassembled.
 pub async fn open_session(z: &ZenohConfig) -> Result<Session, NetError> {
-    let json = z.session_json(Role::Learner);
+    open_session_receiving(z, z.max_message_bytes).await
+}
+
+/// [`open_session`] reassembling messages of at most `max_receive_bytes` (the run's largest rollouts,
+/// `Limits::max_bytes`): a larger payload is dropped by Zenoh before it is buffered whole.
+pub async fn open_session_receiving(z: &ZenohConfig, max_receive_bytes: u64) -> Result<Session, NetError> {
+    let json = z.session_json(Role::Learner, max_receive_bytes);
     let config = zenoh::Config::from_json5(&json).map_err(net_err(format!("session config {json}")))?;
     zenoh::open(config).await.map_err(net_err("opening the learner session"))
 }

@@ -215,3 +215,70 @@ fn non_finite_updates_are_skipped_and_a_run_of_them_ends_the_run_normally() {
     let e = diverged_is_an_error(summary).unwrap_err().to_string();
     assert!(e.contains("non-finite") && e.contains("summary.json"), "{e}");
 }
+
+/// The codec the learner's own gate decodes with (the link's).
+fn gate_codec(learner: &Learner) -> Codec {
+    learner.link.codec().clone()
+}
+
+/// Issue 13, item 4: one fixed wire cap of 128 prefix frames made every rollout of a config with
+/// `model.memory` above 129 fail to encode; the limits now follow the run's config and model.
+#[test]
+fn a_memory_above_the_old_wire_cap_trains() {
+    tch::set_num_threads(1);
+    let dir = tempfile::tempdir().unwrap();
+    let (mut learner, mut link) = learner(dir.path(), |c| c.model.memory = 200);
+    let f = learner.net.feature_dim;
+    assert_eq!(learner.net.context, 199);
+    send(&mut link, &rollout(&learner, f, 199, false));
+    assert_eq!(learner.step().unwrap(), Step::Trained);
+    learner.finish().unwrap();
+}
+
+/// Issue 13, item 4: rollouts of up to 512 steps passed while `a3c.max_t` is 5, so one long rollout
+/// padded a whole batch to its length; now the gate rejects them (`too_long`, counted).
+#[test]
+fn rollouts_longer_than_max_t_are_rejected_and_counted() {
+    tch::set_num_threads(1);
+    let dir = tempfile::tempdir().unwrap();
+    let (mut learner, mut link) = learner(dir.path(), |_| {});
+    let f = learner.net.feature_dim;
+    let max_t = learner.run.config.a3c.max_t;
+    let mut long = rollout(&learner, f, 3, false);
+    let n = 100;
+    long.steps = Steps {
+        actions: vec![1; n],
+        behaviour_logp: vec![-2.0; n],
+        rewards: vec![-0.01; n],
+        terminated: vec![false; n],
+        truncated: vec![false; n],
+    };
+    long.features = Floats::from_f32(&vec![0.25; (3 + n + 1) * f], Precision::F32);
+    long.grids = Floats::from_f32(&vec![0.5; (3 + n + 1) * GRID_CELLS], Precision::F32);
+    assert!(n > max_t);
+    learner.shared.admit(&gate_codec(&learner), hostile(&learner, &long), 20, false);
+    send(&mut link, &rollout(&learner, f, 3, false));
+    assert_eq!(learner.step().unwrap(), Step::Trained);
+    let c = lock(&learner.shared.counters).clone();
+    assert_eq!((c.received, c.accepted, c.rejected["too_long"]), (2, 1, 1), "{c:?}");
+    let run_dir = learner.run_dir().to_owned();
+    learner.finish().unwrap();
+    assert_eq!(summary_json(&run_dir)["counters"]["rejected"]["too_long"], 1);
+}
+
+/// Issue 13, item 4: one 256 MiB limit served rollouts, weights and heartbeats; a rollout payload is
+/// now refused by its size alone (`too_large`) beyond what the run's largest rollout can take.
+#[test]
+fn a_rollout_payload_beyond_the_run_s_largest_rollout_is_too_large() {
+    tch::set_num_threads(1);
+    let dir = tempfile::tempdir().unwrap();
+    let (learner, _link) = learner(dir.path(), |_| {});
+    let f = learner.net.feature_dim;
+    let mut big = rollout(&learner, f, 3, false);
+    // 16 MB of features: far above any rollout of this run (memory 4, 5 steps), far below 256 MiB.
+    big.features = Floats::from_f32(&vec![0.25; 4 << 20], Precision::F32);
+    learner.shared.admit(&gate_codec(&learner), hostile(&learner, &big), 20, false);
+    let c = lock(&learner.shared.counters).clone();
+    assert_eq!((c.received, c.rejected["too_large"]), (1, 1), "{c:?}");
+    learner.finish().unwrap();
+}
