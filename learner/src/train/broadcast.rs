@@ -193,12 +193,22 @@ impl BackgroundPublisher {
         cv.notify_all();
     }
 
-    /// Waits until nothing is waiting or being sent, for at most `timeout`; true if so.
+    /// Whether the publishing thread still runs (it ends only when the publisher is dropped, unless it
+    /// crashed).
+    pub fn alive(&self) -> bool {
+        self.thread.as_ref().is_some_and(|t| !t.is_finished())
+    }
+
+    /// Waits until nothing is waiting or being sent, for at most `timeout`; true if so (false at once
+    /// when the thread is gone: nothing would ever be sent).
     pub fn flush(&self, timeout: Duration) -> bool {
         let (m, cv) = &*self.slot;
         let deadline = Instant::now() + timeout;
         let mut s = lock(m);
         while s.pending.is_some() || s.busy {
+            if !self.alive() {
+                return false;
+            }
             let left = deadline.saturating_duration_since(Instant::now());
             if left.is_zero() {
                 return false;
@@ -206,6 +216,18 @@ impl BackgroundPublisher {
             s = cv.wait_timeout(s, left).map(|(g, _)| g).unwrap_or_else(|p| p.into_inner().0);
         }
         true
+    }
+
+    /// Ends the thread as a crash would, leaving the publisher in place (tests of a silent death).
+    #[cfg(test)]
+    pub(crate) fn end_thread_for_test(&mut self) {
+        let (m, cv) = &*self.slot;
+        lock(m).stop = true;
+        cv.notify_all();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+        lock(m).stop = false;
     }
 
     /// What the thread has done so far.

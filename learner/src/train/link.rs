@@ -242,6 +242,21 @@ impl Link {
         }
     }
 
+    /// Whether the parts that run beside the loop are alive: over Zenoh the inbox task (without it no
+    /// rollout is admitted any more) and the weights publisher thread (without it no actor gets new
+    /// weights). The error says which one ended.
+    pub(crate) fn check_alive(&self) -> Result<(), String> {
+        if let Link::Zenoh(z) = self {
+            if z.drain.is_finished() {
+                return Err("the rollout inbox task ended: no rollout is received any more".into());
+            }
+            if !z.publisher.alive() {
+                return Err("the weights publisher thread ended: no weights reach the actors any more".into());
+            }
+        }
+        Ok(())
+    }
+
     /// Restarts local actors that exited.
     pub(crate) fn supervise(&mut self) {
         if let Link::Zenoh(ZenohLink { actors: Some(a), .. }) = self {
@@ -290,6 +305,23 @@ impl Link {
         match self {
             Link::Zenoh(_) => Duration::from_millis(200),
             Link::Serial(_) => Duration::ZERO,
+        }
+    }
+
+    /// Aborts the inbox task and waits until it is gone (tests of a silent death).
+    #[cfg(test)]
+    pub(crate) fn kill_inbox_for_test(&mut self) {
+        if let Link::Zenoh(z) = self {
+            z.drain.abort();
+            let _ = z.rt.block_on(&mut z.drain);
+        }
+    }
+
+    /// Ends the weights publisher thread and waits until it is gone (tests of a silent death).
+    #[cfg(test)]
+    pub(crate) fn kill_publisher_for_test(&mut self) {
+        if let Link::Zenoh(z) = self {
+            z.publisher.end_thread_for_test();
         }
     }
 

@@ -142,6 +142,9 @@ pub struct Summary {
     /// Why the loop ended.
     #[serde(default)]
     pub stop_reason: Option<StopReason>,
+    /// What failed, when the run ended for a failure (`link_failed`).
+    #[serde(default)]
+    pub failure: Option<String>,
 }
 
 /// Where the update loop's wall time went, in seconds since this invocation started: waiting for
@@ -314,6 +317,9 @@ pub enum StopReason {
     /// norm: the run diverged or its input is poisoned. `train` returns an error after the final
     /// checkpoint (of the last finite weights) and the summary.
     NonFinite,
+    /// A part that runs beside the loop ended (the rollout inbox task, the weights publisher thread):
+    /// the run cannot go on. `train` returns an error after the final checkpoint and the summary.
+    LinkFailed,
 }
 
 /// What one [`Learner::step`] did.
@@ -579,6 +585,8 @@ pub struct Learner {
     nonfinite_in_row: u64,
     /// Why the loop stopped, once it has.
     stopped: Option<StopReason>,
+    /// What failed, when the loop stopped for a failure.
+    failure: Option<String>,
     /// The last checkpoint written.
     last_checkpoint: Option<PathBuf>,
     /// Sees every batch before its update (tests).
@@ -673,6 +681,7 @@ impl Learner {
             dropped_in_queue: 0,
             nonfinite_in_row: 0,
             stopped: None,
+            failure: None,
             last_checkpoint: None,
             #[cfg(test)]
             probe: None,
@@ -744,6 +753,9 @@ impl Learner {
         if self.nonfinite_in_row >= self.run.config.learner.max_nonfinite_updates {
             return Some(StopReason::NonFinite);
         }
+        if self.link.check_alive().is_err() {
+            return Some(StopReason::LinkFailed);
+        }
         None
     }
 
@@ -758,6 +770,11 @@ impl Learner {
                     "{} updates in a row had a non-finite loss or gradient norm: stopping with the last finite weights",
                     self.nonfinite_in_row
                 ),
+                StopReason::LinkFailed => {
+                    let e = self.link.check_alive().err().unwrap_or_default();
+                    tracing::error!("{e}: stopping with a final checkpoint");
+                    self.failure = Some(e);
+                }
             }
             self.stopped = Some(why);
             return Ok(Step::Stopped(why));
@@ -1033,7 +1050,7 @@ impl Learner {
             let path = self.run.args.record_rollouts.as_deref().unwrap_or(Path::new("?"));
             tracing::info!("recorded {batches} batches ({rollouts} rollouts) into {}", path.display());
         }
-        let Learner { run, at, link, shared, times, dropped_in_queue, stopped, .. } = self;
+        let Learner { run, at, link, shared, times, dropped_in_queue, stopped, failure, .. } = self;
         let (publisher, actor_restarts) = link.close();
         let counters = lock(&shared.counters).clone();
         let summary = Summary {
@@ -1056,6 +1073,7 @@ impl Learner {
             publish_thread_s: publisher.busy.as_secs_f64(),
             weights_superseded: publisher.superseded,
             stop_reason: stopped,
+            failure,
         };
         let text = serde_json::to_string_pretty(&summary).context("writing the summary")?;
         std::fs::write(run.dir.join("summary.json"), &text)
@@ -1091,12 +1109,19 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
     }
     let mut learner = Learner::start(args)?;
     while !matches!(learner.step()?, Step::Stopped(_)) {}
-    diverged_is_an_error(learner.finish()?)
+    failed_run_is_an_error(learner.finish()?)
 }
 
-/// The summary of a finished run, or an error when it stopped for non-finite updates (after its final
-/// checkpoint and summary were written), so that scripts see a failed run.
-pub(crate) fn diverged_is_an_error(summary: Summary) -> Result<Summary> {
+/// The summary of a finished run, or an error when it stopped for non-finite updates or a failed part
+/// (after its final checkpoint and summary were written), so that scripts see a failed run.
+pub(crate) fn failed_run_is_an_error(summary: Summary) -> Result<Summary> {
+    if summary.stop_reason == Some(StopReason::LinkFailed) {
+        bail!(
+            "the run stopped because {}; the last state is in {:?} (fix: resume it with --resume; report the log)",
+            summary.failure.as_deref().unwrap_or("a part of the learner ended"),
+            summary.checkpoint
+        );
+    }
     if summary.stop_reason == Some(StopReason::NonFinite) {
         bail!(
             "the run stopped after learner.max_nonfinite_updates updates in a row with a non-finite loss or \

@@ -212,7 +212,7 @@ fn non_finite_updates_are_skipped_and_a_run_of_them_ends_the_run_normally() {
     assert_eq!(written["counters"]["skipped_nonfinite"], 10, "{written}");
     assert_eq!(written["stop_reason"], "non_finite", "{written}");
     // `train` reports the stop as an error, after the checkpoint and the summary.
-    let e = diverged_is_an_error(summary).unwrap_err().to_string();
+    let e = failed_run_is_an_error(summary).unwrap_err().to_string();
     assert!(e.contains("non-finite") && e.contains("summary.json"), "{e}");
 }
 
@@ -281,4 +281,50 @@ fn a_rollout_payload_beyond_the_run_s_largest_rollout_is_too_large() {
     let c = lock(&learner.shared.counters).clone();
     assert_eq!((c.received, c.rejected["too_large"]), (1, 1), "{c:?}");
     learner.finish().unwrap();
+}
+
+/// A Zenoh learner on the tiny room listening on a free loopback port, without actors.
+fn zenoh_learner(dir: &Path) -> Learner {
+    let mut config = Config::preset(Preset::Quick);
+    config.env.dataset_dir = tiny_rooms();
+    config.env.rooms = vec![TINY_ROOM.into()];
+    config.model.memory = 4;
+    config.run.dir = dir.join("runs");
+    config.run.id = "unit-silent-deaths".into();
+    let path = dir.join("config.toml");
+    std::fs::write(&path, config.to_toml()).unwrap();
+    let args = TrainArgs {
+        config: path,
+        run_dir: Some(dir.join("run")),
+        listen: vec!["tcp/127.0.0.1:0".into()],
+        threads: 1,
+        ..TrainArgs::default()
+    };
+    Learner::start(&args).unwrap()
+}
+
+/// Issue 13, item 9: when the task that drains the rollout inbox or the thread that publishes the
+/// weights died, the loop went on for ever, idle (no rollout was admitted any more) or training on
+/// weights no actor received. Now the next step sees it and the run ends through its normal exit with
+/// an error; a step waits at most 200 ms for rollouts, so that is within about a second.
+#[test]
+fn a_dead_inbox_task_or_publisher_thread_ends_the_run() {
+    tch::set_num_threads(1);
+    for part in ["inbox", "publisher"] {
+        let dir = tempfile::tempdir().unwrap();
+        let mut learner = zenoh_learner(dir.path());
+        assert_eq!(learner.step().unwrap(), Step::Idle, "{part}: a healthy learner waits for rollouts");
+        match part {
+            "inbox" => learner.link.kill_inbox_for_test(),
+            _ => learner.link.kill_publisher_for_test(),
+        }
+        let step = learner.step().unwrap();
+        assert_eq!(step, Step::Stopped(StopReason::LinkFailed), "{part}: the loop went on after it died");
+        let run_dir = learner.run_dir().to_owned();
+        let summary = learner.finish().unwrap();
+        assert!(summary.checkpoint.is_some(), "{part}: no final checkpoint");
+        assert_eq!(summary_json(&run_dir)["stop_reason"], "link_failed");
+        let e = format!("{:#}", failed_run_is_an_error(summary).unwrap_err());
+        assert!(e.contains(if part == "inbox" { "inbox" } else { "publisher" }), "{part}: {e}");
+    }
 }

@@ -68,7 +68,7 @@ pub fn train(args: &TrainArgs) -> Result<Summary> {
     let stop = omt_common::cli::stop_flag(&rt)?;
     let mut serial = Serial::start(args, stop)?;
     while !matches!(serial.step()?, Step::Stopped(_)) {}
-    crate::train::diverged_is_an_error(serial.finish()?.0)
+    crate::train::failed_run_is_an_error(serial.finish()?.0)
 }
 
 #[cfg(test)]
