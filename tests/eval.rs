@@ -52,6 +52,7 @@ fn fixture() -> Fixture {
             lr: 7e-4,
             counters: Default::default(),
             config_toml: config.to_toml(),
+            metrics: None,
             checksum: 0,
         },
         model: tensors,

@@ -51,6 +51,7 @@ fn meta(config: &Config) -> Meta {
         lr: 7e-4,
         counters: Default::default(),
         config_toml: config.to_toml(),
+        metrics: None,
         checksum: 0,
     }
 }

@@ -361,6 +361,10 @@ struct TrainCli {
     /// and seed under run.dir).
     #[arg(long)]
     resume: bool,
+    /// With --resume: go on with a config that differs from the one the run was trained with (refused
+    /// otherwise; the differences are logged and the run's config.toml replaced).
+    #[arg(long)]
+    allow_config_change: bool,
     /// The run folder (default: a new `{preset}__{model}__{seed}__{unix time}` under run.dir).
     #[arg(long)]
     run_dir: Option<PathBuf>,
@@ -405,6 +409,7 @@ pub fn run() -> Result<()> {
                 config: t.config,
                 local_actors: t.local_actors,
                 resume: t.resume,
+                allow_config_change: t.allow_config_change,
                 run_dir: t.run_dir,
                 max_frames: t.max_frames,
                 max_seconds: t.max_seconds,

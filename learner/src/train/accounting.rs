@@ -40,6 +40,14 @@ pub struct Counters {
     /// checkpoint stays the latest).
     #[serde(default)]
     pub checkpoints_refused: u64,
+    /// Checkpoints that failed to be written (an I/O error: a full disk); the previous one stays the
+    /// latest and the run goes on (a failed final checkpoint makes `train` exit with an error).
+    #[serde(default)]
+    pub checkpoints_failed: u64,
+    /// Metrics lines (`updates.jsonl`, `episodes.jsonl`, TensorBoard events) that failed to be written
+    /// (an I/O error: a full disk); the run goes on without them.
+    #[serde(default)]
+    pub metrics_write_errors: u64,
 }
 
 impl Default for Counters {
@@ -56,6 +64,8 @@ impl Default for Counters {
             weights_published: 0,
             skipped_nonfinite: 0,
             checkpoints_refused: 0,
+            checkpoints_failed: 0,
+            metrics_write_errors: 0,
         }
     }
 }

@@ -52,8 +52,21 @@ pub struct Meta {
     pub counters: Counters,
     /// The resolved config of the run, as TOML.
     pub config_toml: String,
+    /// Where `updates.jsonl` and `episodes.jsonl` ended when it was written: a resumed run truncates
+    /// them there, so that no line is written twice. `None` in checkpoints of older builds.
+    #[serde(default)]
+    pub metrics: Option<MetricsAt>,
     /// FNV-1a 64 of the tensor bytes, in file order (filled in by [`write`]).
     pub checksum: u64,
+}
+
+/// Lengths in bytes of a run's metrics files (whole lines only).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct MetricsAt {
+    /// Of `updates.jsonl`.
+    pub updates_jsonl: u64,
+    /// Of `episodes.jsonl`.
+    pub episodes_jsonl: u64,
 }
 
 /// A checkpoint in memory: the meta and the named tensors (CPU, f32).
@@ -183,12 +196,17 @@ pub fn write(dir: &Path, ckpt: &Checkpoint) -> Result<PathBuf, CheckpointError> 
     let bytes = safetensors::tensor::serialize(views, &metadata).map_err(|e| corrupt(format!("{e:?}")))?;
 
     let tmp = dir.join(format!(".{}.tmp", file_name(ckpt.meta.updates)));
-    {
+    let written = (|| {
         let mut f = std::fs::File::create(&tmp).map_err(io_err(&tmp))?;
         f.write_all(&bytes).map_err(io_err(&tmp))?;
         f.sync_all().map_err(io_err(&tmp))?;
+        std::fs::rename(&tmp, &path).map_err(io_err(&path))
+    })();
+    if written.is_err() {
+        // A full disk (or any failed step) must not leave a partial file behind to fill it further.
+        let _ = std::fs::remove_file(&tmp);
     }
-    std::fs::rename(&tmp, &path).map_err(io_err(&path))?;
+    written?;
     // The rename is durable only once the folder itself is synced.
     std::fs::File::open(dir).and_then(|d| d.sync_all()).map_err(io_err(dir))?;
     Ok(path)
@@ -360,6 +378,7 @@ mod tests {
             lr: 6.5e-4,
             counters: Counters::default(),
             config_toml: "model = \"omt\"\n".into(),
+            metrics: Some(MetricsAt { updates_jsonl: 40, episodes_jsonl: 7 }),
             checksum: 0,
         };
         Checkpoint { meta, model, optimizer }
@@ -422,6 +441,22 @@ mod tests {
         let second = write(dir.path(), &sample(2)).unwrap();
         assert_eq!(latest(dir.path()).unwrap(), Some(second));
         assert_eq!(list(dir.path()).unwrap().len(), 2);
+    }
+
+    /// Issue 13, item 7: a checkpoint write that failed (a full disk, here a rename onto a folder) left
+    /// its temporary file behind; now it is removed, and the error names the file.
+    #[test]
+    fn a_failed_write_leaves_no_temporary_file() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::create_dir(dir.path().join(file_name(3))).unwrap();
+        let e = write(dir.path(), &sample(3)).expect_err("a rename onto a folder fails").to_string();
+        assert!(e.contains(&file_name(3)), "{e}");
+        let left: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .filter(|n| n.ends_with(".tmp"))
+            .collect();
+        assert!(left.is_empty(), "temporary files left: {left:?}");
     }
 
     #[test]

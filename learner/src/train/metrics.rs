@@ -6,8 +6,8 @@
 //! files have always been written.
 
 use std::fs::File;
-use std::io::{BufWriter, Write};
-use std::path::Path;
+use std::io::Write;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
@@ -90,23 +90,79 @@ pub struct EpisodeLine {
     pub policy_version: u64,
 }
 
-/// JSON-lines writer that flushes each line, so a reader (or a crash) sees whole lines only.
-pub struct Lines(BufWriter<File>);
+/// JSON-lines writer: each line goes out whole in one write, so a reader sees whole lines only, and a
+/// failed write (a full disk) is cut back off the file, so the next line starts on a line of its own.
+/// [`Lines::position`] is the end of the last whole line, which checkpoints record so that a resumed
+/// run truncates the file there ([`Lines::resume`]).
+pub struct Lines {
+    file: File,
+    path: PathBuf,
+    /// Bytes of whole lines in the file.
+    position: u64,
+}
 
 impl Lines {
     /// Opens `path` for appending (a resumed run continues its files).
     pub fn open(path: &Path) -> Result<Lines> {
-        let f = std::fs::OpenOptions::new().create(true).append(true).open(path).with_context(|| {
+        let file = std::fs::OpenOptions::new().create(true).append(true).open(path).with_context(|| {
             format!("opening {} (fix: check that the run folder is writable)", path.display())
         })?;
-        Ok(Lines(BufWriter::new(f)))
+        let position = file.metadata().map(|m| m.len()).unwrap_or(0);
+        Ok(Lines { file, path: path.to_owned(), position })
     }
 
-    /// Writes `line` as one JSON line and flushes it.
+    /// Opens `path` for a resumed run: truncated to `at` (the checkpoint's position) when it is longer,
+    /// which drops the lines written after the checkpoint (the resumed run writes those updates again),
+    /// or, without a position (a checkpoint of an older build), cut after its last whole line (a line
+    /// torn by a kill would otherwise glue onto the next one). A file that cannot be cut only warns.
+    pub fn resume(path: &Path, at: Option<u64>) -> Result<Lines> {
+        let mut lines = Lines::open(path)?;
+        let keep = match at {
+            Some(at) => at.min(lines.position),
+            None => std::fs::read(path).map_or(lines.position, |b| whole_lines(&b) as u64),
+        };
+        if keep < lines.position {
+            match lines.file.set_len(keep) {
+                Ok(()) => {
+                    tracing::info!(
+                        "{}: {} bytes after the checkpoint dropped (the resumed run writes them again)",
+                        path.display(),
+                        lines.position - keep
+                    );
+                    lines.position = keep;
+                }
+                Err(e) => tracing::warn!("{}: cannot truncate to the checkpoint: {e}", path.display()),
+            }
+        }
+        Ok(lines)
+    }
+
+    /// Bytes of whole lines written so far (the file's length, unless a write failed).
+    pub fn position(&self) -> u64 {
+        self.position
+    }
+
+    /// Writes `line` as one JSON line. On an error the bytes that went out are cut off again.
     pub fn write<T: Serialize>(&mut self, line: &T) -> Result<()> {
         let value = serde_json::to_value(line).context("encoding a metrics line")?;
-        writeln!(self.0, "{value}").and_then(|_| self.0.flush()).context("writing metrics")
+        let text = format!("{value}\n");
+        match self.file.write_all(text.as_bytes()) {
+            Ok(()) => {
+                self.position += text.len() as u64;
+                Ok(())
+            }
+            Err(e) => {
+                // A partial line would glue onto the next one; the file may not allow it (a device).
+                let _ = self.file.set_len(self.position);
+                Err(e).with_context(|| format!("writing a metrics line to {}", self.path.display()))
+            }
+        }
     }
+}
+
+/// Bytes of `text` up to and including its last newline.
+fn whole_lines(text: &[u8]) -> usize {
+    text.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1)
 }
 
 #[cfg(test)]
@@ -138,5 +194,25 @@ mod tests {
         assert_eq!(text.lines().collect::<Vec<_>>(), [want, want]);
         let back: EpisodeLine = serde_json::from_str(want).unwrap();
         assert_eq!(back, line);
+    }
+
+    #[test]
+    fn a_resumed_file_is_cut_at_the_checkpoint_or_after_its_last_whole_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("updates.jsonl");
+        let mut lines = Lines::open(&path).unwrap();
+        lines.write(&serde_json::json!({"update": 1})).unwrap();
+        let at = lines.position();
+        lines.write(&serde_json::json!({"update": 2})).unwrap();
+        drop(lines);
+        std::fs::write(&path, std::fs::read_to_string(&path).unwrap() + "{\"upd").unwrap();
+        let lines = Lines::resume(&path, None).unwrap();
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), "{\"update\":1}\n{\"update\":2}\n");
+        assert_eq!(lines.position(), 26);
+        drop(lines);
+        let mut lines = Lines::resume(&path, Some(at)).unwrap();
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), "{\"update\":1}\n");
+        lines.write(&serde_json::json!({"update": 2})).unwrap();
+        assert_eq!(lines.position(), 26);
     }
 }

@@ -24,6 +24,7 @@ pub mod broadcast;
 pub mod checkpoint;
 pub mod flow;
 mod link;
+pub mod lock;
 pub mod metrics;
 pub mod net;
 pub mod replay;
@@ -72,6 +73,8 @@ pub struct TrainArgs {
     /// Continue the run in `run_dir` (or the newest matching run under `run.dir`) from its latest
     /// checkpoint.
     pub resume: bool,
+    /// On `--resume`, go on with a config that differs from the checkpoint's (refused otherwise).
+    pub allow_config_change: bool,
     /// The run folder; default: a new `{preset}__{model}__{seed}__{unix time}` under `run.dir`.
     pub run_dir: Option<PathBuf>,
     /// Stop after this many frames in this invocation (the run's `a3c.total_frames` still bounds).
@@ -346,6 +349,8 @@ struct Run {
     resolved: String,
     /// This learner incarnation.
     epoch: u64,
+    /// The run folder's lock, held while the learner runs.
+    _lock: lock::RunLock,
 }
 
 /// The network being trained, its optimizer, and what the batcher needs to feed it.
@@ -370,6 +375,8 @@ struct Progress {
     start_frames: u64,
     start_updates: u64,
     end_frames: u64,
+    /// Where the metrics files ended at the checkpoint resumed from.
+    metrics_at: Option<checkpoint::MetricsAt>,
 }
 
 /// The loop's clocks and intervals.
@@ -453,6 +460,7 @@ fn open_run(args: &TrainArgs) -> Result<Run> {
     }
     let dir = run_folder(&config, args)?;
     std::fs::create_dir_all(&dir).with_context(|| format!("creating run folder {}", dir.display()))?;
+    let lock = lock::RunLock::acquire(&dir)?;
     if config.run.id.is_empty() {
         config.run.id = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     }
@@ -461,11 +469,74 @@ fn open_run(args: &TrainArgs) -> Result<Run> {
     tch::set_num_threads(args.threads.max(1) as i32);
     let resolved = config.to_toml();
     tracing::info!("run {id} in {}; resolved config:\n{resolved}", dir.display());
-    std::fs::write(dir.join("config.toml"), &resolved)
-        .with_context(|| format!("writing the resolved config into {}", dir.display()))?;
+    // A resumed run's config is written once it was compared with its checkpoint's (`open_trainee`).
+    if !args.resume {
+        write_config(&dir, &resolved)?;
+    }
     // One incarnation of the learner; nanoseconds so that a quick restart still gets a new one.
     let epoch = SystemTime::now().duration_since(UNIX_EPOCH).map_or(1, |d| d.as_nanos() as u64);
-    Ok(Run { args: args.clone(), config, dir, id, resolved, epoch })
+    Ok(Run { args: args.clone(), config, dir, id, resolved, epoch, _lock: lock })
+}
+
+fn write_config(dir: &Path, resolved: &str) -> Result<()> {
+    std::fs::write(dir.join("config.toml"), resolved)
+        .with_context(|| format!("writing the resolved config into {}", dir.display()))
+}
+
+/// The fields of the resolved config `new` that differ from the run's config `old` (both TOML, as
+/// [`Config::to_toml`] writes them), as `field: old -> new`, leaving out `[zenoh]` (endpoints and ports
+/// may change from one invocation to the next).
+fn config_changes(old: &str, new: &str) -> Result<Vec<String>> {
+    fn flatten(t: &toml::Table, prefix: &str, out: &mut std::collections::BTreeMap<String, toml::Value>) {
+        for (k, v) in t {
+            let name = format!("{prefix}{k}");
+            match v {
+                toml::Value::Table(sub) => flatten(sub, &format!("{name}."), out),
+                v => {
+                    out.insert(name, v.clone());
+                }
+            }
+        }
+    }
+    let old: toml::Table = toml::from_str(old).context("reading the config the run was trained with")?;
+    let new: toml::Table = toml::from_str(new).context("reading the resolved config")?;
+    let (mut a, mut b) = Default::default();
+    flatten(&old, "", &mut a);
+    flatten(&new, "", &mut b);
+    let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+    let show = |v: Option<&toml::Value>| v.map_or("(none)".to_owned(), |v| v.to_string());
+    Ok(keys
+        .into_iter()
+        .filter(|k| !k.starts_with("zenoh."))
+        .filter(|k| a.get(*k) != b.get(*k))
+        .map(|k| format!("{k}: {} -> {}", show(a.get(k)), show(b.get(k))))
+        .collect())
+}
+
+/// Refuses to resume `run` with a config that differs from `trained_with` (the checkpoint's, else the
+/// run folder's `config.toml`) unless `--allow-config-change`; then writes the run's `config.toml`.
+fn check_resumed_config(run: &Run, trained_with: &str) -> Result<()> {
+    let old = if trained_with.is_empty() {
+        std::fs::read_to_string(run.dir.join("config.toml")).unwrap_or_default()
+    } else {
+        trained_with.to_owned()
+    };
+    if !old.is_empty() {
+        let changes = config_changes(&old, &run.resolved)?;
+        if !changes.is_empty() && !run.args.allow_config_change {
+            bail!(
+                "--resume: the config differs from the one run {} was trained with: {} (fix: resume with the run's \
+                 own config, {}, or pass --allow-config-change to go on with this one)",
+                run.dir.display(),
+                changes.join(", "),
+                run.dir.join("config.toml").display()
+            );
+        }
+        if !changes.is_empty() {
+            tracing::warn!("--allow-config-change: the resumed run goes on with {}", changes.join(", "));
+        }
+    }
+    write_config(&run.dir, &run.resolved)
 }
 
 /// The model and optimizer of `run`, restored from its latest checkpoint on `--resume`, with the progress
@@ -478,11 +549,14 @@ fn open_trainee(run: &Run) -> Result<(Trainee, Progress, Counters, u64)> {
     let mut opt = RmsProp::new(params, config.optim.alpha, config.optim.eps);
     let (mut frames, mut updates, mut version, mut counters) = (0u64, 0u64, 0u64, Counters::default());
     let mut resumed_epoch = 0;
+    let mut metrics_at = None;
     if run.args.resume {
         let path = checkpoint::latest(&run.dir)?.with_context(|| {
             format!("--resume: no checkpoint in {} (fix: start without --resume)", run.dir.display())
         })?;
         let ckpt = checkpoint::read(&path)?;
+        check_resumed_config(run, &ckpt.meta.config_toml)?;
+        metrics_at = ckpt.meta.metrics;
         ckpt.restore(&path, model.var_store_mut(), &mut opt)?;
         model.weights_changed();
         frames = ckpt.meta.frames;
@@ -495,8 +569,16 @@ fn open_trainee(run: &Run) -> Result<(Trainee, Progress, Counters, u64)> {
     let end_frames =
         run.args.max_frames.map_or(config.a3c.total_frames, |m| (frames + m).min(config.a3c.total_frames));
     let lr = learning_rate(config.optim.lr, frames, config.a3c.total_frames, config.optim.lr_decay);
-    let at =
-        Progress { frames, updates, version, lr, start_frames: frames, start_updates: updates, end_frames };
+    let at = Progress {
+        frames,
+        updates,
+        version,
+        lr,
+        start_frames: frames,
+        start_updates: updates,
+        end_frames,
+        metrics_at,
+    };
     let net = Trainee {
         context: model.context_len(),
         lstm_shape: lstm_shape(config),
@@ -652,8 +734,17 @@ impl Learner {
 
     fn assemble(s: Setup, link: Link, stop: Arc<AtomicBool>) -> Result<Learner> {
         let Setup { run, net, at, shared, recorder, .. } = s;
-        let update_lines = Lines::open(&run.dir.join("updates.jsonl"))?;
-        let episode_lines = Lines::open(&run.dir.join("episodes.jsonl"))?;
+        let (updates_path, episodes_path) = (run.dir.join("updates.jsonl"), run.dir.join("episodes.jsonl"));
+        let (update_lines, episode_lines) = if run.args.resume {
+            // Lines written after the checkpoint (before a kill) would appear twice, a torn one break plot.
+            let m = at.metrics_at;
+            (
+                Lines::resume(&updates_path, m.map(|m| m.updates_jsonl))?,
+                Lines::resume(&episodes_path, m.map(|m| m.episodes_jsonl))?,
+            )
+        } else {
+            (Lines::open(&updates_path)?, Lines::open(&episodes_path)?)
+        };
         let tb = crate::train::tb::TbWriter::create(&run.dir.join(crate::train::tb::TB_DIR))?;
         let bar = crate::eval::terminal_bar(
             at.end_frames,
@@ -869,17 +960,35 @@ impl Learner {
         }
         self.times.publish += lap(&mut self.clocks.mark);
         let line = self.update_line(&facts, stats.as_ref(), counters, interval);
-        self.update_lines.write(&line)?;
-        self.tb.update_line(&serde_json::to_value(&line)?)?;
+        let written = self.update_lines.write(&line);
+        self.metrics_written(written);
+        let value = serde_json::to_value(&line)?;
+        let written = self.tb.update_line(&value).map_err(anyhow::Error::from);
+        self.metrics_written(written);
         self.show_progress(&line);
         self.times.write += lap(&mut self.clocks.mark);
         if self.at.updates % self.run.config.learner.checkpoint_every_updates == 0 {
-            if let Some(path) = self.checkpoint()? {
+            if let Ok(Some(path)) = self.checkpoint() {
                 tracing::debug!("checkpoint {}", path.display());
             }
             self.times.checkpoint += lap(&mut self.clocks.mark);
         }
         Ok(Step::Trained)
+    }
+
+    /// Counts a failed metrics write (a full disk) and logs the first and every 1000th: the run goes on
+    /// to its final checkpoint without those lines.
+    fn metrics_written(&mut self, written: Result<()>) {
+        if let Err(e) = written {
+            let n = {
+                let mut c = lock(&self.shared.counters);
+                c.metrics_write_errors += 1;
+                c.metrics_write_errors
+            };
+            if n == 1 || n % 1000 == 0 {
+                tracing::error!("{e:#} ({n} metrics writes failed so far; the run goes on without them)");
+            }
+        }
     }
 
     /// Notes the batch's actors as active; returns the publication interval their number allows.
@@ -894,6 +1003,7 @@ impl Learner {
     }
 
     fn write_episodes(&mut self, batch: &[Rollout]) -> Result<()> {
+        let mut results = Vec::new();
         for r in batch {
             if let Some(e) = &r.episode {
                 let line = EpisodeLine {
@@ -908,9 +1018,13 @@ impl Learner {
                     spl: e.spl,
                     policy_version: r.policy_version,
                 };
-                self.episode_lines.write(&line)?;
-                self.tb.episode_line(&serde_json::to_value(&line)?)?;
+                results.push(self.episode_lines.write(&line));
+                results
+                    .push(self.tb.episode_line(&serde_json::to_value(&line)?).map_err(anyhow::Error::from));
             }
+        }
+        for written in results {
+            self.metrics_written(written);
         }
         Ok(())
     }
@@ -1008,7 +1122,9 @@ impl Learner {
 
     /// Writes a checkpoint of the current state and prunes old ones; returns its path, or `None` when
     /// it was refused for a non-finite tensor (counted and logged; the previous checkpoint stays the
-    /// latest, and the run goes on: its non-finite guard stops it if it keeps diverging).
+    /// latest, and the run goes on: its non-finite guard stops it if it keeps diverging). An I/O error
+    /// (a full disk) is counted as `checkpoints_failed` and returned; the write leaves no temporary
+    /// file, the previous checkpoint stays the latest, and a periodic checkpoint's caller goes on.
     fn checkpoint(&mut self) -> Result<Option<PathBuf>> {
         let meta = Meta {
             format: checkpoint::FORMAT_VERSION,
@@ -1019,12 +1135,18 @@ impl Learner {
             lr: self.at.lr,
             counters: lock(&self.shared.counters).clone(),
             config_toml: self.run.resolved.clone(),
+            metrics: Some(checkpoint::MetricsAt {
+                updates_jsonl: self.update_lines.position(),
+                episodes_jsonl: self.episode_lines.position(),
+            }),
             checksum: 0,
         };
         let ckpt = Checkpoint::capture(self.net.model.var_store(), &self.net.opt, meta);
         match checkpoint::write(&self.run.dir, &ckpt) {
             Ok(path) => {
-                checkpoint::prune(&self.run.dir, self.run.config.learner.keep_checkpoints)?;
+                if let Err(e) = checkpoint::prune(&self.run.dir, self.run.config.learner.keep_checkpoints) {
+                    tracing::warn!("pruning old checkpoints: {e}");
+                }
                 self.last_checkpoint = Some(path.clone());
                 Ok(Some(path))
             }
@@ -1033,17 +1155,26 @@ impl Learner {
                 tracing::error!("{e}");
                 Ok(None)
             }
-            Err(e) => Err(e.into()),
+            Err(e) => {
+                lock(&self.shared.counters).checkpoints_failed += 1;
+                tracing::error!(
+                    "{e} (the previous checkpoint {:?} stays the latest; the run goes on)",
+                    self.last_checkpoint
+                );
+                Err(e.into())
+            }
         }
     }
 
     /// Ends the run: a final checkpoint, the recording closed, the link closed (local actors killed, the
-    /// last weights sent), `summary.json` written.
+    /// last weights sent), `summary.json` written. When the final checkpoint could not be written (a
+    /// full disk), the rest is done all the same and the error is returned last.
     pub fn finish(mut self) -> Result<Summary> {
         self.bar.finish_and_clear();
-        self.tb.flush()?;
+        let flushed = self.tb.flush().map_err(anyhow::Error::from);
+        self.metrics_written(flushed);
         let elapsed_s = self.clocks.started.elapsed().as_secs_f64();
-        self.checkpoint()?;
+        let final_checkpoint = self.checkpoint();
         let last_checkpoint = self.last_checkpoint.clone();
         if let Some(rec) = self.recorder.take() {
             let (batches, rollouts) = rec.finish()?;
@@ -1076,9 +1207,17 @@ impl Learner {
             failure,
         };
         let text = serde_json::to_string_pretty(&summary).context("writing the summary")?;
-        std::fs::write(run.dir.join("summary.json"), &text)
-            .with_context(|| format!("writing summary.json into {}", run.dir.display()))?;
+        let written = std::fs::write(run.dir.join("summary.json"), &text)
+            .with_context(|| format!("writing summary.json into {}", run.dir.display()));
         log_summary(&summary, &publisher);
+        final_checkpoint.with_context(|| {
+            format!(
+                "the final checkpoint was not written; the last one is {:?} (fix: free space in {}, then resume)",
+                summary.checkpoint,
+                run.dir.display()
+            )
+        })?;
+        written?;
         Ok(summary)
     }
 }

@@ -22,6 +22,11 @@ use tch::Tensor;
 /// A serial-mode learner on the tiny room (memory 4 unless `edit` says otherwise), with the actor end of
 /// its in-process link, so that tests send it rollouts of their own.
 fn learner(dir: &Path, edit: impl FnOnce(&mut Config)) -> (Learner, SerialLink) {
+    Learner::start_serial(&serial_args(dir, edit), Arc::new(AtomicBool::new(false))).unwrap()
+}
+
+/// The arguments of [`learner`]: its config written into `dir`, the run folder `dir/run`.
+fn serial_args(dir: &Path, edit: impl FnOnce(&mut Config)) -> TrainArgs {
     let mut config = Config::preset(Preset::Quick);
     config.env.dataset_dir = tiny_rooms();
     config.env.rooms = vec![TINY_ROOM.into()];
@@ -32,15 +37,14 @@ fn learner(dir: &Path, edit: impl FnOnce(&mut Config)) -> (Learner, SerialLink) 
     edit(&mut config);
     let path = dir.join("config.toml");
     std::fs::write(&path, config.to_toml()).unwrap();
-    let args = TrainArgs {
+    TrainArgs {
         config: path,
         run_dir: Some(dir.join("run")),
         max_frames: Some(10_000),
         threads: 1,
         serial: true,
         ..TrainArgs::default()
-    };
-    Learner::start_serial(&args, Arc::new(AtomicBool::new(false))).unwrap()
+    }
 }
 
 /// A wire-valid rollout of two steps (the episode goes on) for `learner`'s current weights, with `f`
@@ -327,4 +331,126 @@ fn a_dead_inbox_task_or_publisher_thread_ends_the_run() {
         let e = format!("{:#}", failed_run_is_an_error(summary).unwrap_err());
         assert!(e.contains(if part == "inbox" { "inbox" } else { "publisher" }), "{part}: {e}");
     }
+}
+
+/// Issue 13, item 7: a metrics write error (a full disk) propagated with `?` and ended the run at once,
+/// without its final checkpoint; now it is counted and the run goes on to its normal end.
+#[test]
+fn metrics_write_errors_do_not_end_the_run() {
+    tch::set_num_threads(1);
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    std::fs::create_dir_all(&run).unwrap();
+    // Every write to /dev/full fails with ENOSPC, as on a full disk.
+    for file in ["updates.jsonl", "episodes.jsonl"] {
+        std::os::unix::fs::symlink("/dev/full", run.join(file)).unwrap();
+    }
+    let (mut learner, mut link) = learner(dir.path(), |_| {});
+    let f = learner.net.feature_dim;
+    for _ in 0..3 {
+        send(&mut link, &rollout(&learner, f, 3, false));
+        assert_eq!(learner.step().unwrap(), Step::Trained);
+    }
+    let summary = learner.finish().unwrap();
+    assert_eq!(summary.updates, 3);
+    assert!(summary.checkpoint.as_ref().is_some_and(|c| c.exists()), "{summary:?}");
+    assert!(summary.counters.metrics_write_errors >= 3, "{:?}", summary.counters);
+    assert_eq!(summary_json(&run)["counters"]["metrics_write_errors"], summary.counters.metrics_write_errors);
+}
+
+/// The `update` numbers of `run`'s `updates.jsonl`; every line must parse (a torn line must be gone).
+fn update_numbers(run: &Path) -> Vec<u64> {
+    let text = std::fs::read_to_string(run.join("updates.jsonl")).unwrap();
+    text.lines()
+        .map(|l| {
+            let v: serde_json::Value =
+                serde_json::from_str(l).unwrap_or_else(|e| panic!("a bad line in updates.jsonl: {e}: {l}"));
+            v["update"].as_u64().unwrap()
+        })
+        .collect()
+}
+
+/// Issue 13, item 7: after kill -9 and `--resume`, the lines written after the last checkpoint appeared
+/// twice (the resumed run writes those updates again), and a line torn by the kill broke `plot`. The
+/// resumed learner truncates both files to the checkpoint's position.
+#[test]
+fn a_resume_after_a_kill_neither_duplicates_nor_tears_metrics_lines() {
+    tch::set_num_threads(1);
+    let dir = tempfile::tempdir().unwrap();
+    let edit = |c: &mut Config| c.learner.checkpoint_every_updates = 5;
+    let run = dir.path().join("run");
+    {
+        let (mut learner, mut link) = learner(dir.path(), edit);
+        let f = learner.net.feature_dim;
+        for _ in 0..7 {
+            send(&mut link, &rollout(&learner, f, 3, false));
+            assert_eq!(learner.step().unwrap(), Step::Trained);
+        }
+        // Killed with SIGKILL: no final checkpoint, and a line half written.
+        drop((learner, link));
+    }
+    let mut file = std::fs::OpenOptions::new().append(true).open(run.join("updates.jsonl")).unwrap();
+    std::io::Write::write_all(&mut file, b"{\"update\":8,\"fra").unwrap();
+    drop(file);
+    let args = TrainArgs { resume: true, ..serial_args(dir.path(), edit) };
+    let (mut learner, mut link) = Learner::start_serial(&args, Arc::new(AtomicBool::new(false))).unwrap();
+    assert_eq!(learner.progress().1, 5, "resumed from the checkpoint of update 5");
+    assert_eq!(update_numbers(&run), (1..=5).collect::<Vec<_>>(), "lines after the checkpoint were kept");
+    let f = learner.net.feature_dim;
+    for _ in 0..2 {
+        send(&mut link, &rollout(&learner, f, 3, false));
+        assert_eq!(learner.step().unwrap(), Step::Trained);
+    }
+    learner.finish().unwrap();
+    assert_eq!(update_numbers(&run), (1..=7).collect::<Vec<_>>());
+}
+
+/// Issue 13, item 7: nothing kept a second learner off a run folder in use (both wrote its checkpoints
+/// and metrics); now the folder is locked while a learner runs, and the second is refused naming it.
+#[test]
+fn a_second_learner_on_a_run_folder_in_use_is_refused() {
+    tch::set_num_threads(1);
+    let dir = tempfile::tempdir().unwrap();
+    let (first, _link) = learner(dir.path(), |_| {});
+    let args = serial_args(dir.path(), |_| {});
+    let e = Learner::start_serial(&args, Arc::new(AtomicBool::new(false)))
+        .err()
+        .expect("a second learner started");
+    let e = format!("{e:#}");
+    let run = dir.path().join("run").display().to_string();
+    assert!(e.contains(&run) && e.contains("another learner") && e.contains("--run-dir"), "{e}");
+    first.finish().unwrap();
+    // Once the first has ended (or died: the kernel drops its lock), the folder can be resumed.
+    let args = TrainArgs { resume: true, ..args };
+    let (again, _link) = Learner::start_serial(&args, Arc::new(AtomicBool::new(false))).unwrap();
+    again.finish().unwrap();
+}
+
+/// Issue 13, item 7: `--resume` overwrote `config.toml` and went on with whatever the config file said
+/// now; a changed config (a learning rate) is refused unless `--allow-config-change` is given.
+#[test]
+fn a_resume_with_a_changed_config_is_refused_unless_allowed() {
+    tch::set_num_threads(1);
+    let dir = tempfile::tempdir().unwrap();
+    let (first, _link) = learner(dir.path(), |_| {});
+    first.finish().unwrap();
+    let changed = TrainArgs { resume: true, ..serial_args(dir.path(), |c| c.optim.lr = 1e-3) };
+    let e = Learner::start_serial(&changed, Arc::new(AtomicBool::new(false))).err().expect("resumed");
+    let e = format!("{e:#}");
+    assert!(e.contains("optim.lr") && e.contains("--allow-config-change"), "{e}");
+    let run = dir.path().join("run");
+    assert!(std::fs::read_to_string(run.join("config.toml")).unwrap().contains("lr = 0.0002"));
+    // The same config resumes; a changed one does when asked for, and becomes the run's config.
+    let same = TrainArgs { resume: true, ..serial_args(dir.path(), |_| {}) };
+    Learner::start_serial(&same, Arc::new(AtomicBool::new(false))).unwrap().0.finish().unwrap();
+    // (`serial_args` rewrites the one config file: the changed one again.)
+    let allowed = TrainArgs {
+        resume: true,
+        allow_config_change: true,
+        ..serial_args(dir.path(), |c| c.optim.lr = 1e-3)
+    };
+    let (resumed, _link) = Learner::start_serial(&allowed, Arc::new(AtomicBool::new(false))).unwrap();
+    assert_eq!(resumed.config().optim.lr, 1e-3);
+    resumed.finish().unwrap();
+    assert!(std::fs::read_to_string(run.join("config.toml")).unwrap().contains("lr = 0.001"));
 }
