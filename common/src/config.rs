@@ -274,6 +274,10 @@ pub struct LearnerConfig {
     /// Flow control: when this many accepted rollouts wait in the learner's queue, its heartbeat asks the
     /// actors to pause until half of them are trained on (`docs/protocol.md`); 0 turns it off.
     pub max_backlog_rollouts: usize,
+    /// Hard cap on the learner's queue of accepted rollouts: past it the oldest is dropped (counted as
+    /// `dropped_overflow`), so that memory stays bounded even when actors ignore the pause (old builds,
+    /// hostile senders). At least `max_backlog_rollouts`.
+    pub max_queue_rollouts: usize,
     /// Number format of the update's forward and backward: "f32" or "bf16" (bf16 matrix products on
     /// f32 master weights, whose gradients and RMSprop state stay f32; 1.8x faster for OMT-32's
     /// 16-rollout update on an AMX CPU, `docs/training.md`). f32 until a learning check shows bf16
@@ -299,6 +303,7 @@ impl Default for LearnerConfig {
             keep_checkpoints: 2,
             device: "auto".into(),
             max_backlog_rollouts: 64,
+            max_queue_rollouts: 256,
             heartbeat_interval_ms: 100,
             max_nonfinite_updates: 10,
             precision: model::Precision::F32,
@@ -723,6 +728,13 @@ impl Config {
         let l = &self.learner;
         if l.batch_max_rollouts == 0 {
             return bad("learner.batch_max_rollouts", "0".into(), "use at least 1");
+        }
+        if l.max_queue_rollouts == 0 || l.max_queue_rollouts < l.max_backlog_rollouts {
+            return bad(
+                "learner.max_queue_rollouts",
+                l.max_queue_rollouts.to_string(),
+                "use at least 1 and at least learner.max_backlog_rollouts (default: 256)",
+            );
         }
         if l.checkpoint_every_updates == 0 {
             return bad("learner.checkpoint_every_updates", "0".into(), "use at least 1");

@@ -1,7 +1,9 @@
 //! The learner's counters, and the one gate every received rollout passes: decode, validate (sizes,
 //! finite values within the wire's bounds), check that it fits the model, check the policy lag. Each
 //! payload ends in exactly one counter, so nothing is dropped silently:
-//! `received = accepted + sum(rejected) + dropped_stale + dropped_future`. The counters also hold the
+//! `received = accepted + sum(rejected) + dropped_stale + dropped_future`, and after the gate
+//! `accepted = trained + skipped_rollouts + dropped_in_queue + dropped_overflow + abandoned + queued`
+//! ([`Counters::identity`], stated in `summary.json`). The counters also hold the
 //! update loop's failure counts (`skipped_nonfinite`, `checkpoints_refused`), so that `summary.json`,
 //! every `updates.jsonl` line and every checkpoint carry them.
 
@@ -48,6 +50,26 @@ pub struct Counters {
     /// (an I/O error: a full disk); the run goes on without them.
     #[serde(default)]
     pub metrics_write_errors: u64,
+    /// Accepted rollouts that went into an applied update (or were consumed under `--consume-only`).
+    #[serde(default)]
+    pub trained: u64,
+    /// Accepted rollouts of updates skipped for a non-finite loss or gradient norm.
+    #[serde(default)]
+    pub skipped_rollouts: u64,
+    /// Accepted rollouts that aged past `a3c.max_policy_lag` while queued (the actors outpace the
+    /// learner), dropped there.
+    #[serde(default)]
+    pub dropped_in_queue: u64,
+    /// Accepted rollouts dropped, oldest first, because the queue was at `learner.max_queue_rollouts`.
+    #[serde(default)]
+    pub dropped_overflow: u64,
+    /// Accepted rollouts still queued when an invocation ended (or died after the checkpoint it was
+    /// resumed from), never trained on.
+    #[serde(default)]
+    pub abandoned: u64,
+    /// Accepted rollouts queued when these counters were taken.
+    #[serde(default)]
+    pub queued: u64,
 }
 
 impl Default for Counters {
@@ -66,6 +88,12 @@ impl Default for Counters {
             checkpoints_refused: 0,
             checkpoints_failed: 0,
             metrics_write_errors: 0,
+            trained: 0,
+            skipped_rollouts: 0,
+            dropped_in_queue: 0,
+            dropped_overflow: 0,
+            abandoned: 0,
+            queued: 0,
         }
     }
 }
@@ -140,9 +168,54 @@ impl Counters {
         }
     }
 
-    /// Whether every received payload is in exactly one outcome counter.
+    /// Whether every received payload is in exactly one outcome counter of the gate.
     pub fn balanced(&self) -> bool {
         self.received == self.accepted + self.rejected_total() + self.dropped_stale + self.dropped_future
+    }
+
+    /// Accepted rollouts accounted for after the gate: trained, in skipped updates, dropped in the queue
+    /// (lag or overflow), abandoned, or still queued.
+    pub fn after_the_gate(&self) -> u64 {
+        self.trained
+            + self.skipped_rollouts
+            + self.dropped_in_queue
+            + self.dropped_overflow
+            + self.abandoned
+            + self.queued
+    }
+
+    /// Whether every received payload is in exactly one counter end to end: the gate's identity, and
+    /// every accepted rollout after it ([`Counters::after_the_gate`]).
+    pub fn balanced_end_to_end(&self) -> bool {
+        self.balanced() && self.accepted == self.after_the_gate()
+    }
+
+    /// The end-to-end identity with these counters' numbers, for `summary.json` and the log.
+    pub fn identity(&self) -> String {
+        format!(
+            "received {} = accepted {} + rejected {} + dropped_stale {} + dropped_future {}; accepted {} = trained {} \
+             + skipped_rollouts {} + dropped_in_queue {} + dropped_overflow {} + abandoned {} + queued {}",
+            self.received,
+            self.accepted,
+            self.rejected_total(),
+            self.dropped_stale,
+            self.dropped_future,
+            self.accepted,
+            self.trained,
+            self.skipped_rollouts,
+            self.dropped_in_queue,
+            self.dropped_overflow,
+            self.abandoned,
+            self.queued
+        )
+    }
+
+    /// The counters a resumed run continues from: rollouts queued when the checkpoint was taken were lost
+    /// with the learner that held them, so they count as abandoned.
+    pub fn resumed(mut self) -> Counters {
+        self.abandoned += self.queued;
+        self.queued = 0;
+        self.with_every_label()
     }
 }
 

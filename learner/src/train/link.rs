@@ -20,6 +20,7 @@ use omt_actor::link::SerialPeer;
 use omt_common::config::Config;
 use omt_common::wire::{keys, Codec, Kind, ModelFit, Rollout, Sender, Stats, Weights};
 use zenoh::pubsub::Publisher;
+use zenoh::qos::{CongestionControl, Priority};
 
 use crate::train::accounting::{judge, Counters, Verdict};
 use crate::train::broadcast::{BackgroundPublisher, Broadcaster, PublisherStats};
@@ -49,6 +50,8 @@ pub(crate) struct Shared {
     epoch: u64,
     /// What a rollout must be to fit the model being trained.
     fit: ModelFit,
+    /// Most rollouts queued (`learner.max_queue_rollouts`); past it the oldest is dropped.
+    max_queue: usize,
     started: Instant,
 }
 
@@ -59,7 +62,7 @@ impl Shared {
         counters: Counters,
         (epoch, version): (u64, u64),
         frames: u64,
-        max_backlog: usize,
+        (max_backlog, max_queue): (usize, usize),
         fit: ModelFit,
     ) -> Shared {
         Shared {
@@ -71,8 +74,26 @@ impl Shared {
             flow: FlowControl::new(max_backlog),
             epoch,
             fit,
+            max_queue: max_queue.max(1),
             started: Instant::now(),
         }
+    }
+
+    /// The counters now, with the queue's length (taken under the same locks as the queue changes, so
+    /// the end-to-end identity holds in every snapshot).
+    pub(crate) fn snapshot(&self) -> Counters {
+        let c = lock(&self.counters);
+        let mut out = c.clone();
+        out.queued = lock(&self.queue).len() as u64;
+        out
+    }
+
+    /// Counts the rollouts still queued as abandoned and empties the queue (the end of an invocation).
+    pub(crate) fn abandon_queue(&self) {
+        let mut c = lock(&self.counters);
+        let mut q = lock(&self.queue);
+        c.abandoned += q.len() as u64;
+        q.clear();
     }
 
     /// The learner's heartbeat now, with the flow-control flag.
@@ -102,13 +123,21 @@ impl Shared {
         let current = (self.epoch, self.version.load(Ordering::SeqCst));
         // Decoded outside the counters' lock: the loop reads them for every update line.
         let verdict = judge(codec, &payload, current, max_lag, &self.fit);
-        lock(&self.counters).count(&verdict);
+        // Counters, then queue: the order every user of both locks takes (see `snapshot`).
+        let mut c = lock(&self.counters);
+        c.count(&verdict);
         let Verdict::Accepted(r) = verdict else { return false };
         let backlog = {
             let mut q = lock(&self.queue);
             q.push_back((*r, recording.then_some(payload)));
+            // The hard cap: actors that ignore the pause cannot grow the queue past it.
+            while q.len() > self.max_queue {
+                q.pop_front();
+                c.dropped_overflow += 1;
+            }
             q.len()
         };
+        drop(c);
         self.ready.notify_one();
         self.flow.observe(backlog).is_some()
     }
@@ -155,9 +184,17 @@ impl ZenohLink {
         let broadcaster = rt.block_on(Broadcaster::declare(&session, codec.clone()))?;
         let inbox = rt.block_on(RolloutInbox::declare(&session, &run_id, 1024))?;
         let stats_key = keys::stats(&run_id);
+        // Heartbeats carry the pause: `Block` so that congestion cannot drop one, on a priority above the
+        // weights' (Zenoh queues each priority apart) so that a multi-megabyte broadcast does not delay it.
         let stats_pub = Arc::new(
-            rt.block_on(session.declare_publisher(stats_key.clone()).into_future())
-                .map_err(|e| anyhow::anyhow!("declaring the publisher of {stats_key}: {e}"))?,
+            rt.block_on(
+                session
+                    .declare_publisher(stats_key.clone())
+                    .congestion_control(CongestionControl::Block)
+                    .priority(Priority::InteractiveHigh)
+                    .into_future(),
+            )
+            .map_err(|e| anyhow::anyhow!("declaring the publisher of {stats_key}: {e}"))?,
         );
         let drain = {
             let shared = shared.clone();

@@ -125,7 +125,8 @@ pub struct Summary {
     pub fps: f64,
     /// Updates per second of this invocation.
     pub updates_per_s: f64,
-    /// Accepted rollouts dropped from the queue because they aged past the policy-lag limit there.
+    /// Accepted rollouts dropped from the queue because they aged past the policy-lag limit there (the
+    /// run's, as `counters.dropped_in_queue`).
     pub dropped_in_queue: u64,
     /// Local actor restarts after a crash.
     pub actor_restarts: u64,
@@ -148,6 +149,20 @@ pub struct Summary {
     /// What failed, when the run ended for a failure (`link_failed`).
     #[serde(default)]
     pub failure: Option<String>,
+    /// The end-to-end accounting identity of the counters, and whether it holds.
+    #[serde(default)]
+    pub accounting: Accounting,
+}
+
+/// Every received payload in exactly one counter, end to end ([`Counters::identity`]).
+#[derive(Clone, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Accounting {
+    /// Whether both equalities of the identity hold.
+    pub balanced: bool,
+    /// The identity with the run's numbers: `received = accepted + rejected + dropped_stale +
+    /// dropped_future; accepted = trained + skipped_rollouts + dropped_in_queue + dropped_overflow +
+    /// abandoned + queued`.
+    pub identity: String,
 }
 
 /// Where the update loop's wall time went, in seconds since this invocation started: waiting for
@@ -498,7 +513,11 @@ fn config_changes(old: &str, new: &str) -> Result<Vec<String>> {
             }
         }
     }
-    let old: toml::Table = toml::from_str(old).context("reading the config the run was trained with")?;
+    // Through `Config` first, so that a field added since the checkpoint was written (absent there) is
+    // compared at its default, not reported as a change.
+    let old = Config::from_toml(old, Path::new("the checkpoint's config"))
+        .map_or_else(|_| old.to_owned(), |c| c.to_toml());
+    let old: toml::Table = toml::from_str(&old).context("reading the config the run was trained with")?;
     let new: toml::Table = toml::from_str(new).context("reading the resolved config")?;
     let (mut a, mut b) = Default::default();
     flatten(&old, "", &mut a);
@@ -562,7 +581,7 @@ fn open_trainee(run: &Run) -> Result<(Trainee, Progress, Counters, u64)> {
         frames = ckpt.meta.frames;
         updates = ckpt.meta.updates;
         version = ckpt.meta.weights_version;
-        counters = ckpt.meta.counters.clone().with_every_label();
+        counters = ckpt.meta.counters.clone().resumed();
         resumed_epoch = ckpt.meta.epoch;
         tracing::info!("resumed from {}: {frames} frames, {updates} updates", path.display());
     }
@@ -618,9 +637,8 @@ fn setup(args: &TrainArgs) -> Result<Setup> {
     let limits = Limits::of_run(&sizes, run.config.zenoh.max_message_bytes)
         .map_err(|e| anyhow::anyhow!("the wire limits of run {}: {e}", run.id))?;
     let codec = Codec::new(&run.id, limits).map_err(anyhow::Error::msg)?;
-    let backlog = run.config.learner.max_backlog_rollouts;
-    let shared =
-        Arc::new(Shared::new(counters, (run.epoch, at.version), at.frames, backlog, model_fit(&net)));
+    let queue = (run.config.learner.max_backlog_rollouts, run.config.learner.max_queue_rollouts);
+    let shared = Arc::new(Shared::new(counters, (run.epoch, at.version), at.frames, queue, model_fit(&net)));
     let recorder = args
         .record_rollouts
         .as_deref()
@@ -662,7 +680,6 @@ pub struct Learner {
     seen: HashMap<u32, Instant>,
     /// Bytes of one weights version.
     weight_bytes: usize,
-    dropped_in_queue: u64,
     /// Updates skipped in a row for a non-finite loss or gradient norm.
     nonfinite_in_row: u64,
     /// Why the loop stopped, once it has.
@@ -769,7 +786,6 @@ impl Learner {
             times: LoopTimes::default(),
             seen: HashMap::new(),
             weight_bytes,
-            dropped_in_queue: 0,
             nonfinite_in_row: 0,
             stopped: None,
             failure: None,
@@ -894,17 +910,24 @@ impl Learner {
     fn take_batch(&mut self) -> (Vec<Queued>, bool) {
         self.link.collect(&self.shared);
         let shared = self.shared.clone();
-        let mut q = lock(&shared.queue);
         let patience = self.link.patience();
-        if q.is_empty() && !patience.is_zero() {
-            q = shared.ready.wait_timeout(q, patience).map(|(g, _)| g).unwrap_or_else(|p| p.into_inner().0);
+        {
+            let q = lock(&shared.queue);
+            if q.is_empty() && !patience.is_zero() {
+                drop(shared.ready.wait_timeout(q, patience).unwrap_or_else(|p| p.into_inner()));
+            }
         }
+        // Counters, then queue (the order of `Shared::admit`), so that a snapshot of the counters always
+        // balances: a rollout is in the queue or in exactly one counter.
+        let mut c = lock(&shared.counters);
+        let mut q = lock(&shared.queue);
         // Rollouts that aged past the lag limit while queued (the actors outpace the learner) are
         // dropped here and counted, so the queue stays bounded by what the lag limit allows.
         let (version, max_lag) = (self.at.version, self.run.config.a3c.max_policy_lag);
         let before = q.len();
         q.retain(|(r, _)| version.saturating_sub(r.policy_version) <= max_lag);
-        self.dropped_in_queue += (before - q.len()) as u64;
+        c.dropped_in_queue += (before - q.len()) as u64;
+        drop(c);
         // Newest first: when the actors outpace the learner, the freshest rollouts (least policy
         // lag, closest to the reference's on-policy A3C) are trained on and the oldest age out.
         let n = q.len().min(self.run.config.learner.batch_max_rollouts);
@@ -944,15 +967,19 @@ impl Learner {
         let c = &self.run.config;
         self.at.lr = learning_rate(c.optim.lr, self.at.frames, c.a3c.total_frames, c.optim.lr_decay);
         self.times.write += lap(&mut self.clocks.mark);
-        let Learned::Applied(stats) = self.learn(batch)? else { return Ok(Step::Skipped) };
+        let Learned::Applied(stats) = self.learn(batch)? else {
+            lock(&self.shared.counters).skipped_rollouts += batch.len() as u64;
+            return Ok(Step::Skipped);
+        };
         self.at.frames += facts.steps as u64;
         self.shared.frames.store(self.at.frames, Ordering::SeqCst);
         self.at.updates += 1;
-        let counters = {
+        {
             let mut c = lock(&self.shared.counters);
             c.updates = self.at.updates;
-            c.clone()
-        };
+            c.trained += batch.len() as u64;
+        }
+        let counters = self.shared.snapshot();
         if self.clocks.last_publish.elapsed() >= interval {
             self.at.version += 1;
             self.publish()?;
@@ -1094,7 +1121,7 @@ impl Learner {
             actor_version_max: facts.actor_version_max,
             weights_version: self.at.version,
             queued: lock(&self.shared.queue).len(),
-            dropped_in_queue: self.dropped_in_queue,
+            dropped_in_queue: counters.dropped_in_queue,
             counters,
             loop_s: self.times,
             actors_active: self.seen.len(),
@@ -1133,7 +1160,7 @@ impl Learner {
             weights_version: self.at.version,
             epoch: self.run.epoch,
             lr: self.at.lr,
-            counters: lock(&self.shared.counters).clone(),
+            counters: self.shared.snapshot(),
             config_toml: self.run.resolved.clone(),
             metrics: Some(checkpoint::MetricsAt {
                 updates_jsonl: self.update_lines.position(),
@@ -1181,9 +1208,16 @@ impl Learner {
             let path = self.run.args.record_rollouts.as_deref().unwrap_or(Path::new("?"));
             tracing::info!("recorded {batches} batches ({rollouts} rollouts) into {}", path.display());
         }
-        let Learner { run, at, link, shared, times, dropped_in_queue, stopped, failure, .. } = self;
+        let Learner { run, at, link, shared, times, stopped, failure, .. } = self;
         let (publisher, actor_restarts) = link.close();
-        let counters = lock(&shared.counters).clone();
+        // Nothing is admitted any more: what is still queued is never trained on.
+        shared.abandon_queue();
+        let counters = shared.snapshot();
+        let accounting =
+            Accounting { balanced: counters.balanced_end_to_end(), identity: counters.identity() };
+        if !accounting.balanced {
+            tracing::error!("the accounting does not balance (a bug): {}", accounting.identity);
+        }
         let summary = Summary {
             run_dir: run.dir.clone(),
             run_id: run.id,
@@ -1196,7 +1230,7 @@ impl Learner {
             elapsed_s,
             fps: (at.frames - at.start_frames) as f64 / elapsed_s.max(1e-9),
             updates_per_s: (at.updates - at.start_updates) as f64 / elapsed_s.max(1e-9),
-            dropped_in_queue,
+            dropped_in_queue: counters.dropped_in_queue,
             actor_restarts,
             checkpoint: last_checkpoint,
             counters,
@@ -1205,6 +1239,7 @@ impl Learner {
             weights_superseded: publisher.superseded,
             stop_reason: stopped,
             failure,
+            accounting,
         };
         let text = serde_json::to_string_pretty(&summary).context("writing the summary")?;
         let written = std::fs::write(run.dir.join("summary.json"), &text)

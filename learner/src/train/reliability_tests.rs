@@ -454,3 +454,73 @@ fn a_resume_with_a_changed_config_is_refused_unless_allowed() {
     resumed.finish().unwrap();
     assert!(std::fs::read_to_string(run.join("config.toml")).unwrap().contains("lr = 0.001"));
 }
+
+/// Issue 13, item 8: the learner's queue had no bound of its own: actors that ignore the pause (an old
+/// build, a hostile sender) grew it without limit. Past `learner.max_queue_rollouts` the oldest rollout
+/// is dropped and counted (`dropped_overflow`).
+#[test]
+fn the_queue_has_a_hard_cap_that_drops_the_oldest() {
+    tch::set_num_threads(1);
+    let dir = tempfile::tempdir().unwrap();
+    let (learner, _link) = learner(dir.path(), |_| {});
+    let cap = learner.run.config.learner.max_queue_rollouts;
+    assert_eq!(cap, 256, "the default");
+    let f = learner.net.feature_dim;
+    let codec = gate_codec(&learner);
+    for env in 0..cap as u32 + 44 {
+        let r = Rollout { env, ..rollout(&learner, f, 3, false) };
+        learner.shared.admit(&codec, codec.encode(&r).unwrap(), 20, false);
+    }
+    let queue = lock(&learner.shared.queue);
+    assert_eq!(queue.len(), cap, "the queue grew past its cap");
+    assert_eq!(queue.front().map(|(r, _)| r.env), Some(44), "the oldest are dropped");
+    drop(queue);
+    let c = lock(&learner.shared.counters).clone();
+    assert_eq!((c.accepted, c.dropped_overflow), (cap as u64 + 44, 44), "{c:?}");
+    learner.finish().unwrap();
+}
+
+/// Issue 13, item 8: the accounting covered the gate only. `summary.json` now states the end-to-end
+/// identity, and it holds after garbage, stale rollouts, an overflowing queue, a lag drop in the queue
+/// and rollouts left queued at the end.
+#[test]
+fn summary_json_states_the_end_to_end_accounting_identity() {
+    tch::set_num_threads(1);
+    let dir = tempfile::tempdir().unwrap();
+    let (mut learner, mut link) = learner(dir.path(), |c| {
+        c.learner.max_queue_rollouts = 6;
+        c.learner.max_backlog_rollouts = 4;
+        c.learner.batch_max_rollouts = 2;
+        c.a3c.max_policy_lag = 1;
+    });
+    let f = learner.net.feature_dim;
+    let codec = gate_codec(&learner);
+    learner.shared.admit(&codec, b"garbage".to_vec(), 20, false);
+    let stale = Rollout { policy_epoch: learner.run.epoch + 5, ..rollout(&learner, f, 3, false) };
+    learner.shared.admit(&codec, codec.encode(&stale).unwrap(), 20, false);
+    for _ in 0..8 {
+        send(&mut link, &rollout(&learner, f, 3, false));
+    }
+    // 8 sent into a queue of 6: 2 overflow; one update trains 2; its new version (lag 1) keeps the rest.
+    assert_eq!(learner.step().unwrap(), Step::Trained);
+    // Two more updates (each takes the newest 2 of the queue): the version moves on by 2, so the 3
+    // rollouts of version 0 still queued age past the lag limit in the queue.
+    for _ in 0..2 {
+        send(&mut link, &rollout(&learner, f, 3, false));
+        assert_eq!(learner.step().unwrap(), Step::Trained);
+    }
+    send(&mut link, &rollout(&learner, f, 3, false));
+    learner.link.collect(&learner.shared);
+    let run_dir = learner.run_dir().to_owned();
+    learner.finish().unwrap();
+    let s = summary_json(&run_dir);
+    let a = &s["accounting"];
+    assert_eq!(a["balanced"], true, "{s}");
+    let c = &s["counters"];
+    let n = |k: &str| c[k].as_u64().unwrap_or_else(|| panic!("no counter {k}: {s}"));
+    assert_eq!((n("received"), n("accepted"), n("dropped_stale")), (13, 11, 1), "{s}");
+    assert_eq!((n("trained"), n("dropped_overflow"), n("abandoned")), (5, 2, 1), "{s}");
+    assert_eq!(n("dropped_in_queue"), 3, "{s}");
+    let identity = a["identity"].as_str().unwrap();
+    assert!(identity.contains("received 13 = accepted 11 + rejected 1"), "{identity}");
+}
