@@ -5,6 +5,9 @@
 //! checkpoint, leave no temporary file, write `summary.json`, and exit with an error that says the final
 //! checkpoint was not written.
 
+// An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
+#![allow(clippy::unwrap_used)]
+
 use std::process::{Command, Stdio};
 
 use omt_tests::process::{lines, summary, tiny_config};

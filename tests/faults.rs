@@ -18,6 +18,9 @@
 //! acting (neither frozen by the forged weights nor paused by the forged heartbeats). Every wait is under
 //! a timeout; every process is killed if the test fails.
 
+// An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
+#![allow(clippy::unwrap_used)]
+
 use std::future::IntoFuture;
 use std::path::Path;
 use std::sync::{Arc, Mutex};
@@ -25,7 +28,7 @@ use std::time::Duration;
 
 use omt_common::config::ZenohConfig;
 use omt_common::wire::{
-    keys, Codec, Floats, Limits, NamedTensor, Precision, Rollout, Sender, Stats, Weights,
+    keys, Codec, Floats, Limits, NamedTensor, Rollout, Sender, Stats, StoredPrecision, Weights,
 };
 use omt_tests::process::{
     alive, children_named, free_port, signal, spawn, summary, tiny_config, wait_exit, wait_until, Children,
@@ -84,7 +87,7 @@ fn hostile_payloads(real: &[u8]) -> (Vec<Vec<u8>>, Vec<(&'static str, u64)>) {
     let frames = rollout.features.len() / f;
     let wider = Rollout {
         feature_dim: f as u32 + 1,
-        features: Floats::from_f32(&vec![0.5; frames * (f + 1)], Precision::F16),
+        features: Floats::from_f32(&vec![0.5; frames * (f + 1)], StoredPrecision::F16),
         ..rollout.clone()
     };
     let wider = codec.encode(&wider).unwrap();

@@ -257,8 +257,8 @@ fn rollouts_longer_than_max_t_are_rejected_and_counted() {
         terminated: vec![false; n],
         truncated: vec![false; n],
     };
-    long.features = Floats::from_f32(&vec![0.25; (3 + n + 1) * f], Precision::F32);
-    long.grids = Floats::from_f32(&vec![0.5; (3 + n + 1) * GRID_CELLS], Precision::F32);
+    long.features = Floats::from_f32(&vec![0.25; (3 + n + 1) * f], StoredPrecision::F32);
+    long.grids = Floats::from_f32(&vec![0.5; (3 + n + 1) * GRID_CELLS], StoredPrecision::F32);
     assert!(n > max_t);
     learner.shared.admit(&gate_codec(&learner), hostile(&learner, &long), 20, false);
     send(&mut link, &rollout(&learner, f, 3, false));
@@ -280,7 +280,7 @@ fn a_rollout_payload_beyond_the_run_s_largest_rollout_is_too_large() {
     let f = learner.net.feature_dim;
     let mut big = rollout(&learner, f, 3, false);
     // 16 MB of features: far above any rollout of this run (memory 4, 5 steps), far below 256 MiB.
-    big.features = Floats::from_f32(&vec![0.25; 4 << 20], Precision::F32);
+    big.features = Floats::from_f32(&vec![0.25; 4 << 20], StoredPrecision::F32);
     learner.shared.admit(&gate_codec(&learner), hostile(&learner, &big), 20, false);
     let c = lock(&learner.shared.counters).clone();
     assert_eq!((c.received, c.rejected["too_large"]), (1, 1), "{c:?}");
