@@ -8,9 +8,9 @@
 // An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
 #![allow(clippy::unwrap_used)]
 
-use std::process::{Command, Stdio};
+use std::process::Command;
 
-use omt_tests::process::{lines, summary, tiny_config};
+use omt_tests::process::{lines, output_within, summary, tiny_config};
 
 #[test]
 fn a_full_disk_fails_the_checkpoints_but_not_the_run() {
@@ -22,17 +22,16 @@ fn a_full_disk_fails_the_checkpoints_but_not_the_run() {
     std::fs::create_dir_all(&run).unwrap();
     let learner = omt_tests::bin("omt-learner");
     // bash counts `ulimit -f` in KiB: files up to 1 MiB, far below one checkpoint.
-    let out = Command::new("bash")
+    let mut limited = Command::new("bash");
+    limited
         .args(["-c", "trap '' XFSZ; ulimit -f 1024; exec \"$@\"", "limited"])
         .arg(&learner)
         .args(["train", "--serial", "--max-frames", "300", "--threads", "1", "--config"])
         .arg(&config)
         .arg("--run-dir")
         .arg(&run)
-        .env("RUST_LOG", "info")
-        .stdin(Stdio::null())
-        .output()
-        .unwrap();
+        .env("RUST_LOG", "info");
+    let out = output_within(&mut limited, 300, "omt-learner train under ulimit -f");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "a run without its final checkpoint must fail:\n{stderr}");
     assert!(stderr.contains("final checkpoint was not written"), "{stderr}");

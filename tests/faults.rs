@@ -31,8 +31,7 @@ use omt_common::wire::{
     keys, Codec, Floats, Limits, NamedTensor, Rollout, Sender, Stats, StoredPrecision, Weights,
 };
 use omt_tests::process::{
-    alive, children_named, free_port, signal, spawn, summary, tiny_config, wait_exit, wait_until, Children,
-    Strays,
+    alive, children_named, free_port, signal, spawn, summary, tiny_config, wait_until, Children, Strays,
 };
 use zenoh::qos::CongestionControl;
 
@@ -235,8 +234,7 @@ fn a_run_survives_kills_a_full_disk_and_hostile_payloads() {
 
     // 2. kill -9 of the learner: its local actor goes with it, the standalone one stays.
     signal(learner, "KILL");
-    wait_exit(kids.get("learner"), 10, "learner exit after SIGKILL");
-    kids.take("learner").wait().unwrap();
+    kids.wait_exit("learner", 10, "learner exit after SIGKILL");
     wait_until(5, "the killed learner's local actor gone", || (!alive(restarted)).then_some(()));
     assert!(alive(kids.get("actor1").id()), "the standalone actor died with the learner");
     let last = checkpoints(&run).pop().expect("a checkpoint before the kill");
@@ -291,9 +289,8 @@ fn a_run_survives_kills_a_full_disk_and_hostile_payloads() {
         (on && acting).then_some(())
     });
     signal(learner, "TERM");
-    let status = wait_exit(kids.get("learner"), 60, "resumed learner exit after SIGTERM");
+    let status = kids.wait_exit("learner", 60, "resumed learner exit after SIGTERM");
     assert!(status.success(), "the resumed learner failed: {status}");
-    kids.take("learner").wait().unwrap();
 
     let s = summary(&run);
     assert_eq!(s["epoch"].as_u64(), Some(epoch2), "{s}");
@@ -318,9 +315,8 @@ fn a_run_survives_kills_a_full_disk_and_hostile_payloads() {
     assert_eq!(last.meta.updates, s["updates"].as_u64().unwrap());
 
     signal(kids.get("actor1").id(), "TERM");
-    let status = wait_exit(kids.get("actor1"), 30, "standalone actor exit after SIGTERM");
+    let status = kids.wait_exit("actor1", 30, "standalone actor exit after SIGTERM");
     assert!(status.success(), "the standalone actor failed: {status}");
-    kids.take("actor1").wait().unwrap();
     let log = std::fs::read_to_string(tmp.path().join("actor1.log")).unwrap();
     let rejected_weights: u64 = log
         .split(" weight payloads rejected")

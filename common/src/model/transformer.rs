@@ -73,34 +73,48 @@ impl MultiheadAttention {
         train: bool,
         need_weights: bool,
     ) -> (Tensor, Option<Tensor>) {
-        let d = self.d_model;
         let (b, lq) = (query.size()[0], query.size()[1]);
-        let head_dim = d / self.heads;
         if matches!(source, Source::Query) && lq == 1 && !need_weights {
-            // One token attends to itself with weight softmax([x]) = 1 exactly, so the output is
-            // its value projection: Q and K are not needed. Dropout of that weight, per head, is
-            // kept.
-            let v = linear_with(
-                query,
-                &self.in_proj_weight.narrow(0, 2 * d, d),
-                Some(&self.in_proj_bias.narrow(0, 2 * d, d)),
-            );
-            let v = if train && self.dropout > 0.0 {
-                let keep =
-                    dropout(&Tensor::ones([b, 1, self.heads, 1], (v.kind(), v.device())), self.dropout, true);
-                (v.view([b, 1, self.heads, head_dim]) * keep).view([b, 1, d])
-            } else {
-                v
-            };
-            return (linear(&self.out_proj, &v), None);
+            return (linear(&self.out_proj, &self.lone_token_value(query, train)), None);
         }
-        let (q, k, v, lk) = match source {
+        let (q, k, v, lk) = self.project(query, source);
+        let head_dim = self.d_model / self.heads;
+        let split = |x: Tensor, l: i64| x.view([b, l, self.heads, head_dim]).transpose(1, 2);
+        let (q, k, v) = (split(q, lq), split(k, lk), split(v, lk));
+        let (out, averaged) = self.attend(&q, &k, &v, pad, train, need_weights);
+        let out = out.transpose(1, 2).reshape([b, lq, self.d_model]);
+        (linear(&self.out_proj, &out), averaged)
+    }
+
+    /// Self-attention of one token: it attends to itself with weight softmax([x]) = 1 exactly, so the
+    /// output (before `out_proj`) is its value projection: Q and K are not needed. Dropout of that
+    /// weight, per head, is kept.
+    fn lone_token_value(&self, query: &Tensor, train: bool) -> Tensor {
+        let d = self.d_model;
+        let b = query.size()[0];
+        let v = linear_with(
+            query,
+            &self.in_proj_weight.narrow(0, 2 * d, d),
+            Some(&self.in_proj_bias.narrow(0, 2 * d, d)),
+        );
+        if !(train && self.dropout > 0.0) {
+            return v;
+        }
+        let keep = dropout(&Tensor::ones([b, 1, self.heads, 1], (v.kind(), v.device())), self.dropout, true);
+        (v.view([b, 1, self.heads, d / self.heads]) * keep).view([b, 1, d])
+    }
+
+    /// The projections `(q [B, Lq, D], k [B, Lk, D], v [B, Lk, D], Lk)` of `query` over `source`.
+    fn project(&self, query: &Tensor, source: Source) -> (Tensor, Tensor, Tensor, i64) {
+        let d = self.d_model;
+        match source {
             Source::Query | Source::Packed(_) => {
                 let qkv = match source {
                     Source::Packed(qkv) => qkv.shallow_clone(),
                     _ => linear_with(query, &self.in_proj_weight, Some(&self.in_proj_bias)),
                 };
                 let parts = qkv.chunk(3, -1);
+                let lq = query.size()[1];
                 (parts[0].shallow_clone(), parts[1].shallow_clone(), parts[2].shallow_clone(), lq)
             }
             Source::Memory(memory) => {
@@ -117,36 +131,45 @@ impl MultiheadAttention {
                 let parts = kv.chunk(2, -1);
                 (q, parts[0].shallow_clone(), parts[1].shallow_clone(), memory.size()[1])
             }
-        };
-        let split = |x: Tensor, l: i64| x.view([b, l, self.heads, head_dim]).transpose(1, 2);
-        let (q, k, v) = (split(q, lq), split(k, lk), split(v, lk));
+        }
+    }
+
+    /// softmax(q k^T / sqrt(d_head) + pad) v over heads `q, k, v [B, heads, L, d_head]`, with dropout
+    /// on the weights when training; and the weights averaged over heads if `need_weights`.
+    fn attend(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        pad: Option<&Tensor>,
+        train: bool,
+        need_weights: bool,
+    ) -> (Tensor, Option<Tensor>) {
         // The explicit softmax for the weights, and for bf16 with gradients: libtorch's fused kernel
         // in bf16 is slower than f32 in its backward on this CPU and draws its dropout in bf16
         // (measured 48 vs 13 ms for 96 windows of 32 slots, 1 thread); acting in bf16 keeps it.
         let explicit = need_weights || (q.kind() != Kind::Float && q.requires_grad());
-        let kind = q.kind();
-        let (out, averaged) = if explicit {
-            // The two attention products in f32: their shapes ([B, heads, L, 60] with B and L
-            // changing from batch to batch) are too small for bf16 to gain, and oneDNN compiles a
-            // bf16 kernel for every new shape (`precision::linear_with`); MKL's f32 has no such cost.
-            let (q, k, v) = (to(&q, Kind::Float), to(&k, Kind::Float), to(&v, Kind::Float));
-            let scores = (q * (1.0 / (head_dim as f64).sqrt())).matmul(&k.transpose(-2, -1));
-            let scores = match pad {
-                Some(pad) => scores + pad,
-                None => scores,
-            };
-            // The softmax in f32 whatever the kind of the scores (a no-op cast in f32).
-            let weights = scores.softmax(-1, Kind::Float);
-            let averaged = need_weights.then(|| weights.mean_dim(1, false, Kind::Float));
-            (to(&dropout(&weights, self.dropout, train).matmul(&v), kind), averaged)
-        } else {
-            // libtorch's fused kernel: the same softmax(q k^T / sqrt(d_head) + pad) v, with dropout
-            // on the weights, in one call instead of six.
+        if !explicit {
+            // libtorch's fused kernel: the same result, with dropout on the weights, in one call
+            // instead of six.
             let p = if train { self.dropout } else { 0.0 };
-            (Tensor::scaled_dot_product_attention(&q, &k, &v, pad, p, false, None, false), None)
+            return (Tensor::scaled_dot_product_attention(q, k, v, pad, p, false, None, false), None);
+        }
+        let kind = q.kind();
+        // The two attention products in f32: their shapes ([B, heads, L, 60] with B and L changing
+        // from batch to batch) are too small for bf16 to gain, and oneDNN compiles a bf16 kernel for
+        // every new shape (`precision::linear_with`); MKL's f32 has no such cost.
+        let (q, k, v) = (to(q, Kind::Float), to(k, Kind::Float), to(v, Kind::Float));
+        let head_dim = q.size()[3];
+        let scores = (q * (1.0 / (head_dim as f64).sqrt())).matmul(&k.transpose(-2, -1));
+        let scores = match pad {
+            Some(pad) => scores + pad,
+            None => scores,
         };
-        let out = out.transpose(1, 2).reshape([b, lq, d]);
-        (linear(&self.out_proj, &out), averaged)
+        // The softmax in f32 whatever the kind of the scores (a no-op cast in f32).
+        let weights = scores.softmax(-1, Kind::Float);
+        let averaged = need_weights.then(|| weights.mean_dim(1, false, Kind::Float));
+        (to(&dropout(&weights, self.dropout, train).matmul(&v), kind), averaged)
     }
 }
 

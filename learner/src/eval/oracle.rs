@@ -304,6 +304,22 @@ fn predecessors(next: &[[u32; MOVES]]) -> (Vec<usize>, Vec<u32>) {
     (offsets, preds)
 }
 
+/// The distinct largest-target areas of the states, ascending from 0 (the levels of [`solve`]), each
+/// state's level and the states of each level.
+fn area_levels(area: &[f32]) -> (Vec<f32>, Vec<u32>, Vec<Vec<u32>>) {
+    let mut levels: Vec<f32> = area.iter().copied().filter(|&a| a > 0.0).collect();
+    levels.push(0.0);
+    levels.sort_by(f32::total_cmp);
+    levels.dedup();
+    let level_of: Vec<u32> =
+        area.iter().map(|a| levels.binary_search_by(|l| l.total_cmp(a)).map_or(0, |i| i as u32)).collect();
+    let mut members: Vec<Vec<u32>> = vec![Vec::new(); levels.len()];
+    for (s, &l) in level_of.iter().enumerate() {
+        members[l as usize].push(s as u32);
+    }
+    (levels, level_of, members)
+}
+
 /// Solves `mdp` under discount `gamma` exactly.
 ///
 /// Level by level from the highest: a move into state s' from level l pays `up_reward[s']` and lands
@@ -319,19 +335,7 @@ pub fn solve(mdp: RoomMdp, gamma: f64) -> Result<Solved, OracleError> {
         return Err(OracleError::Gamma(gamma));
     }
     let n = mdp.num_states();
-    let mut levels: Vec<f32> = mdp.area.iter().copied().filter(|&a| a > 0.0).collect();
-    levels.push(0.0);
-    levels.sort_by(f32::total_cmp);
-    levels.dedup();
-    let level_of: Vec<u32> = mdp
-        .area
-        .iter()
-        .map(|a| levels.binary_search_by(|l| l.total_cmp(a)).map_or(0, |i| i as u32))
-        .collect();
-    let mut members: Vec<Vec<u32>> = vec![Vec::new(); levels.len()];
-    for (s, &l) in level_of.iter().enumerate() {
-        members[l as usize].push(s as u32);
-    }
+    let (levels, level_of, members) = area_levels(&mdp.area);
     let (offsets, preds) = predecessors(&mdp.next);
     let limit =
         1_000_000u64.saturating_add((n as u64).saturating_mul(levels.len() as u64).saturating_mul(64));
