@@ -21,7 +21,8 @@ import time
 import tomllib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-BIN = os.path.join(ROOT, "target", "release")
+# BIN=dir runs a copy of the binaries, so that a rebuild of target/release mid-run changes nothing.
+BIN = os.environ.get("BIN") or os.path.join(ROOT, "target", "release")
 
 
 def toml_value(v):
