@@ -276,7 +276,7 @@ async fn actors_obey_only_the_pause_of_the_epoch_they_run() {
     let actor = within(10, "actor open", omt_actor::net::open_session(&z)).await.unwrap();
     let flow = within(10, "flow signal", FlowSignal::declare(&actor, codec())).await.unwrap();
     flow.follow(6);
-    let beats = within(10, "stats publisher", learner.declare_publisher(keys::stats(RUN)).into_future())
+    let beats = within(10, "stats publisher", learner.declare_publisher(keys::heartbeat(RUN)).into_future())
         .await
         .unwrap();
     let pause = |epoch| {

@@ -4,12 +4,14 @@
 //! around it; [`rollout`] cuts each environment's steps into wire rollouts with their memory prefix;
 //! [`link`] is where the rollouts go and the weights come from (Zenoh, or the learner's serial mode in one
 //! process); [`net`] is the actor's end of the Zenoh wire: the session, the rollout and stats publishers,
-//! and the weight source (latest weights by query at start, newer versions by subscription).
+//! and the weight source (latest weights by query at start, newer versions by subscription);
+//! [`router`] is `omt-actor --host-router`, the per-host Zenoh router of an actor host.
 //! [`testing`] builds the tiny room the actor loop's unit tests (and the learner's) run on.
 
 pub mod cli;
 pub mod link;
 pub mod net;
 pub mod rollout;
+pub mod router;
 pub mod testing;
 pub mod worker;

@@ -59,11 +59,25 @@ fn net_err(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> NetError {
 }
 
 /// Opens the actor's session: its connect endpoints (retried in the background), multicast scouting as
-/// configured, the large receive buffer for weights.
+/// configured, the large receive buffer for weights, and what its Zenoh config file adds (TLS).
 pub async fn open_session(z: &ZenohConfig) -> Result<Session, NetError> {
-    let json = z.session_json(Role::Actor);
-    let config = zenoh::Config::from_json5(&json).map_err(net_err(format!("session config {json}")))?;
-    zenoh::open(config).await.map_err(net_err("opening the actor session"))
+    open_role_session(z, Role::Actor).await
+}
+
+/// Opens a session of `role` (an actor, or the host router of `omt-actor --host-router`): its
+/// `config_file` with omt's settings merged on, checked by Zenoh (unknown keys are errors).
+pub async fn open_role_session(z: &ZenohConfig, role: Role) -> Result<Session, NetError> {
+    let json = z
+        .session_config(role)
+        .map_err(|e| NetError::Zenoh { what: "reading the Zenoh config".into(), detail: e.to_string() })?;
+    let file = &z.role(role).config_file;
+    let what = if file.as_os_str().is_empty() {
+        format!("session config {json}")
+    } else {
+        format!("zenoh config file {} (merged with omt's settings)", file.display())
+    };
+    let config = zenoh::Config::from_json5(&json).map_err(net_err(what))?;
+    zenoh::open(config).await.map_err(net_err(format!("opening the {} session", role.name())))
 }
 
 /// Publishes one kind of message on one key, with `Block` so that nothing is dropped under congestion
@@ -371,7 +385,7 @@ impl WeightSource {
 /// for a pause must not stall its actors for ever.
 pub const PAUSE_HOLDS_FOR: Duration = Duration::from_secs(1);
 
-/// The learner's flow-control flag as its heartbeats on `omt/<run>/stats` carry it (`docs/protocol.md`),
+/// The learner's flow-control flag as its heartbeats on `omt/<run>/heartbeat` carry it (`docs/protocol.md`),
 /// taken only from heartbeats of the epoch whose weights the actor runs ([`FlowSignal::follow`]): a second
 /// learner on the run id cannot pause actors that do not run its weights.
 pub struct FlowSignal {
@@ -391,10 +405,10 @@ struct FlowState {
 }
 
 impl FlowSignal {
-    /// Subscribes to the run's heartbeats; actors' heartbeats, invalid payloads and learner heartbeats of
-    /// another epoch than the followed one are ignored.
+    /// Subscribes to the learner's heartbeats; invalid payloads, anything not sent as the learner's, and
+    /// learner heartbeats of another epoch than the followed one are ignored.
     pub async fn declare(session: &Session, codec: Codec) -> Result<FlowSignal, NetError> {
-        let key = keys::stats(codec.run());
+        let key = keys::heartbeat(codec.run());
         let state = Arc::new(FlowState::default());
         let shared = state.clone();
         let sub = session

@@ -45,6 +45,8 @@ pub struct ActorArgs {
     pub connect: Vec<String>,
     /// Stop after this many environment steps (all K environments together); `None` runs until a signal.
     pub max_steps: Option<u64>,
+    /// A Zenoh config file instead of `zenoh.actor.config_file`.
+    pub zenoh_config: Option<PathBuf>,
 }
 
 /// Training room names of `config` (all 80 training rooms when `env.rooms` is empty).
@@ -486,6 +488,9 @@ fn load_config(args: &ActorArgs) -> Result<Config> {
     let mut config = Config::load(&args.config)?;
     if !args.connect.is_empty() {
         config.zenoh.actor.connect = args.connect.clone();
+    }
+    if let Some(file) = &args.zenoh_config {
+        config.zenoh.actor.config_file = file.clone();
     }
     let run_id = args.run_id.clone().unwrap_or_else(|| config.run.id.clone());
     if run_id.is_empty() {

@@ -277,7 +277,7 @@ pub struct LearnerConfig {
     /// 16-rollout update on an AMX CPU, `docs/training.md`). f32 until a learning check shows bf16
     /// learns as well.
     pub precision: model::Precision,
-    /// Interval of the learner's heartbeat (`omt/<run>/stats`, which carries the flow-control flag), in
+    /// Interval of the learner's heartbeat (`omt/<run>/heartbeat`, which carries the flow-control flag), in
     /// milliseconds.
     pub heartbeat_interval_ms: u64,
     /// Updates skipped in a row because their loss or gradient norm was not finite after which the run
@@ -349,26 +349,40 @@ impl Default for ActorConfig {
     }
 }
 
-/// The endpoints of one process role.
+/// The Zenoh settings of one process role: its mode, its endpoints, and an optional Zenoh config file.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
-pub struct Endpoints {
-    /// Zenoh endpoints to connect to, for example `tcp/10.0.0.1:7447`.
+pub struct ZenohRole {
+    /// Zenoh mode of this role's sessions: "router" (routes for others; the learner, so no separate
+    /// zenohd is needed), "peer" or "client" (needs a router among `connect`).
+    pub mode: String,
+    /// Zenoh endpoints to connect to, for example `tls/10.0.0.1:7447`.
     pub connect: Vec<String>,
-    /// Zenoh endpoints to listen on, for example `tcp/0.0.0.0:7447`.
+    /// Zenoh endpoints to listen on, for example `tls/0.0.0.0:7447`.
     pub listen: Vec<String>,
+    /// A Zenoh config file (JSON5, Zenoh's own format: TLS certificates, `access_control`, tuning) that
+    /// omt's settings are merged onto; "" = none. A key omt sets itself (mode, endpoints, scouting,
+    /// buffer and message sizes, connect retry) may appear in it only with omt's value, and a key Zenoh
+    /// does not know fails at start (`docs/cluster.md`). Relative paths are from the working directory.
+    pub config_file: PathBuf,
 }
 
 /// Zenoh sessions and wire limits.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ZenohConfig {
-    /// Zenoh mode of every omt session: "peer" or "client" ("client" needs a router among `connect`).
-    pub mode: String,
-    /// Endpoints of the learner (it listens; actors connect to it).
-    pub learner: Endpoints,
-    /// Endpoints of each actor.
-    pub actor: Endpoints,
+    /// Before modes were per role: the mode of every omt session. Still read (it sets `learner.mode` and
+    /// `actor.mode`) so that older config files load; never written.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mode: Option<String>,
+    /// The learner's sessions (a router that listens; actors connect to it).
+    pub learner: ZenohRole,
+    /// Each actor's session (a client of the learner, or of its host's router).
+    pub actor: ZenohRole,
+    /// The per-host router of `omt-actor --host-router`: one router per actor host that the host's actors
+    /// connect to on loopback and that connects to the learner, so that the learner sends each weights
+    /// version once per host instead of once per actor.
+    pub host_router: ZenohRole,
     /// Multicast scouting: off by default, since it fails in many containers and CI.
     pub multicast_scouting: bool,
     /// How long `open` waits for the `connect` endpoints, in milliseconds; after it the session keeps
@@ -380,12 +394,32 @@ pub struct ZenohConfig {
     pub max_message_bytes: u64,
 }
 
+/// Port of the per-host router's loopback listener (the learner's is 7447).
+pub const HOST_ROUTER_PORT: u16 = 7448;
+
 impl Default for ZenohConfig {
     fn default() -> Self {
+        let learner_endpoint = "tcp/127.0.0.1:7447".to_owned();
         ZenohConfig {
-            mode: "peer".into(),
-            learner: Endpoints { connect: Vec::new(), listen: vec!["tcp/127.0.0.1:7447".into()] },
-            actor: Endpoints { connect: vec!["tcp/127.0.0.1:7447".into()], listen: Vec::new() },
+            mode: None,
+            learner: ZenohRole {
+                mode: "router".into(),
+                connect: Vec::new(),
+                listen: vec![learner_endpoint.clone()],
+                config_file: PathBuf::new(),
+            },
+            actor: ZenohRole {
+                mode: "client".into(),
+                connect: vec![learner_endpoint.clone()],
+                listen: Vec::new(),
+                config_file: PathBuf::new(),
+            },
+            host_router: ZenohRole {
+                mode: "router".into(),
+                connect: vec![learner_endpoint],
+                listen: vec![format!("tcp/127.0.0.1:{HOST_ROUTER_PORT}")],
+                config_file: PathBuf::new(),
+            },
             multicast_scouting: false,
             connect_timeout_ms: 10_000,
             rx_buffer_size: 16 << 20,
@@ -394,49 +428,186 @@ impl Default for ZenohConfig {
     }
 }
 
-/// Which side of the wire a Zenoh session is for.
+/// Which kind of omt process a Zenoh session is for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Role {
     /// The learner: listens.
     Learner,
     /// An actor: connects.
     Actor,
+    /// The per-host router of an actor host (`omt-actor --host-router`).
+    HostRouter,
+}
+
+impl Role {
+    /// The role's name in config paths (`zenoh.<name>`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Role::Learner => "learner",
+            Role::Actor => "actor",
+            Role::HostRouter => "host_router",
+        }
+    }
+}
+
+/// A Zenoh config file that cannot be merged with omt's settings; each variant names the file.
+#[derive(Debug, Error)]
+pub enum ZenohFileError {
+    /// The file cannot be read.
+    #[error("cannot read zenoh config file {path}: {source} (fix: check zenoh.<role>.config_file or --zenoh-config)")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The file is not JSON5, or not an object.
+    #[error(
+        "zenoh config file {path}: {message} (fix: write Zenoh's JSON5 config format, an object at the top)"
+    )]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// What the JSON5 parser reports, with the line.
+        message: String,
+    },
+    /// The file sets a key that omt sets itself, to another value.
+    #[error(
+        "zenoh config file {path}: `{key}` = {file_value} conflicts with omt's {omt_value} (fix: {fix})"
+    )]
+    Conflict {
+        /// The file.
+        path: PathBuf,
+        /// The Zenoh key, `/`-separated as in Zenoh's docs.
+        key: String,
+        /// The file's value.
+        file_value: String,
+        /// omt's value.
+        omt_value: String,
+        /// Where to set it instead.
+        fix: String,
+    },
 }
 
 impl ZenohConfig {
-    /// The endpoints of `role`.
-    pub fn endpoints(&self, role: Role) -> &Endpoints {
+    /// The settings of `role`.
+    pub fn role(&self, role: Role) -> &ZenohRole {
         match role {
             Role::Learner => &self.learner,
             Role::Actor => &self.actor,
+            Role::HostRouter => &self.host_router,
         }
     }
 
-    /// The Zenoh session configuration of `role`, as JSON (valid JSON5) for `zenoh::Config::from_json5`.
-    /// Kept as JSON so that omt-common needs no Zenoh dependency.
+    /// The settings of `role`, to change.
+    pub fn role_mut(&mut self, role: Role) -> &mut ZenohRole {
+        match role {
+            Role::Learner => &mut self.learner,
+            Role::Actor => &mut self.actor,
+            Role::HostRouter => &mut self.host_router,
+        }
+    }
+
+    /// The Zenoh settings omt generates for `role` (without its config file), as JSON (valid JSON5) for
+    /// `zenoh::Config::from_json5`. Kept as JSON so that omt-common needs no Zenoh dependency.
     pub fn session_json(&self, role: Role) -> String {
-        let ep = self.endpoints(role);
+        self.generated(role).to_string()
+    }
+
+    fn generated(&self, role: Role) -> serde_json::Value {
+        let r = self.role(role);
         serde_json::json!({
-            "mode": self.mode,
+            "mode": r.mode,
             "connect": {
-                "endpoints": ep.connect,
+                "endpoints": r.connect,
                 "timeout_ms": self.connect_timeout_ms,
                 "exit_on_failure": false,
                 "retry": { "period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2 },
             },
-            "listen": { "endpoints": ep.listen },
+            "listen": { "endpoints": r.listen },
             "scouting": { "multicast": { "enabled": self.multicast_scouting } },
             "transport": { "link": { "rx": {
                 "buffer_size": self.rx_buffer_size,
                 "max_message_size": self.max_message_bytes,
             } } },
         })
-        .to_string()
+    }
+
+    /// The whole Zenoh session configuration of `role`, as JSON: the role's `config_file` (if any) with
+    /// omt's settings ([`ZenohConfig::session_json`]) merged onto it. omt's settings win because they
+    /// are the ones the omt config describes, logs and saves with the run (and the wire limits derive
+    /// from them); the file may repeat one only with the same value, any other value is an error
+    /// naming the omt field to set instead. Keys Zenoh does not know are left for Zenoh to reject when
+    /// the session config is built.
+    pub fn session_config(&self, role: Role) -> Result<String, ZenohFileError> {
+        let path = &self.role(role).config_file;
+        let generated = self.generated(role);
+        if path.as_os_str().is_empty() {
+            return Ok(generated.to_string());
+        }
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| ZenohFileError::Read { path: path.clone(), source })?;
+        let mut file: serde_json::Value = json5::from_str(&text)
+            .map_err(|e| ZenohFileError::Parse { path: path.clone(), message: e.to_string() })?;
+        if !file.is_object() {
+            return Err(ZenohFileError::Parse {
+                path: path.clone(),
+                message: "the top level is not an object".into(),
+            });
+        }
+        merge_json(&mut file, &generated, "", &mut |key, file_value, omt_value| ZenohFileError::Conflict {
+            path: path.clone(),
+            key: key.to_owned(),
+            file_value: file_value.to_string(),
+            omt_value: omt_value.to_string(),
+            fix: omt_field(role, key),
+        })?;
+        Ok(file.to_string())
     }
 
     /// The wire limits these settings imply.
     pub fn limits(&self) -> Limits {
         Limits { max_message_bytes: self.max_message_bytes, ..Limits::default() }
+    }
+}
+
+/// Writes `over`'s leaves into `base` (objects merge key by key, anything else is one leaf); a leaf that
+/// `base` already holds with another value is the error `conflict(key, base value, over value)`.
+fn merge_json(
+    base: &mut serde_json::Value,
+    over: &serde_json::Value,
+    prefix: &str,
+    conflict: &mut dyn FnMut(&str, &serde_json::Value, &serde_json::Value) -> ZenohFileError,
+) -> Result<(), ZenohFileError> {
+    let (Some(base_map), Some(over_map)) = (base.as_object_mut(), over.as_object()) else {
+        return Ok(());
+    };
+    for (k, v) in over_map {
+        let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}/{k}") };
+        match base_map.get_mut(k) {
+            None => {
+                base_map.insert(k.clone(), v.clone());
+            }
+            Some(b) if b.is_object() && v.is_object() => merge_json(b, v, &key, conflict)?,
+            Some(b) if b == v => {}
+            Some(b) => return Err(conflict(&key, b, v)),
+        }
+    }
+    Ok(())
+}
+
+/// The omt config field (or command-line flag) behind generated Zenoh key `key` of `role`.
+fn omt_field(role: Role, key: &str) -> String {
+    let r = role.name();
+    match key {
+        "mode" => format!("set zenoh.{r}.mode in the omt config"),
+        "connect/endpoints" => format!("set zenoh.{r}.connect in the omt config, or pass --connect"),
+        "listen/endpoints" => format!("set zenoh.{r}.listen in the omt config, or pass --listen"),
+        "connect/timeout_ms" => "set zenoh.connect_timeout_ms in the omt config".into(),
+        "scouting/multicast/enabled" => "set zenoh.multicast_scouting in the omt config".into(),
+        "transport/link/rx/buffer_size" => "set zenoh.rx_buffer_size in the omt config".into(),
+        "transport/link/rx/max_message_size" => "set zenoh.max_message_bytes in the omt config".into(),
+        _ => "remove it from the file: omt keeps connecting in the background so actors outlive a learner restart".into(),
     }
 }
 
@@ -534,18 +705,22 @@ impl Config {
         // The first pass checks field names and types against the file itself, so the error points at the
         // file's line; it also reads which preset the file starts from.
         let first: Config = toml::from_str(text).map_err(parse_err)?;
-        let config = if first.preset == Preset::Paper {
-            first
-        } else {
-            let mut base =
-                toml::Table::try_from(Config::preset(first.preset)).map_err(|e| ConfigError::Parse {
-                    path: path.to_owned(),
-                    message: format!("cannot serialise preset {}: {e}", first.preset.name()),
-                })?;
-            let file: toml::Table = toml::from_str(text).map_err(parse_err)?;
-            merge(&mut base, file);
-            base.try_into().map_err(parse_err)?
-        };
+        // Then the file's fields go over the preset's values table by table, so a partial table keeps the
+        // preset's other fields (serde's defaults are per type: `[zenoh.actor]` would otherwise get an
+        // empty role, not the actor's defaults).
+        let mut base =
+            toml::Table::try_from(Config::preset(first.preset)).map_err(|e| ConfigError::Parse {
+                path: path.to_owned(),
+                message: format!("cannot serialise preset {}: {e}", first.preset.name()),
+            })?;
+        let file: toml::Table = toml::from_str(text).map_err(parse_err)?;
+        merge(&mut base, file);
+        let mut config: Config = base.try_into().map_err(parse_err)?;
+        // The one mode of older files is every omt session's, as it was.
+        if let Some(mode) = config.zenoh.mode.take() {
+            config.zenoh.learner.mode = mode.clone();
+            config.zenoh.actor.mode = mode;
+        }
         config.validate(path)?;
         Ok(config)
     }
@@ -755,15 +930,27 @@ impl Config {
             return bad("actor.weights_query_timeout_ms", "0".into(), "use positive intervals");
         }
         let z = &self.zenoh;
-        if !["peer", "client"].contains(&z.mode.as_str()) {
-            return bad("zenoh.mode", format!("{:?}", z.mode), "use \"peer\" or \"client\"");
-        }
-        for (field, ep) in [("zenoh.learner", &z.learner), ("zenoh.actor", &z.actor)] {
-            if let Some(e) = ep.connect.iter().chain(&ep.listen).find(|e| !e.contains('/')) {
+        for role in [Role::Learner, Role::Actor, Role::HostRouter] {
+            let r = z.role(role);
+            if !["router", "peer", "client"].contains(&r.mode.as_str()) {
                 return bad(
-                    field,
+                    zenoh_field(role, "mode"),
+                    format!("{:?}", r.mode),
+                    "use \"router\", \"peer\" or \"client\" (defaults: learner router, actor client)",
+                );
+            }
+            if let Some(e) = r.connect.iter().chain(&r.listen).find(|e| !e.contains('/')) {
+                return bad(
+                    zenoh_field(role, "connect"),
                     format!("{e:?}"),
-                    "write endpoints as <proto>/<address>, for example tcp/127.0.0.1:7447",
+                    "write endpoints as <proto>/<address>, for example tls/10.0.0.1:7447 or tcp/127.0.0.1:7447",
+                );
+            }
+            if r.mode == "client" && r.connect.is_empty() {
+                return bad(
+                    zenoh_field(role, "connect"),
+                    "[]".into(),
+                    "a client needs a router to connect to (the learner's endpoint, or its host's router)",
                 );
             }
         }
@@ -782,6 +969,18 @@ impl Config {
             );
         }
         Ok(())
+    }
+}
+
+/// The config path of field `field` of `role`'s Zenoh settings.
+fn zenoh_field(role: Role, field: &str) -> &'static str {
+    match (role, field) {
+        (Role::Learner, "mode") => "zenoh.learner.mode",
+        (Role::Actor, "mode") => "zenoh.actor.mode",
+        (Role::HostRouter, "mode") => "zenoh.host_router.mode",
+        (Role::Learner, _) => "zenoh.learner.connect",
+        (Role::Actor, _) => "zenoh.actor.connect",
+        (Role::HostRouter, _) => "zenoh.host_router.connect",
     }
 }
 
@@ -942,13 +1141,114 @@ mod tests {
     }
 
     #[test]
-    fn session_json_has_the_endpoints_and_no_multicast() {
+    fn session_json_has_the_endpoints_modes_and_no_multicast() {
         let z = ZenohConfig::default();
         let v: serde_json::Value = serde_json::from_str(&z.session_json(Role::Actor)).unwrap();
         assert_eq!(v["connect"]["endpoints"][0], "tcp/127.0.0.1:7447");
+        assert_eq!(v["mode"], "client");
         assert_eq!(v["scouting"]["multicast"]["enabled"], false);
         assert_eq!(v["transport"]["link"]["rx"]["buffer_size"], 16 << 20);
         let v: serde_json::Value = serde_json::from_str(&z.session_json(Role::Learner)).unwrap();
+        assert_eq!(
+            (&v["listen"]["endpoints"][0], &v["mode"]),
+            (&"tcp/127.0.0.1:7447".into(), &"router".into())
+        );
+        let v: serde_json::Value = serde_json::from_str(&z.session_json(Role::HostRouter)).unwrap();
+        assert_eq!(v["listen"]["endpoints"][0], "tcp/127.0.0.1:7448");
+        assert_eq!(
+            z.session_config(Role::Actor).unwrap(),
+            z.session_json(Role::Actor),
+            "no file: omt's alone"
+        );
+    }
+
+    fn with_file(role: Role, text: &str) -> (tempfile::TempDir, ZenohConfig) {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("zenoh.json5");
+        std::fs::write(&path, text).unwrap();
+        let mut z = ZenohConfig::default();
+        z.role_mut(role).config_file = path;
+        (dir, z)
+    }
+
+    #[test]
+    fn a_zenoh_file_is_merged_under_omts_settings() {
+        // JSON5: comments, unquoted keys, trailing commas.
+        let text = r#"{
+            // TLS and access control come from the file
+            transport: { link: { tls: { root_ca_certificate: "ca.pem", enable_mtls: true },
+                                 rx: { buffer_size: 16777216 } } },
+            access_control: { enabled: true, default_permission: "deny" },
+            mode: "router",
+        }"#;
+        let (_dir, z) = with_file(Role::Learner, text);
+        let v: serde_json::Value = serde_json::from_str(&z.session_config(Role::Learner).unwrap()).unwrap();
+        assert_eq!(v["transport"]["link"]["tls"]["root_ca_certificate"], "ca.pem");
+        assert_eq!(v["access_control"]["default_permission"], "deny");
+        // omt's keys beside the file's in the same objects, and a repeated equal value is fine.
+        assert_eq!(v["transport"]["link"]["rx"]["max_message_size"], 256u64 << 20);
+        assert_eq!(v["transport"]["link"]["rx"]["buffer_size"], 16 << 20);
         assert_eq!(v["listen"]["endpoints"][0], "tcp/127.0.0.1:7447");
+        assert_eq!(v["mode"], "router");
+        // Another role does not read the learner's file.
+        assert_eq!(z.session_config(Role::Actor).unwrap(), z.session_json(Role::Actor));
+    }
+
+    #[test]
+    fn zenoh_file_errors_name_the_file_the_key_and_the_fix() {
+        let (_dir, z) = with_file(Role::Actor, r#"{ connect: { endpoints: ["tcp/10.0.0.9:7447"] } }"#);
+        let e = z.session_config(Role::Actor).unwrap_err().to_string();
+        assert!(
+            e.contains("zenoh.json5") && e.contains("connect/endpoints") && e.contains("zenoh.actor.connect"),
+            "{e}"
+        );
+        let (_dir, z) = with_file(Role::HostRouter, r#"{ mode: "peer" }"#);
+        let e = z.session_config(Role::HostRouter).unwrap_err().to_string();
+        assert!(e.contains("`mode`") && e.contains("zenoh.host_router.mode"), "{e}");
+        let (_dir, z) =
+            with_file(Role::Learner, "{ transport: { link: { rx: { max_message_size: 1024 } } } }");
+        let e = z.session_config(Role::Learner).unwrap_err().to_string();
+        assert!(
+            e.contains("transport/link/rx/max_message_size") && e.contains("zenoh.max_message_bytes"),
+            "{e}"
+        );
+        let (_dir, z) = with_file(Role::Learner, "{ connect: { exit_on_failure: true } }");
+        let e = z.session_config(Role::Learner).unwrap_err().to_string();
+        assert!(e.contains("connect/exit_on_failure") && e.contains("remove it"), "{e}");
+        let (_dir, z) = with_file(Role::Learner, "{ mode: \"router\", \n  listen: [oops }");
+        let e = z.session_config(Role::Learner).unwrap_err().to_string();
+        assert!(e.contains("zenoh.json5") && e.contains("JSON5"), "{e}");
+        let (_dir, z) = with_file(Role::Learner, "[1, 2]");
+        let e = z.session_config(Role::Learner).unwrap_err().to_string();
+        assert!(e.contains("not an object"), "{e}");
+        let mut z = ZenohConfig::default();
+        z.learner.config_file = "/nonexistent/zenoh.json5".into();
+        let e = z.session_config(Role::Learner).unwrap_err().to_string();
+        assert!(e.contains("/nonexistent/zenoh.json5") && e.contains("--zenoh-config"), "{e}");
+    }
+
+    #[test]
+    fn modes_are_per_role_and_an_old_single_mode_still_loads() {
+        let c = Config::from_toml("[zenoh]\nmode = \"peer\"\n", Path::new("old.toml")).unwrap();
+        assert_eq!((c.zenoh.learner.mode.as_str(), c.zenoh.actor.mode.as_str()), ("peer", "peer"));
+        assert_eq!(c.zenoh.mode, None);
+        assert_eq!(
+            Config::from_toml(&c.to_toml(), Path::new("resolved.toml")).unwrap(),
+            c,
+            "written per role"
+        );
+        let e = Config::from_toml("[zenoh.actor]\nmode = \"server\"\n", Path::new("m.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("zenoh.actor.mode") && e.contains("router"), "{e}");
+        let e =
+            Config::from_toml("[zenoh.host_router]\nconnect = []\nmode = \"client\"\n", Path::new("m.toml"))
+                .unwrap_err()
+                .to_string();
+        assert!(e.contains("zenoh.host_router.connect") && e.contains("client needs a router"), "{e}");
+        let e = Config::from_toml("[zenoh.learner]\nlisten = [\"0.0.0.0:7447\"]\n", Path::new("m.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("zenoh.learner") && e.contains("<proto>/<address>"), "{e}");
     }
 }

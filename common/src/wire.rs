@@ -23,7 +23,7 @@ use crate::action::NUM_ACTIONS;
 use crate::objects::NUM_OBJECTS;
 
 /// Version of the message layout; bump it on any change to a message or to the header.
-pub const PROTOCOL_VERSION: u16 = 3;
+pub const PROTOCOL_VERSION: u16 = 4;
 
 /// First four bytes of every omt payload, so that a stray publication on an omt key is told apart
 /// from a message of another version.
@@ -82,9 +82,16 @@ pub mod keys {
         format!("omt/{run}/weights/latest")
     }
 
-    /// Where every process publishes its [`super::Stats`] heartbeat.
+    /// Where actors publish their [`super::Stats`] heartbeats.
     pub fn stats(run: &str) -> String {
         format!("omt/{run}/stats")
+    }
+
+    /// Where the learner publishes its [`super::Stats`] heartbeat (with the flow-control flag). A key of
+    /// its own, apart from the actors' stats, so that access control can let only the learner put it
+    /// (`docs/cluster.md`): an actor's certificate must not be able to pause every actor.
+    pub fn heartbeat(run: &str) -> String {
+        format!("omt/{run}/heartbeat")
     }
 }
 
@@ -252,7 +259,7 @@ pub enum Kind {
     Rollout,
     /// [`Weights`], on `omt/<run>/weights` and as the reply of `omt/<run>/weights/latest`.
     Weights,
-    /// [`Stats`], on `omt/<run>/stats`.
+    /// [`Stats`], on `omt/<run>/stats` (actors) and `omt/<run>/heartbeat` (the learner).
     Stats,
 }
 
@@ -939,7 +946,8 @@ pub enum Sender {
     Learner,
 }
 
-/// A heartbeat with a process's running totals, published on `omt/<run>/stats`.
+/// A heartbeat with a process's running totals, published on `omt/<run>/stats` (actors) or
+/// `omt/<run>/heartbeat` (the learner).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Stats {
     /// Who sends it.
@@ -1327,6 +1335,7 @@ mod tests {
         }
         assert_eq!(keys::rollout("r", 3), "omt/r/rollout/3");
         assert_eq!(keys::weights_latest("r"), "omt/r/weights/latest");
+        assert_ne!(keys::heartbeat("r"), keys::stats("r"), "access control tells them apart");
     }
 
     #[test]

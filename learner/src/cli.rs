@@ -374,6 +374,14 @@ struct TrainCli {
     /// port 0 picks a free port.
     #[arg(long)]
     listen: Vec<String>,
+    /// A Zenoh config file (JSON5: TLS certificates, access control) under omt's settings instead of
+    /// `zenoh.learner.config_file` (docs/cluster.md).
+    #[arg(long)]
+    zenoh_config: Option<PathBuf>,
+    /// Listen on a non-loopback address without TLS client certificates (anyone who reaches the port
+    /// can then publish rollouts and weights and read the model); refused without this flag.
+    #[arg(long)]
+    insecure: bool,
     /// libtorch CPU threads of the learner (one is fastest on a small shared machine).
     #[arg(long, default_value_t = 1)]
     threads: usize,
@@ -409,6 +417,8 @@ pub fn run() -> Result<()> {
                 max_frames: t.max_frames,
                 max_seconds: t.max_seconds,
                 listen: t.listen,
+                zenoh_config: t.zenoh_config,
+                insecure: t.insecure,
                 threads: t.threads,
                 consume_only: t.consume_only,
                 record_rollouts: t.record_rollouts,

@@ -149,7 +149,7 @@ impl ZenohLink {
         let session = rt.block_on(open_session(&config.zenoh))?;
         let broadcaster = rt.block_on(Broadcaster::declare(&session, codec.clone()))?;
         let inbox = rt.block_on(RolloutInbox::declare(&session, &run_id, 1024))?;
-        let stats_key = keys::stats(&run_id);
+        let stats_key = keys::heartbeat(&run_id);
         let stats_pub = Arc::new(
             rt.block_on(session.declare_publisher(stats_key.clone()).into_future())
                 .map_err(|e| anyhow::anyhow!("declaring the publisher of {stats_key}: {e}"))?,

@@ -31,12 +31,78 @@ pub fn net_err(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> NetError
     move |e| NetError { what, detail: e.to_string() }
 }
 
+/// The Zenoh config of `role`'s session: its `config_file` with omt's settings merged on
+/// ([`ZenohConfig::session_config`]), checked by Zenoh, which rejects keys it does not know.
+pub fn session_config(z: &ZenohConfig, role: Role) -> Result<zenoh::Config, NetError> {
+    let json = z
+        .session_config(role)
+        .map_err(|e| NetError { what: "reading the Zenoh config".into(), detail: e.to_string() })?;
+    zenoh::Config::from_json5(&json).map_err(|e| {
+        let file = &z.role(role).config_file;
+        let what = if file.as_os_str().is_empty() {
+            format!("session config {json}")
+        } else {
+            format!("zenoh config file {} (merged with omt's settings)", file.display())
+        };
+        NetError { what, detail: e.to_string() }
+    })
+}
+
 /// Opens the learner's session: its listen endpoints, multicast scouting as configured, the large
-/// receive buffer for weights.
+/// receive buffer for weights, and what its Zenoh config file adds (TLS, access control).
 pub async fn open_session(z: &ZenohConfig) -> Result<Session, NetError> {
-    let json = z.session_json(Role::Learner);
-    let config = zenoh::Config::from_json5(&json).map_err(net_err(format!("session config {json}")))?;
+    let config = session_config(z, Role::Learner)?;
     zenoh::open(config).await.map_err(net_err("opening the learner session"))
+}
+
+/// Whether Zenoh endpoint `endpoint` (`<proto>/<host>:<port>`, perhaps with `?metadata` or `#config`)
+/// names a loopback address.
+pub fn is_loopback(endpoint: &str) -> bool {
+    let address = endpoint.split_once('/').map_or(endpoint, |(_, a)| a);
+    let address = address.split(['?', '#']).next().unwrap_or(address);
+    let host = address.rsplit_once(':').map_or(address, |(h, _)| h);
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    host == "localhost" || host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback())
+}
+
+/// Refuses a learner that would listen on a non-loopback address without TLS client certificates
+/// (a `tls/` endpoint, and `enable_mtls`, a listen certificate and a root CA in its Zenoh config file):
+/// anyone who reaches such a port could publish the rollouts it trains on and the weights actors load.
+/// `insecure` (`--insecure`) turns the refusal into a warning. A TLS learner without `access_control`
+/// is warned about: any holder of a certificate of the CA may then publish weights.
+pub fn check_listen_security(z: &ZenohConfig, insecure: bool) -> Result<(), NetError> {
+    let exposed: Vec<&String> = z.learner.listen.iter().filter(|e| !is_loopback(e)).collect();
+    if exposed.is_empty() {
+        return Ok(());
+    }
+    let config = session_config(z, Role::Learner)?;
+    let set = |key: &str| config.get_json(key).is_ok_and(|v| v != "null" && v != "false");
+    let mtls = set("transport/link/tls/enable_mtls")
+        && set("transport/link/tls/listen_certificate")
+        && set("transport/link/tls/listen_private_key")
+        && set("transport/link/tls/root_ca_certificate");
+    let plain: Vec<&&String> = exposed.iter().filter(|e| !(e.starts_with("tls/") && mtls)).collect();
+    if !plain.is_empty() {
+        let what = format!("listening on {plain:?} without TLS client certificates");
+        if !insecure {
+            return Err(NetError {
+                what,
+                detail: "anyone who reaches the port could publish rollouts and weights and read the model \
+                         (fix: listen on tls/... with a Zenoh config file that sets transport.link.tls \
+                         (root_ca_certificate, listen_certificate, listen_private_key, enable_mtls: true), \
+                         docs/cluster.md; or pass --insecure on a trusted network)"
+                    .into(),
+            });
+        }
+        tracing::warn!("--insecure: {what}: anyone who reaches the port can publish rollouts and weights");
+    }
+    if mtls && !set("access_control/enabled") {
+        tracing::warn!(
+            "TLS without access_control in the learner's Zenoh config: any holder of a certificate of this \
+             CA may publish weights and pause actors (docs/cluster.md, deploy/cluster/make-certs.sh)"
+        );
+    }
+    Ok(())
 }
 
 /// Receives the rollout payloads of every actor of a run (`omt/<run>/rollout/*`).
@@ -65,5 +131,69 @@ impl RolloutInbox {
     /// A payload that has already arrived, without waiting.
     pub fn try_recv(&self) -> Option<Vec<u8>> {
         self.sub.try_recv().ok().flatten().map(|s| s.payload().to_bytes().into_owned())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Zenoh's config rejects fields it does not know; the error names our file and Zenoh's key.
+    #[test]
+    fn unknown_zenoh_keys_fail_with_the_file_and_the_key() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("learner-zenoh.json5");
+        std::fs::write(&path, "{ transport: { link: { tls: { root_ca_certificat: \"ca.pem\" } } } }")
+            .unwrap();
+        let mut z = ZenohConfig::default();
+        z.learner.config_file = path;
+        let e = session_config(&z, Role::Learner).unwrap_err().to_string();
+        assert!(e.contains("learner-zenoh.json5") && e.contains("root_ca_certificat"), "{e}");
+        std::fs::write(&z.learner.config_file, "{ acces_control: { enabled: true } }").unwrap();
+        let e = session_config(&z, Role::Learner).unwrap_err().to_string();
+        assert!(e.contains("learner-zenoh.json5") && e.contains("acces_control"), "{e}");
+        // A known key with omt's settings merged on is a valid Zenoh config.
+        std::fs::write(&z.learner.config_file, "{ transport: { link: { tx: { lease: 10000 } } } }").unwrap();
+        let config = session_config(&z, Role::Learner).unwrap();
+        assert_eq!(config.get_json("transport/link/tx/lease").unwrap(), "10000");
+        assert_eq!(config.get_json("mode").unwrap(), "\"router\"");
+    }
+
+    #[test]
+    fn loopback_endpoints() {
+        for e in ["tcp/127.0.0.1:7447", "tls/localhost:7447", "tcp/[::1]:7447", "tcp/127.0.0.2:1#iface=lo"] {
+            assert!(is_loopback(e), "{e}");
+        }
+        for e in ["tcp/0.0.0.0:7447", "tls/[::]:7447", "tls/10.0.0.1:7447", "tcp/learner.example:7447"] {
+            assert!(!is_loopback(e), "{e}");
+        }
+    }
+
+    #[test]
+    fn a_non_loopback_learner_needs_tls_client_certificates_or_insecure() {
+        let mut z = ZenohConfig::default();
+        check_listen_security(&z, false).unwrap();
+        z.learner.listen = vec!["tcp/0.0.0.0:7447".into()];
+        let e = check_listen_security(&z, false).unwrap_err().to_string();
+        assert!(
+            e.contains("tcp/0.0.0.0:7447") && e.contains("--insecure") && e.contains("enable_mtls"),
+            "{e}"
+        );
+        check_listen_security(&z, true).unwrap();
+        // TLS without client certificates is not enough.
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("zenoh.json5");
+        z.learner.listen = vec!["tls/0.0.0.0:7447".into()];
+        z.learner.config_file = file.clone();
+        let tls =
+            r#"root_ca_certificate: "ca.pem", listen_certificate: "l.pem", listen_private_key: "l.key""#;
+        std::fs::write(&file, format!("{{ transport: {{ link: {{ tls: {{ {tls} }} }} }} }}")).unwrap();
+        assert!(check_listen_security(&z, false).is_err());
+        std::fs::write(
+            &file,
+            format!("{{ transport: {{ link: {{ tls: {{ {tls}, enable_mtls: true }} }} }} }}"),
+        )
+        .unwrap();
+        check_listen_security(&z, false).unwrap();
     }
 }

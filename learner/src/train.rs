@@ -63,6 +63,10 @@ pub struct TrainArgs {
     pub max_seconds: Option<f64>,
     /// Listen endpoints instead of `zenoh.learner.listen`; a port of 0 picks a free port.
     pub listen: Vec<String>,
+    /// A Zenoh config file instead of `zenoh.learner.config_file`.
+    pub zenoh_config: Option<PathBuf>,
+    /// Allow a non-loopback listen endpoint without TLS client certificates (warned about).
+    pub insecure: bool,
     /// Learner libtorch threads.
     pub threads: usize,
     /// Accept, count and drop rollouts without updating (weights never change): measures what the actors
@@ -189,12 +193,15 @@ fn unix_secs() -> u64 {
 
 /// Replaces a `:0` port by a free one on the same host (the OS picks it, then the listener releases it).
 fn resolve_port(endpoint: &str) -> Result<String> {
-    let Some(hostport) = endpoint.strip_prefix("tcp/") else { return Ok(endpoint.to_owned()) };
+    let Some((proto, hostport)) = endpoint.split_once('/') else { return Ok(endpoint.to_owned()) };
+    if !["tcp", "tls"].contains(&proto) {
+        return Ok(endpoint.to_owned());
+    }
     let Some(host) = hostport.strip_suffix(":0") else { return Ok(endpoint.to_owned()) };
     let listener = std::net::TcpListener::bind(format!("{host}:0"))
         .with_context(|| format!("finding a free port for listen endpoint {endpoint}"))?;
     let port = listener.local_addr().context("reading the free port")?.port();
-    Ok(format!("tcp/{host}:{port}"))
+    Ok(format!("{proto}/{host}:{port}"))
 }
 
 /// The run folder: the given one, the newest of this preset, model and seed under `run.dir` on
@@ -430,6 +437,10 @@ fn open_run(args: &TrainArgs) -> Result<Run> {
         }
         config.zenoh.learner.listen =
             config.zenoh.learner.listen.iter().map(|e| resolve_port(e)).collect::<Result<_>>()?;
+        if let Some(file) = &args.zenoh_config {
+            config.zenoh.learner.config_file = file.clone();
+        }
+        crate::net::check_listen_security(&config.zenoh, args.insecure)?;
     }
     let dir = run_folder(&config, args)?;
     std::fs::create_dir_all(&dir).with_context(|| format!("creating run folder {}", dir.display()))?;
