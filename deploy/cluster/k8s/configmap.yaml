@@ -1,0 +1,23 @@
+# The omt config of the run, read by the learner and every actor (mounted at /etc/omt/config). The Zenoh
+# JSON5 files come from make-certs.sh and go into the ConfigMap omt-zenoh (docs/cluster.md):
+#   kubectl -n omt create configmap omt-zenoh --from-file=certs/learner-zenoh.json5 \
+#     $(for f in certs/actor-*-zenoh.json5; do echo --from-file=$f; done)
+apiVersion: v1
+kind: ConfigMap
+metadata:
+  name: omt-config
+  labels: {app.kubernetes.io/name: omt}
+data:
+  run.toml: |
+    preset = "quick"
+    [run]
+    id = "k8s-run"
+    dir = "/runs"
+    [env]
+    dataset_dir = "/data/rooms"
+    [actor]
+    envs = 4
+    threads = 1
+    nice = 0
+    [zenoh]
+    connect_timeout_ms = 10000

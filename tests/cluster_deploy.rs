@@ -1,0 +1,286 @@
+//! The cluster launch files, checked as far as a machine without Slurm or Kubernetes allows (issue 12):
+//! every script passes `bash -n`; every Kubernetes manifest parses as YAML and names what it uses
+//! consistently (the entry-point scripts in the image exist in this checkout, the environment
+//! variables it sets are ones the scripts read, its ConfigMaps, Secrets and volume claims are defined
+//! here or made by `make-certs.sh`, the Service selects the learner's pods and port); the omt config in
+//! the ConfigMap and `config/cluster.toml` load; the Slurm script is a heterogeneous job that requeues;
+//! `make-certs.sh` makes certificates that openssl verifies against the CA, with the key usages TLS
+//! needs.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use serde::Deserialize;
+use serde_yaml::Value;
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn cluster() -> PathBuf {
+    repo().join("deploy/cluster")
+}
+
+fn read(path: &Path) -> String {
+    std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+fn files(dir: &Path, ext: &[&str]) -> Vec<PathBuf> {
+    let mut out: Vec<PathBuf> = std::fs::read_dir(dir)
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|e| ext.iter().any(|x| e == *x)))
+        .collect();
+    out.sort();
+    out
+}
+
+/// Every manifest document of deploy/cluster/k8s, with the file it came from.
+fn manifests() -> Vec<(PathBuf, Value)> {
+    let mut docs = Vec::new();
+    for path in files(&cluster().join("k8s"), &["yaml", "yml"]) {
+        let text = read(&path);
+        for doc in serde_yaml::Deserializer::from_str(&text) {
+            let value =
+                Value::deserialize(doc).unwrap_or_else(|e| panic!("{}: not YAML: {e}", path.display()));
+            if !value.is_null() {
+                docs.push((path.clone(), value));
+            }
+        }
+    }
+    docs
+}
+
+fn s(v: &Value) -> &str {
+    v.as_str().unwrap_or_default()
+}
+
+/// The `OMT_*` names a text mentions.
+fn omt_vars(text: &str) -> BTreeSet<String> {
+    let mut out = BTreeSet::new();
+    let bytes = text.as_bytes();
+    let mut i = 0;
+    while let Some(at) = text[i..].find("OMT_") {
+        let start = i + at;
+        let mut end = start + 4;
+        while end < bytes.len() && (bytes[end].is_ascii_uppercase() || bytes[end] == b'_') {
+            end += 1;
+        }
+        out.insert(text[start..end].to_owned());
+        i = end;
+    }
+    out
+}
+
+#[test]
+fn every_script_passes_bash_n() {
+    let mut scripts = files(&cluster(), &["sh", "sbatch"]);
+    scripts.extend(files(&repo().join("deploy"), &["sh"]));
+    assert!(scripts.len() >= 5, "{scripts:?}");
+    for script in scripts {
+        let out = Command::new("bash").arg("-n").arg(&script).output().unwrap();
+        assert!(
+            out.status.success(),
+            "bash -n {}: {}",
+            script.display(),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+}
+
+#[test]
+fn the_kubernetes_manifests_parse_and_refer_to_what_exists() {
+    let docs = manifests();
+    let kinds: Vec<(String, String)> =
+        docs.iter().map(|(_, d)| (s(&d["kind"]).to_owned(), s(&d["metadata"]["name"]).to_owned())).collect();
+    for (path, d) in &docs {
+        assert!(
+            !s(&d["apiVersion"]).is_empty() && !s(&d["kind"]).is_empty(),
+            "{}: apiVersion and kind",
+            path.display()
+        );
+        assert!(!s(&d["metadata"]["name"]).is_empty(), "{}: metadata.name", path.display());
+    }
+    let has = |kind: &str, name: &str| kinds.iter().any(|(k, n)| k == kind && n == name);
+    for want in [
+        ("Deployment", "omt-learner"),
+        ("Service", "omt-learner"),
+        ("Job", "omt-actors"),
+        ("ConfigMap", "omt-config"),
+    ] {
+        assert!(has(want.0, want.1), "no {} {} among {kinds:?}", want.0, want.1);
+    }
+    let doc = |kind: &str, name: &str| {
+        &docs.iter().find(|(_, d)| s(&d["kind"]) == kind && s(&d["metadata"]["name"]) == name).unwrap().1
+    };
+
+    // What make-certs.sh writes, for the keys of the Secrets and of the generated ConfigMap omt-zenoh.
+    let certs = tempfile::tempdir().unwrap();
+    let out = Command::new("bash")
+        .arg(cluster().join("make-certs.sh"))
+        .args(["--out", certs.path().to_str().unwrap(), "--learner-host", "omt-learner", "--actors", "2"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "make-certs.sh: {}", String::from_utf8_lossy(&out.stderr));
+    let made = |key: &str| certs.path().join(key).exists();
+
+    let scripts = read(&cluster().join("learner.sh")) + &read(&cluster().join("actor.sh"));
+    let read_vars = omt_vars(&scripts);
+    let config_map = doc("ConfigMap", "omt-config");
+    let config_keys: Vec<&str> = config_map["data"].as_mapping().unwrap().keys().map(s).collect();
+    let run_toml = s(&config_map["data"]["run.toml"]);
+    omt_common::config::Config::from_toml(run_toml, Path::new("k8s/configmap.yaml run.toml"))
+        .unwrap_or_else(|e| panic!("{e}"));
+
+    for (kind, name) in [("Deployment", "omt-learner"), ("Job", "omt-actors")] {
+        let pod = &doc(kind, name)["spec"]["template"]["spec"];
+        let volumes = pod["volumes"].as_sequence().unwrap();
+        for c in pod["containers"].as_sequence().unwrap() {
+            let command = s(&c["command"][0]);
+            let local = repo().join(
+                command
+                    .strip_prefix("/opt/omt/")
+                    .unwrap_or_else(|| panic!("{name}: {command} is not under /opt/omt")),
+            );
+            assert!(local.exists(), "{name}: {command} is not in this checkout ({})", local.display());
+            for env in c["env"].as_sequence().unwrap() {
+                let var = s(&env["name"]);
+                assert!(
+                    read_vars.contains(var),
+                    "{name}: sets {var}, which learner.sh and actor.sh never read"
+                );
+                if let Some(key) = s(&env["value"]).strip_prefix("/etc/omt/config/") {
+                    assert!(config_keys.contains(&key), "{name}: {var} names {key}, not a key of omt-config");
+                }
+            }
+            for m in c["volumeMounts"].as_sequence().unwrap() {
+                assert!(
+                    volumes.iter().any(|v| v["name"] == m["name"]),
+                    "{name}: mounts undefined volume {:?}",
+                    m["name"]
+                );
+            }
+        }
+        for v in volumes {
+            if let Some(cm) = v.get("configMap") {
+                let cm_name = s(&cm["name"]);
+                if cm_name == "omt-zenoh" {
+                    // Made from make-certs.sh's JSON5 files (docs/cluster.md).
+                    for item in cm.get("items").and_then(|i| i.as_sequence()).into_iter().flatten() {
+                        assert!(
+                            made(s(&item["key"])),
+                            "{name}: omt-zenoh key {:?} is not a file make-certs.sh writes",
+                            item["key"]
+                        );
+                    }
+                } else {
+                    assert!(has("ConfigMap", cm_name), "{name}: ConfigMap {cm_name} is not defined");
+                }
+            }
+            if let Some(secret) = v.get("secret") {
+                let secret_name = s(&secret["secretName"]);
+                assert!(has("Secret", secret_name), "{name}: Secret {secret_name} is not defined");
+                for key in doc("Secret", secret_name)["stringData"].as_mapping().unwrap().keys() {
+                    assert!(made(s(key)), "Secret {secret_name}: {key:?} is not a file make-certs.sh writes");
+                }
+            }
+            if let Some(pvc) = v.get("persistentVolumeClaim") {
+                assert!(
+                    has("PersistentVolumeClaim", s(&pvc["claimName"])),
+                    "{name}: claim {:?} undefined",
+                    pvc["claimName"]
+                );
+            }
+        }
+    }
+    // The learner's Service selects its pods and port; the actors are an Indexed Job.
+    let service = doc("Service", "omt-learner");
+    let learner = doc("Deployment", "omt-learner");
+    let labels = learner["spec"]["template"]["metadata"]["labels"].as_mapping().unwrap();
+    for (k, v) in service["spec"]["selector"].as_mapping().unwrap() {
+        assert_eq!(labels.get(k), Some(v), "the Service's selector {k:?} does not match the learner's pods");
+    }
+    assert_eq!(service["spec"]["ports"][0]["port"].as_u64(), Some(7447));
+    let target = s(&service["spec"]["ports"][0]["targetPort"]);
+    assert!(learner["spec"]["template"]["spec"]["containers"][0]["ports"]
+        .as_sequence()
+        .unwrap()
+        .iter()
+        .any(|p| s(&p["name"]) == target));
+    assert_eq!(learner["spec"]["replicas"].as_u64(), Some(1));
+    let job = doc("Job", "omt-actors");
+    assert_eq!(s(&job["spec"]["completionMode"]), "Indexed");
+    assert!(scripts.contains("JOB_COMPLETION_INDEX"), "actor.sh must read the Indexed Job's index");
+}
+
+#[test]
+fn the_slurm_script_is_a_requeueing_heterogeneous_job() {
+    let text = read(&cluster().join("slurm.sbatch"));
+    for needed in [
+        "#SBATCH hetjob",
+        "#SBATCH --signal=B:USR1@",
+        "#SBATCH --requeue",
+        "scontrol requeue",
+        "scontrol show hostnames",
+        "--het-group=0",
+        "--het-group=1",
+    ] {
+        assert!(text.contains(needed), "slurm.sbatch lacks {needed:?}");
+    }
+    for script in ["deploy/cluster/learner.sh", "deploy/cluster/actor.sh"] {
+        assert!(text.contains(script) && repo().join(script).exists(), "{script}");
+    }
+    let scripts = read(&cluster().join("learner.sh")) + &read(&cluster().join("actor.sh"));
+    let read_vars = omt_vars(&scripts);
+    for var in omt_vars(&text) {
+        // The Slurm script's own settings (OMT_DOMAIN, OMT_ACTORS_PER_HOST) are read in it.
+        let own = text.contains(&format!("${{{var}")) || text.contains(&format!("${var}"));
+        assert!(read_vars.contains(&var) || own, "slurm.sbatch sets {var}, which nothing reads");
+    }
+    assert!(scripts.contains("SLURM_PROCID"), "actor.sh must read the Slurm task's index");
+    omt_common::config::Config::load(&repo().join("config/cluster.toml")).unwrap_or_else(|e| panic!("{e}"));
+}
+
+#[test]
+fn make_certs_makes_verifiable_certificates_with_the_right_usages() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = Command::new("bash")
+        .arg(cluster().join("make-certs.sh"))
+        .args(["--out", dir.path().to_str().unwrap(), "--learner-host", "10.0.0.1,learner.example"])
+        .args(["--host", "0:0-3", "--host", "1:4,5", "--run", "r1"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let p = |f: &str| dir.path().join(f).display().to_string();
+    let verify = Command::new("openssl")
+        .args(["verify", "-CAfile", &p("ca.pem"), &p("learner.pem"), &p("host-0.pem"), &p("host-1.pem")])
+        .output()
+        .unwrap();
+    assert!(verify.status.success(), "{}", String::from_utf8_lossy(&verify.stdout));
+    let text = |f: &str| {
+        let o = Command::new("openssl").args(["x509", "-noout", "-text", "-in", &p(f)]).output().unwrap();
+        String::from_utf8_lossy(&o.stdout).into_owned()
+    };
+    let learner = text("learner.pem");
+    assert!(learner.contains("IP Address:10.0.0.1") && learner.contains("DNS:learner.example"), "{learner}");
+    assert!(
+        learner.contains("TLS Web Server Authentication") && learner.contains("CN = omt-learner"),
+        "{learner}"
+    );
+    let host = text("host-1.pem");
+    assert!(host.contains("TLS Web Client Authentication") && host.contains("CN = omt-host-1"), "{host}");
+    assert!(text("ca.pem").contains("CA:TRUE") && text("ca.pem").contains("Certificate Sign"));
+    // The access list: host 1 puts only on its own actors' rollout keys.
+    let acl = std::fs::read_to_string(dir.path().join("learner-zenoh.json5")).unwrap();
+    assert!(acl.contains(r#"key_exprs: ["omt/r1/rollout/4", "omt/r1/rollout/5"]"#), "{acl}");
+    assert!(acl.contains(r#"default_permission: "deny""#) && acl.contains("enable_mtls: true"));
+    assert!(!dir.path().join("ca.srl").exists());
+    let bad = Command::new("bash")
+        .arg(cluster().join("make-certs.sh"))
+        .args(["--out", &p("x"), "--learner-host", "h", "--host", "0:3-1"])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("backwards"));
+}
