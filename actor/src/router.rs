@@ -7,6 +7,7 @@
 //! network one copy instead of 16 (`docs/cluster.md`). The process holds no omt state; it routes until
 //! SIGINT or SIGTERM, and Zenoh reconnects it to the learner by itself after a cut.
 
+use std::future::IntoFuture;
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
@@ -62,7 +63,7 @@ pub fn run(args: &RouterArgs) -> Result<()> {
     while !stop.load(Ordering::SeqCst) {
         std::thread::sleep(Duration::from_millis(200));
     }
-    rt.block_on(async { session.close().await })
+    rt.block_on(session.close().into_future())
         .map_err(|e| anyhow::anyhow!("{e}"))
         .context("closing the host router")?;
     tracing::info!("host router stopped");
