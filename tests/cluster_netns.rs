@@ -563,7 +563,10 @@ fn a_cluster_over_network_namespaces() {
     wait_update(&run_dir, CUT_S + 10, "host A's actors inactive during the cut", &logs, |u| {
         u["actors_active"].as_u64() == Some(1)
     });
+    let cut_rx = net.bytes(&net.a, "rx_bytes");
     std::thread::sleep(Duration::from_secs(CUT_S).saturating_sub(cut.elapsed()));
+    assert_eq!(net.bytes(&net.a, "rx_bytes"), cut_rx, "host A received traffic during the cut");
+    let at_up = last_update(&run_dir).unwrap()["update"].as_u64().unwrap();
     net.link_a(true);
     let up = Instant::now();
     // The issue asks for 10 s; measured 13 s here: a TCP connection attempt that the host router started
@@ -575,7 +578,7 @@ fn a_cluster_over_network_namespaces() {
         RECONNECT_S,
         "host A's rollouts accepted again after the link came back",
         &logs,
-        |u| u["actors_active"].as_u64() == Some(3),
+        |u| u["update"].as_u64() > Some(at_up) && u["actors_active"].as_u64() == Some(3),
     );
     eprintln!(
         "cluster test: host A's rollouts accepted again {:.1} s after the link came back",
