@@ -7,10 +7,14 @@
 //! `make-certs.sh` makes certificates that openssl verifies against the CA, with the key usages TLS
 //! needs.
 
+// An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
+#![allow(clippy::unwrap_used)]
+
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use omt_tests::process::output_within;
 use serde::Deserialize;
 use serde_yaml::Value;
 
@@ -80,7 +84,7 @@ fn every_script_passes_bash_n() {
     scripts.extend(files(&repo().join("deploy"), &["sh"]));
     assert!(scripts.len() >= 5, "{scripts:?}");
     for script in scripts {
-        let out = Command::new("bash").arg("-n").arg(&script).output().unwrap();
+        let out = output_within(Command::new("bash").arg("-n").arg(&script), 60, "bash -n");
         assert!(
             out.status.success(),
             "bash -n {}: {}",
@@ -118,11 +122,18 @@ fn the_kubernetes_manifests_parse_and_refer_to_what_exists() {
 
     // What make-certs.sh writes, for the keys of the Secrets and of the generated ConfigMap omt-zenoh.
     let certs = tempfile::tempdir().unwrap();
-    let out = Command::new("bash")
-        .arg(cluster().join("make-certs.sh"))
-        .args(["--out", certs.path().to_str().unwrap(), "--learner-host", "omt-learner", "--actors", "2"])
-        .output()
-        .unwrap();
+    let out = output_within(
+        Command::new("bash").arg(cluster().join("make-certs.sh")).args([
+            "--out",
+            certs.path().to_str().unwrap(),
+            "--learner-host",
+            "omt-learner",
+            "--actors",
+            "2",
+        ]),
+        120,
+        "make-certs.sh",
+    );
     assert!(out.status.success(), "make-certs.sh: {}", String::from_utf8_lossy(&out.stderr));
     let made = |key: &str| certs.path().join(key).exists();
 
@@ -246,21 +257,35 @@ fn the_slurm_script_is_a_requeueing_heterogeneous_job() {
 #[test]
 fn make_certs_makes_verifiable_certificates_with_the_right_usages() {
     let dir = tempfile::tempdir().unwrap();
-    let out = Command::new("bash")
-        .arg(cluster().join("make-certs.sh"))
-        .args(["--out", dir.path().to_str().unwrap(), "--learner-host", "10.0.0.1,learner.example"])
-        .args(["--host", "0:0-3", "--host", "1:4,5", "--run", "r1"])
-        .output()
-        .unwrap();
+    let out = output_within(
+        Command::new("bash")
+            .arg(cluster().join("make-certs.sh"))
+            .args(["--out", dir.path().to_str().unwrap(), "--learner-host", "10.0.0.1,learner.example"])
+            .args(["--host", "0:0-3", "--host", "1:4,5", "--run", "r1"]),
+        120,
+        "make-certs.sh",
+    );
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let p = |f: &str| dir.path().join(f).display().to_string();
-    let verify = Command::new("openssl")
-        .args(["verify", "-CAfile", &p("ca.pem"), &p("learner.pem"), &p("host-0.pem"), &p("host-1.pem")])
-        .output()
-        .unwrap();
+    let verify = output_within(
+        Command::new("openssl").args([
+            "verify",
+            "-CAfile",
+            &p("ca.pem"),
+            &p("learner.pem"),
+            &p("host-0.pem"),
+            &p("host-1.pem"),
+        ]),
+        60,
+        "openssl verify",
+    );
     assert!(verify.status.success(), "{}", String::from_utf8_lossy(&verify.stdout));
     let text = |f: &str| {
-        let o = Command::new("openssl").args(["x509", "-noout", "-text", "-in", &p(f)]).output().unwrap();
+        let o = output_within(
+            Command::new("openssl").args(["x509", "-noout", "-text", "-in", &p(f)]),
+            60,
+            "openssl x509",
+        );
         String::from_utf8_lossy(&o.stdout).into_owned()
     };
     let learner = text("learner.pem");
@@ -277,10 +302,17 @@ fn make_certs_makes_verifiable_certificates_with_the_right_usages() {
     assert!(acl.contains(r#"key_exprs: ["omt/r1/rollout/4", "omt/r1/rollout/5"]"#), "{acl}");
     assert!(acl.contains(r#"default_permission: "deny""#) && acl.contains("enable_mtls: true"));
     assert!(!dir.path().join("ca.srl").exists());
-    let bad = Command::new("bash")
-        .arg(cluster().join("make-certs.sh"))
-        .args(["--out", &p("x"), "--learner-host", "h", "--host", "0:3-1"])
-        .output()
-        .unwrap();
+    let bad = output_within(
+        Command::new("bash").arg(cluster().join("make-certs.sh")).args([
+            "--out",
+            &p("x"),
+            "--learner-host",
+            "h",
+            "--host",
+            "0:3-1",
+        ]),
+        60,
+        "make-certs.sh with a backwards range",
+    );
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("backwards"));
 }

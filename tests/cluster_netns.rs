@@ -19,12 +19,16 @@
 //! over loopback instead; it never passes silently. The probe sessions are this test binary itself,
 //! run again inside a namespace with `--ignored --exact probe_session` and a JSON spec in `OMT_PROBE`.
 
+// An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
+#![allow(clippy::unwrap_used)]
+
 use std::future::IntoFuture;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use omt_tests::process::{exit_within, free_port, lines, output_within, wait_until};
 use serde_json::{json, Value};
 
 const RUN: &str = "netns-test";
@@ -37,8 +41,10 @@ const CUT_S: u64 = 15;
 /// How long after the link comes back host A's rollouts must be accepted again, in seconds.
 const RECONNECT_S: u64 = 25;
 
+/// Runs `cmd` (at most two minutes); its stdout, or its stderr as the error when it fails.
 fn run(cmd: &mut Command) -> Result<String, String> {
-    let out = cmd.stdin(Stdio::null()).output().map_err(|e| format!("{cmd:?}: {e}"))?;
+    let what = format!("{cmd:?}");
+    let out = output_within(cmd, 120, &what);
     if !out.status.success() {
         return Err(format!("{cmd:?}: {}", String::from_utf8_lossy(&out.stderr).trim()));
     }
@@ -61,6 +67,10 @@ struct Net {
 
 impl Net {
     fn create() -> Result<Net, String> {
+        let path = std::env::var_os("PATH").unwrap_or_default();
+        if !std::env::split_paths(&path).any(|dir| dir.join("ip").is_file()) {
+            return Err("no `ip` command (iproute2) on the PATH".into());
+        }
         let tag = std::process::id() % 100_000;
         let name = |r: &str| format!("omt{r}{tag}");
         let mut net = Net { l: name("l"), a: name("a"), b: name("b"), s: name("s"), made: Vec::new() };
@@ -158,18 +168,20 @@ impl Procs {
     }
 }
 
+/// Stops `child`'s process group: SIGTERM, up to 20 s for the leader to exit (then it is killed), SIGKILL
+/// for what is left of the group. Never panics: it runs in `Drop`, during a failed test too.
 fn stop_group(child: &mut Child) {
-    let group = format!("-{}", child.id());
-    let _ = Command::new("kill").args(["-TERM", "--", &group]).status();
-    let deadline = Instant::now() + Duration::from_secs(20);
-    while Instant::now() < deadline {
-        if let Ok(Some(_)) = child.try_wait() {
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(100));
+    signal_group(child.id(), "TERM");
+    let _ = exit_within(child, 20);
+    signal_group(child.id(), "KILL");
+}
+
+/// Sends `signal` to process group `group` (through `kill`, under a deadline; a failure is ignored).
+fn signal_group(group: u32, signal: &str) {
+    let group = format!("-{group}");
+    if let Ok(mut kill) = Command::new("kill").args([&format!("-{signal}"), "--", &group]).spawn() {
+        let _ = exit_within(&mut kill, 10);
     }
-    let _ = Command::new("kill").args(["-KILL", "--", &group]).status();
-    let _ = child.wait();
 }
 
 impl Drop for Procs {
@@ -192,50 +204,45 @@ fn strings(args: &[&str]) -> Vec<String> {
     args.iter().map(|s| s.to_string()).collect()
 }
 
-/// The whole lines of the learner's updates.jsonl so far.
-fn updates(run_dir: &Path) -> Vec<Value> {
-    let text = std::fs::read_to_string(run_dir.join("updates.jsonl")).unwrap_or_default();
-    text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect()
-}
-
+/// The learner's last whole line of updates.jsonl so far.
 fn last_update(run_dir: &Path) -> Option<Value> {
-    updates(run_dir).pop()
+    lines(&run_dir.join("updates.jsonl")).pop()
 }
 
 fn rejected(u: &Value) -> u64 {
     u["counters"]["rejected"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum()
 }
 
-/// Waits up to `secs` for an update line for which `check` holds; panics with `what` and the logs.
-fn wait_update(run_dir: &Path, secs: u64, what: &str, logs: &Path, check: impl Fn(&Value) -> bool) -> Value {
-    let deadline = Instant::now() + Duration::from_secs(secs);
-    loop {
-        if let Some(u) = last_update(run_dir).filter(|u| check(u)) {
-            return u;
-        }
-        if Instant::now() > deadline {
-            panic!(
-                "timed out after {secs} s: {what}; last update {:?}\n{}",
-                last_update(run_dir)
-                    .map(|u| json!({"frames": u["frames"], "actors_active": u["actors_active"],
-                    "weights_version": u["weights_version"], "counters": u["counters"]})),
-                tail_logs(logs)
-            );
-        }
-        std::thread::sleep(Duration::from_millis(200));
-    }
+/// Waits up to `secs` for an update line for which `check` holds; fails naming `what` (a
+/// [`LogsOnFailure`] then shows the last update and the logs).
+fn wait_update(run_dir: &Path, secs: u64, what: &str, check: impl Fn(&Value) -> bool) -> Value {
+    wait_until(secs, what, || last_update(run_dir).filter(|u| check(u)))
 }
 
-/// Prints the tails of the processes' logs when the test fails (dropped during a panic), after the
-/// processes stopped.
-struct LogsOnFailure(PathBuf);
+/// Prints the learner's last update and the tails of the processes' logs when the test fails (dropped
+/// during a panic), after the processes stopped.
+struct LogsOnFailure {
+    logs: PathBuf,
+    run_dir: PathBuf,
+}
 
 impl Drop for LogsOnFailure {
     fn drop(&mut self) {
         if std::thread::panicking() {
-            eprintln!("cluster test failed; the processes' logs end with:\n{}", tail_logs(&self.0));
+            let last = last_update(&self.run_dir).map(|u| {
+                json!({"frames": u["frames"], "actors_active": u["actors_active"],
+                       "weights_version": u["weights_version"], "counters": u["counters"]})
+            });
+            eprintln!(
+                "cluster test failed; last update {last:?}; the processes' logs end with:\n{}",
+                tail_logs(&self.logs)
+            );
             if let Ok(keep) = std::env::var("OMT_CLUSTER_KEEP_LOGS") {
-                let _ = Command::new("cp").args(["-r", &self.0.display().to_string(), &keep]).status();
+                let mut cp = Command::new("cp");
+                cp.args(["-r", &self.logs.display().to_string(), &keep]);
+                if let Ok(mut cp) = cp.spawn() {
+                    let _ = exit_within(&mut cp, 60);
+                }
             }
         }
     }
@@ -380,12 +387,14 @@ fn write_config(dir: &Path, rooms: &Path) -> PathBuf {
 
 fn make_certs(dir: &Path, learner_host: &str) -> PathBuf {
     let certs = dir.join("certs");
-    let out = Command::new("bash")
-        .arg(script("make-certs.sh"))
-        .args(["--out", certs.to_str().unwrap(), "--learner-host", learner_host, "--run", RUN])
-        .args(["--actors", "3", "--host", "0:0-1", "--host", "1:2", "--client", "omt-stranger"])
-        .output()
-        .expect("running make-certs.sh");
+    let out = output_within(
+        Command::new("bash")
+            .arg(script("make-certs.sh"))
+            .args(["--out", certs.to_str().unwrap(), "--learner-host", learner_host, "--run", RUN])
+            .args(["--actors", "3", "--host", "0:0-1", "--host", "1:2", "--client", "omt-stranger"]),
+        120,
+        "make-certs.sh",
+    );
     assert!(out.status.success(), "make-certs.sh failed:\n{}", String::from_utf8_lossy(&out.stderr));
     // A session that trusts the CA but has no certificate of its own.
     let ca = certs.join("ca.pem");
@@ -432,7 +441,7 @@ fn actor_versions(log: &Path) -> Vec<(u64, u64)> {
 
 /// The access checks, from namespace `ns` (or here): no certificate, a stranger's, and a listed one as
 /// the control that shows the counters would have seen a put.
-fn access_checks(ns: Option<&str>, connect: &str, certs: &Path, run_dir: &Path, logs: &Path) -> u64 {
+fn access_checks(ns: Option<&str>, connect: &str, certs: &Path, run_dir: &Path) -> u64 {
     let nocert = probe(ns, connect, &certs.join("nocert-zenoh.json5"), &[], 1500);
     eprintln!("cluster test: no client certificate: {nocert:?}");
     assert_eq!(
@@ -475,8 +484,7 @@ fn access_checks(ns: Option<&str>, connect: &str, certs: &Path, run_dir: &Path, 
         control.replies >= 1 && control.samples >= 1,
         "a listed certificate must read the weights: {control:?}"
     );
-    let counted =
-        wait_update(run_dir, 15, "the control's garbage rollout counted", logs, |u| rejected(u) > after);
+    let counted = wait_update(run_dir, 15, "the control's garbage rollout counted", |u| rejected(u) > after);
     std::thread::sleep(Duration::from_secs(2));
     let counted = rejected(&last_update(run_dir).unwrap_or(counted));
     assert_eq!(counted - after, 1, "host 0's put on its own key is received, the one on host 1's key is not");
@@ -509,7 +517,7 @@ fn a_cluster_over_network_namespaces() {
     };
     // Declared after the namespaces, so that a failure stops the processes (and prints their logs)
     // before the namespaces go.
-    let _logs_on_failure = LogsOnFailure(logs.clone());
+    let _logs_on_failure = LogsOnFailure { logs: logs.clone(), run_dir: run_dir.clone() };
     let mut procs = Procs(Vec::new());
     let certs = make_certs(tmp.path(), &format!("{SUBNET}.1"));
     let certs_s = certs.display().to_string();
@@ -529,13 +537,13 @@ fn a_cluster_over_network_namespaces() {
     // Host A: router + actors 0 and 1; host B: router + actor 2 (index 1, first id 1 + 1).
     procs.start("host-a", Some(net.a.as_str()), &script("actor.sh"), &host("0", "2", "0"), &log("host-a"));
     procs.start("host-b", Some(net.b.as_str()), &script("actor.sh"), &host("1", "1", "1"), &log("host-b"));
-    let started = wait_update(&run_dir, 90, "rollouts of all 3 actors trained on", &logs, |u| {
+    let started = wait_update(&run_dir, 90, "rollouts of all 3 actors trained on", |u| {
         u["actors_active"].as_u64() == Some(3)
     });
     eprintln!("cluster test: all 3 actors active at {} frames", started["frames"]);
 
     // Access control and certificates, from host A's namespace.
-    let weight_bytes = access_checks(Some(net.a.as_str()), &learner, &certs, &run_dir, &logs);
+    let weight_bytes = access_checks(Some(net.a.as_str()), &learner, &certs, &run_dir);
 
     // Weights traffic: one copy per host with the host routers (host A has two actors).
     let versions = |u: &Value| u["counters"]["weights_published"].as_u64().unwrap();
@@ -560,7 +568,7 @@ fn a_cluster_over_network_namespaces() {
     // Cut host A's link: only host B's actor stays active; after the cut A reconnects by itself.
     net.link_a(false);
     let cut = Instant::now();
-    wait_update(&run_dir, CUT_S + 10, "host A's actors inactive during the cut", &logs, |u| {
+    wait_update(&run_dir, CUT_S + 10, "host A's actors inactive during the cut", |u| {
         u["actors_active"].as_u64() == Some(1)
     });
     let cut_rx = net.bytes(&net.a, "rx_bytes");
@@ -573,13 +581,9 @@ fn a_cluster_over_network_namespaces() {
     // during the cut backs off (Linux retransmits a SYN after 1, 3, 7, 15 s) and Zenoh has no timeout
     // per attempt, so the first attempt after the link returns may wait for the next retransmission
     // (docs/cluster.md). The bound is the cut's length plus what the rest of the way back takes.
-    wait_update(
-        &run_dir,
-        RECONNECT_S,
-        "host A's rollouts accepted again after the link came back",
-        &logs,
-        |u| u["update"].as_u64() > Some(at_up) && u["actors_active"].as_u64() == Some(3),
-    );
+    wait_update(&run_dir, RECONNECT_S, "host A's rollouts accepted again after the link came back", |u| {
+        u["update"].as_u64() > Some(at_up) && u["actors_active"].as_u64() == Some(3)
+    });
     eprintln!(
         "cluster test: host A's rollouts accepted again {:.1} s after the link came back",
         up.elapsed().as_secs_f64()
@@ -613,10 +617,10 @@ fn a_cluster_over_network_namespaces() {
 /// The same TLS, certificate and access checks over loopback (no namespaces): learner and actors on
 /// 127.0.0.1, the actors connected directly with their own certificates.
 fn loopback_checks(dir: &Path, config: &str, run_dir: &Path, logs: &Path) {
-    let _logs_on_failure = LogsOnFailure(logs.to_owned());
+    let _logs_on_failure = LogsOnFailure { logs: logs.to_owned(), run_dir: run_dir.to_owned() };
     let certs = make_certs(dir, "127.0.0.1");
     let certs_s = certs.display().to_string();
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let port = free_port();
     let learner = format!("tls/127.0.0.1:{port}");
     let mut procs = Procs(Vec::new());
     let args = strings(&[
@@ -644,10 +648,10 @@ fn loopback_checks(dir: &Path, config: &str, run_dir: &Path, logs: &Path) {
         "3",
     ]);
     procs.start("actors", None, &script("actor.sh"), &actors, &logs.join("actors.log"));
-    wait_update(run_dir, 90, "rollouts of all 3 actors trained on", logs, |u| {
+    wait_update(run_dir, 90, "rollouts of all 3 actors trained on", |u| {
         u["actors_active"].as_u64() == Some(3)
     });
-    access_checks(None, &learner, &certs, run_dir, logs);
+    access_checks(None, &learner, &certs, run_dir);
     procs.stop("actors");
     procs.stop("learner");
     eprintln!(
@@ -669,12 +673,14 @@ fn bench_weights_traffic_and_frames() {
     let config_s = config.display().to_string();
     let net = Net::create().expect("the benchmark needs network namespaces (root)");
     let certs = tmp.path().join("certs");
-    let out = Command::new("bash")
-        .arg(script("make-certs.sh"))
-        .args(["--out", certs.to_str().unwrap(), "--learner-host", &format!("{SUBNET}.1"), "--run", RUN])
-        .args(["--actors", "4", "--host", "0:0-3", "--host", "1:0-3"])
-        .output()
-        .unwrap();
+    let out = output_within(
+        Command::new("bash")
+            .arg(script("make-certs.sh"))
+            .args(["--out", certs.to_str().unwrap(), "--learner-host", &format!("{SUBNET}.1"), "--run", RUN])
+            .args(["--actors", "4", "--host", "0:0-3", "--host", "1:0-3"]),
+        120,
+        "make-certs.sh",
+    );
     assert!(out.status.success());
     let certs_s = certs.display().to_string();
     let logs = tmp.path().join("logs");
@@ -726,7 +732,7 @@ fn bench_weights_traffic_and_frames() {
             let log = logs.join(format!("host-{host}-{i}.log"));
             procs.start(host, Some(ns.as_str()), &script("actor.sh"), &args, &log);
         }
-        wait_update(&run_dir, 120, "every actor active", &logs, |u| {
+        wait_update(&run_dir, 120, "every actor active", |u| {
             u["actors_active"].as_u64() == Some(actors as u64)
         });
         if weight_bytes == 0 && tls {

@@ -7,11 +7,14 @@
 //! checkpoint; bad inputs fail with the input named and the fix; both figures write PNGs of the size
 //! they report.
 
+// An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
+#![allow(clippy::unwrap_used)]
+
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::process::{Command, Output};
 
 use omt_common::config::{Config, Preset};
-use omt_learner::checkpoint::{self, Checkpoint, Meta};
+use omt_learner::train::checkpoint::{self, Checkpoint, Meta};
 use serde_json::Value;
 
 const ROOMS: &str = "FloorPlan22,FloorPlan422";
@@ -52,6 +55,7 @@ fn fixture() -> Fixture {
             lr: 7e-4,
             counters: Default::default(),
             config_toml: config.to_toml(),
+            metrics: None,
             checksum: 0,
         },
         model: tensors,
@@ -63,12 +67,9 @@ fn fixture() -> Fixture {
 }
 
 fn learner(args: &[&str]) -> Output {
-    Command::new(omt_tests::bin("omt-learner"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .stdin(Stdio::null())
-        .output()
-        .unwrap()
+    let mut cmd = Command::new(omt_tests::bin("omt-learner"));
+    cmd.args(args).env("RUST_LOG", "warn");
+    omt_tests::process::output_within(&mut cmd, 600, &format!("omt-learner {args:?}"))
 }
 
 fn ok(args: &[&str]) -> String {
@@ -205,7 +206,7 @@ fn bad_inputs_name_the_input_and_the_fix() {
     // Issue 15, item 3: the device is checked before any work, and said at start.
     fails(
         &["eval", "--model", "random", "--dataset", &rooms, "--scenes", ROOMS, "--device", "gpu"],
-        &["--device gpu", "\"gpu\"", "\"auto\""],
+        &["'gpu' for '--device", "\"gpu\"", "\"auto\""],
     );
     if !tch::Cuda::is_available() {
         fails(
@@ -214,23 +215,12 @@ fn bad_inputs_name_the_input_and_the_fix() {
         );
     }
     let out = s(&f.dir.join("auto-eval"));
-    let o = Command::new(omt_tests::bin("omt-learner"))
-        .args([
-            "eval",
-            "--model",
-            "random",
-            "--dataset",
-            &rooms,
-            "--scenes",
-            "FloorPlan422",
-            "--episodes",
-            "1",
-        ])
+    let mut auto = Command::new(omt_tests::bin("omt-learner"));
+    auto.args(["eval", "--model", "random", "--dataset", &rooms])
+        .args(["--scenes", "FloorPlan422", "--episodes", "1"])
         .args(["--device", "auto", "--workers", "2", "--out", &out])
-        .env("RUST_LOG", "info")
-        .stdin(Stdio::null())
-        .output()
-        .unwrap();
+        .env("RUST_LOG", "info");
+    let o = omt_tests::process::output_within(&mut auto, 600, "omt-learner eval --device auto");
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{err}");
     let want = if tch::Cuda::is_available() { "eval: device cuda:0 (" } else { "eval: device cpu (" };
@@ -336,7 +326,7 @@ fn figures_write_pngs_of_the_reported_size() {
     ]);
     let report: Value = serde_json::from_str(stdout.trim()).unwrap();
     let steps = report["episodes"][0][1]["length"].as_u64().unwrap() as usize;
-    let (_, _, ew, eh) = omt_learner::figures::attention_layout(steps, 4);
+    let (_, _, ew, eh) = omt_learner::eval::figures::attention_layout(steps, 4);
     assert_eq!(png_size(&att), (ew as u32, eh as u32), "the quick preset's omt has 4 slots");
     let values: Value =
         serde_json::from_str(&std::fs::read_to_string(att.with_extension("json")).unwrap()).unwrap();

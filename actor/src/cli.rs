@@ -1,7 +1,5 @@
 //! The `omt-actor` command line.
 
-use std::path::PathBuf;
-
 use anyhow::Result;
 use clap::Parser;
 
@@ -12,27 +10,8 @@ use crate::worker::{self, ActorArgs};
 #[derive(Parser, Debug)]
 #[command(name = "omt-actor", version, about)]
 struct Cli {
-    /// The run's config file (the same one the learner reads).
-    #[arg(long)]
-    config: PathBuf,
-    /// This actor's id: its rollout key and part of its environment seed.
-    #[arg(long, default_value_t = 0)]
-    actor_id: u32,
-    /// Run id (the learner logs it; by default its run folder's name); default: `run.id` of the config.
-    #[arg(long)]
-    run_id: Option<String>,
-    /// Zenoh endpoint of the learner, for example tcp/10.0.0.1:7447 (repeatable); default:
-    /// `zenoh.actor.connect` of the config.
-    #[arg(long)]
-    connect: Vec<String>,
-    /// Stop after this many environment steps (all environments together); default: run until SIGINT or
-    /// SIGTERM.
-    #[arg(long)]
-    max_steps: Option<u64>,
-    /// A Zenoh config file (JSON5: TLS certificates, tuning) under omt's settings; default:
-    /// `zenoh.actor.config_file` (`zenoh.host_router.config_file` with --host-router).
-    #[arg(long)]
-    zenoh_config: Option<PathBuf>,
+    #[command(flatten)]
+    actor: ActorArgs,
     /// Run this host's Zenoh router instead of an actor: it listens on `zenoh.host_router.listen`
     /// (loopback) for the host's actors and connects to the learner (`--connect`, default
     /// `zenoh.host_router.connect`), so each weights version crosses the network once per host.
@@ -48,18 +27,58 @@ pub fn run() -> Result<()> {
     let cli = Cli::parse();
     if cli.host_router {
         return router::run(&RouterArgs {
-            config: cli.config,
-            connect: cli.connect,
+            config: cli.actor.config,
+            connect: cli.actor.connect,
             listen: cli.listen,
-            zenoh_config: cli.zenoh_config,
+            zenoh_config: cli.actor.zenoh_config,
         });
     }
-    worker::run(&ActorArgs {
-        config: cli.config,
-        actor_id: cli.actor_id,
-        run_id: cli.run_id,
-        connect: cli.connect,
-        max_steps: cli.max_steps,
-        zenoh_config: cli.zenoh_config,
-    })
+    worker::run(&cli.actor)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    #[test]
+    fn the_command_line_fills_actor_args() {
+        Cli::command().debug_assert();
+        let a = Cli::try_parse_from([
+            "omt-actor",
+            "--config",
+            "c.toml",
+            "--connect",
+            "tcp/h:1",
+            "--max-steps",
+            "9",
+        ])
+        .unwrap()
+        .actor;
+        assert_eq!(
+            (a.actor_id, a.run_id, a.connect, a.max_steps, a.zenoh_config),
+            (0, None, vec!["tcp/h:1".into()], Some(9), None)
+        );
+    }
+
+    #[test]
+    fn listen_goes_with_the_host_router_only() {
+        let c = Cli::try_parse_from([
+            "omt-actor",
+            "--config",
+            "c.toml",
+            "--host-router",
+            "--listen",
+            "tcp/127.0.0.1:1",
+            "--zenoh-config",
+            "z.json5",
+        ])
+        .unwrap();
+        assert!(c.host_router);
+        assert_eq!(
+            (c.listen, c.actor.zenoh_config),
+            (vec!["tcp/127.0.0.1:1".to_owned()], Some("z.json5".into()))
+        );
+        assert!(Cli::try_parse_from(["omt-actor", "--config", "c.toml", "--listen", "tcp/h:1"]).is_err());
+    }
 }

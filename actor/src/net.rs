@@ -59,16 +59,28 @@ fn net_err(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> NetError {
 }
 
 /// Opens the actor's session: its connect endpoints (retried in the background), multicast scouting as
-/// configured, the large receive buffer for weights, and what its Zenoh config file adds (TLS).
+/// configured, the large receive buffer, what its Zenoh config file adds (TLS); messages up to
+/// `zenoh.max_message_bytes` are reassembled.
 pub async fn open_session(z: &ZenohConfig) -> Result<Session, NetError> {
-    open_role_session(z, Role::Actor).await
+    open_session_receiving(z, z.max_message_bytes).await
 }
 
-/// Opens a session of `role` (an actor, or the host router of `omt-actor --host-router`): its
-/// `config_file` with omt's settings merged on, checked by Zenoh (unknown keys are errors).
-pub async fn open_role_session(z: &ZenohConfig, role: Role) -> Result<Session, NetError> {
+/// [`open_session`] reassembling messages of at most `max_receive_bytes` (the run's weights,
+/// `Limits::max_bytes`): a larger payload is dropped by Zenoh before it is buffered whole.
+pub async fn open_session_receiving(z: &ZenohConfig, max_receive_bytes: u64) -> Result<Session, NetError> {
+    open_role_session(z, Role::Actor, max_receive_bytes).await
+}
+
+/// Opens a session of `role` (an actor, or the host router of `omt-actor --host-router`) reassembling
+/// messages of at most `max_receive_bytes`: its `config_file` with omt's settings merged on, checked by
+/// Zenoh (unknown keys are errors).
+pub async fn open_role_session(
+    z: &ZenohConfig,
+    role: Role,
+    max_receive_bytes: u64,
+) -> Result<Session, NetError> {
     let json = z
-        .session_config(role)
+        .session_config(role, max_receive_bytes)
         .map_err(|e| NetError::Zenoh { what: "reading the Zenoh config".into(), detail: e.to_string() })?;
     let file = &z.role(role).config_file;
     let what = if file.as_os_str().is_empty() {

@@ -51,12 +51,15 @@ pub fn run(args: &RouterArgs) -> Result<()> {
     let config = load_config(args)?;
     let rt = omt_common::cli::small_runtime()?;
     let stop = omt_common::cli::stop_flag(&rt)?;
-    let session = rt.block_on(open_role_session(&config.zenoh, Role::HostRouter))?;
+    // The router forwards both rollouts and weights and reassembles each on the way, so it takes the
+    // largest message any process of the run may send: it holds no model to derive the run's own limits.
+    let z = &config.zenoh;
+    let session = rt.block_on(open_role_session(z, Role::HostRouter, z.max_message_bytes))?;
     let r = &config.zenoh.host_router;
     tracing::info!(
         "host router {} ({}) listening on {:?} for this host's actors, connecting to {:?}",
         session.zid(),
-        r.mode,
+        r.mode.name(),
         r.listen,
         r.connect
     );

@@ -11,9 +11,13 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+use crate::device::DeviceChoice;
+use crate::dims::GRID_CELLS;
 use crate::model::{self, ModelConfig};
 use crate::objects::{split_of, Split};
-use crate::wire::{bounds, check_run_id, Limits, Precision};
+use crate::wire::{
+    bounds, check_run_id, rollout_bytes, Limits, StoredPrecision, FOREIGN_CONTEXT, FOREIGN_RECURRENT,
+};
 
 /// A named set of defaults that a config file starts from.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -268,10 +272,14 @@ pub struct LearnerConfig {
     /// Checkpoints kept in the run folder (older ones are deleted).
     pub keep_checkpoints: usize,
     /// "auto" (CUDA when present, else CPU), "cpu" or "cuda".
-    pub device: String,
+    pub device: DeviceChoice,
     /// Flow control: when this many accepted rollouts wait in the learner's queue, its heartbeat asks the
     /// actors to pause until half of them are trained on (`docs/protocol.md`); 0 turns it off.
     pub max_backlog_rollouts: usize,
+    /// Hard cap on the learner's queue of accepted rollouts: past it the oldest is dropped (counted as
+    /// `dropped_overflow`), so that memory stays bounded even when actors ignore the pause (old builds,
+    /// hostile senders). At least `max_backlog_rollouts`.
+    pub max_queue_rollouts: usize,
     /// Number format of the update's forward and backward: "f32" or "bf16" (bf16 matrix products on
     /// f32 master weights, whose gradients and RMSprop state stay f32; 1.8x faster for OMT-32's
     /// 16-rollout update on an AMX CPU, `docs/training.md`). f32 until a learning check shows bf16
@@ -295,8 +303,9 @@ impl Default for LearnerConfig {
             weights_mb_per_s: 100.0,
             checkpoint_every_updates: 1000,
             keep_checkpoints: 2,
-            device: "auto".into(),
+            device: DeviceChoice::Auto,
             max_backlog_rollouts: 64,
+            max_queue_rollouts: 256,
             heartbeat_interval_ms: 100,
             max_nonfinite_updates: 10,
             precision: model::Precision::F32,
@@ -312,8 +321,8 @@ pub struct ActorConfig {
     pub threads: usize,
     /// Environments K run by one actor, stepped together through one batched model call.
     pub envs: usize,
-    /// Precision of observations in rollouts: "f32" (exact) or "f16" (half the bytes).
-    pub observation_precision: Precision,
+    /// StoredPrecision of observations in rollouts: "f32" (exact) or "f16" (half the bytes).
+    pub observation_precision: StoredPrecision,
     /// Number format of the actor's model: "f32" or "bf16" (bf16 copies of the weights, made once per
     /// weights version; logits and values stay f32). Acting a few environments gains nothing from
     /// bf16 (`docs/models.md`); f32 until a learning check shows bf16 learns as well.
@@ -338,7 +347,7 @@ impl Default for ActorConfig {
         ActorConfig {
             threads: 1,
             envs: 1,
-            observation_precision: Precision::F32,
+            observation_precision: StoredPrecision::F32,
             precision: model::Precision::F32,
             weights_retry_init_ms: 100,
             weights_retry_max_ms: 2000,
@@ -355,7 +364,7 @@ impl Default for ActorConfig {
 pub struct ZenohRole {
     /// Zenoh mode of this role's sessions: "router" (routes for others; the learner, so no separate
     /// zenohd is needed), "peer" or "client" (needs a router among `connect`).
-    pub mode: String,
+    pub mode: ZenohMode,
     /// Zenoh endpoints to connect to, for example `tls/10.0.0.1:7447`.
     pub connect: Vec<String>,
     /// Zenoh endpoints to listen on, for example `tls/0.0.0.0:7447`.
@@ -374,7 +383,7 @@ pub struct ZenohConfig {
     /// Before modes were per role: the mode of every omt session. Still read (it sets `learner.mode` and
     /// `actor.mode`) so that older config files load; never written.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub mode: Option<String>,
+    pub mode: Option<ZenohMode>,
     /// The learner's sessions (a router that listens; actors connect to it).
     pub learner: ZenohRole,
     /// Each actor's session (a client of the learner, or of its host's router).
@@ -403,19 +412,19 @@ impl Default for ZenohConfig {
         ZenohConfig {
             mode: None,
             learner: ZenohRole {
-                mode: "router".into(),
+                mode: ZenohMode::Router,
                 connect: Vec::new(),
                 listen: vec![learner_endpoint.clone()],
                 config_file: PathBuf::new(),
             },
             actor: ZenohRole {
-                mode: "client".into(),
+                mode: ZenohMode::Client,
                 connect: vec![learner_endpoint.clone()],
                 listen: Vec::new(),
                 config_file: PathBuf::new(),
             },
             host_router: ZenohRole {
-                mode: "router".into(),
+                mode: ZenohMode::Router,
                 connect: vec![learner_endpoint],
                 listen: vec![format!("tcp/127.0.0.1:{HOST_ROUTER_PORT}")],
                 config_file: PathBuf::new(),
@@ -424,6 +433,30 @@ impl Default for ZenohConfig {
             connect_timeout_ms: 10_000,
             rx_buffer_size: 16 << 20,
             max_message_bytes: 256 << 20,
+        }
+    }
+}
+
+/// The Zenoh mode of a session (`zenoh.<role>.mode`), written as Zenoh spells it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ZenohMode {
+    /// Routes for others (the learner, so no separate zenohd is needed; a host's router).
+    Router,
+    /// Sessions talk to each other directly.
+    #[default]
+    Peer,
+    /// Sessions talk through a Zenoh router, which must be among the `connect` endpoints.
+    Client,
+}
+
+impl ZenohMode {
+    /// The mode as Zenoh spells it.
+    pub fn name(self) -> &'static str {
+        match self {
+            ZenohMode::Router => "router",
+            ZenohMode::Peer => "peer",
+            ZenohMode::Client => "client",
         }
     }
 }
@@ -509,15 +542,17 @@ impl ZenohConfig {
     }
 
     /// The Zenoh settings omt generates for `role` (without its config file), as JSON (valid JSON5) for
-    /// `zenoh::Config::from_json5`. Kept as JSON so that omt-common needs no Zenoh dependency.
-    pub fn session_json(&self, role: Role) -> String {
-        self.generated(role).to_string()
+    /// `zenoh::Config::from_json5`, reassembling messages of at most `max_receive_bytes` (the largest
+    /// message kind that side receives: rollouts for the learner, weights for an actor, both for a host
+    /// router; within `max_message_bytes`). Kept as JSON so that omt-common needs no Zenoh dependency.
+    pub fn session_json(&self, role: Role, max_receive_bytes: u64) -> String {
+        self.generated(role, max_receive_bytes).to_string()
     }
 
-    fn generated(&self, role: Role) -> serde_json::Value {
+    fn generated(&self, role: Role, max_receive_bytes: u64) -> serde_json::Value {
         let r = self.role(role);
         serde_json::json!({
-            "mode": r.mode,
+            "mode": r.mode.name(),
             "connect": {
                 "endpoints": r.connect,
                 "timeout_ms": self.connect_timeout_ms,
@@ -528,7 +563,7 @@ impl ZenohConfig {
             "scouting": { "multicast": { "enabled": self.multicast_scouting } },
             "transport": { "link": { "rx": {
                 "buffer_size": self.rx_buffer_size,
-                "max_message_size": self.max_message_bytes,
+                "max_message_size": max_receive_bytes.min(self.max_message_bytes),
             } } },
         })
     }
@@ -539,9 +574,9 @@ impl ZenohConfig {
     /// from them); the file may repeat one only with the same value, any other value is an error
     /// naming the omt field to set instead. Keys Zenoh does not know are left for Zenoh to reject when
     /// the session config is built.
-    pub fn session_config(&self, role: Role) -> Result<String, ZenohFileError> {
+    pub fn session_config(&self, role: Role, max_receive_bytes: u64) -> Result<String, ZenohFileError> {
         let path = &self.role(role).config_file;
-        let generated = self.generated(role);
+        let generated = self.generated(role, max_receive_bytes);
         if path.as_os_str().is_empty() {
             return Ok(generated.to_string());
         }
@@ -565,9 +600,18 @@ impl ZenohConfig {
         Ok(file.to_string())
     }
 
-    /// The wire limits these settings imply.
+    /// The widest wire limits under these settings: every message kind up to `max_message_bytes`. A
+    /// run's processes use [`Limits::of_run`], derived from its config and model; these serve where no
+    /// model is at hand (reading a recording).
     pub fn limits(&self) -> Limits {
-        Limits { max_message_bytes: self.max_message_bytes, ..Limits::default() }
+        let m = self.max_message_bytes;
+        Limits {
+            max_message_bytes: m,
+            max_rollout_bytes: m,
+            max_weights_bytes: m,
+            max_stats_bytes: m,
+            ..Limits::default()
+        }
     }
 }
 
@@ -606,7 +650,11 @@ fn omt_field(role: Role, key: &str) -> String {
         "connect/timeout_ms" => "set zenoh.connect_timeout_ms in the omt config".into(),
         "scouting/multicast/enabled" => "set zenoh.multicast_scouting in the omt config".into(),
         "transport/link/rx/buffer_size" => "set zenoh.rx_buffer_size in the omt config".into(),
-        "transport/link/rx/max_message_size" => "set zenoh.max_message_bytes in the omt config".into(),
+        "transport/link/rx/max_message_size" => {
+            "remove it from the file: omt sets it to the largest message this role receives, at most \
+             zenoh.max_message_bytes of the omt config"
+                .into()
+        }
         _ => "remove it from the file: omt keeps connecting in the background so actors outlive a learner restart".into(),
     }
 }
@@ -674,7 +722,10 @@ impl Config {
                     progress_reward: 0.1,
                     ..paper.env
                 },
-                a3c: A3cConfig { total_frames: 450_000, ..paper.a3c },
+                // 700k frames: about 11 minutes at 1090 frames/s on 2 cores (at most 14 at 840). Against
+                // 450k, 3 seeds: SPL 17.7 -> 22.4 % on the training rooms and 15.0 -> 17.1 % on val, SR
+                // 38.2 -> 42.7 % and 34.2 -> 33.8 % (docs/training.md "What makes it learn").
+                a3c: A3cConfig { total_frames: 700_000, ..paper.a3c },
                 // The summed batch loss steps like 16 of the reference's updates at once; at the paper's
                 // 7e-4 the quick runs' policy entropy collapsed now and then, at 2e-4 they learn steadily
                 // (docs/training.md).
@@ -718,7 +769,7 @@ impl Config {
         let mut config: Config = base.try_into().map_err(parse_err)?;
         // The one mode of older files is every omt session's, as it was.
         if let Some(mode) = config.zenoh.mode.take() {
-            config.zenoh.learner.mode = mode.clone();
+            config.zenoh.learner.mode = mode;
             config.zenoh.actor.mode = mode;
         }
         config.validate(path)?;
@@ -746,31 +797,116 @@ impl Config {
         self.env.rooms.iter().filter_map(|r| scene_number(r)).collect()
     }
 
+    /// The training rooms' names as the actors open them (`FloorPlan{n}` of [`Config::room_numbers`]).
+    pub fn room_names(&self) -> Vec<String> {
+        self.room_numbers().into_iter().map(|n| format!("FloorPlan{n}")).collect()
+    }
+
     /// Checks every range; `path` names the file in the error.
     pub fn validate(&self, path: &Path) -> Result<(), ConfigError> {
-        let bad = |field: &'static str, value: String, fix: &str| {
-            Err(ConfigError::Invalid { path: path.to_owned(), field, value, fix: fix.to_owned() })
-        };
+        self.check_model_and_run()
+            .and_then(|()| self.env.check())
+            .and_then(|()| self.actor.check_nice())
+            .and_then(|()| self.a3c.check())
+            .and_then(|()| self.optim.check())
+            .and_then(|()| self.learner.check())
+            .and_then(|()| self.actor.check())
+            .and_then(|()| self.zenoh.check())
+            .and_then(|()| self.check_encodable())
+            .map_err(|Invalid { field, value, fix }| ConfigError::Invalid {
+                path: path.to_owned(),
+                field,
+                value,
+                fix,
+            })
+    }
+
+    fn check_model_and_run(&self) -> Result<(), Invalid> {
         if let Err(e) = self.model.validate() {
-            return bad("model", self.model.kind.name().to_owned(), &e.to_string());
+            return invalid("model", self.model.kind.name().to_owned(), e.to_string());
         }
         if !self.run.id.is_empty() {
             if let Err(e) = check_run_id(&self.run.id) {
-                return bad("run.id", format!("{:?}", self.run.id), &e);
+                return invalid("run.id", format!("{:?}", self.run.id), e.to_string());
             }
         }
-        for room in &self.env.rooms {
+        Ok(())
+    }
+
+    /// A config whose largest rollout the wire could not carry ([`Config::unencodable_rollouts`]).
+    fn check_encodable(&self) -> Result<(), Invalid> {
+        match self.unencodable_rollouts() {
+            Some((field, value, fix)) => invalid(field, value, fix),
+            None => Ok(()),
+        }
+    }
+
+    /// The field that makes this config's largest rollout (with the widest scene features the wire
+    /// carries) exceed `zenoh.max_message_bytes`, its value and the fix; `None` when every rollout fits.
+    /// A run opens its real limits from its dataset and model ([`Limits::of_run`]); this check refuses
+    /// at load a config that no dataset could run.
+    fn unencodable_rollouts(&self) -> Option<(&'static str, String, String)> {
+        let (m, max) = (&self.model, self.zenoh.max_message_bytes);
+        let (f, names, t) =
+            (Limits::default().max_feature_dim, Limits::default().max_name_len, self.a3c.max_t);
+        let context = m.context_len().max(FOREIGN_CONTEXT);
+        let worst = rollout_bytes(t, context, f, m.recurrent_elements().max(FOREIGN_RECURRENT), names);
+        if worst <= max {
+            return None;
+        }
+        let per_frame = 4 * (f + GRID_CELLS) as u64;
+        let why = |limit: String| {
+            format!(
+                "a rollout of this config takes up to {worst} bytes (with {f}-d scene features, the widest the wire \
+                 carries), above zenoh.max_message_bytes = {max} (fix: use {limit}, or raise zenoh.max_message_bytes)"
+            )
+        };
+        if m.recurrent_elements() > 0 {
+            let rest = rollout_bytes(t, context, f, 0, names);
+            let hidden = max.saturating_sub(rest) / (4 * 2 * m.lstm_layers.max(1) as u64);
+            return Some((
+                "model.lstm_hidden",
+                m.lstm_hidden.to_string(),
+                why(format!("lstm_hidden <= {hidden}")),
+            ));
+        }
+        let frames = max.saturating_sub(rollout_bytes(t, 0, f, 0, names)) / per_frame;
+        let (field, value) = if m.kind == model::ModelKind::Baseline {
+            ("model.baseline_history", m.baseline_history)
+        } else {
+            ("model.memory", m.memory)
+        };
+        let name = field.trim_start_matches("model.");
+        Some((field, value.to_string(), why(format!("{name} <= {}", frames + 1))))
+    }
+}
+
+/// A field's value outside its range and the fix: a [`ConfigError::Invalid`] without the file.
+struct Invalid {
+    field: &'static str,
+    value: String,
+    fix: String,
+}
+
+/// The [`Invalid`] error of `field` = `value`, to be fixed as `fix` says.
+fn invalid(field: &'static str, value: String, fix: impl Into<String>) -> Result<(), Invalid> {
+    Err(Invalid { field, value, fix: fix.into() })
+}
+
+impl EnvConfig {
+    fn check(&self) -> Result<(), Invalid> {
+        for room in &self.rooms {
             match scene_number(room).map(split_of) {
                 Some(Some(Split::Train)) => {}
                 Some(Some(_)) => {
-                    return bad(
+                    return invalid(
                         "env.rooms",
                         room.clone(),
                         "train only on training rooms (1-20 of each type); evaluation rooms must stay unseen",
                     )
                 }
                 _ => {
-                    return bad(
+                    return invalid(
                         "env.rooms",
                         room.clone(),
                         "name iTHOR rooms as FloorPlan<N>, for example FloorPlan1",
@@ -778,74 +914,81 @@ impl Config {
                 }
             }
         }
-        if self.env.train_episode_cap == 0 || self.env.eval_episode_cap == 0 {
-            return bad(
+        if self.train_episode_cap == 0 || self.eval_episode_cap == 0 {
+            return invalid(
                 "env.train_episode_cap",
                 "0".into(),
                 "use a positive step cap (reference: 200 and 300)",
             );
         }
-        let success = self.env.success_reward;
+        let success = self.success_reward;
         if !(success.is_finite() && success > 0.0) {
-            return bad(
+            return invalid(
                 "env.success_reward",
                 success.to_string(),
                 "use a positive reward for a success (paper: 5; clip_rewards = true counts it as at most 1)",
             );
         }
-        let step = self.env.step_reward;
+        let step = self.step_reward;
         if !(step.is_finite() && (-1.0..=0.0).contains(&step)) {
-            return bad("env.step_reward", step.to_string(), "use a cost per step in [-1, 0] (paper: -0.01)");
-        }
-        let vis = self.env.visibility_distance;
-        if !(vis.is_finite() && vis > 0.0 && vis <= 100.0) {
-            return bad(
-                "env.visibility_distance",
-                vis.to_string(),
-                "use a distance in metres in (0, 100] (paper and AI2-THOR: 1.5), equal to the rooms' (omt-sim build --visibility-distance)",
+            return invalid(
+                "env.step_reward",
+                step.to_string(),
+                "use a cost per step in [-1, 0] (paper: -0.01)",
             );
         }
-        let failed = self.env.failed_done_reward;
+        let vis = self.visibility_distance;
+        if !(vis.is_finite() && vis > 0.0 && vis <= 100.0) {
+            return invalid(
+            "env.visibility_distance",
+            vis.to_string(),
+            "use a distance in metres in (0, 100] (paper and AI2-THOR: 1.5), equal to the rooms' (omt-sim build --visibility-distance)",
+        );
+        }
+        let failed = self.failed_done_reward;
         if !(failed.is_finite() && (-5.0..=0.0).contains(&failed)) {
-            return bad(
+            return invalid(
                 "env.failed_done_reward",
                 failed.to_string(),
                 "use a penalty in [-5, 0] (paper: -0.01, the step reward)",
             );
         }
-        let progress = self.env.progress_reward;
+        let progress = self.progress_reward;
         if !(progress.is_finite() && (0.0..=1.0).contains(&progress)) {
-            return bad(
-                "env.progress_reward",
-                progress.to_string(),
-                "use a reward per action of progress in [0, 1] (0 = the paper; 0.05 is a fifth of a clipped success over 4 actions)",
-            );
+            return invalid(
+            "env.progress_reward",
+            progress.to_string(),
+            "use a reward per action of progress in [0, 1] (0 = the paper; 0.05 is a fifth of a clipped success over 4 actions)",
+        );
         }
-        let scale = self.env.bbox_reward_scale;
+        let scale = self.bbox_reward_scale;
         if !(scale.is_finite() && (0.0..=bounds::MAX_ABS_REWARD).contains(&scale)) {
-            return bad(
+            return invalid(
                 "env.bbox_reward_scale",
                 scale.to_string(),
                 "use a factor in [0, 1000], the rewards' bound on the wire (paper: 1)",
             );
         }
-        if !(0..=19).contains(&self.actor.nice) {
-            return bad(
-                "actor.nice",
-                self.actor.nice.to_string(),
-                "use 0 (unchanged) to 19 (yield the most); a negative niceness would need root",
+        Ok(())
+    }
+}
+
+impl A3cConfig {
+    fn check(&self) -> Result<(), Invalid> {
+        let a = self;
+        if !(1..=512).contains(&a.max_t) {
+            return invalid(
+                "a3c.max_t",
+                a.max_t.to_string(),
+                "use 1 to 512 steps per rollout (reference: 5)",
             );
         }
-        let a = &self.a3c;
-        if !(1..=512).contains(&a.max_t) {
-            return bad("a3c.max_t", a.max_t.to_string(), "use 1 to 512 steps per rollout (reference: 5)");
-        }
         if !(a.gamma > 0.0 && a.gamma <= 1.0) {
-            return bad("a3c.gamma", a.gamma.to_string(), "use a discount in (0, 1] (reference: 0.7)");
+            return invalid("a3c.gamma", a.gamma.to_string(), "use a discount in (0, 1] (reference: 0.7)");
         }
         for (field, v) in [("a3c.value_coef", a.value_coef), ("a3c.entropy_coef", a.entropy_coef)] {
             if !(v.is_finite() && v >= 0.0) {
-                return bad(field, v.to_string(), "use a finite coefficient >= 0");
+                return invalid(field, v.to_string(), "use a finite coefficient >= 0");
             }
         }
         for (field, v) in [
@@ -855,114 +998,147 @@ impl Config {
             ("a3c.ppo_clip", a.ppo_clip),
         ] {
             if !(v.is_finite() && v > 0.0) {
-                return bad(field, v.to_string(), "use a finite value > 0");
+                return invalid(field, v.to_string(), "use a finite value > 0");
             }
         }
         if a.ppo_epochs > 16 {
-            return bad(
+            return invalid(
                 "a3c.ppo_epochs",
                 a.ppo_epochs.to_string(),
                 "use 0 (plain A3C) to 16 epochs per batch",
             );
         }
         if a.total_frames == 0 {
-            return bad("a3c.total_frames", "0".into(), "use a positive frame budget (paper: 25000000)");
+            return invalid("a3c.total_frames", "0".into(), "use a positive frame budget (paper: 25000000)");
         }
-        let o = &self.optim;
+        Ok(())
+    }
+}
+
+impl OptimConfig {
+    fn check(&self) -> Result<(), Invalid> {
+        let o = self;
         if !(o.lr.is_finite() && o.lr > 0.0) {
-            return bad("optim.lr", o.lr.to_string(), "use a learning rate > 0 (reference: 7e-4)");
+            return invalid("optim.lr", o.lr.to_string(), "use a learning rate > 0 (reference: 7e-4)");
         }
         if !(0.0..1.0).contains(&o.alpha) {
-            return bad(
+            return invalid(
                 "optim.alpha",
                 o.alpha.to_string(),
                 "use a smoothing constant in [0, 1) (reference: 0.99)",
             );
         }
         if !(o.eps.is_finite() && o.eps > 0.0) {
-            return bad("optim.eps", o.eps.to_string(), "use an epsilon > 0 (reference: 0.1)");
+            return invalid("optim.eps", o.eps.to_string(), "use an epsilon > 0 (reference: 0.1)");
         }
-        let l = &self.learner;
+        Ok(())
+    }
+}
+
+impl LearnerConfig {
+    fn check(&self) -> Result<(), Invalid> {
+        let l = self;
         if l.batch_max_rollouts == 0 {
-            return bad("learner.batch_max_rollouts", "0".into(), "use at least 1");
+            return invalid("learner.batch_max_rollouts", "0".into(), "use at least 1");
+        }
+        if l.max_queue_rollouts == 0 || l.max_queue_rollouts < l.max_backlog_rollouts {
+            return invalid(
+                "learner.max_queue_rollouts",
+                l.max_queue_rollouts.to_string(),
+                "use at least 1 and at least learner.max_backlog_rollouts (default: 256)",
+            );
         }
         if l.checkpoint_every_updates == 0 {
-            return bad("learner.checkpoint_every_updates", "0".into(), "use at least 1");
+            return invalid("learner.checkpoint_every_updates", "0".into(), "use at least 1");
         }
         if l.max_nonfinite_updates == 0 {
-            return bad("learner.max_nonfinite_updates", "0".into(), "use at least 1 (default: 10)");
+            return invalid("learner.max_nonfinite_updates", "0".into(), "use at least 1 (default: 10)");
         }
         if l.heartbeat_interval_ms == 0 {
-            return bad(
+            return invalid(
                 "learner.heartbeat_interval_ms",
                 "0".into(),
                 "use a positive interval (default: 100)",
             );
         }
         if !(l.weights_mb_per_s.is_finite() && l.weights_mb_per_s >= 0.0) {
-            return bad(
+            return invalid(
                 "learner.weights_mb_per_s",
                 l.weights_mb_per_s.to_string(),
                 "use a budget in MB/s >= 0 (0: none; default: 100)",
             );
         }
         if l.keep_checkpoints == 0 {
-            return bad("learner.keep_checkpoints", "0".into(), "keep at least 1 checkpoint");
+            return invalid("learner.keep_checkpoints", "0".into(), "keep at least 1 checkpoint");
         }
-        if !["auto", "cpu", "cuda"].contains(&l.device.as_str()) {
-            return bad("learner.device", format!("{:?}", l.device), "use \"auto\", \"cpu\" or \"cuda\"");
+        Ok(())
+    }
+}
+
+impl ActorConfig {
+    fn check_nice(&self) -> Result<(), Invalid> {
+        if !(0..=19).contains(&self.nice) {
+            return invalid(
+                "actor.nice",
+                self.nice.to_string(),
+                "use 0 (unchanged) to 19 (yield the most); a negative niceness would need root",
+            );
         }
-        let ac = &self.actor;
+        Ok(())
+    }
+
+    fn check(&self) -> Result<(), Invalid> {
+        let ac = self;
         if !(1..=256).contains(&ac.threads) {
-            return bad("actor.threads", ac.threads.to_string(), "use 1 to 256 threads");
+            return invalid("actor.threads", ac.threads.to_string(), "use 1 to 256 threads");
         }
         if !(1..=1024).contains(&ac.envs) {
-            return bad("actor.envs", ac.envs.to_string(), "use 1 to 1024 environments per actor");
+            return invalid("actor.envs", ac.envs.to_string(), "use 1 to 1024 environments per actor");
         }
         if ac.weights_retry_init_ms == 0 || ac.weights_retry_max_ms < ac.weights_retry_init_ms {
-            return bad(
+            return invalid(
                 "actor.weights_retry_init_ms",
                 ac.weights_retry_init_ms.to_string(),
                 "use 0 < weights_retry_init_ms <= weights_retry_max_ms",
             );
         }
         if ac.weights_query_timeout_ms == 0 || ac.stats_interval_ms == 0 {
-            return bad("actor.weights_query_timeout_ms", "0".into(), "use positive intervals");
+            return invalid("actor.weights_query_timeout_ms", "0".into(), "use positive intervals");
         }
-        let z = &self.zenoh;
+        Ok(())
+    }
+}
+
+impl ZenohConfig {
+    fn check(&self) -> Result<(), Invalid> {
+        let z = self;
+        // A bad mode is already a parse error naming the value (`ZenohMode`).
         for role in [Role::Learner, Role::Actor, Role::HostRouter] {
             let r = z.role(role);
-            if !["router", "peer", "client"].contains(&r.mode.as_str()) {
-                return bad(
-                    zenoh_field(role, "mode"),
-                    format!("{:?}", r.mode),
-                    "use \"router\", \"peer\" or \"client\" (defaults: learner router, actor client)",
-                );
-            }
             if let Some(e) = r.connect.iter().chain(&r.listen).find(|e| !e.contains('/')) {
-                return bad(
-                    zenoh_field(role, "connect"),
+                return invalid(
+                    connect_field(role),
                     format!("{e:?}"),
                     "write endpoints as <proto>/<address>, for example tls/10.0.0.1:7447 or tcp/127.0.0.1:7447",
                 );
             }
-            if r.mode == "client" && r.connect.is_empty() {
-                return bad(
-                    zenoh_field(role, "connect"),
+            if r.mode == ZenohMode::Client && r.connect.is_empty() {
+                return invalid(
+                    connect_field(role),
                     "[]".into(),
                     "a client needs a router to connect to (the learner's endpoint, or its host's router)",
                 );
             }
         }
         if z.actor.connect.is_empty() && !z.multicast_scouting {
-            return bad(
+            return invalid(
                 "zenoh.actor.connect",
                 "[]".into(),
                 "give actors the learner's endpoint (or turn zenoh.multicast_scouting on)",
             );
         }
         if z.rx_buffer_size < 65_535 || z.max_message_bytes < 1 << 20 {
-            return bad(
+            return invalid(
                 "zenoh.rx_buffer_size",
                 z.rx_buffer_size.to_string(),
                 "use rx_buffer_size >= 65535 and max_message_bytes >= 1 MiB",
@@ -972,15 +1148,12 @@ impl Config {
     }
 }
 
-/// The config path of field `field` of `role`'s Zenoh settings.
-fn zenoh_field(role: Role, field: &str) -> &'static str {
-    match (role, field) {
-        (Role::Learner, "mode") => "zenoh.learner.mode",
-        (Role::Actor, "mode") => "zenoh.actor.mode",
-        (Role::HostRouter, "mode") => "zenoh.host_router.mode",
-        (Role::Learner, _) => "zenoh.learner.connect",
-        (Role::Actor, _) => "zenoh.actor.connect",
-        (Role::HostRouter, _) => "zenoh.host_router.connect",
+/// The config path of `role`'s Zenoh endpoints (`connect`, and `listen` beside it).
+fn connect_field(role: Role) -> &'static str {
+    match role {
+        Role::Learner => "zenoh.learner.connect",
+        Role::Actor => "zenoh.actor.connect",
+        Role::HostRouter => "zenoh.host_router.connect",
     }
 }
 
@@ -1136,28 +1309,68 @@ mod tests {
         }
         let c = Config::from_toml("[learner]\nprecision = \"bf16\"\n", Path::new("m.toml")).unwrap();
         assert_eq!((c.learner.precision, c.actor.precision), (model::Precision::Bf16, model::Precision::F32));
+        for (text, value) in
+            [("[learner]\ndevice = \"gpu\"\n", "gpu"), ("[zenoh]\nmode = \"bogus\"\n", "bogus")]
+        {
+            let e = Config::from_toml(text, Path::new("m.toml")).unwrap_err().to_string();
+            assert!(e.contains("m.toml") && e.contains(value) && e.contains("expected"), "{e}");
+        }
+        let c = Config::from_toml(
+            "[learner]\ndevice = \"cuda\"\n[zenoh.actor]\nmode = \"client\"\n",
+            Path::new("m.toml"),
+        )
+        .unwrap();
+        assert_eq!((c.learner.device, c.zenoh.actor.mode), (DeviceChoice::Cuda, ZenohMode::Client));
+        let session: serde_json::Value =
+            serde_json::from_str(&c.zenoh.session_json(Role::Actor, 8 << 20)).unwrap();
+        assert_eq!(session["mode"], "client", "Zenoh's spelling");
         let e = Config::load(Path::new("/nonexistent/omt.toml")).unwrap_err().to_string();
         assert!(e.contains("/nonexistent/omt.toml") && e.contains("--config"), "{e}");
+    }
+
+    /// Issue 13, item 4: the wire capped a rollout's memory prefix at 128 frames whatever the config, so
+    /// `model.memory` above 129 made every rollout fail to encode (retried, then silently lost); now the
+    /// limits follow the config, and a config whose rollouts cannot fit in `zenoh.max_message_bytes`
+    /// even so is refused at load, naming the field.
+    #[test]
+    fn a_config_whose_rollouts_cannot_be_encoded_is_refused_at_load() {
+        let c = Config::from_toml("[model]\nmemory = 200\n", Path::new("m.toml")).unwrap();
+        assert_eq!(c.model.memory, 200);
+        for (text, field) in [
+            ("[model]\nmemory = 100000\n", "model.memory"),
+            ("[model]\nkind = \"baseline\"\nbaseline_history = 100000\n", "model.baseline_history"),
+            ("[model]\nkind = \"baseline-lstm\"\nlstm_hidden = 100000000\n", "model.lstm_hidden"),
+        ] {
+            let e =
+                Config::from_toml(text, Path::new("m.toml")).err().unwrap_or_else(|| panic!("{text} loaded"));
+            let e = e.to_string();
+            assert!(
+                e.contains("m.toml") && e.contains(field) && e.contains("zenoh.max_message_bytes"),
+                "{e}"
+            );
+        }
     }
 
     #[test]
     fn session_json_has_the_endpoints_modes_and_no_multicast() {
         let z = ZenohConfig::default();
-        let v: serde_json::Value = serde_json::from_str(&z.session_json(Role::Actor)).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&z.session_json(Role::Actor, 5 << 20)).unwrap();
         assert_eq!(v["connect"]["endpoints"][0], "tcp/127.0.0.1:7447");
         assert_eq!(v["mode"], "client");
         assert_eq!(v["scouting"]["multicast"]["enabled"], false);
         assert_eq!(v["transport"]["link"]["rx"]["buffer_size"], 16 << 20);
-        let v: serde_json::Value = serde_json::from_str(&z.session_json(Role::Learner)).unwrap();
+        assert_eq!(v["transport"]["link"]["rx"]["max_message_size"], 5 << 20);
+        let v: serde_json::Value = serde_json::from_str(&z.session_json(Role::Learner, 1 << 40)).unwrap();
+        assert_eq!(v["transport"]["link"]["rx"]["max_message_size"], z.max_message_bytes);
         assert_eq!(
             (&v["listen"]["endpoints"][0], &v["mode"]),
             (&"tcp/127.0.0.1:7447".into(), &"router".into())
         );
-        let v: serde_json::Value = serde_json::from_str(&z.session_json(Role::HostRouter)).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&z.session_json(Role::HostRouter, 5 << 20)).unwrap();
         assert_eq!(v["listen"]["endpoints"][0], "tcp/127.0.0.1:7448");
         assert_eq!(
-            z.session_config(Role::Actor).unwrap(),
-            z.session_json(Role::Actor),
+            z.session_config(Role::Actor, 5 << 20).unwrap(),
+            z.session_json(Role::Actor, 5 << 20),
             "no file: omt's alone"
         );
     }
@@ -1182,55 +1395,56 @@ mod tests {
             mode: "router",
         }"#;
         let (_dir, z) = with_file(Role::Learner, text);
-        let v: serde_json::Value = serde_json::from_str(&z.session_config(Role::Learner).unwrap()).unwrap();
+        let v: serde_json::Value =
+            serde_json::from_str(&z.session_config(Role::Learner, 5 << 20).unwrap()).unwrap();
         assert_eq!(v["transport"]["link"]["tls"]["root_ca_certificate"], "ca.pem");
         assert_eq!(v["access_control"]["default_permission"], "deny");
         // omt's keys beside the file's in the same objects, and a repeated equal value is fine.
-        assert_eq!(v["transport"]["link"]["rx"]["max_message_size"], 256u64 << 20);
+        assert_eq!(v["transport"]["link"]["rx"]["max_message_size"], 5 << 20);
         assert_eq!(v["transport"]["link"]["rx"]["buffer_size"], 16 << 20);
         assert_eq!(v["listen"]["endpoints"][0], "tcp/127.0.0.1:7447");
         assert_eq!(v["mode"], "router");
         // Another role does not read the learner's file.
-        assert_eq!(z.session_config(Role::Actor).unwrap(), z.session_json(Role::Actor));
+        assert_eq!(z.session_config(Role::Actor, 5 << 20).unwrap(), z.session_json(Role::Actor, 5 << 20));
     }
 
     #[test]
     fn zenoh_file_errors_name_the_file_the_key_and_the_fix() {
         let (_dir, z) = with_file(Role::Actor, r#"{ connect: { endpoints: ["tcp/10.0.0.9:7447"] } }"#);
-        let e = z.session_config(Role::Actor).unwrap_err().to_string();
+        let e = z.session_config(Role::Actor, 5 << 20).unwrap_err().to_string();
         assert!(
             e.contains("zenoh.json5") && e.contains("connect/endpoints") && e.contains("zenoh.actor.connect"),
             "{e}"
         );
         let (_dir, z) = with_file(Role::HostRouter, r#"{ mode: "peer" }"#);
-        let e = z.session_config(Role::HostRouter).unwrap_err().to_string();
+        let e = z.session_config(Role::HostRouter, 5 << 20).unwrap_err().to_string();
         assert!(e.contains("`mode`") && e.contains("zenoh.host_router.mode"), "{e}");
         let (_dir, z) =
             with_file(Role::Learner, "{ transport: { link: { rx: { max_message_size: 1024 } } } }");
-        let e = z.session_config(Role::Learner).unwrap_err().to_string();
+        let e = z.session_config(Role::Learner, 5 << 20).unwrap_err().to_string();
         assert!(
             e.contains("transport/link/rx/max_message_size") && e.contains("zenoh.max_message_bytes"),
             "{e}"
         );
         let (_dir, z) = with_file(Role::Learner, "{ connect: { exit_on_failure: true } }");
-        let e = z.session_config(Role::Learner).unwrap_err().to_string();
+        let e = z.session_config(Role::Learner, 5 << 20).unwrap_err().to_string();
         assert!(e.contains("connect/exit_on_failure") && e.contains("remove it"), "{e}");
         let (_dir, z) = with_file(Role::Learner, "{ mode: \"router\", \n  listen: [oops }");
-        let e = z.session_config(Role::Learner).unwrap_err().to_string();
+        let e = z.session_config(Role::Learner, 5 << 20).unwrap_err().to_string();
         assert!(e.contains("zenoh.json5") && e.contains("JSON5"), "{e}");
         let (_dir, z) = with_file(Role::Learner, "[1, 2]");
-        let e = z.session_config(Role::Learner).unwrap_err().to_string();
+        let e = z.session_config(Role::Learner, 5 << 20).unwrap_err().to_string();
         assert!(e.contains("not an object"), "{e}");
         let mut z = ZenohConfig::default();
         z.learner.config_file = "/nonexistent/zenoh.json5".into();
-        let e = z.session_config(Role::Learner).unwrap_err().to_string();
+        let e = z.session_config(Role::Learner, 5 << 20).unwrap_err().to_string();
         assert!(e.contains("/nonexistent/zenoh.json5") && e.contains("--zenoh-config"), "{e}");
     }
 
     #[test]
     fn modes_are_per_role_and_an_old_single_mode_still_loads() {
         let c = Config::from_toml("[zenoh]\nmode = \"peer\"\n", Path::new("old.toml")).unwrap();
-        assert_eq!((c.zenoh.learner.mode.as_str(), c.zenoh.actor.mode.as_str()), ("peer", "peer"));
+        assert_eq!((c.zenoh.learner.mode, c.zenoh.actor.mode), (ZenohMode::Peer, ZenohMode::Peer));
         assert_eq!(c.zenoh.mode, None);
         assert_eq!(
             Config::from_toml(&c.to_toml(), Path::new("resolved.toml")).unwrap(),
@@ -1240,7 +1454,7 @@ mod tests {
         let e = Config::from_toml("[zenoh.actor]\nmode = \"server\"\n", Path::new("m.toml"))
             .unwrap_err()
             .to_string();
-        assert!(e.contains("zenoh.actor.mode") && e.contains("router"), "{e}");
+        assert!(e.contains("m.toml") && e.contains("server") && e.contains("router"), "{e}");
         let e =
             Config::from_toml("[zenoh.host_router]\nconnect = []\nmode = \"client\"\n", Path::new("m.toml"))
                 .unwrap_err()

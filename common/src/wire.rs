@@ -20,6 +20,8 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::action::NUM_ACTIONS;
+use crate::dims::{GRID_CELLS, WORD_DIM};
+use crate::model::weights::{copy_named, FitError};
 use crate::objects::NUM_OBJECTS;
 
 /// Version of the message layout; bump it on any change to a message or to the header.
@@ -29,12 +31,6 @@ pub const PROTOCOL_VERSION: u16 = 4;
 /// from a message of another version.
 pub const MAGIC: [u8; 4] = *b"OMTw";
 
-/// Cells of the object context grid (16 x 16, row-major as the sim writes it).
-pub const GRID_CELLS: usize = 256;
-
-/// Length of a target word vector (the 300-d word vectors of `REFERENCE.md`).
-pub const WORD_DIM: usize = 300;
-
 /// The magnitudes a decoded rollout's values may have ([`Reason::Extreme`] beyond them).
 ///
 /// Finite is not enough: a value of 3e38 passes a finiteness check and overflows the first layer, and one
@@ -42,7 +38,7 @@ pub const WORD_DIM: usize = 300;
 /// honest actor sends and far below what overflows f32 arithmetic in the learner's update.
 pub mod bounds {
     /// Largest |scene feature|: the largest f16 value, so a feature means the same in either
-    /// [`super::Precision`] (the datasets' features lie in 0 to 5.6, `docs/dataset.md`).
+    /// [`super::StoredPrecision`] (the datasets' features lie in 0 to 5.6, `docs/dataset.md`).
     pub const MAX_ABS_FEATURE: f32 = 65504.0;
     /// Largest |object context grid cell|: cells are cosine similarities (in [0, 1] as the sim writes
     /// them), with room for rounding.
@@ -95,13 +91,16 @@ pub mod keys {
     }
 }
 
+/// A run id that cannot be one chunk of a Zenoh key expression ([`check_run_id`]).
+#[derive(Clone, Debug, PartialEq, Eq, Error)]
+#[error("run id {0:?} cannot be part of a Zenoh key: use 1-128 characters from A-Z, a-z, 0-9, '_', '-', '.'")]
+pub struct RunIdError(pub String);
+
 /// Checks that `run` can be one chunk of a key expression: 1-128 characters of `A-Z a-z 0-9 _ - .`.
-pub fn check_run_id(run: &str) -> Result<(), String> {
+pub fn check_run_id(run: &str) -> Result<(), RunIdError> {
     let ok_char = |c: char| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.');
     if run.is_empty() || run.len() > 128 || !run.chars().all(ok_char) {
-        return Err(format!(
-            "run id {run:?} cannot be part of a Zenoh key: use 1-128 characters from A-Z, a-z, 0-9, '_', '-', '.'"
-        ));
+        return Err(RunIdError(run.to_owned()));
     }
     Ok(())
 }
@@ -181,7 +180,9 @@ impl Reason {
 
     fn fix(self) -> &'static str {
         match self {
-            Reason::TooLarge => "raise `zenoh.max_message_bytes` on both sides, or send smaller messages",
+            Reason::TooLarge => {
+                "give every process of the run the same config and dataset (the byte limit of each message kind follows a3c.max_t, the model and the feature size), or raise `zenoh.max_message_bytes`"
+            }
             Reason::Truncated | Reason::Malformed | Reason::BadMagic => {
                 "only omt processes of the same build may publish on omt/<run>/...; check what else publishes there"
             }
@@ -196,7 +197,9 @@ impl Reason {
             Reason::ModelMismatch => {
                 "give the actors and the learner the same `[model]` config and datasets built with the same encoder"
             }
-            Reason::TooLong => "raise the wire limits in the config, or send shorter rollouts",
+            Reason::TooLong => {
+                "give every process of the run the same config (rollouts have at most a3c.max_t steps; the other limits follow the model)"
+            }
         }
     }
 }
@@ -217,10 +220,22 @@ fn err(reason: Reason, detail: impl Into<String>) -> WireError {
 
 /// Bounds that every decoded message must respect; they keep a hostile or buggy peer from making the
 /// learner allocate without limit.
+///
+/// [`Limits::default`] is the widest the wire allows; a run uses [`Limits::of_run`], derived from its
+/// config and model: rollouts of at most `a3c.max_t` steps, a byte limit per message kind from the sizes
+/// that kind really has (a rollout's frames, features and state; the model's weights), so that a
+/// payload is refused by its length alone (`too_large`) before anything is decoded.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Limits {
-    /// Largest payload accepted, in bytes.
+    /// Largest payload of any kind, in bytes (`zenoh.max_message_bytes`, also Zenoh's defragmentation
+    /// limit).
     pub max_message_bytes: u64,
+    /// Largest [`Rollout`] payload, in bytes.
+    pub max_rollout_bytes: u64,
+    /// Largest [`Weights`] payload, in bytes.
+    pub max_weights_bytes: u64,
+    /// Largest [`Stats`] payload, in bytes.
+    pub max_stats_bytes: u64,
     /// Most steps in one rollout.
     pub max_steps: usize,
     /// Most context (memory prefix) frames before a rollout's first step.
@@ -241,6 +256,9 @@ impl Default for Limits {
     fn default() -> Self {
         Limits {
             max_message_bytes: 256 << 20,
+            max_rollout_bytes: 256 << 20,
+            max_weights_bytes: 256 << 20,
+            max_stats_bytes: 256 << 20,
             max_steps: 512,
             max_context: 128,
             max_feature_dim: 8192,
@@ -249,6 +267,149 @@ impl Default for Limits {
             max_recurrent_elements: 1 << 20,
             max_name_len: 256,
         }
+    }
+}
+
+/// Bytes of header, length prefixes and scalar fields any message may add to its arrays (a run id is
+/// at most 64 bytes; every message has fewer than 64 fields).
+const FRAMING_BYTES: u64 = 1024;
+
+/// Bytes a Zenoh session's reassembly limit allows beyond the largest payload it receives, for Zenoh's
+/// own framing (key expression, encoding, extensions).
+pub const TRANSPORT_MARGIN: u64 = 64 << 10;
+
+/// Bytes of the largest [`Stats`] payload (a few scalars).
+pub const STATS_BYTES: u64 = 4096;
+
+/// Context frames a run accepts however small its own model's memory: an actor of a larger memory
+/// (up to the paper's 32 and beyond) may join, and the learner keeps the newest frames it needs.
+pub const FOREIGN_CONTEXT: usize = 128;
+
+/// Recurrent state values a run accepts however small its own model's state: the paper's
+/// baseline-lstm (`[2, 3, 512]`), so that a rollout of another LSTM size is told apart as a model
+/// mismatch ([`Rollout::check_fit`]) rather than refused as too long.
+pub const FOREIGN_RECURRENT: usize = 2 * 3 * 512;
+
+/// An upper bound on the bytes of a rollout with `steps` steps, `context` prefix frames, features of
+/// `feature_dim` values and `recurrent` values of recurrent state, in f32 (f16 takes less), with an
+/// episode summary whose scene name has `name_len` bytes.
+pub fn rollout_bytes(
+    steps: usize,
+    context: usize,
+    feature_dim: usize,
+    recurrent: usize,
+    name_len: usize,
+) -> u64 {
+    let frames = (context + steps + 1) as u64;
+    let per_frame = 4 * (feature_dim as u64 + GRID_CELLS as u64);
+    // Per step: action u8, behaviour log-prob and reward f32, two flags.
+    let per_step = 1 + 4 + 4 + 1 + 1;
+    FRAMING_BYTES
+        + frames.saturating_mul(per_frame)
+        + steps as u64 * per_step
+        + 4 * WORD_DIM as u64
+        + 4 * recurrent as u64
+        + 8 * 4
+        + name_len as u64
+}
+
+/// The bytes of a [`Weights`] payload of tensors `(name length, dimensions, elements)`.
+pub fn weights_bytes(tensors: impl IntoIterator<Item = (usize, usize, usize)>) -> u64 {
+    let body: u64 = tensors
+        .into_iter()
+        .map(|(name, dims, elems)| 3 * 8 + name as u64 + 4 * dims as u64 + 4 * elems as u64)
+        .sum();
+    FRAMING_BYTES + body
+}
+
+/// What a run's messages are made of, from its config and model ([`Limits::of_run`]).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RunSizes {
+    /// Steps per rollout at most (`a3c.max_t`).
+    pub max_t: usize,
+    /// Prefix frames the model's memory uses (`ModelConfig::context_len`).
+    pub context: usize,
+    /// Scene feature width (the dataset's).
+    pub feature_dim: usize,
+    /// f32 values of the recurrent state a rollout carries (0 without).
+    pub recurrent: usize,
+    /// `(name length, dimensions, elements)` of every variable of the model (one weights message).
+    pub tensors: Vec<(usize, usize, usize)>,
+}
+
+impl RunSizes {
+    /// The sizes of a run of `model` with rollouts of at most `max_t` steps.
+    pub fn of_model(model: &crate::model::Model, max_t: usize) -> RunSizes {
+        let tensors = model
+            .var_store()
+            .variables()
+            .iter()
+            .map(|(name, t)| (name.len(), t.size().len(), t.numel()))
+            .collect();
+        RunSizes {
+            max_t,
+            context: model.context_len(),
+            feature_dim: model.feature_dim().max(0) as usize,
+            recurrent: model.config().recurrent_elements(),
+            tensors,
+        }
+    }
+}
+
+impl Limits {
+    /// The limits of a run of `sizes` under a transport that carries at most `max_message_bytes`: steps
+    /// up to `max_t`, prefixes up to the model's context or [`FOREIGN_CONTEXT`], whichever is larger, a
+    /// recurrent state up to the model's or [`FOREIGN_RECURRENT`], exactly the model's weights, and byte
+    /// limits per kind from those sizes. An
+    /// error (naming the size and the fix) when a message of this run would not fit the transport.
+    pub fn of_run(sizes: &RunSizes, max_message_bytes: u64) -> Result<Limits, String> {
+        let wide = Limits::default();
+        if sizes.feature_dim == 0 || sizes.feature_dim > wide.max_feature_dim {
+            return Err(format!(
+                "scene features of {} values: the wire carries 1 to {} (fix: build the rooms with another encoder)",
+                sizes.feature_dim, wide.max_feature_dim
+            ));
+        }
+        let max_context = sizes.context.max(FOREIGN_CONTEXT);
+        let max_recurrent = sizes.recurrent.max(FOREIGN_RECURRENT);
+        let max_rollout_bytes =
+            rollout_bytes(sizes.max_t, max_context, sizes.feature_dim, max_recurrent, wide.max_name_len);
+        let max_weights_bytes = weights_bytes(sizes.tensors.iter().copied());
+        for (what, bytes, fix) in [
+            ("a rollout", max_rollout_bytes, "a smaller model.memory, a3c.max_t or recurrent state"),
+            ("one weights version", max_weights_bytes, "a smaller model"),
+        ] {
+            if bytes > max_message_bytes {
+                return Err(format!(
+                    "{what} of this run takes up to {bytes} bytes, above zenoh.max_message_bytes = {max_message_bytes} \
+                     (fix: raise zenoh.max_message_bytes on every process, or use {fix})"
+                ));
+            }
+        }
+        let weight_elements = sizes.tensors.iter().map(|&(_, _, e)| e).sum();
+        Ok(Limits {
+            max_message_bytes,
+            max_rollout_bytes,
+            max_weights_bytes,
+            max_stats_bytes: STATS_BYTES.min(max_message_bytes),
+            max_steps: sizes.max_t,
+            max_context,
+            max_feature_dim: wide.max_feature_dim,
+            max_tensors: sizes.tensors.len(),
+            max_weight_elements: weight_elements,
+            max_recurrent_elements: max_recurrent,
+            max_name_len: wide.max_name_len,
+        })
+    }
+
+    /// The byte limit of a message of `kind`: its own, within the transport's.
+    pub fn max_bytes(&self, kind: Kind) -> u64 {
+        let own = match kind {
+            Kind::Rollout => self.max_rollout_bytes,
+            Kind::Weights => self.max_weights_bytes,
+            Kind::Stats => self.max_stats_bytes,
+        };
+        own.min(self.max_message_bytes)
     }
 }
 
@@ -293,7 +454,7 @@ pub struct Codec {
 
 impl Codec {
     /// A codec for run `run`; the id must pass [`check_run_id`].
-    pub fn new(run: &str, limits: Limits) -> Result<Codec, String> {
+    pub fn new(run: &str, limits: Limits) -> Result<Codec, RunIdError> {
         check_run_id(run)?;
         Ok(Codec { run: run.to_owned(), limits })
     }
@@ -308,11 +469,11 @@ impl Codec {
         &self.limits
     }
 
-    fn options(&self) -> impl Options {
+    fn options(&self, kind: Kind) -> impl Options {
         bincode::DefaultOptions::new()
             .with_fixint_encoding()
             .with_little_endian()
-            .with_limit(self.limits.max_message_bytes)
+            .with_limit(self.limits.max_bytes(kind))
     }
 
     /// Validates `msg` and encodes it with its header. A validation error here is a sender bug.
@@ -320,22 +481,24 @@ impl Codec {
         msg.validate(&self.limits)?;
         let header =
             Header { magic: MAGIC, protocol: PROTOCOL_VERSION, kind: M::KIND, run: self.run.clone() };
-        self.options().serialize(&(&header, msg)).map_err(|e| decode_error(&e))
+        self.options(M::KIND).serialize(&(&header, msg)).map_err(|e| decode_error(&e))
     }
 
-    /// Decodes and validates a message of kind `M`; never panics, whatever `bytes` hold.
+    /// Decodes and validates a message of kind `M`; never panics, whatever `bytes` hold. A payload
+    /// longer than the byte limit of its kind is refused before anything is decoded.
     pub fn decode<M: Message>(&self, bytes: &[u8]) -> Result<M, WireError> {
-        if bytes.len() as u64 > self.limits.max_message_bytes {
+        let limit = self.limits.max_bytes(M::KIND);
+        if bytes.len() as u64 > limit {
             return Err(err(
                 Reason::TooLarge,
-                format!("{} bytes, limit {}", bytes.len(), self.limits.max_message_bytes),
+                format!("{} bytes, limit {limit} for a {:?}", bytes.len(), M::KIND),
             ));
         }
         if bytes.len() < MAGIC.len() || bytes[..MAGIC.len()] != MAGIC {
             return Err(err(Reason::BadMagic, "payload does not start with the omt magic bytes"));
         }
         let header: Header =
-            self.options().allow_trailing_bytes().deserialize(bytes).map_err(|e| decode_error(&e))?;
+            self.options(M::KIND).allow_trailing_bytes().deserialize(bytes).map_err(|e| decode_error(&e))?;
         if header.protocol != PROTOCOL_VERSION {
             return Err(err(
                 Reason::WrongVersion,
@@ -354,7 +517,7 @@ impl Codec {
                 format!("run {:?} received, this is run {:?}", header.run, self.run),
             ));
         }
-        let (_, msg): (Header, M) = self.options().deserialize(bytes).map_err(|e| decode_error(&e))?;
+        let (_, msg): (Header, M) = self.options(M::KIND).deserialize(bytes).map_err(|e| decode_error(&e))?;
         msg.validate(&self.limits)?;
         Ok(msg)
     }
@@ -375,17 +538,17 @@ fn within(x: f32, max_abs: f32) -> bool {
     x.is_finite() && x.abs() <= max_abs
 }
 
-/// Precision of observations on the wire.
+/// StoredPrecision of observations on the wire.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
-pub enum Precision {
+pub enum StoredPrecision {
     /// 4 bytes per value, exact.
     F32,
     /// 2 bytes per value (IEEE half); values beyond +-65504 become infinite and are rejected.
     F16,
 }
 
-/// A flat array of observation values in one [`Precision`].
+/// A flat array of observation values in one [`StoredPrecision`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum Floats {
     /// Exact values.
@@ -396,10 +559,10 @@ pub enum Floats {
 
 impl Floats {
     /// Packs `values` in `precision`.
-    pub fn from_f32(values: &[f32], precision: Precision) -> Floats {
+    pub fn from_f32(values: &[f32], precision: StoredPrecision) -> Floats {
         match precision {
-            Precision::F32 => Floats::F32(values.to_vec()),
-            Precision::F16 => Floats::F16(values.iter().map(|&v| f16::from_f32(v).to_bits()).collect()),
+            StoredPrecision::F32 => Floats::F32(values.to_vec()),
+            StoredPrecision::F16 => Floats::F16(values.iter().map(|&v| f16::from_f32(v).to_bits()).collect()),
         }
     }
 
@@ -417,10 +580,10 @@ impl Floats {
     }
 
     /// The precision the values travel in.
-    pub fn precision(&self) -> Precision {
+    pub fn precision(&self) -> StoredPrecision {
         match self {
-            Floats::F32(_) => Precision::F32,
-            Floats::F16(_) => Precision::F16,
+            Floats::F32(_) => StoredPrecision::F32,
+            Floats::F16(_) => StoredPrecision::F16,
         }
     }
 
@@ -634,6 +797,17 @@ impl Message for Rollout {
     const KIND: Kind = Kind::Rollout;
 
     fn validate(&self, limits: &Limits) -> Result<(), WireError> {
+        self.check_sizes(limits)?;
+        self.check_steps()?;
+        self.check_observations(limits)?;
+        self.check_episode(limits)
+    }
+}
+
+/// The parts of [`Rollout`]'s validation, in the order they run.
+impl Rollout {
+    /// Step count, context and feature width within the limits; one value per step in every array.
+    fn check_sizes(&self, limits: &Limits) -> Result<(), WireError> {
         let n = self.steps.len();
         if n == 0 {
             return Err(err(Reason::InconsistentSizes, "rollout has no steps"));
@@ -648,6 +822,12 @@ impl Message for Rollout {
         check_len("rewards", self.steps.rewards.len(), n)?;
         check_len("terminated", self.steps.terminated.len(), n)?;
         check_len("truncated", self.steps.truncated.len(), n)?;
+        Ok(())
+    }
+
+    /// Actions, behaviour log-probabilities, rewards and the end-of-episode flags of every step.
+    fn check_steps(&self) -> Result<(), WireError> {
+        let n = self.steps.len();
         if let Some(t) = self.steps.actions.iter().position(|&a| a as usize >= NUM_ACTIONS) {
             return Err(err(
                 Reason::OutOfRange,
@@ -682,7 +862,11 @@ impl Message for Rollout {
                 format!("step {t} of {n} ends the episode: an episode end must close its rollout"),
             ));
         }
+        Ok(())
+    }
 
+    /// The observations (features, grids), the target and the recurrent state: sizes and bounds.
+    fn check_observations(&self, limits: &Limits) -> Result<(), WireError> {
         let frames = self.expected_frames();
         check_len("features", self.features.len(), frames * self.feature_dim as usize)?;
         check_len("grids", self.grids.len(), frames * GRID_CELLS)?;
@@ -702,7 +886,11 @@ impl Message for Rollout {
             check_len("recurrent.data", rec.data.len(), elems)?;
             check_bounded("recurrent.data", &rec.data, bounds::MAX_ABS_RECURRENT)?;
         }
+        Ok(())
+    }
 
+    /// The episode summary: present exactly when the rollout ends an episode, and consistent with it.
+    fn check_episode(&self, limits: &Limits) -> Result<(), WireError> {
         if self.episode.is_some() != self.ends_episode() {
             return Err(err(
                 Reason::InconsistentSizes,
@@ -898,41 +1086,23 @@ impl Weights {
         Ok(Weights { epoch, version, tensors })
     }
 
-    /// Copies every tensor into the variable of the same name in `vs`; the names and shapes must match
-    /// exactly, both ways. Every name and shape is checked before the first copy, so weights that do
-    /// not fit leave the model as it was (a forged message cannot half-overwrite it).
+    /// Copies every tensor into the variable of the same name in `vs` ([`copy_named`]): the names and
+    /// shapes must match exactly, both ways, and every value be finite. All of it is checked before the
+    /// first copy, so weights that do not fit leave the model as it was (a forged message cannot
+    /// half-overwrite it).
     pub fn load_into(&self, vs: &mut tch::nn::VarStore) -> Result<(), WeightsError> {
         let mismatch = |detail: String| WeightsError::Mismatch { version: self.version, detail };
-        let vars = vs.variables();
-        if vars.len() != self.tensors.len() {
-            return Err(mismatch(format!(
-                "{} tensors received, the model has {}",
-                self.tensors.len(),
-                vars.len()
-            )));
-        }
-        let shape_of = |nt: &NamedTensor| nt.shape.iter().map(|&d| d as i64).collect::<Vec<i64>>();
+        let mut tensors = Vec::with_capacity(self.tensors.len());
         for nt in &self.tensors {
-            let Some(var) = vars.get(&nt.name) else {
-                return Err(mismatch(format!("the model has no variable {:?}", nt.name)));
-            };
-            if var.size() != shape_of(nt) {
-                return Err(mismatch(format!(
-                    "{:?} is {:?} here, {:?} received",
-                    nt.name,
-                    var.size(),
-                    shape_of(nt)
-                )));
-            }
+            let shape: Vec<i64> = nt.shape.iter().map(|&d| d as i64).collect();
+            let t = tch::Tensor::from_slice(&nt.data).f_reshape(&shape).map_err(|_| {
+                mismatch(format!("{:?} holds {} values, not a {shape:?} tensor", nt.name, nt.data.len()))
+            })?;
+            tensors.push((nt.name.clone(), t));
         }
-        tch::no_grad(|| {
-            for nt in &self.tensors {
-                let Some(var) = vars.get(&nt.name) else { continue };
-                let src = tch::Tensor::from_slice(&nt.data).reshape(shape_of(nt));
-                let mut var = var.shallow_clone();
-                var.f_copy_(&src)?;
-            }
-            Ok(())
+        copy_named(vs, &tensors).map_err(|e| match e {
+            FitError::Tensor { source, .. } => WeightsError::Tch(source),
+            e => mismatch(e.to_string()),
         })
     }
 }
@@ -996,7 +1166,7 @@ mod tests {
     }
 
     /// A rollout of 5 steps whose episode terminates at the last step, after a prefix of 2 frames.
-    fn rollout(precision: Precision) -> Rollout {
+    fn rollout(precision: StoredPrecision) -> Rollout {
         let steps = Steps {
             actions: vec![0, 1, 1, 2, 8],
             behaviour_logp: vec![-2.0, -1.5, -2.2, -0.1, -3.0],
@@ -1031,6 +1201,50 @@ mod tests {
         }
     }
 
+    /// The byte bounds of [`Limits::of_run`] hold the largest message of a run, with little to spare,
+    /// and each kind is refused by its own limit.
+    #[test]
+    fn run_limits_fit_the_largest_messages_and_refuse_larger_ones() {
+        let mut r = rollout(StoredPrecision::F32);
+        let (steps, context, rec) = (r.steps.len(), 9, r.recurrent.as_ref().unwrap().data.len());
+        r.context = context as u32;
+        let frames = context + steps + 1;
+        r.features = Floats::from_f32(&vec![0.5; frames * F], StoredPrecision::F32);
+        r.grids = Floats::from_f32(&vec![0.5; frames * GRID_CELLS], StoredPrecision::F32);
+        r.episode.as_mut().unwrap().scene = "x".repeat(256);
+        let w = weights();
+        let tensors = w.tensors.iter().map(|t| (t.name.len(), t.shape.len(), t.data.len())).collect();
+        let sizes = RunSizes { max_t: steps, context, feature_dim: F, recurrent: rec, tensors };
+        let limits = Limits::of_run(&sizes, 1 << 30).unwrap();
+        let max = (limits.max_steps, limits.max_context, limits.max_recurrent_elements);
+        assert_eq!(max, (5, FOREIGN_CONTEXT, FOREIGN_RECURRENT));
+        // The prefix allowance is FOREIGN_CONTEXT frames; at exactly the model's context the bound is tight.
+        let tight = rollout_bytes(steps, context, F, rec, 256);
+        let c = Codec::new("test-run", limits.clone()).unwrap();
+        let (rb, wb) = (c.encode(&r).unwrap().len() as u64, c.encode(&w).unwrap().len() as u64);
+        assert!(rb <= tight && tight - rb < 2048, "rollout of {rb} bytes, bound {tight}");
+        assert!(wb <= limits.max_weights_bytes && limits.max_weights_bytes - wb < 2048, "weights {wb}");
+        assert!(limits.max_bytes(Kind::Stats) < 1 << 13);
+        // A payload longer than its kind's limit is refused by its length, before decoding.
+        let long = vec![0u8; limits.max_rollout_bytes as usize + 1];
+        assert_eq!(c.decode::<Rollout>(&long).unwrap_err().reason, Reason::TooLarge);
+        assert_eq!(c.decode::<Stats>(&vec![0u8; 1 << 13]).unwrap_err().reason, Reason::TooLarge);
+        // One step more than max_t is too long.
+        let mut longer = rollout(StoredPrecision::F32);
+        longer.steps.actions.insert(0, 1);
+        longer.steps.behaviour_logp.insert(0, -1.0);
+        longer.steps.rewards.insert(0, 0.0);
+        longer.steps.terminated.insert(0, false);
+        longer.steps.truncated.insert(0, false);
+        longer.features = Floats::from_f32(&vec![0.5; 9 * F], StoredPrecision::F32);
+        longer.grids = Floats::from_f32(&vec![0.5; 9 * GRID_CELLS], StoredPrecision::F32);
+        assert_eq!(c.encode(&longer).unwrap_err().reason, Reason::TooLong);
+        // A run whose rollouts the transport cannot carry is refused, naming the fix.
+        let e = Limits::of_run(&RunSizes { feature_dim: 8192, context: 4000, ..sizes.clone() }, 64 << 20);
+        assert!(e.unwrap_err().contains("zenoh.max_message_bytes"));
+        assert!(Limits::of_run(&RunSizes { feature_dim: 0, ..sizes }, 1 << 30).is_err());
+    }
+
     fn weights() -> Weights {
         Weights {
             epoch: 9,
@@ -1063,7 +1277,7 @@ mod tests {
     #[test]
     fn every_message_round_trips() {
         let c = codec();
-        for p in [Precision::F32, Precision::F16] {
+        for p in [StoredPrecision::F32, StoredPrecision::F16] {
             let r = rollout(p);
             assert_eq!(c.decode::<Rollout>(&c.encode(&r).unwrap()).unwrap(), r);
         }
@@ -1077,7 +1291,7 @@ mod tests {
 
     #[test]
     fn layout_helpers_follow_the_episode_end() {
-        let r = rollout(Precision::F32);
+        let r = rollout(StoredPrecision::F32);
         assert_eq!((0..5).map(|t| r.frame_of_step(t)).collect::<Vec<_>>(), [2, 3, 4, 5, 6]);
         assert_eq!(r.expected_frames(), 8);
         assert!(r.ends_episode());
@@ -1089,8 +1303,8 @@ mod tests {
     #[test]
     fn f16_observations_are_close_and_smaller() {
         let c = codec();
-        let r32 = rollout(Precision::F32);
-        let r16 = rollout(Precision::F16);
+        let r32 = rollout(StoredPrecision::F32);
+        let r16 = rollout(StoredPrecision::F16);
         let (b32, b16) = (c.encode(&r32).unwrap().len(), c.encode(&r16).unwrap().len());
         // Every observation value (features and grids) travels in 2 bytes instead of 4.
         let values = r32.features.len() + r32.grids.len();
@@ -1107,7 +1321,7 @@ mod tests {
     #[test]
     fn truncated_payloads_are_rejected_at_every_length() {
         let c = codec();
-        let bytes = c.encode(&rollout(Precision::F16)).unwrap();
+        let bytes = c.encode(&rollout(StoredPrecision::F16)).unwrap();
         for len in 0..bytes.len() {
             let r = reason(c.decode::<Rollout>(&bytes[..len]));
             assert!(matches!(r, Reason::Truncated | Reason::BadMagic), "len {len}: {r:?}");
@@ -1164,7 +1378,7 @@ mod tests {
     }
 
     fn rollout_reason(edit: impl FnOnce(&mut Rollout)) -> Reason {
-        let mut r = rollout(Precision::F32);
+        let mut r = rollout(StoredPrecision::F32);
         edit(&mut r);
         assert_eq!(reason(codec().encode(&r)), reason(codec().decode::<Rollout>(&raw(&r, Kind::Rollout))));
         reason(codec().decode::<Rollout>(&raw(&r, Kind::Rollout)))
@@ -1230,7 +1444,7 @@ mod tests {
         for (i, edit) in extreme.into_iter().enumerate() {
             assert_eq!(rollout_reason(edit).label(), "extreme_value", "edit {i}");
         }
-        let mut at_bounds = rollout(Precision::F32);
+        let mut at_bounds = rollout(StoredPrecision::F32);
         at_bounds.features = Floats::F32(vec![65504.0; at_bounds.features.len()]);
         at_bounds.grids = Floats::F32(vec![1.0; at_bounds.grids.len()]);
         at_bounds.target.word[0] = -1.0;
@@ -1301,7 +1515,7 @@ mod tests {
     #[test]
     fn model_fit_is_checked_after_decoding() {
         let fit = ModelFit { feature_dim: F, context: 2, recurrent: None };
-        let plain = rollout(Precision::F32);
+        let plain = rollout(StoredPrecision::F32);
         let fit_reason = |edit: &dyn Fn(&mut Rollout), fit: &ModelFit| {
             let mut r = plain.clone();
             edit(&mut r);

@@ -18,11 +18,12 @@ use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use omt_common::model::weights::{copy_named, FitError};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
 
-use crate::accounting::Counters;
+use crate::train::accounting::Counters;
 
 /// Version of the checkpoint layout; bump it when [`Meta`] or the tensor naming changes.
 pub const FORMAT_VERSION: u32 = 1;
@@ -52,8 +53,21 @@ pub struct Meta {
     pub counters: Counters,
     /// The resolved config of the run, as TOML.
     pub config_toml: String,
+    /// Where `updates.jsonl` and `episodes.jsonl` ended when it was written: a resumed run truncates
+    /// them there, so that no line is written twice. `None` in checkpoints of older builds.
+    #[serde(default)]
+    pub metrics: Option<MetricsAt>,
     /// FNV-1a 64 of the tensor bytes, in file order (filled in by [`write`]).
     pub checksum: u64,
+}
+
+/// Lengths in bytes of a run's metrics files (whole lines only).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct MetricsAt {
+    /// Of `updates.jsonl`.
+    pub updates_jsonl: u64,
+    /// Of `episodes.jsonl`.
+    pub episodes_jsonl: u64,
 }
 
 /// A checkpoint in memory: the meta and the named tensors (CPU, f32).
@@ -183,12 +197,17 @@ pub fn write(dir: &Path, ckpt: &Checkpoint) -> Result<PathBuf, CheckpointError> 
     let bytes = safetensors::tensor::serialize(views, &metadata).map_err(|e| corrupt(format!("{e:?}")))?;
 
     let tmp = dir.join(format!(".{}.tmp", file_name(ckpt.meta.updates)));
-    {
+    let written = (|| {
         let mut f = std::fs::File::create(&tmp).map_err(io_err(&tmp))?;
         f.write_all(&bytes).map_err(io_err(&tmp))?;
         f.sync_all().map_err(io_err(&tmp))?;
+        std::fs::rename(&tmp, &path).map_err(io_err(&path))
+    })();
+    if written.is_err() {
+        // A full disk (or any failed step) must not leave a partial file behind to fill it further.
+        let _ = std::fs::remove_file(&tmp);
     }
-    std::fs::rename(&tmp, &path).map_err(io_err(&path))?;
+    written?;
     // The rename is durable only once the folder itself is synced.
     std::fs::File::open(dir).and_then(|d| d.sync_all()).map_err(io_err(dir))?;
     Ok(path)
@@ -244,7 +263,7 @@ pub fn read(path: &Path) -> Result<Checkpoint, CheckpointError> {
 impl Checkpoint {
     /// A checkpoint of the variables of `vs` and the state of `opt` at position `meta` (tensors are
     /// copied, so training may go on while it is written).
-    pub fn capture(vs: &tch::nn::VarStore, opt: &crate::rmsprop::RmsProp, meta: Meta) -> Checkpoint {
+    pub fn capture(vs: &tch::nn::VarStore, opt: &crate::train::rmsprop::RmsProp, meta: Meta) -> Checkpoint {
         let copy = |(n, t): (String, Tensor)| (n, t.detach().copy());
         let mut model: Vec<(String, Tensor)> = vs.variables().into_iter().map(copy).collect();
         model.sort_by(|a, b| a.0.cmp(&b.0));
@@ -252,45 +271,24 @@ impl Checkpoint {
         Checkpoint { meta, model, optimizer }
     }
 
-    /// Copies the model tensors into the variables of `vs` and the square averages into `opt`; names and
-    /// shapes must match exactly (`path` names the checkpoint in the error).
+    /// Copies the model tensors into the variables of `vs` ([`copy_named`]: names and shapes must match
+    /// exactly, values be finite, nothing is written unless all fit) and the square averages into `opt`
+    /// (`path` names the checkpoint in the error).
     pub fn restore(
         &self,
         path: &Path,
         vs: &mut tch::nn::VarStore,
-        opt: &mut crate::rmsprop::RmsProp,
+        opt: &mut crate::train::rmsprop::RmsProp,
     ) -> Result<(), CheckpointError> {
         let mismatch = |detail: String| CheckpointError::Corrupt {
             path: path.to_owned(),
             detail: format!("{detail}; it was written for another [model] config"),
         };
-        let vars = vs.variables();
-        if vars.len() != self.model.len() {
-            return Err(mismatch(format!(
-                "{} model tensors, the model has {}",
-                self.model.len(),
-                vars.len()
-            )));
-        }
-        tch::no_grad(|| {
-            for (name, saved) in &self.model {
-                let var =
-                    vars.get(name).ok_or_else(|| mismatch(format!("the model has no variable {name}")))?;
-                if var.size() != saved.size() {
-                    return Err(mismatch(format!(
-                        "{name} is {:?} here, {:?} saved",
-                        var.size(),
-                        saved.size()
-                    )));
-                }
-                let mut var = var.shallow_clone();
-                var.f_copy_(saved).map_err(|source| CheckpointError::Tensor {
-                    path: path.to_owned(),
-                    name: name.clone(),
-                    source,
-                })?;
+        copy_named(vs, &self.model).map_err(|e| match e {
+            FitError::Tensor { name, source } => {
+                CheckpointError::Tensor { path: path.to_owned(), name, source }
             }
-            Ok(())
+            e => mismatch(e.to_string()),
         })?;
         opt.load_state(&self.optimizer).map_err(|e| mismatch(e.0))
     }
@@ -360,6 +358,7 @@ mod tests {
             lr: 6.5e-4,
             counters: Counters::default(),
             config_toml: "model = \"omt\"\n".into(),
+            metrics: Some(MetricsAt { updates_jsonl: 40, episodes_jsonl: 7 }),
             checksum: 0,
         };
         Checkpoint { meta, model, optimizer }
@@ -424,13 +423,29 @@ mod tests {
         assert_eq!(list(dir.path()).unwrap().len(), 2);
     }
 
+    /// Issue 13, item 7: a checkpoint write that failed (a full disk, here a rename onto a folder) left
+    /// its temporary file behind; now it is removed, and the error names the file.
+    #[test]
+    fn a_failed_write_leaves_no_temporary_file() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::create_dir(dir.path().join(file_name(3))).unwrap();
+        let e = write(dir.path(), &sample(3)).expect_err("a rename onto a folder fails").to_string();
+        assert!(e.contains(&file_name(3)), "{e}");
+        let left: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .filter(|n| n.ends_with(".tmp"))
+            .collect();
+        assert!(left.is_empty(), "temporary files left: {left:?}");
+    }
+
     #[test]
     fn a_model_and_its_optimizer_resume_exactly() {
         let make = |seed: i64| {
             tch::manual_seed(seed);
             let vs = tch::nn::VarStore::new(tch::Device::Cpu);
             let lin = tch::nn::linear(vs.root() / "l", 3, 2, Default::default());
-            let opt = crate::rmsprop::RmsProp::new(vs.variables().into_iter().collect(), 0.99, 0.1);
+            let opt = crate::train::rmsprop::RmsProp::new(vs.variables().into_iter().collect(), 0.99, 0.1);
             (vs, lin, opt)
         };
         let (vs, lin, mut opt) = make(1);
@@ -451,7 +466,7 @@ mod tests {
         let vs3 = tch::nn::VarStore::new(tch::Device::Cpu);
         let _l = tch::nn::linear(vs3.root() / "l", 5, 2, Default::default());
         let mut vs3 = vs3;
-        let mut opt3 = crate::rmsprop::RmsProp::new(vs3.variables().into_iter().collect(), 0.99, 0.1);
+        let mut opt3 = crate::train::rmsprop::RmsProp::new(vs3.variables().into_iter().collect(), 0.99, 0.1);
         let e = read(&path).unwrap().restore(&path, &mut vs3, &mut opt3).unwrap_err().to_string();
         assert!(e.contains(&path.display().to_string()) && e.contains("[model]"), "{e}");
     }

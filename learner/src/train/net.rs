@@ -4,7 +4,7 @@
 //! The session settings come from `omt_common::config::ZenohConfig::session_json`, so the actor and
 //! the learner open sessions the same way without sharing code that knows Zenoh (omt-common has no
 //! Zenoh dependency); what is left here is one `zenoh::open` call. Payloads are handed on as raw bytes:
-//! decoding, validation and counting happen in [`crate::accounting`], in one place.
+//! decoding, validation and counting happen in [`crate::train::accounting`], in one place.
 
 use omt_common::config::{Role, ZenohConfig};
 use omt_common::wire::keys;
@@ -31,11 +31,16 @@ pub fn net_err(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> NetError
     move |e| NetError { what, detail: e.to_string() }
 }
 
-/// The Zenoh config of `role`'s session: its `config_file` with omt's settings merged on
-/// ([`ZenohConfig::session_config`]), checked by Zenoh, which rejects keys it does not know.
-pub fn session_config(z: &ZenohConfig, role: Role) -> Result<zenoh::Config, NetError> {
+/// The Zenoh config of `role`'s session, reassembling messages of at most `max_receive_bytes`: its
+/// `config_file` with omt's settings merged on ([`ZenohConfig::session_config`]), checked by Zenoh,
+/// which rejects keys it does not know.
+pub fn session_config(
+    z: &ZenohConfig,
+    role: Role,
+    max_receive_bytes: u64,
+) -> Result<zenoh::Config, NetError> {
     let json = z
-        .session_config(role)
+        .session_config(role, max_receive_bytes)
         .map_err(|e| NetError { what: "reading the Zenoh config".into(), detail: e.to_string() })?;
     zenoh::Config::from_json5(&json).map_err(|e| {
         let file = &z.role(role).config_file;
@@ -49,9 +54,16 @@ pub fn session_config(z: &ZenohConfig, role: Role) -> Result<zenoh::Config, NetE
 }
 
 /// Opens the learner's session: its listen endpoints, multicast scouting as configured, the large
-/// receive buffer for weights, and what its Zenoh config file adds (TLS, access control).
+/// receive buffer, what its Zenoh config file adds (TLS, access control); messages up to
+/// `zenoh.max_message_bytes` are reassembled.
 pub async fn open_session(z: &ZenohConfig) -> Result<Session, NetError> {
-    let config = session_config(z, Role::Learner)?;
+    open_session_receiving(z, z.max_message_bytes).await
+}
+
+/// [`open_session`] reassembling messages of at most `max_receive_bytes` (the run's largest rollouts,
+/// `Limits::max_bytes`): a larger payload is dropped by Zenoh before it is buffered whole.
+pub async fn open_session_receiving(z: &ZenohConfig, max_receive_bytes: u64) -> Result<Session, NetError> {
+    let config = session_config(z, Role::Learner, max_receive_bytes)?;
     zenoh::open(config).await.map_err(net_err("opening the learner session"))
 }
 
@@ -75,7 +87,8 @@ pub fn check_listen_security(z: &ZenohConfig, insecure: bool) -> Result<(), NetE
     if exposed.is_empty() {
         return Ok(());
     }
-    let config = session_config(z, Role::Learner)?;
+    // Only the TLS keys are read: the receive limit does not matter here.
+    let config = session_config(z, Role::Learner, z.max_message_bytes)?;
     let set = |key: &str| config.get_json(key).is_ok_and(|v| v != "null" && v != "false");
     let mtls = set("transport/link/tls/enable_mtls")
         && set("transport/link/tls/listen_certificate")
@@ -147,14 +160,14 @@ mod tests {
             .unwrap();
         let mut z = ZenohConfig::default();
         z.learner.config_file = path;
-        let e = session_config(&z, Role::Learner).unwrap_err().to_string();
+        let e = session_config(&z, Role::Learner, z.max_message_bytes).unwrap_err().to_string();
         assert!(e.contains("learner-zenoh.json5") && e.contains("root_ca_certificat"), "{e}");
         std::fs::write(&z.learner.config_file, "{ acces_control: { enabled: true } }").unwrap();
-        let e = session_config(&z, Role::Learner).unwrap_err().to_string();
+        let e = session_config(&z, Role::Learner, z.max_message_bytes).unwrap_err().to_string();
         assert!(e.contains("learner-zenoh.json5") && e.contains("acces_control"), "{e}");
         // A known key with omt's settings merged on is a valid Zenoh config.
         std::fs::write(&z.learner.config_file, "{ transport: { link: { tx: { lease: 10000 } } } }").unwrap();
-        let config = session_config(&z, Role::Learner).unwrap();
+        let config = session_config(&z, Role::Learner, z.max_message_bytes).unwrap();
         assert_eq!(config.get_json("transport/link/tx/lease").unwrap(), "10000");
         assert_eq!(config.get_json("mode").unwrap(), "\"router\"");
     }

@@ -18,14 +18,15 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use omt_actor::link::SerialPeer;
 use omt_common::config::Config;
-use omt_common::wire::{keys, Codec, ModelFit, Rollout, Sender, Stats, Weights};
+use omt_common::wire::{keys, Codec, Kind, ModelFit, Rollout, Sender, Stats, Weights};
 use zenoh::pubsub::Publisher;
+use zenoh::qos::{CongestionControl, Priority};
 
-use crate::accounting::{Counters, Verdict};
-use crate::broadcast::{BackgroundPublisher, Broadcaster, PublisherStats};
-use crate::flow::FlowControl;
-use crate::net::{open_session, RolloutInbox};
-use crate::supervisor::Actors;
+use crate::train::accounting::{judge, Counters, Verdict};
+use crate::train::broadcast::{BackgroundPublisher, Broadcaster, PublisherStats};
+use crate::train::flow::FlowControl;
+use crate::train::net::{open_session_receiving, RolloutInbox};
+use crate::train::supervisor::Actors;
 
 /// Locks `m`; a panic elsewhere leaves the data as it was, so the counters stay usable.
 pub(crate) fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -49,6 +50,8 @@ pub(crate) struct Shared {
     epoch: u64,
     /// What a rollout must be to fit the model being trained.
     fit: ModelFit,
+    /// Most rollouts queued (`learner.max_queue_rollouts`); past it the oldest is dropped.
+    max_queue: usize,
     started: Instant,
 }
 
@@ -59,7 +62,7 @@ impl Shared {
         counters: Counters,
         (epoch, version): (u64, u64),
         frames: u64,
-        max_backlog: usize,
+        (max_backlog, max_queue): (usize, usize),
         fit: ModelFit,
     ) -> Shared {
         Shared {
@@ -71,8 +74,26 @@ impl Shared {
             flow: FlowControl::new(max_backlog),
             epoch,
             fit,
+            max_queue: max_queue.max(1),
             started: Instant::now(),
         }
+    }
+
+    /// The counters now, with the queue's length (taken under the same locks as the queue changes, so
+    /// the end-to-end identity holds in every snapshot).
+    pub(crate) fn snapshot(&self) -> Counters {
+        let c = lock(&self.counters);
+        let mut out = c.clone();
+        out.queued = lock(&self.queue).len() as u64;
+        out
+    }
+
+    /// Counts the rollouts still queued as abandoned and empties the queue (the end of an invocation).
+    pub(crate) fn abandon_queue(&self) {
+        let mut c = lock(&self.counters);
+        let mut q = lock(&self.queue);
+        c.abandoned += q.len() as u64;
+        q.clear();
     }
 
     /// The learner's heartbeat now, with the flow-control flag.
@@ -100,13 +121,23 @@ impl Shared {
     /// the next periodic heartbeat would let the actors overshoot by an interval's rollouts.
     pub(crate) fn admit(&self, codec: &Codec, payload: Vec<u8>, max_lag: u64, recording: bool) -> bool {
         let current = (self.epoch, self.version.load(Ordering::SeqCst));
-        let verdict = lock(&self.counters).admit(codec, &payload, current, max_lag, &self.fit);
+        // Decoded outside the counters' lock: the loop reads them for every update line.
+        let verdict = judge(codec, &payload, current, max_lag, &self.fit);
+        // Counters, then queue: the order every user of both locks takes (see `snapshot`).
+        let mut c = lock(&self.counters);
+        c.count(&verdict);
         let Verdict::Accepted(r) = verdict else { return false };
         let backlog = {
             let mut q = lock(&self.queue);
             q.push_back((*r, recording.then_some(payload)));
+            // The hard cap: actors that ignore the pause cannot grow the queue past it.
+            while q.len() > self.max_queue {
+                q.pop_front();
+                c.dropped_overflow += 1;
+            }
             q.len()
         };
+        drop(c);
         self.ready.notify_one();
         self.flow.observe(backlog).is_some()
     }
@@ -146,13 +177,24 @@ impl ZenohLink {
         recording: bool,
     ) -> Result<ZenohLink> {
         let run_id = codec.run().to_owned();
-        let session = rt.block_on(open_session(&config.zenoh))?;
+        // Rollouts are the largest message the learner receives.
+        let receive = codec.limits().max_bytes(Kind::Rollout).max(codec.limits().max_bytes(Kind::Stats))
+            + omt_common::wire::TRANSPORT_MARGIN;
+        let session = rt.block_on(open_session_receiving(&config.zenoh, receive))?;
         let broadcaster = rt.block_on(Broadcaster::declare(&session, codec.clone()))?;
         let inbox = rt.block_on(RolloutInbox::declare(&session, &run_id, 1024))?;
         let stats_key = keys::heartbeat(&run_id);
+        // Heartbeats carry the pause: `Block` so that congestion cannot drop one, on a priority above the
+        // weights' (Zenoh queues each priority apart) so that a multi-megabyte broadcast does not delay it.
         let stats_pub = Arc::new(
-            rt.block_on(session.declare_publisher(stats_key.clone()).into_future())
-                .map_err(|e| anyhow::anyhow!("declaring the publisher of {stats_key}: {e}"))?,
+            rt.block_on(
+                session
+                    .declare_publisher(stats_key.clone())
+                    .congestion_control(CongestionControl::Block)
+                    .priority(Priority::InteractiveHigh)
+                    .into_future(),
+            )
+            .map_err(|e| anyhow::anyhow!("declaring the publisher of {stats_key}: {e}"))?,
         );
         let drain = {
             let shared = shared.clone();
@@ -237,6 +279,21 @@ impl Link {
         }
     }
 
+    /// Whether the parts that run beside the loop are alive: over Zenoh the inbox task (without it no
+    /// rollout is admitted any more) and the weights publisher thread (without it no actor gets new
+    /// weights). The error says which one ended.
+    pub(crate) fn check_alive(&self) -> Result<(), String> {
+        if let Link::Zenoh(z) = self {
+            if z.drain.is_finished() {
+                return Err("the rollout inbox task ended: no rollout is received any more".into());
+            }
+            if !z.publisher.alive() {
+                return Err("the weights publisher thread ended: no weights reach the actors any more".into());
+            }
+        }
+        Ok(())
+    }
+
     /// Restarts local actors that exited.
     pub(crate) fn supervise(&mut self) {
         if let Link::Zenoh(ZenohLink { actors: Some(a), .. }) = self {
@@ -270,12 +327,38 @@ impl Link {
         }
     }
 
+    /// The codec rollouts are admitted and weights encoded with (tests send through the real gate).
+    #[cfg(test)]
+    pub(crate) fn codec(&self) -> &Codec {
+        match self {
+            Link::Zenoh(z) => &z.codec,
+            Link::Serial(s) => &s.codec,
+        }
+    }
+
     /// How long the loop waits for a rollout when its queue is empty: none in serial mode, where nothing
     /// arrives while the learner waits.
     pub(crate) fn patience(&self) -> Duration {
         match self {
             Link::Zenoh(_) => Duration::from_millis(200),
             Link::Serial(_) => Duration::ZERO,
+        }
+    }
+
+    /// Aborts the inbox task and waits until it is gone (tests of a silent death).
+    #[cfg(test)]
+    pub(crate) fn kill_inbox_for_test(&mut self) {
+        if let Link::Zenoh(z) = self {
+            z.drain.abort();
+            let _ = z.rt.block_on(&mut z.drain);
+        }
+    }
+
+    /// Ends the weights publisher thread and waits until it is gone (tests of a silent death).
+    #[cfg(test)]
+    pub(crate) fn kill_publisher_for_test(&mut self) {
+        if let Link::Zenoh(z) = self {
+            z.publisher.end_thread_for_test();
         }
     }
 

@@ -1,7 +1,9 @@
 //! The learner's counters, and the one gate every received rollout passes: decode, validate (sizes,
 //! finite values within the wire's bounds), check that it fits the model, check the policy lag. Each
 //! payload ends in exactly one counter, so nothing is dropped silently:
-//! `received = accepted + sum(rejected) + dropped_stale + dropped_future`. The counters also hold the
+//! `received = accepted + sum(rejected) + dropped_stale + dropped_future`, and after the gate
+//! `accepted = trained + skipped_rollouts + dropped_in_queue + dropped_overflow + abandoned + queued`
+//! ([`Counters::identity`], stated in `summary.json`). The counters also hold the
 //! update loop's failure counts (`skipped_nonfinite`, `checkpoints_refused`), so that `summary.json`,
 //! every `updates.jsonl` line and every checkpoint carry them.
 
@@ -40,6 +42,34 @@ pub struct Counters {
     /// checkpoint stays the latest).
     #[serde(default)]
     pub checkpoints_refused: u64,
+    /// Checkpoints that failed to be written (an I/O error: a full disk); the previous one stays the
+    /// latest and the run goes on (a failed final checkpoint makes `train` exit with an error).
+    #[serde(default)]
+    pub checkpoints_failed: u64,
+    /// Metrics lines (`updates.jsonl`, `episodes.jsonl`, TensorBoard events) that failed to be written
+    /// (an I/O error: a full disk); the run goes on without them.
+    #[serde(default)]
+    pub metrics_write_errors: u64,
+    /// Accepted rollouts that went into an applied update (or were consumed under `--consume-only`).
+    #[serde(default)]
+    pub trained: u64,
+    /// Accepted rollouts of updates skipped for a non-finite loss or gradient norm.
+    #[serde(default)]
+    pub skipped_rollouts: u64,
+    /// Accepted rollouts that aged past `a3c.max_policy_lag` while queued (the actors outpace the
+    /// learner), dropped there.
+    #[serde(default)]
+    pub dropped_in_queue: u64,
+    /// Accepted rollouts dropped, oldest first, because the queue was at `learner.max_queue_rollouts`.
+    #[serde(default)]
+    pub dropped_overflow: u64,
+    /// Accepted rollouts still queued when an invocation ended (or died after the checkpoint it was
+    /// resumed from), never trained on.
+    #[serde(default)]
+    pub abandoned: u64,
+    /// Accepted rollouts queued when these counters were taken.
+    #[serde(default)]
+    pub queued: u64,
 }
 
 impl Default for Counters {
@@ -56,6 +86,14 @@ impl Default for Counters {
             weights_published: 0,
             skipped_nonfinite: 0,
             checkpoints_refused: 0,
+            checkpoints_failed: 0,
+            metrics_write_errors: 0,
+            trained: 0,
+            skipped_rollouts: 0,
+            dropped_in_queue: 0,
+            dropped_overflow: 0,
+            abandoned: 0,
+            queued: 0,
         }
     }
 }
@@ -91,13 +129,6 @@ impl Counters {
         self.rejected.values().sum()
     }
 
-    /// Counts a rejection by its reason.
-    fn reject(&mut self, e: &omt_common::wire::WireError) -> Verdict {
-        *self.rejected.entry(e.reason.label().to_owned()).or_insert(0) += 1;
-        tracing::debug!("rejected rollout: {e}");
-        Verdict::Rejected(e.reason)
-    }
-
     /// Adds a zero for every rejection label missing (counters of a checkpoint written by an older
     /// build), so that every label is present.
     pub fn with_every_label(mut self) -> Counters {
@@ -113,48 +144,122 @@ impl Counters {
         &mut self,
         codec: &Codec,
         payload: &[u8],
-        (epoch, current_version): (u64, u64),
+        current: (u64, u64),
         max_policy_lag: u64,
         fit: &ModelFit,
     ) -> Verdict {
-        self.received += 1;
-        let rollout = match codec.decode::<Rollout>(payload) {
-            Ok(r) => r,
-            Err(e) => return self.reject(&e),
-        };
-        // Before the lag checks: a rollout that cannot fit is counted as what it is whatever its age.
-        if let Err(e) = rollout.check_fit(fit) {
-            return self.reject(&e);
-        }
-        if rollout.policy_epoch != epoch {
-            self.dropped_stale += 1;
-            return Verdict::OtherEpoch { epoch: rollout.policy_epoch };
-        }
-        if rollout.policy_version > current_version {
-            self.dropped_future += 1;
-            return Verdict::Future { version: rollout.policy_version };
-        }
-        let lag = current_version - rollout.policy_version;
-        if lag > max_policy_lag {
-            self.dropped_stale += 1;
-            return Verdict::Stale { lag };
-        }
-        self.accepted += 1;
-        self.frames += rollout.env_steps() as u64;
-        self.episodes += u64::from(rollout.episode.is_some());
-        Verdict::Accepted(Box::new(rollout))
+        let verdict = judge(codec, payload, current, max_policy_lag, fit);
+        self.count(&verdict);
+        verdict
     }
 
-    /// Whether every received payload is in exactly one outcome counter.
+    /// Counts the outcome of one received payload ([`judge`] gave it, outside any lock).
+    pub fn count(&mut self, verdict: &Verdict) {
+        self.received += 1;
+        match verdict {
+            Verdict::Accepted(rollout) => {
+                self.accepted += 1;
+                self.frames += rollout.env_steps() as u64;
+                self.episodes += u64::from(rollout.episode.is_some());
+            }
+            Verdict::Rejected(reason) => *self.rejected.entry(reason.label().to_owned()).or_insert(0) += 1,
+            Verdict::Stale { .. } | Verdict::OtherEpoch { .. } => self.dropped_stale += 1,
+            Verdict::Future { .. } => self.dropped_future += 1,
+        }
+    }
+
+    /// Whether every received payload is in exactly one outcome counter of the gate.
     pub fn balanced(&self) -> bool {
         self.received == self.accepted + self.rejected_total() + self.dropped_stale + self.dropped_future
     }
+
+    /// Accepted rollouts accounted for after the gate: trained, in skipped updates, dropped in the queue
+    /// (lag or overflow), abandoned, or still queued.
+    pub fn after_the_gate(&self) -> u64 {
+        self.trained
+            + self.skipped_rollouts
+            + self.dropped_in_queue
+            + self.dropped_overflow
+            + self.abandoned
+            + self.queued
+    }
+
+    /// Whether every received payload is in exactly one counter end to end: the gate's identity, and
+    /// every accepted rollout after it ([`Counters::after_the_gate`]).
+    pub fn balanced_end_to_end(&self) -> bool {
+        self.balanced() && self.accepted == self.after_the_gate()
+    }
+
+    /// The end-to-end identity with these counters' numbers, for `summary.json` and the log.
+    pub fn identity(&self) -> String {
+        format!(
+            "received {} = accepted {} + rejected {} + dropped_stale {} + dropped_future {}; accepted {} = trained {} \
+             + skipped_rollouts {} + dropped_in_queue {} + dropped_overflow {} + abandoned {} + queued {}",
+            self.received,
+            self.accepted,
+            self.rejected_total(),
+            self.dropped_stale,
+            self.dropped_future,
+            self.accepted,
+            self.trained,
+            self.skipped_rollouts,
+            self.dropped_in_queue,
+            self.dropped_overflow,
+            self.abandoned,
+            self.queued
+        )
+    }
+
+    /// The counters a resumed run continues from: rollouts queued when the checkpoint was taken were lost
+    /// with the learner that held them, so they count as abandoned.
+    pub fn resumed(mut self) -> Counters {
+        self.abandoned += self.queued;
+        self.queued = 0;
+        self.with_every_label()
+    }
+}
+
+/// What happens to `payload`: decoded with `codec` (within the byte and size limits of the run),
+/// checked to fit the model `fit`, and its lag checked against the learner's current weights
+/// `(epoch, current_version)`. Counts nothing and takes no lock, so the inbox decodes while the loop
+/// reads the counters; [`Counters::count`] records the verdict.
+pub fn judge(
+    codec: &Codec,
+    payload: &[u8],
+    (epoch, current_version): (u64, u64),
+    max_policy_lag: u64,
+    fit: &ModelFit,
+) -> Verdict {
+    let reject = |e: omt_common::wire::WireError| {
+        tracing::debug!("rejected rollout: {e}");
+        Verdict::Rejected(e.reason)
+    };
+    let rollout = match codec.decode::<Rollout>(payload) {
+        Ok(r) => r,
+        Err(e) => return reject(e),
+    };
+    // Before the lag checks: a rollout that cannot fit is counted as what it is whatever its age.
+    if let Err(e) = rollout.check_fit(fit) {
+        return reject(e);
+    }
+    if rollout.policy_epoch != epoch {
+        return Verdict::OtherEpoch { epoch: rollout.policy_epoch };
+    }
+    if rollout.policy_version > current_version {
+        return Verdict::Future { version: rollout.policy_version };
+    }
+    let lag = current_version - rollout.policy_version;
+    if lag > max_policy_lag {
+        return Verdict::Stale { lag };
+    }
+    Verdict::Accepted(Box::new(rollout))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use omt_common::wire::{Floats, Limits, Precision, Steps, Target, GRID_CELLS, WORD_DIM};
+    use omt_common::dims::{GRID_CELLS, WORD_DIM};
+    use omt_common::wire::{Floats, Limits, Steps, StoredPrecision, Target};
 
     fn rollout(version: u64) -> Rollout {
         Rollout {
@@ -164,8 +269,8 @@ mod tests {
             policy_version: version,
             feature_dim: 2,
             context: 0,
-            features: Floats::from_f32(&[0.0; 4], Precision::F32),
-            grids: Floats::from_f32(&[0.0; 2 * GRID_CELLS], Precision::F32),
+            features: Floats::from_f32(&[0.0; 4], StoredPrecision::F32),
+            grids: Floats::from_f32(&[0.0; 2 * GRID_CELLS], StoredPrecision::F32),
             starts_episode: true,
             steps: Steps {
                 actions: vec![1],
@@ -188,7 +293,7 @@ mod tests {
         let mut c = Counters::default();
         let mut wide = rollout(9);
         wide.feature_dim = 1;
-        wide.features = Floats::from_f32(&[0.0; 2], Precision::F32);
+        wide.features = Floats::from_f32(&[0.0; 2], StoredPrecision::F32);
         assert!(matches!(
             c.admit(&codec, &codec.encode(&wide).unwrap(), (3, 10), 5, &FIT),
             Verdict::Rejected(Reason::ModelMismatch)

@@ -7,15 +7,33 @@
 //! calling thread runs the loop: take up to `batch_max_rollouts` queued rollouts, update at the linearly
 //! decayed learning rate (a function of frames, the real environment steps consumed), publish new weights
 //! every `publish_interval_ms`, write the metrics, checkpoint every `checkpoint_every_updates` updates.
-//! `--serial` runs the same loop with one in-process actor instead ([`crate::serial`]).
+//! `--serial` runs the same loop with one in-process actor instead ([`crate::train::serial`]).
 //!
 //! The run folder holds `config.toml` (the resolved config), `updates.jsonl` (one line per update),
-//! `episodes.jsonl` (one line per finished episode; both [`crate::metrics`]), the checkpoints and, at the
+//! `episodes.jsonl` (one line per finished episode; both [`crate::train::metrics`]), the checkpoints and, at the
 //! end, `summary.json`. SIGINT and SIGTERM end the loop after the current update with a final checkpoint,
 //! as does reaching the frame or time budget, or `learner.max_nonfinite_updates` updates in a row whose
 //! loss or gradient norm was not finite (each skipped, nothing applied; the run then exits with an error
 //! after its final checkpoint and summary). `--local-actors N` spawns and supervises N `omt-actor`
 //! processes (`supervisor.rs`).
+
+pub mod a3c;
+pub mod accounting;
+pub mod batcher;
+pub mod broadcast;
+pub mod checkpoint;
+pub mod flow;
+mod link;
+pub mod lock;
+pub mod metrics;
+pub mod net;
+pub mod replay;
+pub mod rmsprop;
+pub mod schedule;
+pub mod serial;
+mod supervisor;
+pub mod tb;
+pub mod update;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -29,58 +47,82 @@ use omt_actor::link::{serial_pair, SerialLink};
 use omt_common::config::Config;
 use omt_common::model::{Model, ModelKind};
 use omt_common::objects::OBJECT_NAMES;
-use omt_common::wire::{check_run_id, Codec, ModelFit, Rollout, Weights};
+use omt_common::wire::{check_run_id, Codec, Limits, ModelFit, Rollout, RunSizes, Weights};
 use tch::Device;
 
-use crate::accounting::Counters;
-use crate::batcher::build;
+use crate::train::accounting::Counters;
+use crate::train::batcher::build;
 #[cfg(test)]
-use crate::batcher::Batch;
-use crate::broadcast::{publish_interval, PublisherStats};
-use crate::checkpoint::{self, Checkpoint, Meta};
-use crate::link::{lock, Link, Queued, SerialEnd, Shared, ZenohLink};
-use crate::metrics::{EpisodeLine, Lines, UpdateLine};
-use crate::replay::Recorder;
-use crate::rmsprop::RmsProp;
-use crate::schedule::learning_rate;
-use crate::update::{trainable, update, UpdateError, UpdateStats};
+use crate::train::batcher::Batch;
+use crate::train::broadcast::{publish_interval, PublisherStats};
+use crate::train::checkpoint::{Checkpoint, Meta};
+use crate::train::link::{lock, Link, Queued, SerialEnd, Shared, ZenohLink};
+use crate::train::metrics::{EpisodeLine, Lines, UpdateLine};
+use crate::train::replay::Recorder;
+use crate::train::rmsprop::RmsProp;
+use crate::train::schedule::learning_rate;
+use crate::train::update::{trainable, update, UpdateError, UpdateStats};
 
-/// What `omt-learner train` was asked to do.
-#[derive(Clone, Debug, Default)]
+/// What `omt-learner train` was asked to do (its command line).
+#[derive(Clone, Debug, Default, clap::Args)]
 pub struct TrainArgs {
-    /// The config file.
+    /// The run's config file (TOML; config/default.toml lists every field).
+    #[arg(long)]
     pub config: PathBuf,
-    /// `omt-actor` processes to spawn and supervise on this machine.
+    /// Spawn and supervise this many `omt-actor` processes on this machine.
+    #[arg(long, default_value_t = 0)]
     pub local_actors: usize,
-    /// Continue the run in `run_dir` (or the newest matching run under `run.dir`) from its latest
-    /// checkpoint.
+    /// Continue from the latest checkpoint of --run-dir (default: the newest run of this preset, model
+    /// and seed under run.dir).
+    #[arg(long)]
     pub resume: bool,
-    /// The run folder; default: a new `{preset}__{model}__{seed}__{unix time}` under `run.dir`.
+    /// With --resume: go on with a config that differs from the one the run was trained with (refused
+    /// otherwise; the differences are logged and the run's config.toml replaced).
+    #[arg(long)]
+    pub allow_config_change: bool,
+    /// The run folder (default: a new `{preset}__{model}__{seed}__{unix time}` under run.dir).
+    #[arg(long)]
     pub run_dir: Option<PathBuf>,
-    /// Stop after this many frames in this invocation (the run's `a3c.total_frames` still bounds).
+    /// Stop after this many frames (environment steps) in this invocation (the run's a3c.total_frames
+    /// still bounds).
+    #[arg(long)]
     pub max_frames: Option<u64>,
     /// Stop after this many seconds.
+    #[arg(long)]
     pub max_seconds: Option<f64>,
-    /// Listen endpoints instead of `zenoh.learner.listen`; a port of 0 picks a free port.
+    /// Zenoh listen endpoint instead of zenoh.learner.listen, for example tcp/0.0.0.0:7447 (repeatable);
+    /// port 0 picks a free port.
+    #[arg(long)]
     pub listen: Vec<String>,
-    /// A Zenoh config file instead of `zenoh.learner.config_file`.
+    /// A Zenoh config file (JSON5: TLS certificates, access control) under omt's settings instead of
+    /// `zenoh.learner.config_file` (docs/cluster.md).
+    #[arg(long)]
     pub zenoh_config: Option<PathBuf>,
-    /// Allow a non-loopback listen endpoint without TLS client certificates (warned about).
+    /// Listen on a non-loopback address without TLS client certificates (anyone who reaches the port
+    /// can then publish rollouts and weights and read the model); refused without this flag.
+    #[arg(long)]
     pub insecure: bool,
-    /// Learner libtorch threads.
+    /// libtorch CPU threads of the learner (one is fastest on a small shared machine).
+    #[arg(long, default_value_t = 1)]
     pub threads: usize,
-    /// Accept, count and drop rollouts without updating (weights never change): measures what the actors
-    /// and the transport deliver, for the benchmark table.
+    /// Benchmarking: accept and count rollouts without updating (the weights never change), to measure
+    /// what the actors and the transport deliver alone.
+    #[arg(long)]
     pub consume_only: bool,
-    /// Write the batches the loop trains on, as their rollout payloads, to this file (for `omt-learner
-    /// replay`).
+    /// Benchmarking: write the batches the learner trains on (their rollout payloads, in order) to this
+    /// file, for `omt-learner replay`.
+    #[arg(long)]
     pub record_rollouts: Option<PathBuf>,
     /// Stop recording after this many MB.
+    #[arg(long, default_value_t = 256)]
     pub record_max_mb: u64,
-    /// Record only the batches trained this many seconds after the start (a benchmark's steady state).
+    /// Record only batches trained at least this many seconds after the start (a benchmark's steady
+    /// state).
+    #[arg(long, default_value_t = 0.0)]
     pub record_after_s: f64,
-    /// Serial mode: one actor and the learner step in turn in this process, without Zenoh
-    /// ([`crate::serial`]).
+    /// Serial mode, for tests and debugging: one actor and the learner step in turn in this process,
+    /// without Zenoh (the same code paths, `train::serial`; slower than separate processes).
+    #[arg(long)]
     pub serial: bool,
 }
 
@@ -109,7 +151,8 @@ pub struct Summary {
     pub fps: f64,
     /// Updates per second of this invocation.
     pub updates_per_s: f64,
-    /// Accepted rollouts dropped from the queue because they aged past the policy-lag limit there.
+    /// Accepted rollouts dropped from the queue because they aged past the policy-lag limit there (the
+    /// run's, as `counters.dropped_in_queue`).
     pub dropped_in_queue: u64,
     /// Local actor restarts after a crash.
     pub actor_restarts: u64,
@@ -129,6 +172,23 @@ pub struct Summary {
     /// Why the loop ended.
     #[serde(default)]
     pub stop_reason: Option<StopReason>,
+    /// What failed, when the run ended for a failure (`link_failed`).
+    #[serde(default)]
+    pub failure: Option<String>,
+    /// The end-to-end accounting identity of the counters, and whether it holds.
+    #[serde(default)]
+    pub accounting: Accounting,
+}
+
+/// Every received payload in exactly one counter, end to end ([`Counters::identity`]).
+#[derive(Clone, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Accounting {
+    /// Whether both equalities of the identity hold.
+    pub balanced: bool,
+    /// The identity with the run's numbers: `received = accepted + rejected + dropped_stale +
+    /// dropped_future; accepted = trained + skipped_rollouts + dropped_in_queue + dropped_overflow +
+    /// abandoned + queued`.
+    pub identity: String,
 }
 
 /// Where the update loop's wall time went, in seconds since this invocation started: waiting for
@@ -229,19 +289,16 @@ fn run_folder(config: &Config, args: &TrainArgs) -> Result<PathBuf> {
 /// The learner's network for `config`, on `learner.device`, seeded by `run.seed`, with the feature size
 /// and scene seed of the first training room's dataset. Returns it with its feature size and device.
 pub(crate) fn learner_model(config: &Config) -> Result<(Model, usize, Device)> {
-    let rooms = omt_actor_rooms(config);
-    let first = rooms.first().context("no training rooms in env.rooms")?;
-    let meta_path = omt_sim::dataset::room_path(&config.env.dataset_dir, first);
-    let key = omt_sim::dataset::read_meta(&meta_path)
-        .with_context(|| {
-            format!(
-                "reading {} (fix: build the rooms with `omt-sim build --scenes ... --out {}`)",
-                meta_path.display(),
-                config.env.dataset_dir.display()
-            )
-        })?
-        .key;
-    let dev = omt_common::device::resolve(&config.learner.device).context("learner.device")?;
+    let rooms = config.room_names();
+    // The check every actor applies too: every training room of the first one's build key.
+    let key = omt_sim::dataset::training_key(&config.env.dataset_dir, &rooms).with_context(|| {
+        format!(
+            "reading the training rooms' headers in {} (fix: build the rooms with `omt-sim build --scenes ... --out {}`)",
+            config.env.dataset_dir.display(),
+            config.env.dataset_dir.display()
+        )
+    })?;
+    let dev = config.learner.device.resolve().context("learner.device")?;
     omt_common::device::log_device("learner", dev, true);
     tch::manual_seed(config.run.seed as i64);
     let mut model =
@@ -307,6 +364,9 @@ pub enum StopReason {
     /// norm: the run diverged or its input is poisoned. `train` returns an error after the final
     /// checkpoint (of the last finite weights) and the summary.
     NonFinite,
+    /// A part that runs beside the loop ended (the rollout inbox task, the weights publisher thread):
+    /// the run cannot go on. `train` returns an error after the final checkpoint and the summary.
+    LinkFailed,
 }
 
 /// What one [`Learner::step`] did.
@@ -333,6 +393,8 @@ struct Run {
     resolved: String,
     /// This learner incarnation.
     epoch: u64,
+    /// The run folder's lock, held while the learner runs.
+    _lock: lock::RunLock,
 }
 
 /// The network being trained, its optimizer, and what the batcher needs to feed it.
@@ -357,6 +419,8 @@ struct Progress {
     start_frames: u64,
     start_updates: u64,
     end_frames: u64,
+    /// Where the metrics files ended at the checkpoint resumed from.
+    metrics_at: Option<checkpoint::MetricsAt>,
 }
 
 /// The loop's clocks and intervals.
@@ -440,10 +504,11 @@ fn open_run(args: &TrainArgs) -> Result<Run> {
         if let Some(file) = &args.zenoh_config {
             config.zenoh.learner.config_file = file.clone();
         }
-        crate::net::check_listen_security(&config.zenoh, args.insecure)?;
+        net::check_listen_security(&config.zenoh, args.insecure)?;
     }
     let dir = run_folder(&config, args)?;
     std::fs::create_dir_all(&dir).with_context(|| format!("creating run folder {}", dir.display()))?;
+    let lock = lock::RunLock::acquire(&dir)?;
     if config.run.id.is_empty() {
         config.run.id = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     }
@@ -452,11 +517,78 @@ fn open_run(args: &TrainArgs) -> Result<Run> {
     tch::set_num_threads(args.threads.max(1) as i32);
     let resolved = config.to_toml();
     tracing::info!("run {id} in {}; resolved config:\n{resolved}", dir.display());
-    std::fs::write(dir.join("config.toml"), &resolved)
-        .with_context(|| format!("writing the resolved config into {}", dir.display()))?;
+    // A resumed run's config is written once it was compared with its checkpoint's (`open_trainee`).
+    if !args.resume {
+        write_config(&dir, &resolved)?;
+    }
     // One incarnation of the learner; nanoseconds so that a quick restart still gets a new one.
     let epoch = SystemTime::now().duration_since(UNIX_EPOCH).map_or(1, |d| d.as_nanos() as u64);
-    Ok(Run { args: args.clone(), config, dir, id, resolved, epoch })
+    Ok(Run { args: args.clone(), config, dir, id, resolved, epoch, _lock: lock })
+}
+
+fn write_config(dir: &Path, resolved: &str) -> Result<()> {
+    std::fs::write(dir.join("config.toml"), resolved)
+        .with_context(|| format!("writing the resolved config into {}", dir.display()))
+}
+
+/// The fields of the resolved config `new` that differ from the run's config `old` (both TOML, as
+/// [`Config::to_toml`] writes them), as `field: old -> new`, leaving out `[zenoh]` (endpoints and ports
+/// may change from one invocation to the next).
+fn config_changes(old: &str, new: &str) -> Result<Vec<String>> {
+    fn flatten(t: &toml::Table, prefix: &str, out: &mut std::collections::BTreeMap<String, toml::Value>) {
+        for (k, v) in t {
+            let name = format!("{prefix}{k}");
+            match v {
+                toml::Value::Table(sub) => flatten(sub, &format!("{name}."), out),
+                v => {
+                    out.insert(name, v.clone());
+                }
+            }
+        }
+    }
+    // Through `Config` first, so that a field added since the checkpoint was written (absent there) is
+    // compared at its default, not reported as a change.
+    let old = Config::from_toml(old, Path::new("the checkpoint's config"))
+        .map_or_else(|_| old.to_owned(), |c| c.to_toml());
+    let old: toml::Table = toml::from_str(&old).context("reading the config the run was trained with")?;
+    let new: toml::Table = toml::from_str(new).context("reading the resolved config")?;
+    let (mut a, mut b) = Default::default();
+    flatten(&old, "", &mut a);
+    flatten(&new, "", &mut b);
+    let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+    let show = |v: Option<&toml::Value>| v.map_or("(none)".to_owned(), |v| v.to_string());
+    Ok(keys
+        .into_iter()
+        .filter(|k| !k.starts_with("zenoh."))
+        .filter(|k| a.get(*k) != b.get(*k))
+        .map(|k| format!("{k}: {} -> {}", show(a.get(k)), show(b.get(k))))
+        .collect())
+}
+
+/// Refuses to resume `run` with a config that differs from `trained_with` (the checkpoint's, else the
+/// run folder's `config.toml`) unless `--allow-config-change`; then writes the run's `config.toml`.
+fn check_resumed_config(run: &Run, trained_with: &str) -> Result<()> {
+    let old = if trained_with.is_empty() {
+        std::fs::read_to_string(run.dir.join("config.toml")).unwrap_or_default()
+    } else {
+        trained_with.to_owned()
+    };
+    if !old.is_empty() {
+        let changes = config_changes(&old, &run.resolved)?;
+        if !changes.is_empty() && !run.args.allow_config_change {
+            bail!(
+                "--resume: the config differs from the one run {} was trained with: {} (fix: resume with the run's \
+                 own config, {}, or pass --allow-config-change to go on with this one)",
+                run.dir.display(),
+                changes.join(", "),
+                run.dir.join("config.toml").display()
+            );
+        }
+        if !changes.is_empty() {
+            tracing::warn!("--allow-config-change: the resumed run goes on with {}", changes.join(", "));
+        }
+    }
+    write_config(&run.dir, &run.resolved)
 }
 
 /// The model and optimizer of `run`, restored from its latest checkpoint on `--resume`, with the progress
@@ -469,25 +601,36 @@ fn open_trainee(run: &Run) -> Result<(Trainee, Progress, Counters, u64)> {
     let mut opt = RmsProp::new(params, config.optim.alpha, config.optim.eps);
     let (mut frames, mut updates, mut version, mut counters) = (0u64, 0u64, 0u64, Counters::default());
     let mut resumed_epoch = 0;
+    let mut metrics_at = None;
     if run.args.resume {
         let path = checkpoint::latest(&run.dir)?.with_context(|| {
             format!("--resume: no checkpoint in {} (fix: start without --resume)", run.dir.display())
         })?;
         let ckpt = checkpoint::read(&path)?;
+        check_resumed_config(run, &ckpt.meta.config_toml)?;
+        metrics_at = ckpt.meta.metrics;
         ckpt.restore(&path, model.var_store_mut(), &mut opt)?;
         model.weights_changed();
         frames = ckpt.meta.frames;
         updates = ckpt.meta.updates;
         version = ckpt.meta.weights_version;
-        counters = ckpt.meta.counters.clone().with_every_label();
+        counters = ckpt.meta.counters.clone().resumed();
         resumed_epoch = ckpt.meta.epoch;
         tracing::info!("resumed from {}: {frames} frames, {updates} updates", path.display());
     }
     let end_frames =
         run.args.max_frames.map_or(config.a3c.total_frames, |m| (frames + m).min(config.a3c.total_frames));
     let lr = learning_rate(config.optim.lr, frames, config.a3c.total_frames, config.optim.lr_decay);
-    let at =
-        Progress { frames, updates, version, lr, start_frames: frames, start_updates: updates, end_frames };
+    let at = Progress {
+        frames,
+        updates,
+        version,
+        lr,
+        start_frames: frames,
+        start_updates: updates,
+        end_frames,
+        metrics_at,
+    };
     let net = Trainee {
         context: model.context_len(),
         lstm_shape: lstm_shape(config),
@@ -513,12 +656,22 @@ fn setup(args: &TrainArgs) -> Result<Setup> {
     let mut run = open_run(args)?;
     let (net, at, counters, resumed_epoch) = open_trainee(&run)?;
     // Epochs only move up (actors fence lower ones off): above the resumed learner's even when this
-    // host's clock is behind the one that wrote the checkpoint.
-    run.epoch = run.epoch.max(resumed_epoch.saturating_add(1));
-    let codec = Codec::new(&run.id, run.config.zenoh.limits()).map_err(anyhow::Error::msg)?;
-    let backlog = run.config.learner.max_backlog_rollouts;
-    let shared =
-        Arc::new(Shared::new(counters, (run.epoch, at.version), at.frames, backlog, model_fit(&net)));
+    // host's clock is behind the one that wrote the checkpoint. The actors' environment seed takes the
+    // epoch, so serial mode, which has no wire to fence, counts its epochs instead of reading the clock:
+    // a serial run of one seed sees the same episodes every time, and a resumed one new episodes.
+    run.epoch = if args.serial {
+        resumed_epoch.saturating_add(1)
+    } else {
+        run.epoch.max(resumed_epoch.saturating_add(1))
+    };
+    // The wire limits of this run: rollouts of its max_t, prefixes, features and recurrent state, and
+    // weights of its model, each kind with its own byte limit.
+    let sizes = RunSizes::of_model(&net.model, run.config.a3c.max_t);
+    let limits = Limits::of_run(&sizes, run.config.zenoh.max_message_bytes)
+        .map_err(|e| anyhow::anyhow!("the wire limits of run {}: {e}", run.id))?;
+    let codec = Codec::new(&run.id, limits)?;
+    let queue = (run.config.learner.max_backlog_rollouts, run.config.learner.max_queue_rollouts);
+    let shared = Arc::new(Shared::new(counters, (run.epoch, at.version), at.frames, queue, model_fit(&net)));
     let recorder = args
         .record_rollouts
         .as_deref()
@@ -552,7 +705,7 @@ pub struct Learner {
     update_lines: Lines,
     episode_lines: Lines,
     /// The same metrics as TensorBoard event files in `tb/` (`tensorboard --logdir runs`).
-    tb: crate::tb::TbWriter,
+    tb: crate::train::tb::TbWriter,
     bar: ProgressBar,
     clocks: Clocks,
     times: LoopTimes,
@@ -560,11 +713,12 @@ pub struct Learner {
     seen: HashMap<u32, Instant>,
     /// Bytes of one weights version.
     weight_bytes: usize,
-    dropped_in_queue: u64,
     /// Updates skipped in a row for a non-finite loss or gradient norm.
     nonfinite_in_row: u64,
     /// Why the loop stopped, once it has.
     stopped: Option<StopReason>,
+    /// What failed, when the loop stopped for a failure.
+    failure: Option<String>,
     /// The last checkpoint written.
     last_checkpoint: Option<PathBuf>,
     /// Sees every batch before its update (tests).
@@ -603,7 +757,7 @@ impl Learner {
     }
 
     /// Starts the learner of `args` in serial mode: as [`Learner::start`], but its rollouts come from and
-    /// its weights go to the returned in-process link, for the one actor of [`crate::serial`]. `stop`
+    /// its weights go to the returned in-process link, for the one actor of [`crate::train::serial`]. `stop`
     /// ends the loop like a signal.
     pub fn start_serial(args: &TrainArgs, stop: Arc<AtomicBool>) -> Result<(Learner, SerialLink)> {
         if args.local_actors > 0 {
@@ -630,9 +784,18 @@ impl Learner {
 
     fn assemble(s: Setup, link: Link, stop: Arc<AtomicBool>) -> Result<Learner> {
         let Setup { run, net, at, shared, recorder, .. } = s;
-        let update_lines = Lines::open(&run.dir.join("updates.jsonl"))?;
-        let episode_lines = Lines::open(&run.dir.join("episodes.jsonl"))?;
-        let tb = crate::tb::TbWriter::create(&run.dir.join(crate::tb::TB_DIR))?;
+        let (updates_path, episodes_path) = (run.dir.join("updates.jsonl"), run.dir.join("episodes.jsonl"));
+        let (update_lines, episode_lines) = if run.args.resume {
+            // Lines written after the checkpoint (before a kill) would appear twice, a torn one break plot.
+            let m = at.metrics_at;
+            (
+                Lines::resume(&updates_path, m.map(|m| m.updates_jsonl))?,
+                Lines::resume(&episodes_path, m.map(|m| m.episodes_jsonl))?,
+            )
+        } else {
+            (Lines::open(&updates_path)?, Lines::open(&episodes_path)?)
+        };
+        let tb = crate::train::tb::TbWriter::create(&run.dir.join(crate::train::tb::TB_DIR))?;
         let bar = crate::eval::terminal_bar(
             at.end_frames,
             "{elapsed_precise} [{wide_bar}] {pos}/{len} frames {per_sec} ETA {eta} {msg}",
@@ -656,9 +819,9 @@ impl Learner {
             times: LoopTimes::default(),
             seen: HashMap::new(),
             weight_bytes,
-            dropped_in_queue: 0,
             nonfinite_in_row: 0,
             stopped: None,
+            failure: None,
             last_checkpoint: None,
             #[cfg(test)]
             probe: None,
@@ -730,6 +893,9 @@ impl Learner {
         if self.nonfinite_in_row >= self.run.config.learner.max_nonfinite_updates {
             return Some(StopReason::NonFinite);
         }
+        if self.link.check_alive().is_err() {
+            return Some(StopReason::LinkFailed);
+        }
         None
     }
 
@@ -744,6 +910,11 @@ impl Learner {
                     "{} updates in a row had a non-finite loss or gradient norm: stopping with the last finite weights",
                     self.nonfinite_in_row
                 ),
+                StopReason::LinkFailed => {
+                    let e = self.link.check_alive().err().unwrap_or_default();
+                    tracing::error!("{e}: stopping with a final checkpoint");
+                    self.failure = Some(e);
+                }
             }
             self.stopped = Some(why);
             return Ok(Step::Stopped(why));
@@ -772,17 +943,24 @@ impl Learner {
     fn take_batch(&mut self) -> (Vec<Queued>, bool) {
         self.link.collect(&self.shared);
         let shared = self.shared.clone();
-        let mut q = lock(&shared.queue);
         let patience = self.link.patience();
-        if q.is_empty() && !patience.is_zero() {
-            q = shared.ready.wait_timeout(q, patience).map(|(g, _)| g).unwrap_or_else(|p| p.into_inner().0);
+        {
+            let q = lock(&shared.queue);
+            if q.is_empty() && !patience.is_zero() {
+                drop(shared.ready.wait_timeout(q, patience).unwrap_or_else(|p| p.into_inner()));
+            }
         }
+        // Counters, then queue (the order of `Shared::admit`), so that a snapshot of the counters always
+        // balances: a rollout is in the queue or in exactly one counter.
+        let mut c = lock(&shared.counters);
+        let mut q = lock(&shared.queue);
         // Rollouts that aged past the lag limit while queued (the actors outpace the learner) are
         // dropped here and counted, so the queue stays bounded by what the lag limit allows.
         let (version, max_lag) = (self.at.version, self.run.config.a3c.max_policy_lag);
         let before = q.len();
         q.retain(|(r, _)| version.saturating_sub(r.policy_version) <= max_lag);
-        self.dropped_in_queue += (before - q.len()) as u64;
+        c.dropped_in_queue += (before - q.len()) as u64;
+        drop(c);
         // Newest first: when the actors outpace the learner, the freshest rollouts (least policy
         // lag, closest to the reference's on-policy A3C) are trained on and the oldest age out.
         let n = q.len().min(self.run.config.learner.batch_max_rollouts);
@@ -822,15 +1000,19 @@ impl Learner {
         let c = &self.run.config;
         self.at.lr = learning_rate(c.optim.lr, self.at.frames, c.a3c.total_frames, c.optim.lr_decay);
         self.times.write += lap(&mut self.clocks.mark);
-        let Learned::Applied(stats) = self.learn(batch)? else { return Ok(Step::Skipped) };
+        let Learned::Applied(stats) = self.learn(batch)? else {
+            lock(&self.shared.counters).skipped_rollouts += batch.len() as u64;
+            return Ok(Step::Skipped);
+        };
         self.at.frames += facts.steps as u64;
         self.shared.frames.store(self.at.frames, Ordering::SeqCst);
         self.at.updates += 1;
-        let counters = {
+        {
             let mut c = lock(&self.shared.counters);
             c.updates = self.at.updates;
-            c.clone()
-        };
+            c.trained += batch.len() as u64;
+        }
+        let counters = self.shared.snapshot();
         if self.clocks.last_publish.elapsed() >= interval {
             self.at.version += 1;
             self.publish()?;
@@ -838,17 +1020,35 @@ impl Learner {
         }
         self.times.publish += lap(&mut self.clocks.mark);
         let line = self.update_line(&facts, stats.as_ref(), counters, interval);
-        self.update_lines.write(&line)?;
-        self.tb.update_line(&serde_json::to_value(&line)?)?;
+        let written = self.update_lines.write(&line);
+        self.metrics_written(written);
+        let value = serde_json::to_value(&line)?;
+        let written = self.tb.update_line(&value).map_err(anyhow::Error::from);
+        self.metrics_written(written);
         self.show_progress(&line);
         self.times.write += lap(&mut self.clocks.mark);
         if self.at.updates % self.run.config.learner.checkpoint_every_updates == 0 {
-            if let Some(path) = self.checkpoint()? {
+            if let Ok(Some(path)) = self.checkpoint() {
                 tracing::debug!("checkpoint {}", path.display());
             }
             self.times.checkpoint += lap(&mut self.clocks.mark);
         }
         Ok(Step::Trained)
+    }
+
+    /// Counts a failed metrics write (a full disk) and logs the first and every 1000th: the run goes on
+    /// to its final checkpoint without those lines.
+    fn metrics_written(&mut self, written: Result<()>) {
+        if let Err(e) = written {
+            let n = {
+                let mut c = lock(&self.shared.counters);
+                c.metrics_write_errors += 1;
+                c.metrics_write_errors
+            };
+            if n == 1 || n % 1000 == 0 {
+                tracing::error!("{e:#} ({n} metrics writes failed so far; the run goes on without them)");
+            }
+        }
     }
 
     /// Notes the batch's actors as active; returns the publication interval their number allows.
@@ -863,6 +1063,7 @@ impl Learner {
     }
 
     fn write_episodes(&mut self, batch: &[Rollout]) -> Result<()> {
+        let mut results = Vec::new();
         for r in batch {
             if let Some(e) = &r.episode {
                 let line = EpisodeLine {
@@ -877,9 +1078,13 @@ impl Learner {
                     spl: e.spl,
                     policy_version: r.policy_version,
                 };
-                self.episode_lines.write(&line)?;
-                self.tb.episode_line(&serde_json::to_value(&line)?)?;
+                results.push(self.episode_lines.write(&line));
+                results
+                    .push(self.tb.episode_line(&serde_json::to_value(&line)?).map_err(anyhow::Error::from));
             }
+        }
+        for written in results {
+            self.metrics_written(written);
         }
         Ok(())
     }
@@ -949,7 +1154,7 @@ impl Learner {
             actor_version_max: facts.actor_version_max,
             weights_version: self.at.version,
             queued: lock(&self.shared.queue).len(),
-            dropped_in_queue: self.dropped_in_queue,
+            dropped_in_queue: counters.dropped_in_queue,
             counters,
             loop_s: self.times,
             actors_active: self.seen.len(),
@@ -977,7 +1182,9 @@ impl Learner {
 
     /// Writes a checkpoint of the current state and prunes old ones; returns its path, or `None` when
     /// it was refused for a non-finite tensor (counted and logged; the previous checkpoint stays the
-    /// latest, and the run goes on: its non-finite guard stops it if it keeps diverging).
+    /// latest, and the run goes on: its non-finite guard stops it if it keeps diverging). An I/O error
+    /// (a full disk) is counted as `checkpoints_failed` and returned; the write leaves no temporary
+    /// file, the previous checkpoint stays the latest, and a periodic checkpoint's caller goes on.
     fn checkpoint(&mut self) -> Result<Option<PathBuf>> {
         let meta = Meta {
             format: checkpoint::FORMAT_VERSION,
@@ -986,14 +1193,20 @@ impl Learner {
             weights_version: self.at.version,
             epoch: self.run.epoch,
             lr: self.at.lr,
-            counters: lock(&self.shared.counters).clone(),
+            counters: self.shared.snapshot(),
             config_toml: self.run.resolved.clone(),
+            metrics: Some(checkpoint::MetricsAt {
+                updates_jsonl: self.update_lines.position(),
+                episodes_jsonl: self.episode_lines.position(),
+            }),
             checksum: 0,
         };
         let ckpt = Checkpoint::capture(self.net.model.var_store(), &self.net.opt, meta);
         match checkpoint::write(&self.run.dir, &ckpt) {
             Ok(path) => {
-                checkpoint::prune(&self.run.dir, self.run.config.learner.keep_checkpoints)?;
+                if let Err(e) = checkpoint::prune(&self.run.dir, self.run.config.learner.keep_checkpoints) {
+                    tracing::warn!("pruning old checkpoints: {e}");
+                }
                 self.last_checkpoint = Some(path.clone());
                 Ok(Some(path))
             }
@@ -1002,26 +1215,42 @@ impl Learner {
                 tracing::error!("{e}");
                 Ok(None)
             }
-            Err(e) => Err(e.into()),
+            Err(e) => {
+                lock(&self.shared.counters).checkpoints_failed += 1;
+                tracing::error!(
+                    "{e} (the previous checkpoint {:?} stays the latest; the run goes on)",
+                    self.last_checkpoint
+                );
+                Err(e.into())
+            }
         }
     }
 
     /// Ends the run: a final checkpoint, the recording closed, the link closed (local actors killed, the
-    /// last weights sent), `summary.json` written.
+    /// last weights sent), `summary.json` written. When the final checkpoint could not be written (a
+    /// full disk), the rest is done all the same and the error is returned last.
     pub fn finish(mut self) -> Result<Summary> {
         self.bar.finish_and_clear();
-        self.tb.flush()?;
+        let flushed = self.tb.flush().map_err(anyhow::Error::from);
+        self.metrics_written(flushed);
         let elapsed_s = self.clocks.started.elapsed().as_secs_f64();
-        self.checkpoint()?;
+        let final_checkpoint = self.checkpoint();
         let last_checkpoint = self.last_checkpoint.clone();
         if let Some(rec) = self.recorder.take() {
             let (batches, rollouts) = rec.finish()?;
             let path = self.run.args.record_rollouts.as_deref().unwrap_or(Path::new("?"));
             tracing::info!("recorded {batches} batches ({rollouts} rollouts) into {}", path.display());
         }
-        let Learner { run, at, link, shared, times, dropped_in_queue, stopped, .. } = self;
+        let Learner { run, at, link, shared, times, stopped, failure, .. } = self;
         let (publisher, actor_restarts) = link.close();
-        let counters = lock(&shared.counters).clone();
+        // Nothing is admitted any more: what is still queued is never trained on.
+        shared.abandon_queue();
+        let counters = shared.snapshot();
+        let accounting =
+            Accounting { balanced: counters.balanced_end_to_end(), identity: counters.identity() };
+        if !accounting.balanced {
+            tracing::error!("the accounting does not balance (a bug): {}", accounting.identity);
+        }
         let summary = Summary {
             run_dir: run.dir.clone(),
             run_id: run.id,
@@ -1034,7 +1263,7 @@ impl Learner {
             elapsed_s,
             fps: (at.frames - at.start_frames) as f64 / elapsed_s.max(1e-9),
             updates_per_s: (at.updates - at.start_updates) as f64 / elapsed_s.max(1e-9),
-            dropped_in_queue,
+            dropped_in_queue: counters.dropped_in_queue,
             actor_restarts,
             checkpoint: last_checkpoint,
             counters,
@@ -1042,11 +1271,21 @@ impl Learner {
             publish_thread_s: publisher.busy.as_secs_f64(),
             weights_superseded: publisher.superseded,
             stop_reason: stopped,
+            failure,
+            accounting,
         };
         let text = serde_json::to_string_pretty(&summary).context("writing the summary")?;
-        std::fs::write(run.dir.join("summary.json"), &text)
-            .with_context(|| format!("writing summary.json into {}", run.dir.display()))?;
+        let written = std::fs::write(run.dir.join("summary.json"), &text)
+            .with_context(|| format!("writing summary.json into {}", run.dir.display()));
         log_summary(&summary, &publisher);
+        final_checkpoint.with_context(|| {
+            format!(
+                "the final checkpoint was not written; the last one is {:?} (fix: free space in {}, then resume)",
+                summary.checkpoint,
+                run.dir.display()
+            )
+        })?;
+        written?;
         Ok(summary)
     }
 }
@@ -1073,16 +1312,23 @@ fn log_summary(summary: &Summary, publisher: &PublisherStats) {
 /// Runs `omt-learner train`: the Zenoh learner, or serial mode with `--serial`.
 pub fn train(args: &TrainArgs) -> Result<Summary> {
     if args.serial {
-        return crate::serial::train(args);
+        return crate::train::serial::train(args);
     }
     let mut learner = Learner::start(args)?;
     while !matches!(learner.step()?, Step::Stopped(_)) {}
-    diverged_is_an_error(learner.finish()?)
+    failed_run_is_an_error(learner.finish()?)
 }
 
-/// The summary of a finished run, or an error when it stopped for non-finite updates (after its final
-/// checkpoint and summary were written), so that scripts see a failed run.
-pub(crate) fn diverged_is_an_error(summary: Summary) -> Result<Summary> {
+/// The summary of a finished run, or an error when it stopped for non-finite updates or a failed part
+/// (after its final checkpoint and summary were written), so that scripts see a failed run.
+pub(crate) fn failed_run_is_an_error(summary: Summary) -> Result<Summary> {
+    if summary.stop_reason == Some(StopReason::LinkFailed) {
+        bail!(
+            "the run stopped because {}; the last state is in {:?} (fix: resume it with --resume; report the log)",
+            summary.failure.as_deref().unwrap_or("a part of the learner ended"),
+            summary.checkpoint
+        );
+    }
     if summary.stop_reason == Some(StopReason::NonFinite) {
         bail!(
             "the run stopped after learner.max_nonfinite_updates updates in a row with a non-finite loss or \
@@ -1093,11 +1339,6 @@ pub(crate) fn diverged_is_an_error(summary: Summary) -> Result<Summary> {
         );
     }
     Ok(summary)
-}
-
-/// Training room names (all 80 training rooms when `env.rooms` is empty), as the actors open them.
-fn omt_actor_rooms(config: &Config) -> Vec<String> {
-    config.room_numbers().into_iter().map(|n| format!("FloorPlan{n}")).collect()
 }
 
 #[cfg(test)]
