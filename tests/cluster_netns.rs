@@ -179,7 +179,10 @@ fn stop_group(child: &mut Child) {
 /// Sends `signal` to process group `group` (through `kill`, under a deadline; a failure is ignored).
 fn signal_group(group: u32, signal: &str) {
     let group = format!("-{group}");
-    if let Ok(mut kill) = Command::new("kill").args([&format!("-{signal}"), "--", &group]).spawn() {
+    // Quiet: the group is often gone already by the SIGKILL that follows a clean exit.
+    let mut kill = Command::new("kill");
+    kill.args([&format!("-{signal}"), "--", &group]).stderr(Stdio::null());
+    if let Ok(mut kill) = kill.spawn() {
         let _ = exit_within(&mut kill, 10);
     }
 }
