@@ -26,7 +26,7 @@ use std::path::Path;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use omt_common::config::ZenohConfig;
+use omt_common::config::{ZenohConfig, ZenohMode};
 use omt_common::wire::{
     keys, Codec, Floats, Limits, NamedTensor, Rollout, Sender, Stats, StoredPrecision, Weights,
 };
@@ -170,25 +170,25 @@ fn a_run_survives_kills_a_full_disk_and_hostile_payloads() {
     let mut z = ZenohConfig { connect_timeout_ms: 1000, ..ZenohConfig::default() };
     z.actor.connect = vec![learner_ep.clone()];
     z.actor.listen = vec![hostile_ep.clone()];
+    // A router like a host's: it routes between the learner and the standalone actor, which (a Zenoh
+    // client) may be connected to either after the learner's restart.
+    z.actor.mode = ZenohMode::Router;
     let session = rt.block_on(omt_actor::net::open_session(&z)).unwrap();
     let seen = Arc::new(Mutex::new(Seen::default()));
     let (on_stats, on_rollout) = (seen.clone(), seen.clone());
-    let _stats_sub = rt
-        .block_on(
-            session
-                .declare_subscriber(keys::stats(RUN))
-                .callback(move |s: zenoh::sample::Sample| {
-                    let Ok(stats) = codec().decode::<Stats>(&s.payload().to_bytes()) else { return };
-                    let mut seen = on_stats.lock().unwrap();
-                    match stats.sender {
-                        Sender::Learner => seen.learner = Some(stats),
-                        Sender::Actor(1) => seen.actor = Some(stats),
-                        Sender::Actor(_) => {}
-                    }
-                })
-                .into_future(),
-        )
-        .unwrap();
+    // The actors' heartbeats come on `stats`, the learner's on `heartbeat` (its own key, for access control).
+    let on_beat = move |s: zenoh::sample::Sample| {
+        let Ok(stats) = codec().decode::<Stats>(&s.payload().to_bytes()) else { return };
+        let mut seen = on_stats.lock().unwrap();
+        match stats.sender {
+            Sender::Learner => seen.learner = Some(stats),
+            Sender::Actor(1) => seen.actor = Some(stats),
+            Sender::Actor(_) => {}
+        }
+    };
+    let _stats_subs = [keys::stats(RUN), keys::heartbeat(RUN)].map(|key| {
+        rt.block_on(session.declare_subscriber(key).callback(on_beat.clone()).into_future()).unwrap()
+    });
     let _rollout_sub = rt
         .block_on(
             session
@@ -205,7 +205,7 @@ fn a_run_survives_kills_a_full_disk_and_hostile_payloads() {
             .unwrap()
     };
     let (rollouts_pub, weights_pub, stats_pub) =
-        (publisher(keys::rollout(RUN, 66)), publisher(keys::weights(RUN)), publisher(keys::stats(RUN)));
+        (publisher(keys::rollout(RUN, 66)), publisher(keys::weights(RUN)), publisher(keys::heartbeat(RUN)));
     let learner_beat = || seen.lock().unwrap().learner.clone();
     let actor_beat = || seen.lock().unwrap().actor.clone();
 

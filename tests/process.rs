@@ -72,8 +72,9 @@ pub fn wait_until<T>(secs: u64, what: &str, mut check: impl FnMut() -> Option<T>
     }
 }
 
-/// `child`'s exit status, waited for at most `secs` seconds; `None` (the child killed) after that.
-fn exit_within(child: &mut Child, secs: u64) -> Option<ExitStatus> {
+/// `child`'s exit status, waited for at most `secs` seconds; `None` (the child killed) after that. For
+/// waits whose deadline is not a failure (cleanup in `Drop`); [`wait_exit`] fails the test instead.
+pub fn exit_within(child: &mut Child, secs: u64) -> Option<ExitStatus> {
     let deadline = Instant::now() + Duration::from_secs(secs);
     loop {
         if let Ok(Some(status)) = child.try_wait() {

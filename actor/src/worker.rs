@@ -59,6 +59,10 @@ pub struct ActorArgs {
     /// --local-actors` passes its restarts); part of the environment seed (`env_seed`).
     #[arg(long, default_value_t = 0)]
     pub incarnation: u32,
+    /// A Zenoh config file (JSON5: TLS certificates, tuning) under omt's settings; default:
+    /// `zenoh.actor.config_file` (`zenoh.host_router.config_file` with --host-router).
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
 }
 
 /// The current observation of every environment.
@@ -579,6 +583,9 @@ fn load_config(args: &ActorArgs) -> Result<Config> {
     let mut config = Config::load(&args.config)?;
     if !args.connect.is_empty() {
         config.zenoh.actor.connect = args.connect.clone();
+    }
+    if let Some(file) = &args.zenoh_config {
+        config.zenoh.actor.config_file = file.clone();
     }
     let run_id = args.run_id.clone().unwrap_or_else(|| config.run.id.clone());
     if run_id.is_empty() {

@@ -183,7 +183,7 @@ impl ZenohLink {
         let session = rt.block_on(open_session_receiving(&config.zenoh, receive))?;
         let broadcaster = rt.block_on(Broadcaster::declare(&session, codec.clone()))?;
         let inbox = rt.block_on(RolloutInbox::declare(&session, &run_id, 1024))?;
-        let stats_key = keys::stats(&run_id);
+        let stats_key = keys::heartbeat(&run_id);
         // Heartbeats carry the pause: `Block` so that congestion cannot drop one, on a priority above the
         // weights' (Zenoh queues each priority apart) so that a multi-megabyte broadcast does not delay it.
         let stats_pub = Arc::new(

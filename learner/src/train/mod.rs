@@ -94,6 +94,14 @@ pub struct TrainArgs {
     /// port 0 picks a free port.
     #[arg(long)]
     pub listen: Vec<String>,
+    /// A Zenoh config file (JSON5: TLS certificates, access control) under omt's settings instead of
+    /// `zenoh.learner.config_file` (docs/cluster.md).
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
+    /// Listen on a non-loopback address without TLS client certificates (anyone who reaches the port
+    /// can then publish rollouts and weights and read the model); refused without this flag.
+    #[arg(long)]
+    pub insecure: bool,
     /// libtorch CPU threads of the learner (one is fastest on a small shared machine).
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
@@ -245,12 +253,15 @@ fn unix_secs() -> u64 {
 
 /// Replaces a `:0` port by a free one on the same host (the OS picks it, then the listener releases it).
 fn resolve_port(endpoint: &str) -> Result<String> {
-    let Some(hostport) = endpoint.strip_prefix("tcp/") else { return Ok(endpoint.to_owned()) };
+    let Some((proto, hostport)) = endpoint.split_once('/') else { return Ok(endpoint.to_owned()) };
+    if !["tcp", "tls"].contains(&proto) {
+        return Ok(endpoint.to_owned());
+    }
     let Some(host) = hostport.strip_suffix(":0") else { return Ok(endpoint.to_owned()) };
     let listener = std::net::TcpListener::bind(format!("{host}:0"))
         .with_context(|| format!("finding a free port for listen endpoint {endpoint}"))?;
     let port = listener.local_addr().context("reading the free port")?.port();
-    Ok(format!("tcp/{host}:{port}"))
+    Ok(format!("{proto}/{host}:{port}"))
 }
 
 /// The run folder: the given one, the newest of this preset, model and seed under `run.dir` on
@@ -490,6 +501,10 @@ fn open_run(args: &TrainArgs) -> Result<Run> {
         }
         config.zenoh.learner.listen =
             config.zenoh.learner.listen.iter().map(|e| resolve_port(e)).collect::<Result<_>>()?;
+        if let Some(file) = &args.zenoh_config {
+            config.zenoh.learner.config_file = file.clone();
+        }
+        net::check_listen_security(&config.zenoh, args.insecure)?;
     }
     let dir = run_folder(&config, args)?;
     std::fs::create_dir_all(&dir).with_context(|| format!("creating run folder {}", dir.display()))?;
