@@ -16,123 +16,25 @@
 //! exactly one counter (`summary.json`'s accounting balances, every invalid payload is counted by its
 //! reason), the metrics failures are counted, and the standalone actor runs the newest epoch and keeps
 //! acting (neither frozen by the forged weights nor paused by the forged heartbeats). Every wait is under
-//! a timeout; every process is killed if the test fails.
+//! a timeout; every process is killed if the test fails. The hostile session and its payloads are
+//! `omt_tests::hostile`, which the soak (`tests/soak.rs`, `deploy/soak.sh`) applies at random times.
 
 // An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
 #![allow(clippy::unwrap_used)]
 
-use std::future::IntoFuture;
 use std::path::Path;
-use std::sync::{Arc, Mutex};
-use std::time::Duration;
 
-use omt_common::config::ZenohConfig;
-use omt_common::wire::{
-    keys, Codec, Floats, Limits, NamedTensor, Rollout, Sender, Stats, StoredPrecision, Weights,
-};
+use omt_tests::hostile::{hostile_payloads, Hostile, Mix, XorShift};
 use omt_tests::process::{
     alive, children_named, free_port, signal, spawn, summary, tiny_config, wait_exit, wait_until, Children,
     Strays,
 };
-use zenoh::qos::CongestionControl;
 
 const RUN: &str = "ci-faults";
-
-/// What the hostile session saw: the newest heartbeat of the learner and of actor 1, and one real
-/// rollout payload of actor 1.
-#[derive(Default)]
-struct Seen {
-    learner: Option<Stats>,
-    actor: Option<Stats>,
-    rollout: Option<Vec<u8>>,
-}
-
-fn codec() -> Codec {
-    Codec::new(RUN, Limits::default()).unwrap()
-}
 
 /// The rejection counter `label` of a summary's counters.
 fn rejected(s: &serde_json::Value, label: &str) -> u64 {
     s["counters"]["rejected"][label].as_u64().unwrap_or_else(|| panic!("no rejection label {label}"))
-}
-
-/// The payloads of the hostile burst, with how many of each must be counted by reason.
-fn hostile_payloads(real: &[u8]) -> (Vec<Vec<u8>>, Vec<(&'static str, u64)>) {
-    let codec = codec();
-    let mut out = Vec::new();
-    let mut draw = 0x9E37_79B9_7F4A_7C15u64;
-    let mut next = move || {
-        draw ^= draw << 13;
-        draw ^= draw >> 7;
-        draw ^= draw << 17;
-        draw
-    };
-    for i in 0..500 {
-        out.push((0..(i % 97 + 1)).map(|_| next() as u8).collect());
-    }
-    for _ in 0..400 {
-        let cut = 4 + (next() as usize) % (real.len() - 8);
-        out.push(real[..cut].to_vec());
-    }
-    for _ in 0..500 {
-        let mut flipped = real.to_vec();
-        let at = 6 + (next() as usize) % (real.len() - 6);
-        flipped[at] ^= 1 << (next() % 8);
-        out.push(flipped);
-    }
-    let mut other_version = real.to_vec();
-    other_version[4] ^= 0xFF;
-    let rollout: Rollout = codec.decode(real).unwrap();
-    let f = rollout.feature_dim as usize;
-    let frames = rollout.features.len() / f;
-    let wider = Rollout {
-        feature_dim: f as u32 + 1,
-        features: Floats::from_f32(&vec![0.5; frames * (f + 1)], StoredPrecision::F16),
-        ..rollout.clone()
-    };
-    let wider = codec.encode(&wider).unwrap();
-    // The codec refuses to encode extreme values: encode features of 0.5 in f32, then overwrite their
-    // bytes with 3e38 (the features are the only block of frames x F f32 values of 0.5).
-    let mut extreme =
-        codec.encode(&Rollout { features: Floats::F32(vec![0.5; frames * f]), ..rollout }).unwrap();
-    let half: Vec<u8> = std::iter::repeat_n(0.5f32.to_le_bytes(), frames * f).flatten().collect();
-    let at = extreme.windows(half.len()).position(|w| w == half.as_slice()).expect("the features' bytes");
-    for value in extreme[at..at + half.len()].chunks_exact_mut(4) {
-        value.copy_from_slice(&3.0e38f32.to_le_bytes());
-    }
-    for _ in 0..200 {
-        out.push(other_version.clone());
-        out.push(wider.clone());
-        out.push(extreme.clone());
-    }
-    let expected = vec![
-        ("bad_magic", 500),
-        ("truncated", 400),
-        ("wrong_version", 200),
-        ("model_mismatch", 200),
-        ("extreme_value", 200),
-    ];
-    (out, expected)
-}
-
-fn forged_pause() -> Vec<u8> {
-    let stats = Stats {
-        sender: Sender::Learner,
-        epoch: 777,
-        policy_version: 0,
-        frames: 0,
-        episodes: 0,
-        rollouts: 0,
-        uptime_s: 1.0,
-        backlog: 1000,
-        pause: true,
-    };
-    codec().encode(&stats).unwrap()
-}
-
-fn forged_weights(epoch: u64, version: u64) -> Vec<u8> {
-    let t = NamedTensor { name: "forged".into(), shape: vec![3], data: vec![1.0, 2.0, 3.0] };
-    codec().encode(&Weights { epoch, version, tensors: vec![t] }).unwrap()
 }
 
 /// The checkpoint files of `run`.
@@ -167,48 +69,9 @@ fn a_run_survives_kills_a_full_disk_and_hostile_payloads() {
     let mut strays = Strays::default();
 
     // The hostile session: connected to the learner, listening for the standalone actor.
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-    let mut z = ZenohConfig { connect_timeout_ms: 1000, ..ZenohConfig::default() };
-    z.actor.connect = vec![learner_ep.clone()];
-    z.actor.listen = vec![hostile_ep.clone()];
-    let session = rt.block_on(omt_actor::net::open_session(&z)).unwrap();
-    let seen = Arc::new(Mutex::new(Seen::default()));
-    let (on_stats, on_rollout) = (seen.clone(), seen.clone());
-    let _stats_sub = rt
-        .block_on(
-            session
-                .declare_subscriber(keys::stats(RUN))
-                .callback(move |s: zenoh::sample::Sample| {
-                    let Ok(stats) = codec().decode::<Stats>(&s.payload().to_bytes()) else { return };
-                    let mut seen = on_stats.lock().unwrap();
-                    match stats.sender {
-                        Sender::Learner => seen.learner = Some(stats),
-                        Sender::Actor(1) => seen.actor = Some(stats),
-                        Sender::Actor(_) => {}
-                    }
-                })
-                .into_future(),
-        )
-        .unwrap();
-    let _rollout_sub = rt
-        .block_on(
-            session
-                .declare_subscriber(keys::rollouts(RUN))
-                .callback(move |s: zenoh::sample::Sample| {
-                    let bytes = s.payload().to_bytes().into_owned();
-                    on_rollout.lock().unwrap().rollout.get_or_insert(bytes);
-                })
-                .into_future(),
-        )
-        .unwrap();
-    let publisher = |key: String| {
-        rt.block_on(session.declare_publisher(key).congestion_control(CongestionControl::Block).into_future())
-            .unwrap()
-    };
-    let (rollouts_pub, weights_pub, stats_pub) =
-        (publisher(keys::rollout(RUN, 66)), publisher(keys::weights(RUN)), publisher(keys::stats(RUN)));
-    let learner_beat = || seen.lock().unwrap().learner.clone();
-    let actor_beat = || seen.lock().unwrap().actor.clone();
+    let hostile = Hostile::open(RUN, &learner_ep, &hostile_ep);
+    let learner_beat = || hostile.learner_beat();
+    let actor_beat = || hostile.actor_beat(1);
 
     // The learner with one local actor, and a standalone actor connected to it and to the hostile session.
     kids.0.push(("learner", spawn("omt-learner", &learner_args, &tmp.path().join("learner1.log"))));
@@ -220,7 +83,7 @@ fn a_run_survives_kills_a_full_disk_and_hostile_payloads() {
     strays.0.push(local);
     wait_until(90, "rollouts trained on and a real rollout captured", || {
         let trained = learner_beat().is_some_and(|b| b.rollouts > 0);
-        (trained && seen.lock().unwrap().rollout.is_some() && !checkpoints(&run).is_empty()).then_some(())
+        (trained && hostile.rollout().is_some() && !checkpoints(&run).is_empty()).then_some(())
     });
     let epoch1 = learner_beat().unwrap().epoch;
 
@@ -262,27 +125,12 @@ fn a_run_survives_kills_a_full_disk_and_hostile_payloads() {
     });
 
     // 5. The hostile burst, the forged weights and the forged pause.
-    let real = seen.lock().unwrap().rollout.clone().unwrap();
-    let (payloads, expected) = hostile_payloads(&real);
+    let real = hostile.rollout().unwrap();
+    let (payloads, expected) = hostile_payloads(RUN, &real, &Mix::FAULTS, &mut XorShift::new(0));
     assert_eq!(payloads.len(), 2000);
-    rt.block_on(async {
-        for p in &payloads {
-            rollouts_pub.put(p.clone()).await.unwrap();
-        }
-        // Each several times, apart: between two of its steps the actor looks at the newest broadcast
-        // first and at older ones only when it refuses it, so a forgery followed at once by an honest
-        // version is never examined (nor counted).
-        for _ in 0..4 {
-            for (epoch, version) in [(u64::MAX, 0), (epoch2, u64::MAX), (epoch2, 1 << 40)] {
-                weights_pub.put(forged_weights(epoch, version)).await.unwrap();
-                tokio::time::sleep(Duration::from_millis(150)).await;
-            }
-        }
-        for _ in 0..50 {
-            stats_pub.put(forged_pause()).await.unwrap();
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
-    });
+    hostile.send_rollouts(&payloads);
+    hostile.forge_weights(epoch2);
+    hostile.forge_pauses(50);
     let (accepted, acted) = (learner_beat().unwrap().rollouts, actor_beat().unwrap().rollouts);
     wait_until(90, "rollouts accepted and the standalone actor acting after the burst", || {
         let on = learner_beat().is_some_and(|b| b.rollouts >= accepted + 10);
@@ -329,8 +177,5 @@ fn a_run_survives_kills_a_full_disk_and_hostile_payloads() {
         .and_then(|n| n.parse().ok())
         .unwrap_or_else(|| panic!("no closing line in the actor's log:\n{log}"));
     assert!(rejected_weights >= 3, "the forged weights were not refused: {rejected_weights}");
-    drop((rollouts_pub, weights_pub, stats_pub));
-    rt.block_on(async {
-        let _ = tokio::time::timeout(Duration::from_secs(5), session.close().into_future()).await;
-    });
+    hostile.close();
 }

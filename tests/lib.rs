@@ -1,6 +1,7 @@
 //! Helpers for omt's integration tests: locate the real binaries that `cargo build` produced, build the
 //! tiny rooms the tests train and evaluate on; [`process`] runs, waits for and signals processes, every
-//! wait under a deadline.
+//! wait under a deadline, and reads their memory and file descriptors; [`hostile`] is the hostile Zenoh
+//! session and the payloads it forges, shared by `faults.rs` and the soak (`soak.rs`).
 //!
 //! Each test file is its own test binary (`[[test]]` entries in `Cargo.toml`), and each holds few tests:
 //! the tests start real learners and actors that train and measure (queue lengths, weight versions,
@@ -11,6 +12,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+pub mod hostile;
 pub mod process;
 
 /// Path of the built binary `name` (for example `omt-sim`) in the same target profile folder as this

@@ -1,6 +1,7 @@
 //! Process helpers of the integration tests: start the real binaries with their log in a file, run
-//! commands and wait for children under deadlines, find a process's children by name in `/proc`, send
-//! signals, and read the run folder's JSON files.
+//! commands and wait for children under deadlines, find a process's children by name in `/proc`, read
+//! a process's memory, threads and open file descriptors there, send signals, and read the run folder's
+//! JSON files.
 //!
 //! Every wait on a child process goes through [`output_within`], [`status_within`], [`wait_exit`] or
 //! [`wait_until`], each with a deadline after which the child is killed and the test fails naming what
@@ -154,8 +155,14 @@ pub async fn within<T>(secs: u64, what: &str, fut: impl std::future::IntoFuture<
 
 /// Starts the built binary `bin` with `args`, its stderr (the log, at info) into `log`.
 pub fn spawn(bin: &str, args: &[&str], log: &Path) -> Child {
+    spawn_exe(&crate::bin(bin), args, log)
+}
+
+/// [`spawn`] of the executable at `exe`.
+pub fn spawn_exe(exe: &Path, args: &[&str], log: &Path) -> Child {
+    let bin = exe.display();
     let log = std::fs::File::create(log).expect("creating the log file");
-    Command::new(crate::bin(bin))
+    Command::new(exe)
         .args(args)
         .env("RUST_LOG", "info")
         .stdin(Stdio::null())
@@ -193,6 +200,39 @@ pub fn children_named(parent: u32, name: &str) -> Vec<u32> {
         .collect();
     pids.sort();
     pids
+}
+
+/// The arguments process `pid` was started with (empty once it is gone).
+pub fn cmdline(pid: u32) -> Vec<String> {
+    let bytes = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+    bytes
+        .split(|&b| b == 0)
+        .filter(|a| !a.is_empty())
+        .map(|a| String::from_utf8_lossy(a).into_owned())
+        .collect()
+}
+
+/// The kernel's figures of one process at one moment.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Usage {
+    /// Resident memory (`VmRSS` of `/proc/<pid>/status`), KiB.
+    pub rss_kib: u64,
+    /// Threads (`Threads` of the same file).
+    pub threads: u64,
+    /// Open file descriptors (entries of `/proc/<pid>/fd`).
+    pub fds: u64,
+}
+
+/// [`Usage`] of process `pid`, while it runs.
+pub fn usage(pid: u32) -> Option<Usage> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let field = |name: &str| {
+        let line = status.lines().find(|l| l.starts_with(name))?;
+        line[name.len()..].split_whitespace().next()?.parse::<u64>().ok()
+    };
+    let (rss_kib, threads) = (field("VmRSS:")?, field("Threads:")?);
+    let fds = std::fs::read_dir(format!("/proc/{pid}/fd")).ok()?.count() as u64;
+    Some(Usage { rss_kib, threads, fds })
 }
 
 /// The whole JSON lines of a JSONL file (a line being written may be incomplete: it is left out).
@@ -258,5 +298,15 @@ mod tests {
         let out = output_within(Command::new("sh").args(["-c", "echo out; echo err >&2"]), 10, "sh");
         assert!(out.status.success());
         assert_eq!((out.stdout.as_slice(), out.stderr.as_slice()), (&b"out\n"[..], &b"err\n"[..]));
+    }
+
+    #[test]
+    fn the_usage_and_arguments_of_this_process_are_read() {
+        let me = std::process::id();
+        let u = usage(me).unwrap();
+        // stdin, stdout and stderr at least; a Rust test runs on more than one thread.
+        assert!(u.rss_kib > 0 && u.fds >= 3 && u.threads >= 1, "{u:?}");
+        assert!(cmdline(me)[0].contains("omt_tests"), "{:?}", cmdline(me));
+        assert_eq!(usage(u32::MAX), None);
     }
 }

@@ -13,11 +13,22 @@ use anyhow::{bail, Context, Result};
 use omt_sim::image::Image;
 use std::path::Path;
 
-/// One curve: points (x = frames, y) and a colour.
-struct Series {
-    name: String,
-    color: [u8; 3],
-    points: Vec<(f64, f64)>,
+/// One curve: its legend name, colour and points (x = frames in a run's curves).
+pub struct Series {
+    /// The legend's name (upper case; the font has no lower case); none when empty.
+    pub name: String,
+    /// RGB.
+    pub color: [u8; 3],
+    /// (x, y) in drawing order; a non-finite y leaves a gap.
+    pub points: Vec<(f64, f64)>,
+}
+
+/// One panel of [`line_charts`]: a title and its curves.
+pub struct Chart {
+    /// The panel's title (upper case).
+    pub title: String,
+    /// Its curves, each on the panel's one y range.
+    pub series: Vec<Series>,
 }
 
 fn read_jsonl(path: &Path) -> Result<Vec<serde_json::Value>> {
@@ -87,8 +98,8 @@ fn fmt_tick(v: f64) -> String {
     }
 }
 
-/// Draws one panel with its own y range at (ox, oy).
-fn panel(img: &mut Image, ox: i64, oy: i64, title: &str, series: &[Series], x_max: f64) {
+/// Draws one panel with its own y range at (ox, oy), x from 0 to `x_max` labelled `x_label`.
+fn panel(img: &mut Image, ox: i64, oy: i64, title: &str, series: &[Series], x_max: f64, x_label: &str) {
     let (x0, y0, x1, y1) = (ox + MARGIN, oy + 30, ox + PANEL_W - 15, oy + PANEL_H - 30);
     img.text(ox + MARGIN, oy + 8, title, 2, [20, 20, 20]);
     img.outline(x0, y0, x1, y1, 1, [120, 120, 120]);
@@ -113,12 +124,14 @@ fn panel(img: &mut Image, ox: i64, oy: i64, title: &str, series: &[Series], x_ma
         let label = fmt_tick(x);
         img.text(px(x) - Image::text_width(&label, 1) / 2, y1 + 6, &label, 1, [60, 60, 60]);
     }
-    img.text(x1 - Image::text_width("FRAMES", 1), y1 + 16, "FRAMES", 1, [60, 60, 60]);
+    img.text(x1 - Image::text_width(x_label, 1), y1 + 16, x_label, 1, [60, 60, 60]);
     let mut lx = x0 + 8;
     for s in series {
-        img.fill(lx, y0 + 6, lx + 10, y0 + 10, s.color);
-        img.text(lx + 14, y0 + 5, &s.name, 1, s.color);
-        lx += 24 + Image::text_width(&s.name, 1);
+        if !s.name.is_empty() {
+            img.fill(lx, y0 + 6, lx + 10, y0 + 10, s.color);
+            img.text(lx + 14, y0 + 5, &s.name, 1, s.color);
+            lx += 24 + Image::text_width(&s.name, 1);
+        }
         for w in s.points.windows(2) {
             if w[0].1.is_finite() && w[1].1.is_finite() {
                 img.line(px(w[0].0), py(w[0].1), px(w[1].0), py(w[1].1), 2, s.color);
@@ -145,22 +158,38 @@ pub fn plot(run_dir: &Path, out: &Path, window: usize) -> Result<()> {
     let success =
         Series { name: "SUCCESS".into(), color: blue, points: moving_average(&episodes, "success", w) };
     let spl = Series { name: "SPL".into(), color: green, points: moving_average(&episodes, "spl", w) };
-    panel(&mut img, 0, top, &format!("TRAIN SR, SPL (LAST {w} EPISODES)"), &[success, spl], x_max);
+    panel(&mut img, 0, top, &format!("TRAIN SR, SPL (LAST {w} EPISODES)"), &[success, spl], x_max, "FRAMES");
     let ret = Series { name: "RETURN".into(), color: red, points: moving_average(&episodes, "return", w) };
-    panel(&mut img, PANEL_W, top, "EPISODE RETURN", &[ret], x_max);
+    panel(&mut img, PANEL_W, top, "EPISODE RETURN", &[ret], x_max, "FRAMES");
     let losses = [
         Series { name: "POLICY".into(), color: blue, points: raw(&updates, "policy_loss") },
         Series { name: "VALUE".into(), color: red, points: raw(&updates, "value_loss") },
         Series { name: "ENTROPY".into(), color: green, points: raw(&updates, "entropy") },
     ];
-    panel(&mut img, 0, top + PANEL_H, "LOSSES PER UPDATE", &losses, x_max);
+    panel(&mut img, 0, top + PANEL_H, "LOSSES PER UPDATE", &losses, x_max, "FRAMES");
     let len = Series { name: "LENGTH".into(), color: grey, points: moving_average(&episodes, "length", w) };
-    panel(&mut img, PANEL_W, top + PANEL_H, "EPISODE LENGTH", &[len], x_max);
+    panel(&mut img, PANEL_W, top + PANEL_H, "EPISODE LENGTH", &[len], x_max, "FRAMES");
     if updates.iter().any(|u| u["health"].is_object()) {
         health_panels(&mut img, &updates, top + 2 * PANEL_H, x_max);
     }
     img.save_png(out).with_context(|| format!("writing {}", out.display()))?;
     Ok(())
+}
+
+/// Draws `charts` two per row under `title`, over one x axis from 0 to the largest x (labelled
+/// `x_label`), and writes the PNG to `out`: the panels of a run's curves for other figures over time
+/// (the soak's memory per process, `tests/soak.rs`).
+pub fn line_charts(out: &Path, title: &str, x_label: &str, charts: &[Chart]) -> Result<()> {
+    let points = charts.iter().flat_map(|c| &c.series).flat_map(|s| &s.points);
+    let x_max = points.map(|p| p.0).fold(1.0, f64::max);
+    let rows = charts.len().div_ceil(2).max(1);
+    let mut img = Image::new(2 * PANEL_W as usize, rows * PANEL_H as usize + 40, [250, 250, 250]);
+    img.text(MARGIN, 10, title, 2, [0, 0, 0]);
+    for (i, c) in charts.iter().enumerate() {
+        let (ox, oy) = ((i % 2) as i64 * PANEL_W, 30 + (i / 2) as i64 * PANEL_H);
+        panel(&mut img, ox, oy, &c.title, &c.series, x_max, x_label);
+    }
+    img.save_png(out).with_context(|| format!("writing {}", out.display()))
 }
 
 /// Updates per moving average of the health curves.
@@ -201,7 +230,7 @@ fn health_panels(img: &mut Image, updates: &[serde_json::Value], oy: i64, x_max:
             points: curve(&|h| Some(h["action_probs"][4].as_f64()? + h["action_probs"][5].as_f64()?)),
         },
     ];
-    panel(img, 0, oy, "MEAN ACTION PROBABILITY", &actions, x_max);
+    panel(img, 0, oy, "MEAN ACTION PROBABILITY", &actions, x_max, "FRAMES");
     let policy = [
         Series {
             name: "ENTROPY/STEP".into(),
@@ -220,7 +249,7 @@ fn health_panels(img: &mut Image, updates: &[serde_json::Value], oy: i64, x_max:
         },
         Series { name: "ADV STD".into(), color: green, points: curve(&|h| h["advantage_std"].as_f64()) },
     ];
-    panel(img, PANEL_W, oy, "POLICY AND VALUE HEALTH", &policy, x_max);
+    panel(img, PANEL_W, oy, "POLICY AND VALUE HEALTH", &policy, x_max, "FRAMES");
     let grads = [
         Series { name: "BEFORE CLIP".into(), color: red, points: raw(updates, "grad_norm") },
         Series {
@@ -229,7 +258,7 @@ fn health_panels(img: &mut Image, updates: &[serde_json::Value], oy: i64, x_max:
             points: curve(&|h| h["grad_norm_clipped"].as_f64()),
         },
     ];
-    panel(img, 0, oy + PANEL_H, "GRADIENT NORM", &grads, x_max);
+    panel(img, 0, oy + PANEL_H, "GRADIENT NORM", &grads, x_max, "FRAMES");
     let colors = [blue, red, green, purple, orange, grey];
     let mut groups: Vec<String> = updates
         .iter()
@@ -248,7 +277,7 @@ fn health_panels(img: &mut Image, updates: &[serde_json::Value], oy: i64, x_max:
             points: curve(&|h| h["update_ratio"][g.as_str()].as_f64().filter(|r| *r > 0.0).map(f64::log10)),
         })
         .collect();
-    panel(img, PANEL_W, oy + PANEL_H, "LOG10 |STEP| / |WEIGHTS| PER GROUP", &ratios, x_max);
+    panel(img, PANEL_W, oy + PANEL_H, "LOG10 |STEP| / |WEIGHTS| PER GROUP", &ratios, x_max, "FRAMES");
 }
 
 #[cfg(test)]
@@ -263,6 +292,22 @@ mod tests {
         assert_eq!(avg, vec![(0.0, 0.0), (10.0, 0.5), (20.0, 1.5), (30.0, 2.5), (40.0, 3.5)]);
         let sr = moving_average(&rows, "success", 10);
         assert_eq!(sr[1], (10.0, 0.5));
+    }
+
+    #[test]
+    fn line_charts_draw_two_panels_per_row() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("charts.png");
+        let curve =
+            |name: &str| Series { name: name.into(), color: [0, 0, 0], points: vec![(0.0, 1.0), (9.0, 2.0)] };
+        let chart = |title: &str| Chart { title: title.into(), series: vec![curve("A"), curve("")] };
+        line_charts(&out, "TITLE", "SECONDS", &[chart("ONE"), chart("TWO"), chart("THREE")]).unwrap();
+        let bytes = std::fs::read(&out).unwrap();
+        let (width, height) = (
+            u32::from_be_bytes([bytes[16], bytes[17], bytes[18], bytes[19]]),
+            u32::from_be_bytes([bytes[20], bytes[21], bytes[22], bytes[23]]),
+        );
+        assert_eq!((width, height), (2 * PANEL_W as u32, 2 * PANEL_H as u32 + 40));
     }
 
     #[test]
