@@ -8,7 +8,8 @@
 //! descriptors of the learner and of every actor process, and the learner's counters (the last line of
 //! `updates.jsonl`). A process replaced by a restart is a new incarnation of its role (`learner`,
 //! `actor 2`), measured from its own warm-up: its first figures are taken once it has run for the
-//! warm-up, its last just before it ends. At the end it stops the learner with SIGTERM and prints a
+//! warm-up, its last just before the soak kills or stops it (or at the last ~30 s sample before it
+//! died on its own). At the end it stops the learner with SIGTERM and prints a
 //! table per incarnation (RSS after warm-up and at the end, growth, fds, threads), the faults applied,
 //! the final `summary.json`'s counters and accounting identity; it writes them to `soak.json` and RSS,
 //! fds and threads over time to `soak.png` in the output folder. It fails only if the run itself fails:
@@ -238,10 +239,15 @@ impl Soak {
 
     /// Takes the figures of every live process (`all`), or only of those that just ended their warm-up.
     fn sample(&mut self, all: bool) {
+        self.sample_where(|_| all);
+    }
+
+    /// Takes the figures of the live processes `pick` chooses, and of those that just ended their warm-up.
+    fn sample_where(&mut self, pick: impl Fn(&Proc) -> bool) {
         let (now, warmup) = (self.now(), self.s.warmup);
         for p in self.procs.iter_mut().filter(|p| p.ended.is_none()) {
             let first = p.start.is_none() && now - p.born >= warmup;
-            if !(all || first) {
+            if !(pick(p) || first) {
                 continue;
             }
             let Some(u) = usage(p.pid) else { continue };
@@ -368,169 +374,168 @@ fn plot(s: &Settings, procs: &[Proc], out: &Path) {
     line_charts(out, &title, "SECONDS", &charts).unwrap();
 }
 
-#[test]
-#[ignore = "the soak runs for an hour: deploy/soak.sh runs it with -- --ignored"]
-fn soak() {
-    let s = Settings::from_env();
-    assert!(
-        !s.out.join("run").exists(),
-        "{} holds a previous soak (fix: remove it or set SOAK_OUT to another folder)",
-        s.out.join("run").display()
-    );
-    std::fs::create_dir_all(s.out.join("bin")).unwrap();
-    // The soak's own copy of the binaries: a rebuild during the hour must not change the omt-actor that
-    // a resumed learner starts (its build key would no longer match).
-    for b in ["omt-learner", "omt-actor"] {
-        std::fs::copy(omt_tests::bin(b), s.out.join("bin").join(b)).unwrap();
-    }
-    let learner_exe = s.out.join("bin/omt-learner");
-    let config = write_config(&s);
-    let mut rng = XorShift::new(s.seed);
-    let faults = schedule(&s, &mut rng);
-    let (endpoint, hostile_ep) =
-        (format!("tcp/127.0.0.1:{}", free_port()), format!("tcp/127.0.0.1:{}", free_port()));
-    let mut soak = Soak {
-        s,
-        t0: Instant::now(),
-        procs: Vec::new(),
-        events: Vec::new(),
-        counters: Vec::new(),
-        sent: BTreeMap::new(),
-        learner_starts: 0,
-    };
-    let plan: Vec<String> = faults.iter().map(|(t, f)| format!("{t:.0} s {}", f.name())).collect();
-    soak.log("plan", format!("{}; faults at {}", soak.s.json(), plan.join(", ")));
+/// What the soak drives: the hostile session, the learner (its children guard and pid) and the RNG
+/// that picks the victims and forges the payloads.
+struct Rig {
+    hostile: Hostile,
+    kids: Children,
+    learner: u32,
+    rng: XorShift,
+    config: PathBuf,
+    exe: PathBuf,
+    endpoint: String,
+}
 
-    let mut hostile = Hostile::open(RUN, &endpoint, &hostile_ep);
-    let mut kids = Children::default();
-    let start_learner = |soak: &mut Soak, kids: &mut Children, resume: bool| -> u32 {
+impl Rig {
+    /// Starts the learner (`--resume` after the first).
+    fn start_learner(&mut self, soak: &mut Soak, resume: bool) {
         soak.learner_starts += 1;
-        let args = learner_args(&soak.s, &config, &endpoint, resume, soak.s.seconds - soak.now());
+        let args = learner_args(&soak.s, &self.config, &self.endpoint, resume, soak.s.seconds - soak.now());
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
         let log = soak.s.out.join(format!("learner{}.log", soak.learner_starts));
-        kids.push("learner", spawn_exe(&learner_exe, &args, &log));
-        let pid = kids.get("learner").id();
-        soak.add("learner".into(), pid);
-        pid
-    };
-    let mut learner = start_learner(&mut soak, &mut kids, false);
-    let epoch = wait_until(300, "the learner's first heartbeat", || hostile.learner_beat().map(|b| b.epoch));
-    soak.log("start", format!("learner pid {learner}, epoch {epoch}"));
-
-    let mut next_fault = 0;
-    let mut next_sample = 0.0;
-    let mut capturing = true;
-    while soak.now() < soak.s.seconds {
-        soak.discover(learner);
-        if capturing && hostile.rollout().is_some() {
-            hostile.stop_capturing();
-            capturing = false;
-            soak.log("captured", "a real rollout for the hostile payloads".into());
-        }
-        let due = soak.now() >= next_sample;
-        soak.sample(due);
-        if due {
-            soak.sample_counters();
-            next_sample += soak.s.sample;
-        }
-        if let Some(&(at, fault)) = faults.get(next_fault) {
-            let run = soak.s.out.join("run");
-            // A learner killed before its first checkpoint would have nothing to resume from: the kill
-            // (and the faults after it) wait for one, while the figures go on being taken.
-            let resumable = || omt_learner::train::checkpoint::list(&run).is_ok_and(|c| !c.is_empty());
-            if soak.now() >= at && (fault != Fault::KillLearner || resumable()) {
-                next_fault += 1;
-                match fault {
-                    Fault::KillActor => {
-                        let actors: Vec<(String, u32)> = soak
-                            .live()
-                            .filter(|p| p.role != "learner")
-                            .map(|p| (p.role.clone(), p.pid))
-                            .collect();
-                        if actors.is_empty() {
-                            soak.log(fault.name(), "no local actor running: skipped".into());
-                        } else {
-                            let (role, pid) = actors[rng.below(actors.len())].clone();
-                            signal(pid, "KILL");
-                            soak.log(fault.name(), format!("kill -9 {role} (pid {pid})"));
-                        }
-                    }
-                    Fault::KillLearner => {
-                        let before = hostile.learner_beat().map(|b| b.epoch);
-                        // Its actors, found before the kill: once it is reaped they have another parent.
-                        let orphans = children_named(learner, "omt-actor");
-                        signal(learner, "KILL");
-                        kids.wait_exit("learner", 30, "the learner's exit after SIGKILL");
-                        wait_until(10, "the killed learner's actors gone", || {
-                            orphans.iter().all(|&p| !alive(p)).then_some(())
-                        });
-                        soak.discover(learner);
-                        let pause = 1.0 + 4.0 * rng.unit();
-                        soak.log(
-                            fault.name(),
-                            format!("kill -9 learner (pid {learner}); --resume in {pause:.1} s"),
-                        );
-                        std::thread::sleep(Duration::from_secs_f64(pause));
-                        learner = start_learner(&mut soak, &mut kids, true);
-                        let since = Instant::now();
-                        let epoch = wait_until(300, "a heartbeat of the resumed learner", || {
-                            hostile.learner_beat().map(|b| b.epoch).filter(|&e| Some(e) != before)
-                        });
-                        let took = since.elapsed().as_secs_f64();
-                        soak.log(
-                            "resumed",
-                            format!("learner pid {learner}, epoch {epoch}, heartbeat after {took:.1} s"),
-                        );
-                    }
-                    Fault::Burst => match hostile.rollout() {
-                        None => soak.log(fault.name(), "no real rollout captured yet: skipped".into()),
-                        Some(real) => {
-                            let (payloads, expected) = hostile_payloads(RUN, &real, &BURST, &mut rng);
-                            hostile.send_rollouts(&payloads);
-                            *soak.sent.entry("payloads").or_default() += payloads.len() as u64;
-                            for (label, n) in expected {
-                                *soak.sent.entry(label).or_default() += n;
-                            }
-                            soak.log(fault.name(), format!("{} hostile rollout payloads", payloads.len()));
-                        }
-                    },
-                    Fault::Forge => {
-                        let epoch = hostile.learner_beat().map_or(0, |b| b.epoch);
-                        hostile.forge_weights(epoch);
-                        hostile.forge_pauses(50);
-                        *soak.sent.entry("forged_weights").or_default() += 12;
-                        *soak.sent.entry("forged_pauses").or_default() += 50;
-                        soak.log(
-                            fault.name(),
-                            format!("12 forged weights (epoch {epoch}), 50 forged pauses"),
-                        );
-                    }
-                }
-                continue;
-            }
-        }
-        std::thread::sleep(Duration::from_secs(1));
+        self.kids.push("learner", spawn_exe(&self.exe, &args, &log));
+        self.learner = self.kids.get("learner").id();
+        soak.add("learner".into(), self.learner);
     }
 
-    // The end: last figures of everything, the actors' state as their heartbeats show it, then SIGTERM.
-    soak.discover(learner);
-    soak.sample(true);
-    soak.sample_counters();
-    let beat = hostile.learner_beat().unwrap();
-    let actors: Vec<Value> = hostile
-        .actor_beats()
-        .into_iter()
-        .map(|(id, b)| {
-            let current = b.epoch == beat.epoch && b.policy_version < 1 << 20;
-            json!({"actor": id, "epoch": b.epoch, "policy_version": b.policy_version, "rollouts": b.rollouts, "on_the_learner_s_epoch": current})
-        })
-        .collect();
-    signal(learner, "TERM");
-    let status = kids.wait_exit("learner", 180, "the learner's exit after SIGTERM");
-    soak.discover(learner);
-    soak.log("stop", format!("SIGTERM to the learner (pid {learner}): {status}"));
-    hostile.close();
+    /// Whether the learner can be killed now: a learner killed before its first checkpoint would have
+    /// nothing to resume from.
+    fn resumable(soak: &Soak) -> bool {
+        omt_learner::train::checkpoint::list(&soak.s.out.join("run")).is_ok_and(|c| !c.is_empty())
+    }
 
+    fn apply(&mut self, soak: &mut Soak, fault: Fault) {
+        match fault {
+            Fault::KillActor => self.kill_actor(soak),
+            Fault::KillLearner => self.kill_learner(soak),
+            Fault::Burst => self.burst(soak),
+            Fault::Forge => {
+                let epoch = self.hostile.learner_beat().map_or(0, |b| b.epoch);
+                self.hostile.forge_weights(epoch);
+                self.hostile.forge_pauses(50);
+                *soak.sent.entry("forged_weights").or_default() += 12;
+                *soak.sent.entry("forged_pauses").or_default() += 50;
+                soak.log(fault.name(), format!("12 forged weights (epoch {epoch}), 50 forged pauses"));
+            }
+        }
+    }
+
+    fn kill_actor(&mut self, soak: &mut Soak) {
+        let actors: Vec<(String, u32)> =
+            soak.live().filter(|p| p.role != "learner").map(|p| (p.role.clone(), p.pid)).collect();
+        if actors.is_empty() {
+            return soak.log(Fault::KillActor.name(), "no local actor running: skipped".into());
+        }
+        let (role, pid) = actors[self.rng.below(actors.len())].clone();
+        // Its last figures, just before it ends.
+        soak.sample_where(|p| p.pid == pid);
+        signal(pid, "KILL");
+        soak.log(Fault::KillActor.name(), format!("kill -9 {role} (pid {pid})"));
+    }
+
+    fn kill_learner(&mut self, soak: &mut Soak) {
+        let (learner, before) = (self.learner, self.hostile.learner_beat().map(|b| b.epoch));
+        // Its actors, found before the kill: once it is reaped they have another parent.
+        let orphans = children_named(learner, "omt-actor");
+        soak.sample(true);
+        signal(learner, "KILL");
+        self.kids.wait_exit("learner", 30, "the learner's exit after SIGKILL");
+        wait_until(10, "the killed learner's actors gone", || {
+            orphans.iter().all(|&p| !alive(p)).then_some(())
+        });
+        soak.discover(learner);
+        let pause = 1.0 + 4.0 * self.rng.unit();
+        soak.log(
+            Fault::KillLearner.name(),
+            format!("kill -9 learner (pid {learner}); --resume in {pause:.1} s"),
+        );
+        std::thread::sleep(Duration::from_secs_f64(pause));
+        self.start_learner(soak, true);
+        let since = Instant::now();
+        let epoch = wait_until(300, "a heartbeat of the resumed learner", || {
+            self.hostile.learner_beat().map(|b| b.epoch).filter(|&e| Some(e) != before)
+        });
+        let took = since.elapsed().as_secs_f64();
+        soak.log(
+            "resumed",
+            format!("learner pid {}, epoch {epoch}, heartbeat after {took:.1} s", self.learner),
+        );
+    }
+
+    fn burst(&mut self, soak: &mut Soak) {
+        let Some(real) = self.hostile.rollout() else {
+            return soak.log(Fault::Burst.name(), "no real rollout captured yet: skipped".into());
+        };
+        let (payloads, expected) = hostile_payloads(RUN, &real, &BURST, &mut self.rng);
+        self.hostile.send_rollouts(&payloads);
+        *soak.sent.entry("payloads").or_default() += payloads.len() as u64;
+        for (label, n) in expected {
+            *soak.sent.entry(label).or_default() += n;
+        }
+        soak.log(Fault::Burst.name(), format!("{} hostile rollout payloads", payloads.len()));
+    }
+
+    /// Takes the figures and applies the faults when due, until the soak's end.
+    fn run(&mut self, soak: &mut Soak, faults: &[(f64, Fault)]) {
+        let (mut next_fault, mut next_sample, mut capturing) = (0, 0.0, true);
+        while soak.now() < soak.s.seconds {
+            soak.discover(self.learner);
+            if capturing && self.hostile.rollout().is_some() {
+                self.hostile.stop_capturing();
+                capturing = false;
+                soak.log("captured", "a real rollout for the hostile payloads".into());
+            }
+            let due = soak.now() >= next_sample;
+            soak.sample(due);
+            if due {
+                soak.sample_counters();
+                next_sample += soak.s.sample;
+            }
+            // A learner kill (and the faults after it) waits for a checkpoint; the figures go on.
+            match faults.get(next_fault) {
+                Some(&(at, fault))
+                    if soak.now() >= at && (fault != Fault::KillLearner || Rig::resumable(soak)) =>
+                {
+                    next_fault += 1;
+                    self.apply(soak, fault);
+                }
+                _ => std::thread::sleep(Duration::from_secs(1)),
+            }
+        }
+    }
+
+    /// The end: the last figures of everything and the actors' state as their heartbeats show it, then
+    /// SIGTERM to the learner. Returns its exit status and the actors' state.
+    fn stop(mut self, soak: &mut Soak) -> (std::process::ExitStatus, Vec<Value>) {
+        soak.discover(self.learner);
+        soak.sample(true);
+        soak.sample_counters();
+        let epoch = self.hostile.learner_beat().map(|b| b.epoch);
+        let actors = self
+            .hostile
+            .actor_beats()
+            .into_iter()
+            .map(|(id, b)| {
+                let current = Some(b.epoch) == epoch && b.policy_version < 1 << 20;
+                json!({"actor": id, "epoch": b.epoch, "policy_version": b.policy_version,
+                       "rollouts": b.rollouts, "on_the_learner_s_epoch": current})
+            })
+            .collect();
+        signal(self.learner, "TERM");
+        let status = self.kids.wait_exit("learner", 180, "the learner's exit after SIGTERM");
+        soak.discover(self.learner);
+        soak.log("stop", format!("SIGTERM to the learner (pid {}): {status}", self.learner));
+        self.hostile.close();
+        (status, actors)
+    }
+}
+
+/// Prints the soak's figures and writes them to `soak.json` and `soak.png`; returns the final summary.
+fn report(
+    soak: &Soak,
+    status: std::process::ExitStatus,
+    actors: Vec<Value>,
+) -> (Value, Option<Result<(), String>>) {
     let summary = omt_tests::process::summary(&soak.s.out.join("run"));
     let ckpt = summary["checkpoint"].as_str().map(PathBuf::from);
     // `read` verifies the checksum and that every tensor is finite.
@@ -542,43 +547,31 @@ fn soak() {
         .map(|m| m.iter().map(|(k, v)| (k.clone(), v.as_u64().unwrap_or(0))).collect())
         .unwrap_or_default();
 
+    let s = &soak.s;
     let table = table(&soak.procs);
     println!(
         "\n== soak: {} actors, {:.0} s, warm-up {:.0} s, seed {}\n{table}",
-        soak.s.actors, soak.s.seconds, soak.s.warmup, soak.s.seed
+        s.actors, s.seconds, s.warmup, s.seed
     );
-    let measured: Vec<&Proc> = soak.procs.iter().filter(|p| p.growth_pct().is_some()).collect();
-    if let Some(worst) =
-        measured.iter().max_by(|a, b| a.growth_pct().unwrap().total_cmp(&b.growth_pct().unwrap()))
-    {
-        let span = worst.last().unwrap().0 - worst.start.unwrap().0;
-        println!(
-            "largest RSS growth after warm-up: {:+.1} % ({}#{}, over {span:.0} s; goal < 5 %)",
-            worst.growth_pct().unwrap(),
-            worst.role,
-            worst.incarnation
-        );
-    }
     // Per role, the incarnation measured longest after its warm-up: the figure a leak shows in.
     let span = |p: &Proc| p.last().unwrap().0 - p.start.unwrap().0;
     let mut longest: BTreeMap<&str, &Proc> = BTreeMap::new();
-    for p in &measured {
+    for p in soak.procs.iter().filter(|p| p.growth_pct().is_some()) {
         let best = longest.entry(p.role.as_str()).or_insert(p);
         if span(p) > span(best) {
             *best = p;
         }
     }
-    let per_role: Vec<Value> = longest
-        .values()
-        .map(|p| json!({"process": p.role, "incarnation": p.incarnation, "after_warmup_s": span(p), "rss_growth_pct": p.growth_pct()}))
-        .collect();
-    let line: Vec<String> = longest
+    let per_role: Vec<String> = longest
         .values()
         .map(|p| {
             format!("{}#{} {:+.1} % over {:.0} s", p.role, p.incarnation, p.growth_pct().unwrap(), span(p))
         })
         .collect();
-    println!("per role, the incarnation measured longest after its warm-up: {}", line.join("; "));
+    println!(
+        "RSS growth, per role the incarnation measured longest after its warm-up (goal < 5 %): {}",
+        per_role.join("; ")
+    );
     let mut applied: BTreeMap<&str, usize> = BTreeMap::new();
     for e in &soak.events {
         if let Some(k) = Fault::ALL.iter().map(|f| f.name()).find(|n| e["kind"] == *n) {
@@ -586,10 +579,10 @@ fn soak() {
         }
     }
     println!("faults applied: {applied:?}; sent: {:?}", soak.sent);
-    println!("rejections counted in the final summary (resumed from checkpoints, so counts after the last checkpoint before a learner kill are not in it): {counted:?}");
+    println!("rejections in the final summary (from checkpoints across resumes): {counted:?}");
     let c = &summary["counters"];
     println!(
-        "counters: received {} accepted {} trained {} dropped_stale {} dropped_in_queue {} dropped_overflow {} abandoned {} queued {} metrics_write_errors {} checkpoints_failed {}; actor_restarts {}; updates {} frames {}",
+        "counters: received {} accepted {} trained {} dropped_stale {} dropped_in_queue {} dropped_overflow {} abandoned {} queued {} metrics_write_errors {} checkpoints_failed {}; actor_restarts (last learner) {}; updates {} frames {}",
         c["received"], c["accepted"], c["trained"], c["dropped_stale"], c["dropped_in_queue"], c["dropped_overflow"],
         c["abandoned"], c["queued"], c["metrics_write_errors"], c["checkpoints_failed"], summary["actor_restarts"],
         summary["updates"], summary["frames"]
@@ -602,7 +595,7 @@ fn soak() {
     println!("actors at the end (their heartbeats): {}", Value::Array(actors.clone()));
 
     let report = json!({
-        "settings": soak.s.json(),
+        "settings": s.json(),
         "faults": soak.events,
         "applied": applied,
         "sent": soak.sent,
@@ -619,11 +612,60 @@ fn soak() {
         },
         "table": table,
     });
-    let json_path = soak.s.out.join("soak.json");
+    let (json_path, png) = (s.out.join("soak.json"), s.out.join("soak.png"));
     std::fs::write(&json_path, serde_json::to_string_pretty(&report).unwrap()).unwrap();
-    let png = soak.s.out.join("soak.png");
-    plot(&soak.s, &soak.procs, &png);
+    plot(s, &soak.procs, &png);
     println!("written: {} and {}", json_path.display(), png.display());
+    (summary, finite)
+}
+
+#[test]
+#[ignore = "the soak runs for an hour: deploy/soak.sh runs it with -- --ignored"]
+fn soak() {
+    let s = Settings::from_env();
+    let run = s.out.join("run");
+    assert!(
+        !run.exists(),
+        "{} holds a previous soak (fix: remove it or set SOAK_OUT to another folder)",
+        run.display()
+    );
+    std::fs::create_dir_all(s.out.join("bin")).unwrap();
+    // The soak's own copy of the binaries: a rebuild during the hour must not change the omt-actor that
+    // a resumed learner starts (its build key would no longer match).
+    for b in ["omt-learner", "omt-actor"] {
+        std::fs::copy(omt_tests::bin(b), s.out.join("bin").join(b)).unwrap();
+    }
+    let mut rng = XorShift::new(s.seed);
+    let faults = schedule(&s, &mut rng);
+    let (endpoint, hostile_ep) =
+        (format!("tcp/127.0.0.1:{}", free_port()), format!("tcp/127.0.0.1:{}", free_port()));
+    let mut rig = Rig {
+        hostile: Hostile::open(RUN, &endpoint, &hostile_ep),
+        kids: Children::default(),
+        learner: 0,
+        rng,
+        config: write_config(&s),
+        exe: s.out.join("bin/omt-learner"),
+        endpoint,
+    };
+    let mut soak = Soak {
+        s,
+        t0: Instant::now(),
+        procs: Vec::new(),
+        events: Vec::new(),
+        counters: Vec::new(),
+        sent: BTreeMap::new(),
+        learner_starts: 0,
+    };
+    let plan: Vec<String> = faults.iter().map(|(t, f)| format!("{t:.0} s {}", f.name())).collect();
+    soak.log("plan", format!("{}; faults at {}", soak.s.json(), plan.join(", ")));
+    rig.start_learner(&mut soak, false);
+    let epoch =
+        wait_until(300, "the learner's first heartbeat", || rig.hostile.learner_beat().map(|b| b.epoch));
+    soak.log("start", format!("learner pid {}, epoch {epoch}", rig.learner));
+    rig.run(&mut soak, &faults);
+    let (status, actors) = rig.stop(&mut soak);
+    let (summary, finite) = report(&soak, status, actors);
 
     assert!(status.success(), "the learner failed at the end: {status}");
     assert_eq!(
