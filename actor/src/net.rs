@@ -79,6 +79,19 @@ pub async fn open_role_session(
     role: Role,
     max_receive_bytes: u64,
 ) -> Result<Session, NetError> {
+    let config = session_config(z, role, max_receive_bytes)?;
+    zenoh::open(config).await.map_err(net_err(format!("opening the {} session", role.name())))
+}
+
+/// The Zenoh config of `role`'s session (every omt process, the learner's too), reassembling messages
+/// of at most `max_receive_bytes`: its `config_file` with omt's settings merged on
+/// ([`ZenohConfig::session_config`]), checked by Zenoh, which rejects keys it does not know. A failure
+/// is [`NetError::Zenoh`], naming the file (or the generated settings) that Zenoh refused.
+pub fn session_config(
+    z: &ZenohConfig,
+    role: Role,
+    max_receive_bytes: u64,
+) -> Result<zenoh::Config, NetError> {
     let json = z
         .session_config(role, max_receive_bytes)
         .map_err(|e| NetError::Zenoh { what: "reading the Zenoh config".into(), detail: e.to_string() })?;
@@ -88,8 +101,7 @@ pub async fn open_role_session(
     } else {
         format!("zenoh config file {} (merged with omt's settings)", file.display())
     };
-    let config = zenoh::Config::from_json5(&json).map_err(net_err(what))?;
-    zenoh::open(config).await.map_err(net_err(format!("opening the {} session", role.name())))
+    zenoh::Config::from_json5(&json).map_err(net_err(what))
 }
 
 /// Publishes one kind of message on one key, with `Block` so that nothing is dropped under congestion

@@ -1,9 +1,9 @@
 //! The learner's end of the Zenoh transport: opening its session from the typed config, and the inbox
 //! that receives every actor's rollout payloads.
 //!
-//! The session settings come from `omt_common::config::ZenohConfig::session_json`, so the actor and
-//! the learner open sessions the same way without sharing code that knows Zenoh (omt-common has no
-//! Zenoh dependency); what is left here is one `zenoh::open` call. Payloads are handed on as raw bytes:
+//! The session config is the actors' (`omt_actor::net::session_config`, from
+//! `omt_common::config::ZenohConfig::session_config`), so every process opens its session the same
+//! way; what is left here is one `zenoh::open` call. Payloads are handed on as raw bytes:
 //! decoding, validation and counting happen in [`crate::train::accounting`], in one place.
 
 use omt_common::config::{Role, ZenohConfig};
@@ -31,25 +31,17 @@ pub fn net_err(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> NetError
     move |e| NetError { what, detail: e.to_string() }
 }
 
-/// The Zenoh config of `role`'s session, reassembling messages of at most `max_receive_bytes`: its
-/// `config_file` with omt's settings merged on ([`ZenohConfig::session_config`]), checked by Zenoh,
-/// which rejects keys it does not know.
+/// The Zenoh config of `role`'s session, reassembling messages of at most `max_receive_bytes`: the one
+/// the actors build ([`omt_actor::net::session_config`]: the role's `config_file` with omt's settings
+/// merged on, checked by Zenoh), its failure as the learner's [`NetError`].
 pub fn session_config(
     z: &ZenohConfig,
     role: Role,
     max_receive_bytes: u64,
 ) -> Result<zenoh::Config, NetError> {
-    let json = z
-        .session_config(role, max_receive_bytes)
-        .map_err(|e| NetError { what: "reading the Zenoh config".into(), detail: e.to_string() })?;
-    zenoh::Config::from_json5(&json).map_err(|e| {
-        let file = &z.role(role).config_file;
-        let what = if file.as_os_str().is_empty() {
-            format!("session config {json}")
-        } else {
-            format!("zenoh config file {} (merged with omt's settings)", file.display())
-        };
-        NetError { what, detail: e.to_string() }
+    omt_actor::net::session_config(z, role, max_receive_bytes).map_err(|e| match e {
+        omt_actor::net::NetError::Zenoh { what, detail } => NetError { what, detail },
+        other => NetError { what: "building the Zenoh config".into(), detail: other.to_string() },
     })
 }
 
