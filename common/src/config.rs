@@ -833,26 +833,18 @@ impl Config {
         Ok(())
     }
 
-    /// A config whose largest rollout the wire could not carry ([`Config::unencodable_rollouts`]).
+    /// Refuses a config whose largest rollout (with the widest scene features the wire carries) exceeds
+    /// `zenoh.max_message_bytes`, naming the field that makes it so, its value and the fix. A run opens
+    /// its real limits from its dataset and model ([`Limits::of_run`]); this check refuses at load a
+    /// config that no dataset could run.
     fn check_encodable(&self) -> Result<(), Invalid> {
-        match self.unencodable_rollouts() {
-            Some((field, value, fix)) => invalid(field, value, fix),
-            None => Ok(()),
-        }
-    }
-
-    /// The field that makes this config's largest rollout (with the widest scene features the wire
-    /// carries) exceed `zenoh.max_message_bytes`, its value and the fix; `None` when every rollout fits.
-    /// A run opens its real limits from its dataset and model ([`Limits::of_run`]); this check refuses
-    /// at load a config that no dataset could run.
-    fn unencodable_rollouts(&self) -> Option<(&'static str, String, String)> {
         let (m, max) = (&self.model, self.zenoh.max_message_bytes);
         let (f, names, t) =
             (Limits::default().max_feature_dim, Limits::default().max_name_len, self.a3c.max_t);
         let context = m.context_len().max(FOREIGN_CONTEXT);
         let worst = rollout_bytes(t, context, f, m.recurrent_elements().max(FOREIGN_RECURRENT), names);
         if worst <= max {
-            return None;
+            return Ok(());
         }
         let per_frame = 4 * (f + GRID_CELLS) as u64;
         let why = |limit: String| {
@@ -864,11 +856,11 @@ impl Config {
         if m.recurrent_elements() > 0 {
             let rest = rollout_bytes(t, context, f, 0, names);
             let hidden = max.saturating_sub(rest) / (4 * 2 * m.lstm_layers.max(1) as u64);
-            return Some((
+            return invalid(
                 "model.lstm_hidden",
                 m.lstm_hidden.to_string(),
                 why(format!("lstm_hidden <= {hidden}")),
-            ));
+            );
         }
         let frames = max.saturating_sub(rollout_bytes(t, 0, f, 0, names)) / per_frame;
         let (field, value) = if m.kind == model::ModelKind::Baseline {
@@ -877,7 +869,7 @@ impl Config {
             ("model.memory", m.memory)
         };
         let name = field.trim_start_matches("model.");
-        Some((field, value.to_string(), why(format!("{name} <= {}", frames + 1))))
+        invalid(field, value.to_string(), why(format!("{name} <= {}", frames + 1)))
     }
 }
 
