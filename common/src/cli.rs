@@ -28,6 +28,18 @@ pub fn main(run: impl FnOnce() -> anyhow::Result<()>) -> ExitCode {
     }
 }
 
+/// Writes `text` to standard output and flushes it. A closed pipe (the reader, such as `head` or a
+/// parent script, went away) is not a failure: the results it would have shown are already written to
+/// their files, so the text is dropped quietly instead of panicking as `println!` does.
+pub fn out(text: impl std::fmt::Display) -> anyhow::Result<()> {
+    use std::io::Write;
+    let mut stdout = std::io::stdout().lock();
+    match write!(stdout, "{text}").and_then(|()| stdout.flush()) {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(e).context("writing to standard output"),
+        _ => Ok(()),
+    }
+}
+
 /// A Tokio runtime with one worker thread: the actor's Zenoh session and the signal handlers need no
 /// more, and the CPU stays with libtorch.
 pub fn small_runtime() -> anyhow::Result<tokio::runtime::Runtime> {

@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
+use omt_common::cli::out;
 
 use crate::eval::export::ExportArgs;
 use crate::eval::figures::FigureArgs;
@@ -144,21 +145,21 @@ pub fn run() -> Result<()> {
     match Cli::parse().command {
         Cmd::Train(t) => {
             let summary = train(&t)?;
-            println!("{}", serde_json::to_string(&summary)?);
+            out(format_args!("{}\n", serde_json::to_string(&summary)?))?;
             Ok(())
         }
         Cmd::Eval(e) => {
             let summary = crate::eval::evaluate(&e.args()?)?;
-            print!("{}", crate::eval::summary_markdown(&summary));
-            println!(
-                "\n{} episodes, {} steps in {:.1} s ({:.1} episodes/s, {:.0} steps/s); wrote {}",
+            out(format_args!("{}", crate::eval::summary_markdown(&summary)))?;
+            out(format_args!(
+                "\n{} episodes, {} steps in {:.1} s ({:.1} episodes/s, {:.0} steps/s); wrote {}\n",
                 summary.episodes,
                 summary.steps,
                 summary.elapsed_s,
                 summary.episodes_per_s,
                 summary.steps_per_s,
                 summary.out_dir.display()
-            );
+            ))?;
             Ok(())
         }
         Cmd::EvalWorker(w) => crate::eval::worker(&w.eval.args()?, w.shard, w.shards),
@@ -169,18 +170,18 @@ pub fn run() -> Result<()> {
         }
         Cmd::Oracle(o) => {
             let summary = crate::eval::oracle::oracle(&o)?;
-            print!("{}", crate::eval::oracle::summary_markdown(&summary));
+            out(format_args!("{}", crate::eval::oracle::summary_markdown(&summary)))?;
             Ok(())
         }
         Cmd::Replay(r) => {
             let report = crate::train::replay::replay(&r.config, &r.rollouts, r.seconds, r.threads)?;
-            println!("{}", serde_json::to_string(&report)?);
+            out(format_args!("{}\n", serde_json::to_string(&report)?))?;
             Ok(())
         }
         Cmd::Export(e) => {
             let r = crate::eval::export::export(&e)?;
-            println!(
-                "wrote {}: {} ({} tensors, {} values, {}-d scene features) from {} ({} updates, {} frames)",
+            out(format_args!(
+                "wrote {}: {} ({} tensors, {} values, {}-d scene features) from {} ({} updates, {} frames)\n",
                 r.out.display(),
                 r.kind,
                 r.tensors,
@@ -189,13 +190,13 @@ pub fn run() -> Result<()> {
                 r.checkpoint.display(),
                 r.updates,
                 r.frames
-            );
+            ))?;
             Ok(())
         }
         Cmd::Tensorboard(t) => {
             let r = crate::train::tb::convert_run(&t.run_dir, t.out.as_deref())?;
-            println!(
-                "wrote {}: {} update and {} episode lines, {} scalars (replaced {} earlier event files); view with `tensorboard --logdir {}`",
+            out(format_args!(
+                "wrote {}: {} update and {} episode lines, {} scalars (replaced {} earlier event files); view with `tensorboard --logdir {}`\n",
                 r.file.display(),
                 r.updates,
                 r.episodes,
@@ -205,13 +206,13 @@ pub fn run() -> Result<()> {
                     .parent()
                     .filter(|p| !p.as_os_str().is_empty())
                     .map_or_else(|| ".".to_string(), |p| p.display().to_string())
-            );
+            ))?;
             Ok(())
         }
         Cmd::Plot(p) => {
-            let out = p.out.unwrap_or_else(|| p.run_dir.join("curves.png"));
-            crate::eval::plot::plot(&p.run_dir, &out, p.window)?;
-            println!("wrote {}", out.display());
+            let file = p.out.unwrap_or_else(|| p.run_dir.join("curves.png"));
+            crate::eval::plot::plot(&p.run_dir, &file, p.window)?;
+            out(format_args!("wrote {}\n", file.display()))?;
             Ok(())
         }
     }

@@ -11,6 +11,7 @@ use crate::task::{object_grid, TaskConfig};
 use crate::world::{AgentState, World};
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
+use omt_common::cli::out;
 use omt_common::device::DeviceChoice;
 use omt_common::dims::GRID_SIDE;
 use omt_common::objects::{object_id, RoomType, OBJECT_NAMES};
@@ -158,9 +159,9 @@ pub fn run() -> Result<()> {
     match cli.command {
         Command::Objects => {
             for ty in RoomType::ALL {
-                println!("{}: {}", ty.name(), ty.targets().join(", "));
+                out(format_args!("{}: {}\n", ty.name(), ty.targets().join(", ")))?;
             }
-            println!("vocabulary ({}): {}", OBJECT_NAMES.len(), OBJECT_NAMES.join(", "));
+            out(format_args!("vocabulary ({}): {}\n", OBJECT_NAMES.len(), OBJECT_NAMES.join(", ")))?;
             Ok(())
         }
         Command::Render(a) => render(a),
@@ -258,16 +259,16 @@ fn render(a: RenderArgs) -> Result<()> {
     gim.text(2, (GRID_SIDE * cell + 3) as i64, OBJECT_NAMES[target as usize], 1, [255, 255, 0]);
     let p_grid = a.out.join(format!("{stem}_grid.png"));
     gim.save_png(&p_grid)?;
-    println!("{}\n{}\n{}", p_rgb.display(), p_box.display(), p_grid.display());
+    out(format_args!("{}\n{}\n{}\n", p_rgb.display(), p_box.display(), p_grid.display()))?;
     for d in &dets {
-        println!(
-            "{:<18} box {:?} pixels {:>6} distance {:.2} m{}",
+        out(format_args!(
+            "{:<18} box {:?} pixels {:>6} distance {:.2} m{}\n",
             OBJECT_NAMES[d.class as usize],
             d.bbox,
             d.pixels,
             d.distance,
             if d.distance <= vis { " visible" } else { "" }
-        );
+        ))?;
     }
     Ok(())
 }
@@ -313,12 +314,12 @@ fn map(a: MapArgs) -> Result<()> {
                 OBJECT_NAMES[t as usize]
             );
         }
-        println!("shortest path: {} actions", path.len() - 1);
+        out(format_args!("shortest path: {} actions\n", path.len() - 1))?;
     }
     let im = draw_map(&scene, &world, &path, &highlight);
-    let out = a.out.unwrap_or_else(|| PathBuf::from(format!("{}_map.png", scene.name)));
-    im.save_png(&out)?;
-    println!("{}", out.display());
+    let file = a.out.unwrap_or_else(|| PathBuf::from(format!("{}_map.png", scene.name)));
+    im.save_png(&file)?;
+    out(format_args!("{}\n", file.display()))?;
     Ok(())
 }
 
@@ -331,14 +332,14 @@ fn stats(a: StatsArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
     let rooms = rooms_stats(&names, a.seed, &renderer, a.threads, TaskConfig::default().visibility_distance)?;
     let states: usize = rooms.iter().map(|r| r.states).sum();
-    print!("{}", report(&rooms));
-    println!(
-        "\n{} rooms, {states} states rendered in {:.1} s ({:.2} ms per view over {} threads)",
+    out(format_args!("{}", report(&rooms)))?;
+    out(format_args!(
+        "\n{} rooms, {states} states rendered in {:.1} s ({:.2} ms per view over {} threads)\n",
         rooms.len(),
         t0.elapsed().as_secs_f32(),
         t0.elapsed().as_secs_f32() * 1000.0 / states.max(1) as f32,
         a.threads
-    );
+    ))?;
     if let Some(p) = a.json {
         let text = serde_json::to_string_pretty(&rooms)?;
         std::fs::write(&p, text).with_context(|| format!("cannot write {}", p.display()))?;
@@ -393,15 +394,15 @@ fn build(a: BuildArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
     let report = build(&opts, &scenes)?;
     let states: usize = report.built.iter().map(|b| b.1).sum();
-    println!(
-        "built {} room(s) ({} states) in {:.1} s, skipped {} up to date, replaced {} stale; files in {}",
+    out(format_args!(
+        "built {} room(s) ({} states) in {:.1} s, skipped {} up to date, replaced {} stale; files in {}\n",
         report.built.len(),
         states,
         t0.elapsed().as_secs_f64(),
         report.skipped.len(),
         report.replaced.len(),
         a.out.display()
-    );
+    ))?;
     Ok(())
 }
 

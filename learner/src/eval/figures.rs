@@ -143,7 +143,7 @@ pub fn run(args: FigureArgs) -> Result<()> {
         FigureArgs::Trajectory { methods, episode, out } => trajectory(methods, episode, out)?,
         FigureArgs::Attention { method, episode, out } => attention(method, episode, out)?,
     };
-    println!("{}", serde_json::to_string(&report)?);
+    omt_common::cli::out(format_args!("{}\n", serde_json::to_string(&report)?))?;
     Ok(())
 }
 

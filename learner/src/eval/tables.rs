@@ -360,7 +360,7 @@ pub fn tables(args: &TablesArgs) -> Result<Vec<Row>> {
         .with_context(|| format!("writing tables.md into {}", args.out.display()))?;
     std::fs::write(args.out.join("tables.json"), serde_json::to_string_pretty(&rows)?)
         .with_context(|| format!("writing tables.json into {}", args.out.display()))?;
-    println!("{md}");
+    omt_common::cli::out(format_args!("{md}\n"))?;
     Ok(rows)
 }
 
