@@ -148,6 +148,11 @@ fn a_run_survives_kills_a_full_disk_and_hostile_payloads() {
     );
     assert!(s["updates"].as_u64().unwrap() > at_kill.updates, "{s}");
     assert_eq!(s["accounting"]["balanced"], true, "a payload went uncounted: {s}");
+    // The sending side, from the actors' heartbeats: the standalone actor and the resumed learner's
+    // local one at least (forged learner heartbeats are not actors' totals).
+    let a = &s["actors"];
+    assert!(a["processes"].as_u64().unwrap_or(0) >= 2, "the actors' heartbeats were not summed: {s}");
+    assert!(a["published"].as_u64().unwrap_or(0) > 0 && a["lost"].is_u64(), "{s}");
     for (label, n) in expected {
         let before = at_kill.counters.rejected.get(label).copied().unwrap_or(0);
         assert!(rejected(&s, label) >= before + n, "{label}: fewer than {n} counted: {s}");

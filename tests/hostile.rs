@@ -152,6 +152,8 @@ pub fn forged_pause(run: &str) -> Vec<u8> {
         frames: 0,
         episodes: 0,
         rollouts: 0,
+        lost: 0,
+        process: 777,
         uptime_s: 1.0,
         backlog: 1000,
         pause: true,

@@ -282,6 +282,8 @@ async fn actors_obey_only_the_pause_of_the_epoch_they_run() {
                 frames: 0,
                 episodes: 0,
                 rollouts: 0,
+                lost: 0,
+                process: epoch,
                 uptime_s: 1.0,
                 backlog: 100,
                 pause: true,

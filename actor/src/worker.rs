@@ -218,6 +218,8 @@ pub struct Actor<L: Link> {
     started: Instant,
     last_stats: Instant,
     stats_every: Duration,
+    /// This process's random id in its heartbeats ([`Stats::process`]).
+    process: u64,
 }
 
 /// The training rooms of a run, opened and checked, with what the model needs from them.
@@ -300,6 +302,17 @@ fn environments(config: &Config, rooms: &Rooms, seed: u64) -> Result<VecEnv> {
     Ok(VecEnv::new(rooms.dataset.clone(), tasks, config.actor.envs, task, false, seed)?)
 }
 
+/// A random id of this actor start (std's per-process random hash keys, mixed with the clock so that
+/// two starts in one process differ too).
+fn process_id() -> u64 {
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u128(
+        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos()),
+    );
+    h.finish()
+}
+
 impl<L: Link> Actor<L> {
     /// Opens the environments and builds the model of actor `actor_id` of `config`'s run, waits on `link`
     /// for the first weights and begins every environment's first episode. `None` when `stop` was set
@@ -377,6 +390,7 @@ impl<L: Link> Actor<L> {
             started: Instant::now(),
             last_stats: Instant::now(),
             stats_every: Duration::from_millis(config.actor.stats_interval_ms),
+            process: process_id(),
         };
         for i in 0..k {
             let (target, first) = (target_of(&actor.envs, i), actor.current[i].clone());
@@ -524,6 +538,11 @@ impl<L: Link> Actor<L> {
         if self.last_stats.elapsed() < self.stats_every {
             return;
         }
+        self.heartbeat();
+    }
+
+    /// Sends the heartbeat with the running totals now.
+    fn heartbeat(&mut self) {
         self.last_stats = Instant::now();
         let c = self.counts;
         let stats = Stats {
@@ -533,23 +552,28 @@ impl<L: Link> Actor<L> {
             frames: c.steps,
             episodes: c.episodes,
             rollouts: c.published,
+            lost: c.lost,
+            process: self.process,
             uptime_s: self.started.elapsed().as_secs_f64(),
             backlog: 0,
             pause: false,
         };
         self.link.send_stats(&stats);
         tracing::debug!(
-            "actor {}: {} steps, {} episodes, {} rollouts, version {}",
+            "actor {}: {} steps, {} episodes, {} rollouts, {} lost, version {}",
             self.id,
             c.steps,
             c.episodes,
             c.published,
+            c.lost,
             self.policy.1
         );
     }
 
     /// Logs the closing line (where the time went) and closes the link.
-    pub fn report(self) -> ActorReport {
+    pub fn report(mut self) -> ActorReport {
+        // The last totals, so that a learner still listening counts every rollout of this process.
+        self.heartbeat();
         let secs = self.started.elapsed().as_secs_f64();
         let c = self.counts;
         let share = |d: Duration| 100.0 * d.as_secs_f64() / secs.max(1e-9);

@@ -25,7 +25,7 @@ use crate::model::weights::{copy_named, FitError};
 use crate::objects::NUM_OBJECTS;
 
 /// Version of the message layout; bump it on any change to a message or to the header.
-pub const PROTOCOL_VERSION: u16 = 4;
+pub const PROTOCOL_VERSION: u16 = 5;
 
 /// First four bytes of every omt payload, so that a stray publication on an omt key is told apart
 /// from a message of another version.
@@ -1134,6 +1134,12 @@ pub struct Stats {
     pub episodes: u64,
     /// Rollouts published (actor) or accepted (learner).
     pub rollouts: u64,
+    /// Rollouts whose publication failed at the sender (actor; logged there, never received); 0 from
+    /// the learner.
+    pub lost: u64,
+    /// A random id of the sending process, drawn at its start: tells the incarnations of one actor id
+    /// apart (their totals restart from zero), so a receiver can sum them.
+    pub process: u64,
     /// Seconds since the sender started.
     pub uptime_s: f64,
     /// Rollouts queued at the learner, not yet trained on (learner); 0 from an actor.
@@ -1268,6 +1274,8 @@ mod tests {
             frames: 100,
             episodes: 2,
             rollouts: 20,
+            lost: 1,
+            process: 0xfeed,
             uptime_s: 1.5,
             backlog: 0,
             pause: false,

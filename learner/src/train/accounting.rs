@@ -9,7 +9,7 @@
 
 use std::collections::BTreeMap;
 
-use omt_common::wire::{Codec, ModelFit, Reason, Rollout};
+use omt_common::wire::{Codec, ModelFit, Reason, Rollout, Sender, Stats};
 use serde::{Deserialize, Serialize};
 
 /// Running totals of the learner; saved in checkpoints and written to the metrics.
@@ -219,6 +219,54 @@ impl Counters {
     }
 }
 
+/// What the actors said they did, from their heartbeats on `omt/<run>/stats` (the latest totals of each
+/// actor process, summed): the sending side of the accounting. Rollouts an actor failed to publish
+/// (`lost`) never reach the learner's counters; `published` beyond `received` were in flight at the stop
+/// or dropped by the transport (a message over a Zenoh router's size limit is dropped there without a
+/// trace in omt's counters). Reports are as of each actor's last heartbeat the learner heard (every
+/// `actor.stats_interval_ms`, and once more when an actor stops), and are not checked like rollouts: an
+/// honest view of honest actors, not a gate.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ActorTotals {
+    /// Actor processes heard from (each start of an actor id counts once).
+    pub processes: u64,
+    /// Rollouts the actors published.
+    pub published: u64,
+    /// Rollouts whose publication failed at the actor (logged there, never received).
+    pub lost: u64,
+    /// Environment steps the actors took.
+    pub frames: u64,
+}
+
+/// The latest heartbeat totals of every actor process, by `(actor id, process id)`.
+#[derive(Clone, Debug, Default)]
+pub struct ActorReports {
+    latest: BTreeMap<(u32, u64), ActorTotals>,
+}
+
+impl ActorReports {
+    /// Records `stats` when an actor sent it (learner heartbeats are not the actors' totals). Totals only
+    /// grow within a process, so a late heartbeat overtaken by a newer one changes nothing.
+    pub fn record(&mut self, stats: &Stats) {
+        let Sender::Actor(id) = stats.sender else { return };
+        let t = self.latest.entry((id, stats.process)).or_default();
+        t.processes = 1;
+        t.published = t.published.max(stats.rollouts);
+        t.lost = t.lost.max(stats.lost);
+        t.frames = t.frames.max(stats.frames);
+    }
+
+    /// The sums over every actor process heard from.
+    pub fn totals(&self) -> ActorTotals {
+        self.latest.values().fold(ActorTotals::default(), |a, t| ActorTotals {
+            processes: a.processes + t.processes,
+            published: a.published + t.published,
+            lost: a.lost + t.lost,
+            frames: a.frames + t.frames,
+        })
+    }
+}
+
 /// What happens to `payload`: decoded with `codec` (within the byte and size limits of the run),
 /// checked to fit the model `fit`, and its lag checked against the learner's current weights
 /// `(epoch, current_version)`. Counts nothing and takes no lock, so the inbox decodes while the loop
@@ -334,5 +382,36 @@ mod tests {
         let mut old = Counters::default();
         old.rejected.remove("model_mismatch");
         assert_eq!(old.with_every_label(), Counters::default());
+    }
+
+    fn beat(sender: Sender, process: u64, rollouts: u64, lost: u64) -> Stats {
+        Stats {
+            sender,
+            epoch: 1,
+            policy_version: 1,
+            frames: rollouts * 20,
+            episodes: 0,
+            rollouts,
+            lost,
+            process,
+            uptime_s: 1.0,
+            backlog: 0,
+            pause: false,
+        }
+    }
+
+    /// Each actor process counts once with its latest totals; a restart of an id (another process id)
+    /// adds its own; a late heartbeat and the learner's own change nothing.
+    #[test]
+    fn actor_reports_sum_the_latest_totals_of_each_process() {
+        let mut r = ActorReports::default();
+        assert_eq!(r.totals(), ActorTotals::default());
+        r.record(&beat(Sender::Actor(0), 11, 5, 0));
+        r.record(&beat(Sender::Actor(0), 11, 9, 1));
+        r.record(&beat(Sender::Actor(0), 11, 7, 0)); // overtaken by the one above
+        r.record(&beat(Sender::Actor(0), 12, 4, 2)); // actor 0 restarted
+        r.record(&beat(Sender::Actor(1), 13, 6, 0));
+        r.record(&beat(Sender::Learner, 14, 1000, 0));
+        assert_eq!(r.totals(), ActorTotals { processes: 3, published: 19, lost: 3, frames: 380 });
     }
 }

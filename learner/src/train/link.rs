@@ -22,10 +22,11 @@ use omt_common::wire::{keys, Codec, Kind, ModelFit, Rollout, Sender, Stats, Weig
 use zenoh::pubsub::Publisher;
 use zenoh::qos::{CongestionControl, Priority};
 
+use crate::train::accounting::ActorTotals;
 use crate::train::accounting::{judge, Counters, Verdict};
 use crate::train::broadcast::{BackgroundPublisher, Broadcaster, PublisherStats};
 use crate::train::flow::FlowControl;
-use crate::train::net::{open_session_receiving, RolloutInbox};
+use crate::train::net::{open_session_receiving, ActorStatsInbox, RolloutInbox};
 use crate::train::supervisor::Actors;
 
 /// Locks `m`; a panic elsewhere leaves the data as it was, so the counters stay usable.
@@ -109,6 +110,8 @@ impl Shared {
             frames: self.frames.load(Ordering::SeqCst),
             episodes,
             rollouts,
+            lost: 0,
+            process: self.epoch,
             uptime_s: self.started.elapsed().as_secs_f64(),
             backlog: lock(&self.queue).len() as u64,
             pause: self.flow.paused(),
@@ -162,6 +165,7 @@ pub(crate) struct ZenohLink {
     session: zenoh::Session,
     codec: Codec,
     stats_pub: Arc<Publisher<'static>>,
+    actor_stats: ActorStatsInbox,
     drain: tokio::task::JoinHandle<()>,
     publisher: BackgroundPublisher,
     actors: Option<Actors>,
@@ -183,6 +187,7 @@ impl ZenohLink {
         let session = rt.block_on(open_session_receiving(&config.zenoh, receive))?;
         let broadcaster = rt.block_on(Broadcaster::declare(&session, codec.clone()))?;
         let inbox = rt.block_on(RolloutInbox::declare(&session, &run_id, 1024))?;
+        let actor_stats = rt.block_on(ActorStatsInbox::declare(&session, codec.clone()))?;
         let stats_key = keys::heartbeat(&run_id);
         // Heartbeats carry the pause: `Block` so that congestion cannot drop one, on a priority above the
         // weights' (Zenoh queues each priority apart) so that a multi-megabyte broadcast does not delay it.
@@ -214,7 +219,7 @@ impl ZenohLink {
             lock(&shared.counters).weights_published += 1;
         })
         .context("starting the weights publisher thread")?;
-        Ok(ZenohLink { rt, session, codec, stats_pub, drain, publisher, actors: None })
+        Ok(ZenohLink { rt, session, codec, stats_pub, actor_stats, drain, publisher, actors: None })
     }
 }
 
@@ -236,8 +241,9 @@ impl SerialEnd {
 
 /// Where the learner's rollouts come from and its weights go (see the module docs).
 pub(crate) enum Link {
-    /// The learner process over Zenoh.
-    Zenoh(ZenohLink),
+    /// The learner process over Zenoh (boxed: its session, subscribers and runtime are far larger than
+    /// the serial end).
+    Zenoh(Box<ZenohLink>),
     /// One in-process actor (serial mode).
     Serial(SerialEnd),
 }
@@ -296,7 +302,10 @@ impl Link {
 
     /// Restarts local actors that exited.
     pub(crate) fn supervise(&mut self) {
-        if let Link::Zenoh(ZenohLink { actors: Some(a), .. }) = self {
+        if let Some(a) = match self {
+            Link::Zenoh(z) => z.actors.as_mut(),
+            Link::Serial(_) => None,
+        } {
             a.supervise();
         }
     }
@@ -364,10 +373,11 @@ impl Link {
 
     /// Ends the link: kills local actors, stops the inbox, sends what the publisher still holds, closes
     /// the session. Returns the publisher's stats and the local actors' restarts.
-    pub(crate) fn close(self) -> (PublisherStats, u64) {
+    pub(crate) fn close(self) -> (PublisherStats, u64, ActorTotals) {
         match self {
             Link::Zenoh(z) => {
-                let ZenohLink { rt, session, stats_pub, drain, publisher, mut actors, .. } = z;
+                let ZenohLink { rt, session, stats_pub, actor_stats, drain, publisher, mut actors, .. } = *z;
+                let heard = actor_stats.totals();
                 let restarts = actors.as_ref().map_or(0, |a| a.restarts);
                 if let Some(a) = &mut actors {
                     a.kill_all();
@@ -379,9 +389,10 @@ impl Link {
                 if let Err(e) = rt.block_on(session.close().into_future()) {
                     tracing::debug!("closing the session: {e}");
                 }
-                (stats, restarts)
+                (stats, restarts, heard)
             }
-            Link::Serial(s) => (s.stats, 0),
+            // The one in-process actor's totals are in its own closing report.
+            Link::Serial(s) => (s.stats, 0, ActorTotals::default()),
         }
     }
 }

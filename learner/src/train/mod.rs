@@ -50,7 +50,7 @@ use omt_common::objects::OBJECT_NAMES;
 use omt_common::wire::{check_run_id, Codec, Limits, ModelFit, Rollout, RunSizes, Weights};
 use tch::Device;
 
-use crate::train::accounting::Counters;
+use crate::train::accounting::{ActorTotals, Counters};
 use crate::train::batcher::build;
 #[cfg(test)]
 use crate::train::batcher::Batch;
@@ -178,6 +178,10 @@ pub struct Summary {
     /// The end-to-end accounting identity of the counters, and whether it holds.
     #[serde(default)]
     pub accounting: Accounting,
+    /// The sending side: what the actors' heartbeats said they published and lost (over Zenoh; zeros in
+    /// serial mode, whose one actor logs its own).
+    #[serde(default)]
+    pub actors: ActorTotals,
 }
 
 /// Every received payload in exactly one counter, end to end ([`Counters::identity`]).
@@ -740,7 +744,7 @@ impl Learner {
         let stop = omt_common::cli::stop_flag(&rt)?;
         let recording = s.recorder.is_some();
         let link = ZenohLink::open(rt, &s.run.config, s.codec.clone(), s.shared.clone(), recording)?;
-        let mut learner = Learner::assemble(s, Link::Zenoh(link), stop)?;
+        let mut learner = Learner::assemble(s, Link::Zenoh(Box::new(link)), stop)?;
         learner.publish()?;
         // The first version is out (and served to queries) before any local actor starts.
         learner.link.flush_first()?;
@@ -1242,7 +1246,7 @@ impl Learner {
             tracing::info!("recorded {batches} batches ({rollouts} rollouts) into {}", path.display());
         }
         let Learner { run, at, link, shared, times, stopped, failure, .. } = self;
-        let (publisher, actor_restarts) = link.close();
+        let (publisher, actor_restarts, actors) = link.close();
         // Nothing is admitted any more: what is still queued is never trained on.
         shared.abandon_queue();
         let counters = shared.snapshot();
@@ -1273,6 +1277,7 @@ impl Learner {
             stop_reason: stopped,
             failure,
             accounting,
+            actors,
         };
         let text = serde_json::to_string_pretty(&summary).context("writing the summary")?;
         let written = std::fs::write(run.dir.join("summary.json"), &text)
@@ -1298,6 +1303,16 @@ fn log_summary(summary: &Summary, publisher: &PublisherStats) {
         publisher.published,
         summary.weights_superseded
     );
+    let a = &summary.actors;
+    if a.processes > 0 {
+        tracing::info!(
+            "actors (as of their last heartbeats): {} process(es) published {} rollouts, lost {} (received {})",
+            a.processes,
+            a.published,
+            a.lost,
+            summary.counters.received
+        );
+    }
     tracing::info!(
         "done: {} frames ({:.0} frames/s), {} updates ({:.1}/s), weights v{}, checkpoint {:?}",
         summary.frames,

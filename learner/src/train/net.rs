@@ -1,17 +1,21 @@
-//! The learner's end of the Zenoh transport: opening its session from the typed config, and the inbox
-//! that receives every actor's rollout payloads.
+//! The learner's end of the Zenoh transport: opening its session from the typed config, the inbox
+//! that receives every actor's rollout payloads, and the actors' heartbeats.
 //!
 //! The session config is the actors' (`omt_actor::net::session_config`, from
 //! `omt_common::config::ZenohConfig::session_config`), so every process opens its session the same
 //! way; what is left here is one `zenoh::open` call. Payloads are handed on as raw bytes:
 //! decoding, validation and counting happen in [`crate::train::accounting`], in one place.
 
+use std::sync::{Arc, Mutex};
+
 use omt_common::config::{Role, ZenohConfig};
-use omt_common::wire::keys;
+use omt_common::wire::{keys, Codec, Stats};
 use zenoh::handlers::{FifoChannel, FifoChannelHandler};
 use zenoh::pubsub::Subscriber;
 use zenoh::sample::Sample;
 use zenoh::Session;
+
+use crate::train::accounting::{ActorReports, ActorTotals};
 
 /// A Zenoh operation of the learner failed.
 #[derive(Debug, thiserror::Error)]
@@ -136,6 +140,37 @@ impl RolloutInbox {
     /// A payload that has already arrived, without waiting.
     pub fn try_recv(&self) -> Option<Vec<u8>> {
         self.sub.try_recv().ok().flatten().map(|s| s.payload().to_bytes().into_owned())
+    }
+}
+
+/// The actors' heartbeats (`omt/<run>/stats`), folded into [`ActorReports`] as they arrive; payloads
+/// that do not decode as a heartbeat of this run are ignored (they are reports, not rollouts).
+pub struct ActorStatsInbox {
+    _sub: Subscriber<()>,
+    reports: Arc<Mutex<ActorReports>>,
+}
+
+impl ActorStatsInbox {
+    /// Subscribes to the heartbeats of `codec`'s run.
+    pub async fn declare(session: &Session, codec: Codec) -> Result<ActorStatsInbox, NetError> {
+        let key = keys::stats(codec.run());
+        let reports = Arc::new(Mutex::new(ActorReports::default()));
+        let shared = reports.clone();
+        let sub = session
+            .declare_subscriber(&key)
+            .callback(move |sample: Sample| {
+                if let Ok(stats) = codec.decode::<Stats>(&sample.payload().to_bytes()) {
+                    shared.lock().unwrap_or_else(|p| p.into_inner()).record(&stats);
+                }
+            })
+            .await
+            .map_err(net_err(format!("subscribing to {key}")))?;
+        Ok(ActorStatsInbox { _sub: sub, reports })
+    }
+
+    /// The actors' totals heard so far.
+    pub fn totals(&self) -> ActorTotals {
+        self.reports.lock().unwrap_or_else(|p| p.into_inner()).totals()
     }
 }
 
