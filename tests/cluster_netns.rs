@@ -10,10 +10,10 @@
 //! but can neither put rollouts (the learner's rejection counters do not move, while the same garbage
 //! from a listed certificate is counted) nor read the weights (no reply, no broadcast); with the per-host
 //! router the learner sends each weights version once to a host of two actors (veth byte counters);
-//! a host whose link is cut for [`CUT_S`] seconds (shortened from the issue's 30 s to keep the test near a
-//! minute and a half; it still outlasts Zenoh's 10 s lease, so the sessions really expire) reconnects by
-//! itself and its rollouts are accepted again within [`RECONNECT_S`] seconds of the link coming back
-//! (the issue asks for 10 s; 13 s measured, see the comment at the check).
+//! a host whose link is cut for [`CUT_S`] seconds (the issue's 30 s: it outlasts Zenoh's 10 s lease, so
+//! the sessions really expire) reconnects by itself and its rollouts are accepted again within
+//! [`RECONNECT_S`] seconds of the link coming back (the issue's 10 s; about 2 s measured, see the comment
+//! at the check).
 //!
 //! Without the right to make namespaces (not root) it says so loudly and runs the TLS and access checks
 //! over loopback instead; it never passes silently. The probe sessions are this test binary itself,
@@ -37,9 +37,9 @@ const SUBNET: &str = "10.213.77";
 /// What the probes put (not an omt message).
 const GARBAGE: &[u8] = b"probe: not a rollout";
 /// How long host A's link is cut, in seconds.
-const CUT_S: u64 = 15;
+const CUT_S: u64 = 30;
 /// How long after the link comes back host A's rollouts must be accepted again, in seconds.
-const RECONNECT_S: u64 = 25;
+const RECONNECT_S: u64 = 10;
 
 /// Runs `cmd` (at most two minutes); its stdout, or its stderr as the error when it fails.
 fn run(cmd: &mut Command) -> Result<String, String> {
@@ -151,7 +151,7 @@ impl Procs {
         let bin = omt_tests::bin("omt-learner");
         cmd.args(args)
             .env("OMT_BIN", bin.parent().unwrap())
-            .env("RUST_LOG", "info")
+            .env("RUST_LOG", std::env::var("OMT_CLUSTER_RUST_LOG").unwrap_or_else(|_| "info".into()))
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(std::fs::File::create(log).unwrap())
@@ -223,7 +223,7 @@ fn wait_update(run_dir: &Path, secs: u64, what: &str, check: impl Fn(&Value) -> 
 }
 
 /// Prints the learner's last update and the tails of the processes' logs when the test fails (dropped
-/// during a panic), after the processes stopped.
+/// during a panic), after the processes stopped; copies the logs to `OMT_CLUSTER_KEEP_LOGS` when set.
 struct LogsOnFailure {
     logs: PathBuf,
     run_dir: PathBuf,
@@ -240,12 +240,14 @@ impl Drop for LogsOnFailure {
                 "cluster test failed; last update {last:?}; the processes' logs end with:\n{}",
                 tail_logs(&self.logs)
             );
-            if let Ok(keep) = std::env::var("OMT_CLUSTER_KEEP_LOGS") {
-                let mut cp = Command::new("cp");
-                cp.args(["-r", &self.logs.display().to_string(), &keep]);
-                if let Ok(mut cp) = cp.spawn() {
-                    let _ = exit_within(&mut cp, 60);
-                }
+        }
+        // OMT_CLUSTER_KEEP_LOGS=DIR keeps the processes' logs (with OMT_CLUSTER_RUST_LOG, for example
+        // `info,zenoh_transport=debug`, to trace the reconnection), passed or failed.
+        if let Ok(keep) = std::env::var("OMT_CLUSTER_KEEP_LOGS") {
+            let mut cp = Command::new("cp");
+            cp.args(["-r", &self.logs.display().to_string(), &keep]);
+            if let Ok(mut cp) = cp.spawn() {
+                let _ = exit_within(&mut cp, 60);
             }
         }
     }
@@ -580,10 +582,9 @@ fn a_cluster_over_network_namespaces() {
     let at_up = last_update(&run_dir).unwrap()["update"].as_u64().unwrap();
     net.link_a(true);
     let up = Instant::now();
-    // The issue asks for 10 s; measured 13 s here: a TCP connection attempt that the host router started
-    // during the cut backs off (Linux retransmits a SYN after 1, 3, 7, 15 s) and Zenoh has no timeout
-    // per attempt, so the first attempt after the link returns may wait for the next retransmission
-    // (docs/cluster.md). The bound is the cut's length plus what the rest of the way back takes.
+    // The issue asks for 10 s. Before the vendored zenoh-link-tls bounded its close (1 s per step, then an
+    // abortive SO_LINGER 0), 13-25 s: closing the dead link blocked a runtime thread in a 10 s linger
+    // and the peer's new link waited for the old transport to go (docs/cluster.md); since, about 2 s.
     wait_update(&run_dir, RECONNECT_S, "host A's rollouts accepted again after the link came back", |u| {
         u["update"].as_u64() > Some(at_up) && u["actors_active"].as_u64() == Some(3)
     });
