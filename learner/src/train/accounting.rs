@@ -236,12 +236,20 @@ pub struct ActorTotals {
     pub lost: u64,
     /// Environment steps the actors took.
     pub frames: u64,
+    /// Heartbeats of further processes once [`MAX_ACTOR_PROCESSES`] were tracked (not summed: a flood of
+    /// forged process ids must not grow the learner's memory).
+    #[serde(default)]
+    pub untracked: u64,
 }
+
+/// Actor processes whose totals the learner keeps (far more than any run starts).
+pub const MAX_ACTOR_PROCESSES: usize = 10_000;
 
 /// The latest heartbeat totals of every actor process, by `(actor id, process id)`.
 #[derive(Clone, Debug, Default)]
 pub struct ActorReports {
     latest: BTreeMap<(u32, u64), ActorTotals>,
+    untracked: u64,
 }
 
 impl ActorReports {
@@ -249,7 +257,12 @@ impl ActorReports {
     /// grow within a process, so a late heartbeat overtaken by a newer one changes nothing.
     pub fn record(&mut self, stats: &Stats) {
         let Sender::Actor(id) = stats.sender else { return };
-        let t = self.latest.entry((id, stats.process)).or_default();
+        let key = (id, stats.process);
+        if self.latest.len() >= MAX_ACTOR_PROCESSES && !self.latest.contains_key(&key) {
+            self.untracked += 1;
+            return;
+        }
+        let t = self.latest.entry(key).or_default();
         t.processes = 1;
         t.published = t.published.max(stats.rollouts);
         t.lost = t.lost.max(stats.lost);
@@ -258,11 +271,13 @@ impl ActorReports {
 
     /// The sums over every actor process heard from.
     pub fn totals(&self) -> ActorTotals {
-        self.latest.values().fold(ActorTotals::default(), |a, t| ActorTotals {
+        let start = ActorTotals { untracked: self.untracked, ..ActorTotals::default() };
+        self.latest.values().fold(start, |a, t| ActorTotals {
             processes: a.processes + t.processes,
             published: a.published + t.published,
             lost: a.lost + t.lost,
             frames: a.frames + t.frames,
+            untracked: a.untracked,
         })
     }
 }
@@ -412,6 +427,17 @@ mod tests {
         r.record(&beat(Sender::Actor(0), 12, 4, 2)); // actor 0 restarted
         r.record(&beat(Sender::Actor(1), 13, 6, 0));
         r.record(&beat(Sender::Learner, 14, 1000, 0));
-        assert_eq!(r.totals(), ActorTotals { processes: 3, published: 19, lost: 3, frames: 380 });
+        assert_eq!(
+            r.totals(),
+            ActorTotals { processes: 3, published: 19, lost: 3, frames: 380, untracked: 0 }
+        );
+        // A flood of forged process ids is capped, counted, and changes no sum.
+        for p in 0..MAX_ACTOR_PROCESSES as u64 + 5 {
+            r.record(&beat(Sender::Actor(9), 1000 + p, 0, 0));
+        }
+        let t = r.totals();
+        assert_eq!((t.processes, t.published, t.untracked), (MAX_ACTOR_PROCESSES as u64, 19, 8));
+        r.record(&beat(Sender::Actor(0), 11, 10, 1)); // a tracked process still counts
+        assert_eq!(r.totals().published, 20);
     }
 }
