@@ -262,18 +262,7 @@ fn bad_inputs_name_the_input_and_the_fix() {
         &["no Transformer attention"],
     );
     fails(
-        &[
-            "figure",
-            "trajectory",
-            "--method",
-            "random",
-            "--dataset",
-            &rooms,
-            "--scene",
-            "FloorPlan22",
-            "--target",
-            "Sink",
-        ],
+        &random_trajectory(&rooms, &["--scene", "FloorPlan22", "--target", "Sink"]),
         &["Sink", "pick one of"],
     );
 }
@@ -340,4 +329,72 @@ fn figures_write_pngs_of_the_reported_size() {
             "step {step}: empty slots get no weight: {row:?}"
         );
     }
+}
+
+/// `--pick-from` chooses the episode by its stated rule (the median-length success with d* >= the
+/// minimum; ties by index) and replays exactly that evaluation episode: same room, target, start, length
+/// and actions, under the evaluation's seed read from its summary.json.
+#[test]
+fn a_figure_picks_its_episode_by_the_rule_and_replays_it() {
+    let f = fixture();
+    let rooms = s(&f.rooms);
+    let out = f.dir.join("pick-eval");
+    // A seed other than the figure's default, so that taking it from summary.json is what makes it replay.
+    ok(&["eval", "--model", "random", "--dataset", &rooms, "--scenes", "FloorPlan22", "--episodes", "4"]
+        .iter()
+        .copied()
+        .chain(["--seed", "7", "--out", &s(&out)])
+        .collect::<Vec<_>>());
+    let file = out.join("episodes.jsonl");
+    // The rule reads `success`: mark every episode a success, so the choice does not hang on a random
+    // agent's luck (the replay is checked on whatever the episode did).
+    let lines: Vec<Value> = std::fs::read_to_string(&file)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut v: Value = serde_json::from_str(l).unwrap();
+            v["success"] = Value::Bool(true);
+            v
+        })
+        .collect();
+    std::fs::write(&file, lines.iter().map(|v| format!("{v}\n")).collect::<String>()).unwrap();
+    let min_d = 3;
+    let mut candidates: Vec<&Value> =
+        lines.iter().filter(|v| v["d_star"].as_u64().unwrap() >= min_d).collect();
+    assert!(!candidates.is_empty(), "no start of d* >= {min_d} in {lines:?}");
+    candidates.sort_by_key(|v| (v["length"].as_u64().unwrap(), v["index"].as_u64().unwrap()));
+    let want = candidates[(candidates.len() - 1) / 2];
+
+    let png = f.dir.join("picked.png");
+    let min_d_s = min_d.to_string();
+    let (file_s, png_s) = (s(&file), s(&png));
+    let stdout =
+        ok(&random_trajectory(&rooms, &["--pick-from", &file_s, "--min-d-star", &min_d_s, "--out", &png_s]));
+    let report: Value = serde_json::from_str(stdout.trim()).unwrap();
+    assert_eq!(report["picked"]["index"], want["index"], "{report}");
+    assert_eq!(report["picked"]["candidates"].as_u64(), Some(candidates.len() as u64));
+    let played = &report["episodes"][0][1];
+    for field in ["scene", "target", "start", "length", "actions"] {
+        assert_eq!(
+            played[field], want[field],
+            "{field}: the figure's episode is not the evaluation's: {report}"
+        );
+    }
+    // Nothing qualifies: the error names the file and the fix.
+    fails(
+        &random_trajectory(&rooms, &["--pick-from", &file_s, "--min-d-star", "1000"]),
+        &["episodes.jsonl", "1000", "--min-d-star"],
+    );
+    // --pick-from sets the room itself.
+    fails(
+        &["figure", "trajectory", "--method", "random", "--pick-from", &s(&file), "--scene", "FloorPlan22"],
+        &["--scene"],
+    );
+}
+
+/// `omt-learner figure trajectory --method random --dataset ROOMS` with `extra` options.
+fn random_trajectory<'a>(rooms: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
+    let mut args = vec!["figure", "trajectory", "--method", "random", "--dataset", rooms];
+    args.extend_from_slice(extra);
+    args
 }

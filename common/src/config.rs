@@ -739,8 +739,12 @@ impl Config {
                 Config {
                     preset,
                     env: EnvConfig { rooms: Vec::new(), ..quick.env },
-                    // About 90 minutes at the quick preset's 700-900 frames/s on 2 cores.
-                    a3c: A3cConfig { total_frames: 4_000_000, ..quick.a3c },
+                    // About 90 minutes at the quick preset's 700-900 frames/s on 2 cores. gamma 0.9 with lr
+                    // 1e-4: on the quick rooms and budget, 3 seeds, val SR 47.8 % against gamma 0.7's 33.8 %
+                    // (SPL 14.7 against 17.1 %), no collapse (at 2e-4 one seed in three collapsed); the
+                    // medium target is an unseen-room SR of 50 % (docs/training.md "The discount").
+                    a3c: A3cConfig { gamma: 0.9, total_frames: 4_000_000, ..quick.a3c },
+                    optim: OptimConfig { lr: 1e-4, ..quick.optim },
                     learner: LearnerConfig { checkpoint_every_updates: 1000, ..quick.learner },
                     ..quick
                 }
@@ -1214,10 +1218,11 @@ mod tests {
         assert_eq!(config, Config::preset(Preset::Medium));
         assert_eq!(config.room_numbers().len(), 80, "all training rooms");
         let quick = Config::preset(Preset::Quick);
+        assert_eq!((&config.model, &config.env.progress_reward), (&quick.model, &quick.env.progress_reward));
         assert_eq!(
-            (&config.model, config.optim.lr),
-            (&quick.model, quick.optim.lr),
-            "quick's learning settings"
+            (config.a3c.gamma, config.optim.lr),
+            (0.9, 1e-4),
+            "the longer horizon with the smaller step (docs/training.md, \"The discount\")"
         );
         config.validate(Path::new("<medium>")).unwrap();
     }

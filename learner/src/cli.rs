@@ -275,7 +275,7 @@ mod tests {
             panic!()
         };
         let FigureArgs::Trajectory { methods, episode, out } = f.figure else { panic!() };
-        assert_eq!((methods[0].label.as_str(), episode.scene.as_str(), episode.rank), ("a", "S", 0));
+        assert_eq!((methods[0].label.as_str(), episode.scene.as_deref(), episode.rank), ("a", Some("S"), 0));
         assert_eq!(out, PathBuf::from("trajectory.png"));
     }
 }

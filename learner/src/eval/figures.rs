@@ -65,12 +65,23 @@ impl LabelledPolicy {
 /// Which episode a figure shows, and how it is acted (the figure commands' episode options).
 #[derive(Clone, Debug, PartialEq, clap::Args)]
 pub struct EpisodeChoice {
-    /// The room, for example FloorPlan22.
-    #[arg(long)]
-    pub scene: String,
-    /// The target, for example Toaster.
-    #[arg(long)]
-    pub target: String,
+    /// The room, for example FloorPlan22 (or --pick-from).
+    #[arg(long, required_unless_present = "pick_from")]
+    pub scene: Option<String>,
+    /// The target, for example Toaster (or --pick-from).
+    #[arg(long, required_unless_present = "pick_from")]
+    pub target: Option<String>,
+    /// Choose the episode by a stated rule from an evaluation's `episodes.jsonl`: of its successful
+    /// episodes that start at least --min-d-star actions from the target, the one of median length
+    /// (the shorter middle one of an even count; equal lengths by file order). Sets the room, target and
+    /// rank, and the seed, sampling and dropout of that evaluation (its `summary.json` beside the file),
+    /// so the figure replays that episode; evaluate the same checkpoint on the room (`omt-learner eval
+    /// --out`) first.
+    #[arg(long, conflicts_with_all = ["scene", "target", "start", "rank", "seed", "greedy", "dropout"])]
+    pub pick_from: Option<PathBuf>,
+    /// The shortest distance (actions) an episode --pick-from chooses must start from.
+    #[arg(long, default_value_t = 5)]
+    pub min_d_star: u32,
     /// Start state index (default: the evaluation's episode --rank of this room and target).
     #[arg(long)]
     pub start: Option<usize>,
@@ -94,6 +105,114 @@ pub struct EpisodeChoice {
     pub dataset: Option<PathBuf>,
 }
 
+/// The episode --pick-from chose, and from what.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Picked {
+    /// The `episodes.jsonl` it was chosen from.
+    pub from: PathBuf,
+    /// The rule, in words.
+    pub rule: String,
+    /// Episodes the rule chose among (successes with d* >= the minimum).
+    pub candidates: usize,
+    /// The chosen episode's `index` in the file.
+    pub index: u64,
+    /// Its length in the evaluation.
+    pub length: u64,
+}
+
+/// The fields of an `episodes.jsonl` line the rule reads.
+#[derive(serde::Deserialize)]
+struct EvalEpisode {
+    index: u64,
+    scene: String,
+    target: String,
+    rank: usize,
+    d_star: u32,
+    length: u64,
+    success: bool,
+}
+
+/// The evaluation settings that make an episode replay the same (its `summary.json`).
+#[derive(serde::Deserialize)]
+struct EvalSettings {
+    seed: u64,
+    sampling: String,
+    dropout: bool,
+}
+
+impl EpisodeChoice {
+    /// The choice with the room, target and rank filled in: as given, or by the --pick-from rule.
+    pub fn resolve(&self) -> Result<(EpisodeChoice, Option<Picked>)> {
+        let Some(path) = &self.pick_from else {
+            return Ok((self.clone(), None));
+        };
+        let text = std::fs::read_to_string(path).with_context(|| {
+            format!(
+                "--pick-from {}: cannot read it (fix: `omt-learner eval --out DIR`, then DIR/episodes.jsonl)",
+                path.display()
+            )
+        })?;
+        let mut candidates = Vec::new();
+        for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+            let e: EvalEpisode = serde_json::from_str(line).with_context(|| {
+                format!("--pick-from {} line {}: not an evaluation episode line", path.display(), i + 1)
+            })?;
+            if e.success && e.d_star >= self.min_d_star {
+                candidates.push(e);
+            }
+        }
+        if candidates.is_empty() {
+            bail!(
+                "--pick-from {}: no successful episode starts {} or more actions from its target (fix: a lower --min-d-star, more evaluation episodes, or a better checkpoint)",
+                path.display(),
+                self.min_d_star
+            );
+        }
+        candidates.sort_by_key(|e| (e.length, e.index));
+        let chosen = &candidates[(candidates.len() - 1) / 2];
+        let summary = path.with_file_name("summary.json");
+        let settings: EvalSettings = std::fs::read_to_string(&summary)
+            .map_err(anyhow::Error::from)
+            .and_then(|t| Ok(serde_json::from_str(&t)?))
+            .with_context(|| {
+                format!(
+                    "--pick-from: the evaluation's {} (its seed, sampling and dropout) is missing or unreadable",
+                    summary.display()
+                )
+            })?;
+        let choice = EpisodeChoice {
+            scene: Some(chosen.scene.clone()),
+            target: Some(chosen.target.clone()),
+            start: None,
+            rank: chosen.rank,
+            seed: settings.seed,
+            greedy: settings.sampling == "greedy",
+            dropout: settings.dropout,
+            pick_from: None,
+            ..self.clone()
+        };
+        let picked = Picked {
+            from: path.clone(),
+            rule: format!(
+                "the median-length success among episodes with d* >= {} (shorter middle one; ties by index)",
+                self.min_d_star
+            ),
+            candidates: candidates.len(),
+            index: chosen.index,
+            length: chosen.length,
+        };
+        Ok((choice, Some(picked)))
+    }
+
+    fn scene_name(&self) -> &str {
+        self.scene.as_deref().unwrap_or_default()
+    }
+
+    fn target_name(&self) -> &str {
+        self.target.as_deref().unwrap_or_default()
+    }
+}
+
 /// What a figure command drew (printed as JSON).
 #[derive(Clone, Debug, Serialize)]
 pub struct FigureReport {
@@ -105,6 +224,9 @@ pub struct FigureReport {
     pub height: usize,
     /// The episode of each method, in legend order.
     pub episodes: Vec<(String, EpisodeRecord)>,
+    /// How --pick-from chose the episode, when it did.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub picked: Option<Picked>,
 }
 
 /// The figures (`omt-learner figure`'s subcommands).
@@ -140,8 +262,14 @@ pub enum FigureArgs {
 pub fn run(args: FigureArgs) -> Result<()> {
     tch::set_num_threads(1);
     let report = match &args {
-        FigureArgs::Trajectory { methods, episode, out } => trajectory(methods, episode, out)?,
-        FigureArgs::Attention { method, episode, out } => attention(method, episode, out)?,
+        FigureArgs::Trajectory { methods, episode, out } => {
+            let (episode, picked) = episode.resolve()?;
+            FigureReport { picked, ..trajectory(methods, &episode, out)? }
+        }
+        FigureArgs::Attention { method, episode, out } => {
+            let (episode, picked) = episode.resolve()?;
+            FigureReport { picked, ..attention(method, &episode, out)? }
+        }
     };
     omt_common::cli::out(format_args!("{}\n", serde_json::to_string(&report)?))?;
     Ok(())
@@ -168,12 +296,12 @@ fn play(
         .as_deref()
         .map(|p| Config::load(p).with_context(|| format!("--config {}", p.display())))
         .transpose()?;
-    let scenes = crate::eval::resolve_scenes(std::slice::from_ref(&choice.scene))?;
+    let scenes = crate::eval::resolve_scenes(&[choice.scene_name().to_owned()])?;
     if scenes.len() != 1 {
-        bail!("--scene {}: name one room, for example FloorPlan22", choice.scene);
+        bail!("--scene {}: name one room, for example FloorPlan22", choice.scene_name());
     }
-    let target = object_id(&choice.target).with_context(|| {
-        format!("unknown --target {:?}: use an object name such as Toaster or Sink", choice.target)
+    let target = object_id(choice.target_name()).with_context(|| {
+        format!("unknown --target {:?}: use an object name such as Toaster or Sink", choice.target_name())
     })?;
     let mut out = Vec::new();
     let mut room_data: Option<Arc<Dataset>> = None;
@@ -218,10 +346,10 @@ fn episode_spec(
     choice: &EpisodeChoice,
 ) -> Result<EpisodeSpec> {
     let room = dataset.rooms[0].clone();
-    if !room.meta.targets.iter().any(|t| t == &choice.target) {
+    if !room.meta.targets.iter().any(|t| t == choice.target_name()) {
         bail!(
             "--target {} has no goal states in {}: pick one of {}",
-            choice.target,
+            choice.target_name(),
             room.meta.scene,
             room.meta.targets.join(", ")
         );
@@ -313,7 +441,7 @@ pub fn trajectory(methods: &[LabelledPolicy], choice: &EpisodeChoice, out: &Path
     let (dataset, acted) = play(methods, choice, false)?;
     let room = dataset.rooms[0].clone();
     let (scene, world) = room_geometry(&dataset)?;
-    let target = object_id(&choice.target).unwrap_or(0);
+    let target = object_id(choice.target_name()).unwrap_or(0);
     let mut im = draw_map(&scene, &world, &[], &[target]);
     shade_visits(&mut im, &scene, &room, &acted);
     draw_paths(&mut im, &scene, &room, &acted);
@@ -324,6 +452,7 @@ pub fn trajectory(methods: &[LabelledPolicy], choice: &EpisodeChoice, out: &Path
         width: canvas.width,
         height: canvas.height,
         episodes: acted.into_iter().map(|a| (a.label, a.trace.record)).collect(),
+        picked: None,
     })
 }
 
@@ -464,6 +593,7 @@ pub fn attention(method: &LabelledPolicy, choice: &EpisodeChoice, out: &Path) ->
         width: im.width,
         height: im.height,
         episodes: vec![(a.label, a.trace.record)],
+        picked: None,
     })
 }
 
