@@ -56,14 +56,25 @@ fn tables_train_evaluate_and_resume() {
     }
     let rows: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("tables.json")).unwrap()).unwrap();
-    assert_eq!(rows.as_array().unwrap().len(), 2);
-    // Each evaluation ran 3 episodes per target of FloorPlan22.
+    assert_eq!(rows.as_array().unwrap().len(), 3, "random, omt-4 and the oracle: {rows}");
+    // Each evaluation ran 3 episodes per target of FloorPlan22, and the oracle the same episodes.
     let episodes = rows[1]["episodes"].as_u64().unwrap();
     assert!(episodes > 0 && episodes % 3 == 0, "{rows}");
+    assert_eq!((rows[2]["method"].as_str(), rows[2]["episodes"].as_u64()), (Some("oracle"), Some(episodes)));
+    // The oracle reaches every target; each method's SR is also read as its share of the oracle's.
+    let oracle_sr = rows[2]["sr"][0].as_f64().unwrap();
+    assert!(oracle_sr > 90.0, "{rows}");
+    let omt_sr = rows[1]["sr"][0].as_f64().unwrap();
+    let share = format!("| {:.1} |", 100.0 * omt_sr / oracle_sr);
+    let omt_line = md.lines().find(|l| l.starts_with("| OMT - 4 hist. |")).unwrap();
+    assert!(omt_line.contains(&share), "{share} not in {omt_line}");
+    assert!(md.contains("| Oracle (full knowledge, these rewards and gamma) |"), "{md}");
 
     let (trained, evaluated) = (modified(&summary), modified(&out.join("evals/omt-4__s0/summary.json")));
+    let oracle_at = modified(&out.join("evals/oracle/summary.json"));
     let second = run();
     assert_eq!(second, first, "a resumed harness must write the same tables");
     assert_eq!(modified(&summary), trained, "a finished run was trained again");
     assert_eq!(modified(&out.join("evals/omt-4__s0/summary.json")), evaluated, "an evaluation was repeated");
+    assert_eq!(modified(&out.join("evals/oracle/summary.json")), oracle_at, "the oracle was solved again");
 }

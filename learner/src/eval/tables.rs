@@ -288,6 +288,46 @@ fn read_eval(dir: &Path) -> Option<EvalSummary> {
     serde_json::from_str(&text).ok()
 }
 
+/// The name of the oracle's row in `tables.json` and its folder under `evals/`.
+pub const ORACLE: &str = "oracle";
+
+/// The full-knowledge optimum (`omt-learner oracle`) on the evaluation's rooms, starts and episodes under
+/// the config's rewards and discount: the row every method's SR is read against. Computed once, then
+/// read back from `evals/oracle/summary.json`.
+fn oracle_row(args: &TablesArgs, scenes: &[String]) -> Result<Row> {
+    let dir = args.out.join("evals").join(ORACLE);
+    let read = std::fs::read_to_string(dir.join("summary.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<crate::eval::oracle::OracleSummary>(&t).ok());
+    let summary = match read {
+        Some(s) => s,
+        None => crate::eval::oracle::oracle(&crate::eval::oracle::OracleArgs {
+            config: args.config.clone(),
+            dataset: None,
+            scenes: scenes.to_vec(),
+            episodes: args.episodes,
+            seed: args.eval_seed,
+            out: Some(dir),
+        })
+        .context("the oracle of the evaluation rooms")?,
+    };
+    let pick = |r: &crate::eval::metrics::Rate| (r.sr.unwrap_or(f64::NAN), r.spl.unwrap_or(f64::NAN));
+    let (sr, spl) = pick(&summary.all.overall);
+    let (long_sr, long_spl) = pick(&summary.long.overall);
+    Ok(Row {
+        method: ORACLE.into(),
+        seeds: Vec::new(),
+        frames: 0,
+        per_seed: vec![(sr, spl)],
+        sr: (sr, 0.0),
+        spl: (spl, 0.0),
+        long_sr,
+        long_spl,
+        episodes: summary.episodes,
+        paper: None,
+    })
+}
+
 /// Runs the harness: trains and evaluates what is missing, then writes `tables.md` and `tables.json`.
 pub fn tables(args: &TablesArgs) -> Result<Vec<Row>> {
     let base = Config::load(&args.config)?;
@@ -354,6 +394,7 @@ pub fn tables(args: &TablesArgs) -> Result<Vec<Row>> {
         }
         rows.push(row(m, if m.trains() { frames } else { 0 }, &args.seeds, &evals));
     }
+    rows.push(oracle_row(args, &scenes)?);
     let md = markdown(&rows, frames, args);
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     std::fs::write(args.out.join("tables.md"), &md)
@@ -428,22 +469,40 @@ pub fn markdown(rows: &[Row], frames: u64, args: &TablesArgs) -> String {
         if args.scenes.is_empty() { "the eval split".to_string() } else { args.scenes.join(", ") },
         args.episodes
     ));
+    let oracle = rows.iter().find(|r| r.method == ORACLE);
+    let of_oracle = |sr: f64| match oracle {
+        Some(o) if o.sr.0 > 0.0 && !sr.is_nan() => format!("{:.1}", 100.0 * sr / o.sr.0),
+        _ => "-".into(),
+    };
     s.push_str("### Table I: unseen rooms, known objects\n\n");
-    s.push_str("| Method | SR [%] | SPL [%] | SR d*>=5 | SPL d*>=5 | paper SR | paper SPL |\n|---|---|---|---|---|---|---|\n");
+    s.push_str(
+        "| Method | SR [%] | SPL [%] | SR of oracle [%] | SR d*>=5 | SPL d*>=5 | paper SR | paper SPL |\n\
+         |---|---|---|---|---|---|---|---|\n",
+    );
     for m in table1_methods() {
         if let Some(r) = find(m) {
             let n = r.seeds.len().min(seeds);
             s.push_str(&format!(
-                "| {} | {} | {} | {:.2} | {:.2} | {} | {} |\n",
+                "| {} | {} | {} | {} | {:.2} | {:.2} | {} | {} |\n",
                 display_name(m),
                 cell(r.sr, n),
                 cell(r.spl, n),
+                of_oracle(r.sr.0),
                 r.long_sr,
                 r.long_spl,
                 paper_cell(r.paper, true),
                 paper_cell(r.paper, false)
             ));
         }
+    }
+    if let Some(o) = oracle {
+        s.push_str(&format!(
+            "| Oracle (full knowledge, these rewards and gamma) | {} | {} | 100.0 | {:.2} | {:.2} | - | - |\n",
+            cell(o.sr, 1),
+            cell(o.spl, 1),
+            o.long_sr,
+            o.long_spl
+        ));
     }
     s.push_str("\n### Table II: without each component\n\n");
     s.push_str("| Method | 32 hist. SR | 32 hist. SPL | 4 hist. SR | 4 hist. SPL | paper 32 SR | paper 32 SPL | paper 4 SR | paper 4 SPL |\n|---|---|---|---|---|---|---|---|---|\n");
@@ -533,9 +592,17 @@ mod tests {
         };
         let omt4 = Method { kind: ModelKind::Omt, memory: 4 };
         let nots = Method { kind: ModelKind::OmtNoScene, memory: 32 };
-        let md = markdown(&[r(omt4, [10.0, 12.0]), r(nots, [4.0, 4.0])], 1000, &args);
+        let oracle =
+            Row { method: ORACLE.into(), sr: (88.0, 0.0), spl: (50.0, 0.0), ..r(omt4, [88.0, 88.0]) };
+        let md = markdown(&[r(omt4, [10.0, 12.0]), r(nots, [4.0, 4.0]), oracle], 1000, &args);
         assert!(
-            md.contains("| OMT - 4 hist. | 11.00 (1.41) | 2.00 (1.41) | 1.50 | 0.50 | 71.13 | 26.66 |"),
+            md.contains(
+                "| OMT - 4 hist. | 11.00 (1.41) | 2.00 (1.41) | 12.5 | 1.50 | 0.50 | 71.13 | 26.66 |"
+            ),
+            "{md}"
+        );
+        assert!(
+            md.contains("| Oracle (full knowledge, these rewards and gamma) | 88.00 | 50.00 | 100.0 | 1.50 | 0.50 | - | - |"),
             "{md}"
         );
         assert!(
