@@ -16,8 +16,27 @@ pub fn init_tracing() {
     let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
 }
 
+/// Arenas glibc's malloc may make in an omt process unless `MALLOC_ARENA_MAX` says otherwise.
+pub const MALLOC_ARENAS: i32 = 2;
+
+/// Caps glibc's malloc arenas at [`MALLOC_ARENAS`] (glibc's default is 8 per core), unless the
+/// `MALLOC_ARENA_MAX` environment variable is set (then glibc takes that). With the default, the learner's
+/// resident memory grew in steps with every actor session that came and went (freed buffers stranded in
+/// other threads' arenas): +34 MiB over 35 actor restarts against +0.9 MiB with 2 arenas
+/// (`bash deploy/rss_restarts.sh`, docs/reliability.md). Call before any thread starts.
+pub fn limit_malloc_arenas() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    if std::env::var_os("MALLOC_ARENA_MAX").is_none() {
+        // SAFETY: mallopt only sets a malloc parameter; no other thread exists yet.
+        if unsafe { libc::mallopt(libc::M_ARENA_MAX, MALLOC_ARENAS) } != 1 {
+            eprintln!("warning: mallopt(M_ARENA_MAX, {MALLOC_ARENAS}) failed; glibc's default arenas apply");
+        }
+    }
+}
+
 /// Runs a binary's `run` and maps its result to an exit code, printing `error: a: b: c` on failure.
 pub fn main(run: impl FnOnce() -> anyhow::Result<()>) -> ExitCode {
+    limit_malloc_arenas();
     init_tracing();
     match run() {
         Ok(()) => ExitCode::SUCCESS,
