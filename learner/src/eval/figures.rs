@@ -186,7 +186,7 @@ impl EpisodeChoice {
             start: None,
             rank: chosen.rank,
             seed: settings.seed,
-            greedy: settings.sampling == "greedy",
+            greedy: settings.sampling == crate::eval::GREEDY,
             dropout: settings.dropout,
             pick_from: None,
             ..self.clone()

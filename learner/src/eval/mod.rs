@@ -118,6 +118,9 @@ impl Default for EvalArgs {
     }
 }
 
+/// `sampling` in `summary.json` of a greedy evaluation (`--greedy`; otherwise `softmax`).
+pub const GREEDY: &str = "greedy";
+
 /// What an evaluation reports (`summary.json`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EvalSummary {
@@ -574,7 +577,7 @@ pub fn evaluate(args: &EvalArgs) -> Result<EvalSummary> {
         episodes_per_task: args.episodes,
         scenes: p.scenes.clone(),
         tasks: specs.len() / args.episodes,
-        sampling: if args.greedy { "greedy" } else { "softmax" }.to_owned(),
+        sampling: if args.greedy { GREEDY } else { "softmax" }.to_owned(),
         dropout: args.dropout,
         envs: args.envs,
         workers: args.workers,

@@ -283,9 +283,15 @@ fn train_one(
     Ok(())
 }
 
-fn read_eval(dir: &Path) -> Option<EvalSummary> {
+/// The `summary.json` an earlier evaluation (or oracle) wrote into `dir`, if it reads back.
+fn read_summary<T: serde::de::DeserializeOwned>(dir: &Path) -> Option<T> {
     let text = std::fs::read_to_string(dir.join("summary.json")).ok()?;
     serde_json::from_str(&text).ok()
+}
+
+/// (SR %, SPL %) of a rate, NaN where it has no episodes.
+fn sr_spl(r: &crate::eval::metrics::Rate) -> (f64, f64) {
+    (r.sr.unwrap_or(f64::NAN), r.spl.unwrap_or(f64::NAN))
 }
 
 /// The name of the oracle's row in `tables.json` and its folder under `evals/`.
@@ -296,10 +302,7 @@ pub const ORACLE: &str = "oracle";
 /// read back from `evals/oracle/summary.json`.
 fn oracle_row(args: &TablesArgs, scenes: &[String]) -> Result<Row> {
     let dir = args.out.join("evals").join(ORACLE);
-    let read = std::fs::read_to_string(dir.join("summary.json"))
-        .ok()
-        .and_then(|t| serde_json::from_str::<crate::eval::oracle::OracleSummary>(&t).ok());
-    let summary = match read {
+    let summary = match read_summary::<crate::eval::oracle::OracleSummary>(&dir) {
         Some(s) => s,
         None => crate::eval::oracle::oracle(&crate::eval::oracle::OracleArgs {
             config: args.config.clone(),
@@ -311,9 +314,8 @@ fn oracle_row(args: &TablesArgs, scenes: &[String]) -> Result<Row> {
         })
         .context("the oracle of the evaluation rooms")?,
     };
-    let pick = |r: &crate::eval::metrics::Rate| (r.sr.unwrap_or(f64::NAN), r.spl.unwrap_or(f64::NAN));
-    let (sr, spl) = pick(&summary.all.overall);
-    let (long_sr, long_spl) = pick(&summary.long.overall);
+    let (sr, spl) = sr_spl(&summary.all.overall);
+    let (long_sr, long_spl) = sr_spl(&summary.long.overall);
     Ok(Row {
         method: ORACLE.into(),
         seeds: Vec::new(),
@@ -360,7 +362,7 @@ pub fn tables(args: &TablesArgs) -> Result<Vec<Row>> {
                 jobs.len(),
                 started.elapsed().as_secs_f64()
             );
-            if let Some(e) = read_eval(&eval_dir) {
+            if let Some(e) = read_summary::<EvalSummary>(&eval_dir) {
                 tracing::info!(
                     "{name}: evaluated before, SR {:?} SPL {:?}",
                     e.all.overall.sr,
@@ -406,9 +408,8 @@ pub fn tables(args: &TablesArgs) -> Result<Vec<Row>> {
 }
 
 fn row(m: Method, frames: u64, seeds: &[u64], evals: &[EvalSummary]) -> Row {
-    let pick = |r: &crate::eval::metrics::Rate| (r.sr.unwrap_or(f64::NAN), r.spl.unwrap_or(f64::NAN));
-    let per_seed: Vec<(f64, f64)> = evals.iter().map(|e| pick(&e.all.overall)).collect();
-    let long: Vec<(f64, f64)> = evals.iter().map(|e| pick(&e.long.overall)).collect();
+    let per_seed: Vec<(f64, f64)> = evals.iter().map(|e| sr_spl(&e.all.overall)).collect();
+    let long: Vec<(f64, f64)> = evals.iter().map(|e| sr_spl(&e.long.overall)).collect();
     let sr = mean_std(&per_seed.iter().map(|p| p.0).collect::<Vec<_>>());
     let spl = mean_std(&per_seed.iter().map(|p| p.1).collect::<Vec<_>>());
     Row {

@@ -245,7 +245,8 @@ pub struct ActorTotals {
 /// Actor processes whose totals the learner keeps (far more than any run starts).
 pub const MAX_ACTOR_PROCESSES: usize = 10_000;
 
-/// The latest heartbeat totals of every actor process, by `(actor id, process id)`.
+/// The latest heartbeat totals of every actor process, by `(actor id, process id)` (their `processes`
+/// and `untracked` stay 0: the map's size and the reports' own count hold them).
 #[derive(Clone, Debug, Default)]
 pub struct ActorReports {
     latest: BTreeMap<(u32, u64), ActorTotals>,
@@ -263,7 +264,6 @@ impl ActorReports {
             return;
         }
         let t = self.latest.entry(key).or_default();
-        t.processes = 1;
         t.published = t.published.max(stats.rollouts);
         t.lost = t.lost.max(stats.lost);
         t.frames = t.frames.max(stats.frames);
@@ -271,13 +271,16 @@ impl ActorReports {
 
     /// The sums over every actor process heard from.
     pub fn totals(&self) -> ActorTotals {
-        let start = ActorTotals { untracked: self.untracked, ..ActorTotals::default() };
+        let start = ActorTotals {
+            processes: self.latest.len() as u64,
+            untracked: self.untracked,
+            ..ActorTotals::default()
+        };
         self.latest.values().fold(start, |a, t| ActorTotals {
-            processes: a.processes + t.processes,
             published: a.published + t.published,
             lost: a.lost + t.lost,
             frames: a.frames + t.frames,
-            untracked: a.untracked,
+            ..a
         })
     }
 }

@@ -22,8 +22,7 @@ use omt_common::wire::{keys, Codec, Kind, ModelFit, Rollout, Sender, Stats, Weig
 use zenoh::pubsub::Publisher;
 use zenoh::qos::{CongestionControl, Priority};
 
-use crate::train::accounting::ActorTotals;
-use crate::train::accounting::{judge, Counters, Verdict};
+use crate::train::accounting::{judge, ActorTotals, Counters, Verdict};
 use crate::train::broadcast::{BackgroundPublisher, Broadcaster, PublisherStats};
 use crate::train::flow::FlowControl;
 use crate::train::net::{open_session_receiving, ActorStatsInbox, RolloutInbox};
