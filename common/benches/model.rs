@@ -9,6 +9,11 @@
 //! the filled slots only, so the untrimmed row's "x floor" shows what computing the empty slots
 //! costs.
 //!
+//! The learner rows run in f32 and in bf16 (`learner.precision`), each against the floor of its own
+//! format: the FLOP count divided by the matmul rate of that format measured here (bf16 uses the
+//! CPU's AMX / AVX512-BF16 units where it has them). The bf16 floor counts all the work at the bf16
+//! rate, although the grid encoders and the head stay f32 (`model::precision`), so it is a lower bound.
+//!
 //! Each time is the fastest of several batches, so that other work on a shared machine inflates it
 //! as little as possible.
 //!
@@ -16,7 +21,7 @@
 
 use std::time::Instant;
 
-use omt_common::model::{ActOptions, Model, ModelConfig, ModelKind, Observations, RolloutBatch};
+use omt_common::model::{ActOptions, Model, ModelConfig, ModelKind, Observations, Precision, RolloutBatch};
 use tch::{Device, Kind, Tensor};
 
 const D: f64 = 300.0;
@@ -53,9 +58,9 @@ fn core_flops(t: f64, ff: f64) -> f64 {
     encoder + decoder + head
 }
 
-fn matmul_gflops(n: i64) -> f64 {
-    let a = Tensor::randn([n, n], (Kind::Float, Device::Cpu));
-    let b = Tensor::randn([n, n], (Kind::Float, Device::Cpu));
+fn matmul_gflops(n: i64, precision: Precision) -> f64 {
+    let a = Tensor::randn([n, n], (precision.kind(), Device::Cpu));
+    let b = Tensor::randn([n, n], (precision.kind(), Device::Cpu));
     let secs = fastest(10, 5, || {
         let _ = a.matmul(&b);
     });
@@ -200,16 +205,19 @@ fn main() {
     );
     for threads in [1, 2] {
         tch::set_num_threads(threads);
-        let peak = matmul_gflops(1024);
-        println!(
-            "{:<44} {:>7} {:>12.1} {:>12.1} {:>12} {:>7}",
-            "libtorch matmul 1024^3",
-            threads,
-            2.0 * 1024f64.powi(3) / 1e6,
-            peak,
-            "",
-            ""
-        );
+        let peak = matmul_gflops(1024, Precision::F32);
+        let peak_bf16 = matmul_gflops(1024, Precision::Bf16);
+        for (name, rate) in [("libtorch matmul 1024^3", peak), ("libtorch matmul 1024^3, bf16", peak_bf16)] {
+            println!(
+                "{:<44} {:>7} {:>12.1} {:>12.1} {:>12} {:>7}",
+                name,
+                threads,
+                2.0 * 1024f64.powi(3) / 1e6,
+                rate,
+                "",
+                ""
+            );
+        }
         let matvec = matvec_gflops();
         println!(
             "{:<44} {:>7} {:>12.2} {:>12.1} {:>12} {:>7}",
@@ -252,7 +260,7 @@ fn main() {
             act8 * 1e3,
             act8 / (8.0 * act_flops / (peak * 1e9))
         );
-        let learn = seconds_per_learn(&model, |_| 0);
+        let learn = seconds_per_learn(&model, full_start);
         let learn_floor = learn_flops / (peak * 1e9);
         println!(
             "{:<44} {:>7} {:>12.1} {:>12.1} {:>12.1} {:>7.2}",
@@ -288,5 +296,28 @@ fn main() {
             );
         }
         model.set_window_trimming(true);
+        // The learner's passes in bf16, each against the bf16 floor.
+        model.set_precision(Precision::Bf16);
+        for (name, flops, start) in [
+            ("learn: 16 rollouts x 5 steps, bf16", learn_flops, full_start as fn(usize) -> usize),
+            ("learn: short episodes, trimmed, bf16", short_learn_flops, short_start),
+        ] {
+            let learn = seconds_per_learn(&model, start);
+            println!(
+                "{:<44} {:>7} {:>12.1} {:>12.1} {:>12.1} {:>7.2}",
+                name,
+                threads,
+                flops / 1e6,
+                flops / learn / 1e9,
+                learn * 1e3,
+                learn / (flops / (peak_bf16 * 1e9))
+            );
+        }
+        model.set_precision(Precision::F32);
     }
+}
+
+/// The full-memory batch: every rollout's episode began before its sequence.
+fn full_start(_: usize) -> usize {
+    0
 }
