@@ -180,8 +180,9 @@ pub fn clip_grad_norm(params: &[Tensor], max_norm: f64) -> f64 {
         if grads.is_empty() {
             return 0.0;
         }
-        let sq: Vec<Tensor> = grads.iter().map(|g| g.square().sum(Kind::Float)).collect();
-        let norm = Tensor::stack(&sq, 0).sum(Kind::Float).sqrt().double_value(&[]);
+        // Each gradient's norm is one pass without a temporary of its size (`square().sum()` makes one).
+        let norms: Vec<Tensor> = grads.iter().map(|g| g.norm()).collect();
+        let norm = Tensor::stack(&norms, 0).norm().double_value(&[]);
         let scale = max_norm / (norm + 1e-6);
         if scale < 1.0 {
             for g in &grads {

@@ -4,6 +4,11 @@
 //! must continue with the same square averages or its first updates are far too large. The update is
 //! PyTorch's `RMSprop` without momentum or centring, as the reference code's shared RMSprop:
 //! `s = alpha s + (1 - alpha) g^2; p -= lr g / (sqrt(s) + eps)`.
+//!
+//! The step runs in place through one scratch buffer per parameter, kept across updates: the same
+//! operations in the same order as the plain expression (bit for bit, unit test), without its six
+//! temporaries of every parameter's size per update (fresh allocations of megabytes each, whose pages
+//! the kernel faults in again every time: `docs/training.md`, "Where the update's time goes").
 
 use tch::Tensor;
 
@@ -11,6 +16,8 @@ use tch::Tensor;
 pub struct RmsProp {
     params: Vec<(String, Tensor)>,
     square_avg: Vec<Tensor>,
+    /// One buffer per parameter for the step's intermediate values (never checkpointed).
+    scratch: Vec<Tensor>,
     alpha: f64,
     eps: f64,
 }
@@ -25,7 +32,8 @@ impl RmsProp {
     pub fn new(mut params: Vec<(String, Tensor)>, alpha: f64, eps: f64) -> RmsProp {
         params.sort_by(|a, b| a.0.cmp(&b.0));
         let square_avg = params.iter().map(|(_, p)| p.zeros_like().detach()).collect();
-        RmsProp { params, square_avg, alpha, eps }
+        let scratch = params.iter().map(|(_, p)| p.zeros_like().detach()).collect();
+        RmsProp { params, square_avg, scratch, alpha, eps }
     }
 
     /// The parameters, sorted by name.
@@ -54,21 +62,27 @@ impl RmsProp {
     fn step_inner(&mut self, lr: f64, measure: bool) -> Vec<(String, f64, f64)> {
         let mut sizes = Vec::new();
         tch::no_grad(|| {
-            for ((name, p), s) in self.params.iter_mut().zip(&mut self.square_avg) {
+            for (((name, p), s), update) in self.params.iter_mut().zip(&mut self.square_avg).zip(&mut self.scratch) {
                 let g = p.grad();
                 if !g.defined() {
                     continue;
                 }
+                // s = alpha s + (g^2 (1 - alpha)); update = g / (sqrt(s) + eps) lr, all in `update`.
+                let _ = g.square_out(update);
+                let _ = update.g_mul_scalar_(1.0 - self.alpha);
                 let _ = s.g_mul_scalar_(self.alpha);
-                let _ = s.g_add_(&(g.square() * (1.0 - self.alpha)));
-                let update = &g / (s.sqrt() + self.eps) * lr;
+                let _ = s.g_add_(update);
+                let _ = s.sqrt_out(update);
+                let _ = update.g_add_scalar_(self.eps);
+                let _ = g.div_out(update, update);
+                let _ = update.g_mul_scalar_(lr);
                 if measure {
                     // One fused reduction each (a fraction of the step's own cost).
                     let u = update.norm().double_value(&[]).powi(2);
                     let w = p.norm().double_value(&[]).powi(2);
                     sizes.push((name.clone(), u, w));
                 }
-                let _ = p.g_sub_(&update);
+                let _ = p.g_sub_(update);
             }
         });
         sizes
@@ -126,6 +140,38 @@ mod tests {
         opt.step(0.1);
         let expect = 1.0 - 0.2 / 0.3 - 0.2 / (0.0796f64.sqrt() + 0.1);
         assert!((p.double_value(&[0]) - expect).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_in_place_step_is_the_plain_expression_bit_for_bit() {
+        tch::manual_seed(3);
+        let shapes: [&[i64]; 3] = [&[7, 5], &[5], &[1]];
+        let params: Vec<Tensor> =
+            shapes.iter().map(|s| Tensor::randn(*s, (Kind::Float, tch::Device::Cpu)).set_requires_grad(true)).collect();
+        let mut plain: Vec<Tensor> = params.iter().map(|p| p.detach().copy()).collect();
+        let mut squares: Vec<Tensor> = params.iter().map(|p| p.zeros_like()).collect();
+        let named = params.iter().enumerate().map(|(i, p)| (format!("p{i}"), p.shallow_clone())).collect();
+        let mut opt = RmsProp::new(named, 0.99, 0.1);
+        for (step, lr) in [1e-2, 3e-3, 7e-4].into_iter().enumerate() {
+            opt.zero_grad();
+            let loss = params.iter().map(|p| (p * p * (step as f64 + 1.5)).sin().sum(Kind::Float));
+            loss.reduce(|a, b| a + b).unwrap().backward();
+            for ((p, s), q) in params.iter().zip(&mut squares).zip(&mut plain) {
+                let g = p.grad();
+                let _ = s.g_mul_scalar_(0.99);
+                let _ = s.g_add_(&(g.square() * (1.0 - 0.99)));
+                let _ = q.g_sub_(&(&g / (s.sqrt() + 0.1) * lr));
+            }
+            if step == 1 {
+                opt.step_measured(lr);
+            } else {
+                opt.step(lr);
+            }
+            for (i, (p, q)) in params.iter().zip(&plain).enumerate() {
+                assert!(p.detach().equal(q), "parameter {i} after step {step}");
+                assert!(opt.state()[i].1.equal(&squares[i]), "square average {i} after step {step}");
+            }
+        }
     }
 
     #[test]
