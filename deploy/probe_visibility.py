@@ -2,7 +2,8 @@
 """Supervised probe: how well can the agent's observation (scene feature + object context grid + target
 word vector) tell whether the target is visible, i.e. whether Done would succeed? A small MLP per input
 set is trained on the (state, target) pairs of some rooms and tested on others; "box area" adds the
-target's largest box share, which the grid does not carry (it marks box centres only).
+target's largest box share, which the grid does not carry (it marks box centres only); "box-extent grid"
+is the grid of `env.object_grid = "extent"` (each box's similarity over every cell the box covers).
 
     .venv/bin/python deploy/probe_visibility.py FloorPlan1,FloorPlan201,FloorPlan301,FloorPlan401 \
         FloorPlan21,FloorPlan221,FloorPlan321,FloorPlan421 [--dataset data/rooms]
@@ -32,28 +33,32 @@ def data(room):
     out = []
     for t in m["targets"]:
         tid = names.index(t); sim = wv @ wv[tid]
-        grid = np.zeros((N, 16, 16), np.float32); area = np.zeros(N, np.float32); y = np.zeros(N, np.float32)
+        grid = np.zeros((N, 16, 16), np.float32); ext = np.zeros((N, 16, 16), np.float32); area = np.zeros(N, np.float32); y = np.zeros(N, np.float32)
         for i in range(N):
             for d in range(off[i], off[i + 1]):
                 x1, y1, x2, y2 = bb[d]; cx, cy = (x1 + x2) / 2, (y1 + y2) / 2
                 gx = min(int(cx * 15 / W), 15); gy = min(int(cy * 15 / H), 15)
                 grid[i, gy, gx] = max(grid[i, gy, gx], sim[cls[d]])
+                ex1, ex2 = min(int(x1 * 15 / W), 15), min(int((x2 - 1) * 15 / W), 15)
+                ey1, ey2 = min(int(y1 * 15 / H), 15), min(int((y2 - 1) * 15 / H), 15)
+                ext[i, ey1:ey2 + 1, ex1:ex2 + 1] = np.maximum(ext[i, ey1:ey2 + 1, ex1:ex2 + 1], sim[cls[d]])
                 if cls[d] == tid: area[i] = max(area[i], (x2 - x1) * (y2 - y1) / (W * H))
             y[i] = float(tid in vis[voff[i]:voff[i + 1]])
-        out.append((feats, grid, np.repeat(wv[tid][None], N, 0), area, y))
+        out.append((feats, grid, np.repeat(wv[tid][None], N, 0), area, y, ext))
     return out
 def stack(rooms):
     parts = [p for r in rooms for p in data(r)]
-    return [np.concatenate([p[k] for p in parts]) for k in range(5)]
+    return [np.concatenate([p[k] for p in parts]) for k in range(6)]
 train = stack(args.train_rooms.split(",")); test = stack(args.test_rooms.split(","))
-for name, (f, g, w, a, y) in [("train", train), ("test", test)]:
+for name, (f, g, w, a, y, _) in [("train", train), ("test", test)]:
     inview = (g.reshape(len(g), -1) >= 0.999).any(1)
     print(f"{name}: {len(y)} (state, target) pairs, visible {y.mean():.3f}, target in view {inview.mean():.3f}, "
           f"P(visible | in view) {y[inview].mean():.3f}")
 def fit(use, label):
     def x(d):
-        f, g, w, a, _ = d
+        f, g, w, a, _, e = d
         cols = []
+        if "extent" in use: cols.append(e.reshape(len(e), -1))
         if "feat" in use: cols.append(f)
         if "grid" in use: cols.append(g.reshape(len(g), -1))
         if "word" in use: cols.append(w)
@@ -75,3 +80,5 @@ def fit(use, label):
 fit({"grid", "word"}, "grid + word")
 fit({"feat", "grid", "word"}, "feature + grid + word")
 fit({"grid", "word", "area"}, "grid + word + box area")
+fit({"extent", "word"}, "box-extent grid + word")
+fit({"feat", "extent", "word"}, "feature + box-extent grid + word")

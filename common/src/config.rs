@@ -141,6 +141,22 @@ pub struct EnvConfig {
     /// `progress_reward x (d(s) - d(s'))`, d = the fewest actions to a state where the target is
     /// visible (Habitat's ObjectNav distance reward, in actions). 0 = the paper's eq. 6.
     pub progress_reward: f32,
+    /// How the object context grid marks each box: `"centre"` (the paper, Druon et al. 2020: its
+    /// similarity at the cell of the box centre) or `"extent"` (over every cell the box covers, so the
+    /// grid also shows how large, and so how near, each object is). Computed from the rooms' boxes at
+    /// every step, so any dataset serves both.
+    pub object_grid: ObjectGrid,
+}
+
+/// How the object context grid marks a box (`env.object_grid`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ObjectGrid {
+    /// The box's similarity at the cell of its centre only (the paper).
+    #[default]
+    Centre,
+    /// The box's similarity over every cell it covers.
+    Extent,
 }
 
 impl Default for EnvConfig {
@@ -157,6 +173,7 @@ impl Default for EnvConfig {
             bbox_reward_scale: 1.0,
             failed_done_reward: -0.01,
             progress_reward: 0.0,
+            object_grid: ObjectGrid::Centre,
         }
     }
 }

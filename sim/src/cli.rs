@@ -7,7 +7,7 @@ use crate::render::{Geometry, RenderConfig, Renderer};
 use crate::scene::{generate, select_scenes, Scene};
 use crate::stats::{report, rooms_stats};
 use crate::table::StateTable;
-use crate::task::{object_grid, TaskConfig};
+use crate::task::{object_grid, ObjectGrid, TaskConfig};
 use crate::world::{AgentState, World};
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
@@ -111,6 +111,10 @@ struct RenderArgs {
     /// Target object for the object grid (default: the room type's first target present).
     #[arg(long)]
     target: Option<String>,
+    /// How the grid marks a box: `centre` (the paper) or `extent` (every cell it covers), as
+    /// `env.object_grid`.
+    #[arg(long, default_value = "centre", value_parser = parse_object_grid)]
+    object_grid: ObjectGrid,
     /// Output folder (created if missing).
     #[arg(long, default_value = ".")]
     out: PathBuf,
@@ -241,7 +245,7 @@ fn render(a: RenderArgs) -> Result<()> {
     }
     let p_box = a.out.join(format!("{stem}_boxes.png"));
     boxed.save_png(&p_box)?;
-    let grid = object_grid(&dets, target, view.width, view.height, WordVectors::global());
+    let grid = object_grid(&dets, target, view.width, view.height, a.object_grid, WordVectors::global());
     let cell = 16;
     let mut gim = Image::new(GRID_SIDE * cell, GRID_SIDE * cell + 12, [0, 0, 0]);
     for (y, row) in grid.iter().enumerate() {
@@ -413,4 +417,12 @@ fn parse_input_size(text: &str) -> Result<Option<[usize; 2]>> {
     let bad = || format!("bad --input-size {text:?}: write WxH (for example 224x168) or native");
     let (w, h) = text.split_once('x').with_context(bad)?;
     Ok(Some([w.trim().parse().with_context(bad)?, h.trim().parse().with_context(bad)?]))
+}
+
+fn parse_object_grid(text: &str) -> std::result::Result<ObjectGrid, String> {
+    match text {
+        "centre" => Ok(ObjectGrid::Centre),
+        "extent" => Ok(ObjectGrid::Extent),
+        _ => Err(format!("{text:?} is not a grid mode: write centre (the paper) or extent")),
+    }
 }

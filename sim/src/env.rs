@@ -279,7 +279,8 @@ impl SimEnv {
         let s = run.room.table.world.state(run.state);
         let view = self.renderer.render_state(&run.room.geom, &s, true);
         let detections = run.room.table.detections[run.state].clone();
-        let grid = object_grid(&detections, run.target, view.width, view.height, self.wv);
+        let grid =
+            object_grid(&detections, run.target, view.width, view.height, self.cfg.task.object_grid, self.wv);
         let target_vector = *self.wv.get(run.target).unwrap_or(&[0.0; WORD_DIM]);
         Observation { view, detections, grid, target: run.target, target_vector }
     }

@@ -205,7 +205,9 @@ impl OfflineEnv {
         match &self.room {
             Some(room) => {
                 let (w, h) = (room.meta.key.render.width, room.meta.key.render.height);
-                object_grid_by(room.detections(self.state), w, h, |c| self.similarity[c as usize])
+                object_grid_by(room.detections(self.state), w, h, self.task.object_grid, |c| {
+                    self.similarity[c as usize]
+                })
             }
             None => [[0.0; GRID_SIDE]; GRID_SIDE],
         }

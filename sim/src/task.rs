@@ -7,6 +7,7 @@
 
 use crate::render::Detection;
 use omt_common::action::Action;
+pub use omt_common::config::ObjectGrid;
 use omt_common::dims::GRID_SIDE;
 use omt_common::objects::ObjectId;
 use omt_common::wordvec::WordVectors;
@@ -33,6 +34,8 @@ pub struct TaskConfig {
     /// ObjectNav distance reward, counted in actions; the simulator's knowledge, for training. 0 = the
     /// paper's eq. 6.
     pub progress_reward: f32,
+    /// How the object context grid marks a box (`env.object_grid`).
+    pub object_grid: ObjectGrid,
     /// Clip every reward to [-1, 1] as the reference code does (so success gives +1); the paper does not.
     pub clip_rewards: bool,
     /// Episode cap in training (reference code).
@@ -50,6 +53,7 @@ impl Default for TaskConfig {
             bbox_reward_scale: 1.0,
             failed_done_reward: -0.01,
             progress_reward: 0.0,
+            object_grid: ObjectGrid::Centre,
             clip_rewards: false,
             max_steps_train: 200,
             max_steps_eval: 300,
@@ -70,6 +74,7 @@ impl TaskConfig {
             bbox_reward_scale: env.bbox_reward_scale,
             failed_done_reward: env.failed_done_reward,
             progress_reward: env.progress_reward,
+            object_grid: env.object_grid,
             clip_rewards: env.clip_rewards,
             max_steps_train: env.train_episode_cap,
             max_steps_eval: env.eval_episode_cap,
@@ -91,15 +96,17 @@ pub fn target_area(dets: &[Detection], target: ObjectId, width: usize, height: u
 /// The 16x16 object context grid (Druon et al. 2020): for each box, at the cell of its centre
 /// `(x * 15 / w, y * 15 / h)`, the cosine similarity of the box's class and the target's word vectors,
 /// keeping the largest per cell; zero elsewhere. Indexed `[row][col]` = `[y][x]`, so it lies like the
-/// image (the reference stores `[x][y]`).
+/// image (the reference stores `[x][y]`). With [`ObjectGrid::Extent`] each box marks every cell from
+/// that of its first pixel to that of its last, by the same mapping.
 pub fn object_grid(
     dets: &[Detection],
     target: ObjectId,
     width: usize,
     height: usize,
+    mode: ObjectGrid,
     wv: &WordVectors,
 ) -> [[f32; GRID_SIDE]; GRID_SIDE] {
-    object_grid_by(dets, width, height, |class| wv.cosine(class, target))
+    object_grid_by(dets, width, height, mode, |class| wv.cosine(class, target))
 }
 
 /// [`object_grid`] with the similarity to the target given per class, so that an environment can
@@ -108,16 +115,29 @@ pub fn object_grid_by(
     dets: &[Detection],
     width: usize,
     height: usize,
+    mode: ObjectGrid,
     similarity: impl Fn(ObjectId) -> f32,
 ) -> [[f32; GRID_SIDE]; GRID_SIDE] {
+    let cell = |v: f32, size: usize| ((v * (GRID_SIDE - 1) as f32 / size as f32) as usize).min(GRID_SIDE - 1);
     let mut g = [[0f32; GRID_SIDE]; GRID_SIDE];
     for d in dets {
-        let (cx, cy) = d.centre();
-        let gx = ((cx * (GRID_SIDE - 1) as f32 / width as f32) as usize).min(GRID_SIDE - 1);
-        let gy = ((cy * (GRID_SIDE - 1) as f32 / height as f32) as usize).min(GRID_SIDE - 1);
+        let (xs, ys) = match mode {
+            ObjectGrid::Centre => {
+                let (cx, cy) = d.centre();
+                let (x, y) = (cell(cx, width), cell(cy, height));
+                (x..=x, y..=y)
+            }
+            ObjectGrid::Extent => {
+                let [x1, y1, x2, y2] = d.bbox.map(f32::from);
+                let last = |a: f32, b: f32| (b - 1.0).max(a);
+                (cell(x1, width)..=cell(last(x1, x2), width), cell(y1, height)..=cell(last(y1, y2), height))
+            }
+        };
         let sim = similarity(d.class);
-        if sim > g[gy][gx] {
-            g[gy][gx] = sim;
+        for row in &mut g[ys] {
+            for v in &mut row[xs.clone()] {
+                *v = v.max(sim);
+            }
         }
     }
     g
@@ -364,13 +384,47 @@ mod tests {
             det("Bowl", [195, 145, 205, 155], 2.0),
             det("Bowl", [398, 0, 400, 4], 9.0),
         ];
-        let g = object_grid(&dets, bowl, W, H, wv);
+        let g = object_grid(&dets, bowl, W, H, ObjectGrid::Centre, wv);
         assert!((g[7][7] - 1.0).abs() < 1e-5);
         // Top-right corner: centre (399, 2) -> x = 399*15/400 = 14, y = 0: row 0, column 14.
         assert!((g[0][14] - 1.0).abs() < 1e-5);
         let nonzero = g.iter().flatten().filter(|v| **v != 0.0).count();
         assert_eq!(nonzero, 2);
-        let only_mug = object_grid(&dets[..1], bowl, W, H, wv);
+        let only_mug = object_grid(&dets[..1], bowl, W, H, ObjectGrid::Centre, wv);
         assert!((only_mug[7][7] - wv.cosine(mug, bowl)).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_extent_grid_marks_every_cell_a_box_covers_keeping_the_max() {
+        let wv = WordVectors::global();
+        let bowl = object_id("Bowl").unwrap();
+        let mug = object_id("Mug").unwrap();
+        // The mug spans x 0..=199 -> columns 0..=7 (199 * 15 / 400 = 7.46), y 0..=99 -> rows 0..=4
+        // (99 * 15 / 300 = 4.95); the bowl spans x 180..=219 -> 6..=8 (180 * 15 / 400 = 6.75), y 60..=89
+        // -> rows 3..=4; a 1-pixel box at (399, 299) marks cell (14, 14) only (399 * 15 / 400 = 14.96).
+        let dets = [
+            det("Mug", [0, 0, 200, 100], 2.0),
+            det("Bowl", [180, 60, 220, 90], 2.0),
+            det("Bowl", [399, 299, 400, 300], 9.0),
+        ];
+        let g = object_grid(&dets, bowl, W, H, ObjectGrid::Extent, wv);
+        let m = wv.cosine(mug, bowl);
+        for (y, row) in g.iter().enumerate() {
+            for (x, &v) in row.iter().enumerate() {
+                let in_bowl = (6..=8).contains(&x) && (3..=4).contains(&y);
+                let in_mug = x <= 7 && y <= 4;
+                let want = if in_bowl || (x, y) == (14, 14) {
+                    1.0
+                } else if in_mug {
+                    m
+                } else {
+                    0.0
+                };
+                assert!((v - want).abs() < 1e-6, "cell row {y} column {x}: {v}, want {want}");
+            }
+        }
+        // The centre grid of the same boxes marks one cell per box.
+        let centre = object_grid(&dets, bowl, W, H, ObjectGrid::Centre, wv);
+        assert_eq!(centre.iter().flatten().filter(|v| **v != 0.0).count(), 3);
     }
 }

@@ -62,7 +62,9 @@ impl RmsProp {
     fn step_inner(&mut self, lr: f64, measure: bool) -> Vec<(String, f64, f64)> {
         let mut sizes = Vec::new();
         tch::no_grad(|| {
-            for (((name, p), s), update) in self.params.iter_mut().zip(&mut self.square_avg).zip(&mut self.scratch) {
+            for (((name, p), s), update) in
+                self.params.iter_mut().zip(&mut self.square_avg).zip(&mut self.scratch)
+            {
                 let g = p.grad();
                 if !g.defined() {
                     continue;
@@ -146,8 +148,10 @@ mod tests {
     fn the_in_place_step_is_the_plain_expression_bit_for_bit() {
         tch::manual_seed(3);
         let shapes: [&[i64]; 3] = [&[7, 5], &[5], &[1]];
-        let params: Vec<Tensor> =
-            shapes.iter().map(|s| Tensor::randn(*s, (Kind::Float, tch::Device::Cpu)).set_requires_grad(true)).collect();
+        let params: Vec<Tensor> = shapes
+            .iter()
+            .map(|s| Tensor::randn(*s, (Kind::Float, tch::Device::Cpu)).set_requires_grad(true))
+            .collect();
         let mut plain: Vec<Tensor> = params.iter().map(|p| p.detach().copy()).collect();
         let mut squares: Vec<Tensor> = params.iter().map(|p| p.zeros_like()).collect();
         let named = params.iter().enumerate().map(|(i, p)| (format!("p{i}"), p.shallow_clone())).collect();
