@@ -3,13 +3,14 @@
 # A consume-only learner on the quick preset (it receives and counts rollouts and publishes weights
 # versions, but does not train, so the CPU stays free) and one standalone actor that is killed with
 # SIGKILL and started again every CYCLE_S seconds, CYCLES times; the learner's RSS is read after every
-# cycle. Two arms in one run: omt's malloc setting (2 arenas, `omt_common::cli::limit_malloc_arenas`)
-# and glibc's default (MALLOC_ARENA_MAX = 8 per core). Prints a table; OUT/<arm>.txt has the samples.
+# cycle. Three arms in one run: omt's malloc settings (2 arenas, `omt_common::cli::limit_malloc_arenas`,
+# and malloc_trim every 10 s, `trim_malloc_periodically`), 2 arenas without the trim, and glibc's default
+# (MALLOC_ARENA_MAX = 8 per core) without it. Prints a table; OUT/<arm>.txt has the samples.
 #
 #   bash deploy/rss_restarts.sh [OUT]        (CYCLES=40 CYCLE_S=12 WARMUP=5; OUT defaults to runs/rss-restarts)
 #
 # Needs the release binaries (cargo build --release --bins) and the quick preset's four rooms in
-# data/rooms (the README's main job builds them). About 2 x CYCLES x CYCLE_S seconds.
+# data/rooms (the README's main job builds them). About 3 x CYCLES x CYCLE_S seconds.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bin=${BIN:-./target/release}
@@ -55,19 +56,22 @@ arm() {
   kill -TERM "$learner"; wait "$learner" || true
 }
 
-arm omt-2-arenas
-arm glibc-default MALLOC_ARENA_MAX="$glibc_default"
+arm omt-2-arenas-trim
+arm 2-arenas-no-trim OMT_MALLOC_TRIM_S=0
+arm glibc-default-no-trim MALLOC_ARENA_MAX="$glibc_default" OMT_MALLOC_TRIM_S=0
 
 echo
 echo "learner RSS over $CYCLES actor restarts (every $CYCLE_S s), after a warm-up of $WARMUP restarts:"
 echo
 echo "| malloc arenas | RSS after warm-up (MiB) | RSS at the end (MiB) | growth | per restart (MiB) |"
 echo "|---|---|---|---|---|"
-for name in omt-2-arenas glibc-default; do
+for name in omt-2-arenas-trim 2-arenas-no-trim glibc-default-no-trim; do
   awk -v name="$name" -v w="$WARMUP" -v n="$CYCLES" -v g="$glibc_default" '
     $1 == w { a = $2 } $1 == n { b = $2 }
     END {
-      label = (name == "glibc-default") ? g " (glibc default, 8 per core)" : "2 (omt)"
+      if (name == "omt-2-arenas-trim") label = "2, malloc_trim every 10 s (omt)"
+      else if (name == "2-arenas-no-trim") label = "2, no trim (OMT_MALLOC_TRIM_S=0)"
+      else label = g " (glibc default, 8 per core), no trim"
       printf "| %s | %.1f | %.1f | %+.1f %% | %.2f |\n", label, a / 1024, b / 1024, 100 * (b - a) / a, (b - a) / 1024 / (n - w)
     }' "$out/$name.txt"
 done

@@ -34,9 +34,59 @@ pub fn limit_malloc_arenas() {
     }
 }
 
+/// Seconds between two returns of free heap memory to the system ([`trim_malloc_periodically`]) unless
+/// `OMT_MALLOC_TRIM_S` says otherwise (0 = never).
+pub const MALLOC_TRIM_S: f64 = 10.0;
+
+/// Starts a thread that calls glibc's `malloc_trim(0)` every `OMT_MALLOC_TRIM_S` seconds (default
+/// [`MALLOC_TRIM_S`]; 0 turns it off): free pages anywhere in malloc's heaps go back to the system.
+/// Without it, memory a burst freed (a backlog of rollouts, an actor session's buffers) stays
+/// resident wherever it sits between live blocks, and the learner's RSS wandered by 20-40 MiB and
+/// stepped up at actor restarts in the hour's soak beside other work (docs/reliability.md). A trim
+/// takes a few milliseconds; the pages it returns are faulted in again only if they are used.
+pub fn trim_malloc_periodically() {
+    let (every, warning) = trim_interval(std::env::var("OMT_MALLOC_TRIM_S").ok().as_deref());
+    if let Some(w) = warning {
+        eprintln!("warning: {w}");
+    }
+    if every > 0.0 {
+        if let Err(e) = spawn_malloc_trim(every) {
+            eprintln!("warning: no malloc-trim thread ({e}); freed heap memory stays resident");
+        }
+    }
+}
+
+/// The trim interval `OMT_MALLOC_TRIM_S` gives (`None`: unset), and the warning a bad value earns.
+fn trim_interval(value: Option<&str>) -> (f64, Option<String>) {
+    match value.map(|v| (v, v.trim().parse::<f64>())) {
+        None => (MALLOC_TRIM_S, None),
+        Some((_, Ok(s))) if s.is_finite() && s >= 0.0 => (s, None),
+        Some((v, _)) => (
+            MALLOC_TRIM_S,
+            Some(format!(
+                "OMT_MALLOC_TRIM_S={v:?} is not a number of seconds (fix: 0 or more, 0 = off); using {MALLOC_TRIM_S}"
+            )),
+        ),
+    }
+}
+
+/// The `malloc-trim` thread: `malloc_trim(0)` every `every` seconds (glibc only; elsewhere nothing).
+fn spawn_malloc_trim(every: f64) -> std::io::Result<()> {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    std::thread::Builder::new().name("malloc-trim".into()).spawn(move || loop {
+        std::thread::sleep(std::time::Duration::from_secs_f64(every));
+        // SAFETY: malloc_trim only returns free memory to the system; glibc makes it thread-safe.
+        unsafe { libc::malloc_trim(0) };
+    })?;
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    let _ = every;
+    Ok(())
+}
+
 /// Runs a binary's `run` and maps its result to an exit code, printing `error: a: b: c` on failure.
 pub fn main(run: impl FnOnce() -> anyhow::Result<()>) -> ExitCode {
     limit_malloc_arenas();
+    trim_malloc_periodically();
     init_tracing();
     match run() {
         Ok(()) => ExitCode::SUCCESS,
@@ -85,4 +135,38 @@ pub fn stop_flag(rt: &tokio::runtime::Runtime) -> anyhow::Result<Arc<AtomicBool>
         flag.store(true, Ordering::SeqCst);
     });
     Ok(stop)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_trim_interval_reads_seconds_and_names_a_bad_value() {
+        assert_eq!(trim_interval(None), (MALLOC_TRIM_S, None));
+        assert_eq!(trim_interval(Some("0")), (0.0, None));
+        assert_eq!(trim_interval(Some(" 2.5 ")), (2.5, None));
+        for bad in ["-1", "ten", "inf", ""] {
+            let (every, warning) = trim_interval(Some(bad));
+            assert_eq!(every, MALLOC_TRIM_S, "{bad:?}");
+            assert!(warning.is_some_and(|w| w.contains("OMT_MALLOC_TRIM_S") && w.contains("fix")), "{bad:?}");
+        }
+    }
+
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    #[test]
+    fn the_trim_thread_runs_under_its_name() {
+        let threads = || -> Vec<String> {
+            std::fs::read_dir("/proc/self/task")
+                .map(|d| {
+                    d.flatten().filter_map(|t| std::fs::read_to_string(t.path().join("comm")).ok()).collect()
+                })
+                .unwrap_or_default()
+        };
+        let before = threads().iter().filter(|c| c.trim() == "malloc-trim").count();
+        spawn_malloc_trim(0.01).expect("a thread starts");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        let after = threads().iter().filter(|c| c.trim() == "malloc-trim").count();
+        assert_eq!(after, before + 1);
+    }
 }
