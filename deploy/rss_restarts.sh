@@ -63,7 +63,7 @@ arm glibc-default-no-trim MALLOC_ARENA_MAX="$glibc_default" OMT_MALLOC_TRIM_S=0
 echo
 echo "learner RSS over $CYCLES actor restarts (every $CYCLE_S s), after a warm-up of $WARMUP restarts:"
 echo
-echo "| malloc arenas | RSS after warm-up (MiB) | RSS at the end (MiB) | growth | per restart (MiB) |"
+echo "| malloc settings | RSS after warm-up (MiB) | RSS at the end (MiB) | growth | per restart (MiB) |"
 echo "|---|---|---|---|---|"
 for name in omt-2-arenas-trim 2-arenas-no-trim glibc-default-no-trim; do
   awk -v name="$name" -v w="$WARMUP" -v n="$CYCLES" -v g="$glibc_default" '
