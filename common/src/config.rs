@@ -737,16 +737,23 @@ impl Config {
                     // Shortest-path progress pays 0.1 per action: SR 15.8 -> 35.8 % and SPL 6.9 -> 18.2 % on the
                     // training rooms at this budget (docs/training.md "What makes it learn").
                     progress_reward: 0.1,
+                    // Boxes marked over their extent, so the grid shows how near each object is: with gamma
+                    // 0.9 and lr 1e-4, 3 seeds, the largest gain measured (docs/training.md "The object
+                    // grid").
+                    object_grid: ObjectGrid::Extent,
                     ..paper.env
                 },
-                // 700k frames: about 11 minutes at 1090 frames/s on 2 cores (at most 14 at 840). Against
+                // 700k frames: 24 minutes on the idle 2-core machine on 17 Dec (620 frames/s falling to 500 as
+                // the episodes grow; docs/training.md "The object grid"). Against
                 // 450k, 3 seeds: SPL 17.7 -> 22.4 % on the training rooms and 15.0 -> 17.1 % on val, SR
-                // 38.2 -> 42.7 % and 34.2 -> 33.8 % (docs/training.md "What makes it learn").
-                a3c: A3cConfig { total_frames: 700_000, ..paper.a3c },
+                // 38.2 -> 42.7 % and 34.2 -> 33.8 % (docs/training.md "What makes it learn"). gamma 0.9
+                // instead of the reference's 0.7: success from farther away (docs/training.md "The
+                // discount").
+                a3c: A3cConfig { gamma: 0.9, total_frames: 700_000, ..paper.a3c },
                 // The summed batch loss steps like 16 of the reference's updates at once; at the paper's
-                // 7e-4 the quick runs' policy entropy collapsed now and then, at 2e-4 they learn steadily
-                // (docs/training.md).
-                optim: OptimConfig { lr: 2e-4, ..paper.optim },
+                // 7e-4 the quick runs' policy entropy collapsed now and then; with gamma 0.9, 2e-4
+                // collapsed one seed in three and 1e-4 none (docs/training.md).
+                optim: OptimConfig { lr: 1e-4, ..paper.optim },
                 learner: LearnerConfig { checkpoint_every_updates: 200, ..paper.learner },
                 actor: ActorConfig { envs: 4, ..paper.actor },
                 ..paper
@@ -756,12 +763,8 @@ impl Config {
                 Config {
                     preset,
                     env: EnvConfig { rooms: Vec::new(), ..quick.env },
-                    // About 90 minutes at the quick preset's 700-900 frames/s on 2 cores. gamma 0.9 with lr
-                    // 1e-4: on the quick rooms and budget, 3 seeds, val SR 47.8 % against gamma 0.7's 33.8 %
-                    // (SPL 14.7 against 17.1 %), no collapse (at 2e-4 one seed in three collapsed); the
-                    // medium target is an unseen-room SR of 50 % (docs/training.md "The discount").
-                    a3c: A3cConfig { gamma: 0.9, total_frames: 4_000_000, ..quick.a3c },
-                    optim: OptimConfig { lr: 1e-4, ..quick.optim },
+                    // About 90 minutes at the quick preset's 700-900 frames/s on 2 cores.
+                    a3c: A3cConfig { total_frames: 4_000_000, ..quick.a3c },
                     learner: LearnerConfig { checkpoint_every_updates: 1000, ..quick.learner },
                     ..quick
                 }
@@ -1227,6 +1230,11 @@ mod tests {
         let config = Config::load(&repo_file("config/quick.toml")).unwrap();
         assert_eq!(config, Config::preset(Preset::Quick));
         assert_eq!(config.room_numbers(), vec![1, 201, 301, 401]);
+        assert_eq!(
+            (config.a3c.gamma, config.optim.lr, config.env.object_grid),
+            (0.9, 1e-4, ObjectGrid::Extent),
+            "the settings measured best (docs/training.md, \"The object grid\")"
+        );
     }
 
     #[test]
@@ -1235,11 +1243,11 @@ mod tests {
         assert_eq!(config, Config::preset(Preset::Medium));
         assert_eq!(config.room_numbers().len(), 80, "all training rooms");
         let quick = Config::preset(Preset::Quick);
-        assert_eq!((&config.model, &config.env.progress_reward), (&quick.model, &quick.env.progress_reward));
+        assert_eq!((&config.model, &config.optim), (&quick.model, &quick.optim));
         assert_eq!(
-            (config.a3c.gamma, config.optim.lr),
-            (0.9, 1e-4),
-            "the longer horizon with the smaller step (docs/training.md, \"The discount\")"
+            (config.a3c.gamma, config.env.progress_reward, config.env.object_grid),
+            (quick.a3c.gamma, quick.env.progress_reward, quick.env.object_grid),
+            "the quick preset's learning settings"
         );
         config.validate(Path::new("<medium>")).unwrap();
     }

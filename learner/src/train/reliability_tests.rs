@@ -439,7 +439,8 @@ fn a_resume_with_a_changed_config_is_refused_unless_allowed() {
     let e = format!("{e:#}");
     assert!(e.contains("optim.lr") && e.contains("--allow-config-change"), "{e}");
     let run = dir.path().join("run");
-    assert!(std::fs::read_to_string(run.join("config.toml")).unwrap().contains("lr = 0.0002"));
+    let kept = format!("lr = {}", Config::preset(Preset::Quick).optim.lr);
+    assert!(std::fs::read_to_string(run.join("config.toml")).unwrap().contains(&kept), "{kept}");
     // The same config resumes; a changed one does when asked for, and becomes the run's config.
     let same = TrainArgs { resume: true, ..serial_args(dir.path(), |_| {}) };
     Learner::start_serial(&same, Arc::new(AtomicBool::new(false))).unwrap().0.finish().unwrap();
