@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Table I at the medium budget (issue 11): Random, Baseline and OMT-4 trained on the 80 training rooms
-# with the `medium` preset (the quick preset's settings: gamma 0.9, lr 1e-4, the box-extent object grid; 4M frames, resumable
+# with the `medium` preset (the quick preset's settings: gamma 0.9, lr 1e-4, the box-extent object grid; 3M frames, resumable
 # on 2 cores), evaluated on the unseen eval rooms (22-26 of each type), written to docs/results/medium/.
 # Resumable: run it again after a stop and it continues the unfinished training run from its newest
 # checkpoint (the tables harness skips finished runs and evaluations); room builds are incremental.

@@ -763,8 +763,9 @@ impl Config {
                 Config {
                     preset,
                     env: EnvConfig { rooms: Vec::new(), ..quick.env },
-                    // About 90 minutes at the quick preset's 700-900 frames/s on 2 cores.
-                    a3c: A3cConfig { total_frames: 4_000_000, ..quick.a3c },
+                    // Issue 11's 90 minutes per method on 2 cores: OMT-4 ran at 500-620 frames/s on the idle
+                    // machine on 17 Dec (the quick preset), so 3M frames (4M before: 2 hours at that speed).
+                    a3c: A3cConfig { total_frames: 3_000_000, ..quick.a3c },
                     learner: LearnerConfig { checkpoint_every_updates: 1000, ..quick.learner },
                     ..quick
                 }
