@@ -62,7 +62,7 @@ fn learner_and_one_actor_train_checkpoint_and_resume() {
         format!(
             "preset = \"quick\"\n[model]\nkind = \"omt\"\nmemory = 4\n[run]\nid = \"{RUN}\"\ndir = {:?}\n\
              [env]\ndataset_dir = {:?}\nrooms = [\"FloorPlan401\"]\n\
-             [learner]\ncheckpoint_every_updates = 5\npublish_interval_ms = 100\n[actor]\nenvs = 2\n\
+             [learner]\ncheckpoint_every_updates = 5\npublish_interval_ms = 100\n[actor]\nenvs = 2\nnice = 19\n\
              [zenoh]\nconnect_timeout_ms = 2000\n",
             tmp.path().join("runs").display().to_string(),
             rooms.display().to_string()
@@ -95,7 +95,7 @@ fn learner_and_one_actor_train_checkpoint_and_resume() {
         let seen = lines(&updates).iter().any(|l| l["actor_version_max"].as_u64().unwrap_or(0) >= 1);
         (seen && !checkpoints(&run_dir).is_empty()).then_some(())
     });
-    // The actor lowered its own priority to actor.nice (default 19): field 19 of /proc/PID/stat.
+    // The actor lowered its own priority to actor.nice (19 here): field 19 of /proc/PID/stat.
     let stat = std::fs::read_to_string(format!("/proc/{}/stat", kids.get("actor").id())).unwrap();
     let nice: i32 = stat.rsplit_once(')').unwrap().1.split_whitespace().nth(16).unwrap().parse().unwrap();
     assert_eq!(nice, 19, "actor niceness from {stat}");

@@ -755,7 +755,11 @@ impl Config {
                 // collapsed one seed in three and 1e-4 none (docs/training.md).
                 optim: OptimConfig { lr: 1e-4, ..paper.optim },
                 learner: LearnerConfig { checkpoint_every_updates: 200, ..paper.learner },
-                actor: ActorConfig { envs: 4, ..paper.actor },
+                // Actors at the learner's priority (the paper preset's nice 19 yields the CPU to the learner):
+                // while the episodes are short the learner's updates are small and it is the actors that
+                // are short of CPU; the medium Baseline ran at 250-430 frames/s with nice 19 and at 540-720
+                // once its actors were reniced to 0 (17 Dec), and every quick ablation ran at 0.
+                actor: ActorConfig { envs: 4, nice: 0, ..paper.actor },
                 ..paper
             },
             Preset::Medium => {
@@ -1232,8 +1236,8 @@ mod tests {
         assert_eq!(config, Config::preset(Preset::Quick));
         assert_eq!(config.room_numbers(), vec![1, 201, 301, 401]);
         assert_eq!(
-            (config.a3c.gamma, config.optim.lr, config.env.object_grid),
-            (0.9, 1e-4, ObjectGrid::Extent),
+            (config.a3c.gamma, config.optim.lr, config.env.object_grid, config.actor.nice),
+            (0.9, 1e-4, ObjectGrid::Extent, 0),
             "the settings measured best (docs/training.md, \"The object grid\")"
         );
     }
