@@ -172,26 +172,25 @@ pub fn taken_log_probs(logits: &Tensor, actions: &Tensor) -> Tensor {
     logits.log_softmax(-1, Kind::Float).gather(-1, &actions.unsqueeze(-1), false).squeeze_dim(-1)
 }
 
-/// Scales the gradients of `params` so that their global L2 norm is at most `max_norm`; returns the norm
-/// before clipping (a metric). Parameters without a gradient are skipped.
-pub fn clip_grad_norm(params: &[Tensor], max_norm: f64) -> f64 {
+/// The global L2 norm of the gradients of `params` (parameters without one are skipped; 0 if none has
+/// one): one pass over each gradient, without a temporary of its size.
+pub fn global_grad_norm(params: &[Tensor]) -> f64 {
     tch::no_grad(|| {
-        let grads: Vec<Tensor> = params.iter().map(|p| p.grad()).filter(|g| g.defined()).collect();
-        if grads.is_empty() {
+        let norms: Vec<Tensor> =
+            params.iter().map(|p| p.grad()).filter(|g| g.defined()).map(|g| g.norm()).collect();
+        if norms.is_empty() {
             return 0.0;
         }
-        // Each gradient's norm is one pass without a temporary of its size (`square().sum()` makes one).
-        let norms: Vec<Tensor> = grads.iter().map(|g| g.norm()).collect();
-        let norm = Tensor::stack(&norms, 0).norm().double_value(&[]);
-        let scale = max_norm / (norm + 1e-6);
-        if scale < 1.0 {
-            for g in &grads {
-                let mut g = g.shallow_clone();
-                let _ = g.g_mul_scalar_(scale);
-            }
-        }
-        norm
+        Tensor::stack(&norms, 0).norm().double_value(&[])
     })
+}
+
+/// The factor that scales gradients of global norm `norm` to at most `max_norm` (PyTorch's
+/// `clip_grad_norm_`), or `None` when they are within it; a NaN norm gives `None` (the update's guard
+/// refuses it first).
+pub fn clip_scale(norm: f64, max_norm: f64) -> Option<f64> {
+    let scale = max_norm / (norm + 1e-6);
+    (scale < 1.0).then_some(scale)
 }
 
 #[cfg(test)]
@@ -336,14 +335,16 @@ mod tests {
     #[test]
     fn gradient_norm_is_clipped_to_the_limit() {
         let p = Tensor::from_slice(&[3.0f32, 4.0]).set_requires_grad(true);
+        let q = Tensor::from_slice(&[1.0f32]).set_requires_grad(true);
         (&p * Tensor::from_slice(&[3.0f32, 4.0])).sum(Kind::Float).backward();
-        // grad = (3, 4), norm 5; clip to 1 -> (0.6, 0.8).
-        let norm = clip_grad_norm(std::slice::from_ref(&p), 1.0);
+        // grad = (3, 4) and none for q: norm 5; clip to 1 -> factor 0.2 (1 / (5 + 1e-6)).
+        let norm = global_grad_norm(&[p.shallow_clone(), q]);
         assert!((norm - 5.0).abs() < 1e-6);
-        close(&p.grad(), &[0.6, 0.8]);
-        // Under the limit nothing changes.
-        assert!((clip_grad_norm(std::slice::from_ref(&p), 40.0) - 1.0).abs() < 1e-5);
-        close(&p.grad(), &[0.6, 0.8]);
+        assert!((clip_scale(norm, 1.0).unwrap() - 0.2).abs() < 1e-6);
+        // Under the limit nothing changes; a NaN norm clips nothing (the guard refuses it).
+        assert_eq!(clip_scale(norm, 40.0), None);
+        assert_eq!(clip_scale(f64::NAN, 40.0), None);
+        assert_eq!(global_grad_norm(&[Tensor::from_slice(&[1.0f32])]), 0.0);
     }
 
     #[test]

@@ -10,7 +10,7 @@
 //! A guard stands before every optimizer step: when the loss or the global gradient norm is not finite,
 //! the step is not taken and [`update`] returns [`UpdateError::NonFinite`]. Without it one bad batch
 //! (input that passed the wire's checks, or a run that diverges) writes NaN into every weight and into
-//! RMSprop's square averages for good: `clip_grad_norm` with a NaN norm clips nothing.
+//! RMSprop's square averages for good: a NaN norm clips nothing.
 
 use std::collections::BTreeMap;
 
@@ -20,8 +20,8 @@ use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
 use crate::train::a3c::{
-    actor_critic_loss, clip_grad_norm, n_step_returns, taken_log_probs, vtrace, LossCoefs, Surrogate,
-    Trajectory,
+    actor_critic_loss, clip_scale, global_grad_norm, n_step_returns, taken_log_probs, vtrace, LossCoefs,
+    Surrogate, Trajectory,
 };
 use crate::train::batcher::Batch;
 use crate::train::rmsprop::RmsProp;
@@ -268,7 +268,7 @@ pub fn update(
             }
             pass.backward(g, &out, &targets[i], epoch, &mut epoch_sums);
         }
-        let grad_norm = clip_grad_norm(&opt.params(), a3c.grad_clip);
+        let grad_norm = global_grad_norm(&opt.params());
         for (what, value) in [("loss", epoch_sums.loss), ("gradient norm", grad_norm)] {
             if !value.is_finite() {
                 opt.zero_grad();
@@ -281,7 +281,8 @@ pub fn update(
         } else {
             last = epoch_sums;
         }
-        let sizes = opt.step_measured(lr);
+        // The clip is applied inside the step (one pass over each parameter: `RmsProp`).
+        let sizes = opt.step_measured(lr, clip_scale(grad_norm, a3c.grad_clip));
         add_ratios(&mut ratios, &sizes);
         model.weights_changed();
     }
