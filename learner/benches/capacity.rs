@@ -11,8 +11,6 @@
 //! Run: `cargo bench -p omt-learner --bench capacity` (one CPU thread and libtorch's default, or CUDA
 //! when present).
 
-use std::time::Instant;
-
 mod shared;
 
 use omt_common::config::A3cConfig;
@@ -21,7 +19,7 @@ use omt_common::wire::Rollout;
 use omt_learner::train::batcher::build;
 use omt_learner::train::rmsprop::RmsProp;
 use omt_learner::train::update::{trainable, update};
-use shared::{median, rollout, thread_cpu_ns, F};
+use shared::{interleaved, rollout, F};
 use tch::{Device, Tensor};
 
 /// `max |b - a| / max |a|`.
@@ -73,28 +71,15 @@ fn main() {
         for (batch, (mix, steps_of), skip) in rows {
             let rollouts: Vec<Rollout> = (0..batch).map(|i| rollout(context, i, steps_of(i))).collect();
             let frames: usize = rollouts.iter().map(|r| r.steps.len()).sum();
-            let reps = 5;
-            let (mut times, mut cpu) = ([Vec::new(), Vec::new()], [Vec::new(), Vec::new()]);
-            for rep in 0..=reps {
-                for (i, (model, opt)) in models.iter_mut().zip(&mut opts).enumerate() {
-                    let (start, on_cpu) = (Instant::now(), thread_cpu_ns());
-                    let mut g = build(&rollouts, context, F, None, 0.7, true, device).expect("batch");
-                    if !skip {
-                        g.input.lengths = None;
-                    }
-                    update(model, opt, &[g], &a3c, 7e-4).expect("update");
-                    if rep > 0 {
-                        times[i].push(start.elapsed().as_secs_f64());
-                        if let (Some(a), Some(b)) = (on_cpu, thread_cpu_ns()) {
-                            cpu[i].push((b - a) as f64);
-                        }
-                    }
+            let [(f, f_cpu), (b, b_cpu)] = interleaved(5, |arm| {
+                let mut g = build(&rollouts, context, F, None, 0.7, true, device).expect("batch");
+                if !skip {
+                    g.input.lengths = None;
                 }
-            }
-            let [f, b] = times.map(median);
-            let on_cpu = if threads == 1 && !cpu[0].is_empty() {
-                let [f, b] = cpu.map(median);
-                format!("{:.2}", f / b)
+                update(&mut models[arm], &mut opts[arm], &[g], &a3c, 7e-4).expect("update");
+            });
+            let on_cpu = if threads == 1 && f_cpu.is_finite() {
+                format!("{:.2}", f_cpu / b_cpu)
             } else {
                 String::new()
             };

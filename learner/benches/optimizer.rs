@@ -8,8 +8,6 @@
 //!
 //! Run: `cargo bench -p omt-learner --bench optimizer`.
 
-use std::time::Instant;
-
 mod shared;
 
 use omt_common::config::A3cConfig;
@@ -18,26 +16,8 @@ use omt_learner::train::a3c::{clip_scale, global_grad_norm};
 use omt_learner::train::batcher::build;
 use omt_learner::train::rmsprop::RmsProp;
 use omt_learner::train::update::{trainable, update};
-use shared::{median, rollout, thread_cpu_ns, F};
+use shared::{interleaved, rollout, F};
 use tch::{Device, Kind};
-
-/// Wall and CPU seconds of `f`, `reps` times for each arm in turn (after one untimed round).
-fn interleaved(reps: usize, mut f: impl FnMut(usize)) -> [(f64, f64); 2] {
-    let mut times = [(Vec::new(), Vec::new()), (Vec::new(), Vec::new())];
-    for rep in 0..=reps {
-        for (arm, (wall, cpu)) in times.iter_mut().enumerate() {
-            let (start, on_cpu) = (Instant::now(), thread_cpu_ns());
-            f(arm);
-            if rep > 0 {
-                wall.push(start.elapsed().as_secs_f64());
-                if let (Some(a), Some(b)) = (on_cpu, thread_cpu_ns()) {
-                    cpu.push((b - a) as f64 * 1e-9);
-                }
-            }
-        }
-    }
-    times.map(|(wall, cpu)| (median(wall), if cpu.is_empty() { f64::NAN } else { median(cpu) }))
-}
 
 fn main() {
     tch::set_num_threads(1);

@@ -1,6 +1,8 @@
 //! What the learner's benches share: synthetic rollouts with full memory prefixes, the thread's CPU
-//! clock and medians.
+//! clock, medians and the interleaving of two arms.
 #![allow(dead_code)]
+
+use std::time::Instant;
 
 use omt_common::dims::{GRID_CELLS, WORD_DIM};
 use omt_common::wire::{Floats, Rollout, Steps, StoredPrecision, Target};
@@ -49,4 +51,23 @@ pub fn thread_cpu_ns() -> Option<u64> {
 pub fn median(mut times: Vec<f64>) -> f64 {
     times.sort_by(f64::total_cmp);
     times[times.len() / 2]
+}
+
+/// Median wall and CPU seconds of `f(arm)` for two arms, `reps` times each in turn (after one untimed
+/// round), so that both are measured under one load; the CPU figure is NaN where the clock does not read.
+pub fn interleaved(reps: usize, mut f: impl FnMut(usize)) -> [(f64, f64); 2] {
+    let mut times = [(Vec::new(), Vec::new()), (Vec::new(), Vec::new())];
+    for rep in 0..=reps {
+        for (arm, (wall, cpu)) in times.iter_mut().enumerate() {
+            let (start, on_cpu) = (Instant::now(), thread_cpu_ns());
+            f(arm);
+            if rep > 0 {
+                wall.push(start.elapsed().as_secs_f64());
+                if let (Some(a), Some(b)) = (on_cpu, thread_cpu_ns()) {
+                    cpu.push((b - a) as f64 * 1e-9);
+                }
+            }
+        }
+    }
+    times.map(|(wall, cpu)| (median(wall), if cpu.is_empty() { f64::NAN } else { median(cpu) }))
 }

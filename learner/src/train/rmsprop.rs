@@ -13,7 +13,8 @@
 //! weights are within one unit in the last place of them (unit tests), because libtorch's square root
 //! goes through MKL's vector math, which is not correctly rounded (1 ulp off in about a fifth of the
 //! elements). Elsewhere (CUDA, or a tensor that is not a contiguous f32 one) the step runs the same
-//! operations as libtorch calls, in place through one scratch buffer per parameter.
+//! operations as libtorch calls, in place through one scratch buffer per parameter (made on its first
+//! such step, so the fused path holds no second copy of the model).
 
 use tch::Tensor;
 
@@ -21,8 +22,9 @@ use tch::Tensor;
 pub struct RmsProp {
     params: Vec<(String, Tensor)>,
     square_avg: Vec<Tensor>,
-    /// One buffer per parameter for the step's intermediate values (never checkpointed).
-    scratch: Vec<Tensor>,
+    /// One buffer per parameter for the libtorch step's intermediate values, made on the parameter's first
+    /// such step (never checkpointed; the fused pass needs none).
+    scratch: Vec<Option<Tensor>>,
     alpha: f64,
     eps: f64,
     /// Whether CPU tensors take the fused pass (default); off, every tensor steps through libtorch calls.
@@ -39,7 +41,7 @@ impl RmsProp {
     pub fn new(mut params: Vec<(String, Tensor)>, alpha: f64, eps: f64) -> RmsProp {
         params.sort_by(|a, b| a.0.cmp(&b.0));
         let square_avg = params.iter().map(|(_, p)| p.zeros_like().detach()).collect();
-        let scratch = params.iter().map(|(_, p)| p.zeros_like().detach()).collect();
+        let scratch = params.iter().map(|_| None).collect();
         RmsProp { params, square_avg, scratch, alpha, eps, fused: true }
     }
 
@@ -107,7 +109,10 @@ impl RmsProp {
                             measure,
                         )
                     },
-                    None => tensor_step(p, &g, s, scratch, &k, measure),
+                    None => {
+                        let scratch = scratch.get_or_insert_with(|| p.zeros_like().detach());
+                        tensor_step(p, &g, s, scratch, &k, measure)
+                    }
                 };
                 if measure {
                     sizes.push((name.clone(), measured.0, measured.1));
@@ -168,30 +173,21 @@ fn fusable(p: &Tensor, g: &Tensor, s: &Tensor) -> Option<usize> {
     (ok(p) && ok(g) && ok(s) && g.numel() == n && s.numel() == n).then_some(n)
 }
 
-/// One parameter's step in one pass: `g' = g c` (when clipping), `s = alpha s + (1 - alpha) g'^2`,
-/// `p -= lr g' / (sqrt(s) + eps)`, each operation rounded once (no fused
-/// multiply-add: Rust does not contract; the square root correctly rounded). Returns `(|update|^2, |p before|^2)` when `measure`.
+/// One parameter's step in one pass: `g' = g c` (c = 1 when it does not clip: exact, so the same as
+/// no product), `s = alpha s + (1 - alpha) g'^2`, `p -= lr g' / (sqrt(s) + eps)`, each operation
+/// rounded once (no fused multiply-add: Rust does not contract; the square root correctly rounded).
+/// Returns `(|update|^2, |p before|^2)` when `measure`.
 fn fused_step(p: &mut [f32], g: &[f32], s: &mut [f32], k: &Coefs, measure: bool) -> (f64, f64) {
     const CHUNK: usize = 512;
+    let c = k.scale.unwrap_or(1.0);
     let mut update = [0f32; CHUNK];
     let (mut u2, mut w2) = (0.0f64, 0.0f64);
     for ((p, g), s) in p.chunks_mut(CHUNK).zip(g.chunks(CHUNK)).zip(s.chunks_mut(CHUNK)) {
         let update = &mut update[..p.len()];
-        // Two loops over the clip so that neither has a branch inside (both vectorise).
-        match k.scale {
-            Some(c) => {
-                for ((u, &g), s) in update.iter_mut().zip(g).zip(s.iter_mut()) {
-                    let g = g * c;
-                    *s = *s * k.keep + g * g * k.new;
-                    *u = g / (s.sqrt() + k.eps) * k.lr;
-                }
-            }
-            None => {
-                for ((u, &g), s) in update.iter_mut().zip(g).zip(s.iter_mut()) {
-                    *s = *s * k.keep + g * g * k.new;
-                    *u = g / (s.sqrt() + k.eps) * k.lr;
-                }
-            }
+        for ((u, &g), s) in update.iter_mut().zip(g).zip(s.iter_mut()) {
+            let g = g * c;
+            *s = *s * k.keep + g * g * k.new;
+            *u = g / (s.sqrt() + k.eps) * k.lr;
         }
         if measure {
             u2 += sum_of_squares(update);
