@@ -6,7 +6,8 @@ validation rooms (never the eval rooms), and print / write a table of SR and SPL
 
 The arms file is JSON: {"base": "config/quick.toml", "eval_scenes": ["val"], "episodes": 20,
 "common": {"actor": {"nice": 0}}, "arms": {"name": {"model": {"init": "kaiming"}, "a3c": {...}}, ...}};
-each arm is the base config plus the common overrides plus its own (TOML sections and keys of config/default.toml). Every run's resolved config is saved in
+each arm is the base config plus the common overrides plus its own (TOML sections and keys of config/default.toml);
+an arm's "local_actors": N (not a config key) trains it with N local actor processes instead of --local-actors. Every run's resolved config is saved in
 its run folder (config.toml) and the arm's overrides in <out>/<arm>__s<seed>/arm.json. Resumable: a
 run with an evaluation summary is skipped; a run folder with checkpoints but no summary is resumed.
 Progress is printed as each run starts and ends; the training itself logs every 5 s.
@@ -98,7 +99,8 @@ def one(arm, overrides, seed, spec, out, actors):
     cfg = os.path.join(folder, "config.toml")
     write_config(cfg, spec["base"], overrides, seed)
     with open(os.path.join(folder, "arm.json"), "w") as f:
-        json.dump({"arm": arm, "seed": seed, "base": spec["base"], "overrides": overrides}, f, indent=1)
+        json.dump({"arm": arm, "seed": seed, "base": spec["base"], "overrides": overrides, "local_actors": actors},
+                  f, indent=1)
     log = os.path.join(folder, "log.txt")
     started = time.time()
     if not finished(run_dir):
@@ -212,9 +214,13 @@ def main():
                 if only and arm not in only:
                     continue
                 merged = {k: dict(v) for k, v in spec.get("common", {}).items()}
+                actors = a.local_actors
                 for section, values in overrides.items():
-                    merged.setdefault(section, {}).update(values)
-                one(arm, merged, seed, spec, a.out, a.local_actors)
+                    if section == "local_actors":
+                        actors = int(values)
+                    else:
+                        merged.setdefault(section, {}).update(values)
+                one(arm, merged, seed, spec, a.out, actors)
     rows, text = table(spec, a.out, seeds)
     print(text)
     os.makedirs(a.out, exist_ok=True)

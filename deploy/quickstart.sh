@@ -15,8 +15,8 @@ quick_rooms=FloorPlan1,FloorPlan201,FloorPlan301,FloorPlan401
 # Incremental: rooms already built with the same settings are skipped.
 "$bin/omt-sim" build --scenes "$quick_rooms" --out data/rooms
 "$bin/omt-sim" build --scenes eval --out data/rooms
-# config/quick.toml: preset quick (OMT with memory 4, the four rooms above, S_bbox x5, progress reward 0.1, 700k frames).
-summary=$("$bin/omt-learner" train --config config/quick.toml --local-actors 2 "$@")
+# config/quick.toml: preset quick (OMT with memory 4, the four rooms above, S_bbox x5, progress reward 0.1, 550k frames) with one actor of 8 environments.
+summary=$("$bin/omt-learner" train --config config/quick.toml --local-actors 1 "$@")
 run_dir=$(printf '%s' "$summary" | .venv/bin/python -c 'import json, sys; print(json.load(sys.stdin)["run_dir"])')
 echo "trained: $run_dir"
 episodes=${OMT_EVAL_EPISODES:-20}

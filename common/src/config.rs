@@ -743,13 +743,11 @@ impl Config {
                     object_grid: ObjectGrid::Extent,
                     ..paper.env
                 },
-                // 700k frames: 24 minutes on the idle 2-core machine on 17 Dec (620 frames/s falling to 500 as
-                // the episodes grow; docs/training.md "The object grid"). Against
-                // 450k, 3 seeds: SPL 17.7 -> 22.4 % on the training rooms and 15.0 -> 17.1 % on val, SR
-                // 38.2 -> 42.7 % and 34.2 -> 33.8 % (docs/training.md "What makes it learn"). gamma 0.9
-                // instead of the reference's 0.7: success from farther away (docs/training.md "The
-                // discount").
-                a3c: A3cConfig { gamma: 0.9, total_frames: 700_000, ..paper.a3c },
+                // 550k frames: 9-12 minutes with one actor of 8 environments on the idle 2-core machine
+                // (3 seeds, 17 Dec), within issue 11's 15; 700k took 24 minutes with two actors of 4
+                // (docs/training.md "The budget on this machine"). gamma 0.9 instead of the reference's
+                // 0.7: success from farther away (docs/training.md "The discount").
+                a3c: A3cConfig { gamma: 0.9, total_frames: 550_000, ..paper.a3c },
                 // The summed batch loss steps like 16 of the reference's updates at once; at the paper's
                 // 7e-4 the quick runs' policy entropy collapsed now and then; with gamma 0.9, 2e-4
                 // collapsed one seed in three and 1e-4 none (docs/training.md).
@@ -758,8 +756,11 @@ impl Config {
                 // Actors at the learner's priority (the paper preset's nice 19 yields the CPU to the learner):
                 // while the episodes are short the learner's updates are small and it is the actors that
                 // are short of CPU; the medium Baseline ran at 250-430 frames/s with nice 19 and at 540-720
-                // once its actors were reniced to 0 (17 Dec), and every quick ablation ran at 0.
-                actor: ActorConfig { envs: 4, nice: 0, ..paper.actor },
+                // once its actors were reniced to 0 (17 Dec), and every quick ablation ran at 0. 8
+                // environments for the one actor `deploy/quickstart.sh` starts (`--local-actors 1`): the
+                // learner and the actor each get a core of two (docs/training.md "The budget on this
+                // machine").
+                actor: ActorConfig { envs: 8, nice: 0, ..paper.actor },
                 ..paper
             },
             Preset::Medium => {
@@ -771,6 +772,8 @@ impl Config {
                     // machine on 17 Dec (the quick preset), so 3M frames (4M before: 2 hours at that speed).
                     a3c: A3cConfig { total_frames: 3_000_000, ..quick.a3c },
                     learner: LearnerConfig { checkpoint_every_updates: 1000, ..quick.learner },
+                    // Two actors of 4 environments (`deploy/medium_table.sh`), as the medium Table I ran.
+                    actor: ActorConfig { envs: 4, ..quick.actor },
                     ..quick
                 }
             }
