@@ -109,6 +109,11 @@ def one(arm, overrides, seed, spec, out, actors):
         print(f"[{time.strftime('%H:%M:%S')}] train {arm} seed {seed} {' '.join(resume)}", flush=True)
         run([os.path.join(BIN, "omt-learner"), "train", "--config", cfg, "--run-dir", run_dir,
              "--local-actors", str(actors), "--listen", "tcp/127.0.0.1:0", *resume], log)
+        if not finished(run_dir):
+            # A signal ends `train` cleanly (exit 0) with a checkpoint: evaluating now would record the
+            # partial run as the arm's result and the next call would skip it.
+            raise SystemExit(f"{arm} seed {seed} stopped before its budget (a signal?); run the same command "
+                             f"again to resume it from {run_dir}")
     for scenes, d in evals:
         oracle_dir = d.replace("eval-", "oracle-")
         if not os.path.exists(os.path.join(oracle_dir, "summary.json")):
