@@ -28,21 +28,25 @@ fn tables_train_evaluate_and_resume() {
     let config_path = tmp.path().join("base.toml");
     std::fs::write(&config_path, config.to_toml()).unwrap();
     let out = tmp.path().join("tables");
-    let run = || {
+    let invoke = |config: &Path, episodes: &str| {
         let mut tables = Command::new(omt_tests::bin("omt-learner"));
         tables
-            .args(["tables", "--methods", "random,omt-4", "--frames", "150", "--episodes", "3"])
+            .args(["tables", "--methods", "random,omt-4", "--frames", "150", "--episodes", episodes])
             .args(["--scenes", "FloorPlan22", "--local-actors", "1", "--eval-workers", "1"])
             .arg("--config")
-            .arg(&config_path)
+            .arg(config)
             .arg("--out")
             .arg(&out)
             .env("RUST_LOG", "warn");
         // Two short trainings and three evaluations, on a loaded 2-core machine.
-        let o = omt_tests::process::output_within(&mut tables, 1200, "omt-learner tables");
+        omt_tests::process::output_within(&mut tables, 1200, "omt-learner tables")
+    };
+    let run_with = |config: &Path| {
+        let o = invoke(config, "3");
         assert!(o.status.success(), "omt-learner tables failed:\n{}", String::from_utf8_lossy(&o.stderr));
         String::from_utf8(o.stdout).unwrap()
     };
+    let run = || run_with(&config_path);
     let first = run();
     let summary = out.join("runs/omt-4__s0/summary.json");
     let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
@@ -77,4 +81,27 @@ fn tables_train_evaluate_and_resume() {
     assert_eq!(modified(&summary), trained, "a finished run was trained again");
     assert_eq!(modified(&out.join("evals/omt-4__s0/summary.json")), evaluated, "an evaluation was repeated");
     assert_eq!(modified(&out.join("evals/oracle/summary.json")), oracle_at, "the oracle was solved again");
+
+    // A config whose only change is one omt does not read (the Baseline's history) reuses everything.
+    let unread = tmp.path().join("unread.toml");
+    let mut c = config.clone();
+    c.model.baseline_history = 2;
+    std::fs::write(&unread, c.to_toml()).unwrap();
+    // The tables (all but the first line, which names the config file) are the same.
+    let tables = |md: &str| md.split_once('\n').map(|(_, t)| t.to_owned());
+    assert_eq!(tables(&run_with(&unread)), tables(&first), "a change omt does not read changed its table");
+    assert_eq!(modified(&summary), trained, "a change omt does not read trained it again");
+    // A change omt reads, or another episode count, is refused: the table would mix two settings.
+    let read = tmp.path().join("read.toml");
+    c.model.dropout = 0.3;
+    std::fs::write(&read, c.to_toml()).unwrap();
+    for (config, episodes, want) in [
+        (read.as_path(), "3", "model.dropout:"),
+        (config_path.as_path(), "4", "3 episodes per (room, target), not --eval-seed 0 and --episodes 4"),
+    ] {
+        let o = invoke(config, episodes);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(want) && err.contains("another --out"), "{err}");
+    }
+    assert_eq!(modified(&summary), trained, "a refused invocation touched the run");
 }

@@ -24,14 +24,21 @@ pub fn uniform(shape: &[i64], seed: u64) -> Tensor {
 }
 
 /// Redraws every variable of `model` that is not constant at creation (LayerNorm's ones, zeroed
-/// biases and sp's graph constants keep their values) from U(+-1 / sqrt(fan_in)) of a stream of
+/// biases and sp's graph constants keep their values; so does a one-element variable at 0) from U(+-1 / sqrt(fan_in)) of a stream of
 /// `seed`, in name order: the model's weights then depend on `seed` alone.
 pub fn deterministic_weights(model: &Model, seed: u64) {
     let mut vars: Vec<(String, Tensor)> = model.var_store().variables().into_iter().collect();
     vars.sort_by(|a, b| a.0.cmp(&b.0));
     tch::no_grad(|| {
         for (i, (_, v)) in vars.iter_mut().enumerate() {
-            if v.numel() < 2 || (v.max() - v.min()).double_value(&[]) == 0.0 {
+            // A one-element variable is "constant" by that test; it is redrawn unless it is 0 (a
+            // zeroed bias), so that a drawn one (the value layer's bias) depends on `seed` too.
+            let drawn = if v.numel() == 1 {
+                v.double_value(&[0]) != 0.0
+            } else {
+                v.numel() > 1 && (v.max() - v.min()).double_value(&[]) != 0.0
+            };
+            if !drawn {
                 continue;
             }
             let size = v.size();

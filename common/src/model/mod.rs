@@ -265,6 +265,34 @@ impl ModelConfig {
         }
     }
 
+    /// This config with every field its kind does not read set to the default: two configs with the
+    /// same `as_read` build the same variables and compute the same outputs (a Baseline ignores the
+    /// Transformer's dropout, omt-no-transformer its heads). The tables harness compares a finished
+    /// run's config with the one it would train now by this.
+    pub fn as_read(&self) -> ModelConfig {
+        let d = ModelConfig::default();
+        let layout = OmtLayout::of(self.kind);
+        let transformer = layout.is_some_and(|l| l.core == CoreKind::Transformer);
+        let mut c = self.clone();
+        if layout.is_none() {
+            c.memory = d.memory;
+        }
+        if !transformer {
+            (c.heads, c.feedforward, c.dropout) = (d.heads, d.feedforward, d.dropout);
+            (c.encoder_layers, c.decoder_layers) = (d.encoder_layers, d.decoder_layers);
+        }
+        if self.kind != ModelKind::Baseline {
+            c.baseline_history = d.baseline_history;
+        }
+        if self.kind != ModelKind::BaselineLstm {
+            (c.lstm_layers, c.lstm_hidden) = (d.lstm_layers, d.lstm_hidden);
+        }
+        if self.kind != ModelKind::Sp {
+            c.gcn_hidden = d.gcn_hidden;
+        }
+        c
+    }
+
     /// f32 values of the recurrent state a rollout carries (`[2, layers, hidden]` for baseline-lstm,
     /// none for the others).
     pub fn recurrent_elements(&self) -> usize {

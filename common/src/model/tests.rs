@@ -902,3 +902,56 @@ fn bf16_acting_follows_new_weights_and_precision_switches() {
     assert_eq!(max_diff(&f32_after.logits, &expected.logits), 0.0);
     assert!(m.var_store().variables().values().all(|v| v.kind() == Kind::Float));
 }
+
+/// Names and shapes of every variable, sorted.
+fn variable_shapes(m: &Model) -> Vec<(String, Vec<i64>)> {
+    let mut v: Vec<_> = m.var_store().variables().into_iter().map(|(n, t)| (n, t.size())).collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn as_read_forgets_exactly_the_fields_a_kind_does_not_read() {
+    type Edit = (&'static str, fn(&mut ModelConfig));
+    let edits: [Edit; 10] = [
+        ("memory", |c| c.memory = 8),
+        ("heads", |c| c.heads = 3),
+        ("feedforward", |c| c.feedforward = 64),
+        ("encoder_layers", |c| c.encoder_layers = 2),
+        ("decoder_layers", |c| c.decoder_layers = 2),
+        ("dropout", |c| c.dropout = 0.3),
+        ("baseline_history", |c| c.baseline_history = 2),
+        ("lstm_layers", |c| c.lstm_layers = 1),
+        ("lstm_hidden", |c| c.lstm_hidden = 32),
+        ("gcn_hidden", |c| c.gcn_hidden = 32),
+    ];
+    let s = stream(3, 14, &[(9, 1)], 21);
+    // Dropout 0 in the base, so that every output without dropout is deterministic in train mode.
+    let outputs = |c: &ModelConfig| {
+        let m = Model::with_graph(c, F, Device::Cpu, &graph()).unwrap();
+        deterministic_weights(&m, 22);
+        let lstm = m.new_actor_state(3).unwrap().lstm_state();
+        let out = m.learn_forward(&batch(&m, &s, 9, 3, lstm), true).unwrap();
+        (variable_shapes(&m), out.logits, out.values)
+    };
+    let mut forgotten = 0;
+    for kind in ModelKind::ALL {
+        let base = ModelConfig { dropout: 0.0, ..config(kind, 4) };
+        let (vars, logits, values) = outputs(&base);
+        for (field, edit) in edits {
+            let mut c = base.clone();
+            edit(&mut c);
+            let (v, l, val) = outputs(&c);
+            let same = v == vars && max_diff(&l, &logits) == 0.0 && max_diff(&val, &values) == 0.0;
+            if c.as_read() == base.as_read() {
+                assert!(same, "{kind} ignores {field} by as_read, but its variables or outputs change");
+                forgotten += 1;
+            } else {
+                assert!(!same, "{kind} reads {field} by as_read, but nothing changes");
+            }
+        }
+        assert_eq!(base.as_read().as_read(), base.as_read(), "{kind}");
+    }
+    // Random reads none of them; omt none of baseline / lstm / sp's (4 fields), and so on.
+    assert!(forgotten > 40, "as_read forgets only {forgotten} (kind, field) pairs");
+}

@@ -228,6 +228,83 @@ fn has_checkpoint(run_dir: &Path) -> bool {
     crate::train::checkpoint::latest(run_dir).ok().flatten().is_some()
 }
 
+/// The config the harness trains `m` with `seed` for `frames` by.
+fn run_config(base: &Config, m: Method, seed: u64, frames: u64) -> Config {
+    let mut config = base.clone();
+    config.model.kind = m.kind;
+    if uses_memory(m.kind) {
+        config.model.memory = m.memory;
+    }
+    config.run.seed = seed;
+    config.run.id = String::new();
+    config.a3c.total_frames = frames;
+    config
+}
+
+/// `config` as a record to compare: without the run's id (the trainer names it after its folder) and
+/// with the model fields its kind does not read at their defaults ([`omt_common::model::ModelConfig::as_read`]).
+fn comparable(config: &Config) -> String {
+    let mut c = config.clone();
+    c.run.id = String::new();
+    c.model = c.model.as_read();
+    c.to_toml()
+}
+
+/// Refuses to reuse the run in `run_dir` (or its evaluation in `eval_dir`) when the config it was
+/// trained with (its `config.toml`) differs from `expected` in anything its network reads or in the
+/// training and environment settings: the table would mix two configs under one name.
+fn check_recorded(run_dir: &Path, eval_dir: &Path, expected: &Config, name: &str) -> Result<()> {
+    let record = run_dir.join("config.toml");
+    let text = match std::fs::read_to_string(&record) {
+        Ok(t) => t,
+        Err(_) if !eval_dir.join("summary.json").exists() => return Ok(()),
+        Err(e) => bail!(
+            "{name}: {} has an evaluation but its run has no readable {} ({e}), so which config trained it \
+             is unknown (fix: move {} and {} away to train and evaluate it again, or use another --out)",
+            eval_dir.display(),
+            record.display(),
+            run_dir.display(),
+            eval_dir.display()
+        ),
+    };
+    let trained = Config::from_toml(&text, &record)
+        .with_context(|| format!("{name}: reading the config {} was trained with", run_dir.display()))?;
+    let changes = crate::train::config_changes(&comparable(&trained), &comparable(expected))?;
+    if !changes.is_empty() {
+        bail!(
+            "{name}: {} was trained with another config than --config gives now ({}); the table would mix \
+             the two (fix: use another --out, or move {} and {} away to train and evaluate it again)",
+            run_dir.display(),
+            changes.join(", "),
+            run_dir.display(),
+            eval_dir.display()
+        );
+    }
+    Ok(())
+}
+
+/// Refuses an earlier evaluation in `eval_dir` made with another evaluation seed, episode count or (for
+/// a trained method) a checkpoint short of `frames`.
+fn check_evaluation(e: &EvalSummary, args: &TablesArgs, frames: Option<u64>, eval_dir: &Path) -> Result<()> {
+    let short = frames.zip(e.checkpoint_frames).filter(|&(f, c)| c < f);
+    if e.seed == args.eval_seed && e.episodes_per_task == args.episodes && short.is_none() {
+        return Ok(());
+    }
+    let what = match short {
+        Some((f, c)) => format!("a checkpoint of {c} frames, not the {f} asked for"),
+        None => format!(
+            "evaluation seed {} and {} episodes per (room, target), not --eval-seed {} and --episodes {}",
+            e.seed, e.episodes_per_task, args.eval_seed, args.episodes
+        ),
+    };
+    bail!(
+        "{}: the evaluation in {} was made with {what} (fix: use another --out, or move {} away to evaluate again)",
+        e.label,
+        eval_dir.display(),
+        eval_dir.display()
+    )
+}
+
 /// Trains `m` with `seed` for `frames` in `run_dir` (resuming a stopped run) as a child process.
 fn train_one(
     args: &TablesArgs,
@@ -237,14 +314,7 @@ fn train_one(
     frames: u64,
     run_dir: &Path,
 ) -> Result<()> {
-    let mut config = base.clone();
-    config.model.kind = m.kind;
-    if uses_memory(m.kind) {
-        config.model.memory = m.memory;
-    }
-    config.run.seed = seed;
-    config.run.id = String::new();
-    config.a3c.total_frames = frames;
+    let config = run_config(base, m, seed, frames);
     std::fs::create_dir_all(run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     let config_path = run_dir.with_extension("toml");
     std::fs::write(&config_path, config.to_toml())
@@ -264,7 +334,8 @@ fn train_one(
         // The child's summary line is in its summary.json; this process's stdout carries the tables.
         .stdout(std::process::Stdio::null());
     if has_checkpoint(run_dir) {
-        cmd.arg("--resume");
+        // `check_recorded` passed: the configs differ at most in fields the network does not read.
+        cmd.args(["--resume", "--allow-config-change"]);
     }
     let status = cmd.status().with_context(|| format!("starting {}", exe.display()))?;
     if !status.success() {
@@ -362,7 +433,11 @@ pub fn tables(args: &TablesArgs) -> Result<Vec<Row>> {
                 jobs.len(),
                 started.elapsed().as_secs_f64()
             );
+            if jm.trains() {
+                check_recorded(&run_dir, &eval_dir, &run_config(&base, jm, seed, frames), &name)?;
+            }
             if let Some(e) = read_summary::<EvalSummary>(&eval_dir) {
+                check_evaluation(&e, args, jm.trains().then_some(frames), &eval_dir)?;
                 tracing::info!(
                     "{name}: evaluated before, SR {:?} SPL {:?}",
                     e.all.overall.sr,

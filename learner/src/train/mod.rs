@@ -538,7 +538,7 @@ fn write_config(dir: &Path, resolved: &str) -> Result<()> {
 /// The fields of the resolved config `new` that differ from the run's config `old` (both TOML, as
 /// [`Config::to_toml`] writes them), as `field: old -> new`, leaving out `[zenoh]` (endpoints and ports
 /// may change from one invocation to the next).
-fn config_changes(old: &str, new: &str) -> Result<Vec<String>> {
+pub(crate) fn config_changes(old: &str, new: &str) -> Result<Vec<String>> {
     fn flatten(t: &toml::Table, prefix: &str, out: &mut std::collections::BTreeMap<String, toml::Value>) {
         for (k, v) in t {
             let name = format!("{prefix}{k}");
