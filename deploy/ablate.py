@@ -9,7 +9,8 @@ The arms file is JSON: {"base": "config/quick.toml", "eval_scenes": ["val"], "ep
 each arm is the base config plus the common overrides plus its own (TOML sections and keys of config/default.toml);
 an arm's "local_actors": N (not a config key) trains it with N local actor processes instead of --local-actors. Every run's resolved config is saved in
 its run folder (config.toml) and the arm's overrides in <out>/<arm>__s<seed>/arm.json. Resumable: a
-run with an evaluation summary is skipped; a run folder with checkpoints but no summary is resumed.
+run with an evaluation summary is skipped; a run folder with checkpoints but no summary is resumed; a
+folder whose arm.json records other settings than the arm has now is refused (rename the changed arm).
 Progress is printed as each run starts and ends; the training itself logs every 5 s.
 """
 import argparse
@@ -93,14 +94,15 @@ def one(arm, overrides, seed, spec, out, actors):
     folder = os.path.join(out, f"{arm}__s{seed}")
     run_dir = os.path.join(folder, "run")
     evals = [(scenes, eval_dir(folder, scenes)) for scenes in spec["eval_scenes"]]
+    record = {"arm": arm, "seed": seed, "base": spec["base"], "overrides": overrides, "local_actors": actors}
+    check_record(folder, record)
     if all(os.path.exists(os.path.join(x, "summary.json")) for _, d in evals for x in (d, d.replace("eval-", "oracle-"))):
         return folder
     os.makedirs(folder, exist_ok=True)
     cfg = os.path.join(folder, "config.toml")
     write_config(cfg, spec["base"], overrides, seed)
     with open(os.path.join(folder, "arm.json"), "w") as f:
-        json.dump({"arm": arm, "seed": seed, "base": spec["base"], "overrides": overrides, "local_actors": actors},
-                  f, indent=1)
+        json.dump(record, f, indent=1)
     log = os.path.join(folder, "log.txt")
     started = time.time()
     if not finished(run_dir):
@@ -127,6 +129,23 @@ def one(arm, overrides, seed, spec, out, actors):
              "--episodes", str(spec["episodes"]), "--workers", "2", "--out", d], log)
     print(f"[{time.strftime('%H:%M:%S')}] done {arm} seed {seed} in {time.time() - started:.0f} s", flush=True)
     return folder
+
+
+def check_record(folder, record):
+    """Refuses to reuse or resume a run whose arm.json records other settings than the arm has now: its
+    results would be reported under the arm's name."""
+    try:
+        with open(os.path.join(folder, "arm.json")) as f:
+            old = json.load(f)
+    except FileNotFoundError:
+        return
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"{folder}/arm.json is unreadable ({e}); move {folder} away to run the arm again")
+    changed = sorted(k for k in record if old.get(k) != record[k])
+    if changed:
+        detail = "; ".join(f"{k}: {json.dumps(old.get(k))} -> {json.dumps(record[k])}" for k in changed)
+        raise SystemExit(f"{folder} was run with other settings than arm {record['arm']} has now ({detail}); "
+                         f"give the changed arm a new name, use another --out, or move {folder} away")
 
 
 def eval_dir(folder, scenes):

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# The test command of the README and of CI: set up (idempotent), check formatting and clippy, build the
-# binaries the integration tests start, and run every test of the workspace.
+# The test command of the README and of CI: set up (idempotent), test the Python driver scripts, check
+# formatting and clippy, build the binaries the integration tests start, and run every test of the
+# workspace.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
@@ -21,6 +22,8 @@ fi
 
 step "set-up"
 bash deploy/setup.sh
+step "driver scripts"
+.venv/bin/python -m unittest discover -s deploy -p 'test_*.py'
 step "rustfmt"
 cargo fmt --all --check
 step "clippy"
