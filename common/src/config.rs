@@ -767,6 +767,10 @@ impl Config {
                 let quick = Config::preset(Preset::Quick);
                 Config {
                     preset,
+                    // No dropout: omt's learner draws its own dropout masks, not the actor's, and at this
+                    // budget the mismatch collapsed OMT-4's policy (val SR 46.9 % with 0.1, 75.1 % without;
+                    // docs/training.md "The medium Table I").
+                    model: ModelConfig { dropout: 0.0, ..quick.model },
                     env: EnvConfig { rooms: Vec::new(), ..quick.env },
                     // Issue 11's 90 minutes per method on 2 cores: OMT-4 ran at 500-620 frames/s on the idle
                     // machine on 17 Dec (the quick preset), so 3M frames (4M before: 2 hours at that speed).
@@ -1251,7 +1255,8 @@ mod tests {
         assert_eq!(config, Config::preset(Preset::Medium));
         assert_eq!(config.room_numbers().len(), 80, "all training rooms");
         let quick = Config::preset(Preset::Quick);
-        assert_eq!((&config.model, &config.optim), (&quick.model, &quick.optim));
+        assert_eq!(config.optim, quick.optim);
+        assert_eq!(config.model, ModelConfig { dropout: 0.0, ..quick.model }, "no dropout");
         assert_eq!(
             (config.a3c.gamma, config.env.progress_reward, config.env.object_grid),
             (quick.a3c.gamma, quick.env.progress_reward, quick.env.object_grid),
