@@ -138,6 +138,7 @@ fn act_all(model: &Model, obs: &(Tensor, Tensor, Tensor, Vec<Vec<bool>>)) -> Vec
             grids: &grids.get(j),
             targets: &targets.get(j),
             episode_start: start,
+            dropout_keys: None,
         };
         let out = model.act(&mut state, &o, options).unwrap();
         logits.push(out.logits);

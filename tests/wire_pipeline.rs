@@ -53,6 +53,7 @@ fn rollouts_from_the_actor_train_the_learner_and_weights_come_back() {
             policy_epoch: 7,
             policy_version: 0,
             recurrent_before: None,
+            dropout_key: Some(i as u32),
             episode: end.then(|| EpisodeSummary {
                 scene: "FloorPlan1".into(),
                 target: 14,

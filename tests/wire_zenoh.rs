@@ -66,6 +66,7 @@ fn rollout() -> Rollout {
         },
         target: Target { object: 14, word: vec![0.1; WORD_DIM] },
         recurrent: None,
+        dropout_keys: None,
         episode: None,
     }
 }

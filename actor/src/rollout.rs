@@ -38,6 +38,8 @@ pub struct StepRecord {
     pub policy_version: u64,
     /// Recurrent state before this step (recurrent models only; used when the step opens a rollout).
     pub recurrent_before: Option<RecurrentState>,
+    /// The dropout key the step acted with (`Observations::dropout_keys`), if it had one.
+    pub dropout_key: Option<u32>,
     /// The episode's summary, when this step ends it.
     pub episode: Option<EpisodeSummary>,
     /// The observation after the step.
@@ -63,6 +65,8 @@ pub struct RolloutBuilder {
     steps: Steps,
     policy: (u64, u64),
     recurrent: Option<RecurrentState>,
+    /// The open rollout's steps' dropout keys.
+    keys: Vec<Option<u32>>,
 }
 
 impl RolloutBuilder {
@@ -89,6 +93,7 @@ impl RolloutBuilder {
             steps: Steps::default(),
             policy: (0, 0),
             recurrent: None,
+            keys: Vec::new(),
         }
     }
 
@@ -100,6 +105,7 @@ impl RolloutBuilder {
         self.frames.clear();
         self.steps = Steps::default();
         self.recurrent = None;
+        self.keys.clear();
         self.target = Some(target);
         self.current = Some(first);
     }
@@ -127,6 +133,7 @@ impl RolloutBuilder {
         self.steps.rewards.push(record.reward);
         self.steps.terminated.push(record.terminated);
         self.steps.truncated.push(record.truncated);
+        self.keys.push(record.dropout_key);
         let ends = record.terminated || record.truncated;
         if ends || self.steps.len() >= self.max_t {
             let episode = if ends { record.episode } else { None };
@@ -169,6 +176,8 @@ impl RolloutBuilder {
             target,
             recurrent: self.recurrent.take(),
             episode: None,
+            // All the steps' keys, or none (a step without one drew fresh masks).
+            dropout_keys: std::mem::take(&mut self.keys).into_iter().collect(),
         };
         for f in self.frames.drain(..) {
             self.history.push_back(f);
@@ -205,6 +214,7 @@ mod tests {
             policy_epoch: 1,
             policy_version: version,
             recurrent_before: None,
+            dropout_key: Some(1000 + i as u32),
             episode: end.then(|| EpisodeSummary {
                 scene: "FloorPlan1".into(),
                 target: 14,
@@ -242,6 +252,9 @@ mod tests {
         assert_eq!(first_features(&out[2]), [7.0, 8.0, 9.0, 10.0, 11.0, 12.0]);
         assert_eq!(out[2].steps.len(), 2);
         assert!(out[2].ends_episode() && out[2].episode.is_some());
+        // Each rollout carries its steps' dropout keys, in step order.
+        assert_eq!(out[1].dropout_keys, Some((1005..1010).collect::<Vec<u32>>()));
+        assert_eq!(out[2].dropout_keys, Some(vec![1010, 1011]));
         // After the end the builder waits for the next episode.
         assert!(b.step(record(12, 7, false)).is_empty());
         b.begin_episode(target(), frame(100));
@@ -267,6 +280,12 @@ mod tests {
         }
         assert_eq!(out.len(), 2);
         assert_eq!((out[1].policy_version, out[1].context, out[1].steps.len()), (2, 2, 5));
+        // A step without a key (fresh masks) leaves its rollout without keys.
+        let mut keyless = record(7, 2, false);
+        keyless.dropout_key = None;
+        b.step(keyless);
+        let rest: Vec<Rollout> = (8..12).flat_map(|i| b.step(record(i, 2, false))).collect();
+        assert_eq!(rest[0].dropout_keys, None);
         assert_eq!(out[1].features.precision(), StoredPrecision::F16);
     }
 }

@@ -22,7 +22,9 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use omt_common::action::{Action, NUM_ACTIONS};
 use omt_common::config::Config;
-use omt_common::model::{ActOptions, ActorState, Model, ModelKind, ObservationBatch};
+use omt_common::model::{
+    dropout_key, ActOptions, ActorState, Model, ModelKind, ObservationBatch, Observations,
+};
 use omt_common::wire::{
     check_run_id, Codec, EpisodeSummary, Limits, RecurrentState, RunSizes, Sender, Stats, Target, Weights,
     WeightsError,
@@ -220,6 +222,10 @@ pub struct Actor<L: Link> {
     stats_every: Duration,
     /// This process's random id in its heartbeats ([`Stats::process`]).
     process: u64,
+    /// Whether steps carry dropout keys (`actor.share_dropout_masks`, with dropout in the model).
+    share_masks: bool,
+    /// The seed of the dropout keys (from the environment seed).
+    key_seed: u64,
 }
 
 /// The training rooms of a run, opened and checked, with what the model needs from them.
@@ -391,6 +397,8 @@ impl<L: Link> Actor<L> {
             last_stats: Instant::now(),
             stats_every: Duration::from_millis(config.actor.stats_interval_ms),
             process: process_id(),
+            share_masks: config.actor.share_dropout_masks && config.model.dropout > 0.0,
+            key_seed: mix(seed ^ 0x6B65_7973),
         };
         for i in 0..k {
             let (target, first) = (target_of(&actor.envs, i), actor.current[i].clone());
@@ -425,7 +433,8 @@ impl<L: Link> Actor<L> {
         self.load_newer_weights();
         let k = self.envs.len();
         let recurrent = recurrent_states(&self.state)?;
-        let (actions, logps) = self.act()?;
+        let keys = self.dropout_keys();
+        let (actions, logps) = self.act(keys.as_deref())?;
         let chosen: Vec<Action> = actions
             .iter()
             .map(|&a| Action::from_index(a as usize).unwrap_or(Action::ALL[NUM_ACTIONS - 1]))
@@ -465,6 +474,7 @@ impl<L: Link> Actor<L> {
                 policy_epoch: self.policy.0,
                 policy_version: self.policy.1,
                 recurrent_before: recurrent[i].clone(),
+                dropout_key: keys.as_ref().map(|k| k[i]),
                 episode,
                 next,
             };
@@ -498,9 +508,20 @@ impl<L: Link> Actor<L> {
         }
     }
 
-    /// One batched model call on the current observations; the sampled actions and their
-    /// log-probabilities.
-    fn act(&mut self) -> Result<(Vec<u8>, Vec<f32>)> {
+    /// This step's dropout key of every environment (`actor.share_dropout_masks`): a hash of the
+    /// environments' seed, the environment and the step, shipped with the step so that the learner
+    /// draws the masks the actor acted with.
+    fn dropout_keys(&self) -> Option<Vec<u32>> {
+        let k = self.envs.len() as u64;
+        let step = self.counts.steps / k.max(1);
+        self.share_masks.then(|| {
+            (0..k).map(|i| dropout_key(self.key_seed ^ i.wrapping_mul(0xD6E8_FEB8_6659_FD93), step)).collect()
+        })
+    }
+
+    /// One batched model call on the current observations with dropout on (its masks from `keys` when
+    /// given); the sampled actions and their log-probabilities.
+    fn act(&mut self, keys: Option<&[u32]>) -> Result<(Vec<u8>, Vec<f32>)> {
         let mut batch = ObservationBatch::new(self.envs.len(), self.feature_dim);
         for (i, frame) in self.current.iter().enumerate() {
             let row = batch.row(i).context("one frame per environment")?;
@@ -509,7 +530,7 @@ impl<L: Link> Actor<L> {
         let obs = batch.tensors(Device::Cpu);
         let out = self.model.act(
             &mut self.state,
-            &obs.observations(),
+            &Observations { dropout_keys: keys, ..obs.observations() },
             ActOptions { dropout: true, attention: false },
         )?;
         sample(&out.logits)

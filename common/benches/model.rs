@@ -14,6 +14,10 @@
 //! CPU's AMX / AVX512-BF16 units where it has them). The bf16 floor counts all the work at the bf16
 //! rate, although the grid encoders and the head stay f32 (`model::precision`), so it is a lower bound.
 //!
+//! The "keyed masks" rows draw the dropout masks from the rollouts' keys, as the learner does for an
+//! actor with `actor.share_dropout_masks` (a hash per element, and the explicit attention instead of
+//! libtorch's fused kernel, which draws its own); the rows above them draw fresh masks.
+//!
 //! Each time is the fastest of several batches, so that other work on a shared machine inflates it
 //! as little as possible.
 //!
@@ -91,7 +95,13 @@ fn seconds_per_act(model: &Model, envs: usize, naive: bool, episode: Option<usiz
     let obs_t = Tensor::randn([k, 300], (Kind::Float, Device::Cpu));
     let step = |state: &mut omt_common::model::ActorState, start: bool| {
         let starts = vec![start; envs];
-        let obs = Observations { features: &obs_f, grids: &obs_g, targets: &obs_t, episode_start: &starts };
+        let obs = Observations {
+            features: &obs_f,
+            grids: &obs_g,
+            targets: &obs_t,
+            episode_start: &starts,
+            dropout_keys: None,
+        };
         model.act(state, &obs, ActOptions::default()).expect("bench inputs have the model's shapes")
     };
     let mut i = 0;
@@ -126,7 +136,8 @@ fn fastest(batches: usize, reps: usize, mut f: impl FnMut()) -> f64 {
 
 /// Seconds per learner pass; rollout `r`'s episode starts at step `start(r)` of its sequence of
 /// S = 31 + 5 + 1 steps (0: the whole memory is filled; 31: the episode starts with the rollout).
-fn seconds_per_learn(model: &Model, start: fn(usize) -> usize) -> f64 {
+/// `keyed`: the dropout masks from the rollouts' keys (`actor.share_dropout_masks`), else drawn.
+fn seconds_per_learn(model: &Model, start: fn(usize) -> usize, keyed: bool) -> f64 {
     let s = model.context_len() as i64 + STEPS + 1;
     let mut starts = vec![false; (ROLLOUTS * s) as usize];
     for r in 0..ROLLOUTS as usize {
@@ -140,6 +151,8 @@ fn seconds_per_learn(model: &Model, start: fn(usize) -> usize) -> f64 {
         context: model.context_len(),
         lstm_state: None,
         lengths: None,
+        dropout_keys: keyed
+            .then(|| (0..ROLLOUTS * (STEPS + 1)).map(|i| (i as u32).wrapping_mul(2_654_435_761)).collect()),
     };
     let vars = model.var_store().trainable_variables();
     let pass = || {
@@ -260,7 +273,7 @@ fn main() {
             act8 * 1e3,
             act8 / (8.0 * act_flops / (peak * 1e9))
         );
-        let learn = seconds_per_learn(&model, full_start);
+        let learn = seconds_per_learn(&model, full_start, false);
         let learn_floor = learn_flops / (peak * 1e9);
         println!(
             "{:<44} {:>7} {:>12.1} {:>12.1} {:>12.1} {:>7.2}",
@@ -284,7 +297,7 @@ fn main() {
                 act * 1e3,
                 act / (short_act_flops / (peak * 1e9))
             );
-            let learn = seconds_per_learn(&model, short_start);
+            let learn = seconds_per_learn(&model, short_start, false);
             println!(
                 "{:<44} {:>7} {:>12.1} {:>12.1} {:>12.1} {:>7.2}",
                 format!("learn: short episodes (1-8 slots), {how}"),
@@ -296,13 +309,24 @@ fn main() {
             );
         }
         model.set_window_trimming(true);
-        // The learner's passes in bf16, each against the bf16 floor.
-        model.set_precision(Precision::Bf16);
-        for (name, flops, start) in [
-            ("learn: 16 rollouts x 5 steps, bf16", learn_flops, full_start as fn(usize) -> usize),
-            ("learn: short episodes, trimmed, bf16", short_learn_flops, short_start),
-        ] {
-            let learn = seconds_per_learn(&model, start);
+        // Dropout masks from the actor's keys (the hash and the explicit attention they need), then the
+        // learner's passes in bf16, each against the floor of its format.
+        let rows: [LearnRow; 4] = [
+            ("learn: 16 rollouts x 5 steps, keyed masks", learn_flops, full_start, true, Precision::F32),
+            (
+                "learn: short episodes, trimmed, keyed masks",
+                short_learn_flops,
+                short_start,
+                true,
+                Precision::F32,
+            ),
+            ("learn: 16 rollouts x 5 steps, bf16", learn_flops, full_start, false, Precision::Bf16),
+            ("learn: short episodes, trimmed, bf16", short_learn_flops, short_start, false, Precision::Bf16),
+        ];
+        for (name, flops, start, keyed, precision) in rows {
+            model.set_precision(precision);
+            let rate = if precision == Precision::Bf16 { peak_bf16 } else { peak };
+            let learn = seconds_per_learn(&model, start, keyed);
             println!(
                 "{:<44} {:>7} {:>12.1} {:>12.1} {:>12.1} {:>7.2}",
                 name,
@@ -310,12 +334,15 @@ fn main() {
                 flops / 1e6,
                 flops / learn / 1e9,
                 learn * 1e3,
-                learn / (flops / (peak_bf16 * 1e9))
+                learn / (flops / (rate * 1e9))
             );
         }
         model.set_precision(Precision::F32);
     }
 }
+
+/// A learner row of the table: name, FLOPs, the episode starts, keyed masks, number format.
+type LearnRow = (&'static str, f64, fn(usize) -> usize, bool, Precision);
 
 /// The full-memory batch: every rollout's episode began before its sequence.
 fn full_start(_: usize) -> usize {

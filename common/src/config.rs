@@ -344,6 +344,11 @@ pub struct ActorConfig {
     /// weights version; logits and values stay f32). Acting a few environments gains nothing from
     /// bf16 (`docs/models.md`); f32 until a learning check shows bf16 learns as well.
     pub precision: model::Precision,
+    /// Draw the Transformer's dropout masks while acting from a key per step that the rollout carries,
+    /// so that the learner recomputes the very policy that acted (the reference's A3C backpropagates
+    /// through the acting pass, so its masks agree). Off: the actor and the learner draw independent
+    /// masks, which collapsed OMT-4 at the medium budget (docs/training.md "The medium Table I").
+    pub share_dropout_masks: bool,
     /// First wait between two queries for the latest weights at start, in milliseconds (doubles up to
     /// `weights_retry_max_ms`).
     pub weights_retry_init_ms: u64,
@@ -366,6 +371,7 @@ impl Default for ActorConfig {
             envs: 1,
             observation_precision: StoredPrecision::F32,
             precision: model::Precision::F32,
+            share_dropout_masks: true,
             weights_retry_init_ms: 100,
             weights_retry_max_ms: 2000,
             weights_query_timeout_ms: 5000,
@@ -721,9 +727,14 @@ impl Config {
                 preset,
                 // tch's Kaiming draw learns 2.6x faster than PyTorch's default at this budget (training-room
                 // SR 20.5 % vs 7.9 %, docs/training.md "What makes it learn"); the paper preset keeps PyTorch's.
+                // No dropout: with it (0.1, drawn independently by the actor and the learner until 17 Dec)
+                // SR / SPL were 61.7 / 22.0 % on the training rooms and 55.2 / 17.8 % on val; without it
+                // 78.9 / 31.0 % and 63.6 / 19.1 % (3 seeds each; docs/training.md "The quick preset without
+                // dropout").
                 model: ModelConfig {
                     memory: 4,
                     init: crate::model::init::Init::Kaiming,
+                    dropout: 0.0,
                     ..paper.model.clone()
                 },
                 env: EnvConfig {
@@ -767,10 +778,6 @@ impl Config {
                 let quick = Config::preset(Preset::Quick);
                 Config {
                     preset,
-                    // No dropout: omt's learner draws its own dropout masks, not the actor's, and at this
-                    // budget the mismatch collapsed OMT-4's policy (val SR 46.9 % with 0.1, 75.1 % without;
-                    // docs/training.md "The medium Table I").
-                    model: ModelConfig { dropout: 0.0, ..quick.model },
                     env: EnvConfig { rooms: Vec::new(), ..quick.env },
                     // Issue 11's 90 minutes per method on 2 cores: OMT-4 ran at 500-620 frames/s on the idle
                     // machine on 17 Dec (the quick preset), so 3M frames (4M before: 2 hours at that speed).
@@ -1255,8 +1262,8 @@ mod tests {
         assert_eq!(config, Config::preset(Preset::Medium));
         assert_eq!(config.room_numbers().len(), 80, "all training rooms");
         let quick = Config::preset(Preset::Quick);
-        assert_eq!(config.optim, quick.optim);
-        assert_eq!(config.model, ModelConfig { dropout: 0.0, ..quick.model }, "no dropout");
+        assert_eq!((&config.model, &config.optim), (&quick.model, &quick.optim));
+        assert_eq!(config.model.dropout, 0.0, "no dropout (docs/training.md \"The medium Table I\")");
         assert_eq!(
             (config.a3c.gamma, config.env.progress_reward, config.env.object_grid),
             (quick.a3c.gamma, quick.env.progress_reward, quick.env.object_grid),

@@ -25,7 +25,7 @@ use crate::model::weights::{copy_named, FitError};
 use crate::objects::NUM_OBJECTS;
 
 /// Version of the message layout; bump it on any change to a message or to the header.
-pub const PROTOCOL_VERSION: u16 = 5;
+pub const PROTOCOL_VERSION: u16 = 6;
 
 /// First four bytes of every omt payload, so that a stray publication on an omt key is told apart
 /// from a message of another version.
@@ -302,14 +302,16 @@ pub fn rollout_bytes(
 ) -> u64 {
     let frames = (context + steps + 1) as u64;
     let per_frame = 4 * (feature_dim as u64 + GRID_CELLS as u64);
-    // Per step: action u8, behaviour log-prob and reward f32, two flags.
-    let per_step = 1 + 4 + 4 + 1 + 1;
+    // Per step: action u8, behaviour log-prob and reward f32, two flags, the dropout key u32.
+    let per_step = 1 + 4 + 4 + 1 + 1 + 4;
     FRAMING_BYTES
         + frames.saturating_mul(per_frame)
         + steps as u64 * per_step
         + 4 * WORD_DIM as u64
         + 4 * recurrent as u64
         + 8 * 4
+        // The dropout keys' option tag and length.
+        + 9
         + name_len as u64
 }
 
@@ -721,6 +723,10 @@ pub struct Rollout {
     pub recurrent: Option<RecurrentState>,
     /// The episode's summary, present exactly when the last step ends the episode.
     pub episode: Option<EpisodeSummary>,
+    /// The dropout key each step acted with (`model::Observations::dropout_keys`; one per step): the
+    /// learner draws the same masks from them and so recomputes the policy that acted. `None`: no
+    /// dropout while acting, or fresh masks.
+    pub dropout_keys: Option<Vec<u32>>,
 }
 
 impl Rollout {
@@ -822,6 +828,9 @@ impl Rollout {
         check_len("rewards", self.steps.rewards.len(), n)?;
         check_len("terminated", self.steps.terminated.len(), n)?;
         check_len("truncated", self.steps.truncated.len(), n)?;
+        if let Some(keys) = &self.dropout_keys {
+            check_len("dropout_keys", keys.len(), n)?;
+        }
         Ok(())
     }
 
@@ -1196,6 +1205,7 @@ mod tests {
             steps,
             target: Target { object: 14, word: (0..WORD_DIM).map(|i| i as f32 / 300.0).collect() },
             recurrent: Some(RecurrentState { shape: vec![2, 3], data: vec![0.5; 6] }),
+            dropout_keys: Some(vec![7, 0, 0xFFFF_FFFF, 42, 9]),
             episode: Some(EpisodeSummary {
                 scene: "FloorPlan1".into(),
                 target: 14,
@@ -1411,6 +1421,7 @@ mod tests {
         assert_eq!(rollout_reason(|r| r.context = 3), InconsistentSizes);
         assert_eq!(rollout_reason(|r| r.target.word.push(0.0)), InconsistentSizes);
         assert_eq!(rollout_reason(|r| r.recurrent.as_mut().unwrap().shape = vec![4, 4]), InconsistentSizes);
+        assert_eq!(rollout_reason(|r| r.dropout_keys.as_mut().unwrap().push(3)), InconsistentSizes);
         // The summary must be there exactly when the last step ends the episode, for its target.
         assert_eq!(rollout_reason(|r| r.steps.terminated[4] = false), InconsistentSizes);
         assert_eq!(rollout_reason(|r| r.episode = None), InconsistentSizes);

@@ -94,6 +94,7 @@ fn omt_matches_the_pytorch_reference() {
             grids: &grids.get(j),
             targets: &targets.get(j),
             episode_start: &episode_start,
+            dropout_keys: None,
         };
         let out = model.act(&mut state, &obs, ActOptions::default()).unwrap();
         let dl = (&out.logits - expected_logits.get(j)).abs().max().double_value(&[]);

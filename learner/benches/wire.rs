@@ -50,6 +50,7 @@ fn rollout(feature_dim: usize, context: usize, steps: usize, precision: StoredPr
         },
         target: Target { object: 14, word: values(WORD_DIM, 3, 0.1) },
         recurrent: None,
+        dropout_keys: None,
         episode: Some(EpisodeSummary {
             scene: "FloorPlan1".into(),
             target: 14,
@@ -140,6 +141,7 @@ fn f16_effect() {
             context: context as usize,
             lstm_state: None,
             lengths: None,
+            dropout_keys: None,
         };
         let out = model.learn_forward(&batch, false).expect("learn_forward");
         let rewards = Tensor::from_slice(&values((r * n) as usize, 14, 0.02)) - 0.01;

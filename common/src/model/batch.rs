@@ -80,6 +80,7 @@ impl ObservationTensors {
             grids: &self.grids,
             targets: &self.targets,
             episode_start: &self.starts,
+            dropout_keys: None,
         }
     }
 }

@@ -34,6 +34,7 @@ use omt::{CoreKind, Omt, OmtLayout};
 use precision::to;
 pub use precision::Precision;
 use sp::{SceneGraph, ScenePrior};
+use transformer::Drop;
 
 /// Errors of the models; each names the input at fault and the fix.
 #[derive(Debug, thiserror::Error)]
@@ -395,6 +396,21 @@ pub struct Observations<'a> {
     /// `true` for an environment whose episode begins with this step (its memory or LSTM state is
     /// cleared first).
     pub episode_start: &'a [bool],
+    /// Each environment's dropout key for this step ([`dropout_key`]): with dropout on, the masks are
+    /// then a function of the key ([`transformer::Drop::Keyed`]), so the learner, given the same keys
+    /// ([`RolloutBatch::dropout_keys`]), recomputes the very policy that acted. `None`: fresh masks.
+    pub dropout_keys: Option<&'a [u32]>,
+}
+
+/// The dropout key of step `step` of a rollout whose actor drew `seed` for it (SplitMix64 of both, its
+/// upper 32 bits): what the actor passes in [`Observations::dropout_keys`] and the learner in
+/// [`RolloutBatch::dropout_keys`].
+pub fn dropout_key(seed: u64, step: u64) -> u32 {
+    let mut z = seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    ((z ^ (z >> 31)) >> 32) as u32
 }
 
 /// Options of [`Model::act`].
@@ -519,6 +535,10 @@ pub struct RolloutBatch {
     /// windowed networks (OMT, its ablations, the baseline, SP) skip them and return zeros there;
     /// baseline-lstm, which steps through every position anyway, computes them.
     pub lengths: Option<Vec<usize>>,
+    /// The dropout key of every output position (`R * (S - C)`, row-major: the n steps, then the
+    /// bootstrap step), as the actor acted with them ([`Observations::dropout_keys`]); with `train`
+    /// the masks are then the actor's. `None`: fresh masks.
+    pub dropout_keys: Option<Vec<u32>>,
 }
 
 /// What [`Model::learn_forward`] returns.
@@ -936,6 +956,15 @@ impl Model {
         self.record_widths(vec![w as usize]);
         let window = slots.embeddings.index_select(1, &osm.slot_order().narrow(0, 0, w));
         let pad = osm.padding_mask().narrow(1, 0, w);
+        let keys = match inputs.obs.dropout_keys {
+            Some(keys) if options.dropout => Some(key_tensor(keys, k as usize, self.vs.device())?),
+            _ => None,
+        };
+        let drop = match (&keys, options.dropout) {
+            (Some(keys), _) => Drop::Keyed(keys),
+            (None, true) => Drop::Drawn,
+            (None, false) => Drop::Off,
+        };
         let out = m.forward_window(
             &window,
             slots.time_qkv.as_ref(),
@@ -943,7 +972,7 @@ impl Model {
             inputs.features,
             inputs.grids,
             inputs.targets,
-            options.dropout,
+            drop,
             options.attention,
         );
         *cache = Some(slots);
@@ -990,7 +1019,7 @@ impl Model {
             }
             Net::Sp(sp) => sp.forward(&inputs.out_f(self.feature_dim), &inputs.out_t()),
             Net::Baseline(base) => self.learn_baseline(base, &inputs),
-            Net::Omt(m) => self.learn_omt(m, &inputs, train),
+            Net::Omt(m) => self.learn_omt(m, &inputs, train)?,
             Net::Lstm(l) => self.learn_lstm(l, &inputs)?,
         };
         // Skipped positions get zeros (masked out of any loss by the caller's step mask).
@@ -1111,8 +1140,15 @@ impl Model {
 
     /// [`Model::learn_forward`] of omt: every step a window reads embedded once, the windows gathered
     /// from the embeddings.
-    fn learn_omt(&self, m: &Omt, inputs: &LearnInputs, train: bool) -> (Tensor, Tensor) {
+    fn learn_omt(&self, m: &Omt, inputs: &LearnInputs, train: bool) -> Result<(Tensor, Tensor), ModelError> {
         let device = inputs.device;
+        let keys = match &inputs.batch.dropout_keys {
+            Some(keys) if train => {
+                let b = (inputs.r * inputs.outputs) as usize;
+                Some(inputs.pick(key_tensor(keys, b, device)?))
+            }
+            _ => None,
+        };
         let widths = if self.trim && m.reads_narrow_windows() { Widths::Buckets } else { Widths::Full };
         let plan = self.window_plan(inputs, self.window_len(), widths);
         // Trimmed: only the steps some window reads are embedded.
@@ -1133,10 +1169,16 @@ impl Model {
                 let window = e.index_select(0, &idx).view([n, w, m.embed_width()]);
                 let pad = bools(&g.pad, device).view([n, w]);
                 let targets = plan.members_of(g, &targets, device);
-                m.read_memory(&window, None, &pad, &targets, train, false).0
+                let group_keys = keys.as_ref().map(|k| plan.members_of(g, k, device));
+                let drop = match (&group_keys, train) {
+                    (Some(k), _) => Drop::Keyed(k),
+                    (None, true) => Drop::Drawn,
+                    (None, false) => Drop::Off,
+                };
+                m.read_memory(&window, None, &pad, &targets, drop, false).0
             })
             .collect();
-        m.controller(plan.in_order(outs, device), &inputs.out_f(self.feature_dim), &inputs.out_g())
+        Ok(m.controller(plan.in_order(outs, device), &inputs.out_f(self.feature_dim), &inputs.out_g()))
     }
 
     /// [`Model::learn_forward`] of baseline-lstm: every step of every row in turn from the shipped
@@ -1324,6 +1366,22 @@ impl LearnInputs<'_> {
         let b = self.r * self.outputs;
         self.pick(to(&self.batch.targets.narrow(1, self.c, self.outputs), self.kind).reshape([b, WORD_DIM]))
     }
+}
+
+/// Dropout keys as the int64 tensor `[n]` [`transformer::Drop::Keyed`] reads; an error unless there are
+/// `n` of them.
+fn key_tensor(keys: &[u32], n: usize, device: Device) -> Result<Tensor, ModelError> {
+    if keys.len() != n {
+        return Err(ModelError::Input {
+            input: "dropout keys".into(),
+            reason: format!(
+                "are {} values, expected {n} (one per environment, or per output position)",
+                keys.len()
+            ),
+        });
+    }
+    let keys: Vec<i64> = keys.iter().map(|&k| i64::from(k)).collect();
+    Ok(Tensor::from_slice(&keys).to_device(device))
 }
 
 /// `1.0` for environments that continue, `0.0` for those whose episode starts: `[K]`.

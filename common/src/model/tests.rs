@@ -57,6 +57,7 @@ fn act(m: &Model, state: &mut ActorState, s: &Stream, j: i64, options: ActOption
         grids: &s.grids.get(j),
         targets: &s.targets.get(j),
         episode_start: &s.starts[j as usize],
+        dropout_keys: None,
     };
     m.act(state, &obs, options).unwrap()
 }
@@ -91,6 +92,7 @@ fn batch(m: &Model, s: &Stream, first: i64, n: i64, lstm_state: Option<(Tensor, 
         context: c as usize,
         lstm_state,
         lengths: None,
+        dropout_keys: None,
     };
     assert_eq!(batch.features.size(), vec![envs, len, F]);
     batch
@@ -229,6 +231,7 @@ fn empty_slots_change_nothing() {
                         grids: &g,
                         targets: &t,
                         episode_start: &[s.starts[j as usize][0]],
+                        dropout_keys: None,
                     },
                     ActOptions::default(),
                 )
@@ -238,7 +241,13 @@ fn empty_slots_change_nothing() {
                 let b = m
                     .act(
                         &mut fresh,
-                        &Observations { features: &f, grids: &g, targets: &t, episode_start: &[j == 6] },
+                        &Observations {
+                            features: &f,
+                            grids: &g,
+                            targets: &t,
+                            episode_start: &[j == 6],
+                            dropout_keys: None,
+                        },
                         ActOptions::default(),
                     )
                     .unwrap();
@@ -249,7 +258,13 @@ fn empty_slots_change_nothing() {
                 let jg = Tensor::full([1, 16, 16], -5.0, (Kind::Float, Device::Cpu));
                 m.act(
                     &mut fresh,
-                    &Observations { features: &junk, grids: &jg, targets: &t, episode_start: &[j == 0] },
+                    &Observations {
+                        features: &junk,
+                        grids: &jg,
+                        targets: &t,
+                        episode_start: &[j == 0],
+                        dropout_keys: None,
+                    },
                     ActOptions::default(),
                 )
                 .unwrap();
@@ -421,6 +436,7 @@ fn bad_inputs_are_errors_naming_the_input() {
         grids: &s.grids.get(0),
         targets: &s.targets.get(0),
         episode_start: &[true, true],
+        dropout_keys: None,
     };
     let err = m.act(&mut state, &obs, ActOptions::default()).unwrap_err();
     assert!(err.to_string().contains("features"), "{err}");
@@ -954,4 +970,86 @@ fn as_read_forgets_exactly_the_fields_a_kind_does_not_read() {
     }
     // Random reads none of them; omt none of baseline / lstm / sp's (4 fields), and so on.
     assert!(forgotten > 40, "as_read forgets only {forgotten} (kind, field) pairs");
+}
+
+#[test]
+fn keyed_dropout_is_a_function_of_key_site_and_place_alone() {
+    use super::transformer::{dropout, Drop};
+    let index = |slots: i64| {
+        Tensor::arange(slots, (Kind::Int64, Device::Cpu)).view([slots, 1]) * 300
+            + Tensor::arange(300, (Kind::Int64, Device::Cpu)).view([1, 300])
+    };
+    let keys = Tensor::arange(64, (Kind::Int64, Device::Cpu)) * 7919;
+    let x = Tensor::ones([64, 4, 300], (Kind::Float, Device::Cpu));
+    let mask = dropout(&x, 0.3, Drop::Keyed(&keys), 5, &index(4));
+    let dropped = mask.eq(0.0).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]);
+    assert!((dropped - 0.3).abs() < 0.01, "dropped {dropped}");
+    let kept = mask.masked_select(&mask.ne(0.0));
+    assert!(max_diff(&kept, &kept.ones_like().g_mul_scalar(1.0 / 0.7)) < 1e-6);
+    // The same keys drop the same values, in a narrower window too; another site or key does not.
+    assert_eq!(max_diff(&mask, &dropout(&x, 0.3, Drop::Keyed(&keys), 5, &index(4))), 0.0);
+    let narrow = dropout(&x.narrow(1, 0, 2), 0.3, Drop::Keyed(&keys), 5, &index(2));
+    assert_eq!(max_diff(&narrow, &mask.narrow(1, 0, 2)), 0.0);
+    assert!(max_diff(&mask, &dropout(&x, 0.3, Drop::Keyed(&keys), 6, &index(4))) > 0.0);
+    assert!(max_diff(&mask.get(0), &mask.get(1)) > 0.0);
+    // A batch of other rows around a key leaves its mask alone.
+    let one = dropout(&x.narrow(0, 9, 1), 0.3, Drop::Keyed(&keys.narrow(0, 9, 1)), 5, &index(4));
+    assert_eq!(max_diff(&one, &mask.narrow(0, 9, 1)), 0.0);
+    assert_eq!(max_diff(&dropout(&x, 0.3, Drop::Off, 5, &index(4)), &x), 0.0);
+}
+
+#[test]
+fn the_learner_draws_the_actors_dropout_masks_from_their_keys() {
+    let kinds = [
+        ModelKind::Omt,
+        ModelKind::OmtNoObjectMemory,
+        ModelKind::OmtNoSceneMemory,
+        ModelKind::OmtNoScene,
+        ModelKind::OmtNoTemporalEncoding,
+    ];
+    let (envs, steps, first, n) = (2i64, 12i64, 5i64, 4i64);
+    let keys: Vec<Vec<u32>> =
+        (0..steps).map(|j| (0..envs).map(|e| dropout_key(99 + e as u64, j as u64)).collect()).collect();
+    let on = ActOptions { dropout: true, attention: false };
+    for kind in kinds {
+        for trim in [false, true] {
+            let c = ModelConfig { dropout: 0.3, ..config(kind, 4) };
+            let mut m = Model::with_graph(&c, F, Device::Cpu, &graph()).unwrap();
+            deterministic_weights(&m, 31);
+            m.set_window_trimming(trim);
+            // Env 0 restarts inside the rollout, env 1 fills and wraps its memory.
+            let s = stream(envs, steps, &[(7, 0)], 32);
+            let mut state = m.new_actor_state(envs as usize).unwrap();
+            let mut logits = Vec::new();
+            for j in 0..=first + n {
+                let obs = Observations {
+                    features: &s.features.get(j),
+                    grids: &s.grids.get(j),
+                    targets: &s.targets.get(j),
+                    episode_start: &s.starts[j as usize],
+                    dropout_keys: Some(keys[j as usize].as_slice()),
+                };
+                logits.push(m.act(&mut state, &obs, on).unwrap().logits);
+            }
+            // The keys of the output positions (the n steps and the bootstrap), env by env.
+            let rows = &keys[first as usize..=(first + n) as usize];
+            let positions = |shift: u32| -> Vec<u32> {
+                (0..envs as usize).flat_map(|e| rows.iter().map(move |k| k[e].wrapping_add(shift))).collect()
+            };
+            let learn = |keys: Option<Vec<u32>>| {
+                let mut b = batch(&m, &s, first, n, None);
+                b.dropout_keys = keys;
+                m.learn_forward(&b, true).unwrap().logits
+            };
+            let same = learn(Some(positions(0)));
+            for i in 0..n {
+                let d = max_diff(&same.select(1, i), &logits[(first + i) as usize]);
+                assert!(d < 1e-5, "{kind} trim {trim}: step {i} logits differ by {d:e}");
+            }
+            // Other keys, or fresh masks, give another policy: the masks matter.
+            let actor = Tensor::stack(&logits[first as usize..(first + n) as usize], 1);
+            assert!(max_diff(&learn(Some(positions(1))), &actor) > 1e-3, "{kind} trim {trim}");
+            assert!(max_diff(&learn(None), &actor) > 1e-3, "{kind} trim {trim}");
+        }
+    }
 }

@@ -63,33 +63,34 @@ impl MultiheadAttention {
     }
 
     /// Attention of `query [B, Lq, D]` over `source` (see [`Source`]). `pad [B, 1, 1, Lk]` is an
-    /// additive mask (0 or -inf). Returns the output and, if asked, the attention weights averaged
-    /// over heads `[B, Lq, Lk]`.
+    /// additive mask (0 or -inf). `drop` is the dropout of the attention weights (site `site`).
+    /// Returns the output and, if asked, the attention weights averaged over heads `[B, Lq, Lk]`.
     pub fn forward(
         &self,
         query: &Tensor,
         source: Source,
         pad: Option<&Tensor>,
-        train: bool,
+        drop: Drop,
+        site: i64,
         need_weights: bool,
     ) -> (Tensor, Option<Tensor>) {
         let (b, lq) = (query.size()[0], query.size()[1]);
         if matches!(source, Source::Query) && lq == 1 && !need_weights {
-            return (linear(&self.out_proj, &self.lone_token_value(query, train)), None);
+            return (linear(&self.out_proj, &self.lone_token_value(query, drop, site)), None);
         }
         let (q, k, v, lk) = self.project(query, source);
         let head_dim = self.d_model / self.heads;
         let split = |x: Tensor, l: i64| x.view([b, l, self.heads, head_dim]).transpose(1, 2);
         let (q, k, v) = (split(q, lq), split(k, lk), split(v, lk));
-        let (out, averaged) = self.attend(&q, &k, &v, pad, train, need_weights);
+        let (out, averaged) = self.attend(&q, &k, &v, pad, drop, site, need_weights);
         let out = out.transpose(1, 2).reshape([b, lq, self.d_model]);
         (linear(&self.out_proj, &out), averaged)
     }
 
     /// Self-attention of one token: it attends to itself with weight softmax([x]) = 1 exactly, so the
     /// output (before `out_proj`) is its value projection: Q and K are not needed. Dropout of that
-    /// weight, per head, is kept.
-    fn lone_token_value(&self, query: &Tensor, train: bool) -> Tensor {
+    /// weight, per head, is kept (the element (h, 0, 0) of the weights, as [`Drop::Keyed`] numbers it).
+    fn lone_token_value(&self, query: &Tensor, drop: Drop, site: i64) -> Tensor {
         let d = self.d_model;
         let b = query.size()[0];
         let v = linear_with(
@@ -97,11 +98,12 @@ impl MultiheadAttention {
             &self.in_proj_weight.narrow(0, 2 * d, d),
             Some(&self.in_proj_bias.narrow(0, 2 * d, d)),
         );
-        if !(train && self.dropout > 0.0) {
+        if !(drop.is_on() && self.dropout > 0.0) {
             return v;
         }
-        let keep = dropout(&Tensor::ones([b, 1, self.heads, 1], (v.kind(), v.device())), self.dropout, true);
-        (v.view([b, 1, self.heads, d / self.heads]) * keep).view([b, 1, d])
+        let ones = Tensor::ones([b, self.heads, 1, 1], (v.kind(), v.device()));
+        let keep = dropout(&ones, self.dropout, drop, site, &attention_index(self.heads, 1, 1, v.device()));
+        (v.view([b, 1, self.heads, d / self.heads]) * keep.view([b, 1, self.heads, 1])).view([b, 1, d])
     }
 
     /// The projections `(q [B, Lq, D], k [B, Lk, D], v [B, Lk, D], Lk)` of `query` over `source`.
@@ -135,24 +137,28 @@ impl MultiheadAttention {
     }
 
     /// softmax(q k^T / sqrt(d_head) + pad) v over heads `q, k, v [B, heads, L, d_head]`, with dropout
-    /// on the weights when training; and the weights averaged over heads if `need_weights`.
+    /// `drop` on the weights; and the weights averaged over heads if `need_weights`.
+    #[allow(clippy::too_many_arguments)]
     fn attend(
         &self,
         q: &Tensor,
         k: &Tensor,
         v: &Tensor,
         pad: Option<&Tensor>,
-        train: bool,
+        drop: Drop,
+        site: i64,
         need_weights: bool,
     ) -> (Tensor, Option<Tensor>) {
         // The explicit softmax for the weights, and for bf16 with gradients: libtorch's fused kernel
         // in bf16 is slower than f32 in its backward on this CPU and draws its dropout in bf16
-        // (measured 48 vs 13 ms for 96 windows of 32 slots, 1 thread); acting in bf16 keeps it.
-        let explicit = need_weights || (q.kind() != Kind::Float && q.requires_grad());
+        // (measured 48 vs 13 ms for 96 windows of 32 slots, 1 thread); acting in bf16 keeps it. Keyed
+        // masks need the weights too: the fused kernel draws its own.
+        let keyed = matches!(drop, Drop::Keyed(_)) && self.dropout > 0.0;
+        let explicit = need_weights || keyed || (q.kind() != Kind::Float && q.requires_grad());
         if !explicit {
             // libtorch's fused kernel: the same result, with dropout on the weights, in one call
             // instead of six.
-            let p = if train { self.dropout } else { 0.0 };
+            let p = if drop.is_on() { self.dropout } else { 0.0 };
             return (Tensor::scaled_dot_product_attention(q, k, v, pad, p, false, None, false), None);
         }
         let kind = q.kind();
@@ -169,7 +175,9 @@ impl MultiheadAttention {
         // The softmax in f32 whatever the kind of the scores (a no-op cast in f32).
         let weights = scores.softmax(-1, Kind::Float);
         let averaged = need_weights.then(|| weights.mean_dim(1, false, Kind::Float));
-        (to(&dropout(&weights, self.dropout, train).matmul(&v), kind), averaged)
+        let (lq, lk) = (weights.size()[2], weights.size()[3]);
+        let index = attention_index(self.heads, lq, lk, weights.device());
+        (to(&dropout(&weights, self.dropout, drop, site, &index).matmul(&v), kind), averaged)
     }
 }
 
@@ -209,15 +217,96 @@ pub struct DecoderLayer {
     dropout: f64,
 }
 
+/// How a forward pass draws its dropout masks.
+#[derive(Clone, Copy, Debug)]
+pub enum Drop<'a> {
+    /// No dropout (evaluation, or a deterministic policy).
+    Off,
+    /// Fresh masks from libtorch's generator.
+    Drawn,
+    /// Masks that are a function of each row's key (`[B]` int64, values below 2^32), the dropout
+    /// site and the element's place in its window (slot, feature; head, query slot, key slot), not of
+    /// the batch or the window width around it: the actor's pass and the learner's recomputation of the
+    /// same step with the same key drop the same values.
+    Keyed(&'a Tensor),
+}
+
+impl Drop<'_> {
+    /// Whether values are dropped at all.
+    pub fn is_on(&self) -> bool {
+        !matches!(self, Drop::Off)
+    }
+}
+
+/// Slots per side of the attention weights' element numbering of [`Drop::Keyed`] masks: windows up to
+/// this many slots get distinct masks per (head, query, key).
+pub const KEYED_SLOTS: i64 = 4096;
+
+const M32: i64 = 0xFFFF_FFFF;
+/// An odd 32-bit constant (the golden ratio's) spreading element numbers and sites over 32 bits.
+const SPREAD: i64 = 0x9E37_79B1;
+
+/// A 32-bit integer hash (two multiply-xorshift rounds) of values below 2^32 held in int64: every
+/// product stays below 2^59, so nothing overflows.
+fn mix32(x: &Tensor) -> Tensor {
+    let round = |x: &Tensor| {
+        (x.bitwise_xor_tensor(&x.bitwise_right_shift_tensor_scalar(16)) * 0x045D_9F3B).bitwise_and(M32)
+    };
+    let x = round(&round(x));
+    x.bitwise_xor_tensor(&x.bitwise_right_shift_tensor_scalar(16))
+}
+
+/// Keep-mask `[B, ...]` of `shape` from `keys [B]`, the dropout `site` and each element's number
+/// `index` (int64, broadcastable to `shape[1..]`): U(0, 1) from 24 bits of a hash of the
+/// three, compared with `p`.
+fn keyed_uniform(keys: &Tensor, site: i64, index: &Tensor, shape: &[i64]) -> Tensor {
+    let mut row_shape = vec![shape[0]];
+    row_shape.extend(std::iter::repeat_n(1, shape.len() - 1));
+    let row = mix32(&keys.bitwise_xor((site * SPREAD) & M32)).view(row_shape.as_slice());
+    // Numbers past 2^31 wrap (aliasing only beyond any window this code is used with).
+    let element = (index.bitwise_and(0x7FFF_FFFF) * SPREAD).bitwise_and(M32);
+    let h = mix32(&element.bitwise_xor_tensor(&row));
+    h.bitwise_right_shift_tensor_scalar(8).to_kind(Kind::Float) * (1.0 / (1u64 << 24) as f64)
+}
+
+/// Element numbers of attention weights `[B, heads, lq, lk]` for [`Drop::Keyed`]: (h * S + q) * S + k
+/// with S = [`KEYED_SLOTS`].
+fn attention_index(heads: i64, lq: i64, lk: i64, device: tch::Device) -> Tensor {
+    let opts = (Kind::Int64, device);
+    (Tensor::arange(heads, opts).view([heads, 1, 1]) * KEYED_SLOTS
+        + Tensor::arange(lq, opts).view([1, lq, 1]))
+        * KEYED_SLOTS
+        + Tensor::arange(lk, opts).view([1, 1, lk])
+}
+
+/// Element numbers of token rows `[B, L, W]` for [`Drop::Keyed`]: slot * W + column.
+fn token_index(l: i64, w: i64, device: tch::Device) -> Tensor {
+    let opts = (Kind::Int64, device);
+    Tensor::arange(l, opts).view([l, 1]) * w + Tensor::arange(w, opts).view([1, w])
+}
+
 /// Inverted dropout as `torch.nn.functional.dropout`: zero each value with probability `p` and
-/// scale the rest by 1 / (1 - p). A uniform draw compared with `p` is about twice as fast on the
+/// scale the rest by 1 / (1 - p), the mask drawn as `drop` says (`site` and `index`, the elements'
+/// numbers, serve [`Drop::Keyed`]). A uniform draw compared with `p` is about twice as fast on the
 /// CPU as libtorch's Bernoulli sampling, and dropout is a quarter of a training step here. The
 /// draw is f32 whatever the kind of `x` (libtorch draws bf16 several times slower).
-pub fn dropout(x: &Tensor, p: f64, train: bool) -> Tensor {
-    if !train || p == 0.0 {
+pub fn dropout(x: &Tensor, p: f64, drop: Drop, site: i64, index: &Tensor) -> Tensor {
+    let u = match drop {
+        _ if p == 0.0 => return x.shallow_clone(),
+        Drop::Off => return x.shallow_clone(),
+        Drop::Drawn => Tensor::rand(x.size(), (Kind::Float, x.device())),
+        Drop::Keyed(keys) => keyed_uniform(keys, site, index, &x.size()),
+    };
+    x * u.ge(p) * (1.0 / (1.0 - p))
+}
+
+/// [`dropout`] of token rows `[B, L, W]`.
+fn drop_tokens(x: &Tensor, p: f64, drop: Drop, site: i64) -> Tensor {
+    if !drop.is_on() || p == 0.0 {
         return x.shallow_clone();
     }
-    x * Tensor::rand(x.size(), (Kind::Float, x.device())).ge(p) * (1.0 / (1.0 - p))
+    let size = x.size();
+    dropout(x, p, drop, site, &token_index(size[1], size[2], x.device()))
 }
 
 fn layer_norm(p: nn::Path, d: i64) -> nn::LayerNorm {
@@ -225,8 +314,15 @@ fn layer_norm(p: nn::Path, d: i64) -> nn::LayerNorm {
     nn::layer_norm(p, vec![d], config)
 }
 
-fn feed_forward(x: &Tensor, linear1: &nn::Linear, linear2: &nn::Linear, p: f64, train: bool) -> Tensor {
-    linear(linear2, &dropout(&linear(linear1, x).relu(), p, train))
+fn feed_forward(
+    x: &Tensor,
+    linear1: &nn::Linear,
+    linear2: &nn::Linear,
+    p: f64,
+    drop: Drop,
+    site: i64,
+) -> Tensor {
+    linear(linear2, &drop_tokens(&linear(linear1, x).relu(), p, drop, site))
 }
 
 fn norm(layer: &nn::LayerNorm, x: &Tensor) -> Tensor {
@@ -246,12 +342,21 @@ impl EncoderLayer {
         }
     }
 
-    fn forward(&self, x: &Tensor, qkv: Option<&Tensor>, pad: Option<&Tensor>, train: bool) -> Tensor {
+    /// Sites `site..site + 4` of [`Drop::Keyed`] masks: attention weights, its residual, the
+    /// feed-forward layer, its residual.
+    fn forward(
+        &self,
+        x: &Tensor,
+        qkv: Option<&Tensor>,
+        pad: Option<&Tensor>,
+        drop: Drop,
+        site: i64,
+    ) -> Tensor {
         let source = qkv.map_or(Source::Query, Source::Packed);
-        let (a, _) = self.self_attn.forward(x, source, pad, train, false);
-        let x = norm(&self.norm1, &(x + dropout(&a, self.dropout, train)));
-        let f = feed_forward(&x, &self.linear1, &self.linear2, self.dropout, train);
-        norm(&self.norm2, &(&x + dropout(&f, self.dropout, train)))
+        let (a, _) = self.self_attn.forward(x, source, pad, drop, site, false);
+        let x = norm(&self.norm1, &(x + drop_tokens(&a, self.dropout, drop, site + 1)));
+        let f = feed_forward(&x, &self.linear1, &self.linear2, self.dropout, drop, site + 2);
+        norm(&self.norm2, &(&x + drop_tokens(&f, self.dropout, drop, site + 3)))
     }
 }
 
@@ -270,21 +375,24 @@ impl DecoderLayer {
         }
     }
 
+    /// Sites `site..site + 6` of [`Drop::Keyed`] masks: self-attention weights, its residual,
+    /// source-attention weights, its residual, the feed-forward layer, its residual.
     fn forward(
         &self,
         x: &Tensor,
         memory: &Tensor,
         memory_pad: Option<&Tensor>,
-        train: bool,
+        drop: Drop,
+        site: i64,
         need_weights: bool,
     ) -> (Tensor, Option<Tensor>) {
-        let (a, _) = self.self_attn.forward(x, Source::Query, None, train, false);
-        let x = norm(&self.norm1, &(x + dropout(&a, self.dropout, train)));
+        let (a, _) = self.self_attn.forward(x, Source::Query, None, drop, site, false);
+        let x = norm(&self.norm1, &(x + drop_tokens(&a, self.dropout, drop, site + 1)));
         let (c, weights) =
-            self.multihead_attn.forward(&x, Source::Memory(memory), memory_pad, train, need_weights);
-        let x = norm(&self.norm2, &(&x + dropout(&c, self.dropout, train)));
-        let f = feed_forward(&x, &self.linear1, &self.linear2, self.dropout, train);
-        (norm(&self.norm3, &(&x + dropout(&f, self.dropout, train))), weights)
+            self.multihead_attn.forward(&x, Source::Memory(memory), memory_pad, drop, site + 2, need_weights);
+        let x = norm(&self.norm2, &(&x + drop_tokens(&c, self.dropout, drop, site + 3)));
+        let f = feed_forward(&x, &self.linear1, &self.linear2, self.dropout, drop, site + 4);
+        (norm(&self.norm3, &(&x + drop_tokens(&f, self.dropout, drop, site + 5))), weights)
     }
 }
 
@@ -323,14 +431,17 @@ impl Transformer {
     /// `src_key_padding_mask` and `memory_key_padding_mask`), `tgt [B, L, D]`. Returns the decoder
     /// output `[B, L, D]` and, if asked, the last decoder layer's source-attention weights averaged
     /// over heads `[B, L, T]`. `first_qkv [B, T, 3D]`, when given, is the first encoder layer's
-    /// packed projection of `src` (bias included), computed by the caller from cached parts.
+    /// packed projection of `src` (bias included), computed by the caller from cached parts. `drop`
+    /// is the dropout of every layer (site 8 i + 0..4 in encoder layer i, 8 (E + j) + 0..6 in decoder
+    /// layer j, E the encoder layers).
+    #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
         src: &Tensor,
         first_qkv: Option<&Tensor>,
         src_pad: &Tensor,
         tgt: &Tensor,
-        train: bool,
+        drop: Drop,
         need_weights: bool,
     ) -> (Tensor, Option<Tensor>) {
         let (b, t) = (src_pad.size()[0], src_pad.size()[1]);
@@ -339,13 +450,14 @@ impl Transformer {
         let mut memory = src.shallow_clone();
         for (i, layer) in self.encoder.iter().enumerate() {
             let qkv = if i == 0 { first_qkv } else { None };
-            memory = layer.forward(&memory, qkv, Some(&additive), train);
+            memory = layer.forward(&memory, qkv, Some(&additive), drop, 8 * i as i64);
         }
         let memory = norm(&self.encoder_norm, &memory);
         let mut x = tgt.shallow_clone();
         let mut weights = None;
-        for layer in &self.decoder {
-            let (y, w) = layer.forward(&x, &memory, Some(&additive), train, need_weights);
+        let e = self.encoder.len();
+        for (j, layer) in self.decoder.iter().enumerate() {
+            let (y, w) = layer.forward(&x, &memory, Some(&additive), drop, 8 * (e + j) as i64, need_weights);
             x = y;
             weights = w;
         }

@@ -35,6 +35,7 @@ pub fn rollout(context: usize, seed: usize, steps: usize) -> Rollout {
         },
         target: Target { object: 14, word: vec![0.05; WORD_DIM] },
         recurrent: None,
+        dropout_keys: None,
         episode: None,
     }
 }

@@ -347,6 +347,7 @@ mod tests {
             },
             target: Target { object: 14, word: vec![0.0; WORD_DIM] },
             recurrent: None,
+            dropout_keys: None,
             episode: None,
         }
     }

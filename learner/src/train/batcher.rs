@@ -12,7 +12,7 @@
 //! changes nothing for the real steps: every network reads only a step's own and earlier frames.
 
 use omt_common::dims::{GRID_CELLS, WORD_DIM};
-use omt_common::model::RolloutBatch;
+use omt_common::model::{dropout_key, RolloutBatch};
 use omt_common::wire::Rollout;
 use tch::{Device, Kind, Tensor};
 
@@ -100,6 +100,23 @@ fn recurrent(rollouts: &[Rollout], shape: [i64; 3], device: Device) -> Result<(T
     Ok((Tensor::cat(&hs, 1).to_device(device), Tensor::cat(&cs, 1).to_device(device)))
 }
 
+/// The dropout key of every output position (`n` steps and the bootstrap per rollout, row-major) when
+/// some rollout carries its steps' keys: those keys at its steps; elsewhere (the bootstrap, padding, a
+/// rollout without keys) keys of a hash of its actor, environment, version and position, as good as
+/// fresh masks: only the actions taken need the actor's.
+fn batch_keys(rollouts: &[Rollout], n: usize) -> Option<Vec<u32>> {
+    if rollouts.iter().all(|r| r.dropout_keys.is_none()) {
+        return None;
+    }
+    let mut keys = Vec::with_capacity(rollouts.len() * (n + 1));
+    for r in rollouts {
+        let seed = (u64::from(r.actor) << 32 | u64::from(r.env)) ^ r.policy_version.rotate_left(17);
+        let own = r.dropout_keys.as_deref().unwrap_or(&[]);
+        keys.extend((0..=n).map(|j| own.get(j).copied().unwrap_or_else(|| dropout_key(seed, j as u64))));
+    }
+    Some(keys)
+}
+
 /// Builds one [`Batch`], padding shorter rollouts to the longest. `context_len` and `feature_dim` are
 /// the model's; `lstm_shape` is `Some([layers, _, hidden])` for recurrent models.
 pub fn build(
@@ -136,6 +153,7 @@ pub fn build(
         lengths.push(ro.steps.len());
     }
     let (ri, si, ni) = (r as i64, s as i64, n as i64);
+    let dropout_keys = batch_keys(rollouts, n);
     let lstm_state = lstm_shape.map(|shape| recurrent(rollouts, shape, device)).transpose()?;
     let rn = |v: &[f32]| Tensor::from_slice(v).view([ri, ni]).to_device(device);
     Ok(Batch {
@@ -149,6 +167,7 @@ pub fn build(
             context: context_len,
             lstm_state,
             lengths: Some(lengths),
+            dropout_keys,
         },
         actions: Tensor::from_slice(&steps.actions).view([ri, ni]).to_kind(Kind::Int64).to_device(device),
         behaviour_logp: rn(&steps.logp),
@@ -271,6 +290,7 @@ pub(crate) mod tests {
             },
             target: Target { object: 14, word: vec![0.05; WORD_DIM] },
             recurrent: None,
+            dropout_keys: None,
             episode: terminated.then(|| EpisodeSummary {
                 scene: "FloorPlan1".into(),
                 target: 14,

@@ -70,6 +70,7 @@ fn rollout(learner: &Learner, f: usize, context: usize, starts: bool) -> Rollout
         },
         target: Target { object: 14, word: vec![0.05; WORD_DIM] },
         recurrent: None,
+        dropout_keys: None,
         episode: None,
     }
 }

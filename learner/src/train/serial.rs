@@ -173,22 +173,22 @@ mod tests {
             .all(|e| e.scene == TINY_ROOM && e.length > 0 && e.policy_version <= last.update));
     }
 
-    #[test]
-    fn the_learner_recomputes_the_behaviour_log_probs_of_the_actor() {
-        // No dropout, no policy lag, a version per update: the learner's model at a batch is exactly the
-        // weights that acted it, so rebuilding the memory windows right gives the actor's log-probs.
+    /// The largest |learner - behaviour| log-prob gap over the taken actions of every batch of a serial
+    /// run of `frames` with no policy lag (a version per update: the learner's model at a batch is exactly
+    /// the weights that acted it), the learner's forward in `train` mode.
+    fn worst_log_prob_gap(edit: impl Fn(&mut Config), frames: u64, train: bool) -> f64 {
         let dir = tempfile::tempdir().unwrap();
         let config = config_file(dir.path(), |c| {
-            c.model.dropout = 0.0;
             c.a3c.max_policy_lag = 0;
             c.actor.envs = 4;
+            edit(c);
         });
-        let args = args(dir.path(), config, 400);
+        let args = args(dir.path(), config, frames);
         let mut serial = Serial::start(&args, Arc::new(AtomicBool::new(false))).unwrap();
         let gaps: Rc<RefCell<Vec<(usize, f64)>>> = Rc::default();
         let seen = gaps.clone();
         serial.learner.probe = Some(Box::new(move |model, batch| {
-            let out = model.learn_forward(&batch.input, false).unwrap();
+            let out = model.learn_forward(&batch.input, train).unwrap();
             let logp = taken_log_probs(&out.logits, &batch.actions);
             let gap = ((logp - &batch.behaviour_logp).abs() * &batch.mask).max().double_value(&[]);
             seen.borrow_mut().push((batch.real_steps, gap));
@@ -204,7 +204,31 @@ mod tests {
             "{} updates, {steps} steps compared: largest |learner - behaviour| log-prob gap {worst:e}",
             gaps.len()
         );
-        assert!(worst <= 1e-4, "learner and actor log-probs differ by up to {worst}: {gaps:?}");
+        worst
+    }
+
+    #[test]
+    fn the_learner_recomputes_the_behaviour_log_probs_of_the_actor() {
+        // No dropout: rebuilding the memory windows right gives the actor's log-probs.
+        let worst = worst_log_prob_gap(|c| c.model.dropout = 0.0, 400, false);
+        assert!(worst <= 1e-4, "learner and actor log-probs differ by up to {worst}");
+    }
+
+    #[test]
+    fn with_shared_dropout_masks_the_learner_recomputes_the_acting_policy() {
+        // Dropout 0.3 while acting and learning: the rollouts' keys give the learner the actor's masks.
+        let shared = worst_log_prob_gap(|c| c.model.dropout = 0.3, 300, true);
+        assert!(shared <= 1e-4, "with the actor's masks, log-probs differ by up to {shared}");
+        // Independent masks (the switch off) do not.
+        let independent = worst_log_prob_gap(
+            |c| {
+                c.model.dropout = 0.3;
+                c.actor.share_dropout_masks = false;
+            },
+            300,
+            true,
+        );
+        assert!(independent > 1e-2, "independent masks differ by only {independent}");
     }
 
     #[test]
