@@ -34,7 +34,7 @@ use omt::{CoreKind, Omt, OmtLayout};
 use precision::to;
 pub use precision::Precision;
 use sp::{SceneGraph, ScenePrior};
-use transformer::Drop;
+use transformer::Masks;
 
 /// Errors of the models; each names the input at fault and the fix.
 #[derive(Debug, thiserror::Error)]
@@ -397,7 +397,7 @@ pub struct Observations<'a> {
     /// cleared first).
     pub episode_start: &'a [bool],
     /// Each environment's dropout key for this step ([`dropout_key`]): with dropout on, the masks are
-    /// then a function of the key ([`transformer::Drop::Keyed`]), so the learner, given the same keys
+    /// then a function of the key ([`transformer::Masks::Keyed`]), so the learner, given the same keys
     /// ([`RolloutBatch::dropout_keys`]), recomputes the very policy that acted. `None`: fresh masks.
     pub dropout_keys: Option<&'a [u32]>,
 }
@@ -960,10 +960,10 @@ impl Model {
             Some(keys) if options.dropout => Some(key_tensor(keys, k as usize, self.vs.device())?),
             _ => None,
         };
-        let drop = match (&keys, options.dropout) {
-            (Some(keys), _) => Drop::Keyed(keys),
-            (None, true) => Drop::Drawn,
-            (None, false) => Drop::Off,
+        let masks = match (&keys, options.dropout) {
+            (Some(keys), _) => Masks::Keyed(keys),
+            (None, true) => Masks::Drawn,
+            (None, false) => Masks::Off,
         };
         let out = m.forward_window(
             &window,
@@ -972,7 +972,7 @@ impl Model {
             inputs.features,
             inputs.grids,
             inputs.targets,
-            drop,
+            masks,
             options.attention,
         );
         *cache = Some(slots);
@@ -1170,12 +1170,12 @@ impl Model {
                 let pad = bools(&g.pad, device).view([n, w]);
                 let targets = plan.members_of(g, &targets, device);
                 let group_keys = keys.as_ref().map(|k| plan.members_of(g, k, device));
-                let drop = match (&group_keys, train) {
-                    (Some(k), _) => Drop::Keyed(k),
-                    (None, true) => Drop::Drawn,
-                    (None, false) => Drop::Off,
+                let masks = match (&group_keys, train) {
+                    (Some(k), _) => Masks::Keyed(k),
+                    (None, true) => Masks::Drawn,
+                    (None, false) => Masks::Off,
                 };
-                m.read_memory(&window, None, &pad, &targets, drop, false).0
+                m.read_memory(&window, None, &pad, &targets, masks, false).0
             })
             .collect();
         Ok(m.controller(plan.in_order(outs, device), &inputs.out_f(self.feature_dim), &inputs.out_g()))
@@ -1368,7 +1368,7 @@ impl LearnInputs<'_> {
     }
 }
 
-/// Dropout keys as the int64 tensor `[n]` [`transformer::Drop::Keyed`] reads; an error unless there are
+/// Dropout keys as the int64 tensor `[n]` [`transformer::Masks::Keyed`] reads; an error unless there are
 /// `n` of them.
 fn key_tensor(keys: &[u32], n: usize, device: Device) -> Result<Tensor, ModelError> {
     if keys.len() != n {

@@ -15,7 +15,7 @@ use super::parts::{
     concat, exponential_time, sinusoidal_encoding, Head, OmtGridEncoder, SceneEncoder, OMT_GRID_OUT,
 };
 use super::precision::{like, linear, linear_with, to};
-use super::transformer::{Drop, Transformer, TransformerDims};
+use super::transformer::{Masks, Transformer, TransformerDims};
 use super::{ModelConfig, ModelKind};
 use crate::dims::shape::WORD_DIM;
 
@@ -262,10 +262,10 @@ impl Omt {
         features: &Tensor,
         grids: &Tensor,
         targets: &Tensor,
-        drop: Drop,
+        masks: Masks,
         need_weights: bool,
     ) -> (Tensor, Tensor, Option<Tensor>) {
-        let (out, weights) = self.read_memory(window, time_qkv, pad, targets, drop, need_weights);
+        let (out, weights) = self.read_memory(window, time_qkv, pad, targets, masks, need_weights);
         let (logits, value) = self.controller(out, features, grids);
         (logits, value, weights)
     }
@@ -282,7 +282,7 @@ impl Omt {
         time_qkv: Option<&Tensor>,
         pad: &Tensor,
         targets: &Tensor,
-        drop: Drop,
+        masks: Masks,
         need_weights: bool,
     ) -> (Tensor, Option<Tensor>) {
         let w = window.size()[1];
@@ -300,7 +300,7 @@ impl Omt {
         match &self.core {
             Core::Transformer(tr) => {
                 let (out, weights) =
-                    tr.forward(&x, qkv.as_ref(), pad, &targets.unsqueeze(1), drop, need_weights);
+                    tr.forward(&x, qkv.as_ref(), pad, &targets.unsqueeze(1), masks, need_weights);
                 // The slots past the window are empty: their attention weight is 0.
                 let weights = weights.map(|a| a.squeeze_dim(1).constant_pad_nd([0, self.memory - w]));
                 (out.squeeze_dim(1), weights)

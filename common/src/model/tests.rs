@@ -974,28 +974,28 @@ fn as_read_forgets_exactly_the_fields_a_kind_does_not_read() {
 
 #[test]
 fn keyed_dropout_is_a_function_of_key_site_and_place_alone() {
-    use super::transformer::{dropout, Drop};
+    use super::transformer::{dropout, Masks};
     let index = |slots: i64| {
         Tensor::arange(slots, (Kind::Int64, Device::Cpu)).view([slots, 1]) * 300
             + Tensor::arange(300, (Kind::Int64, Device::Cpu)).view([1, 300])
     };
     let keys = Tensor::arange(64, (Kind::Int64, Device::Cpu)) * 7919;
     let x = Tensor::ones([64, 4, 300], (Kind::Float, Device::Cpu));
-    let mask = dropout(&x, 0.3, Drop::Keyed(&keys), 5, &index(4));
+    let mask = dropout(&x, 0.3, Masks::Keyed(&keys), 5, &index(4));
     let dropped = mask.eq(0.0).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]);
     assert!((dropped - 0.3).abs() < 0.01, "dropped {dropped}");
     let kept = mask.masked_select(&mask.ne(0.0));
     assert!(max_diff(&kept, &kept.ones_like().g_mul_scalar(1.0 / 0.7)) < 1e-6);
     // The same keys drop the same values, in a narrower window too; another site or key does not.
-    assert_eq!(max_diff(&mask, &dropout(&x, 0.3, Drop::Keyed(&keys), 5, &index(4))), 0.0);
-    let narrow = dropout(&x.narrow(1, 0, 2), 0.3, Drop::Keyed(&keys), 5, &index(2));
+    assert_eq!(max_diff(&mask, &dropout(&x, 0.3, Masks::Keyed(&keys), 5, &index(4))), 0.0);
+    let narrow = dropout(&x.narrow(1, 0, 2), 0.3, Masks::Keyed(&keys), 5, &index(2));
     assert_eq!(max_diff(&narrow, &mask.narrow(1, 0, 2)), 0.0);
-    assert!(max_diff(&mask, &dropout(&x, 0.3, Drop::Keyed(&keys), 6, &index(4))) > 0.0);
+    assert!(max_diff(&mask, &dropout(&x, 0.3, Masks::Keyed(&keys), 6, &index(4))) > 0.0);
     assert!(max_diff(&mask.get(0), &mask.get(1)) > 0.0);
     // A batch of other rows around a key leaves its mask alone.
-    let one = dropout(&x.narrow(0, 9, 1), 0.3, Drop::Keyed(&keys.narrow(0, 9, 1)), 5, &index(4));
+    let one = dropout(&x.narrow(0, 9, 1), 0.3, Masks::Keyed(&keys.narrow(0, 9, 1)), 5, &index(4));
     assert_eq!(max_diff(&one, &mask.narrow(0, 9, 1)), 0.0);
-    assert_eq!(max_diff(&dropout(&x, 0.3, Drop::Off, 5, &index(4)), &x), 0.0);
+    assert_eq!(max_diff(&dropout(&x, 0.3, Masks::Off, 5, &index(4)), &x), 0.0);
 }
 
 #[test]

@@ -63,34 +63,34 @@ impl MultiheadAttention {
     }
 
     /// Attention of `query [B, Lq, D]` over `source` (see [`Source`]). `pad [B, 1, 1, Lk]` is an
-    /// additive mask (0 or -inf). `drop` is the dropout of the attention weights (site `site`).
+    /// additive mask (0 or -inf). `masks` draws the dropout of the attention weights (site `site`).
     /// Returns the output and, if asked, the attention weights averaged over heads `[B, Lq, Lk]`.
     pub fn forward(
         &self,
         query: &Tensor,
         source: Source,
         pad: Option<&Tensor>,
-        drop: Drop,
+        masks: Masks,
         site: i64,
         need_weights: bool,
     ) -> (Tensor, Option<Tensor>) {
         let (b, lq) = (query.size()[0], query.size()[1]);
         if matches!(source, Source::Query) && lq == 1 && !need_weights {
-            return (linear(&self.out_proj, &self.lone_token_value(query, drop, site)), None);
+            return (linear(&self.out_proj, &self.lone_token_value(query, masks, site)), None);
         }
         let (q, k, v, lk) = self.project(query, source);
         let head_dim = self.d_model / self.heads;
         let split = |x: Tensor, l: i64| x.view([b, l, self.heads, head_dim]).transpose(1, 2);
         let (q, k, v) = (split(q, lq), split(k, lk), split(v, lk));
-        let (out, averaged) = self.attend(&q, &k, &v, pad, drop, site, need_weights);
+        let (out, averaged) = self.attend(&q, &k, &v, pad, masks, site, need_weights);
         let out = out.transpose(1, 2).reshape([b, lq, self.d_model]);
         (linear(&self.out_proj, &out), averaged)
     }
 
     /// Self-attention of one token: it attends to itself with weight softmax([x]) = 1 exactly, so the
     /// output (before `out_proj`) is its value projection: Q and K are not needed. Dropout of that
-    /// weight, per head, is kept (the element (h, 0, 0) of the weights, as [`Drop::Keyed`] numbers it).
-    fn lone_token_value(&self, query: &Tensor, drop: Drop, site: i64) -> Tensor {
+    /// weight, per head, is kept (the element (h, 0, 0) of the weights, as [`Masks::Keyed`] numbers it).
+    fn lone_token_value(&self, query: &Tensor, masks: Masks, site: i64) -> Tensor {
         let d = self.d_model;
         let b = query.size()[0];
         let v = linear_with(
@@ -98,11 +98,11 @@ impl MultiheadAttention {
             &self.in_proj_weight.narrow(0, 2 * d, d),
             Some(&self.in_proj_bias.narrow(0, 2 * d, d)),
         );
-        if !(drop.is_on() && self.dropout > 0.0) {
+        if !(masks.is_on() && self.dropout > 0.0) {
             return v;
         }
         let ones = Tensor::ones([b, self.heads, 1, 1], (v.kind(), v.device()));
-        let keep = dropout(&ones, self.dropout, drop, site, &attention_index(self.heads, 1, 1, v.device()));
+        let keep = dropout(&ones, self.dropout, masks, site, &attention_index(self.heads, 1, 1, v.device()));
         (v.view([b, 1, self.heads, d / self.heads]) * keep.view([b, 1, self.heads, 1])).view([b, 1, d])
     }
 
@@ -137,7 +137,7 @@ impl MultiheadAttention {
     }
 
     /// softmax(q k^T / sqrt(d_head) + pad) v over heads `q, k, v [B, heads, L, d_head]`, with dropout
-    /// `drop` on the weights; and the weights averaged over heads if `need_weights`.
+    /// drawn as `masks` says on the weights; and the weights averaged over heads if `need_weights`.
     #[allow(clippy::too_many_arguments)]
     fn attend(
         &self,
@@ -145,7 +145,7 @@ impl MultiheadAttention {
         k: &Tensor,
         v: &Tensor,
         pad: Option<&Tensor>,
-        drop: Drop,
+        masks: Masks,
         site: i64,
         need_weights: bool,
     ) -> (Tensor, Option<Tensor>) {
@@ -153,12 +153,12 @@ impl MultiheadAttention {
         // in bf16 is slower than f32 in its backward on this CPU and draws its dropout in bf16
         // (measured 48 vs 13 ms for 96 windows of 32 slots, 1 thread); acting in bf16 keeps it. Keyed
         // masks need the weights too: the fused kernel draws its own.
-        let keyed = matches!(drop, Drop::Keyed(_)) && self.dropout > 0.0;
+        let keyed = matches!(masks, Masks::Keyed(_)) && self.dropout > 0.0;
         let explicit = need_weights || keyed || (q.kind() != Kind::Float && q.requires_grad());
         if !explicit {
             // libtorch's fused kernel: the same result, with dropout on the weights, in one call
             // instead of six.
-            let p = if drop.is_on() { self.dropout } else { 0.0 };
+            let p = if masks.is_on() { self.dropout } else { 0.0 };
             return (Tensor::scaled_dot_product_attention(q, k, v, pad, p, false, None, false), None);
         }
         let kind = q.kind();
@@ -177,7 +177,7 @@ impl MultiheadAttention {
         let averaged = need_weights.then(|| weights.mean_dim(1, false, Kind::Float));
         let (lq, lk) = (weights.size()[2], weights.size()[3]);
         let index = attention_index(self.heads, lq, lk, weights.device());
-        (to(&dropout(&weights, self.dropout, drop, site, &index).matmul(&v), kind), averaged)
+        (to(&dropout(&weights, self.dropout, masks, site, &index).matmul(&v), kind), averaged)
     }
 }
 
@@ -219,7 +219,7 @@ pub struct DecoderLayer {
 
 /// How a forward pass draws its dropout masks.
 #[derive(Clone, Copy, Debug)]
-pub enum Drop<'a> {
+pub enum Masks<'a> {
     /// No dropout (evaluation, or a deterministic policy).
     Off,
     /// Fresh masks from libtorch's generator.
@@ -231,14 +231,14 @@ pub enum Drop<'a> {
     Keyed(&'a Tensor),
 }
 
-impl Drop<'_> {
+impl Masks<'_> {
     /// Whether values are dropped at all.
     pub fn is_on(&self) -> bool {
-        !matches!(self, Drop::Off)
+        !matches!(self, Masks::Off)
     }
 }
 
-/// Slots per side of the attention weights' element numbering of [`Drop::Keyed`] masks: windows up to
+/// Slots per side of the attention weights' element numbering of [`Masks::Keyed`] masks: windows up to
 /// this many slots get distinct masks per (head, query, key).
 pub const KEYED_SLOTS: i64 = 4096;
 
@@ -246,7 +246,7 @@ const M32: i64 = 0xFFFF_FFFF;
 /// An odd 32-bit constant (the golden ratio's) spreading element numbers and sites over 32 bits.
 const SPREAD: i64 = 0x9E37_79B1;
 
-/// A 32-bit integer hash (two multiply-xorshift rounds) of values below 2^32 held in int64: every
+/// A 32-bit integer hash (two multiply-xorshift rounds and a final xorshift) of values below 2^32 held in int64: every
 /// product stays below 2^59, so nothing overflows.
 fn mix32(x: &Tensor) -> Tensor {
     let round = |x: &Tensor| {
@@ -269,7 +269,7 @@ fn keyed_uniform(keys: &Tensor, site: i64, index: &Tensor, shape: &[i64]) -> Ten
     h.bitwise_right_shift_tensor_scalar(8).to_kind(Kind::Float) * (1.0 / (1u64 << 24) as f64)
 }
 
-/// Element numbers of attention weights `[B, heads, lq, lk]` for [`Drop::Keyed`]: (h * S + q) * S + k
+/// Element numbers of attention weights `[B, heads, lq, lk]` for [`Masks::Keyed`]: (h * S + q) * S + k
 /// with S = [`KEYED_SLOTS`].
 fn attention_index(heads: i64, lq: i64, lk: i64, device: tch::Device) -> Tensor {
     let opts = (Kind::Int64, device);
@@ -279,34 +279,34 @@ fn attention_index(heads: i64, lq: i64, lk: i64, device: tch::Device) -> Tensor 
         + Tensor::arange(lk, opts).view([1, 1, lk])
 }
 
-/// Element numbers of token rows `[B, L, W]` for [`Drop::Keyed`]: slot * W + column.
+/// Element numbers of token rows `[B, L, W]` for [`Masks::Keyed`]: slot * W + column.
 fn token_index(l: i64, w: i64, device: tch::Device) -> Tensor {
     let opts = (Kind::Int64, device);
     Tensor::arange(l, opts).view([l, 1]) * w + Tensor::arange(w, opts).view([1, w])
 }
 
 /// Inverted dropout as `torch.nn.functional.dropout`: zero each value with probability `p` and
-/// scale the rest by 1 / (1 - p), the mask drawn as `drop` says (`site` and `index`, the elements'
-/// numbers, serve [`Drop::Keyed`]). A uniform draw compared with `p` is about twice as fast on the
+/// scale the rest by 1 / (1 - p), the mask drawn as `masks` says (`site` and `index`, the elements'
+/// numbers, serve [`Masks::Keyed`]). A uniform draw compared with `p` is about twice as fast on the
 /// CPU as libtorch's Bernoulli sampling, and dropout is a quarter of a training step here. The
 /// draw is f32 whatever the kind of `x` (libtorch draws bf16 several times slower).
-pub fn dropout(x: &Tensor, p: f64, drop: Drop, site: i64, index: &Tensor) -> Tensor {
-    let u = match drop {
+pub fn dropout(x: &Tensor, p: f64, masks: Masks, site: i64, index: &Tensor) -> Tensor {
+    let u = match masks {
         _ if p == 0.0 => return x.shallow_clone(),
-        Drop::Off => return x.shallow_clone(),
-        Drop::Drawn => Tensor::rand(x.size(), (Kind::Float, x.device())),
-        Drop::Keyed(keys) => keyed_uniform(keys, site, index, &x.size()),
+        Masks::Off => return x.shallow_clone(),
+        Masks::Drawn => Tensor::rand(x.size(), (Kind::Float, x.device())),
+        Masks::Keyed(keys) => keyed_uniform(keys, site, index, &x.size()),
     };
     x * u.ge(p) * (1.0 / (1.0 - p))
 }
 
 /// [`dropout`] of token rows `[B, L, W]`.
-fn drop_tokens(x: &Tensor, p: f64, drop: Drop, site: i64) -> Tensor {
-    if !drop.is_on() || p == 0.0 {
+fn dropout_tokens(x: &Tensor, p: f64, masks: Masks, site: i64) -> Tensor {
+    if !masks.is_on() || p == 0.0 {
         return x.shallow_clone();
     }
     let size = x.size();
-    dropout(x, p, drop, site, &token_index(size[1], size[2], x.device()))
+    dropout(x, p, masks, site, &token_index(size[1], size[2], x.device()))
 }
 
 fn layer_norm(p: nn::Path, d: i64) -> nn::LayerNorm {
@@ -319,10 +319,10 @@ fn feed_forward(
     linear1: &nn::Linear,
     linear2: &nn::Linear,
     p: f64,
-    drop: Drop,
+    masks: Masks,
     site: i64,
 ) -> Tensor {
-    linear(linear2, &drop_tokens(&linear(linear1, x).relu(), p, drop, site))
+    linear(linear2, &dropout_tokens(&linear(linear1, x).relu(), p, masks, site))
 }
 
 fn norm(layer: &nn::LayerNorm, x: &Tensor) -> Tensor {
@@ -342,21 +342,21 @@ impl EncoderLayer {
         }
     }
 
-    /// Sites `site..site + 4` of [`Drop::Keyed`] masks: attention weights, its residual, the
+    /// Sites `site..site + 4` of [`Masks::Keyed`] masks: attention weights, its residual, the
     /// feed-forward layer, its residual.
     fn forward(
         &self,
         x: &Tensor,
         qkv: Option<&Tensor>,
         pad: Option<&Tensor>,
-        drop: Drop,
+        masks: Masks,
         site: i64,
     ) -> Tensor {
         let source = qkv.map_or(Source::Query, Source::Packed);
-        let (a, _) = self.self_attn.forward(x, source, pad, drop, site, false);
-        let x = norm(&self.norm1, &(x + drop_tokens(&a, self.dropout, drop, site + 1)));
-        let f = feed_forward(&x, &self.linear1, &self.linear2, self.dropout, drop, site + 2);
-        norm(&self.norm2, &(&x + drop_tokens(&f, self.dropout, drop, site + 3)))
+        let (a, _) = self.self_attn.forward(x, source, pad, masks, site, false);
+        let x = norm(&self.norm1, &(x + dropout_tokens(&a, self.dropout, masks, site + 1)));
+        let f = feed_forward(&x, &self.linear1, &self.linear2, self.dropout, masks, site + 2);
+        norm(&self.norm2, &(&x + dropout_tokens(&f, self.dropout, masks, site + 3)))
     }
 }
 
@@ -375,24 +375,30 @@ impl DecoderLayer {
         }
     }
 
-    /// Sites `site..site + 6` of [`Drop::Keyed`] masks: self-attention weights, its residual,
+    /// Sites `site..site + 6` of [`Masks::Keyed`] masks: self-attention weights, its residual,
     /// source-attention weights, its residual, the feed-forward layer, its residual.
     fn forward(
         &self,
         x: &Tensor,
         memory: &Tensor,
         memory_pad: Option<&Tensor>,
-        drop: Drop,
+        masks: Masks,
         site: i64,
         need_weights: bool,
     ) -> (Tensor, Option<Tensor>) {
-        let (a, _) = self.self_attn.forward(x, Source::Query, None, drop, site, false);
-        let x = norm(&self.norm1, &(x + drop_tokens(&a, self.dropout, drop, site + 1)));
-        let (c, weights) =
-            self.multihead_attn.forward(&x, Source::Memory(memory), memory_pad, drop, site + 2, need_weights);
-        let x = norm(&self.norm2, &(&x + drop_tokens(&c, self.dropout, drop, site + 3)));
-        let f = feed_forward(&x, &self.linear1, &self.linear2, self.dropout, drop, site + 4);
-        (norm(&self.norm3, &(&x + drop_tokens(&f, self.dropout, drop, site + 5))), weights)
+        let (a, _) = self.self_attn.forward(x, Source::Query, None, masks, site, false);
+        let x = norm(&self.norm1, &(x + dropout_tokens(&a, self.dropout, masks, site + 1)));
+        let (c, weights) = self.multihead_attn.forward(
+            &x,
+            Source::Memory(memory),
+            memory_pad,
+            masks,
+            site + 2,
+            need_weights,
+        );
+        let x = norm(&self.norm2, &(&x + dropout_tokens(&c, self.dropout, masks, site + 3)));
+        let f = feed_forward(&x, &self.linear1, &self.linear2, self.dropout, masks, site + 4);
+        (norm(&self.norm3, &(&x + dropout_tokens(&f, self.dropout, masks, site + 5))), weights)
     }
 }
 
@@ -431,8 +437,8 @@ impl Transformer {
     /// `src_key_padding_mask` and `memory_key_padding_mask`), `tgt [B, L, D]`. Returns the decoder
     /// output `[B, L, D]` and, if asked, the last decoder layer's source-attention weights averaged
     /// over heads `[B, L, T]`. `first_qkv [B, T, 3D]`, when given, is the first encoder layer's
-    /// packed projection of `src` (bias included), computed by the caller from cached parts. `drop`
-    /// is the dropout of every layer (site 8 i + 0..4 in encoder layer i, 8 (E + j) + 0..6 in decoder
+    /// packed projection of `src` (bias included), computed by the caller from cached parts. `masks` draws
+    /// the dropout of every layer (site 8 i + 0..4 in encoder layer i, 8 (E + j) + 0..6 in decoder
     /// layer j, E the encoder layers).
     #[allow(clippy::too_many_arguments)]
     pub fn forward(
@@ -441,7 +447,7 @@ impl Transformer {
         first_qkv: Option<&Tensor>,
         src_pad: &Tensor,
         tgt: &Tensor,
-        drop: Drop,
+        masks: Masks,
         need_weights: bool,
     ) -> (Tensor, Option<Tensor>) {
         let (b, t) = (src_pad.size()[0], src_pad.size()[1]);
@@ -450,14 +456,14 @@ impl Transformer {
         let mut memory = src.shallow_clone();
         for (i, layer) in self.encoder.iter().enumerate() {
             let qkv = if i == 0 { first_qkv } else { None };
-            memory = layer.forward(&memory, qkv, Some(&additive), drop, 8 * i as i64);
+            memory = layer.forward(&memory, qkv, Some(&additive), masks, 8 * i as i64);
         }
         let memory = norm(&self.encoder_norm, &memory);
         let mut x = tgt.shallow_clone();
         let mut weights = None;
         let e = self.encoder.len();
         for (j, layer) in self.decoder.iter().enumerate() {
-            let (y, w) = layer.forward(&x, &memory, Some(&additive), drop, 8 * (e + j) as i64, need_weights);
+            let (y, w) = layer.forward(&x, &memory, Some(&additive), masks, 8 * (e + j) as i64, need_weights);
             x = y;
             weights = w;
         }
