@@ -27,6 +27,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.environ.get("BIN") or os.path.join(ROOT, "target", "release")
 
 
+def read_json(path):
+    with open(path) as f:
+        return json.load(f)
+
+
 def toml_value(v):
     if isinstance(v, bool):
         return "true" if v else "false"
@@ -68,7 +73,7 @@ def run(cmd, log):
 def finished(run_dir):
     """Whether the run trained its whole budget (a run stopped by a signal also writes summary.json)."""
     try:
-        frames = json.load(open(os.path.join(run_dir, "summary.json")))["frames"]
+        frames = read_json(os.path.join(run_dir, "summary.json"))["frames"]
         with open(os.path.join(run_dir, "config.toml"), "rb") as f:
             total = tomllib.load(f)["a3c"]["total_frames"]
     except (OSError, KeyError, ValueError):
@@ -181,12 +186,12 @@ def table(spec, out, seeds):
             if not all(os.path.exists(p) for p in paths.values()):
                 continue
             for sc, p in paths.items():
-                s = json.load(open(p))["all"]["overall"]
+                s = read_json(p)["all"]["overall"]
                 per[sc][0].append(s["sr"])
                 per[sc][1].append(s["spl"])
                 o = p.replace(os.sep + "eval-", os.sep + "oracle-")
                 if os.path.exists(o):
-                    oracle_sr = json.load(open(o))["all"]["overall"]["sr"]
+                    oracle_sr = read_json(o)["all"]["overall"]["sr"]
                     per[sc][2].append(100.0 * s["sr"] / max(oracle_sr, 1e-9))
             t, l = train_success(os.path.join(folder, "run"))
             tr.append(t)
@@ -222,7 +227,7 @@ def main():
     ap.add_argument("--local-actors", type=int, default=2)
     ap.add_argument("--table", action="store_true", help="only print the table of what has finished")
     a = ap.parse_args()
-    spec = json.load(open(a.arms))
+    spec = read_json(a.arms)
     spec.setdefault("eval_scenes", ["val"])
     if isinstance(spec["eval_scenes"], str):
         spec["eval_scenes"] = [spec["eval_scenes"]]
