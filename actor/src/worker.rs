@@ -22,6 +22,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use omt_common::action::{Action, NUM_ACTIONS};
 use omt_common::config::Config;
+use omt_common::hash::splitmix64;
 use omt_common::model::{
     dropout_key, ActOptions, ActorState, Model, ModelKind, ObservationBatch, Observations,
 };
@@ -285,19 +286,13 @@ impl Prepared {
     }
 }
 
-/// SplitMix64's finaliser: a bijection of `u64` that spreads every input bit over the output.
-fn mix(x: u64) -> u64 {
-    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
-
 /// The seed of the environments (and the sampling) of `incarnation` of actor `actor_id` in a run of
 /// `run_seed`, under the learner of `epoch`: a resumed learner (a higher epoch) and a restarted actor (a
 /// higher incarnation) begin new episodes instead of replaying those of the run's start.
 pub fn env_seed(run_seed: u64, actor_id: u32, epoch: u64, incarnation: u32) -> u64 {
-    mix(mix(mix(mix(run_seed) ^ u64::from(actor_id)) ^ epoch) ^ u64::from(incarnation))
+    splitmix64(
+        splitmix64(splitmix64(splitmix64(run_seed) ^ u64::from(actor_id)) ^ epoch) ^ u64::from(incarnation),
+    )
 }
 
 /// `actor.envs` environments over `rooms` with `seed`.
@@ -398,7 +393,7 @@ impl<L: Link> Actor<L> {
             stats_every: Duration::from_millis(config.actor.stats_interval_ms),
             process: process_id(),
             share_masks: config.actor.share_dropout_masks && config.model.dropout > 0.0,
-            key_seed: mix(seed ^ 0x6B65_7973),
+            key_seed: splitmix64(seed ^ 0x6B65_7973),
         };
         for i in 0..k {
             let (target, first) = (target_of(&actor.envs, i), actor.current[i].clone());

@@ -9,6 +9,7 @@ pub mod cli;
 pub mod config;
 pub mod device;
 pub mod dims;
+pub mod hash;
 pub mod model;
 pub mod objects;
 pub mod osm;

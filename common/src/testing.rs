@@ -12,11 +12,8 @@ pub fn uniform(shape: &[i64], seed: u64) -> Tensor {
     let n: i64 = shape.iter().product();
     let values: Vec<f32> = (0..n)
         .map(|_| {
-            state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = state;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^= z >> 31;
+            let z = crate::hash::splitmix64(state);
+            state = state.wrapping_add(crate::hash::GOLDEN);
             (z >> 40) as f32 / (1u64 << 24) as f32
         })
         .collect();

@@ -406,11 +406,7 @@ pub struct Observations<'a> {
 /// upper 32 bits): what the actor passes in [`Observations::dropout_keys`] and the learner in
 /// [`RolloutBatch::dropout_keys`].
 pub fn dropout_key(seed: u64, step: u64) -> u32 {
-    let mut z = seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    ((z ^ (z >> 31)) >> 32) as u32
+    (crate::hash::splitmix64(seed ^ step.wrapping_mul(crate::hash::GOLDEN)) >> 32) as u32
 }
 
 /// Options of [`Model::act`].
@@ -960,11 +956,7 @@ impl Model {
             Some(keys) if options.dropout => Some(key_tensor(keys, k as usize, self.vs.device())?),
             _ => None,
         };
-        let masks = match (&keys, options.dropout) {
-            (Some(keys), _) => Masks::Keyed(keys),
-            (None, true) => Masks::Drawn,
-            (None, false) => Masks::Off,
-        };
+        let masks = Masks::of(keys.as_ref(), options.dropout);
         let out = m.forward_window(
             &window,
             slots.time_qkv.as_ref(),
@@ -1170,12 +1162,7 @@ impl Model {
                 let pad = bools(&g.pad, device).view([n, w]);
                 let targets = plan.members_of(g, &targets, device);
                 let group_keys = keys.as_ref().map(|k| plan.members_of(g, k, device));
-                let masks = match (&group_keys, train) {
-                    (Some(k), _) => Masks::Keyed(k),
-                    (None, true) => Masks::Drawn,
-                    (None, false) => Masks::Off,
-                };
-                m.read_memory(&window, None, &pad, &targets, masks, false).0
+                m.read_memory(&window, None, &pad, &targets, Masks::of(group_keys.as_ref(), train), false).0
             })
             .collect();
         Ok(m.controller(plan.in_order(outs, device), &inputs.out_f(self.feature_dim), &inputs.out_g()))

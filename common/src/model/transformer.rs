@@ -231,7 +231,17 @@ pub enum Masks<'a> {
     Keyed(&'a Tensor),
 }
 
-impl Masks<'_> {
+impl<'a> Masks<'a> {
+    /// Keyed by `keys` when there are keys (they are only made with dropout on), else drawn when `on`,
+    /// else off.
+    pub fn of(keys: Option<&'a Tensor>, on: bool) -> Masks<'a> {
+        match (keys, on) {
+            (Some(keys), _) => Masks::Keyed(keys),
+            (None, true) => Masks::Drawn,
+            (None, false) => Masks::Off,
+        }
+    }
+
     /// Whether values are dropped at all.
     pub fn is_on(&self) -> bool {
         !matches!(self, Masks::Off)
