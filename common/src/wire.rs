@@ -24,8 +24,10 @@ use crate::dims::{GRID_CELLS, WORD_DIM};
 use crate::model::weights::{copy_named, FitError};
 use crate::objects::NUM_OBJECTS;
 
+mod packed;
+
 /// Version of the message layout; bump it on any change to a message or to the header.
-pub const PROTOCOL_VERSION: u16 = 6;
+pub const PROTOCOL_VERSION: u16 = 7;
 
 /// First four bytes of every omt payload, so that a stray publication on an omt key is told apart
 /// from a message of another version.
@@ -554,9 +556,9 @@ pub enum StoredPrecision {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum Floats {
     /// Exact values.
-    F32(Vec<f32>),
+    F32(#[serde(with = "packed")] Vec<f32>),
     /// IEEE half-precision bit patterns.
-    F16(Vec<u16>),
+    F16(#[serde(with = "packed")] Vec<u16>),
 }
 
 impl Floats {
@@ -624,6 +626,7 @@ pub struct Target {
     /// Object id in the reference vocabulary (`objects::OBJECT_NAMES`).
     pub object: u16,
     /// The target's word vector, [`WORD_DIM`] values (the decoder query of OMT).
+    #[serde(with = "packed")]
     pub word: Vec<f32>,
 }
 
@@ -665,6 +668,7 @@ pub struct RecurrentState {
     /// Shape of `data`, row-major.
     pub shape: Vec<u32>,
     /// The values.
+    #[serde(with = "packed")]
     pub data: Vec<f32>,
 }
 
@@ -985,6 +989,7 @@ pub struct NamedTensor {
     /// Dimensions.
     pub shape: Vec<u32>,
     /// Values.
+    #[serde(with = "packed")]
     pub data: Vec<f32>,
 }
 

@@ -4,6 +4,8 @@
 //!
 //! Run: `cargo bench -p omt-learner --bench wire`.
 
+mod shared;
+
 use std::time::Instant;
 
 use omt_common::dims::{GRID_CELLS, WORD_DIM};
@@ -62,6 +64,21 @@ fn rollout(feature_dim: usize, context: usize, steps: usize, precision: StoredPr
     }
 }
 
+/// Median wall and thread-CPU seconds of `iters` runs of `f`.
+fn timed(iters: usize, mut f: impl FnMut()) -> (f64, f64) {
+    let (mut wall, mut cpu): (Vec<f64>, Vec<f64>) = (Vec::new(), Vec::new());
+    for _ in 0..iters {
+        let (start, on_cpu) = (Instant::now(), shared::thread_cpu_ns());
+        f();
+        wall.push(start.elapsed().as_secs_f64());
+        if let (Some(a), Some(b)) = (on_cpu, shared::thread_cpu_ns()) {
+            cpu.push((b - a) as f64 * 1e-9);
+        }
+    }
+    let cpu = if cpu.is_empty() { f64::NAN } else { shared::median(cpu) };
+    (shared::median(wall), cpu)
+}
+
 /// Median seconds of `iters` runs of `f`.
 fn median(iters: usize, mut f: impl FnMut()) -> f64 {
     let mut t: Vec<f64> = (0..iters)
@@ -96,18 +113,32 @@ fn main() {
         }
     }
 
+    println!();
+    println!(
+        "What one weights version costs each side (OMT-32; median of 11, wall and the thread's CPU time):"
+    );
+    println!("| weights | params | bytes | learner: copy out + encode | actor: decode + load | CPU: copy out + encode | CPU: decode + load |");
+    println!("|---|---|---|---|---|---|---|");
     for feature_dim in [1280i64, 2048] {
-        let model = Model::new(&ModelConfig::default(), feature_dim, Device::Cpu).expect("OMT-32 builds");
+        let mut model = Model::new(&ModelConfig::default(), feature_dim, Device::Cpu).expect("OMT-32 builds");
         let w = Weights::from_var_store(1, 1, model.var_store()).expect("weights");
         let elements: usize = w.tensors.iter().map(|t| t.data.len()).sum();
         let bytes = codec.encode(&w).expect("valid weights");
-        let enc = median(11, || drop(codec.encode(&w)));
-        let dec = median(11, || drop(codec.decode::<Weights>(&bytes)));
+        let (send, send_cpu) = timed(11, || {
+            let w = Weights::from_var_store(1, 1, model.var_store()).expect("weights");
+            drop(codec.encode(&w))
+        });
+        let (receive, receive_cpu) = timed(11, || {
+            let w = codec.decode::<Weights>(&bytes).expect("valid weights");
+            w.load_into(model.var_store_mut()).expect("the weights fit");
+        });
         println!(
-            "| weights OMT-32 F={feature_dim} ({elements} params) | F32 | {} | - | {:.1} ms | {:.1} ms |",
+            "| OMT-32 F={feature_dim} | {elements} | {} | {:.1} ms | {:.1} ms | {:.1} ms | {:.1} ms |",
             bytes.len(),
-            enc * 1e3,
-            dec * 1e3
+            send * 1e3,
+            receive * 1e3,
+            send_cpu * 1e3,
+            receive_cpu * 1e3
         );
     }
 

@@ -131,11 +131,7 @@ pub fn copy_named(vs: &VarStore, tensors: &[(String, Tensor)]) -> Result<(), Fit
         if var.size() != t.size() {
             return Err(FitError::Shape { name: name.clone(), expected: var.size(), found: t.size() });
         }
-        let finite = t
-            .f_isfinite()
-            .and_then(|f| f.f_all())
-            .and_then(|a| bool::try_from(&a))
-            .map_err(|source| FitError::Tensor { name: name.clone(), source })?;
+        let finite = all_finite(t).map_err(|source| FitError::Tensor { name: name.clone(), source })?;
         if !finite {
             return Err(FitError::NonFinite(name.clone()));
         }
@@ -154,6 +150,25 @@ pub fn copy_named(vs: &VarStore, tensors: &[(String, Tensor)]) -> Result<(), Fit
     })
 }
 
+/// Whether every value of `t` is finite. A contiguous f32 CPU tensor (every weight an actor loads) is
+/// read in one pass where it lies; libtorch's `isfinite().all()` takes five passes over it (`==`, `abs`,
+/// `!=`, `&`, the reduction) and allocates three temporaries of its size, a sixth of an actor's CPU at
+/// five weight versions a second.
+fn all_finite(t: &Tensor) -> Result<bool, tch::TchError> {
+    if t.device() == Device::Cpu && t.kind() == Kind::Float && t.is_contiguous() {
+        let n = t.numel();
+        if n == 0 {
+            return Ok(true);
+        }
+        // SAFETY: `t` is a contiguous f32 tensor in CPU memory holding `n` values, borrowed for the
+        // duration of this read, which nothing writes concurrently (the caller holds it).
+        let values = unsafe { std::slice::from_raw_parts(t.data_ptr() as *const f32, n) };
+        // A fold, not `all`: no early exit, so the loop vectorises.
+        return Ok(values.iter().fold(true, |ok, x| ok & x.is_finite()));
+    }
+    t.f_isfinite().and_then(|f| f.f_all()).and_then(|a| bool::try_from(&a))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -168,6 +183,27 @@ mod tests {
 
     fn given(a: Tensor, b: Tensor) -> Vec<(String, Tensor)> {
         vec![("a".to_owned(), a), ("b".to_owned(), b)]
+    }
+
+    #[test]
+    fn all_finite_reads_contiguous_tensors_in_place_and_others_through_libtorch() {
+        let with = |i: i64, x: f64| {
+            let t = Tensor::ones([3, 5], (Kind::Float, Device::Cpu));
+            let _ = t.view([-1]).get(i).fill_(x);
+            t
+        };
+        for (i, x, finite) in
+            [(0, 1.0, true), (14, f64::NAN, false), (7, f64::INFINITY, false), (3, f64::NEG_INFINITY, false)]
+        {
+            let t = with(i, x);
+            assert_eq!(all_finite(&t).unwrap(), finite, "contiguous, value {x} at {i}");
+            // The transpose is not contiguous: libtorch's path, the same answer.
+            let tr = t.tr();
+            assert!(!tr.is_contiguous());
+            assert_eq!(all_finite(&tr).unwrap(), finite, "transposed, value {x} at {i}");
+            assert_eq!(all_finite(&t.to_kind(Kind::Double)).unwrap(), finite, "f64, value {x} at {i}");
+        }
+        assert!(all_finite(&Tensor::zeros([0], (Kind::Float, Device::Cpu))).unwrap());
     }
 
     #[test]
