@@ -34,6 +34,54 @@ pub fn limit_malloc_arenas() {
     }
 }
 
+/// Megabytes of freed heap memory an actor keeps for reuse between two trims ([`keep_freed_heap`])
+/// unless `OMT_MALLOC_KEEP_MB` says otherwise (0 = glibc's own thresholds).
+pub const MALLOC_KEEP_MB: usize = 256;
+
+/// Lets glibc keep up to `OMT_MALLOC_KEEP_MB` megabytes (default [`MALLOC_KEEP_MB`]) of freed heap
+/// memory for reuse, and serve blocks below that size from the heap instead of their own mappings.
+/// An actor decodes every weight version (about 10 MB for OMT, five times a second) into fresh
+/// buffers and frees the previous ones; with glibc's thresholds each free handed the pages back and
+/// each decode faulted them in again (a consume-only quick actor: 6,300 page faults per version
+/// against 1,200, docs/experiments/actor-weights.md). The periodic trim
+/// ([`trim_malloc_periodically`]) still returns what stays free. Call before any thread starts.
+pub fn keep_freed_heap() {
+    let (mb, warning) = keep_megabytes(std::env::var("OMT_MALLOC_KEEP_MB").ok().as_deref());
+    if let Some(w) = warning {
+        eprintln!("warning: {w}");
+    }
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    if mb > 0 {
+        let bytes = i32::try_from(mb.saturating_mul(1 << 20)).unwrap_or(i32::MAX);
+        // SAFETY: mallopt only sets malloc parameters; no other thread exists yet.
+        let ok = unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, bytes.min(1 << 26)) == 1
+                && libc::mallopt(libc::M_TRIM_THRESHOLD, bytes) == 1
+        };
+        if !ok {
+            eprintln!(
+                "warning: mallopt(M_MMAP_THRESHOLD / M_TRIM_THRESHOLD) failed; glibc's thresholds apply"
+            );
+        }
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    let _ = mb;
+}
+
+/// The megabytes `OMT_MALLOC_KEEP_MB` gives (`None`: unset), and the warning a bad value earns.
+fn keep_megabytes(value: Option<&str>) -> (usize, Option<String>) {
+    match value.map(|v| (v, v.trim().parse::<usize>())) {
+        None => (MALLOC_KEEP_MB, None),
+        Some((_, Ok(mb))) => (mb, None),
+        Some((v, _)) => (
+            MALLOC_KEEP_MB,
+            Some(format!(
+                "OMT_MALLOC_KEEP_MB={v:?} is not a whole number of megabytes (fix: 0 or more, 0 = glibc's thresholds); using {MALLOC_KEEP_MB}"
+            )),
+        ),
+    }
+}
+
 /// Seconds between two returns of free heap memory to the system ([`trim_malloc_periodically`]) unless
 /// `OMT_MALLOC_TRIM_S` says otherwise (0 = never).
 pub const MALLOC_TRIM_S: f64 = 10.0;
@@ -140,6 +188,19 @@ pub fn stop_flag(rt: &tokio::runtime::Runtime) -> anyhow::Result<Arc<AtomicBool>
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_kept_megabytes_read_a_whole_number_and_name_a_bad_value() {
+        assert_eq!(keep_megabytes(None), (MALLOC_KEEP_MB, None));
+        assert_eq!(keep_megabytes(Some("0")), (0, None));
+        assert_eq!(keep_megabytes(Some(" 64 ")), (64, None));
+        for bad in ["-1", "1.5", "lots"] {
+            let (mb, warning) = keep_megabytes(Some(bad));
+            assert_eq!(mb, MALLOC_KEEP_MB, "{bad}");
+            let w = warning.expect("a bad value is named");
+            assert!(w.contains("OMT_MALLOC_KEEP_MB") && w.contains("fix:"), "{w}");
+        }
+    }
 
     #[test]
     fn the_trim_interval_reads_seconds_and_names_a_bad_value() {
