@@ -15,8 +15,20 @@
 # the precisions of one actor count back to back, so their ratio is measured under the same load; the
 # consume rows do not update and run once (f32). The actors act in f32 (`actor.precision`: docs/models.md).
 #
+# Late training: with RESUME_FROM=<run folder> every train row starts from that run's newest checkpoint
+# (copied into the row's own folder; the run itself is not touched), so the row sees the episode lengths
+# and memory windows of late training rather than those of a fresh network. The medium preset's rows
+# need it (`config/medium.toml`: a medium run of the same model at 1.5M frames or more); the script
+# stops with the command that makes such a run when RESUME_FROM is missing or holds no checkpoint.
+#
+# Configs: config/quick.toml (default; OMT-4, one actor of 8 environments), config/bench-omt32.toml
+# (OMT-32 on the quick rooms), config/bench-paper.toml (the paper preset on the quick rooms: OMT-32,
+# one environment per actor at nice 19, dropout 0.1 with keyed masks; the actor's batch-1 step bounds
+# it), config/medium.toml with RESUME_FROM.
+#
 # Environment: SECS, ACTORS, MODES (default "train consume"), PRECISIONS (default "f32 bf16"),
-# LEARNER_THREADS (the learner's libtorch threads, default 1), OUT, RECORD_MB (default 800).
+# LEARNER_THREADS (the learner's libtorch threads, default 1), OUT, RECORD_MB (default 800),
+# RESUME_FROM.
 # Usage: bash deploy/bench_e2e.sh [config]   (default config/quick.toml; builds nothing: run
 #        `cargo build --release --bins` first)
 set -euo pipefail
@@ -29,6 +41,17 @@ OUT=${OUT:-/tmp/omt-bench}
 for b in omt-learner omt-actor; do
   [ -x "$BIN/$b" ] || { echo "missing $BIN/$b (fix: cargo build --release --bins)" >&2; exit 1; }
 done
+resume_ckpt=""
+if [ -n "${RESUME_FROM:-}" ]; then
+  resume_ckpt=$(ls "$RESUME_FROM"/ckpt-*.safetensors 2>/dev/null | sort | tail -n 1 || true)
+  [ -n "$resume_ckpt" ] && [ -f "$RESUME_FROM/config.toml" ] || {
+    echo "RESUME_FROM=$RESUME_FROM holds no run folder with a checkpoint (config.toml and ckpt-*.safetensors) (fix: point it at the folder of a run trained with the model of $CONFIG)" >&2
+    exit 1
+  }
+elif grep -q '^preset = "medium"' "$CONFIG"; then
+  echo "the medium rows start from a late-training checkpoint: set RESUME_FROM to the folder of a medium run of this model at 1.5M frames or more (fix: $BIN/omt-learner train --config $CONFIG --local-actors 2 --max-frames 1500000 --run-dir runs/bench-medium, then RESUME_FROM=runs/bench-medium bash deploy/bench_e2e.sh $CONFIG)" >&2
+  exit 1
+fi
 rm -rf "$OUT" && mkdir -p "$OUT"
 source deploy/config_precision.sh
 echo "| mode | precision | actors | learner frames/s | learner alone on the same batches | share | actors' steps/s (sum) | bytes/step | publishing % | paused % |"
@@ -44,6 +67,12 @@ for mode in ${MODES:-train consume}; do
     extra=()
     [ "$mode" = consume ] && extra=(--consume-only)
     [ "$mode" = train ] && extra=(--record-rollouts "$OUT/$run.rec" --record-max-mb "${RECORD_MB:-800}" --record-after-s 5)
+    if [ -n "$resume_ckpt" ] && [ "$mode" = train ]; then
+      # The row's own copy of the run: the checkpoint and the config it was trained with (the row's
+      # precision differs from it only in what the network does not read).
+      mkdir -p "$OUT/$run" && cp "$resume_ckpt" "$RESUME_FROM/config.toml" "$OUT/$run/"
+      extra+=(--resume --allow-config-change)
+    fi
     RUST_LOG=info "$BIN/omt-learner" train --config "$CONF" --run-dir "$OUT/$run" \
       --listen tcp/127.0.0.1:0 --threads "${LEARNER_THREADS:-1}" --max-seconds $((SECS + 20)) "${extra[@]}" >"$OUT/$run.learner.out" 2>"$OUT/$run.learner.log" &
     learner=$!

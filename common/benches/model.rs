@@ -1,7 +1,7 @@
-//! Speed of the models against the machine's FLOP floor: acting one step of omt-32 at batch 1
+//! Speed of the models against the machine's FLOP floor: acting one step of OMT at batch 1
 //! (cached slot embeddings) and one learner forward + backward over 16 rollouts of 5 steps
-//! (T = 32, F = 1280), at 1 and 2 threads. The floor is the analytic FLOP count divided by the
-//! libtorch matmul rate measured here; the goal is a ratio within 2x.
+//! (F = 1280), for OMT-32 and OMT-4, at 1 and 2 threads. The floor is the analytic FLOP count
+//! divided by the libtorch matmul rate measured here.
 //!
 //! The "short episodes" rows are the case of issue 16: episodes of a few steps in a memory of 32,
 //! computed with the windows trimmed to their filled slots (the default) and, in the same run,
@@ -19,10 +19,12 @@
 //! libtorch's fused kernel, which draws its own); the rows above them draw fresh masks.
 //!
 //! Each time is the fastest of several batches, so that other work on a shared machine inflates it
-//! as little as possible.
+//! as little as possible. On one thread the times (and the matmul rate of the floor) are the
+//! thread's CPU time, which other work on a shared machine barely moves; on two they are wall time.
 //!
 //! Run: `cargo bench -p omt-common --bench model` (prints a table).
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use omt_common::model::{ActOptions, Model, ModelConfig, ModelKind, Observations, Precision, RolloutBatch};
@@ -30,7 +32,6 @@ use tch::{Device, Kind, Tensor};
 
 const D: f64 = 300.0;
 const FEATURE_DIM: i64 = 1280;
-const MEMORY: usize = 32;
 const ROLLOUTS: i64 = 16;
 const STEPS: i64 = 5;
 
@@ -110,7 +111,7 @@ fn seconds_per_act(model: &Model, envs: usize, naive: bool, episode: Option<usiz
         i += 1;
         step(state, start);
     };
-    for _ in 0..(2 * MEMORY) {
+    for _ in 0..(2 * model.config().memory) {
         next(&mut state);
     }
     fastest(20, 50, || {
@@ -121,15 +122,33 @@ fn seconds_per_act(model: &Model, envs: usize, naive: bool, episode: Option<usiz
     })
 }
 
-/// Seconds per call of `f`: the fastest of `batches` batches of `reps` calls.
+/// Whether [`fastest`] reads the thread's CPU clock (one libtorch thread) instead of the wall clock.
+static CPU_CLOCK: AtomicBool = AtomicBool::new(false);
+
+/// Seconds the calling thread has run on a CPU (`CLOCK_THREAD_CPUTIME_ID`), or wall seconds since an
+/// arbitrary start where that clock does not read.
+fn thread_cpu_s() -> f64 {
+    let mut t = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: `t` is a valid, writable timespec for the duration of the call.
+    if unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) } == 0 {
+        t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
+    } else {
+        f64::NAN
+    }
+}
+
+/// Seconds per call of `f`: the fastest of `batches` batches of `reps` calls, on the clock
+/// [`CPU_CLOCK`] chooses.
 fn fastest(batches: usize, reps: usize, mut f: impl FnMut()) -> f64 {
+    let cpu = CPU_CLOCK.load(Ordering::Relaxed);
     (0..batches)
         .map(|_| {
-            let start = Instant::now();
+            let (start, start_cpu) = (Instant::now(), thread_cpu_s());
             for _ in 0..reps {
                 f();
             }
-            start.elapsed().as_secs_f64() / reps as f64
+            let secs = if cpu { thread_cpu_s() - start_cpu } else { start.elapsed().as_secs_f64() };
+            secs / reps as f64
         })
         .fold(f64::INFINITY, f64::min)
 }
@@ -137,11 +156,12 @@ fn fastest(batches: usize, reps: usize, mut f: impl FnMut()) -> f64 {
 /// Seconds per learner pass; rollout `r`'s episode starts at step `start(r)` of its sequence of
 /// S = 31 + 5 + 1 steps (0: the whole memory is filled; 31: the episode starts with the rollout).
 /// `keyed`: the dropout masks from the rollouts' keys (`actor.share_dropout_masks`), else drawn.
-fn seconds_per_learn(model: &Model, start: fn(usize) -> usize, keyed: bool) -> f64 {
+fn seconds_per_learn(model: &Model, start: fn(usize, usize) -> usize, keyed: bool) -> f64 {
+    let memory = model.config().memory;
     let s = model.context_len() as i64 + STEPS + 1;
     let mut starts = vec![false; (ROLLOUTS * s) as usize];
     for r in 0..ROLLOUTS as usize {
-        starts[r * s as usize + start(r)] = true;
+        starts[r * s as usize + start(r, memory)] = true;
     }
     let batch = RolloutBatch {
         features: Tensor::randn([ROLLOUTS, s, FEATURE_DIM], (Kind::Float, Device::Cpu)),
@@ -171,31 +191,39 @@ fn seconds_per_learn(model: &Model, start: fn(usize) -> usize, keyed: bool) -> f
 }
 
 /// The short-episode batch: rollout `r`'s episode began `r % 3` steps before its first step, so
-/// its windows fill 1 to 8 slots of 32.
-fn short_start(r: usize) -> usize {
-    MEMORY - 1 - r % 3
+/// its windows fill 1 to 8 slots (of 32; at most 4 of 4).
+fn short_start(r: usize, memory: usize) -> usize {
+    memory - 1 - r % 3
 }
 
 /// Forward FLOPs of the short-episode batch as trimming computes it: the steps the windows read
 /// embedded, and every window at the batch's longest filled length (one group), with its
 /// `W_qkv pe + b`.
-fn short_forward_flops(learn_embed: f64, ff: f64) -> (f64, f64) {
+fn short_forward_flops(learn_embed: f64, ff: f64, memory: usize) -> (f64, f64) {
     let (mut steps_read, mut width) = (0.0, 0usize);
     for r in 0..ROLLOUTS as usize {
-        let before = MEMORY - 1 - short_start(r);
+        let before = memory - 1 - short_start(r, memory);
         steps_read += (before + STEPS as usize + 1) as f64;
         width = width.max(before + STEPS as usize + 1);
     }
+    let width = width.min(memory);
     let w = width as f64;
     let windows = (ROLLOUTS * (STEPS + 1)) as f64;
     (steps_read * learn_embed + windows * core_flops(w, ff) + 2.0 * w * D * 3.0 * D, steps_read)
 }
 
 fn main() {
-    let config = ModelConfig { kind: ModelKind::Omt, memory: MEMORY, ..Default::default() };
+    for memory in [32, 4] {
+        table(memory);
+    }
+}
+
+/// The table of OMT-`memory`.
+fn table(memory: usize) {
+    let config = ModelConfig { kind: ModelKind::Omt, memory, ..Default::default() };
     let mut model = Model::new(&config, FEATURE_DIM, Device::Cpu).expect("the default omt config is valid");
     let ff = config.feedforward as f64;
-    let t = MEMORY as f64;
+    let t = memory as f64;
     let (embed, _) = embed_flops(FEATURE_DIM as f64, false);
     let (learn_embed, embed_data) = embed_flops(FEATURE_DIM as f64, true);
     let act_flops = embed + core_flops(t, ff);
@@ -206,18 +234,19 @@ fn main() {
     let forward = steps_embedded * learn_embed + windows * core_flops(t, ff) + time_qkv;
     // Backward costs two forwards, except where the input is data (no input gradient there).
     let learn_flops = 3.0 * forward - steps_embedded * embed_data;
-    let (short_forward, short_steps) = short_forward_flops(learn_embed, ff);
+    let (short_forward, short_steps) = short_forward_flops(learn_embed, ff, memory);
     let short_learn_flops = 3.0 * short_forward - short_steps * embed_data;
     // Acting with episodes of 5 steps: windows of 1 to 5 slots, 3 on average.
-    let short_act_flops = embed + (1..=5).map(|w| core_flops(w as f64, ff)).sum::<f64>() / 5.0;
+    let short_act_flops = embed + (1..=5).map(|w| core_flops(w.min(memory) as f64, ff)).sum::<f64>() / 5.0;
 
-    println!("omt-32, F = {FEATURE_DIM}, T = {MEMORY}, d = 300, 5 heads, ff = {ff}");
+    println!("omt-{memory}, F = {FEATURE_DIM}, T = {memory}, d = 300, 5 heads, ff = {ff} (1 thread: CPU time; 2: wall time)");
     println!(
         "{:<44} {:>7} {:>12} {:>12} {:>12} {:>7}",
         "measurement", "threads", "MFLOP", "GFLOP/s", "ms", "x floor"
     );
     for threads in [1, 2] {
         tch::set_num_threads(threads);
+        CPU_CLOCK.store(threads == 1, Ordering::Relaxed);
         let peak = matmul_gflops(1024, Precision::F32);
         let peak_bf16 = matmul_gflops(1024, Precision::Bf16);
         for (name, rate) in [("libtorch matmul 1024^3", peak), ("libtorch matmul 1024^3, bf16", peak_bf16)] {
@@ -253,10 +282,10 @@ fn main() {
             act / act_floor
         );
         let naive = seconds_per_act(&model, 1, true, None);
-        let naive_flops = act_flops + (MEMORY as f64 - 1.0) * embed;
+        let naive_flops = act_flops + (memory as f64 - 1.0) * embed;
         println!(
             "{:<44} {:>7} {:>12.2} {:>12.1} {:>12.3} {:>7.2}",
-            "act after new weights (32 slots re-embedded)",
+            format!("act after new weights ({memory} slots re-embedded)"),
             threads,
             naive_flops / 1e6,
             naive_flops / naive / 1e9,
@@ -286,7 +315,7 @@ fn main() {
         );
         for trim in [true, false] {
             model.set_window_trimming(trim);
-            let how = if trim { "trimmed" } else { "32 slots" };
+            let how = if trim { "trimmed".to_owned() } else { format!("{memory} slots") };
             let act = seconds_per_act(&model, 1, false, Some(5));
             println!(
                 "{:<44} {:>7} {:>12.2} {:>12.1} {:>12.3} {:>7.2}",
@@ -300,7 +329,7 @@ fn main() {
             let learn = seconds_per_learn(&model, short_start, false);
             println!(
                 "{:<44} {:>7} {:>12.1} {:>12.1} {:>12.1} {:>7.2}",
-                format!("learn: short episodes (1-8 slots), {how}"),
+                format!("learn: short episodes (1-{} slots), {how}", memory.min(8)),
                 threads,
                 short_learn_flops / 1e6,
                 short_learn_flops / learn / 1e9,
@@ -342,9 +371,9 @@ fn main() {
 }
 
 /// A learner row of the table: name, FLOPs, the episode starts, keyed masks, number format.
-type LearnRow = (&'static str, f64, fn(usize) -> usize, bool, Precision);
+type LearnRow = (&'static str, f64, fn(usize, usize) -> usize, bool, Precision);
 
 /// The full-memory batch: every rollout's episode began before its sequence.
-fn full_start(_: usize) -> usize {
+fn full_start(_: usize, _: usize) -> usize {
     0
 }
