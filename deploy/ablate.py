@@ -4,10 +4,17 @@ validation rooms (never the eval rooms), and print / write a table of SR and SPL
 
     .venv/bin/python deploy/ablate.py config/ablations/quick.json --seeds 0,1,2 --out runs/ablate
 
-The arms file is JSON: {"base": "config/quick.toml", "eval_scenes": ["val"], "episodes": 20,
-"common": {"actor": {"nice": 0}}, "arms": {"name": {"model": {"init": "kaiming"}, "a3c": {...}}, ...}};
-each arm is the base config plus the common overrides plus its own (TOML sections and keys of config/default.toml);
-an arm's "local_actors": N (not a config key) trains it with N local actor processes instead of --local-actors. Every run's resolved config is saved in
+The arms file is JSON:
+
+    {"doc": "docs/experiments/<study>.md", "base": {"preset": "quick", "model": {...}, ...},
+     "eval_scenes": ["val"], "episodes": 20,
+     "arms": {"name": {"config": {"model": {"init": "kaiming"}}, "local_actors": 1}, ...}}
+
+"base" is a full overlay (the preset and every value in which the study's base differs from the paper),
+frozen when the study ran, so a later change of a preset cannot move an old arm; an arm's "config" goes
+over it (TOML sections and keys of config/default.toml), and its optional "local_actors" (a process
+setting, not a config key) trains it with that many local actor processes instead of --local-actors.
+"doc" names the page with the study's reasons and results. Every run's resolved config is saved in
 its run folder (config.toml) and the arm's overrides in <out>/<arm>__s<seed>/arm.json. Resumable: a
 run with an evaluation summary is skipped; a run folder with checkpoints but no summary is resumed; a
 folder whose arm.json records other settings than the arm has now is refused (rename the changed arm).
@@ -20,7 +27,11 @@ import os
 import subprocess
 import sys
 import time
-import tomllib
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10: the same parser, published as tomli
+    import tomli as tomllib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # BIN=dir runs a copy of the binaries, so that a rebuild of target/release mid-run changes nothing.
@@ -44,18 +55,33 @@ def toml_value(v):
     raise ValueError(f"cannot write {v!r} as TOML")
 
 
+def merged(*tables):
+    """The tables merged left to right, key by key into nested tables (the inputs are not changed)."""
+    out = {}
+    for table in tables:
+        for k, v in table.items():
+            if isinstance(v, dict) and isinstance(out.get(k), dict):
+                out[k] = merged(out[k], v)
+            else:
+                out[k] = merged(v) if isinstance(v, dict) else v
+    return out
+
+
+def toml_text(table, prefix=""):
+    """`table` as TOML: its plain keys, then each sub-table under its dotted name."""
+    plain = "".join(f"{k} = {toml_value(v)}\n" for k, v in table.items() if not isinstance(v, dict))
+    subs = [(k, v) for k, v in table.items() if isinstance(v, dict)]
+    body = plain
+    for k, v in subs:
+        name = f"{prefix}{k}"
+        body += f"\n[{name}]\n" + toml_text(v, name + ".")
+    return body
+
+
 def write_config(path, base, overrides, seed):
-    """The base file's text, then one table per overridden section (the base files set only `preset`)."""
-    with open(os.path.join(ROOT, base)) as f:
-        lines = [l for l in f.read().splitlines() if not l.lstrip().startswith("#") and l.strip()]
-    sections = {"run": {"seed": seed}}
-    for section, values in overrides.items():
-        sections.setdefault(section, {}).update(values)
-    body = "\n".join(lines) + "\n"
-    for section, values in sections.items():
-        body += f"\n[{section}]\n" + "".join(f"{k} = {toml_value(v)}\n" for k, v in values.items())
+    """The study's base overlay, the arm's overrides over it, and the run seed, as one TOML file."""
     with open(path, "w") as f:
-        f.write(body)
+        f.write(toml_text(merged(base, overrides, {"run": {"seed": seed}})))
 
 
 def run(cmd, log):
@@ -228,6 +254,9 @@ def main():
     ap.add_argument("--table", action="store_true", help="only print the table of what has finished")
     a = ap.parse_args()
     spec = read_json(a.arms)
+    if not isinstance(spec.get("base"), dict):
+        raise SystemExit(f"{a.arms}: \"base\" must be the study's full config overlay, a JSON object such as "
+                         "{\"preset\": \"quick\", \"a3c\": {\"gamma\": 0.9}} (see deploy/ablate.py's header)")
     spec.setdefault("eval_scenes", ["val"])
     if isinstance(spec["eval_scenes"], str):
         spec["eval_scenes"] = [spec["eval_scenes"]]
@@ -242,14 +271,12 @@ def main():
             for arm, overrides in spec["arms"].items():
                 if only and arm not in only:
                     continue
-                merged = {k: dict(v) for k, v in spec.get("common", {}).items()}
-                actors = a.local_actors
-                for section, values in overrides.items():
-                    if section == "local_actors":
-                        actors = int(values)
-                    else:
-                        merged.setdefault(section, {}).update(values)
-                one(arm, merged, seed, spec, a.out, actors)
+                unknown = sorted(set(overrides) - {"config", "local_actors"})
+                if unknown:
+                    raise SystemExit(f"{a.arms}: arm {arm} has {', '.join(unknown)}: an arm holds only \"config\" "
+                                     "(config overrides) and \"local_actors\" (see deploy/ablate.py's header)")
+                actors = int(overrides.get("local_actors", a.local_actors))
+                one(arm, overrides.get("config", {}), seed, spec, a.out, actors)
     rows, text = table(spec, a.out, seeds)
     print(text)
     os.makedirs(a.out, exist_ok=True)

@@ -197,7 +197,7 @@ def states_of(path, location, rotation):
     lattice origin (x, z) in metres.
 
     rotation [N, 3] (what create_dataset.py writes): rows are AI2-THOR rotation (x, yaw, horizon),
-    location rows are (x, height, z). rotation [N] (the layout REFERENCE.md describes): the yaw,
+    location rows are (x, height, z). rotation [N] (the reference layout of docs/paper.md): the yaw,
     with location rows (x, z, horizon). Cells are counted from the lattice the positions lie on
     (`lattice_cells`), per axis.
     """

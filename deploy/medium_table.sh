@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# Table I at the medium budget (issue 11): Random, Baseline and OMT-4 trained on the 80 training rooms
+# Table I at the medium budget: Random, Baseline and OMT-4 trained on the 80 training rooms
 # with the `medium` preset (the quick preset's settings without dropout: gamma 0.9, lr 1e-4, the box-extent object grid; 3M frames, resumable
 # on 2 cores), evaluated on the unseen eval rooms (22-26 of each type), written to docs/results/medium/.
-# Its folder is runs/tables-medium-v2 since the preset dropped the Transformer's dropout (17 Dec): the
+# Its folder is runs/tables-medium-v2, apart from the dropout-0.1 table of runs/tables-medium: the
 # harness refuses to put a run trained with another config (runs/tables-medium's OMT-4) into the table.
 # Resumable: run it again after a stop and it continues the unfinished training run from its newest
 # checkpoint (the tables harness skips finished runs and evaluations); room builds are incremental.

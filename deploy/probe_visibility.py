@@ -9,7 +9,7 @@ is the grid of `env.object_grid = "extent"` (each box's similarity over every ce
         FloorPlan21,FloorPlan221,FloorPlan321,FloorPlan421 [--dataset data/rooms]
 
 Prints the share of visible pairs, of pairs with the target in view (a box at any distance), and the
-recall / precision of "visible" for each input set (docs/training.md, "What makes it learn").
+recall / precision of "visible" for each input set (docs/experiments/what-makes-it-learn.md).
 """
 import argparse, json, os, numpy as np, torch
 from safetensors.numpy import load_file

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The README's main job on the built-in default: set up, build, build the `quick` preset's four rooms (one
 # per room type) and the unseen evaluation rooms (22-26 of each type) into data/rooms, train OMT on the four
-# rooms with two local actors, then evaluate the result and Random on the training rooms and on the unseen
+# rooms with one local actor of 8 environments, then evaluate the result and Random on the training rooms and on the unseen
 # rooms and print SR and SPL side by side. Arguments go to `omt-learner train` (for example --resume or
 # --max-seconds 300).
 set -euo pipefail

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Benchmark (issue 13, docs/reliability.md): the learner's resident memory against actor restarts.
+# Benchmark (docs/reliability.md): the learner's resident memory against actor restarts.
 # A consume-only learner on the quick preset (it receives and counts rollouts and publishes weights
 # versions, but does not train, so the CPU stays free) and one standalone actor that is killed with
 # SIGKILL and started again every CYCLE_S seconds, CYCLES times; the learner's RSS is read after every

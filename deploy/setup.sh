@@ -53,18 +53,25 @@ fi
 # --- Python tools checked on every run (a second of Python when present) ---------------------------
 # omt_torch (python/) loads `omt-learner export` files, editable so that it is this checkout's code;
 # tensorboard (about 80 MB with grpcio, protobuf and the data server) reads the event files of
-# `<run>/tb/` back in the tests, and shows them: `tensorboard --logdir runs`.
+# `<run>/tb/` back in the tests, and shows them: `tensorboard --logdir runs`; pytest runs omt_torch's
+# tests (python/tests); on Python 3.10, tomli is the TOML reader that 3.11 ships as tomllib.
 tensorboard_version="2.21.0"
-if ! "$venv/bin/python" - "$root" "$tensorboard_version" <<'PY' 2>/dev/null; then
+pytest_version="9.2.0"
+tomli_version="2.3.0"
+if ! "$venv/bin/python" - "$root" "$tensorboard_version" "$pytest_version" <<'PY' 2>/dev/null; then
 import importlib.metadata, importlib.util, os, sys
-root, tensorboard = sys.argv[1], sys.argv[2]
+root, tensorboard, pytest = sys.argv[1:4]
 spec = importlib.util.find_spec("omt_torch")
 here = os.path.realpath(os.path.join(root, "python", "omt_torch", "__init__.py"))
 ok = spec is not None and os.path.realpath(spec.origin) == here
-sys.exit(0 if ok and importlib.metadata.version("tensorboard") == tensorboard else 1)
+ok = ok and importlib.metadata.version("tensorboard") == tensorboard and importlib.metadata.version("pytest") == pytest
+ok = ok and (sys.version_info >= (3, 11) or importlib.util.find_spec("tomli") is not None)
+sys.exit(0 if ok else 1)
 PY
-  echo "omt setup: installing omt_torch (editable, from $root/python) and tensorboard==$tensorboard_version"
-  "$venv/bin/python" -m pip install --quiet "tensorboard==$tensorboard_version"
+  echo "omt setup: installing omt_torch (editable, from $root/python), tensorboard==$tensorboard_version and pytest==$pytest_version"
+  "$venv/bin/python" -m pip install --quiet "tensorboard==$tensorboard_version" "pytest==$pytest_version"
+  "$venv/bin/python" -c 'import sys; sys.exit(sys.version_info < (3, 11))' \
+    || "$venv/bin/python" -m pip install --quiet "tomli==$tomli_version"
   # setuptools is in the venv already; --no-build-isolation keeps pip from fetching another copy.
   "$venv/bin/python" -m pip install --quiet --no-deps --no-build-isolation -e "$root/python"
 fi

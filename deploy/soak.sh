@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The soak of issue 13 (docs/reliability.md, "Soak"): one learner with 4 supervised local actors on the
+# The soak (docs/reliability.md, "Soak"): one learner with 4 supervised local actors on the
 # quick preset's four rooms for an hour, with the faults of tests/faults.rs at seeded random times
 # (kill -9 of a local actor, kill -9 of the learner then --resume, bursts of hostile rollout payloads,
 # forged weights and pause heartbeats). Prints the RSS, threads and open file descriptors of every

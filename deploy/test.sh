@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The test command of the README and of CI: set up (idempotent), test the Python driver scripts, check
-# formatting and clippy, build the binaries the integration tests start, and run every test of the
-# workspace.
+# formatting and clippy, build the binaries the integration tests start, run every test of the
+# workspace, then omt_torch's tests against the networks the Rust export test leaves behind.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
@@ -31,5 +31,9 @@ cargo clippy --release --workspace --all-targets -- -D warnings
 step "build"
 cargo build --release --workspace --bins
 step "tests"
-cargo test --release --workspace
+fixtures="$root/target/omt-torch-fixtures"
+rm -rf "$fixtures"
+OMT_TORCH_FIXTURES="$fixtures" cargo test --release --workspace
+step "omt_torch tests"
+OMT_TORCH_FIXTURES="$fixtures" .venv/bin/python -m pytest -q python/tests
 step "all tests passed"

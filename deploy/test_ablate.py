@@ -8,8 +8,12 @@ import json
 import math
 import os
 import tempfile
-import tomllib
 import unittest
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10: the same parser, published as tomli
+    import tomli as tomllib
 
 import ablate
 
@@ -22,16 +26,25 @@ class AblateTest(unittest.TestCase):
     def tearDown(self):
         self.tmp.cleanup()
 
-    def test_an_arms_config_is_the_base_file_plus_its_overrides(self):
+    def test_an_arms_config_is_the_base_overlay_plus_its_overrides(self):
         path = os.path.join(self.dir, "c.toml")
-        ablate.write_config(path, "config/quick.toml",
+        base = {"preset": "quick", "model": {"memory": 4, "dropout": 0.1}, "optim": {"lr": 1e-05}}
+        ablate.write_config(path, base,
                             {"model": {"dropout": 0.0}, "env": {"rooms": ["FloorPlan2"], "clip_rewards": False}}, 7)
         with open(path, "rb") as f:
             c = tomllib.load(f)
         self.assertEqual(c["preset"], "quick")
         self.assertEqual(c["run"], {"seed": 7})
-        self.assertEqual(c["model"], {"dropout": 0.0})
+        self.assertEqual(c["model"], {"memory": 4, "dropout": 0.0})
+        self.assertEqual(c["optim"], {"lr": 1e-05})
         self.assertEqual(c["env"], {"rooms": ["FloorPlan2"], "clip_rewards": False})
+        self.assertEqual(base["model"], {"memory": 4, "dropout": 0.1}, "the base is not changed")
+
+    def test_nested_tables_get_dotted_headers(self):
+        text = ablate.toml_text({"preset": "quick", "zenoh": {"max_message_bytes": 9, "actor": {"mode": "client"}}})
+        self.assertEqual(tomllib.loads(text), {"preset": "quick", "zenoh": {"max_message_bytes": 9,
+                                                                             "actor": {"mode": "client"}}})
+        self.assertIn("[zenoh.actor]", text)
 
     def test_mean_and_standard_error_over_seeds(self):
         m, se = ablate.mean_se([1.0, 2.0, None, 3.0])
@@ -53,7 +66,7 @@ class AblateTest(unittest.TestCase):
             self.assertEqual(ablate.finished(run), done, frames)
 
     def test_a_run_made_with_other_settings_is_refused(self):
-        record = {"arm": "a", "seed": 0, "base": "config/quick.toml", "overrides": {"model": {"dropout": 0.0}},
+        record = {"arm": "a", "seed": 0, "base": {"preset": "quick"}, "overrides": {"model": {"dropout": 0.0}},
                   "local_actors": 1}
         ablate.check_record(self.dir, record)  # nothing recorded yet
         with open(os.path.join(self.dir, "arm.json"), "w") as f:

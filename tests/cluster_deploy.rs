@@ -1,4 +1,4 @@
-//! The cluster launch files, checked as far as a machine without Slurm or Kubernetes allows (issue 12):
+//! The cluster launch files, checked as far as a machine without Slurm or Kubernetes allows:
 //! every script passes `bash -n`; every Kubernetes manifest parses as YAML and names what it uses
 //! consistently (the entry-point scripts in the image exist in this checkout, the environment
 //! variables it sets are ones the scripts read, its ConfigMaps, Secrets and volume claims are defined

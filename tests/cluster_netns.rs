@@ -1,4 +1,4 @@
-//! A cluster run that really crosses a network (issue 12): the learner in one network namespace, two
+//! A cluster run that really crosses a network: the learner in one network namespace, two
 //! actor "hosts" in two others, joined by veth pairs on a bridge in a private /24 that exists only
 //! inside this test, over TLS with client certificates made at test time by
 //! `deploy/cluster/make-certs.sh`, every process started through the entry points

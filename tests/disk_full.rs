@@ -1,4 +1,4 @@
-//! Issue 13, item 7: a full disk must not end a run before its final checkpoint, nor leave partial
+//! A full disk must not end a run before its final checkpoint, nor leave partial
 //! files behind. `omt-learner train --serial` runs under `RLIMIT_FSIZE` (a shell's `ulimit -f`, with
 //! SIGXFSZ ignored so that a write past the limit fails with EFBIG, as on a full disk): every checkpoint
 //! (megabytes) fails, the small files do not. The run must reach its frame budget, count every failed

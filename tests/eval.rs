@@ -203,7 +203,7 @@ fn bad_inputs_name_the_input_and_the_fix() {
         &["--episodes 0"],
     );
     fails(&["eval", "--model", "transformer9000", "--dataset", &rooms], &["transformer9000", "random"]);
-    // Issue 15, item 3: the device is checked before any work, and said at start.
+    // The device is checked before any work, and said at start.
     fails(
         &["eval", "--model", "random", "--dataset", &rooms, "--scenes", ROOMS, "--device", "gpu"],
         &["'gpu' for '--device", "\"gpu\"", "\"auto\""],
@@ -225,7 +225,7 @@ fn bad_inputs_name_the_input_and_the_fix() {
     assert!(o.status.success(), "{err}");
     let want = if tch::Cuda::is_available() { "eval: device cuda:0 (" } else { "eval: device cpu (" };
     assert!(err.contains(want) && err.contains("libtorch_cuda"), "{err}");
-    // Issue 15, item 4: the rooms were built at 1.5 m; a run at 1.0 m would disagree with their d*.
+    // The rooms were built at 1.5 m; a run at 1.0 m would disagree with their d*.
     let near = f.dir.join("near.toml");
     std::fs::write(&near, "[env]\nvisibility_distance = 1.0\n").unwrap();
     fails(

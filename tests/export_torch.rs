@@ -1,4 +1,4 @@
-//! `omt-learner export` and the `omt_torch` package agree with the Rust networks (issue 15, item 1):
+//! `omt-learner export` and the `omt_torch` package agree with the Rust networks:
 //! for every kind, a checkpoint written by the learner's own checkpoint writer is exported with the
 //! real binary, loaded by `omt_torch.load` in the venv's Python (strict state_dict names), and the
 //! same observations stepped through `Model::act` and `omt_torch.Actor` give the same logits, values
@@ -195,14 +195,24 @@ fn max_diff(a: &[(String, Tensor)], b: &[(String, Tensor)]) -> f64 {
 
 #[test]
 fn every_kind_exports_and_pytorch_gives_the_same_outputs() {
-    let dir = tempfile::tempdir().unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    // OMT_TORCH_FIXTURES=DIR keeps the exported networks and the Rust model's outputs in DIR, where
+    // python/tests (pytest) compares omt_torch with them.
+    let dir = match std::env::var_os("OMT_TORCH_FIXTURES") {
+        Some(d) => {
+            std::fs::create_dir_all(&d).unwrap();
+            PathBuf::from(d)
+        }
+        None => tmp.path().to_path_buf(),
+    };
+    let dir = dir.as_path();
     let obs = observations();
     let mut expected = HashMap::new();
     for (i, kind) in kinds().into_iter().enumerate() {
         // Every other kind normalises its features (model.feature_norm), which PyTorch must match.
-        let run = write_run(dir.path(), kind, i as i64 + 1, i % 2 == 1);
+        let run = write_run(dir, kind, i as i64 + 1, i % 2 == 1);
         let original = checkpoint::read(&checkpoint::latest(&run).unwrap().unwrap()).unwrap();
-        let out = dir.path().join(format!("{}.safetensors", kind.name()));
+        let out = dir.join(format!("{}.safetensors", kind.name()));
         // omt-no-scene's weights never see a scene feature, and this run has no dataset to ask.
         let extra: &[&str] = if kind == ModelKind::OmtNoScene { &["--feature-dim", "24"] } else { &[] };
         let o = export(&run, &out, extra);
@@ -235,15 +245,15 @@ fn every_kind_exports_and_pytorch_gives_the_same_outputs() {
             ("starts".to_string(), Tensor::from_slice(&flags).view([STEPS as i64, ENVS as i64])),
         ];
         file.extend(outputs.iter().map(|(n, t)| (n.clone(), t.shallow_clone())));
-        save_tensors(&dir.path().join(format!("{}.observations.safetensors", kind.name())), &file);
+        save_tensors(&dir.join(format!("{}.observations.safetensors", kind.name())), &file);
         expected.insert(kind, outputs);
     }
 
     // A training checkpoint, which omt_torch.load must refuse with the command that exports it.
-    let ckpt = checkpoint::latest(&dir.path().join("quick__omt__0__1")).unwrap().unwrap();
+    let ckpt = checkpoint::latest(&dir.join("quick__omt__0__1")).unwrap().unwrap();
     let script = repo().join("tests/export_torch.py");
     let mut cmd = Command::new(python());
-    cmd.arg(&script).arg(dir.path()).arg(&ckpt).env("PYTHONPATH", repo().join("python"));
+    cmd.arg(&script).arg(dir).arg(&ckpt).env("PYTHONPATH", repo().join("python"));
     cmd.args(kinds().iter().map(|k| k.name()));
     let o = omt_tests::process::output_within(&mut cmd, 600, "tests/export_torch.py");
     let stderr = String::from_utf8_lossy(&o.stderr);
@@ -261,7 +271,7 @@ fn every_kind_exports_and_pytorch_gives_the_same_outputs() {
         let has_attention = expected[&kind].iter().any(|(n, _)| n == "attention");
         assert_eq!(r["attention"].as_f64().is_some(), has_attention, "{kind}: attention compared: {r}");
         // What omt_torch.save wrote loads back into the Rust network and acts the same.
-        let resaved = std::fs::read(dir.path().join(format!("{}.resaved.safetensors", kind.name()))).unwrap();
+        let resaved = std::fs::read(dir.join(format!("{}.resaved.safetensors", kind.name()))).unwrap();
         let (back, _) = model_of(&resaved);
         let d = max_diff(&act_all(&back, &obs), &expected[&kind]);
         assert!(d == 0.0, "{kind}: weights saved by omt_torch.save act differently ({d:e})");

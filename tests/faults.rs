@@ -1,4 +1,4 @@
-//! Issue 13's fault-injection run: one learner on loopback with a supervised local actor and a
+//! fault-injection run: one learner on loopback with a supervised local actor and a
 //! standalone actor, and in that one run every fault the issue lists, each really injected:
 //!
 //! 1. kill -9 of the local actor: restarted by the learner's supervisor;

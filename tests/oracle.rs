@@ -1,5 +1,5 @@
 //! `omt-learner oracle` as a user runs it, on two tiny rooms built by the real `omt-sim build`, beside
-//! `omt-learner eval --model random` on the same rooms and seed (issue 11, item 1).
+//! `omt-learner eval --model random` on the same rooms and seed.
 //!
 //! Checked: the oracle acts on exactly eval's starts; its SR is at least Random's and its SPL in
 //! (0, 100]; every greedy episode ends with Done and collects V*(start) in the real environment; with

@@ -70,7 +70,7 @@ fn bad_input_names_the_input_and_the_fix() {
             &["Spaceship", "omt-sim objects"],
         ),
         (&["map", "--scene", "FloorPlan201", "--from", "1,1,0,0"], &["--target"]),
-        // Issue 15, items 3 and 4: build options checked before any work.
+        // Build options checked before any work.
         (
             &["build", "--scenes", "FloorPlan401", "--device", "tpu", "--out", out],
             &["--device", "\"tpu\"", "\"cpu\""],
@@ -100,7 +100,7 @@ fn bad_input_names_the_input_and_the_fix() {
     }
 }
 
-/// Issue 15, item 3: the build says which device it encodes on.
+/// The build says which device it encodes on.
 #[test]
 fn build_logs_its_device() {
     let dir = tempfile::tempdir().expect("temp dir");

@@ -1,4 +1,4 @@
-//! The soak of issue 13 (`deploy/soak.sh`; not part of `cargo test`: the test is ignored and runs only
+//! The soak (`deploy/soak.sh`; not part of `cargo test`: the test is ignored and runs only
 //! with `-- --ignored`): one learner with N supervised local actors on the quick preset's rooms for an
 //! hour, with the faults of `tests/faults.rs` (the same code, `omt_tests::hostile`) at seeded random
 //! times: kill -9 of a random local actor, kill -9 of the learner followed by `--resume` of the same run

@@ -1,4 +1,4 @@
-//! Issue 13, item 6: the local actors of `omt-learner train --local-actors N` are supervised and never
+//! The local actors of `omt-learner train --local-actors N` are supervised and never
 //! outlive their learner. A kill -9 of the actor child is answered by a restart (`actor_restarts == 1`
 //! in `summary.json`) whose rollouts are trained on again; a kill -9 of the learner takes its local actor
 //! with it within a few seconds (the children ask the kernel for SIGKILL when their parent dies), where

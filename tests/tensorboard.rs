@@ -1,4 +1,4 @@
-//! TensorBoard event files (issue 15, item 2): a run folder's `updates.jsonl` and `episodes.jsonl`,
+//! TensorBoard event files: a run folder's `updates.jsonl` and `episodes.jsonl`,
 //! converted by the real `omt-learner tensorboard` and written line by line through the training
 //! loop's hook (`TbWriter::update_line` / `episode_line`), read back by TensorBoard's own reader
 //! (`EventAccumulator`, in the venv that `deploy/setup.sh` makes): every scalar is there, under its

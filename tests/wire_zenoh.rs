@@ -2,7 +2,7 @@
 //! a late joiner, a multi-megabyte `Block` publication arrives intact, a garbage payload on a rollout key
 //! is rejected and counted while a valid rollout is accepted, an actor outlives a learner restart, and
 //! the learner's publisher thread sends the newest of versions handed over faster than it can send, a
-//! forged weights message (issue 13) freezes no actor, and actors obey only the pause of the learner
+//! forged weights message freezes no actor, and actors obey only the pause of the learner
 //! epoch whose weights they run. Every await sits under a timeout, so a lost message fails the test instead of hanging it.
 
 // An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
@@ -208,7 +208,7 @@ fn the_publisher_thread_sends_the_newest_version_and_counts_the_rest() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_forged_weights_message_does_not_freeze_the_actor() {
-    // Issue 13: a 100-byte message with version u64::MAX and a wrong shape on the run's weights key, put
+    // A 100-byte message with version u64::MAX and a wrong shape on the run's weights key, put
     // beside the broadcaster, used to lock every actor on its old weights for the rest of the run. (It is
     // put on the learner's session: the actor's only neighbour, which does not route between two of its
     // clients in this configuration.)

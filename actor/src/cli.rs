@@ -6,10 +6,11 @@ use clap::Parser;
 use crate::router::{self, RouterArgs};
 use crate::worker::{self, ActorArgs};
 
+// Public (its fields stay private): tests/docs.rs parses every documented `omt-actor` command with it.
 /// omt's actor process: K environments and a local model copy, publishing rollouts to the learner.
 #[derive(Parser, Debug)]
 #[command(name = "omt-actor", version, about)]
-struct Cli {
+pub struct Cli {
     #[command(flatten)]
     actor: ActorArgs,
     /// Run this host's Zenoh router instead of an actor: it listens on `zenoh.host_router.listen`

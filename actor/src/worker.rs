@@ -700,7 +700,7 @@ mod tests {
         std::iter::from_fn(|| peer.try_recv()).map(|p| codec.decode::<Rollout>(&p).unwrap()).collect()
     }
 
-    /// Issue 13, item 5: sampling used a panicking `multinomial`, so a NaN or infinite logit (a model
+    /// Sampling used a panicking `multinomial`, so a NaN or infinite logit (a model
     /// that overflowed) brought the actor down with a libtorch panic instead of an error naming it.
     #[test]
     fn non_finite_logits_are_an_error_not_a_panic() {
@@ -719,7 +719,7 @@ mod tests {
         }
     }
 
-    /// Issue 13, item 5: the learner builds its model from the build key of the first training room;
+    /// The learner builds its model from the build key of the first training room;
     /// the actor opened the rooms without comparing their keys, so a room built with another scene
     /// seed (or camera, or encoder of the same width) was acted on by a model made for other data.
     #[test]
@@ -748,7 +748,7 @@ mod tests {
         open_rooms(&config).unwrap();
     }
 
-    /// Issue 15, item 4: the task's numbers come from `[env]`, and rooms of another visibility distance
+    /// The task's numbers come from `[env]`, and rooms of another visibility distance
     /// are refused with the fix.
     #[test]
     fn environments_take_the_task_numbers_of_the_config() {
@@ -848,7 +848,7 @@ mod tests {
             .collect()
     }
 
-    /// Issue 13, item 6: the environments were seeded by the run seed and the actor id only, so a
+    /// The environments were seeded by the run seed and the actor id only, so a
     /// resumed learner's actors (and a restarted actor) replayed the episodes of the run's start. The
     /// learner's epoch (a resumed learner raises it) now enters the seed.
     #[test]
@@ -870,7 +870,7 @@ mod tests {
 
     #[test]
     fn forged_or_fenced_weights_never_freeze_the_actor() {
-        // Issue 13: one forged message (version u64::MAX, a wrong shape) used to lock every actor on its
+        // One forged message (version u64::MAX, a wrong shape) used to lock every actor on its
         // old weights for the rest of the run, and weights of an older learner epoch were taken too.
         tch::set_num_threads(1);
         let config = config();

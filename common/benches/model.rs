@@ -3,7 +3,7 @@
 //! (T = 32, F = 1280), at 1 and 2 threads. The floor is the analytic FLOP count divided by the
 //! libtorch matmul rate measured here; the goal is a ratio within 2x.
 //!
-//! The "short episodes" rows are the case of issue 16: episodes of a few steps in a memory of 32,
+//! The "short episodes" rows are the case of the real training stream: episodes of a few steps in a memory of 32,
 //! computed with the windows trimmed to their filled slots (the default) and, in the same run,
 //! at the full 32 slots (`Model::set_window_trimming(false)`). Their FLOP count is the work of
 //! the filled slots only, so the untrimmed row's "x floor" shows what computing the empty slots

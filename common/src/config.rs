@@ -1,7 +1,7 @@
 //! The one typed configuration of a training run, shared by the learner and its actors.
 //!
 //! Every field has a `///` doc and a default; the defaults are the paper's numbers or, where the paper
-//! is silent, the reference code's (`../shared/REFERENCE.md`). A TOML file names a [`Preset`] to start
+//! is silent, the reference code's (`docs/paper.md` lists them with their sources). A TOML file names a [`Preset`] to start
 //! from (`paper` when absent) and overrides any field; unknown fields are errors, so a typo never passes
 //! silently. `config/default.toml` is this module's defaults written out with comments (a test keeps
 //! them equal). The resolved config is saved beside the run's outputs (`to_toml`).
@@ -135,7 +135,7 @@ pub struct EnvConfig {
     pub bbox_reward_scale: f32,
     /// Reward of a Done that is not a success (it ends the episode). The paper's eq. 6 gives it the step
     /// reward, -0.01, so a wrong Done costs a poor policy almost nothing against walking on; a larger
-    /// penalty makes giving up early cost what it should (docs/training.md).
+    /// penalty makes giving up early cost what it should (docs/experiments/what-makes-it-learn.md).
     pub failed_done_reward: f32,
     /// Reward per action of progress towards the target in training episodes: each move adds
     /// `progress_reward x (d(s) - d(s'))`, d = the fewest actions to a state where the target is
@@ -299,8 +299,8 @@ pub struct LearnerConfig {
     pub max_queue_rollouts: usize,
     /// Number format of the update's forward and backward: "f32" or "bf16" (bf16 matrix products on
     /// f32 master weights, whose gradients and RMSprop state stay f32; 1.8x faster for OMT-32's
-    /// 16-rollout update on an AMX CPU, `docs/training.md`). f32 until a learning check shows bf16
-    /// learns as well.
+    /// 16-rollout update on an AMX CPU, `docs/experiments/speed.md`). f32 by default: bf16 learns as
+    /// well but is no faster end to end on short episodes, and f32 keeps the reference's numbers.
     pub precision: model::Precision,
     /// Interval of the learner's heartbeat (`omt/<run>/heartbeat`, which carries the flow-control flag), in
     /// milliseconds.
@@ -342,12 +342,12 @@ pub struct ActorConfig {
     pub observation_precision: StoredPrecision,
     /// Number format of the actor's model: "f32" or "bf16" (bf16 copies of the weights, made once per
     /// weights version; logits and values stay f32). Acting a few environments gains nothing from
-    /// bf16 (`docs/models.md`); f32 until a learning check shows bf16 learns as well.
+    /// bf16 (`docs/models.md`), so f32 is the default.
     pub precision: model::Precision,
     /// Draw the Transformer's dropout masks while acting from a key per step that the rollout carries,
     /// so that the learner recomputes the very policy that acted (the reference's A3C backpropagates
     /// through the acting pass, so its masks agree). Off: the actor and the learner draw independent
-    /// masks, which collapsed OMT-4 at the medium budget (docs/training.md "The medium Table I").
+    /// masks, which collapsed OMT-4 at the medium budget (docs/experiments/medium-table-1.md).
     pub share_dropout_masks: bool,
     /// First wait between two queries for the latest weights at start, in milliseconds (doubles up to
     /// `weights_retry_max_ms`).
@@ -360,7 +360,7 @@ pub struct ActorConfig {
     pub stats_interval_ms: u64,
     /// Scheduling niceness the actor process sets itself at start (0 to 19; 0 leaves it as started).
     /// Where actors and the learner share cores, the learner's update is the bottleneck and the actors
-    /// have slack: a nice actor yields the CPU to it (measured in docs/training.md).
+    /// have slack: a nice actor yields the CPU to it (docs/experiments/actor-priority.md).
     pub nice: i32,
 }
 
@@ -718,76 +718,14 @@ pub enum ConfigError {
 }
 
 impl Config {
-    /// The defaults of `preset`.
+    /// The defaults of `preset`: the paper's values (the `Default`s), with config/quick.toml over them
+    /// for `quick` and config/medium.toml over that for `medium`. The files are the presets' one source:
+    /// each holds the values in which its preset differs from its base, with the reasons.
     pub fn preset(preset: Preset) -> Config {
-        let paper = Config::default();
         match preset {
-            Preset::Paper => paper,
-            Preset::Quick => Config {
-                preset,
-                // tch's Kaiming draw learns 2.6x faster than PyTorch's default at this budget (training-room
-                // SR 20.5 % vs 7.9 %, docs/training.md "What makes it learn"); the paper preset keeps PyTorch's.
-                // No dropout: with it (0.1, drawn independently by the actor and the learner until 17 Dec)
-                // SR / SPL were 61.7 / 22.0 % on the training rooms and 55.2 / 17.8 % on val; without it
-                // 78.9 / 31.0 % and 63.6 / 19.1 % (3 seeds each; docs/training.md "The quick preset without
-                // dropout").
-                model: ModelConfig {
-                    memory: 4,
-                    init: crate::model::init::Init::Kaiming,
-                    dropout: 0.0,
-                    ..paper.model.clone()
-                },
-                env: EnvConfig {
-                    rooms: ["FloorPlan1", "FloorPlan201", "FloorPlan301", "FloorPlan401"]
-                        .map(String::from)
-                        .to_vec(),
-                    // At this budget the paper's S_bbox is too small to keep the policy from ending every
-                    // episode at once (docs/training.md); x5 is about the reference code's effective
-                    // magnitude (its box height |y1 + y2| inflates the area several times).
-                    bbox_reward_scale: 5.0,
-                    // Shortest-path progress pays 0.1 per action: SR 15.8 -> 35.8 % and SPL 6.9 -> 18.2 % on the
-                    // training rooms at this budget (docs/training.md "What makes it learn").
-                    progress_reward: 0.1,
-                    // Boxes marked over their extent, so the grid shows how near each object is: with gamma
-                    // 0.9 and lr 1e-4, 3 seeds, the largest gain measured (docs/training.md "The object
-                    // grid").
-                    object_grid: ObjectGrid::Extent,
-                    ..paper.env
-                },
-                // 550k frames: 9-12 minutes with one actor of 8 environments on the idle 2-core machine
-                // (3 seeds, 17 Dec), within issue 11's 15; 700k took 24 minutes with two actors of 4
-                // (docs/training.md "The budget on this machine"). gamma 0.9 instead of the reference's
-                // 0.7: success from farther away (docs/training.md "The discount").
-                a3c: A3cConfig { gamma: 0.9, total_frames: 550_000, ..paper.a3c },
-                // The summed batch loss steps like 16 of the reference's updates at once; at the paper's
-                // 7e-4 the quick runs' policy entropy collapsed now and then; with gamma 0.9, 2e-4
-                // collapsed one seed in three and 1e-4 none (docs/training.md).
-                optim: OptimConfig { lr: 1e-4, ..paper.optim },
-                learner: LearnerConfig { checkpoint_every_updates: 200, ..paper.learner },
-                // Actors at the learner's priority (the paper preset's nice 19 yields the CPU to the learner):
-                // while the episodes are short the learner's updates are small and it is the actors that
-                // are short of CPU; the medium Baseline ran at 250-430 frames/s with nice 19 and at 540-720
-                // once its actors were reniced to 0 (17 Dec), and every quick ablation ran at 0. 8
-                // environments for the one actor `deploy/quickstart.sh` starts (`--local-actors 1`): the
-                // learner and the actor each get a core of two (docs/training.md "The budget on this
-                // machine").
-                actor: ActorConfig { envs: 8, nice: 0, ..paper.actor },
-                ..paper
-            },
-            Preset::Medium => {
-                let quick = Config::preset(Preset::Quick);
-                Config {
-                    preset,
-                    env: EnvConfig { rooms: Vec::new(), ..quick.env },
-                    // Issue 11's 90 minutes per method on 2 cores: OMT-4 ran at 500-620 frames/s on the idle
-                    // machine on 17 Dec (the quick preset), so 3M frames (4M before: 2 hours at that speed).
-                    a3c: A3cConfig { total_frames: 3_000_000, ..quick.a3c },
-                    learner: LearnerConfig { checkpoint_every_updates: 1000, ..quick.learner },
-                    // Two actors of 4 environments (`deploy/medium_table.sh`), as the medium Table I ran.
-                    actor: ActorConfig { envs: 4, ..quick.actor },
-                    ..quick
-                }
-            }
+            Preset::Paper => Config::default(),
+            Preset::Quick => overlay(Config::default(), QUICK_FILE),
+            Preset::Medium => overlay(Config::preset(Preset::Quick), MEDIUM_FILE),
         }
     }
 
@@ -1197,6 +1135,19 @@ fn scene_number(name: &str) -> Option<u32> {
     name.strip_prefix("FloorPlan")?.parse().ok()
 }
 
+/// The quick preset's file, compiled in (`Config::preset`).
+const QUICK_FILE: &str = include_str!("../../config/quick.toml");
+/// The medium preset's file, compiled in; it builds on the quick preset.
+const MEDIUM_FILE: &str = include_str!("../../config/medium.toml");
+
+/// `base` with the fields of a built-in preset file over it.
+fn overlay(base: Config, file: &str) -> Config {
+    // The files are compiled in and the file-equals-preset tests load them, so no step fails at run time.
+    let mut table = toml::Table::try_from(base).expect("a Config serialises to a TOML table");
+    merge(&mut table, toml::from_str(file).expect("the built-in preset files are TOML (tested)"));
+    table.try_into().expect("the built-in preset files hold only Config fields (tested)")
+}
+
 /// Overrides `base` with `over`, table by table (lists and values are replaced whole).
 fn merge(base: &mut toml::Table, over: toml::Table) {
     for (key, value) in over {
@@ -1252,8 +1203,33 @@ mod tests {
         assert_eq!(
             (config.a3c.gamma, config.optim.lr, config.env.object_grid, config.actor.nice),
             (0.9, 1e-4, ObjectGrid::Extent, 0),
-            "the settings measured best (docs/training.md, \"The object grid\")"
+            "the settings measured best (docs/experiments/object-grid.md)"
         );
+    }
+
+    /// Each value of a preset file is one in which the preset differs from its base, so a file never
+    /// restates its base (and a reader sees only the choices, each with its reason).
+    #[test]
+    fn preset_files_hold_only_their_differences() {
+        fn leaves(t: &toml::Table, prefix: &str, out: &mut Vec<(String, toml::Value)>) {
+            for (k, v) in t {
+                match v {
+                    toml::Value::Table(sub) => leaves(sub, &format!("{prefix}{k}."), out),
+                    _ => out.push((format!("{prefix}{k}"), v.clone())),
+                }
+            }
+        }
+        for (file, base) in [("config/quick.toml", Preset::Paper), ("config/medium.toml", Preset::Quick)] {
+            let text = std::fs::read_to_string(repo_file(file)).unwrap();
+            let mut values = Vec::new();
+            leaves(&toml::from_str(&text).unwrap(), "", &mut values);
+            let mut base_values = Vec::new();
+            leaves(&toml::Table::try_from(Config::preset(base)).unwrap(), "", &mut base_values);
+            for (key, value) in values {
+                let old = base_values.iter().find(|(k, _)| *k == key).map(|(_, v)| v);
+                assert_ne!(old, Some(&value), "{file}: {key} restates the {} preset's value", base.name());
+            }
+        }
     }
 
     #[test]
@@ -1263,7 +1239,7 @@ mod tests {
         assert_eq!(config.room_numbers().len(), 80, "all training rooms");
         let quick = Config::preset(Preset::Quick);
         assert_eq!((&config.model, &config.optim), (&quick.model, &quick.optim));
-        assert_eq!(config.model.dropout, 0.0, "no dropout (docs/training.md \"The medium Table I\")");
+        assert_eq!(config.model.dropout, 0.0, "no dropout (docs/experiments/medium-table-1.md)");
         assert_eq!(
             (config.a3c.gamma, config.env.progress_reward, config.env.object_grid),
             (quick.a3c.gamma, quick.env.progress_reward, quick.env.object_grid),
@@ -1370,10 +1346,9 @@ mod tests {
         assert!(e.contains("/nonexistent/omt.toml") && e.contains("--config"), "{e}");
     }
 
-    /// Issue 13, item 4: the wire capped a rollout's memory prefix at 128 frames whatever the config, so
-    /// `model.memory` above 129 made every rollout fail to encode (retried, then silently lost); now the
-    /// limits follow the config, and a config whose rollouts cannot fit in `zenoh.max_message_bytes`
-    /// even so is refused at load, naming the field.
+    /// A fixed wire cap on a rollout's memory prefix would make every rollout of a large `model.memory`
+    /// fail to encode (retried, then silently lost); the limits follow the config, and a config whose
+    /// rollouts cannot fit in `zenoh.max_message_bytes` even so is refused at load, naming the field.
     #[test]
     fn a_config_whose_rollouts_cannot_be_encoded_is_refused_at_load() {
         let c = Config::from_toml("[model]\nmemory = 200\n", Path::new("m.toml")).unwrap();

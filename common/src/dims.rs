@@ -5,7 +5,7 @@
 //! models take them as input shapes ([`shape`] holds the same numbers as the `i64` that tch takes).
 
 /// Length of a word vector: the target input and every object's row of the word-vector table (the
-/// 300-d vectors of `REFERENCE.md`), and the Transformer's `d_model`.
+/// 300-d vectors of `docs/paper.md`), and the Transformer's `d_model`.
 pub const WORD_DIM: usize = 300;
 
 /// Side of the object context grid (16 x 16 cells, row-major `[y][x]`).

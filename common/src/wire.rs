@@ -34,7 +34,7 @@ pub const MAGIC: [u8; 4] = *b"OMTw";
 /// The magnitudes a decoded rollout's values may have ([`Reason::Extreme`] beyond them).
 ///
 /// Finite is not enough: a value of 3e38 passes a finiteness check and overflows the first layer, and one
-/// such rollout made every weight NaN within one update (issue 13). Each bound sits far above what an
+/// such rollout made every weight NaN within one update. Each bound sits far above what an
 /// honest actor sends and far below what overflows f32 arithmetic in the learner's update.
 pub mod bounds {
     /// Largest |scene feature|: the largest f16 value, so a feature means the same in either
@@ -1449,7 +1449,7 @@ mod tests {
 
     #[test]
     fn extreme_values_are_rejected_and_the_bounds_themselves_pass() {
-        // Issue 13: finite values up to 3.4e38 used to pass and poisoned the model in one update.
+        // Finite values up to 3.4e38 used to pass and poisoned the model in one update.
         let extreme: [fn(&mut Rollout); 8] = [
             |r| r.features = Floats::F32(vec![3.0e38; r.features.len()]),
             |r| r.features = Floats::F32(vec![-7.0e4; r.features.len()]),

@@ -14,10 +14,11 @@ use crate::eval::tables::TablesArgs;
 use crate::eval::EvalArgs;
 use crate::train::{train, TrainArgs};
 
+// Public (its fields stay private): tests/docs.rs parses every documented `omt-learner` command with it.
 /// omt's learner process.
 #[derive(Parser, Debug)]
 #[command(name = "omt-learner", version, about)]
-struct Cli {
+pub struct Cli {
     #[command(subcommand)]
     command: Cmd,
 }

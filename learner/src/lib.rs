@@ -8,7 +8,7 @@
 //! [`train::broadcast`] (weights out) and [`train::checkpoint`] (state to disk). [`train::flow`] asks
 //! actors to pause while the learner's queue is long; its metrics lines are in [`train::metrics`] and
 //! [`train::tb`] (TensorBoard event files, written live by the learner and convertible afterwards by
-//! `omt-learner tb`); the private `link` is where its rollouts come from and its weights go,
+//! `omt-learner tensorboard`); the private `link` is where its rollouts come from and its weights go,
 //! `supervisor` restarts local actors; [`train::serial`] runs it with one actor in the same process;
 //! [`train::replay`] measures the learner alone on a recorded rollout stream.
 //!

@@ -1,8 +1,8 @@
 //! Encoder speed: milliseconds per view for EfficientNet-Lite0 (and ResNet-50 for comparison) at
 //! several input sizes, batch sizes and thread counts, on the CPU.
 //!
-//! Dataset builds encode every view of every room once; issue 4 asks that all 120 rooms build in
-//! 30 minutes on two cores, and this table shows which input size allows it. Inputs are 400x300
+//! Dataset builds encode every view of every room once; all 120 rooms should build in 30
+//! minutes on two cores, and this table shows which input size allows it. Inputs are 400x300
 //! views (the renderer's size) resized inside the encoder unless the row says "native". Uses the
 //! converted ImageNet weights when deploy/setup.sh has run, else random weights of the same shapes
 //! (speed does not depend on the values).

@@ -1,7 +1,7 @@
 //! Offline environment speed: steps per second on one thread from a built room, for the bare step
 //! (transition lookup and task rules), the step plus the 16x16 object grid (what an actor needs
 //! each step besides the feature), the step plus grid plus the feature copied out, and a VecEnv of
-//! K = 16 (step, then the grid of each). Issue 4's goal: at least 1M steps per second per core for
+//! K = 16 (step, then the grid of each). The goal: at least 1M steps per second per core for
 //! a step plus grid. Prints a table.
 //!
 //! Self-contained: builds FloorPlan401 (400x300 views, so the boxes and grid cells are those of a

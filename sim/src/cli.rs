@@ -18,10 +18,11 @@ use omt_common::objects::{object_id, RoomType, OBJECT_NAMES};
 use omt_common::wordvec::WordVectors;
 use std::path::PathBuf;
 
+// Public (its fields stay private): tests/docs.rs parses every documented `omt-sim` command with it.
 /// omt's indoor simulator: rooms, views, maps and per-room datasets.
 #[derive(Parser, Debug)]
 #[command(name = "omt-sim", version, about)]
-struct Cli {
+pub struct Cli {
     #[command(subcommand)]
     command: Command,
 }

@@ -1,5 +1,5 @@
 //! Parity of the tch EfficientNet-Lite0 with the reference PyTorch package, on the real ImageNet
-//! weights that deploy/setup.sh converts (issue 4: relative error < 1e-4). The expected features were
+//! weights that deploy/setup.sh converts (relative error < 1e-4). The expected features were
 //! computed by `fixtures/encoder/gen_fixture.py` with PyPI `efficientnet-lite-pytorch`.
 
 // An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).

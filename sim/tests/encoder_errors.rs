@@ -1,4 +1,4 @@
-//! Bad encoder weights give errors that name the file and the fix (issue 4, "Bad input"). These
+//! Bad encoder weights give errors that name the file and the fix. These
 //! tests write their own files, so they need no downloaded weights.
 
 // An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).

@@ -1,4 +1,4 @@
-//! The ResNet-50 loader on a torchvision-layout state dict with random weights (issue 4).
+//! The ResNet-50 loader on a torchvision-layout state dict with random weights.
 //!
 //! `fixtures/encoder/gen_fixture.py` filled torchvision's ResNet-50 names and shapes with seeded
 //! random values and recorded a PyTorch forward's 2048-d feature of one image. The 100 MB weights are

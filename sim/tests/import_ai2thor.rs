@@ -1,7 +1,7 @@
 //! Real AI2-THOR data in the reference `create_dataset.py` layout imports into omt's format: a
 //! small HDF5 file written by h5py (`fixtures/ai2thor/make_fixture.py`, whose docstring gives the
 //! room) goes through `deploy/import_ai2thor.py`, and the result loads and steps. Files as newer
-//! AI2-THOR builds make them (issue 15, item 6: `resnet_feature` [N, K, 2048], positions on a
+//! AI2-THOR builds make them (`resnet_feature` [N, K, 2048], positions on a
 //! shifted 0.5 m lattice, object types outside the 147 names) import without merged states, with the
 //! chosen view and the stated type mapping; `fixtures/ai2thor/check_lattice.py` checks the lattice fit
 //! on many origins. Needs the virtual environment that `deploy/setup.sh` makes (h5py, numpy,
@@ -146,7 +146,7 @@ fn a_create_dataset_file_imports_loads_and_steps() {
     assert!(done.terminated && !done.success);
 }
 
-/// Issue 15, item 6: a file as create_dataset.py writes it with a newer AI2-THOR build (features
+/// A file as create_dataset.py writes it with a newer AI2-THOR build (features
 /// [N, 1, 2048], positions on a lattice shifted by a quarter cell with float noise, and object types
 /// outside the vocabulary) gives the same room as the `new` layout, and says what it mapped and dropped.
 #[test]
@@ -204,7 +204,7 @@ fn a_newer_ai2thor_file_keeps_its_cells_and_maps_or_counts_new_types() {
     assert_eq!((d[13], d[12], d[0], d[6]), (0, 1, 2, 4));
 }
 
-/// Issue 15, item 6: K features per state; one view is kept (`--view`, default 0), the others are
+/// K features per state; one view is kept (`--view`, default 0), the others are
 /// dropped with a warning, and a view that is not in the file is refused by name.
 #[test]
 fn of_k_views_per_state_the_chosen_one_is_kept() {
@@ -236,7 +236,7 @@ fn of_k_views_per_state_the_chosen_one_is_kept() {
     assert!(!room_path(&dir.path().join("out"), SCENE).exists());
 }
 
-/// Issue 15, item 6: the lattice origin is found from the data on many origins, with holes and float
+/// The lattice origin is found from the data on many origins, with holes and float
 /// noise, and plain rounding would have failed these checks (the script says how).
 #[test]
 fn positions_on_shifted_lattices_keep_their_own_cells() {

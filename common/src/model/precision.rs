@@ -76,7 +76,7 @@ pub fn linear(layer: &nn::Linear, x: &Tensor) -> Tensor {
 /// cut back after it: oneDNN compiles a bf16 matrix-product kernel for every new shape, and a
 /// learner's batches have a different number of rows in nearly every call (the filled-slot
 /// windows), so without the buckets a fifth of a real OMT-32 update went into compiling kernels
-/// (`docs/training.md`, "Where the update's time goes"). Each row's result is the same with or
+/// (`docs/experiments/speed.md`). Each row's result is the same with or
 /// without the padding rows; f32 (MKL, no per-shape kernels) is never padded.
 pub fn linear_with(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Tensor {
     let (w, b) = (like(w, x), b.map(|b| like(b, x)));

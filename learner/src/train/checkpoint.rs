@@ -423,7 +423,7 @@ mod tests {
         assert_eq!(list(dir.path()).unwrap().len(), 2);
     }
 
-    /// Issue 13, item 7: a checkpoint write that failed (a full disk, here a rename onto a folder) left
+    /// A checkpoint write that failed (a full disk, here a rename onto a folder) left
     /// its temporary file behind; now it is removed, and the error names the file.
     #[test]
     fn a_failed_write_leaves_no_temporary_file() {
@@ -473,7 +473,7 @@ mod tests {
 
     #[test]
     fn non_finite_tensors_are_refused_and_nothing_is_left_behind() {
-        // Issue 13: a NaN model must never replace a good checkpoint.
+        // A NaN model must never replace a good checkpoint.
         let dir = tempfile::tempdir().unwrap();
         for (what, poison) in [("model", f32::NAN), ("optimizer", f32::INFINITY)] {
             let mut ckpt = sample(7);

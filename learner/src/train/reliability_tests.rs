@@ -1,4 +1,4 @@
-//! Issue 13 regression tests of the learner loop: hostile or mismatched rollouts go through the real
+//! regression tests of the learner loop: hostile or mismatched rollouts go through the real
 //! gate of a serial-mode learner (the same `Shared::admit` as over Zenoh) and must be counted without
 //! stopping the run; a batch that makes the update non-finite is skipped, and enough of them in a row end
 //! the run through its normal exit (final checkpoint, `summary.json`).
@@ -226,7 +226,7 @@ fn gate_codec(learner: &Learner) -> Codec {
     learner.link.codec().clone()
 }
 
-/// Issue 13, item 4: one fixed wire cap of 128 prefix frames made every rollout of a config with
+/// One fixed wire cap of 128 prefix frames made every rollout of a config with
 /// `model.memory` above 129 fail to encode; the limits now follow the run's config and model.
 #[test]
 fn a_memory_above_the_old_wire_cap_trains() {
@@ -240,7 +240,7 @@ fn a_memory_above_the_old_wire_cap_trains() {
     learner.finish().unwrap();
 }
 
-/// Issue 13, item 4: rollouts of up to 512 steps passed while `a3c.max_t` is 5, so one long rollout
+/// Rollouts of up to 512 steps passed while `a3c.max_t` is 5, so one long rollout
 /// padded a whole batch to its length; now the gate rejects them (`too_long`, counted).
 #[test]
 fn rollouts_longer_than_max_t_are_rejected_and_counted() {
@@ -271,7 +271,7 @@ fn rollouts_longer_than_max_t_are_rejected_and_counted() {
     assert_eq!(summary_json(&run_dir)["counters"]["rejected"]["too_long"], 1);
 }
 
-/// Issue 13, item 4: one 256 MiB limit served rollouts, weights and heartbeats; a rollout payload is
+/// One 256 MiB limit served rollouts, weights and heartbeats; a rollout payload is
 /// now refused by its size alone (`too_large`) beyond what the run's largest rollout can take.
 #[test]
 fn a_rollout_payload_beyond_the_run_s_largest_rollout_is_too_large() {
@@ -308,7 +308,7 @@ fn zenoh_learner(dir: &Path) -> Learner {
     Learner::start(&args).unwrap()
 }
 
-/// Issue 13, item 9: when the task that drains the rollout inbox or the thread that publishes the
+/// When the task that drains the rollout inbox or the thread that publishes the
 /// weights died, the loop went on for ever, idle (no rollout was admitted any more) or training on
 /// weights no actor received. Now the next step sees it and the run ends through its normal exit with
 /// an error; a step waits at most 200 ms for rollouts, so that is within about a second.
@@ -334,7 +334,7 @@ fn a_dead_inbox_task_or_publisher_thread_ends_the_run() {
     }
 }
 
-/// Issue 13, item 7: a metrics write error (a full disk) propagated with `?` and ended the run at once,
+/// A metrics write error (a full disk) propagated with `?` and ended the run at once,
 /// without its final checkpoint; now it is counted and the run goes on to its normal end.
 #[test]
 fn metrics_write_errors_do_not_end_the_run() {
@@ -371,7 +371,7 @@ fn update_numbers(run: &Path) -> Vec<u64> {
         .collect()
 }
 
-/// Issue 13, item 7: after kill -9 and `--resume`, the lines written after the last checkpoint appeared
+/// After kill -9 and `--resume`, the lines written after the last checkpoint appeared
 /// twice (the resumed run writes those updates again), and a line torn by the kill broke `plot`. The
 /// resumed learner truncates both files to the checkpoint's position.
 #[test]
@@ -406,7 +406,7 @@ fn a_resume_after_a_kill_neither_duplicates_nor_tears_metrics_lines() {
     assert_eq!(update_numbers(&run), (1..=7).collect::<Vec<_>>());
 }
 
-/// Issue 13, item 7: nothing kept a second learner off a run folder in use (both wrote its checkpoints
+/// Nothing kept a second learner off a run folder in use (both wrote its checkpoints
 /// and metrics); now the folder is locked while a learner runs, and the second is refused naming it.
 #[test]
 fn a_second_learner_on_a_run_folder_in_use_is_refused() {
@@ -427,7 +427,7 @@ fn a_second_learner_on_a_run_folder_in_use_is_refused() {
     again.finish().unwrap();
 }
 
-/// Issue 13, item 7: `--resume` overwrote `config.toml` and went on with whatever the config file said
+/// `--resume` overwrote `config.toml` and went on with whatever the config file said
 /// now; a changed config (a learning rate) is refused unless `--allow-config-change` is given.
 #[test]
 fn a_resume_with_a_changed_config_is_refused_unless_allowed() {
@@ -457,7 +457,7 @@ fn a_resume_with_a_changed_config_is_refused_unless_allowed() {
     assert!(std::fs::read_to_string(run.join("config.toml")).unwrap().contains("lr = 0.001"));
 }
 
-/// Issue 13, item 8: the learner's queue had no bound of its own: actors that ignore the pause (an old
+/// The learner's queue had no bound of its own: actors that ignore the pause (an old
 /// build, a hostile sender) grew it without limit. Past `learner.max_queue_rollouts` the oldest rollout
 /// is dropped and counted (`dropped_overflow`).
 #[test]
@@ -482,7 +482,7 @@ fn the_queue_has_a_hard_cap_that_drops_the_oldest() {
     learner.finish().unwrap();
 }
 
-/// Issue 13, item 8: the accounting covered the gate only. `summary.json` now states the end-to-end
+/// The accounting covered the gate only. `summary.json` now states the end-to-end
 /// identity, and it holds after garbage, stale rollouts, an overflowing queue, a lag drop in the queue
 /// and rollouts left queued at the end.
 #[test]

@@ -8,7 +8,7 @@
 //! On the CPU the step is one fused pass per parameter (gradient clip, square average, step and the
 //! measured sizes together), written in Rust over the tensors' memory, where libtorch needs nine passes
 //! over every parameter and two more for the sizes, each reading and writing megabytes
-//! (`docs/training.md`, "Where the update's time goes"). It is the same operations in the same order,
+//! (`docs/experiments/speed.md`). It is the same operations in the same order,
 //! each rounded once as IEEE 754 rounds it: the square averages equal libtorch's bit for bit, and the
 //! weights are within one unit in the last place of them (unit tests), because libtorch's square root
 //! goes through MKL's vector math, which is not correctly rounded (1 ulp off in about a fifth of the

@@ -584,7 +584,7 @@ mod tests {
 
     #[test]
     fn a_non_finite_loss_changes_nothing() {
-        // Issue 13: features that overflow the forward pass (finite on the wire before its bounds) used to
+        // Features that overflow the forward pass (finite on the wire before its bounds) used to
         // make every weight and RMSprop square average NaN in one update.
         tch::set_num_threads(1);
         for ppo_epochs in [0, 2] {

@@ -1,7 +1,7 @@
 //! The room generator: iTHOR's 120 room names become rooms with type-specific furniture and object
 //! placement rules, deterministically from the name and a seed.
 //!
-//! The rules follow where things are in AI2-THOR (REFERENCE.md, issue 3): appliances on counter
+//! The rules follow where things are in AI2-THOR (`docs/paper.md`, `docs/sim.md`): appliances on counter
 //! tops, the fridge against a wall, pillows on sofas, arm chairs and beds, the television on a stand
 //! or dresser facing the room, the light switch beside the door, the toilet paper on its hanger by the
 //! toilet, and so on. Every placement is checked against the floor plan, the other furniture, the
