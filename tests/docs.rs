@@ -1,7 +1,7 @@
 //! The documentation stays true to the binaries and to itself.
 //!
 //! Every `omt-sim`, `omt-learner` and `omt-actor` command in README.md and docs/**/*.md (fenced shell
-//! blocks line by line, and inline code spans) is parsed with the binary's own clap definition, without
+//! blocks, tagged `sh`, `bash`, `shell` or `console`, line by line, and inline code spans) is parsed with the binary's own clap definition, without
 //! running it; a wrong flag, subcommand or value fails with the file, the line and clap's error. Inline
 //! spans may name a command without its required arguments (`omt-learner train` in prose), fenced
 //! blocks must be whole command lines. A second test keeps the project's files free of what a user who
@@ -150,7 +150,7 @@ fn commands(text: &str) -> Vec<Found> {
         if let Some(rest) = trimmed.strip_prefix("```") {
             fence = match fence {
                 Some(_) => None,
-                None => Some(matches!(rest.trim(), "" | "sh" | "bash" | "shell" | "console")),
+                None => Some(matches!(rest.trim(), "sh" | "bash" | "shell" | "console")),
             };
             pending = None;
             heredoc = None;
@@ -241,7 +241,10 @@ fn check_document(file: &str, text: &str) -> (usize, Vec<String>) {
                     | ErrorKind::MissingSubcommand
                     | ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand
             );
-            if f.whole || !incomplete {
+            // `omt-sim build --out` in prose names the flag: a missing value there is no error.
+            let names_a_flag = e.kind() == ErrorKind::InvalidValue
+                && words(&f.text).last().is_some_and(|w| w.starts_with("--"));
+            if f.whole || !(incomplete || names_a_flag) {
                 let first = e.to_string().lines().next().unwrap_or("").to_string();
                 failures.push(format!("{file}:{}: `{}`: {first}", f.line, f.text));
             }

@@ -51,9 +51,8 @@ def test_a_window_shorter_than_the_memory_is_a_padded_full_one(exported, kind):
     assert memory == model.window == 4
     # Environment 1 runs one episode from step 0: at step j its window holds j + 1 real steps.
     for j in range(memory - 1):
-        seen = slice(j, None, -1) if j > 0 else slice(0, 1)
-        f = obs["features"][seen, 1][None]  # [1, j + 1, F], slot 0 = now
-        g = obs["grids"][seen, 1][None]
+        f = obs["features"][: j + 1, 1].flip(0)[None]  # [1, j + 1, F], slot 0 = now
+        g = obs["grids"][: j + 1, 1].flip(0)[None]
         t = obs["targets"][j, 1][None]
         with torch.no_grad():
             short, short_v = model(f, g, t, None)
