@@ -87,10 +87,13 @@ for path in sys.argv[3:]:
 }
 
 #[test]
-fn every_base_pins_what_its_preset_changes() {
+fn every_base_pins_what_its_preset_changes_and_names_its_page() {
     let mut paper = Vec::new();
     leaves(&toml::Table::try_from(Config::preset(Preset::Paper)).unwrap(), "", &mut paper);
     for (study, spec) in studies() {
+        let doc =
+            spec["doc"].as_str().unwrap_or_else(|| panic!("config/ablations/{study}.json names no \"doc\""));
+        assert!(repo().join(doc).is_file(), "config/ablations/{study}.json: its page {doc} is missing");
         let base: toml::Table = toml::Table::try_from(spec["base"].clone()).unwrap();
         let preset: Preset = base["preset"].clone().try_into().unwrap();
         let mut pinned = Vec::new();

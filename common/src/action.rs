@@ -1,4 +1,5 @@
-//! The agent's nine actions, in the index order of the reference code (`agent/environment/ai2thor.py`).
+//! The agent's nine actions, in the index order of the reference code (`agent/environment/ai2thor.py`;
+//! `docs/paper.md`, "Task").
 //!
 //! The index is what the policy head emits and what travels on the wire, so the order is a format.
 

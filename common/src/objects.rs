@@ -1,7 +1,7 @@
 //! The object vocabulary and the paper's targets.
 //!
 //! Ids are the indices of the reference `create_dataset.py` `OBJECT_IDS` (147 names, 0 = Undefined),
-//! so that datasets made from real AI2-THOR and ours share one id space.
+//! so that datasets made from real AI2-THOR and ours share one id space (`docs/paper.md` lists them).
 
 use serde::{Deserialize, Serialize};
 

@@ -107,7 +107,7 @@ pub fn all_methods() -> Vec<Method> {
     all
 }
 
-/// The paper's (SR %, SPL %) of a method, where it reports one (Tables I and II).
+/// The paper's (SR %, SPL %) of a method, where it reports one (Tables I and II, `docs/paper.md`).
 pub fn paper_result(m: Method) -> Option<(f64, f64)> {
     use ModelKind::*;
     Some(match (m.kind, m.memory) {
