@@ -116,7 +116,7 @@ impl CudaStatus {
         } else {
             (
                 format!("this machine has {gpus}, but this binary does not link libtorch's CUDA library (libtorch_cuda)"),
-                "rebuild with `OMT_CUDA=1 cargo build --release` (README, \"GPU builds\")".to_owned(),
+                "rebuild with `OMT_CUDA=1 cargo build --release` (docs/install.md, \"GPU builds\")".to_owned(),
             )
         })
     }
@@ -142,7 +142,7 @@ fn resolve_with(choice: DeviceChoice, status: &CudaStatus) -> Result<Device, Dev
             Some((why, fix)) => DeviceError::NoCuda { why, fix },
             None => DeviceError::NoCuda {
                 why: "libtorch sees no CUDA device and the machine lists no NVIDIA GPU".to_owned(),
-                fix: "run on a machine with an NVIDIA GPU and a CUDA build (README, \"GPU builds\")"
+                fix: "run on a machine with an NVIDIA GPU and a CUDA build (docs/install.md, \"GPU builds\")"
                     .to_owned(),
             },
         }),
