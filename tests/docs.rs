@@ -103,9 +103,8 @@ fn commands_of_line(line: &str) -> Vec<String> {
         let mut rest = piece.trim();
         loop {
             let first = rest.split_whitespace().next().unwrap_or("");
-            if first.contains('=') && !first.starts_with('-') {
-                rest = rest[first.len()..].trim_start();
-            } else if first == "time" || first == "exec" {
+            let assignment = first.contains('=') && !first.starts_with('-');
+            if assignment || first == "time" || first == "exec" {
                 rest = rest[first.len()..].trim_start();
             } else if first == "nice" {
                 rest = rest[first.len()..].trim_start();
