@@ -22,7 +22,8 @@
 //! as little as possible. On one thread the times (and the matmul rate of the floor) are the
 //! thread's CPU time, which other work on a shared machine barely moves; on two they are wall time.
 //!
-//! Run: `cargo bench -p omt-common --bench model` (prints a table).
+//! Run: `cargo bench -p omt-common --bench model` (prints a table; `OMT_BENCH_MEMORY=4` and
+//! `OMT_BENCH_THREADS=1` pick rows).
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
@@ -213,8 +214,20 @@ fn short_forward_flops(learn_embed: f64, ff: f64, memory: usize) -> (f64, f64) {
 }
 
 fn main() {
-    for memory in [32, 4] {
+    for memory in list("OMT_BENCH_MEMORY", &[32, 4]) {
         table(memory);
+    }
+}
+
+/// The whole numbers of the comma-separated environment variable `name`, or `default` when it is unset
+/// (a bench run can pick its rows: `OMT_BENCH_MEMORY=4 OMT_BENCH_THREADS=1`).
+fn list(name: &str, default: &[usize]) -> Vec<usize> {
+    match std::env::var(name) {
+        Ok(v) => v
+            .split(',')
+            .map(|x| x.trim().parse().unwrap_or_else(|_| panic!("{name}={v:?}: expected numbers such as 4,32")))
+            .collect(),
+        Err(_) => default.to_vec(),
     }
 }
 
@@ -244,8 +257,8 @@ fn table(memory: usize) {
         "{:<44} {:>7} {:>12} {:>12} {:>12} {:>7}",
         "measurement", "threads", "MFLOP", "GFLOP/s", "ms", "x floor"
     );
-    for threads in [1, 2] {
-        tch::set_num_threads(threads);
+    for threads in list("OMT_BENCH_THREADS", &[1, 2]) {
+        tch::set_num_threads(threads as i32);
         CPU_CLOCK.store(threads == 1, Ordering::Relaxed);
         let peak = matmul_gflops(1024, Precision::F32);
         let peak_bf16 = matmul_gflops(1024, Precision::Bf16);
