@@ -316,3 +316,64 @@ fn make_certs_makes_verifiable_certificates_with_the_right_usages() {
     );
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("backwards"));
 }
+
+/// A folder with a stand-in `omt-actor`: a script that appends its arguments to `starts.txt`, then
+/// runs `body` (so that `actor.sh`'s supervision is tested without a model or a learner).
+fn stub_actor(dir: &Path, body: &str) -> PathBuf {
+    let bin = dir.join("bin");
+    std::fs::create_dir_all(&bin).unwrap();
+    let stub = bin.join("omt-actor");
+    let log = dir.join("starts.txt");
+    std::fs::write(&stub, format!("#!/usr/bin/env bash\necho \"$*\" >> {log:?}\n{body}\n")).unwrap();
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&stub, std::fs::Permissions::from_mode(0o755)).unwrap();
+    bin
+}
+
+fn actor_sh(dir: &Path, bin: &Path, extra: &[&str]) -> Command {
+    let config = dir.join("c.toml");
+    std::fs::write(&config, "").unwrap();
+    let mut cmd = Command::new("bash");
+    cmd.arg(cluster().join("actor.sh"))
+        .args(["--config", config.to_str().unwrap(), "--connect", "tcp/127.0.0.1:1"])
+        .args(extra)
+        .env("OMT_BIN", bin)
+        .env("OMT_RESTART_WAIT_MS", "10");
+    cmd
+}
+
+/// An actor that keeps crashing is restarted with a growing wait and the next incarnation each time,
+/// then `actor.sh` gives up with a failure (so that Kubernetes and Slurm see one) after its budget.
+#[test]
+fn actor_sh_restarts_a_crashed_actor_then_fails_after_its_budget() {
+    let dir = tempfile::tempdir().unwrap();
+    let bin = stub_actor(dir.path(), "exit 1");
+    let out = output_within(
+        actor_sh(dir.path(), &bin, &["--actors", "1", "--first-id", "7"]).env("OMT_MAX_RESTARTS", "2"),
+        60,
+        "actor.sh with a crashing actor",
+    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    let starts = read(&dir.path().join("starts.txt"));
+    let incarnations: Vec<&str> =
+        starts.lines().map(|l| l.rsplit("--incarnation ").next().unwrap()).collect();
+    assert_eq!(incarnations, ["0", "1", "2"], "{starts}");
+    assert!(starts.lines().all(|l| l.contains("--actor-id 7")), "{starts}");
+    assert!(stderr.contains("giving up") && stderr.contains("restarting in 0.020 s"), "{stderr}");
+}
+
+/// One crash is survived (the actor runs again), a finished actor is not restarted, and a host whose
+/// actors all finish exits 0.
+#[test]
+fn actor_sh_survives_one_crash_and_exits_0_when_its_actors_finish() {
+    let dir = tempfile::tempdir().unwrap();
+    // The first start of each actor crashes; the second finishes.
+    let bin = stub_actor(dir.path(), "[[ \"$*\" == *'--incarnation 0'* ]] && exit 3; exit 0");
+    let out = output_within(&mut actor_sh(dir.path(), &bin, &["--actors", "2"]), 60, "actor.sh with one crash");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "{stderr}");
+    let starts = read(&dir.path().join("starts.txt"));
+    assert_eq!(starts.lines().count(), 4, "{starts}");
+    assert!(stderr.contains("actor 1 exited with status 3") && stderr.contains("actor 1 finished"), "{stderr}");
+}

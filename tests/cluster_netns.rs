@@ -28,7 +28,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use omt_tests::process::{exit_within, free_port, lines, output_within, wait_until};
+use omt_tests::process::{exit_within, free_port, lines, output_within, signal, wait_until};
 use serde_json::{json, Value};
 
 const RUN: &str = "netns-test";
@@ -193,6 +193,25 @@ impl Drop for Procs {
             stop_group(child);
         }
     }
+}
+
+/// The pid of the running `omt-actor` of actor id `id` (not a host router), if there is one.
+fn actor_pid_opt(id: u32) -> Option<u32> {
+    let want = format!("--actor-id {id} ");
+    std::fs::read_dir("/proc").ok()?.flatten().find_map(|e| {
+        let pid: u32 = e.file_name().to_str()?.parse().ok()?;
+        let cmd = std::fs::read(e.path().join("cmdline")).ok()?;
+        let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+        (cmd.contains("omt-actor ") && cmd.contains(&want) && !cmd.contains("--host-router")).then_some(pid)
+    })
+}
+
+fn actor_pid(id: u32) -> u32 {
+    actor_pid_opt(id).unwrap_or_else(|| panic!("no omt-actor process of actor {id}"))
+}
+
+fn read_log(path: &Path) -> String {
+    std::fs::read_to_string(path).unwrap_or_default()
 }
 
 fn repo() -> PathBuf {
@@ -592,6 +611,20 @@ fn a_cluster_over_network_namespaces() {
         "cluster test: host A's rollouts accepted again {:.1} s after the link came back",
         up.elapsed().as_secs_f64()
     );
+
+    // A crashed actor is restarted where it runs (actor.sh's supervision) and rejoins: kill -9 actor 2
+    // of host B; more than 5 s later (the window of `actors_active`) all 3 actors are active again.
+    let victim = actor_pid(2);
+    let at_kill = last_update(&run_dir).unwrap()["update"].as_u64().unwrap();
+    signal(victim, "KILL");
+    let killed = Instant::now();
+    wait_until(30, "actor 2 restarted by actor.sh", || actor_pid_opt(2).filter(|&p| p != victim));
+    std::thread::sleep(Duration::from_secs(6).saturating_sub(killed.elapsed()));
+    wait_update(&run_dir, 90, "the restarted actor 2's rollouts trained on", |u| {
+        u["update"].as_u64() > Some(at_kill) && u["actors_active"].as_u64() == Some(3)
+    });
+    eprintln!("cluster test: actor 2 killed, restarted and active again after {:.1} s", killed.elapsed().as_secs_f64());
+    assert!(read_log(&log("host-b")).contains("actor 2 exited"), "actor.sh did not report the crash");
 
     let end = last_update(&run_dir).unwrap();
     assert!(end["frames"].as_u64() > started["frames"].as_u64(), "training did not proceed");

@@ -71,3 +71,40 @@ fn local_actors_are_restarted_and_die_with_their_learner() {
     wait_exit(kids.get("learner"), 10, "learner exit after SIGKILL");
     wait_until(5, "the local actor of a learner killed with SIGKILL gone", || (!alive(actor)).then_some(()));
 }
+
+/// A learner that hears from no actor warns after `learner.no_actor_warn_s` and, after
+/// `learner.no_actor_exit_s`, stops through its normal exit with a failure: a final checkpoint and
+/// `summary.json` saying why, so that a scheduler sees a run whose actors are all gone.
+#[test]
+fn a_learner_without_live_actors_warns_then_exits_with_an_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rooms = tmp.path().join("rooms");
+    omt_tests::build_tiny_rooms(&rooms, "FloorPlan401");
+    let config = tmp.path().join("config.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "preset = \"quick\"\n[run]\nid = \"ci-no-actors\"\ndir = {:?}\n[env]\ndataset_dir = {:?}\nrooms = [\"FloorPlan401\"]\n\
+             [learner]\nno_actor_warn_s = 1\nno_actor_exit_s = 3\n",
+            tmp.path().join("runs").display().to_string(),
+            rooms.display().to_string()
+        ),
+    )
+    .unwrap();
+    let run_dir = tmp.path().join("run");
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let (config_s, run_s) = (config.display().to_string(), run_dir.display().to_string());
+    let log = tmp.path().join("learner.log");
+    let args = ["train", "--config", &config_s, "--run-dir", &run_s, "--listen", &endpoint, "--max-seconds", "120"];
+    let mut kids = Children::default();
+    kids.push("learner", spawn("omt-learner", &args, &log));
+    let status = kids.wait_exit("learner", 60, "the learner's exit for want of actors");
+    let text = std::fs::read_to_string(&log).unwrap();
+    assert!(!status.success(), "a learner without actors must fail: {text}");
+    assert!(text.contains("no live actor for") && text.contains("--wait-for-actors"), "{text}");
+    let s = summary(&run_dir);
+    assert_eq!(s["stop_reason"], "no_actors", "{s}");
+    assert_eq!(s["silence"]["warnings"].as_u64(), Some(1), "{s}");
+    assert!(s["silence"]["longest_s"].as_f64().unwrap() >= 3.0, "{s}");
+    assert!(s["checkpoint"].is_string(), "no final checkpoint: {s}");
+}

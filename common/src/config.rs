@@ -310,6 +310,12 @@ pub struct LearnerConfig {
     /// run has diverged, or its input is poisoned. A skipped update changes nothing and is counted
     /// (`skipped_nonfinite`).
     pub max_nonfinite_updates: u64,
+    /// Seconds without a live actor (no rollout and no actor heartbeat received) after which the learner
+    /// warns in its log, once per silence (`docs/reliability.md`).
+    pub no_actor_warn_s: u64,
+    /// Seconds without a live actor after which the run stops through its normal exit with an error, so
+    /// that a scheduler sees the failure; 0 (or `omt-learner train --wait-for-actors`): wait for ever.
+    pub no_actor_exit_s: u64,
 }
 
 impl Default for LearnerConfig {
@@ -326,6 +332,8 @@ impl Default for LearnerConfig {
             heartbeat_interval_ms: 100,
             max_nonfinite_updates: 10,
             precision: model::Precision::F32,
+            no_actor_warn_s: 300,
+            no_actor_exit_s: 3600,
         }
     }
 }
@@ -1088,6 +1096,13 @@ impl LearnerConfig {
         }
         if l.max_nonfinite_updates == 0 {
             return invalid("learner.max_nonfinite_updates", "0".into(), "use at least 1 (default: 10)");
+        }
+        if l.no_actor_warn_s == 0 || (l.no_actor_exit_s > 0 && l.no_actor_exit_s < l.no_actor_warn_s) {
+            return invalid(
+                "learner.no_actor_warn_s",
+                format!("{} (no_actor_exit_s {})", l.no_actor_warn_s, l.no_actor_exit_s),
+                "use at least 1, and at most learner.no_actor_exit_s unless that is 0 (defaults: 300, 3600)",
+            );
         }
         if l.heartbeat_interval_ms == 0 {
             return invalid(

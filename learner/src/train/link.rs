@@ -25,6 +25,7 @@ use zenoh::qos::{CongestionControl, Priority};
 use crate::train::accounting::{judge, ActorTotals, Counters, Verdict};
 use crate::train::broadcast::{BackgroundPublisher, Broadcaster, PublisherStats};
 use crate::train::flow::FlowControl;
+use crate::train::liveness::Heard;
 use crate::train::net::{open_session_receiving, ActorStatsInbox, RolloutInbox};
 use crate::train::supervisor::Actors;
 
@@ -53,6 +54,8 @@ pub(crate) struct Shared {
     /// Most rollouts queued (`learner.max_queue_rollouts`); past it the oldest is dropped.
     max_queue: usize,
     started: Instant,
+    /// When an actor was last heard from (a rollout payload or a heartbeat).
+    pub(crate) heard: Arc<Heard>,
 }
 
 impl Shared {
@@ -76,6 +79,7 @@ impl Shared {
             fit,
             max_queue: max_queue.max(1),
             started: Instant::now(),
+            heard: Arc::new(Heard::default()),
         }
     }
 
@@ -122,6 +126,7 @@ impl Shared {
     /// flow-control flag: the pause starts the moment the backlog reaches the limit, since waiting for
     /// the next periodic heartbeat would let the actors overshoot by an interval's rollouts.
     pub(crate) fn admit(&self, codec: &Codec, payload: Vec<u8>, max_lag: u64, recording: bool) -> bool {
+        self.heard.hear();
         let current = (self.epoch, self.version.load(Ordering::SeqCst));
         // Decoded outside the counters' lock: the loop reads them for every update line.
         let verdict = judge(codec, &payload, current, max_lag, &self.fit);
@@ -186,7 +191,7 @@ impl ZenohLink {
         let session = rt.block_on(open_session_receiving(&config.zenoh, receive))?;
         let broadcaster = rt.block_on(Broadcaster::declare(&session, codec.clone()))?;
         let inbox = rt.block_on(RolloutInbox::declare(&session, &run_id, 1024))?;
-        let actor_stats = rt.block_on(ActorStatsInbox::declare(&session, codec.clone()))?;
+        let actor_stats = rt.block_on(ActorStatsInbox::declare(&session, codec.clone(), shared.heard.clone()))?;
         let stats_key = keys::heartbeat(&run_id);
         // Heartbeats carry the pause: `Block` so that congestion cannot drop one, on a priority above the
         // weights' (Zenoh queues each priority apart) so that a multi-megabyte broadcast does not delay it.

@@ -24,6 +24,7 @@ pub mod broadcast;
 pub mod checkpoint;
 pub mod flow;
 mod link;
+pub mod liveness;
 pub mod lock;
 pub mod metrics;
 pub mod net;
@@ -57,6 +58,7 @@ use crate::train::batcher::Batch;
 use crate::train::broadcast::{publish_interval, PublisherStats};
 use crate::train::checkpoint::{Checkpoint, Meta};
 use crate::train::link::{lock, Link, Queued, SerialEnd, Shared, ZenohLink};
+use crate::train::liveness::{Silence, Watch};
 use crate::train::metrics::{EpisodeLine, Lines, UpdateLine};
 use crate::train::replay::Recorder;
 use crate::train::rmsprop::RmsProp;
@@ -98,6 +100,10 @@ pub struct TrainArgs {
     /// `zenoh.learner.config_file` (docs/cluster.md).
     #[arg(long)]
     pub zenoh_config: Option<PathBuf>,
+    /// Wait for actors for ever: no error after `learner.no_actor_exit_s` without a live actor (the
+    /// warning after `learner.no_actor_warn_s` stays).
+    #[arg(long)]
+    pub wait_for_actors: bool,
     /// Listen on a non-loopback address without TLS client certificates (anyone who reaches the port
     /// can then publish rollouts and weights and read the model); refused without this flag.
     #[arg(long)]
@@ -182,6 +188,9 @@ pub struct Summary {
     /// serial mode, whose one actor logs its own).
     #[serde(default)]
     pub actors: ActorTotals,
+    /// The times without a live actor (over Zenoh; `None` in serial mode, whose actor is in-process).
+    #[serde(default)]
+    pub silence: Option<Silence>,
 }
 
 /// Every received payload in exactly one counter, end to end ([`Counters::identity`]).
@@ -371,6 +380,9 @@ pub enum StopReason {
     /// A part that runs beside the loop ended (the rollout inbox task, the weights publisher thread):
     /// the run cannot go on. `train` returns an error after the final checkpoint and the summary.
     LinkFailed,
+    /// No actor was heard from for `learner.no_actor_exit_s` (`crate::train::liveness`): every actor
+    /// crashed or none was started. `train` returns an error after the final checkpoint and the summary.
+    NoActors,
 }
 
 /// What one [`Learner::step`] did.
@@ -725,6 +737,8 @@ pub struct Learner {
     failure: Option<String>,
     /// The last checkpoint written.
     last_checkpoint: Option<PathBuf>,
+    /// The watch on the actors' signs of life (over Zenoh), and whether its exit deadline passed.
+    watch: Option<(Watch, bool)>,
     /// Sees every batch before its update (tests).
     #[cfg(test)]
     pub(crate) probe: Option<Probe>,
@@ -757,6 +771,9 @@ impl Learner {
         );
         learner.start_local_actors()?;
         learner.clocks = Clocks::new(&learner.run.config);
+        let l = &learner.run.config.learner;
+        learner.watch =
+            Some((Watch::new(l.no_actor_warn_s, l.no_actor_exit_s, learner.run.args.wait_for_actors), false));
         Ok(learner)
     }
 
@@ -827,6 +844,7 @@ impl Learner {
             stopped: None,
             failure: None,
             last_checkpoint: None,
+            watch: None,
             #[cfg(test)]
             probe: None,
         })
@@ -900,11 +918,17 @@ impl Learner {
         if self.link.check_alive().is_err() {
             return Some(StopReason::LinkFailed);
         }
+        if self.watch.as_ref().is_some_and(|(_, past)| *past) {
+            return Some(StopReason::NoActors);
+        }
         None
     }
 
     /// One iteration of the loop (see the type's docs).
     pub fn step(&mut self) -> Result<Step> {
+        if let Some((watch, past)) = &mut self.watch {
+            *past = watch.check(self.shared.heard.silent_for());
+        }
         if let Some(why) = self.stop_reason() {
             match why {
                 StopReason::Signal => tracing::info!("signal: stopping"),
@@ -916,6 +940,11 @@ impl Learner {
                 ),
                 StopReason::LinkFailed => {
                     let e = self.link.check_alive().err().unwrap_or_default();
+                    tracing::error!("{e}: stopping with a final checkpoint");
+                    self.failure = Some(e);
+                }
+                StopReason::NoActors => {
+                    let e = self.watch.as_ref().map(|(w, _)| w.failure()).unwrap_or_default();
                     tracing::error!("{e}: stopping with a final checkpoint");
                     self.failure = Some(e);
                 }
@@ -1245,6 +1274,7 @@ impl Learner {
             let path = self.run.args.record_rollouts.as_deref().unwrap_or(Path::new("?"));
             tracing::info!("recorded {batches} batches ({rollouts} rollouts) into {}", path.display());
         }
+        let silence = self.watch.as_ref().map(|(w, _)| w.report());
         let Learner { run, at, link, shared, times, stopped, failure, .. } = self;
         let (publisher, actor_restarts, actors) = link.close();
         // Nothing is admitted any more: what is still queued is never trained on.
@@ -1278,6 +1308,7 @@ impl Learner {
             failure,
             accounting,
             actors,
+            silence,
         };
         let text = serde_json::to_string_pretty(&summary).context("writing the summary")?;
         let written = std::fs::write(run.dir.join("summary.json"), &text)
@@ -1341,6 +1372,13 @@ pub(crate) fn failed_run_is_an_error(summary: Summary) -> Result<Summary> {
         bail!(
             "the run stopped because {}; the last state is in {:?} (fix: resume it with --resume; report the log)",
             summary.failure.as_deref().unwrap_or("a part of the learner ended"),
+            summary.checkpoint
+        );
+    }
+    if summary.stop_reason == Some(StopReason::NoActors) {
+        bail!(
+            "the run stopped because {}; the last state is in {:?} (fix: restart the actors and resume with              --resume, or pass --wait-for-actors)",
+            summary.failure.as_deref().unwrap_or("no actor was heard from"),
             summary.checkpoint
         );
     }

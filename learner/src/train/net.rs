@@ -9,13 +9,14 @@
 use std::sync::{Arc, Mutex};
 
 use omt_common::config::{Role, ZenohConfig};
-use omt_common::wire::{keys, Codec, Stats};
+use omt_common::wire::{keys, Codec, Sender, Stats};
 use zenoh::handlers::{FifoChannel, FifoChannelHandler};
 use zenoh::pubsub::Subscriber;
 use zenoh::sample::Sample;
 use zenoh::Session;
 
 use crate::train::accounting::{ActorReports, ActorTotals};
+use crate::train::liveness::Heard;
 
 /// A Zenoh operation of the learner failed.
 #[derive(Debug, thiserror::Error)]
@@ -151,8 +152,8 @@ pub struct ActorStatsInbox {
 }
 
 impl ActorStatsInbox {
-    /// Subscribes to the heartbeats of `codec`'s run.
-    pub async fn declare(session: &Session, codec: Codec) -> Result<ActorStatsInbox, NetError> {
+    /// Subscribes to the heartbeats of `codec`'s run; each actor heartbeat is a sign of life in `heard`.
+    pub async fn declare(session: &Session, codec: Codec, heard: Arc<Heard>) -> Result<ActorStatsInbox, NetError> {
         let key = keys::stats(codec.run());
         let reports = Arc::new(Mutex::new(ActorReports::default()));
         let shared = reports.clone();
@@ -160,6 +161,9 @@ impl ActorStatsInbox {
             .declare_subscriber(&key)
             .callback(move |sample: Sample| {
                 if let Ok(stats) = codec.decode::<Stats>(&sample.payload().to_bytes()) {
+                    if matches!(stats.sender, Sender::Actor(_)) {
+                        heard.hear();
+                    }
                     shared.lock().unwrap_or_else(|p| p.into_inner()).record(&stats);
                 }
             })
