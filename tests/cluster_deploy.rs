@@ -135,7 +135,13 @@ fn the_kubernetes_manifests_parse_and_refer_to_what_exists() {
         "make-certs.sh",
     );
     assert!(out.status.success(), "make-certs.sh: {}", String::from_utf8_lossy(&out.stderr));
-    let made = |key: &str| certs.path().join(key).exists();
+    // A Secret or ConfigMap key is a file of one holder's folder (never of the CA's, `ca/`).
+    let made = |key: &str| {
+        std::fs::read_dir(certs.path())
+            .unwrap()
+            .flatten()
+            .any(|d| d.file_name() != "ca" && d.path().join(key).exists())
+    };
 
     let scripts = read(&cluster().join("learner.sh")) + &read(&cluster().join("actor.sh"));
     let read_vars = omt_vars(&scripts);
@@ -254,27 +260,36 @@ fn the_slurm_script_is_a_requeueing_heterogeneous_job() {
     omt_common::config::Config::load(&repo().join("config/cluster.toml")).unwrap_or_else(|e| panic!("{e}"));
 }
 
+fn make_certs(args: &[&str]) -> std::process::Output {
+    output_within(Command::new("bash").arg(cluster().join("make-certs.sh")).args(args), 120, "make-certs.sh")
+}
+
 #[test]
 fn make_certs_makes_verifiable_certificates_with_the_right_usages() {
     let dir = tempfile::tempdir().unwrap();
-    let out = output_within(
-        Command::new("bash")
-            .arg(cluster().join("make-certs.sh"))
-            .args(["--out", dir.path().to_str().unwrap(), "--learner-host", "10.0.0.1,learner.example"])
-            .args(["--host", "0:0-3", "--host", "1:4,5", "--run", "r1"]),
-        120,
-        "make-certs.sh",
-    );
+    let out_dir = dir.path().to_str().unwrap();
+    let out = make_certs(&[
+        "--out",
+        out_dir,
+        "--learner-host",
+        "10.0.0.1,learner.example",
+        "--host",
+        "0:0-3",
+        "--host",
+        "1:4,5",
+        "--run",
+        "r1",
+    ]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let p = |f: &str| dir.path().join(f).display().to_string();
     let verify = output_within(
         Command::new("openssl").args([
             "verify",
             "-CAfile",
-            &p("ca.pem"),
-            &p("learner.pem"),
-            &p("host-0.pem"),
-            &p("host-1.pem"),
+            &p("ca/ca.pem"),
+            &p("learner/learner.pem"),
+            &p("host-0/host-0.pem"),
+            &p("host-1/host-1.pem"),
         ]),
         60,
         "openssl verify",
@@ -288,33 +303,78 @@ fn make_certs_makes_verifiable_certificates_with_the_right_usages() {
         );
         String::from_utf8_lossy(&o.stdout).into_owned()
     };
-    let learner = text("learner.pem");
+    let learner = text("learner/learner.pem");
     assert!(learner.contains("IP Address:10.0.0.1") && learner.contains("DNS:learner.example"), "{learner}");
     assert!(
         learner.contains("TLS Web Server Authentication") && learner.contains("CN = omt-learner"),
         "{learner}"
     );
-    let host = text("host-1.pem");
-    assert!(host.contains("TLS Web Client Authentication") && host.contains("CN = omt-host-1"), "{host}");
-    assert!(text("ca.pem").contains("CA:TRUE") && text("ca.pem").contains("Certificate Sign"));
-    // The access list: host 1 puts only on its own actors' rollout keys.
-    let acl = std::fs::read_to_string(dir.path().join("learner-zenoh.json5")).unwrap();
-    assert!(acl.contains(r#"key_exprs: ["omt/r1/rollout/4", "omt/r1/rollout/5"]"#), "{acl}");
-    assert!(acl.contains(r#"default_permission: "deny""#) && acl.contains("enable_mtls: true"));
-    assert!(!dir.path().join("ca.srl").exists());
-    let bad = output_within(
-        Command::new("bash").arg(cluster().join("make-certs.sh")).args([
-            "--out",
-            &p("x"),
-            "--learner-host",
-            "h",
-            "--host",
-            "0:3-1",
-        ]),
-        60,
-        "make-certs.sh with a backwards range",
+    let host = text("host-1/host-1.pem");
+    // The common name carries the run: another run's learner under the same CA does not list it.
+    assert!(host.contains("TLS Web Client Authentication") && host.contains("CN = omt-host-1.r1"), "{host}");
+    assert!(text("ca/ca.pem").contains("CA:TRUE") && text("ca/ca.pem").contains("Certificate Sign"));
+    // The access list: host 1 puts only on its own actors' rollout and heartbeat keys.
+    let acl = std::fs::read_to_string(dir.path().join("learner/learner-zenoh.json5")).unwrap();
+    assert!(
+        acl.contains(
+            r#"key_exprs: ["omt/r1/rollout/4", "omt/r1/stats/4", "omt/r1/rollout/5", "omt/r1/stats/5"]"#
+        ),
+        "{acl}"
     );
+    assert!(acl.contains(r#"default_permission: "deny""#) && acl.contains("enable_mtls: true"));
+    assert!(!dir.path().join("ca/ca.srl").exists());
+    let bad = make_certs(&["--out", &p("x"), "--learner-host", "h", "--host", "0:3-1"]);
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("backwards"));
+}
+
+/// The files of a folder, by name.
+fn names(dir: &Path) -> BTreeSet<String> {
+    std::fs::read_dir(dir).unwrap().flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect()
+}
+
+/// Each holder's folder holds its own key and no other (no ca.key anywhere a task reads); adding a host
+/// later keeps the earlier ones in the learner's access list; a name remade with other ids and another
+/// run on the same folder are refused with the fix.
+#[test]
+fn make_certs_gives_each_holder_its_folder_and_adds_hosts_without_dropping_any() {
+    let dir = tempfile::tempdir().unwrap();
+    let out_dir = dir.path().to_str().unwrap();
+    let base = ["--out", out_dir, "--learner-host", "10.0.0.1", "--run", "r2"];
+    let first = make_certs(&[&base[..], &["--host", "0:0-1", "--host", "1:2-3"]].concat());
+    assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
+    let host0 = names(&dir.path().join("host-0"));
+    assert_eq!(
+        host0,
+        ["ca.pem", "host-0-zenoh.json5", "host-0.key", "host-0.pem"].map(String::from).into(),
+        "the documented actor-host folder"
+    );
+    assert_eq!(
+        names(&dir.path().join("learner")),
+        ["ca.pem", "learner-zenoh.json5", "learner.key", "learner.pem"].map(String::from).into()
+    );
+    let zenoh0 = read(&dir.path().join("host-0/host-0-zenoh.json5"));
+    assert!(zenoh0.contains(&format!("{out_dir}/host-0/host-0.key")), "{zenoh0}");
+    let acl = || read(&dir.path().join("learner/learner-zenoh.json5"));
+    let host0_key = read(&dir.path().join("host-0/host-0.key"));
+
+    let added = make_certs(&[&base[..], &["--host", "2:4-5"]].concat());
+    assert!(added.status.success(), "{}", String::from_utf8_lossy(&added.stderr));
+    for cn in ["omt-host-0.r2", "omt-host-1.r2", "omt-host-2.r2"] {
+        assert!(acl().contains(&format!(r#"cert_common_names: ["{cn}"]"#)), "{cn} not listed: {}", acl());
+    }
+    assert_eq!(read(&dir.path().join("host-0/host-0.key")), host0_key, "an earlier key was remade");
+    // Repeating an earlier host with the same ids is a no-op.
+    let again = make_certs(&[&base[..], &["--host", "0:0-1"]].concat());
+    assert!(again.status.success(), "{}", String::from_utf8_lossy(&again.stderr));
+
+    let refused = |extra: &[&str], base: &[&str], why: &str| {
+        let out = make_certs(&[base, extra].concat());
+        let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert!(!out.status.success() && stderr.contains(why) && stderr.contains("fix:"), "{stderr}");
+    };
+    refused(&["--host", "0:0-2"], &base, "was made before");
+    let other_run = ["--out", out_dir, "--learner-host", "10.0.0.1", "--run", "r3", "--host", "9:9"];
+    refused(&[], &other_run, "was made for --run 'r2'");
 }
 
 /// A folder with a stand-in `omt-actor`: a script that appends its arguments to `starts.txt`, then
@@ -370,10 +430,14 @@ fn actor_sh_survives_one_crash_and_exits_0_when_its_actors_finish() {
     let dir = tempfile::tempdir().unwrap();
     // The first start of each actor crashes; the second finishes.
     let bin = stub_actor(dir.path(), "[[ \"$*\" == *'--incarnation 0'* ]] && exit 3; exit 0");
-    let out = output_within(&mut actor_sh(dir.path(), &bin, &["--actors", "2"]), 60, "actor.sh with one crash");
+    let out =
+        output_within(&mut actor_sh(dir.path(), &bin, &["--actors", "2"]), 60, "actor.sh with one crash");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(0), "{stderr}");
     let starts = read(&dir.path().join("starts.txt"));
     assert_eq!(starts.lines().count(), 4, "{starts}");
-    assert!(stderr.contains("actor 1 exited with status 3") && stderr.contains("actor 1 finished"), "{stderr}");
+    assert!(
+        stderr.contains("actor 1 exited with status 3") && stderr.contains("actor 1 finished"),
+        "{stderr}"
+    );
 }

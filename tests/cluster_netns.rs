@@ -421,7 +421,7 @@ fn make_certs(dir: &Path, learner_host: &str) -> PathBuf {
     );
     assert!(out.status.success(), "make-certs.sh failed:\n{}", String::from_utf8_lossy(&out.stderr));
     // A session that trusts the CA but has no certificate of its own.
-    let ca = certs.join("ca.pem");
+    let ca = certs.join("ca/ca.pem");
     let nocert = format!("{{ transport: {{ link: {{ tls: {{ root_ca_certificate: {ca:?}, verify_name_on_connect: true }} }} }} }}");
     std::fs::write(certs.join("nocert-zenoh.json5"), nocert).unwrap();
     certs
@@ -480,7 +480,7 @@ fn access_checks(ns: Option<&str>, connect: &str, certs: &Path, run_dir: &Path) 
     let stranger = probe(
         ns,
         connect,
-        &certs.join("client-omt-stranger-zenoh.json5"),
+        &certs.join("client-omt-stranger/client-omt-stranger-zenoh.json5"),
         &[(rollout(0), 5), (weights.clone(), 2), (format!("omt/{RUN}/heartbeat"), 2)],
         2500,
     );
@@ -499,7 +499,7 @@ fn access_checks(ns: Option<&str>, connect: &str, certs: &Path, run_dir: &Path) 
     let control = probe(
         ns,
         connect,
-        &certs.join("host-0-zenoh.json5"),
+        &certs.join("host-0/host-0-zenoh.json5"),
         &[(rollout(0), 1), (rollout(2), 3), (weights, 2)],
         2500,
     );
@@ -544,18 +544,26 @@ fn a_cluster_over_network_namespaces() {
     let _logs_on_failure = LogsOnFailure { logs: logs.clone(), run_dir: run_dir.clone() };
     let mut procs = Procs(Vec::new());
     let certs = make_certs(tmp.path(), &format!("{SUBNET}.1"));
-    let certs_s = certs.display().to_string();
     let learner = format!("tls/{SUBNET}.1:7447");
 
-    let learner_args =
-        strings(&["--config", &config_s, "--run-dir", run_dir.to_str().unwrap(), "--certs", &certs_s]);
+    // Each holder gets its own folder of make-certs.sh's tree (the documented layout: no ca.key, no other
+    // holder's key).
+    let folder = |name: &str| certs.join(name).display().to_string();
+    let learner_args = strings(&[
+        "--config",
+        &config_s,
+        "--run-dir",
+        run_dir.to_str().unwrap(),
+        "--certs",
+        &folder("learner"),
+    ]);
     let learner_args =
         [learner_args, strings(&["--listen", &learner, "--", "--max-seconds", "240"])].concat();
     procs.start("learner", Some(net.l.as_str()), &script("learner.sh"), &learner_args, &log("learner"));
     let host = |index: &str, actors: &str, first: &str| {
-        strings(&["--config", &config_s, "--connect", &learner, "--certs", &certs_s, "--host-router"])
+        strings(&["--config", &config_s, "--connect", &learner, "--certs", &folder(&format!("host-{index}"))])
             .into_iter()
-            .chain(strings(&["--index", index, "--actors", actors, "--first-id", first]))
+            .chain(strings(&["--host-router", "--index", index, "--actors", actors, "--first-id", first]))
             .collect::<Vec<_>>()
     };
     // Host A: router + actors 0 and 1; host B: router + actor 2 (index 1, first id 1 + 1).
@@ -623,7 +631,10 @@ fn a_cluster_over_network_namespaces() {
     wait_update(&run_dir, 90, "the restarted actor 2's rollouts trained on", |u| {
         u["update"].as_u64() > Some(at_kill) && u["actors_active"].as_u64() == Some(3)
     });
-    eprintln!("cluster test: actor 2 killed, restarted and active again after {:.1} s", killed.elapsed().as_secs_f64());
+    eprintln!(
+        "cluster test: actor 2 killed, restarted and active again after {:.1} s",
+        killed.elapsed().as_secs_f64()
+    );
     assert!(read_log(&log("host-b")).contains("actor 2 exited"), "actor.sh did not report the crash");
 
     let end = last_update(&run_dir).unwrap();
@@ -774,7 +785,7 @@ fn bench_weights_traffic_and_frames() {
         });
         if weight_bytes == 0 && tls {
             weight_bytes =
-                probe(Some(net.a.as_str()), &endpoint, &certs.join("host-0-zenoh.json5"), &[], 500)
+                probe(Some(net.a.as_str()), &endpoint, &certs.join("host-0/host-0-zenoh.json5"), &[], 500)
                     .reply_bytes;
         }
         std::thread::sleep(Duration::from_secs(3));

@@ -219,7 +219,7 @@ impl Hostile {
                 }
             }
         };
-        let subscribers: Vec<_> = [keys::stats(run), keys::heartbeat(run)]
+        let subscribers: Vec<_> = [keys::all_stats(run), keys::heartbeat(run)]
             .into_iter()
             .map(|key| {
                 rt.block_on(session.declare_subscriber(key).callback(on_beat.clone()).into_future())

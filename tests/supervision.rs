@@ -95,7 +95,8 @@ fn a_learner_without_live_actors_warns_then_exits_with_an_error() {
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let (config_s, run_s) = (config.display().to_string(), run_dir.display().to_string());
     let log = tmp.path().join("learner.log");
-    let args = ["train", "--config", &config_s, "--run-dir", &run_s, "--listen", &endpoint, "--max-seconds", "120"];
+    let args =
+        ["train", "--config", &config_s, "--run-dir", &run_s, "--listen", &endpoint, "--max-seconds", "120"];
     let mut kids = Children::default();
     kids.push("learner", spawn("omt-learner", &args, &log));
     let status = kids.wait_exit("learner", 60, "the learner's exit for want of actors");

@@ -49,6 +49,8 @@ fn weights(epoch: u64, version: u64, elements: usize) -> Weights {
 fn rollout() -> Rollout {
     Rollout {
         actor: 0,
+        process: 0,
+        seq: 0,
         env: 0,
         policy_epoch: 1,
         policy_version: 1,
@@ -118,7 +120,7 @@ async fn late_joiner_big_weights_and_garbage_rollouts() {
     let fit = ModelFit { feature_dim: 4, context: 0, recurrent: None };
     let mut accepted = None;
     for _ in 0..2 {
-        let payload = within(10, "rollout payload", inbox.recv()).await.expect("inbox closed");
+        let (_, payload) = within(10, "rollout payload", inbox.recv()).await.expect("inbox closed");
         if let Verdict::Accepted(r) = counters.admit(&codec(), &payload, (1, 2), 20, &fit) {
             accepted = Some(r);
         }

@@ -67,7 +67,7 @@ impl ZenohLink {
         let session = rt.block_on(open_session_receiving(&config.zenoh, receive))?;
         let source = rt.block_on(WeightSource::declare(&session, codec.clone()))?;
         let publisher = rt.block_on(MessagePublisher::rollouts(&session, codec.clone(), actor))?;
-        let stats_pub = rt.block_on(MessagePublisher::stats(&session, codec.clone()))?;
+        let stats_pub = rt.block_on(MessagePublisher::stats(&session, codec.clone(), actor))?;
         let flow = rt.block_on(FlowSignal::declare(&session, codec))?;
         let backoff = Backoff {
             init: Duration::from_millis(config.actor.weights_retry_init_ms),

@@ -117,9 +117,9 @@ impl MessagePublisher {
         MessagePublisher::declare(session, codec.clone(), keys::rollout(codec.run(), actor)).await
     }
 
-    /// A publisher of stats heartbeats (`omt/<run>/stats`).
-    pub async fn stats(session: &Session, codec: Codec) -> Result<MessagePublisher, NetError> {
-        MessagePublisher::declare(session, codec.clone(), keys::stats(codec.run())).await
+    /// A publisher of this actor's stats heartbeats (`omt/<run>/stats/<actor>`).
+    pub async fn stats(session: &Session, codec: Codec, actor: u32) -> Result<MessagePublisher, NetError> {
+        MessagePublisher::declare(session, codec.clone(), keys::stats(codec.run(), actor)).await
     }
 
     async fn declare(session: &Session, codec: Codec, key: String) -> Result<MessagePublisher, NetError> {

@@ -164,6 +164,9 @@ impl RolloutBuilder {
         let grids: Vec<f32> = all.iter().flat_map(|f| f.grid.iter().copied()).collect();
         let rollout = Rollout {
             actor: self.actor,
+            // Stamped by the worker as it publishes.
+            process: 0,
+            seq: 0,
             env: self.env,
             policy_epoch: self.policy.0,
             policy_version: self.policy.1,

@@ -533,7 +533,9 @@ impl<L: Link> Actor<L> {
 
     /// Hands environment `i`'s step to its builder and sends every rollout it closes.
     fn send(&mut self, i: usize, record: StepRecord, stepped: &mut Stepped) {
-        for rollout in self.builders[i].step(record) {
+        for mut rollout in self.builders[i].step(record) {
+            // This process's id and its count of rollouts so far: the learner rejects replays by them.
+            (rollout.process, rollout.seq) = (self.process, self.counts.published + self.counts.lost);
             let since = Instant::now();
             match self.link.send_rollout(&rollout, &self.stop) {
                 Some(bytes) => {

@@ -25,7 +25,7 @@ use crate::model::weights::{copy_named, FitError};
 use crate::objects::NUM_OBJECTS;
 
 /// Version of the message layout; bump it on any change to a message or to the header.
-pub const PROTOCOL_VERSION: u16 = 6;
+pub const PROTOCOL_VERSION: u16 = 7;
 
 /// First four bytes of every omt payload, so that a stray publication on an omt key is told apart
 /// from a message of another version.
@@ -78,9 +78,22 @@ pub mod keys {
         format!("omt/{run}/weights/latest")
     }
 
-    /// Where actors publish their [`super::Stats`] heartbeats.
-    pub fn stats(run: &str) -> String {
-        format!("omt/{run}/stats")
+    /// Where actor `actor` publishes its [`super::Stats`] heartbeats: a key per actor, so that access
+    /// control binds a heartbeat to a certificate as it binds rollouts.
+    pub fn stats(run: &str, actor: u32) -> String {
+        format!("omt/{run}/stats/{actor}")
+    }
+
+    /// What the learner (and monitoring) subscribe to: the heartbeats of every actor.
+    pub fn all_stats(run: &str) -> String {
+        format!("omt/{run}/stats/*")
+    }
+
+    /// The actor id a per-actor key ([`rollout`], [`stats`]) ends with; `None` for any other key.
+    pub fn actor_of(key: &str) -> Option<u32> {
+        let (_, last) = key.rsplit_once('/')?;
+        // A canonical number only: "07" or "+7" would be a second key for actor 7.
+        last.parse::<u32>().ok().filter(|id| id.to_string() == last)
     }
 
     /// Where the learner publishes its [`super::Stats`] heartbeat (with the flow-control flag). A key of
@@ -134,6 +147,11 @@ pub enum Reason {
     TooLong,
     /// Episode flags that contradict each other.
     BadFlags,
+    /// A rollout or heartbeat whose body names another actor than the key it arrived on (which access
+    /// control binds to a certificate).
+    WrongActor,
+    /// A rollout whose sequence number its process already used (a replay), or lower.
+    Replayed,
     /// A valid message that does not fit the receiver's model ([`Rollout::check_fit`]): another feature
     /// size, a memory prefix too short without its episode start, a missing or foreign recurrent state.
     ModelMismatch,
@@ -141,7 +159,7 @@ pub enum Reason {
 
 impl Reason {
     /// Every reason, in counter order.
-    pub const ALL: [Reason; 14] = [
+    pub const ALL: [Reason; 16] = [
         Reason::TooLarge,
         Reason::Truncated,
         Reason::Malformed,
@@ -156,6 +174,8 @@ impl Reason {
         Reason::TooLong,
         Reason::BadFlags,
         Reason::ModelMismatch,
+        Reason::WrongActor,
+        Reason::Replayed,
     ];
 
     /// Stable snake_case label, used as a counter name and in metrics files.
@@ -175,6 +195,8 @@ impl Reason {
             Reason::TooLong => "too_long",
             Reason::BadFlags => "bad_flags",
             Reason::ModelMismatch => "model_mismatch",
+            Reason::WrongActor => "wrong_actor",
+            Reason::Replayed => "replayed",
         }
     }
 
@@ -196,6 +218,12 @@ impl Reason {
             | Reason::BadFlags => "the sender built an invalid message: this is a bug in the sender",
             Reason::ModelMismatch => {
                 "give the actors and the learner the same `[model]` config and datasets built with the same encoder"
+            }
+            Reason::WrongActor => {
+                "an actor publishes only under its own id (omt/<run>/rollout/<id>); check what else holds this key's certificate"
+            }
+            Reason::Replayed => {
+                "every start of an actor draws a new process id; a replay comes from something other than an omt actor"
             }
             Reason::TooLong => {
                 "give every process of the run the same config (rollouts have at most a3c.max_t steps; the other limits follow the model)"
@@ -699,6 +727,11 @@ pub struct EpisodeSummary {
 pub struct Rollout {
     /// The actor process that produced it.
     pub actor: u32,
+    /// A random id of the sending process, drawn at its start (its heartbeats' [`Stats::process`]).
+    pub process: u64,
+    /// The process's count of rollouts before this one: the learner rejects a `(process, seq)` it has
+    /// seen, or one below the highest of that process ([`Reason::Replayed`]).
+    pub seq: u64,
     /// The environment inside that actor.
     pub env: u32,
     /// [`Weights::epoch`] of the weights that chose the actions.
@@ -1194,6 +1227,8 @@ mod tests {
         let grids: Vec<f32> = (0..frames * GRID_CELLS).map(|i| (i % 7) as f32 / 7.0).collect();
         Rollout {
             actor: 3,
+            process: 0,
+            seq: 0,
             env: 1,
             policy_epoch: 9,
             policy_version: 42,
@@ -1568,7 +1603,20 @@ mod tests {
         }
         assert_eq!(keys::rollout("r", 3), "omt/r/rollout/3");
         assert_eq!(keys::weights_latest("r"), "omt/r/weights/latest");
-        assert_ne!(keys::heartbeat("r"), keys::stats("r"), "access control tells them apart");
+        assert_ne!(keys::heartbeat("r"), keys::stats("r", 0), "access control tells them apart");
+        assert_eq!(keys::stats("r", 12), "omt/r/stats/12");
+        assert_eq!(keys::actor_of(&keys::stats("r", 12)), Some(12));
+        assert_eq!(keys::actor_of(&keys::rollout("r", 0)), Some(0));
+        for other in [
+            "omt/r/stats/07",
+            "omt/r/stats/+7",
+            "omt/r/stats/x",
+            "omt/r/stats",
+            "7",
+            "omt/r/rollout/4294967296",
+        ] {
+            assert_eq!(keys::actor_of(other), None, "{other}");
+        }
     }
 
     #[test]

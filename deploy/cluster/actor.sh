@@ -66,10 +66,15 @@ fi
 [[ -x "$bin/omt-actor" ]] || die "$bin/omt-actor not found (fix: cargo build --release --bins, or set OMT_BIN)"
 
 zenoh_dir="${zenoh_dir:-$certs}"
+# The Zenoh config of holder $1: in the folder itself (a holder's folder copied to its host) or in its
+# sub-folder (make-certs.sh's --out tree).
 zenoh_file() {
   [[ -n "$certs" ]] || return 0
-  [[ -f "$zenoh_dir/$1-zenoh.json5" ]] || die "$zenoh_dir/$1-zenoh.json5 not found (fix: deploy/cluster/make-certs.sh $2)"
-  echo "$zenoh_dir/$1-zenoh.json5"
+  local f
+  for f in "$zenoh_dir/$1-zenoh.json5" "$zenoh_dir/$1/$1-zenoh.json5"; do
+    [[ -f "$f" ]] && { echo "$f"; return 0; }
+  done
+  die "$zenoh_dir/$1-zenoh.json5 not found, nor $zenoh_dir/$1/$1-zenoh.json5 (fix: deploy/cluster/make-certs.sh $2, and copy its $1/ folder)"
 }
 
 # Runs one process (`supervise NAME INCARNATION-FLAG COMMAND...`), restarting it as the header says.

@@ -46,8 +46,11 @@ fi
 args=(train --config "$config" --run-dir "$run_dir")
 if [[ -n "$certs" ]]; then
   zenoh_dir="${zenoh_dir:-$certs}"
-  [[ -f "$zenoh_dir/learner-zenoh.json5" ]] || die "$zenoh_dir/learner-zenoh.json5 not found (fix: deploy/cluster/make-certs.sh)"
-  args+=(--zenoh-config "$zenoh_dir/learner-zenoh.json5" --listen "${listen:-tls/0.0.0.0:7447}")
+  # The learner's folder itself, or make-certs.sh's --out tree holding it.
+  file="$zenoh_dir/learner-zenoh.json5"
+  [[ -f "$file" ]] || file="$zenoh_dir/learner/learner-zenoh.json5"
+  [[ -f "$file" ]] || die "$zenoh_dir/learner-zenoh.json5 not found (fix: deploy/cluster/make-certs.sh, and pass its learner/ folder)"
+  args+=(--zenoh-config "$file" --listen "${listen:-tls/0.0.0.0:7447}")
 else
   args+=(--listen "${listen:-tcp/127.0.0.1:7447}")
 fi

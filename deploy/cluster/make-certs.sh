@@ -1,26 +1,32 @@
 #!/usr/bin/env bash
-# Makes the certificates and Zenoh config files of one omt cluster (docs/cluster.md), with openssl:
-#   ca.pem / ca.key                 the cluster's CA (keep ca.key offline; only ca.pem goes to the hosts)
-#   learner.pem / learner.key       the learner's server certificate: CN omt-learner, a SAN per --learner-host
-#   actor-<i>.pem / .key            one client certificate per actor (--actors N): CN omt-actor-<i>
-#   host-<name>.pem / .key          or one per actor host (--host NAME:IDS): CN omt-host-<name>
-#   client-<cn>.pem / .key          --client CN: a valid client certificate outside the access list (tests)
-#   learner-zenoh.json5             the learner's Zenoh config: TLS with client certificates (mTLS) and the
-#                                   access control (which certificate may put and read what)
-#   actor-<i>-zenoh.json5, host-<name>-zenoh.json5, client-<cn>-zenoh.json5
-#                                   the Zenoh config of each client: the CA and its own certificate
-# Keys are EC P-256 in PKCS#8. Access control: a subject's certificate may put rollouts only on
-# omt/<run>/rollout/<its ids>, put stats on omt/<run>/stats, subscribe to omt/<run>/weights and
-# omt/<run>/heartbeat and query omt/<run>/weights/latest; everything else is denied, so only the learner
-# (which is not subject to its own access control) publishes weights, answers the weights query and sends
-# the heartbeat.
+# Makes the certificates and Zenoh config files of one omt cluster (docs/cluster.md), with openssl, one
+# folder per holder so that each host gets only its own key:
+#   ca/ca.pem, ca/ca.key            the cluster's CA; ca/ stays on the admin machine (no task reads it)
+#   ca/subjects.txt                 every certificate made so far (name, common name, actor ids) and the
+#                                   run: a later call adds to it, and the access list covers them all
+#   learner/                        ca.pem, learner.pem / .key (CN omt-learner, a SAN per --learner-host),
+#                                   learner-zenoh.json5: TLS with client certificates (mTLS) and the access
+#                                   control (which certificate may put and read what)
+#   actor-<i>/                      --actors N: ca.pem, actor-<i>.pem / .key, actor-<i>-zenoh.json5
+#   host-<name>/                    --host NAME:IDS: the same for one actor host's router
+#   client-<cn>/                    --client CN: a valid client certificate outside the access list (tests)
+# Common names carry the run (--run RUN): omt-actor-<i>.<RUN>, omt-host-<name>.<RUN>, so a certificate of
+# one run's list means nothing to another run's learner under the same CA (without --run: omt-actor-<i>,
+# omt-host-<name>, any run id). Keys are EC P-256 in PKCS#8. Access control: a subject's certificate may
+# put rollouts only on omt/<run>/rollout/<its ids> and heartbeats only on omt/<run>/stats/<its ids>,
+# subscribe to omt/<run>/weights and omt/<run>/heartbeat and query omt/<run>/weights/latest; everything
+# else is denied, so only the learner (which is not subject to its own access control) publishes
+# weights, answers the weights query and sends the heartbeat.
+# Running it again with the same --out keeps the CA and every earlier certificate and adds the new ones;
+# a name already made with other actor ids, or another --run, is refused (the fix is named).
 #
 # usage: make-certs.sh --out DIR --learner-host HOST[,HOST...] (--actors N | --host NAME:IDS ...)
 #                      [--run RUN] [--cert-path DIR] [--days N] [--client CN ...]
 #   HOST      a DNS name or an IP address the actors use in tls/HOST:7447 (each becomes a SAN)
 #   IDS       the actor ids of that host: 0-3, or 0,1,2, or 4-7,9
-#   RUN       the run id in the access rules (default *: any run, still one actor id per certificate)
-#   --cert-path DIR   where the files will be on the hosts, written into the JSON5 files (default: --out)
+#   RUN       the run id in the access rules and the common names (default *: any run id)
+#   --cert-path DIR   where each holder's folder will be on its host, written into its JSON5 file
+#                     (default: the folder under --out itself)
 set -euo pipefail
 
 out="" learner_hosts="" actors="" run="*" cert_path="" days=365
@@ -48,7 +54,11 @@ done
 command -v openssl >/dev/null || die "openssl not found (apt-get install openssl)"
 mkdir -p "$out"
 out="$(cd "$out" && pwd)"
-cert_path="${cert_path:-$out}"
+[[ -f "$out/ca.pem" && ! -f "$out/ca/ca.pem" ]] && die "$out holds a CA in the older flat layout (fix: \
+mkdir $out/ca && mv $out/ca.pem $out/ca.key $out/ca/, then run this again to remake the folders)"
+mkdir -p "$out/ca"
+chmod 700 "$out/ca"
+registry="$out/ca/subjects.txt"
 
 # Expands 0-3,5 to "0 1 2 3 5".
 expand_ids() {
@@ -71,24 +81,33 @@ expand_ids() {
 
 key() { openssl genpkey -algorithm EC -pkeyopt ec_paramgen_curve:P-256 -out "$1" 2>/dev/null; chmod 600 "$1"; }
 
-# sign NAME CN EXTENSIONS: NAME.key, NAME.pem signed by the CA.
+# sign NAME CN EXTENSIONS: NAME/NAME.key, NAME/NAME.pem signed by the CA, and NAME/ca.pem.
 sign() {
-  local name="$1" cn="$2" ext="$3"
-  key "$out/$name.key"
-  openssl req -new -key "$out/$name.key" -subj "/O=omt/CN=$cn" -out "$out/$name.csr" 2>/dev/null
-  printf '%s\n' "$ext" >"$out/$name.ext"
-  openssl x509 -req -in "$out/$name.csr" -CA "$out/ca.pem" -CAkey "$out/ca.key" -CAcreateserial \
-    -days "$days" -sha256 -extfile "$out/$name.ext" -out "$out/$name.pem" 2>/dev/null
-  rm -f "$out/$name.csr" "$out/$name.ext"
+  local name="$1" cn="$2" ext="$3" dir="$out/$1"
+  mkdir -p "$dir"
+  chmod 700 "$dir"
+  key "$dir/$name.key"
+  openssl req -new -key "$dir/$name.key" -subj "/O=omt/CN=$cn" -out "$dir/$name.csr" 2>/dev/null
+  printf '%s\n' "$ext" >"$dir/$name.ext"
+  openssl x509 -req -in "$dir/$name.csr" -CA "$out/ca/ca.pem" -CAkey "$out/ca/ca.key" -CAcreateserial \
+    -days "$days" -sha256 -extfile "$dir/$name.ext" -out "$dir/$name.pem" 2>/dev/null
+  rm -f "$dir/$name.csr" "$dir/$name.ext" "$out/ca/ca.srl"
+  cp "$out/ca/ca.pem" "$dir/ca.pem"
 }
 
-if [[ ! -f "$out/ca.pem" ]]; then
-  key "$out/ca.key"
-  openssl req -x509 -new -key "$out/ca.key" -sha256 -days "$days" -subj "/O=omt/CN=omt cluster CA" \
+# Where holder NAME's files are on its host.
+path_of() { echo "${cert_path:-$out/$1}"; }
+
+if [[ ! -f "$out/ca/ca.pem" ]]; then
+  key "$out/ca/ca.key"
+  openssl req -x509 -new -key "$out/ca/ca.key" -sha256 -days "$days" -subj "/O=omt/CN=omt cluster CA" \
     -addext "basicConstraints=critical,CA:TRUE,pathlen:0" \
-    -addext "keyUsage=critical,keyCertSign,cRLSign" -out "$out/ca.pem" 2>/dev/null
+    -addext "keyUsage=critical,keyCertSign,cRLSign" -out "$out/ca/ca.pem" 2>/dev/null
+  echo "run $run" >"$registry"
 else
-  echo "make-certs.sh: reusing the CA in $out/ca.pem" >&2
+  echo "make-certs.sh: reusing the CA in $out/ca" >&2
+  made_for="$(sed -n 's/^run //p' "$registry" 2>/dev/null | head -n 1)"
+  [[ "$made_for" == "$run" ]] || die "$out was made for --run '$made_for', not '$run' (fix: pass --run $made_for, or use another --out for another run)"
 fi
 
 sans=()
@@ -103,29 +122,37 @@ subjectAltName=$(IFS=','; echo "${sans[*]}")"
 client_ext="basicConstraints=critical,CA:FALSE
 keyUsage=critical,digitalSignature
 extendedKeyUsage=clientAuth"
-sign learner omt-learner "$server_ext"
+if [[ -f "$out/learner/learner.pem" ]]; then
+  echo "make-certs.sh: keeping the learner certificate in $out/learner (delete that folder to remake it)" >&2
+else
+  sign learner omt-learner "$server_ext"
+fi
 
-# subjects: "file-name common-name ids..."
+suffix=""
+[[ "$run" != "*" ]] && suffix=".$run"
+# new subjects: "file-name common-name ids..."
 subjects=()
 if [[ -n "$actors" ]]; then
-  for ((i = 0; i < actors; i++)); do subjects+=("actor-$i omt-actor-$i $i"); done
+  for ((i = 0; i < actors; i++)); do subjects+=("actor-$i omt-actor-$i$suffix $i"); done
 fi
 for h in "${hosts[@]}"; do
   [[ "$h" == *:* ]] || die "--host $h: write NAME:IDS, for example node1:0-3"
   name="${h%%:*}"
   [[ "$name" =~ ^[A-Za-z0-9_.-]+$ ]] || die "--host $h: the name takes A-Z a-z 0-9 _ - ."
-  subjects+=("host-$name omt-host-$name $(expand_ids "${h#*:}")")
+  subjects+=("host-$name omt-host-$name$suffix $(expand_ids "${h#*:}")")
 done
 
 client_json() {
+  local at
+  at="$(path_of "$1")"
   cat <<JSON
 {
   // Zenoh config of $2 (made by deploy/cluster/make-certs.sh): TLS to the learner with this client's
   // certificate; omt merges its own settings (mode, endpoints, sizes) onto it.
   transport: { link: { tls: {
-    root_ca_certificate: "$cert_path/ca.pem",
-    connect_certificate: "$cert_path/$1.pem",
-    connect_private_key: "$cert_path/$1.key",
+    root_ca_certificate: "$at/ca.pem",
+    connect_certificate: "$at/$1.pem",
+    connect_private_key: "$at/$1.key",
     // Send the certificate (the learner requires one) and check the learner's name.
     enable_mtls: true,
     verify_name_on_connect: true,
@@ -134,35 +161,52 @@ client_json() {
 JSON
 }
 
-rules="" subject_list="" policies="" all_cns=""
+# New subjects join the registry; one already there is kept when its ids are the same.
 for s in "${subjects[@]}"; do
   read -r file cn ids <<<"$s"
+  earlier="$(grep "^$file " "$registry" || true)"
+  if [[ -n "$earlier" ]]; then
+    [[ "$earlier" == "$s" ]] || die "$file was made before as '${earlier#* }', not '$cn $ids' (fix: give the \
+host another name, or delete $out/$file and its line in $registry to remake it)"
+    echo "make-certs.sh: keeping $file" >&2
+    continue
+  fi
   sign "$file" "$cn" "$client_ext"
-  client_json "$file" "$cn" >"$out/$file-zenoh.json5"
-  keys=""
-  for id in $ids; do keys+="\"omt/$run/rollout/$id\", "; done
-  rules+="      { id: \"rollouts-$cn\", permission: \"allow\", flows: [\"ingress\"], messages: [\"put\"], key_exprs: [${keys%, }] },
-"
-  subject_list+="      { id: \"$cn\", cert_common_names: [\"$cn\"] },
-"
-  policies+="      { rules: [\"rollouts-$cn\"], subjects: [\"$cn\"] },
-"
-  all_cns+="\"$cn\", "
+  client_json "$file" "$cn" >"$out/$file/$file-zenoh.json5"
+  echo "$s" >>"$registry"
 done
 for cn in "${clients[@]}"; do
   [[ "$cn" =~ ^[A-Za-z0-9_.-]+$ ]] || die "--client $cn: the name takes A-Z a-z 0-9 _ - ."
   sign "client-$cn" "$cn" "$client_ext"
-  client_json "client-$cn" "$cn" >"$out/client-$cn-zenoh.json5"
+  client_json "client-$cn" "$cn" >"$out/client-$cn/client-$cn-zenoh.json5"
 done
 
-cat >"$out/learner-zenoh.json5" <<JSON
+# The access list covers every subject of the registry, earlier calls' too.
+rules="" subject_list="" policies="" all_cns="" count=0
+while read -r file cn ids; do
+  [[ "$file" == run ]] && continue
+  count=$((count + 1))
+  keys=""
+  for id in $ids; do keys+="\"omt/$run/rollout/$id\", \"omt/$run/stats/$id\", "; done
+  rules+="      { id: \"own-$cn\", permission: \"allow\", flows: [\"ingress\"], messages: [\"put\"], key_exprs: [${keys%, }] },
+"
+  subject_list+="      { id: \"$cn\", cert_common_names: [\"$cn\"] },
+"
+  policies+="      { rules: [\"own-$cn\"], subjects: [\"$cn\"] },
+"
+  all_cns+="\"$cn\", "
+done <"$registry"
+(( count > 0 )) || die "no actor or host certificate in $registry (fix: give --actors N or --host NAME:IDS)"
+
+learner_at="$(path_of learner)"
+cat >"$out/learner/learner-zenoh.json5" <<JSON
 {
   // Zenoh config of the learner (made by deploy/cluster/make-certs.sh; docs/cluster.md). omt merges its
   // own settings (mode router, listen endpoints, sizes) onto it; listen on tls/0.0.0.0:7447.
   transport: { link: { tls: {
-    root_ca_certificate: "$cert_path/ca.pem",
-    listen_certificate: "$cert_path/learner.pem",
-    listen_private_key: "$cert_path/learner.key",
+    root_ca_certificate: "$learner_at/ca.pem",
+    listen_certificate: "$learner_at/learner.pem",
+    listen_private_key: "$learner_at/learner.key",
     // Client certificates are required: a session without one cannot connect.
     enable_mtls: true,
     verify_name_on_connect: true,
@@ -179,20 +223,18 @@ cat >"$out/learner-zenoh.json5" <<JSON
       // ...and the learner sends them these (the learner itself is not subject to this list).
       { id: "read-out", permission: "allow", flows: ["egress"], messages: ["put", "reply", "declare_queryable"],
         key_exprs: ["omt/$run/weights", "omt/$run/weights/latest", "omt/$run/heartbeat"] },
-      // They may tell that the learner subscribes to rollouts, and put their stats.
-      { id: "rollout-subscriber", permission: "allow", flows: ["egress"], messages: ["declare_subscriber"],
-        key_exprs: ["omt/$run/rollout/*"] },
-      { id: "stats", permission: "allow", flows: ["ingress"], messages: ["put"], key_exprs: ["omt/$run/stats"] },
-      // Each certificate puts rollouts only under its own actor ids.
+      // They may tell that the learner subscribes to rollouts and heartbeats.
+      { id: "subscribers", permission: "allow", flows: ["egress"], messages: ["declare_subscriber"],
+        key_exprs: ["omt/$run/rollout/*", "omt/$run/stats/*"] },
+      // Each certificate puts rollouts and heartbeats only under its own actor ids.
 $rules    ],
     subjects: [
       { id: "actors", cert_common_names: [${all_cns%, }] },
 $subject_list    ],
     policies: [
-      { rules: ["read-in", "read-out", "rollout-subscriber", "stats"], subjects: ["actors"] },
+      { rules: ["read-in", "read-out", "subscribers"], subjects: ["actors"] },
 $policies    ],
   },
 }
 JSON
-rm -f "$out/ca.srl"
-echo "make-certs.sh: wrote the CA, learner (${sans[*]}), ${#subjects[@]} client certificate(s) and their Zenoh configs into $out" >&2
+echo "make-certs.sh: $out holds the CA (ca/, keep it on this machine), the learner's folder (${sans[*]}) and $count actor or host folder(s), all in the access list" >&2

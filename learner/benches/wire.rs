@@ -33,6 +33,8 @@ fn rollout(feature_dim: usize, context: usize, steps: usize, precision: StoredPr
     terminated[steps - 1] = true;
     Rollout {
         actor: 0,
+        process: 0,
+        seq: 0,
         env: 0,
         policy_epoch: 1,
         policy_version: 1,

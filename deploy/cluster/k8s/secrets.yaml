@@ -1,8 +1,9 @@
-# The certificates, as Secrets (the keys shown are the files make-certs.sh writes; fill them with
-#   kubectl -n omt create secret generic omt-learner-tls --from-file=certs/ca.pem \
-#     --from-file=certs/learner.pem --from-file=certs/learner.key
-#   kubectl -n omt create secret generic omt-actor-tls --from-file=certs/ca.pem \
-#     $(for f in certs/actor-*.pem certs/actor-*.key; do echo --from-file=$f; done)
+# The certificates, as Secrets (the keys shown are the files make-certs.sh writes into each holder's
+# folder; fill them with
+#   kubectl -n omt create secret generic omt-learner-tls --from-file=certs/learner/ca.pem \
+#     --from-file=certs/learner/learner.pem --from-file=certs/learner/learner.key
+#   kubectl -n omt create secret generic omt-actor-tls --from-file=certs/actor-0/ca.pem \
+#     $(for d in certs/actor-*; do echo --from-file=$d/${d##*/}.pem --from-file=$d/${d##*/}.key; done)
 # rather than committing keys; this file documents their shape and is what `kubectl apply` would need).
 apiVersion: v1
 kind: Secret

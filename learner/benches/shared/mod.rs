@@ -18,6 +18,8 @@ pub fn rollout(context: usize, seed: usize, steps: usize) -> Rollout {
         (0..frames * GRID_CELLS).map(|i| if (i + seed) % 53 == 0 { 0.7 } else { 0.0 }).collect();
     Rollout {
         actor: 0,
+        process: 0,
+        seq: 0,
         env: seed as u32,
         policy_epoch: 0,
         policy_version: 0,

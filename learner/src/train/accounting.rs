@@ -8,9 +8,12 @@
 //! every `updates.jsonl` line and every checkpoint carry them.
 
 use std::collections::BTreeMap;
+use std::sync::Mutex;
 
 use omt_common::wire::{Codec, ModelFit, Reason, Rollout, Sender, Stats};
 use serde::{Deserialize, Serialize};
+
+use crate::train::identity::{Origin, Replays};
 
 /// Running totals of the learner; saved in checkpoints and written to the metrics.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -148,7 +151,7 @@ impl Counters {
         max_policy_lag: u64,
         fit: &ModelFit,
     ) -> Verdict {
-        let verdict = judge(codec, payload, current, max_policy_lag, fit);
+        let verdict = judge(codec, payload, current, max_policy_lag, fit, None);
         self.count(&verdict);
         verdict
     }
@@ -240,6 +243,9 @@ pub struct ActorTotals {
     /// forged process ids must not grow the learner's memory).
     #[serde(default)]
     pub untracked: u64,
+    /// Heartbeats whose sender named another actor than their key (not summed; `wrong_actor`).
+    #[serde(default)]
+    pub wrong_actor: u64,
 }
 
 /// Actor processes whose totals the learner keeps (far more than any run starts).
@@ -251,13 +257,20 @@ pub const MAX_ACTOR_PROCESSES: usize = 10_000;
 pub struct ActorReports {
     latest: BTreeMap<(u32, u64), ActorTotals>,
     untracked: u64,
+    wrong_actor: u64,
 }
 
 impl ActorReports {
-    /// Records `stats` when an actor sent it (learner heartbeats are not the actors' totals). Totals only
-    /// grow within a process, so a late heartbeat overtaken by a newer one changes nothing.
-    pub fn record(&mut self, stats: &Stats) {
+    /// Records `stats`, which arrived on the key of actor `key_actor` (`None`: a key that names no
+    /// actor), when that actor sent it (learner heartbeats are not the actors' totals; a sender that
+    /// is not the key's actor is counted as `wrong_actor` and not summed). Totals only grow within a
+    /// process, so a late heartbeat overtaken by a newer one changes nothing.
+    pub fn record(&mut self, key_actor: Option<u32>, stats: &Stats) {
         let Sender::Actor(id) = stats.sender else { return };
+        if key_actor != Some(id) {
+            self.wrong_actor += 1;
+            return;
+        }
         let key = (id, stats.process);
         if self.latest.len() >= MAX_ACTOR_PROCESSES && !self.latest.contains_key(&key) {
             self.untracked += 1;
@@ -274,12 +287,14 @@ impl ActorReports {
         let start = ActorTotals {
             processes: self.latest.len() as u64,
             untracked: self.untracked,
+            wrong_actor: self.wrong_actor,
             ..ActorTotals::default()
         };
+        // Saturating: the totals are the senders' word, and a forged u64::MAX must not wrap the sum.
         self.latest.values().fold(start, |a, t| ActorTotals {
-            published: a.published + t.published,
-            lost: a.lost + t.lost,
-            frames: a.frames + t.frames,
+            published: a.published.saturating_add(t.published),
+            lost: a.lost.saturating_add(t.lost),
+            frames: a.frames.saturating_add(t.frames),
             ..a
         })
     }
@@ -287,14 +302,17 @@ impl ActorReports {
 
 /// What happens to `payload`: decoded with `codec` (within the byte and size limits of the run),
 /// checked to fit the model `fit`, and its lag checked against the learner's current weights
-/// `(epoch, current_version)`. Counts nothing and takes no lock, so the inbox decodes while the loop
-/// reads the counters; [`Counters::count`] records the verdict.
+/// `(epoch, current_version)`. With `identity`, the key it arrived on and the replay memory, it must
+/// also name the key's actor and carry a fresh sequence number ([`crate::train::identity`]). Counts
+/// nothing and takes no counter lock, so the inbox decodes while the loop reads the counters;
+/// [`Counters::count`] records the verdict.
 pub fn judge(
     codec: &Codec,
     payload: &[u8],
     (epoch, current_version): (u64, u64),
     max_policy_lag: u64,
     fit: &ModelFit,
+    identity: Option<(Origin, &Mutex<Replays>)>,
 ) -> Verdict {
     let reject = |e: omt_common::wire::WireError| {
         tracing::debug!("rejected rollout: {e}");
@@ -307,6 +325,17 @@ pub fn judge(
     // Before the lag checks: a rollout that cannot fit is counted as what it is whatever its age.
     if let Err(e) = rollout.check_fit(fit) {
         return reject(e);
+    }
+    // Before the lag checks too: a replayed or misattributed rollout is that, however old.
+    let checked = match identity {
+        None | Some((Origin::InProcess, _)) => Ok(()),
+        Some((Origin::Key(None), _)) => Err(Reason::WrongActor),
+        Some((Origin::Key(Some(id)), replays)) => {
+            replays.lock().unwrap_or_else(|p| p.into_inner()).check(id, &rollout)
+        }
+    };
+    if let Err(reason) = checked {
+        return Verdict::Rejected(reason);
     }
     if rollout.policy_epoch != epoch {
         return Verdict::OtherEpoch { epoch: rollout.policy_epoch };
@@ -330,6 +359,8 @@ mod tests {
     fn rollout(version: u64) -> Rollout {
         Rollout {
             actor: 0,
+            process: 0,
+            seq: 0,
             env: 0,
             policy_epoch: 3,
             policy_version: version,
@@ -408,7 +439,7 @@ mod tests {
             sender,
             epoch: 1,
             policy_version: 1,
-            frames: rollouts * 20,
+            frames: rollouts.saturating_mul(20),
             episodes: 0,
             rollouts,
             lost,
@@ -425,23 +456,36 @@ mod tests {
     fn actor_reports_sum_the_latest_totals_of_each_process() {
         let mut r = ActorReports::default();
         assert_eq!(r.totals(), ActorTotals::default());
-        r.record(&beat(Sender::Actor(0), 11, 5, 0));
-        r.record(&beat(Sender::Actor(0), 11, 9, 1));
-        r.record(&beat(Sender::Actor(0), 11, 7, 0)); // overtaken by the one above
-        r.record(&beat(Sender::Actor(0), 12, 4, 2)); // actor 0 restarted
-        r.record(&beat(Sender::Actor(1), 13, 6, 0));
-        r.record(&beat(Sender::Learner, 14, 1000, 0));
+        r.record(Some(0), &beat(Sender::Actor(0), 11, 5, 0));
+        r.record(Some(0), &beat(Sender::Actor(0), 11, 9, 1));
+        r.record(Some(0), &beat(Sender::Actor(0), 11, 7, 0)); // overtaken by the one above
+        r.record(Some(0), &beat(Sender::Actor(0), 12, 4, 2)); // actor 0 restarted
+        r.record(Some(1), &beat(Sender::Actor(1), 13, 6, 0));
+        r.record(Some(0), &beat(Sender::Learner, 14, 1000, 0));
         assert_eq!(
             r.totals(),
-            ActorTotals { processes: 3, published: 19, lost: 3, frames: 380, untracked: 0 }
+            ActorTotals { processes: 3, published: 19, lost: 3, frames: 380, untracked: 0, wrong_actor: 0 }
         );
         // A flood of forged process ids is capped, counted, and changes no sum.
         for p in 0..MAX_ACTOR_PROCESSES as u64 + 5 {
-            r.record(&beat(Sender::Actor(9), 1000 + p, 0, 0));
+            r.record(Some(9), &beat(Sender::Actor(9), 1000 + p, 0, 0));
         }
         let t = r.totals();
         assert_eq!((t.processes, t.published, t.untracked), (MAX_ACTOR_PROCESSES as u64, 19, 8));
-        r.record(&beat(Sender::Actor(0), 11, 10, 1)); // a tracked process still counts
+        r.record(Some(0), &beat(Sender::Actor(0), 11, 10, 1)); // a tracked process still counts
         assert_eq!(r.totals().published, 20);
+    }
+
+    /// A heartbeat naming another actor than its key is counted, not summed; forged maxima saturate.
+    #[test]
+    fn heartbeats_are_bound_to_their_key_and_sums_saturate() {
+        let mut r = ActorReports::default();
+        r.record(Some(1), &beat(Sender::Actor(2), 5, 7, 0));
+        r.record(None, &beat(Sender::Actor(2), 5, 7, 0));
+        assert_eq!((r.totals().wrong_actor, r.totals().published), (2, 0));
+        r.record(Some(1), &beat(Sender::Actor(1), 5, u64::MAX, u64::MAX));
+        r.record(Some(2), &beat(Sender::Actor(2), 6, u64::MAX, 3));
+        let t = r.totals();
+        assert_eq!((t.published, t.lost, t.processes, t.wrong_actor), (u64::MAX, u64::MAX, 2, 2));
     }
 }

@@ -273,6 +273,8 @@ pub(crate) mod tests {
         term[n - 1] = terminated;
         Rollout {
             actor: 1,
+            process: 0,
+            seq: 0,
             env: 0,
             policy_epoch: 0,
             policy_version: 0,

@@ -25,6 +25,7 @@ use zenoh::qos::{CongestionControl, Priority};
 use crate::train::accounting::{judge, ActorTotals, Counters, Verdict};
 use crate::train::broadcast::{BackgroundPublisher, Broadcaster, PublisherStats};
 use crate::train::flow::FlowControl;
+use crate::train::identity::{Origin, Replays};
 use crate::train::liveness::Heard;
 use crate::train::net::{open_session_receiving, ActorStatsInbox, RolloutInbox};
 use crate::train::supervisor::Actors;
@@ -56,6 +57,8 @@ pub(crate) struct Shared {
     started: Instant,
     /// When an actor was last heard from (a rollout payload or a heartbeat).
     pub(crate) heard: Arc<Heard>,
+    /// The sequence numbers seen, to reject replays.
+    replays: Mutex<Replays>,
 }
 
 impl Shared {
@@ -80,6 +83,7 @@ impl Shared {
             max_queue: max_queue.max(1),
             started: Instant::now(),
             heard: Arc::new(Heard::default()),
+            replays: Mutex::new(Replays::default()),
         }
     }
 
@@ -121,15 +125,21 @@ impl Shared {
         }
     }
 
-    /// Admits one payload against the model and the current weights (counting the outcome) and queues it
+    /// Admits one payload, which came from `origin`, against the model and the current weights (counting the outcome) and queues it
     /// when accepted, keeping the payload when `recording`. True when the backlog changed the
     /// flow-control flag: the pause starts the moment the backlog reaches the limit, since waiting for
     /// the next periodic heartbeat would let the actors overshoot by an interval's rollouts.
-    pub(crate) fn admit(&self, codec: &Codec, payload: Vec<u8>, max_lag: u64, recording: bool) -> bool {
+    pub(crate) fn admit(
+        &self,
+        codec: &Codec,
+        (origin, payload): (Origin, Vec<u8>),
+        max_lag: u64,
+        recording: bool,
+    ) -> bool {
         self.heard.hear();
         let current = (self.epoch, self.version.load(Ordering::SeqCst));
         // Decoded outside the counters' lock: the loop reads them for every update line.
-        let verdict = judge(codec, &payload, current, max_lag, &self.fit);
+        let verdict = judge(codec, &payload, current, max_lag, &self.fit, Some((origin, &self.replays)));
         // Counters, then queue: the order every user of both locks takes (see `snapshot`).
         let mut c = lock(&self.counters);
         c.count(&verdict);
@@ -191,7 +201,8 @@ impl ZenohLink {
         let session = rt.block_on(open_session_receiving(&config.zenoh, receive))?;
         let broadcaster = rt.block_on(Broadcaster::declare(&session, codec.clone()))?;
         let inbox = rt.block_on(RolloutInbox::declare(&session, &run_id, 1024))?;
-        let actor_stats = rt.block_on(ActorStatsInbox::declare(&session, codec.clone(), shared.heard.clone()))?;
+        let actor_stats =
+            rt.block_on(ActorStatsInbox::declare(&session, codec.clone(), shared.heard.clone()))?;
         let stats_key = keys::heartbeat(&run_id);
         // Heartbeats carry the pause: `Block` so that congestion cannot drop one, on a priority above the
         // weights' (Zenoh queues each priority apart) so that a multi-megabyte broadcast does not delay it.
@@ -211,8 +222,8 @@ impl ZenohLink {
             let stats_pub = stats_pub.clone();
             let max_lag = config.a3c.max_policy_lag;
             rt.spawn(async move {
-                while let Some(payload) = inbox.recv().await {
-                    if shared.admit(&codec, payload, max_lag, recording) {
+                while let Some(received) = inbox.recv().await {
+                    if shared.admit(&codec, received, max_lag, recording) {
                         send_heartbeat(&stats_pub, &codec, &shared.heartbeat()).await;
                     }
                 }
@@ -335,7 +346,7 @@ impl Link {
         if let Link::Serial(s) = self {
             while let Some(payload) = s.peer.try_recv() {
                 // Nobody to pause: the actor and the learner step in turn.
-                let _ = shared.admit(&s.codec, payload, s.max_lag, s.recording);
+                let _ = shared.admit(&s.codec, (Origin::InProcess, payload), s.max_lag, s.recording);
             }
         }
     }

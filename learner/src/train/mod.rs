@@ -23,6 +23,7 @@ pub mod batcher;
 pub mod broadcast;
 pub mod checkpoint;
 pub mod flow;
+pub mod identity;
 mod link;
 pub mod liveness;
 pub mod lock;

@@ -16,6 +16,7 @@ use zenoh::sample::Sample;
 use zenoh::Session;
 
 use crate::train::accounting::{ActorReports, ActorTotals};
+use crate::train::identity::Origin;
 use crate::train::liveness::Heard;
 
 /// A Zenoh operation of the learner failed.
@@ -115,6 +116,11 @@ pub fn check_listen_security(z: &ZenohConfig, insecure: bool) -> Result<(), NetE
     Ok(())
 }
 
+/// A received sample's payload and the actor id its key names.
+fn received(s: &Sample) -> (Origin, Vec<u8>) {
+    (Origin::Key(keys::actor_of(s.key_expr().as_str())), s.payload().to_bytes().into_owned())
+}
+
 /// Receives the rollout payloads of every actor of a run (`omt/<run>/rollout/*`).
 pub struct RolloutInbox {
     sub: Subscriber<FifoChannelHandler<Sample>>,
@@ -133,14 +139,14 @@ impl RolloutInbox {
         Ok(RolloutInbox { sub })
     }
 
-    /// The next payload; `None` once the session is closed.
-    pub async fn recv(&self) -> Option<Vec<u8>> {
-        self.sub.recv_async().await.ok().map(|s| s.payload().to_bytes().into_owned())
+    /// The next payload, with the key it came on; `None` once the session is closed.
+    pub async fn recv(&self) -> Option<(Origin, Vec<u8>)> {
+        self.sub.recv_async().await.ok().map(|s| received(&s))
     }
 
     /// A payload that has already arrived, without waiting.
-    pub fn try_recv(&self) -> Option<Vec<u8>> {
-        self.sub.try_recv().ok().flatten().map(|s| s.payload().to_bytes().into_owned())
+    pub fn try_recv(&self) -> Option<(Origin, Vec<u8>)> {
+        self.sub.try_recv().ok().flatten().map(|s| received(&s))
     }
 }
 
@@ -153,8 +159,12 @@ pub struct ActorStatsInbox {
 
 impl ActorStatsInbox {
     /// Subscribes to the heartbeats of `codec`'s run; each actor heartbeat is a sign of life in `heard`.
-    pub async fn declare(session: &Session, codec: Codec, heard: Arc<Heard>) -> Result<ActorStatsInbox, NetError> {
-        let key = keys::stats(codec.run());
+    pub async fn declare(
+        session: &Session,
+        codec: Codec,
+        heard: Arc<Heard>,
+    ) -> Result<ActorStatsInbox, NetError> {
+        let key = keys::all_stats(codec.run());
         let reports = Arc::new(Mutex::new(ActorReports::default()));
         let shared = reports.clone();
         let sub = session
@@ -164,7 +174,8 @@ impl ActorStatsInbox {
                     if matches!(stats.sender, Sender::Actor(_)) {
                         heard.hear();
                     }
-                    shared.lock().unwrap_or_else(|p| p.into_inner()).record(&stats);
+                    let key_actor = keys::actor_of(sample.key_expr().as_str());
+                    shared.lock().unwrap_or_else(|p| p.into_inner()).record(key_actor, &stats);
                 }
             })
             .await

@@ -17,6 +17,7 @@ use omt_common::wire::{
 };
 
 use super::*;
+use crate::train::identity::Origin;
 use tch::Tensor;
 
 /// A serial-mode learner on the tiny room (memory 4 unless `edit` says otherwise), with the actor end of
@@ -53,6 +54,8 @@ fn rollout(learner: &Learner, f: usize, context: usize, starts: bool) -> Rollout
     let frames = context + 3;
     Rollout {
         actor: 5,
+        process: 0,
+        seq: 0,
         env: 0,
         policy_epoch: learner.run.epoch,
         policy_version: learner.at.version,
@@ -166,7 +169,7 @@ fn extreme_values_are_rejected_at_the_gate() {
     for edit in edits {
         let mut r = plain.clone();
         edit(&mut r);
-        learner.shared.admit(&codec, hostile(&learner, &r), 20, false);
+        learner.shared.admit(&codec, (Origin::InProcess, hostile(&learner, &r)), 20, false);
     }
     send(&mut link, &plain);
     assert_eq!(learner.step().unwrap(), Step::Trained);
@@ -261,7 +264,7 @@ fn rollouts_longer_than_max_t_are_rejected_and_counted() {
     long.features = Floats::from_f32(&vec![0.25; (3 + n + 1) * f], StoredPrecision::F32);
     long.grids = Floats::from_f32(&vec![0.5; (3 + n + 1) * GRID_CELLS], StoredPrecision::F32);
     assert!(n > max_t);
-    learner.shared.admit(&gate_codec(&learner), hostile(&learner, &long), 20, false);
+    learner.shared.admit(&gate_codec(&learner), (Origin::InProcess, hostile(&learner, &long)), 20, false);
     send(&mut link, &rollout(&learner, f, 3, false));
     assert_eq!(learner.step().unwrap(), Step::Trained);
     let c = lock(&learner.shared.counters).clone();
@@ -282,7 +285,7 @@ fn a_rollout_payload_beyond_the_run_s_largest_rollout_is_too_large() {
     let mut big = rollout(&learner, f, 3, false);
     // 16 MB of features: far above any rollout of this run (memory 4, 5 steps), far below 256 MiB.
     big.features = Floats::from_f32(&vec![0.25; 4 << 20], StoredPrecision::F32);
-    learner.shared.admit(&gate_codec(&learner), hostile(&learner, &big), 20, false);
+    learner.shared.admit(&gate_codec(&learner), (Origin::InProcess, hostile(&learner, &big)), 20, false);
     let c = lock(&learner.shared.counters).clone();
     assert_eq!((c.received, c.rejected["too_large"]), (1, 1), "{c:?}");
     learner.finish().unwrap();
@@ -471,7 +474,7 @@ fn the_queue_has_a_hard_cap_that_drops_the_oldest() {
     let codec = gate_codec(&learner);
     for env in 0..cap as u32 + 44 {
         let r = Rollout { env, ..rollout(&learner, f, 3, false) };
-        learner.shared.admit(&codec, codec.encode(&r).unwrap(), 20, false);
+        learner.shared.admit(&codec, (Origin::InProcess, codec.encode(&r).unwrap()), 20, false);
     }
     let queue = lock(&learner.shared.queue);
     assert_eq!(queue.len(), cap, "the queue grew past its cap");
@@ -497,9 +500,9 @@ fn summary_json_states_the_end_to_end_accounting_identity() {
     });
     let f = learner.net.feature_dim;
     let codec = gate_codec(&learner);
-    learner.shared.admit(&codec, b"garbage".to_vec(), 20, false);
+    learner.shared.admit(&codec, (Origin::InProcess, b"garbage".to_vec()), 20, false);
     let stale = Rollout { policy_epoch: learner.run.epoch + 5, ..rollout(&learner, f, 3, false) };
-    learner.shared.admit(&codec, codec.encode(&stale).unwrap(), 20, false);
+    learner.shared.admit(&codec, (Origin::InProcess, codec.encode(&stale).unwrap()), 20, false);
     for _ in 0..8 {
         send(&mut link, &rollout(&learner, f, 3, false));
     }
@@ -525,4 +528,39 @@ fn summary_json_states_the_end_to_end_accounting_identity() {
     assert_eq!(n("dropped_in_queue"), 3, "{s}");
     let identity = a["identity"].as_str().unwrap();
     assert!(identity.contains("received 13 = accepted 11 + rejected 1"), "{identity}");
+}
+
+/// One certificate may put only on its own actors' keys, but the body names an actor too, and the
+/// weight traffic budget counts the actors active. 1,000 bodies with forged ids on actor 5's key are
+/// all rejected (`wrong_actor`): nothing is queued, so the actors counted, and with them the
+/// publication interval, stay what actor 5 alone makes them. A replayed rollout (its process's
+/// sequence number again) is rejected (`replayed`); the next number is accepted.
+#[test]
+fn forged_actor_ids_and_replays_are_rejected_and_counted() {
+    tch::set_num_threads(1);
+    let dir = tempfile::tempdir().unwrap();
+    let (mut learner, _link) = learner(dir.path(), |c| c.learner.weights_mb_per_s = 100.0);
+    let f = learner.net.feature_dim;
+    let codec = gate_codec(&learner);
+    let on_key = |id: u32, r: &Rollout| (Origin::Key(Some(id)), codec.encode(r).unwrap());
+    let honest = Rollout { process: 77, seq: 0, ..rollout(&learner, f, 3, false) };
+    learner.shared.admit(&codec, on_key(5, &honest), 20, false);
+    let interval = learner.note_actors(&[honest.clone()]);
+    for (i, forged) in (1000..2000u32).enumerate() {
+        let r = Rollout { actor: forged, seq: i as u64 + 1, ..honest.clone() };
+        learner.shared.admit(&codec, on_key(5, &r), 20, false);
+    }
+    // A key that names no actor, and a replay of the honest rollout.
+    learner.shared.admit(&codec, (Origin::Key(None), codec.encode(&honest).unwrap()), 20, false);
+    learner.shared.admit(&codec, on_key(5, &honest), 20, false);
+    let next = Rollout { seq: 1, ..honest.clone() };
+    learner.shared.admit(&codec, on_key(5, &next), 20, false);
+    let batch: Vec<Rollout> = lock(&learner.shared.queue).iter().map(|(r, _)| r.clone()).collect();
+    assert_eq!(batch.iter().map(|r| (r.actor, r.seq)).collect::<Vec<_>>(), [(5, 0), (5, 1)]);
+    assert_eq!(learner.note_actors(&batch), interval, "forged ids changed the publication interval");
+    assert_eq!(learner.seen.len(), 1);
+    let c = lock(&learner.shared.counters).clone();
+    assert_eq!((c.rejected["wrong_actor"], c.rejected["replayed"], c.accepted), (1001, 1, 2), "{c:?}");
+    assert!(c.balanced());
+    learner.finish().unwrap();
 }
