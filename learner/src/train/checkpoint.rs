@@ -299,6 +299,29 @@ pub fn latest(dir: &Path) -> Result<Option<PathBuf>, CheckpointError> {
     Ok(list(dir)?.pop())
 }
 
+/// The newest checkpoint in `dir` that [`read`]s back (whole, verified, finite), with its path; a
+/// damaged newer one is skipped with a warning naming it, so a resume continues from the previous good
+/// state instead of failing on every restart (a scheduler's restart loop). `None` when `dir` holds no
+/// checkpoint; the newest one's error when none reads back.
+pub fn latest_good(dir: &Path) -> Result<Option<(PathBuf, Checkpoint)>, CheckpointError> {
+    let mut first_error = None;
+    for path in list(dir)?.into_iter().rev() {
+        match read(&path) {
+            Ok(ckpt) => {
+                if let Some(e) = &first_error {
+                    tracing::warn!("resuming from the previous good checkpoint {}: {e}", path.display());
+                }
+                return Ok(Some((path, ckpt)));
+            }
+            Err(e) => {
+                tracing::warn!("skipping a damaged checkpoint: {e}");
+                first_error.get_or_insert(e);
+            }
+        }
+    }
+    first_error.map_or(Ok(None), Err)
+}
+
 /// Every checkpoint file in `dir`, oldest first. Temporary files of interrupted writes are ignored.
 pub fn list(dir: &Path) -> Result<Vec<PathBuf>, CheckpointError> {
     let entries = match std::fs::read_dir(dir) {
@@ -407,6 +430,23 @@ mod tests {
         flipped[last] ^= 0x40;
         check(&flipped);
         check(b"not a checkpoint at all, just some text that is long enough");
+    }
+
+    /// A damaged newest checkpoint is skipped for the previous good one; only when none is good does
+    /// the resume fail, with the newest one's error.
+    #[test]
+    fn a_damaged_newest_checkpoint_falls_back_to_the_previous_good_one() {
+        let dir = tempfile::tempdir().unwrap();
+        assert!(latest_good(dir.path()).unwrap().is_none());
+        let first = write(dir.path(), &sample(1)).unwrap();
+        let second = write(dir.path(), &sample(2)).unwrap();
+        let bytes = std::fs::read(&second).unwrap();
+        std::fs::write(&second, &bytes[..bytes.len() / 2]).unwrap();
+        let (path, ckpt) = latest_good(dir.path()).unwrap().unwrap();
+        assert_eq!((path, ckpt.meta.updates), (first.clone(), 1));
+        std::fs::write(&first, b"damaged too").unwrap();
+        let e = latest_good(dir.path()).err().expect("no good checkpoint").to_string();
+        assert!(e.contains(&second.display().to_string()), "{e}");
     }
 
     #[test]

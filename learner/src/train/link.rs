@@ -30,6 +30,9 @@ use crate::train::liveness::Heard;
 use crate::train::net::{open_session_receiving, ActorStatsInbox, RolloutInbox};
 use crate::train::supervisor::Actors;
 
+/// The longest the learner waits for its Zenoh session to close at the end of a run.
+const SESSION_CLOSE: Duration = Duration::from_secs(10);
+
 /// Locks `m`; a panic elsewhere leaves the data as it was, so the counters stay usable.
 pub(crate) fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|p| p.into_inner())
@@ -401,8 +404,14 @@ impl Link {
                 let stats = publisher.stats();
                 drop(publisher);
                 drop(stats_pub);
-                if let Err(e) = rt.block_on(session.close().into_future()) {
-                    tracing::debug!("closing the session: {e}");
+                // Bounded: a peer that stopped reading (SIGSTOP, a suspended job) must not keep the
+                // learner from writing its summary.
+                match rt.block_on(tokio::time::timeout(SESSION_CLOSE, session.close().into_future())) {
+                    Ok(Ok(())) => {}
+                    Ok(Err(e)) => tracing::debug!("closing the session: {e}"),
+                    Err(_) => {
+                        tracing::warn!("closing the Zenoh session took over {SESSION_CLOSE:?}: left behind")
+                    }
                 }
                 (stats, restarts, heard)
             }

@@ -543,8 +543,9 @@ fn open_run(args: &TrainArgs) -> Result<Run> {
     Ok(Run { args: args.clone(), config, dir, id, resolved, epoch, _lock: lock })
 }
 
+/// Writes the run's `config.toml` atomically (a crash leaves the old one or the new one, never half).
 fn write_config(dir: &Path, resolved: &str) -> Result<()> {
-    std::fs::write(dir.join("config.toml"), resolved)
+    omt_sim::dataset::write_atomically(&dir.join("config.toml"), resolved.as_bytes())
         .with_context(|| format!("writing the resolved config into {}", dir.display()))
 }
 
@@ -620,10 +621,9 @@ fn open_trainee(run: &Run) -> Result<(Trainee, Progress, Counters, u64)> {
     let mut resumed_epoch = 0;
     let mut metrics_at = None;
     if run.args.resume {
-        let path = checkpoint::latest(&run.dir)?.with_context(|| {
+        let (path, ckpt) = checkpoint::latest_good(&run.dir)?.with_context(|| {
             format!("--resume: no checkpoint in {} (fix: start without --resume)", run.dir.display())
         })?;
-        let ckpt = checkpoint::read(&path)?;
         check_resumed_config(run, &ckpt.meta.config_toml)?;
         metrics_at = ckpt.meta.metrics;
         ckpt.restore(&path, model.var_store_mut(), &mut opt)?;
@@ -1312,7 +1312,8 @@ impl Learner {
             silence,
         };
         let text = serde_json::to_string_pretty(&summary).context("writing the summary")?;
-        let written = std::fs::write(run.dir.join("summary.json"), &text)
+        // Atomic: a crash while writing leaves no torn summary for scripts to misread.
+        let written = omt_sim::dataset::write_atomically(&run.dir.join("summary.json"), text.as_bytes())
             .with_context(|| format!("writing summary.json into {}", run.dir.display()));
         log_summary(&summary, &publisher);
         final_checkpoint.with_context(|| {

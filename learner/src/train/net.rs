@@ -75,6 +75,19 @@ pub fn is_loopback(endpoint: &str) -> bool {
     host == "localhost" || host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback())
 }
 
+/// Whether endpoint `endpoint`'s own options (`...#key=value;...`, which Zenoh lets override the link's
+/// config) leave its TLS client certificates alone: any option on the certificate, key, CA or mTLS keys
+/// other than `enable_mtls=true` could turn them off for that endpoint.
+fn options_keep_mtls(endpoint: &str) -> bool {
+    let Some((_, options)) = endpoint.split_once('#') else { return true };
+    options.split(';').filter(|kv| !kv.is_empty()).all(|kv| {
+        let (key, value) = kv.split_once('=').unwrap_or((kv, ""));
+        let security =
+            ["mtls", "certificate", "private_key", "root_ca", "verify"].iter().any(|k| key.contains(k));
+        !security || (key == "enable_mtls" && value == "true")
+    })
+}
+
 /// Refuses a learner that would listen on a non-loopback address without TLS client certificates
 /// (a `tls/` endpoint, and `enable_mtls`, a listen certificate and a root CA in its Zenoh config file):
 /// anyone who reaches such a port could publish the rollouts it trains on and the weights actors load.
@@ -92,7 +105,8 @@ pub fn check_listen_security(z: &ZenohConfig, insecure: bool) -> Result<(), NetE
         && set("transport/link/tls/listen_certificate")
         && set("transport/link/tls/listen_private_key")
         && set("transport/link/tls/root_ca_certificate");
-    let plain: Vec<&&String> = exposed.iter().filter(|e| !(e.starts_with("tls/") && mtls)).collect();
+    let plain: Vec<&&String> =
+        exposed.iter().filter(|e| !(e.starts_with("tls/") && mtls && options_keep_mtls(e))).collect();
     if !plain.is_empty() {
         let what = format!("listening on {plain:?} without TLS client certificates");
         if !insecure {
@@ -249,6 +263,16 @@ mod tests {
             format!("{{ transport: {{ link: {{ tls: {{ {tls}, enable_mtls: true }} }} }} }}"),
         )
         .unwrap();
+        check_listen_security(&z, false).unwrap();
+        // The endpoint's own options override the file's: turning mTLS off there is plain too.
+        for off in
+            ["tls/0.0.0.0:7447#enable_mtls=false", "tls/0.0.0.0:7447#root_ca_certificate=/tmp/other.pem"]
+        {
+            z.learner.listen = vec![off.into()];
+            let e = check_listen_security(&z, false).unwrap_err().to_string();
+            assert!(e.contains(off), "{e}");
+        }
+        z.learner.listen = vec!["tls/0.0.0.0:7447#enable_mtls=true;so_sndbuf=65536".into()];
         check_listen_security(&z, false).unwrap();
     }
 }
