@@ -441,3 +441,25 @@ fn actor_sh_survives_one_crash_and_exits_0_when_its_actors_finish() {
         "{stderr}"
     );
 }
+
+/// SIGTERM (Kubernetes deleting the pod, Slurm's end of the job) stops every actor and exits 0: a
+/// stop is not a failure.
+#[test]
+fn actor_sh_stops_its_actors_on_sigterm_and_exits_0() {
+    use omt_tests::process::{exit_within, signal, wait_until};
+    let dir = tempfile::tempdir().unwrap();
+    let bin = stub_actor(dir.path(), "exec sleep 60");
+    let starts = dir.path().join("starts.txt");
+    let mut child = actor_sh(dir.path(), &bin, &["--actors", "2"])
+        .stdin(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    wait_until(30, "both stand-in actors started", || {
+        (std::fs::read_to_string(&starts).unwrap_or_default().lines().count() == 2).then_some(())
+    });
+    signal(child.id(), "TERM");
+    let status = exit_within(&mut child, 20).expect("actor.sh did not stop within 20 s of SIGTERM");
+    assert_eq!(status.code(), Some(0), "{status}");
+    assert_eq!(read(&starts).lines().count(), 2, "a stopped actor was restarted");
+}

@@ -545,7 +545,7 @@ fn forged_actor_ids_and_replays_are_rejected_and_counted() {
     let on_key = |id: u32, r: &Rollout| (Origin::Key(Some(id)), codec.encode(r).unwrap());
     let honest = Rollout { process: 77, seq: 0, ..rollout(&learner, f, 3, false) };
     learner.shared.admit(&codec, on_key(5, &honest), 20, false);
-    let interval = learner.note_actors(&[honest.clone()]);
+    let interval = learner.note_actors(std::slice::from_ref(&honest));
     for (i, forged) in (1000..2000u32).enumerate() {
         let r = Rollout { actor: forged, seq: i as u64 + 1, ..honest.clone() };
         learner.shared.admit(&codec, on_key(5, &r), 20, false);
