@@ -406,7 +406,11 @@ impl Link {
                 drop(stats_pub);
                 // Bounded: a peer that stopped reading (SIGSTOP, a suspended job) must not keep the
                 // learner from writing its summary.
-                match rt.block_on(tokio::time::timeout(SESSION_CLOSE, session.close().into_future())) {
+                // The timer is made inside the runtime (a Sleep needs its time driver).
+                let closed = rt.block_on(async {
+                    tokio::time::timeout(SESSION_CLOSE, session.close().into_future()).await
+                });
+                match closed {
                     Ok(Ok(())) => {}
                     Ok(Err(e)) => tracing::debug!("closing the session: {e}"),
                     Err(_) => {
