@@ -28,7 +28,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use omt_tests::process::{exit_within, free_port, lines, output_within, wait_until};
+use omt_tests::process::{exit_within, free_port, lines, output_within, signal, wait_until};
 use serde_json::{json, Value};
 
 const RUN: &str = "netns-test";
@@ -193,6 +193,25 @@ impl Drop for Procs {
             stop_group(child);
         }
     }
+}
+
+/// The pid of the running `omt-actor` of actor id `id` (not a host router), if there is one.
+fn actor_pid_opt(id: u32) -> Option<u32> {
+    let want = format!("--actor-id {id} ");
+    std::fs::read_dir("/proc").ok()?.flatten().find_map(|e| {
+        let pid: u32 = e.file_name().to_str()?.parse().ok()?;
+        let cmd = std::fs::read(e.path().join("cmdline")).ok()?;
+        let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+        (cmd.contains("omt-actor ") && cmd.contains(&want) && !cmd.contains("--host-router")).then_some(pid)
+    })
+}
+
+fn actor_pid(id: u32) -> u32 {
+    actor_pid_opt(id).unwrap_or_else(|| panic!("no omt-actor process of actor {id}"))
+}
+
+fn read_log(path: &Path) -> String {
+    std::fs::read_to_string(path).unwrap_or_default()
 }
 
 fn repo() -> PathBuf {
@@ -402,7 +421,7 @@ fn make_certs(dir: &Path, learner_host: &str) -> PathBuf {
     );
     assert!(out.status.success(), "make-certs.sh failed:\n{}", String::from_utf8_lossy(&out.stderr));
     // A session that trusts the CA but has no certificate of its own.
-    let ca = certs.join("ca.pem");
+    let ca = certs.join("ca/ca.pem");
     let nocert = format!("{{ transport: {{ link: {{ tls: {{ root_ca_certificate: {ca:?}, verify_name_on_connect: true }} }} }} }}");
     std::fs::write(certs.join("nocert-zenoh.json5"), nocert).unwrap();
     certs
@@ -461,7 +480,7 @@ fn access_checks(ns: Option<&str>, connect: &str, certs: &Path, run_dir: &Path) 
     let stranger = probe(
         ns,
         connect,
-        &certs.join("client-omt-stranger-zenoh.json5"),
+        &certs.join("client-omt-stranger/client-omt-stranger-zenoh.json5"),
         &[(rollout(0), 5), (weights.clone(), 2), (format!("omt/{RUN}/heartbeat"), 2)],
         2500,
     );
@@ -480,7 +499,7 @@ fn access_checks(ns: Option<&str>, connect: &str, certs: &Path, run_dir: &Path) 
     let control = probe(
         ns,
         connect,
-        &certs.join("host-0-zenoh.json5"),
+        &certs.join("host-0/host-0-zenoh.json5"),
         &[(rollout(0), 1), (rollout(2), 3), (weights, 2)],
         2500,
     );
@@ -525,18 +544,26 @@ fn a_cluster_over_network_namespaces() {
     let _logs_on_failure = LogsOnFailure { logs: logs.clone(), run_dir: run_dir.clone() };
     let mut procs = Procs(Vec::new());
     let certs = make_certs(tmp.path(), &format!("{SUBNET}.1"));
-    let certs_s = certs.display().to_string();
     let learner = format!("tls/{SUBNET}.1:7447");
 
-    let learner_args =
-        strings(&["--config", &config_s, "--run-dir", run_dir.to_str().unwrap(), "--certs", &certs_s]);
+    // Each holder gets its own folder of make-certs.sh's tree (the documented layout: no ca.key, no other
+    // holder's key).
+    let folder = |name: &str| certs.join(name).display().to_string();
+    let learner_args = strings(&[
+        "--config",
+        &config_s,
+        "--run-dir",
+        run_dir.to_str().unwrap(),
+        "--certs",
+        &folder("learner"),
+    ]);
     let learner_args =
         [learner_args, strings(&["--listen", &learner, "--", "--max-seconds", "240"])].concat();
     procs.start("learner", Some(net.l.as_str()), &script("learner.sh"), &learner_args, &log("learner"));
     let host = |index: &str, actors: &str, first: &str| {
-        strings(&["--config", &config_s, "--connect", &learner, "--certs", &certs_s, "--host-router"])
+        strings(&["--config", &config_s, "--connect", &learner, "--certs", &folder(&format!("host-{index}"))])
             .into_iter()
-            .chain(strings(&["--index", index, "--actors", actors, "--first-id", first]))
+            .chain(strings(&["--host-router", "--index", index, "--actors", actors, "--first-id", first]))
             .collect::<Vec<_>>()
     };
     // Host A: router + actors 0 and 1; host B: router + actor 2 (index 1, first id 1 + 1).
@@ -592,6 +619,23 @@ fn a_cluster_over_network_namespaces() {
         "cluster test: host A's rollouts accepted again {:.1} s after the link came back",
         up.elapsed().as_secs_f64()
     );
+
+    // A crashed actor is restarted where it runs (actor.sh's supervision) and rejoins: kill -9 actor 2
+    // of host B; more than 5 s later (the window of `actors_active`) all 3 actors are active again.
+    let victim = actor_pid(2);
+    let at_kill = last_update(&run_dir).unwrap()["update"].as_u64().unwrap();
+    signal(victim, "KILL");
+    let killed = Instant::now();
+    wait_until(30, "actor 2 restarted by actor.sh", || actor_pid_opt(2).filter(|&p| p != victim));
+    std::thread::sleep(Duration::from_secs(6).saturating_sub(killed.elapsed()));
+    wait_update(&run_dir, 90, "the restarted actor 2's rollouts trained on", |u| {
+        u["update"].as_u64() > Some(at_kill) && u["actors_active"].as_u64() == Some(3)
+    });
+    eprintln!(
+        "cluster test: actor 2 killed, restarted and active again after {:.1} s",
+        killed.elapsed().as_secs_f64()
+    );
+    assert!(read_log(&log("host-b")).contains("actor 2 exited"), "actor.sh did not report the crash");
 
     let end = last_update(&run_dir).unwrap();
     assert!(end["frames"].as_u64() > started["frames"].as_u64(), "training did not proceed");
@@ -741,7 +785,7 @@ fn bench_weights_traffic_and_frames() {
         });
         if weight_bytes == 0 && tls {
             weight_bytes =
-                probe(Some(net.a.as_str()), &endpoint, &certs.join("host-0-zenoh.json5"), &[], 500)
+                probe(Some(net.a.as_str()), &endpoint, &certs.join("host-0/host-0-zenoh.json5"), &[], 500)
                     .reply_bytes;
         }
         std::thread::sleep(Duration::from_secs(3));

@@ -9,13 +9,15 @@
 use std::sync::{Arc, Mutex};
 
 use omt_common::config::{Role, ZenohConfig};
-use omt_common::wire::{keys, Codec, Stats};
+use omt_common::wire::{keys, Codec, Sender, Stats};
 use zenoh::handlers::{FifoChannel, FifoChannelHandler};
 use zenoh::pubsub::Subscriber;
 use zenoh::sample::Sample;
 use zenoh::Session;
 
 use crate::train::accounting::{ActorReports, ActorTotals};
+use crate::train::identity::Origin;
+use crate::train::liveness::Heard;
 
 /// A Zenoh operation of the learner failed.
 #[derive(Debug, thiserror::Error)]
@@ -73,6 +75,19 @@ pub fn is_loopback(endpoint: &str) -> bool {
     host == "localhost" || host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback())
 }
 
+/// Whether endpoint `endpoint`'s own options (`...#key=value;...`, which Zenoh lets override the link's
+/// config) leave its TLS client certificates alone: any option on the certificate, key, CA or mTLS keys
+/// other than `enable_mtls=true` could turn them off for that endpoint.
+fn options_keep_mtls(endpoint: &str) -> bool {
+    let Some((_, options)) = endpoint.split_once('#') else { return true };
+    options.split(';').filter(|kv| !kv.is_empty()).all(|kv| {
+        let (key, value) = kv.split_once('=').unwrap_or((kv, ""));
+        let security =
+            ["mtls", "certificate", "private_key", "root_ca", "verify"].iter().any(|k| key.contains(k));
+        !security || (key == "enable_mtls" && value == "true")
+    })
+}
+
 /// Refuses a learner that would listen on a non-loopback address without TLS client certificates
 /// (a `tls/` endpoint, and `enable_mtls`, a listen certificate and a root CA in its Zenoh config file):
 /// anyone who reaches such a port could publish the rollouts it trains on and the weights actors load.
@@ -90,7 +105,8 @@ pub fn check_listen_security(z: &ZenohConfig, insecure: bool) -> Result<(), NetE
         && set("transport/link/tls/listen_certificate")
         && set("transport/link/tls/listen_private_key")
         && set("transport/link/tls/root_ca_certificate");
-    let plain: Vec<&&String> = exposed.iter().filter(|e| !(e.starts_with("tls/") && mtls)).collect();
+    let plain: Vec<&&String> =
+        exposed.iter().filter(|e| !(e.starts_with("tls/") && mtls && options_keep_mtls(e))).collect();
     if !plain.is_empty() {
         let what = format!("listening on {plain:?} without TLS client certificates");
         if !insecure {
@@ -114,6 +130,11 @@ pub fn check_listen_security(z: &ZenohConfig, insecure: bool) -> Result<(), NetE
     Ok(())
 }
 
+/// A received sample's payload and the actor id its key names.
+fn received(s: &Sample) -> (Origin, Vec<u8>) {
+    (Origin::Key(keys::actor_of(s.key_expr().as_str())), s.payload().to_bytes().into_owned())
+}
+
 /// Receives the rollout payloads of every actor of a run (`omt/<run>/rollout/*`).
 pub struct RolloutInbox {
     sub: Subscriber<FifoChannelHandler<Sample>>,
@@ -132,14 +153,14 @@ impl RolloutInbox {
         Ok(RolloutInbox { sub })
     }
 
-    /// The next payload; `None` once the session is closed.
-    pub async fn recv(&self) -> Option<Vec<u8>> {
-        self.sub.recv_async().await.ok().map(|s| s.payload().to_bytes().into_owned())
+    /// The next payload, with the key it came on; `None` once the session is closed.
+    pub async fn recv(&self) -> Option<(Origin, Vec<u8>)> {
+        self.sub.recv_async().await.ok().map(|s| received(&s))
     }
 
     /// A payload that has already arrived, without waiting.
-    pub fn try_recv(&self) -> Option<Vec<u8>> {
-        self.sub.try_recv().ok().flatten().map(|s| s.payload().to_bytes().into_owned())
+    pub fn try_recv(&self) -> Option<(Origin, Vec<u8>)> {
+        self.sub.try_recv().ok().flatten().map(|s| received(&s))
     }
 }
 
@@ -151,16 +172,24 @@ pub struct ActorStatsInbox {
 }
 
 impl ActorStatsInbox {
-    /// Subscribes to the heartbeats of `codec`'s run.
-    pub async fn declare(session: &Session, codec: Codec) -> Result<ActorStatsInbox, NetError> {
-        let key = keys::stats(codec.run());
+    /// Subscribes to the heartbeats of `codec`'s run; each actor heartbeat is a sign of life in `heard`.
+    pub async fn declare(
+        session: &Session,
+        codec: Codec,
+        heard: Arc<Heard>,
+    ) -> Result<ActorStatsInbox, NetError> {
+        let key = keys::all_stats(codec.run());
         let reports = Arc::new(Mutex::new(ActorReports::default()));
         let shared = reports.clone();
         let sub = session
             .declare_subscriber(&key)
             .callback(move |sample: Sample| {
                 if let Ok(stats) = codec.decode::<Stats>(&sample.payload().to_bytes()) {
-                    shared.lock().unwrap_or_else(|p| p.into_inner()).record(&stats);
+                    if matches!(stats.sender, Sender::Actor(_)) {
+                        heard.hear();
+                    }
+                    let key_actor = keys::actor_of(sample.key_expr().as_str());
+                    shared.lock().unwrap_or_else(|p| p.into_inner()).record(key_actor, &stats);
                 }
             })
             .await
@@ -234,6 +263,16 @@ mod tests {
             format!("{{ transport: {{ link: {{ tls: {{ {tls}, enable_mtls: true }} }} }} }}"),
         )
         .unwrap();
+        check_listen_security(&z, false).unwrap();
+        // The endpoint's own options override the file's: turning mTLS off there is plain too.
+        for off in
+            ["tls/0.0.0.0:7447#enable_mtls=false", "tls/0.0.0.0:7447#root_ca_certificate=/tmp/other.pem"]
+        {
+            z.learner.listen = vec![off.into()];
+            let e = check_listen_security(&z, false).unwrap_err().to_string();
+            assert!(e.contains(off), "{e}");
+        }
+        z.learner.listen = vec!["tls/0.0.0.0:7447#enable_mtls=true;so_sndbuf=65536".into()];
         check_listen_security(&z, false).unwrap();
     }
 }
