@@ -136,22 +136,6 @@ fn sample(logits: &Tensor) -> Result<(Vec<u8>, Vec<f32>)> {
     Ok((actions.into_iter().map(|a| a as u8).collect(), logps))
 }
 
-/// Lowers this process's scheduling priority to `nice` (`actor.nice`; 0 leaves it). A failure only warns:
-/// the actor works at any priority.
-fn set_niceness(nice: i32) {
-    if nice == 0 {
-        return;
-    }
-    // SAFETY: setpriority(2) with PRIO_PROCESS and who = 0 changes only this process's niceness; it
-    // reads no memory of ours.
-    let rc = unsafe { libc::setpriority(libc::PRIO_PROCESS as _, 0, nice) };
-    if rc == 0 {
-        tracing::debug!("actor niceness {nice}");
-    } else {
-        tracing::warn!("setting niceness {nice} (actor.nice): {}", std::io::Error::last_os_error());
-    }
-}
-
 /// What an actor has done so far, for its heartbeat and its closing log line.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct ActorCounts {
@@ -643,7 +627,7 @@ fn load_config(args: &ActorArgs) -> Result<Config> {
 pub fn run(args: &ActorArgs) -> Result<()> {
     let config = load_config(args)?;
     tch::set_num_threads(config.actor.threads as i32);
-    set_niceness(config.actor.nice);
+    omt_common::cli::set_niceness(config.actor.nice, "actor.nice");
     let rt = omt_common::cli::small_runtime()?;
     let stop = omt_common::cli::stop_flag(&rt)?;
     let prepared = Prepared::new(&config)?;

@@ -109,6 +109,22 @@ pub fn out(text: impl std::fmt::Display) -> anyhow::Result<()> {
     }
 }
 
+/// Lowers this process's scheduling priority to `nice` (0 leaves it; `what` names the setting in the
+/// log). A failure only warns: the process works at any priority.
+pub fn set_niceness(nice: i32, what: &str) {
+    if nice == 0 {
+        return;
+    }
+    // SAFETY: setpriority(2) with PRIO_PROCESS and who = 0 changes only this process's niceness; it
+    // reads no memory of ours.
+    let rc = unsafe { libc::setpriority(libc::PRIO_PROCESS as _, 0, nice) };
+    if rc == 0 {
+        tracing::debug!("niceness {nice} ({what})");
+    } else {
+        tracing::warn!("setting niceness {nice} ({what}): {}", std::io::Error::last_os_error());
+    }
+}
+
 /// A Tokio runtime with one worker thread: the actor's Zenoh session and the signal handlers need no
 /// more, and the CPU stays with libtorch.
 pub fn small_runtime() -> anyhow::Result<tokio::runtime::Runtime> {

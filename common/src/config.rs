@@ -66,6 +66,8 @@ pub struct Config {
     pub actor: ActorConfig,
     /// Zenoh sessions and wire limits.
     pub zenoh: ZenohConfig,
+    /// Evaluation during training on the val rooms (`[eval]`; off unless `every_frames` > 0).
+    pub eval: ValConfig,
 }
 
 impl Default for Config {
@@ -80,6 +82,7 @@ impl Default for Config {
             learner: LearnerConfig::default(),
             actor: ActorConfig::default(),
             zenoh: ZenohConfig::default(),
+            eval: ValConfig::default(),
         }
     }
 }
@@ -378,6 +381,100 @@ impl Default for ActorConfig {
             stats_interval_ms: 1000,
             nice: 19,
         }
+    }
+}
+
+/// Evaluation during training: every `every_frames` frames the run evaluates its current weights on
+/// the val rooms with the same seeded episodes each time, in a child `omt-learner eval` at low priority,
+/// and keeps the best of them as `best.safetensors` (`docs/evaluation.md`, "Evaluation during training").
+/// The paper selects nothing by validation; the val rooms (21 and 27-30 of each type) are the rooms
+/// outside both its training and its evaluation split, so choosing a checkpoint on them leaves the eval
+/// rooms unseen.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ValConfig {
+    /// Frames between two evaluations: one after the first update at or past each multiple of it. 0 =
+    /// off (the paper preset).
+    pub every_frames: u64,
+    /// Rooms to evaluate on, val rooms only (21 and 27-30 of each type); empty means all 20.
+    pub rooms: Vec<String>,
+    /// Episodes per (room, target) of each evaluation (the paper's final protocol: 250).
+    pub episodes: usize,
+    /// Seed of the evaluation's starts and action sampling: the same episodes at every evaluation.
+    pub seed: u64,
+    /// Environments per model call of the evaluating process (results do not depend on it).
+    pub envs: usize,
+    /// Niceness of the evaluating process (0 to 19): it yields the CPU to the learner and the actors.
+    pub nice: i32,
+}
+
+impl Default for ValConfig {
+    fn default() -> Self {
+        ValConfig { every_frames: 0, rooms: Vec::new(), episodes: 10, seed: 0, envs: 16, nice: 19 }
+    }
+}
+
+impl ValConfig {
+    /// The rooms an evaluation runs on: `rooms`, or all 20 val rooms when it is empty.
+    pub fn room_names(&self) -> Vec<String> {
+        if self.rooms.is_empty() {
+            return (1..=430)
+                .filter(|&n| split_of(n) == Some(Split::Val))
+                .map(|n| format!("FloorPlan{n}"))
+                .collect();
+        }
+        self.rooms.clone()
+    }
+
+    /// The rooms of [`ValConfig::room_names`], refusing any outside the val split: an eval room would
+    /// no longer be unseen at the final evaluation, a training room measures nothing held out. The
+    /// error names the room and the fix.
+    pub fn val_rooms(&self) -> Result<Vec<String>, String> {
+        let names = self.room_names();
+        match names.iter().find_map(|r| not_val(r).map(|fix| (r, fix))) {
+            Some((room, fix)) => Err(format!("eval.rooms: {room}: {fix}")),
+            None => Ok(names),
+        }
+    }
+
+    fn check(&self, frames_per_update: u64) -> Result<(), Invalid> {
+        if let Some((room, fix)) = self.rooms.iter().find_map(|r| not_val(r).map(|fix| (r, fix))) {
+            return invalid("eval.rooms", room.clone(), fix);
+        }
+        if self.every_frames > 0 && self.every_frames < frames_per_update {
+            return invalid(
+                "eval.every_frames",
+                self.every_frames.to_string(),
+                format!(
+                    "use 0 (off) or at least the frames of one update, learner.batch_max_rollouts x a3c.max_t = {frames_per_update}"
+                ),
+            );
+        }
+        if self.episodes == 0 || self.envs == 0 {
+            return invalid(
+                "eval.episodes",
+                self.episodes.to_string(),
+                "use at least 1 episode per (room, target) and eval.envs >= 1 (default: 10 and 16)",
+            );
+        }
+        check_nice("eval.nice", self.nice)
+    }
+}
+
+/// Why `room` may not be evaluated on during training (the fix), or `None` for a val room.
+fn not_val(room: &str) -> Option<String> {
+    match scene_number(room).map(split_of) {
+        Some(Some(Split::Val)) => None,
+        Some(Some(split)) => Some(format!(
+            "{room} is {}: evaluate during training on val rooms only (21 and 27-30 of each type, for \
+             example FloorPlan21 or FloorPlan427), or leave eval.rooms empty for all 20",
+            if split == Split::Eval {
+                "an evaluation room, which must stay unseen until the final evaluation"
+            } else {
+                "a training room"
+            }
+        )),
+        _ => Some(format!("{room:?} names no room: name val rooms as FloorPlan<N>, for example FloorPlan21")),
     }
 }
 
@@ -772,6 +869,8 @@ impl Config {
                 // learner and the actor each get a core of two (docs/training.md "The budget on this
                 // machine").
                 actor: ActorConfig { envs: 8, nice: 0, ..paper.actor },
+                // QUICK_EVAL_WHY
+                eval: ValConfig { every_frames: 110_000, episodes: 5, ..paper.eval },
                 ..paper
             },
             Preset::Medium => {
@@ -785,6 +884,8 @@ impl Config {
                     learner: LearnerConfig { checkpoint_every_updates: 1000, ..quick.learner },
                     // Two actors of 4 environments (`deploy/medium_table.sh`), as the medium Table I ran.
                     actor: ActorConfig { envs: 4, ..quick.actor },
+                    // MEDIUM_EVAL_WHY
+                    eval: ValConfig { every_frames: 250_000, episodes: 10, ..quick.eval },
                     ..quick
                 }
             }
@@ -856,6 +957,10 @@ impl Config {
             .and_then(|()| self.actor.check())
             .and_then(|()| self.zenoh.check())
             .and_then(|()| self.check_encodable())
+            .and_then(|()| {
+                let per_update = (self.learner.batch_max_rollouts * self.a3c.max_t) as u64;
+                self.eval.check(per_update)
+            })
             .map_err(|Invalid { field, value, fix }| ConfigError::Invalid {
                 path: path.to_owned(),
                 field,
@@ -1110,16 +1215,21 @@ impl LearnerConfig {
     }
 }
 
+/// A niceness `field` = `nice` the process can set itself: 0 to 19.
+fn check_nice(field: &'static str, nice: i32) -> Result<(), Invalid> {
+    if !(0..=19).contains(&nice) {
+        return invalid(
+            field,
+            nice.to_string(),
+            "use 0 (unchanged) to 19 (yield the most); a negative niceness would need root",
+        );
+    }
+    Ok(())
+}
+
 impl ActorConfig {
     fn check_nice(&self) -> Result<(), Invalid> {
-        if !(0..=19).contains(&self.nice) {
-            return invalid(
-                "actor.nice",
-                self.nice.to_string(),
-                "use 0 (unchanged) to 19 (yield the most); a negative niceness would need root",
-            );
-        }
-        Ok(())
+        check_nice("actor.nice", self.nice)
     }
 
     fn check(&self) -> Result<(), Invalid> {

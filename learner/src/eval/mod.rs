@@ -92,6 +92,10 @@ pub struct EvalArgs {
     /// Output folder (default: eval/ in the checkpoint's run folder, or <run.dir>/eval__<kind>__<seed>).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Niceness (0-19) this process and its workers take before evaluating, so that a training on the
+    /// same cores keeps its speed (evaluation during training uses eval.nice).
+    #[arg(long, default_value_t = 0)]
+    pub nice: i32,
     /// The executable that `--workers` starts (default: this one).
     #[arg(skip)]
     pub exe: Option<PathBuf>,
@@ -113,6 +117,7 @@ impl Default for EvalArgs {
             dropout: false,
             device: DeviceChoice::Cpu,
             out: None,
+            nice: 0,
             exe: None,
         }
     }
@@ -244,6 +249,12 @@ pub fn eval_task(config: &Config, dataset: &Dataset) -> Result<TaskConfig> {
 
 /// Opens `scenes` of `dir`, naming the build command that makes missing rooms.
 pub fn open_rooms(dir: &Path, scenes: &[String]) -> Result<Dataset> {
+    check_rooms_built(dir, scenes)?;
+    Dataset::open(dir, scenes, None).with_context(|| format!("opening the rooms in {}", dir.display()))
+}
+
+/// Fails when a room of `scenes` has no file in `dir`, naming the build command that makes it.
+pub fn check_rooms_built(dir: &Path, scenes: &[String]) -> Result<()> {
     let missing: Vec<&String> =
         scenes.iter().filter(|s| !omt_sim::dataset::room_path(dir, s).exists()).collect();
     if !missing.is_empty() {
@@ -262,7 +273,7 @@ pub fn open_rooms(dir: &Path, scenes: &[String]) -> Result<Dataset> {
             dir.display()
         );
     }
-    Dataset::open(dir, scenes, None).with_context(|| format!("opening the rooms in {}", dir.display()))
+    Ok(())
 }
 
 /// Loads the network of `source` for `dataset` under `config` (a checkpoint brings its own config,
@@ -314,6 +325,12 @@ pub fn prepare(args: &EvalArgs) -> Result<Prepared> {
     }
     if args.workers == 0 {
         bail!("--workers 0: use at least 1 process");
+    }
+    if !(0..=19).contains(&args.nice) {
+        bail!(
+            "--nice {}: use 0 (unchanged) to 19 (yield the most); a negative niceness would need root",
+            args.nice
+        );
     }
     let config = args
         .config
@@ -532,6 +549,8 @@ pub fn evaluate(args: &EvalArgs) -> Result<EvalSummary> {
     let started = Instant::now();
     tch::set_num_threads(1);
     let p = prepare(args)?;
+    // Before the workers start: they inherit it.
+    omt_common::cli::set_niceness(args.nice, "--nice");
     let specs = specs_of(&p, args)?;
     let out_dir = args.out.clone().unwrap_or_else(|| default_out(args, &p));
     std::fs::create_dir_all(&out_dir)

@@ -7,7 +7,8 @@
 //! more: action probabilities, policy and value health (entropy per step, explained variance, dead head
 //! units, advantage spread), gradient norms before and after clipping, and log10 of the update-to-weight
 //! ratio per parameter group; each a moving average over `HEALTH_WINDOW` updates. Inputs are the run's
-//! `episodes.jsonl` and `updates.jsonl` (docs/training.md).
+//! `episodes.jsonl` and `updates.jsonl` (docs/training.md), and `val.jsonl` when the run evaluates
+//! during training: its SR and SPL per evaluation join the first panel (docs/evaluation.md).
 
 use anyhow::{bail, Context, Result};
 use omt_sim::image::Image;
@@ -158,7 +159,20 @@ pub fn plot(run_dir: &Path, out: &Path, window: usize) -> Result<()> {
     let success =
         Series { name: "SUCCESS".into(), color: blue, points: moving_average(&episodes, "success", w) };
     let spl = Series { name: "SPL".into(), color: green, points: moving_average(&episodes, "spl", w) };
-    panel(&mut img, 0, top, &format!("TRAIN SR, SPL (LAST {w} EPISODES)"), &[success, spl], x_max, "FRAMES");
+    let mut rates = vec![success, spl];
+    // The evaluations during training (`val.jsonl`), in percent like the summaries: as fractions here.
+    let val_path = run_dir.join(crate::train::val::VAL_JSONL);
+    let val = if val_path.exists() { read_jsonl(&val_path)? } else { Vec::new() };
+    let val_points =
+        |key: &str| -> Vec<(f64, f64)> { raw(&val, key).into_iter().map(|(x, y)| (x, y / 100.0)).collect() };
+    let title = if val.is_empty() {
+        format!("TRAIN SR, SPL (LAST {w} EPISODES)")
+    } else {
+        rates.push(Series { name: "VAL SR".into(), color: red, points: val_points("sr") });
+        rates.push(Series { name: "VAL SPL".into(), color: grey, points: val_points("spl") });
+        format!("TRAIN SR, SPL (LAST {w} EPISODES); VAL")
+    };
+    panel(&mut img, 0, top, &title, &rates, x_max, "FRAMES");
     let ret = Series { name: "RETURN".into(), color: red, points: moving_average(&episodes, "return", w) };
     panel(&mut img, PANEL_W, top, "EPISODE RETURN", &[ret], x_max, "FRAMES");
     let losses = [

@@ -168,8 +168,14 @@ fn check_finite(path: &Path, name: &str, bytes: &[u8]) -> Result<(), CheckpointE
 /// Writes `ckpt` into folder `dir` (created if needed) as [`file_name`]`(meta.updates)`, atomically;
 /// returns the file's path.
 pub fn write(dir: &Path, ckpt: &Checkpoint) -> Result<PathBuf, CheckpointError> {
+    write_named(dir, &file_name(ckpt.meta.updates), ckpt)
+}
+
+/// [`write`] under file name `name` in `dir` (evaluation snapshots; [`list`] and [`prune`] see only
+/// [`file_name`]s).
+pub fn write_named(dir: &Path, name: &str, ckpt: &Checkpoint) -> Result<PathBuf, CheckpointError> {
     std::fs::create_dir_all(dir).map_err(io_err(dir))?;
-    let path = dir.join(file_name(ckpt.meta.updates));
+    let path = dir.join(name);
     let mut named: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
     for (prefix, list) in [(MODEL_PREFIX, &ckpt.model), (OPTIM_PREFIX, &ckpt.optimizer)] {
         for (name, t) in list {
@@ -196,7 +202,7 @@ pub fn write(dir: &Path, ckpt: &Checkpoint) -> Result<PathBuf, CheckpointError> 
     let metadata = Some(HashMap::from([(META_KEY.to_owned(), meta_json)]));
     let bytes = safetensors::tensor::serialize(views, &metadata).map_err(|e| corrupt(format!("{e:?}")))?;
 
-    let tmp = dir.join(format!(".{}.tmp", file_name(ckpt.meta.updates)));
+    let tmp = dir.join(format!(".{name}.tmp"));
     let written = (|| {
         let mut f = std::fs::File::create(&tmp).map_err(io_err(&tmp))?;
         f.write_all(&bytes).map_err(io_err(&tmp))?;

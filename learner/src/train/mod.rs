@@ -34,6 +34,7 @@ pub mod serial;
 mod supervisor;
 pub mod tb;
 pub mod update;
+pub mod val;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -160,6 +161,9 @@ pub struct Summary {
     pub checkpoint: Option<PathBuf>,
     /// The accounting counters of this invocation's inbox (plus the resumed run's).
     pub counters: Counters,
+    /// The evaluations during training (`eval.every_frames`), when on.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub val: Option<val::ValTotals>,
     /// Where the update loop's time went.
     #[serde(default)]
     pub loop_s: LoopTimes,
@@ -725,6 +729,8 @@ pub struct Learner {
     failure: Option<String>,
     /// The last checkpoint written.
     last_checkpoint: Option<PathBuf>,
+    /// Evaluation during training (`eval.every_frames` > 0).
+    val: Option<val::ValSchedule>,
     /// Sees every batch before its update (tests).
     #[cfg(test)]
     pub(crate) probe: Option<Probe>,
@@ -807,6 +813,14 @@ impl Learner {
         bar.set_position(at.frames);
         // The weight traffic budget: the size of one version.
         let weight_bytes = net.model.var_store().variables().values().map(|t| t.numel() * 4).sum();
+        // Weights that never change (--consume-only) are not worth evaluating.
+        let val = if run.args.consume_only {
+            None
+        } else {
+            let exe = std::env::current_exe()
+                .context("locating omt-learner for the evaluations during training")?;
+            val::ValSchedule::open(&run.dir, &run.config, run.args.resume, exe)?
+        };
         Ok(Learner {
             clocks: Clocks::new(&run.config),
             run,
@@ -827,6 +841,7 @@ impl Learner {
             stopped: None,
             failure: None,
             last_checkpoint: None,
+            val,
             #[cfg(test)]
             probe: None,
         })
@@ -922,6 +937,9 @@ impl Learner {
             }
             self.stopped = Some(why);
             return Ok(Step::Stopped(why));
+        }
+        if let Some(v) = &mut self.val {
+            v.poll(&mut self.tb);
         }
         self.link.supervise();
         if self.clocks.last_stats.elapsed() >= self.clocks.stats_every {
@@ -1034,6 +1052,13 @@ impl Learner {
         if self.at.updates % self.run.config.learner.checkpoint_every_updates == 0 {
             if let Ok(Some(path)) = self.checkpoint() {
                 tracing::debug!("checkpoint {}", path.display());
+            }
+            self.times.checkpoint += lap(&mut self.clocks.mark);
+        }
+        if let Some(k) = self.val.as_mut().and_then(|v| v.due(self.at.frames)) {
+            let state = self.state();
+            if let Some(v) = &mut self.val {
+                v.snapshot(k, &state);
             }
             self.times.checkpoint += lap(&mut self.clocks.mark);
         }
@@ -1190,22 +1215,7 @@ impl Learner {
     /// (a full disk) is counted as `checkpoints_failed` and returned; the write leaves no temporary
     /// file, the previous checkpoint stays the latest, and a periodic checkpoint's caller goes on.
     fn checkpoint(&mut self) -> Result<Option<PathBuf>> {
-        let meta = Meta {
-            format: checkpoint::FORMAT_VERSION,
-            frames: self.at.frames,
-            updates: self.at.updates,
-            weights_version: self.at.version,
-            epoch: self.run.epoch,
-            lr: self.at.lr,
-            counters: self.shared.snapshot(),
-            config_toml: self.run.resolved.clone(),
-            metrics: Some(checkpoint::MetricsAt {
-                updates_jsonl: self.update_lines.position(),
-                episodes_jsonl: self.episode_lines.position(),
-            }),
-            checksum: 0,
-        };
-        let ckpt = Checkpoint::capture(self.net.model.var_store(), &self.net.opt, meta);
+        let ckpt = self.state();
         match checkpoint::write(&self.run.dir, &ckpt) {
             Ok(path) => {
                 if let Err(e) = checkpoint::prune(&self.run.dir, self.run.config.learner.keep_checkpoints) {
@@ -1230,6 +1240,26 @@ impl Learner {
         }
     }
 
+    /// The learner's state now, as a checkpoint: the weights, the optimizer and where the run stands.
+    fn state(&self) -> Checkpoint {
+        let meta = Meta {
+            format: checkpoint::FORMAT_VERSION,
+            frames: self.at.frames,
+            updates: self.at.updates,
+            weights_version: self.at.version,
+            epoch: self.run.epoch,
+            lr: self.at.lr,
+            counters: self.shared.snapshot(),
+            config_toml: self.run.resolved.clone(),
+            metrics: Some(checkpoint::MetricsAt {
+                updates_jsonl: self.update_lines.position(),
+                episodes_jsonl: self.episode_lines.position(),
+            }),
+            checksum: 0,
+        };
+        Checkpoint::capture(self.net.model.var_store(), &self.net.opt, meta)
+    }
+
     /// Ends the run: a final checkpoint, the recording closed, the link closed (local actors killed, the
     /// last weights sent), `summary.json` written. When the final checkpoint could not be written (a
     /// full disk), the rest is done all the same and the error is returned last.
@@ -1245,10 +1275,17 @@ impl Learner {
             let path = self.run.args.record_rollouts.as_deref().unwrap_or(Path::new("?"));
             tracing::info!("recorded {batches} batches ({rollouts} rollouts) into {}", path.display());
         }
-        let Learner { run, at, link, shared, times, stopped, failure, .. } = self;
+        let Learner { run, at, link, shared, times, stopped, failure, val, mut tb, .. } = self;
         let (publisher, actor_restarts, actors) = link.close();
         // Nothing is admitted any more: what is still queued is never trained on.
         shared.abandon_queue();
+        // With the actors gone, the evaluations still to do at the end of the budget have the CPU; after
+        // any other stop they are left for the resume.
+        let complete = stopped == Some(StopReason::Frames) && at.frames >= run.config.a3c.total_frames;
+        let val = val.map(|v| v.finish(complete, &mut tb));
+        if let Err(e) = tb.flush() {
+            tracing::warn!("{e}");
+        }
         let counters = shared.snapshot();
         let accounting =
             Accounting { balanced: counters.balanced_end_to_end(), identity: counters.identity() };
@@ -1271,6 +1308,7 @@ impl Learner {
             actor_restarts,
             checkpoint: last_checkpoint,
             counters,
+            val,
             loop_s: times,
             publish_thread_s: publisher.busy.as_secs_f64(),
             weights_superseded: publisher.superseded,
