@@ -24,6 +24,8 @@ for b in omt-sim omt-learner omt-actor; do
 done
 "$bin/omt-sim" build --scenes train --out data/rooms
 "$bin/omt-sim" build --scenes eval --out data/rooms
+# The 20 val rooms of the medium preset's evaluations during training (docs/evaluation.md).
+"$bin/omt-sim" build --scenes val --out data/rooms
 "$bin/omt-learner" tables --config config/medium.toml --methods "$METHODS" --seeds "$SEEDS" \
   --episodes "$EPISODES" --local-actors 2 --eval-workers 2 --out "$OUT"
 mkdir -p docs/results/medium

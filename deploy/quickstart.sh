@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The README's main job on the built-in default: set up, build, build the `quick` preset's four rooms (one
-# per room type) and the unseen evaluation rooms (22-26 of each type) into data/rooms, train OMT on the four
+# per room type), the unseen evaluation rooms (22-26 of each type) and the preset's four val rooms into data/rooms, train OMT on the four
 # rooms with two local actors, then evaluate the result and Random on the training rooms and on the unseen
 # rooms and print SR and SPL side by side. Arguments go to `omt-learner train` (for example --resume or
 # --max-seconds 300).
@@ -15,6 +15,8 @@ quick_rooms=FloorPlan1,FloorPlan201,FloorPlan301,FloorPlan401
 # Incremental: rooms already built with the same settings are skipped.
 "$bin/omt-sim" build --scenes "$quick_rooms" --out data/rooms
 "$bin/omt-sim" build --scenes eval --out data/rooms
+# The quick preset's val rooms (21 of each type), for its evaluations during training (docs/evaluation.md).
+"$bin/omt-sim" build --scenes FloorPlan21,FloorPlan221,FloorPlan321,FloorPlan421 --out data/rooms
 # config/quick.toml: preset quick (OMT with memory 4, the four rooms above, S_bbox x5, progress reward 0.1, 550k frames) with one actor of 8 environments.
 summary=$("$bin/omt-learner" train --config config/quick.toml --local-actors 1 "$@")
 run_dir=$(printf '%s' "$summary" | .venv/bin/python -c 'import json, sys; print(json.load(sys.stdin)["run_dir"])')

@@ -295,10 +295,11 @@ fn learner_args(s: &Settings, config: &Path, endpoint: &str, resume: bool, remai
 
 fn write_config(s: &Settings) -> PathBuf {
     let config = s.out.join("config.toml");
-    // The quick preset (config/quick.toml) with a frame budget no hour reaches.
+    // The quick preset (config/quick.toml) with a frame budget no hour reaches, without its
+    // evaluations during training: the soak counts the learner's and the actors' processes and memory.
     let text = format!(
         "preset = \"quick\"\n[run]\nid = \"{RUN}\"\ndir = {:?}\n[env]\ndataset_dir = {:?}\n\
-         [a3c]\ntotal_frames = 1000000000000\n[zenoh]\nconnect_timeout_ms = 2000\n",
+         [a3c]\ntotal_frames = 1000000000000\n[eval]\nevery_frames = 0\n[zenoh]\nconnect_timeout_ms = 2000\n",
         s.out.join("runs").display().to_string(),
         s.rooms.display().to_string()
     );

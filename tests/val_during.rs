@@ -5,7 +5,7 @@
 //! Checked: which frame counts trigger an evaluation (one per multiple of `every_frames`, at the first
 //! update at or past it); that a stop leaves the evaluation it just triggered pending and the resumed
 //! run evaluates it on the stopped run's snapshot, none repeated and none lost; that `val.jsonl`,
-//! TensorBoard, `summary.json`, `curves.png` and `best.safetensors` (the line with the best SR) agree;
+//! TensorBoard (live and rebuilt), `summary.json`, `curves.png` and `best.safetensors` (the line with the best SR) agree;
 //! that an evaluation never reads an eval room (the dataset folder holds none, and a config naming one
 //! is refused with the room and the fix); and that failing evaluations are recorded and counted while
 //! the training finishes.
@@ -131,6 +131,12 @@ fn evaluations_follow_the_schedule_across_a_resume_and_failures_never_stop_train
     let out = output_within(&mut cmd, 60, "omt-learner plot");
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(std::fs::metadata(&png).unwrap().len() > 0);
+    // `omt-learner tensorboard` rebuilds the event file with every evaluation in it.
+    let mut cmd = Command::new(omt_tests::bin("omt-learner"));
+    cmd.arg("tensorboard").arg(&run_dir);
+    let out = output_within(&mut cmd, 60, "omt-learner tensorboard");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success() && stdout.contains(&format!(", {} evaluations,", val.len())), "{stdout}");
 
     // Evaluations on a val room that is not built fail (recorded, counted); the training finishes.
     let failing = tmp.path().join("failing");

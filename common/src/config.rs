@@ -869,8 +869,17 @@ impl Config {
                 // learner and the actor each get a core of two (docs/training.md "The budget on this
                 // machine").
                 actor: ActorConfig { envs: 8, nice: 0, ..paper.actor },
-                // QUICK_EVAL_WHY
-                eval: ValConfig { every_frames: 110_000, episodes: 5, ..paper.eval },
+                // Five evaluations during training on one val room per type (180 episodes each): with one
+                // running all the time training lost about 10 % of its frames/s, so at this rate, running a
+                // tenth to a quarter of the time, they should cost 1-2.5 % (an estimate, docs/evaluation.md "Evaluation during
+                // training").
+                eval: ValConfig {
+                    every_frames: 110_000,
+                    rooms: ["FloorPlan21", "FloorPlan221", "FloorPlan321", "FloorPlan421"]
+                        .map(String::from)
+                        .to_vec(),
+                    ..paper.eval
+                },
                 ..paper
             },
             Preset::Medium => {
@@ -884,8 +893,9 @@ impl Config {
                     learner: LearnerConfig { checkpoint_every_updates: 1000, ..quick.learner },
                     // Two actors of 4 environments (`deploy/medium_table.sh`), as the medium Table I ran.
                     actor: ActorConfig { envs: 4, ..quick.actor },
-                    // MEDIUM_EVAL_WHY
-                    eval: ValConfig { every_frames: 250_000, episodes: 10, ..quick.eval },
+                    // Twelve evaluations on all 20 val rooms, a curve and a best-by-val checkpoint for the
+                    // tables, at an estimated 0.5-5 % of the frames/s (docs/evaluation.md).
+                    eval: ValConfig { every_frames: 250_000, rooms: Vec::new(), ..quick.eval },
                     ..quick
                 }
             }

@@ -46,13 +46,13 @@ enum Cmd {
     Replay(ReplayCli),
     /// Export a checkpoint's network as a PyTorch state_dict in safetensors (for `omt_torch.load`).
     Export(ExportArgs),
-    /// Write a run folder's updates.jsonl and episodes.jsonl as TensorBoard event files (in <run>/tb/).
+    /// Write a run folder's updates.jsonl, episodes.jsonl and val.jsonl as TensorBoard event files (in <run>/tb/).
     Tensorboard(TensorboardCli),
 }
 
 #[derive(clap::Args, Debug)]
 struct TensorboardCli {
-    /// The run folder (holds updates.jsonl and episodes.jsonl).
+    /// The run folder (holds updates.jsonl, episodes.jsonl and, when it evaluates during training, val.jsonl).
     run_dir: PathBuf,
     /// Output folder (default: `<run_dir>/tb`); event files already there are replaced.
     #[arg(long)]
@@ -196,10 +196,11 @@ pub fn run() -> Result<()> {
         Cmd::Tensorboard(t) => {
             let r = crate::train::tb::convert_run(&t.run_dir, t.out.as_deref())?;
             out(format_args!(
-                "wrote {}: {} update and {} episode lines, {} scalars (replaced {} earlier event files); view with `tensorboard --logdir {}`\n",
+                "wrote {}: {} update and {} episode lines, {} evaluations, {} scalars (replaced {} earlier event files); view with `tensorboard --logdir {}`\n",
                 r.file.display(),
                 r.updates,
                 r.episodes,
+                r.val,
                 r.scalars,
                 r.replaced,
                 t.run_dir

@@ -1275,14 +1275,14 @@ impl Learner {
             let path = self.run.args.record_rollouts.as_deref().unwrap_or(Path::new("?"));
             tracing::info!("recorded {batches} batches ({rollouts} rollouts) into {}", path.display());
         }
-        let Learner { run, at, link, shared, times, stopped, failure, val, mut tb, .. } = self;
+        let Learner { run, at, link, shared, times, stopped, failure, val, mut tb, stop, .. } = self;
         let (publisher, actor_restarts, actors) = link.close();
         // Nothing is admitted any more: what is still queued is never trained on.
         shared.abandon_queue();
         // With the actors gone, the evaluations still to do at the end of the budget have the CPU; after
         // any other stop they are left for the resume.
         let complete = stopped == Some(StopReason::Frames) && at.frames >= run.config.a3c.total_frames;
-        let val = val.map(|v| v.finish(complete, &mut tb));
+        let val = val.map(|v| v.finish(complete, &mut tb, &stop));
         if let Err(e) = tb.flush() {
             tracing::warn!("{e}");
         }

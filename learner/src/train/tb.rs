@@ -217,6 +217,14 @@ impl TbWriter {
         }
     }
 
+    /// The scalars of one `val.jsonl` line ([`val_scalars`]); a failed evaluation's line is ignored.
+    pub fn val_line(&mut self, line: &Value) -> Result<(), TbError> {
+        match val_scalars(line) {
+            Some((step, wall, scalars)) => self.scalars_at(step, wall, &scalars),
+            None => Ok(()),
+        }
+    }
+
     /// The scalars of one `episodes.jsonl` line, stamped now. Lines without `frames` are ignored.
     pub fn episode_line(&mut self, line: &Value) -> Result<(), TbError> {
         match episode_scalars(line) {
@@ -304,6 +312,18 @@ pub fn episode_scalars(line: &Value) -> Option<(u64, Vec<(String, f64)>)> {
     Some((step, scalars))
 }
 
+/// Scalars at one step and wall time: `(step, seconds since 1970, (tag, value)s)`.
+pub type StampedScalars = (u64, f64, Vec<(String, f64)>);
+
+/// Step (the evaluated weights' frames), wall time (`time`) and `val/sr`, `val/spl` of one `val.jsonl`
+/// line (evaluation during training); `None` for a failed evaluation's line, which has no rates.
+pub fn val_scalars(line: &Value) -> Option<StampedScalars> {
+    let step = frames_of(line)?;
+    let (sr, spl) = (line.get("sr")?.as_f64()?, line.get("spl")?.as_f64()?);
+    let wall = line.get("time").and_then(Value::as_f64).unwrap_or_else(now_secs);
+    Some((step, wall, vec![("val/sr".to_owned(), sr), ("val/spl".to_owned(), spl)]))
+}
+
 // ---- a run folder's JSONL to an event file ------------------------------------------------------
 
 /// What [`convert_run`] wrote.
@@ -317,6 +337,8 @@ pub struct ConvertReport {
     pub updates: usize,
     /// `episodes.jsonl` lines converted.
     pub episodes: usize,
+    /// `val.jsonl` lines converted (evaluations during training with a result).
+    pub val: usize,
     /// Scalar values written.
     pub scalars: usize,
 }
@@ -366,7 +388,7 @@ fn update_wall_times(lines: &[Value], modified: f64) -> Vec<f64> {
     run.iter().map(|t| start + t).collect()
 }
 
-/// Converts `<run>/updates.jsonl` and `<run>/episodes.jsonl` into one event file in `out`
+/// Converts `<run>/updates.jsonl`, `<run>/episodes.jsonl` and `<run>/val.jsonl` into one event file in `out`
 /// (default `<run>/tb/`), replacing the event files already there: the JSONL is the whole history,
 /// so the result is the same however often it is run. Run it on a finished (or stopped) run.
 pub fn convert_run(run: &Path, out: Option<&Path>) -> Result<ConvertReport> {
@@ -406,7 +428,7 @@ pub fn convert_run(run: &Path, out: Option<&Path>) -> Result<ConvertReport> {
     };
     let mut w = TbWriter::create(&dir)?;
     let mut report =
-        ConvertReport { file: w.path().to_owned(), replaced, updates: 0, episodes: 0, scalars: 0 };
+        ConvertReport { file: w.path().to_owned(), replaced, updates: 0, episodes: 0, val: 0, scalars: 0 };
     for (line, &wall) in updates.iter().zip(&walls) {
         if let Some((step, scalars)) = update_scalars(line) {
             w.scalars_at(step, wall, &scalars)?;
@@ -418,6 +440,13 @@ pub fn convert_run(run: &Path, out: Option<&Path>) -> Result<ConvertReport> {
         if let Some((step, scalars)) = episode_scalars(line) {
             w.scalars_at(step, episode_wall(step), &scalars)?;
             report.episodes += 1;
+            report.scalars += scalars.len();
+        }
+    }
+    for line in &json_lines(&run.join(crate::train::val::VAL_JSONL))? {
+        if let Some((step, wall, scalars)) = val_scalars(line) {
+            w.scalars_at(step, wall, &scalars)?;
+            report.val += 1;
             report.scalars += scalars.len();
         }
     }

@@ -23,6 +23,7 @@ use std::collections::{BTreeSet, VecDeque};
 use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{bail, Context, Result};
@@ -271,7 +272,7 @@ impl ValSchedule {
                 Err(e) => {
                     let due = k * self.config.every_frames;
                     let p = Pending { k, snapshot: path, frames: due, updates: 0 };
-                    self.record_failure(&p, format!("the snapshot does not read back: {e}"), None);
+                    self.record_failure(&p, format!("the snapshot does not read back: {e}"));
                 }
             }
         }
@@ -308,7 +309,7 @@ impl ValSchedule {
             }
             Err(e) => {
                 let p = Pending { k, snapshot: dir.join(snapshot_name(k)), frames, updates };
-                self.record_failure(&p, format!("writing the snapshot: {e}"), None);
+                self.record_failure(&p, format!("writing the snapshot: {e}"));
             }
         }
     }
@@ -328,11 +329,7 @@ impl ValSchedule {
                     if let Some(mut r) = self.running.take() {
                         let _ = r.child.kill();
                         let _ = r.child.wait();
-                        self.record_failure(
-                            &r.pending,
-                            format!("waiting for the evaluating process: {e}"),
-                            Some(tb),
-                        );
+                        self.record_failure(&r.pending, format!("waiting for the evaluating process: {e}"));
                     }
                 }
             }
@@ -341,7 +338,7 @@ impl ValSchedule {
             let Some(p) = self.queue.pop_front() else { break };
             match self.start(&p) {
                 Ok(r) => self.running = Some(r),
-                Err(e) => self.record_failure(&p, format!("{e:#}"), Some(tb)),
+                Err(e) => self.record_failure(&p, format!("{e:#}")),
             }
         }
     }
@@ -397,7 +394,7 @@ impl ValSchedule {
         let result = self.result_of(&r, status);
         let summary = match result {
             Ok(s) => s,
-            Err(e) => return self.record_failure(&r.pending, format!("{e:#}"), Some(tb)),
+            Err(e) => return self.record_failure(&r.pending, format!("{e:#}")),
         };
         let (sr, spl) = (summary.all.overall.sr.unwrap_or(0.0), summary.all.overall.spl.unwrap_or(0.0));
         let p = &r.pending;
@@ -437,8 +434,10 @@ impl ValSchedule {
             if best { " (best so far: best.safetensors)" } else { "" }
         );
         self.write_line(&line);
-        let scalars = [("val/sr".to_owned(), sr), ("val/spl".to_owned(), spl)];
-        if let Err(e) = tb.scalars_at(p.frames, line.time as f64, &scalars) {
+        let written = serde_json::to_value(&line)
+            .map_err(|e| e.to_string())
+            .and_then(|v| tb.val_line(&v).map_err(|e| e.to_string()));
+        if let Err(e) = written {
             tracing::warn!("writing the evaluation's TensorBoard scalars: {e}");
         }
     }
@@ -482,7 +481,7 @@ impl ValSchedule {
         }
     }
 
-    fn record_failure(&mut self, p: &Pending, error: String, tb: Option<&mut TbWriter>) {
+    fn record_failure(&mut self, p: &Pending, error: String) {
         let _ = std::fs::remove_file(&p.snapshot);
         self.totals.failed += 1;
         tracing::error!(
@@ -509,11 +508,6 @@ impl ValSchedule {
             error: Some(error),
         };
         self.write_line(&line);
-        if let Some(tb) = tb {
-            if let Err(e) = tb.scalar("val/failed", p.frames, self.totals.failed as f64) {
-                tracing::warn!("writing the evaluation's TensorBoard scalar: {e}");
-            }
-        }
     }
 
     fn write_line(&mut self, line: &ValLine) {
@@ -528,17 +522,17 @@ impl ValSchedule {
     }
 
     /// Ends the schedule at the end of the run: with `complete` (the frame budget is reached) it waits
-    /// for every evaluation still to do; otherwise it kills the running one, whose snapshot stays for
-    /// the resume with the others pending. Returns the totals.
-    pub fn finish(mut self, complete: bool, tb: &mut TbWriter) -> ValTotals {
+    /// for every evaluation still to do, until `stop` (a signal) is set; otherwise, or then, it kills
+    /// the running one, whose snapshot stays for the resume with the others pending. Returns the totals.
+    pub fn finish(mut self, complete: bool, tb: &mut TbWriter, stop: &AtomicBool) -> ValTotals {
         if complete {
             let left = self.queue.len() + usize::from(self.running.is_some());
             if left > 0 {
-                tracing::info!("waiting for the last {left} evaluation(s) during training");
+                tracing::info!("waiting for the last {left} evaluation(s) during training (Ctrl-C leaves them for --resume)");
             }
             loop {
                 self.poll(tb);
-                if self.running.is_none() && self.queue.is_empty() {
+                if (self.running.is_none() && self.queue.is_empty()) || stop.load(Ordering::SeqCst) {
                     break;
                 }
                 std::thread::sleep(Duration::from_millis(200));
