@@ -1,6 +1,7 @@
 //! The studies of `config/ablations/` keep meaning what they meant when they ran: every arm, written by
 //! `deploy/ablate.py` itself from its study's frozen base overlay, resolves to the config recorded in
-//! `tests/fixtures/ablation_arms_resolved.json` (each arm's resolved `config.toml`, seed 0), and each
+//! `tests/fixtures/ablation_arms_resolved.json` (each arm's resolved `config.toml`, seed 0; the studies ran without evaluation during training, so
+//! each records `[eval]` off), and each
 //! base pins every value in which its preset differs from the paper, so no preset change can move an arm.
 
 // An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
