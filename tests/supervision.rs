@@ -5,8 +5,8 @@
 //! it used to run on for ever and meet a second copy of itself after `--resume`.
 
 use omt_tests::process::{
-    alive, children_named, free_port, lines, signal, spawn, summary, tiny_config, wait_exit, wait_until,
-    Children, Strays,
+    alive, children_named, cmdline, free_port, lines, signal, spawn, summary, tiny_config, wait_exit,
+    wait_until, Children, Strays,
 };
 
 const RUN: &str = "ci-supervision";
@@ -44,8 +44,12 @@ fn local_actors_are_restarted_and_die_with_their_learner() {
         children_named(learner, "omt-actor").into_iter().find(|&p| p != actor)
     });
     strays.0.push(restarted);
-    let cmdline = std::fs::read(format!("/proc/{restarted}/cmdline")).unwrap_or_default();
-    let cmdline = String::from_utf8_lossy(&cmdline).replace('\0', " ");
+    // The kernel names a new program (its comm, which children_named reads) before it lays out the
+    // program's arguments, so right after the exec the command line can still read empty.
+    let cmdline = wait_until(10, "the restarted actor's command line", || {
+        let args = cmdline(restarted);
+        (!args.is_empty()).then(|| args.join(" "))
+    });
     assert!(cmdline.contains("--incarnation 1"), "the restart is not a new incarnation: {cmdline}");
     let before = accepted(&updates);
     wait_until(60, "rollouts of the restarted actor trained on", || {
