@@ -95,6 +95,63 @@ pub struct BuildReport {
     pub skipped: Vec<String>,
     /// Rooms whose old file was stale, foreign or corrupt, with the reason.
     pub replaced: Vec<(String, String)>,
+    /// Where the time of the rooms built went.
+    pub stages: StageTimes,
+}
+
+/// Where a build's time goes, in seconds. The stages are CPU time of the thread that ran them
+/// ([`CpuClock`]), so they say what a stage costs even when other processes share the cores; the
+/// per-view stages run on the worker threads and are summed over them (with two busy workers they
+/// add up to about twice the wall time on an idle machine); goals and write run once per room
+/// between the rooms' parallel parts; setup and wall are wall time.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StageTimes {
+    /// Views rendered and encoded.
+    pub views: usize,
+    /// Loading the encoders, checking existing files and generating the rooms to build.
+    pub setup: f64,
+    /// Rasterising and shading the views.
+    pub render: f64,
+    /// Boxes from the instance masks (and copying the views when they are stored).
+    pub boxes: f64,
+    /// The encoder: stacking the views, resizing and the network's forward pass.
+    pub encode: f64,
+    /// Goal distances of the room's targets (breadth-first search).
+    pub goals: f64,
+    /// Converting and writing the room's file.
+    pub write: f64,
+    /// Wall time of the whole build.
+    pub wall: f64,
+}
+
+impl StageTimes {
+    /// Adds `other`'s times and views to these.
+    pub fn add(&mut self, other: &StageTimes) {
+        self.views += other.views;
+        self.setup += other.setup;
+        self.render += other.render;
+        self.boxes += other.boxes;
+        self.encode += other.encode;
+        self.goals += other.goals;
+        self.write += other.write;
+        self.wall += other.wall;
+    }
+
+    /// One line for users: milliseconds per view of each stage and of the wall time.
+    pub fn summary(&self) -> String {
+        let per = |s: f64| 1e3 * s / self.views.max(1) as f64;
+        format!(
+            "ms per view: render {:.2}, boxes {:.2}, encoder {:.2} (thread time, summed over workers); \
+             goals {:.2}, write {:.2}, setup {:.2}; wall {:.2}",
+            per(self.render),
+            per(self.boxes),
+            per(self.encode),
+            per(self.goals),
+            per(self.write),
+            per(self.setup),
+            per(self.wall)
+        )
+    }
 }
 
 /// The key every file of this build gets.
@@ -114,7 +171,9 @@ pub fn build_key(opts: &BuildOptions, encoder: &str, feature_dim: usize) -> Buil
 
 /// Builds the rooms `scenes` (iTHOR names) into `opts.out`.
 pub fn build(opts: &BuildOptions, scenes: &[String]) -> Result<BuildReport, BuildError> {
+    let t_build = Instant::now();
     opts.render.validate()?;
+    keep_freed_memory();
     let workers = opts.workers.clamp(1, 16);
     // One encoder per worker; the first also gives the key (encoder identity and feature size).
     let mut encoders = vec![Encoder::load(&opts.encoder)?];
@@ -157,11 +216,12 @@ pub fn build(opts: &BuildOptions, scenes: &[String]) -> Result<BuildReport, Buil
             .progress_chars("=> "),
     );
     let renderer = Renderer::new(RenderConfig { threads: 1, ..opts.render.clone() })?;
+    report.stages.setup = t_build.elapsed().as_secs_f64();
     for (scene, world) in &todo {
         bar.set_message(scene.name.clone());
         let t0 = Instant::now();
         let room = Room { opts, key: &key, scene, world, renderer: &renderer, bar: &bar };
-        build_room(&room, &mut encoders)?;
+        report.stages.add(&build_room(&room, &mut encoders)?);
         let secs = t0.elapsed().as_secs_f64();
         tracing::info!(
             "built {} ({} states, {:.1} s, {:.2} ms/view)",
@@ -173,6 +233,10 @@ pub fn build(opts: &BuildOptions, scenes: &[String]) -> Result<BuildReport, Buil
         report.built.push((scene.name.clone(), world.num_states(), secs));
     }
     bar.finish_and_clear();
+    report.stages.wall = t_build.elapsed().as_secs_f64();
+    if !report.built.is_empty() {
+        tracing::debug!("{}", report.stages.summary());
+    }
     Ok(report)
 }
 
@@ -186,12 +250,14 @@ struct Room<'a> {
     bar: &'a ProgressBar,
 }
 
-/// Renders, encodes and writes one room.
-fn build_room(room: &Room<'_>, encoders: &mut [Encoder]) -> Result<(), BuildError> {
+/// Renders, encodes and writes one room; returns where its time went.
+fn build_room(room: &Room<'_>, encoders: &mut [Encoder]) -> Result<StageTimes, BuildError> {
     let Room { opts, key, scene, world, .. } = *room;
     let n = world.num_states();
-    let Views { features, detections, rgb } = render_and_encode(room, encoders)?;
+    let Views { features, detections, rgb, mut times } = render_and_encode(room, encoders)?;
+    let mut clock = CpuClock::start();
     let (targets, goal_rows, absent) = goal_targets(scene, world, &detections, opts.visibility_distance);
+    times.goals = clock.lap();
     let meta = RoomMeta {
         key: key.clone(),
         scene: scene.name.clone(),
@@ -215,7 +281,8 @@ fn build_room(room: &Room<'_>, encoders: &mut [Encoder]) -> Result<(), BuildErro
             rgb: opts.rgb.then_some(&rgb[..]),
         },
     )?;
-    Ok(())
+    times.write = clock.lap();
+    Ok(times)
 }
 
 /// What the states of a room show: features `[N x F]`, boxes, and the RGB views when asked.
@@ -223,6 +290,8 @@ struct Views {
     features: Vec<f32>,
     detections: Vec<Vec<Detection>>,
     rgb: Vec<u8>,
+    /// The workers' render, boxes and encoder times, summed.
+    times: StageTimes,
 }
 
 /// Renders and encodes every state of `world`, the states split in one chunk per encoder, each
@@ -237,7 +306,7 @@ fn render_and_encode(room: &Room<'_>, encoders: &mut [Encoder]) -> Result<Views,
     let mut detections: Vec<Vec<Detection>> = vec![Vec::new(); n];
     let mut rgb = if opts.rgb { vec![0u8; n * w * h * 3] } else { Vec::new() };
     let chunk = n.div_ceil(encoders.len()).max(1);
-    let results: Vec<Result<(), BuildError>> = std::thread::scope(|sc| {
+    let results: Vec<Result<StageTimes, BuildError>> = std::thread::scope(|sc| {
         let mut handles = Vec::new();
         let rgb_chunks: Vec<Option<&mut [u8]>> = if opts.rgb {
             rgb.chunks_mut(chunk * w * h * 3).map(Some).collect()
@@ -255,8 +324,11 @@ fn render_and_encode(room: &Room<'_>, encoders: &mut [Encoder]) -> Result<Views,
             .map(|h| h.join().unwrap_or_else(|_| Err(BuildError::Worker(scene.name.clone()))))
             .collect()
     });
-    results.into_iter().collect::<Result<Vec<()>, _>>()?;
-    Ok(Views { features, detections, rgb })
+    let mut times = StageTimes::default();
+    for part in results {
+        times.add(&part?);
+    }
+    Ok(Views { features, detections, rgb, times })
 }
 
 /// One thread's share of a room's states, from state `first`, and where their outputs go.
@@ -267,7 +339,8 @@ struct Chunk<'a> {
     pixels: Option<&'a mut [u8]>,
 }
 
-/// Renders and encodes the states of `part` in batches of `opts.batch`, with `f`-d features.
+/// Renders and encodes the states of `part` in batches of `opts.batch`, with `f`-d features;
+/// returns this thread's render, boxes and encoder times.
 #[allow(clippy::too_many_arguments)]
 fn encode_chunk(
     opts: &BuildOptions,
@@ -278,32 +351,37 @@ fn encode_chunk(
     encoder: &mut Encoder,
     mut part: Chunk<'_>,
     bar: &ProgressBar,
-) -> Result<(), BuildError> {
+) -> Result<StageTimes, BuildError> {
     // OpenMP keeps the thread count per thread: one intra-op thread per worker.
     tch::set_num_threads(1);
     let (w, h) = (opts.render.width, opts.render.height);
     let batch = opts.batch.max(1);
     let count = part.dets.len();
+    let mut times = StageTimes { views: count, ..StageTimes::default() };
+    let mut clock = CpuClock::start();
     let mut start = 0;
     while start < count {
         let end = (start + batch).min(count);
         let views: Vec<_> =
             (start..end).map(|j| renderer.render_state(geom, &world.state(part.first + j), true)).collect();
+        times.render += clock.lap();
         for (j, view) in views.iter().enumerate() {
             part.dets[start + j] = renderer.detections(geom, view);
             if let Some(px) = part.pixels.as_deref_mut() {
                 px[(start + j) * w * h * 3..(start + j + 1) * w * h * 3].copy_from_slice(&view.rgb);
             }
         }
+        times.boxes += clock.lap();
         let images =
             views.iter().map(|v| RgbImage::new(v.width, v.height, &v.rgb)).collect::<Result<Vec<_>, _>>()?;
         let out = encoder.encode_batch(&images)?;
         let values = Vec::<f32>::try_from(out.flatten(0, -1)).map_err(EncoderError::from)?;
         part.feat[start * f..end * f].copy_from_slice(&values);
+        times.encode += clock.lap();
         bar.inc((end - start) as u64);
         start = end;
     }
-    Ok(())
+    Ok(times)
 }
 
 /// The room type's targets visible from some state within `visibility_distance` with their goal
@@ -328,4 +406,57 @@ fn goal_targets(
         }
     }
     (targets, goal_rows, absent)
+}
+
+/// Lets malloc keep the memory the encoder frees for its next batch. A forward pass allocates
+/// activations of up to 22 MB per layer at batch 8 (96 channels at 96x72); under glibc's defaults
+/// blocks that large come from fresh mmaps and the heap's free top goes back to the system at once,
+/// so every batch faulted in and zeroed its activations again: a fifth of a build's CPU time was
+/// the kernel's page faults (`perf`, docs/experiments/room-build.md). 32 MiB is glibc's largest
+/// mmap threshold. The binaries' periodic `malloc_trim` (omt_common::cli) still returns idle memory.
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets malloc parameters; glibc serialises it with allocation.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+    }
+}
+
+/// The CPU time of the calling thread (user and system), lap by lap.
+struct CpuClock {
+    last: f64,
+}
+
+impl CpuClock {
+    fn start() -> CpuClock {
+        CpuClock { last: thread_cpu_seconds() }
+    }
+
+    /// CPU seconds since the last lap (or the start).
+    fn lap(&mut self) -> f64 {
+        let now = thread_cpu_seconds();
+        let secs = now - self.last;
+        self.last = now;
+        secs
+    }
+}
+
+/// This thread's CPU time in seconds; libtorch on one intra-op thread computes on the calling
+/// thread, so the encoder's time is in it too.
+#[cfg(target_os = "linux")]
+fn thread_cpu_seconds() -> f64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes one timespec into memory this function owns.
+    if unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) } != 0 {
+        return 0.0;
+    }
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
+
+/// Elsewhere the wall clock stands in (the same under no other load).
+#[cfg(not(target_os = "linux"))]
+fn thread_cpu_seconds() -> f64 {
+    static ORIGIN: std::sync::OnceLock<Instant> = std::sync::OnceLock::new();
+    ORIGIN.get_or_init(Instant::now).elapsed().as_secs_f64()
 }

@@ -1,6 +1,7 @@
 //! The `omt-sim` command line: objects, render, map and stats (the dataset build lives in its own
 //! subcommands, added by the dataset code).
 
+use crate::builder::BuildOptions;
 use crate::image::Image;
 use crate::map::{draw_map, path_to_goal};
 use crate::render::{Geometry, RenderConfig, Renderer};
@@ -81,6 +82,9 @@ struct BuildArgs {
     /// Worker threads (each with its own encoder on one libtorch thread).
     #[arg(long, default_value_t = 2)]
     workers: usize,
+    /// Views per encoder batch, 1..=64 (features differ across batch sizes in rounding only).
+    #[arg(long, default_value_t = BuildOptions::default().batch)]
+    batch: usize,
     /// Where the encoder runs: cpu (default), cuda (an error if libtorch sees no CUDA device) or auto.
     #[arg(long, default_value = "cpu")]
     device: DeviceChoice,
@@ -352,7 +356,7 @@ fn stats(a: StatsArgs) -> Result<()> {
 }
 
 fn build(a: BuildArgs) -> Result<()> {
-    use crate::builder::{build, BuildOptions};
+    use crate::builder::build;
     use crate::encoder::{EncoderConfig, EncoderKind};
     use omt_common::wire::StoredPrecision;
     let scenes = select_scenes(&a.scenes)?;
@@ -360,6 +364,13 @@ fn build(a: BuildArgs) -> Result<()> {
         bail!(
             "--visibility-distance {}: use metres in (0, 100] (paper and AI2-THOR: 1.5)",
             a.visibility_distance
+        );
+    }
+    if !(1..=64).contains(&a.batch) {
+        bail!(
+            "--batch {}: use 1 to 64 views per encoder batch (default {})",
+            a.batch,
+            BuildOptions::default().batch
         );
     }
     let kind = EncoderKind::from_name(&a.encoder)
@@ -391,6 +402,7 @@ fn build(a: BuildArgs) -> Result<()> {
         rgb: a.rgb,
         visibility_distance: a.visibility_distance,
         workers: a.workers,
+        batch: a.batch,
         force: a.force,
         progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
         ..BuildOptions::default()
@@ -407,6 +419,9 @@ fn build(a: BuildArgs) -> Result<()> {
         report.replaced.len(),
         a.out.display()
     ))?;
+    if !report.built.is_empty() {
+        out(format_args!("{}\n", report.stages.summary()))?;
+    }
     Ok(())
 }
 

@@ -11,6 +11,7 @@
 //! encoder is recognised as foreign.
 
 mod efficientnet;
+mod preprocess;
 mod resnet;
 
 use std::collections::HashMap;
@@ -372,53 +373,19 @@ impl Encoder {
 
     /// Encodes a batch of same-sized images into a `[B, feature_dim]` f32 tensor on the CPU.
     pub fn encode_batch(&self, images: &[RgbImage<'_>]) -> Result<Tensor, EncoderError> {
-        let Some(pixels) = stack_images(images, self.device())? else {
+        let (size, norm) = match self {
+            Encoder::EfficientNetLite0(m) => (m.input_size(), efficientnet::NORMALISE),
+            Encoder::ResNet50(m) => (m.input_size(), resnet::NORMALISE),
+        };
+        let Some(input) = preprocess::preprocess(images, size, &norm)? else {
             return Ok(Tensor::zeros([0, self.feature_dim() as i64], (Kind::Float, Device::Cpu)));
         };
+        let input = input.f_to_device(self.device())?;
         let features = tch::no_grad(|| match self {
-            Encoder::EfficientNetLite0(m) => m.forward_pixels(&pixels),
-            Encoder::ResNet50(m) => m.forward_pixels(&pixels),
+            Encoder::EfficientNetLite0(m) => m.forward_input(&input),
+            Encoder::ResNet50(m) => m.forward_input(&input),
         })?;
         Ok(features.to_device(Device::Cpu))
-    }
-}
-
-/// Copies the images into one `[B, 3, H, W]` f32 tensor (values 0..255) on `device`; `None` for an
-/// empty batch.
-fn stack_images(images: &[RgbImage<'_>], device: Device) -> Result<Option<Tensor>, EncoderError> {
-    let Some(first) = images.first() else { return Ok(None) };
-    let mut bytes = Vec::with_capacity(first.data.len() * images.len());
-    for (index, im) in images.iter().enumerate() {
-        if im.width != first.width || im.height != first.height {
-            return Err(EncoderError::MixedSizes {
-                index,
-                width: im.width,
-                height: im.height,
-                width0: first.width,
-                height0: first.height,
-            });
-        }
-        bytes.extend_from_slice(im.data);
-    }
-    let shape = [images.len() as i64, first.height as i64, first.width as i64, 3];
-    let pixels = Tensor::f_from_slice(&bytes)?
-        .f_view(shape)?
-        .f_to_device(device)?
-        .f_permute([0, 3, 1, 2])?
-        .f_to_kind(Kind::Float)?;
-    Ok(Some(pixels))
-}
-
-/// Resizes `[B, 3, H, W]` pixels to `size` = `[width, height]` with antialiased bilinear
-/// interpolation (PyTorch's `interpolate(..., antialias=True)`, close to PIL's resize), or returns
-/// them unchanged when they already have that size or no size is asked for.
-fn resize(pixels: &Tensor, size: Option<[usize; 2]>) -> Result<Tensor, EncoderError> {
-    let (_, _, h, w) = pixels.size4()?;
-    match size {
-        Some([tw, th]) if (tw as i64, th as i64) != (w, h) => {
-            Ok(pixels.f_internal_upsample_bilinear2d_aa([th as i64, tw as i64], false, None, None)?)
-        }
-        _ => Ok(pixels.shallow_clone()),
     }
 }
 
@@ -547,32 +514,6 @@ mod tests {
         let err = RgbImage::new(4, 4, &data).unwrap_err().to_string();
         assert!(err.contains("4x4") && err.contains("36 bytes") && err.contains("expected 48"), "{err}");
         assert!(RgbImage::new(0, 0, &[]).is_err());
-    }
-
-    #[test]
-    fn stack_images_rejects_mixed_sizes_and_keeps_pixel_order() {
-        let a: Vec<u8> = (0..2 * 2 * 3).map(|v| v as u8).collect();
-        let b = vec![0u8; 3 * 2 * 3];
-        let ia = RgbImage::new(2, 2, &a).unwrap();
-        let ib = RgbImage::new(3, 2, &b).unwrap();
-        let err = stack_images(&[ia, ib], Device::Cpu).unwrap_err().to_string();
-        assert!(err.contains("image 1") && err.contains("3x2") && err.contains("2x2"), "{err}");
-        let t = stack_images(&[ia], Device::Cpu).unwrap().unwrap();
-        assert_eq!(t.size(), [1, 3, 2, 2]);
-        // pixel (row 1, col 0) is bytes 6..9: R = 6, G = 7, B = 8.
-        assert_eq!(t.double_value(&[0, 0, 1, 0]), 6.0);
-        assert_eq!(t.double_value(&[0, 2, 1, 0]), 8.0);
-        assert!(stack_images(&[], Device::Cpu).unwrap().is_none());
-    }
-
-    #[test]
-    fn resize_keeps_a_constant_image_constant_and_skips_same_size() {
-        let px = Tensor::full([1, 3, 30, 40], 100.0, (Kind::Float, Device::Cpu));
-        let small = resize(&px, Some([20, 15])).unwrap();
-        assert_eq!(small.size(), [1, 3, 15, 20]);
-        assert!((small - 100.0).abs().max().double_value(&[]) < 1e-4);
-        assert_eq!(resize(&px, Some([40, 30])).unwrap().size(), [1, 3, 30, 40]);
-        assert_eq!(resize(&px, None).unwrap().size(), [1, 3, 30, 40]);
     }
 
     #[test]

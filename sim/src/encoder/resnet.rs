@@ -10,22 +10,22 @@
 use tch::nn::{self, ModuleT};
 use tch::{Device, Kind, Tensor};
 
-use super::{resize, EncoderConfig, EncoderError, EncoderInfo, Precision, WeightsFile};
+use super::preprocess::Normalise;
+use super::{EncoderConfig, EncoderError, EncoderInfo, Precision, WeightsFile};
 
 pub(super) const FIX: &str =
     "export torchvision's ResNet-50 state dict with safetensors as docs/encoder.md describes";
 
 const MODEL: &str = "ResNet-50";
-const MEAN: [f64; 3] = [0.485, 0.456, 0.406];
-const STD: [f64; 3] = [0.229, 0.224, 0.225];
+/// torchvision's ImageNet normalisation, `(x / 255 - mean) / std` per channel.
+pub(super) const NORMALISE: Normalise =
+    Normalise { divisor: 255.0, mean: [0.485, 0.456, 0.406], std: [0.229, 0.224, 0.225] };
 
 /// ResNet-50 up to the global average pool; 2048-d features.
 pub struct ResNet50 {
     // The network's closures hold shallow copies of these variables; the store keeps their names.
     _vs: nn::VarStore,
     net: Box<dyn ModuleT>,
-    mean: Tensor,
-    std: Tensor,
     input_size: Option<[usize; 2]>,
     kind: Kind,
     device: Device,
@@ -68,11 +68,7 @@ impl ResNet50 {
         }
         let kind = config.precision.kind();
         let info = weights.info(config);
-        let channel = |v: &[f64; 3]| -> Result<Tensor, EncoderError> {
-            Ok(Tensor::f_from_slice(v)?.f_to_kind(Kind::Float)?.f_to_device(device)?.f_view([1, 3, 1, 1])?)
-        };
-        let input_size = config.input_size;
-        Ok(Self { _vs: vs, net, mean: channel(&MEAN)?, std: channel(&STD)?, input_size, kind, device, info })
+        Ok(Self { _vs: vs, net, input_size: config.input_size, kind, device, info })
     }
 
     /// See [`super::Encoder::info`].
@@ -85,10 +81,15 @@ impl ResNet50 {
         self.device
     }
 
-    /// `[B, 3, H, W]` RGB values in 0..255 (f32, on this network's device) -> `[B, 2048]`.
-    pub(super) fn forward_pixels(&self, pixels: &Tensor) -> Result<Tensor, EncoderError> {
-        let xs =
-            ((resize(pixels, self.input_size)? / 255.0 - &self.mean) / &self.std).f_to_kind(self.kind)?;
+    /// The size images are resized to (`None`: their own).
+    pub(super) fn input_size(&self) -> Option<[usize; 2]> {
+        self.input_size
+    }
+
+    /// `[B, 3, H, W]` input resized and normalised ([`NORMALISE`], f32, on this network's device)
+    /// -> `[B, 2048]`.
+    pub(super) fn forward_input(&self, input: &Tensor) -> Result<Tensor, EncoderError> {
+        let xs = input.f_to_kind(self.kind)?.f_contiguous()?;
         Ok(self.net.forward_t(&xs, false).f_to_kind(Kind::Float)?)
     }
 }
