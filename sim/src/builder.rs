@@ -19,6 +19,8 @@ use omt_common::objects::{object_id, OBJECT_NAMES};
 use omt_common::wire::StoredPrecision;
 use omt_common::wordvec::WordVectors;
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
 use std::time::Instant;
 
 /// What to build and how.
@@ -141,7 +143,7 @@ impl StageTimes {
     pub fn summary(&self) -> String {
         let per = |s: f64| 1e3 * s / self.views.max(1) as f64;
         format!(
-            "ms per view: render {:.2}, boxes {:.2}, encoder {:.2} (thread time, summed over workers); \
+            "ms per view: render {:.2}, boxes {:.2}, encoder {:.2} (CPU, summed over workers); \
              goals {:.2}, write {:.2}, setup {:.2}; wall {:.2}",
             per(self.render),
             per(self.boxes),
@@ -294,31 +296,30 @@ struct Views {
     times: StageTimes,
 }
 
-/// Renders and encodes every state of `world`, the states split in one chunk per encoder, each
-/// chunk on its own thread.
+/// Renders and encodes every state of `world` on one thread per encoder. The threads take batches
+/// of states in turn from a shared counter until none are left, so a thread whose views happen to
+/// be cheaper does not wait idle for the other at the end of each room.
 fn render_and_encode(room: &Room<'_>, encoders: &mut [Encoder]) -> Result<Views, BuildError> {
-    let Room { opts, key, scene, world, renderer, bar } = *room;
+    let Room { opts, scene, world, .. } = *room;
     let n = world.num_states();
-    let f = key.feature_dim;
     let (w, h) = (opts.render.width, opts.render.height);
     let geom = Geometry::new(scene);
-    let mut features = vec![0f32; n * f];
-    let mut detections: Vec<Vec<Detection>> = vec![Vec::new(); n];
-    let mut rgb = if opts.rgb { vec![0u8; n * w * h * 3] } else { Vec::new() };
-    let chunk = n.div_ceil(encoders.len()).max(1);
+    let mut views = Views {
+        features: vec![0f32; n * room.key.feature_dim],
+        detections: vec![Vec::new(); n],
+        rgb: if opts.rgb { vec![0u8; n * w * h * 3] } else { Vec::new() },
+        times: StageTimes::default(),
+    };
+    let next = AtomicUsize::new(0);
+    let out = Mutex::new(&mut views);
     let results: Vec<Result<StageTimes, BuildError>> = std::thread::scope(|sc| {
-        let mut handles = Vec::new();
-        let rgb_chunks: Vec<Option<&mut [u8]>> = if opts.rgb {
-            rgb.chunks_mut(chunk * w * h * 3).map(Some).collect()
-        } else {
-            (0..n.div_ceil(chunk)).map(|_| None).collect()
-        };
-        let parts = features.chunks_mut(chunk * f).zip(detections.chunks_mut(chunk)).zip(rgb_chunks);
-        for (k, (((feat, dets), pixels), encoder)) in parts.zip(encoders.iter_mut()).enumerate() {
-            let part = Chunk { first: k * chunk, feat, dets, pixels };
-            let geom = &geom;
-            handles.push(sc.spawn(move || encode_chunk(opts, f, world, renderer, geom, encoder, part, bar)));
-        }
+        let handles: Vec<_> = encoders
+            .iter_mut()
+            .map(|encoder| {
+                let (geom, next, out) = (&geom, &next, &out);
+                sc.spawn(move || encode_batches(room, geom, encoder, next, out))
+            })
+            .collect();
         handles
             .into_iter()
             .map(|h| h.join().unwrap_or_else(|_| Err(BuildError::Worker(scene.name.clone()))))
@@ -328,60 +329,59 @@ fn render_and_encode(room: &Room<'_>, encoders: &mut [Encoder]) -> Result<Views,
     for part in results {
         times.add(&part?);
     }
-    Ok(Views { features, detections, rgb, times })
+    views.times = times;
+    Ok(views)
 }
 
-/// One thread's share of a room's states, from state `first`, and where their outputs go.
-struct Chunk<'a> {
-    first: usize,
-    feat: &'a mut [f32],
-    dets: &'a mut [Vec<Detection>],
-    pixels: Option<&'a mut [u8]>,
-}
-
-/// Renders and encodes the states of `part` in batches of `opts.batch`, with `f`-d features;
-/// returns this thread's render, boxes and encoder times.
-#[allow(clippy::too_many_arguments)]
-fn encode_chunk(
-    opts: &BuildOptions,
-    f: usize,
-    world: &World,
-    renderer: &Renderer,
+/// One worker: takes batches of `opts.batch` states from `next`, renders, boxes and encodes them,
+/// and stores the results in `out`; returns this thread's render, boxes and encoder times.
+fn encode_batches(
+    room: &Room<'_>,
     geom: &Geometry,
     encoder: &mut Encoder,
-    mut part: Chunk<'_>,
-    bar: &ProgressBar,
+    next: &AtomicUsize,
+    out: &Mutex<&mut Views>,
 ) -> Result<StageTimes, BuildError> {
+    let Room { opts, key, world, renderer, bar, .. } = *room;
     // OpenMP keeps the thread count per thread: one intra-op thread per worker.
     tch::set_num_threads(1);
-    let (w, h) = (opts.render.width, opts.render.height);
-    let batch = opts.batch.max(1);
-    let count = part.dets.len();
-    let mut times = StageTimes { views: count, ..StageTimes::default() };
+    let (f, px) = (key.feature_dim, opts.render.width * opts.render.height * 3);
+    let (batch, n) = (opts.batch.max(1), world.num_states());
+    let mut times = StageTimes::default();
     let mut clock = CpuClock::start();
-    let mut start = 0;
-    while start < count {
-        let end = (start + batch).min(count);
-        let views: Vec<_> =
-            (start..end).map(|j| renderer.render_state(geom, &world.state(part.first + j), true)).collect();
-        times.render += clock.lap();
-        for (j, view) in views.iter().enumerate() {
-            part.dets[start + j] = renderer.detections(geom, view);
-            if let Some(px) = part.pixels.as_deref_mut() {
-                px[(start + j) * w * h * 3..(start + j + 1) * w * h * 3].copy_from_slice(&view.rgb);
-            }
+    loop {
+        let start = next.fetch_add(batch, Ordering::Relaxed);
+        if start >= n {
+            return Ok(times);
         }
+        let end = (start + batch).min(n);
+        let views: Vec<_> =
+            (start..end).map(|i| renderer.render_state(geom, &world.state(i), true)).collect();
+        times.render += clock.lap();
+        let dets: Vec<_> = views.iter().map(|v| renderer.detections(geom, v)).collect();
         times.boxes += clock.lap();
         let images =
             views.iter().map(|v| RgbImage::new(v.width, v.height, &v.rgb)).collect::<Result<Vec<_>, _>>()?;
-        let out = encoder.encode_batch(&images)?;
-        let values = Vec::<f32>::try_from(out.flatten(0, -1)).map_err(EncoderError::from)?;
-        part.feat[start * f..end * f].copy_from_slice(&values);
+        let features = encoder.encode_batch(&images)?;
+        let features = Vec::<f32>::try_from(features.flatten(0, -1)).map_err(EncoderError::from)?;
         times.encode += clock.lap();
+        {
+            // A poisoned lock means the other worker panicked; its join reports that.
+            let mut out = out.lock().map_err(|_| BuildError::Worker(room.scene.name.clone()))?;
+            out.features[start * f..end * f].copy_from_slice(&features);
+            for (slot, d) in out.detections[start..end].iter_mut().zip(dets) {
+                *slot = d;
+            }
+            if opts.rgb {
+                for (k, v) in views.iter().enumerate() {
+                    out.rgb[(start + k) * px..(start + k + 1) * px].copy_from_slice(&v.rgb);
+                }
+            }
+        }
+        times.boxes += clock.lap();
+        times.views += end - start;
         bar.inc((end - start) as u64);
-        start = end;
     }
-    Ok(times)
 }
 
 /// The room type's targets visible from some state within `visibility_distance` with their goal

@@ -267,17 +267,19 @@ impl Renderer {
         let mut out = if rgb { vec![0u8; w * h * 3] } else { Vec::new() };
         let threads = self.cfg.threads.min(h).max(1);
         let band = h.div_ceil(threads);
-        let cam = Cam { eye: pose.eye, f, r, u, focal: self.focal, w, h };
+        let mut cam = Cam { eye: pose.eye, f, r, u, focal: self.focal, w, h, cols: Vec::new() };
+        cam.cols = (0..w).map(|x| cam.ab(x, 0).0).collect();
         let work = |y0: usize, y1: usize, d: &mut [f32], p: &mut [u16], fc: &mut [u8], o: &mut [u8]| {
             raster(geom, &cam, y0, y1, d, p, fc);
             if rgb {
+                // Shading needs the distance in metres too, and leaves it in `d`.
                 shade(geom, &cam, y0, d, p, fc, o);
+                return;
             }
             // The raster's depth is the parameter along the unnormalised ray; make it metres.
             for (row, line) in d.chunks_mut(w).enumerate() {
                 let (_, b) = cam.ab(0, y0 + row);
-                for (x, t) in line.iter_mut().enumerate() {
-                    let (a, _) = cam.ab(x, 0);
+                for (t, &a) in line.iter_mut().zip(&cam.cols) {
                     *t *= (1.0 + a * a + b * b).sqrt();
                 }
             }
@@ -360,6 +362,8 @@ struct Cam {
     focal: f32,
     w: usize,
     h: usize,
+    /// `ab(x, 0).0` of every column, computed once per view.
+    cols: Vec<f32>,
 }
 
 impl Cam {
@@ -533,25 +537,28 @@ fn project(c: &[[f32; 3]; 4], cam: &Cam) -> Option<ScreenPoly> {
 /// Light by face direction: code = axis * 2 + (0 for the face at min, i.e. normal -axis; 1 for +axis).
 const LIGHT: [f32; 6] = [0.72, 0.84, 0.62, 1.0, 0.66, 0.9];
 
-/// Shades rows starting at `y0` (the slices hold those rows).
+/// Shades rows starting at `y0` (the slices hold those rows) and turns their depth into metres.
 #[allow(clippy::too_many_arguments)]
-fn shade(geom: &Geometry, cam: &Cam, y0: usize, depth: &[f32], pid: &[u16], face: &[u8], out: &mut [u8]) {
+fn shade(geom: &Geometry, cam: &Cam, y0: usize, depth: &mut [f32], pid: &[u16], face: &[u8], out: &mut [u8]) {
     let w = cam.w;
     for (row, ((pl, dl), (fl, ol))) in
-        pid.chunks(w).zip(depth.chunks(w)).zip(face.chunks(w).zip(out.chunks_mut(w * 3))).enumerate()
+        pid.chunks(w).zip(depth.chunks_mut(w)).zip(face.chunks(w).zip(out.chunks_mut(w * 3))).enumerate()
     {
         let (_, bb) = cam.ab(0, y0 + row);
         let base = [cam.f[0] - bb * cam.u[0], cam.f[1] - bb * cam.u[1], cam.f[2] - bb * cam.u[2]];
-        for (x, ((&p, &t), (&code, o))) in pl.iter().zip(dl).zip(fl.iter().zip(ol.chunks_mut(3))).enumerate()
+        for (((&p, depth), (&code, o)), &a) in
+            pl.iter().zip(dl).zip(fl.iter().zip(ol.chunks_mut(3))).zip(&cam.cols)
         {
             if p == u16::MAX {
+                // Nothing was hit: the depth stays infinite.
                 o.copy_from_slice(&[0, 0, 0]);
                 continue;
             }
             let part = &geom.parts[p as usize];
-            let (a, _) = cam.ab(x, 0);
+            let t = *depth;
             let d = [base[0] + a * cam.r[0], base[1] + a * cam.r[1], base[2] + a * cam.r[2]];
             let dist = t * (1.0 + a * a + bb * bb).sqrt();
+            *depth = dist;
             let hit = [cam.eye[0] + t * d[0], cam.eye[1] + t * d[1], cam.eye[2] + t * d[2]];
             let axis = (code / 2) as usize;
             // The ceiling is lit from the room, not dark like the underside of furniture.
@@ -562,7 +569,8 @@ fn shade(geom: &Geometry, cam: &Cam, y0: usize, depth: &[f32], pid: &[u16], face
                 s *= 0.55;
             }
             for (o, c) in o.iter_mut().zip(part.color) {
-                *o = (c * s * 255.0).clamp(0.0, 255.0) as u8;
+                // Through i32: the same bytes as a direct `as u8` once clamped, in fewer instructions.
+                *o = (c * s * 255.0).clamp(0.0, 255.0) as i32 as u8;
             }
         }
     }
@@ -581,27 +589,26 @@ fn texture(m: Material, p: [f32; 3], axis: usize, salt: u16) -> f32 {
         Material::Paint => 0.97 + 0.04 * lattice((u * 40.0) as i32, (v * 40.0) as i32, salt),
         Material::Wood => {
             // Planks 0.15 m wide along u with dark seams, grain stripes along them.
-            let plank = (v / 0.15).floor();
+            let plank = floor(v / 0.15);
             let fv = v / 0.15 - plank;
             let shift = lattice(plank as i32, 7, salt) * 1.7;
-            let fu = ((u + shift) / 1.2).fract();
+            let fu = fract((u + shift) / 1.2);
             if fv < 0.05 || fu < 0.01 {
                 return 0.6;
             }
-            let grain =
-                ((v * 60.0 + 3.0 * lattice((u * 4.0) as i32, plank as i32, salt)).fract() - 0.5).abs();
+            let grain = (fract(v * 60.0 + 3.0 * lattice((u * 4.0) as i32, plank as i32, salt)) - 0.5).abs();
             0.85 + 0.12 * grain + 0.12 * lattice(plank as i32, (u + shift) as i32, salt)
         }
         Material::Fabric => {
             let k = ((u * 120.0) as i32 + (v * 120.0) as i32) & 1;
             0.93 + 0.05 * k as f32 + 0.04 * lattice((u * 15.0) as i32, (v * 15.0) as i32, salt)
         }
-        Material::Metal => 0.9 + 0.15 * (v * 3.0).fract() + 0.03 * lattice((u * 200.0) as i32, 0, salt),
+        Material::Metal => 0.9 + 0.15 * fract(v * 3.0) + 0.03 * lattice((u * 200.0) as i32, 0, salt),
         Material::Plastic => 1.0,
-        Material::Ceramic => 1.02 + 0.03 * (v * 2.0).fract(),
-        Material::Screen => 0.8 + 0.5 * ((u + v) * 1.5).fract(),
+        Material::Ceramic => 1.02 + 0.03 * fract(v * 2.0),
+        Material::Screen => 0.8 + 0.5 * fract((u + v) * 1.5),
         Material::Glass => {
-            let g = 0.9 + 0.15 * ((u - v) * 2.0).fract();
+            let g = 0.9 + 0.15 * fract((u - v) * 2.0);
             if axis == 1 {
                 g
             } else {
@@ -610,7 +617,7 @@ fn texture(m: Material, p: [f32; 3], axis: usize, salt: u16) -> f32 {
         }
         Material::Tile | Material::SmallTile => {
             let size = if m == Material::Tile { 0.3 } else { 0.12 };
-            let (iu, iv) = ((u / size).floor(), (v / size).floor());
+            let (iu, iv) = (floor(u / size), floor(v / size));
             let (fu, fv) = (u / size - iu, v / size - iv);
             if fu < 0.04 || fv < 0.04 {
                 0.7
@@ -621,7 +628,7 @@ fn texture(m: Material, p: [f32; 3], axis: usize, salt: u16) -> f32 {
         Material::Carpet => 0.88 + 0.16 * lattice((u * 90.0) as i32, (v * 90.0) as i32, 11),
         Material::Leaf => 0.6 + 0.6 * lattice((u * 25.0) as i32, (v * 25.0) as i32, salt),
         Material::Paper => {
-            if (v * 40.0).fract() < 0.25 {
+            if fract(v * 40.0) < 0.25 {
                 0.85
             } else {
                 1.0
@@ -629,6 +636,25 @@ fn texture(m: Material, p: [f32; 3], axis: usize, salt: u16) -> f32 {
         }
         Material::Stone => 0.86 + 0.2 * lattice((u * 70.0) as i32, (v * 70.0) as i32, 5),
     }
+}
+
+/// `x.floor()` without a libm call (the baseline x86-64 target has no rounding instruction, and
+/// shading calls it per pixel): the same value for |x| < 2^31, which every texture coordinate of a
+/// room is (metres times at most 200).
+#[inline]
+fn floor(x: f32) -> f32 {
+    let t = x as i32 as f32;
+    if t > x {
+        t - 1.0
+    } else {
+        t
+    }
+}
+
+/// `x.fract()` (`x - x.trunc()`) without a libm call, for |x| < 2^31 like [`floor`].
+#[inline]
+fn fract(x: f32) -> f32 {
+    x - x as i32 as f32
 }
 
 #[cfg(test)]
@@ -737,6 +763,18 @@ mod tests {
         let v = renderer().render_state(&g, &state(0), false);
         assert!(v.instance.iter().filter(|i| **i == 1).count() < 10);
         assert!(renderer().detections(&g, &v).is_empty());
+    }
+
+    #[test]
+    fn the_inline_floor_and_fract_equal_the_standard_ones() {
+        let mut xs =
+            vec![0.0f32, -0.0, 0.5, -0.5, 1.0, -1.0, 2.999_999_8, -3.000_000_2, 1e7 + 0.5, -1e7 - 0.5];
+        xs.extend((0..20_000).map(|k| (k as f32 - 10_000.0) * 0.013_7));
+        for x in xs {
+            assert_eq!(floor(x), x.floor(), "floor {x}");
+            // Equal as values (the sign of a zero result may differ, which no texture can see).
+            assert_eq!(fract(x), x.fract(), "fract {x}");
+        }
     }
 
     #[test]

@@ -121,6 +121,40 @@ fn a_built_room_steps_like_the_live_simulator() {
 }
 
 #[test]
+fn workers_and_batches_share_out_the_states_and_their_times_are_reported() {
+    // Two workers taking batches of 3 in turn against one worker with batches of 8: every state's
+    // boxes and feature land in its own row either way.
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let scenes = [SCENE.to_string()];
+    let one = BuildOptions { workers: 1, batch: 8, ..options(a.path()) };
+    let two = BuildOptions { workers: 2, batch: 3, ..options(b.path()) };
+    let (r1, r2) = (build(&one, &scenes).unwrap(), build(&two, &scenes).unwrap());
+    let (x, y) = (
+        RoomData::load(&room_path(a.path(), SCENE), None).unwrap(),
+        RoomData::load(&room_path(b.path(), SCENE), None).unwrap(),
+    );
+    let n = x.meta.num_states;
+    assert_eq!(y.meta.num_states, n);
+    let (mut fx, mut fy) = (vec![0f32; x.feature_dim()], vec![0f32; y.feature_dim()]);
+    for i in 0..n {
+        assert_eq!(x.detections(i), y.detections(i), "state {i}");
+        x.feature_into(i, &mut fx);
+        y.feature_into(i, &mut fy);
+        let scale = fx.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
+        let diff = fx.iter().zip(&fy).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+        // f16 storage: one half-ulp step apart at most (batch sizes change the rounding only).
+        assert!(diff <= scale * 2e-3, "state {i}: {diff} of {scale}");
+    }
+    for r in [&r1, &r2] {
+        let s = &r.stages;
+        assert_eq!(s.views, n);
+        assert!(s.render > 0.0 && s.encode > 0.0 && s.wall > 0.0, "{s:?}");
+        assert!([s.boxes, s.goals, s.write, s.setup].iter().all(|t| *t >= 0.0), "{s:?}");
+        assert!(s.summary().starts_with("ms per view: render "), "{}", s.summary());
+    }
+}
+
+#[test]
 fn builds_are_incremental_and_damaged_or_stale_files_are_rebuilt() {
     let dir = tempfile::tempdir().unwrap();
     let opts = options(dir.path());

@@ -139,6 +139,12 @@ fn channels_last(t: &Tensor) -> Result<Tensor, EncoderError> {
 #[derive(Debug)]
 struct ConvBn {
     weight: Tensor,
+    /// The weights with a zero row in front (index 0), a zero column (1) or both (2), for inputs
+    /// whose "same" padding is one larger after than before along that axis (stride 2 on an even
+    /// size). A symmetric padding of the larger amount then gives TensorFlow's sums, the extra
+    /// padding row or column meeting only zeros, without first copying the input into a padded
+    /// tensor (two passes over the largest activations of the network, 5 % of a forward pass).
+    front_padded: Option<[Tensor; 3]>,
     /// The folded bias (f32 only).
     bias: Option<Tensor>,
     /// gamma, beta, running mean, running variance (bf16 only).
@@ -168,8 +174,17 @@ impl ConvBn {
         } else {
             (conv.to_kind(kind), None, Some([gamma, beta, mean, var]))
         };
+        let front_padded = if spec.stride > 1 {
+            let pad = |p: [i64; 4]| -> Result<Tensor, EncoderError> {
+                channels_last(&weight.f_constant_pad_nd(p)?)
+            };
+            Some([pad([0, 0, 1, 0])?, pad([1, 0, 0, 0])?, pad([1, 0, 1, 0])?])
+        } else {
+            None
+        };
         Ok(Self {
             weight: channels_last(&weight)?,
+            front_padded,
             bias,
             bn,
             kernel: spec.kernel,
@@ -186,17 +201,22 @@ impl ConvBn {
         let (left, right) = same_padding(w, self.kernel, self.stride);
         let stride = [self.stride, self.stride];
         let padded;
-        let (input, padding) = if top == bottom && left == right {
-            (xs, [top, left])
-        } else {
-            padded = xs.f_constant_pad_nd([left, right, top, bottom])?;
-            (&padded, [0, 0])
+        // `same_padding` puts the odd row or column after, never more than one.
+        let (input, weight, padding) = match (&self.front_padded, bottom > top, right > left) {
+            (_, false, false) => (xs, &self.weight, [top, left]),
+            (Some(w), true, false) => (xs, &w[0], [bottom, left]),
+            (Some(w), false, true) => (xs, &w[1], [top, right]),
+            (Some(w), true, true) => (xs, &w[2], [bottom, right]),
+            (None, ..) => {
+                padded = xs.f_constant_pad_nd([left, right, top, bottom])?;
+                (&padded, &self.weight, [0, 0])
+            }
         };
         let bias = self.bias.as_ref();
         let mut ys = if self.onednn {
-            input.f_mkldnn_convolution(&self.weight, bias, padding, stride, [1, 1], self.groups)?
+            input.f_mkldnn_convolution(weight, bias, padding, stride, [1, 1], self.groups)?
         } else {
-            input.f_conv2d(&self.weight, bias, stride, padding, [1, 1], self.groups)?
+            input.f_conv2d(weight, bias, stride, padding, [1, 1], self.groups)?
         };
         if let Some([gamma, beta, mean, var]) = &self.bn {
             ys =
