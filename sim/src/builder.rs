@@ -2,9 +2,10 @@
 //! the frozen encoder, and writes one [`crate::dataset`] file per room.
 //!
 //! Builds are incremental: a room whose file already has the requested [`BuildKey`] is skipped; a
-//! stale, foreign or corrupt file is rebuilt (and said so). The states of a room are split over
-//! `workers` threads, each with its own encoder on one libtorch thread (two one-thread workers beat
-//! one two-thread encoder on two cores: docs/encoder.md). Files are written atomically.
+//! stale, foreign or corrupt file is rebuilt (and said so). `workers` threads, each with its own
+//! encoder on one libtorch thread (two one-thread workers beat one two-thread encoder on two cores:
+//! docs/encoder.md), take batches of a room's states in turn. Files are written atomically. A build
+//! reports where its CPU time went per view ([`StageTimes`]).
 
 use crate::dataset::{
     room_path, write_room, BuildKey, DatasetError, RoomArrays, RoomData, RoomMeta, FORMAT_VERSION,

@@ -234,6 +234,11 @@ impl Pose {
 pub struct Renderer {
     cfg: RenderConfig,
     focal: f32,
+    /// Per column, the ray's screen offset `a` (see `Cam::ab`); the same for every pose.
+    cols: Vec<f32>,
+    /// Per pixel, the length of the unnormalised ray `f + a r - b u`, `sqrt(1 + a^2 + b^2)`, which
+    /// turns the raster's ray parameter into metres; the same for every pose, so computed once.
+    ray_len: Vec<f32>,
 }
 
 impl Renderer {
@@ -241,7 +246,13 @@ impl Renderer {
     pub fn new(cfg: RenderConfig) -> Result<Renderer, RenderError> {
         cfg.validate()?;
         let focal = (cfg.height as f32 / 2.0) / (cfg.vfov_deg.to_radians() / 2.0).tan();
-        Ok(Renderer { cfg, focal })
+        let (w, h) = (cfg.width, cfg.height);
+        let offset = |i: usize, n: usize| (i as f32 + 0.5 - n as f32 / 2.0) / focal;
+        let cols: Vec<f32> = (0..w).map(|x| offset(x, w)).collect();
+        let ray_len = (0..h)
+            .flat_map(|y| cols.iter().map(move |&a| (1.0 + a * a + offset(y, h) * offset(y, h)).sqrt()))
+            .collect();
+        Ok(Renderer { cfg, focal, cols, ray_len })
     }
 
     /// The settings.
@@ -267,8 +278,8 @@ impl Renderer {
         let mut out = if rgb { vec![0u8; w * h * 3] } else { Vec::new() };
         let threads = self.cfg.threads.min(h).max(1);
         let band = h.div_ceil(threads);
-        let mut cam = Cam { eye: pose.eye, f, r, u, focal: self.focal, w, h, cols: Vec::new() };
-        cam.cols = (0..w).map(|x| cam.ab(x, 0).0).collect();
+        let cam =
+            Cam { eye: pose.eye, f, r, u, focal: self.focal, w, h, cols: &self.cols, ray_len: &self.ray_len };
         let work = |y0: usize, y1: usize, d: &mut [f32], p: &mut [u16], fc: &mut [u8], o: &mut [u8]| {
             raster(geom, &cam, y0, y1, d, p, fc);
             if rgb {
@@ -277,11 +288,8 @@ impl Renderer {
                 return;
             }
             // The raster's depth is the parameter along the unnormalised ray; make it metres.
-            for (row, line) in d.chunks_mut(w).enumerate() {
-                let (_, b) = cam.ab(0, y0 + row);
-                for (t, &a) in line.iter_mut().zip(&cam.cols) {
-                    *t *= (1.0 + a * a + b * b).sqrt();
-                }
+            for (t, &len) in d.iter_mut().zip(&cam.ray_len[y0 * w..]) {
+                *t *= len;
             }
         };
         if threads == 1 {
@@ -354,7 +362,7 @@ impl Renderer {
     }
 }
 
-struct Cam {
+struct Cam<'a> {
     eye: [f32; 3],
     f: [f32; 3],
     r: [f32; 3],
@@ -362,11 +370,13 @@ struct Cam {
     focal: f32,
     w: usize,
     h: usize,
-    /// `ab(x, 0).0` of every column, computed once per view.
-    cols: Vec<f32>,
+    /// `ab(x, 0).0` of every column ([`Renderer`] computes them once).
+    cols: &'a [f32],
+    /// The ray length of every pixel ([`Renderer`]).
+    ray_len: &'a [f32],
 }
 
-impl Cam {
+impl Cam<'_> {
     /// Screen offsets of pixel (x, y): the ray is `f + a r - b u`.
     #[inline]
     fn ab(&self, x: usize, y: usize) -> (f32, f32) {
@@ -546,8 +556,9 @@ fn shade(geom: &Geometry, cam: &Cam, y0: usize, depth: &mut [f32], pid: &[u16], 
     {
         let (_, bb) = cam.ab(0, y0 + row);
         let base = [cam.f[0] - bb * cam.u[0], cam.f[1] - bb * cam.u[1], cam.f[2] - bb * cam.u[2]];
-        for (((&p, depth), (&code, o)), &a) in
-            pl.iter().zip(dl).zip(fl.iter().zip(ol.chunks_mut(3))).zip(&cam.cols)
+        let lens = &cam.ray_len[(y0 + row) * w..(y0 + row + 1) * w];
+        for (((&p, depth), (&code, o)), (&a, &len)) in
+            pl.iter().zip(dl).zip(fl.iter().zip(ol.chunks_mut(3))).zip(cam.cols.iter().zip(lens))
         {
             if p == u16::MAX {
                 // Nothing was hit: the depth stays infinite.
@@ -557,7 +568,7 @@ fn shade(geom: &Geometry, cam: &Cam, y0: usize, depth: &mut [f32], pid: &[u16], 
             let part = &geom.parts[p as usize];
             let t = *depth;
             let d = [base[0] + a * cam.r[0], base[1] + a * cam.r[1], base[2] + a * cam.r[2]];
-            let dist = t * (1.0 + a * a + bb * bb).sqrt();
+            let dist = t * len;
             *depth = dist;
             let hit = [cam.eye[0] + t * d[0], cam.eye[1] + t * d[1], cam.eye[2] + t * d[2]];
             let axis = (code / 2) as usize;
