@@ -5,7 +5,8 @@ Builds the same rooms with both binaries in alternating turns (--rounds, default
 odd rounds, new first in even ones), each into its own temporary folder with --force, and prints a
 markdown table: per binary and round the views, wall seconds, wall and process CPU milliseconds per
 view (CPU: user + system of the build process, all threads), and the per-stage CPU milliseconds per
-view that `omt-sim build` reports in its last line (binaries that report them). Then the ratios
+view that `omt-sim build` reports in its last line (binaries that report them; setup is wall
+time: loading the encoders, checking files, generating the rooms). Then the ratios
 old / new of the medians. On a machine shared with other work, the CPU columns say what a build
 costs and the wall columns what it took under that load; compare rows of one run only.
 
@@ -70,7 +71,7 @@ def table(rows):
     """Markdown lines for rows of (label, round, views, wall, cpu, stages) and the ratio line."""
     lines = [
         "| binary | round | views | wall s | wall ms/view | CPU ms/view | "
-        + " | ".join(f"{s} CPU" for s in STAGES)
+        + " | ".join(f"{s} {'wall' if s == 'setup' else 'CPU'}" for s in STAGES)
         + " |",
         "|---|---|---|---|---|---|" + "---|" * len(STAGES),
     ]

@@ -115,9 +115,9 @@ pub struct StageTimes {
     pub setup: f64,
     /// Rasterising and shading the views.
     pub render: f64,
-    /// Boxes from the instance masks (and copying the views when they are stored).
+    /// Boxes from the instance masks, and storing each batch's results in the room's arrays.
     pub boxes: f64,
-    /// The encoder: stacking the views, resizing and the network's forward pass.
+    /// The encoder: resizing and normalising the views, and the network's forward pass.
     pub encode: f64,
     /// Goal distances of the room's targets (breadth-first search).
     pub goals: f64,

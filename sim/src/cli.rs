@@ -405,7 +405,6 @@ fn build(a: BuildArgs) -> Result<()> {
         batch: a.batch,
         force: a.force,
         progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
-        ..BuildOptions::default()
     };
     let t0 = std::time::Instant::now();
     let report = build(&opts, &scenes)?;

@@ -318,10 +318,10 @@ impl EncoderInfo {
 /// A loaded frozen encoder.
 #[derive(Debug)]
 pub enum Encoder {
-    /// See [`EfficientNetLite0`].
-    EfficientNetLite0(EfficientNetLite0),
+    /// See [`EfficientNetLite0`] (both networks are boxed: an encoder is moved between threads).
+    EfficientNetLite0(Box<EfficientNetLite0>),
     /// See [`ResNet50`].
-    ResNet50(ResNet50),
+    ResNet50(Box<ResNet50>),
 }
 
 impl Encoder {
@@ -340,12 +340,12 @@ impl Encoder {
                     None => (PathBuf::from(DEFAULT_EFFICIENTNET_WEIGHTS), efficientnet::FIX_DEFAULT),
                 };
                 let weights = WeightsFile::read(&path, fix)?;
-                Encoder::EfficientNetLite0(EfficientNetLite0::new(weights, config, device)?)
+                Encoder::EfficientNetLite0(Box::new(EfficientNetLite0::new(weights, config, device)?))
             }
             EncoderKind::ResNet50 => {
                 let path = config.weights.as_ref().ok_or(EncoderError::NoResNetWeights)?;
                 let weights = WeightsFile::read(path, resnet::FIX)?;
-                Encoder::ResNet50(ResNet50::new(weights, config, device)?)
+                Encoder::ResNet50(Box::new(ResNet50::new(weights, config, device)?))
             }
         })
     }

@@ -103,8 +103,8 @@ fn resize_into(
                 if j == 0 {
                     acc = [f32::from(s[0]) * wt, f32::from(s[1]) * wt, f32::from(s[2]) * wt];
                 } else {
-                    for c in 0..3 {
-                        acc[c] += f32::from(s[c]) * wt;
+                    for (a, &v) in acc.iter_mut().zip(s) {
+                        *a += f32::from(v) * wt;
                     }
                 }
             }
@@ -157,8 +157,8 @@ pub(super) fn preprocess(
             None => out.iter_mut().zip(im.data()).for_each(|(o, &v)| *o = f32::from(v)),
         }
         for px in out.chunks_exact_mut(3) {
-            for c in 0..3 {
-                px[c] = (px[c] / norm.divisor - norm.mean[c]) / norm.std[c];
+            for ((v, mean), std) in px.iter_mut().zip(&norm.mean).zip(&norm.std) {
+                *v = (*v / norm.divisor - mean) / std;
             }
         }
     }
