@@ -225,7 +225,9 @@ fn list(name: &str, default: &[usize]) -> Vec<usize> {
     match std::env::var(name) {
         Ok(v) => v
             .split(',')
-            .map(|x| x.trim().parse().unwrap_or_else(|_| panic!("{name}={v:?}: expected numbers such as 4,32")))
+            .map(|x| {
+                x.trim().parse().unwrap_or_else(|_| panic!("{name}={v:?}: expected numbers such as 4,32"))
+            })
             .collect(),
         Err(_) => default.to_vec(),
     }

@@ -34,28 +34,27 @@ pub fn limit_malloc_arenas() {
     }
 }
 
-/// Megabytes of freed heap memory an actor keeps for reuse between two trims ([`keep_freed_heap`])
-/// unless `OMT_MALLOC_KEEP_MB` says otherwise (0 = glibc's own thresholds).
-pub const MALLOC_KEEP_MB: usize = 256;
-
-/// Lets glibc keep up to `OMT_MALLOC_KEEP_MB` megabytes (default [`MALLOC_KEEP_MB`]) of freed heap
-/// memory for reuse, and serve blocks below that size from the heap instead of their own mappings.
-/// An actor decodes every weight version (about 10 MB for OMT, five times a second) into fresh
-/// buffers and frees the previous ones; with glibc's thresholds each free handed the pages back and
-/// each decode faulted them in again (a consume-only quick actor: 6,300 page faults per version
-/// against 1,200, docs/experiments/actor-weights.md). The periodic trim
-/// ([`trim_malloc_periodically`]) still returns what stays free. Call before any thread starts.
-pub fn keep_freed_heap() {
-    let (mb, warning) = keep_megabytes(std::env::var("OMT_MALLOC_KEEP_MB").ok().as_deref());
+/// Lets glibc keep up to `OMT_MALLOC_KEEP_MB` megabytes (default `default_mb`) of freed heap memory for
+/// reuse, and serve blocks up to 32 MiB (glibc's largest mmap threshold) from the heap instead of
+/// mappings of their own. omt's processes free and allocate the same large buffers again and again: an
+/// actor decodes every weight version (about 10 MB for OMT, five times a second), `omt-sim build`'s
+/// encoder allocates activations of up to 22 MB per layer for every batch; with glibc's thresholds each
+/// free handed the pages back and each allocation faulted them in and zeroed them again (a
+/// consume-only quick actor: 6,300 page faults per weight version against 1,200,
+/// docs/experiments/actor-weights.md; a room build: a fifth of its CPU time in page faults,
+/// docs/experiments/room-build.md). The periodic trim ([`trim_malloc_periodically`]) still returns
+/// what stays free. 0 keeps glibc's own thresholds.
+pub fn keep_freed_heap(default_mb: usize) {
+    let (mb, warning) = keep_megabytes(std::env::var("OMT_MALLOC_KEEP_MB").ok().as_deref(), default_mb);
     if let Some(w) = warning {
         eprintln!("warning: {w}");
     }
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     if mb > 0 {
         let bytes = i32::try_from(mb.saturating_mul(1 << 20)).unwrap_or(i32::MAX);
-        // SAFETY: mallopt only sets malloc parameters; no other thread exists yet.
+        // SAFETY: mallopt only sets malloc parameters; glibc serialises it with allocation.
         let ok = unsafe {
-            libc::mallopt(libc::M_MMAP_THRESHOLD, bytes.min(1 << 26)) == 1
+            libc::mallopt(libc::M_MMAP_THRESHOLD, bytes.min(32 << 20)) == 1
                 && libc::mallopt(libc::M_TRIM_THRESHOLD, bytes) == 1
         };
         if !ok {
@@ -68,15 +67,16 @@ pub fn keep_freed_heap() {
     let _ = mb;
 }
 
-/// The megabytes `OMT_MALLOC_KEEP_MB` gives (`None`: unset), and the warning a bad value earns.
-fn keep_megabytes(value: Option<&str>) -> (usize, Option<String>) {
+/// The megabytes `OMT_MALLOC_KEEP_MB` gives (`None`: unset, then `default_mb`), and the warning a bad
+/// value earns.
+fn keep_megabytes(value: Option<&str>, default_mb: usize) -> (usize, Option<String>) {
     match value.map(|v| (v, v.trim().parse::<usize>())) {
-        None => (MALLOC_KEEP_MB, None),
+        None => (default_mb, None),
         Some((_, Ok(mb))) => (mb, None),
         Some((v, _)) => (
-            MALLOC_KEEP_MB,
+            default_mb,
             Some(format!(
-                "OMT_MALLOC_KEEP_MB={v:?} is not a whole number of megabytes (fix: 0 or more, 0 = glibc's thresholds); using {MALLOC_KEEP_MB}"
+                "OMT_MALLOC_KEEP_MB={v:?} is not a whole number of megabytes (fix: 0 or more, 0 = glibc's thresholds); using {default_mb}"
             )),
         ),
     }
@@ -207,12 +207,12 @@ mod tests {
 
     #[test]
     fn the_kept_megabytes_read_a_whole_number_and_name_a_bad_value() {
-        assert_eq!(keep_megabytes(None), (MALLOC_KEEP_MB, None));
-        assert_eq!(keep_megabytes(Some("0")), (0, None));
-        assert_eq!(keep_megabytes(Some(" 64 ")), (64, None));
+        assert_eq!(keep_megabytes(None, 256), (256, None));
+        assert_eq!(keep_megabytes(Some("0"), 256), (0, None));
+        assert_eq!(keep_megabytes(Some(" 64 "), 256), (64, None));
         for bad in ["-1", "1.5", "lots"] {
-            let (mb, warning) = keep_megabytes(Some(bad));
-            assert_eq!(mb, MALLOC_KEEP_MB, "{bad}");
+            let (mb, warning) = keep_megabytes(Some(bad), 256);
+            assert_eq!(mb, 256, "{bad}");
             let w = warning.expect("a bad value is named");
             assert!(w.contains("OMT_MALLOC_KEEP_MB") && w.contains("fix:"), "{w}");
         }

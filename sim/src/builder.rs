@@ -176,7 +176,9 @@ pub fn build_key(opts: &BuildOptions, encoder: &str, feature_dim: usize) -> Buil
 pub fn build(opts: &BuildOptions, scenes: &[String]) -> Result<BuildReport, BuildError> {
     let t_build = Instant::now();
     opts.render.validate()?;
-    keep_freed_memory();
+    // The encoder frees and allocates activations of up to 22 MB per layer for every batch (96
+    // channels at 96x72, batch 8): let malloc keep them (docs/experiments/room-build.md).
+    omt_common::cli::keep_freed_heap(1024);
     let workers = opts.workers.clamp(1, 16);
     // One encoder per worker; the first also gives the key (encoder identity and feature size).
     let mut encoders = vec![Encoder::load(&opts.encoder)?];
@@ -407,21 +409,6 @@ fn goal_targets(
         }
     }
     (targets, goal_rows, absent)
-}
-
-/// Lets malloc keep the memory the encoder frees for its next batch. A forward pass allocates
-/// activations of up to 22 MB per layer at batch 8 (96 channels at 96x72); under glibc's defaults
-/// blocks that large come from fresh mmaps and the heap's free top goes back to the system at once,
-/// so every batch faulted in and zeroed its activations again: a fifth of a build's CPU time was
-/// the kernel's page faults (`perf`, docs/experiments/room-build.md). 32 MiB is glibc's largest
-/// mmap threshold. The binaries' periodic `malloc_trim` (omt_common::cli) still returns idle memory.
-fn keep_freed_memory() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: mallopt only sets malloc parameters; glibc serialises it with allocation.
-    unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
-    }
 }
 
 /// The CPU time of the calling thread (user and system), lap by lap.
