@@ -308,7 +308,7 @@ fn rust_snippets_in_docs_are_marked_as_outlines() {
 }
 
 /// Phrases that narrate the project's development, or point where a clone cannot follow.
-const FORBIDDEN: [&str; 13] = [
+const FORBIDDEN: [&str; 15] = [
     "../shared",
     "reference.md",
     "docs/style",
@@ -317,6 +317,9 @@ const FORBIDDEN: [&str; 13] = [
     "the lead ",
     "other agents",
     "helper session",
+    // ("this session" stays allowed: a Zenoh session is one.)
+    "next session",
+    "last session",
     "this round",
     "next round",
     "round of work",
