@@ -1,38 +1,95 @@
 #!/usr/bin/env bash
-# Table I at the medium budget: Random, Baseline and OMT-4 trained on the 80 training rooms
-# with the `medium` preset (the quick preset's settings without dropout: gamma 0.9, lr 1e-4, the box-extent object grid; 3M frames, resumable
-# on 2 cores), evaluated on the unseen eval rooms (22-26 of each type), written to docs/results/medium/.
-# Its folder is runs/tables-medium-v2, apart from the dropout-0.1 table of runs/tables-medium: the
-# harness refuses to put a run trained with another config (runs/tables-medium's OMT-4) into the table.
-# Resumable: run it again after a stop and it continues the unfinished training run from its newest
-# checkpoint (the tables harness skips finished runs and evaluations); room builds are incremental.
+# The medium-budget campaign of Tables I and II: every (method, seed) job trained on the 80 training
+# rooms with the `medium` preset (config/medium.toml, frozen for the whole campaign), evaluated on the 20
+# unseen eval rooms (22-26 of each type), one job after another in the order of JOBS, each finished
+# job's results committed to git at once (docs/results/medium/runs/<method>__s<seed>/), so that a lost
+# machine costs only the job in progress.
 #
-#   bash deploy/medium_table.sh            (SEEDS=0 EPISODES=50 METHODS=random,baseline,omt-4 by default)
+#   bash deploy/medium_table.sh                 (the Table I jobs, binaries frozen into runs/campaign-bin)
+#   TABLE=2 bash deploy/medium_table.sh         (the Table II jobs: the five ablations at memory 4)
+#   JOBS="omt-4:0 baseline:1" bash deploy/medium_table.sh
 #
-# Needs the release binaries (cargo build --release --bins) and deploy/setup.sh's venv. BIN=dir runs
-# the binaries of another folder (a copy of target/release, so that rebuilding does not change the
-# omt-actor a resumed run restarts: its build key would no longer match the learner's).
+# Resumable: run the same command again after a stop; finished jobs are skipped (the tables harness
+# keeps their evaluations), the unfinished training run resumes from its newest checkpoint, room builds
+# are incremental. One set of binaries serves a whole table: BIN (default runs/campaign-bin-t<TABLE>)
+# is filled once from target/release and never rebuilt, so rebuilding the workspace meanwhile changes
+# nothing a resumed run starts (a resumed actor must have the learner's build key). Its COMMIT file names
+# the commit the binaries were built from; on a new machine, build that commit (git worktree add
+# ../omt-bin <commit> && cd ../omt-bin && cargo build --release --bins) and pass BIN=../omt-bin/target/release.
+#
+# COMMIT=0 skips the git commits (the results stay in runs/). Needs deploy/setup.sh's venv.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bin=${BIN:-./target/release}
-SEEDS=${SEEDS:-0}
+TABLE=${TABLE:-1}
+case "$TABLE" in
+  1) default_jobs="random:0 sp:0 omt-4:0 baseline:0 omt-4:1 baseline:1 baseline-lstm:0 omt-32:0 omt-16:0 omt-4:2 baseline:2" ;;
+  2) default_jobs="omt-no-object-memory-4:0 omt-no-scene-memory-4:0 omt-no-scene-4:0 omt-no-temporal-encoding-4:0 omt-no-transformer-4:0" ;;
+  *) echo "TABLE=$TABLE: use 1 (Table I) or 2 (Table II)" >&2; exit 2 ;;
+esac
+JOBS=${JOBS:-$default_jobs}
 EPISODES=${EPISODES:-50}
-METHODS=${METHODS:-random,baseline,omt-4}
-OUT=${OUT:-runs/tables-medium-v2}
+OUT=${OUT:-runs/campaign-medium}
+BIN=${BIN:-runs/campaign-bin-t$TABLE}
+COMMIT=${COMMIT:-1}
+RESULTS=docs/results/medium/runs
+
+if [ ! -f "$BIN/COMMIT" ]; then
+  # Freeze the binaries of a clean tree, so that the recorded commit is what they were built from.
+  if [ -n "$(git status --porcelain --untracked-files=no -- common sim actor learner Cargo.toml Cargo.lock config)" ]; then
+    echo "the tree has uncommitted changes in code or config: commit them first, or pass BIN=<folder with the binaries and a COMMIT file>" >&2
+    exit 1
+  fi
+  cargo build --release --bins
+  mkdir -p "$BIN"
+  cp -a target/release/omt-sim target/release/omt-learner target/release/omt-actor "$BIN/"
+  git rev-parse HEAD > "$BIN/COMMIT"
+fi
 for b in omt-sim omt-learner omt-actor; do
-  [ -x "$bin/$b" ] || { echo "missing $bin/$b (fix: cargo build --release --bins, or BIN=<folder with the three binaries>)" >&2; exit 1; }
+  [ -x "$BIN/$b" ] || { echo "missing $BIN/$b (fix: BIN=<folder with the three binaries of commit $(cat "$BIN/COMMIT")>)" >&2; exit 1; }
 done
-"$bin/omt-sim" build --scenes train --out data/rooms
-"$bin/omt-sim" build --scenes eval --out data/rooms
+bin_commit=$(cat "$BIN/COMMIT")
+
+"$BIN/omt-sim" build --scenes train --out data/rooms
+"$BIN/omt-sim" build --scenes eval --out data/rooms
 # The 20 val rooms of the medium preset's evaluations during training (docs/evaluation.md).
-"$bin/omt-sim" build --scenes val --out data/rooms
-"$bin/omt-learner" tables --config config/medium.toml --methods "$METHODS" --seeds "$SEEDS" \
-  --episodes "$EPISODES" --local-actors 2 --eval-workers 2 --out "$OUT"
-mkdir -p docs/results/medium
-cp "$OUT/tables.md" "$OUT/tables.json" docs/results/medium/
-# Curves of every trained run, named by method and seed.
-for run in "$OUT"/runs/*/; do
-  name=$(basename "$run")
-  "$bin/omt-learner" plot "$run" --out "docs/results/medium/curves_$name.png" --window 1000
+"$BIN/omt-sim" build --scenes val --out data/rooms
+
+# Copies one finished job's record into the repository and commits it (only those paths).
+publish() {
+  local name=$1 dest="$RESULTS/$1"
+  mkdir -p "$dest"
+  cp "$OUT/evals/$name/summary.json" "$OUT/evals/$name/summary.md" "$dest/"
+  gzip -9 -c "$OUT/evals/$name/episodes.jsonl" > "$dest/episodes.jsonl.gz"
+  if [ -d "$OUT/runs/$name" ]; then
+    cp "$OUT/runs/$name.toml" "$dest/config.toml"
+    cp "$OUT/runs/$name/summary.json" "$dest/train_summary.json"
+    [ -f "$OUT/runs/$name/val.jsonl" ] && cp "$OUT/runs/$name/val.jsonl" "$dest/"
+    "$BIN/omt-learner" plot "$OUT/runs/$name" --out "$dest/curves.png" --window 1000
+  fi
+  echo "$bin_commit" > "$dest/BINARIES_COMMIT"
+  if [ "$COMMIT" = 1 ]; then
+    git add -- "$dest"
+    local tries=0
+    until git commit -q -m "Medium campaign (table $TABLE): $name evaluated on the eval rooms (binaries of $bin_commit)" -- "$dest"; do
+      tries=$((tries + 1))
+      [ $tries -lt 10 ] || { echo "could not commit $dest (the results stay there and in $OUT)" >&2; return 0; }
+      sleep 5
+    done
+  fi
+}
+
+for job in $JOBS; do
+  method=${job%%:*}
+  seed=${job##*:}
+  name="${method}__s${seed}"
+  if [ -f "$RESULTS/$name/summary.json" ]; then
+    echo "== $name: committed before, skipped"
+    continue
+  fi
+  echo "== $name ($(date -u +%H:%M:%S) UTC)"
+  "$BIN/omt-learner" tables --config config/medium.toml --methods "$method" --seeds "$seed" \
+    --episodes "$EPISODES" --local-actors 2 --eval-workers 2 --out "$OUT" > /dev/null
+  publish "$name"
+  echo "== $name done ($(date -u +%H:%M:%S) UTC)"
 done
-echo "Table I (medium) in docs/results/medium/tables.md"
+echo "campaign (table $TABLE) finished: $JOBS"
