@@ -2,7 +2,7 @@
 # The medium-budget campaign of Tables I and II: every (method, seed) job trained on the 80 training
 # rooms with the `medium` preset (config/medium.toml, frozen for the whole campaign), evaluated on the 20
 # unseen eval rooms (22-26 of each type), one job after another in the order of JOBS, each finished
-# job's results committed to git at once (docs/results/medium/runs/<method>__s<seed>/), so that a lost
+# job's results committed to git at once (docs/results/medium/evals/<job>/ and runs/<job>/), so that a lost
 # machine costs only the job in progress.
 #
 #   bash deploy/medium_table.sh                 (the Table I jobs, binaries frozen into runs/campaign-bin)
@@ -31,7 +31,9 @@ EPISODES=${EPISODES:-50}
 OUT=${OUT:-runs/campaign-medium}
 BIN=${BIN:-runs/campaign-bin-t$TABLE}
 COMMIT=${COMMIT:-1}
-RESULTS=docs/results/medium/runs
+RESULTS=docs/results/medium
+# Every method of both tables: the report's rows and status (pending ones included).
+ALL_METHODS=random,sp,baseline,baseline-lstm,omt-32,omt-16,omt-4,omt-no-object-memory-4,omt-no-scene-memory-4,omt-no-scene-4,omt-no-temporal-encoding-4,omt-no-transformer-4
 
 if [ ! -f "$BIN/COMMIT" ]; then
   # Freeze the binaries of a clean tree, so that the recorded commit is what they were built from.
@@ -54,25 +56,43 @@ bin_commit=$(cat "$BIN/COMMIT")
 # The 20 val rooms of the medium preset's evaluations during training (docs/evaluation.md).
 "$BIN/omt-sim" build --scenes val --out data/rooms
 
-# Copies one finished job's record into the repository and commits it (only those paths).
+# Copies one finished job's record into the repository, in the harness's own layout (so that
+# `omt-learner tables --report --out docs/results/medium` reads it as it reads $OUT), and commits it
+# (only those paths).
 publish() {
-  local name=$1 dest="$RESULTS/$1"
-  mkdir -p "$dest"
-  cp "$OUT/evals/$name/summary.json" "$OUT/evals/$name/summary.md" "$dest/"
-  gzip -9 -c "$OUT/evals/$name/episodes.jsonl" > "$dest/episodes.jsonl.gz"
+  local name=$1 eval_dest="$RESULTS/evals/$1" run_dest="$RESULTS/runs/$1"
+  mkdir -p "$eval_dest"
+  cp "$OUT/evals/$name/summary.json" "$OUT/evals/$name/summary.md" "$eval_dest/"
+  gzip -9 -n -c "$OUT/evals/$name/episodes.jsonl" > "$eval_dest/episodes.jsonl.gz"
+  echo "$bin_commit" > "$eval_dest/BINARIES_COMMIT"
+  local paths=("$eval_dest")
   if [ -d "$OUT/runs/$name" ]; then
-    cp "$OUT/runs/$name.toml" "$dest/config.toml"
-    cp "$OUT/runs/$name/summary.json" "$dest/train_summary.json"
-    [ -f "$OUT/runs/$name/val.jsonl" ] && cp "$OUT/runs/$name/val.jsonl" "$dest/"
-    "$BIN/omt-learner" plot "$OUT/runs/$name" --out "$dest/curves.png" --window 1000
+    mkdir -p "$run_dest"
+    cp "$OUT/runs/$name/config.toml" "$OUT/runs/$name/summary.json" "$run_dest/"
+    [ -f "$OUT/runs/$name/val.jsonl" ] && cp "$OUT/runs/$name/val.jsonl" "$run_dest/"
+    "$BIN/omt-learner" plot "$OUT/runs/$name" --out "$run_dest/curves.png" --window 1000 || echo "no curves for $name" >&2
+    paths+=("$run_dest")
   fi
-  echo "$bin_commit" > "$dest/BINARIES_COMMIT"
+  if [ ! -f "$RESULTS/evals/oracle/summary.json" ] && [ -f "$OUT/evals/oracle/summary.json" ]; then
+    mkdir -p "$RESULTS/evals/oracle"
+    cp "$OUT/evals/oracle/summary.json" "$OUT/evals/oracle/summary.md" "$RESULTS/evals/oracle/"
+    paths+=("$RESULTS/evals/oracle")
+  fi
+  # The tables, paired differences, curves and status of everything committed so far, where the
+  # binaries in REPORT_BIN (default: target/release) have `tables --report`.
+  local report_bin=${REPORT_BIN:-target/release/omt-learner}
+  if "$report_bin" tables --help 2>/dev/null | grep -q -- '--report'; then
+    if "$report_bin" tables --report --config config/medium.toml --methods "$ALL_METHODS" --seeds 0,1,2 \
+      --episodes "$EPISODES" --out "$RESULTS" > /dev/null; then
+      paths+=("$RESULTS/README.md" "$RESULTS/tables.md" "$RESULTS/tables.json" "$RESULTS/val_curves.png")
+    fi
+  fi
   if [ "$COMMIT" = 1 ]; then
-    git add -- "$dest"
+    git add -- "${paths[@]}" || true
     local tries=0
-    until git commit -q -m "Medium campaign (table $TABLE): $name evaluated on the eval rooms (binaries of $bin_commit)" -- "$dest"; do
+    until git commit -q -m "Medium campaign (table $TABLE): $name evaluated on the eval rooms (binaries of $bin_commit)" -- "${paths[@]}"; do
       tries=$((tries + 1))
-      [ $tries -lt 10 ] || { echo "could not commit $dest (the results stay there and in $OUT)" >&2; return 0; }
+      [ $tries -lt 10 ] || { echo "could not commit ${paths[*]} (the results stay there and in $OUT)" >&2; return 0; }
       sleep 5
     done
   fi
@@ -82,7 +102,7 @@ for job in $JOBS; do
   method=${job%%:*}
   seed=${job##*:}
   name="${method}__s${seed}"
-  if [ -f "$RESULTS/$name/summary.json" ]; then
+  if [ -f "$RESULTS/evals/$name/summary.json" ]; then
     echo "== $name: committed before, skipped"
     continue
   fi
