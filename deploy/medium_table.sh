@@ -21,9 +21,16 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 TABLE=${TABLE:-1}
+# The jobs of each table in the order they run: OMT-4 and the Baseline with 3 seeds, first the two
+# arms of the paper's central comparison; SP last (its learner is the slowest per frame). A
+# `world1:<method>:<seed>` job evaluates a finished job's checkpoint (Random: the untrained policy) on
+# the eval rooms of a second world, `omt-sim build --seed 1` (never trained or tuned on), into
+# docs/results/medium/world1/.
+T1_JOBS="random:0 omt-4:0 baseline:0 world1:random:0 world1:omt-4:0 world1:baseline:0 omt-4:1 baseline:1 baseline-lstm:0 omt-32:0 omt-16:0 omt-4:2 baseline:2 sp:0"
+T2_JOBS="omt-no-object-memory-4:0 omt-no-scene-memory-4:0 omt-no-scene-4:0 omt-no-temporal-encoding-4:0 omt-no-transformer-4:0"
 case "$TABLE" in
-  1) default_jobs="random:0 sp:0 omt-4:0 baseline:0 omt-4:1 baseline:1 baseline-lstm:0 omt-32:0 omt-16:0 omt-4:2 baseline:2" ;;
-  2) default_jobs="omt-no-object-memory-4:0 omt-no-scene-memory-4:0 omt-no-scene-4:0 omt-no-temporal-encoding-4:0 omt-no-transformer-4:0" ;;
+  1) default_jobs=$T1_JOBS ;;
+  2) default_jobs=$T2_JOBS ;;
   *) echo "TABLE=$TABLE: use 1 (Table I) or 2 (Table II)" >&2; exit 2 ;;
 esac
 JOBS=${JOBS:-$default_jobs}
@@ -32,8 +39,9 @@ OUT=${OUT:-runs/campaign-medium}
 BIN=${BIN:-runs/campaign-bin-t$TABLE}
 COMMIT=${COMMIT:-1}
 RESULTS=docs/results/medium
-# Every method of both tables: the report's rows and status (pending ones included).
-ALL_METHODS=random,sp,baseline,baseline-lstm,omt-32,omt-16,omt-4,omt-no-object-memory-4,omt-no-scene-memory-4,omt-no-scene-4,omt-no-temporal-encoding-4,omt-no-transformer-4
+# Both tables' jobs: the report's rows and status (pending ones included).
+ALL_JOBS=$(echo $T1_JOBS $T2_JOBS | tr ' ' '\n' | grep -v '^world1:' | tr '\n' ',' | sed 's/,$//')
+WORLD1=data/rooms-world1
 
 if [ ! -f "$BIN/COMMIT" ]; then
   # Freeze the binaries of a clean tree, so that the recorded commit is what they were built from.
@@ -82,8 +90,9 @@ publish() {
   # binaries in REPORT_BIN (default: target/release) have `tables --report`.
   local report_bin=${REPORT_BIN:-target/release/omt-learner}
   if "$report_bin" tables --help 2>/dev/null | grep -q -- '--report'; then
-    if "$report_bin" tables --report --config config/medium.toml --methods "$ALL_METHODS" --seeds 0,1,2 \
-      --episodes "$EPISODES" --out "$RESULTS" > /dev/null; then
+    if "$report_bin" tables --report --config config/medium.toml --jobs "$ALL_JOBS" --seeds 0 \
+      --episodes "$EPISODES" --out "$RESULTS" --title "Tables I and II at the medium budget" \
+      --resume "bash deploy/medium_table.sh (TABLE=2 for Table II)" > /dev/null; then
       paths+=("$RESULTS/README.md" "$RESULTS/tables.md" "$RESULTS/tables.json" "$RESULTS/val_curves.png")
     fi
   fi
@@ -98,7 +107,36 @@ publish() {
   fi
 }
 
+# Evaluates job $2 (a finished one; Random untrained) on the second world's eval rooms and commits it.
+world1() {
+  local method=$1 name=$2 dest="$RESULTS/world1/evals/$2"
+  "$BIN/omt-sim" build --scenes eval --seed 1 --out "$WORLD1"
+  local source=(--checkpoint "$OUT/runs/$name")
+  [ "$method" = random ] && source=(--model random --config config/medium.toml)
+  "$BIN/omt-learner" eval "${source[@]}" --label "$method" --dataset "$WORLD1" --scenes eval \
+    --episodes "$EPISODES" --seed 0 --workers 2 --out "$OUT/world1/evals/$name" > /dev/null
+  mkdir -p "$dest"
+  cp "$OUT/world1/evals/$name/summary.json" "$OUT/world1/evals/$name/summary.md" "$dest/"
+  gzip -9 -n -c "$OUT/world1/evals/$name/episodes.jsonl" > "$dest/episodes.jsonl.gz"
+  echo "$bin_commit" > "$dest/BINARIES_COMMIT"
+  if [ "$COMMIT" = 1 ]; then
+    git add -- "$dest" || true
+    git commit -q -m "Medium campaign: $name evaluated on the second world's eval rooms (omt-sim build --seed 1; binaries of $bin_commit)" -- "$dest" || echo "could not commit $dest" >&2
+  fi
+}
+
 for job in $JOBS; do
+  if [ "${job%%:*}" = world1 ]; then
+    rest=${job#world1:}
+    name="${rest%%:*}__s${rest##*:}"
+    if [ -f "$RESULTS/world1/evals/$name/summary.json" ]; then
+      echo "== world1 $name: committed before, skipped"
+    else
+      echo "== world1 $name ($(date -u +%H:%M:%S) UTC)"
+      world1 "${rest%%:*}" "$name"
+    fi
+    continue
+  fi
   method=${job%%:*}
   seed=${job##*:}
   name="${method}__s${seed}"

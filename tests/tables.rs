@@ -1,7 +1,8 @@
 //! `omt-learner tables` end to end at a toy budget: two tiny rooms built by the real `omt-sim build`
 //! (one to train on, one unseen to evaluate on), Random and OMT-4 trained by real learner and actor
 //! processes, both tables written; a second invocation resumes (trains and evaluates nothing again) and
-//! writes the same tables.
+//! writes the same tables; `--report` then writes the tables, status and paired comparisons from the
+//! evaluations alone.
 
 // An integration test: a failed unwrap is a failed test (the workspace denies unwrap elsewhere).
 #![allow(clippy::unwrap_used)]
@@ -104,4 +105,74 @@ fn tables_train_evaluate_and_resume() {
         assert!(!o.status.success() && err.contains(want) && err.contains("another --out"), "{err}");
     }
     assert_eq!(modified(&summary), trained, "a refused invocation touched the run");
+
+    // The report reads what is there, trains and evaluates nothing, and says what is pending. A second
+    // OMT-4 seed is the first one's evaluation copied, its episodes gzipped as a campaign commits them.
+    let (s0, s1) = (out.join("evals/omt-4__s0"), out.join("evals/omt-4__s1"));
+    std::fs::create_dir_all(&s1).unwrap();
+    std::fs::copy(s0.join("summary.json"), s1.join("summary.json")).unwrap();
+    let gz = Command::new("gzip").arg("-c").arg(s0.join("episodes.jsonl")).output().unwrap();
+    std::fs::write(s1.join("episodes.jsonl.gz"), &gz.stdout).unwrap();
+    // The first seed on a second world: its own section beside the main evaluation.
+    let w1 = out.join("world1/evals/omt-4__s0");
+    std::fs::create_dir_all(&w1).unwrap();
+    std::fs::copy(s0.join("summary.json"), w1.join("summary.json")).unwrap();
+    std::fs::create_dir_all(out.join("runs/baseline__s1")).unwrap();
+    std::fs::write(out.join("runs/baseline__s1/updates.jsonl"), "{\"frames\": 77}\n").unwrap();
+    let report = |seeds: &str| {
+        let mut c = Command::new(omt_tests::bin("omt-learner"));
+        c.args([
+            "tables",
+            "--report",
+            "--methods",
+            "random,baseline,omt-4",
+            "--seeds",
+            seeds,
+            "--episodes",
+            "3",
+        ])
+        .args(["--frames", "150", "--scenes", "FloorPlan22"])
+        .arg("--config")
+        .arg(&config_path)
+        .arg("--out")
+        .arg(&out)
+        .env("RUST_LOG", "warn");
+        omt_tests::process::output_within(&mut c, 120, "omt-learner tables --report")
+    };
+    let o = report("0,1");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(modified(&summary), trained, "the report trained");
+    let readme = std::fs::read_to_string(out.join("README.md")).unwrap();
+    for want in [
+        "3 of 5 jobs done",
+        "| random__s0 | done |",
+        "| omt-4__s1 | done |",
+        "| baseline__s0 | pending |",
+        "| baseline__s1 | started | 77 |",
+        "| OMT - 4 hist. | ",
+        "(2 seeds)",
+        "| Random | ",
+        "(1 seed)*",
+        "| Baseline | (not yet) |",
+        "### A second world",
+    ] {
+        assert!(readme.contains(want), "README.md lacks {want:?}:\n{readme}");
+    }
+    // Two identical seeds: no spread between them.
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("tables.json")).unwrap()).unwrap();
+    let omt = json["rows"].as_array().unwrap().iter().find(|r| r["method"] == "omt-4").unwrap();
+    assert_eq!(omt["sr"]["seeds"], 2, "{omt}");
+    assert_eq!(omt["sr"]["se"].as_f64(), Some(0.0), "{omt}");
+    assert!(json["oracle"][0].as_f64().unwrap() > 90.0, "{json}");
+    let (main, world1) = (&json["world1"][0]["main"], &json["world1"][0]["world1"]);
+    assert_eq!((json["world1"][0]["job"].as_str(), main), (Some("omt-4__s0"), world1), "{json}");
+    // A truncated gzip names the file and the fix.
+    std::fs::write(s1.join("episodes.jsonl.gz"), &gz.stdout[..gz.stdout.len() / 2]).unwrap();
+    let o = report("0,1");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("episodes.jsonl.gz") && err.contains("copy it again"),
+        "{err}"
+    );
 }

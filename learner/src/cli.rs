@@ -165,6 +165,12 @@ pub fn run() -> Result<()> {
         }
         Cmd::EvalWorker(w) => crate::eval::worker(&w.eval.args()?, w.shard, w.shards),
         Cmd::Figure(f) => crate::eval::figures::run(f.figure),
+        Cmd::Tables(t) if t.report => {
+            let frames = t.frames.unwrap_or(omt_common::config::Config::load(&t.config)?.a3c.total_frames);
+            crate::eval::report::write(&t, frames)?;
+            out(format_args!("{}\n", t.out.join("README.md").display()))?;
+            Ok(())
+        }
         Cmd::Tables(t) => {
             crate::eval::tables::tables(&t)?;
             Ok(())

@@ -20,6 +20,7 @@ pub mod metrics;
 pub mod oracle;
 pub mod plot;
 pub mod policy;
+pub mod report;
 pub mod tables;
 
 use std::ffi::OsString;

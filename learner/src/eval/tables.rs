@@ -168,9 +168,35 @@ pub struct TablesArgs {
     /// Output folder: runs/, evals/, tables.md, tables.json.
     #[arg(long)]
     pub out: PathBuf,
+    /// Train and evaluate nothing: write tables.md, tables.json, README.md (with the status of every job)
+    /// and val_curves.png from the evaluations already in --out (a tables folder, or a campaign's
+    /// committed docs/results/medium), each cell the mean over finished seeds with its standard error.
+    #[arg(long)]
+    pub report: bool,
+    /// With --report: the campaign's jobs as method:seed (comma-separated, in their order), when the
+    /// methods have different seeds (default: every method with every seed of --seeds).
+    #[arg(long, requires = "report", value_delimiter = ',', value_parser = parse_job)]
+    pub jobs: Vec<(Method, u64)>,
+    /// With --report: the command the status section gives to resume the campaign (default: this
+    /// harness's command).
+    #[arg(long, requires = "report")]
+    pub resume: Option<String>,
+    /// With --report: the README's heading.
+    #[arg(long, requires = "report")]
+    pub title: Option<String>,
     /// The `omt-learner` executable that trains (default: this one).
     #[arg(skip)]
     pub exe: Option<PathBuf>,
+}
+
+/// Parses a `method:seed` job of `--jobs`.
+pub fn parse_job(text: &str) -> Result<(Method, u64)> {
+    let (m, seed) = text
+        .rsplit_once(':')
+        .with_context(|| format!("job {text:?}: write method:seed, for example omt-4:0"))?;
+    let seed =
+        seed.parse().with_context(|| format!("job {text:?}: the seed {seed:?} is not a whole number"))?;
+    Ok((Method::parse(m)?, seed))
 }
 
 /// SR and SPL of one method over its seeds.
@@ -515,7 +541,7 @@ fn paper_cell(p: Option<(f64, f64)>, sr: bool) -> String {
     p.map_or("-".into(), |(a, b)| format!("{:.2}", if sr { a } else { b }))
 }
 
-fn display_name(m: Method) -> String {
+pub(crate) fn display_name(m: Method) -> String {
     use ModelKind::*;
     match m.kind {
         Random => "Random".into(),
@@ -652,6 +678,10 @@ mod tests {
             local_actors: 1,
             eval_workers: 1,
             out: "x".into(),
+            report: false,
+            jobs: vec![],
+            resume: None,
+            title: None,
             exe: None,
         };
         let r = |m: Method, sr: [f64; 2]| Row {
