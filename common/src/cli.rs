@@ -1,9 +1,13 @@
 //! Start-up shared by the omt binaries: one tracing initialisation and one way to report failure.
 //!
 //! Each `main.rs` is `omt_common::cli::main(run)`: tracing is filtered by `RUST_LOG` (default
-//! `info`), and an error is printed with its whole cause chain before a non-zero exit.
+//! `info`), and an error is printed with its whole cause chain before a non-zero exit. The one
+//! progress bar style of the long-running commands ([`terminal_bar`]) lives here too, so that training
+//! and evaluation draw it without depending on each other.
 
 use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+use std::io::IsTerminal;
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -199,6 +203,17 @@ pub fn stop_flag(rt: &tokio::runtime::Runtime) -> anyhow::Result<Arc<AtomicBool>
         flag.store(true, Ordering::SeqCst);
     });
     Ok(stop)
+}
+
+/// A progress bar drawn with `template` when stderr is a terminal, else a hidden one (the caller then
+/// logs a line now and then): the one bar style of `omt-learner train`, `eval` and `oracle`.
+pub fn terminal_bar(len: u64, template: &str) -> ProgressBar {
+    if !std::io::stderr().is_terminal() {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(len);
+    bar.set_style(ProgressStyle::with_template(template).unwrap_or_else(|_| ProgressStyle::default_bar()));
+    bar
 }
 
 #[cfg(test)]

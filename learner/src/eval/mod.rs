@@ -23,14 +23,14 @@ pub mod policy;
 pub mod tables;
 
 use std::ffi::OsString;
-use std::io::{BufRead, BufReader, IsTerminal, Write};
+use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::{mpsc, Arc};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 use omt_common::config::Config;
 use omt_common::device::DeviceChoice;
 use omt_common::model::Model;
@@ -436,7 +436,7 @@ struct Progress {
 
 impl Progress {
     fn new(total: usize) -> Progress {
-        let bar = terminal_bar(
+        let bar = omt_common::cli::terminal_bar(
             total as u64,
             "{elapsed_precise} [{wide_bar}] {pos}/{len} episodes {per_sec} ETA {eta} {msg}",
         );
@@ -654,15 +654,4 @@ pub fn write_run_outputs<R: serde::Serialize, S: serde::Serialize>(
     let path = dir.join("summary.md");
     std::fs::write(&path, markdown).with_context(|| format!("writing {}", path.display()))?;
     Ok(())
-}
-
-/// A progress bar drawn with `template` when stderr is a terminal, else a hidden one (the caller then
-/// logs a line now and then): the one bar style of train, eval and oracle.
-pub fn terminal_bar(len: u64, template: &str) -> ProgressBar {
-    if !std::io::stderr().is_terminal() {
-        return ProgressBar::hidden();
-    }
-    let bar = ProgressBar::new(len);
-    bar.set_style(ProgressStyle::with_template(template).unwrap_or_else(|_| ProgressStyle::default_bar()));
-    bar
 }

@@ -664,7 +664,7 @@ struct Progress {
 
 impl Progress {
     fn new(total: usize) -> Progress {
-        let bar = crate::eval::terminal_bar(
+        let bar = omt_common::cli::terminal_bar(
             total as u64,
             "{elapsed_precise} [{wide_bar}] {pos}/{len} tasks ETA {eta} {msg}",
         );

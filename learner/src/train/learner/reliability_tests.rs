@@ -13,10 +13,12 @@ use omt_common::config::{Config, Preset};
 use omt_common::dims::{GRID_CELLS, WORD_DIM};
 use omt_common::model::ModelKind;
 use omt_common::wire::{
-    Floats, Header, Kind, RecurrentState, Rollout, Steps, StoredPrecision, Target, MAGIC, PROTOCOL_VERSION,
+    Codec, Floats, Header, Kind, RecurrentState, Rollout, Steps, StoredPrecision, Target, MAGIC,
+    PROTOCOL_VERSION,
 };
 
 use super::*;
+use crate::train::failed_run_is_an_error;
 use crate::train::identity::Origin;
 use tch::Tensor;
 
