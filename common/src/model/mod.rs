@@ -6,16 +6,25 @@
 //!
 //! Inputs per step: a scene feature `[F]` (F from the dataset, never a constant), the object context
 //! grid `[16, 16]` (row-major `[y][x]`) and the target word vector `[300]` (L2-normalised).
+//!
+//! This file holds the interface and its dispatch: the configs, the public input and output types, and
+//! [`Model`], which checks its inputs and hands each network its share. Each network keeps its forward
+//! passes beside its layers: `omt.rs` (OMT and its ablations: acting through the slot-embedding cache,
+//! learning on gathered windows), `baseline.rs` (the baseline and baseline-lstm), `sp.rs` (the scene
+//! prior). `inputs.rs` holds what the dispatch hands a network, `window.rs` the learner's memory
+//! windows.
 
 pub mod baseline;
 pub mod batch;
 pub mod init;
+mod inputs;
 pub mod omt;
 pub mod parts;
 pub mod precision;
 pub mod sp;
 pub mod transformer;
 pub mod weights;
+mod window;
 
 use std::collections::HashMap;
 use std::fmt;
@@ -30,11 +39,11 @@ use crate::dims::shape::{GRID_SIDE, WORD_DIM};
 use crate::osm::{ObjectSceneMemory, OsmError};
 use baseline::{Baseline, BaselineLstm};
 pub use batch::{ObservationBatch, ObservationRow, ObservationTensors};
-use omt::{CoreKind, Omt, OmtLayout};
+use inputs::{check, ints, ActInputs, LearnInputs, Pass};
+use omt::{CoreKind, Omt, OmtLayout, SlotCache};
 use precision::to;
 pub use precision::Precision;
 use sp::{SceneGraph, ScenePrior};
-use transformer::Masks;
 
 /// Errors of the models; each names the input at fault and the fix.
 #[derive(Debug, thiserror::Error)]
@@ -438,15 +447,6 @@ enum StateKind {
     Recurrent { h: Tensor, c: Tensor },
 }
 
-/// Slot embeddings `[K, T, width]` (physical order) and the slot part of the first projection, for
-/// one weights version.
-#[derive(Debug)]
-struct SlotCache {
-    version: u64,
-    embeddings: Tensor,
-    time_qkv: Option<Tensor>,
-}
-
 /// Per-environment acting state of K environments (memory and embedding cache, stacked features,
 /// or LSTM state), made by [`Model::new_actor_state`].
 #[derive(Debug)]
@@ -725,9 +725,15 @@ impl Model {
         self.widths.lock().map(|w| w.clone()).unwrap_or_default()
     }
 
-    fn record_widths(&self, widths: Vec<usize>) {
-        if let Ok(mut w) = self.widths.lock() {
-            *w = widths;
+    /// What the networks' forward passes read of this model ([`inputs::Pass`]).
+    fn pass(&self) -> Pass<'_> {
+        Pass {
+            version: self.version,
+            trim: self.trim,
+            device: self.vs.device(),
+            feature_dim: self.feature_dim,
+            window_len: self.window_len(),
+            widths: &self.widths,
         }
     }
 
@@ -754,22 +760,6 @@ impl Model {
         Ok(ActorState { envs, kind })
     }
 
-    fn check(&self, input: &str, t: &Tensor, expected: &[i64]) -> Result<(), ModelError> {
-        if t.size() != expected {
-            return Err(ModelError::Input {
-                input: input.into(),
-                reason: format!("has shape {:?}, expected {expected:?}", t.size()),
-            });
-        }
-        if t.kind() != Kind::Float {
-            return Err(ModelError::Input {
-                input: input.into(),
-                reason: format!("is {:?}, expected f32", t.kind()),
-            });
-        }
-        Ok(())
-    }
-
     /// One step for K environments without gradient: stores `obs` in their memories (clearing those
     /// whose episode starts), and returns logits `[K, 9]` and values `[K]`. In bf16
     /// ([`Model::set_precision`]) it runs on bf16 copies of the weights, made again after each
@@ -781,9 +771,9 @@ impl Model {
         options: ActOptions,
     ) -> Result<ActOutput, ModelError> {
         let k = state.envs as i64;
-        self.check("features", obs.features, &[k, self.feature_dim])?;
-        self.check("grids", obs.grids, &[k, GRID_SIDE, GRID_SIDE])?;
-        self.check("targets", obs.targets, &[k, WORD_DIM])?;
+        check("features", obs.features, &[k, self.feature_dim])?;
+        check("grids", obs.grids, &[k, GRID_SIDE, GRID_SIDE])?;
+        check("targets", obs.targets, &[k, WORD_DIM])?;
         if obs.episode_start.len() != state.envs {
             return Err(OsmError::Flags { envs: state.envs, found: obs.episode_start.len() }.into());
         }
@@ -850,6 +840,8 @@ impl Model {
     ) -> Result<ActOutput, ModelError> {
         let k = state.envs as i64;
         let (features, grids, targets) = (to(obs.features, kind), to(obs.grids, kind), to(obs.targets, kind));
+        let inputs = ActInputs { obs, envs: k, features: &features, grids: &grids, targets: &targets, kind };
+        let pass = self.pass();
         tch::no_grad(|| {
             let (logits, values, attention) = match (net, &mut state.kind) {
                 (Net::Random, _) => {
@@ -860,35 +852,15 @@ impl Model {
                     (l, v, None)
                 }
                 (Net::Baseline(b), StateKind::Memory { osm, .. }) => {
-                    osm.push(obs.features, obs.grids, obs.episode_start)?;
-                    let w = if self.trim { osm.max_len() } else { osm.capacity() };
-                    self.record_widths(vec![w]);
-                    let w = w as i64;
-                    let order = osm.slot_order().narrow(0, 0, w);
-                    let keep = osm.padding_mask().narrow(1, 0, w).logical_not().unsqueeze(-1).to_kind(kind);
-                    let stack = to(&osm.features_physical().index_select(1, &order), kind) * keep;
-                    let (l, v) = b.forward(&stack, &grids);
+                    let (l, v) = b.act(&pass, osm, &inputs)?;
                     (l, v, None)
                 }
                 (Net::Lstm(l), StateKind::Recurrent { h, c }) => {
-                    let keep = keep_mask(obs.episode_start, h.device()).view([1, k, 1]);
-                    let x = l.embed(&features, &grids);
-                    let (logits, v, (h2, c2)) = l.step(&x, &(&*h * &keep), &(&*c * &keep));
-                    // The state is kept (and shipped in rollouts) in f32.
-                    *h = to(&h2, Kind::Float);
-                    *c = to(&c2, Kind::Float);
+                    let (logits, v) = l.act(h, c, &inputs);
                     (logits, v, None)
                 }
                 (Net::Omt(m), StateKind::Memory { osm, cache }) => {
-                    let inputs = ActInputs {
-                        obs,
-                        envs: k,
-                        features: &features,
-                        grids: &grids,
-                        targets: &targets,
-                        kind,
-                    };
-                    self.act_omt(m, osm, cache, &inputs, options)?
+                    m.act(&pass, osm, cache, &inputs, options)?
                 }
                 _ => {
                     return Err(ModelError::Config(
@@ -898,77 +870,6 @@ impl Model {
             };
             Ok(ActOutput { logits, values, attention })
         })
-    }
-
-    /// [`Model::act`] of omt: embeds the new step into the slot cache (all slots anew when the
-    /// weights or the kind changed) and reads the memory window.
-    fn act_omt(
-        &self,
-        m: &Omt,
-        osm: &mut ObjectSceneMemory,
-        cache: &mut Option<SlotCache>,
-        inputs: &ActInputs,
-        options: ActOptions,
-    ) -> Result<(Tensor, Tensor, Option<Tensor>), ModelError> {
-        let (kind, k) = (inputs.kind, inputs.envs);
-        let row = osm.push(inputs.obs.features, inputs.obs.grids, inputs.obs.episode_start)?;
-        let t = osm.capacity() as i64;
-        let slots = match cache.take() {
-            Some(c) if c.version == self.version && c.embeddings.kind() == kind => {
-                c.embeddings
-                    .narrow(1, row as i64, 1)
-                    .copy_(&m.embed(inputs.features, inputs.grids).unsqueeze(1));
-                c
-            }
-            // Row by row, with the batch shape of the cached path, so both give
-            // bit-identical embeddings. Trimming embeds only the rows of filled
-            // slots: a row past every environment's filled slots is overwritten (and
-            // embedded) before any environment reads it again, so zeros stand in.
-            _ => {
-                let filled = if self.trim { osm.max_len() } else { osm.capacity() };
-                let read: Vec<i64> = (0..filled).map(|s| osm.physical(s) as i64).collect();
-                let rows: Vec<Tensor> = (0..t)
-                    .map(|row| {
-                        if read.contains(&row) {
-                            m.embed(
-                                &to(&osm.features_physical().select(1, row), kind),
-                                &to(&osm.grids_physical().select(1, row), kind),
-                            )
-                        } else {
-                            Tensor::zeros([k, m.embed_width()], (kind, self.vs.device()))
-                        }
-                    })
-                    .collect();
-                SlotCache {
-                    version: self.version,
-                    embeddings: Tensor::stack(&rows, 1),
-                    time_qkv: m.time_qkv(kind),
-                }
-            }
-        };
-        // The newest slots up to the fullest environment's filled length (all T for
-        // the MLP core, or untrimmed).
-        let w = if self.trim && m.reads_narrow_windows() { osm.max_len() as i64 } else { t };
-        self.record_widths(vec![w as usize]);
-        let window = slots.embeddings.index_select(1, &osm.slot_order().narrow(0, 0, w));
-        let pad = osm.padding_mask().narrow(1, 0, w);
-        let keys = match inputs.obs.dropout_keys {
-            Some(keys) if options.dropout => Some(key_tensor(keys, k as usize, self.vs.device())?),
-            _ => None,
-        };
-        let masks = Masks::of(keys.as_ref(), options.dropout);
-        let out = m.forward_window(
-            &window,
-            slots.time_qkv.as_ref(),
-            &pad,
-            inputs.features,
-            inputs.grids,
-            inputs.targets,
-            masks,
-            options.attention,
-        );
-        *cache = Some(slots);
-        Ok(out)
     }
 
     fn uniform(&self, b: i64) -> Tensor {
@@ -1010,9 +911,9 @@ impl Model {
                 (self.uniform(nb), values)
             }
             Net::Sp(sp) => sp.forward(&inputs.out_f(self.feature_dim), &inputs.out_t()),
-            Net::Baseline(base) => self.learn_baseline(base, &inputs),
-            Net::Omt(m) => self.learn_omt(m, &inputs, train)?,
-            Net::Lstm(l) => self.learn_lstm(l, &inputs)?,
+            Net::Baseline(base) => base.learn(&self.pass(), &inputs),
+            Net::Omt(m) => m.learn(&self.pass(), &inputs, train)?,
+            Net::Lstm(l) => l.learn(&inputs)?,
         };
         // Skipped positions get zeros (masked out of any loss by the caller's step mask).
         let (logits, values) = match &inputs.sel {
@@ -1036,9 +937,9 @@ impl Model {
             });
         }
         let (r, s) = (size[0], size[1]);
-        self.check("rollout features", &batch.features, &[r, s, self.feature_dim])?;
-        self.check("rollout grids", &batch.grids, &[r, s, GRID_SIDE, GRID_SIDE])?;
-        self.check("rollout targets", &batch.targets, &[r, s, WORD_DIM])?;
+        check("rollout features", &batch.features, &[r, s, self.feature_dim])?;
+        check("rollout grids", &batch.grids, &[r, s, GRID_SIDE, GRID_SIDE])?;
+        check("rollout targets", &batch.targets, &[r, s, WORD_DIM])?;
         if batch.context != self.context_len() {
             return Err(ModelError::Input {
                 input: "rollout context".into(),
@@ -1089,114 +990,6 @@ impl Model {
             .collect();
         // baseline-lstm steps through every position anyway: it computes them all.
         Ok(((idx.len() as i64) < r * outputs && !matches!(&self.net, Net::Lstm(_))).then_some(idx))
-    }
-
-    /// The windows of the computed positions of `inputs`, `t` slots long, cut as `widths` says.
-    fn window_plan(&self, inputs: &LearnInputs, t: usize, widths: Widths) -> WindowPlan {
-        let all: Vec<i64>;
-        let computed = match &inputs.positions {
-            Some(p) => p.as_slice(),
-            None => {
-                all = (0..inputs.r * inputs.outputs).collect();
-                &all
-            }
-        };
-        let batch = inputs.batch;
-        let plan =
-            WindowPlan::new(&batch.episode_start, inputs.s as usize, batch.context, t, computed, widths);
-        self.record_widths(plan.groups.iter().map(|g| g.width).collect());
-        plan
-    }
-
-    /// [`Model::learn_forward`] of the baseline: each window's stacked raw features.
-    fn learn_baseline(&self, base: &Baseline, inputs: &LearnInputs) -> (Tensor, Tensor) {
-        let (kind, device) = (inputs.kind, inputs.device);
-        let plan = self.window_plan(
-            inputs,
-            self.window_len(),
-            if self.trim { Widths::Longest } else { Widths::Full },
-        );
-        let grids = inputs.out_g();
-        let (mut logits, mut values) = (Vec::new(), Vec::new());
-        for g in &plan.groups {
-            let (n, w) = (g.members.len() as i64, g.width as i64);
-            let keep = bools(&g.pad, device).view([n, w]).logical_not().unsqueeze(-1).to_kind(kind);
-            let stack =
-                inputs.flat_f.index_select(0, &ints(&g.flat, device)).view([n, w, self.feature_dim]) * keep;
-            let (l, v) = base.forward(&stack, &plan.members_of(g, &grids, device));
-            logits.push(l);
-            values.push(v);
-        }
-        (plan.in_order(logits, device), plan.in_order(values, device))
-    }
-
-    /// [`Model::learn_forward`] of omt: every step a window reads embedded once, the windows gathered
-    /// from the embeddings.
-    fn learn_omt(&self, m: &Omt, inputs: &LearnInputs, train: bool) -> Result<(Tensor, Tensor), ModelError> {
-        let device = inputs.device;
-        let keys = match &inputs.batch.dropout_keys {
-            Some(keys) if train => {
-                let b = (inputs.r * inputs.outputs) as usize;
-                Some(inputs.pick(key_tensor(keys, b, device)?))
-            }
-            _ => None,
-        };
-        let widths = if self.trim && m.reads_narrow_windows() { Widths::Buckets } else { Widths::Full };
-        let plan = self.window_plan(inputs, self.window_len(), widths);
-        // Trimmed: only the steps some window reads are embedded.
-        let compact = self.trim && !plan.reads_every_step();
-        let e = if compact {
-            let rows = ints(&plan.rows, device);
-            m.embed(&inputs.flat_f.index_select(0, &rows), &inputs.flat_g.index_select(0, &rows))
-        } else {
-            m.embed(&inputs.flat_f, &inputs.flat_g)
-        };
-        let targets = inputs.out_t();
-        let outs: Vec<Tensor> = plan
-            .groups
-            .iter()
-            .map(|g| {
-                let (n, w) = (g.members.len() as i64, g.width as i64);
-                let idx = ints(if compact { &g.compact } else { &g.flat }, device);
-                let window = e.index_select(0, &idx).view([n, w, m.embed_width()]);
-                let pad = bools(&g.pad, device).view([n, w]);
-                let targets = plan.members_of(g, &targets, device);
-                let group_keys = keys.as_ref().map(|k| plan.members_of(g, k, device));
-                m.read_memory(&window, None, &pad, &targets, Masks::of(group_keys.as_ref(), train), false).0
-            })
-            .collect();
-        Ok(m.controller(plan.in_order(outs, device), &inputs.out_f(self.feature_dim), &inputs.out_g()))
-    }
-
-    /// [`Model::learn_forward`] of baseline-lstm: every step of every row in turn from the shipped
-    /// state, cleared at episode starts.
-    fn learn_lstm(&self, l: &BaselineLstm, inputs: &LearnInputs) -> Result<(Tensor, Tensor), ModelError> {
-        let (batch, r, s, device) = (inputs.batch, inputs.r, inputs.s, inputs.device);
-        let (h0, c0) = batch.lstm_state.as_ref().ok_or_else(|| ModelError::Input {
-            input: "rollout lstm_state".into(),
-            reason: "is missing; baseline-lstm rollouts ship (h, c) from ActorState::lstm_state before their first step".into(),
-        })?;
-        let shape = l.state_shape(r);
-        self.check("rollout lstm_state h", h0, &shape)?;
-        self.check("rollout lstm_state c", c0, &shape)?;
-        let x = l.embed(&inputs.flat_f, &inputs.flat_g).view([r, s, -1]);
-        let (mut h, mut cell) = (h0.to_device(device), c0.to_device(device));
-        let (mut logits, mut values) = (Vec::new(), Vec::new());
-        for j in 0..s as usize {
-            let starts: Vec<bool> =
-                (0..r as usize).map(|i| batch.episode_start[i * s as usize + j]).collect();
-            if starts.iter().any(|&x| x) {
-                let keep = keep_mask(&starts, device).view([1, r, 1]).to_kind(h.kind());
-                h = h.multiply(&keep);
-                cell = cell.multiply(&keep);
-            }
-            let (lg, v, (h2, c2)) = l.step(&x.select(1, j as i64), &h, &cell);
-            (h, cell) = (h2, c2);
-            logits.push(lg);
-            values.push(v);
-        }
-        let b = r * inputs.outputs;
-        Ok((Tensor::stack(&logits, 1).reshape([b, -1]), Tensor::stack(&values, 1).reshape([b])))
     }
 
     /// All variables as safetensors bytes (PyTorch `state_dict` names), with the config, the
@@ -1292,251 +1085,6 @@ pub fn feature_statistics<'a>(rows: impl IntoIterator<Item = &'a [f32]>, dim: us
     let mean: Vec<f64> = sum.iter().map(|s| s / n).collect();
     let std = sq.iter().zip(&mean).map(|(q, m)| ((q / n - m * m).max(0.0)).sqrt() as f32).collect();
     (mean.into_iter().map(|m| m as f32).collect(), std)
-}
-
-/// One step's observations for [`Model::act`], with the inputs in the computation's kind.
-struct ActInputs<'a> {
-    obs: &'a Observations<'a>,
-    /// Environments K.
-    envs: i64,
-    features: &'a Tensor,
-    grids: &'a Tensor,
-    targets: &'a Tensor,
-    kind: Kind,
-}
-
-/// A rollout batch prepared for [`Model::learn_forward`]: its inputs in the computation's kind and
-/// the output positions computed.
-struct LearnInputs<'a> {
-    batch: &'a RolloutBatch,
-    /// Rollouts R, steps S (context included), context steps C, output positions per rollout S - C.
-    r: i64,
-    s: i64,
-    c: i64,
-    outputs: i64,
-    kind: Kind,
-    device: Device,
-    /// Features `[R, S, F]` and grids `[R, S, 16, 16]`, in `kind`.
-    features: Tensor,
-    grids: Tensor,
-    /// The same, one row per step: `[R * S, F]` and `[R * S, 16, 16]`.
-    flat_f: Tensor,
-    flat_g: Tensor,
-    /// The positions computed (`None`: all R x (S - C)), and as an index tensor.
-    positions: Option<Vec<i64>>,
-    sel: Option<Tensor>,
-}
-
-impl LearnInputs<'_> {
-    /// `t` of the output positions, `[R * (S - C), ...]`, cut to the computed ones.
-    fn pick(&self, t: Tensor) -> Tensor {
-        match &self.sel {
-            Some(sel) => t.index_select(0, sel),
-            None => t,
-        }
-    }
-
-    /// The features of the computed positions.
-    fn out_f(&self, feature_dim: i64) -> Tensor {
-        let b = self.r * self.outputs;
-        self.pick(self.features.narrow(1, self.c, self.outputs).reshape([b, feature_dim]))
-    }
-
-    /// The grids of the computed positions.
-    fn out_g(&self) -> Tensor {
-        let b = self.r * self.outputs;
-        self.pick(self.grids.narrow(1, self.c, self.outputs).reshape([b, GRID_SIDE, GRID_SIDE]))
-    }
-
-    /// The target word vectors of the computed positions, in the computation's kind.
-    fn out_t(&self) -> Tensor {
-        let b = self.r * self.outputs;
-        self.pick(to(&self.batch.targets.narrow(1, self.c, self.outputs), self.kind).reshape([b, WORD_DIM]))
-    }
-}
-
-/// Dropout keys as the int64 tensor `[n]` [`transformer::Masks::Keyed`] reads; an error unless there are
-/// `n` of them.
-fn key_tensor(keys: &[u32], n: usize, device: Device) -> Result<Tensor, ModelError> {
-    if keys.len() != n {
-        return Err(ModelError::Input {
-            input: "dropout keys".into(),
-            reason: format!(
-                "are {} values, expected {n} (one per environment, or per output position)",
-                keys.len()
-            ),
-        });
-    }
-    let keys: Vec<i64> = keys.iter().map(|&k| i64::from(k)).collect();
-    Ok(Tensor::from_slice(&keys).to_device(device))
-}
-
-/// `1.0` for environments that continue, `0.0` for those whose episode starts: `[K]`.
-fn keep_mask(starts: &[bool], device: Device) -> Tensor {
-    let keep: Vec<f32> = starts.iter().map(|&s| if s { 0.0 } else { 1.0 }).collect();
-    Tensor::from_slice(&keep).to_device(device)
-}
-
-/// `[values.len()]` int64 on `device`.
-fn ints(values: &[i64], device: Device) -> Tensor {
-    Tensor::from_slice(values).to_device(device)
-}
-
-/// `[values.len()]` bool on `device`.
-fn bools(values: &[bool], device: Device) -> Tensor {
-    Tensor::from_slice(values).to_device(device)
-}
-
-/// How wide the learner's windows are.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Widths {
-    /// Every window at the full width T (untrimmed, and the MLP core).
-    Full,
-    /// One group at the longest filled length among the computed positions.
-    Longest,
-    /// Groups by filled length (up to [`MIN_BUCKET`], then powers of two), each at its longest.
-    Buckets,
-}
-
-/// Windows filled up to this many slots share one group, so that a batch of short episodes runs
-/// as one group: each group is one more pass through the core's libtorch calls, and splitting
-/// 1-4 from 5-8 slots would save few slots.
-const MIN_BUCKET: usize = 8;
-
-/// The memory windows of a learner batch's computed output positions, in groups of one width.
-///
-/// Slot `k` of the window of output step `j` (of its sequence) is step `j - k` when that step
-/// belongs to `j`'s episode and `k < T`; otherwise it is empty (its index points at `j` itself,
-/// any valid step would do). The empty slots are always the oldest, so a window keeps its filled
-/// slots when cut to its filled length; a group is cut to the longest filled length among its
-/// windows.
-#[derive(Debug)]
-struct WindowPlan {
-    /// The steps some window reads (rows of the flattened `[R * S]` batch), ascending.
-    rows: Vec<i64>,
-    /// Steps in the batch, R * S.
-    steps: usize,
-    /// Groups of windows computed together.
-    groups: Vec<WindowGroup>,
-    /// Where each computed position's output sits in the groups' outputs concatenated (`None`:
-    /// one group, in order).
-    order: Option<Vec<i64>>,
-}
-
-/// Windows of one width.
-#[derive(Debug)]
-struct WindowGroup {
-    /// Its positions, as indices into the computed positions, ascending.
-    members: Vec<i64>,
-    /// Slots per window.
-    width: usize,
-    /// Gather indices `[members * width]` into the flattened `[R * S]` steps.
-    flat: Vec<i64>,
-    /// The same into [`WindowPlan::rows`].
-    compact: Vec<i64>,
-    /// Padding `[members * width]`, true = empty slot.
-    pad: Vec<bool>,
-}
-
-impl WindowPlan {
-    /// The windows of memory `t` of the output positions `computed` (indices `i * (S - context) +
-    /// j` into the output steps `context..S` of each sequence `i`) of a batch of sequences of `s`
-    /// steps whose episode-start flags are `starts` (`R * S`, row-major).
-    fn new(starts: &[bool], s: usize, context: usize, t: usize, computed: &[i64], widths: Widths) -> Self {
-        let outputs = s - context;
-        // Each step's episode's first step, as a row of the flattened batch.
-        let mut begin = vec![0; starts.len()];
-        for (i, seq) in starts.chunks(s).enumerate() {
-            let mut first = i * s;
-            for (j, &start) in seq.iter().enumerate() {
-                if start {
-                    first = i * s + j;
-                }
-                begin[i * s + j] = first;
-            }
-        }
-        // Each computed position's step (flattened) and its filled slots.
-        let at: Vec<(usize, usize)> = computed
-            .iter()
-            .map(|&p| {
-                let p = p as usize;
-                let row = p / outputs * s + context + p % outputs;
-                (row, (row - begin[row] + 1).min(t))
-            })
-            .collect();
-        let key = |filled: usize| match widths {
-            Widths::Full | Widths::Longest => 0,
-            Widths::Buckets => filled.next_power_of_two().max(MIN_BUCKET),
-        };
-        let mut keys: Vec<usize> = at.iter().map(|&(_, filled)| key(filled)).collect();
-        keys.sort_unstable();
-        keys.dedup();
-        let mut read = vec![false; starts.len()];
-        for &(row, filled) in &at {
-            read[row + 1 - filled..=row].iter_mut().for_each(|r| *r = true);
-        }
-        let mut compact = vec![0; starts.len()];
-        let mut rows = Vec::new();
-        for (step, _) in read.iter().enumerate().filter(|(_, &r)| r) {
-            compact[step] = rows.len() as i64;
-            rows.push(step as i64);
-        }
-        let groups: Vec<WindowGroup> = keys
-            .into_iter()
-            .map(|group| {
-                let members: Vec<usize> = (0..at.len()).filter(|&m| key(at[m].1) == group).collect();
-                let width = match widths {
-                    Widths::Full => t,
-                    _ => members.iter().map(|&m| at[m].1).max().unwrap_or(t),
-                };
-                let (mut flat, mut pad) = (Vec::new(), Vec::new());
-                for &m in &members {
-                    let (row, filled) = at[m];
-                    for k in 0..width {
-                        flat.push(if k < filled { row - k } else { row } as i64);
-                        pad.push(k >= filled);
-                    }
-                }
-                WindowGroup {
-                    members: members.iter().map(|&m| m as i64).collect(),
-                    width,
-                    compact: flat.iter().map(|&x| compact[x as usize]).collect(),
-                    flat,
-                    pad,
-                }
-            })
-            .collect();
-        let order = (groups.len() > 1).then(|| {
-            let mut order = vec![0; at.len()];
-            for (place, &m) in groups.iter().flat_map(|g| &g.members).enumerate() {
-                order[m as usize] = place as i64;
-            }
-            order
-        });
-        WindowPlan { rows, steps: starts.len(), groups, order }
-    }
-
-    /// Whether every step of the batch is read by some window.
-    fn reads_every_step(&self) -> bool {
-        self.rows.len() == self.steps
-    }
-
-    /// The rows of `per_position` (one per computed position) that belong to `group`.
-    fn members_of(&self, group: &WindowGroup, per_position: &Tensor, device: Device) -> Tensor {
-        match self.order {
-            None => per_position.shallow_clone(),
-            Some(_) => per_position.index_select(0, &ints(&group.members, device)),
-        }
-    }
-
-    /// The groups' outputs (in group order) as one tensor in the order of the computed positions.
-    fn in_order(&self, mut outputs: Vec<Tensor>, device: Device) -> Tensor {
-        match &self.order {
-            Some(order) => Tensor::cat(&outputs, 0).index_select(0, &ints(order, device)),
-            // One group (there is at least one computed position).
-            None => outputs.pop().unwrap_or_else(|| unreachable!("a plan has one group per width")),
-        }
-    }
 }
 
 #[cfg(test)]

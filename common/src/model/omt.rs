@@ -7,17 +7,24 @@
 //! window may hold only its newest `w < T` slots when the older ones are empty (an episode younger
 //! than T): empty slots get exactly zero attention, so leaving them out changes nothing but the
 //! cost.
+//!
+//! Its forward passes for [`Model::act`](super::Model::act) (through a cache of slot embeddings, one
+//! new step embedded per call) and [`Model::learn_forward`](super::Model::learn_forward) (every step a
+//! window reads embedded once, the windows gathered from them) sit here beside its layers.
 
 use tch::nn;
-use tch::{Kind, Tensor};
+use tch::{Device, Kind, Tensor};
 
+use super::inputs::{bools, ints, ActInputs, LearnInputs, Pass};
 use super::parts::{
     concat, exponential_time, sinusoidal_encoding, Head, OmtGridEncoder, SceneEncoder, OMT_GRID_OUT,
 };
 use super::precision::{like, linear, linear_with, to};
 use super::transformer::{Masks, Transformer, TransformerDims};
-use super::{ModelConfig, ModelKind};
+use super::window::Widths;
+use super::{ActOptions, ModelConfig, ModelError, ModelKind};
 use crate::dims::shape::WORD_DIM;
+use crate::osm::ObjectSceneMemory;
 
 /// Width of f_v's output.
 const SCENE_OUT: i64 = 512;
@@ -331,4 +338,147 @@ impl Omt {
         }
         self.head.forward(&concat(parts))
     }
+}
+
+/// The forward passes of [`Model`](super::Model) for omt: acting on one step and learning on a batch.
+impl Omt {
+    /// [`Model::act`](super::Model::act) of omt: embeds the new step into the slot cache (all slots anew when
+    /// the weights or the kind changed) and reads the memory window.
+    pub(super) fn act(
+        &self,
+        pass: &Pass,
+        osm: &mut ObjectSceneMemory,
+        cache: &mut Option<SlotCache>,
+        inputs: &ActInputs,
+        options: ActOptions,
+    ) -> Result<(Tensor, Tensor, Option<Tensor>), ModelError> {
+        let (kind, k) = (inputs.kind, inputs.envs);
+        let row = osm.push(inputs.obs.features, inputs.obs.grids, inputs.obs.episode_start)?;
+        let t = osm.capacity() as i64;
+        let slots = match cache.take() {
+            Some(c) if c.version == pass.version && c.embeddings.kind() == kind => {
+                c.embeddings
+                    .narrow(1, row as i64, 1)
+                    .copy_(&self.embed(inputs.features, inputs.grids).unsqueeze(1));
+                c
+            }
+            // Row by row, with the batch shape of the cached path, so both give
+            // bit-identical embeddings. Trimming embeds only the rows of filled
+            // slots: a row past every environment's filled slots is overwritten (and
+            // embedded) before any environment reads it again, so zeros stand in.
+            _ => {
+                let filled = if pass.trim { osm.max_len() } else { osm.capacity() };
+                let read: Vec<i64> = (0..filled).map(|s| osm.physical(s) as i64).collect();
+                let rows: Vec<Tensor> = (0..t)
+                    .map(|row| {
+                        if read.contains(&row) {
+                            self.embed(
+                                &to(&osm.features_physical().select(1, row), kind),
+                                &to(&osm.grids_physical().select(1, row), kind),
+                            )
+                        } else {
+                            Tensor::zeros([k, self.embed_width()], (kind, pass.device))
+                        }
+                    })
+                    .collect();
+                SlotCache {
+                    version: pass.version,
+                    embeddings: Tensor::stack(&rows, 1),
+                    time_qkv: self.time_qkv(kind),
+                }
+            }
+        };
+        // The newest slots up to the fullest environment's filled length (all T for
+        // the MLP core, or untrimmed).
+        let w = if pass.trim && self.reads_narrow_windows() { osm.max_len() as i64 } else { t };
+        pass.record_widths(vec![w as usize]);
+        let window = slots.embeddings.index_select(1, &osm.slot_order().narrow(0, 0, w));
+        let pad = osm.padding_mask().narrow(1, 0, w);
+        let keys = match inputs.obs.dropout_keys {
+            Some(keys) if options.dropout => Some(key_tensor(keys, k as usize, pass.device)?),
+            _ => None,
+        };
+        let masks = Masks::of(keys.as_ref(), options.dropout);
+        let out = self.forward_window(
+            &window,
+            slots.time_qkv.as_ref(),
+            &pad,
+            inputs.features,
+            inputs.grids,
+            inputs.targets,
+            masks,
+            options.attention,
+        );
+        *cache = Some(slots);
+        Ok(out)
+    }
+
+    /// [`Model::learn_forward`](super::Model::learn_forward) of omt: every step a window reads embedded once,
+    /// the windows gathered from the embeddings.
+    pub(super) fn learn(
+        &self,
+        pass: &Pass,
+        inputs: &LearnInputs,
+        train: bool,
+    ) -> Result<(Tensor, Tensor), ModelError> {
+        let device = inputs.device;
+        let keys = match &inputs.batch.dropout_keys {
+            Some(keys) if train => {
+                let b = (inputs.r * inputs.outputs) as usize;
+                Some(inputs.pick(key_tensor(keys, b, device)?))
+            }
+            _ => None,
+        };
+        let widths = if pass.trim && self.reads_narrow_windows() { Widths::Buckets } else { Widths::Full };
+        let plan = pass.window_plan(inputs, pass.window_len, widths);
+        // Trimmed: only the steps some window reads are embedded.
+        let compact = pass.trim && !plan.reads_every_step();
+        let e = if compact {
+            let rows = ints(&plan.rows, device);
+            self.embed(&inputs.flat_f.index_select(0, &rows), &inputs.flat_g.index_select(0, &rows))
+        } else {
+            self.embed(&inputs.flat_f, &inputs.flat_g)
+        };
+        let targets = inputs.out_t();
+        let outs: Vec<Tensor> = plan
+            .groups
+            .iter()
+            .map(|g| {
+                let (n, w) = (g.members.len() as i64, g.width as i64);
+                let idx = ints(if compact { &g.compact } else { &g.flat }, device);
+                let window = e.index_select(0, &idx).view([n, w, self.embed_width()]);
+                let pad = bools(&g.pad, device).view([n, w]);
+                let targets = plan.members_of(g, &targets, device);
+                let group_keys = keys.as_ref().map(|k| plan.members_of(g, k, device));
+                self.read_memory(&window, None, &pad, &targets, Masks::of(group_keys.as_ref(), train), false)
+                    .0
+            })
+            .collect();
+        Ok(self.controller(plan.in_order(outs, device), &inputs.out_f(pass.feature_dim), &inputs.out_g()))
+    }
+}
+
+/// Slot embeddings `[K, T, width]` (physical order) and the slot part of the first projection, for
+/// one weights version.
+#[derive(Debug)]
+pub(super) struct SlotCache {
+    version: u64,
+    embeddings: Tensor,
+    time_qkv: Option<Tensor>,
+}
+
+/// Dropout keys as the int64 tensor `[n]` [`Masks::Keyed`] reads; an error unless there are
+/// `n` of them.
+fn key_tensor(keys: &[u32], n: usize, device: Device) -> Result<Tensor, ModelError> {
+    if keys.len() != n {
+        return Err(ModelError::Input {
+            input: "dropout keys".into(),
+            reason: format!(
+                "are {} values, expected {n} (one per environment, or per output position)",
+                keys.len()
+            ),
+        });
+    }
+    let keys: Vec<i64> = keys.iter().map(|&k| i64::from(k)).collect();
+    Ok(Tensor::from_slice(&keys).to_device(device))
 }

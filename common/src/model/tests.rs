@@ -2,6 +2,7 @@
 //! computed; caching equals re-embedding; empty slots change nothing; ablations lack their parts;
 //! weights round-trip with stable names and clear errors.
 
+use super::window::{Widths, WindowPlan};
 use super::*;
 use crate::objects::NUM_OBJECTS;
 use crate::testing::{deterministic_weights, uniform};
