@@ -1,6 +1,6 @@
 //! What the dispatch in `mod.rs` hands a network's forward pass: one step's observations for acting
 //! ([`ActInputs`]), a rollout batch prepared for learning ([`LearnInputs`]), and what the pass reads of
-//! the model around the network ([`Pass`]), with the small tensor helpers they share. Each network's
+//! the model around the network ([`Pass`]), with the small tensor functions they share. Each network's
 //! file (`omt.rs`, `baseline.rs`) takes these, so that a network and its forward stay together.
 
 use std::sync::Mutex;
