@@ -10,13 +10,13 @@
 //! `--serial` runs the same loop with one in-process actor instead ([`crate::train::serial`]).
 //!
 //! The run folder holds `config.toml` (the resolved config), `updates.jsonl` (one line per update),
-//! `episodes.jsonl` (one line per finished episode; both [`crate::train::metrics`]), the checkpoints and, at the
-//! end, `summary.json`; with `eval.every_frames` also `val.jsonl`, `val/` and `best.safetensors`, the
-//! evaluations during training on the val rooms ([`crate::train::val`]). SIGINT and SIGTERM end the loop after the current update with a final checkpoint,
-//! as does reaching the frame or time budget, or `learner.max_nonfinite_updates` updates in a row whose
-//! loss or gradient norm was not finite (each skipped, nothing applied; the run then exits with an error
-//! after its final checkpoint and summary). `--local-actors N` spawns and supervises N `omt-actor`
-//! processes (`supervisor.rs`).
+//! `episodes.jsonl` (one line per finished episode; both [`crate::train::metrics`]), the checkpoints and, at
+//! the end, `summary.json`; with `eval.every_frames` also `val.jsonl`, `val/` and `best.safetensors`, the
+//! evaluations during training on the val rooms ([`crate::train::val`]). SIGINT and SIGTERM end the loop
+//! after the current update with a final checkpoint, as does reaching the frame or time budget, or
+//! `learner.max_nonfinite_updates` updates in a row whose loss or gradient norm was not finite (each skipped,
+//! nothing applied; the run then exits with an error after its final checkpoint and summary).
+//! `--local-actors N` spawns and supervises N `omt-actor` processes (`supervisor.rs`).
 //!
 //! The files by job: `args.rs` (the command line, [`TrainArgs`]), `run.rs` (the run folder, its lock,
 //! the resolved config and the resume check), `trainee.rs` (the network and optimizer, built or resumed),
