@@ -1,7 +1,7 @@
 //! The run folder a learner works in: which folder (the given one, the newest of a preset, model and
 //! seed on `--resume`, or a new one), its lock, the run id, the resolved `config.toml`, and the check
-//! that a resumed run goes on with the config it was trained with. Everything here happens before the
-//! model exists, so it is shared by the Zenoh learner and serial mode.
+//! that a resumed run goes on with the config it was trained with. None of it touches the network, and
+//! the Zenoh learner and serial mode share all of it.
 
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
