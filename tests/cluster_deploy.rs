@@ -312,6 +312,25 @@ fn make_certs_makes_verifiable_certificates_with_the_right_usages() {
     let host = text("host-1/host-1.pem");
     // The common name carries the run: another run's learner under the same CA does not list it.
     assert!(host.contains("TLS Web Client Authentication") && host.contains("CN = omt-host-1.r1"), "{host}");
+    // The router serves the host's actors on tls/127.0.0.1 with the same certificate.
+    assert!(
+        host.contains("TLS Web Server Authentication") && host.contains("IP Address:127.0.0.1"),
+        "{host}"
+    );
+    // The router's access control: the host's own certificate puts only under its ids, and only the
+    // learner's certificate publishes weights through it.
+    let router = read(&dir.path().join("host-1/host-1-zenoh.json5"));
+    for want in [
+        r#"{ id: "local", cert_common_names: ["omt-host-1.r1"] }"#,
+        r#"{ id: "learner", cert_common_names: ["omt-learner"] }"#,
+        r#"{ id: "own", permission: "allow", flows: ["ingress"], messages: ["put"], key_exprs: ["omt/r1/rollout/4", "omt/r1/stats/4", "omt/r1/rollout/5", "omt/r1/stats/5"] }"#,
+        r#"listen_private_key: ""#,
+        r#"default_permission: "deny""#,
+    ] {
+        assert!(router.contains(want), "{want} not in:\n{router}");
+    }
+    let actors = read(&dir.path().join("host-1/host-1-actors-zenoh.json5"));
+    assert!(actors.contains("connect_certificate") && !actors.contains("access_control"), "{actors}");
     assert!(text("ca/ca.pem").contains("CA:TRUE") && text("ca/ca.pem").contains("Certificate Sign"));
     // The access list: host 1 puts only on its own actors' rollout and heartbeat keys.
     let acl = std::fs::read_to_string(dir.path().join("learner/learner-zenoh.json5")).unwrap();
@@ -345,7 +364,9 @@ fn make_certs_gives_each_holder_its_folder_and_adds_hosts_without_dropping_any()
     let host0 = names(&dir.path().join("host-0"));
     assert_eq!(
         host0,
-        ["ca.pem", "host-0-zenoh.json5", "host-0.key", "host-0.pem"].map(String::from).into(),
+        ["ca.pem", "host-0-actors-zenoh.json5", "host-0-zenoh.json5", "host-0.key", "host-0.pem"]
+            .map(String::from)
+            .into(),
         "the documented actor-host folder"
     );
     assert_eq!(
@@ -462,4 +483,55 @@ fn actor_sh_stops_its_actors_on_sigterm_and_exits_0() {
     let status = exit_within(&mut child, 20).expect("actor.sh did not stop within 20 s of SIGTERM");
     assert_eq!(status.code(), Some(0), "{status}");
     assert_eq!(read(&starts).lines().count(), 2, "a stopped actor was restarted");
+}
+
+/// With `--host-router --certs`, the router listens on TLS on loopback with the host's Zenoh config and
+/// the actors connect there with the host's certificate (its actors' config); without certificates the
+/// loopback listener is plain TCP, and `--insecure` reaches every process.
+#[test]
+fn actor_sh_puts_the_host_router_behind_the_host_certificate() {
+    let dir = tempfile::tempdir().unwrap();
+    let certs = dir.path().join("certs");
+    let made = make_certs(&[
+        "--out",
+        certs.to_str().unwrap(),
+        "--learner-host",
+        "10.0.0.1",
+        "--host",
+        "0:0-1",
+        "--run",
+        "r4",
+    ]);
+    assert!(made.status.success(), "{}", String::from_utf8_lossy(&made.stderr));
+    let bin = stub_actor(dir.path(), "exit 0");
+    let host0 = certs.join("host-0");
+    let run = |extra: &[&str]| {
+        let _ = std::fs::remove_file(dir.path().join("starts.txt"));
+        let out = output_within(
+            actor_sh(dir.path(), &bin, &[&["--host-router", "--actors", "2"], extra].concat()),
+            60,
+            "actor.sh --host-router",
+        );
+        assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
+        read(&dir.path().join("starts.txt"))
+    };
+    let starts = run(&["--certs", host0.to_str().unwrap()]);
+    let router = starts.lines().find(|l| l.contains("--host-router")).unwrap();
+    assert!(
+        router.contains("--listen tls/127.0.0.1:7448")
+            && router.contains(&format!("--zenoh-config {}/host-0-zenoh.json5", host0.display())),
+        "{router}"
+    );
+    let actors: Vec<&str> = starts.lines().filter(|l| l.contains("--actor-id")).collect();
+    assert_eq!(actors.len(), 2, "{starts}");
+    for a in &actors {
+        assert!(
+            a.contains("--connect tls/127.0.0.1:7448")
+                && a.contains(&format!("--zenoh-config {}/host-0-actors-zenoh.json5", host0.display()))
+                && !a.contains("--insecure"),
+            "{a}"
+        );
+    }
+    let plain = run(&["--insecure"]);
+    assert!(plain.lines().all(|l| l.contains("--insecure") && l.contains("tcp/127.0.0.1:7448")), "{plain}");
 }

@@ -8,7 +8,11 @@
 //! It checks: training proceeds and the weights reach every actor; a session without a client
 //! certificate cannot connect; a valid certificate of a common name outside the access list connects
 //! but can neither put rollouts (the learner's rejection counters do not move, while the same garbage
-//! from a listed certificate is counted) nor read the weights (no reply, no broadcast); with the per-host
+//! from a listed certificate is counted) nor read the weights (no reply, no broadcast); host A's router,
+//! from host A's namespace, admits neither a plain TCP client nor a TLS client without a certificate,
+//! lets a stranger's certificate do nothing, and lets even the host's own certificate neither pause the
+//! host's actors (forged pause heartbeats of the current epoch leave them training) nor feed them
+//! weights nor read rollouts (`host_router_checks`); with the per-host
 //! router the learner sends each weights version once to a host of two actors (veth byte counters);
 //! a host whose link is cut for [`CUT_S`] seconds (the issue's 30 s: it outlasts Zenoh's 10 s lease, so
 //! the sessions really expire) reconnects by itself and its rollouts are accepted again within
@@ -40,6 +44,9 @@ const GARBAGE: &[u8] = b"probe: not a rollout";
 const CUT_S: u64 = 30;
 /// How long after the link comes back host A's rollouts must be accepted again, in seconds.
 const RECONNECT_S: u64 = 10;
+/// Host 0's certificate as a client session (the Zenoh config of host 0's actors, under make-certs.sh's
+/// tree); the router's own file adds a listener and the router's access control.
+const HOST0_CLIENT: &str = "host-0/host-0-actors-zenoh.json5";
 
 /// Runs `cmd` (at most two minutes); its stdout, or its stderr as the error when it fails.
 fn run(cmd: &mut Command) -> Result<String, String> {
@@ -297,15 +304,39 @@ struct Probe {
     reply_bytes: u64,
     /// Weight broadcasts received while subscribed.
     samples: u64,
+    /// Rollouts (of any actor) received while subscribed.
+    rollouts: u64,
+}
+
+/// What a probe does besides its puts: forge the learner's pause heartbeats (of the learner's current
+/// `epoch`, valid messages that an actor would obey) for `ms` milliseconds.
+struct Forge {
+    epoch: u64,
+    ms: u64,
 }
 
 /// Runs a probe session (this test binary) in `ns` (or here): connects to `connect` with Zenoh config
 /// `file`, puts garbage `puts` on each of `put_keys`, queries the latest weights and listens to the
-/// broadcasts for `listen_ms`.
+/// weights and rollout broadcasts for `listen_ms`.
 fn probe(ns: Option<&str>, connect: &str, file: &Path, put_keys: &[(String, u64)], listen_ms: u64) -> Probe {
+    probe_forging(ns, connect, file, put_keys, listen_ms, None)
+}
+
+/// [`probe`], forging the learner's pause heartbeats first when `forge` is given.
+fn probe_forging(
+    ns: Option<&str>,
+    connect: &str,
+    file: &Path,
+    put_keys: &[(String, u64)],
+    listen_ms: u64,
+    forge: Option<Forge>,
+) -> Probe {
+    let (pause_epoch, pause_ms) = forge.map_or((0, 0), |f| (f.epoch, f.ms));
     let spec = json!({
         "connect": connect, "file": file, "puts": put_keys, "listen_ms": listen_ms,
         "query": format!("omt/{RUN}/weights/latest"), "sub": format!("omt/{RUN}/weights"),
+        "rollouts": format!("omt/{RUN}/rollout/*"), "heartbeat": format!("omt/{RUN}/heartbeat"),
+        "pause_epoch": pause_epoch, "pause_ms": pause_ms,
     });
     let exe = std::env::current_exe().unwrap();
     let mut cmd = match ns {
@@ -331,6 +362,7 @@ fn probe(ns: Option<&str>, connect: &str, file: &Path, put_keys: &[(String, u64)
         replies: n("replies"),
         reply_bytes: n("reply_bytes"),
         samples: n("samples"),
+        rollouts: n("rollouts"),
     }
 }
 
@@ -351,13 +383,15 @@ fn probe_session() {
             Ok(Ok(s)) => s,
             Ok(Err(e)) => {
                 eprintln!("probe: open failed: {e}");
-                return json!({"routers": 0, "replies": 0, "reply_bytes": 0, "samples": 0});
+                return json!({"routers": 0, "replies": 0, "reply_bytes": 0, "samples": 0, "rollouts": 0});
             }
             Err(_) => panic!("probe: open timed out"),
         };
         tokio::time::sleep(t(1)).await;
         let routers = session.info().routers_zid().await.count();
         let sub = session.declare_subscriber(spec["sub"].as_str().unwrap()).await.unwrap();
+        let rollouts = session.declare_subscriber(spec["rollouts"].as_str().unwrap()).await.unwrap();
+        forge_pauses(&session, &spec).await;
         for put in spec["puts"].as_array().unwrap() {
             let key = put[0].as_str().unwrap();
             for _ in 0..put[1].as_u64().unwrap() {
@@ -367,11 +401,11 @@ fn probe_session() {
         let (mut replies, mut reply_bytes) = (0, 0);
         if let Ok(Ok(rx)) = tokio::time::timeout(
             t(5),
-            session.get(spec["query"].as_str().unwrap()).timeout(t(3)).into_future(),
+            session.get(spec["query"].as_str().unwrap()).timeout(t(8)).into_future(),
         )
         .await
         {
-            while let Ok(Ok(reply)) = tokio::time::timeout(t(5), rx.recv_async()).await {
+            while let Ok(Ok(reply)) = tokio::time::timeout(t(10), rx.recv_async()).await {
                 if let Ok(sample) = reply.result() {
                     replies += 1;
                     if reply_bytes == 0 {
@@ -388,10 +422,48 @@ fn probe_session() {
                 samples += 1;
             }
         }
+        let mut read_rollouts = 0;
+        while let Ok(Some(sample)) = rollouts.try_recv() {
+            if sample.payload().to_bytes().as_ref() != GARBAGE {
+                read_rollouts += 1;
+            }
+        }
         let _ = tokio::time::timeout(t(5), session.close().into_future()).await;
-        json!({"routers": routers, "replies": replies, "reply_bytes": reply_bytes, "samples": samples})
+        json!({"routers": routers, "replies": replies, "reply_bytes": reply_bytes, "samples": samples,
+               "rollouts": read_rollouts})
     });
     println!("PROBE_RESULT {result}");
+}
+
+/// Puts the learner's heartbeat with the pause flag every 50 ms for `pause_ms` of the probe's spec: a
+/// valid message of the learner's current epoch, which every actor running its weights would obey.
+async fn forge_pauses(session: &zenoh::Session, spec: &Value) {
+    let ms = spec["pause_ms"].as_u64().unwrap();
+    if ms == 0 {
+        return;
+    }
+    let codec = omt_common::wire::Codec::new(RUN, omt_common::wire::Limits::default()).unwrap();
+    let beat = omt_common::wire::Stats {
+        sender: omt_common::wire::Sender::Learner,
+        epoch: spec["pause_epoch"].as_u64().unwrap(),
+        policy_version: 0,
+        frames: 0,
+        episodes: 0,
+        rollouts: 0,
+        lost: 0,
+        process: spec["pause_epoch"].as_u64().unwrap(),
+        uptime_s: 1.0,
+        backlog: 0,
+        pause: true,
+    };
+    let bytes = codec.encode(&beat).unwrap();
+    let key = spec["heartbeat"].as_str().unwrap();
+    let end = Instant::now() + Duration::from_millis(ms);
+    while Instant::now() < end {
+        let _ =
+            tokio::time::timeout(Duration::from_secs(1), session.put(key, bytes.clone()).into_future()).await;
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
 }
 
 /// Writes the run's config: the tiny room, fast weights, a frame budget the test never reaches.
@@ -463,15 +535,16 @@ fn actor_versions(log: &Path) -> Vec<(u64, u64)> {
     firsts.into_iter().zip(lasts).collect()
 }
 
-/// The access checks, from namespace `ns` (or here): no certificate, a stranger's, and a listed one as
-/// the control that shows the counters would have seen a put.
-fn access_checks(ns: Option<&str>, connect: &str, certs: &Path, run_dir: &Path) -> u64 {
+/// The access checks of the router at `connect` (the learner, or host 0's router), from namespace `ns`
+/// (or here): no certificate, a stranger's, and host 0's certificate through Zenoh config `control` as
+/// the control that shows the counters would have seen a put. Nobody reads rollouts.
+fn access_checks(ns: Option<&str>, connect: &str, certs: &Path, run_dir: &Path, control: &str) -> u64 {
     let nocert = probe(ns, connect, &certs.join("nocert-zenoh.json5"), &[], 1500);
-    eprintln!("cluster test: no client certificate: {nocert:?}");
+    eprintln!("cluster test: {connect}: no client certificate: {nocert:?}");
     assert_eq!(
-        (nocert.routers, nocert.replies, nocert.samples),
-        (0, 0, 0),
-        "a session without a client certificate connected"
+        (nocert.routers, nocert.replies, nocert.samples, nocert.rollouts),
+        (0, 0, 0, 0),
+        "a session without a client certificate connected to {connect}"
     );
 
     let before = rejected(&last_update(run_dir).unwrap());
@@ -484,30 +557,27 @@ fn access_checks(ns: Option<&str>, connect: &str, certs: &Path, run_dir: &Path) 
         &[(rollout(0), 5), (weights.clone(), 2), (format!("omt/{RUN}/heartbeat"), 2)],
         2500,
     );
-    eprintln!("cluster test: valid certificate, common name not listed: {stranger:?}");
+    eprintln!("cluster test: {connect}: valid certificate, common name not listed: {stranger:?}");
     assert!(
         stranger.routers >= 1,
         "the stranger's certificate is valid: its TLS session must open ({stranger:?})"
     );
     assert_eq!((stranger.replies, stranger.samples), (0, 0), "a stranger read the weights");
+    assert_eq!(stranger.rollouts, 0, "a stranger read rollouts");
     std::thread::sleep(Duration::from_secs(3));
     let after = rejected(&last_update(run_dir).unwrap());
     assert_eq!(after, before, "the stranger's rollout puts reached the learner");
 
     // The control: host 0's certificate may put on rollout/0 (counted as garbage), not on host 1's
     // rollout/2, and reads the weights.
-    let control = probe(
-        ns,
-        connect,
-        &certs.join("host-0/host-0-zenoh.json5"),
-        &[(rollout(0), 1), (rollout(2), 3), (weights, 2)],
-        2500,
-    );
-    eprintln!("cluster test: host 0's certificate: {control:?}");
+    let control =
+        probe(ns, connect, &certs.join(control), &[(rollout(0), 1), (rollout(2), 3), (weights, 2)], 2500);
+    eprintln!("cluster test: {connect}: host 0's certificate: {control:?}");
     assert!(
         control.replies >= 1 && control.samples >= 1,
         "a listed certificate must read the weights: {control:?}"
     );
+    assert_eq!(control.rollouts, 0, "host 0's certificate read rollouts");
     let counted = wait_update(run_dir, 15, "the control's garbage rollout counted", |u| rejected(u) > after);
     std::thread::sleep(Duration::from_secs(2));
     let counted = rejected(&last_update(run_dir).unwrap_or(counted));
@@ -558,7 +628,7 @@ fn a_cluster_over_network_namespaces() {
         &folder("learner"),
     ]);
     let learner_args =
-        [learner_args, strings(&["--listen", &learner, "--", "--max-seconds", "240"])].concat();
+        [learner_args, strings(&["--listen", &learner, "--", "--max-seconds", "420"])].concat();
     procs.start("learner", Some(net.l.as_str()), &script("learner.sh"), &learner_args, &log("learner"));
     let host = |index: &str, actors: &str, first: &str| {
         strings(&["--config", &config_s, "--connect", &learner, "--certs", &folder(&format!("host-{index}"))])
@@ -574,8 +644,9 @@ fn a_cluster_over_network_namespaces() {
     });
     eprintln!("cluster test: all 3 actors active at {} frames", started["frames"]);
 
-    // Access control and certificates, from host A's namespace.
-    let weight_bytes = access_checks(Some(net.a.as_str()), &learner, &certs, &run_dir);
+    // Access control and certificates, from host A's namespace: the learner's, then host A's router's.
+    let weight_bytes = access_checks(Some(net.a.as_str()), &learner, &certs, &run_dir, HOST0_CLIENT);
+    host_router_checks(net.a.as_str(), &certs, &run_dir);
 
     // Weights traffic: one copy per host with the host routers (host A has two actors).
     let versions = |u: &Value| u["counters"]["weights_published"].as_u64().unwrap();
@@ -658,8 +729,49 @@ fn a_cluster_over_network_namespaces() {
         );
     }
     let rejections = rejected(&end);
-    assert_eq!(rejections, 1, "only the control's garbage rollout is rejected: {}", end["counters"]);
+    assert_eq!(rejections, 2, "only the controls' garbage rollouts are rejected: {}", end["counters"]);
     drop(net);
+}
+
+/// Host A's router (`actor.sh --host-router --certs`) as seen by another user of host A, from its
+/// namespace: a plain TCP client and a TLS client without a certificate cannot connect to its loopback
+/// listener; a stranger's certificate connects but can neither read the weights or rollouts nor put a
+/// rollout the learner receives ([`access_checks`]); and even the host's own certificate cannot pause the
+/// host's actors: 24 s of valid pause heartbeats of the learner's current epoch, forged with it through
+/// the router, leave both actors of host A training (an obeyed pause would silence them within 1 s, and
+/// the learner counts an actor active only if it sent a rollout in the last 5 s). The forged weights of
+/// the probes are checked at the end of the test (no actor of host A rejected a weights payload).
+fn host_router_checks(ns: &str, certs: &Path, run_dir: &Path) {
+    let router = "tls/127.0.0.1:7448";
+    let plain = probe(Some(ns), "tcp/127.0.0.1:7448", Path::new(""), &[], 1500);
+    eprintln!("cluster test: plain TCP client of host A's router: {plain:?}");
+    assert_eq!(
+        (plain.routers, plain.replies, plain.samples, plain.rollouts),
+        (0, 0, 0, 0),
+        "a plain TCP client reached host A's router"
+    );
+    access_checks(Some(ns), router, certs, run_dir, HOST0_CLIENT);
+
+    let epoch: u64 = std::fs::read_to_string(run_dir.join("epoch")).unwrap().trim().parse().unwrap();
+    let at = last_update(run_dir).unwrap()["update"].as_u64().unwrap();
+    let (file, ns_name) = (certs.join(HOST0_CLIENT), ns.to_owned());
+    let forger = std::thread::spawn(move || {
+        probe_forging(Some(ns_name.as_str()), router, &file, &[], 500, Some(Forge { epoch, ms: 24_000 }))
+    });
+    std::thread::sleep(Duration::from_secs(14));
+    // An update made after 14 s of forged pauses (an obeyed pause would have stopped host A's rollouts,
+    // and with them its actors' count, within the 5 s window).
+    let mid = last_update(run_dir).unwrap()["update"].as_u64().unwrap().max(at);
+    let during = wait_update(run_dir, 10, "host A's actors training while pauses are forged", |u| {
+        u["update"].as_u64() > Some(mid) && u["actors_active"].as_u64() == Some(3)
+    });
+    let forged = forger.join().unwrap();
+    eprintln!(
+        "cluster test: pauses forged with host 0's certificate through its router ({forged:?}); at update {} \
+         all 3 actors were active",
+        during["update"]
+    );
+    assert!(forged.routers >= 1, "the forger did not connect: {forged:?}");
 }
 
 /// The same TLS, certificate and access checks over loopback (no namespaces): learner and actors on
@@ -699,7 +811,7 @@ fn loopback_checks(dir: &Path, config: &str, run_dir: &Path, logs: &Path) {
     wait_update(run_dir, 90, "rollouts of all 3 actors trained on", |u| {
         u["actors_active"].as_u64() == Some(3)
     });
-    access_checks(None, &learner, &certs, run_dir);
+    access_checks(None, &learner, &certs, run_dir, HOST0_CLIENT);
     procs.stop("actors");
     procs.stop("learner");
     eprintln!(
@@ -773,6 +885,9 @@ fn bench_weights_traffic_and_frames() {
             args.extend(strings(&["--actors", &n.to_string(), "--first-id", &first.to_string()]));
             if tls {
                 args.extend(strings(&["--certs", &certs_s]));
+            } else {
+                // Plain TCP on the host router's loopback listener too.
+                args.push("--insecure".into());
             }
             if router {
                 args.push("--host-router".into());
@@ -785,8 +900,7 @@ fn bench_weights_traffic_and_frames() {
         });
         if weight_bytes == 0 && tls {
             weight_bytes =
-                probe(Some(net.a.as_str()), &endpoint, &certs.join("host-0/host-0-zenoh.json5"), &[], 500)
-                    .reply_bytes;
+                probe(Some(net.a.as_str()), &endpoint, &certs.join(HOST0_CLIENT), &[], 500).reply_bytes;
         }
         std::thread::sleep(Duration::from_secs(3));
         let (u0, l0, t0) = (last_update(&run_dir).unwrap(), net.bytes(&net.l, "tx_bytes"), Instant::now());

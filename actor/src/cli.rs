@@ -14,7 +14,7 @@ pub struct Cli {
     #[command(flatten)]
     actor: ActorArgs,
     /// Run this host's Zenoh router instead of an actor: it listens on `zenoh.host_router.listen`
-    /// (loopback) for the host's actors and connects to the learner (`--connect`, default
+    /// (loopback, TLS with the host's certificate) for the host's actors and connects to the learner (`--connect`, default
     /// `zenoh.host_router.connect`), so each weights version crosses the network once per host.
     #[arg(long)]
     host_router: bool,
@@ -32,6 +32,7 @@ pub fn run() -> Result<()> {
             connect: cli.actor.connect,
             listen: cli.listen,
             zenoh_config: cli.actor.zenoh_config,
+            insecure: cli.actor.insecure,
         });
     }
     worker::run(&cli.actor)

@@ -4,7 +4,10 @@
 //! learner (over TLS with the host's certificate on a cluster). Zenoh routers forward a publication
 //! once per link that has a matching subscriber, so the learner sends each weights version once to the
 //! host and the router copies it to the host's actors on loopback: a host of 16 actors costs the
-//! network one copy instead of 16 (`docs/cluster.md`). The process holds no omt state; it routes until
+//! network one copy instead of 16 (`docs/cluster.md`). Its listener is the host's local gateway to the
+//! run, so it demands the host's certificate on loopback too ([`crate::exposure`]), and the access
+//! control of its Zenoh config (`deploy/cluster/make-certs.sh --host`) lets only the host's own actors
+//! act through it, with an actor's rights, and only the learner publish weights and the heartbeat. The process holds no omt state; it routes until
 //! SIGINT or SIGTERM, and Zenoh reconnects it to the learner by itself after a cut.
 
 use std::future::IntoFuture;
@@ -28,6 +31,8 @@ pub struct RouterArgs {
     pub listen: Vec<String>,
     /// A Zenoh config file instead of `zenoh.host_router.config_file`.
     pub zenoh_config: Option<PathBuf>,
+    /// Listen without TLS client certificates (with a warning; refused otherwise).
+    pub insecure: bool,
 }
 
 /// The config of `args` with its endpoints and Zenoh file applied.
@@ -49,6 +54,7 @@ fn load_config(args: &RouterArgs) -> Result<Config> {
 /// Runs the host router until SIGINT or SIGTERM.
 pub fn run(args: &RouterArgs) -> Result<()> {
     let config = load_config(args)?;
+    crate::exposure::check_listen_security(&config.zenoh, Role::HostRouter, args.insecure)?;
     let rt = omt_common::cli::small_runtime()?;
     let stop = omt_common::cli::stop_flag(&rt)?;
     // The router forwards both rollouts and weights and reassembles each on the way, so it takes the

@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use omt_common::action::{Action, NUM_ACTIONS};
-use omt_common::config::Config;
+use omt_common::config::{Config, Role};
 use omt_common::hash::splitmix64;
 use omt_common::model::{
     dropout_key, ActOptions, ActorState, Model, ModelKind, ObservationBatch, Observations,
@@ -66,6 +66,10 @@ pub struct ActorArgs {
     /// `zenoh.actor.config_file` (`zenoh.host_router.config_file` with --host-router).
     #[arg(long)]
     pub zenoh_config: Option<PathBuf>,
+    /// Listen without TLS client certificates where others can reach the listener (a peer actor's
+    /// non-loopback `zenoh.actor.listen`, any host router listener), with a warning; refused otherwise.
+    #[arg(long)]
+    pub insecure: bool,
 }
 
 /// The current observation of every environment.
@@ -628,6 +632,7 @@ fn load_config(args: &ActorArgs) -> Result<Config> {
 /// Runs one actor process until SIGINT/SIGTERM (or `max_steps`).
 pub fn run(args: &ActorArgs) -> Result<()> {
     let config = load_config(args)?;
+    crate::exposure::check_listen_security(&config.zenoh, Role::Actor, args.insecure)?;
     tch::set_num_threads(config.actor.threads as i32);
     omt_common::cli::set_niceness(config.actor.nice, "actor.nice");
     let rt = omt_common::cli::small_runtime()?;

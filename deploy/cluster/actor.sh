@@ -9,8 +9,10 @@
 #   (actor-<id>-zenoh.json5 from make-certs.sh --actors N).
 #   With --host-router it first starts this host's Zenoh router (omt-actor --host-router, certificate
 #   host-<index>-zenoh.json5 from make-certs.sh --host <index>:IDS), which alone connects to the learner;
-#   the actors connect to it on loopback (tcp/127.0.0.1:7448), so the learner sends each weights version
-#   once to this host instead of once per actor.
+#   the actors connect to it on loopback, so the learner sends each weights version once to this host
+#   instead of once per actor. The loopback listener is TLS that requires the host's certificate
+#   (tls/127.0.0.1:7448; the actors use host-<index>-actors-zenoh.json5), so another user of a shared
+#   node cannot use the router; without --certs it is plain TCP, which needs --insecure.
 # Actors reconnect by themselves when the learner or the network goes away; SIGTERM stops them all
 # (exit 0).
 # Each process (router and actors) is supervised here, with the policy of the one-host launch
@@ -21,10 +23,12 @@
 # exits 0 (an actor done with --max-steps) is not restarted; the script exits 0 when all have.
 #
 # usage: actor.sh --config FILE --connect ENDPOINT [--certs DIR] [--index N] [--actors K]
-#                 [--first-id N] [--host-router] [--run-id ID] [-- more omt-actor arguments]
+#                 [--first-id N] [--host-router] [--run-id ID] [--insecure] [-- more omt-actor arguments]
+#   --insecure    passed to every omt-actor: plain TCP on the router's loopback listener (no --certs) or
+#                 on a peer actor's non-loopback listener is refused without it
 # Every flag has an environment variable (flags win): OMT_CONFIG, OMT_CONNECT (the learner, for example
 # tls/learner.example:7447), OMT_CERTS, OMT_INDEX, OMT_ACTORS, OMT_FIRST_ID, OMT_HOST_ROUTER=1,
-# OMT_RUN_ID, OMT_ZENOH_DIR (where the *-zenoh.json5 files are, default the --certs folder),
+# OMT_RUN_ID, OMT_INSECURE=1, OMT_ZENOH_DIR (where the *-zenoh.json5 files are, default the --certs folder),
 # OMT_ROUTER_PORT (7448), OMT_MAX_RESTARTS (5), OMT_RESTART_WAIT_MS (the first wait, 1000), and OMT_BIN, the folder of the omt binaries (default: where omt-actor is on PATH, else
 # target/release of this checkout).
 set -euo pipefail
@@ -32,7 +36,7 @@ here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 config="${OMT_CONFIG:-}" connect="${OMT_CONNECT:-}" certs="${OMT_CERTS:-}" run_id="${OMT_RUN_ID:-}"
 index="${OMT_INDEX:-${SLURM_PROCID:-${JOB_COMPLETION_INDEX:-0}}}"
 actors="${OMT_ACTORS:-1}" first_id="${OMT_FIRST_ID:-0}" host_router="${OMT_HOST_ROUTER:-0}"
-router_port="${OMT_ROUTER_PORT:-7448}" zenoh_dir="${OMT_ZENOH_DIR:-}"
+router_port="${OMT_ROUTER_PORT:-7448}" zenoh_dir="${OMT_ZENOH_DIR:-}" insecure="${OMT_INSECURE:-0}"
 max_restarts="${OMT_MAX_RESTARTS:-5}" restart_wait_ms="${OMT_RESTART_WAIT_MS:-1000}"
 extra=()
 die() { echo "actor.sh: $*" >&2; exit 1; }
@@ -46,6 +50,7 @@ while [[ $# -gt 0 ]]; do
     --first-id) first_id="$2"; shift 2 ;;
     --host-router) host_router=1; shift ;;
     --run-id) run_id="$2"; shift 2 ;;
+    --insecure) insecure=1; shift ;;
     --) shift; extra=("$@"); break ;;
     -h|--help) sed -n '2,/^set /{/^#/p}' "$0"; exit 0 ;;
     *) die "unknown argument $1 (see --help)" ;;
@@ -66,15 +71,15 @@ fi
 [[ -x "$bin/omt-actor" ]] || die "$bin/omt-actor not found (fix: cargo build --release --bins, or set OMT_BIN)"
 
 zenoh_dir="${zenoh_dir:-$certs}"
-# The Zenoh config of holder $1: in the folder itself (a holder's folder copied to its host) or in its
-# sub-folder (make-certs.sh's --out tree).
+# The Zenoh config file $2 (default $1-zenoh.json5) of holder $1: in the folder itself (a holder's folder
+# copied to its host) or in its sub-folder (make-certs.sh's --out tree); $3 is make-certs.sh's flag.
 zenoh_file() {
   [[ -n "$certs" ]] || return 0
-  local f
-  for f in "$zenoh_dir/$1-zenoh.json5" "$zenoh_dir/$1/$1-zenoh.json5"; do
+  local f name="${2:-$1-zenoh.json5}"
+  for f in "$zenoh_dir/$name" "$zenoh_dir/$1/$name"; do
     [[ -f "$f" ]] && { echo "$f"; return 0; }
   done
-  die "$zenoh_dir/$1-zenoh.json5 not found, nor $zenoh_dir/$1/$1-zenoh.json5 (fix: deploy/cluster/make-certs.sh $2, and copy its $1/ folder)"
+  die "$zenoh_dir/$name not found, nor $zenoh_dir/$1/$name (fix: deploy/cluster/make-certs.sh $3, and copy its $1/ folder)"
 }
 
 # Runs one process (`supervise NAME INCARNATION-FLAG COMMAND...`), restarting it as the header says.
@@ -116,12 +121,18 @@ stop() {
 trap 'stop 0' TERM INT
 common=(--config "$config")
 [[ -n "$run_id" ]] && common+=(--run-id "$run_id")
+[[ "$insecure" == 1 ]] && common+=(--insecure)
 
 first=$((first_id + index * actors))
 if [[ "$host_router" == 1 ]]; then
-  router_args=(--host-router --config "$config" --connect "$connect" --listen "tcp/127.0.0.1:$router_port")
-  file="$(zenoh_file "host-$index" "--host $index:$first-$((first + actors - 1))")"
+  # The host's actors reach the router over TLS with the host's certificate (plain TCP without --certs).
+  local_endpoint="$([[ -n "$certs" ]] && echo tls || echo tcp)/127.0.0.1:$router_port"
+  host_fix="--host $index:$first-$((first + actors - 1))"
+  router_args=(--host-router --config "$config" --connect "$connect" --listen "$local_endpoint")
+  [[ "$insecure" == 1 ]] && router_args+=(--insecure)
+  file="$(zenoh_file "host-$index" "" "$host_fix")"
   [[ -n "$file" ]] && router_args+=(--zenoh-config "$file")
+  actors_file="$(zenoh_file "host-$index" "host-$index-actors-zenoh.json5" "$host_fix")"
   supervise "host router $index" 0 "$bin/omt-actor" "${router_args[@]}" &
   pids+=($!)
   echo "actor.sh: host router $index (pid ${pids[0]}) for actors $first-$((first + actors - 1))" >&2
@@ -129,10 +140,11 @@ fi
 for ((id = first; id < first + actors; id++)); do
   args=("${common[@]}" --actor-id "$id")
   if [[ "$host_router" == 1 ]]; then
-    args+=(--connect "tcp/127.0.0.1:$router_port")
+    args+=(--connect "$local_endpoint")
+    [[ -n "$actors_file" ]] && args+=(--zenoh-config "$actors_file")
   else
     args+=(--connect "$connect")
-    file="$(zenoh_file "actor-$id" "--actors $((id + 1))")"
+    file="$(zenoh_file "actor-$id" "" "--actors $((id + 1))")"
     [[ -n "$file" ]] && args+=(--zenoh-config "$file")
   fi
   supervise "actor $id" 1 "$bin/omt-actor" "${args[@]}" "${extra[@]}" &

@@ -8,7 +8,12 @@
 #                                   learner-zenoh.json5: TLS with client certificates (mTLS) and the access
 #                                   control (which certificate may put and read what)
 #   actor-<i>/                      --actors N: ca.pem, actor-<i>.pem / .key, actor-<i>-zenoh.json5
-#   host-<name>/                    --host NAME:IDS: the same for one actor host's router
+#   host-<name>/                    --host NAME:IDS: one actor host's router and actors: ca.pem,
+#                                   host-<name>.pem / .key (client and server: the router also serves
+#                                   the host's actors on tls/127.0.0.1 with it), host-<name>-zenoh.json5
+#                                   (the router: TLS to the learner, a loopback listener that requires
+#                                   this certificate, and its own access control) and
+#                                   host-<name>-actors-zenoh.json5 (the host's actors: TLS to the router)
 #   client-<cn>/                    --client CN: a valid client certificate outside the access list (tests)
 # Common names carry the run (--run RUN): omt-actor-<i>.<RUN>, omt-host-<name>.<RUN>, so a certificate of
 # one run's list means nothing to another run's learner under the same CA (without --run: omt-actor-<i>,
@@ -122,6 +127,12 @@ subjectAltName=$(IFS=','; echo "${sans[*]}")"
 client_ext="basicConstraints=critical,CA:FALSE
 keyUsage=critical,digitalSignature
 extendedKeyUsage=clientAuth"
+# A host router's certificate is also the server certificate of its loopback listener, which the host's
+# actors verify by the address they connect to (tls/127.0.0.1:7448).
+host_ext="basicConstraints=critical,CA:FALSE
+keyUsage=critical,digitalSignature
+extendedKeyUsage=serverAuth,clientAuth
+subjectAltName=IP:127.0.0.1,DNS:localhost"
 if [[ -f "$out/learner/learner.pem" ]]; then
   echo "make-certs.sh: keeping the learner certificate in $out/learner (delete that folder to remake it)" >&2
 else
@@ -147,8 +158,8 @@ client_json() {
   at="$(path_of "$1")"
   cat <<JSON
 {
-  // Zenoh config of $2 (made by deploy/cluster/make-certs.sh): TLS to the learner with this client's
-  // certificate; omt merges its own settings (mode, endpoints, sizes) onto it.
+  // Zenoh config of $2 (made by deploy/cluster/make-certs.sh): TLS to the learner (or, for a host's
+  // actors, to their host router) with this certificate; omt merges its own settings onto it.
   transport: { link: { tls: {
     root_ca_certificate: "$at/ca.pem",
     connect_certificate: "$at/$1.pem",
@@ -161,6 +172,68 @@ client_json() {
 JSON
 }
 
+# The Zenoh config of host router $1 (common name $2, actor ids $3...): TLS to the learner as
+# client_json's, a loopback listener that only this host's certificate may use (its key is readable by
+# the host's omt user alone), and access control, so that of the sessions on this host only the host's
+# own actors act, with an actor's rights, and only the learner publishes weights and the heartbeat.
+router_json() {
+  local at file="$1" cn="$2" keys="" id
+  shift 2
+  at="$(path_of "$file")"
+  for id in "$@"; do keys+="\"omt/$run/rollout/$id\", \"omt/$run/stats/$id\", "; done
+  cat <<JSON
+{
+  // Zenoh config of the host router of $cn (made by deploy/cluster/make-certs.sh; docs/cluster.md):
+  // TLS to the learner with this host's certificate, and a listener for the host's actors on
+  // tls/127.0.0.1:7448 that requires the same certificate; omt merges its own settings onto it.
+  transport: { link: { tls: {
+    root_ca_certificate: "$at/ca.pem",
+    connect_certificate: "$at/$file.pem",
+    connect_private_key: "$at/$file.key",
+    listen_certificate: "$at/$file.pem",
+    listen_private_key: "$at/$file.key",
+    // Send the certificate to the learner and require one from every local session; check names.
+    enable_mtls: true,
+    verify_name_on_connect: true,
+  } } },
+  // Who may do what through this router, by certificate; everything else is denied.
+  access_control: {
+    enabled: true,
+    default_permission: "deny",
+    rules: [
+      // The learner publishes the weights and the heartbeat and answers the weights query...
+      { id: "from-learner", permission: "allow", flows: ["ingress"], messages: ["put", "reply", "declare_queryable"],
+        key_exprs: ["omt/$run/weights", "omt/$run/weights/latest", "omt/$run/heartbeat"] },
+      { id: "learner-subscribes", permission: "allow", flows: ["ingress"], messages: ["declare_subscriber"],
+        key_exprs: ["omt/$run/rollout/*", "omt/$run/stats/*"] },
+      // ...and receives this host's rollouts and heartbeats, its subscriptions and queries.
+      { id: "to-learner", permission: "allow", flows: ["egress"], messages: ["put"],
+        key_exprs: [${keys%, }] },
+      { id: "learner-reads", permission: "allow", flows: ["egress"], messages: ["declare_subscriber", "query"],
+        key_exprs: ["omt/$run/weights", "omt/$run/weights/latest", "omt/$run/heartbeat"] },
+      // The host's actors read the weights and the heartbeat (the rights the learner gives this host)...
+      { id: "read-in", permission: "allow", flows: ["ingress"], messages: ["declare_subscriber", "query"],
+        key_exprs: ["omt/$run/weights", "omt/$run/weights/latest", "omt/$run/heartbeat"] },
+      { id: "read-out", permission: "allow", flows: ["egress"], messages: ["put", "reply", "declare_queryable"],
+        key_exprs: ["omt/$run/weights", "omt/$run/weights/latest", "omt/$run/heartbeat"] },
+      { id: "subscribers", permission: "allow", flows: ["egress"], messages: ["declare_subscriber"],
+        key_exprs: ["omt/$run/rollout/*", "omt/$run/stats/*"] },
+      // ...and put rollouts and heartbeats only under this host's actor ids.
+      { id: "own", permission: "allow", flows: ["ingress"], messages: ["put"], key_exprs: [${keys%, }] },
+    ],
+    subjects: [
+      { id: "learner", cert_common_names: ["omt-learner"] },
+      { id: "local", cert_common_names: ["$cn"] },
+    ],
+    policies: [
+      { rules: ["from-learner", "learner-subscribes", "to-learner", "learner-reads"], subjects: ["learner"] },
+      { rules: ["read-in", "read-out", "subscribers", "own"], subjects: ["local"] },
+    ],
+  },
+}
+JSON
+}
+
 # New subjects join the registry; one already there is kept when its ids are the same.
 for s in "${subjects[@]}"; do
   read -r file cn ids <<<"$s"
@@ -168,11 +241,22 @@ for s in "${subjects[@]}"; do
   if [[ -n "$earlier" ]]; then
     [[ "$earlier" == "$s" ]] || die "$file was made before as '${earlier#* }', not '$cn $ids' (fix: give the \
 host another name, or delete $out/$file and its line in $registry to remake it)"
+    if [[ "$file" == host-* && ! -f "$out/$file/$file-actors-zenoh.json5" ]]; then
+      die "$file was made by an older make-certs.sh, without the router's loopback listener (fix: delete \
+$out/$file and its line in $registry, run this again, and copy the new $file/ folder to its host)"
+    fi
     echo "make-certs.sh: keeping $file" >&2
     continue
   fi
-  sign "$file" "$cn" "$client_ext"
-  client_json "$file" "$cn" >"$out/$file/$file-zenoh.json5"
+  if [[ "$file" == host-* ]]; then
+    sign "$file" "$cn" "$host_ext"
+    # shellcheck disable=SC2086 # the ids are words
+    router_json "$file" "$cn" $ids >"$out/$file/$file-zenoh.json5"
+    client_json "$file" "$cn" >"$out/$file/$file-actors-zenoh.json5"
+  else
+    sign "$file" "$cn" "$client_ext"
+    client_json "$file" "$cn" >"$out/$file/$file-zenoh.json5"
+  fi
   echo "$s" >>"$registry"
 done
 for cn in "${clients[@]}"; do

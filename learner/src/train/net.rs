@@ -45,10 +45,15 @@ pub fn session_config(
     role: Role,
     max_receive_bytes: u64,
 ) -> Result<zenoh::Config, NetError> {
-    omt_actor::net::session_config(z, role, max_receive_bytes).map_err(|e| match e {
+    omt_actor::net::session_config(z, role, max_receive_bytes).map_err(from_actor)
+}
+
+/// An error of the actors' Zenoh code (which the learner shares) as the learner's [`NetError`].
+fn from_actor(e: omt_actor::net::NetError) -> NetError {
+    match e {
         omt_actor::net::NetError::Zenoh { what, detail } => NetError { what, detail },
         other => NetError { what: "building the Zenoh config".into(), detail: other.to_string() },
-    })
+    }
 }
 
 /// Opens the learner's session: its listen endpoints, multicast scouting as configured, the large
@@ -65,69 +70,11 @@ pub async fn open_session_receiving(z: &ZenohConfig, max_receive_bytes: u64) -> 
     zenoh::open(config).await.map_err(net_err("opening the learner session"))
 }
 
-/// Whether Zenoh endpoint `endpoint` (`<proto>/<host>:<port>`, perhaps with `?metadata` or `#config`)
-/// names a loopback address.
-pub fn is_loopback(endpoint: &str) -> bool {
-    let address = endpoint.split_once('/').map_or(endpoint, |(_, a)| a);
-    let address = address.split(['?', '#']).next().unwrap_or(address);
-    let host = address.rsplit_once(':').map_or(address, |(h, _)| h);
-    let host = host.trim_start_matches('[').trim_end_matches(']');
-    host == "localhost" || host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback())
-}
-
-/// Whether endpoint `endpoint`'s own options (`...#key=value;...`, which Zenoh lets override the link's
-/// config) leave its TLS client certificates alone: any option on the certificate, key, CA or mTLS keys
-/// other than `enable_mtls=true` could turn them off for that endpoint.
-fn options_keep_mtls(endpoint: &str) -> bool {
-    let Some((_, options)) = endpoint.split_once('#') else { return true };
-    options.split(';').filter(|kv| !kv.is_empty()).all(|kv| {
-        let (key, value) = kv.split_once('=').unwrap_or((kv, ""));
-        let security =
-            ["mtls", "certificate", "private_key", "root_ca", "verify"].iter().any(|k| key.contains(k));
-        !security || (key == "enable_mtls" && value == "true")
-    })
-}
-
-/// Refuses a learner that would listen on a non-loopback address without TLS client certificates
-/// (a `tls/` endpoint, and `enable_mtls`, a listen certificate and a root CA in its Zenoh config file):
-/// anyone who reaches such a port could publish the rollouts it trains on and the weights actors load.
-/// `insecure` (`--insecure`) turns the refusal into a warning. A TLS learner without `access_control`
-/// is warned about: any holder of a certificate of the CA may then publish weights.
+/// Refuses a learner that would listen on a non-loopback address without TLS client certificates, or
+/// warns under `insecure` (`--insecure`): the check every listening omt process makes
+/// ([`omt_actor::exposure::check_listen_security`]).
 pub fn check_listen_security(z: &ZenohConfig, insecure: bool) -> Result<(), NetError> {
-    let exposed: Vec<&String> = z.learner.listen.iter().filter(|e| !is_loopback(e)).collect();
-    if exposed.is_empty() {
-        return Ok(());
-    }
-    // Only the TLS keys are read: the receive limit does not matter here.
-    let config = session_config(z, Role::Learner, z.max_message_bytes)?;
-    let set = |key: &str| config.get_json(key).is_ok_and(|v| v != "null" && v != "false");
-    let mtls = set("transport/link/tls/enable_mtls")
-        && set("transport/link/tls/listen_certificate")
-        && set("transport/link/tls/listen_private_key")
-        && set("transport/link/tls/root_ca_certificate");
-    let plain: Vec<&&String> =
-        exposed.iter().filter(|e| !(e.starts_with("tls/") && mtls && options_keep_mtls(e))).collect();
-    if !plain.is_empty() {
-        let what = format!("listening on {plain:?} without TLS client certificates");
-        if !insecure {
-            return Err(NetError {
-                what,
-                detail: "anyone who reaches the port could publish rollouts and weights and read the model \
-                         (fix: listen on tls/... with a Zenoh config file that sets transport.link.tls \
-                         (root_ca_certificate, listen_certificate, listen_private_key, enable_mtls: true), \
-                         docs/cluster.md; or pass --insecure on a trusted network)"
-                    .into(),
-            });
-        }
-        tracing::warn!("--insecure: {what}: anyone who reaches the port can publish rollouts and weights");
-    }
-    if mtls && !set("access_control/enabled") {
-        tracing::warn!(
-            "TLS without access_control in the learner's Zenoh config: any holder of a certificate of this \
-             CA may publish weights and pause actors (docs/cluster.md, deploy/cluster/make-certs.sh)"
-        );
-    }
-    Ok(())
+    omt_actor::exposure::check_listen_security(z, Role::Learner, insecure).map_err(from_actor)
 }
 
 /// A received sample's payload and the actor id its key names.
@@ -226,53 +173,5 @@ mod tests {
         let config = session_config(&z, Role::Learner, z.max_message_bytes).unwrap();
         assert_eq!(config.get_json("transport/link/tx/lease").unwrap(), "10000");
         assert_eq!(config.get_json("mode").unwrap(), "\"router\"");
-    }
-
-    #[test]
-    fn loopback_endpoints() {
-        for e in ["tcp/127.0.0.1:7447", "tls/localhost:7447", "tcp/[::1]:7447", "tcp/127.0.0.2:1#iface=lo"] {
-            assert!(is_loopback(e), "{e}");
-        }
-        for e in ["tcp/0.0.0.0:7447", "tls/[::]:7447", "tls/10.0.0.1:7447", "tcp/learner.example:7447"] {
-            assert!(!is_loopback(e), "{e}");
-        }
-    }
-
-    #[test]
-    fn a_non_loopback_learner_needs_tls_client_certificates_or_insecure() {
-        let mut z = ZenohConfig::default();
-        check_listen_security(&z, false).unwrap();
-        z.learner.listen = vec!["tcp/0.0.0.0:7447".into()];
-        let e = check_listen_security(&z, false).unwrap_err().to_string();
-        assert!(
-            e.contains("tcp/0.0.0.0:7447") && e.contains("--insecure") && e.contains("enable_mtls"),
-            "{e}"
-        );
-        check_listen_security(&z, true).unwrap();
-        // TLS without client certificates is not enough.
-        let dir = tempfile::tempdir().unwrap();
-        let file = dir.path().join("zenoh.json5");
-        z.learner.listen = vec!["tls/0.0.0.0:7447".into()];
-        z.learner.config_file = file.clone();
-        let tls =
-            r#"root_ca_certificate: "ca.pem", listen_certificate: "l.pem", listen_private_key: "l.key""#;
-        std::fs::write(&file, format!("{{ transport: {{ link: {{ tls: {{ {tls} }} }} }} }}")).unwrap();
-        assert!(check_listen_security(&z, false).is_err());
-        std::fs::write(
-            &file,
-            format!("{{ transport: {{ link: {{ tls: {{ {tls}, enable_mtls: true }} }} }} }}"),
-        )
-        .unwrap();
-        check_listen_security(&z, false).unwrap();
-        // The endpoint's own options override the file's: turning mTLS off there is plain too.
-        for off in
-            ["tls/0.0.0.0:7447#enable_mtls=false", "tls/0.0.0.0:7447#root_ca_certificate=/tmp/other.pem"]
-        {
-            z.learner.listen = vec![off.into()];
-            let e = check_listen_security(&z, false).unwrap_err().to_string();
-            assert!(e.contains(off), "{e}");
-        }
-        z.learner.listen = vec!["tls/0.0.0.0:7447#enable_mtls=true;so_sndbuf=65536".into()];
-        check_listen_security(&z, false).unwrap();
     }
 }

@@ -21,7 +21,7 @@ pub(crate) struct Run {
     pub(crate) id: String,
     /// The resolved config as `config.toml` holds it (and every checkpoint).
     pub(crate) resolved: String,
-    /// This learner incarnation.
+    /// This learner incarnation (0 until [`crate::train::setup::setup`] derives it: [`next_epoch`]).
     pub(crate) epoch: u64,
     /// The run folder's lock, held while the learner runs.
     _lock: lock::RunLock,
@@ -57,9 +57,44 @@ pub(crate) fn open_run(args: &TrainArgs) -> Result<Run> {
     if !args.resume {
         write_config(&dir, &resolved)?;
     }
-    // One incarnation of the learner; nanoseconds so that a quick restart still gets a new one.
-    let epoch = SystemTime::now().duration_since(UNIX_EPOCH).map_or(1, |d| d.as_nanos() as u64);
-    Ok(Run { args: args.clone(), config, dir, id, resolved, epoch, _lock: lock })
+    Ok(Run { args: args.clone(), config, dir, id, resolved, epoch: 0, _lock: lock })
+}
+
+/// The run folder's record of the epoch of the newest learner incarnation that started in it.
+pub(crate) const EPOCH_FILE: &str = "epoch";
+
+/// The epoch of a new learner incarnation in run folder `dir`, resumed from a checkpoint of epoch
+/// `resumed` (0: none), with the clock reading `now`; recorded in [`EPOCH_FILE`] (atomically) before it
+/// is returned, so before anything of it is published.
+///
+/// Actors follow only epochs above the one they run (a lower one is an old learner still running after
+/// a partition), so an epoch must exceed every earlier incarnation's, including one that crashed before
+/// its first checkpoint and one on a host whose clock was ahead: it is the largest of the clock's
+/// nanoseconds (a fresh run folder's epochs stay unique across runs), the checkpoint's epoch + 1 and the
+/// recorded epoch + 1. A learner restarted on a host whose clock is behind thus still moves up.
+pub(crate) fn next_epoch(dir: &Path, resumed: u64, now: SystemTime) -> Result<u64> {
+    let path = dir.join(EPOCH_FILE);
+    let recorded = match std::fs::read_to_string(&path) {
+        Ok(text) => text.trim().parse::<u64>().with_context(|| {
+            format!(
+                "{} holds {:?}, not an epoch (fix: write into it the highest epoch the run's learner logs                  name, `learner listening on ..., epoch N`, or delete it if no actor of the run is running)",
+                path.display(),
+                text.trim()
+            )
+        })?,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => 0,
+        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    };
+    let clock = now.duration_since(UNIX_EPOCH).map_or(1, |d| d.as_nanos() as u64);
+    let epoch = clock.max(resumed.saturating_add(1)).max(recorded.saturating_add(1));
+    if epoch != clock {
+        tracing::warn!(
+            "learner epoch {epoch} from the run's earlier epochs (checkpoint {resumed}, recorded {recorded}),              not from this host's clock ({clock}), which is behind the host that ran the run before"
+        );
+    }
+    omt_sim::dataset::write_atomically(&path, format!("{epoch}\n").as_bytes())
+        .with_context(|| format!("recording the learner epoch in {}", path.display()))?;
+    Ok(epoch)
 }
 
 /// Writes the run's `config.toml` atomically (a crash leaves the old one or the new one, never half).
@@ -171,6 +206,39 @@ fn unix_secs() -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::time::Duration;
+
+    /// A learner restarted on a host whose clock is an hour behind still moves the epoch up: past the
+    /// checkpoint's epoch, and past an incarnation that crashed before its first checkpoint (recorded in
+    /// the run folder only); a clock that is ahead again gives its own reading.
+    #[test]
+    fn the_epoch_moves_up_across_restarts_with_a_clock_an_hour_behind() {
+        let dir = tempfile::tempdir().unwrap();
+        let now = UNIX_EPOCH + Duration::from_secs(1_800_000_000);
+        let hour_behind = now - Duration::from_secs(3600);
+        let first = next_epoch(dir.path(), 0, now).unwrap();
+        assert_eq!(first, 1_800_000_000 * 1_000_000_000);
+        // Restarted from a checkpoint the first incarnation wrote, on a host an hour behind.
+        let second = next_epoch(dir.path(), first, hour_behind).unwrap();
+        assert_eq!(second, first + 1);
+        // It crashed before its first checkpoint: the next start resumes the first's checkpoint again,
+        // and only the run folder's record knows of the second.
+        let third = next_epoch(dir.path(), first, hour_behind).unwrap();
+        assert_eq!(third, second + 1);
+        let read = |d: &Path| std::fs::read_to_string(d.join(EPOCH_FILE)).unwrap().trim().parse::<u64>();
+        assert_eq!(read(dir.path()).unwrap(), third);
+        // The actors (running `third`) follow only higher epochs: a fresh folder on the slow host would
+        // not do, which is why the record lives in the run folder with the checkpoints.
+        let fresh = tempfile::tempdir().unwrap();
+        assert!(next_epoch(fresh.path(), 0, hour_behind).unwrap() < third);
+        // A clock ahead of everything recorded is taken as it is.
+        let later = now + Duration::from_secs(60);
+        assert_eq!(next_epoch(dir.path(), third, later).unwrap(), first + 60 * 1_000_000_000);
+        // A damaged record stops the learner, naming the file and the fix.
+        std::fs::write(dir.path().join(EPOCH_FILE), "garbage").unwrap();
+        let e = format!("{:#}", next_epoch(dir.path(), 0, now).unwrap_err());
+        assert!(e.contains(EPOCH_FILE) && e.contains("garbage") && e.contains("fix:"), "{e}");
+    }
 
     #[test]
     fn port_zero_becomes_a_free_port_and_others_stay() {

@@ -4,6 +4,7 @@
 //! from a [`Setup`] and differ only in the link they put around it.
 
 use std::sync::Arc;
+use std::time::SystemTime;
 
 use anyhow::Result;
 use omt_common::wire::{Codec, Limits, RunSizes};
@@ -11,7 +12,7 @@ use omt_common::wire::{Codec, Limits, RunSizes};
 use crate::train::args::TrainArgs;
 use crate::train::link::Shared;
 use crate::train::replay::Recorder;
-use crate::train::run::{open_run, Run};
+use crate::train::run::{next_epoch, open_run, Run};
 use crate::train::trainee::{model_fit, open_trainee, Progress, Trainee};
 
 /// Everything a learner starts from before its transport: the run, the model (resumed on `--resume`),
@@ -29,14 +30,15 @@ pub(crate) struct Setup {
 pub(crate) fn setup(args: &TrainArgs) -> Result<Setup> {
     let mut run = open_run(args)?;
     let (net, at, counters, resumed_epoch) = open_trainee(&run)?;
-    // Epochs only move up (actors fence lower ones off): above the resumed learner's even when this
-    // host's clock is behind the one that wrote the checkpoint. The actors' environment seed takes the
-    // epoch, so serial mode, which has no wire to fence, counts its epochs instead of reading the clock:
-    // a serial run of one seed sees the same episodes every time, and a resumed one new episodes.
+    // Epochs only move up (actors fence lower ones off): above every earlier incarnation's even when
+    // this host's clock is behind the one that ran before (`next_epoch`). The actors' environment seed
+    // takes the epoch, so serial mode, which has no wire to fence, counts its epochs instead of reading
+    // the clock: a serial run of one seed sees the same episodes every time, and a resumed one new
+    // episodes.
     run.epoch = if args.serial {
         resumed_epoch.saturating_add(1)
     } else {
-        run.epoch.max(resumed_epoch.saturating_add(1))
+        next_epoch(&run.dir, resumed_epoch, SystemTime::now())?
     };
     // The wire limits of this run: rollouts of its max_t, prefixes, features and recurrent state, and
     // weights of its model, each kind with its own byte limit.
