@@ -508,7 +508,7 @@ fn actor_sh_puts_the_host_router_behind_the_host_certificate() {
     let run = |extra: &[&str]| {
         let _ = std::fs::remove_file(dir.path().join("starts.txt"));
         let out = output_within(
-            actor_sh(dir.path(), &bin, &[&["--host-router", "--actors", "2"], extra].concat()),
+            &mut actor_sh(dir.path(), &bin, &[&["--host-router", "--actors", "2"][..], extra].concat()),
             60,
             "actor.sh --host-router",
         );
