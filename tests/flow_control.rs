@@ -29,15 +29,18 @@ fn max_queue(dir: &Path, rooms: &Path, backlog_limit: usize) -> u64 {
     let run_dir = dir.join(&name);
     let mut train = Command::new(omt_tests::bin("omt-learner"));
     train
-        .args(["train", "--local-actors", "1", "--max-seconds", "6", "--listen", "tcp/127.0.0.1:0"])
+        // Up to 500 updates of one 5-step rollout, or 30 s: an idle machine stops at the frame budget
+        // after a few seconds, a loaded one at the time limit with enough updates to judge.
+        .args(["train", "--local-actors", "1", "--max-frames", "2500", "--max-seconds", "30"])
+        .args(["--listen", "tcp/127.0.0.1:0"])
         .arg("--config")
         .arg(&config_path)
         .arg("--run-dir")
         .arg(&run_dir)
         .env("RUST_LOG", "warn")
         .stdout(Stdio::null());
-    // 6 s of training, then the final checkpoint; the rest is start-up on a loaded machine.
-    let status = omt_tests::process::status_within(&mut train, 180, "omt-learner train --max-seconds 6");
+    // At most 30 s of training, then the final checkpoint; the rest is start-up on a loaded machine.
+    let status = omt_tests::process::status_within(&mut train, 240, "omt-learner train --max-seconds 30");
     assert!(status.success(), "omt-learner train failed");
     let text = std::fs::read_to_string(run_dir.join("updates.jsonl")).unwrap();
     let updates: Vec<serde_json::Value> = text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
