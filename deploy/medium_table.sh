@@ -43,6 +43,19 @@ RESULTS=docs/results/medium
 ALL_JOBS=$(echo $T1_JOBS $T2_JOBS | tr ' ' '\n' | grep -v '^world1:' | tr '\n' ',' | sed 's/,$//')
 WORLD1=data/rooms-world1
 
+# The binaries this table's finished jobs ran on, if any: a new set would mix two in one table.
+recorded=""
+for job in $JOBS; do
+  j=${job#world1:}
+  f="$RESULTS/evals/${j%%:*}__s${j##*:}/BINARIES_COMMIT"
+  if [ -f "$f" ]; then recorded=$(cat "$f"); break; fi
+done
+if [ ! -f "$BIN/COMMIT" ] && [ -n "$recorded" ] && [ "$recorded" != "$(git rev-parse HEAD)" ]; then
+  echo "this table's finished jobs ran on the binaries of $recorded, and $BIN holds none: build that commit" >&2
+  echo "(git worktree add ../omt-bin $recorded && (cd ../omt-bin && cargo build --release --bins) &&" >&2
+  echo " mkdir -p $BIN && cp ../omt-bin/target/release/omt-{sim,learner,actor} $BIN/ && echo $recorded > $BIN/COMMIT)" >&2
+  exit 1
+fi
 if [ ! -f "$BIN/COMMIT" ]; then
   # Freeze the binaries of a clean tree, so that the recorded commit is what they were built from.
   if [ -n "$(git status --porcelain --untracked-files=no -- common sim actor learner Cargo.toml Cargo.lock config)" ]; then
