@@ -23,7 +23,9 @@ use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
 use super::plot::{line_charts, Chart, Series};
-use super::tables::{all_methods, mean_std, paper_result, table1_methods, Method, TablesArgs, ORACLE};
+use super::tables::{
+    all_methods, mean_std, paper_result, run_name, table1_methods, Method, TablesArgs, ORACLE,
+};
 use crate::eval::EvalSummary;
 
 /// The folder under `--out` of the evaluations on the second world's rooms (`omt-sim build --seed 1`).
@@ -269,10 +271,6 @@ pub fn verdict(d: f64, seed_se: Option<f64>, eval_se: Option<f64>) -> String {
     }
 }
 
-fn job_name(m: Method, seed: u64) -> String {
-    format!("{}__s{seed}", m.name())
-}
-
 /// The newest `frames` of a started run (its summary, else the last line of its updates.jsonl).
 fn started_frames(run_dir: &Path) -> Option<u64> {
     let from_summary = std::fs::read_to_string(run_dir.join("summary.json"))
@@ -303,7 +301,7 @@ fn jobs_of(args: &TablesArgs) -> Vec<(Method, u64)> {
 
 /// Reads one job's evaluation under `args.out`: its status, and the job itself when it is done.
 fn read_job(args: &TablesArgs, m: Method, seed: u64) -> Result<(Status, Option<Job>)> {
-    let name = job_name(m, seed);
+    let name = run_name(m, seed);
     let eval_dir = args.out.join("evals").join(&name);
     let run_dir = args.out.join("runs").join(&name);
     let binaries =
@@ -527,6 +525,15 @@ pub fn markdown(report: &Report, args: &TablesArgs, frames: u64, resume: &str) -
             paper(paper_result(m32), false)
         ));
     }
+    s.push_str(&comparisons_markdown(report));
+    s.push_str(&world1_markdown(report));
+    s.push_str(&status_markdown(report, resume));
+    s
+}
+
+/// The paired comparisons as markdown.
+fn comparisons_markdown(report: &Report) -> String {
+    let mut s = String::new();
     s.push_str(
         "\n### The paper's orderings, paired\n\n\
          Each row is a - b for an ordering the paper reports (a above b), in points. ± over seeds: the \
@@ -555,6 +562,12 @@ pub fn markdown(report: &Report, args: &TablesArgs, frames: u64, resume: &str) -
     if report.comparisons.is_empty() {
         s.push_str("| (no pair finished yet) | | | | | | | | | |\n");
     }
+    s
+}
+
+/// The second world's section as markdown (empty without second-world evaluations).
+fn world1_markdown(report: &Report) -> String {
+    let mut s = String::new();
     if !report.world1.is_empty() {
         s.push_str(
             "\n### A second world\n\nThe same checkpoints on the eval rooms of the world `omt-sim build --seed 1` \
@@ -572,6 +585,12 @@ pub fn markdown(report: &Report, args: &TablesArgs, frames: u64, resume: &str) -
             ));
         }
     }
+    s
+}
+
+/// The jobs' status table as markdown.
+fn status_markdown(report: &Report, resume: &str) -> String {
+    let mut s = String::new();
     s.push_str(&format!("\n### Status of the jobs\n\nResume: `{resume}` (finished jobs are skipped; a started one resumes from its newest checkpoint).\n\n"));
     s.push_str("| Job | State | Frames | SR, SPL [%] | Binaries |\n|---|---|---|---|---|\n");
     for j in &report.status {
@@ -607,7 +626,7 @@ pub fn val_curves(args: &TablesArgs, out: &Path) -> Result<bool> {
     for m in methods.iter().filter(|m| m.trains()) {
         let mut runs: Vec<Vec<(f64, f64, f64)>> = Vec::new();
         for &seed in &args.seeds {
-            let path = args.out.join("runs").join(job_name(*m, seed)).join(crate::train::val::VAL_JSONL);
+            let path = args.out.join("runs").join(run_name(*m, seed)).join(crate::train::val::VAL_JSONL);
             let Ok(text) = std::fs::read_to_string(&path) else { continue };
             let mut points = Vec::new();
             for line in text.lines().filter(|l| !l.trim().is_empty()) {

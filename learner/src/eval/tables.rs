@@ -238,7 +238,7 @@ pub fn mean_std(xs: &[f64]) -> (f64, f64) {
     (mean, var.sqrt())
 }
 
-fn run_name(m: Method, seed: u64) -> String {
+pub(crate) fn run_name(m: Method, seed: u64) -> String {
     format!("{}__s{seed}", m.name())
 }
 
