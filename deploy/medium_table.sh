@@ -107,6 +107,7 @@ publish() {
       --episodes "$EPISODES" --out "$RESULTS" --title "Tables I and II at the medium budget" \
       --resume "bash deploy/medium_table.sh (TABLE=2 for Table II)" > /dev/null; then
       paths+=("$RESULTS/README.md" "$RESULTS/tables.md" "$RESULTS/tables.json" "$RESULTS/val_curves.png")
+      [ -f "$RESULTS/tables.png" ] && paths+=("$RESULTS/tables.png")
     fi
   fi
   if [ "$COMMIT" = 1 ]; then

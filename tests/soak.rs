@@ -367,9 +367,13 @@ fn plot(s: &Settings, procs: &[Proc], out: &Path) {
             .collect()
     };
     let charts = [
-        Chart { title: "RESIDENT MEMORY (MIB)".into(), series: curves(&|u| mib(u.rss_kib)) },
-        Chart { title: "OPEN FILE DESCRIPTORS".into(), series: curves(&|u| u.fds as f64) },
-        Chart { title: "THREADS".into(), series: curves(&|u| u.threads as f64) },
+        Chart {
+            title: "RESIDENT MEMORY (MIB)".into(),
+            series: curves(&|u| mib(u.rss_kib)),
+            bands: Vec::new(),
+        },
+        Chart { title: "OPEN FILE DESCRIPTORS".into(), series: curves(&|u| u.fds as f64), bands: Vec::new() },
+        Chart { title: "THREADS".into(), series: curves(&|u| u.threads as f64), bands: Vec::new() },
     ];
     let title = format!("SOAK: {} ACTORS, {:.0} S, SEED {}", s.actors, s.seconds, s.seed);
     line_charts(out, &title, "SECONDS", &charts).unwrap();

@@ -155,9 +155,12 @@ fn tables_train_evaluate_and_resume() {
         "(1 seed)*",
         "| Baseline | (not yet) |",
         "### A second world",
+        "![Tables I and II: SR and SPL per method](tables.png)",
     ] {
         assert!(readme.contains(want), "README.md lacks {want:?}:\n{readme}");
     }
+    let chart = std::fs::read(out.join("tables.png")).unwrap();
+    assert_eq!(&chart[1..4], b"PNG", "tables.png is not a PNG");
     // Two identical seeds: no spread between them.
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("tables.json")).unwrap()).unwrap();

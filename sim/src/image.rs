@@ -99,6 +99,17 @@ impl Image {
         }
     }
 
+    /// Mixes `c` into one pixel with weight `alpha` in [0, 1] (ignored off the image): translucent
+    /// shading, where overlapping areas stay visible through each other.
+    pub fn blend(&mut self, x: i64, y: i64, c: [u8; 3], alpha: f32) {
+        if x >= 0 && y >= 0 && (x as usize) < self.width && (y as usize) < self.height {
+            let k = (y as usize * self.width + x as usize) * 3;
+            for (old, new) in self.data[k..k + 3].iter_mut().zip(c) {
+                *old = (f32::from(*old) * (1.0 - alpha) + f32::from(new) * alpha).round() as u8;
+            }
+        }
+    }
+
     /// Fills a rectangle `[x0, x1) x [y0, y1)` (clipped).
     pub fn fill(&mut self, x0: i64, y0: i64, x1: i64, y1: i64, c: [u8; 3]) {
         for y in y0.max(0)..y1.min(self.height as i64) {
@@ -207,5 +218,16 @@ mod tests {
         assert_eq!(&buf[..info.buffer_size()], &im.data[..]);
         let err = im.save_png(Path::new("/no/such/dir/x.png")).unwrap_err().to_string();
         assert!(err.contains("/no/such/dir/x.png"));
+    }
+
+    #[test]
+    fn blending_mixes_by_weight_and_clips() {
+        let mut im = Image::new(2, 1, [200, 0, 100]);
+        im.blend(0, 0, [0, 100, 100], 0.25);
+        assert_eq!(&im.data[0..3], &[150, 25, 100]);
+        assert_eq!(&im.data[3..6], &[200, 0, 100]);
+        im.blend(5, 0, [0, 0, 0], 1.0);
+        im.blend(-1, 0, [0, 0, 0], 1.0);
+        assert_eq!(&im.data[3..6], &[200, 0, 100]);
     }
 }

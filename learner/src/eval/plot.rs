@@ -24,12 +24,26 @@ pub struct Series {
     pub points: Vec<(f64, f64)>,
 }
 
-/// One panel of [`line_charts`]: a title and its curves.
+/// A translucent range behind a panel's curves (the spread of several runs about their mean).
+pub struct Band {
+    /// RGB, mixed into the background at [`BAND_ALPHA`].
+    pub color: [u8; 3],
+    /// (x, low, high) in drawing order.
+    pub points: Vec<(f64, f64, f64)>,
+}
+
+/// The weight of a band's colour over what lies under it: light enough that two overlapping bands
+/// and every curve stay visible.
+const BAND_ALPHA: f32 = 0.22;
+
+/// One panel of [`line_charts`]: a title, its curves and the bands behind them.
 pub struct Chart {
     /// The panel's title (upper case).
     pub title: String,
     /// Its curves, each on the panel's one y range.
     pub series: Vec<Series>,
+    /// Shaded ranges drawn under the curves, on the same y range.
+    pub bands: Vec<Band>,
 }
 
 fn read_jsonl(path: &Path) -> Result<Vec<serde_json::Value>> {
@@ -101,10 +115,25 @@ fn fmt_tick(v: f64) -> String {
 
 /// Draws one panel with its own y range at (ox, oy), x from 0 to `x_max` labelled `x_label`.
 fn panel(img: &mut Image, ox: i64, oy: i64, title: &str, series: &[Series], x_max: f64, x_label: &str) {
+    banded_panel(img, (ox, oy), title, series, &[], x_max, x_label);
+}
+
+/// [`panel`] with `bands` shaded under the curves; the y range covers both.
+fn banded_panel(
+    img: &mut Image,
+    (ox, oy): (i64, i64),
+    title: &str,
+    series: &[Series],
+    bands: &[Band],
+    x_max: f64,
+    x_label: &str,
+) {
     let (x0, y0, x1, y1) = (ox + MARGIN, oy + 30, ox + PANEL_W - 15, oy + PANEL_H - 30);
     img.text(ox + MARGIN, oy + 8, title, 2, [20, 20, 20]);
     img.outline(x0, y0, x1, y1, 1, [120, 120, 120]);
-    let ys = series.iter().flat_map(|s| s.points.iter().map(|p| p.1)).filter(|y| y.is_finite());
+    let band_ys = bands.iter().flat_map(|b| b.points.iter().flat_map(|p| [p.1, p.2]));
+    let ys =
+        series.iter().flat_map(|s| s.points.iter().map(|p| p.1)).chain(band_ys).filter(|y| y.is_finite());
     let (mut lo, mut hi) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), y| (a.min(y), b.max(y)));
     if !lo.is_finite() {
         (lo, hi) = (0.0, 1.0);
@@ -126,6 +155,23 @@ fn panel(img: &mut Image, ox: i64, oy: i64, title: &str, series: &[Series], x_ma
         img.text(px(x) - Image::text_width(&label, 1) / 2, y1 + 6, &label, 1, [60, 60, 60]);
     }
     img.text(x1 - Image::text_width(x_label, 1), y1 + 16, x_label, 1, [60, 60, 60]);
+    for b in bands {
+        for w in b.points.windows(2) {
+            let ((xa, la, ha), (xb, lb, hb)) = (w[0], w[1]);
+            if ![la, ha, lb, hb].iter().all(|v| v.is_finite()) {
+                continue;
+            }
+            let (ca, cb) = (px(xa), px(xb).max(px(xa) + 1));
+            // The last column belongs to the next segment, so joins are not shaded twice.
+            for c in ca..cb {
+                let t = (c - ca) as f64 / (cb - ca) as f64;
+                let (l, h) = (la + t * (lb - la), ha + t * (hb - ha));
+                for r in py(h.max(l))..=py(h.min(l)) {
+                    img.blend(c, r, b.color, BAND_ALPHA);
+                }
+            }
+        }
+    }
     let mut lx = x0 + 8;
     for s in series {
         if !s.name.is_empty() {
@@ -201,9 +247,138 @@ pub fn line_charts(out: &Path, title: &str, x_label: &str, charts: &[Chart]) -> 
     img.text(MARGIN, 10, title, 2, [0, 0, 0]);
     for (i, c) in charts.iter().enumerate() {
         let (ox, oy) = ((i % 2) as i64 * PANEL_W, 30 + (i / 2) as i64 * PANEL_H);
-        panel(&mut img, ox, oy, &c.title, &c.series, x_max, x_label);
+        banded_panel(&mut img, (ox, oy), &c.title, &c.series, &c.bands, x_max, x_label);
     }
     img.save_png(out).with_context(|| format!("writing {}", out.display()))
+}
+
+/// One bar of a [`BarGroup`]: a value with its standard error and, where there is one, a reference
+/// value drawn as a tick across it (the paper's figure in the tables' chart). A non-finite value
+/// draws the tick alone (a row not yet measured).
+pub struct Bar {
+    /// The bar's height, on the panel's y axis.
+    pub value: f64,
+    /// Its standard error, drawn as a whisker of +- one SE (none when not finite).
+    pub se: f64,
+    /// RGB.
+    pub color: [u8; 3],
+    /// A reference value marked by a black tick.
+    pub reference: Option<f64>,
+}
+
+/// Bars side by side over one label on a [`BarPanel`]'s x axis.
+pub struct BarGroup {
+    /// Under the group (upper case); split over two lines at its first space when it is wider than
+    /// the group.
+    pub label: String,
+    /// The bars, left to right.
+    pub bars: Vec<Bar>,
+}
+
+/// One panel of [`bar_charts`].
+pub struct BarPanel {
+    /// The panel's title (upper case).
+    pub title: String,
+    /// The groups, left to right.
+    pub groups: Vec<BarGroup>,
+    /// Horizontal dashed lines across the panel: (legend name, y, colour).
+    pub lines: Vec<(String, f64, [u8; 3])>,
+    /// The legend: (name, colour) of the bars' meanings.
+    pub legend: Vec<(String, [u8; 3])>,
+}
+
+/// Width and height of one [`BarPanel`].
+const BAR_PANEL: (i64, i64) = (1040, 330);
+
+/// Draws `panels` one under another under `title`, each on a y axis from 0 to `y_max` labelled
+/// `y_label`, and writes the PNG to `out` (the tables' figure, `tables.png` of `omt-learner tables
+/// --report`).
+pub fn bar_charts(out: &Path, title: &str, y_label: &str, y_max: f64, panels: &[BarPanel]) -> Result<()> {
+    if panels.is_empty() {
+        bail!("no panels to draw for {}", out.display());
+    }
+    let (w, h) = BAR_PANEL;
+    let mut img = Image::new(w as usize, panels.len() * h as usize + 40, [250, 250, 250]);
+    img.text(MARGIN, 10, title, 2, [0, 0, 0]);
+    for (i, p) in panels.iter().enumerate() {
+        bar_panel(&mut img, 30 + i as i64 * h, p, y_label, y_max);
+    }
+    img.save_png(out).with_context(|| format!("writing {}", out.display()))
+}
+
+fn bar_panel(img: &mut Image, oy: i64, p: &BarPanel, y_label: &str, y_max: f64) {
+    let (w, h) = BAR_PANEL;
+    let (x0, y0, x1, y1) = (MARGIN, oy + 30, w - 15, oy + h - 50);
+    let grey = [60, 60, 60];
+    img.text(MARGIN, oy + 8, &p.title, 2, [20, 20, 20]);
+    img.outline(x0, y0, x1, y1, 1, [120, 120, 120]);
+    let py = |y: f64| y1 - ((y.clamp(0.0, y_max) / y_max) * (y1 - y0) as f64) as i64;
+    for k in 0..=4 {
+        let y = y_max * k as f64 / 4.0;
+        let label = fmt_tick(y);
+        img.text(x0 - 6 - Image::text_width(&label, 1), py(y) - 2, &label, 1, grey);
+        img.line(x0, py(y), x1 - 1, py(y), 1, [225, 225, 225]);
+    }
+    img.text(x0 - 40, y0 - 10, y_label, 1, grey);
+    for (_, y, c) in &p.lines {
+        let mut x = x0 + 1;
+        while x < x1 - 1 {
+            img.line(x, py(*y), (x + 6).min(x1 - 2), py(*y), 1, *c);
+            x += 12;
+        }
+    }
+    let slot = (x1 - x0) / p.groups.len().max(1) as i64;
+    for (g, group) in p.groups.iter().enumerate() {
+        let gx = x0 + g as i64 * slot;
+        let n = group.bars.len().max(1) as i64;
+        let bar_w = ((slot - 24) / n).min(40);
+        let left = gx + (slot - bar_w * n) / 2;
+        for (b, bar) in group.bars.iter().enumerate() {
+            let (bx0, bx1) = (left + b as i64 * bar_w + 2, left + (b as i64 + 1) * bar_w - 2);
+            if let Some(r) = bar.reference.filter(|r| r.is_finite()) {
+                img.line(bx0 - 2, py(r), bx1 + 2, py(r), 2, [0, 0, 0]);
+            }
+            if !bar.value.is_finite() {
+                continue;
+            }
+            img.fill(bx0, py(bar.value), bx1, y1, bar.color);
+            let mid = (bx0 + bx1) / 2;
+            if bar.se.is_finite() && bar.se > 0.0 {
+                let (top, bottom) = (py(bar.value + bar.se), py(bar.value - bar.se));
+                img.line(mid, top, mid, bottom, 1, [0, 0, 0]);
+                img.line(mid - 3, top, mid + 3, top, 1, [0, 0, 0]);
+                img.line(mid - 3, bottom, mid + 3, bottom, 1, [0, 0, 0]);
+            }
+            if let Some(r) = bar.reference.filter(|r| r.is_finite()) {
+                // Again over the bar, which covered the part below its top.
+                img.line(bx0 - 2, py(r), bx1 + 2, py(r), 2, [0, 0, 0]);
+            }
+            let label = format!("{:.0}", bar.value);
+            img.text(mid - Image::text_width(&label, 1) / 2, py(bar.value) - 9, &label, 1, grey);
+        }
+        let label = group.label.to_uppercase();
+        let lines: Vec<&str> = match label.split_once(' ') {
+            Some((a, b)) if Image::text_width(&label, 1) > slot - 4 => vec![a, b],
+            _ => vec![label.as_str()],
+        };
+        for (k, line) in lines.iter().enumerate() {
+            let cx = gx + slot / 2 - Image::text_width(line, 1) / 2;
+            img.text(cx, y1 + 8 + 9 * k as i64, line, 1, [20, 20, 20]);
+        }
+    }
+    let mut lx = x0 + 8;
+    let names =
+        p.legend.iter().map(|(n, c)| (n, *c, false)).chain(p.lines.iter().map(|(n, _, c)| (n, *c, true)));
+    for (name, c, dashed) in names {
+        if dashed {
+            img.line(lx, y0 + 8, lx + 4, y0 + 8, 1, c);
+            img.line(lx + 7, y0 + 8, lx + 10, y0 + 8, 1, c);
+        } else {
+            img.fill(lx, y0 + 6, lx + 10, y0 + 10, c);
+        }
+        img.text(lx + 14, y0 + 5, name, 1, c);
+        lx += 24 + Image::text_width(name, 1);
+    }
 }
 
 /// Updates per moving average of the health curves.
@@ -314,14 +489,75 @@ mod tests {
         let out = dir.path().join("charts.png");
         let curve =
             |name: &str| Series { name: name.into(), color: [0, 0, 0], points: vec![(0.0, 1.0), (9.0, 2.0)] };
-        let chart = |title: &str| Chart { title: title.into(), series: vec![curve("A"), curve("")] };
-        line_charts(&out, "TITLE", "SECONDS", &[chart("ONE"), chart("TWO"), chart("THREE")]).unwrap();
-        let bytes = std::fs::read(&out).unwrap();
-        let (width, height) = (
-            u32::from_be_bytes([bytes[16], bytes[17], bytes[18], bytes[19]]),
-            u32::from_be_bytes([bytes[20], bytes[21], bytes[22], bytes[23]]),
-        );
+        let band = Band { color: [200, 0, 0], points: vec![(0.0, 0.5, 1.5), (9.0, 1.0, 3.0)] };
+        let chart = |title: &str| Chart {
+            title: title.into(),
+            series: vec![curve("A"), curve("")],
+            bands: Vec::new(),
+        };
+        let mut banded = chart("TWO");
+        banded.bands.push(band);
+        line_charts(&out, "TITLE", "SECONDS", &[chart("ONE"), banded, chart("THREE")]).unwrap();
+        let (width, height, pixels) = decode(&out);
         assert_eq!((width, height), (2 * PANEL_W as u32, 2 * PANEL_H as u32 + 40));
+        // The band of the second panel tints its area red; the first panel has none.
+        let reddish = |x0: u32, x1: u32| {
+            (x0..x1)
+                .flat_map(|x| (0..height).map(move |y| (x, y)))
+                .filter(|&(x, y)| {
+                    let k = ((y * width + x) * 3) as usize;
+                    let [r, g, b] = [0, 1, 2].map(|c| i32::from(pixels[k + c]));
+                    r > g + 30 && r > b + 30
+                })
+                .count()
+        };
+        assert!(reddish(PANEL_W as u32, 2 * PANEL_W as u32) > 1000);
+        assert_eq!(reddish(0, PANEL_W as u32), 0);
+    }
+
+    /// Width, height and RGB bytes of a PNG.
+    fn decode(path: &Path) -> (u32, u32, Vec<u8>) {
+        let dec = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(path).unwrap()));
+        let mut r = dec.read_info().unwrap();
+        let mut buf = vec![0; r.output_buffer_size().unwrap()];
+        let info = r.next_frame(&mut buf).unwrap();
+        buf.truncate(info.buffer_size());
+        (info.width, info.height, buf)
+    }
+
+    #[test]
+    fn bar_charts_draw_bars_to_their_values() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("bars.png");
+        let bar = |value: f64| Bar { value, se: 2.0, color: [0, 0, 255], reference: Some(value + 10.0) };
+        let panel = BarPanel {
+            title: "T".into(),
+            groups: vec![
+                BarGroup { label: "SHORT".into(), bars: vec![bar(25.0)] },
+                BarGroup { label: "A NAME WIDER THAN ITS GROUP IS".into(), bars: vec![bar(100.0)] },
+            ],
+            lines: vec![("ORACLE".into(), 50.0, [0, 150, 0])],
+            legend: vec![("SR".into(), [0, 0, 200])],
+        };
+        bar_charts(&out, "TITLE", "%", 100.0, &[panel]).unwrap();
+        let (width, height, pixels) = decode(&out);
+        assert_eq!((width as i64, height as i64), (BAR_PANEL.0, BAR_PANEL.1 + 40));
+        // Blue pixels in each group's column, the second's bar four times the first's height.
+        let blue_rows = |x0: i64, x1: i64| {
+            (0..height as i64)
+                .filter(|&y| {
+                    (x0..x1).any(|x| {
+                        let k = ((y * width as i64 + x) * 3) as usize;
+                        pixels[k..k + 3] == [0, 0, 255]
+                    })
+                })
+                .count() as f64
+        };
+        let half = (MARGIN + BAR_PANEL.0 - 15) / 2;
+        let (a, b) = (blue_rows(MARGIN, half), blue_rows(half, BAR_PANEL.0));
+        assert!((b / a - 4.0).abs() < 0.2, "bar heights {a} and {b}");
+        let err = bar_charts(&dir.path().join("none.png"), "T", "%", 100.0, &[]).unwrap_err();
+        assert!(err.to_string().contains("none.png"));
     }
 
     #[test]

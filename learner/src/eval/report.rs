@@ -12,8 +12,11 @@
 //!   verdict that says which of the two the difference is beyond;
 //! - `README.md`: the campaign's status (each job done, started or pending, with the command that
 //!   resumes it) above the tables;
+//! - `tables.png`: both tables as bars (SR and SPL per method with their standard errors, the paper's
+//!   figures as ticks, the oracle's SPL as a dashed line);
 //! - `val_curves.png`: val SR and SPL against frames from the runs' evaluations during training, one
-//!   colour per method, the mean over seeds bold and each seed thin.
+//!   colour per method, the mean over seeds as a line and the range from the lowest to the highest seed
+//!   shaded.
 
 use std::collections::BTreeMap;
 use std::io::Read;
@@ -22,7 +25,7 @@ use std::path::Path;
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
 
-use super::plot::{line_charts, Chart, Series};
+use super::plot::{bar_charts, line_charts, Band, Bar, BarGroup, BarPanel, Chart, Series};
 use super::tables::{
     all_methods, mean_std, paper_result, run_name, table1_methods, Method, TablesArgs, ORACLE,
 };
@@ -621,7 +624,7 @@ const COLOURS: [[u8; 3]; 8] = [
 /// Draws val SR and SPL against frames from the runs' `val.jsonl` to `out`; false when no run has one.
 pub fn val_curves(args: &TablesArgs, out: &Path) -> Result<bool> {
     let methods = if args.methods.is_empty() { all_methods() } else { args.methods.clone() };
-    let (mut sr, mut spl) = (Vec::new(), Vec::new());
+    let (mut sr, mut spl) = ((Vec::new(), Vec::new()), (Vec::new(), Vec::new()));
     let mut colour = 0;
     for m in methods.iter().filter(|m| m.trains()) {
         let mut runs: Vec<Vec<(f64, f64, f64)>> = Vec::new();
@@ -647,50 +650,115 @@ pub fn val_curves(args: &TablesArgs, out: &Path) -> Result<bool> {
         }
         let c = COLOURS[colour % COLOURS.len()];
         colour += 1;
-        let faint = [
-            (c[0] as u16 * 2 / 5 + 150) as u8,
-            (c[1] as u16 * 2 / 5 + 150) as u8,
-            (c[2] as u16 * 2 / 5 + 150) as u8,
-        ];
-        // The mean over the seeds that reached each evaluation (by its rank).
+        // The seeds that reached each evaluation (by its rank): their mean, lowest and highest.
         let longest = runs.iter().map(Vec::len).max().unwrap_or(0);
-        let mean = |k: usize, pick: fn(&(f64, f64, f64)) -> f64| {
-            let xs: Vec<f64> = runs.iter().filter_map(|r| r.get(k)).map(pick).collect();
-            xs.iter().sum::<f64>() / xs.len() as f64
+        let at = |k: usize, pick: fn(&(f64, f64, f64)) -> f64| -> Vec<f64> {
+            runs.iter().filter_map(|r| r.get(k)).map(pick).collect()
         };
-        for (series, pick) in [(&mut sr, (|p: &(f64, f64, f64)| p.1) as fn(&_) -> f64), (&mut spl, |p| p.2)] {
+        let mean = |xs: Vec<f64>| xs.iter().sum::<f64>() / xs.len() as f64;
+        let charts = [(&mut sr, (|p: &(f64, f64, f64)| p.1) as fn(&_) -> f64), (&mut spl, |p| p.2)];
+        for ((series, bands), pick) in charts {
+            let frames = |k| mean(at(k, |p| p.0));
             if runs.len() > 1 {
-                for r in &runs {
-                    series.push(Series {
-                        name: String::new(),
-                        color: faint,
-                        points: r.iter().map(|p| (p.0, pick(p))).collect(),
-                    });
-                }
+                let range = |xs: Vec<f64>| {
+                    xs.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)))
+                };
+                let points =
+                    (0..longest).map(|k| (frames(k), range(at(k, pick)))).map(|(f, (lo, hi))| (f, lo, hi));
+                bands.push(Band { color: c, points: points.collect() });
             }
             series.push(Series {
-                name: m.name().to_uppercase(),
+                name: format!(
+                    "{}{}",
+                    m.name().to_uppercase(),
+                    if runs.len() > 1 { format!(" ({})", runs.len()) } else { String::new() }
+                ),
                 color: c,
-                points: (0..longest).map(|k| (mean(k, |p| p.0), mean(k, pick))).collect(),
+                points: (0..longest).map(|k| (frames(k), mean(at(k, pick)))).collect(),
             });
         }
     }
-    if sr.is_empty() {
+    if sr.0.is_empty() {
         return Ok(false);
     }
     line_charts(
         out,
-        "VAL ROOMS DURING TRAINING: MEAN OVER SEEDS (BOLD), EACH SEED (FAINT)",
+        "VAL ROOMS DURING TRAINING: MEAN OVER SEEDS (LINE, SEEDS IN BRACKETS), LOWEST TO HIGHEST SEED (SHADED)",
         "FRAMES",
         &[
-            Chart { title: "VAL SR [%]".into(), series: sr },
-            Chart { title: "VAL SPL [%]".into(), series: spl },
+            Chart { title: "VAL SR [%]".into(), series: sr.0, bands: sr.1 },
+            Chart { title: "VAL SPL [%]".into(), series: spl.0, bands: spl.1 },
         ],
     )?;
     Ok(true)
 }
 
-/// Writes `tables.md`, `tables.json`, `README.md` and `val_curves.png` into `args.out`.
+/// The SR and SPL bars of each table's rows, with their standard errors, the paper's figures as ticks
+/// and the oracle's as dashed lines, to `out`; false when no row is finished.
+pub fn tables_chart(report: &Report, out: &Path) -> Result<bool> {
+    if report.rows.is_empty() {
+        return Ok(false);
+    }
+    let (sr_colour, spl_colour) = ([40, 90, 190], [110, 170, 230]);
+    // Every row of the tables, a pending one with its paper ticks only, so the figure shows what is left.
+    let group = |m: Method| -> BarGroup {
+        let paper = paper_result(m);
+        let bar = |value: f64, se: f64, color, reference| Bar { value, se, color, reference };
+        match report.rows.iter().find(|r| r.method == m.name()) {
+            Some(r) => BarGroup {
+                label: format!(
+                    "{} ({} seed{})",
+                    m.name(),
+                    r.sr.seeds,
+                    if r.sr.seeds == 1 { "" } else { "s" }
+                ),
+                bars: vec![
+                    bar(r.sr.mean, r.sr.se, sr_colour, paper.map(|p| p.0)),
+                    bar(r.spl.mean, r.spl.se, spl_colour, paper.map(|p| p.1)),
+                ],
+            },
+            None => BarGroup {
+                label: format!("{} (not yet)", m.name()),
+                bars: vec![
+                    bar(f64::NAN, f64::NAN, sr_colour, paper.map(|p| p.0)),
+                    bar(f64::NAN, f64::NAN, spl_colour, paper.map(|p| p.1)),
+                ],
+            },
+        }
+    };
+    // The chart font has capitals, digits and a few signs only.
+    let legend = vec![
+        ("SR".to_string(), sr_colour),
+        ("SPL".to_string(), spl_colour),
+        (
+            "BLACK TICK: PAPER. WHISKER: +-1 SE OVER SEEDS (1 SEED: OVER ITS EPISODES)".to_string(),
+            [20, 20, 20],
+        ),
+    ];
+    let lines: Vec<(String, f64, [u8; 3])> = report
+        .oracle
+        .map(|(_, spl)| vec![("ORACLE SPL".to_string(), spl, [30, 150, 60])])
+        .unwrap_or_default();
+    let table2 = std::iter::once(Method { kind: omt_common::model::ModelKind::Omt, memory: 4 }).chain(
+        all_methods().into_iter().filter(|m| m.memory == 4 && m.kind != omt_common::model::ModelKind::Omt),
+    );
+    let panels: Vec<BarPanel> = [
+        ("TABLE I: UNSEEN ROOMS, KNOWN OBJECTS", table1_methods().into_iter().map(group).collect::<Vec<_>>()),
+        ("TABLE II: FULL OMT-4 AND WITHOUT EACH COMPONENT", table2.map(group).collect()),
+    ]
+    .into_iter()
+    .map(|(title, groups)| BarPanel {
+        title: title.into(),
+        groups,
+        lines: lines.clone(),
+        legend: legend.clone(),
+    })
+    .collect();
+    bar_charts(out, "SR AND SPL ON THE EVAL ROOMS (PERCENT)", "PERCENT", 100.0, &panels)?;
+    Ok(true)
+}
+
+/// Writes `tables.md`, `tables.json`, `README.md`, `tables.png` and `val_curves.png` into `args.out`.
 pub fn write(args: &TablesArgs, frames: u64) -> Result<Report> {
     if args.seeds.is_empty() {
         bail!("--seeds is empty: give the campaign's training seeds, for example --seeds 0,1,2");
@@ -721,6 +789,7 @@ pub fn write(args: &TablesArgs, frames: u64) -> Result<Report> {
     write("tables.json", &serde_json::to_string_pretty(&report)?)?;
     let curves = args.out.join("val_curves.png");
     let has_curves = val_curves(args, &curves)?;
+    let has_chart = tables_chart(&report, &args.out.join("tables.png"))?;
     let done = report.status.iter().filter(|s| s.state == "done").count();
     let readme = format!(
         "# {}\n\n{done} of {} jobs done. Written by `omt-learner tables --report` from the evaluations in \
@@ -728,7 +797,11 @@ pub fn write(args: &TablesArgs, frames: u64) -> Result<Report> {
          each evaluation's `BINARIES_COMMIT` names the commit of the binaries that trained and evaluated it.{}\n\n{md}",
         args.title.as_deref().unwrap_or("Tables I and II"),
         report.status.len(),
-        if has_curves { "\n\n![val SR and SPL during training](val_curves.png)" } else { "" }
+        [(has_chart, "\n\n![Tables I and II: SR and SPL per method](tables.png)"), (has_curves, "\n\n![val SR and SPL during training](val_curves.png)")]
+            .iter()
+            .filter(|(has, _)| *has)
+            .map(|(_, img)| *img)
+            .collect::<String>()
     );
     write("README.md", &readme)?;
     Ok(report)
