@@ -54,6 +54,7 @@ elif grep -q '^preset = "medium"' "$CONFIG"; then
 fi
 rm -rf "$OUT" && mkdir -p "$OUT"
 source deploy/config_precision.sh
+source deploy/learner_port.sh
 echo "| mode | precision | actors | learner frames/s | learner alone on the same batches | share | actors' steps/s (sum) | bytes/step | publishing % | paused % |"
 echo "|---|---|---|---|---|---|---|---|---|---|"
 for mode in ${MODES:-train consume}; do
@@ -76,12 +77,7 @@ for mode in ${MODES:-train consume}; do
     RUST_LOG=info "$BIN/omt-learner" train --config "$CONF" --run-dir "$OUT/$run" \
       --listen tcp/127.0.0.1:0 --threads "${LEARNER_THREADS:-1}" --max-seconds $((SECS + 20)) "${extra[@]}" >"$OUT/$run.learner.out" 2>"$OUT/$run.learner.log" &
     learner=$!
-    port=""
-    for _ in $(seq 100); do
-      port=$(grep -o 'listening on \["tcp/127.0.0.1:[0-9]*' "$OUT/$run.learner.log" 2>/dev/null | grep -o '[0-9]*$' || true)
-      [ -n "$port" ] && break
-      sleep 0.2
-    done
+    port=$(learner_port "$OUT/$run.learner.log")
     [ -n "$port" ] || { echo "learner did not start; see $OUT/$run.learner.log" >&2; exit 1; }
     pids=()
     for i in $(seq 0 $((n - 1))); do

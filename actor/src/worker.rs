@@ -70,6 +70,16 @@ pub struct ActorArgs {
     /// non-loopback `zenoh.actor.listen`, any host router listener), with a warning; refused otherwise.
     #[arg(long)]
     pub insecure: bool,
+    /// Simulate this actor without its model, at most this many rollouts per second: uniform random
+    /// actions instead of the policy's, weights received and checked but not loaded, everything else
+    /// (environments, rollouts, heartbeats, pauses) as a real actor does. One machine stands in for many
+    /// actors this way (docs/cluster.md, "Scale").
+    #[arg(long, value_name = "ROLLOUTS_PER_S")]
+    pub simulate_rate: Option<f64>,
+    /// With --simulate-rate: simulated actors in this process, ids --actor-id, --actor-id + 1, ..., each
+    /// with its own Zenoh session (so the learner and the network see that many actors).
+    #[arg(long, default_value_t = 1, requires = "simulate_rate")]
+    pub simulate_actors: u32,
 }
 
 /// The current observation of every environment.
@@ -103,8 +113,12 @@ fn recurrent_states(state: &ActorState) -> Result<Vec<Option<RecurrentState>>> {
         .collect()
 }
 
-/// Copies `w` into `model` (nothing when they do not fit) and tells the model its weights changed.
-fn load(model: &mut Model, w: &Weights) -> Result<(), WeightsError> {
+/// Copies `w` into `model` (nothing when they do not fit) and tells the model its weights changed; a
+/// simulated actor (`simulated`) takes the weights the gate checked without loading them.
+fn load(model: &mut Model, simulated: bool, w: &Weights) -> Result<(), WeightsError> {
+    if simulated {
+        return Ok(());
+    }
     w.load_into(model.var_store_mut())?;
     model.weights_changed();
     Ok(())
@@ -215,9 +229,13 @@ pub struct Actor<L: Link> {
     share_masks: bool,
     /// The seed of the dropout keys (from the environment seed).
     key_seed: u64,
+    /// Acting without the model: uniform random actions, weights checked but not loaded
+    /// (`--simulate-rate`).
+    simulated: bool,
 }
 
 /// The training rooms of a run, opened and checked, with what the model needs from them.
+#[derive(Clone)]
 struct Rooms {
     dataset: Arc<Dataset>,
     feature_dim: usize,
@@ -247,12 +265,21 @@ fn open_rooms(config: &Config) -> Result<Rooms> {
     Ok(Rooms { feature_dim: dataset.feature_dim(), scene_seed: key.scene_seed, dataset })
 }
 
+/// The actor's model of `config` for `rooms`, on the CPU in `actor.precision`.
+fn build_model(config: &Config, rooms: &Rooms) -> Result<Model> {
+    let fd = rooms.feature_dim as i64;
+    let mut model = omt_sim::relations::build_model(&config.model, fd, Device::Cpu, rooms.scene_seed)?;
+    model.set_precision(config.actor.precision);
+    Ok(model)
+}
+
 /// What an actor opens and builds before its link: the training rooms and the model (on the CPU, in
 /// `actor.precision`). Its [`Prepared::limits`] are the run's wire limits, derived as the learner derives
 /// them.
 pub struct Prepared {
     rooms: Rooms,
     model: Model,
+    simulated: bool,
 }
 
 impl Prepared {
@@ -261,10 +288,21 @@ impl Prepared {
         let rooms = open_rooms(config)?;
         // Actors act on the CPU by design (small batches, many processes): no GPU warning here.
         omt_common::device::log_device("actor", Device::Cpu, false);
-        let fd = rooms.feature_dim as i64;
-        let mut model = omt_sim::relations::build_model(&config.model, fd, Device::Cpu, rooms.scene_seed)?;
-        model.set_precision(config.actor.precision);
-        Ok(Prepared { rooms, model })
+        let model = build_model(config, &rooms)?;
+        Ok(Prepared { rooms, model, simulated: false })
+    }
+
+    /// Another model on the same rooms (the next simulated actor of one process).
+    pub fn again(&self, config: &Config) -> Result<Prepared> {
+        let rooms = self.rooms.clone();
+        let model = build_model(config, &rooms)?;
+        Ok(Prepared { rooms, model, simulated: self.simulated })
+    }
+
+    /// The same, for an actor simulated without its model (`--simulate-rate`): it acts uniformly at
+    /// random and never loads the weights it receives (the model only gives the wire's sizes).
+    pub fn simulated(self) -> Prepared {
+        Prepared { simulated: true, ..self }
     }
 
     /// The wire limits of `config`'s run for this model (`Limits::of_run`).
@@ -333,7 +371,7 @@ impl<L: Link> Actor<L> {
         mut link: L,
         stop: Arc<AtomicBool>,
     ) -> Result<Option<Actor<L>>> {
-        let Prepared { rooms, mut model } = prepared;
+        let Prepared { rooms, mut model, simulated } = prepared;
         let k = config.actor.envs;
         let state = model.new_actor_state(k)?;
         tracing::info!(
@@ -343,7 +381,7 @@ impl<L: Link> Actor<L> {
             config.model.kind,
             config.actor.precision.name()
         );
-        let Some(weights) = link.first_weights(&stop, &mut |w| load(&mut model, w))? else {
+        let Some(weights) = link.first_weights(&stop, &mut |w| load(&mut model, simulated, w))? else {
             return Ok(None);
         };
         let policy = (weights.epoch, weights.version);
@@ -382,6 +420,7 @@ impl<L: Link> Actor<L> {
             process: process_id(),
             share_masks: config.actor.share_dropout_masks && config.model.dropout > 0.0,
             key_seed: splitmix64(seed ^ 0x6B65_7973),
+            simulated,
         };
         for i in 0..k {
             let (target, first) = (target_of(&actor.envs, i), actor.current[i].clone());
@@ -485,8 +524,8 @@ impl<L: Link> Actor<L> {
     }
 
     fn load_newer_weights(&mut self) {
-        let model = &mut self.model;
-        if let Some(w) = self.link.newer_weights(&mut |w| load(model, w)) {
+        let (model, simulated) = (&mut self.model, self.simulated);
+        if let Some(w) = self.link.newer_weights(&mut |w| load(model, simulated, w)) {
             self.policy = (w.epoch, w.version);
         }
     }
@@ -505,6 +544,9 @@ impl<L: Link> Actor<L> {
     /// One batched model call on the current observations with dropout on (its masks from `keys` when
     /// given); the sampled actions and their log-probabilities.
     fn act(&mut self, keys: Option<&[u32]>) -> Result<(Vec<u8>, Vec<f32>)> {
+        if self.simulated {
+            return Ok(self.uniform_actions());
+        }
         let mut batch = ObservationBatch::new(self.envs.len(), self.feature_dim);
         for (i, frame) in self.current.iter().enumerate() {
             let row = batch.row(i).context("one frame per environment")?;
@@ -517,6 +559,17 @@ impl<L: Link> Actor<L> {
             ActOptions { dropout: true, attention: false },
         )?;
         sample(&out.logits)
+    }
+
+    /// One uniformly random action per environment and its log-probability, drawn from the seed and the
+    /// step (a simulated actor's policy: no model call).
+    fn uniform_actions(&self) -> (Vec<u8>, Vec<f32>) {
+        let k = self.envs.len() as u64;
+        let step = self.counts.steps / k.max(1);
+        let actions = (0..k)
+            .map(|i| (splitmix64(self.key_seed ^ splitmix64(step ^ (i << 48))) % NUM_ACTIONS as u64) as u8)
+            .collect();
+        (actions, vec![-(NUM_ACTIONS as f32).ln(); k as usize])
     }
 
     /// Hands environment `i`'s step to its builder and sends every rollout it closes.
@@ -629,6 +682,50 @@ fn load_config(args: &ActorArgs) -> Result<Config> {
     Ok(config)
 }
 
+/// The rollout rate of a simulated actor (`--simulate-rate`): after `n` rollouts it waits until `n / rate`
+/// seconds have passed since its first weights.
+#[derive(Clone, Copy, Debug)]
+struct Pace {
+    rate: f64,
+    since: Instant,
+}
+
+/// The highest `--simulate-rate`: far above what one machine publishes, low enough that `n / rate` stays
+/// exact.
+const MAX_SIMULATED_RATE: f64 = 1e6;
+
+impl Pace {
+    /// A pace of `rate` rollouts per second; an error naming `--simulate-rate` and the fix when it is not
+    /// a positive finite number up to [`MAX_SIMULATED_RATE`].
+    fn new(rate: f64) -> Result<Pace> {
+        if !(rate.is_finite() && rate > 0.0 && rate <= MAX_SIMULATED_RATE) {
+            bail!(
+                "--simulate-rate {rate}: not a rate (fix: pass the rollouts per second each simulated actor \
+                 publishes at most, a number above 0 and at most {MAX_SIMULATED_RATE}, for example 20)"
+            );
+        }
+        Ok(Pace { rate, since: Instant::now() })
+    }
+
+    /// The same pace, counted from now.
+    fn start(self) -> Pace {
+        Pace { since: Instant::now(), ..self }
+    }
+
+    /// Waits until `sent` rollouts are due, or `stop` is set.
+    fn wait(&self, sent: u64, stop: &AtomicBool) {
+        let due = self.since + Duration::from_secs_f64(sent as f64 / self.rate);
+        while !stop.load(Ordering::SeqCst) {
+            let left = due.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return;
+            }
+            // Short naps, so that SIGTERM ends a slow simulated actor promptly.
+            std::thread::sleep(left.min(Duration::from_millis(100)));
+        }
+    }
+}
+
 /// Runs one actor process until SIGINT/SIGTERM (or `max_steps`).
 pub fn run(args: &ActorArgs) -> Result<()> {
     let config = load_config(args)?;
@@ -637,15 +734,98 @@ pub fn run(args: &ActorArgs) -> Result<()> {
     omt_common::cli::set_niceness(config.actor.nice, "actor.nice");
     let rt = omt_common::cli::small_runtime()?;
     let stop = omt_common::cli::stop_flag(&rt)?;
+    let pace = args.simulate_rate.map(Pace::new).transpose()?;
+    let n = args.simulate_actors;
+    if n == 0 || args.actor_id.checked_add(n - 1).is_none() {
+        bail!(
+            "--simulate-actors {n} from --actor-id {}: not a range of actor ids (fix: at least 1, and ids up \
+             to {})",
+            args.actor_id,
+            u32::MAX
+        );
+    }
     let prepared = Prepared::new(&config)?;
-    let codec = Codec::new(&config.run.id, prepared.limits(&config)?)?;
-    let link = ZenohLink::open(rt, &config, codec, args.actor_id)?;
-    let (id, incarnation) = (args.actor_id, args.incarnation);
-    let Some(mut actor) = Actor::start_prepared(&config, prepared, id, incarnation, link, stop)? else {
+    let Some(pace) = pace else {
+        return run_actor(&config, args, prepared, args.actor_id, rt, stop, None);
+    };
+    tracing::info!(
+        "simulated (no model): actors {}..={}, at most {} rollouts/s each",
+        args.actor_id,
+        args.actor_id + (n - 1),
+        pace.rate
+    );
+    if n == 1 {
+        return run_actor(&config, args, prepared.simulated(), args.actor_id, rt, stop, Some(pace));
+    }
+    run_simulated(&config, args, prepared, &stop, pace)
+}
+
+/// Runs `args.simulate_actors` simulated actors (ids from `args.actor_id`) in this process, one thread,
+/// Zenoh session and runtime each, the first on `prepared`, the others on its rooms; a failure of one
+/// stops them all and is the process's error.
+fn run_simulated(
+    config: &Config,
+    args: &ActorArgs,
+    prepared: Prepared,
+    stop: &Arc<AtomicBool>,
+    pace: Pace,
+) -> Result<()> {
+    let n = args.simulate_actors;
+    let mut models = Vec::with_capacity(n as usize);
+    for _ in 1..n {
+        models.push(prepared.again(config)?.simulated());
+    }
+    models.push(prepared.simulated());
+    // The caller's runtime keeps serving the signals.
+    let outcomes: Vec<Result<()>> = std::thread::scope(|scope| {
+        let threads: Vec<_> = (0..n)
+            .map(|k| args.actor_id + k)
+            .zip(models)
+            .map(|(id, prepared)| {
+                let stop = stop.clone();
+                scope.spawn(move || {
+                    let done = omt_common::cli::small_runtime().and_then(|link_rt| {
+                        run_actor(config, args, prepared, id, link_rt, stop.clone(), Some(pace))
+                    });
+                    if done.is_err() {
+                        // One failed simulated actor ends the process (non-zero), as a failed actor does.
+                        stop.store(true, Ordering::SeqCst);
+                    }
+                    done.with_context(|| format!("simulated actor {id}"))
+                })
+            })
+            .collect();
+        let joined = |t: std::thread::ScopedJoinHandle<'_, Result<()>>| {
+            t.join().unwrap_or_else(|_| Err(anyhow::anyhow!("a simulated actor panicked")))
+        };
+        threads.into_iter().map(joined).collect()
+    });
+    outcomes.into_iter().collect()
+}
+
+/// Runs actor `id` on `prepared` over a Zenoh link on `rt` until `stop` (or `args.max_steps`), paced by
+/// `pace` when simulated.
+fn run_actor(
+    config: &Config,
+    args: &ActorArgs,
+    prepared: Prepared,
+    id: u32,
+    rt: tokio::runtime::Runtime,
+    stop: Arc<AtomicBool>,
+    pace: Option<Pace>,
+) -> Result<()> {
+    let codec = Codec::new(&config.run.id, prepared.limits(config)?)?;
+    let link = ZenohLink::open(rt, config, codec, id)?;
+    let Some(mut actor) = Actor::start_prepared(config, prepared, id, args.incarnation, link, stop)? else {
         return Ok(());
     };
+    let pace = pace.map(Pace::start);
     while !actor.stopped() && args.max_steps.is_none_or(|m| actor.counts().steps < m) {
         actor.step()?;
+        if let Some(pace) = &pace {
+            let c = actor.counts();
+            pace.wait(c.published + c.lost, &actor.stop);
+        }
     }
     actor.report();
     Ok(())
@@ -819,6 +999,50 @@ mod tests {
         assert_eq!(report.counts.published as usize, first.len() + later.len());
         assert_eq!(report.counts.steps, 2 * (12 + 1 + 6));
         assert_eq!(report.policy, (EPOCH, 1));
+    }
+
+    #[test]
+    fn a_simulated_actor_sends_valid_rollouts_of_uniform_actions() {
+        tch::set_num_threads(1);
+        let config = config();
+        let codec = Codec::new(&config.run.id, config.zenoh.limits()).unwrap();
+        let (link, peer) = serial_pair(codec.clone());
+        peer.put_weights(codec.encode(&weights(&config, 0)).unwrap());
+        let stop = Arc::new(AtomicBool::new(false));
+        let prepared = Prepared::new(&config).unwrap().simulated();
+        let mut actor = Actor::start_prepared(&config, prepared, 5, 0, link, stop).unwrap().unwrap();
+        for _ in 0..12 {
+            actor.step().unwrap();
+        }
+        peer.put_weights(codec.encode(&weights(&config, 1)).unwrap());
+        actor.step().unwrap();
+        assert_eq!(actor.policy(), (EPOCH, 1), "a simulated actor follows the weights it receives");
+        let sent = received(&codec, &peer);
+        assert!(sent.len() >= 4, "{} rollouts", sent.len());
+        let uniform = -(NUM_ACTIONS as f32).ln();
+        let mut actions = std::collections::BTreeSet::new();
+        for r in &sent {
+            assert_eq!(r.actor, 5);
+            assert!(r.steps.behaviour_logp.iter().all(|&l| l == uniform), "{:?}", r.steps.behaviour_logp);
+            actions.extend(r.steps.actions.iter().copied());
+        }
+        assert!(actions.len() >= 3, "uniform actions vary: {actions:?}");
+        let seqs: Vec<u64> = sent.iter().map(|r| r.seq).collect();
+        assert_eq!(seqs, (0..sent.len() as u64).collect::<Vec<_>>(), "fresh sequence numbers");
+    }
+
+    #[test]
+    fn a_simulated_rate_must_be_a_rate() {
+        for bad in [0.0, -1.0, f64::NAN, f64::INFINITY, 2e6] {
+            let e = format!("{:#}", Pace::new(bad).err().unwrap_or_else(|| panic!("{bad} accepted")));
+            assert!(e.contains("--simulate-rate") && e.contains("fix:"), "{e}");
+        }
+        let pace = Pace::new(1000.0).unwrap().start();
+        let stop = AtomicBool::new(false);
+        pace.wait(0, &stop);
+        // A stop ends the wait for a rollout due far ahead.
+        stop.store(true, Ordering::SeqCst);
+        pace.wait(1_000_000, &stop);
     }
 
     /// The (room, start state, target) each environment of `incarnation` of actor `id` begins with when

@@ -182,7 +182,9 @@ impl Learner {
         );
         bar.set_position(at.frames);
         // The weight traffic budget: the size of one version.
-        let weight_bytes = net.model.var_store().variables().values().map(|t| t.numel() * 4).sum();
+        let weight_bytes: usize = net.model.var_store().variables().values().map(|t| t.numel() * 4).sum();
+        // Benchmarks divide the bytes a link carried per version by it (deploy/scale_netns.sh).
+        tracing::info!("weights: {weight_bytes} bytes of f32 values per version");
         // Weights that never change (--consume-only) are not worth evaluating.
         let val = if run.args.consume_only {
             None
