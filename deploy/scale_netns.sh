@@ -96,13 +96,14 @@ start() {
   groups+=("$started")
 }
 
-# arm NAME ROUTERS(0|1): a learner and the hosts; sets $learner, $run_dir and $hosts (their groups).
+# arm NAME ROUTERS(0|1) PORT: a learner listening on PORT and the hosts; sets $learner, $run_dir and
+# $hosts (their groups).
 arm() {
-  local name=$1 routers=$2 i flags=()
+  local name=$1 routers=$2 port=$3 i flags=()
   run_dir=$OUT/$name
   rm -rf "$run_dir"
   start "$name.learner" "$NS_L" "$BIN/omt-learner" train --config "$CONFIG" --run-dir "$run_dir" \
-    --consume-only --listen "tcp/$SUBNET.1:7447" --insecure --threads 1 --max-seconds $((secs + 3600)) --wait-for-actors
+    --consume-only --listen "tcp/$SUBNET.1:$port" --insecure --threads 1 --max-seconds $((secs + 3600)) --wait-for-actors
   learner=$started
   (( routers )) && flags=(--host-router)
   hosts=()
@@ -110,7 +111,7 @@ arm() {
     # One supervised actor process per host holding the host's PER_HOST simulated actors (ids
     # i*PER_HOST on): one libtorch per host instead of one per actor.
     start "$name.host$i" "$(host_ns "$i")" bash deploy/cluster/actor.sh --config "$CONFIG" \
-      --connect "tcp/$SUBNET.1:7447" --index "$i" --actors 1 --first-id $((i * (PER_HOST - 1))) \
+      --connect "tcp/$SUBNET.1:$port" --index "$i" --actors 1 --first-id $((i * (PER_HOST - 1))) \
       --run-id "$name" --insecure "${flags[@]}" -- --simulate-actors "$PER_HOST" --simulate-rate "$RATE"
     hosts+=("$started")
   done
@@ -146,7 +147,8 @@ if [[ "$mode" == fanout ]]; then
   echo "| topology | actors (hosts x per host) | learner egress per version | copies of the weights | versions in the window | rollouts/s | load |"
   echo "|---|---|---|---|---|---|---|"
   for topology in routers direct; do
-    arm "fanout-$topology" "$([[ $topology == routers ]] && echo 1 || echo 0)"
+    # Each arm its own port: the previous learner's closed connections may still hold its own.
+    if [[ $topology == routers ]]; then arm fanout-routers 1 7447; else arm fanout-direct 0 7457; fi
     wait_heard
     sleep 10
     a_line=$(last_line) a_tx=$(learner_tx)
@@ -172,7 +174,7 @@ PY
 fi
 
 # churn
-arm churn 1
+arm churn 1 7447
 wait_heard
 start_s=$SECONDS
 kills=0 cuts=0 next_kill=$CHURN_S next_cut=$((CUT_EVERY / 2)) cut_until=0 cut_host=0 next_rss=0
@@ -187,7 +189,7 @@ while (( SECONDS - start_s < secs )); do
   if (( t >= next_kill )); then
     # The actor process of a random host (not its router), by pid, within this script's groups.
     g=${hosts[$((RANDOM % HOSTS))]}
-    victim=$(ps -o pid=,args= -g "$g" | awk '/omt-actor/ && /--simulate-rate/ {print $1}' | shuf -n 1 || true)
+    victim=$(ps -o pid=,args= --sid "$g" | awk '/omt-actor/ && /--simulate-rate/ {print $1}' | shuf -n 1 || true)
     [[ -n "$victim" ]] && kill -KILL "$victim" 2>/dev/null && kills=$((kills + 1))
     next_kill=$((next_kill + CHURN_S))
   fi

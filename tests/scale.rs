@@ -62,7 +62,8 @@ fn simulated_actors_feed_a_real_learner_at_their_rate() {
     let names = ["actor0", "actors1-2"];
     let logs: Vec<_> = names.iter().map(|n| tmp.path().join(format!("{n}.log"))).collect();
     for (i, log) in logs.iter().enumerate() {
-        let mut args = vec!["--config", config_s, "--connect", &endpoint, "--simulate-rate", &rate];
+        let mut args =
+            vec!["--config", config_s, "--connect", endpoint.as_str(), "--simulate-rate", rate.as_str()];
         args.extend(if i == 0 { ["--actor-id", "0"] } else { ["--actor-id", "1"] });
         if i == 1 {
             args.extend(["--simulate-actors", "2"]);

@@ -1001,15 +1001,21 @@ mod tests {
         assert_eq!(report.policy, (EPOCH, 1));
     }
 
-    #[test]
-    fn a_simulated_actor_sends_valid_rollouts_of_uniform_actions() {
+    /// The codec of `config`'s run and a serial link whose learner end has handed over weights version 0.
+    fn serial_with_first_weights(config: &Config) -> (Codec, SerialLink, SerialPeer) {
         tch::set_num_threads(1);
-        let config = config();
         let codec = Codec::new(&config.run.id, config.zenoh.limits()).unwrap();
         let (link, peer) = serial_pair(codec.clone());
-        peer.put_weights(codec.encode(&weights(&config, 0)).unwrap());
-        let stop = Arc::new(AtomicBool::new(false));
+        peer.put_weights(codec.encode(&weights(config, 0)).unwrap());
+        (codec, link, peer)
+    }
+
+    #[test]
+    fn a_simulated_actor_sends_valid_rollouts_of_uniform_actions() {
+        let config = config();
+        let (codec, link, peer) = serial_with_first_weights(&config);
         let prepared = Prepared::new(&config).unwrap().simulated();
+        let stop = Arc::new(AtomicBool::new(false));
         let mut actor = Actor::start_prepared(&config, prepared, 5, 0, link, stop).unwrap().unwrap();
         for _ in 0..12 {
             actor.step().unwrap();
