@@ -74,7 +74,7 @@ pub struct ActorArgs {
     /// actions instead of the policy's, weights received and checked but not loaded, everything else
     /// (environments, rollouts, heartbeats, pauses) as a real actor does. One machine stands in for many
     /// actors this way (docs/cluster.md, "Scale").
-    #[arg(long, value_name = "ROLLOUTS_PER_S")]
+    #[arg(long, value_name = "ROLLOUTS_PER_S", allow_negative_numbers = true)]
     pub simulate_rate: Option<f64>,
     /// With --simulate-rate: simulated actors in this process, ids --actor-id, --actor-id + 1, ..., each
     /// with its own Zenoh session (so the learner and the network see that many actors).
