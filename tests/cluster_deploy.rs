@@ -41,20 +41,70 @@ fn files(dir: &Path, ext: &[&str]) -> Vec<PathBuf> {
     out
 }
 
+/// The documents of a YAML stream (`what` names it in a failure).
+fn yaml_docs(text: &str, what: &str) -> Vec<Value> {
+    serde_yaml::Deserializer::from_str(text)
+        .map(|doc| Value::deserialize(doc).unwrap_or_else(|e| panic!("{what}: not YAML: {e}")))
+        .filter(|value| !value.is_null())
+        .collect()
+}
+
 /// Every manifest document of deploy/cluster/k8s, with the file it came from.
 fn manifests() -> Vec<(PathBuf, Value)> {
     let mut docs = Vec::new();
     for path in files(&cluster().join("k8s"), &["yaml", "yml"]) {
-        let text = read(&path);
-        for doc in serde_yaml::Deserializer::from_str(&text) {
-            let value =
-                Value::deserialize(doc).unwrap_or_else(|e| panic!("{}: not YAML: {e}", path.display()));
-            if !value.is_null() {
-                docs.push((path.clone(), value));
-            }
-        }
+        let what = path.display().to_string();
+        docs.extend(yaml_docs(&read(&path), &what).into_iter().map(|d| (path.clone(), d)));
     }
     docs
+}
+
+fn actor_jobs(args: &[&str]) -> std::process::Output {
+    output_within(
+        Command::new("bash").arg(cluster().join("k8s/actor-jobs.sh")).args(args),
+        120,
+        "actor-jobs.sh",
+    )
+}
+
+/// The manifests `actor-jobs.sh --certs DIR` prints (`--secrets`: the Secrets instead of the Jobs).
+fn generated(certs: &Path, secrets: bool) -> Vec<Value> {
+    let mut args = vec!["--certs", certs.to_str().unwrap()];
+    if secrets {
+        args.push("--secrets");
+    }
+    let out = actor_jobs(&args);
+    assert!(out.status.success(), "actor-jobs.sh {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    yaml_docs(&String::from_utf8_lossy(&out.stdout), &format!("actor-jobs.sh {args:?}"))
+}
+
+/// A make-certs.sh folder as docs/cluster.md makes it for Kubernetes: `actors` actors, their files
+/// named where each pod mounts its Secret.
+fn k8s_certs(actors: &str) -> tempfile::TempDir {
+    let certs = tempfile::tempdir().unwrap();
+    let out = make_certs(&[
+        "--out",
+        certs.path().to_str().unwrap(),
+        "--cert-path",
+        "/etc/omt/certs",
+        "--learner-host",
+        "omt-learner",
+        "--actors",
+        actors,
+        "--run",
+        "k8s-run",
+    ]);
+    assert!(out.status.success(), "make-certs.sh: {}", String::from_utf8_lossy(&out.stderr));
+    certs
+}
+
+/// The keys a Secret holds, whether written as text (`stringData`) or base64 (`data`).
+fn secret_keys(secret: &Value) -> BTreeSet<String> {
+    ["stringData", "data"]
+        .iter()
+        .filter_map(|field| secret[*field].as_mapping())
+        .flat_map(|m| m.keys().map(|k| s(k).to_owned()))
+        .collect()
 }
 
 fn s(v: &Value) -> &str {
@@ -81,8 +131,9 @@ fn omt_vars(text: &str) -> BTreeSet<String> {
 #[test]
 fn every_script_passes_bash_n() {
     let mut scripts = files(&cluster(), &["sh", "sbatch"]);
+    scripts.extend(files(&cluster().join("k8s"), &["sh"]));
     scripts.extend(files(&repo().join("deploy"), &["sh"]));
-    assert!(scripts.len() >= 5, "{scripts:?}");
+    assert!(scripts.len() >= 6, "{scripts:?}");
     for script in scripts {
         let out = output_within(Command::new("bash").arg("-n").arg(&script), 60, "bash -n");
         assert!(
@@ -96,7 +147,14 @@ fn every_script_passes_bash_n() {
 
 #[test]
 fn the_kubernetes_manifests_parse_and_refer_to_what_exists() {
-    let docs = manifests();
+    // What make-certs.sh writes, for the keys of the Secrets and of the generated ConfigMap omt-zenoh,
+    // and the actors' Jobs and Secrets that actor-jobs.sh prints for it.
+    let certs = k8s_certs("3");
+    let mut docs = manifests();
+    for secrets in [false, true] {
+        let from = PathBuf::from(format!("actor-jobs.sh --certs{}", if secrets { " --secrets" } else { "" }));
+        docs.extend(generated(certs.path(), secrets).into_iter().map(|d| (from.clone(), d)));
+    }
     let kinds: Vec<(String, String)> =
         docs.iter().map(|(_, d)| (s(&d["kind"]).to_owned(), s(&d["metadata"]["name"]).to_owned())).collect();
     for (path, d) in &docs {
@@ -111,7 +169,8 @@ fn the_kubernetes_manifests_parse_and_refer_to_what_exists() {
     for want in [
         ("Deployment", "omt-learner"),
         ("Service", "omt-learner"),
-        ("Job", "omt-actors"),
+        ("Job", "omt-actor-0"),
+        ("Job", "omt-actor-2"),
         ("ConfigMap", "omt-config"),
     ] {
         assert!(has(want.0, want.1), "no {} {} among {kinds:?}", want.0, want.1);
@@ -120,21 +179,6 @@ fn the_kubernetes_manifests_parse_and_refer_to_what_exists() {
         &docs.iter().find(|(_, d)| s(&d["kind"]) == kind && s(&d["metadata"]["name"]) == name).unwrap().1
     };
 
-    // What make-certs.sh writes, for the keys of the Secrets and of the generated ConfigMap omt-zenoh.
-    let certs = tempfile::tempdir().unwrap();
-    let out = output_within(
-        Command::new("bash").arg(cluster().join("make-certs.sh")).args([
-            "--out",
-            certs.path().to_str().unwrap(),
-            "--learner-host",
-            "omt-learner",
-            "--actors",
-            "2",
-        ]),
-        120,
-        "make-certs.sh",
-    );
-    assert!(out.status.success(), "make-certs.sh: {}", String::from_utf8_lossy(&out.stderr));
     // A Secret or ConfigMap key is a file of one holder's folder (never of the CA's, `ca/`).
     let made = |key: &str| {
         std::fs::read_dir(certs.path())
@@ -151,7 +195,13 @@ fn the_kubernetes_manifests_parse_and_refer_to_what_exists() {
     omt_common::config::Config::from_toml(run_toml, Path::new("k8s/configmap.yaml run.toml"))
         .unwrap_or_else(|e| panic!("{e}"));
 
-    for (kind, name) in [("Deployment", "omt-learner"), ("Job", "omt-actors")] {
+    let pods: Vec<(&str, &str)> = kinds
+        .iter()
+        .filter(|(k, _)| k == "Job" || k == "Deployment")
+        .map(|(k, n)| (k.as_str(), n.as_str()))
+        .collect();
+    assert_eq!(pods.len(), 4, "the learner and 3 actors: {pods:?}");
+    for (kind, name) in pods {
         let pod = &doc(kind, name)["spec"]["template"]["spec"];
         let volumes = pod["volumes"].as_sequence().unwrap();
         for c in pod["containers"].as_sequence().unwrap() {
@@ -199,8 +249,18 @@ fn the_kubernetes_manifests_parse_and_refer_to_what_exists() {
             if let Some(secret) = v.get("secret") {
                 let secret_name = s(&secret["secretName"]);
                 assert!(has("Secret", secret_name), "{name}: Secret {secret_name} is not defined");
-                for key in doc("Secret", secret_name)["stringData"].as_mapping().unwrap().keys() {
-                    assert!(made(s(key)), "Secret {secret_name}: {key:?} is not a file make-certs.sh writes");
+                // secrets.yaml's shape of a Secret and actor-jobs.sh's Secret of that name agree.
+                let shapes: BTreeSet<BTreeSet<String>> = docs
+                    .iter()
+                    .filter(|(_, d)| s(&d["kind"]) == "Secret" && s(&d["metadata"]["name"]) == secret_name)
+                    .map(|(_, d)| secret_keys(d))
+                    .collect();
+                assert_eq!(shapes.len(), 1, "Secret {secret_name} is documented with other keys: {shapes:?}");
+                for key in shapes.iter().flatten() {
+                    assert!(
+                        made(key.as_str()),
+                        "Secret {secret_name}: {key:?} is not a file make-certs.sh writes"
+                    );
                 }
             }
             if let Some(pvc) = v.get("persistentVolumeClaim") {
@@ -212,7 +272,7 @@ fn the_kubernetes_manifests_parse_and_refer_to_what_exists() {
             }
         }
     }
-    // The learner's Service selects its pods and port; the actors are an Indexed Job.
+    // The learner's Service selects its pods and port.
     let service = doc("Service", "omt-learner");
     let learner = doc("Deployment", "omt-learner");
     let labels = learner["spec"]["template"]["metadata"]["labels"].as_mapping().unwrap();
@@ -227,9 +287,205 @@ fn the_kubernetes_manifests_parse_and_refer_to_what_exists() {
         .iter()
         .any(|p| s(&p["name"]) == target));
     assert_eq!(learner["spec"]["replicas"].as_u64(), Some(1));
-    let job = doc("Job", "omt-actors");
-    assert_eq!(s(&job["spec"]["completionMode"]), "Indexed");
-    assert!(scripts.contains("JOB_COMPLETION_INDEX"), "actor.sh must read the Indexed Job's index");
+}
+
+/// The text openssl prints of `args` (run on a file).
+fn openssl(args: &[&str]) -> String {
+    let out = output_within(Command::new("openssl").args(args), 60, "openssl");
+    assert!(out.status.success(), "openssl {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// A generated Secret's files as its pod sees them: each `data` value decoded into `dir`.
+fn mount_secret(secret: &Value, dir: &Path) {
+    std::fs::create_dir_all(dir).unwrap();
+    for (key, value) in secret["data"].as_mapping().unwrap() {
+        let encoded = dir.join(".encoded");
+        std::fs::write(&encoded, s(value)).unwrap();
+        let out = output_within(Command::new("base64").arg("-d").arg(&encoded), 60, "base64 -d");
+        assert!(out.status.success(), "{key:?}: not base64");
+        std::fs::write(dir.join(s(key)), out.stdout).unwrap();
+        std::fs::remove_file(encoded).unwrap();
+    }
+}
+
+/// Each actor's Job mounts one Secret, its own, which holds exactly its folder of make-certs.sh: its
+/// certificate (whose common name is the Job's actor id) and key, the CA certificate and its Zenoh
+/// config, and nothing of the CA's key or another actor's. actor.sh, run with the Job's environment
+/// and that Secret's files, starts that one actor with that config.
+#[test]
+fn each_actor_pod_mounts_only_its_own_folder() {
+    let certs = k8s_certs("3");
+    let jobs = generated(certs.path(), false);
+    let secrets = generated(certs.path(), true);
+    assert_eq!((jobs.len(), secrets.len()), (3, 3));
+    // The Jobs of --actors 3 are those of the folders of make-certs.sh --actors 3.
+    let out = actor_jobs(&["--actors", "3"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(yaml_docs(&String::from_utf8_lossy(&out.stdout), "actor-jobs.sh --actors 3"), jobs);
+
+    let holder = |dir: &str, file: &str| read(&certs.path().join(dir).join(file));
+    let ca_key = holder("ca", "ca.key");
+    let keys: Vec<(String, String)> =
+        (0..3).map(|i| (i.to_string(), holder(&format!("actor-{i}"), &format!("actor-{i}.key")))).collect();
+    let pods = tempfile::tempdir().unwrap();
+    let bin = stub_actor(pods.path(), "exit 0");
+    let config = pods.path().join("run.toml");
+    std::fs::write(&config, "").unwrap();
+    let mut ids = BTreeSet::new();
+    for job in &jobs {
+        let pod = &job["spec"]["template"]["spec"];
+        let container = &pod["containers"][0];
+        let env: Vec<(&str, &str)> =
+            container["env"].as_sequence().unwrap().iter().map(|e| (s(&e["name"]), s(&e["value"]))).collect();
+        let var = |name: &str| env.iter().find(|(n, _)| *n == name).map(|(_, v)| *v);
+        let id = var("OMT_INDEX").unwrap();
+        assert!(ids.insert(id.to_owned()), "actor {id} has two Jobs");
+        assert_eq!(s(&job["metadata"]["name"]), format!("omt-actor-{id}"));
+        assert_eq!((var("OMT_ACTORS"), var("OMT_FIRST_ID"), var("OMT_HOST_ROUTER")), (Some("1"), None, None));
+        // The restart semantics: the container is restarted in place, within a budget per actor.
+        assert_eq!(s(&pod["restartPolicy"]), "OnFailure");
+        assert_eq!(job["spec"]["backoffLimit"].as_u64(), Some(100));
+
+        // One Secret, its own, mounted where actor.sh looks for its certificates; the other volumes
+        // are the shared config and rooms, which hold no key.
+        let volumes = pod["volumes"].as_sequence().unwrap();
+        let secret_volumes: Vec<&Value> = volumes.iter().filter(|v| v.get("secret").is_some()).collect();
+        assert_eq!(secret_volumes.len(), 1, "actor {id}: {secret_volumes:?}");
+        let secret_name = format!("omt-actor-{id}-tls");
+        assert_eq!(s(&secret_volumes[0]["secret"]["secretName"]), secret_name);
+        for v in volumes.iter().filter(|v| v.get("secret").is_none()) {
+            let shared = s(&v["configMap"]["name"]) == "omt-config"
+                || s(&v["persistentVolumeClaim"]["claimName"]) == "omt-rooms";
+            assert!(shared, "actor {id} mounts {v:?}");
+        }
+        let mount = container["volumeMounts"]
+            .as_sequence()
+            .unwrap()
+            .iter()
+            .find(|m| m["name"] == secret_volumes[0]["name"])
+            .unwrap();
+        assert_eq!(Some(s(&mount["mountPath"])), var("OMT_CERTS"));
+
+        // The Secret is exactly the actor's folder.
+        let secret = secrets.iter().find(|d| s(&d["metadata"]["name"]) == secret_name).unwrap();
+        let name = format!("actor-{id}");
+        let want: BTreeSet<String> =
+            ["ca.pem".into(), format!("{name}.pem"), format!("{name}.key"), format!("{name}-zenoh.json5")]
+                .into();
+        assert_eq!(secret_keys(secret), want);
+        let mounted = pods.path().join(&name);
+        mount_secret(secret, &mounted);
+        for file in &want {
+            assert_eq!(read(&mounted.join(file)), holder(&name, file), "{secret_name}: {file}");
+            let text = read(&mounted.join(file));
+            assert!(!text.contains(ca_key.trim()), "{secret_name}: {file} holds the CA's key");
+            for (other, key) in keys.iter().filter(|(other, _)| other != id) {
+                assert!(!text.contains(key.trim()), "{secret_name}: {file} holds actor {other}'s key");
+            }
+        }
+        // Its certificate is the actor's, signed by the CA, and its key is that certificate's.
+        let pem = mounted.join(format!("{name}.pem")).display().to_string();
+        let key = mounted.join(format!("{name}.key")).display().to_string();
+        assert!(
+            openssl(&["x509", "-noout", "-subject", "-in", &pem])
+                .contains(&format!("CN = omt-actor-{id}.k8s-run")),
+            "{pem}"
+        );
+        let ca = mounted.join("ca.pem").display().to_string();
+        assert!(openssl(&["verify", "-CAfile", &ca, &pem]).contains("OK"));
+        assert_eq!(
+            openssl(&["x509", "-noout", "-pubkey", "-in", &pem]),
+            openssl(&["pkey", "-pubout", "-in", &key])
+        );
+        let zenoh = read(&mounted.join(format!("{name}-zenoh.json5")));
+        assert!(zenoh.contains(&format!("\"/etc/omt/certs/{name}.key\"")), "{zenoh}");
+
+        // What actor.sh starts in that pod (the Secret's files at a folder of this machine).
+        let _ = std::fs::remove_file(pods.path().join("starts.txt"));
+        let mut cmd = Command::new("bash");
+        cmd.arg(cluster().join("actor.sh")).env("OMT_RESTART_WAIT_MS", "10");
+        for (n, v) in &env {
+            cmd.env(n, v);
+        }
+        cmd.env("OMT_CONFIG", &config).env("OMT_CERTS", &mounted).env("OMT_BIN", &bin);
+        let out = output_within(&mut cmd, 60, "actor.sh with a Job's environment");
+        assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
+        let starts = read(&pods.path().join("starts.txt"));
+        assert_eq!(starts.lines().count(), 1, "{starts}");
+        let want = format!(
+            "--actor-id {id} --connect tls/omt-learner:7447 --zenoh-config {}/{name}-zenoh.json5",
+            mounted.display()
+        );
+        assert!(starts.contains(&want), "{want} not in {starts}");
+    }
+    assert_eq!(
+        ids,
+        names(certs.path())
+            .iter()
+            .filter_map(|d| d.strip_prefix("actor-"))
+            .map(String::from)
+            .collect::<BTreeSet<String>>()
+    );
+}
+
+/// actor-jobs.sh refuses what it cannot make Jobs of, naming the input and the fix, and prints nothing
+/// then (so that a pipe into kubectl creates nothing).
+#[test]
+fn actor_jobs_sh_refuses_bad_input_naming_the_fix() {
+    let hosts_only = tempfile::tempdir().unwrap();
+    let made = make_certs(&[
+        "--out",
+        hosts_only.path().to_str().unwrap(),
+        "--learner-host",
+        "omt-learner",
+        "--host",
+        "0:0-1",
+    ]);
+    assert!(made.status.success(), "{}", String::from_utf8_lossy(&made.stderr));
+    let elsewhere = tempfile::tempdir().unwrap();
+    let made = make_certs(&[
+        "--out",
+        elsewhere.path().to_str().unwrap(),
+        "--learner-host",
+        "omt-learner",
+        "--actors",
+        "1",
+    ]);
+    assert!(made.status.success(), "{}", String::from_utf8_lossy(&made.stderr));
+    let hosts = hosts_only.path().to_str().unwrap();
+    let plain = elsewhere.path().to_str().unwrap();
+    let missing = format!("{plain}/nothing");
+    let missing = missing.as_str();
+    let cases: Vec<(Vec<&str>, String)> = vec![
+        (vec![], "give --actors N (the Jobs of actors 0 .. N-1) or --certs DIR".into()),
+        (vec!["--actors"], "--actors needs a value (fix: --actors N".into()),
+        (
+            vec!["--actors", "four"],
+            "--actors takes a number of actors, at least 1, not 'four' (fix: for example".into(),
+        ),
+        (vec!["--actors", "0"], "not '0' (fix:".into()),
+        (vec!["--actors", "2", "--secrets"], "--secrets needs --certs DIR".into()),
+        (vec!["--certs", missing], format!("--certs {missing} is not a folder (fix:")),
+        (
+            vec!["--certs", hosts],
+            format!(
+                "--certs {hosts} holds no actor-<id>/ folder; its host-<name>/ folders are for host routers"
+            ),
+        ),
+        (
+            vec!["--certs", plain, "--secrets"],
+            format!("{plain}/actor-0/actor-0-zenoh.json5 does not name its key under /etc/omt/certs"),
+        ),
+        (vec!["--certs", plain], "(fix: make the actor folders with --cert-path /etc/omt/certs".into()),
+    ];
+    for (args, why) in cases {
+        let out = actor_jobs(&args);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && stderr.contains(&why), "{args:?}: {why} not in {stderr}");
+        assert!(stderr.contains("fix:") || args.is_empty(), "{args:?}: {stderr}");
+        assert!(out.stdout.is_empty(), "{args:?} printed {}", String::from_utf8_lossy(&out.stdout));
+    }
 }
 
 #[test]

@@ -1,7 +1,7 @@
-# The omt config of the run, read by the learner and every actor (mounted at /etc/omt/config). The Zenoh
-# JSON5 files come from make-certs.sh and go into the ConfigMap omt-zenoh (docs/cluster.md):
-#   kubectl -n omt create configmap omt-zenoh --from-file=certs/learner/learner-zenoh.json5 \
-#     $(for f in certs/actor-*/actor-*-zenoh.json5; do echo --from-file=$f; done)
+# The omt config of the run, read by the learner and every actor (mounted at /etc/omt/config). The
+# learner's Zenoh config comes from make-certs.sh and goes into the ConfigMap omt-zenoh (docs/cluster.md;
+# each actor's is in its own Secret, omt-actor-<id>-tls):
+#   kubectl -n omt create configmap omt-zenoh --from-file=certs/learner/learner-zenoh.json5
 apiVersion: v1
 kind: ConfigMap
 metadata:
