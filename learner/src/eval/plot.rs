@@ -335,23 +335,23 @@ fn bar_panel(img: &mut Image, oy: i64, p: &BarPanel, y_label: &str, y_max: f64) 
         let left = gx + (slot - bar_w * n) / 2;
         for (b, bar) in group.bars.iter().enumerate() {
             let (bx0, bx1) = (left + b as i64 * bar_w + 2, left + (b as i64 + 1) * bar_w - 2);
-            if let Some(r) = bar.reference.filter(|r| r.is_finite()) {
-                img.line(bx0 - 2, py(r), bx1 + 2, py(r), 2, [0, 0, 0]);
-            }
-            if !bar.value.is_finite() {
-                continue;
-            }
-            img.fill(bx0, py(bar.value), bx1, y1, bar.color);
             let mid = (bx0 + bx1) / 2;
-            if bar.se.is_finite() && bar.se > 0.0 {
-                let (top, bottom) = (py(bar.value + bar.se), py(bar.value - bar.se));
-                img.line(mid, top, mid, bottom, 1, [0, 0, 0]);
-                img.line(mid - 3, top, mid + 3, top, 1, [0, 0, 0]);
-                img.line(mid - 3, bottom, mid + 3, bottom, 1, [0, 0, 0]);
+            let measured = bar.value.is_finite();
+            if measured {
+                img.fill(bx0, py(bar.value), bx1, y1, bar.color);
+                if bar.se.is_finite() && bar.se > 0.0 {
+                    let (top, bottom) = (py(bar.value + bar.se), py(bar.value - bar.se));
+                    img.line(mid, top, mid, bottom, 1, [0, 0, 0]);
+                    img.line(mid - 3, top, mid + 3, top, 1, [0, 0, 0]);
+                    img.line(mid - 3, bottom, mid + 3, bottom, 1, [0, 0, 0]);
+                }
             }
+            // Over the bar, and alone for a row not yet measured.
             if let Some(r) = bar.reference.filter(|r| r.is_finite()) {
-                // Again over the bar, which covered the part below its top.
                 img.line(bx0 - 2, py(r), bx1 + 2, py(r), 2, [0, 0, 0]);
+            }
+            if !measured {
+                continue;
             }
             let label = format!("{:.0}", bar.value);
             img.text(mid - Image::text_width(&label, 1) / 2, py(bar.value) - 9, &label, 1, grey);
