@@ -433,26 +433,16 @@ fn each_actor_pod_mounts_only_its_own_folder() {
 /// then (so that a pipe into kubectl creates nothing).
 #[test]
 fn actor_jobs_sh_refuses_bad_input_naming_the_fix() {
-    let hosts_only = tempfile::tempdir().unwrap();
-    let made = make_certs(&[
-        "--out",
-        hosts_only.path().to_str().unwrap(),
-        "--learner-host",
-        "omt-learner",
-        "--host",
-        "0:0-1",
-    ]);
-    assert!(made.status.success(), "{}", String::from_utf8_lossy(&made.stderr));
-    let elsewhere = tempfile::tempdir().unwrap();
-    let made = make_certs(&[
-        "--out",
-        elsewhere.path().to_str().unwrap(),
-        "--learner-host",
-        "omt-learner",
-        "--actors",
-        "1",
-    ]);
-    assert!(made.status.success(), "{}", String::from_utf8_lossy(&made.stderr));
+    // A make-certs.sh folder of its own for each holder set.
+    let certs_of = |holders: &[&str]| {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().to_str().unwrap();
+        let made = make_certs(&[&["--out", out, "--learner-host", "omt-learner"][..], holders].concat());
+        assert!(made.status.success(), "{}", String::from_utf8_lossy(&made.stderr));
+        dir
+    };
+    let hosts_only = certs_of(&["--host", "0:0-1"]);
+    let elsewhere = certs_of(&["--actors", "1"]);
     let hosts = hosts_only.path().to_str().unwrap();
     let plain = elsewhere.path().to_str().unwrap();
     let missing = format!("{plain}/nothing");
